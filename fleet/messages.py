@@ -1,0 +1,199 @@
+"""Messages between processes (DESIGN.md): msgspec Structs encoded as JSON, one schema version.
+
+Field names are a contract read by other tools: add fields, rename none. A non-finite number is an
+error at the sender (JSON has no NaN); `encode` refuses it instead of writing a silent null.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+import msgspec
+
+SCHEMA_VERSION = 1
+Vec3 = Annotated[tuple[float, float, float], msgspec.Meta(description="3-vector")]
+
+
+class ShipState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Plant -> vessel: the sampled state of one ship at step k."""
+
+    version: int
+    ship: int
+    step: int
+    t: float
+    eta: Vec3  # [x north, y east, psi]
+    nu: Vec3  # [u, v, r]
+
+
+class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Vessel -> plant: thrust answering the state of the same step."""
+
+    version: int
+    ship: int
+    step: int
+    t: float
+    tau: Vec3  # [X, Y, N]
+
+
+class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Vessel -> recorder: the law's internal signals. V_g is the part of (7) a vessel can evaluate,
+    (z_psi^2 + z_nu^T M z_nu)/2; the b~ term needs the true b, which only the plant knows."""
+
+    version: int
+    ship: int
+    step: int
+    t: float
+    varpi_1: float
+    varpi_c: float
+    s_tilde: float
+    e_tilde: float
+    omega_tilde: float
+    z_psi: float
+    z_nu: Vec3
+    b_hat: Vec3
+    chi_d: float
+    U_dm: float
+    psi_d: float
+    V_g: float
+    tau: Vec3
+
+
+class Clock(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    version: int
+    step: int
+    t: float
+    mode: Literal["lockstep", "realtime"]
+
+
+class Event(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Something that happened: run_started, run_ended, fault, member_lost, member_rejoined,
+    stale, bad_message, ... `detail` is free text or a small JSON object."""
+
+    version: int
+    t: float
+    kind: str
+    ship: int | None
+    detail: dict | str = ""
+    step: int | None = None
+
+
+class StepStats(msgspec.Struct, frozen=True):
+    """Plant -> recorder (realtime mode and faults): per-step timing and health of the fleet."""
+
+    version: int
+    step: int
+    t: float
+    late: bool
+    stale: list[int]
+    lost: list[int]
+    latency_ms: list[float]  # state publish -> command receive, per answering ship (same order as ships)
+    ships: list[int]
+
+
+MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {
+    "state": ShipState,
+    "cmd": Command,
+    "guidance": Guidance,
+    "clock": Clock,
+    "events": Event,
+    "stats": StepStats,
+}
+
+_encoder = msgspec.json.Encoder()
+_decoders = {name: msgspec.json.Decoder(t) for name, t in MESSAGE_TYPES.items()}
+
+
+class NonFiniteError(ValueError):
+    pass
+
+
+def _check_finite(value: object, path: str) -> None:
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise NonFiniteError(f"non-finite number {value!r} in `{path}`")
+    elif isinstance(value, tuple | list):
+        for i, v in enumerate(value):
+            _check_finite(v, f"{path}[{i}]")
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    """JSON bytes of a message; raises NonFiniteError rather than sending NaN as null."""
+    for name in msg.__struct_fields__:
+        _check_finite(getattr(msg, name), f"{type(msg).__name__}.{name}")
+    return _encoder.encode(msg)
+
+
+def decode(kind: str, data: bytes) -> msgspec.Struct:
+    """Decode bytes of a channel kind ('state', 'cmd', ...); raises msgspec.ValidationError/DecodeError."""
+    return _decoders[kind].decode(data)
+
+
+def json_schema(kind: str) -> dict:
+    """The message's JSON Schema with the struct hoisted to the top level (as MCAP tools expect)."""
+    schema = msgspec.json.schema(MESSAGE_TYPES[kind])
+    defs = schema.pop("$defs", {})
+    ref = schema.get("$ref")
+    if ref:
+        top = dict(defs.pop(ref.split("/")[-1]))
+        if defs:
+            top["$defs"] = defs
+        schema = top
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return schema
+
+
+class Keys:
+    """Key expressions of one run (DESIGN.md)."""
+
+    def __init__(self, run: str):
+        self.run = run
+        self.root = f"fleet/{run}"
+
+    def state(self, ship: int) -> str:
+        return f"{self.root}/ship/{ship}/state"
+
+    def cmd(self, ship: int) -> str:
+        return f"{self.root}/ship/{ship}/cmd"
+
+    def guidance(self, ship: int) -> str:
+        return f"{self.root}/ship/{ship}/guidance"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.root}/clock"
+
+    @property
+    def events(self) -> str:
+        return f"{self.root}/events"
+
+    @property
+    def stats(self) -> str:
+        return f"{self.root}/stats"
+
+    @property
+    def scenario(self) -> str:
+        return f"{self.root}/scenario"
+
+    def alive(self, role: str, ident: int | str) -> str:
+        return f"{self.root}/alive/{role}/{ident}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+
+def kind_of_key(key: str) -> str | None:
+    """'fleet/run/ship/3/cmd' -> 'cmd'; 'fleet/run/clock' -> 'clock'; unknown -> None."""
+    last = key.rsplit("/", 1)[-1]
+    return last if last in MESSAGE_TYPES else None
+
+
+def ship_of_key(key: str) -> int | None:
+    parts = key.split("/")
+    if len(parts) >= 5 and parts[2] == "ship":
+        try:
+            return int(parts[3])
+        except ValueError:
+            return None
+    return None

@@ -1,0 +1,353 @@
+"""Scenario files: TOML decoded by msgspec into typed structs, every rule checked at load.
+
+`load_scenario(path)` returns a `Scenario` or raises `ScenarioError` whose message names the
+field and the rule it broke (``$.gains.sigma: must be in (0, 1], got 1.5``).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path as FsPath
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from fleet.law import Controller, Gains
+from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline, path_angle
+from plant.model import SHIP_MODELS, disturbance_from
+
+Pos = Annotated[float, msgspec.Meta(gt=0.0)]
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[Vec3, Vec3, Vec3]
+
+
+class ScenarioError(ValueError):
+    """A scenario file broke a rule; the message names the field and the rule."""
+
+
+class _Base(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    pass
+
+
+class LinePath(_Base, tag="line", tag_field="kind"):
+    origin: Vec2 = (0.0, 0.0)
+    heading_deg: float = 90.0
+
+
+class SinusoidPath(_Base, tag="sinusoid", tag_field="kind"):
+    amplitude: float
+    wavenumber: Pos
+    origin: Vec2 = (0.0, 0.0)
+    heading_deg: float = 90.0
+
+
+class CirclePath(_Base, tag="circle", tag_field="kind"):
+    radius: Pos
+    center: Vec2 = (0.0, 0.0)
+    start_deg: float = 0.0
+    clockwise: bool = True
+
+
+class WaypointPath(_Base, tag="waypoints", tag_field="kind"):
+    waypoints: list[Vec2]
+
+
+PathSpec = LinePath | SinusoidPath | CirclePath | WaypointPath
+
+
+class LeaderSpec(_Base):
+    speed: float  # U_1 > 0
+    varpi0: float = 0.0
+
+
+class GainSpec(_Base):
+    k_psi: float = 10.0
+    K_nu: Mat3 = ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 10.0))
+    Gamma: Mat3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    gamma: float = 100.0
+    delta_e: float = 1.0
+    delta_omega: float = 1.0
+    sigma: float = 0.9
+
+
+class DisturbanceSpec(_Base):
+    """Either `vector` [b_x, b_y, b_N] (earth-fixed, N and N m) or `magnitude` + `from_deg`."""
+
+    vector: Vec3 | None = None
+    magnitude: float | None = None
+    from_deg: float | None = None
+
+
+class TimingSpec(_Base):
+    dt: float = 0.01
+    duration: float = 200.0
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    speed: float = 1.0  # realtime: simulated seconds per wall second
+    deadline_ms: float = 500.0  # lockstep: a vessel later than this is marked stale for the step
+
+
+class ShipSpec(_Base):
+    id: int
+    slot: Vec2  # eps_f = [along-track, cross-track]
+    eta0: Vec3
+    nu0: Vec3 = (0.0, 0.0, 0.0)
+    model: str = "cybership2"
+    thrust_limit: Vec3 | None = None  # |X|, |Y|, |N| bounds; none in the paper's case
+
+
+# Faults (the fault-injection issue), validated like the rest.
+class KillFault(_Base, tag="kill", tag_field="kind"):
+    ship: int
+    t: float
+
+
+class RestartFault(_Base, tag="restart", tag_field="kind"):
+    ship: int
+    t: float
+
+
+class FreezeFault(_Base, tag="freeze", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+
+
+class CommandLossFault(_Base, tag="command_loss", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class CommandDelayFault(_Base, tag="command_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+class ThrustLimitFault(_Base, tag="thrust_limit", tag_field="kind"):
+    ship: int
+    t: float
+    limit: Vec3
+
+
+class DisturbanceFault(_Base, tag="disturbance", tag_field="kind"):
+    t: float
+    magnitude: float
+    from_deg: float
+
+
+class RecorderKillFault(_Base, tag="recorder_kill", tag_field="kind"):
+    t: float
+
+
+FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | CommandDelayFault | ThrustLimitFault
+             | DisturbanceFault | RecorderKillFault)
+
+
+class RecordingSpec(_Base):
+    chunk_size: int = 262144
+    foxglove: bool = True
+
+
+class Scenario(_Base):
+    name: str
+    path: PathSpec
+    leader: LeaderSpec
+    ships: list[ShipSpec]
+    description: str = ""
+    gains: GainSpec = GainSpec()
+    disturbance: DisturbanceSpec = DisturbanceSpec(vector=(0.0, 0.0, 0.0))
+    timing: TimingSpec = TimingSpec()
+    lost_command: Literal["zero", "hold"] = "zero"
+    faults: list[FaultSpec] = []
+    recording: RecordingSpec = RecordingSpec()
+
+    # Derived objects (pure functions of the fields above).
+    @property
+    def steps(self) -> int:
+        return int(round(self.timing.duration / self.timing.dt))
+
+    @property
+    def ship_ids(self) -> list[int]:
+        return [s.id for s in self.ships]
+
+    def ship(self, ship_id: int) -> ShipSpec:
+        for s in self.ships:
+            if s.id == ship_id:
+                return s
+        raise KeyError(ship_id)
+
+    def build_path(self) -> Path:
+        return build_path(self.path)
+
+    def b(self) -> np.ndarray:
+        d = self.disturbance
+        if d.vector is not None:
+            return np.array(d.vector, dtype=float)
+        return disturbance_from(d.magnitude or 0.0, d.from_deg or 0.0)
+
+    def gain_set(self) -> Gains:
+        g = self.gains
+        return Gains(g.k_psi, np.array(g.K_nu), np.array(g.Gamma), g.gamma, g.delta_e, g.delta_omega, g.sigma)
+
+    def controller(self, ship_ids: list[int] | None = None) -> Controller:
+        """The guided-law constants of the given ships (all if None), one row per ship."""
+        ids = self.ship_ids if ship_ids is None else ship_ids
+        specs = [self.ship(i) for i in ids]
+        return Controller(self.build_path(), self.leader.speed, np.array([s.slot for s in specs]),
+                          self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0)
+
+
+def build_path(spec: PathSpec) -> Path:
+    if isinstance(spec, LinePath):
+        return StraightLine(spec.origin, math.radians(spec.heading_deg))
+    if isinstance(spec, SinusoidPath):
+        return Sinusoid(spec.origin, math.radians(spec.heading_deg), spec.amplitude, spec.wavenumber)
+    if isinstance(spec, CirclePath):
+        return Circle(spec.center, spec.radius, math.radians(spec.start_deg), spec.clockwise)
+    return WaypointSpline(np.array(spec.waypoints))
+
+
+def _fail(field: str, rule: str) -> None:
+    raise ScenarioError(f"$.{field}: {rule}")
+
+
+def _spd(field: str, m: Mat3) -> None:
+    a = np.array(m, dtype=float)
+    if not np.allclose(a, a.T, rtol=0, atol=1e-12):
+        _fail(field, "must be symmetric")
+    if np.linalg.eigvalsh(a).min() <= 0:
+        _fail(field, f"must be positive definite (smallest eigenvalue {np.linalg.eigvalsh(a).min():.3g})")
+
+
+def _positive(field: str, value: float) -> None:
+    if not (value > 0 and math.isfinite(value)):
+        _fail(field, f"must be > 0, got {value}")
+
+
+MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
+
+
+def validate(sc: Scenario) -> Scenario:
+    """Rules across fields that the types cannot say. Raises ScenarioError naming the field."""
+    g = sc.gains
+    if not (0.0 < g.sigma <= 1.0):
+        _fail("gains.sigma", f"must be in (0, 1], got {g.sigma}")
+    for name in ("k_psi", "gamma", "delta_e", "delta_omega"):
+        _positive(f"gains.{name}", getattr(g, name))
+    _spd("gains.K_nu", g.K_nu)
+    _spd("gains.Gamma", g.Gamma)
+    _positive("leader.speed", sc.leader.speed)
+    t = sc.timing
+    _positive("timing.dt", t.dt)
+    _positive("timing.duration", t.duration)
+    _positive("timing.speed", t.speed)
+    _positive("timing.deadline_ms", t.deadline_ms)
+    n = t.duration / t.dt
+    if abs(n - round(n)) > 1e-6 * max(1.0, n):
+        _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")
+    if g.gamma * t.dt > 1.0:
+        _fail("gains.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * t.dt}")
+    if not sc.ships:
+        _fail("ships", "needs at least one ship")
+    ids = [s.id for s in sc.ships]
+    for i, s in enumerate(sc.ships):
+        if ids.count(s.id) > 1:
+            _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} appears {ids.count(s.id)} times")
+        if s.id < 0:
+            _fail(f"ships[{i}].id", f"must be >= 0, got {s.id}")
+        if s.model not in SHIP_MODELS:
+            _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
+        if s.thrust_limit is not None and min(s.thrust_limit) <= 0:
+            _fail(f"ships[{i}].thrust_limit", "every axis limit must be > 0")
+        for j in range(i):
+            if np.allclose(s.slot, sc.ships[j].slot, atol=1e-9):
+                _fail(f"ships[{i}].slot", f"no two formation slots may be equal (same as ships[{j}])")
+    if len({s.model for s in sc.ships}) > 1:
+        _fail("ships", "all ships of a scenario share one ship model for now")
+    d = sc.disturbance
+    if d.vector is None and (d.magnitude is None or d.from_deg is None):
+        _fail("disturbance", "give either `vector` or both `magnitude` and `from_deg`")
+    if d.vector is not None and (d.magnitude is not None or d.from_deg is not None):
+        _fail("disturbance", "give either `vector` or `magnitude` + `from_deg`, not both")
+    if isinstance(sc.path, WaypointPath):
+        if len(sc.path.waypoints) < 3:
+            _fail("path.waypoints", f"a C2 spline needs at least 3 waypoints, got {len(sc.path.waypoints)}")
+        w = np.array(sc.path.waypoints)
+        if np.any(np.linalg.norm(np.diff(w, axis=0), axis=1) <= 0):
+            _fail("path.waypoints", "two consecutive waypoints coincide")
+    path = sc.build_path()
+    # A.1: |p'| bounded away from zero over everything the leader and the collaborators may visit.
+    reach = sc.leader.speed * t.duration
+    ws = np.linspace(sc.leader.varpi0 - 100.0, sc.leader.varpi0 + 10 * reach + 100.0, 20001)
+    speed = path_angle(path.jet(ws)).speed
+    if not np.all(np.isfinite(speed)) or speed.min() < MIN_PATH_SPEED:
+        _fail("path", f"|p'| must stay >= {MIN_PATH_SPEED} (regular parameterization, A.1); "
+                      f"min {speed.min():.3g} at varpi = {ws[np.argmin(speed)]:.3g}")
+    _validate_faults(sc)
+    return sc
+
+
+def _validate_faults(sc: Scenario) -> None:
+    ids = set(sc.ship_ids)
+    killed: dict[int, float] = {}
+    for i, f in enumerate(sorted(enumerate(sc.faults), key=lambda x: x[1].t)):
+        idx, f = f
+        where = f"faults[{idx}]"
+        if not (0.0 <= f.t < sc.timing.duration):
+            _fail(f"{where}.t", f"must be within the run [0, {sc.timing.duration}), got {f.t}")
+        ship = getattr(f, "ship", None)
+        if ship is not None and ship not in ids:
+            _fail(f"{where}.ship", f"no ship with id {ship} (ships: {sorted(ids)})")
+        dur = getattr(f, "duration", None)
+        if dur is not None:
+            _positive(f"{where}.duration", dur)
+        if isinstance(f, KillFault):
+            if ship in killed:
+                _fail(f"{where}", f"ship {ship} is killed twice without a restart in between")
+            killed[ship] = f.t
+        if isinstance(f, RestartFault):
+            if ship not in killed:
+                _fail(f"{where}", f"restart of ship {ship} without an earlier kill")
+            del killed[ship]
+        if isinstance(f, CommandLossFault) and not (0.0 <= f.probability <= 1.0):
+            _fail(f"{where}.probability", f"must be in [0, 1], got {f.probability}")
+        if isinstance(f, CommandDelayFault):
+            _positive(f"{where}.delay_ms", f.delay_ms)
+        if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
+            _fail(f"{where}.limit", "every axis limit must be > 0")
+
+
+def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    try:
+        tomllib.loads(text)  # syntax errors with their line and column
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: TOML syntax error: {exc}") from None
+    try:
+        sc = msgspec.toml.decode(text, type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    try:
+        return validate(sc)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+
+
+def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
+    """Read, decode and validate a scenario file; returns the scenario and its text."""
+    p = FsPath(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read scenario file: {exc.strerror}") from None
+    return parse_scenario(text, str(p)), text
+
+
+def default_scenario_path() -> FsPath:
+    return FsPath(__file__).resolve().parent.parent / "scenarios" / "paper.toml"

@@ -1,0 +1,182 @@
+"""The `fleet` command line (DESIGN.md): run, report, replay, recover, and the single nodes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from fleet.scenario import ScenarioError, default_scenario_path, load_scenario
+
+
+def _summary_json(summary: dict) -> str:
+    return json.dumps(summary, indent=2, allow_nan=True)
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from fleet import metrics
+    from launch.inprocess import run_inprocess
+    from launch.runinfo import new_run_dir, run_metadata
+    from logging_tools.mcap_io import RunWriter
+
+    try:
+        sc, text = load_scenario(a.scenario or default_scenario_path())
+        if a.duration is not None:
+            text, sc = _with_duration(text, a.duration, a.scenario or str(default_scenario_path()))
+        if a.mode is not None:
+            text, sc = _with_timing(text, "mode", f'"{a.mode}"', a.scenario or "<scenario>")
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    mode = sc.timing.mode
+    if a.engine == "distributed":
+        from launch.launcher import launch
+
+        return launch(sc, text, a)
+    if mode != "lockstep":
+        print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
+              file=sys.stderr)
+        return 2
+    run, rdir = new_run_dir(a.out, sc.name)
+    try:
+        w = RunWriter(rdir / "run.mcap", text, run_metadata(sc, run, "inprocess", mode),
+                      sc.recording.chunk_size, sc.recording.foxglove)
+        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet)
+        w.close()
+    except KeyboardInterrupt:
+        w.close()
+        print(f"interrupted; partial run kept in {rdir}", file=sys.stderr)
+        return 130
+    rows = [metrics.ship_summary(sc, sid, res.steps, res.t, res.eta[:, i], res.tau[:, i])
+            for i, sid in enumerate(sc.ship_ids)]
+    summary = {"run": run, "scenario": sc.name, "engine": "inprocess", "mode": mode, "steps": int(res.steps[-1]),
+               "ships": rows, "wall_time_s": res.wall_s,
+               "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None}
+    (rdir / "summary.json").write_text(_summary_json(summary))
+    from logging_tools.report import format_report
+
+    print(format_report({**summary, "messages": 0}))
+    print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
+    return 0
+
+
+def _with_timing(text: str, field: str, value: str, source: str):
+    """Override a [timing] field of the scenario text (so the attachment says what was run)."""
+    import tomllib
+
+    from fleet.scenario import parse_scenario
+
+    data = tomllib.loads(text)
+    data.setdefault("timing", {})
+    lines = [line for line in text.splitlines()]
+    out, in_timing, done = [], False, False
+    for line in lines:
+        s = line.strip()
+        if s.startswith("["):
+            if in_timing and not done:
+                out.append(f"{field} = {value}")
+                done = True
+            in_timing = s == "[timing]"
+        if in_timing and s.split("=")[0].strip() == field:
+            out.append(f"{field} = {value}  # overridden on the command line")
+            done = True
+            continue
+        out.append(line)
+    if not done:
+        if not any(line.strip() == "[timing]" for line in lines):
+            out.append("[timing]")
+        out.append(f"{field} = {value}")
+    new = "\n".join(out) + "\n"
+    return new, parse_scenario(new, source)
+
+
+def _with_duration(text: str, duration: float, source: str):
+    return _with_timing(text, "duration", repr(float(duration)), source)
+
+
+def cmd_report(a: argparse.Namespace) -> int:
+    from logging_tools.mcap_io import RunReadError, read_run
+    from logging_tools.report import format_report, summarize
+
+    try:
+        data = read_run(a.mcap)
+        summary = summarize(data)
+    except (RunReadError, ScenarioError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(_summary_json(summary) if a.json else format_report(summary))
+    return 0
+
+
+def cmd_recover(a: argparse.Namespace) -> int:
+    from logging_tools.mcap_io import RunReadError, recover
+
+    try:
+        n, complete = recover(a.mcap, a.output)
+    except (RunReadError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{'file was complete; ' if complete else ''}wrote {n} messages to {a.output}")
+    return 0
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from logging_tools.replay import replay
+
+    from logging_tools.mcap_io import RunReadError
+
+    try:
+        out = replay(a.mcap, a.output, spawn=a.spawn)
+    except (RunReadError, ScenarioError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet", description="fleetsim: guided leader-follower ship formations")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scenario (default: the paper's case study)")
+    r.add_argument("scenario", nargs="?", help="scenario TOML (default scenarios/paper.toml)")
+    r.add_argument("--out", default="runs", help="directory for run folders (default runs/)")
+    r.add_argument("--engine", choices=["distributed", "inprocess"], default="distributed")
+    r.add_argument("--mode", choices=["lockstep", "realtime"], default=None)
+    r.add_argument("--speed", type=float, default=None, help="realtime: simulated seconds per wall second")
+    r.add_argument("--duration", type=float, default=None, help="override the scenario's duration (s)")
+    r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
+    r.add_argument("--vessels-per-process", type=int, default=1)
+    r.add_argument("--node-mode", choices=["peer", "client"], default="client")
+    r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.set_defaults(func=cmd_run)
+    rp = sub.add_parser("report", help="the summary table of a recorded run")
+    rp.add_argument("mcap")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=cmd_report)
+    rv = sub.add_parser("recover", help="rewrite a cut MCAP file (no footer) into a valid one")
+    rv.add_argument("mcap")
+    rv.add_argument("-o", "--output", required=True)
+    rv.set_defaults(func=cmd_recover)
+    rl = sub.add_parser("replay", help="open a recorded run in Rerun (or write RUN.rrd)")
+    rl.add_argument("mcap")
+    rl.add_argument("-o", "--output", default=None)
+    rl.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer")
+    rl.set_defaults(func=cmd_replay)
+    try:
+        from launch.nodes import add_node_parsers
+
+        add_node_parsers(sub)
+    except ImportError:
+        pass
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

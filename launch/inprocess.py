@@ -1,0 +1,77 @@
+"""The in-process engine: plant and every vessel controller in one loop, sampled exactly as the
+distributed fleet is (tau held by the plant over a step, each vessel integrating its own states
+from the samples it gets), producing in memory the same encoded messages that travel over Zenoh."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleet import messages as m
+from fleet.scenario import Scenario
+from fleet.vessel import VesselCore
+from launch.runinfo import Progress
+from plant.core import PlantCore
+
+Sink = Callable[[str, bytes, int], None]  # key, payload, simulation time in ns
+
+
+def t_ns(step: int, dt: float) -> int:
+    return int(round(step * dt * 1e9))
+
+
+@dataclass
+class InprocessResult:
+    steps: np.ndarray  # (N+1,)
+    t: np.ndarray
+    eta: np.ndarray  # (N+1, n, 3)
+    nu: np.ndarray
+    tau: np.ndarray  # (N+1, n, 3): the command answering each state
+    wall_s: float
+
+
+def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,
+                  vessels_per_group: int | None = None) -> InprocessResult:
+    """Run the scenario for `steps` plant steps (default: its duration). States 0..N and the
+    commands answering each are emitted, like the distributed fleet does."""
+    keys = m.Keys(run)
+    n_steps = sc.steps if steps is None else steps
+    plant = PlantCore(sc)
+    ids = sc.ship_ids
+    k = vessels_per_group or len(ids)
+    groups = [VesselCore(sc, ids[i:i + k]) for i in range(0, len(ids), k)]
+    n = len(ids)
+    eta = np.empty((n_steps + 1, n, 3))
+    nu = np.empty((n_steps + 1, n, 3))
+    tau = np.empty((n_steps + 1, n, 3))
+    prog = Progress(n_steps, sc.timing.dt, progress)
+    mode = sc.timing.mode
+    sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, 0.0, "run_started", None, {"engine": "inprocess"}, 0)), 0)
+    for step in range(n_steps + 1):
+        ns = t_ns(step, sc.timing.dt)
+        sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, mode)), ns)
+        states = plant.states()
+        eta[step] = plant.x[:, :3]
+        nu[step] = plant.x[:, 3:]
+        for st in states:
+            sink(keys.state(st.ship), m.encode(st), ns)
+        j = 0
+        for g in groups:
+            cmds, guid = g.answer(states[j:j + len(g.ids)])
+            j += len(g.ids)
+            for c, gd in zip(cmds, guid, strict=True):
+                data = m.encode(c)
+                sink(keys.cmd(c.ship), data, ns)
+                sink(keys.guidance(gd.ship), m.encode(gd), ns)
+                plant.apply(m.decode("cmd", data))  # what the plant would get off the wire
+        tau[step] = plant.tau
+        if step < n_steps:
+            plant.advance()
+        prog.update(step)
+    end = t_ns(n_steps, sc.timing.dt)
+    sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps},
+                                       n_steps)), end)
+    s = np.arange(n_steps + 1)
+    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed())

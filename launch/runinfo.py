@@ -1,0 +1,67 @@
+"""Run naming, run directories, metadata and progress lines shared by both engines."""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+from fleet.scenario import Scenario
+from plant.model import SHIP_MODELS
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("fleetsim", "eclipse-zenoh", "mcap", "msgspec", "numpy", "rerun-sdk"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def run_metadata(sc: Scenario, run: str, engine: str, mode: str, extra: dict | None = None) -> dict[str, str]:
+    model = SHIP_MODELS[sc.ships[0].model]
+    meta = {"run": run, "scenario": sc.name, "engine": engine, "mode": mode, "dt": repr(sc.timing.dt),
+            "duration": repr(sc.timing.duration), "ship_model": model.name, "ship_model_source": model.source,
+            "ships": json.dumps(sc.ship_ids), "fleetsim": versions()["fleetsim"],
+            "versions": json.dumps(versions())}
+    meta.update({k: str(v) for k, v in (extra or {}).items()})
+    return meta
+
+
+def new_run_dir(out: str | Path, name: str) -> tuple[str, Path]:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = f"{name}-{stamp}"
+    run, i = base, 1
+    while (Path(out) / run).exists():
+        i += 1
+        run = f"{base}-{i}"
+    d = Path(out) / run
+    d.mkdir(parents=True)
+    return run, d
+
+
+class Progress:
+    """A line a second on stderr for long runs: simulated time, share done, steps per second."""
+
+    def __init__(self, total_steps: int, dt: float, enabled: bool = True, label: str = ""):
+        self.total, self.dt, self.enabled, self.label = total_steps, dt, enabled, label
+        self.start = self.last = time.perf_counter()
+
+    def update(self, step: int) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self.last >= 1.0:
+            self.last = now
+            rate = step / (now - self.start)
+            print(f"{self.label}t = {step * self.dt:7.2f} / {self.total * self.dt:.2f} s "
+                  f"({100 * step / max(self.total, 1):5.1f} %)  {rate:8.0f} steps/s  "
+                  f"{rate * self.dt:6.1f}x real time", file=sys.stderr, flush=True)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start

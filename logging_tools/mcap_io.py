@@ -1,0 +1,323 @@
+"""Runs as MCAP: one channel per key expression, JSON messages with their JSON Schema.
+
+`RunWriter` is used by the in-process engine and by the recorder node; `read_run` turns a file back
+into typed messages and numpy arrays for the report, the replay and the tests. A file without a
+footer (a recorder killed with SIGKILL) is read record by record, all complete chunks kept.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import msgspec
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from fleet import messages as m
+
+FOXGLOVE_POSES = "foxglove.PosesInFrame"
+FOXGLOVE_TOPIC_SUFFIX = "foxglove/ships"
+SCENARIO_ATTACHMENT = "scenario.toml"
+
+
+def foxglove_poses_schema() -> dict:
+    time = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                              "nsec": {"type": "integer", "minimum": 0}},
+            "required": ["sec", "nsec"]}
+    vec = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}, "required": list("xyz")}
+    quat = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}, "required": list("xyzw")}
+    pose = {"type": "object", "properties": {"position": vec, "orientation": quat},
+            "required": ["position", "orientation"]}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": FOXGLOVE_POSES,
+            "type": "object",
+            "properties": {"timestamp": time, "frame_id": {"type": "string"},
+                           "poses": {"type": "array", "items": pose}},
+            "required": ["timestamp", "frame_id", "poses"]}
+
+
+def foxglove_pose_message(t: float, eta: tuple[float, float, float]) -> bytes:
+    """A ship's pose for Foxglove's 3D panel. Foxglove frames are ENU-like (x, y, z up); NED x north,
+    y east, psi clockwise maps to x = east, y = north, yaw = pi/2 - psi."""
+    ns = int(round(t * 1e9))
+    yaw = math.pi / 2 - eta[2]
+    pose = {"position": {"x": eta[1], "y": eta[0], "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
+    return json.dumps({"timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+                       "frame_id": "ned_enu", "poses": [pose]}, separators=(",", ":")).encode()
+
+
+class RunWriter:
+    """Writes a run's traffic to MCAP with zstd chunks; log/publish times are given by the caller."""
+
+    def __init__(self, path: str | Path, scenario_text: str, metadata: dict[str, str],
+                 chunk_size: int = 262144, foxglove: bool = True):
+        self.path = Path(path)
+        self._f: IO[bytes] = open(self.path, "wb")
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library=f"fleetsim {metadata.get('fleetsim', '')}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self.counts: dict[str, int] = {}
+        self.foxglove = foxglove
+        self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
+        self._w.add_metadata("fleetsim", {k: str(v) for k, v in metadata.items()})
+        self.closed = False
+
+    def _schema(self, kind: str) -> int:
+        if kind not in self._schemas:
+            if kind == FOXGLOVE_POSES:
+                sch, name = foxglove_poses_schema(), FOXGLOVE_POSES
+            else:
+                sch, name = m.json_schema(kind), f"fleetsim.{m.MESSAGE_TYPES[kind].__name__}"
+            self._schemas[kind] = self._w.register_schema(name, "jsonschema", json.dumps(sch).encode())
+        return self._schemas[kind]
+
+    def _channel(self, key: str, kind: str) -> int:
+        ch = self._channels.get(key)
+        if ch is None:
+            ch = self._w.register_channel(key, "json", self._schema(kind))
+            self._channels[key] = ch
+            self._seq[ch] = 0
+        return ch
+
+    def write(self, key: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> bool:
+        """Write one sample as received. Returns False (and writes nothing) for a key of no known kind."""
+        kind = m.kind_of_key(key)
+        if kind is None:
+            return False
+        ch = self._channel(key, kind)
+        seq = self._seq[ch]
+        self._seq[ch] = seq + 1
+        pub = log_time_ns if publish_time_ns is None else publish_time_ns
+        self._w.add_message(ch, log_time=log_time_ns, data=data, publish_time=pub, sequence=seq)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        if kind == "state" and self.foxglove:
+            self._foxglove(key, data, log_time_ns, pub)
+        return True
+
+    def _foxglove(self, key: str, data: bytes, log_time_ns: int, pub: int) -> None:
+        try:
+            st = m.decode("state", data)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return
+        fkey = key.rsplit("/", 1)[0] + "/" + FOXGLOVE_TOPIC_SUFFIX
+        ch = self._channels.get(fkey)
+        if ch is None:
+            ch = self._w.register_channel(fkey, "json", self._schema(FOXGLOVE_POSES))
+            self._channels[fkey] = ch
+            self._seq[ch] = 0
+        self._seq[ch] += 1
+        self._w.add_message(ch, log_time=log_time_ns, data=foxglove_pose_message(st.t, st.eta),
+                            publish_time=pub, sequence=self._seq[ch])
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._w.finish()
+            self._f.close()
+
+
+class RunReadError(Exception):
+    """A file that is not a readable fleetsim run (not MCAP, empty, no fleet channels)."""
+
+
+@dataclass
+class ShipSeries:
+    """One ship's recorded series as arrays (rows in step order)."""
+
+    ship: int
+    state_step: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    state_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    eta: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    nu: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    cmd_step: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    cmd_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    tau: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    guidance: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class RunData:
+    path: Path
+    scenario_text: str
+    metadata: dict[str, dict[str, str]]
+    ships: dict[int, ShipSeries]
+    events: list[m.Event]
+    stats: list[m.StepStats]
+    clock_steps: int
+    counts: dict[str, int]  # messages per topic
+    undecodable: dict[str, int]  # messages per topic that did not decode
+    recovered: bool = False  # True if the file had no footer and was read record by record
+    topics: list[str] = field(default_factory=list)
+
+    @property
+    def scenario(self):
+        from fleet.scenario import parse_scenario
+
+        return parse_scenario(self.scenario_text, f"{self.path}:{SCENARIO_ATTACHMENT}")
+
+
+def iter_records(path: Path) -> tuple[list, bool]:
+    """All records of a file: the indexed reader for a whole file, the stream reader for a cut one."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if len(head) == 0:
+        raise RunReadError(f"{path}: empty file, not an MCAP run")
+    if head != b"\x89MCAP0\r\n":
+        raise RunReadError(f"{path}: not an MCAP file (bad magic bytes)")
+    records = []
+    complete = True
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                records.append(rec)
+        except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: BLE001 - a cut file
+            complete = False
+            if not isinstance(exc, McapError | EOFError | ValueError | OSError):
+                warnings.warn(f"{path}: stopped reading at {type(exc).__name__}: {exc}", stacklevel=2)
+    if complete:
+        try:
+            with open(path, "rb") as f:
+                make_reader(f).get_summary()
+        except Exception:  # noqa: BLE001
+            complete = False
+    return records, complete
+
+
+def read_run(path: str | Path, quiet: bool = False) -> RunData:
+    path = Path(path)
+    records, complete = iter_records(path)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    per_topic: dict[str, list[Message]] = {}
+    scenario_text = ""
+    metadata: dict[str, dict[str, str]] = {}
+    for rec in records:
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Message):
+            ch = channels.get(rec.channel_id)
+            if ch is not None:
+                per_topic.setdefault(ch.topic, []).append(rec)
+        elif isinstance(rec, Attachment) and rec.name == SCENARIO_ATTACHMENT:
+            scenario_text = rec.data.decode()
+        elif isinstance(rec, Metadata):
+            metadata[rec.name] = dict(rec.metadata)
+    fleet_topics = [t for t in per_topic if t.startswith("fleet/") and m.kind_of_key(t)]
+    if not fleet_topics and not any(c.topic.startswith("fleet/") for c in channels.values()):
+        raise RunReadError(f"{path}: an MCAP file with no fleet channels (topics: "
+                           f"{sorted(c.topic for c in channels.values()) or 'none'})")
+    if not scenario_text:
+        raise RunReadError(f"{path}: no scenario attachment; not a complete fleetsim run")
+    if not complete and not quiet:
+        n = sum(len(v) for v in per_topic.values())
+        print(f"warning: {path} has no valid footer (writer killed?); recovered {n} messages "
+              f"from complete chunks", file=sys.stderr)
+    ships: dict[int, ShipSeries] = {}
+    events: list[m.Event] = []
+    stats: list[m.StepStats] = []
+    undecodable: dict[str, int] = {}
+    clock_steps = 0
+    for topic, msgs in per_topic.items():
+        kind = m.kind_of_key(topic)
+        if kind is None:
+            continue
+        decoded = []
+        for rec in msgs:
+            try:
+                decoded.append(m.decode(kind, rec.data))
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                undecodable[topic] = undecodable.get(topic, 0) + 1
+        if kind == "clock":
+            clock_steps = len(decoded)
+        elif kind == "events":
+            events.extend(decoded)
+        elif kind == "stats":
+            stats.extend(decoded)
+        else:
+            sid = m.ship_of_key(topic)
+            if sid is None:
+                continue
+            s = ships.setdefault(sid, ShipSeries(sid))
+            decoded = [d for d in decoded if d.ship == sid]
+            decoded.sort(key=lambda d: d.step)
+            if kind == "state" and decoded:
+                s.state_step = np.array([d.step for d in decoded])
+                s.state_t = np.array([d.t for d in decoded])
+                s.eta = np.array([d.eta for d in decoded])
+                s.nu = np.array([d.nu for d in decoded])
+            elif kind == "cmd" and decoded:
+                s.cmd_step = np.array([d.step for d in decoded])
+                s.cmd_t = np.array([d.t for d in decoded])
+                s.tau = np.array([d.tau for d in decoded])
+            elif kind == "guidance" and decoded:
+                g = {"step": np.array([d.step for d in decoded]), "t": np.array([d.t for d in decoded])}
+                for name in m.Guidance.__struct_fields__:
+                    if name in ("version", "ship", "step", "t"):
+                        continue
+                    g[name] = np.array([getattr(d, name) for d in decoded], dtype=float)
+                s.guidance = g
+    events.sort(key=lambda e: e.t)
+    stats.sort(key=lambda s: s.step)
+    return RunData(path, scenario_text, metadata, dict(sorted(ships.items())), events, stats, clock_steps,
+                   {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic))
+
+
+def raw_messages(path: str | Path) -> dict[str, list[bytes]]:
+    """topic -> message bytes in file order (for byte-for-byte comparisons)."""
+    records, _ = iter_records(Path(path))
+    channels: dict[int, str] = {}
+    out: dict[str, list[bytes]] = {}
+    for rec in records:
+        if isinstance(rec, Channel):
+            channels[rec.id] = rec.topic
+        elif isinstance(rec, Message) and rec.channel_id in channels:
+            out.setdefault(channels[rec.channel_id], []).append(rec.data)
+    return out
+
+
+def recover(broken: str | Path, fixed: str | Path) -> tuple[int, bool]:
+    """Rewrite every record a (possibly footer-less) file still holds into a valid MCAP file.
+
+    Returns (messages written, whether the source was already complete).
+    """
+    records, complete = iter_records(Path(broken))
+    with open(fixed, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="fleetsim recover")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        schemas: dict[int, Schema] = {}
+        n = 0
+        for rec in records:
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                         schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
+            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                n += 1
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.log_time, rec.create_time, rec.name, rec.media_type, rec.data)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+        w.finish()
+    return n, complete

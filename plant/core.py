@@ -1,0 +1,50 @@
+"""The plant's numerics with no I/O: every ship's state, tau held over a step, the disturbance b.
+
+Used as is by the in-process engine and wrapped by the plant node.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleet.messages import SCHEMA_VERSION, Command, ShipState
+from fleet.scenario import Scenario
+from plant.model import SHIP_MODELS, disturbance_from, rk4_step, saturate
+
+
+class PlantCore:
+    def __init__(self, sc: Scenario):
+        self.scenario = sc
+        self.ids = sc.ship_ids
+        self.index = {sid: i for i, sid in enumerate(self.ids)}
+        self.model = SHIP_MODELS[sc.ships[0].model]
+        self.dt = sc.timing.dt
+        self.x = np.array([list(s.eta0) + list(s.nu0) for s in sc.ships], dtype=float)
+        self.b = sc.b()
+        lim = [s.thrust_limit if s.thrust_limit is not None else (np.inf,) * 3 for s in sc.ships]
+        self.limit = np.array(lim, dtype=float)
+        self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
+        self.step = 0
+
+    @property
+    def t(self) -> float:
+        return self.step * self.dt
+
+    def states(self) -> list[ShipState]:
+        t = self.t
+        return [ShipState(SCHEMA_VERSION, sid, self.step, t, tuple(self.x[i, :3].tolist()),
+                          tuple(self.x[i, 3:].tolist())) for i, sid in enumerate(self.ids)]
+
+    def apply(self, cmd: Command) -> None:
+        self.tau[self.index[cmd.ship]] = cmd.tau
+
+    def set_thrust_limit(self, ship: int, limit: tuple[float, float, float]) -> None:
+        self.limit[self.index[ship]] = limit
+
+    def set_disturbance(self, magnitude: float, from_deg: float) -> None:
+        self.b = disturbance_from(magnitude, from_deg)
+
+    def advance(self) -> None:
+        """Integrate every ship from step k to k+1 with its held (saturated) tau."""
+        self.x = rk4_step(self.model, self.x, saturate(self.tau, self.limit), self.b, self.dt)
+        self.step += 1
