@@ -1,0 +1,46 @@
+"""Test helper: the theory's continuous-time closed loop (controller inside every RK4 stage).
+
+State per ship: [x, y, psi, u, v, r, b_hat(3), varpi_c] plus each ship's copy of varpi_1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleet.law import Controller, ControllerState, guided_law, lyapunov_g
+from plant.model import ship_derivative
+
+
+def closed_loop_derivative(ctl: Controller, z: np.ndarray, b: np.ndarray, adapt_sign: float = 1.0) -> np.ndarray:
+    st = ControllerState(z[:, 6:9], z[:, 9], z[:, 10])
+    out = guided_law(ctl, st, z[:, :3], z[:, 3:6])
+    dx = ship_derivative(ctl.model, z[:, :6], out.tau, b)
+    return np.concatenate([dx, adapt_sign * out.b_hat_dot, out.varpi_c_dot[:, None], out.varpi_1_dot[:, None]],
+                          axis=1)
+
+
+def oracle_run(ctl: Controller, eta0: np.ndarray, varpi_c0: np.ndarray, b: np.ndarray, steps: int,
+               nu0: np.ndarray | None = None, b_hat0: np.ndarray | None = None, adapt_sign: float = 1.0):
+    """Integrate the continuous closed loop with RK4 at ctl.dt; returns (Z (steps+1, n, 11), V_g (steps+1, n))."""
+    n = len(eta0)
+    z = np.zeros((n, 11))
+    z[:, :3] = eta0
+    z[:, 3:6] = 0.0 if nu0 is None else nu0
+    z[:, 6:9] = 0.0 if b_hat0 is None else b_hat0
+    z[:, 9] = varpi_c0
+    z[:, 10] = ctl.varpi_1_0
+    h = ctl.dt
+    Z = np.empty((steps + 1, n, 11))
+    V = np.empty((steps + 1, n))
+    for k in range(steps + 1):
+        Z[k] = z
+        st = ControllerState(z[:, 6:9], z[:, 9], z[:, 10])
+        V[k] = lyapunov_g(ctl, guided_law(ctl, st, z[:, :3], z[:, 3:6]), z[:, 6:9], b)
+        if k == steps:
+            break
+        k1 = closed_loop_derivative(ctl, z, b, adapt_sign)
+        k2 = closed_loop_derivative(ctl, z + 0.5 * h * k1, b, adapt_sign)
+        k3 = closed_loop_derivative(ctl, z + 0.5 * h * k2, b, adapt_sign)
+        k4 = closed_loop_derivative(ctl, z + h * k3, b, adapt_sign)
+        z = z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return Z, V

@@ -1,0 +1,61 @@
+"""Paths: analytic p', p'', p''' and chi', chi'' against central differences, for every path type."""
+
+import numpy as np
+import pytest
+
+from fleet.paths import Circle, PathJet, Sinusoid, StraightLine, WaypointSpline, path_angle
+
+PATHS = {
+    "line": StraightLine((1.0, -2.0), 0.7),
+    "sinusoid": Sinusoid((0.0, 0.0), np.pi / 2, 10.0, 0.1),
+    "sinusoid-tilted": Sinusoid((3.0, 1.0), 0.3, 4.0, 0.25),
+    "circle": Circle((5.0, 5.0), 20.0, 0.4, True),
+    "circle-ccw": Circle((0.0, 0.0), 15.0, 2.0, False),
+    "waypoints": WaypointSpline(np.array([[0, 0], [10, 5], [20, 0], [25, -10], [40, -12.0]])),
+}
+
+
+def _w(name):
+    if name == "waypoints":  # stay inside one segment for the finite differences of p'''
+        return np.array([1.0, 3.3, 7.0, 13.0, 20.0, 28.0, 31.5])
+    return np.linspace(-20, 40, 13)
+
+
+@pytest.mark.parametrize("name", PATHS)
+def test_path_derivatives_match_central_differences(name):
+    path, w, h = PATHS[name], _w(name), 1e-5
+    j, jp, jm = path.jet(w), path.jet(w + h), path.jet(w - h)
+    for lo, hi in ((0, 1), (1, 2), (2, 3)):
+        fd = (jp[lo] - jm[lo]) / (2 * h)
+        assert np.allclose(fd, j[hi], atol=1e-6, rtol=1e-6), (name, lo)
+
+
+@pytest.mark.parametrize("name", PATHS)
+def test_chi_derivatives_match_central_differences(name):
+    path, w, h = PATHS[name], _w(name), 1e-5
+    a, ap, am = path_angle(path.jet(w)), path_angle(path.jet(w + h)), path_angle(path.jet(w - h))
+    dchi = np.angle(np.exp(1j * (ap.chi - am.chi))) / (2 * h)
+    assert np.allclose(dchi, a.chi1, atol=1e-6)
+    assert np.allclose((ap.chi1 - am.chi1) / (2 * h), a.chi2, atol=1e-6)
+    assert np.allclose((ap.speed - am.speed) / (2 * h), a.speed1, atol=1e-6)
+
+
+def test_paper_sinusoid_is_x_10_sin_01w_y_w():
+    w = np.linspace(-30, 30, 61)
+    p = PATHS["sinusoid"].jet(w).p
+    assert np.array_equal(p[:, 0], 10 * np.sin(0.1 * w))
+    assert np.array_equal(p[:, 1], w)
+
+
+def test_spline_passes_through_waypoints_and_is_c2():
+    wp = np.array([[0, 0], [10, 5], [20, 0], [25, -10], [40, -12.0]])
+    s = WaypointSpline(wp)
+    assert np.allclose(s.jet(s.knots).p, wp, atol=1e-12)
+    eps = 1e-9
+    for k in s.knots[1:-1]:
+        a, b = s.jet(np.array([k - eps])), s.jet(np.array([k + eps]))
+        for i in (0, 1, 2):
+            assert np.allclose(a[i], b[i], atol=1e-6)
+    # beyond the ends: straight continuation along the end tangent, still regular
+    far = s.jet(np.array([-5.0, s.length + 5.0]))
+    assert isinstance(far, PathJet) and np.all(np.linalg.norm(far.d1, axis=1) > 0.5)
