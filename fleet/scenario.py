@@ -258,8 +258,8 @@ def validate(sc: Scenario) -> Scenario:
         _fail("ships", "needs at least one ship")
     ids = [s.id for s in sc.ships]
     for i, s in enumerate(sc.ships):
-        if ids.count(s.id) > 1:
-            _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} appears {ids.count(s.id)} times")
+        if s.id in ids[:i]:
+            _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} is also ships[{ids.index(s.id)}].id")
         if s.id < 0:
             _fail(f"ships[{i}].id", f"must be >= 0, got {s.id}")
         if s.model not in SHIP_MODELS:

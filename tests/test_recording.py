@@ -1,0 +1,96 @@
+"""Recorded runs: MCAP read back with the mcap library itself, values bit for bit, report == summary."""
+
+import json
+import subprocess
+import sys
+
+import jsonschema
+import numpy as np
+from mcap.reader import make_reader
+
+from logging_tools.mcap_io import read_run
+
+from conftest import ROOT
+
+
+def test_mcap_channels_schemas_counts(paper_run):
+    sc, res, path, sent = paper_run
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        counts = summary.statistics.channel_message_counts
+        topics = {ch.topic: ch for ch in summary.channels.values()}
+        for cid, ch in summary.channels.items():
+            sch = summary.schemas[ch.schema_id]
+            assert ch.message_encoding == "json"
+            assert sch.encoding == "jsonschema"
+            assert json.loads(sch.data)["type"] == "object"
+        n = sc.steps + 1
+        for sid in sc.ship_ids:
+            for kind in ("state", "cmd", "guidance"):
+                key = f"fleet/paper-test/ship/{sid}/{kind}"
+                assert counts[topics[key].id] == n
+        assert counts[topics["fleet/paper-test/clock"].id] == n
+        attachments = list(reader.iter_attachments())
+        assert attachments[0].name == "scenario.toml"
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["fleetsim"]["ship_model"] == "cybership2-skjetne2004"
+        assert meta["fleetsim"]["engine"] == "inprocess"
+        # log time and publish time are simulation time
+        times = [m.log_time for _, ch, m in reader.iter_messages(topics=["fleet/paper-test/ship/1/state"])]
+        assert times[:3] == [0, 10_000_000, 20_000_000] and times[-1] == 200_000_000_000
+
+
+def test_decoded_values_equal_the_engine_arrays_bit_for_bit(paper_run):
+    sc, res, path, sent = paper_run
+    data = read_run(path)
+    for i, sid in enumerate(sc.ship_ids):
+        s = data.ships[sid]
+        assert np.array_equal(s.eta.view(np.int64), res.eta[:, i].view(np.int64))
+        assert np.array_equal(s.nu.view(np.int64), res.nu[:, i].view(np.int64))
+        assert np.array_equal(s.tau.view(np.int64), res.tau[:, i].view(np.int64))
+        assert np.array_equal(s.state_step, res.steps)
+    assert data.clock_steps == sc.steps + 1
+    assert [e.kind for e in data.events] == ["run_started", "run_ended"]
+
+
+def test_every_message_validates_against_its_channel_schema(paper_run):
+    _, _, path, _ = paper_run
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        validators = {}
+        seen = {}
+        for schema, ch, msg in reader.iter_messages():
+            if seen.get(ch.topic, 0) >= 50:  # a sample of every channel, from the start
+                continue
+            seen[ch.topic] = seen.get(ch.topic, 0) + 1
+            v = validators.get(schema.id)
+            if v is None:
+                s = json.loads(schema.data)
+                jsonschema.Draft202012Validator.check_schema(s)
+                v = validators[schema.id] = jsonschema.Draft202012Validator(s)
+            v.validate(json.loads(msg.data))
+    assert any(t.endswith("foxglove/ships") for t in seen)
+    assert len(seen) == 3 * 3 + 2 + 3  # state/cmd/guidance per ship, clock, events, foxglove poses per ship
+
+
+def test_fleet_run_and_report_agree(tmp_path):
+    out = tmp_path / "runs"
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--engine", "inprocess", "--duration", "30",
+                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = list(out.iterdir())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    rep = subprocess.run([sys.executable, "-m", "launch.cli", "report", str(run_dir / "run.mcap"), "--json"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert rep.returncode == 0, rep.stderr
+    recomputed = json.loads(rep.stdout)
+    assert recomputed["steps"] == summary["steps"] == 3000
+    for a, b in zip(summary["ships"], recomputed["ships"], strict=True):
+        assert a == b
+    table = subprocess.run([sys.executable, "-m", "launch.cli", "report", str(run_dir / "run.mcap")],
+                           capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert "in slot (0.1 m) at" in table.stdout and table.stdout.count(" ok") == 3
+    # the attachment records what was run, override included
+    data = read_run(run_dir / "run.mcap")
+    assert data.scenario.timing.duration == 30.0

@@ -1,0 +1,116 @@
+"""Scenario files: every rule gets its own clear error naming the field, and nothing is left behind."""
+
+import re
+import subprocess
+import sys
+
+import pytest
+
+from fleet.scenario import ScenarioError, load_scenario, parse_scenario
+
+from conftest import ROOT
+
+PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
+
+
+def sub(pattern: str, repl: str, text: str = PAPER, count: int = 1) -> str:
+    new, n = re.subn(pattern, repl, text, count=count, flags=re.M)
+    assert n, pattern
+    return new
+
+
+BAD = {
+    "sigma out of range": (sub(r"^sigma = 0.9", "sigma = 1.5"), r"\$\.gains\.sigma: must be in \(0, 1\]"),
+    "sigma zero": (sub(r"^sigma = 0.9", "sigma = 0.0"), r"gains\.sigma"),
+    "delta_e not positive": (sub(r"^delta_e = 1.0", "delta_e = 0.0"), r"gains\.delta_e: must be > 0"),
+    "delta_omega not positive": (sub(r"^delta_omega = 1.0", "delta_omega = -1.0"), r"gains\.delta_omega"),
+    "k_psi not positive": (sub(r"^k_psi = 10.0", "k_psi = -1.0"), r"gains\.k_psi: must be > 0"),
+    "gamma not positive": (sub(r"^gamma = 100.0", "gamma = 0.0"), r"gains\.gamma: must be > 0"),
+    "K_nu not symmetric": (sub(r"^K_nu = .*$", "K_nu = [[10.0, 1.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 10.0]]"),
+                           r"gains\.K_nu: must be symmetric"),
+    "Gamma not positive definite": (sub(r"^Gamma = .*$", "Gamma = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]"),
+                                    r"gains\.Gamma: must be positive definite"),
+    "U_1 not positive": (sub(r"^speed = 0.25", "speed = 0.0"), r"leader\.speed: must be > 0"),
+    "dt not positive": (sub(r"^dt = 0.01", "dt = 0.0"), r"timing\.dt: must be > 0"),
+    "duration not a multiple of dt": (sub(r"^duration = 200.0", "duration = 200.005"),
+                                      r"timing\.duration: must be a whole multiple of timing\.dt"),
+    "duplicate slot": (sub(r"slot = \[0.0, 0.0\]", "slot = [-2.0, -2.0]"), r"ships\[1\]\.slot: no two formation slots"),
+    "duplicate ship id": (sub(r"^id = 2", "id = 1"), r"ships\[1\]\.id: ship ids must be unique"),
+    "unknown ship model": (sub(r"^id = 2", 'id = 2\nmodel = "titanic"'), r"ships\[1\]\.model: unknown ship model"),
+    "unknown field": (sub(r"^dt = 0.01", "dt = 0.01\ndurtion = 3.0"), r"unknown field `durtion`"),
+    "wrong type": (sub(r"^dt = 0.01", 'dt = "fast"'), r"Expected `float`, got `str` - at `\$\.timing\.dt`"),
+    "unknown path kind": (sub(r'^kind = "sinusoid"', 'kind = "spiral"'), r"Invalid value 'spiral' - at `\$\.path\.kind`"),
+    "spline with too few waypoints": (PAPER.replace(
+        '[path]\nkind = "sinusoid"\namplitude = 10.0      # m, to port of the direction of travel (north, for heading 90 deg)\n'
+        'wavenumber = 0.1      # rad/m\nheading_deg = 90.0    # the path runs east: x_p = 10 sin(0.1 w), y_p = w\n'
+        'origin = [0.0, 0.0]', '[path]\nkind = "waypoints"\nwaypoints = [[0.0, 0.0], [10.0, 0.0]]'),
+        r"path\.waypoints: a C2 spline needs at least 3 waypoints"),
+    "TOML syntax error": (sub(r"^dt = 0.01", "dt = = 0.01"), r"TOML syntax error: .*line 33"),
+    "disturbance both ways": (sub(r"^from_deg = 0.0.*$", "from_deg = 0.0\nvector = [1.0, 0.0, 0.0]"),
+                              r"disturbance: give either `vector` or `magnitude` \+ `from_deg`, not both"),
+    "gamma too large for dt": (sub(r"^dt = 0.01", "dt = 0.02"), r"gains\.gamma: gamma \* dt must be <= 1"),
+}
+
+
+@pytest.mark.parametrize("case", BAD)
+def test_bad_scenario_gets_its_specific_error(case):
+    text, pattern = BAD[case]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(text, "bad.toml")
+    assert re.search(pattern, str(exc.value)), str(exc.value)
+    assert str(exc.value).startswith("bad.toml")
+
+
+def test_path_doubling_back_breaks_regularity():
+    head, tail = PAPER.split("[path]")[0], "[leader]" + PAPER.split("[leader]")[1]
+    text = head + '[path]\nkind = "waypoints"\nwaypoints = [[0.0, 0.0], [10.0, 0.0], [0.0, 0.0001]]\n' + tail
+    with pytest.raises(ScenarioError, match=r"\$\.path: \|p'\| must stay >= 0.01 \(regular parameterization, A.1\)"):
+        parse_scenario(text, "cusp.toml")
+
+
+def test_paper_scenario_is_the_case_study(paper):
+    sc, _ = paper
+    assert sc.ship_ids == [1, 2, 3]
+    assert [s.slot for s in sc.ships] == [(-2.0, -2.0), (0.0, 0.0), (-2.0, 2.0)]
+    assert list(sc.b()) == [-1.0, 0.0, 0.0]
+    assert sc.steps == 20000 and sc.timing.dt == 0.01
+    g = sc.gains
+    assert (g.k_psi, g.gamma, g.delta_e, g.delta_omega, g.sigma, sc.leader.speed) == (10, 100, 1, 1, 0.9, 0.25)
+
+
+@pytest.mark.parametrize("name", ["paper", "line", "circle", "waypoints", "ten_ships"])
+def test_shipped_scenarios_load(name):
+    load_scenario(ROOT / "scenarios" / f"{name}.toml")
+
+
+FAULTS_BAD = {
+    "unknown kind": ('[[faults]]\nkind = "meteor"\nship = 1\nt = 5.0\n', r"Invalid value 'meteor'"),
+    "time outside the run": ('[[faults]]\nkind = "kill"\nship = 1\nt = 500.0\n', r"faults\[0\]\.t: must be within the run"),
+    "no such ship": ('[[faults]]\nkind = "kill"\nship = 9\nt = 5.0\n', r"faults\[0\]\.ship: no ship with id 9"),
+    "restart without kill": ('[[faults]]\nkind = "restart"\nship = 1\nt = 5.0\n',
+                             r"faults\[0\]: restart of ship 1 without an earlier kill"),
+    "probability out of range": ('[[faults]]\nkind = "command_loss"\nship = 1\nt = 5.0\nduration = 1.0\nprobability = 1.5\n',
+                                 r"faults\[0\]\.probability: must be in \[0, 1\]"),
+}
+
+
+@pytest.mark.parametrize("case", FAULTS_BAD)
+def test_bad_fault_gets_a_clear_error(case):
+    block, pattern = FAULTS_BAD[case]
+    with pytest.raises(ScenarioError, match=pattern):
+        parse_scenario(PAPER + "\n" + block, "faults.toml")
+
+
+def test_bad_scenario_on_the_command_line_leaves_no_run_directory(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BAD["sigma out of range"][0])
+    out = tmp_path / "runs"
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(bad), "--engine", "inprocess",
+                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2
+    assert "gains.sigma: must be in (0, 1]" in p.stderr
+    assert "Traceback" not in p.stderr
+    assert not out.exists() or not any(out.iterdir())
+    missing = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(tmp_path / "nope.toml"),
+                              "--engine", "inprocess", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert missing.returncode == 2 and "cannot read scenario file" in missing.stderr
