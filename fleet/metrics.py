@@ -15,11 +15,11 @@ SLOT_TOLERANCE = 0.1  # m: "in its slot"
 
 def leader_track(sc: Scenario, steps: int) -> np.ndarray:
     """varpi_1 at steps 0..steps-1, by the same RK4 the vessels run (5)."""
-    ctl = sc.controller(sc.ship_ids[:1])
+    ctl = sc.controller_of(sc.ship_ids[0])
     out = np.empty(steps)
-    w = np.array([sc.leader.varpi0])
+    w = float(sc.leader.varpi0)
     for k in range(steps):
-        out[k] = w[0]
+        out[k] = w
         w = leader_step(ctl, w)
     return out
 
@@ -35,7 +35,7 @@ def formation_error(sc: Scenario, ship: int, step: np.ndarray, eta: np.ndarray,
     jet = sc.build_path().jet(w1)
     chi = path_angle(jet).chi
     c, s = np.cos(chi), np.sin(chi)
-    dx, dy = eta[:, 0] - jet.p[:, 0], eta[:, 1] - jet.p[:, 1]
+    dx, dy = eta[:, 0] - jet.x, eta[:, 1] - jet.y
     slot = sc.ship(ship).slot
     return np.hypot(c * dx + s * dy - slot[0], -s * dx + c * dy - slot[1])
 

@@ -1,42 +1,49 @@
 """Regularly parameterized planar paths p_p(varpi) with analytic p', p'', p''' (assumption A.1).
 
-Every path evaluates on an array of parameters w (shape (n,)) and returns arrays of shape (n, 2)
-in NED (x north, y east). `path_angle` turns the derivatives into chi, chi', chi'' of (19).
+A path evaluates at a parameter w that is a float (one vessel) or an array (one row per vessel)
+and returns components in NED (x north, y east). `path_angle` turns the derivatives into chi,
+chi', chi'' of (19) and |p'|, |p'|'.
 """
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from fleet import num
+
 Array = np.ndarray
 
 
 class PathJet(NamedTuple):
-    """p_p and its first three derivatives with respect to the path parameter, each (n, 2)."""
+    """p_p and its first three derivatives with respect to the path parameter, by component."""
 
-    p: Array
-    d1: Array
-    d2: Array
-    d3: Array
+    x: object
+    y: object
+    x1: object
+    y1: object
+    x2: object
+    y2: object
+    x3: object
+    y3: object
+
+    @property
+    def p(self) -> Array:
+        return np.stack([np.asarray(self.x), np.asarray(self.y)], axis=-1)
 
 
 class Path(Protocol):
-    def jet(self, w: Array) -> PathJet: ...
+    def jet(self, w) -> PathJet: ...
 
 
 def _unit(angle: float) -> tuple[float, float]:
     """cos/sin of an angle with round-off at multiples of 90 degrees snapped to exact 0 and 1."""
-    c, s = float(np.cos(angle)), float(np.sin(angle))
+    c, s = math.cos(angle), math.sin(angle)
     return (0.0 if abs(c) < 1e-15 else c), (0.0 if abs(s) < 1e-15 else s)
-
-
-def _frame(origin: Array, along: tuple[float, float], a: Array, lateral: Array) -> Array:
-    """origin + a * t + lateral * n with t = (c, s) the direction of travel and n = (s, -c) to port."""
-    c, s = along
-    return np.stack([origin[0] + c * a + s * lateral, origin[1] + s * a - c * lateral], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -44,17 +51,15 @@ class StraightLine:
     origin: tuple[float, float]
     heading: float  # direction of travel, rad from north
 
-    def jet(self, w: Array) -> PathJet:
-        o = np.asarray(self.origin, dtype=float)
-        t = _unit(self.heading)
-        z = np.zeros_like(w)
-        return PathJet(_frame(o, t, w, z), _frame(np.zeros(2), t, np.ones_like(w), z),
-                       _frame(np.zeros(2), t, z, z), _frame(np.zeros(2), t, z, z))
+    def jet(self, w) -> PathJet:
+        c, s = _unit(self.heading)
+        z, one = num.zeros_like(w), num.ones_like(w)
+        return PathJet(self.origin[0] + c * w, self.origin[1] + s * w, c * one, s * one, z, z, z, z)
 
 
 @dataclass(frozen=True)
 class Sinusoid:
-    """origin + w t + A sin(k w) n: along the heading t, oscillating to port (n) with amplitude A.
+    """origin + w t + A sin(k w) n: along the heading t = (c, s), oscillating to port n = (s, -c).
 
     The paper's case study, x = 10 sin(0.1 w), y = w, is amplitude 10, wavenumber 0.1, heading 90 deg.
     """
@@ -64,49 +69,39 @@ class Sinusoid:
     amplitude: float
     wavenumber: float
 
-    def jet(self, w: Array) -> PathJet:
-        o, z = np.asarray(self.origin, dtype=float), np.zeros(2)
-        t = _unit(self.heading)
+    def jet(self, w) -> PathJet:
+        c, s = _unit(self.heading)
         A, k = self.amplitude, self.wavenumber
-        s, c = np.sin(k * w), np.cos(k * w)
-        one, zero = np.ones_like(w), np.zeros_like(w)
-        return PathJet(
-            _frame(o, t, w, A * s),
-            _frame(z, t, one, A * k * c),
-            _frame(z, t, zero, -A * k * k * s),
-            _frame(z, t, zero, -A * k * k * k * c),
-        )
+        sk, ck = num.sin(k * w), num.cos(k * w)
+        l0, l1, l2, l3 = A * sk, A * k * ck, -A * k * k * sk, -A * k * k * k * ck  # lateral and derivatives
+        x0, y0 = self.origin
+        return PathJet(x0 + c * w + s * l0, y0 + s * w - c * l0, c + s * l1, s - c * l1,
+                       s * l2, -c * l2, s * l3, -c * l3)
 
 
 @dataclass(frozen=True)
 class Circle:
     """Circle of `radius` about `center`, parameterized by arc length, starting at angle `start`
-    (rad, from north) and running clockwise seen from above (towards east from north) if clockwise."""
+    (rad, from north), clockwise seen from above (north towards east) if `clockwise`."""
 
     center: tuple[float, float]
     radius: float
     start: float
     clockwise: bool = True
 
-    def jet(self, w: Array) -> PathJet:
+    def jet(self, w) -> PathJet:
         R, d = self.radius, (1.0 if self.clockwise else -1.0)
         a = self.start + d * w / R
-        c, s = np.cos(a), np.sin(a)
-        cx, cy = self.center
-        return PathJet(
-            np.stack([cx + R * c, cy + R * s], axis=-1),
-            np.stack([-d * s, d * c], axis=-1),
-            np.stack([-c / R, -s / R], axis=-1),
-            np.stack([d * s / R**2, -d * c / R**2], axis=-1),
-        )
+        c, s = num.cos(a), num.sin(a)
+        return PathJet(self.center[0] + R * c, self.center[1] + R * s, -d * s, d * c, -c / R, -s / R,
+                       d * s / (R * R), -d * c / (R * R))
 
 
 class WaypointSpline:
     """Natural cubic (C2) spline through waypoints, parameterized by cumulative chord length.
 
-    Beyond the first and last waypoints the path continues along the end tangents (p'' = p''' = 0),
-    so the parameter can run past the ends without |p'| collapsing.
-    """
+    Beyond the first and last waypoints the path continues along the end tangents (p'' = p''' = 0;
+    C2 there too, since a natural spline has p'' = 0 at its ends)."""
 
     def __init__(self, waypoints: Array):
         pts = np.asarray(waypoints, dtype=float)
@@ -117,7 +112,6 @@ class WaypointSpline:
             raise ValueError("two consecutive waypoints coincide")
         self.knots = np.concatenate([[0.0], np.cumsum(h)])
         n = len(pts)
-        # Natural spline: second derivatives m with m_0 = m_{n-1} = 0; tridiagonal system per axis.
         A = np.zeros((n, n))
         rhs = np.zeros((n, 2))
         A[0, 0] = A[-1, -1] = 1.0
@@ -125,51 +119,71 @@ class WaypointSpline:
             A[i, i - 1], A[i, i], A[i, i + 1] = h[i - 1], 2 * (h[i - 1] + h[i]), h[i]
             rhs[i] = 6 * ((pts[i + 1] - pts[i]) / h[i] - (pts[i] - pts[i - 1]) / h[i - 1])
         m = np.linalg.solve(A, rhs)
-        # Per segment: p(w) = a + b d + c d^2 + e d^3 with d = w - knot_i.
+        # Per segment i: p(w) = a + b d + c d^2 + e d^3 with d = w - knot_i.
         self.a = pts[:-1]
         self.b = (pts[1:] - pts[:-1]) / h[:, None] - h[:, None] * (2 * m[:-1] + m[1:]) / 6
         self.c = m[:-1] / 2
         self.e = (m[1:] - m[:-1]) / (6 * h[:, None])
-        self.end_p = pts[-1]
-        self.end_d1 = self.b[-1] + 2 * self.c[-1] * h[-1] + 3 * self.e[-1] * h[-1] ** 2
         self.length = float(self.knots[-1])
+        hl = h[-1]
+        self.end_p = pts[-1]
+        self.end_d1 = self.b[-1] + 2 * self.c[-1] * hl + 3 * self.e[-1] * hl * hl
+        self._knots = self.knots.tolist()
+        self._coef = [tuple(map(tuple, q)) for q in zip(self.a.tolist(), self.b.tolist(), self.c.tolist(),
+                                                         self.e.tolist(), strict=True)]
 
-    def jet(self, w: Array) -> PathJet:
-        w = np.asarray(w, dtype=float)
+    def jet(self, w) -> PathJet:
+        if w.__class__ is float:
+            return self._jet_scalar(w)
+        return self._jet_array(np.asarray(w, dtype=float))
+
+    def _jet_scalar(self, w: float) -> PathJet:
+        if w < 0.0 or w > self.length:
+            (px, py), (dx, dy), base = ((self.a[0], self.b[0], 0.0) if w < 0.0
+                                        else (self.end_p, self.end_d1, self.length))
+            px, py, dx, dy = float(px), float(py), float(dx), float(dy)
+            d = w - base
+            return PathJet(px + dx * d, py + dy * d, dx, dy, 0.0, 0.0, 0.0, 0.0)
+        i = min(max(bisect.bisect_right(self._knots, w) - 1, 0), len(self._coef) - 1)
+        (ax, ay), (bx, by), (cx, cy), (ex, ey) = self._coef[i]
+        d = w - self._knots[i]
+        return PathJet(ax + bx * d + cx * d * d + ex * d * d * d, ay + by * d + cy * d * d + ey * d * d * d,
+                       bx + 2 * cx * d + 3 * ex * d * d, by + 2 * cy * d + 3 * ey * d * d,
+                       2 * cx + 6 * ex * d, 2 * cy + 6 * ey * d, 6 * ex, 6 * ey)
+
+    def _jet_array(self, w: Array) -> PathJet:
         i = np.clip(np.searchsorted(self.knots, w, side="right") - 1, 0, len(self.a) - 1)
-        d = np.clip(w, 0.0, self.length) - self.knots[i]
-        d_ = d[..., None]
+        d = (np.clip(w, 0.0, self.length) - self.knots[i])[..., None]
         a, b, c, e = self.a[i], self.b[i], self.c[i], self.e[i]
-        p = a + b * d_ + c * d_**2 + e * d_**3
-        d1 = b + 2 * c * d_ + 3 * e * d_**2
-        d2 = 2 * c + 6 * e * d_
+        p = a + b * d + c * d * d + e * d * d * d
+        d1 = b + 2 * c * d + 3 * e * d * d
+        d2 = 2 * c + 6 * e * d
         d3 = 6 * e
         before, after = (w < 0.0)[..., None], (w > self.length)[..., None]
         p = np.where(before, self.a[0] + self.b[0] * w[..., None], p)
         p = np.where(after, self.end_p + self.end_d1 * (w - self.length)[..., None], p)
         d1 = np.where(before, self.b[0], np.where(after, self.end_d1, d1))
-        outside = before | after
-        return PathJet(p, d1, np.where(outside, 0.0, d2), np.where(outside, 0.0, d3))
+        out = before | after
+        d2, d3 = np.where(out, 0.0, d2), np.where(out, 0.0, d3)
+        return PathJet(p[..., 0], p[..., 1], d1[..., 0], d1[..., 1], d2[..., 0], d2[..., 1], d3[..., 0], d3[..., 1])
 
 
 class PathAngle(NamedTuple):
     """chi = atan2(y', x') (19), its w-derivatives, |p'| and d|p'|/dw."""
 
-    chi: Array
-    chi1: Array
-    chi2: Array
-    speed: Array  # |p'|
-    speed1: Array  # |p'|'
+    chi: object
+    chi1: object
+    chi2: object
+    speed: object  # |p'|
+    speed1: object  # |p'|'
 
 
-def path_angle(jet: PathJet) -> PathAngle:
-    x1, y1 = jet.d1[..., 0], jet.d1[..., 1]
-    x2, y2 = jet.d2[..., 0], jet.d2[..., 1]
-    x3, y3 = jet.d3[..., 0], jet.d3[..., 1]
+def path_angle(j: PathJet) -> PathAngle:
+    x1, y1, x2, y2 = j.x1, j.y1, j.x2, j.y2
     n2 = x1 * x1 + y1 * y1
-    n = np.sqrt(n2)
+    n = num.sqrt(n2)
     cross = x1 * y2 - y1 * x2
     dot = x1 * x2 + y1 * y2
     chi1 = cross / n2
-    chi2 = ((x1 * y3 - y1 * x3) * n2 - cross * 2.0 * dot) / (n2 * n2)
-    return PathAngle(np.arctan2(y1, x1), chi1, chi2, n, dot / n)
+    chi2 = ((x1 * j.y3 - y1 * j.x3) * n2 - cross * 2.0 * dot) / (n2 * n2)
+    return PathAngle(num.arctan2(y1, x1), chi1, chi2, n, dot / n)

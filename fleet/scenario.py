@@ -194,10 +194,16 @@ class Scenario(_Base):
 
     def gain_set(self) -> Gains:
         g = self.gains
-        return Gains(g.k_psi, np.array(g.K_nu), np.array(g.Gamma), g.gamma, g.delta_e, g.delta_omega, g.sigma)
+        return Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, g.delta_e, g.delta_omega, g.sigma)
+
+    def controller_of(self, ship_id: int) -> Controller:
+        """One vessel's guided-law constants (evaluated on floats)."""
+        s = self.ship(ship_id)
+        return Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(), SHIP_MODELS[s.model],
+                          self.timing.dt, self.leader.varpi0)
 
     def controller(self, ship_ids: list[int] | None = None) -> Controller:
-        """The guided-law constants of the given ships (all if None), one row per ship."""
+        """The guided-law constants of the given ships (all if None) for batch evaluation, one row each."""
         ids = self.ship_ids if ship_ids is None else ship_ids
         specs = [self.ship(i) for i in ids]
         return Controller(self.build_path(), self.leader.speed, np.array([s.slot for s in specs]),

@@ -1,9 +1,9 @@
 """3-DOF ship model (1)-(3): kinematics, kinetics, Cybership II parameters, RK4.
 
-Everything here is pure numerics on arrays whose leading axis is the ship: eta, nu, tau have shape
-(n, 3). Matrix products are written out component by component (no BLAS), so a ship's numbers do
-not depend on how many ships are stepped together: a batch of one and a batch of a hundred give the
-same bits.
+Pure numerics. The matrix products work on components (floats or arrays, one row per ship) and are
+written out term by term (no BLAS), so a ship's numbers do not depend on how many ships are stepped
+together: a batch of one and a batch of a hundred give the same bits. The plant integrates every
+ship at once with `rk4_step` on arrays of shape (n, 6).
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+
+from fleet import num
 
 Array = np.ndarray
 
@@ -62,6 +64,15 @@ class ShipParameters:
     def M_inv(self) -> Array:
         return np.linalg.inv(self.M)
 
+    @cached_property
+    def M_rows(self) -> tuple:
+        """M as nested tuples of Python floats (for the component-wise products)."""
+        return tuple(tuple(row) for row in self.M.tolist())
+
+    @cached_property
+    def M_inv_rows(self) -> tuple:
+        return tuple(tuple(row) for row in self.M_inv.tolist())
+
 
 CYBERSHIP_II = ShipParameters(
     name="cybership2-skjetne2004",
@@ -95,66 +106,62 @@ CYBERSHIP_II = ShipParameters(
 SHIP_MODELS: dict[str, ShipParameters] = {"cybership2": CYBERSHIP_II}
 
 
-def mat3_vec(A: Array, x: Array) -> Array:
-    """A x for a constant 3x3 A and x of shape (..., 3), written out so batches do not change bits."""
-    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
-    return np.stack(
-        [
-            A[0, 0] * x0 + A[0, 1] * x1 + A[0, 2] * x2,
-            A[1, 0] * x0 + A[1, 1] * x1 + A[1, 2] * x2,
-            A[2, 0] * x0 + A[2, 1] * x1 + A[2, 2] * x2,
-        ],
-        axis=-1,
-    )
+def mat3_vec(A, x0, x1, x2) -> tuple:
+    """A x for a constant 3x3 A (nested tuples of floats) on components (floats or arrays).
+
+    Written out so a ship's bits never depend on how many ships are evaluated together."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+    return (a00 * x0 + a01 * x1 + a02 * x2, a10 * x0 + a11 * x1 + a12 * x2, a20 * x0 + a21 * x1 + a22 * x2)
 
 
-def mass_times(p: ShipParameters, x: Array) -> Array:
+def mass_times(p: ShipParameters, x0, x1, x2) -> tuple:
     """M x."""
-    return mat3_vec(p.M, x)
+    return mat3_vec(p.M_rows, x0, x1, x2)
 
 
-def coriolis_times(p: ShipParameters, nu: Array, x: Array) -> Array:
+def coriolis_times(p: ShipParameters, u, v, r, x0, x1, x2) -> tuple:
     """C(nu) x, with C = C_RB + C_A skew-symmetric: c13 = -(M22 v + (M23+M32)/2 r), c23 = M11 u."""
-    M = p.M
-    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
-    c13 = -(M[1, 1] * v + 0.5 * (M[1, 2] + M[2, 1]) * r)
-    c23 = M[0, 0] * u
-    return np.stack([c13 * x[..., 2], c23 * x[..., 2], -c13 * x[..., 0] - c23 * x[..., 1]], axis=-1)
+    (m11, _, _), (_, m22, m23), (_, m32, _) = p.M_rows
+    c13 = -(m22 * v + 0.5 * (m23 + m32) * r)
+    c23 = m11 * u
+    return (c13 * x2, c23 * x2, -c13 * x0 - c23 * x1)
 
 
-def damping_times(p: ShipParameters, nu: Array, x: Array) -> Array:
+def damping_times(p: ShipParameters, u, v, r, x0, x1, x2) -> tuple:
     """D(nu) x with the nonlinear Cybership II damping terms."""
-    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
-    au, av, ar = np.abs(u), np.abs(v), np.abs(r)
+    au, av, ar = abs(u), abs(v), abs(r)
     d11 = -p.X_u - p.X_uu * au - p.X_uuu * u * u
     d22 = -p.Y_v - p.Y_vv * av - p.Y_rv * ar
     d23 = -p.Y_r - p.Y_vr * av - p.Y_rr * ar
     d32 = -p.N_v - p.N_vv * av - p.N_rv * ar
     d33 = -p.N_r - p.N_vr * av - p.N_rr * ar
-    return np.stack(
-        [d11 * x[..., 0], d22 * x[..., 1] + d23 * x[..., 2], d32 * x[..., 1] + d33 * x[..., 2]], axis=-1
-    )
+    return (d11 * x0, d22 * x1 + d23 * x2, d32 * x1 + d33 * x2)
 
 
-def body_from_earth(psi: Array, b: Array) -> Array:
-    """R(psi)^T b for b of shape (..., 3)."""
-    c, s = np.cos(psi), np.sin(psi)
-    return np.stack([c * b[..., 0] + s * b[..., 1], -s * b[..., 0] + c * b[..., 1], b[..., 2]], axis=-1)
+def body_from_earth(psi, b0, b1, b2) -> tuple:
+    """R(psi)^T b."""
+    c, s = num.cos(psi), num.sin(psi)
+    return (c * b0 + s * b1, -s * b0 + c * b1, b2)
 
 
-def earth_from_body(psi: Array, x: Array) -> Array:
-    """R(psi) x for x of shape (..., 3)."""
-    c, s = np.cos(psi), np.sin(psi)
-    return np.stack([c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1], x[..., 2]], axis=-1)
+def earth_from_body(psi, x0, x1, x2) -> tuple:
+    """R(psi) x."""
+    c, s = num.cos(psi), num.sin(psi)
+    return (c * x0 - s * x1, s * x0 + c * x1, x2)
 
 
 def ship_derivative(p: ShipParameters, x: Array, tau: Array, b: Array) -> Array:
-    """d/dt [eta, nu] of (1)-(2): eta_dot = R nu, M nu_dot = tau + R^T b - C(nu) nu - D(nu) nu."""
-    eta, nu = x[..., :3], x[..., 3:]
-    psi = eta[..., 2]
-    b = np.broadcast_to(b, nu.shape)
-    rhs = tau + body_from_earth(psi, b) - coriolis_times(p, nu, nu) - damping_times(p, nu, nu)
-    return np.concatenate([earth_from_body(psi, nu), mat3_vec(p.M_inv, rhs)], axis=-1)
+    """d/dt [eta, nu] of (1)-(2) for every ship (rows of x (n, 6), tau (n, 3)):
+    eta_dot = R nu, M nu_dot = tau + R^T b - C(nu) nu - D(nu) nu."""
+    psi, u, v, r = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
+    b = np.broadcast_to(b, tau.shape)
+    bb = body_from_earth(psi, b[:, 0], b[:, 1], b[:, 2])
+    cc = coriolis_times(p, u, v, r, u, v, r)
+    dd = damping_times(p, u, v, r, u, v, r)
+    rhs = [tau[:, i] + bb[i] - cc[i] - dd[i] for i in range(3)]
+    ed = earth_from_body(psi, u, v, r)
+    nd = mat3_vec(p.M_inv_rows, *rhs)
+    return np.stack([*ed, *nd], axis=-1)
 
 
 def saturate(tau: Array, limit: Array | None) -> Array:

@@ -1,22 +1,26 @@
 """Test helper: the theory's continuous-time closed loop (controller inside every RK4 stage).
 
-State per ship: [x, y, psi, u, v, r, b_hat(3), varpi_c] plus each ship's copy of varpi_1.
+State per ship (rows): [x, y, psi, u, v, r, b_hat(3), varpi_c, varpi_1]; the law runs on arrays.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from fleet.law import Controller, ControllerState, guided_law, lyapunov_g
+from fleet.law import Controller, ControllerState, guided_law, lyapunov_g, split, stack
 from plant.model import ship_derivative
 
 
+def law_at(ctl: Controller, z: np.ndarray):
+    c = split(z)
+    return guided_law(ctl, ControllerState(c[6:9], c[9], c[10]), c[0:3], c[3:6])
+
+
 def closed_loop_derivative(ctl: Controller, z: np.ndarray, b: np.ndarray, adapt_sign: float = 1.0) -> np.ndarray:
-    st = ControllerState(z[:, 6:9], z[:, 9], z[:, 10])
-    out = guided_law(ctl, st, z[:, :3], z[:, 3:6])
-    dx = ship_derivative(ctl.model, z[:, :6], out.tau, b)
-    return np.concatenate([dx, adapt_sign * out.b_hat_dot, out.varpi_c_dot[:, None], out.varpi_1_dot[:, None]],
-                          axis=1)
+    out = law_at(ctl, z)
+    dx = ship_derivative(ctl.model, z[:, :6], stack(out.tau), b)
+    return np.concatenate([dx, adapt_sign * stack(out.b_hat_dot), out.varpi_c_dot[:, None],
+                           out.varpi_1_dot[:, None]], axis=1)
 
 
 def oracle_run(ctl: Controller, eta0: np.ndarray, varpi_c0: np.ndarray, b: np.ndarray, steps: int,
@@ -34,8 +38,7 @@ def oracle_run(ctl: Controller, eta0: np.ndarray, varpi_c0: np.ndarray, b: np.nd
     V = np.empty((steps + 1, n))
     for k in range(steps + 1):
         Z[k] = z
-        st = ControllerState(z[:, 6:9], z[:, 9], z[:, 10])
-        V[k] = lyapunov_g(ctl, guided_law(ctl, st, z[:, :3], z[:, 3:6]), z[:, 6:9], b)
+        V[k] = lyapunov_g(ctl, law_at(ctl, z), split(z[:, 6:9]), tuple(b))
         if k == steps:
             break
         k1 = closed_loop_derivative(ctl, z, b, adapt_sign)

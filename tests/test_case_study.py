@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
 from fleet.scenario import load_scenario
 from launch.inprocess import run_inprocess
-
-from conftest import ROOT
 
 
 def test_case_study_every_ship_in_its_slot(paper_run):

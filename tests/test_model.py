@@ -20,8 +20,13 @@ def test_coriolis_is_skew_nu_C_nu_zero():
     _, nu = random_states(rng, 1000)
     x = rng.normal(size=(1000, 3))
     # nu^T C(nu) nu = 0 and, more generally, x^T C(nu) x = 0 for every x.
-    assert np.abs(np.sum(nu * coriolis_times(P, nu, nu), axis=1)).max() < 1e-12
-    assert np.abs(np.sum(x * coriolis_times(P, nu, x), axis=1)).max() < 1e-12
+    C_nu = np.stack(coriolis_times(P, *nu.T, *nu.T), axis=1)
+    C_x = np.stack(coriolis_times(P, *nu.T, *x.T), axis=1)
+    assert np.abs(np.sum(nu * C_nu, axis=1)).max() < 1e-12
+    assert np.abs(np.sum(x * C_x, axis=1)).max() < 1e-12
+    # and on plain floats (one vessel)
+    u, v, r = (float(c) for c in nu[0])
+    assert abs(sum(a * b for a, b in zip((u, v, r), coriolis_times(P, u, v, r, u, v, r), strict=True))) < 1e-12
 
 
 @pytest.mark.parametrize("thrust, surge", [(1.0, 0.4256), (2.0, 0.5787)])

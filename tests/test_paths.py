@@ -25,9 +25,15 @@ def _w(name):
 def test_path_derivatives_match_central_differences(name):
     path, w, h = PATHS[name], _w(name), 1e-5
     j, jp, jm = path.jet(w), path.jet(w + h), path.jet(w - h)
-    for lo, hi in ((0, 1), (1, 2), (2, 3)):
-        fd = (jp[lo] - jm[lo]) / (2 * h)
-        assert np.allclose(fd, j[hi], atol=1e-6, rtol=1e-6), (name, lo)
+    for lo, hi in ((0, 2), (2, 4), (4, 6)):  # (x, y) -> (x', y') -> (x'', y'') -> (x''', y''')
+        for c in (0, 1):
+            fd = (jp[lo + c] - jm[lo + c]) / (2 * h)
+            assert np.allclose(fd, j[hi + c], atol=1e-6, rtol=1e-6), (name, lo, c)
+    # one vessel evaluates on floats: the same values
+    for i, wi in enumerate(w.tolist()):
+        one = path.jet(wi)
+        assert all(isinstance(v, float) for v in one)
+        assert np.allclose(one, [comp[i] for comp in j], rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("name", PATHS)
@@ -42,9 +48,9 @@ def test_chi_derivatives_match_central_differences(name):
 
 def test_paper_sinusoid_is_x_10_sin_01w_y_w():
     w = np.linspace(-30, 30, 61)
-    p = PATHS["sinusoid"].jet(w).p
-    assert np.array_equal(p[:, 0], 10 * np.sin(0.1 * w))
-    assert np.array_equal(p[:, 1], w)
+    j = PATHS["sinusoid"].jet(w)
+    assert np.array_equal(j.x, 10 * np.sin(0.1 * w))
+    assert np.array_equal(j.y, w)
 
 
 def test_spline_passes_through_waypoints_and_is_c2():
@@ -54,8 +60,8 @@ def test_spline_passes_through_waypoints_and_is_c2():
     eps = 1e-9
     for k in s.knots[1:-1]:
         a, b = s.jet(np.array([k - eps])), s.jet(np.array([k + eps]))
-        for i in (0, 1, 2):
+        for i in range(6):  # p, p', p'' continuous
             assert np.allclose(a[i], b[i], atol=1e-6)
     # beyond the ends: straight continuation along the end tangent, still regular
     far = s.jet(np.array([-5.0, s.length + 5.0]))
-    assert isinstance(far, PathJet) and np.all(np.linalg.norm(far.d1, axis=1) > 0.5)
+    assert isinstance(far, PathJet) and np.all(np.hypot(far.x1, far.y1) > 0.5)

@@ -6,11 +6,10 @@ import sys
 
 import jsonschema
 import numpy as np
+from conftest import ROOT
 from mcap.reader import make_reader
 
 from logging_tools.mcap_io import read_run
-
-from conftest import ROOT
 
 
 def test_mcap_channels_schemas_counts(paper_run):

@@ -5,10 +5,9 @@ import subprocess
 import sys
 
 import pytest
+from conftest import ROOT
 
 from fleet.scenario import ScenarioError, load_scenario, parse_scenario
-
-from conftest import ROOT
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 

@@ -1,0 +1,112 @@
+"""The vessel node: one process running the guided law for its own ship (or a group of K ships,
+each its own controller with its own keys). It subscribes to its own ships' state keys and the
+run's events only: no vessel ever hears another vessel."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import sys
+
+import msgspec
+import zenoh
+
+from fleet import messages as m
+from fleet.scenario import parse_scenario
+from fleet.vessel import VesselCore
+from launch.zsession import fetch_scenario, install_signal_handlers, node_session, publisher
+
+
+class VesselNode:
+    def __init__(self, session: zenoh.Session, scenario_text: str, run: str, ships: list[int]):
+        self.keys = m.Keys(run)
+        sc = parse_scenario(scenario_text, self.keys.scenario)
+        unknown = [s for s in ships if s not in sc.ship_ids]
+        if unknown:
+            raise SystemExit(f"error: ships {unknown} are not in scenario {sc.name!r} (ships {sc.ship_ids})")
+        self.ships = ships
+        self.core = VesselCore(sc, ships)
+        self.q: queue.Queue = queue.Queue()
+        self.pending: dict[int, dict[int, m.ShipState]] = {}
+        self.counts: dict[str, int] = {}
+        self.bad = 0
+        self.cmd_pubs = {sid: publisher(session, self.keys.cmd(sid)) for sid in ships}
+        self.guid_pubs = {sid: publisher(session, self.keys.guidance(sid)) for sid in ships}
+        self.subscribed = [self.keys.state(sid) for sid in ships] + [self.keys.events]
+        self.subs = [session.declare_subscriber(k, self.q.put_nowait) for k in self.subscribed]
+        self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
+
+    def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
+        pub.put(data)
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def handle(self, sample: zenoh.Sample) -> bool:
+        """Process one sample; False when the run has ended."""
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        if key == self.keys.events:
+            try:
+                ev = m.decode("events", data)
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                return True
+            return ev.kind != "run_ended"
+        try:
+            st = m.decode("state", data)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            self.bad += 1
+            return True
+        if st.ship not in self.core.ids:
+            self.bad += 1
+            return True
+        slot = self.pending.setdefault(st.step, {})
+        slot[st.ship] = st
+        if len(slot) == len(self.ships):
+            for old in [s for s in self.pending if s <= st.step]:
+                del self.pending[old]
+            cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids])
+            for c, g in zip(cmds, guid, strict=True):
+                self._put(self.guid_pubs[c.ship], self.keys.guidance(c.ship), m.encode(g))
+                self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
+        return True
+
+    def run(self) -> None:
+        while True:
+            try:
+                sample = self.q.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if not self.handle(sample):
+                return
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--ship", required=True, help="ship id, or several: 1,2,3")
+    ap.add_argument("--mode", choices=["client", "peer"], default="client")
+
+
+def run_from_args(a: argparse.Namespace) -> int:
+    install_signal_handlers()
+    ships = [int(x) for x in str(a.ship).split(",") if x.strip()]
+    with node_session(a.connect, a.mode) as s:
+        text = fetch_scenario(s, m.Keys(a.run).scenario)
+        node = VesselNode(s, text, a.run, ships)
+        print(f"vessel {ships}: subscribed to {node.subscribed}", flush=True)
+        try:
+            node.run()
+        finally:
+            print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad}),
+                  flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet vessel")
+    add_arguments(ap)
+    return run_from_args(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,377 @@
+"""`fleet run` (distributed): hub, plant, recorder and one process per vessel; supervision, faults,
+progress, clean shutdown, and the report at the end.
+
+Every child runs in its own process group with a parent-death signal, so Ctrl-C, an error or even a
+SIGKILL of the launcher never leaves a process behind. Each child's output goes to
+runs/<run>/logs/<name>.log; a child that dies unexpectedly is reported with its exit code and the
+last lines of that log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+
+from fleet import messages as m
+from fleet.scenario import (
+    FreezeFault,
+    KillFault,
+    RecorderKillFault,
+    RestartFault,
+    Scenario,
+)
+from launch.runinfo import new_run_dir
+from launch.zsession import free_port, open_hub, publisher
+
+ROOT = Path(__file__).resolve().parent.parent
+_libc = ctypes.CDLL("libc.so.6", use_errno=True)
+PR_SET_PDEATHSIG = 1
+
+
+def _child_setup() -> None:
+    """In the child: own process group (Ctrl-C goes to the launcher only), die with the launcher."""
+    os.setpgrp()
+    _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+    expected_exit: bool = False
+    frozen: bool = False
+    restarts: int = 0
+
+    def start(self, cwd: Path) -> None:
+        f = open(self.log, "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=cwd, env=env,
+                                     preexec_fn=_child_setup)
+        f.close()
+        self.expected_exit = False
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            try:
+                os.kill(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def tail(self, n: int = 12) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join("    " + ln for ln in lines[-n:])
+
+
+def launcher_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:
+    """(t, action, ship, index) of every fault the launcher applies, in time order; a freeze
+    becomes a 'freeze' and a 'thaw'."""
+    out = []
+    for i, f in enumerate(sc.faults):
+        if isinstance(f, KillFault):
+            out.append((f.t, "kill", f.ship, i))
+        elif isinstance(f, RestartFault):
+            out.append((f.t, "restart", f.ship, i))
+        elif isinstance(f, FreezeFault):
+            out.append((f.t, "freeze", f.ship, i))
+            out.append((min(f.t + f.duration, sc.timing.duration), "thaw", f.ship, i))
+        elif isinstance(f, RecorderKillFault):
+            out.append((f.t, "recorder_kill", None, i))
+    return sorted(out)
+
+
+@dataclass
+class Fleet:
+    sc: Scenario
+    text: str
+    run: str
+    rdir: Path
+    hub: str
+    node_mode: str
+    vessels_per_process: int
+    quiet: bool
+    children: dict[str, Child] = field(default_factory=dict)
+    alive_keys: set[str] = field(default_factory=set)
+    clock_step: int = -1
+    ended: threading.Event = field(default_factory=threading.Event)
+    fault_queue: list = field(default_factory=list)
+    applied: list[dict] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def node_argv(self, role: str, *extra: str) -> list[str]:
+        return [sys.executable, "-m", "launch.cli", role, "--connect", self.hub, "--run", self.run,
+                "--mode", self.node_mode, *extra]
+
+    def vessel_groups(self) -> list[list[int]]:
+        ids, k = self.sc.ship_ids, max(1, self.vessels_per_process)
+        return [ids[i:i + k] for i in range(0, len(ids), k)]
+
+    def build(self) -> None:
+        logs = self.rdir / "logs"
+        logs.mkdir(exist_ok=True)
+        self.children["recorder"] = Child("recorder", self.node_argv("record", "--out", str(self.rdir / "run.mcap")),
+                                          logs / "recorder.log")
+        plant_extra = ["--quiet"]
+        self.children["plant"] = Child("plant", self.node_argv("plant", *plant_extra), logs / "plant.log")
+        for g in self.vessel_groups():
+            name = "vessel-" + "-".join(map(str, g))
+            self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
+                                        logs / f"{name}.log")
+
+    def vessel_child(self, ship: int) -> Child:
+        for name, c in self.children.items():
+            if name.startswith("vessel-") and str(ship) in name.split("-")[1:]:
+                return c
+        raise KeyError(ship)
+
+    # -- zenoh callbacks on the hub session ------------------------------------------------------
+    def on_alive(self, sample) -> None:
+        key = str(sample.key_expr)
+        import zenoh
+
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive_keys.add(key)
+            else:
+                self.alive_keys.discard(key)
+
+    def on_clock(self, sample) -> None:
+        try:
+            self.clock_step = m.decode("clock", sample.payload.to_bytes()).step
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            pass
+
+    def on_event(self, sample) -> None:
+        try:
+            ev = m.decode("events", sample.payload.to_bytes())
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return
+        if ev.kind == "fault_due":
+            with self.lock:
+                self.fault_queue.append(ev)
+        elif ev.kind == "run_ended":
+            self.ended.set()
+
+    def expected_alive(self) -> set[str]:
+        keys = m.Keys(self.run)
+        return ({keys.alive("vessel", s) for s in self.sc.ship_ids} | {keys.alive("plant", 0)}
+                | {keys.alive("recorder", 0)})
+
+
+def _fail(fleet: Fleet, msg: str) -> None:
+    print(f"error: {msg}", file=sys.stderr)
+
+
+def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
+    from launch.runinfo import Progress
+
+    if a.speed is not None:
+        from launch.cli import _with_timing
+
+        text, sc = _with_timing(text, "speed", repr(float(a.speed)), "<scenario>")
+    run, rdir = new_run_dir(a.out, sc.name)
+    hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
+    fleet = Fleet(sc, text, run, rdir, hub, a.node_mode, a.vessels_per_process, a.quiet)
+    fleet.build()
+    keys = m.Keys(run)
+    t_launch = time.perf_counter()
+    session = open_hub(hub)
+    rc = 0
+    interrupted = False
+    try:
+        q_scenario = session.declare_queryable(keys.scenario, lambda q: q.reply(keys.scenario, text.encode()))
+        subs = [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", fleet.on_alive, history=True),
+                session.declare_subscriber(keys.clock, fleet.on_clock),
+                session.declare_subscriber(keys.events, fleet.on_event)]
+        pub_events = publisher(session, keys.events)
+        for c in fleet.children.values():
+            c.start(ROOT)
+        print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
+              f"(plant, recorder, {len(fleet.children) - 2} vessel) -> {rdir}", file=sys.stderr)
+        # Wait until every node is alive before step 0 (the plant waits for the same tokens).
+        want = fleet.expected_alive()
+        last = 0.0
+        while True:
+            with fleet.lock:
+                up = len(want & fleet.alive_keys)
+            if up == len(want) or fleet.clock_step >= 0:
+                break
+            dead = [c for c in fleet.children.values() if not c.alive()]
+            if dead:
+                for c in dead:
+                    _report_death(c)
+                return _finish(fleet, session, 1, t_launch, None, False)
+            if time.perf_counter() - last > 1.0 and not a.quiet:
+                print(f"waiting for the fleet: {up}/{len(want)} alive", file=sys.stderr)
+                last = time.perf_counter()
+            time.sleep(0.01)
+        t_alive = time.perf_counter() - t_launch
+        prog = Progress(sc.steps, sc.timing.dt, not a.quiet, "")
+        while not fleet.ended.is_set():
+            _apply_due_faults(fleet, pub_events, ROOT)
+            for c in list(fleet.children.values()):
+                if not c.alive() and not c.expected_exit and c.proc is not None:
+                    if c.name == "plant" and fleet.ended.wait(1.0):
+                        break
+                    _report_death(c)
+                    c.expected_exit = True
+                    rc = 1
+                    if c.name in ("plant",):
+                        raise _RunFailed()
+            if fleet.clock_step >= 0:
+                prog.update(fleet.clock_step)
+            time.sleep(0.005)
+        _ = (q_scenario, subs)
+    except _RunFailed:
+        rc = 1
+    except KeyboardInterrupt:
+        interrupted = True
+        rc = 130
+        print("\ninterrupted: stopping the fleet", file=sys.stderr)
+    return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted)
+
+
+class _RunFailed(Exception):
+    pass
+
+
+def _report_death(c: Child) -> None:
+    code = c.proc.returncode if c.proc else None
+    how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+    print(f"error: {c.name} (pid {c.pid}) died unexpectedly with {how}; last lines of {c.log}:\n{c.tail()}",
+          file=sys.stderr)
+
+
+def _apply_due_faults(fleet: Fleet, pub_events, root: Path) -> None:
+    with fleet.lock:
+        due, fleet.fault_queue = fleet.fault_queue, []
+    for ev in due:
+        d = ev.detail if isinstance(ev.detail, dict) else {}
+        action, ship = d.get("action"), ev.ship
+        t_wall = time.time()
+        info = {"action": action, "index": d.get("index"), "t": ev.t, "wall": t_wall}
+        try:
+            if action == "kill":
+                c = fleet.vessel_child(ship)
+                c.expected_exit = True
+                c.signal(signal.SIGKILL)
+                info["pid"] = c.pid
+            elif action == "restart":
+                c = fleet.vessel_child(ship)
+                if c.alive():
+                    c.signal(signal.SIGKILL)
+                    c.proc.wait(5)
+                c.restarts += 1
+                c.start(root)
+                info["pid"] = c.pid
+            elif action == "freeze":
+                c = fleet.vessel_child(ship)
+                c.signal(signal.SIGSTOP)
+                c.frozen = True
+                info["pid"] = c.pid
+            elif action == "thaw":
+                c = fleet.vessel_child(ship)
+                c.signal(signal.SIGCONT)
+                c.frozen = False
+            elif action == "recorder_kill":
+                c = fleet.children["recorder"]
+                c.expected_exit = True
+                c.signal(signal.SIGKILL)
+        except KeyError:
+            info["error"] = f"no process for ship {ship}"
+        fleet.applied.append(info)
+        pub_events.put(m.encode(m.Event(m.SCHEMA_VERSION, ev.t, "fault_applied", ship, info, ev.step)))
+
+
+def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
+    """Plant first (no more states), then vessels, then the recorder (finishes its file)."""
+    order = ["plant"] + [n for n in fleet.children if n.startswith("vessel-")] + ["recorder"]
+    for name in order:
+        c = fleet.children[name]
+        if c.frozen:
+            c.signal(signal.SIGCONT)
+        c.signal(signal.SIGTERM)
+        if name == "plant" and c.proc is not None:
+            try:
+                c.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                pass
+    deadline = time.monotonic() + grace_s
+    for c in fleet.children.values():
+        if c.proc is None:
+            continue
+        try:
+            c.proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.signal(signal.SIGKILL)
+            c.proc.wait(5)
+
+
+def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool) -> int:
+    from logging_tools.mcap_io import RunReadError, read_run
+    from logging_tools.report import format_report, summarize
+
+    if fleet.ended.is_set():
+        # normal end: every node leaves by itself; give them a moment, then stop stragglers
+        deadline = time.monotonic() + 10.0
+        for c in fleet.children.values():
+            if c.proc is not None and c.alive():
+                try:
+                    c.proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+    _stop_children(fleet)
+    session.close()
+    wall = time.perf_counter() - t_launch
+    for c in fleet.children.values():
+        code = c.proc.returncode if c.proc else None
+        if code not in (0, None) and not c.expected_exit and not interrupted and rc == 0:
+            _report_death(c)
+            rc = 1
+    mcap = fleet.rdir / "run.mcap"
+    try:
+        data = read_run(mcap)
+        summary = summarize(data)
+    except (RunReadError, OSError) as exc:
+        print(f"error: no readable run recorded: {exc}", file=sys.stderr)
+        return rc or 1
+    summary.update({"run": fleet.run, "engine": "distributed", "wall_time_s": wall,
+                    "time_to_step0_s": t_alive, "interrupted": interrupted, "faults_applied": fleet.applied,
+                    "pids": {n: c.pid for n, c in fleet.children.items()},
+                    "exit_codes": {n: (c.proc.returncode if c.proc else None) for n, c in fleet.children.items()}})
+    ended = [e for e in data.events if e.kind == "run_ended"]
+    if ended and isinstance(ended[-1].detail, dict):
+        summary["plant"] = ended[-1].detail
+        sim_wall = ended[-1].detail.get("wall_s")
+        if sim_wall:
+            summary["realtime_factor"] = fleet.sc.timing.duration / sim_wall
+    elif not interrupted and rc == 0:
+        print("error: the run did not reach its end", file=sys.stderr)
+        rc = 1
+    (fleet.rdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(format_report(summary))
+    extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
+    print(f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}")
+    return rc

@@ -1,0 +1,90 @@
+"""Zenoh sessions for fleetsim nodes: explicit endpoints, no multicast scouting, clean shutdown.
+
+Traps handled here (ECOSYSTEM-NOTES.md): a process with a callback subscriber never exits unless its
+session is closed, so SIGTERM/SIGINT become SystemExit and `node_session` closes in `finally`; the
+default congestion control drops, so every stream that must not lose data is declared BLOCK; a
+frozen member is only noticed after *its own* lease, so every node sets a short lease.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+from collections.abc import Iterator
+
+import zenoh
+
+LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
+DEFAULT_PORT = 7447
+
+
+def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
+                lease_ms: int | None = LEASE_MS) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    if mode != "router":
+        c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(listen or []))
+    c.insert_json5("connect/endpoints", json.dumps(connect or []))
+    c.insert_json5("timestamping/enabled", "true")
+    if lease_ms is not None:
+        c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    return c
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _raise_exit(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions."""
+    signal.signal(signal.SIGTERM, _raise_exit)
+    signal.signal(signal.SIGINT, _raise_exit)
+
+
+@contextlib.contextmanager
+def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEASE_MS) -> Iterator[zenoh.Session]:
+    """A node's session to the hub; always closed on the way out."""
+    if os.environ.get("FLEET_ZENOH_LOG"):
+        zenoh.init_log_from_env_or(os.environ["FLEET_ZENOH_LOG"])
+    session = zenoh.open(make_config(mode, connect=[connect], lease_ms=lease_ms))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def open_hub(listen: str, lease_ms: int | None = LEASE_MS) -> zenoh.Session:
+    """The router session the launcher hosts: nodes connect to it."""
+    return zenoh.open(make_config("router", listen=[listen], lease_ms=lease_ms))
+
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher that never drops: blocking congestion control (lockstep and recording need it)."""
+    return session.declare_publisher(key, congestion_control=BLOCK)
+
+
+def fetch_scenario(session: zenoh.Session, key: str, timeout_s: float = 30.0) -> str:
+    """The resolved scenario from the run's queryable, retried until it answers or time runs out."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.get(key, timeout=2.0):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes().decode()
+        time.sleep(0.1)
+    raise TimeoutError(f"no reply from {key} within {timeout_s} s (is the plant up and the run name right?)")

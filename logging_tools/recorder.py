@@ -1,0 +1,101 @@
+"""The recorder node: every sample under fleet/<run>/** into run.mcap, bytes as received.
+
+Log time is the receive time, publish time the sample's timestamp (HLC, Unix ns). It finishes the
+file cleanly when the run ends, on SIGINT and on SIGTERM, and counts what it got per channel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+from fleet import messages as m
+from fleet.scenario import parse_scenario
+from launch.runinfo import run_metadata
+from launch.zsession import fetch_scenario, install_signal_handlers, node_session
+from logging_tools.mcap_io import RunWriter
+
+END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
+
+
+class Recorder:
+    def __init__(self, session: zenoh.Session, run: str, out: Path, scenario_text: str, engine: str, mode: str,
+                 extra_meta: dict | None = None):
+        self.keys = m.Keys(run)
+        sc = parse_scenario(scenario_text, self.keys.scenario)
+        self.writer = RunWriter(out, scenario_text, run_metadata(sc, run, engine, mode, extra_meta),
+                                sc.recording.chunk_size, sc.recording.foxglove)
+        self.lock = threading.Lock()
+        self.ended = threading.Event()
+        self.ignored = 0
+        self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
+        self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        recv = time.time_ns()
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        ts = sample.timestamp
+        pub = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv
+        with self.lock:
+            if self.writer.closed:
+                return
+            if not self.writer.write(key, data, recv, pub):
+                self.ignored += 1
+        if key == self.keys.events:
+            try:
+                if m.decode("events", data).kind == "run_ended":
+                    self.ended.set()
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                pass
+
+    def close(self) -> dict[str, int]:
+        with self.lock:
+            counts = dict(self.writer.counts)
+            if not self.writer.closed:
+                self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored)})
+                self.writer.close()
+        return counts
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--out", required=True, help="MCAP file to write")
+    ap.add_argument("--engine", default="distributed")
+    ap.add_argument("--mode", choices=["client", "peer"], default="client")
+
+
+def run_from_args(a: argparse.Namespace) -> int:
+    install_signal_handlers()
+    with node_session(a.connect, a.mode) as s:
+        text = fetch_scenario(s, m.Keys(a.run).scenario)
+        sc = parse_scenario(text, "scenario")
+        rec = Recorder(s, a.run, Path(a.out), text, a.engine, sc.timing.mode, {"zenoh_mode": a.mode})
+        print(f"recorder: writing {a.out}", flush=True)
+        try:
+            while not rec.ended.wait(0.5):
+                pass
+            time.sleep(END_GRACE_S)
+        finally:
+            rec.sub.undeclare()
+            counts = rec.close()
+            print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet record")
+    add_arguments(ap)
+    return run_from_args(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,382 @@
+"""The plant node: integrates every ship, publishes states, gathers commands, marks stale and lost
+members, applies plant-side faults (command loss/delay on the link, thrust limits, disturbance).
+
+A thin shell: decoding, validation and bookkeeping here; the numerics are `PlantCore`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import queue
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+
+import msgspec
+import zenoh
+
+from fleet import messages as m
+from fleet.scenario import (
+    CommandDelayFault,
+    CommandLossFault,
+    DisturbanceFault,
+    Scenario,
+    ThrustLimitFault,
+    load_scenario,
+    parse_scenario,
+)
+from launch.zsession import fetch_scenario, install_signal_handlers, node_session, publisher
+from plant.core import PlantCore
+
+BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
+             "wrong_key")
+
+
+@dataclass
+class CommandGate:
+    """What a command goes through between arriving and being valid for a step (pure, testable)."""
+
+    sc: Scenario
+    keys: m.Keys
+    bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
+
+    def check(self, key: str, data: bytes, step: int) -> tuple[m.Command | None, str | None]:
+        """(command, None) if valid for `step`, else (None, reason); the reason is counted."""
+        reason = self._reason(key, data, step)
+        if isinstance(reason, str):
+            self.bad[reason] += 1
+            return None, reason
+        return reason, None
+
+    def _reason(self, key: str, data: bytes, step: int) -> m.Command | str:
+        try:
+            cmd = m.decode("cmd", data)
+        except msgspec.ValidationError:
+            return "wrong_schema"
+        except msgspec.DecodeError:
+            return "undecodable"
+        if not all(math.isfinite(x) for x in cmd.tau) or not math.isfinite(cmd.t):
+            return "non_finite"
+        if cmd.ship not in self.sc.ship_ids:
+            return "unknown_ship"
+        if m.ship_of_key(key) != cmd.ship:
+            return "wrong_key"
+        if cmd.step < step:
+            return "stale_step"
+        if cmd.step > step:
+            return "future_step"
+        return cmd
+
+
+class PlantNode:
+    def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True,
+                 startup_timeout_s: float = 120.0):
+        self.s, self.sc, self.run_name = session, sc, run
+        self.keys = m.Keys(run)
+        self.core = PlantCore(sc)
+        self.gate = CommandGate(sc, self.keys)
+        self.q: queue.Queue = queue.Queue()
+        self.live: set[int] = set()
+        self.lost: set[int] = set()
+        self.recorders = 0
+        self.wait_recorder = wait_recorder
+        self.startup_timeout_s = startup_timeout_s
+        self.counts: dict[str, int] = {}
+        self.stale_total = 0
+        self.late_steps = 0
+        self.pubs = {sid: publisher(session, self.keys.state(sid)) for sid in sc.ship_ids}
+        self.pub_clock = publisher(session, self.keys.clock)
+        self.pub_events = publisher(session, self.keys.events)
+        self.pub_stats = publisher(session, self.keys.stats)
+        self.delayed: list[tuple[float, int, str, bytes]] = []  # (due wall time, seq, key, data)
+        self._seq = 0
+        self.loss_rng = {f.ship: random.Random(f.seed) for f in sc.faults if isinstance(f, CommandLossFault)}
+        self.dropped_by_fault: dict[int, int] = {}
+        self.delayed_by_fault: dict[int, int] = {}
+        self.subs = [
+            session.declare_subscriber(f"{self.keys.root}/ship/*/cmd", self._on_cmd),
+            session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
+            session.declare_subscriber(self.keys.events, self._on_event),
+        ]
+        from launch.launcher import launcher_faults
+
+        self.launcher_faults = launcher_faults(sc)
+        self.next_fault = 0
+        self.acked: set[tuple[str, int]] = set()
+        self.token = session.liveliness().declare_token(self.keys.alive("plant", 0))
+
+    # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        self.q.put(("cmd", time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = m.decode("events", sample.payload.to_bytes())
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return
+        if ev.kind == "fault_applied" and isinstance(ev.detail, dict):
+            self.q.put(("ack", ev.detail.get("action"), ev.detail.get("index")))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        role, ident = parts[-2], parts[-1]
+        self.q.put(("alive", role, ident, sample.kind == zenoh.SampleKind.PUT))
+
+    # -- publishing ------------------------------------------------------------------------------
+    def _put(self, pub: zenoh.Publisher, key: str, msg: msgspec.Struct) -> None:
+        pub.put(m.encode(msg))
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
+        self._put(self.pub_events, self.keys.events,
+                  m.Event(m.SCHEMA_VERSION, self.core.t, kind, ship, detail, self.core.step))
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def _fault_window(self, kind: type, ship: int):
+        t = self.core.t
+        for f in self.sc.faults:
+            if isinstance(f, kind) and f.ship == ship and f.t <= t < f.t + f.duration:
+                return f
+        return None
+
+    def _handle(self, item: tuple, step: int, got: dict[int, m.Command], recv_t: dict[int, float]) -> None:
+        if item[0] == "ack":
+            self.acked.add((item[1], item[2]))
+            return
+        if item[0] == "alive":
+            _, role, ident, alive = item
+            if role == "recorder":
+                self.recorders += 1 if alive else -1
+                return
+            if role != "vessel":
+                return
+            try:
+                sid = int(ident)
+            except ValueError:
+                return
+            if sid not in self.sc.ship_ids:
+                return
+            if alive and sid not in self.live:
+                self.live.add(sid)
+                if sid in self.lost:
+                    self.lost.discard(sid)
+                    self.event("member_rejoined", sid, {"step": step})
+            elif not alive and sid in self.live:
+                self.live.discard(sid)
+                self.lost.add(sid)
+                self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command})
+                if self.sc.lost_command == "zero":
+                    self.core.tau[self.core.index[sid]] = 0.0
+            return
+        _, t_recv, key, data = item
+        sid = m.ship_of_key(key)
+        if sid is not None and item[0] == "cmd":
+            # Faults on the vessel -> plant link.
+            loss = self._fault_window(CommandLossFault, sid)
+            if loss is not None and self.loss_rng[sid].random() < loss.probability:
+                self.dropped_by_fault[sid] = self.dropped_by_fault.get(sid, 0) + 1
+                return
+            delay = self._fault_window(CommandDelayFault, sid)
+            if delay is not None:
+                self.delayed_by_fault[sid] = self.delayed_by_fault.get(sid, 0) + 1
+                self._seq += 1
+                heapq.heappush(self.delayed, (t_recv + delay.delay_ms / 1000.0, self._seq, key, data))
+                return
+        self._accept(key, data, t_recv, step, got, recv_t)
+
+    def _accept(self, key: str, data: bytes, t_recv: float, step: int, got: dict[int, m.Command],
+                recv_t: dict[int, float]) -> None:
+        cmd, reason = self.gate.check(key, data, step)
+        if cmd is None:
+            if self.gate.bad[reason] == 1:
+                self.event("bad_message", m.ship_of_key(key), {"reason": reason, "key": key})
+            return
+        got[cmd.ship] = cmd
+        recv_t[cmd.ship] = t_recv
+
+    def _release_delayed(self, step: int, got: dict, recv_t: dict) -> None:
+        now = time.perf_counter()
+        while self.delayed and self.delayed[0][0] <= now:
+            _, _, key, data = heapq.heappop(self.delayed)
+            self._accept(key, data, now, step, got, recv_t)
+
+    def _next_input(self, timeout: float):
+        if self.delayed:
+            timeout = min(timeout, max(0.0, self.delayed[0][0] - time.perf_counter()))
+        try:
+            return self.q.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return None
+
+    # -- faults at simulation time ------------------------------------------------------------
+    def _launcher_faults(self, lockstep: bool) -> None:
+        """Faults the launcher applies to processes (kill, restart, freeze, thaw, recorder_kill):
+        announced at the first step at or after their time; in lockstep the plant waits for the
+        launcher's acknowledgement (and, for a kill, for the token to vanish) so they land on that step."""
+        while self.next_fault < len(self.launcher_faults):
+            t, action, ship, index = self.launcher_faults[self.next_fault]
+            if t > self.core.t + 1e-9:
+                return
+            self.next_fault += 1
+            self.event("fault_due", ship, {"action": action, "index": index})
+            self.event("fault", ship, {"kind": action, "index": index})
+            if not lockstep:
+                continue
+            deadline = time.monotonic() + 10.0
+            while (action, index) not in self.acked or (action == "kill" and ship in self.live):
+                if time.monotonic() > deadline:
+                    break
+                item = self._next_input(0.05)
+                if item is not None:
+                    self._handle(item, self.core.step, {}, {})
+
+    def _plant_faults(self) -> None:
+        t0, t1 = self.core.t - 0.5 * self.core.dt, self.core.t + 0.5 * self.core.dt
+        for f in self.sc.faults:
+            if not (t0 <= f.t < t1):
+                continue
+            if isinstance(f, ThrustLimitFault):
+                self.core.set_thrust_limit(f.ship, f.limit)
+                self.event("fault", f.ship, {"kind": "thrust_limit", "limit": list(f.limit)})
+            elif isinstance(f, DisturbanceFault):
+                self.core.set_disturbance(f.magnitude, f.from_deg)
+                self.event("fault", None, {"kind": "disturbance", "magnitude": f.magnitude, "from_deg": f.from_deg,
+                                           "b": self.core.b.tolist()})
+            elif isinstance(f, CommandLossFault | CommandDelayFault):
+                self.event("fault", f.ship, {"kind": f.__class__.__name__, **msgspec.to_builtins(f)})
+
+    # -- the run ----------------------------------------------------------------------------------
+    def wait_for_fleet(self) -> None:
+        deadline = time.monotonic() + self.startup_timeout_s
+        want = set(self.sc.ship_ids)
+        while not (want <= self.live and (self.recorders > 0 or not self.wait_recorder)):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"fleet not alive after {self.startup_timeout_s} s: vessels "
+                                   f"{sorted(want - self.live)} missing, recorder {'up' if self.recorders else 'missing'}")
+            item = self._next_input(0.2)
+            if item is not None:
+                self._handle(item, 0, {}, {})
+
+    def publish_step(self) -> float:
+        step, t = self.core.step, self.core.t
+        self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
+        t_pub = time.perf_counter()
+        for st in self.core.states():
+            self._put(self.pubs[st.ship], self.keys.state(st.ship), st)
+        return t_pub
+
+    def gather(self, step: int, until: float, wait_all: bool) -> tuple[dict, dict]:
+        """Commands for `step` until every live vessel answered (lockstep) or the wall time `until`."""
+        got: dict[int, m.Command] = {}
+        recv_t: dict[int, float] = {}
+        while True:
+            self._release_delayed(step, got, recv_t)
+            if wait_all and self.live <= set(got):
+                break
+            remaining = until - time.perf_counter()
+            if remaining <= 0:
+                break
+            item = self._next_input(remaining)
+            if item is not None:
+                self._handle(item, step, got, recv_t)
+        # drain whatever else is already here without waiting (realtime: late answers of this step)
+        return got, recv_t
+
+    def step_once(self, wait_all: bool, until: float) -> None:
+        step = self.core.step
+        self._launcher_faults(wait_all)
+        self._plant_faults()
+        t_pub = self.publish_step()
+        got, recv_t = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
+                                  wait_all)
+        for cmd in got.values():
+            self.core.apply(cmd)
+        stale = sorted(self.live - set(got))
+        if stale:
+            self.stale_total += len(stale)
+            for sid in stale:
+                self.event("stale", sid, {"step": step})
+        late = (time.perf_counter() > until + 0.5 * self.sc.timing.dt / self.sc.timing.speed) if not wait_all else False
+        self.late_steps += int(late)
+        if not wait_all or stale or self.lost:
+            ships = sorted(got)
+            self._put(self.pub_stats, self.keys.stats, m.StepStats(
+                m.SCHEMA_VERSION, step, self.core.t, late, stale, sorted(self.lost),
+                [1000.0 * (recv_t[s] - t_pub) for s in ships], ships))
+
+    def run(self, steps: int | None = None, progress: bool = True) -> None:
+        from launch.runinfo import Progress
+
+        n = self.sc.steps if steps is None else steps
+        tm = self.sc.timing
+        realtime = tm.mode == "realtime"
+        self.wait_for_fleet()
+        self.event("run_started", None, {"mode": tm.mode, "steps": n, "ships": self.sc.ship_ids})
+        prog = Progress(n, tm.dt, progress, "plant: ")
+        period = tm.dt / tm.speed
+        t0 = time.perf_counter()
+        for k in range(n + 1):
+            until = t0 + (k + 1) * period
+            self.step_once(not realtime, until)
+            if realtime:
+                # zero-order hold: integrate at the next tick with the latest command of each ship
+                while (rest := until - time.perf_counter()) > 0:
+                    item = self._next_input(rest)
+                    if item is not None:
+                        got: dict = {}
+                        self._handle(item, self.core.step, got, {})
+                        for cmd in got.values():
+                            self.core.apply(cmd)
+            if k < n:
+                self.core.advance()
+            prog.update(k)
+        self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
+                                       "stale_commands": self.stale_total, "late_steps": self.late_steps,
+                                       "dropped_by_fault": self.dropped_by_fault,
+                                       "delayed_by_fault": self.delayed_by_fault,
+                                       "wall_s": time.perf_counter() - t0})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fleet plant")
+    add_arguments(ap)
+    return run_from_args(ap.parse_args(argv))
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
+    ap.add_argument("--scenario", default=None, help="scenario file; serve it on fleet/<run>/scenario")
+    ap.add_argument("--mode", choices=["client", "peer"], default="client")
+    ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before step 0")
+    ap.add_argument("--quiet", action="store_true")
+
+
+def run_from_args(a: argparse.Namespace) -> int:
+    install_signal_handlers()
+    with node_session(a.connect, a.mode) as s:
+        queryable = None
+        if a.scenario:
+            sc, text = load_scenario(a.scenario)
+            key = m.Keys(a.run).scenario
+            queryable = s.declare_queryable(key, lambda q: q.reply(key, text.encode()))
+        else:
+            text = fetch_scenario(s, m.Keys(a.run).scenario)
+            sc = parse_scenario(text, f"fleet/{a.run}/scenario")
+        node = PlantNode(s, sc, a.run, wait_recorder=not a.no_recorder)
+        try:
+            node.run(progress=not a.quiet)
+        finally:
+            print("COUNTS " + json.dumps({"node": "plant", "published": node.counts, "bad": node.gate.bad,
+                                          "dropped_by_fault": node.dropped_by_fault,
+                                          "delayed_by_fault": node.delayed_by_fault}), flush=True)
+            _ = queryable
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
