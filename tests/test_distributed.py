@@ -1,0 +1,113 @@
+"""The distributed fleet: real processes, a real Zenoh hub, a real recorder."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from fleetrun import ROOT, fleet, node_counts, run_dir, summary
+from mcap.reader import make_reader
+
+from launch.inprocess import run_inprocess
+from logging_tools.mcap_io import raw_messages, read_run
+
+DURATION = "20"
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory, paper):
+    out = tmp_path_factory.mktemp("dist")
+    p = fleet("run", "--duration", DURATION, "--out", str(out), "--quiet")
+    return run_dir(out), p
+
+
+def test_distributed_lockstep_equals_inprocess_byte_for_byte(lockstep_run, paper):
+    d, _ = lockstep_run
+    sc, _ = paper
+    run = summary(d)["run"]
+    sent: dict[str, list[bytes]] = {}
+    run_inprocess(sc, run, lambda k, b, ns: sent.setdefault(k, []).append(b), steps=2000, progress=False)
+    got = raw_messages(d / "run.mcap")
+    compared = 0
+    for sid in sc.ship_ids:
+        for kind in ("state", "cmd", "guidance"):
+            key = f"fleet/{run}/ship/{sid}/{kind}"
+            assert len(got[key]) == len(sent[key]) == 2001
+            assert got[key] == sent[key], key
+            compared += len(got[key])
+    assert compared == 9 * 2001
+
+
+def test_every_vessel_is_its_own_process_and_hears_only_its_own_ship(lockstep_run):
+    d, _ = lockstep_run
+    s = summary(d)
+    pids = s["pids"]
+    vessel_pids = [pids[f"vessel-{i}"] for i in (1, 2, 3)]
+    assert len(set(vessel_pids)) == 3 and os.getpid() not in vessel_pids
+    assert len(set(pids.values())) == len(pids) == 5  # plant, recorder, 3 vessels
+    run = s["run"]
+    for i in (1, 2, 3):
+        log = (d / "logs" / f"vessel-{i}.log").read_text()
+        line = next(ln for ln in log.splitlines() if "subscribed to" in ln)
+        subs = eval(line.split("subscribed to ", 1)[1])  # the list of keys the vessel declared
+        assert subs == [f"fleet/{run}/ship/{i}/state", f"fleet/{run}/events"]
+    assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+
+
+def test_recorder_has_every_message_that_was_published(lockstep_run):
+    d, _ = lockstep_run
+    counts = node_counts(d)
+    with open(d / "run.mcap", "rb") as f:
+        summ = make_reader(f).get_summary()
+    in_file = {ch.topic: summ.statistics.channel_message_counts.get(cid, 0) for cid, ch in summ.channels.items()}
+    published: dict[str, int] = {}
+    for node in ("plant", "vessel-1", "vessel-2", "vessel-3"):
+        for key, n in counts[node]["published"].items():
+            published[key] = published.get(key, 0) + n
+    assert published, counts
+    for key, n in published.items():
+        if key.endswith("/events"):
+            continue  # the plant's last event is counted after it is sent; launcher events too
+        assert in_file[key] == n, key
+    assert counts["recorder"]["received"] == {k: v for k, v in in_file.items() if not k.endswith("foxglove/ships")}
+
+
+def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
+    fleet("run", "--mode", "realtime", "--duration", "4", "--out", str(tmp_path), "--quiet", timeout=120)
+    d = run_dir(tmp_path)
+    data = read_run(d / "run.mcap")
+    assert len(data.stats) == 401  # one per step
+    lat = np.array([x for s in data.stats for x in s.latency_ms])
+    assert len(lat) > 0.9 * 3 * 401  # nearly every step answered in time
+    assert 0.01 < np.median(lat) < 10.0  # a state -> command round trip through the hub, in ms
+    s = summary(d)
+    assert s["timing"]["late_share"] < 0.05
+    # the run took about its simulated duration in wall time (100 Hz, speed 1)
+    assert 3.5 < s["plant"]["wall_s"] < 6.0
+
+
+def test_sigint_stops_the_whole_fleet_cleanly(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--out", str(tmp_path)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # wait until the run is under way (progress lines)
+        line = p.stderr.readline()
+        if line.startswith("t = "):
+            break
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    d = run_dir(tmp_path)
+    with open(d / "run.mcap", "rb") as f:  # a valid file, footer and all
+        summ = make_reader(f).get_summary()
+    assert summ.statistics.message_count > 100
+    s = summary(d)
+    assert s["interrupted"] is True
+    for name, pid in s["pids"].items():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert "Traceback" not in err
