@@ -37,7 +37,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
               file=sys.stderr)
         return 2
-    run, rdir = new_run_dir(a.out, sc.name)
+    run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     try:
         w = RunWriter(rdir / "run.mcap", text, run_metadata(sc, run, "inprocess", mode),
                       sc.recording.chunk_size, sc.recording.foxglove)
@@ -145,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speed", type=float, default=None, help="realtime: simulated seconds per wall second")
     r.add_argument("--duration", type=float, default=None, help="override the scenario's duration (s)")
     r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
+    r.add_argument("--run-name", default=None, help="run name (default: <scenario>-<date>-<time>)")
     r.add_argument("--vessels-per-process", type=int, default=1)
     r.add_argument("--node-mode", choices=["peer", "client"], default="client")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")

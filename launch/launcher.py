@@ -191,7 +191,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         from launch.cli import _with_timing
 
         text, sc = _with_timing(text, "speed", repr(float(a.speed)), "<scenario>")
-    run, rdir = new_run_dir(a.out, sc.name)
+    run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     fleet = Fleet(sc, text, run, rdir, hub, a.node_mode, a.vessels_per_process, a.quiet)
     fleet.build()

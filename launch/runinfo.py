@@ -33,9 +33,11 @@ def run_metadata(sc: Scenario, run: str, engine: str, mode: str, extra: dict | N
     return meta
 
 
-def new_run_dir(out: str | Path, name: str) -> tuple[str, Path]:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = f"{name}-{stamp}"
+def new_run_dir(out: str | Path, name: str, run: str | None = None) -> tuple[str, Path]:
+    """runs/<run>/ with a fresh run name (or the given one, suffixed if taken)."""
+    if run is not None and (not run or any(c in run for c in "/*?$# ")):
+        raise ValueError(f"run name {run!r} must be non-empty and free of / * ? $ # and spaces")
+    base = run or f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
     run, i = base, 1
     while (Path(out) / run).exists():
         i += 1

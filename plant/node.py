@@ -44,19 +44,22 @@ class CommandGate:
     keys: m.Keys
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
 
-    def check(self, key: str, data: bytes, step: int) -> tuple[m.Command | None, str | None]:
-        """(command, None) if valid for `step`, else (None, reason); the reason is counted."""
-        reason = self._reason(key, data, step)
+    def check(self, key: str, data: bytes, step: int, accept_older: bool = False
+              ) -> tuple[m.Command | None, str | None]:
+        """(command, None) if valid for `step` (or, in realtime, an older step), else (None, reason);
+        the reason is counted."""
+        reason = self._reason(key, data, step, accept_older)
         if isinstance(reason, str):
             self.bad[reason] += 1
             return None, reason
         return reason, None
 
-    def _reason(self, key: str, data: bytes, step: int) -> m.Command | str:
+    def _reason(self, key: str, data: bytes, step: int, accept_older: bool) -> m.Command | str:
         try:
             cmd = m.decode("cmd", data)
-        except msgspec.ValidationError:
-            return "wrong_schema"
+        except msgspec.ValidationError as exc:
+            # JSON has no NaN/inf; a number that overflows float (1e999) is how one arrives
+            return "non_finite" if "out of range" in str(exc) else "wrong_schema"
         except msgspec.DecodeError:
             return "undecodable"
         if not all(math.isfinite(x) for x in cmd.tau) or not math.isfinite(cmd.t):
@@ -65,7 +68,7 @@ class CommandGate:
             return "unknown_ship"
         if m.ship_of_key(key) != cmd.ship:
             return "wrong_key"
-        if cmd.step < step:
+        if cmd.step < step and not accept_older:
             return "stale_step"
         if cmd.step > step:
             return "future_step"
@@ -92,7 +95,9 @@ class PlantNode:
         self.pub_clock = publisher(session, self.keys.clock)
         self.pub_events = publisher(session, self.keys.events)
         self.pub_stats = publisher(session, self.keys.stats)
-        self.delayed: list[tuple[float, int, str, bytes]] = []  # (due wall time, seq, key, data)
+        self.realtime = sc.timing.mode == "realtime"
+        self.newest: dict[int, int] = {}  # newest command step applied per ship
+        self.in_flight: list[tuple[int, int, m.Command]] = []  # delayed commands: (due step, seq, command)
         self._seq = 0
         self.loss_rng = {f.ship: random.Random(f.seed) for f in sc.faults if isinstance(f, CommandLossFault)}
         self.dropped_by_fault: dict[int, int] = {}
@@ -164,49 +169,51 @@ class PlantNode:
                 self.live.add(sid)
                 if sid in self.lost:
                     self.lost.discard(sid)
-                    self.event("member_rejoined", sid, {"step": step})
+                    self.event("member_rejoined", sid, {"step": step, "wall": time.time()})
             elif not alive and sid in self.live:
                 self.live.discard(sid)
                 self.lost.add(sid)
-                self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command})
+                self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
                 if self.sc.lost_command == "zero":
                     self.core.tau[self.core.index[sid]] = 0.0
             return
         _, t_recv, key, data = item
-        sid = m.ship_of_key(key)
-        if sid is not None and item[0] == "cmd":
-            # Faults on the vessel -> plant link.
-            loss = self._fault_window(CommandLossFault, sid)
-            if loss is not None and self.loss_rng[sid].random() < loss.probability:
-                self.dropped_by_fault[sid] = self.dropped_by_fault.get(sid, 0) + 1
-                return
-            delay = self._fault_window(CommandDelayFault, sid)
-            if delay is not None:
-                self.delayed_by_fault[sid] = self.delayed_by_fault.get(sid, 0) + 1
-                self._seq += 1
-                heapq.heappush(self.delayed, (t_recv + delay.delay_ms / 1000.0, self._seq, key, data))
-                return
-        self._accept(key, data, t_recv, step, got, recv_t)
-
-    def _accept(self, key: str, data: bytes, t_recv: float, step: int, got: dict[int, m.Command],
-                recv_t: dict[int, float]) -> None:
-        cmd, reason = self.gate.check(key, data, step)
+        cmd, reason = self.gate.check(key, data, step, accept_older=self.realtime)
         if cmd is None:
             if self.gate.bad[reason] == 1:
                 self.event("bad_message", m.ship_of_key(key), {"reason": reason, "key": key})
             return
-        got[cmd.ship] = cmd
-        recv_t[cmd.ship] = t_recv
+        # Faults on the vessel -> plant link, in simulation time: a lost command never arrives (the
+        # ship keeps its last command), a delayed one takes effect delay_ms of simulation time later.
+        sid = cmd.ship
+        recv_t[sid] = t_recv
+        loss = self._fault_window(CommandLossFault, sid)
+        if loss is not None and self.loss_rng[sid].random() < loss.probability:
+            self.dropped_by_fault[sid] = self.dropped_by_fault.get(sid, 0) + 1
+            got[sid] = None
+            return
+        delay = self._fault_window(CommandDelayFault, sid)
+        if delay is not None:
+            self.delayed_by_fault[sid] = self.delayed_by_fault.get(sid, 0) + 1
+            due = step + max(1, int(round(delay.delay_ms / 1000.0 / self.core.dt)))
+            self._seq += 1
+            heapq.heappush(self.in_flight, (due, self._seq, cmd))
+            got[sid] = None
+            return
+        if cmd.step < step:  # realtime: a late answer, still newer than what the ship holds
+            if cmd.step > self.newest.get(sid, -1):
+                self.newest[sid] = cmd.step
+                self.core.apply(cmd)
+            return
+        self.newest[sid] = cmd.step
+        got[sid] = cmd
 
-    def _release_delayed(self, step: int, got: dict, recv_t: dict) -> None:
-        now = time.perf_counter()
-        while self.delayed and self.delayed[0][0] <= now:
-            _, _, key, data = heapq.heappop(self.delayed)
-            self._accept(key, data, now, step, got, recv_t)
+    def _land_in_flight(self, step: int) -> None:
+        """Delayed commands whose time has come take effect (after this step's own commands)."""
+        while self.in_flight and self.in_flight[0][0] <= step:
+            self.core.apply(heapq.heappop(self.in_flight)[2])
 
     def _next_input(self, timeout: float):
-        if self.delayed:
-            timeout = min(timeout, max(0.0, self.delayed[0][0] - time.perf_counter()))
         try:
             return self.q.get(timeout=max(timeout, 0.0))
         except queue.Empty:
@@ -227,7 +234,11 @@ class PlantNode:
             if not lockstep:
                 continue
             deadline = time.monotonic() + 10.0
-            while (action, index) not in self.acked or (action == "kill" and ship in self.live):
+            # a kill lands when the token is gone; a restart when the new process is up (30 s at most)
+            if action == "restart":
+                deadline += 20.0
+            while ((action, index) not in self.acked or (action == "kill" and ship in self.live)
+                   or (action == "restart" and ship not in self.live)):
                 if time.monotonic() > deadline:
                     break
                 item = self._next_input(0.05)
@@ -255,8 +266,9 @@ class PlantNode:
         want = set(self.sc.ship_ids)
         while not (want <= self.live and (self.recorders > 0 or not self.wait_recorder)):
             if time.monotonic() > deadline:
+                rec = "up" if self.recorders else "missing"
                 raise TimeoutError(f"fleet not alive after {self.startup_timeout_s} s: vessels "
-                                   f"{sorted(want - self.live)} missing, recorder {'up' if self.recorders else 'missing'}")
+                                   f"{sorted(want - self.live)} missing, recorder {rec}")
             item = self._next_input(0.2)
             if item is not None:
                 self._handle(item, 0, {}, {})
@@ -274,7 +286,6 @@ class PlantNode:
         got: dict[int, m.Command] = {}
         recv_t: dict[int, float] = {}
         while True:
-            self._release_delayed(step, got, recv_t)
             if wait_all and self.live <= set(got):
                 break
             remaining = until - time.perf_counter()
@@ -283,30 +294,32 @@ class PlantNode:
             item = self._next_input(remaining)
             if item is not None:
                 self._handle(item, step, got, recv_t)
-        # drain whatever else is already here without waiting (realtime: late answers of this step)
         return got, recv_t
 
     def step_once(self, wait_all: bool, until: float) -> None:
         step = self.core.step
         self._launcher_faults(wait_all)
         self._plant_faults()
+        period = self.sc.timing.dt / self.sc.timing.speed
         t_pub = self.publish_step()
+        late = (not wait_all) and (t_pub - (until - period) > 0.5 * period)
         got, recv_t = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
                                   wait_all)
         for cmd in got.values():
-            self.core.apply(cmd)
+            if cmd is not None:
+                self.core.apply(cmd)
+        self._land_in_flight(step)
         stale = sorted(self.live - set(got))
         if stale:
             self.stale_total += len(stale)
             for sid in stale:
-                self.event("stale", sid, {"step": step})
-        late = (time.perf_counter() > until + 0.5 * self.sc.timing.dt / self.sc.timing.speed) if not wait_all else False
+                self.event("stale", sid, {"step": step, "wall": time.time()})
         self.late_steps += int(late)
         if not wait_all or stale or self.lost:
             ships = sorted(got)
             self._put(self.pub_stats, self.keys.stats, m.StepStats(
                 m.SCHEMA_VERSION, step, self.core.t, late, stale, sorted(self.lost),
-                [1000.0 * (recv_t[s] - t_pub) for s in ships], ships))
+                [1000.0 * (recv_t[s] - t_pub) for s in ships if s in recv_t], [s for s in ships if s in recv_t]))
 
     def run(self, steps: int | None = None, progress: bool = True) -> None:
         from launch.runinfo import Progress
@@ -321,16 +334,8 @@ class PlantNode:
         t0 = time.perf_counter()
         for k in range(n + 1):
             until = t0 + (k + 1) * period
+            # realtime: gather until the next tick, then integrate with each ship's latest command
             self.step_once(not realtime, until)
-            if realtime:
-                # zero-order hold: integrate at the next tick with the latest command of each ship
-                while (rest := until - time.perf_counter()) > 0:
-                    item = self._next_input(rest)
-                    if item is not None:
-                        got: dict = {}
-                        self._handle(item, self.core.step, got, {})
-                        for cmd in got.values():
-                            self.core.apply(cmd)
             if k < n:
                 self.core.advance()
             prog.update(k)
