@@ -303,8 +303,7 @@ def validate(sc: Scenario) -> Scenario:
 def _validate_faults(sc: Scenario) -> None:
     ids = set(sc.ship_ids)
     killed: dict[int, float] = {}
-    for i, f in enumerate(sorted(enumerate(sc.faults), key=lambda x: x[1].t)):
-        idx, f = f
+    for idx, f in sorted(enumerate(sc.faults), key=lambda x: x[1].t):
         where = f"faults[{idx}]"
         if not (0.0 <= f.t < sc.timing.duration):
             _fail(f"{where}.t", f"must be within the run [0, {sc.timing.duration}), got {f.t}")

@@ -37,6 +37,12 @@ def cmd_run(a: argparse.Namespace) -> int:
         print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
               file=sys.stderr)
         return 2
+    from launch.inprocess import unsupported_faults
+
+    if unsupported_faults(sc):
+        print(f"error: faults {', '.join(unsupported_faults(sc))} act on processes and links; "
+              "run them with --engine distributed", file=sys.stderr)
+        return 2
     run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     try:
         w = RunWriter(rdir / "run.mcap", text, run_metadata(sc, run, "inprocess", mode),
@@ -121,9 +127,8 @@ def cmd_recover(a: argparse.Namespace) -> int:
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
-    from logging_tools.replay import replay
-
     from logging_tools.mcap_io import RunReadError
+    from logging_tools.replay import replay
 
     try:
         out = replay(a.mcap, a.output, spawn=a.spawn)

@@ -32,6 +32,15 @@ class InprocessResult:
     wall_s: float
 
 
+PROCESS_FAULTS = ("KillFault", "RestartFault", "FreezeFault", "RecorderKillFault", "CommandLossFault",
+                  "CommandDelayFault")
+
+
+def unsupported_faults(sc: Scenario) -> list[str]:
+    """Faults that need real processes and links (the distributed engine)."""
+    return sorted({type(f).__name__ for f in sc.faults if type(f).__name__ in PROCESS_FAULTS})
+
+
 def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,
                   vessels_per_group: int | None = None) -> InprocessResult:
     """Run the scenario for `steps` plant steps (default: its duration). States 0..N and the
@@ -51,6 +60,8 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, 0.0, "run_started", None, {"engine": "inprocess"}, 0)), 0)
     for step in range(n_steps + 1):
         ns = t_ns(step, sc.timing.dt)
+        for kind, ship, detail in plant.apply_due_faults():
+            sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, detail, step)), ns)
         sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, mode)), ns)
         states = plant.states()
         eta[step] = plant.x[:, :3]

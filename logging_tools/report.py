@@ -76,7 +76,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
             ts = time_to_slot(after_t, err[t >= t1])
             rejoin = None if ts is None else ts - t1
         out["ships"][sid] = {
-            "faults": [{"kind": type(f).__name__.removesuffix("Fault").lower(), **_fields(f)} for _, f in mine],
+            "faults": [{"kind": f.__struct_config__.tag, **_fields(f)} for _, f in mine],
             "lost_at": [e.t for e in lost], "rejoined_at": [e.t for e in back], "stale_steps": len(stale),
             "noticed": notice,
             "error_before_m": _window_max(t, err, max(0.0, t0 - 5.0), t0 - 1e-6) if len(t) else None,

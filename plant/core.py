@@ -44,6 +44,25 @@ class PlantCore:
     def set_disturbance(self, magnitude: float, from_deg: float) -> None:
         self.b = disturbance_from(magnitude, from_deg)
 
+    def apply_due_faults(self) -> list[tuple[str, int | None, dict]]:
+        """Plant-side faults due at this step (thrust limit, disturbance change): applied here, returned
+        as (kind, ship, detail) for the caller to publish as events."""
+        from fleet.scenario import DisturbanceFault, ThrustLimitFault
+
+        lo, hi = self.t - 0.5 * self.dt, self.t + 0.5 * self.dt
+        out = []
+        for f in self.scenario.faults:
+            if not (lo <= f.t < hi):
+                continue
+            if isinstance(f, ThrustLimitFault):
+                self.set_thrust_limit(f.ship, f.limit)
+                out.append(("fault", f.ship, {"kind": "thrust_limit", "limit": list(f.limit)}))
+            elif isinstance(f, DisturbanceFault):
+                self.set_disturbance(f.magnitude, f.from_deg)
+                out.append(("fault", None, {"kind": "disturbance", "magnitude": f.magnitude,
+                                            "from_deg": f.from_deg, "b": self.b.tolist()}))
+        return out
+
     def advance(self) -> None:
         """Integrate every ship from step k to k+1 with its held (saturated) tau."""
         self.x = rk4_step(self.model, self.x, saturate(self.tau, self.limit), self.b, self.dt)

@@ -23,9 +23,7 @@ from fleet import messages as m
 from fleet.scenario import (
     CommandDelayFault,
     CommandLossFault,
-    DisturbanceFault,
     Scenario,
-    ThrustLimitFault,
     load_scenario,
     parse_scenario,
 )
@@ -246,18 +244,11 @@ class PlantNode:
                     self._handle(item, self.core.step, {}, {})
 
     def _plant_faults(self) -> None:
-        t0, t1 = self.core.t - 0.5 * self.core.dt, self.core.t + 0.5 * self.core.dt
+        for kind, ship, detail in self.core.apply_due_faults():
+            self.event(kind, ship, detail)
+        lo, hi = self.core.t - 0.5 * self.core.dt, self.core.t + 0.5 * self.core.dt
         for f in self.sc.faults:
-            if not (t0 <= f.t < t1):
-                continue
-            if isinstance(f, ThrustLimitFault):
-                self.core.set_thrust_limit(f.ship, f.limit)
-                self.event("fault", f.ship, {"kind": "thrust_limit", "limit": list(f.limit)})
-            elif isinstance(f, DisturbanceFault):
-                self.core.set_disturbance(f.magnitude, f.from_deg)
-                self.event("fault", None, {"kind": "disturbance", "magnitude": f.magnitude, "from_deg": f.from_deg,
-                                           "b": self.core.b.tolist()})
-            elif isinstance(f, CommandLossFault | CommandDelayFault):
+            if isinstance(f, CommandLossFault | CommandDelayFault) and lo <= f.t < hi:
                 self.event("fault", f.ship, {"kind": f.__class__.__name__, **msgspec.to_builtins(f)})
 
     # -- the run ----------------------------------------------------------------------------------

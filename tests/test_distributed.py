@@ -107,7 +107,7 @@ def test_sigint_stops_the_whole_fleet_cleanly(tmp_path):
     assert summ.statistics.message_count > 100
     s = summary(d)
     assert s["interrupted"] is True
-    for name, pid in s["pids"].items():
+    for pid in s["pids"].values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert "Traceback" not in err

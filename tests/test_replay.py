@@ -1,7 +1,5 @@
 """Replay in Rerun, the report, Foxglove channels, crash recovery, bad input."""
 
-import subprocess
-import sys
 
 import numpy as np
 import pytest

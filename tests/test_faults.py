@@ -1,0 +1,195 @@
+"""Fault injection in distributed runs: kill/restart, freeze, link loss and delay, thrust limit,
+bad messages. Real processes, signals and Zenoh links."""
+
+import json
+import random
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from fleetrun import ROOT, fleet, run_dir, summary
+from mcap.reader import make_reader
+
+from fleet.metrics import formation_error, leader_track, time_to_slot
+from fleet.scenario import parse_scenario
+from launch.inprocess import run_inprocess
+from launch.zsession import free_port, make_config
+from logging_tools.mcap_io import raw_messages, read_run
+
+PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
+
+
+def scenario(tmp_path, duration: float, faults: str, name: str = "faulty", base: str = PAPER) -> str:
+    text = base.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
+    text += "\n" + faults
+    parse_scenario(text)  # valid before we run it
+    f = tmp_path / f"{name}.toml"
+    f.write_text(text)
+    return str(f)
+
+
+@pytest.fixture(scope="module")
+def kill_restart(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("kill")
+    f = scenario(tmp, 100.0, '[[faults]]\nkind = "kill"\nship = 3\nt = 10.0\n\n'
+                             '[[faults]]\nkind = "restart"\nship = 3\nt = 20.0\n')
+    fleet("run", f, "--out", str(tmp / "runs"), "--quiet", "--run-name", "kr")
+    return run_dir(tmp / "runs")
+
+
+def test_killing_ship_3_leaves_ships_1_and_2_bit_identical(kill_restart, paper):
+    sc, _ = paper
+    sent: dict[str, list[bytes]] = {}
+    run_inprocess(sc, "kr", lambda k, b, ns: sent.setdefault(k, []).append(b), steps=10000, progress=False)
+    got = raw_messages(kill_restart / "run.mcap")
+    for sid in (1, 2):
+        for kind in ("state", "cmd"):
+            key = f"fleet/kr/ship/{sid}/{kind}"
+            assert got[key] == sent[key], key  # to the last bit, through kill and restart of ship 3
+    assert got["fleet/kr/ship/3/state"] != sent["fleet/kr/ship/3/state"]
+
+
+def test_killed_ship_is_lost_fast_and_rejoins_its_slot(kill_restart):
+    s = summary(kill_restart)
+    r = s["fault_report"]["ships"]["3"]
+    assert r["lost_at"] == [10.0] and r["rejoined_at"] == [20.0]
+    (notice,) = r["noticed"]
+    assert notice["lost_after_ms"] < 100.0  # measured 2-5 ms: the socket closes
+    # Back within 0.1 m of its slot after the restart: measured 41 s (it drifted 2.9 m with zero
+    # thrust for 10 s and must catch up with the leader at most (1 + sigma) U_1).
+    assert r["back_in_slot_after_s"] is not None and r["back_in_slot_after_s"] < 60.0
+    assert r["error_during_max_m"] > 1.0
+    assert not any(u["disturbed"] for u in s["fault_report"]["unfaulted"].values())
+    rows = {row["ship"]: row for row in s["ships"]}
+    assert rows[3]["status"] == "lost at 10.00 s, rejoined at 20.00 s"
+    rep = fleet("report", str(kill_restart / "run.mcap")).stdout
+    assert "ship 3: kill at 10 s, restart at 20 s" in rep and "undisturbed" in rep
+
+
+def test_frozen_vessel_is_noticed_within_a_second_and_the_run_goes_on(tmp_path):
+    f = scenario(tmp_path, 20.0, '[[faults]]\nkind = "freeze"\nship = 2\nt = 5.0\nduration = 5.0\n')
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    r = s["fault_report"]["ships"]["2"]
+    assert r["stale_steps"] >= 1  # the plant waited its deadline and went on without it
+    assert r["lost_at"] and r["lost_at"][0] >= 5.0
+    (notice,) = r["noticed"]
+    assert 300.0 < notice["lost_after_ms"] < 1500.0  # the 1 s lease: measured about 0.75-1.2 s
+    assert s["steps"] == 2000 and s["plant"]["steps"] == 2000  # the run completed
+    data = read_run(d / "run.mcap")
+    stale = [e for e in data.events if e.kind == "stale"]
+    assert all(e.ship == 2 for e in stale)
+
+
+def test_command_loss_and_delay_counts_match_the_seed_and_the_formation_converges(tmp_path):
+    faults = ('[[faults]]\nkind = "command_loss"\nship = 1\nt = 5.0\nduration = 20.0\nprobability = 0.3\nseed = 7\n\n'
+              '[[faults]]\nkind = "command_delay"\nship = 2\nt = 5.0\nduration = 20.0\ndelay_ms = 100.0\n')
+    f = scenario(tmp_path, 80.0, faults)
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    dt = 0.01
+    window = [k for k in range(8001) if 5.0 <= k * dt < 25.0]  # one command per step in lockstep
+    rng = random.Random(7)
+    expected_drops = sum(rng.random() < 0.3 for _ in window)
+    assert s["link_faults"]["dropped"] == {"1": expected_drops}
+    assert s["link_faults"]["delayed"] == {"2": len(window)}
+    rows = {row["ship"]: row for row in s["ships"]}
+    sc = parse_scenario(PAPER)
+    clean = run_inprocess(sc, "clean", lambda *a: None, steps=8000, progress=False)
+    leader = leader_track(sc, 8001)
+    for i, sid in enumerate((1, 2, 3)):
+        nominal = formation_error(sc, sid, clean.steps, clean.eta[:, i], leader)[-1]
+        assert rows[sid]["time_to_slot_s"] is not None
+        # 55 s after the faults the formation is back where a fault-free run is (measured: within
+        # 2 micrometres). 100 ms is about the most delay this loop takes: 200 ms threw ship 2 15 m
+        # out of formation in the same scenario.
+        assert abs(rows[sid]["final_formation_error_m"] - nominal) < 1e-3, (rows[sid], nominal)
+    fr = s["fault_report"]["ships"]
+    # the faults cost something: a larger error during the window than the fault-free ship 3
+    assert fr["2"]["error_during_max_m"] > s["fault_report"]["unfaulted"]["3"]["error_during_max_m"]
+
+
+def test_thrust_limited_ship_falls_behind_yet_keeps_its_offset_path(tmp_path):
+    fleet("run", str(ROOT / "scenarios" / "fault_thrust_limit.toml"), "--duration", "100", "--out",
+          str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    data = read_run(d / "run.mcap")
+    sc = data.scenario
+    leader = leader_track(sc, 10001)
+    s3 = data.ships[3]
+    err = formation_error(sc, 3, s3.state_step, s3.eta, leader)
+    assert err[-1] > 2.0 and err[-1] > err[6000]  # falls further and further behind its slot
+    assert np.abs(s3.guidance["omega_tilde"][-1]) > 2.0  # its collaborator lags the leader
+    late = s3.guidance["t"] >= 60.0
+    assert np.abs(s3.guidance["e_tilde"][late]).max() < 0.02  # cross-track to its offset path: measured 13 mm
+    assert np.abs(s3.guidance["s_tilde"][late]).max() < 0.01  # and along-track to its collaborator
+    assert np.abs(s3.tau[s3.cmd_t >= 30.5, 0]).max() > 0.02  # it asks for more than it gets
+    for sid in (1, 2):
+        s = data.ships[sid]
+        e = formation_error(sc, sid, s.state_step, s.eta, leader)
+        assert e[-1] < 0.01 and time_to_slot(s.state_t, e) is not None
+
+
+BAD_MESSAGES = {
+    "undecodable": (1, b"\x00\xffnot json at all"),
+    "wrong_schema": (1, b'{"version": 1, "ship": 1, "speed": "fast"}'),
+    "non_finite": (1, b'{"version":1,"ship":1,"step":5,"t":0.05,"tau":[1e999,0.0,0.0]}'),
+    "stale_step": (1, b'{"version":1,"ship":1,"step":0,"t":0.0,"tau":[5.0,0.0,0.0]}'),
+    "future_step": (1, b'{"version":1,"ship":1,"step":1000000000,"t":1e7,"tau":[5.0,0.0,0.0]}'),
+    "unknown_ship": (99, b'{"version":1,"ship":99,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}'),
+    "wrong_key": (1, b'{"version":1,"ship":2,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}'),
+}
+
+
+def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper):
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    f = scenario(tmp_path, 30.0, "")
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"), "--quiet",
+                          "--listen", hub, "--run-name", "bad"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    steps: list[int] = []
+    try:
+        for _ in range(300):  # a client fails at once while the hub is not up yet
+            try:
+                session = zenoh.open(make_config("client", connect=[hub]))
+                break
+            except zenoh.ZError:
+                time.sleep(0.1)
+        with session as s:
+            deadline = time.monotonic() + 60
+            sub = s.declare_subscriber("fleet/bad/clock", lambda smp: steps.append(len(steps)))
+            while len(steps) < 200 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert steps, "the run never started"
+            for _, (ship, payload) in BAD_MESSAGES.items():
+                s.put(f"fleet/bad/ship/{ship}/cmd", payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.2)
+            sub.undeclare()
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err  # the plant lived
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    assert s["bad_messages"] == {k: 1 for k in BAD_MESSAGES}
+    assert "bad messages counted and dropped by the plant" in out
+    with open(d / "run.mcap", "rb") as fh:  # a valid file, with the bad messages in it as received
+        summ = make_reader(fh).get_summary()
+    topics = {ch.topic for ch in summ.channels.values()}
+    assert "fleet/bad/ship/99/cmd" in topics
+    # the last valid commands were held: every ship's states are those of a clean run
+    sc, _ = paper
+    sent: dict[str, list[bytes]] = {}
+    run_inprocess(sc, "bad", lambda k, b, ns: sent.setdefault(k, []).append(b), steps=3000, progress=False)
+    got = raw_messages(d / "run.mcap")
+    for sid in (1, 2, 3):
+        assert got[f"fleet/bad/ship/{sid}/state"] == sent[f"fleet/bad/ship/{sid}/state"]
+    # garbage, wrong schema and the overflowing number do not decode as commands when read back either
+    assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable"] == 3
