@@ -117,11 +117,20 @@ def _check_finite(value: object, path: str) -> None:
             _check_finite(v, f"{path}[{i}]")
 
 
+_NO_NULLS = (ShipState, Command, Guidance, Clock)  # no field may be null: a null is a non-finite number
+
+
 def encode(msg: msgspec.Struct) -> bytes:
-    """JSON bytes of a message; raises NonFiniteError rather than sending NaN as null."""
+    """JSON bytes of a message; raises NonFiniteError rather than sending NaN as null.
+
+    msgspec writes a non-finite float as `null`; in the messages that have no nullable field a
+    `null` in the output can only be that, so the per-field check runs only when one is there."""
+    data = _encoder.encode(msg)
+    if isinstance(msg, _NO_NULLS) and b"null" not in data:
+        return data
     for name in msg.__struct_fields__:
         _check_finite(getattr(msg, name), f"{type(msg).__name__}.{name}")
-    return _encoder.encode(msg)
+    return data
 
 
 def decode(kind: str, data: bytes) -> msgspec.Struct:

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import sys
+import threading
 
 import msgspec
 import zenoh
@@ -27,14 +27,17 @@ class VesselNode:
             raise SystemExit(f"error: ships {unknown} are not in scenario {sc.name!r} (ships {sc.ship_ids})")
         self.ships = ships
         self.core = VesselCore(sc, ships)
-        self.q: queue.Queue = queue.Queue()
         self.pending: dict[int, dict[int, m.ShipState]] = {}
         self.counts: dict[str, int] = {}
         self.bad = 0
         self.cmd_pubs = {sid: publisher(session, self.keys.cmd(sid)) for sid in ships}
         self.guid_pubs = {sid: publisher(session, self.keys.guidance(sid)) for sid in ships}
         self.subscribed = [self.keys.state(sid) for sid in ships] + [self.keys.events]
-        self.subs = [session.declare_subscriber(k, self.q.put_nowait) for k in self.subscribed]
+        # The law runs right in the subscriber's callback (about 20 us): no hand-off to another thread
+        # on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
+        self.lock = threading.Lock()
+        self.ended = threading.Event()
+        self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
 
     def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
@@ -70,14 +73,16 @@ class VesselNode:
                 self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
         return True
 
-    def run(self) -> None:
-        while True:
-            try:
-                sample = self.q.get(timeout=0.5)
-            except queue.Empty:
-                continue
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self.ended.is_set():
+            return
+        with self.lock:
             if not self.handle(sample):
-                return
+                self.ended.set()
+
+    def run(self) -> None:
+        while not self.ended.wait(0.5):
+            pass
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:

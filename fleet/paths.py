@@ -51,8 +51,11 @@ class StraightLine:
     origin: tuple[float, float]
     heading: float  # direction of travel, rad from north
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_t", _unit(self.heading))
+
     def jet(self, w) -> PathJet:
-        c, s = _unit(self.heading)
+        c, s = self._t
         z, one = num.zeros_like(w), num.ones_like(w)
         return PathJet(self.origin[0] + c * w, self.origin[1] + s * w, c * one, s * one, z, z, z, z)
 
@@ -69,8 +72,11 @@ class Sinusoid:
     amplitude: float
     wavenumber: float
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_t", _unit(self.heading))
+
     def jet(self, w) -> PathJet:
-        c, s = _unit(self.heading)
+        c, s = self._t
         A, k = self.amplitude, self.wavenumber
         sk, ck = num.sin(k * w), num.cos(k * w)
         l0, l1, l2, l3 = A * sk, A * k * ck, -A * k * k * sk, -A * k * k * k * ck  # lateral and derivatives

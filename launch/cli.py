@@ -154,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--vessels-per-process", type=int, default=1)
     r.add_argument("--node-mode", choices=["peer", "client"], default="client")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
+    r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=cmd_run)
     rp = sub.add_parser("report", help="the summary table of a recorded run")

@@ -206,6 +206,14 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 session.declare_subscriber(keys.clock, fleet.on_clock),
                 session.declare_subscriber(keys.events, fleet.on_event)]
         pub_events = publisher(session, keys.events)
+        live = None
+        if getattr(a, "rerun", False) or getattr(a, "rerun_save", None):
+            from logging_tools.live import start_live_view
+
+            live = start_live_view(sc, run, getattr(a, "rerun_save", None))
+            if live is not None:
+                subs.append(session.declare_subscriber(f"{keys.root}/ship/*/state",
+                                                       lambda smp: live.on_state(smp.payload.to_bytes())))
         for c in fleet.children.values():
             c.start(ROOT)
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
@@ -244,6 +252,9 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 prog.update(fleet.clock_step)
             time.sleep(0.005)
         _ = (q_scenario, subs)
+        if live is not None:
+            live.rec.flush()
+            live.rec.disconnect()
     except _RunFailed:
         rc = 1
     except KeyboardInterrupt:

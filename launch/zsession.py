@@ -26,8 +26,13 @@ def make_config(mode: str, listen: list[str] | None = None, connect: list[str] |
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
-    if mode != "router":
+    if mode == "client":
         c.insert_json5("scouting/gossip/enabled", "false")
+    if mode == "peer" and not listen:
+        # Peers only reach each other over their own links: each listens (on loopback when the hub is
+        # local, else on every interface) and learns the others through the router's gossip.
+        local = all(e.split("/")[1].split(":")[0] in ("127.0.0.1", "localhost") for e in connect or [])
+        listen = ["tcp/127.0.0.1:0" if local else "tcp/0.0.0.0:0"]
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     c.insert_json5("timestamping/enabled", "true")

@@ -45,15 +45,48 @@ def foxglove_poses_schema() -> dict:
             "required": ["timestamp", "frame_id", "poses"]}
 
 
-def foxglove_pose_message(t: float, eta: tuple[float, float, float]) -> bytes:
+class _Time(msgspec.Struct):
+    sec: int
+    nsec: int
+
+
+class _Vec(msgspec.Struct):
+    x: float
+    y: float
+    z: float
+
+
+class _Quat(msgspec.Struct):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class _Pose(msgspec.Struct):
+    position: _Vec
+    orientation: _Quat
+
+
+class _PosesInFrame(msgspec.Struct):
+    timestamp: _Time
+    frame_id: str
+    poses: list[_Pose]
+
+
+def foxglove_pose(eta: tuple[float, float, float]) -> _Pose:
     """A ship's pose for Foxglove's 3D panel. Foxglove frames are ENU-like (x, y, z up); NED x north,
     y east, psi clockwise maps to x = east, y = north, yaw = pi/2 - psi."""
+    half = 0.5 * (math.pi / 2 - eta[2])
+    return _Pose(_Vec(eta[1], eta[0], 0.0), _Quat(0.0, 0.0, math.sin(half), math.cos(half)))
+
+
+def foxglove_poses_message(t: float, poses: list[_Pose]) -> bytes:
     ns = int(round(t * 1e9))
-    yaw = math.pi / 2 - eta[2]
-    pose = {"position": {"x": eta[1], "y": eta[0], "z": 0.0},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
-    return json.dumps({"timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
-                       "frame_id": "ned_enu", "poses": [pose]}, separators=(",", ":")).encode()
+    return _fox_encoder.encode(_PosesInFrame(_Time(ns // 1_000_000_000, ns % 1_000_000_000), "ned_enu", poses))
+
+
+_fox_encoder = msgspec.json.Encoder()
 
 
 class RunWriter:
@@ -70,6 +103,7 @@ class RunWriter:
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
         self.foxglove = foxglove
+        self._poses: list = []  # [step, t, poses, log time, publish time, topic] of the step being collected
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
         self._w.add_metadata("fleetsim", {k: str(v) for k, v in metadata.items()})
         self.closed = False
@@ -107,25 +141,38 @@ class RunWriter:
         return True
 
     def _foxglove(self, key: str, data: bytes, log_time_ns: int, pub: int) -> None:
+        """Collect each step's ship poses into one foxglove.PosesInFrame message for the fleet."""
         try:
             st = m.decode("state", data)
         except (msgspec.DecodeError, msgspec.ValidationError):
             return
-        fkey = key.rsplit("/", 1)[0] + "/" + FOXGLOVE_TOPIC_SUFFIX
+        if self._poses and self._poses[0] != st.step:
+            self._flush_poses()
+        if not self._poses:
+            root = key.split("/ship/", 1)[0]
+            self._poses = [st.step, st.t, [], log_time_ns, pub, f"{root}/{FOXGLOVE_TOPIC_SUFFIX}"]
+        self._poses[2].append(foxglove_pose(st.eta))
+
+    def _flush_poses(self) -> None:
+        if not self._poses:
+            return
+        _, t, poses, log_ns, pub, fkey = self._poses
+        self._poses = []
         ch = self._channels.get(fkey)
         if ch is None:
             ch = self._w.register_channel(fkey, "json", self._schema(FOXGLOVE_POSES))
             self._channels[fkey] = ch
             self._seq[ch] = 0
         self._seq[ch] += 1
-        self._w.add_message(ch, log_time=log_time_ns, data=foxglove_pose_message(st.t, st.eta),
-                            publish_time=pub, sequence=self._seq[ch])
+        self._w.add_message(ch, log_time=log_ns, data=foxglove_poses_message(t, poses), publish_time=pub,
+                            sequence=self._seq[ch])
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
 
     def close(self) -> None:
         if not self.closed:
+            self._flush_poses()
             self.closed = True
             self._w.finish()
             self._f.close()

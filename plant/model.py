@@ -150,18 +150,49 @@ def earth_from_body(psi, x0, x1, x2) -> tuple:
     return (c * x0 - s * x1, s * x0 + c * x1, x2)
 
 
-def ship_derivative(p: ShipParameters, x: Array, tau: Array, b: Array) -> Array:
-    """d/dt [eta, nu] of (1)-(2) for every ship (rows of x (n, 6), tau (n, 3)):
+def ship_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple) -> tuple:
+    """d/dt (x, y, psi, u, v, r) of (1)-(2) on components (floats for one ship, arrays for many):
     eta_dot = R nu, M nu_dot = tau + R^T b - C(nu) nu - D(nu) nu."""
-    psi, u, v, r = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
-    b = np.broadcast_to(b, tau.shape)
-    bb = body_from_earth(psi, b[:, 0], b[:, 1], b[:, 2])
+    _, _, psi, u, v, r = s
+    bb = body_from_earth(psi, *b)
     cc = coriolis_times(p, u, v, r, u, v, r)
     dd = damping_times(p, u, v, r, u, v, r)
-    rhs = [tau[:, i] + bb[i] - cc[i] - dd[i] for i in range(3)]
-    ed = earth_from_body(psi, u, v, r)
-    nd = mat3_vec(p.M_inv_rows, *rhs)
-    return np.stack([*ed, *nd], axis=-1)
+    nd = mat3_vec(p.M_inv_rows, tau[0] + bb[0] - cc[0] - dd[0], tau[1] + bb[1] - cc[1] - dd[1],
+                  tau[2] + bb[2] - cc[2] - dd[2])
+    return (*earth_from_body(psi, u, v, r), *nd)
+
+
+def rk4_components(p: ShipParameters, s: tuple, tau: tuple, b: tuple, dt: float) -> tuple:
+    """One classical RK4 step with tau and b held over the step, on components."""
+    h2 = 0.5 * dt
+    k1 = ship_rates(p, s, tau, b)
+    k2 = ship_rates(p, tuple(a + h2 * k for a, k in zip(s, k1, strict=True)), tau, b)
+    k3 = ship_rates(p, tuple(a + h2 * k for a, k in zip(s, k2, strict=True)), tau, b)
+    k4 = ship_rates(p, tuple(a + dt * k for a, k in zip(s, k3, strict=True)), tau, b)
+    d6 = dt / 6.0
+    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
+
+
+def ship_derivative(p: ShipParameters, x: Array, tau: Array, b: Array) -> Array:
+    """ship_rates for every ship at once: rows of x (n, 6), tau (n, 3); b (3,) or (n, 3)."""
+    b = np.broadcast_to(b, tau.shape)
+    return np.stack(ship_rates(p, tuple(x.T), tuple(tau.T), tuple(b.T)), axis=-1)
+
+
+SCALAR_FLEET = 12  # up to this many ships, stepping each on floats beats numpy's per-call overhead
+
+
+def rk4_step(p: ShipParameters, x: Array, tau: Array, b: Array, dt: float) -> Array:
+    """One RK4 step of every ship (rows of x (n, 6)) with tau and b held over the step.
+
+    Small fleets step ship by ship on floats, large ones on arrays; the arithmetic is the same
+    element-wise operations either way (and sin/cos agree bit for bit between libm and numpy)."""
+    b = np.broadcast_to(np.asarray(b, dtype=float), tau.shape)
+    if len(x) <= SCALAR_FLEET:
+        rows = [rk4_components(p, tuple(xi), tuple(ti), tuple(bi), dt)
+                for xi, ti, bi in zip(x.tolist(), tau.tolist(), b.tolist(), strict=True)]
+        return np.array(rows, dtype=float).reshape(x.shape)
+    return np.stack(rk4_components(p, tuple(x.T), tuple(tau.T), tuple(b.T), dt), axis=-1)
 
 
 def saturate(tau: Array, limit: Array | None) -> Array:
@@ -169,15 +200,6 @@ def saturate(tau: Array, limit: Array | None) -> Array:
     if limit is None:
         return tau
     return np.clip(tau, -limit, limit)
-
-
-def rk4_step(p: ShipParameters, x: Array, tau: Array, b: Array, dt: float) -> Array:
-    """One classical RK4 step of every ship with tau and b held over the step."""
-    k1 = ship_derivative(p, x, tau, b)
-    k2 = ship_derivative(p, x + (0.5 * dt) * k1, tau, b)
-    k3 = ship_derivative(p, x + (0.5 * dt) * k2, tau, b)
-    k4 = ship_derivative(p, x + dt * k3, tau, b)
-    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def disturbance_from(magnitude: float, from_deg: float) -> Array:

@@ -70,7 +70,7 @@ def test_every_message_validates_against_its_channel_schema(paper_run):
                 v = validators[schema.id] = jsonschema.Draft202012Validator(s)
             v.validate(json.loads(msg.data))
     assert any(t.endswith("foxglove/ships") for t in seen)
-    assert len(seen) == 3 * 3 + 2 + 3  # state/cmd/guidance per ship, clock, events, foxglove poses per ship
+    assert len(seen) == 3 * 3 + 2 + 1  # state/cmd/guidance per ship, clock, events, the fleet's foxglove poses
 
 
 def test_fleet_run_and_report_agree(tmp_path):

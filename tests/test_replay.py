@@ -120,7 +120,7 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     assert f"wrote {n} messages" in rec.stdout
     # The recorder died at step 1000 (the plant waits for the kill in lockstep): every state, cmd,
     # guidance and clock message up to then was received; at most one 32 KiB chunk of them is lost.
-    per_step = 3 * 3 + 1 + 3  # state, cmd, guidance per ship, clock, foxglove pose per ship
+    per_step = 3 * 3 + 1 + 1  # state, cmd, guidance per ship, clock, the fleet's foxglove poses
     expected = 1000 * per_step
     max_chunk_msgs = 32768 // 60 + 1  # no message is smaller than 60 bytes
     assert expected - max_chunk_msgs <= n <= expected + 2 * per_step + 20, (n, expected)
