@@ -30,4 +30,4 @@ def report(title: str, rows: list[tuple[str, str]]) -> None:
     print(f"\n== {title}")
     w = max(len(r[0]) for r in rows)
     for name, value in rows:
-        print(f"  {name:<{w}}  {value}")
+        print(f"  {name:<{w}}  {value}", flush=True)

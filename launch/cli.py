@@ -63,6 +63,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     print(format_report({**summary, "messages": 0}))
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
+    print(f"replay it: fleet replay {rdir / 'run.mcap'}")
     return 0
 
 

@@ -385,4 +385,5 @@ def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | No
     print(format_report(summary))
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
     print(f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}")
+    print(f"replay it: fleet replay {mcap}")
     return rc

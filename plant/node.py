@@ -335,6 +335,7 @@ class PlantNode:
                                        "dropped_by_fault": self.dropped_by_fault,
                                        "delayed_by_fault": self.delayed_by_fault,
                                        "wall_s": time.perf_counter() - t0})
+        time.sleep(0.3)  # let the last samples leave before the session closes (a queued put is lost)
 
 
 def main(argv: list[str] | None = None) -> int:

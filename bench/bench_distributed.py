@@ -1,0 +1,160 @@
+"""The distributed fleet (the distributed-fleet issue), measured side by side in one run.
+
+    .venv/bin/python bench/bench_distributed.py [--quick]
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common import ROOT, median_of, report
+
+from launch.zsession import free_port, open_hub
+
+PY = sys.executable
+
+
+def floor_run(ships: int, steps: int, mode: str = "client") -> float:
+    """Steps per second of the bare messaging harness (hub in this process, like the launcher)."""
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    session = open_hub(hub)
+    procs = []
+    with tempfile.TemporaryDirectory() as d:
+        try:
+            f = str(ROOT / "bench" / "floor.py")
+            procs.append(subprocess.Popen([PY, f, "record", hub, str(ships), str(steps), f"{d}/floor.mcap", mode]))
+            for i in range(1, ships + 1):
+                procs.append(subprocess.Popen([PY, f, "vessel", hub, str(ships), str(steps), str(i), mode]))
+            plant = subprocess.run([PY, f, "plant", hub, str(ships), str(steps), "0", mode], capture_output=True,
+                                   text=True, timeout=600)
+            for p in procs:
+                p.wait(timeout=30)
+            return json.loads(plant.stdout.strip().splitlines()[-1])["steps_per_s"]
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+            session.close()
+
+
+def fleet_run(scenario: str, duration: float, *extra: str) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        p = subprocess.run([PY, "-m", "launch.cli", "run", str(ROOT / "scenarios" / scenario), "--duration",
+                            str(duration), "--out", d, "--quiet", *extra], capture_output=True, text=True, cwd=ROOT,
+                           timeout=1200)
+        if p.returncode != 0:
+            raise RuntimeError(p.stderr)
+        (run,) = list(Path(d).iterdir())
+        s = json.loads((run / "summary.json").read_text())
+    s["steps_per_s"] = s["steps"] / s["plant"]["wall_s"]
+    return s
+
+
+def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:
+    """(recorder msgs/s with no loss, bare mcap writer msgs/s, messages recorded) for state-sized
+    messages blasted through the hub into the real `fleet record` node."""
+    import mcap.writer
+
+    sc_text = (ROOT / "scenarios" / "paper.toml").read_text()
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    session = open_hub(hub)
+    run = "recbench"
+    q = session.declare_queryable(f"fleet/{run}/scenario", lambda qq: qq.reply(f"fleet/{run}/scenario", sc_text.encode()))
+    payload = (b'{"version":1,"ship":1,"step":123,"t":1.23,"eta":[-2.0012345678,-4.001234567,0.7853981633974483],'
+               b'"nu":[0.1234567890123,0.0012345678901,-0.00123456789012]}')
+    with tempfile.TemporaryDirectory() as d:
+        rec = subprocess.Popen([PY, "-m", "launch.cli", "record", "--connect", hub, "--run", run, "--out",
+                                f"{d}/rec.mcap"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        blaster = f"""
+import sys, time, zenoh
+sys.path.insert(0, {str(ROOT)!r})
+from launch.zsession import node_session, publisher
+from fleet import messages as m
+with node_session({hub!r}) as s:
+    alive = []
+    sub = s.liveliness().declare_subscriber("fleet/{run}/alive/recorder/*", lambda x: alive.append(1), history=True)
+    while not alive: time.sleep(0.01)
+    time.sleep(0.3)
+    pub = publisher(s, "fleet/{run}/ship/1/state")
+    data = {payload!r}
+    t0 = time.perf_counter()
+    for _ in range({messages}): pub.put(data)
+    print(time.perf_counter() - t0)
+    publisher(s, "fleet/{run}/events").put(m.encode(m.Event(1, 0.0, "run_ended", None, "", 0)))
+    time.sleep(1.0)  # a put still queued when the session closes is lost
+"""
+        subprocess.run([PY, "-c", blaster], check=True, capture_output=True, timeout=300)
+        out, _ = rec.communicate(timeout=120)
+        counts = json.loads(next(ln for ln in out.splitlines() if ln.startswith("COUNTS "))[7:])["received"]
+        got = counts.get(f"fleet/{run}/ship/1/state", 0)
+        from mcap.reader import make_reader
+
+        with open(f"{d}/rec.mcap", "rb") as f:
+            times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=[f"fleet/{run}/ship/1/state"])]
+        rec_rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+        # bare writer, same messages, same chunking and compression
+        with open(f"{d}/bare.mcap", "wb") as f:
+            w = mcap.writer.Writer(f, chunk_size=262144, compression=mcap.writer.CompressionType.ZSTD)
+            w.start()
+            sid = w.register_schema("s", "jsonschema", b"{}")
+            cid = w.register_channel("x", "json", sid)
+            t0 = time.perf_counter()
+            for i in range(messages):
+                w.add_message(cid, log_time=i, data=payload, publish_time=i)
+            w.finish()
+            bare_rate = messages / (time.perf_counter() - t0)
+    q.undeclare()
+    session.close()
+    return rec_rate, bare_rate, got
+
+
+def main() -> None:
+    quick = "--quick" in sys.argv
+    reps = 1 if quick else 3
+    steps_floor = 3000
+    # 1. Floor against the simulator, alternating, client and peer nodes.
+    rows = []
+    res: dict[str, list[float]] = {}
+    for _ in range(reps):
+        for mode in ("client", "peer"):
+            res.setdefault(f"floor {mode}", []).append(floor_run(3, steps_floor, mode))
+            res.setdefault(f"sim {mode}", []).append(fleet_run("paper.toml", 40.0, "--node-mode", mode)["steps_per_s"])
+    for mode in ("client", "peer"):
+        f, s = median_of(res[f"floor {mode}"]), median_of(res[f"sim {mode}"])
+        rows.append((f"3 ships, {mode} nodes: floor / simulator", f"{f:7.0f} / {s:7.0f} steps/s  ratio {s / f:.2f} "
+                     f"(goal >= 0.6); case study {s * 0.01:.1f}x real time (goal >= 10x)"))
+    report("lockstep: bare Zenoh floor against the simulator (medians of %d)" % reps, rows)
+    # 2. Realtime at 100 Hz.
+    rows = []
+    for scen, n in (("paper.toml", 3), ("ten_ships.toml", 10)):
+        s = fleet_run(scen, 10.0, "--mode", "realtime", "--node-mode", "peer")
+        t = s["timing"]
+        la = t["latency_ms"]
+        rows.append((f"{n} ships, 100 Hz, 10 s", f"latency p50 {la['p50']:.3f} ms p99 {la['p99']:.3f} ms "
+                     f"(goal p99 < 2 ms); late {100 * t['late_share']:.3f} %, stale {100 * t['stale_share']:.3f} % "
+                     f"(goal < 0.1 %)"))
+    report("realtime mode", rows)
+    # 3. Lockstep at scale, and time to step 0.
+    rows = []
+    for scen, n, dur, extra in (("paper.toml", 3, 20.0, ()), ("ten_ships.toml", 10, 10.0, ()),
+                                ("thirty_ships.toml", 30, 5.0, ()),
+                                ("hundred_ships.toml", 100, 3.0, ("--vessels-per-process", "25"))):
+        s = fleet_run(scen, dur, "--node-mode", "peer", *extra)
+        procs = len([k for k in s["pids"] if k.startswith("vessel-")])
+        rows.append((f"{n} ships, {procs} vessel processes", f"{s['steps_per_s']:7.0f} steps/s "
+                     f"({s['steps_per_s'] * 0.01:.2f}x real time); step 0 after {s['time_to_step0_s']:.2f} s"))
+    report("lockstep at scale (peer nodes)", rows)
+    # 4. Recorder throughput.
+    rec, bare, got = recorder_throughput()
+    report("recorder", [("recorder, 100k state messages through the hub", f"{rec:9.0f} msgs/s, {got} of 100000 "
+                         "recorded"), ("bare mcap writer, same messages", f"{bare:9.0f} msgs/s"),
+                        ("ratio", f"{rec / bare:.2f} (goal >= 0.5)")])
+
+
+if __name__ == "__main__":
+    main()
