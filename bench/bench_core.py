@@ -42,7 +42,8 @@ def main() -> None:
         sts = [initial_state(c, tuple(plant.x[i, :3])) for i, c in enumerate(ctls)]
         for _ in range(steps + 1):
             for i, c in enumerate(ctls):
-                tau, _, sts[i] = controller_step(c, sts[i], tuple(plant.x[i, :3].tolist()), tuple(plant.x[i, 3:].tolist()))
+                row = plant.x[i].tolist()
+                tau, _, sts[i] = controller_step(c, sts[i], tuple(row[:3]), tuple(row[3:]))
                 plant.tau[i] = tau
             plant.advance()
 

@@ -64,7 +64,8 @@ def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:
     hub = f"tcp/127.0.0.1:{free_port()}"
     session = open_hub(hub)
     run = "recbench"
-    q = session.declare_queryable(f"fleet/{run}/scenario", lambda qq: qq.reply(f"fleet/{run}/scenario", sc_text.encode()))
+    key = f"fleet/{run}/scenario"
+    q = session.declare_queryable(key, lambda qq: qq.reply(key, sc_text.encode()))
     payload = (b'{"version":1,"ship":1,"step":123,"t":1.23,"eta":[-2.0012345678,-4.001234567,0.7853981633974483],'
                b'"nu":[0.1234567890123,0.0012345678901,-0.00123456789012]}')
     with tempfile.TemporaryDirectory() as d:
@@ -128,7 +129,7 @@ def main() -> None:
         f, s = median_of(res[f"floor {mode}"]), median_of(res[f"sim {mode}"])
         rows.append((f"3 ships, {mode} nodes: floor / simulator", f"{f:7.0f} / {s:7.0f} steps/s  ratio {s / f:.2f} "
                      f"(goal >= 0.6); case study {s * 0.01:.1f}x real time (goal >= 10x)"))
-    report("lockstep: bare Zenoh floor against the simulator (medians of %d)" % reps, rows)
+    report(f"lockstep: bare Zenoh floor against the simulator (medians of {reps})", rows)
     # 2. Realtime at 100 Hz.
     rows = []
     for scen, n in (("paper.toml", 3), ("ten_ships.toml", 10)):

@@ -38,7 +38,8 @@ def main() -> None:
         rec = rr.RecordingStream("bench", recording_id="bare")
         rec.save(str(Path(d) / "bare.rrd"))
         for sid, s in data.ships.items():
-            tc = [rr.TimeColumn("sim_time", duration=np.round(s.state_t * 1e9).astype(np.int64).astype("timedelta64[ns]")),
+            ns = np.round(s.state_t * 1e9).astype(np.int64).astype("timedelta64[ns]")
+            tc = [rr.TimeColumn("sim_time", duration=ns),
                   rr.TimeColumn("step", sequence=s.state_step)]
             rec.send_columns(f"/s{sid}/eta", indexes=tc, columns=rr.Scalars.columns(scalars=s.eta))
             rec.send_columns(f"/s{sid}/tau", indexes=tc, columns=rr.Scalars.columns(scalars=s.tau))

@@ -19,7 +19,7 @@ def test_mcap_channels_schemas_counts(paper_run):
         summary = reader.get_summary()
         counts = summary.statistics.channel_message_counts
         topics = {ch.topic: ch for ch in summary.channels.values()}
-        for cid, ch in summary.channels.items():
+        for ch in summary.channels.values():
             sch = summary.schemas[ch.schema_id]
             assert ch.message_encoding == "json"
             assert sch.encoding == "jsonschema"

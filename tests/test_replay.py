@@ -4,6 +4,7 @@
 import numpy as np
 import pytest
 from fleetrun import ROOT, fleet, run_dir, summary
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -107,7 +108,7 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     p = fleet("run", str(f), "--out", str(tmp_path / "runs"), "--quiet", check=False)
     d = run_dir(tmp_path / "runs")
     broken = d / "run.mcap"
-    with open(broken, "rb") as fh, pytest.raises(Exception):
+    with open(broken, "rb") as fh, pytest.raises(McapError):
         make_reader(fh).get_summary()  # no footer: the indexed reader refuses it
     rep = fleet("report", str(broken), check=False)
     assert rep.returncode == 0, rep.stderr

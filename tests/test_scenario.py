@@ -27,8 +27,9 @@ BAD = {
     "gamma not positive": (sub(r"^gamma = 100.0", "gamma = 0.0"), r"gains\.gamma: must be > 0"),
     "K_nu not symmetric": (sub(r"^K_nu = .*$", "K_nu = [[10.0, 1.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 10.0]]"),
                            r"gains\.K_nu: must be symmetric"),
-    "Gamma not positive definite": (sub(r"^Gamma = .*$", "Gamma = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]"),
-                                    r"gains\.Gamma: must be positive definite"),
+    "Gamma not positive definite": (
+        sub(r"^Gamma = .*$", "Gamma = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]"),
+        r"gains\.Gamma: must be positive definite"),
     "U_1 not positive": (sub(r"^speed = 0.25", "speed = 0.0"), r"leader\.speed: must be > 0"),
     "dt not positive": (sub(r"^dt = 0.01", "dt = 0.0"), r"timing\.dt: must be > 0"),
     "duration not a multiple of dt": (sub(r"^duration = 200.0", "duration = 200.005"),
@@ -38,11 +39,11 @@ BAD = {
     "unknown ship model": (sub(r"^id = 2", 'id = 2\nmodel = "titanic"'), r"ships\[1\]\.model: unknown ship model"),
     "unknown field": (sub(r"^dt = 0.01", "dt = 0.01\ndurtion = 3.0"), r"unknown field `durtion`"),
     "wrong type": (sub(r"^dt = 0.01", 'dt = "fast"'), r"Expected `float`, got `str` - at `\$\.timing\.dt`"),
-    "unknown path kind": (sub(r'^kind = "sinusoid"', 'kind = "spiral"'), r"Invalid value 'spiral' - at `\$\.path\.kind`"),
-    "spline with too few waypoints": (PAPER.replace(
-        '[path]\nkind = "sinusoid"\namplitude = 10.0      # m, to port of the direction of travel (north, for heading 90 deg)\n'
-        'wavenumber = 0.1      # rad/m\nheading_deg = 90.0    # the path runs east: x_p = 10 sin(0.1 w), y_p = w\n'
-        'origin = [0.0, 0.0]', '[path]\nkind = "waypoints"\nwaypoints = [[0.0, 0.0], [10.0, 0.0]]'),
+    "unknown path kind": (sub(r'^kind = "sinusoid"', 'kind = "spiral"'),
+                          r"Invalid value 'spiral' - at `\$\.path\.kind`"),
+    "spline with too few waypoints": (
+        PAPER.split("[path]")[0] + '[path]\nkind = "waypoints"\nwaypoints = [[0.0, 0.0], [10.0, 0.0]]\n\n[leader]'
+        + PAPER.split("[leader]")[1],
         r"path\.waypoints: a C2 spline needs at least 3 waypoints"),
     "TOML syntax error": (sub(r"^dt = 0.01", "dt = = 0.01"), r"TOML syntax error: .*line 33"),
     "disturbance both ways": (sub(r"^from_deg = 0.0.*$", "from_deg = 0.0\nvector = [1.0, 0.0, 0.0]"),
@@ -84,12 +85,14 @@ def test_shipped_scenarios_load(name):
 
 FAULTS_BAD = {
     "unknown kind": ('[[faults]]\nkind = "meteor"\nship = 1\nt = 5.0\n', r"Invalid value 'meteor'"),
-    "time outside the run": ('[[faults]]\nkind = "kill"\nship = 1\nt = 500.0\n', r"faults\[0\]\.t: must be within the run"),
+    "time outside the run": ('[[faults]]\nkind = "kill"\nship = 1\nt = 500.0\n',
+                             r"faults\[0\]\.t: must be within the run"),
     "no such ship": ('[[faults]]\nkind = "kill"\nship = 9\nt = 5.0\n', r"faults\[0\]\.ship: no ship with id 9"),
     "restart without kill": ('[[faults]]\nkind = "restart"\nship = 1\nt = 5.0\n',
                              r"faults\[0\]: restart of ship 1 without an earlier kill"),
-    "probability out of range": ('[[faults]]\nkind = "command_loss"\nship = 1\nt = 5.0\nduration = 1.0\nprobability = 1.5\n',
-                                 r"faults\[0\]\.probability: must be in \[0, 1\]"),
+    "probability out of range": (
+        '[[faults]]\nkind = "command_loss"\nship = 1\nt = 5.0\nduration = 1.0\nprobability = 1.5\n',
+        r"faults\[0\]\.probability: must be in \[0, 1\]"),
 }
 
 
