@@ -19,12 +19,12 @@ def cmd_run(a: argparse.Namespace) -> int:
     from launch.runinfo import new_run_dir, run_metadata
     from logging_tools.mcap_io import RunWriter
 
+    source = str(a.scenario or default_scenario_path())
     try:
-        sc, text = load_scenario(a.scenario or default_scenario_path())
-        if a.duration is not None:
-            text, sc = _with_duration(text, a.duration, a.scenario or str(default_scenario_path()))
-        if a.mode is not None:
-            text, sc = _with_timing(text, "mode", f'"{a.mode}"', a.scenario or "<scenario>")
+        sc, text = load_scenario(source)
+        for field, value in (("duration", a.duration), ("mode", a.mode), ("speed", a.speed)):
+            if value is not None:
+                text, sc = with_timing(text, field, json.dumps(value), source)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -43,7 +43,11 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"error: faults {', '.join(unsupported_faults(sc))} act on processes and links; "
               "run them with --engine distributed", file=sys.stderr)
         return 2
-    run, rdir = new_run_dir(a.out, sc.name, a.run_name)
+    try:
+        run, rdir = new_run_dir(a.out, sc.name, a.run_name)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         w = RunWriter(rdir / "run.mcap", text, run_metadata(sc, run, "inprocess", mode),
                       sc.recording.chunk_size, sc.recording.foxglove)
@@ -67,38 +71,31 @@ def cmd_run(a: argparse.Namespace) -> int:
     return 0
 
 
-def _with_timing(text: str, field: str, value: str, source: str):
-    """Override a [timing] field of the scenario text (so the attachment says what was run)."""
-    import tomllib
-
+def with_timing(text: str, field: str, value: str, source: str):
+    """The scenario text with one [timing] field set to a TOML `value` (a command-line override),
+    re-validated; the text is what the run records as its attachment."""
     from fleet.scenario import parse_scenario
 
-    data = tomllib.loads(text)
-    data.setdefault("timing", {})
-    lines = [line for line in text.splitlines()]
+    lines = text.splitlines()
     out, in_timing, done = [], False, False
     for line in lines:
         s = line.strip()
         if s.startswith("["):
             if in_timing and not done:
-                out.append(f"{field} = {value}")
+                out.append(f"{field} = {value}  # set on the command line")
                 done = True
             in_timing = s == "[timing]"
         if in_timing and s.split("=")[0].strip() == field:
-            out.append(f"{field} = {value}  # overridden on the command line")
+            out.append(f"{field} = {value}  # set on the command line")
             done = True
             continue
         out.append(line)
     if not done:
         if not any(line.strip() == "[timing]" for line in lines):
             out.append("[timing]")
-        out.append(f"{field} = {value}")
+        out.append(f"{field} = {value}  # set on the command line")
     new = "\n".join(out) + "\n"
     return new, parse_scenario(new, source)
-
-
-def _with_duration(text: str, duration: float, source: str):
-    return _with_timing(text, "duration", repr(float(duration)), source)
 
 
 def cmd_report(a: argparse.Namespace) -> int:

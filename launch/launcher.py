@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
+import zenoh
 
 from fleet import messages as m
 from fleet.scenario import (
@@ -105,7 +106,6 @@ def launcher_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:
 @dataclass
 class Fleet:
     sc: Scenario
-    text: str
     run: str
     rdir: Path
     hub: str
@@ -149,15 +149,16 @@ class Fleet:
     # -- zenoh callbacks on the hub session ------------------------------------------------------
     def on_alive(self, sample) -> None:
         key = str(sample.key_expr)
-        import zenoh
-
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive_keys.add(key)
             else:
                 self.alive_keys.discard(key)
 
-    def on_clock(self, sample) -> None:
+    def poll_clock(self, sub) -> None:
+        sample = sub.try_recv()
+        if sample is None:
+            return
         try:
             self.clock_step = m.decode("clock", sample.payload.to_bytes()).step
         except (msgspec.DecodeError, msgspec.ValidationError):
@@ -180,20 +181,17 @@ class Fleet:
                 | {keys.alive("recorder", 0)})
 
 
-def _fail(fleet: Fleet, msg: str) -> None:
-    print(f"error: {msg}", file=sys.stderr)
-
-
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     from launch.runinfo import Progress
 
-    if a.speed is not None:
-        from launch.cli import _with_timing
-
-        text, sc = _with_timing(text, "speed", repr(float(a.speed)), "<scenario>")
-    run, rdir = new_run_dir(a.out, sc.name, a.run_name)
+    try:
+        run, rdir = new_run_dir(a.out, sc.name, a.run_name)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
-    fleet = Fleet(sc, text, run, rdir, hub, a.node_mode, a.vessels_per_process, a.quiet)
+    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process, a.quiet)
+    signal.signal(signal.SIGTERM, _terminate)  # SIGTERM stops the fleet like Ctrl-C does
     fleet.build()
     keys = m.Keys(run)
     t_launch = time.perf_counter()
@@ -203,7 +201,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     try:
         q_scenario = session.declare_queryable(keys.scenario, lambda q: q.reply(keys.scenario, text.encode()))
         subs = [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", fleet.on_alive, history=True),
-                session.declare_subscriber(keys.clock, fleet.on_clock),
+                # newest clock sample only, kept on the Rust side: no Python callback per step
+                session.declare_subscriber(keys.clock, zenoh.handlers.RingChannel(1)),
                 session.declare_subscriber(keys.events, fleet.on_event)]
         pub_events = publisher(session, keys.events)
         live = None
@@ -224,6 +223,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         while True:
             with fleet.lock:
                 up = len(want & fleet.alive_keys)
+            fleet.poll_clock(subs[1])
             if up == len(want) or fleet.clock_step >= 0:
                 break
             dead = [c for c in fleet.children.values() if not c.alive()]
@@ -248,6 +248,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                     rc = 1
                     if c.name in ("plant",):
                         raise _RunFailed()
+            fleet.poll_clock(subs[1])
             if fleet.clock_step >= 0:
                 prog.update(fleet.clock_step)
             time.sleep(0.005)
@@ -266,6 +267,10 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
 
 class _RunFailed(Exception):
     pass
+
+
+def _terminate(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _report_death(c: Child) -> None:

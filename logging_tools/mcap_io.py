@@ -89,6 +89,17 @@ def foxglove_poses_message(t: float, poses: list[_Pose]) -> bytes:
 _fox_encoder = msgspec.json.Encoder()
 
 
+class _StatePose(msgspec.Struct):
+    """The fields of a ship state a pose needs (other fields are skipped while decoding)."""
+
+    step: int
+    t: float
+    eta: tuple[float, float, float]
+
+
+_pose_decoder = msgspec.json.Decoder(_StatePose)
+
+
 class RunWriter:
     """Writes a run's traffic to MCAP with zstd chunks; log/publish times are given by the caller."""
 
@@ -101,7 +112,7 @@ class RunWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
-        self.counts: dict[str, int] = {}
+        self._state_channels: set[int] = set()
         self.foxglove = foxglove
         self._poses: list = []  # [step, t, poses, log time, publish time, topic] of the step being collected
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
@@ -127,23 +138,31 @@ class RunWriter:
 
     def write(self, key: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> bool:
         """Write one sample as received. Returns False (and writes nothing) for a key of no known kind."""
-        kind = m.kind_of_key(key)
-        if kind is None:
-            return False
-        ch = self._channel(key, kind)
+        ch = self._channels.get(key)
+        if ch is None:
+            kind = m.kind_of_key(key)
+            if kind is None:
+                return False
+            ch = self._channel(key, kind)
+            if kind == "state" and self.foxglove:
+                self._state_channels.add(ch)
         seq = self._seq[ch]
         self._seq[ch] = seq + 1
         pub = log_time_ns if publish_time_ns is None else publish_time_ns
         self._w.add_message(ch, log_time=log_time_ns, data=data, publish_time=pub, sequence=seq)
-        self.counts[key] = self.counts.get(key, 0) + 1
-        if kind == "state" and self.foxglove:
+        if ch in self._state_channels:
             self._foxglove(key, data, log_time_ns, pub)
         return True
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per contract channel (the derived Foxglove channel not included)."""
+        return {k: self._seq[c] for k, c in self._channels.items() if not k.endswith(FOXGLOVE_TOPIC_SUFFIX)}
 
     def _foxglove(self, key: str, data: bytes, log_time_ns: int, pub: int) -> None:
         """Collect each step's ship poses into one foxglove.PosesInFrame message for the fleet."""
         try:
-            st = m.decode("state", data)
+            st = _pose_decoder.decode(data)
         except (msgspec.DecodeError, msgspec.ValidationError):
             return
         if self._poses and self._poses[0] != st.step:

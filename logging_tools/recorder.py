@@ -29,6 +29,7 @@ class Recorder:
     def __init__(self, session: zenoh.Session, run: str, out: Path, scenario_text: str, engine: str, mode: str,
                  extra_meta: dict | None = None):
         self.keys = m.Keys(run)
+        self.events_key = self.keys.events
         sc = parse_scenario(scenario_text, self.keys.scenario)
         self.writer = RunWriter(out, scenario_text, run_metadata(sc, run, engine, mode, extra_meta),
                                 sc.recording.chunk_size, sc.recording.foxglove)
@@ -49,7 +50,7 @@ class Recorder:
                 return
             if not self.writer.write(key, data, recv, pub):
                 self.ignored += 1
-        if key == self.keys.events:
+        if key == self.events_key:
             try:
                 if m.decode("events", data).kind == "run_ended":
                     self.ended.set()

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
-from fleet.scenario import Scenario
+from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
 from plant.model import SHIP_MODELS, disturbance_from, rk4_step, saturate
 
 
@@ -25,6 +25,7 @@ class PlantCore:
         self.limit = np.array(lim, dtype=float)
         self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
         self.step = 0
+        self.plant_faults = [f for f in sc.faults if isinstance(f, ThrustLimitFault | DisturbanceFault)]
 
     @property
     def t(self) -> float:
@@ -47,11 +48,9 @@ class PlantCore:
     def apply_due_faults(self) -> list[tuple[str, int | None, dict]]:
         """Plant-side faults due at this step (thrust limit, disturbance change): applied here, returned
         as (kind, ship, detail) for the caller to publish as events."""
-        from fleet.scenario import DisturbanceFault, ThrustLimitFault
-
         lo, hi = self.t - 0.5 * self.dt, self.t + 0.5 * self.dt
         out = []
-        for f in self.scenario.faults:
+        for f in self.plant_faults:
             if not (lo <= f.t < hi):
                 continue
             if isinstance(f, ThrustLimitFault):

@@ -111,3 +111,22 @@ def test_sigint_stops_the_whole_fleet_cleanly(tmp_path):
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert "Traceback" not in err
+
+
+def test_a_vessel_that_dies_is_reported_with_its_exit_code_and_log(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--out", str(tmp_path), "--duration", "60",
+                          "--run-name", "dies"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if p.stderr.readline().startswith("t = "):
+            break
+    ps = subprocess.run(["pgrep", "-f", "launch.cli vessel .*--run dies .*--ship 2"], capture_output=True, text=True)
+    (pid,) = [int(x) for x in ps.stdout.split()]
+    os.kill(pid, signal.SIGKILL)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 1
+    assert f"error: vessel-2 (pid {pid}) died unexpectedly with signal 9; last lines of" in err
+    assert "vessel [2]: subscribed to" in err  # the tail of its log
+    assert "lost at" in out  # the run went on without it and says so
+    s = summary(run_dir(tmp_path))
+    assert s["ships"][1]["status"].startswith("lost at")
