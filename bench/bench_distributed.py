@@ -82,9 +82,10 @@ with node_session({hub!r}) as s:
     while not alive: time.sleep(0.01)
     time.sleep(0.3)
     pub = publisher(s, "fleet/{run}/ship/1/state")
-    data = {payload!r}
+    base = {payload!r}
+    datas = [base.replace(b'"step":123', b'"step":%d' % k) for k in range({messages})]
     t0 = time.perf_counter()
-    for _ in range({messages}): pub.put(data)
+    for data in datas: pub.put(data)
     print(time.perf_counter() - t0)
     publisher(s, "fleet/{run}/events").put(m.encode(m.Event(1, 0.0, "run_ended", None, "", 0)))
     time.sleep(1.0)  # a put still queued when the session closes is lost

@@ -151,8 +151,8 @@ FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | Command
 
 
 class RecordingSpec(_Base):
-    chunk_size: int = 262144
-    foxglove: bool = True
+    chunk_size: int = 262144  # bytes per MCAP chunk: what a recorder killed mid-run can lose at most
+    foxglove_hz: float = 10.0  # foxglove.PosesInFrame messages per simulated second (0: none)
 
 
 class Scenario(_Base):
@@ -296,6 +296,10 @@ def validate(sc: Scenario) -> Scenario:
     if not np.all(np.isfinite(speed)) or speed.min() < MIN_PATH_SPEED:
         _fail("path", f"|p'| must stay >= {MIN_PATH_SPEED} (regular parameterization, A.1); "
                       f"min {speed.min():.3g} at varpi = {ws[np.argmin(speed)]:.3g}")
+    if sc.recording.chunk_size < 1024:
+        _fail("recording.chunk_size", f"must be >= 1024 bytes, got {sc.recording.chunk_size}")
+    if sc.recording.foxglove_hz < 0:
+        _fail("recording.foxglove_hz", f"must be >= 0, got {sc.recording.foxglove_hz}")
     _validate_faults(sc)
     return sc
 

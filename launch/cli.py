@@ -49,8 +49,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        w = RunWriter(rdir / "run.mcap", text, run_metadata(sc, run, "inprocess", mode),
-                      sc.recording.chunk_size, sc.recording.foxglove)
+        w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
         res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet)
         w.close()
     except KeyboardInterrupt:
@@ -150,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
     r.add_argument("--run-name", default=None, help="run name (default: <scenario>-<date>-<time>)")
     r.add_argument("--vessels-per-process", type=int, default=1)
-    r.add_argument("--node-mode", choices=["peer", "client"], default="client")
+    r.add_argument("--node-mode", choices=["peer", "client"], default="peer",
+                   help="Zenoh mode of the nodes (peer: measured faster on one host; client: through the hub)")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     r.add_argument("--quiet", action="store_true", help="no progress lines")

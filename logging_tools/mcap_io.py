@@ -28,6 +28,7 @@ from fleet import messages as m
 FOXGLOVE_POSES = "foxglove.PosesInFrame"
 FOXGLOVE_TOPIC_SUFFIX = "foxglove/ships"
 SCENARIO_ATTACHMENT = "scenario.toml"
+MAX_POSES = 1000  # poses per Foxglove message at most (a stream that repeats a step cannot grow one forever)
 
 
 def foxglove_poses_schema() -> dict:
@@ -104,7 +105,7 @@ class RunWriter:
     """Writes a run's traffic to MCAP with zstd chunks; log/publish times are given by the caller."""
 
     def __init__(self, path: str | Path, scenario_text: str, metadata: dict[str, str],
-                 chunk_size: int = 262144, foxglove: bool = True):
+                 chunk_size: int = 262144, foxglove_every: int = 10):
         self.path = Path(path)
         self._f: IO[bytes] = open(self.path, "wb")
         self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -113,7 +114,7 @@ class RunWriter:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._state_channels: set[int] = set()
-        self.foxglove = foxglove
+        self.foxglove_every = foxglove_every  # a Foxglove poses message every this many steps (0: none)
         self._poses: list = []  # [step, t, poses, log time, publish time, topic] of the step being collected
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
         self._w.add_metadata("fleetsim", {k: str(v) for k, v in metadata.items()})
@@ -127,6 +128,13 @@ class RunWriter:
                 sch, name = m.json_schema(kind), f"fleetsim.{m.MESSAGE_TYPES[kind].__name__}"
             self._schemas[kind] = self._w.register_schema(name, "jsonschema", json.dumps(sch).encode())
         return self._schemas[kind]
+
+    @classmethod
+    def for_scenario(cls, path: str | Path, sc, scenario_text: str, metadata: dict[str, str]) -> RunWriter:
+        """A writer with the scenario's recording options (chunk size, Foxglove pose rate)."""
+        r = sc.recording
+        every = 0 if r.foxglove_hz <= 0 else max(1, int(round(1.0 / (r.foxglove_hz * sc.timing.dt))))
+        return cls(path, scenario_text, metadata, r.chunk_size, every)
 
     def _channel(self, key: str, kind: str) -> int:
         ch = self._channels.get(key)
@@ -144,7 +152,7 @@ class RunWriter:
             if kind is None:
                 return False
             ch = self._channel(key, kind)
-            if kind == "state" and self.foxglove:
+            if kind == "state" and self.foxglove_every > 0:
                 self._state_channels.add(ch)
         seq = self._seq[ch]
         self._seq[ch] = seq + 1
@@ -165,8 +173,10 @@ class RunWriter:
             st = _pose_decoder.decode(data)
         except (msgspec.DecodeError, msgspec.ValidationError):
             return
-        if self._poses and self._poses[0] != st.step:
+        if self._poses and (self._poses[0] != st.step or len(self._poses[2]) >= MAX_POSES):
             self._flush_poses()
+        if st.step % self.foxglove_every:
+            return
         if not self._poses:
             root = key.split("/ship/", 1)[0]
             self._poses = [st.step, st.t, [], log_time_ns, pub, f"{root}/{FOXGLOVE_TOPIC_SUFFIX}"]

@@ -31,8 +31,7 @@ class Recorder:
         self.keys = m.Keys(run)
         self.events_key = self.keys.events
         sc = parse_scenario(scenario_text, self.keys.scenario)
-        self.writer = RunWriter(out, scenario_text, run_metadata(sc, run, engine, mode, extra_meta),
-                                sc.recording.chunk_size, sc.recording.foxglove)
+        self.writer = RunWriter.for_scenario(out, sc, scenario_text, run_metadata(sc, run, engine, mode, extra_meta))
         self.lock = threading.Lock()
         self.ended = threading.Event()
         self.ignored = 0
