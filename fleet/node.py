@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import threading
 
 import msgspec
@@ -105,13 +104,3 @@ def run_from_args(a: argparse.Namespace) -> int:
             print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad}),
                   flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="fleet vessel")
-    add_arguments(ap)
-    return run_from_args(ap.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import threading
 import time
 from pathlib import Path
@@ -89,13 +88,3 @@ def run_from_args(a: argparse.Namespace) -> int:
             counts = rec.close()
             print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="fleet record")
-    add_arguments(ap)
-    return run_from_args(ap.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -12,7 +12,6 @@ import json
 import math
 import queue
 import random
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -338,12 +337,6 @@ class PlantNode:
         time.sleep(0.3)  # let the last samples leave before the session closes (a queued put is lost)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="fleet plant")
-    add_arguments(ap)
-    return run_from_args(ap.parse_args(argv))
-
-
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
@@ -374,6 +367,3 @@ def run_from_args(a: argparse.Namespace) -> int:
             _ = queryable
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
