@@ -67,9 +67,10 @@ class VesselNode:
             for old in [s for s in self.pending if s <= st.step]:
                 del self.pending[old]
             cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids])
-            for c, g in zip(cmds, guid, strict=True):
-                self._put(self.guid_pubs[c.ship], self.keys.guidance(c.ship), m.encode(g))
+            for c in cmds:  # commands first: they are on the plant's critical path, telemetry is not
                 self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
+            for g in guid:
+                self._put(self.guid_pubs[g.ship], self.keys.guidance(g.ship), m.encode(g))
         return True
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

@@ -158,9 +158,12 @@ def format_report(summary: dict) -> str:
     lines = [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
              f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
     t = summary.get("timing")
-    if t:
+    if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
                 f"{t['stale_commands']} stale commands ({100 * t['stale_share']:.3f} %)")
+    elif t:  # lockstep records step statistics only while a member is stale or lost
+        line = f"timing: {t['stale_commands']} stale commands over {t['steps_measured']} steps with a member stale or lost"
+    if t:
         if "latency_ms" in t:
             la = t["latency_ms"]
             line += f", state->command latency p50 {la['p50']:.3f} ms p99 {la['p99']:.3f} ms max {la['max']:.3f} ms"

@@ -264,11 +264,12 @@ class PlantNode:
                 self._handle(item, 0, {}, {})
 
     def publish_step(self) -> float:
+        """States of step k (the vessels wait for them), then the clock; returns the publish time."""
         step, t = self.core.step, self.core.t
-        self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
         t_pub = time.perf_counter()
         for st in self.core.states():
             self._put(self.pubs[st.ship], self.keys.state(st.ship), st)
+        self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
         return t_pub
 
     def gather(self, step: int, until: float, wait_all: bool) -> tuple[dict, dict]:
