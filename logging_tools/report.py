@@ -133,6 +133,10 @@ def summarize(data: RunData) -> dict:
     if ended and "bad_messages" in ended[-1].detail:
         d = ended[-1].detail
         out["bad_messages"] = d["bad_messages"]
+        # what the plant says it published against what the file holds (the run_ended event itself
+        # is counted after it is sent, so events are left out)
+        pub = {k: v for k, v in d.get("published", {}).items() if not k.endswith("/events")}
+        out["lost_messages"] = {k: v - data.counts.get(k, 0) for k, v in pub.items() if v != data.counts.get(k, 0)}
         out["link_faults"] = {"dropped": d.get("dropped_by_fault", {}), "delayed": d.get("delayed_by_fault", {})}
     return out
 
@@ -193,6 +197,10 @@ def format_report(summary: dict) -> str:
             verdict = "DISTURBED" if u["disturbed"] else "undisturbed"
             lines.append(f"  ship {sid} (no fault): {verdict}, formation error max {u['error_during_max_m']:.3g} m "
                          f"during faults (before {u['error_before_m']:.3g} m)")
+    if "lost_messages" in summary:
+        lost = summary["lost_messages"]
+        lines.append("messages lost between the plant and the recorder: "
+                     + (", ".join(f"{k} {v}" for k, v in lost.items()) if lost else "none"))
     bad = summary.get("bad_messages")
     if bad and any(bad.values()):
         lines.append("bad messages counted and dropped by the plant: "

@@ -73,6 +73,7 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
             continue  # the plant's last event is counted after it is sent; launcher events too
         assert in_file[key] == n, key
     assert counts["recorder"]["received"] == {k: v for k, v in in_file.items() if not k.endswith("foxglove/ships")}
+    assert summary(d)["lost_messages"] == {}  # the report's own check, from the log alone
 
 
 def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
