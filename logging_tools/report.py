@@ -88,15 +88,18 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
     for f in glob:
         windows.append((f.t, _fault_end(f, T)))
     if windows:
+        # A ship without faults is disturbed if, once in its slot (0.1 m), it leaves it again while
+        # another member is faulted; before it first reaches its slot it is still assembling.
         for sid in sc.ship_ids:
             if sid in out["ships"] or sid not in errors:
                 continue
             t, err = errors[sid]
-            first = min(w[0] for w in windows)
-            before = _window_max(t, err, max(0.0, first - 5.0), first - 1e-6) or 0.0
-            during = max((_window_max(t, err, a, b) or 0.0) for a, b in windows)
-            out["unfaulted"][sid] = {"error_before_m": before, "error_during_max_m": during,
-                                     "disturbed": bool(during > max(SLOT_TOLERANCE, 2.0 * before))}
+            inside = np.nonzero(err <= SLOT_TOLERANCE)[0]
+            t_in = float(t[inside[0]]) if len(inside) else None
+            during = [_window_max(t, err, max(a, t_in), b) for a, b in windows if t_in is not None and b >= t_in]
+            worst = max((d for d in during if d is not None), default=None)
+            out["unfaulted"][sid] = {"in_slot_from_s": t_in, "error_during_max_m": worst,
+                                     "disturbed": bool(worst is not None and worst > SLOT_TOLERANCE)}
     return out
 
 
@@ -194,9 +197,13 @@ def format_report(summary: dict) -> str:
                 parts.append(f"back within 0.1 m {r['back_in_slot_after_s']:.2f} s after the fault ended")
             lines.append("  " + "; ".join(parts))
         for sid, u in fr["unfaulted"].items():
-            verdict = "DISTURBED" if u["disturbed"] else "undisturbed"
-            lines.append(f"  ship {sid} (no fault): {verdict}, formation error max {u['error_during_max_m']:.3g} m "
-                         f"during faults (before {u['error_before_m']:.3g} m)")
+            if u["in_slot_from_s"] is None:
+                lines.append(f"  ship {sid} (no fault): never reached its slot")
+                continue
+            verdict = "DISTURBED (left its slot)" if u["disturbed"] else "undisturbed"
+            worst = "-" if u["error_during_max_m"] is None else f"{u['error_during_max_m']:.3g} m"
+            lines.append(f"  ship {sid} (no fault): {verdict}; in its slot from {u['in_slot_from_s']:.2f} s, "
+                         f"largest formation error during faults after that {worst}")
     if "lost_messages" in summary:
         lost = summary["lost_messages"]
         lines.append("messages lost between the plant and the recorder: "

@@ -109,9 +109,12 @@ def test_command_loss_and_delay_counts_match_the_seed_and_the_formation_converge
         # 2 micrometres). 100 ms is about the most delay this loop takes: 200 ms threw ship 2 15 m
         # out of formation in the same scenario.
         assert abs(rows[sid]["final_formation_error_m"] - nominal) < 1e-3, (rows[sid], nominal)
-    fr = s["fault_report"]["ships"]
-    # the faults cost something: a larger error during the window than the fault-free ship 3
-    assert fr["2"]["error_during_max_m"] > s["fault_report"]["unfaulted"]["3"]["error_during_max_m"]
+    # The faults cost something, and only the faulted ships: their paths leave the fault-free run's
+    # (measured: by 0.7 mm for the lossy ship 1, 5.1 mm for the delayed ship 2), ship 3's not at all.
+    data = read_run(d / "run.mcap")
+    dev = {sid: np.abs(data.ships[sid].eta[:, :2] - clean.eta[:, i, :2]).max() for i, sid in enumerate((1, 2, 3))}
+    assert dev[1] > 1e-4 and dev[2] > 1e-3, dev
+    assert dev[3] == 0.0, dev
 
 
 def test_thrust_limited_ship_falls_behind_yet_keeps_its_offset_path(tmp_path):
