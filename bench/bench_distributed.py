@@ -58,8 +58,6 @@ def fleet_run(scenario: str, duration: float, *extra: str) -> dict:
 def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:
     """(recorder msgs/s with no loss, bare mcap writer msgs/s, messages recorded) for state-sized
     messages blasted through the hub into the real `fleet record` node."""
-    import mcap.writer
-
     sc_text = (ROOT / "scenarios" / "paper.toml").read_text()
     hub = f"tcp/127.0.0.1:{free_port()}"
     session = open_hub(hub)
@@ -71,7 +69,19 @@ def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:
     with tempfile.TemporaryDirectory() as d:
         rec = subprocess.Popen([PY, "-m", "launch.cli", "record", "--connect", hub, "--run", run, "--out",
                                 f"{d}/rec.mcap"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
-        blaster = f"""
+        try:
+            return _measure_recorder(rec, hub, run, payload, messages, d)
+        finally:
+            if rec.poll() is None:
+                rec.kill()
+            q.undeclare()
+            session.close()
+
+
+def _measure_recorder(rec, hub: str, run: str, payload: bytes, messages: int, d: str) -> tuple[float, float, int]:
+    import mcap.writer
+
+    blaster = f"""
 import sys, time, zenoh
 sys.path.insert(0, {str(ROOT)!r})
 from launch.zsession import node_session, publisher
@@ -90,28 +100,26 @@ with node_session({hub!r}) as s:
     publisher(s, "fleet/{run}/events").put(m.encode(m.Event(1, 0.0, "run_ended", None, "", 0)))
     time.sleep(1.0)  # a put still queued when the session closes is lost
 """
-        subprocess.run([PY, "-c", blaster], check=True, capture_output=True, timeout=300)
-        out, _ = rec.communicate(timeout=120)
-        counts = json.loads(next(ln for ln in out.splitlines() if ln.startswith("COUNTS "))[7:])["received"]
-        got = counts.get(f"fleet/{run}/ship/1/state", 0)
-        from mcap.reader import make_reader
+    subprocess.run([PY, "-c", blaster], check=True, capture_output=True, timeout=300)
+    out, _ = rec.communicate(timeout=120)
+    counts = json.loads(next(ln for ln in out.splitlines() if ln.startswith("COUNTS "))[7:])["received"]
+    got = counts.get(f"fleet/{run}/ship/1/state", 0)
+    from mcap.reader import make_reader
 
-        with open(f"{d}/rec.mcap", "rb") as f:
-            times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=[f"fleet/{run}/ship/1/state"])]
-        rec_rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
-        # bare writer, same messages, same chunking and compression
-        with open(f"{d}/bare.mcap", "wb") as f:
-            w = mcap.writer.Writer(f, chunk_size=262144, compression=mcap.writer.CompressionType.ZSTD)
-            w.start()
-            sid = w.register_schema("s", "jsonschema", b"{}")
-            cid = w.register_channel("x", "json", sid)
-            t0 = time.perf_counter()
-            for i in range(messages):
-                w.add_message(cid, log_time=i, data=payload, publish_time=i)
-            w.finish()
-            bare_rate = messages / (time.perf_counter() - t0)
-    q.undeclare()
-    session.close()
+    with open(f"{d}/rec.mcap", "rb") as f:
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=[f"fleet/{run}/ship/1/state"])]
+    rec_rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+    # bare writer, same messages, same chunking and compression
+    with open(f"{d}/bare.mcap", "wb") as f:
+        w = mcap.writer.Writer(f, chunk_size=262144, compression=mcap.writer.CompressionType.ZSTD)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        cid = w.register_channel("x", "json", sid)
+        t0 = time.perf_counter()
+        for i in range(messages):
+            w.add_message(cid, log_time=i, data=payload, publish_time=i)
+        w.finish()
+        bare_rate = messages / (time.perf_counter() - t0)
     return rec_rate, bare_rate, got
 
 

@@ -165,8 +165,8 @@ def _project_one(path: Path, px: float, py: float, s_f: float, e_f: float, near:
     s, e = along_cross(path, w, px, py)
     st = s - s_f
     idx = np.nonzero(np.sign(st[:-1]) * np.sign(st[1:]) <= 0)[0]
-    if len(idx) == 0:
-        return float(w[np.argmin(np.hypot(s, e))])
+    if len(idx) == 0:  # no abeam point in range: the one closest to abeam
+        return float(w[np.argmin(np.abs(st))])
     lo, hi, flo = w[idx].copy(), w[idx + 1].copy(), st[idx]
     for _ in range(60):
         mid = 0.5 * (lo + hi)
@@ -183,7 +183,7 @@ def project_collaborator(ctl: Controller, px, py, near, span: float = 60.0, grid
     """varpi_c with s~(varpi_c) = 0: the collaborator abeam of the mediator (GUIDED-LAW.md 4).
 
     Scans [near - span, near + span] for sign changes of s~, refines each by bisection and keeps the
-    root with the smallest |e~| (ties: closest to `near`). Falls back to the nearest path point.
+    root with the smallest |e~| (ties: closest to `near`). Falls back to the smallest |s~| in range.
     """
     if ctl.scalar:
         return _project_one(ctl.path, px, py, ctl.s_f, ctl.e_f, near, span, grid)

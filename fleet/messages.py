@@ -115,6 +115,9 @@ def _check_finite(value: object, path: str) -> None:
     elif isinstance(value, tuple | list):
         for i, v in enumerate(value):
             _check_finite(v, f"{path}[{i}]")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, f"{path}.{k}")
 
 
 _NO_NULLS = (ShipState, Command, Guidance, Clock)  # no field may be null: a null is a non-finite number

@@ -1,12 +1,13 @@
 """The vessel node: one process running the guided law for its own ship (or a group of K ships,
 each its own controller with its own keys). It subscribes to its own ships' state keys and the
-run's events only: no vessel ever hears another vessel."""
+run's events only (and watches the plant's liveliness token): no vessel ever hears another vessel."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import threading
+import traceback
 
 import msgspec
 import zenoh
@@ -14,7 +15,7 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario import parse_scenario
 from fleet.vessel import VesselCore
-from launch.zsession import fetch_scenario, install_signal_handlers, node_session, publisher
+from launch.zsession import fetch_scenario, install_signal_handlers, node_session, on_token_loss, publisher
 
 
 class VesselNode:
@@ -36,7 +37,9 @@ class VesselNode:
         # on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
         self.lock = threading.Lock()
         self.ended = threading.Event()
+        self.failed = False
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
+        self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
 
     def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
@@ -77,8 +80,17 @@ class VesselNode:
         if self.ended.is_set():
             return
         with self.lock:
-            if not self.handle(sample):
+            try:
+                if not self.handle(sample):
+                    self.ended.set()
+            except Exception:  # noqa: BLE001 - a vessel that cannot answer must leave, not linger stale
+                traceback.print_exc()
+                self.failed = True
                 self.ended.set()
+
+    def plant_gone(self) -> None:
+        print("vessel: the plant's token is gone; leaving", flush=True)
+        self.ended.set()
 
     def run(self) -> None:
         while not self.ended.wait(0.5):
@@ -94,7 +106,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def run_from_args(a: argparse.Namespace) -> int:
     install_signal_handlers()
-    ships = [int(x) for x in str(a.ship).split(",") if x.strip()]
+    try:
+        ships = list(dict.fromkeys(int(x) for x in str(a.ship).split(",") if x.strip()))
+    except ValueError:
+        raise ValueError(f"--ship takes ship ids like 3 or 1,2,3; got {a.ship!r}") from None
+    if not ships:
+        raise ValueError("--ship needs at least one ship id")
     with node_session(a.connect, a.mode) as s:
         text = fetch_scenario(s, m.Keys(a.run).scenario)
         node = VesselNode(s, text, a.run, ships)
@@ -104,4 +121,4 @@ def run_from_args(a: argparse.Namespace) -> int:
         finally:
             print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad}),
                   flush=True)
-    return 0
+    return 1 if node.failed else 0

@@ -333,6 +333,26 @@ def _validate_faults(sc: Scenario) -> None:
             _fail(f"{where}.limit", "every axis limit must be > 0")
 
 
+def process_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:
+    """(t, action, ship, index) of every fault the launcher applies to processes, in time order;
+    a freeze becomes a 'freeze' and a 'thaw'."""
+    out = []
+    for i, f in enumerate(sc.faults):
+        if isinstance(f, KillFault):
+            out.append((f.t, "kill", f.ship, i))
+        elif isinstance(f, RestartFault):
+            out.append((f.t, "restart", f.ship, i))
+        elif isinstance(f, FreezeFault):
+            out.append((f.t, "freeze", f.ship, i))
+            out.append((min(f.t + f.duration, sc.timing.duration), "thaw", f.ship, i))
+        elif isinstance(f, RecorderKillFault):
+            out.append((f.t, "recorder_kill", None, i))
+    return sorted(out)
+
+
+PROCESS_FAULT_KINDS = (KillFault, RestartFault, FreezeFault)  # act on a vessel's whole process
+
+
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
     try:
         tomllib.loads(text)  # syntax errors with their line and column

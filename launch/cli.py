@@ -48,14 +48,14 @@ def cmd_run(a: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
     try:
-        w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
         res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet)
-        w.close()
     except KeyboardInterrupt:
-        w.close()
         print(f"interrupted; partial run kept in {rdir}", file=sys.stderr)
         return 130
+    finally:
+        w.close()  # a valid file up to where the run got, whatever stopped it
     rows = [metrics.ship_summary(sc, sid, res.steps, res.t, res.eta[:, i], res.tau[:, i])
             for i, sid in enumerate(sc.ship_ids)]
     summary = {"run": run, "scenario": sc.name, "engine": "inprocess", "mode": mode, "steps": int(res.steps[-1]),
@@ -178,8 +178,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
+    from fleet.messages import NonFiniteError
+
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except NonFiniteError as exc:
+        print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", file=sys.stderr)
+        return 3
+    except (ScenarioError, TimeoutError, ConnectionError, ValueError, zenoh.ZError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -25,13 +25,7 @@ import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import (
-    FreezeFault,
-    KillFault,
-    RecorderKillFault,
-    RestartFault,
-    Scenario,
-)
+from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
 from launch.runinfo import new_run_dir
 from launch.zsession import free_port, open_hub, publisher
 
@@ -40,10 +34,10 @@ _libc = ctypes.CDLL("libc.so.6", use_errno=True)
 PR_SET_PDEATHSIG = 1
 
 
-def _child_setup() -> None:
+def _child_setup(death_signal: int) -> None:
     """In the child: own process group (Ctrl-C goes to the launcher only), die with the launcher."""
     os.setpgrp()
-    _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    _libc.prctl(PR_SET_PDEATHSIG, death_signal)
 
 
 @dataclass
@@ -54,13 +48,15 @@ class Child:
     proc: subprocess.Popen | None = None
     expected_exit: bool = False
     frozen: bool = False
-    restarts: int = 0
 
     def start(self, cwd: Path) -> None:
         f = open(self.log, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # The recorder gets SIGTERM when the launcher dies, so it finishes its file; the others get
+        # SIGKILL, which also reaches a frozen (SIGSTOPped) process.
+        sig = signal.SIGTERM if self.name == "recorder" else signal.SIGKILL
         self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=cwd, env=env,
-                                     preexec_fn=_child_setup)
+                                     preexec_fn=lambda: _child_setup(sig))
         f.close()
         self.expected_exit = False
 
@@ -84,23 +80,6 @@ class Child:
         except OSError:
             return "(no log)"
         return "\n".join("    " + ln for ln in lines[-n:])
-
-
-def launcher_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:
-    """(t, action, ship, index) of every fault the launcher applies, in time order; a freeze
-    becomes a 'freeze' and a 'thaw'."""
-    out = []
-    for i, f in enumerate(sc.faults):
-        if isinstance(f, KillFault):
-            out.append((f.t, "kill", f.ship, i))
-        elif isinstance(f, RestartFault):
-            out.append((f.t, "restart", f.ship, i))
-        elif isinstance(f, FreezeFault):
-            out.append((f.t, "freeze", f.ship, i))
-            out.append((min(f.t + f.duration, sc.timing.duration), "thaw", f.ship, i))
-        elif isinstance(f, RecorderKillFault):
-            out.append((f.t, "recorder_kill", None, i))
-    return sorted(out)
 
 
 @dataclass
@@ -184,18 +163,27 @@ class Fleet:
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     from launch.runinfo import Progress
 
+    if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) for f in sc.faults):
+        print("error: kill, restart and freeze act on a vessel's whole process; run them with "
+              "--vessels-per-process 1", file=sys.stderr)
+        return 2
+    hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
+    t_launch = time.perf_counter()
+    try:
+        session = open_hub(hub)
+    except zenoh.ZError as exc:
+        print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
+        return 2
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
+        session.close()
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process, a.quiet)
     signal.signal(signal.SIGTERM, _terminate)  # SIGTERM stops the fleet like Ctrl-C does
     fleet.build()
     keys = m.Keys(run)
-    t_launch = time.perf_counter()
-    session = open_hub(hub)
     rc = 0
     interrupted = False
     try:
@@ -299,7 +287,6 @@ def _apply_due_faults(fleet: Fleet, pub_events, root: Path) -> None:
                 if c.alive():
                     c.signal(signal.SIGKILL)
                     c.proc.wait(5)
-                c.restarts += 1
                 c.start(root)
                 info["pid"] = c.pid
             elif action == "freeze":
@@ -349,6 +336,9 @@ def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | No
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
 
+    # Stopping and reporting must not be cut short by a second Ctrl-C.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if fleet.ended.is_set():
         # normal end: every node leaves by itself; give them a moment, then stop stragglers
         deadline = time.monotonic() + 10.0

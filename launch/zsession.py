@@ -62,7 +62,10 @@ def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEAS
     """A node's session to the hub; always closed on the way out."""
     if os.environ.get("FLEET_ZENOH_LOG"):
         zenoh.init_log_from_env_or(os.environ["FLEET_ZENOH_LOG"])
-    session = zenoh.open(make_config(mode, connect=[connect], lease_ms=lease_ms))
+    try:
+        session = zenoh.open(make_config(mode, connect=[connect], lease_ms=lease_ms))
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"cannot reach the hub at {connect} ({mode} mode): {exc}") from None
     try:
         yield session
     finally:
@@ -80,6 +83,33 @@ BLOCK = zenoh.CongestionControl.BLOCK
 def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher that never drops: blocking congestion control (lockstep and recording need it)."""
     return session.declare_publisher(key, congestion_control=BLOCK)
+
+
+def on_token_loss(session: zenoh.Session, key: str, callback, grace_s: float = 3.0) -> object:
+    """Call `callback()` when a liveliness token that was once seen under `key` has been gone for
+    `grace_s` (how a vessel or a recorder started by hand notices that the plant is gone). A member
+    that was frozen sees every remote token vanish and come back as it reconnects: the grace period
+    keeps that from counting. Keep the returned object alive."""
+    state = {"seen": False, "present": False, "lost_at": 0.0}
+
+    def check(lost_at: float) -> None:
+        if not state["present"] and state["lost_at"] == lost_at:
+            callback()
+
+    def on_change(sample: zenoh.Sample) -> None:
+        import threading
+        import time
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            state["seen"] = state["present"] = True
+        elif state["seen"]:
+            state["present"] = False
+            state["lost_at"] = t = time.monotonic()
+            timer = threading.Timer(grace_s, check, args=(t,))
+            timer.daemon = True
+            timer.start()
+
+    return session.liveliness().declare_subscriber(key, on_change, history=True)
 
 
 def fetch_scenario(session: zenoh.Session, key: str, timeout_s: float = 30.0) -> str:

@@ -26,8 +26,7 @@ class LiveView:
         self.rr, self.rec, self.sc = rr, rec, sc
         self.every = max(1, int(round(1.0 / (LIVE_RATE_HZ * sc.timing.dt))))
         self.lock = threading.Lock()
-        self.leader = np.array([sc.leader.varpi0])
-        self.leader_step = 0
+        self.leader = [float(sc.leader.varpi0)]  # varpi_1 by step, grown as the run goes
         self.ctl = sc.controller_of(sc.ship_ids[0])
         self.frames = 0
         path = sc.build_path()
@@ -41,12 +40,9 @@ class LiveView:
     def _leader_at(self, step: int) -> np.ndarray:
         from fleet.law import leader_step
 
-        w = float(self.leader[-1])
-        while self.leader_step < step:
-            w = leader_step(self.ctl, w)
-            self.leader_step += 1
-            self.leader = np.append(self.leader, w)
-        return self.leader
+        while len(self.leader) <= step:
+            self.leader.append(leader_step(self.ctl, self.leader[-1]))
+        return np.asarray(self.leader)
 
     def on_state(self, data: bytes) -> None:
         try:

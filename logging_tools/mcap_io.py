@@ -12,6 +12,7 @@ import math
 import sys
 import warnings
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import IO
 
@@ -240,7 +241,7 @@ class RunData:
     recovered: bool = False  # True if the file had no footer and was read record by record
     topics: list[str] = field(default_factory=list)
 
-    @property
+    @cached_property
     def scenario(self):
         from fleet.scenario import parse_scenario
 
@@ -261,10 +262,11 @@ def iter_records(path: Path) -> tuple[list, bool]:
         try:
             for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
                 records.append(rec)
-        except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: BLE001 - a cut file
+        except (McapError, EOFError, ValueError, OSError):  # a cut file: keep what came before
             complete = False
-            if not isinstance(exc, McapError | EOFError | ValueError | OSError):
-                warnings.warn(f"{path}: stopped reading at {type(exc).__name__}: {exc}", stacklevel=2)
+        except Exception as exc:  # noqa: BLE001 - the reader's other failures on a damaged file
+            complete = False
+            warnings.warn(f"{path}: stopped reading at {type(exc).__name__}: {exc}", stacklevel=2)
     if complete:
         try:
             with open(path, "rb") as f:

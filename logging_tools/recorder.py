@@ -10,6 +10,7 @@ import argparse
 import json
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import msgspec
@@ -18,7 +19,7 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario import parse_scenario
 from launch.runinfo import run_metadata
-from launch.zsession import fetch_scenario, install_signal_handlers, node_session
+from launch.zsession import fetch_scenario, install_signal_handlers, node_session, on_token_loss
 from logging_tools.mcap_io import RunWriter
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
@@ -34,10 +35,24 @@ class Recorder:
         self.lock = threading.Lock()
         self.ended = threading.Event()
         self.ignored = 0
+        self.failed = False
         self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
         self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
+        self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
+
+    def _plant_gone(self) -> None:
+        print("recorder: the plant's token is gone; finishing the file", flush=True)
+        self.ended.set()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._record(sample)
+        except Exception:  # noqa: BLE001 - a recorder that cannot write must say so and stop
+            traceback.print_exc()
+            self.failed = True
+            self.ended.set()
+
+    def _record(self, sample: zenoh.Sample) -> None:
         recv = time.time_ns()
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
@@ -87,4 +102,4 @@ def run_from_args(a: argparse.Namespace) -> int:
             rec.sub.undeclare()
             counts = rec.close()
             print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
-    return 0
+    return 1 if rec.failed else 0

@@ -169,7 +169,8 @@ def format_report(summary: dict) -> str:
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
                 f"{t['stale_commands']} stale commands ({100 * t['stale_share']:.3f} %)")
     elif t:  # lockstep records step statistics only while a member is stale or lost
-        line = f"timing: {t['stale_commands']} stale commands over {t['steps_measured']} steps with a member stale or lost"
+        line = (f"timing: {t['stale_commands']} stale commands over {t['steps_measured']} steps "
+                "with a member stale or lost")
     if t:
         if "latency_ms" in t:
             la = t["latency_ms"]

@@ -25,6 +25,7 @@ from fleet.scenario import (
     Scenario,
     load_scenario,
     parse_scenario,
+    process_faults,
 )
 from launch.zsession import fetch_scenario, install_signal_handlers, node_session, publisher
 from plant.core import PlantCore
@@ -38,7 +39,6 @@ class CommandGate:
     """What a command goes through between arriving and being valid for a step (pure, testable)."""
 
     sc: Scenario
-    keys: m.Keys
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
 
     def check(self, key: str, data: bytes, step: int, accept_older: bool = False
@@ -78,11 +78,11 @@ class PlantNode:
         self.s, self.sc, self.run_name = session, sc, run
         self.keys = m.Keys(run)
         self.core = PlantCore(sc)
-        self.gate = CommandGate(sc, self.keys)
+        self.gate = CommandGate(sc)
         self.q: queue.Queue = queue.Queue()
         self.live: set[int] = set()
         self.lost: set[int] = set()
-        self.recorders = 0
+        self.recorders: set[str] = set()
         self.wait_recorder = wait_recorder
         self.startup_timeout_s = startup_timeout_s
         self.counts: dict[str, int] = {}
@@ -104,9 +104,7 @@ class PlantNode:
             session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
             session.declare_subscriber(self.keys.events, self._on_event),
         ]
-        from launch.launcher import launcher_faults
-
-        self.launcher_faults = launcher_faults(sc)
+        self.launcher_faults = process_faults(sc)
         self.next_fault = 0
         self.acked: set[tuple[str, int]] = set()
         self.token = session.liveliness().declare_token(self.keys.alive("plant", 0))
@@ -152,7 +150,7 @@ class PlantNode:
         if item[0] == "alive":
             _, role, ident, alive = item
             if role == "recorder":
-                self.recorders += 1 if alive else -1
+                (self.recorders.add if alive else self.recorders.discard)(ident)
                 return
             if role != "vessel":
                 return
@@ -173,6 +171,9 @@ class PlantNode:
                 self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
                 if self.sc.lost_command == "zero":
                     self.core.tau[self.core.index[sid]] = 0.0
+                    # a delayed command still on the link must not bring the lost ship's thrust back
+                    self.in_flight = [x for x in self.in_flight if x[2].ship != sid]
+                    heapq.heapify(self.in_flight)
             return
         _, t_recv, key, data = item
         cmd, reason = self.gate.check(key, data, step, accept_older=self.realtime)
@@ -254,7 +255,7 @@ class PlantNode:
     def wait_for_fleet(self) -> None:
         deadline = time.monotonic() + self.startup_timeout_s
         want = set(self.sc.ship_ids)
-        while not (want <= self.live and (self.recorders > 0 or not self.wait_recorder)):
+        while not (want <= self.live and (self.recorders or not self.wait_recorder)):
             if time.monotonic() > deadline:
                 rec = "up" if self.recorders else "missing"
                 raise TimeoutError(f"fleet not alive after {self.startup_timeout_s} s: vessels "
@@ -317,7 +318,7 @@ class PlantNode:
 
         n = self.sc.steps if steps is None else steps
         tm = self.sc.timing
-        realtime = tm.mode == "realtime"
+        realtime = self.realtime
         self.wait_for_fleet()
         self.event("run_started", None, {"mode": tm.mode, "steps": n, "ships": self.sc.ship_ids})
         prog = Progress(n, tm.dt, progress, "plant: ")
@@ -349,15 +350,16 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def run_from_args(a: argparse.Namespace) -> int:
     install_signal_handlers()
+    served = load_scenario(a.scenario) if a.scenario else None  # a bad file fails before any network
     with node_session(a.connect, a.mode) as s:
         queryable = None
-        if a.scenario:
-            sc, text = load_scenario(a.scenario)
-            key = m.Keys(a.run).scenario
+        key = m.Keys(a.run).scenario
+        if served is not None:
+            sc, text = served
             queryable = s.declare_queryable(key, lambda q: q.reply(key, text.encode()))
         else:
-            text = fetch_scenario(s, m.Keys(a.run).scenario)
-            sc = parse_scenario(text, f"fleet/{a.run}/scenario")
+            text = fetch_scenario(s, key)
+            sc = parse_scenario(text, key)
         node = PlantNode(s, sc, a.run, wait_recorder=not a.no_recorder)
         try:
             node.run(progress=not a.quiet)
@@ -367,4 +369,3 @@ def run_from_args(a: argparse.Namespace) -> int:
                                           "delayed_by_fault": node.delayed_by_fault}), flush=True)
             _ = queryable
     return 0
-

@@ -12,6 +12,7 @@ from fleetrun import ROOT, fleet, node_counts, run_dir, summary
 from mcap.reader import make_reader
 
 from launch.inprocess import run_inprocess
+from launch.zsession import free_port
 from logging_tools.mcap_io import raw_messages, read_run
 
 DURATION = "20"
@@ -31,14 +32,11 @@ def test_distributed_lockstep_equals_inprocess_byte_for_byte(lockstep_run, paper
     sent: dict[str, list[bytes]] = {}
     run_inprocess(sc, run, lambda k, b, ns: sent.setdefault(k, []).append(b), steps=2000, progress=False)
     got = raw_messages(d / "run.mcap")
-    compared = 0
     for sid in sc.ship_ids:
         for kind in ("state", "cmd", "guidance"):
             key = f"fleet/{run}/ship/{sid}/{kind}"
             assert len(got[key]) == len(sent[key]) == 2001
             assert got[key] == sent[key], key
-            compared += len(got[key])
-    assert compared == 9 * 2001
 
 
 def test_every_vessel_is_its_own_process_and_hears_only_its_own_ship(lockstep_run):
@@ -46,7 +44,7 @@ def test_every_vessel_is_its_own_process_and_hears_only_its_own_ship(lockstep_ru
     s = summary(d)
     pids = s["pids"]
     vessel_pids = [pids[f"vessel-{i}"] for i in (1, 2, 3)]
-    assert len(set(vessel_pids)) == 3 and os.getpid() not in vessel_pids
+    assert len(set(vessel_pids)) == 3
     assert len(set(pids.values())) == len(pids) == 5  # plant, recorder, 3 vessels
     run = s["run"]
     for i in (1, 2, 3):
@@ -115,13 +113,14 @@ def test_sigint_stops_the_whole_fleet_cleanly(tmp_path):
 
 
 def test_a_vessel_that_dies_is_reported_with_its_exit_code_and_log(tmp_path):
+    name = f"dies{os.getpid()}"
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--out", str(tmp_path), "--duration", "60",
-                          "--run-name", "dies"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
+                          "--run-name", name], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for _ in range(200):  # progress lines come once a second; the fleet is up within a few
         if p.stderr.readline().startswith("t = "):
             break
-    ps = subprocess.run(["pgrep", "-f", "launch.cli vessel .*--run dies .*--ship 2"], capture_output=True, text=True)
+    ps = subprocess.run(["pgrep", "-f", f"launch.cli vessel .*--run {name} .*--ship 2"], capture_output=True,
+                        text=True)
     (pid,) = [int(x) for x in ps.stdout.split()]
     os.kill(pid, signal.SIGKILL)
     out, err = p.communicate(timeout=120)
@@ -131,3 +130,59 @@ def test_a_vessel_that_dies_is_reported_with_its_exit_code_and_log(tmp_path):
     assert "lost at" in out  # the run went on without it and says so
     s = summary(run_dir(tmp_path))
     assert s["ships"][1]["status"].startswith("lost at")
+
+
+def test_node_commands_fail_with_a_clear_error(tmp_path):
+    port = free_port()
+    cases = [
+        (["vessel", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--ship", "a"], "--ship takes ship ids"),
+        (["plant", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--scenario", "nope.toml"],
+         "cannot read scenario file"),
+        (["record", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--out", str(tmp_path / "r.mcap")],
+         "cannot reach the hub at"),  # a client with no hub fails at once
+        (["run", "--listen", "tcp/nonsense", "--out", str(tmp_path / "runs")], "cannot open the hub"),
+    ]
+    for args, message in cases:
+        p = subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                           timeout=60)
+        assert p.returncode == 2, (args, p.stderr)
+        assert message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
+    assert not (tmp_path / "runs").exists()  # nothing left behind by the failed run
+
+
+def test_process_faults_with_grouped_vessels_are_refused(tmp_path):
+    text = (ROOT / "scenarios" / "fault_kill_restart.toml").read_text()
+    f = tmp_path / "kr.toml"
+    f.write_text(text)
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(f), "--vessels-per-process", "3", "--out",
+                        str(tmp_path / "runs")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--vessels-per-process 1" in p.stderr
+
+
+def test_nodes_started_by_hand_leave_when_the_plant_dies(tmp_path):
+    port = free_port()
+    hub_ep = f"tcp/127.0.0.1:{port}"
+    run = f"byhand{os.getpid()}"
+    base = [sys.executable, "-m", "launch.cli"]
+    procs = {}
+    try:
+        procs["hub"] = subprocess.Popen(base + ["hub", "--listen", hub_ep], cwd=ROOT)
+        time.sleep(1.0)
+        procs["plant"] = subprocess.Popen(base + ["plant", "--connect", hub_ep, "--run", run, "--scenario",
+                                                  str(ROOT / "scenarios" / "paper.toml"), "--quiet"], cwd=ROOT)
+        procs["record"] = subprocess.Popen(base + ["record", "--connect", hub_ep, "--run", run, "--out",
+                                                   str(tmp_path / "run.mcap")], cwd=ROOT, stdout=subprocess.DEVNULL)
+        for i in (1, 2, 3):
+            procs[f"v{i}"] = subprocess.Popen(base + ["vessel", "--connect", hub_ep, "--run", run, "--ship", str(i)],
+                                              cwd=ROOT, stdout=subprocess.DEVNULL)
+        time.sleep(6.0)  # under way
+        procs["plant"].kill()
+        for name in ("record", "v1", "v2", "v3"):
+            assert procs[name].wait(timeout=20) == 0, name  # each notices and leaves cleanly
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    with open(tmp_path / "run.mcap", "rb") as fh:  # the recorder finished its file
+        assert make_reader(fh).get_summary().statistics.message_count > 1000

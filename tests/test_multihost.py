@@ -93,6 +93,14 @@ def test_fleet_across_network_namespaces(hosts, tmp_path):
             start(f"vessel{i}", ns, "vessel", "--connect", f"tcp/10.77.{i}.1:{PORT}", "--run", run, "--ship", str(i))
         assert plant.wait(timeout=180) == 0, (tmp_path / "plant.log").read_text()
         assert rec.wait(timeout=60) == 0, (tmp_path / "recorder.log").read_text()
+        # The hub is still up: from a vessel's namespace it answers on the veth address and nowhere
+        # else (the namespace's own loopback has nothing), so the traffic crossed the veth links.
+        probe = f"import socket, sys; socket.create_connection((sys.argv[1], {PORT}), timeout=1)"
+        via_veth = subprocess.run(["ip", "netns", "exec", vessel_ns[0], sys.executable, "-c", probe, "10.77.1.1"],
+                                  capture_output=True)
+        via_loopback = subprocess.run(["ip", "netns", "exec", vessel_ns[0], sys.executable, "-c", probe,
+                                       "127.0.0.1"], capture_output=True)
+        assert via_veth.returncode == 0 and via_loopback.returncode != 0
     finally:
         for p in procs:
             if p.poll() is None:
@@ -104,11 +112,6 @@ def test_fleet_across_network_namespaces(hosts, tmp_path):
                 p.kill()
         for f in logs.values():
             f.close()
-    # a vessel's namespace cannot reach the hub's loopback: the traffic crossed the veth links
-    cut = subprocess.run(["ip", "netns", "exec", vessel_ns[0], sys.executable, "-c",
-                          f"import socket; socket.create_connection(('127.0.0.1', {PORT}), timeout=1)"],
-                         capture_output=True)
-    assert cut.returncode != 0
     sc, _ = load_scenario(scen)
     sent: dict[str, list[bytes]] = {}
     run_inprocess(sc, run, lambda k, b, ns: sent.setdefault(k, []).append(b), progress=False)

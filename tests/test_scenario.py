@@ -116,3 +116,19 @@ def test_bad_scenario_on_the_command_line_leaves_no_run_directory(tmp_path):
     missing = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(tmp_path / "nope.toml"),
                               "--engine", "inprocess", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
     assert missing.returncode == 2 and "cannot read scenario file" in missing.stderr
+
+
+def test_a_diverging_run_stops_with_a_clear_error_and_a_valid_file(tmp_path):
+    """Gains that pass every rule can still blow the sampled loop up: the run says so, sends no NaN."""
+    from mcap.reader import make_reader
+
+    f = tmp_path / "wild.toml"
+    f.write_text(sub(r"^k_psi = 10.0", "k_psi = 1e6").replace("duration = 200.0", "duration = 5.0"))
+    out = tmp_path / "runs"
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(f), "--engine", "inprocess", "--out", str(out),
+                        "--quiet"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 3, p.stderr
+    assert "error: the simulation diverged (non-finite number" in p.stderr and "Traceback" not in p.stderr
+    (run,) = list(out.iterdir())
+    with open(run / "run.mcap", "rb") as fh:
+        assert make_reader(fh).get_summary().statistics.message_count > 0
