@@ -15,7 +15,14 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario import parse_scenario
 from fleet.vessel import VesselCore
-from launch.zsession import fetch_scenario, install_signal_handlers, node_session, on_token_loss, publisher
+from launch.zsession import (
+    add_node_arguments,
+    fetch_scenario,
+    install_signal_handlers,
+    node_session,
+    on_token_loss,
+    publisher,
+)
 
 
 class VesselNode:
@@ -98,10 +105,8 @@ class VesselNode:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
-    ap.add_argument("--run", required=True)
+    add_node_arguments(ap)
     ap.add_argument("--ship", required=True, help="ship id, or several: 1,2,3")
-    ap.add_argument("--mode", choices=["client", "peer"], default="client")
 
 
 def run_from_args(a: argparse.Namespace) -> int:

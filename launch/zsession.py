@@ -21,6 +21,14 @@ LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
 DEFAULT_PORT = 7447
 
 
+def add_node_arguments(ap) -> None:
+    """What every node takes: the hub to connect to, the run, its Zenoh mode."""
+    ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
+    ap.add_argument("--mode", choices=["client", "peer"], default="client",
+                    help="client (through the hub; default across hosts) or peer (direct links)")
+
+
 def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
                 lease_ms: int | None = LEASE_MS) -> zenoh.Config:
     c = zenoh.Config()

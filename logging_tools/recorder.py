@@ -19,7 +19,7 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario import parse_scenario
 from launch.runinfo import run_metadata
-from launch.zsession import fetch_scenario, install_signal_handlers, node_session, on_token_loss
+from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, on_token_loss
 from logging_tools.mcap_io import RunWriter
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
@@ -80,11 +80,9 @@ class Recorder:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--connect", required=True)
-    ap.add_argument("--run", required=True)
+    add_node_arguments(ap)
     ap.add_argument("--out", required=True, help="MCAP file to write")
     ap.add_argument("--engine", default="distributed")
-    ap.add_argument("--mode", choices=["client", "peer"], default="client")
 
 
 def run_from_args(a: argparse.Namespace) -> int:

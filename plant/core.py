@@ -5,10 +5,11 @@ Used as is by the in-process engine and wrapped by the plant node.
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
-from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
+from fleet.scenario import CommandDelayFault, CommandLossFault, DisturbanceFault, Scenario, ThrustLimitFault
 from plant.model import SHIP_MODELS, disturbance_from, rk4_step, saturate
 
 
@@ -25,7 +26,8 @@ class PlantCore:
         self.limit = np.array(lim, dtype=float)
         self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
         self.step = 0
-        self.plant_faults = [f for f in sc.faults if isinstance(f, ThrustLimitFault | DisturbanceFault)]
+        plant_side = ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
+        self.plant_faults = [f for f in sc.faults if isinstance(f, plant_side)]
 
     @property
     def t(self) -> float:
@@ -46,8 +48,8 @@ class PlantCore:
         self.b = disturbance_from(magnitude, from_deg)
 
     def apply_due_faults(self) -> list[tuple[str, int | None, dict]]:
-        """Plant-side faults due at this step (thrust limit, disturbance change): applied here, returned
-        as (kind, ship, detail) for the caller to publish as events."""
+        """Plant-side faults due at this step: a thrust limit or a disturbance change is applied here;
+        every one is returned as (kind, ship, detail) for the caller to publish as an event."""
         lo, hi = self.t - 0.5 * self.dt, self.t + 0.5 * self.dt
         out = []
         for f in self.plant_faults:
@@ -60,6 +62,8 @@ class PlantCore:
                 self.set_disturbance(f.magnitude, f.from_deg)
                 out.append(("fault", None, {"kind": "disturbance", "magnitude": f.magnitude,
                                             "from_deg": f.from_deg, "b": self.b.tolist()}))
+            else:  # link faults act in the plant node; announced here when their window opens
+                out.append(("fault", f.ship, msgspec.to_builtins(f)))
         return out
 
     def advance(self) -> None:

@@ -27,7 +27,7 @@ from fleet.scenario import (
     parse_scenario,
     process_faults,
 )
-from launch.zsession import fetch_scenario, install_signal_handlers, node_session, publisher
+from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, publisher
 from plant.core import PlantCore
 
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
@@ -246,10 +246,6 @@ class PlantNode:
     def _plant_faults(self) -> None:
         for kind, ship, detail in self.core.apply_due_faults():
             self.event(kind, ship, detail)
-        lo, hi = self.core.t - 0.5 * self.core.dt, self.core.t + 0.5 * self.core.dt
-        for f in self.sc.faults:
-            if isinstance(f, CommandLossFault | CommandDelayFault) and lo <= f.t < hi:
-                self.event("fault", f.ship, {"kind": f.__class__.__name__, **msgspec.to_builtins(f)})
 
     # -- the run ----------------------------------------------------------------------------------
     def wait_for_fleet(self) -> None:
@@ -340,10 +336,8 @@ class PlantNode:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
-    ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
+    add_node_arguments(ap)
     ap.add_argument("--scenario", default=None, help="scenario file; serve it on fleet/<run>/scenario")
-    ap.add_argument("--mode", choices=["client", "peer"], default="client")
     ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before step 0")
     ap.add_argument("--quiet", action="store_true")
 
