@@ -8,6 +8,8 @@ pointing down, so a NED point (north, east) is drawn at (east, -north): north up
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -234,6 +236,10 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
     run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
     bp = blueprint()
+    if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(f"replay: no display here to open a viewer on; writing {out} instead (open it with `rerun {out}`)",
+              file=sys.stderr)
+        spawn = False
     if spawn:
         rec.spawn(default_blueprint=bp)
     if output is not None or not spawn:

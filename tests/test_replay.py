@@ -1,5 +1,8 @@
 """Replay in Rerun, the report, Foxglove channels, crash recovery, bad input."""
 
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -128,3 +131,12 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     data = read_run(fixed)
     assert data.recovered is False and data.scenario.timing.duration == 20.0
     _ = p
+
+
+def test_spawn_without_a_display_writes_the_file_instead(short_run):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "replay", str(short_run / "run.mcap"), "--spawn"],
+                       cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "no display here" in p.stderr
+    assert "/map/ship1/hull" in entity_paths(short_run / "run.rrd")
