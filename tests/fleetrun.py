@@ -18,6 +18,27 @@ def fleet(*args: str, timeout: float = 600, check: bool = True) -> subprocess.Co
     return p
 
 
+def inprocess_bytes(sc, run: str, steps: int | None = None) -> dict[str, list[bytes]]:
+    """Every message the in-process engine produces for a run, by key, in order."""
+    from launch.inprocess import run_inprocess
+
+    sent: dict[str, list[bytes]] = {}
+    run_inprocess(sc, run, lambda k, b, ns: sent.setdefault(k, []).append(b), steps=steps, progress=False)
+    return sent
+
+
+def assert_same_bytes(mcap: Path, sent: dict[str, list[bytes]], run: str, ships, kinds=("state", "cmd", "guidance")):
+    """The recorded messages of these ships and kinds equal the in-process engine's, byte for byte."""
+    from logging_tools.mcap_io import raw_messages
+
+    got = raw_messages(mcap)
+    for sid in ships:
+        for kind in kinds:
+            key = f"fleet/{run}/ship/{sid}/{kind}"
+            assert got.get(key) == sent[key], key
+    return got
+
+
 def run_dir(out: Path) -> Path:
     (d,) = [p for p in Path(out).iterdir() if p.is_dir()]
     return d

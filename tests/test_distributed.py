@@ -8,12 +8,11 @@ import time
 
 import numpy as np
 import pytest
-from fleetrun import ROOT, fleet, node_counts, run_dir, summary
+from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, node_counts, run_dir, summary
 from mcap.reader import make_reader
 
-from launch.inprocess import run_inprocess
 from launch.zsession import free_port
-from logging_tools.mcap_io import raw_messages, read_run
+from logging_tools.mcap_io import read_run
 
 DURATION = "20"
 
@@ -29,14 +28,9 @@ def test_distributed_lockstep_equals_inprocess_byte_for_byte(lockstep_run, paper
     d, _ = lockstep_run
     sc, _ = paper
     run = summary(d)["run"]
-    sent: dict[str, list[bytes]] = {}
-    run_inprocess(sc, run, lambda k, b, ns: sent.setdefault(k, []).append(b), steps=2000, progress=False)
-    got = raw_messages(d / "run.mcap")
-    for sid in sc.ship_ids:
-        for kind in ("state", "cmd", "guidance"):
-            key = f"fleet/{run}/ship/{sid}/{kind}"
-            assert len(got[key]) == len(sent[key]) == 2001
-            assert got[key] == sent[key], key
+    sent = inprocess_bytes(sc, run, 2000)
+    got = assert_same_bytes(d / "run.mcap", sent, run, sc.ship_ids)
+    assert all(len(got[f"fleet/{run}/ship/{s}/state"]) == 2001 for s in sc.ship_ids)
 
 
 def test_every_vessel_is_its_own_process_and_hears_only_its_own_ship(lockstep_run):

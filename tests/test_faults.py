@@ -10,14 +10,14 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from fleetrun import ROOT, fleet, run_dir, summary
+from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary
 from mcap.reader import make_reader
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
 from fleet.scenario import parse_scenario
 from launch.inprocess import run_inprocess
 from launch.zsession import free_port, make_config
-from logging_tools.mcap_io import raw_messages, read_run
+from logging_tools.mcap_io import read_run
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 
@@ -42,13 +42,9 @@ def kill_restart(tmp_path_factory):
 
 def test_killing_ship_3_leaves_ships_1_and_2_bit_identical(kill_restart, paper):
     sc, _ = paper
-    sent: dict[str, list[bytes]] = {}
-    run_inprocess(sc, "kr", lambda k, b, ns: sent.setdefault(k, []).append(b), steps=10000, progress=False)
-    got = raw_messages(kill_restart / "run.mcap")
-    for sid in (1, 2):
-        for kind in ("state", "cmd"):
-            key = f"fleet/kr/ship/{sid}/{kind}"
-            assert got[key] == sent[key], key  # to the last bit, through kill and restart of ship 3
+    sent = inprocess_bytes(sc, "kr", 10000)
+    # ships 1 and 2 to the last bit, through the kill and restart of ship 3
+    got = assert_same_bytes(kill_restart / "run.mcap", sent, "kr", (1, 2), ("state", "cmd"))
     assert got["fleet/kr/ship/3/state"] != sent["fleet/kr/ship/3/state"]
 
 
@@ -189,10 +185,6 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     assert "fleet/bad/ship/99/cmd" in topics
     # the last valid commands were held: every ship's states are those of a clean run
     sc, _ = paper
-    sent: dict[str, list[bytes]] = {}
-    run_inprocess(sc, "bad", lambda k, b, ns: sent.setdefault(k, []).append(b), steps=3000, progress=False)
-    got = raw_messages(d / "run.mcap")
-    for sid in (1, 2, 3):
-        assert got[f"fleet/bad/ship/{sid}/state"] == sent[f"fleet/bad/ship/{sid}/state"]
+    assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, "bad", 3000), "bad", (1, 2, 3), ("state",))
     # garbage, wrong schema and the overflowing number do not decode as commands when read back either
     assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable"] == 3

@@ -8,11 +8,9 @@ import sys
 import time
 
 import pytest
-from fleetrun import ROOT
+from fleetrun import ROOT, assert_same_bytes, inprocess_bytes
 
 from fleet.scenario import load_scenario
-from launch.inprocess import run_inprocess
-from logging_tools.mcap_io import raw_messages
 
 PORT = 17801
 
@@ -113,10 +111,4 @@ def test_fleet_across_network_namespaces(hosts, tmp_path):
         for f in logs.values():
             f.close()
     sc, _ = load_scenario(scen)
-    sent: dict[str, list[bytes]] = {}
-    run_inprocess(sc, run, lambda k, b, ns: sent.setdefault(k, []).append(b), progress=False)
-    got = raw_messages(tmp_path / "run.mcap")
-    for sid in sc.ship_ids:
-        for kind in ("state", "cmd", "guidance"):
-            key = f"fleet/{run}/ship/{sid}/{kind}"
-            assert got[key] == sent[key], key
+    assert_same_bytes(tmp_path / "run.mcap", inprocess_bytes(sc, run), run, sc.ship_ids)

@@ -1,11 +1,9 @@
 """Scale: 30 ships with one process each, 100 ships grouped K per process; still byte-exact."""
 
 import pytest
-from fleetrun import ROOT, fleet, run_dir, summary
+from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary
 
 from fleet.scenario import load_scenario
-from launch.inprocess import run_inprocess
-from logging_tools.mcap_io import raw_messages
 
 
 @pytest.mark.parametrize("name, per_process, processes", [("thirty_ships", 1, 30), ("hundred_ships", 25, 4)])
@@ -18,10 +16,4 @@ def test_large_fleet_runs_distributed_and_matches_inprocess(tmp_path, name, per_
     vessels = {k: v for k, v in s["pids"].items() if k.startswith("vessel-")}
     assert len(vessels) == processes and len(set(vessels.values())) == processes
     sc, _ = load_scenario(f)
-    sent: dict[str, list[bytes]] = {}
-    run_inprocess(sc, name, lambda k, b, ns: sent.setdefault(k, []).append(b), steps=100, progress=False)
-    got = raw_messages(d / "run.mcap")
-    for sid in sc.ship_ids:
-        for kind in ("state", "cmd", "guidance"):
-            key = f"fleet/{name}/ship/{sid}/{kind}"
-            assert got[key] == sent[key], key
+    assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, name, 100), name, sc.ship_ids)
