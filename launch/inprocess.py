@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleet import messages as m
-from fleet.scenario import Scenario
+from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
 from fleet.vessel import VesselCore
 from launch.runinfo import Progress
 from plant.core import PlantCore
@@ -32,13 +32,11 @@ class InprocessResult:
     wall_s: float
 
 
-PROCESS_FAULTS = ("KillFault", "RestartFault", "FreezeFault", "RecorderKillFault", "CommandLossFault",
-                  "CommandDelayFault")
-
-
 def unsupported_faults(sc: Scenario) -> list[str]:
-    """Faults that need real processes and links (the distributed engine)."""
-    return sorted({type(f).__name__ for f in sc.faults if type(f).__name__ in PROCESS_FAULTS})
+    """Faults that need real processes and links (the distributed engine): all but the plant's own
+    thrust limits and disturbance changes."""
+    plant_side = ThrustLimitFault | DisturbanceFault
+    return sorted({f.__struct_config__.tag for f in sc.faults if not isinstance(f, plant_side)})
 
 
 def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,

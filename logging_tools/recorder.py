@@ -17,7 +17,7 @@ import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import parse_scenario
+from fleet.scenario import Scenario, parse_scenario
 from launch.runinfo import run_metadata
 from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, on_token_loss
 from logging_tools.mcap_io import RunWriter
@@ -26,11 +26,11 @@ END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still 
 
 
 class Recorder:
-    def __init__(self, session: zenoh.Session, run: str, out: Path, scenario_text: str, engine: str, mode: str,
+    def __init__(self, session: zenoh.Session, run: str, out: Path, sc: Scenario, scenario_text: str, engine: str,
                  extra_meta: dict | None = None):
         self.keys = m.Keys(run)
         self.events_key = self.keys.events
-        sc = parse_scenario(scenario_text, self.keys.scenario)
+        mode = sc.timing.mode
         self.writer = RunWriter.for_scenario(out, sc, scenario_text, run_metadata(sc, run, engine, mode, extra_meta))
         self.lock = threading.Lock()
         self.ended = threading.Event()
@@ -89,8 +89,8 @@ def run_from_args(a: argparse.Namespace) -> int:
     install_signal_handlers()
     with node_session(a.connect, a.mode) as s:
         text = fetch_scenario(s, m.Keys(a.run).scenario)
-        sc = parse_scenario(text, "scenario")
-        rec = Recorder(s, a.run, Path(a.out), text, a.engine, sc.timing.mode, {"zenoh_mode": a.mode})
+        sc = parse_scenario(text, m.Keys(a.run).scenario)
+        rec = Recorder(s, a.run, Path(a.out), sc, text, a.engine, {"zenoh_mode": a.mode})
         print(f"recorder: writing {a.out}", flush=True)
         try:
             while not rec.ended.wait(0.5):
