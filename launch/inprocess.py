@@ -39,16 +39,15 @@ def unsupported_faults(sc: Scenario) -> list[str]:
     return sorted({f.__struct_config__.tag for f in sc.faults if not isinstance(f, plant_side)})
 
 
-def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,
-                  vessels_per_group: int | None = None) -> InprocessResult:
+def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True
+                  ) -> InprocessResult:
     """Run the scenario for `steps` plant steps (default: its duration). States 0..N and the
     commands answering each are emitted, like the distributed fleet does."""
     keys = m.Keys(run)
     n_steps = sc.steps if steps is None else steps
     plant = PlantCore(sc)
     ids = sc.ship_ids
-    k = vessels_per_group or len(ids)
-    groups = [VesselCore(sc, ids[i:i + k]) for i in range(0, len(ids), k)]
+    vessels = VesselCore(sc, ids)  # every ship's controller, each on its own state
     n = len(ids)
     eta = np.empty((n_steps + 1, n, 3))
     nu = np.empty((n_steps + 1, n, 3))
@@ -66,15 +65,12 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         nu[step] = plant.x[:, 3:]
         for st in states:
             sink(keys.state(st.ship), m.encode(st), ns)
-        j = 0
-        for g in groups:
-            cmds, guid = g.answer(states[j:j + len(g.ids)])
-            j += len(g.ids)
-            for c, gd in zip(cmds, guid, strict=True):
-                data = m.encode(c)
-                sink(keys.cmd(c.ship), data, ns)
-                sink(keys.guidance(gd.ship), m.encode(gd), ns)
-                plant.apply(m.decode("cmd", data))  # what the plant would get off the wire
+        cmds, guid = vessels.answer(states)
+        for c, gd in zip(cmds, guid, strict=True):
+            data = m.encode(c)
+            sink(keys.cmd(c.ship), data, ns)
+            sink(keys.guidance(gd.ship), m.encode(gd), ns)
+            plant.apply(m.decode("cmd", data))  # what the plant would get off the wire
         tau[step] = plant.tau
         if step < n_steps:
             plant.advance()

@@ -90,7 +90,6 @@ class Fleet:
     hub: str
     node_mode: str
     vessels_per_process: int
-    quiet: bool
     children: dict[str, Child] = field(default_factory=dict)
     alive_keys: set[str] = field(default_factory=set)
     clock_step: int = -1
@@ -180,7 +179,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         session.close()
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process, a.quiet)
+    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
     signal.signal(signal.SIGTERM, _terminate)  # SIGTERM stops the fleet like Ctrl-C does
     fleet.build()
     keys = m.Keys(run)

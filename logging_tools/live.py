@@ -28,7 +28,6 @@ class LiveView:
         self.lock = threading.Lock()
         self.leader = [float(sc.leader.varpi0)]  # varpi_1 by step, grown as the run goes
         self.ctl = sc.controller_of(sc.ship_ids[0])
-        self.frames = 0
         path = sc.build_path()
         w = np.linspace(sc.leader.varpi0 - 20, sc.leader.varpi0 + sc.leader.speed * sc.timing.duration * 1.5 + 20, 2000)
         j = path.jet(w)
@@ -63,7 +62,6 @@ class LiveView:
             self.rec.log(f"/map/ship{st.ship}/position", rr.Points2D(to_map(eta[:, 0], eta[:, 1]), colors=[colour(i)],
                                                                      radii=0.08))
             self.rec.log(f"/errors/formation/ship{st.ship}", rr.Scalars(err))
-            self.frames += 1
 
 
 def start_live_view(sc: Scenario, run: str, save: str | None = None):

@@ -75,7 +75,7 @@ class CommandGate:
 class PlantNode:
     def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True,
                  startup_timeout_s: float = 120.0):
-        self.s, self.sc, self.run_name = session, sc, run
+        self.sc = sc
         self.keys = m.Keys(run)
         self.core = PlantCore(sc)
         self.gate = CommandGate(sc)
