@@ -160,10 +160,13 @@ def main() -> None:
                      f"({s['steps_per_s'] * 0.01:.2f}x real time); step 0 after {s['time_to_step0_s']:.2f} s"))
     report("lockstep at scale (peer nodes)", rows)
     # 4. Recorder throughput.
-    rec, bare, got = recorder_throughput()
-    report("recorder", [("recorder, 100k state messages through the hub", f"{rec:9.0f} msgs/s, {got} of 100000 "
-                         "recorded"), ("bare mcap writer, same messages", f"{bare:9.0f} msgs/s"),
-                        ("ratio", f"{rec / bare:.2f} (goal >= 0.5)")])
+    runs = [recorder_throughput() for _ in range(reps)]
+    rec, bare, got = median_of([r[0] for r in runs]), median_of([r[1] for r in runs]), min(r[2] for r in runs)
+    report(f"recorder (medians of {reps})", [
+        ("recorder, 100k state messages through the hub", f"{rec:9.0f} msgs/s, at least {got} of 100000 recorded"),
+        ("bare mcap library writer, same messages", f"{bare:9.0f} msgs/s"),
+        ("ratio", f"{rec / bare:.2f} (goal >= 0.5); each run: "
+                  + ", ".join(f"{r[0] / r[1]:.2f}" for r in runs))])
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
+from logging_tools.mcap_writer import ChunkedWriter
 
 FOXGLOVE_POSES = "foxglove.PosesInFrame"
 FOXGLOVE_TOPIC_SUFFIX = "foxglove/ships"
@@ -109,7 +110,7 @@ class RunWriter:
                  chunk_size: int = 262144, foxglove_every: int = 10):
         self.path = Path(path)
         self._f: IO[bytes] = open(self.path, "wb")
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = ChunkedWriter(self._f, chunk_size=chunk_size)
         self._w.start(profile="", library=f"fleetsim {metadata.get('fleetsim', '')}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -394,7 +395,7 @@ def recover(broken: str | Path, fixed: str | Path) -> tuple[int, bool]:
                 w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                 n += 1
             elif isinstance(rec, Attachment):
-                w.add_attachment(rec.log_time, rec.create_time, rec.name, rec.media_type, rec.data)
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, dict(rec.metadata))
         w.finish()
