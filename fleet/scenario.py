@@ -240,8 +240,25 @@ def _positive(field: str, value: float) -> None:
 MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
 
 
+MAX_MAGNITUDE = 1e9  # any number in a scenario (m, s, N, gains): beyond this it is a typo, not a ship
+
+
+def _finite_numbers(value: object, field: str) -> None:
+    """Every float anywhere in the scenario is finite and of sane magnitude (TOML admits nan and inf)."""
+    if isinstance(value, float):
+        if not (math.isfinite(value) and abs(value) <= MAX_MAGNITUDE):
+            _fail(field, f"must be a finite number of magnitude <= {MAX_MAGNITUDE:g}, got {value}")
+    elif isinstance(value, msgspec.Struct):
+        for name in value.__struct_fields__:
+            _finite_numbers(getattr(value, name), f"{field}.{name}" if field else name)
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _finite_numbers(v, f"{field}[{i}]")
+
+
 def validate(sc: Scenario) -> Scenario:
     """Rules across fields that the types cannot say. Raises ScenarioError naming the field."""
+    _finite_numbers(sc, "")
     g = sc.gains
     if not (0.0 < g.sigma <= 1.0):
         _fail("gains.sigma", f"must be in (0, 1], got {g.sigma}")

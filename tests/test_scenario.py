@@ -49,6 +49,16 @@ BAD = {
     "disturbance both ways": (sub(r"^from_deg = 0.0.*$", "from_deg = 0.0\nvector = [1.0, 0.0, 0.0]"),
                               r"disturbance: give either `vector` or `magnitude` \+ `from_deg`, not both"),
     "gamma too large for dt": (sub(r"^dt = 0.01", "dt = 0.02"), r"gains\.gamma: gamma \* dt must be <= 1"),
+    # TOML admits nan and inf: every number is checked, wherever it is
+    "nan initial state": (sub(r"^eta0 = \[3.0,", "eta0 = [nan,"),
+                          r"\$\.ships\[0\]\.eta0\[0\]: must be a finite number of magnitude <= 1e\+09, got nan"),
+    "infinite disturbance": (sub(r"^magnitude = 1.0", "magnitude = inf"),
+                             r"\$\.disturbance\.magnitude: must be a finite"),
+    "nan thrust limit": (sub(r"^eta0 = \[3.0, -7.0, 0.3\]", "eta0 = [3.0, -7.0, 0.3]\nthrust_limit = [nan, 1, 1]"),
+                         r"\$\.ships\[0\]\.thrust_limit\[0\]: must be a finite"),
+    "absurd slot": (sub(r"slot = \[0.0, 0.0\]", "slot = [0.0, 1e300]"),
+                    r"\$\.ships\[1\]\.slot\[1\]: must be a finite"),
+    "nan leader start": (sub(r"^varpi0 = 0.0", "varpi0 = nan"), r"\$\.leader\.varpi0: must be a finite"),
 }
 
 
