@@ -6,6 +6,7 @@ field and the rule it broke (``$.gains.sigma: must be in (0, 1], got 1.5``).
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path as FsPath
@@ -383,6 +384,48 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         return validate(sc)
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    return "[" + ", ".join(_toml_value(x) for x in v) + "]"  # type: ignore[union-attr]
+
+
+def scenario_toml(sc: Scenario, header: str = "") -> str:
+    """The scenario as TOML that `parse_scenario` reads back to an equal scenario (a test checks this
+    for every shipped file): what a run records and serves when the command line changed a field."""
+    tree = msgspec.to_builtins(sc)
+    out = [f"# {line}" for line in header.splitlines()]
+    tables: list[str] = []
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            tables.append(f"\n[{key}]")
+            tables += [f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None]
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            for item in value:
+                tables.append(f"\n[[{key}]]")
+                tables += [f"{k} = {_toml_value(v)}" for k, v in item.items() if v is not None]
+        elif value is not None and value != []:
+            out.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(out + tables) + "\n"
+
+
+def with_overrides(sc: Scenario, source: str, **timing: object) -> tuple[Scenario, str]:
+    """The scenario with [timing] fields set on the command line (None: keep), re-validated, and its
+    TOML text (what the run records and serves to the vessels)."""
+    given = {k: v for k, v in timing.items() if v is not None}
+    flags = " ".join(f"--{k} {v}" for k, v in given.items())
+    try:
+        new = msgspec.structs.replace(sc, timing=msgspec.structs.replace(sc.timing, **given))
+        validate(msgspec.convert(msgspec.to_builtins(new), Scenario))  # the types' own rules too
+    except (ScenarioError, msgspec.ValidationError) as exc:
+        raise ScenarioError(f"{source} with {flags}: {exc}") from None
+    return new, scenario_toml(new, f"{source}, with {flags} set on the command line")
 
 
 def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:

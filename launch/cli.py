@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
-from fleet.scenario import ScenarioError, default_scenario_path, load_scenario
+from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
 
 
 def _summary_json(summary: dict) -> str:
@@ -22,9 +23,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     source = str(a.scenario or default_scenario_path())
     try:
         sc, text = load_scenario(source)
-        for field, value in (("duration", a.duration), ("mode", a.mode), ("speed", a.speed)):
-            if value is not None:
-                text, sc = with_timing(text, field, json.dumps(value), source)
+        if (a.duration, a.mode, a.speed) != (None, None, None):
+            sc, text = with_overrides(sc, source, duration=a.duration, mode=a.mode, speed=a.speed)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -32,7 +32,16 @@ def cmd_run(a: argparse.Namespace) -> int:
     if a.engine == "distributed":
         from launch.launcher import launch
 
+        a.node_mode = a.node_mode or "peer"
+        a.vessels_per_process = a.vessels_per_process or 1
         return launch(sc, text, a)
+    distributed_only = [flag for flag, given in (("--rerun", a.rerun or a.rerun_save), ("--listen", a.listen),
+                                                 ("--node-mode", a.node_mode), ("--speed", a.speed),
+                                                 ("--vessels-per-process", a.vessels_per_process)) if given]
+    if distributed_only:
+        print(f"error: {', '.join(distributed_only)} only apply to the distributed engine "
+              "(drop --engine inprocess)", file=sys.stderr)
+        return 2
     if mode != "lockstep":
         print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
               file=sys.stderr)
@@ -68,33 +77,6 @@ def cmd_run(a: argparse.Namespace) -> int:
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
     print(f"replay it: fleet replay {rdir / 'run.mcap'}")
     return 0
-
-
-def with_timing(text: str, field: str, value: str, source: str):
-    """The scenario text with one [timing] field set to a TOML `value` (a command-line override),
-    re-validated; the text is what the run records as its attachment."""
-    from fleet.scenario import parse_scenario
-
-    lines = text.splitlines()
-    out, in_timing, done = [], False, False
-    for line in lines:
-        s = line.strip()
-        if s.startswith("["):
-            if in_timing and not done:
-                out.append(f"{field} = {value}  # set on the command line")
-                done = True
-            in_timing = s == "[timing]"
-        if in_timing and s.split("=")[0].strip() == field:
-            out.append(f"{field} = {value}  # set on the command line")
-            done = True
-            continue
-        out.append(line)
-    if not done:
-        if not any(line.strip() == "[timing]" for line in lines):
-            out.append("[timing]")
-        out.append(f"{field} = {value}  # set on the command line")
-    new = "\n".join(out) + "\n"
-    return new, parse_scenario(new, source)
 
 
 def cmd_report(a: argparse.Namespace) -> int:
@@ -136,6 +118,26 @@ def cmd_replay(a: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_number(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return x
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleet", description="fleetsim: guided leader-follower ship formations")
     sub = p.add_subparsers(dest="command", required=True)
@@ -144,12 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="runs", help="directory for run folders (default runs/)")
     r.add_argument("--engine", choices=["distributed", "inprocess"], default="distributed")
     r.add_argument("--mode", choices=["lockstep", "realtime"], default=None)
-    r.add_argument("--speed", type=float, default=None, help="realtime: simulated seconds per wall second")
-    r.add_argument("--duration", type=float, default=None, help="override the scenario's duration (s)")
+    r.add_argument("--speed", type=_positive_number, default=None,
+                   help="realtime: simulated seconds per wall second")
+    r.add_argument("--duration", type=_positive_number, default=None, help="override the scenario's duration (s)")
     r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
     r.add_argument("--run-name", default=None, help="run name (default: <scenario>-<date>-<time>)")
-    r.add_argument("--vessels-per-process", type=int, default=1)
-    r.add_argument("--node-mode", choices=["peer", "client"], default="peer",
+    r.add_argument("--vessels-per-process", type=_positive_int, default=None,
+                   help="group K vessel controllers in one process (default 1)")
+    r.add_argument("--node-mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode of the nodes (peer: measured faster on one host; client: through the hub)")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)

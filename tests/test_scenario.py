@@ -4,10 +4,11 @@ import re
 import subprocess
 import sys
 
+import msgspec
 import pytest
 from conftest import ROOT
 
-from fleet.scenario import ScenarioError, load_scenario, parse_scenario
+from fleet.scenario import ScenarioError, load_scenario, parse_scenario, scenario_toml, with_overrides
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 
@@ -88,9 +89,49 @@ def test_paper_scenario_is_the_case_study(paper):
     assert (g.k_psi, g.gamma, g.delta_e, g.delta_omega, g.sigma, sc.leader.speed) == (10, 100, 1, 1, 0.9, 0.25)
 
 
-@pytest.mark.parametrize("name", ["paper", "line", "circle", "waypoints", "ten_ships"])
-def test_shipped_scenarios_load(name):
-    load_scenario(ROOT / "scenarios" / f"{name}.toml")
+SHIPPED = sorted(p.stem for p in (ROOT / "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_scenarios_load_and_survive_a_toml_round_trip(name):
+    sc, _ = load_scenario(ROOT / "scenarios" / f"{name}.toml")
+    text = scenario_toml(sc, "header\nlines")
+    assert text.startswith("# header\n# lines\n")
+    assert parse_scenario(text) == sc
+
+
+def test_command_line_overrides_are_applied_to_the_decoded_scenario():
+    # a header with a comment, an inline table: editing the text line by line would break on these
+    text = PAPER.replace("[timing]", "[timing]   # the clock")
+    sc = parse_scenario(text, "p.toml")
+    new, out = with_overrides(sc, "p.toml", duration=40.0, mode="realtime", speed=None)
+    assert (new.timing.duration, new.timing.mode, new.timing.speed) == (40.0, "realtime", sc.timing.speed)
+    assert msgspec.structs.replace(new, timing=sc.timing) == sc  # nothing else changed
+    assert parse_scenario(out) == new
+    assert "with --duration 40.0 --mode realtime set on the command line" in out
+    with pytest.raises(ScenarioError, match=r"p\.toml with --duration 40\.005: \$\.timing\.duration: must be a whole"):
+        with_overrides(sc, "p.toml", duration=40.005)
+    with pytest.raises(ScenarioError, match=r"with --mode sideways: .*mode"):
+        with_overrides(sc, "p.toml", mode="sideways")
+    with pytest.raises(ScenarioError, match=r"faults\[0\]\.t: must be within the run"):
+        with_overrides(parse_scenario(PAPER + '[[faults]]\nkind = "kill"\nship = 1\nt = 50.0\n'), "p", duration=20.0)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--duration", "inf"], "--duration: must be a finite number > 0, got inf"),
+    (["--duration", "-3"], "--duration: must be a finite number > 0, got -3"),
+    (["--speed", "fast"], "--speed: not a number: 'fast'"),
+    (["--vessels-per-process", "0"], "--vessels-per-process: must be >= 1, got 0"),
+    (["--engine", "inprocess", "--rerun"], "--rerun only apply to the distributed engine"),
+    (["--engine", "inprocess", "--vessels-per-process", "3", "--node-mode", "client"],
+     "--node-mode, --vessels-per-process only apply to the distributed engine"),
+])
+def test_bad_command_line_values_get_a_clear_error(tmp_path, args, message):
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--out", str(tmp_path), *args],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert p.returncode == 2
+    assert message in p.stderr and "Traceback" not in p.stderr
+    assert not any(tmp_path.iterdir())
 
 
 FAULTS_BAD = {
