@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from fleet.law import leader_step
@@ -48,28 +46,50 @@ def time_to_slot(t: np.ndarray, err: np.ndarray, tol: float = SLOT_TOLERANCE) ->
     return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
 
 
+def thrust_applied(sc: Scenario, ship: int, t: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """The thrust the ship actually got for each command: saturated by its thrust limit (the
+    scenario's, then each `thrust_limit` fault from the step it lands on), as the plant does."""
+    from fleet.scenario import ThrustLimitFault
+
+    lim = np.full((len(t), 3), np.inf)
+    if sc.ship(ship).thrust_limit is not None:
+        lim[:] = sc.ship(ship).thrust_limit
+    half = 0.5 * sc.timing.dt
+    for f in sorted((f for f in sc.faults if isinstance(f, ThrustLimitFault) and f.ship == ship), key=lambda f: f.t):
+        lim[t > f.t - half] = f.limit
+    return np.clip(tau, -lim, lim)
+
+
 def ship_summary(sc: Scenario, ship: int, step: np.ndarray, t: np.ndarray, eta: np.ndarray,
-                 tau: np.ndarray, leader: np.ndarray | None = None, status: str = "ok") -> dict:
+                 cmd_t: np.ndarray, tau: np.ndarray, leader: np.ndarray | None = None, status: str = "ok") -> dict:
+    """One row of the run table; thrust is what the ship got (after saturation), not what was asked."""
     err = formation_error(sc, ship, step, eta, leader)
-    tmax = np.abs(tau).max(axis=0) if len(tau) else np.zeros(3)
-    ts = time_to_slot(t, err)
+    tau_max = np.abs(thrust_applied(sc, ship, cmd_t, tau)).max(axis=0) if len(tau) else np.zeros(3)
+    asked = np.abs(tau).max(axis=0) if len(tau) else np.zeros(3)
     return {
         "ship": ship,
-        "time_to_slot_s": ts,
-        "final_formation_error_m": float(err[-1]) if len(err) else math.nan,
-        "max_formation_error_m": float(err.max()) if len(err) else math.nan,
-        "max_abs_tau": [float(x) for x in tmax],
+        "time_to_slot_s": time_to_slot(t, err),
+        "final_formation_error_m": float(err[-1]) if len(err) else None,
+        "max_formation_error_m": float(err.max()) if len(err) else None,
+        "max_abs_tau": [float(x) for x in tau_max],
+        "max_abs_tau_commanded": [float(x) for x in asked],
         "status": status,
     }
 
 
 def format_table(rows: list[dict]) -> str:
+    """The per-ship table; numbers in %g-style widths so a diverged run still prints a readable row."""
     head = f"{'ship':>4}  {'in slot (0.1 m) at':>18}  {'final error':>12}  {'max |X|':>8}  {'max |Y|':>8}  " \
            f"{'max |N|':>8}  status"
     lines = [head, "-" * len(head)]
     for r in rows:
         ts = "never" if r["time_to_slot_s"] is None else f"{r['time_to_slot_s']:.2f} s"
+        fe = r["final_formation_error_m"]
+        fe_s = "-" if fe is None else f"{fe:.2e} m"
         X, Y, N = r["max_abs_tau"]
-        lines.append(f"{r['ship']:>4}  {ts:>18}  {r['final_formation_error_m']:>10.2e} m  {X:>6.2f} N  "
-                     f"{Y:>6.2f} N  {N:>5.2f} Nm  {r['status']}")
+        status = r["status"]
+        if any(a > b * (1 + 1e-12) for a, b in zip(r.get("max_abs_tau_commanded", r["max_abs_tau"]),
+                                                   r["max_abs_tau"], strict=True)):
+            status += " (thrust saturated)"
+        lines.append(f"{r['ship']:>4}  {ts:>18}  {fe_s:>12}  {X:>6.3g} N  {Y:>6.3g} N  {N:>5.3g} Nm  {status}")
     return "\n".join(lines)

@@ -11,11 +11,10 @@ from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, 
 
 
 def _summary_json(summary: dict) -> str:
-    return json.dumps(summary, indent=2, allow_nan=True)
+    return json.dumps(summary, indent=2, allow_nan=False)  # NaN is not JSON: a summary holds None instead
 
 
 def cmd_run(a: argparse.Namespace) -> int:
-    from fleet import metrics
     from launch.inprocess import run_inprocess
     from launch.runinfo import new_run_dir, run_metadata
     from logging_tools.mcap_io import RunWriter
@@ -65,15 +64,14 @@ def cmd_run(a: argparse.Namespace) -> int:
         return 130
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
-    rows = [metrics.ship_summary(sc, sid, res.steps, res.t, res.eta[:, i], res.tau[:, i])
-            for i, sid in enumerate(sc.ship_ids)]
-    summary = {"run": run, "scenario": sc.name, "engine": "inprocess", "mode": mode, "steps": int(res.steps[-1]),
-               "ships": rows, "wall_time_s": res.wall_s,
-               "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None}
-    (rdir / "summary.json").write_text(_summary_json(summary))
-    from logging_tools.report import format_report
+    from logging_tools.mcap_io import read_run
+    from logging_tools.report import format_report, summarize
 
-    print(format_report({**summary, "messages": 0}))
+    summary = summarize(read_run(rdir / "run.mcap"))  # the same report `fleet report` makes of the file
+    summary.update({"run": run, "engine": "inprocess", "wall_time_s": res.wall_s,
+                    "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
+    (rdir / "summary.json").write_text(_summary_json(summary))
+    print(format_report(summary))
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
     print(f"replay it: fleet replay {rdir / 'run.mcap'}")
     return 0

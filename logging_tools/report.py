@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary
+from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
 from logging_tools.mcap_io import RunData
 
 
@@ -71,8 +71,6 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         after_t = t[t >= t1] if len(t) else t
         rejoin = None
         if len(after_t):
-            from fleet.metrics import time_to_slot
-
             ts = time_to_slot(after_t, err[t >= t1])
             rejoin = None if ts is None else ts - t1
         out["ships"][sid] = {
@@ -87,19 +85,50 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
     glob = [f for f in sc.faults if getattr(f, "ship", None) is None]
     for f in glob:
         windows.append((f.t, _fault_end(f, T)))
-    if windows:
-        # A ship without faults is disturbed if, once in its slot (0.1 m), it leaves it again while
-        # another member is faulted; before it first reaches its slot it is still assembling.
-        for sid in sc.ship_ids:
-            if sid in out["ships"] or sid not in errors:
-                continue
+    unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and sid in errors]
+    if windows and unfaulted:
+        first = min(a for a, _ in windows)
+        deviation = deviation_from_fault_free(data, unfaulted)
+        lockstep = sc.timing.mode == "lockstep"
+        for sid in unfaulted:
             t, err = errors[sid]
-            inside = np.nonzero(err <= SLOT_TOLERANCE)[0]
-            t_in = float(t[inside[0]]) if len(inside) else None
-            during = [_window_max(t, err, max(a, t_in), b) for a, b in windows if t_in is not None and b >= t_in]
-            worst = max((d for d in during if d is not None), default=None)
-            out["unfaulted"][sid] = {"in_slot_from_s": t_in, "error_during_max_m": worst,
-                                     "disturbed": bool(worst is not None and worst > SLOT_TOLERANCE)}
+            before = t < first
+            settled = time_to_slot(t[before], err[before]) if np.any(before) else None
+            worst = _window_max(t, err, first, T)
+            if lockstep:
+                # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone.
+                disturbed: bool | None = deviation[sid] > DEVIATION_TOLERANCE
+            elif settled is not None:
+                disturbed = bool(worst is not None and worst > SLOT_TOLERANCE)
+            else:
+                disturbed = None  # realtime and still assembling when the faults came: cannot tell
+            out["unfaulted"][sid] = {"in_slot_before_faults_from_s": settled, "error_after_first_fault_max_m": worst,
+                                     "deviation_from_fault_free_m": deviation[sid], "disturbed": disturbed}
+    return out
+
+
+DEVIATION_TOLERANCE = 1e-9  # m: lockstep runs are bit-for-bit reproducible
+
+
+def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, float]:
+    """Largest distance of each ship from where it is, step for step, in a run of the same scenario
+    without the faults of other members (the in-process engine, the ships alone: with no
+    communication between ships, that is exactly where an undisturbed ship would be)."""
+    import msgspec
+
+    from fleet.scenario import DisturbanceFault
+    from launch.inprocess import run_inprocess
+
+    sc = data.scenario
+    alone = msgspec.structs.replace(sc, ships=[sc.ship(s) for s in ships],
+                                    faults=[f for f in sc.faults if isinstance(f, DisturbanceFault)])
+    last = max(int(data.ships[s].state_step.max()) for s in ships if len(data.ships[s].state_step))
+    ref = run_inprocess(alone, "fault-free", lambda *_: None, steps=last, progress=False)
+    out = {}
+    for i, sid in enumerate(ships):
+        s = data.ships[sid]
+        d = np.hypot(*(s.eta[:, :2] - ref.eta[s.state_step, i, :2]).T)
+        out[sid] = float(d.max()) if len(d) else 0.0
     return out
 
 
@@ -118,11 +147,12 @@ def summarize(data: RunData) -> dict:
     for sid in sc.ship_ids:
         s = data.ships.get(sid)
         if s is None:
-            rows.append({"ship": sid, "time_to_slot_s": None, "final_formation_error_m": float("nan"),
-                         "max_formation_error_m": float("nan"), "max_abs_tau": [0.0, 0.0, 0.0],
-                         "status": "no data"})
+            rows.append({"ship": sid, "time_to_slot_s": None, "final_formation_error_m": None,
+                         "max_formation_error_m": None, "max_abs_tau": [0.0, 0.0, 0.0],
+                         "max_abs_tau_commanded": [0.0, 0.0, 0.0], "status": "no data"})
             continue
-        rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, s.tau, leader, ship_status(data, sid)))
+        rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, s.cmd_t, s.tau, leader,
+                                 ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
@@ -198,13 +228,13 @@ def format_report(summary: dict) -> str:
                 parts.append(f"back within 0.1 m {r['back_in_slot_after_s']:.2f} s after the fault ended")
             lines.append("  " + "; ".join(parts))
         for sid, u in fr["unfaulted"].items():
-            if u["in_slot_from_s"] is None:
-                lines.append(f"  ship {sid} (no fault): never reached its slot")
-                continue
-            verdict = "DISTURBED (left its slot)" if u["disturbed"] else "undisturbed"
-            worst = "-" if u["error_during_max_m"] is None else f"{u['error_during_max_m']:.3g} m"
-            lines.append(f"  ship {sid} (no fault): {verdict}; in its slot from {u['in_slot_from_s']:.2f} s, "
-                         f"largest formation error during faults after that {worst}")
+            dev = u["deviation_from_fault_free_m"]
+            same = "moved exactly as in its fault-free run" if dev == 0 else \
+                f"at most {dev:.3g} m from where it is in its fault-free run"
+            verdict = {True: "DISTURBED", False: "undisturbed", None: "still assembling when the faults came"}
+            worst = u["error_after_first_fault_max_m"]
+            lines.append(f"  ship {sid} (no fault): {verdict[u['disturbed']]}; {same}"
+                         + ("" if worst is None else f"; largest formation error after the first fault {worst:.3g} m"))
     if "lost_messages" in summary:
         lost = summary["lost_messages"]
         lines.append("messages lost between the plant and the recorder: "

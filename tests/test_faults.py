@@ -132,6 +132,43 @@ def test_thrust_limited_ship_falls_behind_yet_keeps_its_offset_path(tmp_path):
         s = data.ships[sid]
         e = formation_error(sc, sid, s.state_step, s.eta, leader)
         assert e[-1] < 0.01 and time_to_slot(s.state_t, e) is not None
+    # the report: the table shows the thrust ship 3 got, not what it asked for; ships 1 and 2 were
+    # not disturbed (they move exactly as alone), although ship 1 is still assembling at 30 s
+    rep = summary(d)
+    row3 = next(r for r in rep["ships"] if r["ship"] == 3)
+    (fault,) = sc.faults
+    limited = (s3.cmd_t >= fault.t - 0.005)[:, None]
+    got = np.where(limited, np.clip(s3.tau, -np.array(fault.limit), fault.limit), s3.tau)
+    assert row3["max_abs_tau"] == pytest.approx(np.abs(got).max(axis=0).tolist(), rel=1e-12)
+    assert row3["max_abs_tau_commanded"] == pytest.approx(np.abs(s3.tau).max(axis=0).tolist(), rel=1e-12)
+    assert np.abs(got[s3.cmd_t >= 30.0, 0]).max() <= fault.limit[0]
+    unf = rep["fault_report"]["unfaulted"]
+    assert {sid: u["disturbed"] for sid, u in unf.items()} == {"1": False, "2": False}
+    assert all(u["deviation_from_fault_free_m"] == 0.0 for u in unf.values())
+    assert "(thrust saturated)" in fleet("report", str(d / "run.mcap")).stdout
+
+
+def test_a_member_moved_by_something_else_is_reported_disturbed(tmp_path):
+    """The detector itself: a ship nudged 5 mm off its fault-free track for one step is disturbed."""
+    from logging_tools.report import summarize
+
+    f = scenario(tmp_path, 20.0, '[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 5.0\nlimit = [2.0, 2.0, 2.0]\n')
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
+    data = read_run(run_dir(tmp_path / "runs") / "run.mcap")
+    assert summarize(data)["fault_report"]["unfaulted"][1]["disturbed"] is False
+    data.ships[1].eta[1500, 1] += 0.005
+    u = summarize(data)["fault_report"]["unfaulted"]
+    assert u[1]["disturbed"] is True and u[1]["deviation_from_fault_free_m"] == pytest.approx(0.005, rel=1e-6)
+    assert u[2]["disturbed"] is False
+
+
+def test_an_inprocess_fault_run_prints_the_fault_report(tmp_path):
+    f = scenario(tmp_path, 20.0, '[[faults]]\nkind = "disturbance"\nt = 5.0\nmagnitude = 2.0\nfrom_deg = 90.0\n')
+    out = fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet").stdout
+    assert "faults:" in out and "ship 1 (no fault): undisturbed" in out
+    d = run_dir(tmp_path / "runs")
+    from_log = json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)
+    assert summary(d)["fault_report"] == from_log["fault_report"] and from_log["fault_report"]["unfaulted"]
 
 
 BAD_MESSAGES = {
