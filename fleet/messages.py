@@ -87,8 +87,9 @@ class StepStats(msgspec.Struct, frozen=True):
     late: bool
     stale: list[int]
     lost: list[int]
-    latency_ms: list[float]  # state publish -> command receive, per answering ship (same order as ships)
-    ships: list[int]
+    latency_ms: list[float]  # state publish -> command receive, per answer received during this step
+    ships: list[int]  # the ship of each answer
+    answered: list[int] = []  # the step each answer answers (< step: a late answer)
 
 
 MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {

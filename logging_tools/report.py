@@ -182,9 +182,12 @@ def timing_report(data: RunData) -> dict:
     late = sum(1 for s in data.stats if s.late)
     stale = sum(len(s.stale) for s in data.stats)
     n = len(data.stats)
-    cells = sum(len(s.ships) for s in data.stats)
+    late_answers = sum(1 for s in data.stats for a in s.answered if a < s.step)
+    # every live ship owes an answer each step: on time, or stale (late answers count as stale there)
+    on_time = sum(len(s.ships) - sum(1 for a in s.answered if a < s.step) for s in data.stats)
     out = {"timing": {"steps_measured": n, "late_steps": late, "late_share": late / n,
-                      "stale_commands": stale, "stale_share": stale / max(cells, 1)}}
+                      "stale_commands": stale, "stale_share": stale / max(on_time + stale, 1),
+                      "late_answers": late_answers}}
     if len(lat):
         out["timing"]["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                        "max": float(lat.max())}
@@ -197,14 +200,16 @@ def format_report(summary: dict) -> str:
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
-                f"{t['stale_commands']} stale commands ({100 * t['stale_share']:.3f} %)")
+                f"{t['stale_commands']} stale commands ({100 * t['stale_share']:.3f} %, "
+                f"{t.get('late_answers', 0)} answered late)")
     elif t:  # lockstep records step statistics only while a member is stale or lost
         line = (f"timing: {t['stale_commands']} stale commands over {t['steps_measured']} steps "
                 "with a member stale or lost")
     if t:
         if "latency_ms" in t:
             la = t["latency_ms"]
-            line += f", state->command latency p50 {la['p50']:.3f} ms p99 {la['p99']:.3f} ms max {la['max']:.3f} ms"
+            line += (f", state->command latency (late answers included) p50 {la['p50']:.3f} ms "
+                     f"p99 {la['p99']:.3f} ms max {la['max']:.3f} ms")
         lines.append(line)
     fr = summary.get("fault_report")
     if fr:

@@ -30,6 +30,7 @@ from fleet.scenario import (
 from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, publisher
 from plant.core import PlantCore
 
+KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
              "wrong_key")
 
@@ -94,9 +95,11 @@ class PlantNode:
         self.pub_stats = publisher(session, self.keys.stats)
         self.realtime = sc.timing.mode == "realtime"
         self.newest: dict[int, int] = {}  # newest command step applied per ship
+        self.t_pub: dict[int, float] = {}  # wall time each recent step's states were published
         self.in_flight: list[tuple[int, int, m.Command]] = []  # delayed commands: (due step, seq, command)
         self._seq = 0
-        self.loss_rng = {f.ship: random.Random(f.seed) for f in sc.faults if isinstance(f, CommandLossFault)}
+        # one generator per fault: two loss windows on one ship each draw from their own seed
+        self.loss_rng = {i: random.Random(f.seed) for i, f in enumerate(sc.faults) if isinstance(f, CommandLossFault)}
         self.dropped_by_fault: dict[int, int] = {}
         self.delayed_by_fault: dict[int, int] = {}
         self.subs = [
@@ -136,14 +139,16 @@ class PlantNode:
                   m.Event(m.SCHEMA_VERSION, self.core.t, kind, ship, detail, self.core.step))
 
     # -- inputs ----------------------------------------------------------------------------------
-    def _fault_window(self, kind: type, ship: int):
+    def _fault_window(self, kind: type, ship: int) -> tuple[int, CommandLossFault | CommandDelayFault] | None:
+        """(index, fault) of the `kind` fault open on this ship's link now, if any."""
         t = self.core.t
-        for f in self.sc.faults:
+        for i, f in enumerate(self.sc.faults):
             if isinstance(f, kind) and f.ship == ship and f.t <= t < f.t + f.duration:
-                return f
+                return i, f
         return None
 
-    def _handle(self, item: tuple, step: int, got: dict[int, m.Command], recv_t: dict[int, float]) -> None:
+    def _handle(self, item: tuple, step: int, got: dict[int, m.Command | None],
+                answers: list[tuple[int, int, float]]) -> None:
         if item[0] == "ack":
             self.acked.add((item[1], item[2]))
             return
@@ -184,16 +189,18 @@ class PlantNode:
         # Faults on the vessel -> plant link, in simulation time: a lost command never arrives (the
         # ship keeps its last command), a delayed one takes effect delay_ms of simulation time later.
         sid = cmd.ship
-        recv_t[sid] = t_recv
         loss = self._fault_window(CommandLossFault, sid)
-        if loss is not None and self.loss_rng[sid].random() < loss.probability:
+        if loss is not None and self.loss_rng[loss[0]].random() < loss[1].probability:
             self.dropped_by_fault[sid] = self.dropped_by_fault.get(sid, 0) + 1
             got[sid] = None
             return
+        published = self.t_pub.get(cmd.step)
+        if published is not None:  # state -> command latency, late answers included
+            answers.append((sid, cmd.step, 1000.0 * (t_recv - published)))
         delay = self._fault_window(CommandDelayFault, sid)
         if delay is not None:
             self.delayed_by_fault[sid] = self.delayed_by_fault.get(sid, 0) + 1
-            due = step + max(1, int(round(delay.delay_ms / 1000.0 / self.core.dt)))
+            due = step + max(1, int(round(delay[1].delay_ms / 1000.0 / self.core.dt)))
             self._seq += 1
             heapq.heappush(self.in_flight, (due, self._seq, cmd))
             got[sid] = None
@@ -241,7 +248,7 @@ class PlantNode:
                     break
                 item = self._next_input(0.05)
                 if item is not None:
-                    self._handle(item, self.core.step, {}, {})
+                    self._handle(item, self.core.step, {}, [])
 
     def _plant_faults(self) -> None:
         for kind, ship, detail in self.core.apply_due_faults():
@@ -258,12 +265,13 @@ class PlantNode:
                                    f"{sorted(want - self.live)} missing, recorder {rec}")
             item = self._next_input(0.2)
             if item is not None:
-                self._handle(item, 0, {}, {})
+                self._handle(item, 0, {}, [])
 
     def publish_step(self) -> float:
         """States of step k (the vessels wait for them), then the clock; returns the publish time."""
         step, t = self.core.step, self.core.t
-        t_pub = time.perf_counter()
+        t_pub = self.t_pub[step] = time.perf_counter()
+        self.t_pub.pop(step - KEEP_PUBLISH_TIMES, None)
         for st in self.core.states():
             self._put(self.pubs[st.ship], self.keys.state(st.ship), st)
         self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
@@ -271,8 +279,8 @@ class PlantNode:
 
     def gather(self, step: int, until: float, wait_all: bool) -> tuple[dict, dict]:
         """Commands for `step` until every live vessel answered (lockstep) or the wall time `until`."""
-        got: dict[int, m.Command] = {}
-        recv_t: dict[int, float] = {}
+        got: dict[int, m.Command | None] = {}
+        answers: list[tuple[int, int, float]] = []  # (ship, step answered, latency ms)
         while True:
             if wait_all and self.live <= set(got):
                 break
@@ -281,8 +289,8 @@ class PlantNode:
                 break
             item = self._next_input(remaining)
             if item is not None:
-                self._handle(item, step, got, recv_t)
-        return got, recv_t
+                self._handle(item, step, got, answers)
+        return got, answers
 
     def step_once(self, wait_all: bool, until: float) -> None:
         step = self.core.step
@@ -291,7 +299,7 @@ class PlantNode:
         period = self.sc.timing.dt / self.sc.timing.speed
         t_pub = self.publish_step()
         late = (not wait_all) and (t_pub - (until - period) > 0.5 * period)
-        got, recv_t = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
+        got, answers = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
                                   wait_all)
         for cmd in got.values():
             if cmd is not None:
@@ -304,10 +312,9 @@ class PlantNode:
                 self.event("stale", sid, {"step": step, "wall": time.time()})
         self.late_steps += int(late)
         if not wait_all or stale or self.lost:
-            ships = sorted(got)
             self._put(self.pub_stats, self.keys.stats, m.StepStats(
                 m.SCHEMA_VERSION, step, self.core.t, late, stale, sorted(self.lost),
-                [1000.0 * (recv_t[s] - t_pub) for s in ships if s in recv_t], [s for s in ships if s in recv_t]))
+                [a[2] for a in answers], [a[0] for a in answers], [a[1] for a in answers]))
 
     def run(self, steps: int | None = None, progress: bool = True) -> None:
         from launch.runinfo import Progress

@@ -74,7 +74,12 @@ def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
     data = read_run(d / "run.mcap")
     assert len(data.stats) == 401  # one per step
     lat = np.array([x for s in data.stats for x in s.latency_ms])
-    assert len(lat) > 0.9 * 3 * 401  # nearly every step answered in time
+    on_time = sum(1 for s in data.stats for a in s.answered if a == s.step)
+    assert on_time > 0.9 * 3 * 401  # nearly every step answered in time
+    # every answer is timed once, late ones too (against the state it answers, not the step it came in)
+    answers = [(ship, a, s.step) for s in data.stats for ship, a in zip(s.ships, s.answered, strict=True)]
+    assert len(answers) == len(lat) == len({(ship, a) for ship, a, _ in answers})
+    assert all(a <= k for _, a, k in answers) and len(answers) > 0.99 * 3 * 401
     assert 0.01 < np.median(lat) < 10.0  # a state -> command round trip through the hub, in ms
     s = summary(d)
     assert s["timing"]["late_share"] < 0.05
