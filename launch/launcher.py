@@ -2,7 +2,11 @@
 progress, clean shutdown, and the report at the end.
 
 Every child runs in its own process group with a parent-death signal, so Ctrl-C, an error or even a
-SIGKILL of the launcher never leaves a process behind. Each child's output goes to
+SIGKILL of the launcher never leaves a process behind. The launcher hosts the Zenoh router (Rust
+threads), so nothing runs in the child between fork and exec (no `preexec_fn`): the child sets its
+parent-death signal itself, from $FLEET_PARENT_PID and $FLEET_DEATH_SIGNAL (`launch.nodes.die_with_launcher`).
+A plant that exits with code 3 met a non-finite number (the simulation diverged): the launcher exits 3
+too, with the plant's message, as `fleet run --engine inprocess` does. Each child's output goes to
 runs/<run>/logs/<name>.log; a child that dies unexpectedly is reported with its exit code and the
 last lines of that log.
 """
@@ -10,7 +14,6 @@ last lines of that log.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import signal
@@ -26,18 +29,13 @@ import zenoh
 
 from fleet import messages as m
 from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
+from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir
 from launch.zsession import free_port, open_hub, publisher
 
 ROOT = Path(__file__).resolve().parent.parent
-_libc = ctypes.CDLL("libc.so.6", use_errno=True)
-PR_SET_PDEATHSIG = 1
-
-
-def _child_setup(death_signal: int) -> None:
-    """In the child: own process group (Ctrl-C goes to the launcher only), die with the launcher."""
-    os.setpgrp()
-    _libc.prctl(PR_SET_PDEATHSIG, death_signal)
+EXIT_DIVERGED = 3  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
+DIVERGED_PREFIX = "error: the simulation diverged"
 
 
 @dataclass
@@ -50,14 +48,16 @@ class Child:
     frozen: bool = False
 
     def start(self, cwd: Path) -> None:
-        f = open(self.log, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
         # The recorder gets SIGTERM when the launcher dies, so it finishes its file; the others get
-        # SIGKILL, which also reaches a frozen (SIGSTOPped) process.
+        # SIGKILL, which also reaches a frozen (SIGSTOPped) process. The child asks for it itself. Start
+        # children from the main thread only: the signal comes when the *thread* that forked the child ends.
         sig = signal.SIGTERM if self.name == "recorder" else signal.SIGKILL
-        self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=cwd, env=env,
-                                     preexec_fn=lambda: _child_setup(sig))
-        f.close()
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name})
+        with open(self.log, "ab") as f:
+            # own process group: a Ctrl-C in the terminal reaches the launcher only, which stops the
+            # fleet in order
+            self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=cwd, env=env,
+                                         process_group=0)
         self.expected_exit = False
 
     @property
@@ -217,7 +217,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
             if dead:
                 for c in dead:
                     _report_death(c)
-                return _finish(fleet, session, 1, t_launch, None, False)
+                    rc = _failure_rc(rc, c)
+                return _finish(fleet, session, rc, t_launch, None, False)
             if time.perf_counter() - last > 1.0 and not a.quiet:
                 print(f"waiting for the fleet: {up}/{len(want)} alive", file=sys.stderr)
                 last = time.perf_counter()
@@ -232,7 +233,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                         break
                     _report_death(c)
                     c.expected_exit = True
-                    rc = 1
+                    rc = _failure_rc(rc, c)
                     if c.name in ("plant",):
                         raise _RunFailed()
             fleet.poll_clock(subs[1])
@@ -244,7 +245,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
             live.rec.flush()
             live.rec.disconnect()
     except _RunFailed:
-        rc = 1
+        pass  # rc says how (1, or 3 if the plant's simulation diverged)
     except KeyboardInterrupt:
         interrupted = True
         rc = 130
@@ -260,8 +261,29 @@ def _terminate(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def _failure_rc(rc: int, c: Child) -> int:
+    """The launcher's exit code once child `c` has failed: 3 if any node's simulation diverged, else 1."""
+    code = c.proc.returncode if c.proc else None
+    return EXIT_DIVERGED if EXIT_DIVERGED in (rc, code) else 1
+
+
+def _diverged_line(c: Child) -> str | None:
+    """The node's own 'error: the simulation diverged (...)' line from its log, if there is one."""
+    try:
+        lines = c.log.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    return next((ln for ln in reversed(lines) if ln.startswith(DIVERGED_PREFIX)), None)
+
+
 def _report_death(c: Child) -> None:
     code = c.proc.returncode if c.proc else None
+    if code == EXIT_DIVERGED:
+        # the node met a non-finite number (`launch.cli.main` maps NonFiniteError to 3): say what
+        # `fleet run --engine inprocess` says, and where to look
+        line = _diverged_line(c) or f"{DIVERGED_PREFIX} (a non-finite number); no non-finite number is ever sent"
+        print(f"{line}\n  ({c.name}, pid {c.pid}, exited with code {code}; its log: {c.log})", file=sys.stderr)
+        return
     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
     print(f"error: {c.name} (pid {c.pid}) died unexpectedly with {how}; last lines of {c.log}:\n{c.tail()}",
           file=sys.stderr)
@@ -354,7 +376,7 @@ def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | No
         code = c.proc.returncode if c.proc else None
         if code not in (0, None) and not c.expected_exit and not interrupted and rc == 0:
             _report_death(c)
-            rc = 1
+            rc = _failure_rc(rc, c)
     mcap = fleet.rdir / "run.mcap"
     try:
         data = read_run(mcap)

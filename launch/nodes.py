@@ -1,8 +1,70 @@
-"""`fleet plant|vessel|record`: one node, for running a fleet over several hosts."""
+"""`fleet plant|vessel|record`: one node, for running a fleet over several hosts.
+
+Also where a node started by `fleet run` ties its life to the launcher's (`die_with_launcher`): the
+launcher cannot set the parent-death signal in the child between fork and exec (`preexec_fn` is
+unsafe in a process with threads, and the launcher hosts the Zenoh router's), so the child sets it
+on itself, first thing, from what the launcher put in its environment.
+"""
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import os
+import signal
+import sys
+from typing import NoReturn
+
+PARENT_PID_ENV = "FLEET_PARENT_PID"  # the launcher's pid, set by the launcher in each child's environment
+DEATH_SIGNAL_ENV = "FLEET_DEATH_SIGNAL"  # the signal the child wants when the launcher dies (name or number)
+PR_SET_PDEATHSIG = 1
+EXIT_PARENT_GONE = 1
+
+
+def _death_signal(value: str) -> signal.Signals:
+    try:
+        return signal.Signals(int(value))
+    except ValueError:
+        pass
+    try:
+        return signal.Signals[value if value.startswith("SIG") else "SIG" + value]
+    except KeyError:
+        raise ValueError(f"{DEATH_SIGNAL_ENV}={value!r} is not a signal name or number") from None
+
+
+def _leave(code: int, message: str) -> NoReturn:
+    print(message, file=sys.stderr, flush=True)
+    os._exit(code)
+
+
+def die_with_launcher() -> None:
+    """If the launcher asked for it ($FLEET_PARENT_PID), get $FLEET_DEATH_SIGNAL (SIGKILL by default)
+    when the parent dies, and leave at once if it is already gone.
+
+    The order closes the race: a launcher that dies before the prctl call has already reparented this
+    process, so getppid() no longer names it; one that dies after it sends the signal. Runs once (the
+    variables are taken out of the environment, so nothing this node starts inherits them) and does
+    nothing when they are unset (a node started by hand). A node that cannot arrange this leaves with
+    exit code 2 rather than risk outliving its launcher."""
+    want = os.environ.pop(PARENT_PID_ENV, None)
+    sig_text = os.environ.pop(DEATH_SIGNAL_ENV, "SIGKILL")
+    if want is None:
+        return
+    try:
+        parent = int(want)
+    except ValueError:
+        _leave(2, f"error: {PARENT_PID_ENV}={want!r} is not a process id")
+    try:
+        sig = _death_signal(sig_text)
+    except ValueError as exc:
+        _leave(2, f"error: {exc}")
+    prctl = getattr(ctypes.CDLL(None, use_errno=True), "prctl", None)  # Linux only
+    if prctl is not None and prctl(PR_SET_PDEATHSIG, ctypes.c_ulong(sig)) != 0:
+        err = ctypes.get_errno()
+        _leave(2, f"error: prctl(PR_SET_PDEATHSIG, {sig.name}) failed: {os.strerror(err)}")
+    if os.getppid() != parent:
+        _leave(EXIT_PARENT_GONE, f"error: the launcher (pid {parent}) is gone (parent now pid {os.getppid()}); "
+                                 "leaving")
 
 
 def run_hub(a: argparse.Namespace) -> int:
@@ -22,6 +84,9 @@ def run_hub(a: argparse.Namespace) -> int:
 
 
 def add_node_parsers(sub: argparse._SubParsersAction) -> None:
+    # The earliest point a node started by the launcher reaches in this package: before the node
+    # modules (numpy, the numerics) are imported. A no-op in any other process.
+    die_with_launcher()
     from fleet import node as vessel
     from logging_tools import recorder
     from plant import node as plant

@@ -60,7 +60,13 @@ def _raise_exit(signum: int, _frame: object) -> None:
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions."""
+    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions.
+
+    A node started by the launcher also ties its life to the launcher's here (`die_with_launcher`;
+    a no-op if the node's entry point already did it, or if no launcher asked for it)."""
+    from launch.nodes import die_with_launcher
+
+    die_with_launcher()
     signal.signal(signal.SIGTERM, _raise_exit)
     signal.signal(signal.SIGINT, _raise_exit)
 
