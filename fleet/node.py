@@ -44,7 +44,7 @@ class VesselNode:
         # on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
         self.lock = threading.Lock()
         self.ended = threading.Event()
-        self.failed = False
+        self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
         self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
@@ -90,9 +90,13 @@ class VesselNode:
             try:
                 if not self.handle(sample):
                     self.ended.set()
+            except m.NonFiniteError as exc:  # the law blew up: say so as the plant does, send nothing
+                print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", flush=True)
+                self.failed = 3
+                self.ended.set()
             except Exception:  # noqa: BLE001 - a vessel that cannot answer must leave, not linger stale
                 traceback.print_exc()
-                self.failed = True
+                self.failed = 1
                 self.ended.set()
 
     def plant_gone(self) -> None:
@@ -126,4 +130,4 @@ def run_from_args(a: argparse.Namespace) -> int:
         finally:
             print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad}),
                   flush=True)
-    return 1 if node.failed else 0
+    return node.failed

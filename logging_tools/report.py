@@ -159,6 +159,7 @@ def summarize(data: RunData) -> dict:
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
            "messages": sum(data.counts.values()), "undecodable": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered}
+    out["completed"] = any(e.kind == "run_ended" for e in data.events)
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors)
@@ -253,6 +254,9 @@ def format_report(summary: dict) -> str:
         lines.append(f"link faults: dropped commands {lf['dropped']}, delayed commands {lf['delayed']}")
     if summary.get("undecodable"):
         lines.append(f"undecodable messages in the log: {summary['undecodable']}")
+    if not summary.get("completed", True):
+        lines.append(f"note: the run stopped at step {summary['steps']} before its end (diverged, killed or "
+                     "interrupted); the table covers what was recorded")
     if summary.get("recovered_from_truncated_file"):
         lines.append("note: the file had no footer (recorder killed?); this report covers its complete chunks")
     return "\n".join(lines)

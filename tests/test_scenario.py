@@ -183,3 +183,6 @@ def test_a_diverging_run_stops_with_a_clear_error_and_a_valid_file(tmp_path):
     (run,) = list(out.iterdir())
     with open(run / "run.mcap", "rb") as fh:
         assert make_reader(fh).get_summary().statistics.message_count > 0
+    rep = subprocess.run([sys.executable, "-m", "launch.cli", "report", str(run / "run.mcap")], capture_output=True,
+                         text=True, cwd=ROOT, timeout=60)
+    assert rep.returncode == 0 and "note: the run stopped at step" in rep.stdout and "before its end" in rep.stdout
