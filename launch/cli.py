@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
+from launch.zsession import positive_number
 
 
 def _summary_json(summary: dict) -> str:
@@ -116,16 +116,6 @@ def cmd_replay(a: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_number(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(x) and x > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return x
-
-
 def _positive_int(text: str) -> int:
     try:
         n = int(text)
@@ -144,9 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="runs", help="directory for run folders (default runs/)")
     r.add_argument("--engine", choices=["distributed", "inprocess"], default="distributed")
     r.add_argument("--mode", choices=["lockstep", "realtime"], default=None)
-    r.add_argument("--speed", type=_positive_number, default=None,
+    r.add_argument("--speed", type=positive_number, default=None,
                    help="realtime: simulated seconds per wall second")
-    r.add_argument("--duration", type=_positive_number, default=None, help="override the scenario's duration (s)")
+    r.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
     r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
     r.add_argument("--run-name", default=None, help="run name (default: <scenario>-<date>-<time>)")
     r.add_argument("--vessels-per-process", type=_positive_int, default=None,

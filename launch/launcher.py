@@ -100,7 +100,7 @@ class Fleet:
 
     def node_argv(self, role: str, *extra: str) -> list[str]:
         return [sys.executable, "-m", "launch.cli", role, "--connect", self.hub, "--run", self.run,
-                "--mode", self.node_mode, *extra]
+                "--node-mode", self.node_mode, *extra]
 
     def vessel_groups(self) -> list[list[int]]:
         ids, k = self.sc.ship_ids, max(1, self.vessels_per_process)

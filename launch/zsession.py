@@ -25,8 +25,22 @@ def add_node_arguments(ap) -> None:
     """What every node takes: the hub to connect to, the run, its Zenoh mode."""
     ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
-    ap.add_argument("--mode", choices=["client", "peer"], default="client",
+    ap.add_argument("--node-mode", choices=["client", "peer"], default="client",
                     help="client (through the hub; default across hosts) or peer (direct links)")
+
+
+def positive_number(text: str) -> float:
+    """argparse type: a finite number > 0 (a duration, a speed)."""
+    import argparse
+    import math
+
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return x
 
 
 def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,

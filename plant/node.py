@@ -26,8 +26,16 @@ from fleet.scenario import (
     load_scenario,
     parse_scenario,
     process_faults,
+    with_overrides,
 )
-from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, publisher
+from launch.zsession import (
+    add_node_arguments,
+    fetch_scenario,
+    install_signal_handlers,
+    node_session,
+    positive_number,
+    publisher,
+)
 from plant.core import PlantCore
 
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
@@ -345,6 +353,9 @@ class PlantNode:
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     add_node_arguments(ap)
     ap.add_argument("--scenario", default=None, help="scenario file; serve it on fleet/<run>/scenario")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"], default=None, help="override the scenario's timing")
+    ap.add_argument("--speed", type=positive_number, default=None, help="realtime: simulated s per wall s")
+    ap.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
     ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before step 0")
     ap.add_argument("--quiet", action="store_true")
 
@@ -352,7 +363,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def run_from_args(a: argparse.Namespace) -> int:
     install_signal_handlers()
     served = load_scenario(a.scenario) if a.scenario else None  # a bad file fails before any network
-    with node_session(a.connect, a.mode) as s:
+    if served is not None and (a.duration, a.mode, a.speed) != (None, None, None):
+        served = with_overrides(served[0], a.scenario, duration=a.duration, mode=a.mode, speed=a.speed)
+    elif served is None and (a.duration, a.mode, a.speed) != (None, None, None):
+        raise ValueError("--duration, --mode and --speed change the scenario the plant serves: give --scenario")
+    with node_session(a.connect, a.node_mode) as s:
         queryable = None
         key = m.Keys(a.run).scenario
         if served is not None:

@@ -130,7 +130,7 @@ def test_a_node_whose_launcher_is_gone_leaves_at_once(tmp_path, role, extra, sig
     mode with no hub it would otherwise wait for the scenario for 30 s."""
     port = free_port()
     argv = [sys.executable, "-m", "launch.cli", role, "--connect", f"tcp/127.0.0.1:{port}", "--run", "orphan",
-            "--mode", "peer", *extra]
+            "--node-mode", "peer", *extra]
     not_parent = os.getppid()  # alive, and not the node's parent (this process is)
     env = dict(os.environ, **{PARENT_PID_ENV: str(not_parent), DEATH_SIGNAL_ENV: sig})
     t0 = time.monotonic()
