@@ -27,7 +27,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -53,7 +52,7 @@ class ChunkedWriter:
         self._chunk_messages = 0
         self._chunk_start = 0
         self._chunk_end = 0
-        self._chunk_index: dict[int, list[tuple[int, int]]] = {}  # channel -> [(log time, offset)]
+        self._chunk_index: dict[int, list[int]] = {}  # channel -> [log time, offset, log time, offset, ...]
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
@@ -108,7 +107,8 @@ class ChunkedWriter:
         index = self._chunk_index.get(channel_id)
         if index is None:
             index = self._chunk_index[channel_id] = []
-        index.append((log_time, len(chunk)))
+        index.append(log_time)
+        index.append(len(chunk))
         chunk += _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time,
                                     publish_time)
         chunk += data
@@ -134,7 +134,9 @@ class ChunkedWriter:
         index_start = self._stream.tell()
         for cid, entries in self._chunk_index.items():
             index.message_index_offsets[cid] = index_start + self._records.count
-            MessageIndex(channel_id=cid, records=entries).write(self._records)
+            # a MessageIndex record (opcode, length, channel, entries' byte length, entries) in one pack
+            n = len(entries)
+            self._records.write(struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n, *entries))
         index.message_index_length = self._records.count
         self._flush()
         self._chunk_indexes.append(index)

@@ -197,6 +197,8 @@ class PlantNode:
         # Faults on the vessel -> plant link, in simulation time: a lost command never arrives (the
         # ship keeps its last command), a delayed one takes effect delay_ms of simulation time later.
         sid = cmd.ship
+        if sid in self.lost:  # a member marked lost keeps its lost-command policy until it rejoins
+            return
         loss = self._fault_window(CommandLossFault, sid)
         if loss is not None and self.loss_rng[loss[0]].random() < loss[1].probability:
             self.dropped_by_fault[sid] = self.dropped_by_fault.get(sid, 0) + 1
@@ -310,7 +312,8 @@ class PlantNode:
         got, answers = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
                                   wait_all)
         for cmd in got.values():
-            if cmd is not None:
+            # a member lost during this gather keeps its policy, not the command it sent just before
+            if cmd is not None and cmd.ship not in self.lost:
                 self.core.apply(cmd)
         self._land_in_flight(step)
         stale = sorted(self.live - set(got))

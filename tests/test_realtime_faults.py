@@ -1,0 +1,310 @@
+"""Faults in realtime mode: they land at simulation time (issue 5), the plant notices, the members
+come back, and the run still ends with a valid MCAP. Real processes, signals, Zenoh links."""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from fleetrun import ROOT, fleet, run_dir, summary
+from mcap.reader import make_reader
+
+from fleet import messages as m
+from fleet.metrics import leader_track
+from fleet.scenario import load_scenario, parse_scenario
+from launch.zsession import free_port, open_hub
+from logging_tools.mcap_io import read_run
+from plant.core import PlantCore
+from plant.model import rk4_step
+
+PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
+DT = 0.01
+
+
+def scenario(tmp_path, name: str, duration: float, faults: str, mode: str = "lockstep", speed: float = 1.0) -> str:
+    """The paper's case study, shortened, with these faults (and this timing mode in the file)."""
+    text = PAPER.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
+    text = text.replace('mode = "lockstep"', f'mode = "{mode}"\nspeed = {speed}')
+    text += "\n" + faults
+    parse_scenario(text)  # valid before it is run
+    f = tmp_path / f"{name}.toml"
+    f.write_text(text)
+    return str(f)
+
+
+def valid_mcap(path) -> dict[str, int]:
+    """Messages per topic from the file's summary: footer, index and statistics all there."""
+    with open(path, "rb") as fh:
+        summ = make_reader(fh).get_summary()
+    assert summ is not None and summ.statistics is not None
+    return {summ.channels[c].topic: n for c, n in summ.statistics.channel_message_counts.items()}
+
+
+def log_times(path, topic: str) -> dict[int, float]:
+    """Wall time (s) at which the recorder received each step's message on `topic`."""
+    out = {}
+    with open(path, "rb") as fh:
+        for _, _, msg in make_reader(fh).iter_messages(topics=[topic]):
+            out[m.decode("state", msg.data).step] = msg.log_time / 1e9
+    return out
+
+
+def one(events, kind: str, ship: int | None = None, /, **detail):
+    got = [e for e in events if e.kind == kind and (ship is None or e.ship == ship)
+           and all(isinstance(e.detail, dict) and e.detail.get(k) == v for k, v in detail.items())]
+    assert len(got) == 1, (kind, ship, detail, got)
+    return got[0]
+
+
+def first_after_gap(steps: np.ndarray) -> tuple[int, int]:
+    """(last step before the one gap in a ship's answers, first step after it)."""
+    gaps = np.nonzero(np.diff(steps) > 1)[0]
+    assert len(gaps) == 1, steps[gaps]
+    return int(steps[gaps[0]]), int(steps[gaps[0] + 1])
+
+
+def assert_rebuilt_on_rejoin(sc, s, step: int) -> None:
+    """A vessel (re)starting at `step`: leader from the plant's clock, collaborator by projection
+    (s~ = 0), disturbance estimate from zero (issue 5, 'Rejoining')."""
+    g = s.guidance
+    i = int(np.nonzero(g["step"] == step)[0][0])
+    assert g["varpi_1"][i] == pytest.approx(leader_track(sc, step + 1)[step], abs=1e-9)
+    assert list(g["b_hat"][i]) == [0.0, 0.0, 0.0]
+    assert abs(g["s_tilde"][i]) < 1e-6
+
+
+KILL_RESTART_LOSS = """
+[[faults]]
+kind = "kill"
+ship = 3
+t = 2.0
+
+[[faults]]
+kind = "restart"
+ship = 3
+t = 4.0
+
+[[faults]]
+kind = "command_loss"
+ship = 1
+t = 3.0
+duration = 2.0
+probability = 0.3
+seed = 7
+"""
+
+
+def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path):
+    f = scenario(tmp_path, "rtkill", 10.0, KILL_RESTART_LOSS)
+    fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
+          timeout=120)
+    d = run_dir(tmp_path / "runs")
+    mcap = d / "run.mcap"
+    counts = valid_mcap(mcap)
+    data = read_run(mcap)
+    sc = data.scenario
+    assert sc.timing.mode == "realtime"
+    s = summary(d)
+    assert s["steps"] == 1000 and s["plant"]["steps"] == 1000 and s["lost_messages"] == {}
+    assert counts["fleet/rtk/clock"] == 1001 and counts["fleet/rtk/stats"] == 1001
+    assert [st.step for st in data.stats] == list(range(1001))
+    ev = data.events
+
+    # Every fault is announced at the step of its simulation time (not merely "soon after").
+    kill = one(ev, "fault", 3, kind="kill")
+    restart = one(ev, "fault", 3, kind="restart")
+    loss = one(ev, "fault", 1, kind="command_loss")
+    assert (kill.t, kill.step, restart.t, restart.step, loss.t, loss.step) == (2.0, 200, 4.0, 400, 3.0, 300)
+    killed = one(ev, "fault_applied", 3, action="kill")
+    restarted = one(ev, "fault_applied", 3, action="restart")
+    assert (killed.step, restarted.step) == (200, 400)
+
+    # ... and carried out then, in wall time too: the launcher's SIGKILL lands within two steps of
+    # the moment the recorder got state 200 (measured: 2 ms; the restart 4 ms after state 400).
+    wall = log_times(mcap, "fleet/rtk/ship/1/state")
+    period = DT / sc.timing.speed
+    assert -period < killed.detail["wall"] - wall[200] < 2 * period
+    assert -period < restarted.detail["wall"] - wall[400] < 2 * period
+    # the clock kept its pace: the kill came 2 s of wall time after step 0
+    assert killed.detail["wall"] - wall[0] == pytest.approx(2.0, abs=0.1)
+
+    # Ship 3 stops answering within a step or two of the kill, is reported lost within 100 ms
+    # (issue 5's bound; measured 5 ms, the same step), and answers again only after the restart.
+    s3 = data.ships[3]
+    last, back = first_after_gap(s3.cmd_step)
+    assert 199 <= last <= 202
+    lost = one(ev, "member_lost", 3)
+    assert 2.0 <= lost.t <= 2.1 and lost.detail["step"] == lost.step == round(lost.t / DT)
+    assert lost.detail["wall"] - killed.detail["wall"] < 0.1
+    rejoined = one(ev, "member_rejoined", 3)
+    assert 4.0 <= rejoined.t < 8.0 and back >= 400  # python + zenoh start-up: measured 0.18 s
+    # the plant's step statistics say the same, step by step
+    assert [st.step for st in data.stats if 3 in st.lost] == list(range(lost.step, rejoined.step))
+    assert not any(3 in st.ships for st in data.stats if lost.step < st.step < back)
+    # answering again: every state from its first answer to the end of the run, nearly all in time
+    # (two cores shared with a starting Python process: a few late steps, as for ships 1 and 2)
+    assert list(s3.cmd_step[s3.cmd_step >= back]) == list(range(back, 1001))
+    after = [3 in st.ships for st in data.stats[max(back, rejoined.step):]]
+    assert sum(after) > 0.8 * len(after)
+    assert_rebuilt_on_rejoin(sc, s3, back)
+    assert [row["status"] for row in s["ships"]] == ["ok", "ok", f"lost at {lost.t:.2f} s, rejoined at "
+                                                                 f"{rejoined.t:.2f} s"]
+
+    # Command loss: the seeded draws over ship 1's commands in [3 s, 5 s). In realtime one command
+    # answers each step (within a few at the window's edges), so the count is the seed's count over
+    # about 200 draws; no other ship lost any.
+    assert list(s["link_faults"]["dropped"]) == ["1"] and s["link_faults"]["delayed"] == {}
+    rng = random.Random(7)
+    cumulative = np.cumsum([rng.random() < 0.3 for _ in range(220)])
+    in_window = int(np.sum((data.ships[1].cmd_step >= 300) & (data.ships[1].cmd_step < 500)))
+    assert 195 <= in_window <= 200
+    assert s["link_faults"]["dropped"]["1"] in set(cumulative[in_window - 6:in_window + 4].tolist())
+    # ships 1 and 2 answered every state
+    for sid in (1, 2):
+        assert list(data.ships[sid].cmd_step) == list(range(1001)), sid
+
+
+FREEZE = """
+[[faults]]
+kind = "freeze"
+ship = 2
+t = 2.0
+duration = 4.0
+"""
+
+
+def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
+    """At --speed 2 a fault's simulation time is half as much wall time: the freeze and the thaw,
+    4 s of simulation apart, come 2 s of wall time apart. The frozen member is marked stale every
+    step until its 1 s (wall) lease runs out, then lost, and it rejoins at the thaw."""
+    f = scenario(tmp_path, "rtfreeze", 10.0, FREEZE)
+    fleet("run", f, "--mode", "realtime", "--speed", "2", "--out", str(tmp_path / "runs"), "--quiet",
+          "--run-name", "rtf", timeout=120)
+    d = run_dir(tmp_path / "runs")
+    mcap = d / "run.mcap"
+    counts = valid_mcap(mcap)
+    data = read_run(mcap)
+    sc = data.scenario
+    assert (sc.timing.mode, sc.timing.speed) == ("realtime", 2.0)
+    s = summary(d)
+    assert s["steps"] == 1000 and counts["fleet/rtf/stats"] == 1001 and s["lost_messages"] == {}
+    assert 4.5 < s["plant"]["wall_s"] < 6.5  # 10 s of simulation at twice real time
+    ev = data.events
+    freeze = one(ev, "fault", 2, kind="freeze")
+    thaw = one(ev, "fault", 2, kind="thaw")
+    assert (freeze.t, freeze.step, thaw.t, thaw.step) == (2.0, 200, 6.0, 600)
+    froze = one(ev, "fault_applied", 2, action="freeze")
+    thawed = one(ev, "fault_applied", 2, action="thaw")
+    assert thawed.detail["wall"] - froze.detail["wall"] == pytest.approx(2.0, abs=0.1)
+    wall = log_times(mcap, "fleet/rtf/ship/1/state")
+    period = DT / sc.timing.speed
+    # the SIGSTOP lands within a few 5 ms steps of state 200 (the launcher polls every 5 ms)
+    assert -period < froze.detail["wall"] - wall[200] < 4 * period
+
+    lost = one(ev, "member_lost", 2)
+    # "about a second" of wall time (the lease; measured 1.0 s) is about 2 s of simulation here
+    assert 0.3 < lost.detail["wall"] - froze.detail["wall"] < 2.0
+    assert 2.6 < lost.t < 6.0
+    rejoined = one(ev, "member_rejoined", 2)
+    assert 6.0 <= rejoined.t < 8.0
+    # stale at every step from the freeze to the loss, and never while lost
+    stale2 = sorted(e.step for e in ev if e.kind == "stale" and e.ship == 2)
+    assert set(range(203, lost.step)) <= set(stale2)
+    assert not [k for k in stale2 if lost.step <= k < rejoined.step]
+    assert [st.step for st in data.stats if 2 in st.lost] == list(range(lost.step, rejoined.step))
+    # no answers from the frozen process; after the thaw it re-initialises on the gap and carries on
+    s2 = data.ships[2]
+    last, back = first_after_gap(s2.cmd_step)
+    assert 199 <= last <= 203 and back >= 600
+    assert_rebuilt_on_rejoin(sc, s2, back)
+    assert list(s2.cmd_step[s2.cmd_step >= back]) == list(range(back, 1001))
+    for sid in (1, 3):
+        assert list(data.ships[sid].cmd_step) == list(range(1001)), sid
+
+
+# -- the lost-command policy in realtime, with a vessel played by this test -------------------------
+
+class HeldThrust(AssertionError):
+    """The plant kept applying a lost member's last command instead of its lost-command policy."""
+
+
+L_STEP = 100  # the step whose answer is the lost vessel's last word
+
+
+def test_realtime_lost_member_gets_zero_thrust_even_if_its_last_command_came_that_step(tmp_path):
+    """The plant node as a real process in realtime (half speed: 20 ms per step); this test is the
+    hub and the three vessels. Vessel 3 answers state L_STEP with a strong surge command, then its
+    liveliness token vanishes 2 ms later (a kill). From then on, with lost_command = 'zero', ship 3
+    must drift with zero thrust: each recorded state follows from the one before by the plant's own
+    RK4 with tau = 0."""
+    f = scenario(tmp_path, "rtzero", 3.0, "", mode="realtime", speed=0.5)
+    sc, _ = load_scenario(f)
+    assert sc.timing.mode == "realtime" and sc.lost_command == "zero"
+    run = f"rtzero{os.getpid()}"
+    keys = m.Keys(run)
+    hub_ep = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_hub(hub_ep)
+    states: dict[int, dict[int, m.ShipState]] = {1: {}, 2: {}, 3: {}}
+    events: list[m.Event] = []
+    surge = (3.0, 0.0, 0.0)
+    gone = threading.Event()
+    plant = None
+    try:
+        tokens = {i: hub.liveliness().declare_token(keys.alive("vessel", i)) for i in (1, 2, 3)}
+
+        def on_state(sample: zenoh.Sample) -> None:
+            st = m.decode("state", sample.payload.to_bytes())
+            states[st.ship][st.step] = st
+            if st.ship == 3 and gone.is_set():
+                return  # a dead vessel says nothing more
+            tau = surge if (st.ship == 3 and st.step == L_STEP) else (0.0, 0.0, 0.0)
+            hub.put(keys.cmd(st.ship), m.encode(m.Command(m.SCHEMA_VERSION, st.ship, st.step, st.t, tau)))
+            if st.ship == 3 and st.step == L_STEP:
+                time.sleep(0.002)
+                tokens[3].undeclare()
+                gone.set()
+
+        subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
+                hub.declare_subscriber(keys.events,
+                                       lambda smp: events.append(m.decode("events", smp.payload.to_bytes())))]
+        plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", hub_ep, "--run", run,
+                                  "--scenario", f, "--no-recorder", "--quiet"], cwd=ROOT,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out, _ = plant.communicate(timeout=60)
+        assert plant.returncode == 0, out
+        time.sleep(0.2)
+        _ = subs
+    finally:
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+            plant.wait()
+        hub.close()
+    assert gone.is_set() and len(states[3]) == sc.steps + 1
+    lost = [e for e in events if e.kind == "member_lost"]
+    assert [(e.ship, e.step) for e in lost] == [(3, L_STEP)], lost  # lost in the step it last answered
+    core = PlantCore(sc)
+
+    def next_state(st: m.ShipState, tau) -> np.ndarray:
+        x = np.array([[*st.eta, *st.nu]])
+        return rk4_step(core.model, x, np.array([tau], dtype=float), core.b, sc.timing.dt)[0]
+
+    for k in range(L_STEP + 1, sc.steps):
+        got = np.array([*states[3][k + 1].eta, *states[3][k + 1].nu])
+        if np.array_equal(got, next_state(states[3][k], (0.0, 0.0, 0.0))):
+            continue
+        if np.array_equal(got, next_state(states[3][k], surge)):
+            raise HeldThrust(f"step {k}: ship 3, lost at step {L_STEP}, still gets its last command's "
+                             f"tau = {surge} (lost_command = 'zero')")
+        raise AssertionError(f"step {k}: ship 3's state follows neither zero thrust nor its last command")
+    # ships 1 and 2, never lost, got zero thrust from their (played) vessels all along: a sanity check
+    # that the recorded states are the plant's RK4 of what it was sent
+    for k in range(0, sc.steps, 37):
+        assert np.array_equal(np.array([*states[1][k + 1].eta, *states[1][k + 1].nu]),
+                              next_state(states[1][k], (0.0, 0.0, 0.0)))
