@@ -5,9 +5,33 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
+import zenoh
+
+from fleet import messages as m
+from launch.zsession import free_port, make_config
+
 ROOT = Path(__file__).resolve().parent.parent
+PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
+
+
+def paper_scenario(tmp_path: Path, duration: float, faults: str = "", name: str = "faulty", base: str = PAPER,
+                   mode: str | None = None, speed: float | None = None) -> str:
+    """The paper's case study (or `base`), shortened, renamed, with these faults and this timing mode
+    in the file; checked valid before any test runs it. Returns the file's path."""
+    from fleet.scenario import parse_scenario
+
+    text = base.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
+    if mode is not None:
+        text = text.replace('mode = "lockstep"', f'mode = "{mode}"' + (f"\nspeed = {speed}" if speed else ""))
+    text += "\n" + faults
+    parse_scenario(text)
+    f = tmp_path / f"{name}.toml"
+    f.write_text(text)
+    return str(f)
 
 
 def fleet(*args: str, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
@@ -57,3 +81,38 @@ def node_counts(d: Path) -> dict[str, dict]:
                 c = json.loads(line[len("COUNTS "):])
                 out[c["node"]] = c
     return out
+
+
+def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[zenoh.Session, Callable[[], int]], None],
+                          timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """`fleet run ARGS` with its hub on a known port; `act(session, clock_step)` runs in a separate
+    client session of this test while the fleet runs. Returns once the run has ended."""
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    argv = [sys.executable, "-m", "launch.cli", "run", *args, "--out", str(out), "--quiet", "--listen", hub,
+            "--run-name", run]
+    p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        session = None
+        for _ in range(300):  # a client fails at once while the hub is not up yet
+            try:
+                session = zenoh.open(make_config("client", connect=[hub]))
+                break
+            except zenoh.ZError:
+                time.sleep(0.1)
+        assert session is not None, "the hub never came up"
+        clock = {"step": -1}
+
+        def on_clock(sample: zenoh.Sample) -> None:
+            clock["step"] = max(clock["step"], m.decode("clock", sample.payload.to_bytes()).step)
+
+        with session as s:
+            sub = s.declare_subscriber(m.Keys(run).clock, on_clock)
+            act(s, lambda: clock["step"])
+            sub.undeclare()
+        stdout, stderr = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, f"{stdout}\n{stderr}"
+    return subprocess.CompletedProcess(argv, p.returncode, stdout, stderr)

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 import tomllib
 from collections.abc import Callable
@@ -15,7 +13,16 @@ import jsonschema
 import msgspec
 import pytest
 import zenoh
-from fleetrun import ROOT, assert_same_bytes, inprocess_bytes, node_counts, run_dir, summary
+from fleetrun import (
+    ROOT,
+    assert_same_bytes,
+    inprocess_bytes,
+    node_counts,
+    paper_scenario,
+    run_dir,
+    run_with_side_session,
+    summary,
+)
 from mcap.reader import make_reader
 
 from fleet import messages as m
@@ -27,57 +34,11 @@ from fleet.scenario import (
     RestartFault,
     ThrustLimitFault,
     load_scenario,
-    parse_scenario,
     process_faults,
 )
-from launch.zsession import BLOCK, free_port, make_config
+from launch.zsession import BLOCK
 
-PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
-
-
-def paper_with(tmp_path, name: str, duration: float, faults: str) -> str:
-    text = PAPER.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
-    text += "\n" + faults
-    parse_scenario(text)  # valid before it is run
-    f = tmp_path / f"{name}.toml"
-    f.write_text(text)
-    return str(f)
-
-
-def run_with_side_session(args: list[str], out, run: str, act: Callable[[zenoh.Session, Callable[[], int]], None],
-                          timeout: float = 120.0) -> subprocess.CompletedProcess:
-    """`fleet run ARGS` with its hub on a known port; `act(session, clock_step)` runs in a separate
-    client session of this test while the fleet runs. Returns once the run has ended."""
-    hub = f"tcp/127.0.0.1:{free_port()}"
-    argv = [sys.executable, "-m", "launch.cli", "run", *args, "--out", str(out), "--quiet", "--listen", hub,
-            "--run-name", run]
-    p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        session = None
-        for _ in range(300):  # a client fails at once while the hub is not up yet
-            try:
-                session = zenoh.open(make_config("client", connect=[hub]))
-                break
-            except zenoh.ZError:
-                time.sleep(0.1)
-        assert session is not None, "the hub never came up"
-        clock = {"step": -1}
-
-        def on_clock(sample: zenoh.Sample) -> None:
-            clock["step"] = max(clock["step"], m.decode("clock", sample.payload.to_bytes()).step)
-
-        with session as s:
-            sub = s.declare_subscriber(m.Keys(run).clock, on_clock)
-            act(s, lambda: clock["step"])
-            sub.undeclare()
-        stdout, stderr = p.communicate(timeout=timeout)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode == 0, f"{stdout}\n{stderr}"
-    return subprocess.CompletedProcess(argv, p.returncode, stdout, stderr)
 
 
 def wait_for_step(clock_step: Callable[[], int], step: int, timeout: float = 60.0) -> int:
@@ -219,7 +180,7 @@ def _schema_name_for(topic: str) -> str:
 def test_every_message_of_a_faulty_run_validates_against_its_channel_schema(tmp_path, mode):
     run = f"schema{mode}{os.getpid()}"
     keys = m.Keys(run)
-    f = paper_with(tmp_path, "schemas", 8.0, SCHEMA_FAULTS)
+    f = paper_scenario(tmp_path, 8.0, SCHEMA_FAULTS, name="schemas")
 
     def inject(s: zenoh.Session, clock_step: Callable[[], int]) -> None:
         wait_for_step(clock_step, 50)

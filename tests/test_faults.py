@@ -3,32 +3,30 @@ bad messages. Real processes, signals and Zenoh links."""
 
 import json
 import random
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary
+from fleetrun import (
+    PAPER,
+    ROOT,
+    assert_same_bytes,
+    fleet,
+    inprocess_bytes,
+    paper_scenario,
+    run_dir,
+    run_with_side_session,
+    summary,
+)
 from mcap.reader import make_reader
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
 from fleet.scenario import parse_scenario
 from launch.inprocess import run_inprocess
-from launch.zsession import free_port, make_config
 from logging_tools.mcap_io import read_run
 
-PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
-
-
-def scenario(tmp_path, duration: float, faults: str, name: str = "faulty", base: str = PAPER) -> str:
-    text = base.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
-    text += "\n" + faults
-    parse_scenario(text)  # valid before we run it
-    f = tmp_path / f"{name}.toml"
-    f.write_text(text)
-    return str(f)
+scenario = paper_scenario
 
 
 @pytest.fixture(scope="module")
@@ -183,35 +181,19 @@ BAD_MESSAGES = {
 
 
 def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper):
-    port = free_port()
-    hub = f"tcp/127.0.0.1:{port}"
     f = scenario(tmp_path, 30.0, "")
-    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"), "--quiet",
-                          "--listen", hub, "--run-name", "bad"], cwd=ROOT, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    steps: list[int] = []
-    try:
-        for _ in range(300):  # a client fails at once while the hub is not up yet
-            try:
-                session = zenoh.open(make_config("client", connect=[hub]))
-                break
-            except zenoh.ZError:
-                time.sleep(0.1)
-        with session as s:
-            deadline = time.monotonic() + 60
-            sub = s.declare_subscriber("fleet/bad/clock", lambda smp: steps.append(len(steps)))
-            while len(steps) < 200 and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert steps, "the run never started"
-            for _, (ship, payload) in BAD_MESSAGES.items():
-                s.put(f"fleet/bad/ship/{ship}/cmd", payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.2)
-            sub.undeclare()
-        out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0, err  # the plant lived
+
+    def inject(s: zenoh.Session, clock_step) -> None:
+        deadline = time.monotonic() + 60
+        while clock_step() < 200:
+            assert time.monotonic() < deadline, "the run never got to step 200"
+            time.sleep(0.01)
+        for _, (ship, payload) in BAD_MESSAGES.items():
+            s.put(f"fleet/bad/ship/{ship}/cmd", payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.2)
+
+    p = run_with_side_session([f], tmp_path / "runs", "bad", inject)  # asserts the plant lived (exit 0)
+    out = p.stdout
     d = run_dir(tmp_path / "runs")
     s = summary(d)
     assert s["bad_messages"] == {k: 1 for k in BAD_MESSAGES}

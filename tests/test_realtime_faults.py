@@ -13,30 +13,18 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from fleetrun import ROOT, fleet, run_dir, summary
+from fleetrun import ROOT, fleet, paper_scenario, run_dir, summary
 from mcap.reader import make_reader
 
 from fleet import messages as m
 from fleet.metrics import leader_track
-from fleet.scenario import load_scenario, parse_scenario
+from fleet.scenario import load_scenario
 from launch.zsession import free_port, open_hub
 from logging_tools.mcap_io import read_run
 from plant.core import PlantCore
 from plant.model import rk4_step
 
-PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 DT = 0.01
-
-
-def scenario(tmp_path, name: str, duration: float, faults: str, mode: str = "lockstep", speed: float = 1.0) -> str:
-    """The paper's case study, shortened, with these faults (and this timing mode in the file)."""
-    text = PAPER.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
-    text = text.replace('mode = "lockstep"', f'mode = "{mode}"\nspeed = {speed}')
-    text += "\n" + faults
-    parse_scenario(text)  # valid before it is run
-    f = tmp_path / f"{name}.toml"
-    f.write_text(text)
-    return str(f)
 
 
 def valid_mcap(path) -> dict[str, int]:
@@ -102,7 +90,7 @@ seed = 7
 
 
 def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path):
-    f = scenario(tmp_path, "rtkill", 10.0, KILL_RESTART_LOSS)
+    f = paper_scenario(tmp_path, 10.0, name="rtkill", faults=KILL_RESTART_LOSS)
     fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
           timeout=120)
     d = run_dir(tmp_path / "runs")
@@ -184,7 +172,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     """At --speed 2 a fault's simulation time is half as much wall time: the freeze and the thaw,
     4 s of simulation apart, come 2 s of wall time apart. The frozen member is marked stale every
     step until its 1 s (wall) lease runs out, then lost, and it rejoins at the thaw."""
-    f = scenario(tmp_path, "rtfreeze", 10.0, FREEZE)
+    f = paper_scenario(tmp_path, 10.0, name="rtfreeze", faults=FREEZE)
     fleet("run", f, "--mode", "realtime", "--speed", "2", "--out", str(tmp_path / "runs"), "--quiet",
           "--run-name", "rtf", timeout=120)
     d = run_dir(tmp_path / "runs")
@@ -244,7 +232,7 @@ def test_realtime_lost_member_gets_zero_thrust_even_if_its_last_command_came_tha
     liveliness token vanishes 2 ms later (a kill). From then on, with lost_command = 'zero', ship 3
     must drift with zero thrust: each recorded state follows from the one before by the plant's own
     RK4 with tau = 0."""
-    f = scenario(tmp_path, "rtzero", 3.0, "", mode="realtime", speed=0.5)
+    f = paper_scenario(tmp_path, 3.0, name="rtzero", faults="", mode="realtime", speed=0.5)
     sc, _ = load_scenario(f)
     assert sc.timing.mode == "realtime" and sc.lost_command == "zero"
     run = f"rtzero{os.getpid()}"
