@@ -91,8 +91,8 @@ def main() -> None:
         ("case study 200 s, in-process engine + MCAP", f"{t_engine:8.2f} s  ({200 / t_engine:5.1f}x real time)"),
         ("engine overhead over bare step functions", f"{t_msgs / t_bare:8.2f}x  (goal < 1.5x)"),
         ("engine + MCAP recording over bare step functions", f"{t_engine / t_bare:8.2f}x"),
-        ("100 ships, in-process engine + MCAP", f"{sim100 / t_e100:8.2f}x real time"),
-        ("100 ships, law vectorized across ships", f"{sim100 / t_v100:8.2f}x real time  (goal >= 10x)"),
+        ("100 ships, in-process engine + MCAP (goal >= 10x)", f"{sim100 / t_e100:8.2f}x real time"),
+        ("100 ships, law vectorized across ships, numerics only", f"{sim100 / t_v100:8.2f}x real time"),
         ("vectorized / engine speed-up at 100 ships", f"{t_e100 / t_v100:8.2f}x"),
     ])
 
