@@ -198,8 +198,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
 
             live = start_live_view(sc, run, getattr(a, "rerun_save", None))
             if live is not None:
-                subs.append(session.declare_subscriber(f"{keys.root}/ship/*/state",
-                                                       lambda smp: live.on_state(smp.payload.to_bytes())))
+                subs.extend(live.subscribe(session, run))  # states, guidance, commands, events
         for c in fleet.children.values():
             c.start(ROOT)
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
@@ -241,15 +240,15 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 prog.update(fleet.clock_step)
             time.sleep(0.005)
         _ = (q_scenario, subs)
-        if live is not None:
-            live.rec.flush()
-            live.rec.disconnect()
     except _RunFailed:
         pass  # rc says how (1, or 3 if the plant's simulation diverged)
     except KeyboardInterrupt:
         interrupted = True
         rc = 130
         print("\ninterrupted: stopping the fleet", file=sys.stderr)
+    finally:
+        if locals().get("live") is not None:
+            live.close()  # what the view got so far, whatever ended the run
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted)
 
 

@@ -1,67 +1,282 @@
-"""Live view: the ships on the map and their formation errors, streamed to Rerun while a run goes.
+"""Live view: the replay's layout, streamed to Rerun while a run goes.
 
-Fed with state samples as they arrive (from the launcher's hub session); throttled to a few frames
-per simulated second so it never slows the fleet. Uses the same map layout as the replay.
+Fed with the fleet's messages as they arrive (`on_sample(key, payload)`, or `on_state` etc. by
+kind), throttled to LIVE_RATE_HZ rows per simulated second so it never slows the fleet. Every layer
+is computed by the replay's own functions (`logging_tools.replay`) on the rows that arrived and sent
+with the replay's `send_layers`, in blocks at most FLUSH_S wall seconds old; the entity layout,
+colours and blueprint are the replay's. What the live data cannot give: the whole-run track (static,
+drawn by the replay only; the trail is here) and the path's extent (estimated from the scenario
+instead of from where the collaborators went).
+
+Layers and the messages they need: map hull, position, trail, slot, leader and the formation error
+from states; s~, e~, omega~, z_psi, |z_nu|, log10 V, b_hat, collaborator, mediator and desired
+velocity from guidance (mediator and arrow also need the state of the same step; a guidance row
+that comes first waits for it); tau from commands; the text log from events. `subscribe(session,
+run)` declares the subscribers for all of them on a Zenoh session (the launcher's hub session).
+`close()` (or `rec.flush()` / `rec.disconnect()` on the view's `rec`) waits a moment for the run's
+last rows, which the subscribers' threads may still be taking in, then sends everything.
 """
 
 from __future__ import annotations
 
+import math
 import threading
+from collections import deque
 
 import msgspec
 import numpy as np
 
 from fleet import messages as m
-from fleet.metrics import formation_error
+from fleet.law import leader_step
 from fleet.scenario import Scenario
-from logging_tools.replay import blueprint, colour, hull_world, to_map
+from logging_tools.replay import (
+    APP_ID,
+    TRAIL_POINTS,
+    TRAIL_S,
+    Layer,
+    blueprint,
+    colour,
+    event_layers,
+    formation_layer,
+    guidance_map_layers,
+    guidance_series_layers,
+    leader_layer,
+    log_event_style,
+    log_path,
+    log_ship_styles,
+    map_layers,
+    merge_layers,
+    send_layers,
+    thrust_layer,
+    true_disturbance,
+)
 
 LIVE_RATE_HZ = 5.0
+FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
+LIVE_KINDS = ("state", "guidance", "cmd", "events")
+
+
+def _guidance_arrays(g: m.Guidance) -> dict[str, np.ndarray]:
+    """One guidance message as the one-row arrays `read_run` gives for a whole series."""
+    out = {"step": np.array([g.step]), "t": np.array([g.t])}
+    for name in m.Guidance.__struct_fields__:
+        if name not in ("version", "ship", "step", "t"):
+            out[name] = np.array([getattr(g, name)], dtype=float)
+    return out
+
+
+class _Stream:
+    """The view's recording stream as callers hold it (`view.rec`): `flush()` and `disconnect()` go
+    through the view, so they first wait for the run's last rows and send what is pending."""
+
+    def __init__(self, view: LiveView, rec):
+        self._view, self._rec = view, rec
+
+    def flush(self) -> None:
+        self._view.flush()
+
+    def disconnect(self) -> None:
+        self._view.close()
+
+    def __getattr__(self, name: str):
+        return getattr(self._rec, name)
 
 
 class LiveView:
     def __init__(self, rec, sc: Scenario):
         import rerun as rr
 
-        self.rr, self.rec, self.sc = rr, rec, sc
-        self.every = max(1, int(round(1.0 / (LIVE_RATE_HZ * sc.timing.dt))))
+        self.rr, self.stream, self.sc = rr, rec, sc
+        self.rec = _Stream(self, rec)
+        dt = sc.timing.dt
+        self.every = max(1, int(round(1.0 / (LIVE_RATE_HZ * dt))))
+        self.gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
+        # states kept for trails, mediators and arrows: only the steps those can ask for
+        self.keep = math.gcd(self.every, self.gap)
+        keep_n = self.gap * TRAIL_POINTS // self.keep + 2 * self.every // self.keep + 2
         self.lock = threading.Lock()
-        self.leader = [float(sc.leader.varpi0)]  # varpi_1 by step, grown as the run goes
+        self.arrived = threading.Condition(self.lock)  # notified as messages are taken in
+        self.path = sc.build_path()
         self.ctl = sc.controller_of(sc.ship_ids[0])
-        path = sc.build_path()
-        w = np.linspace(sc.leader.varpi0 - 20, sc.leader.varpi0 + sc.leader.speed * sc.timing.duration * 1.5 + 20, 2000)
-        j = path.jet(w)
-        rec.log("/map/path", rr.LineStrips2D([to_map(j.x, j.y)], colors=[(150, 150, 150)], radii=0.05), static=True)
+        self.leader = [float(sc.leader.varpi0)]  # varpi_1 by step, grown as the run goes
+        self.leader_logged = -1
+        self.index = {sid: i for i, sid in enumerate(sc.ship_ids)}
+        self.hist: dict[int, deque] = {sid: deque(maxlen=keep_n) for sid in sc.ship_ids}
+        self.waiting: dict[int, list] = {sid: [] for sid in sc.ship_ids}  # guidance rows before their state
+        self.last: dict[str, dict[int, int]] = {k: {} for k in ("state", "guidance", "cmd")}  # newest step seen
+        self.events: list[m.Event] = []
+        self.pending: list[Layer] = []  # layers not sent yet
+        self.closed = False
+        w0 = sc.leader.varpi0
+        log_path(rec, rr, self.path, w0 - 20, w0 + sc.leader.speed * sc.timing.duration * 1.5 + 20)
         for i, sid in enumerate(sc.ship_ids):
-            rec.log(f"/errors/formation/ship{sid}", rr.SeriesLines(colors=[colour(i)], names=[f"ship{sid}"]),
-                    static=True)
+            log_ship_styles(rec, rr, sid, colour(i))
+        log_event_style(rec, rr)
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_loop, name="live-view-flush", daemon=True)
+        self._flusher.start()
 
-    def _leader_at(self, step: int) -> np.ndarray:
-        from fleet.law import leader_step
+    def subscribe(self, session, run: str) -> list:
+        """Subscribers feeding this view every kind it draws (keep them alive while the run goes)."""
+        keys = m.Keys(run)
+        subs = []
+        for key in [f"{keys.root}/ship/*/{k}" for k in LIVE_KINDS if k != "events"] + [keys.events]:
+            subs.append(session.declare_subscriber(key, lambda smp: self.on_sample(str(smp.key_expr),
+                                                                                  smp.payload.to_bytes())))
+        return subs
 
+    # -- sending -----------------------------------------------------------------------------------
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(FLUSH_S):
+            with self.lock:
+                self._send_pending()
+
+    def _send_pending(self) -> None:
+        """Send what arrived as one block per entity (the caller holds the lock)."""
+        if self.pending and not self.closed:
+            layers, self.pending = merge_layers(self.pending), []
+            send_layers(self.stream, self.rr, layers)
+
+    def _emit(self, layers: list[Layer], step: int) -> None:
+        self.pending += layers
+        if step >= self.sc.steps:  # the run's last rows: do not wait for the next block
+            self._send_pending()
+
+    def _complete(self) -> bool:
+        """Every ship's last step is in, of every kind this view has been fed."""
+        return all(all(last.get(sid, -1) >= self.sc.steps for sid in self.index)
+                   for last in self.last.values() if last)
+
+    def flush(self, wait_s: float = 1.0) -> None:
+        """Send everything; first wait (up to wait_s) for the run's last rows still on their way (the
+        subscribers' threads may lag the run's end)."""
+        with self.arrived:
+            self.arrived.wait_for(self._complete, timeout=wait_s)
+            for sid, rows in self.waiting.items():  # guidance whose state never came: no mediator
+                if rows:
+                    self.pending += self._guidance_map(sid, rows)
+                    self.waiting[sid] = []
+            self._send_pending()
+        self.stream.flush()
+
+    def close(self, wait_s: float = 1.0) -> None:
+        """Send everything and close the stream (a viewer's connection or the .rrd file)."""
+        if self.closed:
+            return
+        self._stop.set()
+        self._flusher.join()
+        self.flush(wait_s)
+        with self.lock:
+            self.closed = True
+        self.stream.disconnect()
+
+    # -- taking messages in -------------------------------------------------------------------------
+    def _leader_at(self, step: int) -> float:
         while len(self.leader) <= step:
             self.leader.append(leader_step(self.ctl, self.leader[-1]))
-        return np.asarray(self.leader)
+        return self.leader[step]
+
+    def _hist_arrays(self, sid: int) -> tuple[np.ndarray, np.ndarray]:
+        h = self.hist[sid]
+        return np.array([s for s, _ in h], dtype=np.int64), np.array([e for _, e in h], dtype=float).reshape(-1, 3)
+
+    def on_sample(self, key: str, data: bytes) -> None:
+        """Any fleet message by its key expression; other keys are ignored."""
+        kind = m.kind_of_key(key)
+        if kind == "state":
+            self.on_state(data)
+        elif kind == "guidance":
+            self.on_guidance(data)
+        elif kind == "cmd":
+            self.on_cmd(data)
+        elif kind == "events":
+            self.on_event(data)
+
+    def _decode(self, kind: str, data: bytes):
+        """The decoded message if it is one of this run's ships' (or an event), else None."""
+        try:
+            msg = m.decode(kind, data)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return None
+        return msg if kind == "events" or msg.ship in self.index else None
+
+    def _taken(self, kind: str, msg: m.ShipState | m.Guidance | m.Command) -> None:
+        """Note a message as drawn (the caller holds the lock): `flush` waits for the last steps."""
+        last = self.last[kind]
+        last[msg.ship] = max(last.get(msg.ship, -1), msg.step)
+        self.arrived.notify_all()
 
     def on_state(self, data: bytes) -> None:
-        try:
-            st = m.decode("state", data)
-        except (msgspec.DecodeError, msgspec.ValidationError):
+        st = self._decode("state", data)
+        if st is not None:
+            with self.lock:
+                self._state(st)
+                self._taken("state", st)
+
+    def on_guidance(self, data: bytes) -> None:
+        g = self._decode("guidance", data)
+        if g is not None:
+            with self.lock:
+                self._guidance(g)
+                self._taken("guidance", g)
+
+    def on_cmd(self, data: bytes) -> None:
+        c = self._decode("cmd", data)
+        if c is not None:
+            with self.lock:
+                if c.step % self.every == 0:
+                    self._emit([thrust_layer(c.ship, np.array([c.step]), np.array([c.t]), np.array([c.tau]))],
+                               c.step)
+                self._taken("cmd", c)
+
+    def on_event(self, data: bytes) -> None:
+        e = self._decode("events", data)
+        if e is not None:
+            with self.lock:
+                self.events.append(e)
+                self._emit(event_layers([e], self.sc.timing.dt), self.sc.steps if e.kind == "run_ended" else -1)
+
+    def _state(self, st: m.ShipState) -> None:
+        sc, sid = self.sc, st.ship
+        h = self.hist[sid]
+        if st.step % self.keep or (h and st.step <= h[-1][0]):  # every is a multiple of keep
             return
-        if st.step % self.every or st.ship not in self.sc.ship_ids:
+        h.append((st.step, st.eta))
+        if st.step % self.every:
             return
-        rr = self.rr
-        with self.lock:
-            leader = self._leader_at(st.step)
-            i = self.sc.ship_ids.index(st.ship)
-            eta = np.array([st.eta])
-            err = formation_error(self.sc, st.ship, np.array([st.step]), eta, leader)[0]
-            self.rec.set_time("sim_time", duration=st.t)
-            self.rec.set_time("step", sequence=st.step)
-            self.rec.log(f"/map/ship{st.ship}/hull", rr.LineStrips2D(hull_world(eta), colors=[colour(i)]))
-            self.rec.log(f"/map/ship{st.ship}/position", rr.Points2D(to_map(eta[:, 0], eta[:, 1]), colors=[colour(i)],
-                                                                     radii=0.08))
-            self.rec.log(f"/errors/formation/ship{st.ship}", rr.Scalars(err))
+        w1 = np.array([self._leader_at(st.step)])
+        steps, t, eta = np.array([st.step]), np.array([st.t]), np.array([st.eta])
+        layers = []
+        if st.step > self.leader_logged:
+            self.leader_logged = st.step
+            layers.append(leader_layer(self.path, steps, t, w1))
+        hs, he = self._hist_arrays(sid)
+        layers.append(formation_layer(sc, sid, steps, t, eta, w1))
+        layers += map_layers(sc, self.path, sid, colour(self.index[sid]), steps, t, eta, w1, hs, he, self.gap)
+        # guidance rows that came before their state (another subscriber's thread): drawn now
+        ready = [gd for gd in self.waiting[sid] if gd["step"][0] <= st.step]
+        if ready:
+            self.waiting[sid] = [gd for gd in self.waiting[sid] if gd["step"][0] > st.step]
+            layers += self._guidance_map(sid, ready)
+        self._emit(layers, st.step)
+
+    def _guidance(self, g: m.Guidance) -> None:
+        if g.step % self.every:
+            return
+        sc, sid = self.sc, g.ship
+        gd = _guidance_arrays(g)
+        layers = guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
+        h = self.hist[sid]
+        if h and h[-1][0] >= g.step:  # the state of this step is in (the mediator and arrow need it)
+            layers += self._guidance_map(sid, [gd])
+        else:
+            self.waiting[sid].append(gd)
+        self._emit(layers, g.step)
+
+    def _guidance_map(self, sid: int, rows: list[dict[str, np.ndarray]]) -> list[Layer]:
+        gd = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+        hs, he = self._hist_arrays(sid)
+        return guidance_map_layers(self.sc, self.path, sid, colour(self.index[sid]), gd, hs, he)
 
 
 def start_live_view(sc: Scenario, run: str, save: str | None = None):
@@ -72,7 +287,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None):
 
     import rerun as rr
 
-    rec = rr.RecordingStream("fleetsim", recording_id=f"{run}-live")
+    rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     if save:
         rec.save(save, default_blueprint=blueprint())
     else:

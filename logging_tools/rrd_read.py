@@ -1,4 +1,5 @@
-"""Read a Rerun .rrd back with Rerun's own API (no viewer): per-entity component arrays by step."""
+"""Read a Rerun .rrd back with Rerun's own API (no viewer): per-entity component arrays by step,
+static components, packed colours."""
 
 from __future__ import annotations
 
@@ -41,3 +42,73 @@ def entity_paths(path: str | Path) -> set[str]:
     from rerun.chunk import RrdReader
 
     return {c.entity_path for c in RrdReader(str(path)).stream().to_chunks()}
+
+
+def read_static(path: str | Path, entity: str, component: str) -> np.ndarray:
+    """The static value of one component of one entity (the last one logged), flattened; empty if none."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out = np.zeros(0)
+    for c in RrdReader(str(path)).stream().to_chunks():
+        if c.entity_path != entity or not c.is_static:
+            continue
+        rb = c.to_record_batch()
+        if component not in rb.schema.names:
+            continue
+        flat = rb.column(component).flatten()
+        if pa.types.is_fixed_size_list(flat.type) or pa.types.is_list(flat.type):
+            flat = flat.flatten()
+        out = flat.to_numpy(zero_copy_only=False)
+    return out
+
+
+def rgba(packed: np.ndarray) -> np.ndarray:
+    """Rerun's packed 0xRRGGBBAA colours as (n, 4) uint8 rows."""
+    p = np.asarray(packed, dtype=np.uint32).reshape(-1)
+    return np.stack([(p >> 24) & 0xFF, (p >> 16) & 0xFF, (p >> 8) & 0xFF, p & 0xFF], axis=-1).astype(np.uint8)
+
+
+def colours_by_entity(path: str | Path) -> dict[str, np.ndarray]:
+    """Every colour any entity carries (static or by time, of any archetype), as (n, 4) uint8 RGBA rows."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list[np.ndarray]] = {}
+    for c in RrdReader(str(path)).stream().to_chunks():
+        rb = c.to_record_batch()
+        for name in rb.schema.names:
+            if not name.endswith(":colors"):
+                continue
+            col = rb.column(name)
+            col = col.filter(pc.is_valid(col)).flatten()
+            if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):
+                col = col.flatten()
+            out.setdefault(c.entity_path, []).append(rgba(col.to_numpy(zero_copy_only=False)))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def temporal_rows(path: str | Path) -> dict[tuple[str, str], list[tuple[int, int, object]]]:
+    """(entity, component) -> [(step, sim_time ns, value as Python lists)] of every row logged on the
+    timelines (static data left out), in file order."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict[tuple[str, str], list[tuple[int, int, object]]] = {}
+    for c in RrdReader(str(path)).stream().to_chunks():
+        if c.is_static:
+            continue
+        rb = c.to_record_batch()
+        if "step" not in rb.schema.names:
+            continue
+        steps = rb.column("step").to_pylist()
+        has_t = "sim_time" in rb.schema.names
+        ns = rb.column("sim_time").cast(pa.int64()).to_pylist() if has_t else [None] * len(steps)
+        for name in rb.schema.names:
+            if ":" not in name:
+                continue
+            vals = rb.column(name).to_pylist()
+            rows = out.setdefault((c.entity_path, name), [])
+            rows += [(s, t, v) for s, t, v in zip(steps, ns, vals, strict=True) if v is not None]
+    return out

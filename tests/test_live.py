@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from fleetrun import ROOT, fleet, run_dir
+from fleetrun import fleet, paper_scenario, run_dir
+from test_replay import GUST
 
 from fleet.metrics import formation_error, leader_track
 from fleet.scenario import parse_scenario
@@ -65,15 +66,14 @@ def test_fleet_run_rerun_save_streams_the_replay_layout(tmp_path):
         got_steps, err = read_component(rrd, f"/errors/formation/{n}", "Scalars:scalars")
         assert np.array_equal(got_steps, steps)
         assert np.array_equal(err[:, 0], formation_error(sc, sid, steps, eta, leader))
-    # The guidance, command and event layers need those messages: drawn if the launcher feeds the
-    # view all of them (LiveView.subscribe), absent if it feeds it states only; never half of them.
+    # The guidance, command and event layers: the launcher feeds the view every kind it draws
+    # (LiveView.subscribe), so all of them are there, row for row the replay's.
     drawn = {e for e, _ in temporal_rows(rrd)}  # entities with rows (the series' styles are static)
     fed = {f"{p}/ship{sid}" in drawn for sid in sc.ship_ids for p in GUIDANCE_SERIES + ("/thrust",)}
     fed |= {f"/map/ship{sid}/collaborator" in drawn for sid in sc.ship_ids} | {"/events" in drawn}
-    assert len(fed) == 1, "the live view got some of the guidance/events but not all"
-    if fed == {True}:
-        fleet("replay", str(d / "run.mcap"), "-o", str(d / "run.rrd"))
-        _live_rows_are_the_replays(rrd, d / "run.rrd", every)
+    assert fed == {True}, "the live view is missing guidance, thrust or events"
+    fleet("replay", str(d / "run.mcap"), "-o", str(d / "run.rrd"))
+    _live_rows_are_the_replays(rrd, d / "run.rrd", every)
 
 
 def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
@@ -87,8 +87,7 @@ def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
     from logging_tools.mcap_io import RunWriter
     from logging_tools.replay import APP_ID, blueprint, replay
 
-    text = (ROOT / "scenarios" / "paper.toml").read_text().replace("duration = 200.0", "duration = 20.0")
-    text += '\n[[faults]]\nkind = "disturbance"\nt = 10.0\nmagnitude = 2.0\nfrom_deg = 90.0\n'
+    text = Path(paper_scenario(tmp_path, 20.0, GUST, name="gust")).read_text()
     sc = parse_scenario(text)
     run = "livetest"
     w = RunWriter.for_scenario(tmp_path / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from fleetrun import ROOT, fleet, run_dir, summary
+from fleetrun import ROOT, fleet, paper_scenario, run_dir, summary
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -73,6 +73,7 @@ def test_formation_error_series_agrees_with_the_run_summary(short_run):
 # whole 200 s case study at dt = 0.01: V falls at every step until 177 s (ship 3) / 180 s (ship 1),
 # where V = 1.7e-9 / 2.5e-9 V(0); below that it rises at up to 1.9e-3 of V per step, to V(200 s) =
 # 2.3e-6 (ship 3). At dt = 0.005 the same floor is 4x lower (5.7e-7): a sampling effect.
+GUST = '[[faults]]\nkind = "disturbance"\nt = 10.0\nmagnitude = 2.0\nfrom_deg = 90.0\n'  # b = [0, -2, 0]
 SAMPLING_FLOOR = 1e-6  # of V(0); V may rise only below it (the first rise came at 1.7e-9 V(0))
 MAX_REL_RISE = 1e-2  # of V per step, below the floor (measured at most 1.9e-3)
 
@@ -120,11 +121,8 @@ def test_clf_follows_a_disturbance_change(tmp_path):
     """A `disturbance` fault: the true b, and with it b~ and V, change at the step the plant applies it."""
     from logging_tools.replay import true_disturbance
 
-    text = (ROOT / "scenarios" / "paper.toml").read_text().replace("duration = 200.0", "duration = 20.0")
-    text += '\n[[faults]]\nkind = "disturbance"\nt = 10.004\nmagnitude = 2.0\nfrom_deg = 90.0\n'
-    f = tmp_path / "gust.toml"
-    f.write_text(text)
-    fleet("run", str(f), "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
+    f = paper_scenario(tmp_path, 20.0, GUST.replace("t = 10.0", "t = 10.004"), name="gust")
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
     d = run_dir(tmp_path / "runs")
     fleet("replay", str(d / "run.mcap"), "-o", str(d / "run.rrd"))
     data = read_run(d / "run.mcap")
