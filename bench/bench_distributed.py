@@ -142,13 +142,13 @@ def main() -> None:
     # 2. Realtime at 100 Hz.
     rows = []
     for scen, n in (("paper.toml", 3), ("ten_ships.toml", 10)):
-        s = fleet_run(scen, 10.0, "--mode", "realtime", "--node-mode", "peer")
-        t = s["timing"]
-        la = t["latency_ms"]
-        rows.append((f"{n} ships, 100 Hz, 10 s", f"latency p50 {la['p50']:.3f} ms p99 {la['p99']:.3f} ms "
-                     f"(goal p99 < 2 ms); late {100 * t['late_share']:.3f} %, stale {100 * t['stale_share']:.3f} % "
-                     f"(goal < 0.1 %)"))
-    report("realtime mode", rows)
+        ts = [fleet_run(scen, 10.0, "--mode", "realtime", "--node-mode", "peer")["timing"] for _ in range(reps)]
+        p50, p99 = (median_of([t["latency_ms"][q] for t in ts]) for q in ("p50", "p99"))
+        late, stale = (median_of([100 * t[k] for t in ts]) for k in ("late_share", "stale_share"))
+        worst = max(100 * max(t["late_share"], t["stale_share"]) for t in ts)
+        rows.append((f"{n} ships, 100 Hz, 10 s", f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms (goal p99 < 2 ms); "
+                     f"late {late:.3f} %, stale {stale:.3f} % (goal < 0.1 %; worst run {worst:.3f} %)"))
+    report(f"realtime mode (medians of {reps}; every answer timed, late ones too)", rows)
     # 3. Lockstep at scale, and time to step 0.
     rows = []
     for scen, n, dur, extra in (("paper.toml", 3, 20.0, ()), ("ten_ships.toml", 10, 10.0, ()),
