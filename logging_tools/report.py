@@ -230,7 +230,10 @@ def format_report(summary: dict) -> str:
                                                         ("during (max)", r["error_during_max_m"]),
                                                         ("final", r["error_final_m"])) if v is not None]
             parts.append("formation error " + ", ".join(err))
-            if r["back_in_slot_after_s"] is not None:
+            settled_before = r["error_before_m"] is not None and r["error_before_m"] <= SLOT_TOLERANCE
+            if settled_before and r["error_during_max_m"] is not None and r["error_during_max_m"] <= SLOT_TOLERANCE:
+                parts.append("stayed within 0.1 m of its slot throughout")
+            elif r["back_in_slot_after_s"] is not None:
                 parts.append(f"back within 0.1 m {r['back_in_slot_after_s']:.2f} s after the fault ended")
             lines.append("  " + "; ".join(parts))
         for sid, u in fr["unfaulted"].items():
