@@ -6,7 +6,6 @@ field and the rule it broke (``$.gains.sigma: must be in (0, 1], got 1.5``).
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 from pathlib import Path as FsPath
@@ -241,6 +240,7 @@ def _positive(field: str, value: float) -> None:
 MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
 
 
+MAX_STEPS = 10_000_000  # 28 h at dt = 0.01 s; a run keeps every step's state in memory
 MAX_MAGNITUDE = 1e9  # any number in a scenario (m, s, N, gains): beyond this it is a typo, not a ship
 
 
@@ -276,6 +276,8 @@ def validate(sc: Scenario) -> Scenario:
     n = t.duration / t.dt
     if abs(n - round(n)) > 1e-6 * max(1.0, n):
         _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")
+    if not (1 <= round(n) <= MAX_STEPS):
+        _fail("timing.duration", f"must be 1 to {MAX_STEPS:,} steps of timing.dt = {t.dt}, got {round(n):,}")
     if g.gamma * t.dt > 1.0:
         _fail("gains.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * t.dt}")
     if not sc.ships:
@@ -386,13 +388,27 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         raise ScenarioError(f"{source}: {exc}") from None
 
 
+def _toml_string(v: str) -> str:
+    """A TOML basic string: any Unicode as is, quote and backslash escaped, control characters as
+    \\uXXXX (JSON's \\ud83d-style surrogate pairs are not TOML)."""
+    out = []
+    for ch in v:
+        if ch in ('"', "\\"):
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
 def _toml_value(v: object) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int | float):
         return repr(v)
     if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a TOML basic string
+        return _toml_string(v)
     return "[" + ", ".join(_toml_value(x) for x in v) + "]"  # type: ignore[union-attr]
 
 
@@ -425,7 +441,10 @@ def with_overrides(sc: Scenario, source: str, **timing: object) -> tuple[Scenari
         validate(msgspec.convert(msgspec.to_builtins(new), Scenario))  # the types' own rules too
     except (ScenarioError, msgspec.ValidationError) as exc:
         raise ScenarioError(f"{source} with {flags}: {exc}") from None
-    return new, scenario_toml(new, f"{source}, with {flags} set on the command line")
+    text = scenario_toml(new, f"{source}, with {flags} set on the command line")
+    if parse_scenario(text, source) != new:  # what the run records must be what it runs
+        raise RuntimeError(f"internal error: the TOML of {source} with {flags} does not read back equal")
+    return new, text
 
 
 def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:

@@ -94,6 +94,7 @@ class Fleet:
     alive_keys: set[str] = field(default_factory=set)
     clock_step: int = -1
     ended: threading.Event = field(default_factory=threading.Event)
+    end_detail: dict = field(default_factory=dict)  # the plant's run_ended event, as the launcher got it
     fault_queue: list = field(default_factory=list)
     applied: list[dict] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -151,6 +152,7 @@ class Fleet:
             with self.lock:
                 self.fault_queue.append(ev)
         elif ev.kind == "run_ended":
+            self.end_detail = ev.detail if isinstance(ev.detail, dict) else {}
             self.ended.set()
 
     def expected_alive(self) -> set[str]:
@@ -246,10 +248,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         interrupted = True
         rc = 130
         print("\ninterrupted: stopping the fleet", file=sys.stderr)
-    finally:
-        if locals().get("live") is not None:
-            live.close()  # what the view got so far, whatever ended the run
-    return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted)
+    return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
 
 
 class _RunFailed(Exception):
@@ -352,13 +351,16 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
             c.proc.wait(5)
 
 
-def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool) -> int:
+def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
+            live=None) -> int:
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
 
     # Stopping and reporting must not be cut short by a second Ctrl-C.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if live is not None:
+        live.close()  # what the view got so far, whatever ended the run
     if fleet.ended.is_set():
         # normal end: every node leaves by itself; give them a moment, then stop stragglers
         deadline = time.monotonic() + 10.0
@@ -387,10 +389,11 @@ def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | No
                     "time_to_step0_s": t_alive, "interrupted": interrupted, "faults_applied": fleet.applied,
                     "pids": {n: c.pid for n, c in fleet.children.items()},
                     "exit_codes": {n: (c.proc.returncode if c.proc else None) for n, c in fleet.children.items()}})
-    ended = [e for e in data.events if e.kind == "run_ended"]
-    if ended and isinstance(ended[-1].detail, dict):
-        summary["plant"] = ended[-1].detail
-        sim_wall = ended[-1].detail.get("wall_s")
+    # The end as the launcher saw it (the log may stop early: a recorder_kill fault)
+    if fleet.ended.is_set():
+        summary["plant"] = fleet.end_detail
+        summary["completed"] = True
+        sim_wall = fleet.end_detail.get("wall_s")
         if sim_wall:
             summary["realtime_factor"] = fleet.sc.timing.duration / sim_wall
     elif not interrupted and rc == 0:

@@ -1,7 +1,9 @@
 """Live view: the replay's layout, streamed to Rerun while a run goes.
 
 Fed with the fleet's messages as they arrive (`on_sample(key, payload)`, or `on_state` etc. by
-kind), throttled to LIVE_RATE_HZ rows per simulated second so it never slows the fleet. Every layer
+kind), throttled to LIVE_RATE_HZ rows per simulated second. It decodes every sample in the
+launcher's process, which costs the fleet some speed (measured: the case study at 8.3x real time
+without the view, 6.9x with it, on 2 cores). Every layer
 is computed by the replay's own functions (`logging_tools.replay`) on the rows that arrived and sent
 with the replay's `send_layers`, in blocks at most FLUSH_S wall seconds old; the entity layout,
 colours and blueprint are the replay's. What the live data cannot give: the whole-run track (static,

@@ -83,37 +83,48 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
             "back_in_slot_after_s": rejoin,
         }
     glob = [f for f in sc.faults if getattr(f, "ship", None) is None]
+    member_windows = list(windows)  # faults of members, not fleet-wide ones (disturbance, recorder)
     for f in glob:
         windows.append((f.t, _fault_end(f, T)))
-    unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and sid in errors]
-    if windows and unfaulted:
-        first = min(a for a, _ in windows)
+    unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and len(errors.get(sid, ((), ()))[0])]
+    lockstep = sc.timing.mode == "lockstep"
+    if lockstep and windows and unfaulted:
+        # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone
+        # (a disturbance change is in its fault-free run too: it is the sea, not another member).
         deviation = deviation_from_fault_free(data, unfaulted)
-        lockstep = sc.timing.mode == "lockstep"
+        first = min(a for a, _ in windows)
         for sid in unfaulted:
-            t, err = errors[sid]
-            before = t < first
-            settled = time_to_slot(t[before], err[before]) if np.any(before) else None
-            worst = _window_max(t, err, first, T)
-            if lockstep:
-                # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone.
-                disturbed: bool | None = deviation[sid] > DEVIATION_TOLERANCE
-            elif settled is not None:
-                disturbed = bool(worst is not None and worst > SLOT_TOLERANCE)
-            else:
-                disturbed = None  # realtime and still assembling when the faults came: cannot tell
-            out["unfaulted"][sid] = {"in_slot_before_faults_from_s": settled, "error_after_first_fault_max_m": worst,
-                                     "deviation_from_fault_free_m": deviation[sid], "disturbed": disturbed}
+            out["unfaulted"][sid] = _unfaulted_entry(errors[sid], first, T, deviation[sid],
+                                                     deviation[sid] > DEVIATION_TOLERANCE)
+    elif member_windows and unfaulted:
+        # Realtime runs are not reproducible: a ship is disturbed if it leaves the slot it had settled
+        # in before the first member's fault (fleet-wide faults move every ship and are left out).
+        first = min(a for a, _ in member_windows)
+        for sid in unfaulted:
+            entry = _unfaulted_entry(errors[sid], first, max(b for _, b in member_windows), None, None)
+            if entry["in_slot_before_faults_from_s"] is not None:
+                worst = entry["error_after_first_fault_max_m"]
+                entry["disturbed"] = bool(worst is not None and worst > SLOT_TOLERANCE)
+            out["unfaulted"][sid] = entry
     return out
+
+
+def _unfaulted_entry(series: tuple[np.ndarray, np.ndarray], first: float, last: float, deviation: float | None,
+                     disturbed: bool | None) -> dict:
+    t, err = series
+    before = t < first
+    settled = time_to_slot(t[before], err[before]) if np.any(before) else None
+    return {"in_slot_before_faults_from_s": settled, "error_after_first_fault_max_m": _window_max(t, err, first, last),
+            "deviation_from_fault_free_m": deviation, "disturbed": disturbed}
 
 
 DEVIATION_TOLERANCE = 1e-9  # m: lockstep runs are bit-for-bit reproducible
 
 
 def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, float]:
-    """Largest distance of each ship from where it is, step for step, in a run of the same scenario
-    without the faults of other members (the in-process engine, the ships alone: with no
-    communication between ships, that is exactly where an undisturbed ship would be)."""
+    """Largest distance of each ship (with recorded states) from where it is, step for step, in a run
+    of the same scenario without the faults of other members (the in-process engine, the ships
+    alone: with no communication between ships, that is exactly where an undisturbed ship would be)."""
     import msgspec
 
     from fleet.scenario import DisturbanceFault
@@ -122,13 +133,12 @@ def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, floa
     sc = data.scenario
     alone = msgspec.structs.replace(sc, ships=[sc.ship(s) for s in ships],
                                     faults=[f for f in sc.faults if isinstance(f, DisturbanceFault)])
-    last = max(int(data.ships[s].state_step.max()) for s in ships if len(data.ships[s].state_step))
+    last = max(int(data.ships[s].state_step.max()) for s in ships)
     ref = run_inprocess(alone, "fault-free", lambda *_: None, steps=last, progress=False)
     out = {}
     for i, sid in enumerate(ships):
         s = data.ships[sid]
-        d = np.hypot(*(s.eta[:, :2] - ref.eta[s.state_step, i, :2]).T)
-        out[sid] = float(d.max()) if len(d) else 0.0
+        out[sid] = float(np.hypot(*(s.eta[:, :2] - ref.eta[s.state_step, i, :2]).T).max())
     return out
 
 
@@ -160,6 +170,9 @@ def summarize(data: RunData) -> dict:
            "messages": sum(data.counts.values()), "undecodable": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered}
     out["completed"] = any(e.kind == "run_ended" for e in data.events)
+    # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
+    kills = [f.t for f in sc.faults if f.__struct_config__.tag == "recorder_kill"]
+    out["log_cut_by_recorder_kill"] = kills[0] if kills and not out["completed"] else None
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors)
@@ -238,9 +251,11 @@ def format_report(summary: dict) -> str:
             lines.append("  " + "; ".join(parts))
         for sid, u in fr["unfaulted"].items():
             dev = u["deviation_from_fault_free_m"]
-            same = "moved exactly as in its fault-free run" if dev == 0 else \
+            same = ("settled before the first fault" if u["in_slot_before_faults_from_s"] is not None
+                    else "not yet settled at the first fault") if dev is None else \
+                "moved exactly as in its fault-free run" if dev == 0 else \
                 f"at most {dev:.3g} m from where it is in its fault-free run"
-            verdict = {True: "DISTURBED", False: "undisturbed", None: "still assembling when the faults came"}
+            verdict = {True: "DISTURBED", False: "undisturbed", None: "cannot tell (realtime, still assembling)"}
             worst = u["error_after_first_fault_max_m"]
             lines.append(f"  ship {sid} (no fault): {verdict[u['disturbed']]}; {same}"
                          + ("" if worst is None else f"; largest formation error after the first fault {worst:.3g} m"))
@@ -257,7 +272,10 @@ def format_report(summary: dict) -> str:
         lines.append(f"link faults: dropped commands {lf['dropped']}, delayed commands {lf['delayed']}")
     if summary.get("undecodable"):
         lines.append(f"undecodable messages in the log: {summary['undecodable']}")
-    if not summary.get("completed", True):
+    if summary.get("log_cut_by_recorder_kill") is not None:
+        lines.append(f"note: the log stops at step {summary['steps']}: the recorder was killed by a recorder_kill "
+                     f"fault at {summary['log_cut_by_recorder_kill']:g} s (the table covers what was recorded)")
+    elif not summary.get("completed", True):
         lines.append(f"note: the run stopped at step {summary['steps']} before its end (diverged, killed or "
                      "interrupted); the table covers what was recorded")
     if summary.get("recovered_from_truncated_file"):

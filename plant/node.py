@@ -312,8 +312,9 @@ class PlantNode:
         got, answers = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
                                   wait_all)
         for cmd in got.values():
-            # a member lost during this gather keeps its policy, not the command it sent just before
-            if cmd is not None and cmd.ship not in self.lost:
+            # a member lost during this gather gets zero thrust, not the command it sent just before
+            # (under "hold" it holds that command: its last word)
+            if cmd is not None and not (cmd.ship in self.lost and self.sc.lost_command == "zero"):
                 self.core.apply(cmd)
         self._land_in_flight(step)
         stale = sorted(self.live - set(got))

@@ -230,6 +230,11 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     rep = fleet("report", str(broken), check=False)
     assert rep.returncode == 0, rep.stderr
     assert "in slot (0.1 m) at" in rep.stdout and "no valid footer" in rep.stderr
+    # an intended fault, not a failed run: the run went on to its end and says why the log stops early
+    assert p.returncode == 0, p.stderr
+    assert "the recorder was killed by a recorder_kill fault" in p.stdout
+    assert "the recorder was killed by a recorder_kill fault" in rep.stdout and "before its end" not in rep.stdout
+    assert summary(d)["completed"] is True and summary(d)["plant"]["steps"] == 2000
     fixed = tmp_path / "fixed.mcap"
     rec = fleet("recover", str(broken), "-o", str(fixed))
     with open(fixed, "rb") as fh:
@@ -244,7 +249,6 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     assert expected - max_chunk_msgs <= n <= expected + 2 * per_step + 20, (n, expected)
     data = read_run(fixed)
     assert data.recovered is False and data.scenario.timing.duration == 20.0
-    _ = p
 
 
 def test_spawn_without_a_display_writes_the_file_instead(short_run):

@@ -117,6 +117,21 @@ def test_command_line_overrides_are_applied_to_the_decoded_scenario():
         with_overrides(parse_scenario(PAPER + '[[faults]]\nkind = "kill"\nship = 1\nt = 50.0\n'), "p", duration=20.0)
 
 
+def test_recorded_toml_keeps_any_text():
+    odd = PAPER.replace('name = "paper"', 'name = "paper 🚢 ü"').replace(
+        'description = "Paper case study', 'description = "a \\"quote\\", \\\\, \\t: Paper case study')
+    sc = parse_scenario(odd)
+    new, text = with_overrides(sc, "p.toml", duration=10.0)
+    assert parse_scenario(text) == new and new.name == "paper 🚢 ü" and new.description.startswith('a "quote", \\, \t:')
+
+
+@pytest.mark.parametrize("duration, message", [(1e-9, "must be 1 to 10,000,000 steps"),
+                                               (5e8, "must be 1 to 10,000,000 steps of timing.dt = 0.01, got")])
+def test_a_run_has_at_least_one_step_and_not_more_than_fit(duration, message):
+    with pytest.raises(ScenarioError, match=message):
+        with_overrides(parse_scenario(PAPER), "p.toml", duration=duration)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--duration", "inf"], "--duration: must be a finite number > 0, got inf"),
     (["--duration", "-3"], "--duration: must be a finite number > 0, got -3"),
