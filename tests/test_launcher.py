@@ -122,6 +122,35 @@ def test_sigkill_of_the_launcher_leaves_no_process_and_a_readable_log(tmp_path):
     assert not any(e.kind == "run_ended" for e in data.events)  # cut short, not run to its end
 
 
+def test_a_second_ctrl_c_while_the_live_view_closes_still_stops_everything(tmp_path):
+    """Ctrl-C twice, 0.2 s apart, with the live view on (its close waits for its last rows): the
+    launcher still stops the fleet, writes its summary and exits 130."""
+    name = f"ctrlc2{os.getpid()}"
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--out", str(tmp_path), "--run-name", name,
+                          "--rerun-save", str(tmp_path / "live.rrd")], cwd=ROOT, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if line.startswith("t = ") or not line:
+                break
+        kids = _children(p.pid)
+        p.send_signal(signal.SIGINT)
+        time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        assert p.wait(30) == 130
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert _wait_gone(kids, 10.0) == []
+    assert summary(tmp_path / name)["interrupted"] is True
+    with open(tmp_path / name / "run.mcap", "rb") as fh:
+        assert make_reader(fh).get_summary().statistics.message_count > 100
+
+
 @pytest.mark.parametrize("role, extra, sig", [("vessel", ["--ship", "1"], "SIGKILL"),
                                               ("record", ["--out", "r.mcap"], "SIGTERM")])
 def test_a_node_whose_launcher_is_gone_leaves_at_once(tmp_path, role, extra, sig):
