@@ -24,6 +24,7 @@ class PlantCore:
         self.b = sc.b()
         lim = [s.thrust_limit if s.thrust_limit is not None else (np.inf,) * 3 for s in sc.ships]
         self.limit = np.array(lim, dtype=float)
+        self.limited = bool(np.isfinite(self.limit).any())  # no limit anywhere: no clipping to do
         self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
         self.step = 0
         plant_side = ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
@@ -43,6 +44,7 @@ class PlantCore:
 
     def set_thrust_limit(self, ship: int, limit: tuple[float, float, float]) -> None:
         self.limit[self.index[ship]] = limit
+        self.limited = True
 
     def set_disturbance(self, magnitude: float, from_deg: float) -> None:
         self.b = disturbance_from(magnitude, from_deg)
@@ -68,5 +70,6 @@ class PlantCore:
 
     def advance(self) -> None:
         """Integrate every ship from step k to k+1 with its held (saturated) tau."""
-        self.x = rk4_step(self.model, self.x, saturate(self.tau, self.limit), self.b, self.dt)
+        tau = saturate(self.tau, self.limit) if self.limited else self.tau
+        self.x = rk4_step(self.model, self.x, tau, self.b, self.dt)
         self.step += 1
