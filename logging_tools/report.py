@@ -185,6 +185,7 @@ def summarize(data: RunData) -> dict:
         pub = {k: v for k, v in d.get("published", {}).items() if not k.endswith("/events")}
         out["lost_messages"] = {k: v - data.counts.get(k, 0) for k, v in pub.items() if v != data.counts.get(k, 0)}
         out["link_faults"] = {"dropped": d.get("dropped_by_fault", {}), "delayed": d.get("delayed_by_fault", {})}
+        out["late_answers_dropped"] = d.get("late_answers", 0)
     return out
 
 
@@ -267,6 +268,9 @@ def format_report(summary: dict) -> str:
     if bad and any(bad.values()):
         lines.append("bad messages counted and dropped by the plant: "
                      + ", ".join(f"{k} {v}" for k, v in bad.items() if v))
+    if summary.get("late_answers_dropped"):
+        lines.append(f"answers that came after the step's deadline (timing.deadline_ms), dropped: "
+                     f"{summary['late_answers_dropped']}")
     lf = summary.get("link_faults")
     if lf and (lf["dropped"] or lf["delayed"]):
         lines.append(f"link faults: dropped commands {lf['dropped']}, delayed commands {lf['delayed']}")

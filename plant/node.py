@@ -39,6 +39,7 @@ from launch.zsession import (
 from plant.core import PlantCore
 
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
+LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step its ship was marked stale for; not bad
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
              "wrong_key")
 
@@ -49,16 +50,28 @@ class CommandGate:
 
     sc: Scenario
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
+    awaited: dict[int, set[int]] = field(default_factory=dict)  # ship -> steps it was stale for, unanswered
+    late_answers: int = 0
 
     def check(self, key: str, data: bytes, step: int, accept_older: bool = False
               ) -> tuple[m.Command | None, str | None]:
         """(command, None) if valid for `step` (or, in realtime, an older step), else (None, reason);
-        the reason is counted."""
+        the reason is counted: as a bad message, or as a late answer (dropped, but not bad)."""
         reason = self._reason(key, data, step, accept_older)
         if isinstance(reason, str):
-            self.bad[reason] += 1
+            if reason == LATE_ANSWER:
+                self.late_answers += 1
+            else:
+                self.bad[reason] += 1
             return None, reason
         return reason, None
+
+    def mark_stale(self, ship: int, step: int) -> None:
+        """The plant went on without this ship's answer to `step`: its answer may still come, late."""
+        steps = self.awaited.setdefault(ship, set())
+        steps.add(step)
+        if len(steps) > KEEP_PUBLISH_TIMES:  # a member that never answers again: forget the oldest
+            steps.difference_update(sorted(steps)[: len(steps) - KEEP_PUBLISH_TIMES])
 
     def _reason(self, key: str, data: bytes, step: int, accept_older: bool) -> m.Command | str:
         try:
@@ -75,6 +88,10 @@ class CommandGate:
         if m.ship_of_key(key) != cmd.ship:
             return "wrong_key"
         if cmd.step < step and not accept_older:
+            late = self.awaited.get(cmd.ship)
+            if late is not None and cmd.step in late:
+                late.discard(cmd.step)  # once: the same step again is a stale message
+                return LATE_ANSWER
             return "stale_step"
         if cmd.step > step:
             return "future_step"
@@ -191,7 +208,7 @@ class PlantNode:
         _, t_recv, key, data = item
         cmd, reason = self.gate.check(key, data, step, accept_older=self.realtime)
         if cmd is None:
-            if self.gate.bad[reason] == 1:
+            if reason != LATE_ANSWER and self.gate.bad[reason] == 1:
                 self.event("bad_message", m.ship_of_key(key), {"reason": reason, "key": key})
             return
         # Faults on the vessel -> plant link, in simulation time: a lost command never arrives (the
@@ -321,6 +338,7 @@ class PlantNode:
         if stale:
             self.stale_total += len(stale)
             for sid in stale:
+                self.gate.mark_stale(sid, step)
                 self.event("stale", sid, {"step": step, "wall": time.time()})
         self.late_steps += int(late)
         if not wait_all or stale or self.lost:
@@ -348,6 +366,7 @@ class PlantNode:
             prog.update(k)
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
                                        "stale_commands": self.stale_total, "late_steps": self.late_steps,
+                                       "late_answers": self.gate.late_answers,
                                        "dropped_by_fault": self.dropped_by_fault,
                                        "delayed_by_fault": self.delayed_by_fault,
                                        "wall_s": time.perf_counter() - t0})

@@ -3,6 +3,8 @@ bad messages. Real processes, signals and Zenoh links."""
 
 import json
 import random
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -24,6 +26,7 @@ from mcap.reader import make_reader
 from fleet.metrics import formation_error, leader_track, time_to_slot
 from fleet.scenario import parse_scenario
 from launch.inprocess import run_inprocess
+from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
 scenario = paper_scenario
@@ -208,3 +211,64 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, "bad", 3000), "bad", (1, 2, 3), ("state",))
     # garbage, wrong schema and the overflowing number do not decode as commands when read back either
     assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable"] == 3
+
+
+def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_path):
+    """Lockstep with a 100 ms deadline; the plant is a real process, this test is the hub and the
+    three vessels. Vessel 3 answers state 50 only after 150 ms: the plant marks it stale, holds its
+    last command for that step, and when the answer comes counts it as a late answer (dropped, not a
+    bad message). The same command sent again is a stale message."""
+    import threading
+
+    from fleet import messages as m
+    from launch.zsession import open_hub
+
+    text = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 100.0')
+    f = paper_scenario(tmp_path, 10.0, name="late", base=text)
+    run = "late"
+    keys = m.Keys(run)
+    hub_ep = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_hub(hub_ep)
+    events: list = []
+    late_step = 50
+    timers: list[threading.Timer] = []
+    plant = None
+    try:
+        tokens = [hub.liveliness().declare_token(keys.alive("vessel", i)) for i in (1, 2, 3)]
+
+        def answer(st) -> None:
+            cmd = m.encode(m.Command(m.SCHEMA_VERSION, st.ship, st.step, st.t, (1.0, 0.0, 0.0)))
+            hub.put(keys.cmd(st.ship), cmd)
+
+        def on_state(sample: zenoh.Sample) -> None:
+            st = m.decode("state", sample.payload.to_bytes())
+            if st.ship == 3 and st.step == late_step:
+                for delay in (0.15, 0.2):  # the late answer, then the same command once more
+                    timers.append(threading.Timer(delay, answer, args=(st,)))
+                    timers[-1].start()
+                return
+            answer(st)
+
+        subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
+                hub.declare_subscriber(keys.events, lambda s: events.append(m.decode("events", s.payload.to_bytes())))]
+        plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", hub_ep, "--run", run,
+                                  "--scenario", f, "--no-recorder", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True)
+        out, _ = plant.communicate(timeout=60)
+        assert plant.returncode == 0, out
+        time.sleep(0.2)
+        _ = (subs, tokens)
+    finally:
+        for t in timers:
+            t.cancel()
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+            plant.wait()
+        hub.close()
+    stale = [(e.ship, e.detail["step"]) for e in events if e.kind == "stale"]
+    assert stale == [(3, late_step)]
+    (ended,) = [e for e in events if e.kind == "run_ended"]
+    assert ended.detail["late_answers"] == 1
+    assert ended.detail["bad_messages"] == {**dict.fromkeys(ended.detail["bad_messages"], 0), "stale_step": 1}
+    bad = [e for e in events if e.kind == "bad_message"]
+    assert [(e.ship, e.detail["reason"]) for e in bad] == [(3, "stale_step")]  # the repeat only
