@@ -416,7 +416,7 @@ def scenario_toml(sc: Scenario, header: str = "") -> str:
     """The scenario as TOML that `parse_scenario` reads back to an equal scenario (a test checks this
     for every shipped file): what a run records and serves when the command line changed a field."""
     tree = msgspec.to_builtins(sc)
-    out = [f"# {line}" for line in header.splitlines()]
+    out = ["# " + "".join(ch if ch.isprintable() else "?" for ch in line) for line in header.splitlines()]
     tables: list[str] = []
     for key, value in tree.items():
         if isinstance(value, dict):

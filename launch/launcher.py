@@ -219,7 +219,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 for c in dead:
                     _report_death(c)
                     rc = _failure_rc(rc, c)
-                return _finish(fleet, session, rc, t_launch, None, False)
+                return _finish(fleet, session, rc, t_launch, None, False, live)
             if time.perf_counter() - last > 1.0 and not a.quiet:
                 print(f"waiting for the fleet: {up}/{len(want)} alive", file=sys.stderr)
                 last = time.perf_counter()

@@ -21,10 +21,15 @@ def ship_status(data: RunData, ship: int) -> str:
     return ", ".join(parts) if parts else "ok"
 
 
-def _fault_end(f, duration: float) -> float:
+def _fault_end(f, duration: float, faults: list) -> float:
+    """When a fault stops acting: a window's end, a kill's restart (or the end of the run if none),
+    the end of the run for a change that stays (thrust limit, disturbance, recorder gone)."""
     kind = type(f).__name__
     if kind in ("FreezeFault", "CommandLossFault", "CommandDelayFault"):
         return f.t + f.duration
+    if kind == "KillFault":
+        return min((g.t for g in faults if type(g).__name__ == "RestartFault" and g.ship == f.ship and g.t > f.t),
+                   default=duration)
     if kind in ("ThrustLimitFault", "DisturbanceFault", "RecorderKillFault"):
         return duration
     return f.t
@@ -50,9 +55,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         if not mine:
             continue
         t0 = min(f.t for _, f in mine)
-        t1 = max(_fault_end(f, T) for _, f in mine)
-        restart = [f.t for _, f in mine if type(f).__name__ == "RestartFault"]
-        t1 = max([t1] + restart)
+        t1 = max(_fault_end(f, T, sc.faults) for _, f in mine)
         windows.append((t0, t1))
         lost = [e for e in data.events if e.kind == "member_lost" and e.ship == sid]
         back = [e for e in data.events if e.kind == "member_rejoined" and e.ship == sid]
@@ -84,8 +87,9 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         }
     glob = [f for f in sc.faults if getattr(f, "ship", None) is None]
     member_windows = list(windows)  # faults of members, not fleet-wide ones (disturbance, recorder)
+    out["fleet_wide"] = [{"kind": f.__struct_config__.tag, "t": f.t} for f in glob]
     for f in glob:
-        windows.append((f.t, _fault_end(f, T)))
+        windows.append((f.t, _fault_end(f, T, sc.faults)))
     unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and len(errors.get(sid, ((), ()))[0])]
     lockstep = sc.timing.mode == "lockstep"
     if lockstep and windows and unfaulted:
@@ -98,11 +102,13 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
                                                      deviation[sid] > DEVIATION_TOLERANCE)
     elif member_windows and unfaulted:
         # Realtime runs are not reproducible: a ship is disturbed if it leaves the slot it had settled
-        # in before the first member's fault (fleet-wide faults move every ship and are left out).
+        # in before the first member's fault. A change of the sea moves every ship: with one in the
+        # run, that cannot be told apart.
         first = min(a for a, _ in member_windows)
+        sea_changed = any(type(f).__name__ == "DisturbanceFault" for f in glob)
         for sid in unfaulted:
-            entry = _unfaulted_entry(errors[sid], first, max(b for _, b in member_windows), None, None)
-            if entry["in_slot_before_faults_from_s"] is not None:
+            entry = _unfaulted_entry(errors[sid], first, T, None, None)
+            if entry["in_slot_before_faults_from_s"] is not None and not sea_changed:
                 worst = entry["error_after_first_fault_max_m"]
                 entry["disturbed"] = bool(worst is not None and worst > SLOT_TOLERANCE)
             out["unfaulted"][sid] = entry
@@ -171,8 +177,10 @@ def summarize(data: RunData) -> dict:
            "recovered_from_truncated_file": data.recovered}
     out["completed"] = any(e.kind == "run_ended" for e in data.events)
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
-    kills = [f.t for f in sc.faults if f.__struct_config__.tag == "recorder_kill"]
-    out["log_cut_by_recorder_kill"] = kills[0] if kills and not out["completed"] else None
+    # (a killed recorder leaves no footer; the log then ends near the kill's time, a lost chunk aside)
+    last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
+    kills = [f.t for f in sc.faults if f.__struct_config__.tag == "recorder_kill" and f.t <= last_t + 10.0]
+    out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors)
@@ -228,7 +236,8 @@ def format_report(summary: dict) -> str:
         lines.append(line)
     fr = summary.get("fault_report")
     if fr:
-        lines.append("faults:")
+        fleet_wide = "".join(f" {g['kind']} at {g['t']:g} s (fleet-wide);" for g in fr.get("fleet_wide", []))
+        lines.append("faults:" + fleet_wide)
         for sid, r in fr["ships"].items():
             kinds = ", ".join(f"{f['kind']} at {f['t']:g} s" for f in r["faults"])
             parts = [f"ship {sid}: {kinds}"]

@@ -272,3 +272,52 @@ def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_pat
     assert ended.detail["bad_messages"] == {**dict.fromkeys(ended.detail["bad_messages"], 0), "stale_step": 1}
     bad = [e for e in events if e.kind == "bad_message"]
     assert [(e.ship, e.detail["reason"]) for e in bad] == [(3, "stale_step")]  # the repeat only
+
+
+def test_the_report_judges_only_what_the_log_can_tell(tmp_path):
+    """The report's verdicts on one in-process run, read back as if it had been made otherwise."""
+    import msgspec
+
+    from fleet.scenario import DisturbanceFault, RecorderKillFault
+    from logging_tools.report import summarize
+
+    # ship 2 is in its slot for good from 40.4 s, ship 1 from 43.8 s: ship 3's fault comes in between
+    f = scenario(tmp_path, 60.0, '[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 42.0\nlimit = [2.0, 2.0, 2.0]\n')
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
+    path = run_dir(tmp_path / "runs") / "run.mcap"
+
+    def as_if(**changes):
+        data = read_run(path)
+        sc = data.scenario
+        faults = list(sc.faults) + changes.pop("faults", [])
+        timing = msgspec.structs.replace(sc.timing, **changes.pop("timing", {}))
+        data.__dict__["scenario"] = msgspec.structs.replace(sc, faults=faults, timing=timing)
+        for k, v in changes.items():
+            setattr(data, k, v)
+        return data
+
+    # realtime: a ship settled before ship 3's fault is judged by its slot; with a change of the sea in
+    # the run too, every ship moved and the report cannot tell
+    rt = summarize(as_if(timing={"mode": "realtime"}))["fault_report"]["unfaulted"]
+    assert rt[2]["in_slot_before_faults_from_s"] < 42.0 and rt[2]["disturbed"] is False
+    assert rt[1]["in_slot_before_faults_from_s"] is None and rt[1]["disturbed"] is None  # still assembling
+    assert rt[2]["deviation_from_fault_free_m"] is None  # no reference for a realtime run
+    sea = summarize(as_if(timing={"mode": "realtime"}, faults=[DisturbanceFault(t=50.0, magnitude=2.0, from_deg=0.0)]))
+    assert [u["disturbed"] for u in sea["fault_report"]["unfaulted"].values()] == [None, None]
+    assert sea["fault_report"]["fleet_wide"] == [{"kind": "disturbance", "t": 50.0}]
+    # a run cut short with a recorder_kill still to come: not blamed on the recorder unless the file
+    # lost its footer (as a killed recorder's does)
+    cut = [e for e in read_run(path).events if e.kind != "run_ended"]
+    kill = [RecorderKillFault(t=55.0)]
+    assert summarize(as_if(faults=kill, events=cut))["log_cut_by_recorder_kill"] is None
+    assert summarize(as_if(faults=kill, events=cut, recovered=True))["log_cut_by_recorder_kill"] == 55.0
+    assert summarize(as_if(faults=kill, events=cut))["completed"] is False
+
+
+def test_a_member_killed_for_good_is_faulted_to_the_end(tmp_path):
+    f = scenario(tmp_path, 15.0, '[[faults]]\nkind = "kill"\nship = 2\nt = 5.0\n')
+    out = fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet").stdout
+    r = summary(run_dir(tmp_path / "runs"))["fault_report"]["ships"]["2"]
+    assert r["lost_at"] == [5.0] and r["rejoined_at"] == []
+    assert r["error_during_max_m"] >= r["error_final_m"] > 0.1  # the window runs to the end of the run
+    assert "stayed within" not in out and "ship 1 (no fault): undisturbed" in out

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from fleetrun import ROOT, fleet, paper_scenario, run_dir, summary
+from fleetrun import PAPER, ROOT, fleet, paper_scenario, run_dir, summary
 from mcap.reader import make_reader
 
 from fleet import messages as m
@@ -226,15 +226,17 @@ class HeldThrust(AssertionError):
 L_STEP = 100  # the step whose answer is the lost vessel's last word
 
 
-def test_realtime_lost_member_gets_zero_thrust_even_if_its_last_command_came_that_step(tmp_path):
+@pytest.mark.parametrize("policy", ["zero", "hold"])
+def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that_step(tmp_path, policy):
     """The plant node as a real process in realtime (half speed: 20 ms per step); this test is the
     hub and the three vessels. Vessel 3 answers state L_STEP with a strong surge command, then its
     liveliness token vanishes 2 ms later (a kill). From then on, with lost_command = 'zero', ship 3
     must drift with zero thrust: each recorded state follows from the one before by the plant's own
-    RK4 with tau = 0."""
-    f = paper_scenario(tmp_path, 3.0, name="rtzero", faults="", mode="realtime", speed=0.5)
+    RK4 with tau = 0; with 'hold' it keeps that last command, the surge."""
+    base = PAPER.replace('lost_command = "zero"', f'lost_command = "{policy}"')
+    f = paper_scenario(tmp_path, 3.0, name="rtzero", faults="", mode="realtime", speed=0.5, base=base)
     sc, _ = load_scenario(f)
-    assert sc.timing.mode == "realtime" and sc.lost_command == "zero"
+    assert sc.timing.mode == "realtime" and sc.lost_command == policy
     run = f"rtzero{os.getpid()}"
     keys = m.Keys(run)
     hub_ep = f"tcp/127.0.0.1:{free_port()}"
@@ -283,13 +285,14 @@ def test_realtime_lost_member_gets_zero_thrust_even_if_its_last_command_came_tha
         x = np.array([[*st.eta, *st.nu]])
         return rk4_step(core.model, x, np.array([tau], dtype=float), core.b, sc.timing.dt)[0]
 
+    want, other = ((0.0, 0.0, 0.0), surge) if policy == "zero" else (surge, (0.0, 0.0, 0.0))
     for k in range(L_STEP + 1, sc.steps):
         got = np.array([*states[3][k + 1].eta, *states[3][k + 1].nu])
-        if np.array_equal(got, next_state(states[3][k], (0.0, 0.0, 0.0))):
+        if np.array_equal(got, next_state(states[3][k], want)):
             continue
-        if np.array_equal(got, next_state(states[3][k], surge)):
-            raise HeldThrust(f"step {k}: ship 3, lost at step {L_STEP}, still gets its last command's "
-                             f"tau = {surge} (lost_command = 'zero')")
+        if np.array_equal(got, next_state(states[3][k], other)):
+            raise HeldThrust(f"step {k}: ship 3, lost at step {L_STEP}, gets tau = {other} "
+                             f"(lost_command = {policy!r})")
         raise AssertionError(f"step {k}: ship 3's state follows neither zero thrust nor its last command")
     # ships 1 and 2, never lost, got zero thrust from their (played) vessels all along: a sanity check
     # that the recorded states are the plant's RK4 of what it was sent

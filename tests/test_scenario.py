@@ -121,7 +121,7 @@ def test_recorded_toml_keeps_any_text():
     odd = PAPER.replace('name = "paper"', 'name = "paper 🚢 ü"').replace(
         'description = "Paper case study', 'description = "a \\"quote\\", \\\\, \\t: Paper case study')
     sc = parse_scenario(odd)
-    new, text = with_overrides(sc, "p.toml", duration=10.0)
+    new, text = with_overrides(sc, "odd\x7fpath\x01.toml", duration=10.0)  # the source path is in a comment
     assert parse_scenario(text) == new and new.name == "paper 🚢 ü" and new.description.startswith('a "quote", \\, \t:')
 
 
