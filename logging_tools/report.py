@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
@@ -140,7 +142,10 @@ def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, floa
     alone = msgspec.structs.replace(sc, ships=[sc.ship(s) for s in ships],
                                     faults=[f for f in sc.faults if isinstance(f, DisturbanceFault)])
     last = max(int(data.ships[s].state_step.max()) for s in ships)
-    ref = run_inprocess(alone, "fault-free", lambda *_: None, steps=last, progress=False)
+    if last * len(ships) >= 50_000:  # a few seconds or more: say what the wait is
+        print(f"report: re-running ship(s) {', '.join(map(str, ships))} alone without the faults, {last} steps, "
+              "to tell whether they were disturbed", file=sys.stderr, flush=True)
+    ref = run_inprocess(alone, "fault-free", lambda *_: None, steps=last, progress=last * len(ships) >= 500_000)
     out = {}
     for i, sid in enumerate(ships):
         s = data.ships[sid]
