@@ -13,7 +13,7 @@ Vectors are tuples of components: eta = (x, y, psi), nu = (u, v, r), tau = (X, Y
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -29,11 +29,14 @@ from plant.model import (
     mat3_vec,
 )
 
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
 Array = np.ndarray
 Vec = tuple  # three components, each a float or an array
 
 
-def _rows(a) -> tuple:
+def _rows(a: npt.ArrayLike) -> tuple:
     return tuple(tuple(float(x) for x in row) for row in np.asarray(a, dtype=float))
 
 
@@ -122,17 +125,17 @@ def stack(v: Vec) -> Array:
     return np.stack([np.asarray(c, dtype=float) for c in v], axis=-1)
 
 
-def ssa(angle):
+def ssa(angle: num.Num) -> num.Num:
     """Smallest signed angle, wrapped to [-pi, pi)."""
     return num.wrap_pi(angle)
 
 
-def leader_rate(ctl: Controller, varpi_1):
+def leader_rate(ctl: Controller, varpi_1: num.Num) -> num.Num:
     """(5): varpi_1_dot = U_1 / |p'(varpi_1)|."""
     return ctl.leader_speed / path_angle(ctl.path.jet(varpi_1)).speed
 
 
-def leader_step(ctl: Controller, varpi_1):
+def leader_step(ctl: Controller, varpi_1: num.Num) -> num.Num:
     """One RK4 step of the leader ODE (5); autonomous, so any vessel reproduces it from the clock."""
     h = ctl.dt
     k1 = leader_rate(ctl, varpi_1)
@@ -142,7 +145,7 @@ def leader_step(ctl: Controller, varpi_1):
     return varpi_1 + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def leader_at_step(ctl: Controller, step: int):
+def leader_at_step(ctl: Controller, step: int) -> num.Num:
     """varpi_1 at a plant step, rebuilt from the clock by the same RK4 steps every vessel takes."""
     w = float(ctl.varpi_1_0) if ctl.scalar else np.full(len(ctl.s_f), float(ctl.varpi_1_0))
     for _ in range(step):
@@ -150,7 +153,7 @@ def leader_at_step(ctl: Controller, step: int):
     return w
 
 
-def along_cross(path: Path, varpi: Array, px, py) -> tuple[Array, Array]:
+def along_cross(path: Path, varpi: Array, px: num.Num, py: num.Num) -> tuple[Array, Array]:
     """eps = R_C^T (p - p_p(varpi)) = [s, e] (18) at each path parameter."""
     j = path.jet(varpi)
     chi = np.arctan2(j.y1, j.x1)
@@ -179,7 +182,8 @@ def _project_one(path: Path, px: float, py: float, s_f: float, e_f: float, near:
     return float(roots[order[0]])
 
 
-def project_collaborator(ctl: Controller, px, py, near, span: float = 60.0, grid: float = 0.05):
+def project_collaborator(ctl: Controller, px: num.Num, py: num.Num, near: num.Num, span: float = 60.0,
+                         grid: float = 0.05) -> num.Num:
     """varpi_c with s~(varpi_c) = 0: the collaborator abeam of the mediator (GUIDED-LAW.md 4).
 
     Scans [near - span, near + span] for sign changes of s~, refines each by bisection and keeps the
@@ -288,7 +292,7 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
                      U_dm, psi_d, V_g, alpha, (alpha_u_dot, alpha_v_dot, alpha_r_dot))
 
 
-def lyapunov_g(ctl: Controller, out: LawOutput, b_hat: Vec, b: Vec):
+def lyapunov_g(ctl: Controller, out: LawOutput, b_hat: Vec, b: Vec) -> num.Num:
     """The full CLF (7), V_g = (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2, given the true b."""
     bt = (b_hat[0] - b[0], b_hat[1] - b[1], b_hat[2] - b[2])
     Gb = mat3_vec(ctl.Gamma_inv, *bt)

@@ -13,36 +13,37 @@ import math
 import numpy as np
 
 _F = float
+Num = float | np.ndarray  # a Python float (one vessel) or a numpy array (one row per vessel)
 
 
-def sin(x):
+def sin(x: Num) -> Num:
     return math.sin(x) if x.__class__ is _F else np.sin(x)
 
 
-def cos(x):
+def cos(x: Num) -> Num:
     return math.cos(x) if x.__class__ is _F else np.cos(x)
 
 
-def sqrt(x):
+def sqrt(x: Num) -> Num:
     return math.sqrt(x) if x.__class__ is _F else np.sqrt(x)
 
 
-def arctan(x):
+def arctan(x: Num) -> Num:
     return math.atan(x) if x.__class__ is _F else np.arctan(x)
 
 
-def arctan2(y, x):
+def arctan2(y: Num, x: Num) -> Num:
     return math.atan2(y, x) if x.__class__ is _F and y.__class__ is _F else np.arctan2(y, x)
 
 
-def zeros_like(x):
+def zeros_like(x: Num) -> Num:
     return 0.0 if x.__class__ is _F else np.zeros_like(x)
 
 
-def ones_like(x):
+def ones_like(x: Num) -> Num:
     return 1.0 if x.__class__ is _F else np.ones_like(x)
 
 
-def wrap_pi(a):
+def wrap_pi(a: Num) -> Num:
     """Smallest signed angle, in [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi

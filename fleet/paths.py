@@ -37,7 +37,7 @@ class PathJet(NamedTuple):
 
 
 class Path(Protocol):
-    def jet(self, w) -> PathJet: ...
+    def jet(self, w: num.Num) -> PathJet: ...
 
 
 def _unit(angle: float) -> tuple[float, float]:
@@ -54,7 +54,7 @@ class StraightLine:
     def __post_init__(self) -> None:
         object.__setattr__(self, "_t", _unit(self.heading))
 
-    def jet(self, w) -> PathJet:
+    def jet(self, w: num.Num) -> PathJet:
         c, s = self._t
         z, one = num.zeros_like(w), num.ones_like(w)
         return PathJet(self.origin[0] + c * w, self.origin[1] + s * w, c * one, s * one, z, z, z, z)
@@ -75,7 +75,7 @@ class Sinusoid:
     def __post_init__(self) -> None:
         object.__setattr__(self, "_t", _unit(self.heading))
 
-    def jet(self, w) -> PathJet:
+    def jet(self, w: num.Num) -> PathJet:
         c, s = self._t
         A, k = self.amplitude, self.wavenumber
         sk, ck = num.sin(k * w), num.cos(k * w)
@@ -95,7 +95,7 @@ class Circle:
     start: float
     clockwise: bool = True
 
-    def jet(self, w) -> PathJet:
+    def jet(self, w: num.Num) -> PathJet:
         R, d = self.radius, (1.0 if self.clockwise else -1.0)
         a = self.start + d * w / R
         c, s = num.cos(a), num.sin(a)
@@ -138,7 +138,7 @@ class WaypointSpline:
         self._coef = [tuple(map(tuple, q)) for q in zip(self.a.tolist(), self.b.tolist(), self.c.tolist(),
                                                          self.e.tolist(), strict=True)]
 
-    def jet(self, w) -> PathJet:
+    def jet(self, w: num.Num) -> PathJet:
         if w.__class__ is float:
             return self._jet_scalar(w)
         return self._jet_array(np.asarray(w, dtype=float))

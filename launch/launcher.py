@@ -23,6 +23,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import msgspec
 import zenoh
@@ -32,6 +33,9 @@ from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir
 from launch.zsession import free_port, open_hub, publisher
+
+if TYPE_CHECKING:
+    from logging_tools.live import LiveView
 
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_DIVERGED = 3  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
@@ -126,7 +130,7 @@ class Fleet:
         raise KeyError(ship)
 
     # -- zenoh callbacks on the hub session ------------------------------------------------------
-    def on_alive(self, sample) -> None:
+    def on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -134,7 +138,7 @@ class Fleet:
             else:
                 self.alive_keys.discard(key)
 
-    def poll_clock(self, sub) -> None:
+    def poll_clock(self, sub: zenoh.Subscriber) -> None:
         sample = sub.try_recv()
         if sample is None:
             return
@@ -143,7 +147,7 @@ class Fleet:
         except (msgspec.DecodeError, msgspec.ValidationError):
             pass
 
-    def on_event(self, sample) -> None:
+    def on_event(self, sample: zenoh.Sample) -> None:
         try:
             ev = m.decode("events", sample.payload.to_bytes())
         except (msgspec.DecodeError, msgspec.ValidationError):
@@ -287,7 +291,7 @@ def _report_death(c: Child) -> None:
           file=sys.stderr)
 
 
-def _apply_due_faults(fleet: Fleet, pub_events, root: Path) -> None:
+def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> None:
     with fleet.lock:
         due, fleet.fault_queue = fleet.fault_queue, []
     for ev in due:
@@ -351,8 +355,8 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
             c.proc.wait(5)
 
 
-def _finish(fleet: Fleet, session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
-            live=None) -> int:
+def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
+            live: LiveView | None = None) -> int:
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
 

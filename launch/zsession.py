@@ -13,15 +13,19 @@ import json
 import os
 import signal
 import socket
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
 
 import zenoh
+
+if TYPE_CHECKING:
+    import argparse
 
 LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
 DEFAULT_PORT = 7447
 
 
-def add_node_arguments(ap) -> None:
+def add_node_arguments(ap: argparse.ArgumentParser) -> None:
     """What every node takes: the hub to connect to, the run, its Zenoh mode."""
     ap.add_argument("--connect", required=True, help="hub endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
@@ -113,7 +117,7 @@ def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(key, congestion_control=BLOCK)
 
 
-def on_token_loss(session: zenoh.Session, key: str, callback, grace_s: float = 3.0) -> object:
+def on_token_loss(session: zenoh.Session, key: str, callback: Callable[[], object], grace_s: float = 3.0) -> object:
     """Call `callback()` when a liveliness token that was once seen under `key` has been gone for
     `grace_s` (how a vessel or a recorder started by hand notices that the plant is gone). A member
     that was frozen sees every remote token vanish and come back as it reconnects: the grace period

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
+from typing import TYPE_CHECKING
 
 import msgspec
 import numpy as np
@@ -53,6 +54,10 @@ from logging_tools.replay import (
     true_disturbance,
 )
 
+if TYPE_CHECKING:
+    import zenoh
+    from rerun import RecordingStream
+
 LIVE_RATE_HZ = 5.0
 FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
 LIVE_KINDS = ("state", "guidance", "cmd", "events")
@@ -71,7 +76,7 @@ class _Stream:
     """The view's recording stream as callers hold it (`view.rec`): `flush()` and `disconnect()` go
     through the view, so they first wait for the run's last rows and send what is pending."""
 
-    def __init__(self, view: LiveView, rec):
+    def __init__(self, view: LiveView, rec: RecordingStream):
         self._view, self._rec = view, rec
 
     def flush(self) -> None:
@@ -85,7 +90,7 @@ class _Stream:
 
 
 class LiveView:
-    def __init__(self, rec, sc: Scenario):
+    def __init__(self, rec: RecordingStream, sc: Scenario):
         import rerun as rr
 
         self.rr, self.stream, self.sc = rr, rec, sc
@@ -118,7 +123,7 @@ class LiveView:
         self._flusher = threading.Thread(target=self._flush_loop, name="live-view-flush", daemon=True)
         self._flusher.start()
 
-    def subscribe(self, session, run: str) -> list:
+    def subscribe(self, session: zenoh.Session, run: str) -> list:
         """Subscribers feeding this view every kind it draws (keep them alive while the run goes)."""
         keys = m.Keys(run)
         subs = []
@@ -194,7 +199,7 @@ class LiveView:
         elif kind == "events":
             self.on_event(data)
 
-    def _decode(self, kind: str, data: bytes):
+    def _decode(self, kind: str, data: bytes) -> msgspec.Struct | None:
         """The decoded message if it is one of this run's ships' (or an event), else None."""
         try:
             msg = m.decode(kind, data)
@@ -281,7 +286,7 @@ class LiveView:
         return guidance_map_layers(self.sc, self.path, sid, colour(self.index[sid]), gd, hs, he)
 
 
-def start_live_view(sc: Scenario, run: str, save: str | None = None):
+def start_live_view(sc: Scenario, run: str, save: str | None = None) -> LiveView | None:
     """A LiveView on a spawned viewer (or, for tests and headless machines, an .rrd file).
     Returns None, with the reason printed, when no viewer can be started."""
     import os

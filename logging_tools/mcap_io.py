@@ -14,7 +14,7 @@ import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import msgspec
 import numpy as np
@@ -26,6 +26,9 @@ from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
 from logging_tools.mcap_writer import ChunkedWriter
+
+if TYPE_CHECKING:
+    from fleet.scenario import Scenario
 
 FOXGLOVE_POSES = "foxglove.PosesInFrame"
 FOXGLOVE_TOPIC_SUFFIX = "foxglove/ships"
@@ -132,7 +135,7 @@ class RunWriter:
         return self._schemas[kind]
 
     @classmethod
-    def for_scenario(cls, path: str | Path, sc, scenario_text: str, metadata: dict[str, str]) -> RunWriter:
+    def for_scenario(cls, path: str | Path, sc: Scenario, scenario_text: str, metadata: dict[str, str]) -> RunWriter:
         """A writer with the scenario's recording options (chunk size, Foxglove pose rate)."""
         r = sc.recording
         every = 0 if r.foxglove_hz <= 0 else max(1, int(round(1.0 / (r.foxglove_hz * sc.timing.dt))))
@@ -243,7 +246,7 @@ class RunData:
     topics: list[str] = field(default_factory=list)
 
     @cached_property
-    def scenario(self):
+    def scenario(self) -> Scenario:
         from fleet.scenario import parse_scenario
 
         return parse_scenario(self.scenario_text, f"{self.path}:{SCENARIO_ATTACHMENT}")

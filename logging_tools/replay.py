@@ -19,7 +19,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -30,6 +30,12 @@ from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
 from logging_tools.mcap_io import RunData, read_run
 from plant.model import disturbance_from
+
+if TYPE_CHECKING:
+    from types import ModuleType
+
+    from rerun import RecordingStream
+    from rerun.blueprint import Blueprint
 
 APP_ID = "fleetsim"
 PALETTE = [(230, 60, 60), (40, 120, 230), (40, 170, 80), (240, 160, 20), (150, 80, 200), (20, 180, 190),
@@ -70,20 +76,20 @@ def ship_name(sid: int) -> str:
     return f"ship{sid}"
 
 
-def to_map(north, east) -> np.ndarray:
+def to_map(north: np.ndarray, east: np.ndarray) -> np.ndarray:
     return np.stack([np.asarray(east, dtype=float), -np.asarray(north, dtype=float)], axis=-1)
 
 
-def _time_cols(rr, t: np.ndarray, step: np.ndarray) -> list:
+def _time_cols(rr: ModuleType, t: np.ndarray, step: np.ndarray) -> list:
     return [rr.TimeColumn("sim_time", duration=sim_time_ns(t)),
             rr.TimeColumn("step", sequence=np.asarray(step, dtype=np.int64))]
 
 
-def sim_time_ns(t) -> np.ndarray:
+def sim_time_ns(t: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
-def blueprint():
+def blueprint() -> Blueprint:
     import rerun.blueprint as rrb
 
     views = [rrb.TimeSeriesView(origin=o, name=n) for n, o in SERIES_VIEWS]
@@ -119,7 +125,7 @@ class Layer(NamedTuple):
     fields: dict[str, np.ndarray]
 
 
-def send_layers(rec, rr, layers: list[Layer], sent: dict[str, int] | None = None) -> None:
+def send_layers(rec: RecordingStream, rr: ModuleType, layers: list[Layer], sent: dict[str, int] | None = None) -> None:
     """Every layer as whole columns (one `send_columns` per entity)."""
     for ly in layers:
         if len(ly.step) == 0:
@@ -149,12 +155,12 @@ def _tile(col: tuple[int, ...], n: int) -> np.ndarray:
     return np.tile(np.asarray(col, dtype=np.uint8), (n, 1))
 
 
-def log_path(rec, rr, path: FleetPath, lo: float, hi: float) -> None:
+def log_path(rec: RecordingStream, rr: ModuleType, path: FleetPath, lo: float, hi: float) -> None:
     jp = path.jet(np.linspace(lo, hi, 2000))
     rec.log("/map/path", rr.LineStrips2D([to_map(jp.x, jp.y)], colors=[(150, 150, 150)], radii=0.05), static=True)
 
 
-def log_ship_styles(rec, rr, sid: int, col: tuple[int, int, int]) -> None:
+def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
     """Static series styling of one ship: its colour (and shades of it) on every plot."""
     name = ship_name(sid)
     for ent in ("/errors/formation", "/errors/omega_tilde", "/errors/z_psi", "/errors/z_nu_norm", V_ENTITY):
@@ -168,7 +174,7 @@ def log_ship_styles(rec, rr, sid: int, col: tuple[int, int, int]) -> None:
                                               names=[f"{name} X", f"{name} Y", f"{name} N"]), static=True)
 
 
-def log_event_style(rec, rr) -> None:
+def log_event_style(rec: RecordingStream, rr: ModuleType) -> None:
     rec.log("/errors/formation/events", rr.SeriesPoints(colors=[(255, 160, 0)], markers=["Diamond"],
                                                         marker_sizes=[6.0], names=["events"]), static=True)
 
@@ -347,7 +353,7 @@ def true_disturbance(sc: Scenario, events: list[Event], steps: np.ndarray) -> np
 
 # -- the replay ------------------------------------------------------------------------------------
 
-def log_run(rec, data: RunData) -> dict[str, int]:
+def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     """Send the whole run to a recording stream; returns rows sent per entity (for progress/tests)."""
     import rerun as rr
 

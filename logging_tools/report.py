@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
 from logging_tools.mcap_io import RunData
+
+if TYPE_CHECKING:
+    from fleet.scenario import FaultSpec
 
 
 def ship_status(data: RunData, ship: int) -> str:
@@ -23,7 +27,7 @@ def ship_status(data: RunData, ship: int) -> str:
     return ", ".join(parts) if parts else "ok"
 
 
-def _fault_end(f, duration: float, faults: list) -> float:
+def _fault_end(f: FaultSpec, duration: float, faults: list) -> float:
     """When a fault stops acting: a window's end, a kill's restart (or the end of the run if none),
     the end of the run for a change that stays (thrust limit, disturbance, recorder gone)."""
     kind = type(f).__name__
@@ -153,7 +157,7 @@ def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, floa
     return out
 
 
-def _fields(f) -> dict:
+def _fields(f: FaultSpec) -> dict:
     import msgspec
 
     return {k: v for k, v in msgspec.to_builtins(f).items() if k not in ("kind", "ship")}

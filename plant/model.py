@@ -106,7 +106,7 @@ CYBERSHIP_II = ShipParameters(
 SHIP_MODELS: dict[str, ShipParameters] = {"cybership2": CYBERSHIP_II}
 
 
-def mat3_vec(A, x0, x1, x2) -> tuple:
+def mat3_vec(A: tuple, x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
     """A x for a constant 3x3 A (nested tuples of floats) on components (floats or arrays).
 
     Written out so a ship's bits never depend on how many ships are evaluated together."""
@@ -114,12 +114,13 @@ def mat3_vec(A, x0, x1, x2) -> tuple:
     return (a00 * x0 + a01 * x1 + a02 * x2, a10 * x0 + a11 * x1 + a12 * x2, a20 * x0 + a21 * x1 + a22 * x2)
 
 
-def mass_times(p: ShipParameters, x0, x1, x2) -> tuple:
+def mass_times(p: ShipParameters, x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
     """M x."""
     return mat3_vec(p.M_rows, x0, x1, x2)
 
 
-def coriolis_times(p: ShipParameters, u, v, r, x0, x1, x2) -> tuple:
+def coriolis_times(p: ShipParameters, u: num.Num, v: num.Num, r: num.Num,
+                   x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
     """C(nu) x, with C = C_RB + C_A skew-symmetric: c13 = -(M22 v + (M23+M32)/2 r), c23 = M11 u."""
     (m11, _, _), (_, m22, m23), (_, m32, _) = p.M_rows
     c13 = -(m22 * v + 0.5 * (m23 + m32) * r)
@@ -127,7 +128,8 @@ def coriolis_times(p: ShipParameters, u, v, r, x0, x1, x2) -> tuple:
     return (c13 * x2, c23 * x2, -c13 * x0 - c23 * x1)
 
 
-def damping_times(p: ShipParameters, u, v, r, x0, x1, x2) -> tuple:
+def damping_times(p: ShipParameters, u: num.Num, v: num.Num, r: num.Num,
+                  x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
     """D(nu) x with the nonlinear Cybership II damping terms."""
     au, av, ar = abs(u), abs(v), abs(r)
     d11 = -p.X_u - p.X_uu * au - p.X_uuu * u * u
@@ -138,13 +140,13 @@ def damping_times(p: ShipParameters, u, v, r, x0, x1, x2) -> tuple:
     return (d11 * x0, d22 * x1 + d23 * x2, d32 * x1 + d33 * x2)
 
 
-def body_from_earth(psi, b0, b1, b2) -> tuple:
+def body_from_earth(psi: num.Num, b0: num.Num, b1: num.Num, b2: num.Num) -> tuple:
     """R(psi)^T b."""
     c, s = num.cos(psi), num.sin(psi)
     return (c * b0 + s * b1, -s * b0 + c * b1, b2)
 
 
-def earth_from_body(psi, x0, x1, x2) -> tuple:
+def earth_from_body(psi: num.Num, x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
     """R(psi) x."""
     c, s = num.cos(psi), num.sin(psi)
     return (c * x0 - s * x1, s * x0 + c * x1, x2)

@@ -245,7 +245,7 @@ class PlantNode:
         while self.in_flight and self.in_flight[0][0] <= step:
             self.core.apply(heapq.heappop(self.in_flight)[2])
 
-    def _next_input(self, timeout: float):
+    def _next_input(self, timeout: float) -> tuple | None:
         try:
             return self.q.get(timeout=max(timeout, 0.0))
         except queue.Empty:
