@@ -47,8 +47,9 @@ def cmd_run(a: argparse.Namespace) -> int:
         return 2
     from launch.inprocess import unsupported_faults
 
-    if unsupported_faults(sc):
-        print(f"error: faults {', '.join(unsupported_faults(sc))} act on processes and links; "
+    needs_processes = unsupported_faults(sc)
+    if needs_processes:
+        print(f"error: faults {', '.join(needs_processes)} act on processes and links; "
               "run them with --engine distributed", file=sys.stderr)
         return 2
     try:
@@ -64,16 +65,11 @@ def cmd_run(a: argparse.Namespace) -> int:
         return 130
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
-    from fleet.metrics import ship_summary
-    from logging_tools.mcap_io import read_run
     from logging_tools.report import format_report, summarize
 
-    # The table from the engine's own arrays (`fleet report` recomputes it from the file: a test
-    # checks they agree); faults, timing and bad messages from the file, as `fleet report` does.
-    summary = summarize(read_run(rdir / "run.mcap"))
-    summary["ships"] = [ship_summary(sc, sid, res.steps, res.t, res.eta[:, i], res.t, res.tau[:, i])
-                        for i, sid in enumerate(sc.ship_ids)]
-    summary.update({"run": run, "engine": "inprocess", "wall_time_s": res.wall_s,
+    # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
+    summary = summarize(res.run_data(sc, rdir / "run.mcap", text, w.topic_counts))
+    summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     (rdir / "summary.json").write_text(_summary_json(summary))
     print(format_report(summary))

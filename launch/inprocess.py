@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -13,6 +14,7 @@ from fleet import messages as m
 from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
 from fleet.vessel import VesselCore
 from launch.runinfo import Progress
+from logging_tools.mcap_io import RunData, ShipSeries
 from plant.core import PlantCore
 
 Sink = Callable[[str, bytes, int], None]  # key, payload, simulation time in ns
@@ -30,6 +32,16 @@ class InprocessResult:
     nu: np.ndarray
     tau: np.ndarray  # (N+1, n, 3): the command answering each state
     wall_s: float
+    events: list[m.Event]
+
+    def run_data(self, sc: Scenario, path: Path, scenario_text: str, counts: dict[str, int]) -> RunData:
+        """The run as `read_run` would give it back from its file (states, commands, events; not
+        the guidance telemetry), straight from the engine's arrays: for the report at the end of a
+        run without reading the file back."""
+        ships = {sid: ShipSeries(sid, self.steps, self.t, self.eta[:, i], self.nu[:, i], self.steps, self.t,
+                                 self.tau[:, i]) for i, sid in enumerate(sc.ship_ids)}
+        return RunData(path, scenario_text, {}, ships, sorted(self.events, key=lambda e: e.t), [],
+                       len(self.steps), counts, {})
 
 
 def unsupported_faults(sc: Scenario) -> list[str]:
@@ -54,11 +66,17 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     tau = np.empty((n_steps + 1, n, 3))
     prog = Progress(n_steps, sc.timing.dt, progress)
     mode = sc.timing.mode
-    sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, 0.0, "run_started", None, {"engine": "inprocess"}, 0)), 0)
+    events: list[m.Event] = []
+
+    def event(ev: m.Event, ns: int) -> None:
+        events.append(ev)
+        sink(keys.events, m.encode(ev), ns)
+
+    event(m.Event(m.SCHEMA_VERSION, 0.0, "run_started", None, {"engine": "inprocess"}, 0), 0)
     for step in range(n_steps + 1):
         ns = t_ns(step, sc.timing.dt)
         for kind, ship, detail in plant.apply_due_faults():
-            sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, detail, step)), ns)
+            event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, detail, step), ns)
         sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, mode)), ns)
         states = plant.states()
         eta[step] = plant.x[:, :3]
@@ -76,7 +94,6 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
             plant.advance()
         prog.update(step)
     end = t_ns(n_steps, sc.timing.dt)
-    sink(keys.events, m.encode(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps},
-                                       n_steps)), end)
+    event(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps}, n_steps), end)
     s = np.arange(n_steps + 1)
-    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed())
+    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), events)

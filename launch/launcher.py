@@ -116,8 +116,7 @@ class Fleet:
         logs.mkdir(exist_ok=True)
         self.children["recorder"] = Child("recorder", self.node_argv("record", "--out", str(self.rdir / "run.mcap")),
                                           logs / "recorder.log")
-        plant_extra = ["--quiet"]
-        self.children["plant"] = Child("plant", self.node_argv("plant", *plant_extra), logs / "plant.log")
+        self.children["plant"] = Child("plant", self.node_argv("plant", "--quiet"), logs / "plant.log")
         for g in self.vessel_groups():
             name = "vessel-" + "-".join(map(str, g))
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
@@ -221,8 +220,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
             dead = [c for c in fleet.children.values() if not c.alive()]
             if dead:
                 for c in dead:
-                    _report_death(c)
-                    rc = _failure_rc(rc, c)
+                    rc = _report_death(c, rc)
                 return _finish(fleet, session, rc, t_launch, None, False, live)
             if time.perf_counter() - last > 1.0 and not a.quiet:
                 print(f"waiting for the fleet: {up}/{len(want)} alive", file=sys.stderr)
@@ -236,9 +234,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 if not c.alive() and not c.expected_exit and c.proc is not None:
                     if c.name == "plant" and fleet.ended.wait(1.0):
                         break
-                    _report_death(c)
+                    rc = _report_death(c, rc)
                     c.expected_exit = True
-                    rc = _failure_rc(rc, c)
                     if c.name in ("plant",):
                         raise _RunFailed()
             fleet.poll_clock(subs[1])
@@ -263,12 +260,6 @@ def _terminate(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def _failure_rc(rc: int, c: Child) -> int:
-    """The launcher's exit code once child `c` has failed: 3 if any node's simulation diverged, else 1."""
-    code = c.proc.returncode if c.proc else None
-    return EXIT_DIVERGED if EXIT_DIVERGED in (rc, code) else 1
-
-
 def _diverged_line(c: Child) -> str | None:
     """The node's own 'error: the simulation diverged (...)' line from its log, if there is one."""
     try:
@@ -278,17 +269,21 @@ def _diverged_line(c: Child) -> str | None:
     return next((ln for ln in reversed(lines) if ln.startswith(DIVERGED_PREFIX)), None)
 
 
-def _report_death(c: Child) -> None:
+def _report_death(c: Child, rc: int) -> int:
+    """Say how child `c` failed; returns the launcher's exit code from then on: 3 if any node's
+    simulation diverged, else 1."""
     code = c.proc.returncode if c.proc else None
+    rc = EXIT_DIVERGED if EXIT_DIVERGED in (rc, code) else 1
     if code == EXIT_DIVERGED:
         # the node met a non-finite number (`launch.cli.main` maps NonFiniteError to 3): say what
         # `fleet run --engine inprocess` says, and where to look
         line = _diverged_line(c) or f"{DIVERGED_PREFIX} (a non-finite number); no non-finite number is ever sent"
         print(f"{line}\n  ({c.name}, pid {c.pid}, exited with code {code}; its log: {c.log})", file=sys.stderr)
-        return
+        return rc
     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
     print(f"error: {c.name} (pid {c.pid}) died unexpectedly with {how}; last lines of {c.log}:\n{c.tail()}",
           file=sys.stderr)
+    return rc
 
 
 def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> None:
@@ -380,8 +375,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     for c in fleet.children.values():
         code = c.proc.returncode if c.proc else None
         if code not in (0, None) and not c.expected_exit and not interrupted and rc == 0:
-            _report_death(c)
-            rc = _failure_rc(rc, c)
+            rc = _report_death(c, rc)
     mcap = fleet.rdir / "run.mcap"
     try:
         data = read_run(mcap)

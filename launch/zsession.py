@@ -8,18 +8,18 @@ frozen member is only noticed after *its own* lease, so every node sets a short 
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
+import threading
+import time
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING
 
 import zenoh
-
-if TYPE_CHECKING:
-    import argparse
 
 LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
 DEFAULT_PORT = 7447
@@ -35,9 +35,6 @@ def add_node_arguments(ap: argparse.ArgumentParser) -> None:
 
 def positive_number(text: str) -> float:
     """argparse type: a finite number > 0 (a duration, a speed)."""
-    import argparse
-    import math
-
     try:
         x = float(text)
     except ValueError:
@@ -78,13 +75,7 @@ def _raise_exit(signum: int, _frame: object) -> None:
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions.
-
-    A node started by the launcher also ties its life to the launcher's here (`die_with_launcher`;
-    a no-op if the node's entry point already did it, or if no launcher asked for it)."""
-    from launch.nodes import die_with_launcher
-
-    die_with_launcher()
+    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions."""
     signal.signal(signal.SIGTERM, _raise_exit)
     signal.signal(signal.SIGINT, _raise_exit)
 
@@ -129,9 +120,6 @@ def on_token_loss(session: zenoh.Session, key: str, callback: Callable[[], objec
             callback()
 
     def on_change(sample: zenoh.Sample) -> None:
-        import threading
-        import time
-
         if sample.kind == zenoh.SampleKind.PUT:
             state["seen"] = state["present"] = True
         elif state["seen"]:
@@ -146,8 +134,6 @@ def on_token_loss(session: zenoh.Session, key: str, callback: Callable[[], objec
 
 def fetch_scenario(session: zenoh.Session, key: str, timeout_s: float = 30.0) -> str:
     """The resolved scenario from the run's queryable, retried until it answers or time runs out."""
-    import time
-
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         for reply in session.get(key, timeout=2.0):

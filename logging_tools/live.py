@@ -1,9 +1,9 @@
 """Live view: the replay's layout, streamed to Rerun while a run goes.
 
-Fed with the fleet's messages as they arrive (`on_sample(key, payload)`, or `on_state` etc. by
-kind), throttled to LIVE_RATE_HZ rows per simulated second. It decodes every sample in the
-launcher's process, which costs the fleet some speed (measured: the case study at 8.3x real time
-without the view, 6.9x with it, on 2 cores). Every layer
+Fed with the fleet's messages as they arrive (`on_sample(key, payload)`), throttled to
+LIVE_RATE_HZ rows per simulated second. It decodes every sample in the launcher's process, which
+costs the fleet some speed (measured: the case study at 8.3x real time without the view, 6.9x with
+it, on 2 cores). Every layer
 is computed by the replay's own functions (`logging_tools.replay`) on the rows that arrived and sent
 with the replay's `send_layers`, in blocks at most FLUSH_S wall seconds old; the entity layout,
 colours and blueprint are the replay's. What the live data cannot give: the whole-run track (static,
@@ -15,8 +15,8 @@ from states; s~, e~, omega~, z_psi, |z_nu|, log10 V, b_hat, collaborator, mediat
 velocity from guidance (mediator and arrow also need the state of the same step; a guidance row
 that comes first waits for it); tau from commands; the text log from events. `subscribe(session,
 run)` declares the subscribers for all of them on a Zenoh session (the launcher's hub session).
-`close()` (or `rec.flush()` / `rec.disconnect()` on the view's `rec`) waits a moment for the run's
-last rows, which the subscribers' threads may still be taking in, then sends everything.
+`close()` waits a moment for the run's last rows, which the subscribers' threads may still be
+taking in, then sends everything.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import numpy as np
 from fleet import messages as m
 from fleet.law import leader_step
 from fleet.scenario import Scenario
+from logging_tools.mcap_io import guidance_arrays
 from logging_tools.replay import (
     APP_ID,
     TRAIL_POINTS,
@@ -63,38 +64,11 @@ FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than t
 LIVE_KINDS = ("state", "guidance", "cmd", "events")
 
 
-def _guidance_arrays(g: m.Guidance) -> dict[str, np.ndarray]:
-    """One guidance message as the one-row arrays `read_run` gives for a whole series."""
-    out = {"step": np.array([g.step]), "t": np.array([g.t])}
-    for name in m.Guidance.__struct_fields__:
-        if name not in ("version", "ship", "step", "t"):
-            out[name] = np.array([getattr(g, name)], dtype=float)
-    return out
-
-
-class _Stream:
-    """The view's recording stream as callers hold it (`view.rec`): `flush()` and `disconnect()` go
-    through the view, so they first wait for the run's last rows and send what is pending."""
-
-    def __init__(self, view: LiveView, rec: RecordingStream):
-        self._view, self._rec = view, rec
-
-    def flush(self) -> None:
-        self._view.flush()
-
-    def disconnect(self) -> None:
-        self._view.close()
-
-    def __getattr__(self, name: str):
-        return getattr(self._rec, name)
-
-
 class LiveView:
     def __init__(self, rec: RecordingStream, sc: Scenario):
         import rerun as rr
 
         self.rr, self.stream, self.sc = rr, rec, sc
-        self.rec = _Stream(self, rec)
         dt = sc.timing.dt
         self.every = max(1, int(round(1.0 / (LIVE_RATE_HZ * dt))))
         self.gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
@@ -188,60 +162,32 @@ class LiveView:
         return np.array([s for s, _ in h], dtype=np.int64), np.array([e for _, e in h], dtype=float).reshape(-1, 3)
 
     def on_sample(self, key: str, data: bytes) -> None:
-        """Any fleet message by its key expression; other keys are ignored."""
+        """Any fleet message by its key expression; other keys, and messages of ships not in this run,
+        are ignored."""
         kind = m.kind_of_key(key)
-        if kind == "state":
-            self.on_state(data)
-        elif kind == "guidance":
-            self.on_guidance(data)
-        elif kind == "cmd":
-            self.on_cmd(data)
-        elif kind == "events":
-            self.on_event(data)
-
-    def _decode(self, kind: str, data: bytes) -> msgspec.Struct | None:
-        """The decoded message if it is one of this run's ships' (or an event), else None."""
+        take = {"state": self._state, "guidance": self._guidance, "cmd": self._cmd, "events": self._event}.get(kind)
+        if take is None:
+            return
         try:
             msg = m.decode(kind, data)
         except (msgspec.DecodeError, msgspec.ValidationError):
-            return None
-        return msg if kind == "events" or msg.ship in self.index else None
+            return
+        if kind != "events" and msg.ship not in self.index:
+            return
+        with self.lock:
+            take(msg)
+            if kind != "events":  # noted as drawn: `flush` waits for every ship's last step
+                last = self.last[kind]
+                last[msg.ship] = max(last.get(msg.ship, -1), msg.step)
+                self.arrived.notify_all()
 
-    def _taken(self, kind: str, msg: m.ShipState | m.Guidance | m.Command) -> None:
-        """Note a message as drawn (the caller holds the lock): `flush` waits for the last steps."""
-        last = self.last[kind]
-        last[msg.ship] = max(last.get(msg.ship, -1), msg.step)
-        self.arrived.notify_all()
+    def _cmd(self, c: m.Command) -> None:
+        if c.step % self.every == 0:
+            self._emit([thrust_layer(c.ship, np.array([c.step]), np.array([c.t]), np.array([c.tau]))], c.step)
 
-    def on_state(self, data: bytes) -> None:
-        st = self._decode("state", data)
-        if st is not None:
-            with self.lock:
-                self._state(st)
-                self._taken("state", st)
-
-    def on_guidance(self, data: bytes) -> None:
-        g = self._decode("guidance", data)
-        if g is not None:
-            with self.lock:
-                self._guidance(g)
-                self._taken("guidance", g)
-
-    def on_cmd(self, data: bytes) -> None:
-        c = self._decode("cmd", data)
-        if c is not None:
-            with self.lock:
-                if c.step % self.every == 0:
-                    self._emit([thrust_layer(c.ship, np.array([c.step]), np.array([c.t]), np.array([c.tau]))],
-                               c.step)
-                self._taken("cmd", c)
-
-    def on_event(self, data: bytes) -> None:
-        e = self._decode("events", data)
-        if e is not None:
-            with self.lock:
-                self.events.append(e)
-                self._emit(event_layers([e], self.sc.timing.dt), self.sc.steps if e.kind == "run_ended" else -1)
+    def _event(self, e: m.Event) -> None:
+        self.events.append(e)
+        self._emit(event_layers([e], self.sc.timing.dt), self.sc.steps if e.kind == "run_ended" else -1)
 
     def _state(self, st: m.ShipState) -> None:
         sc, sid = self.sc, st.ship
@@ -271,7 +217,7 @@ class LiveView:
         if g.step % self.every:
             return
         sc, sid = self.sc, g.ship
-        gd = _guidance_arrays(g)
+        gd = guidance_arrays([g])
         layers = guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
         h = self.hist[sid]
         if h and h[-1][0] >= g.step:  # the state of this step is in (the mediator and arrow need it)

@@ -168,9 +168,14 @@ class RunWriter:
         return True
 
     @property
+    def topic_counts(self) -> dict[str, int]:
+        """Messages written per topic, the derived Foxglove channel included (what a reader counts)."""
+        return {k: self._seq[c] for k, c in self._channels.items()}
+
+    @property
     def counts(self) -> dict[str, int]:
         """Messages written per contract channel (the derived Foxglove channel not included)."""
-        return {k: self._seq[c] for k, c in self._channels.items() if not k.endswith(FOXGLOVE_TOPIC_SUFFIX)}
+        return {k: n for k, n in self.topic_counts.items() if not k.endswith(FOXGLOVE_TOPIC_SUFFIX)}
 
     def _foxglove(self, key: str, data: bytes, log_time_ns: int, pub: int) -> None:
         """Collect each step's ship poses into one foxglove.PosesInFrame message for the fleet."""
@@ -349,16 +354,21 @@ def read_run(path: str | Path, quiet: bool = False) -> RunData:
                 s.cmd_t = np.array([d.t for d in decoded])
                 s.tau = np.array([d.tau for d in decoded])
             elif kind == "guidance" and decoded:
-                g = {"step": np.array([d.step for d in decoded]), "t": np.array([d.t for d in decoded])}
-                for name in m.Guidance.__struct_fields__:
-                    if name in ("version", "ship", "step", "t"):
-                        continue
-                    g[name] = np.array([getattr(d, name) for d in decoded], dtype=float)
-                s.guidance = g
+                s.guidance = guidance_arrays(decoded)
     events.sort(key=lambda e: e.t)
     stats.sort(key=lambda s: s.step)
     return RunData(path, scenario_text, metadata, dict(sorted(ships.items())), events, stats, clock_steps,
                    {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic))
+
+
+def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
+    """Guidance messages as one array per field (rows in the messages' order): step, t, and each
+    telemetry field as floats."""
+    g = {"step": np.array([d.step for d in msgs]), "t": np.array([d.t for d in msgs])}
+    for name in m.Guidance.__struct_fields__:
+        if name not in ("version", "ship", "step", "t"):
+            g[name] = np.array([getattr(d, name) for d in msgs], dtype=float)
+    return g
 
 
 def raw_messages(path: str | Path) -> dict[str, list[bytes]]:

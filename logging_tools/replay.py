@@ -14,7 +14,6 @@ it (`SHADE`: mixed towards white or black, the hue kept).
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time
@@ -29,6 +28,7 @@ from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
 from logging_tools.mcap_io import RunData, read_run
+from plant.core import fault_step
 from plant.model import disturbance_from
 
 if TYPE_CHECKING:
@@ -316,28 +316,17 @@ def event_layers(events: list[Event], dt: float) -> list[Layer]:
 
 # -- the true disturbance --------------------------------------------------------------------------
 
-def plant_step_of(t: float, dt: float) -> int:
-    """The step at which the plant applies a fault due at time t (`PlantCore.apply_due_faults`:
-    the step whose time k dt has k dt - dt/2 <= t < k dt + dt/2)."""
-    k = math.floor(t / dt + 0.5)
-    for c in (k, k - 1, k + 1):
-        tc = c * dt
-        if tc - 0.5 * dt <= t < tc + 0.5 * dt:
-            return c
-    return k
-
-
 def disturbance_changes(sc: Scenario, events: list[Event]) -> list[tuple[int, np.ndarray]]:
     """(first step, b) of every change of the true disturbance: the scenario's `disturbance` faults
     at the step the plant applies them, with the step and b of the plant's recorded `fault` event
     where there is one (a recording that lost the event still has the scenario)."""
     dt = sc.timing.dt
-    changes = {plant_step_of(f.t, dt): disturbance_from(f.magnitude, f.from_deg)
+    changes = {fault_step(f.t, dt): disturbance_from(f.magnitude, f.from_deg)
                for f in sc.faults if isinstance(f, DisturbanceFault)}
     for e in events:
         d = e.detail
         if e.kind == "fault" and isinstance(d, dict) and d.get("kind") == "disturbance" and "b" in d:
-            step = e.step if e.step is not None else plant_step_of(e.t, dt)
+            step = e.step if e.step is not None else fault_step(e.t, dt)
             changes[step] = np.array(d["b"], dtype=float)
     return sorted(changes.items(), key=lambda kv: kv[0])
 

@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import sys
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
+from fleet.scenario import (
+    CommandDelayFault,
+    CommandLossFault,
+    DisturbanceFault,
+    FaultSpec,
+    FreezeFault,
+    KillFault,
+    RecorderKillFault,
+    RestartFault,
+)
 from logging_tools.mcap_io import RunData
-
-if TYPE_CHECKING:
-    from fleet.scenario import FaultSpec
 
 
 def ship_status(data: RunData, ship: int) -> str:
@@ -30,15 +36,14 @@ def ship_status(data: RunData, ship: int) -> str:
 def _fault_end(f: FaultSpec, duration: float, faults: list) -> float:
     """When a fault stops acting: a window's end, a kill's restart (or the end of the run if none),
     the end of the run for a change that stays (thrust limit, disturbance, recorder gone)."""
-    kind = type(f).__name__
-    if kind in ("FreezeFault", "CommandLossFault", "CommandDelayFault"):
+    if isinstance(f, FreezeFault | CommandLossFault | CommandDelayFault):
         return f.t + f.duration
-    if kind == "KillFault":
-        return min((g.t for g in faults if type(g).__name__ == "RestartFault" and g.ship == f.ship and g.t > f.t),
+    if isinstance(f, KillFault):
+        return min((g.t for g in faults if isinstance(g, RestartFault) and g.ship == f.ship and g.t > f.t),
                    default=duration)
-    if kind in ("ThrustLimitFault", "DisturbanceFault", "RecorderKillFault"):
-        return duration
-    return f.t
+    if isinstance(f, RestartFault):
+        return f.t
+    return duration  # thrust limit, disturbance, recorder gone: they stay
 
 
 def _window_max(t: np.ndarray, err: np.ndarray, lo: float, hi: float) -> float | None:
@@ -68,8 +73,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         stale = [e for e in data.events if e.kind == "stale" and e.ship == sid]
         notice = []
         for i, f in mine:
-            kind = type(f).__name__
-            action = {"KillFault": "kill", "FreezeFault": "freeze"}.get(kind)
+            action = "kill" if isinstance(f, KillFault) else "freeze" if isinstance(f, FreezeFault) else None
             info = applied.get((action, i))
             if info is None:
                 continue
@@ -111,7 +115,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         # in before the first member's fault. A change of the sea moves every ship: with one in the
         # run, that cannot be told apart.
         first = min(a for a, _ in member_windows)
-        sea_changed = any(type(f).__name__ == "DisturbanceFault" for f in glob)
+        sea_changed = any(isinstance(f, DisturbanceFault) for f in glob)
         for sid in unfaulted:
             entry = _unfaulted_entry(errors[sid], first, T, None, None)
             if entry["in_slot_before_faults_from_s"] is not None and not sea_changed:
@@ -139,7 +143,6 @@ def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, floa
     alone: with no communication between ships, that is exactly where an undisturbed ship would be)."""
     import msgspec
 
-    from fleet.scenario import DisturbanceFault
     from launch.inprocess import run_inprocess
 
     sc = data.scenario
@@ -184,17 +187,17 @@ def summarize(data: RunData) -> dict:
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
            "messages": sum(data.counts.values()), "undecodable": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered}
-    out["completed"] = any(e.kind == "run_ended" for e in data.events)
+    ended = [e for e in data.events if e.kind == "run_ended"]
+    out["completed"] = bool(ended)
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
     # (a killed recorder leaves no footer; the log then ends near the kill's time, a lost chunk aside)
     last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
-    kills = [f.t for f in sc.faults if f.__struct_config__.tag == "recorder_kill" and f.t <= last_t + 10.0]
+    kills = [f.t for f in sc.faults if isinstance(f, RecorderKillFault) and f.t <= last_t + 10.0]
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors)
-    ended = [e for e in data.events if e.kind == "run_ended" and isinstance(e.detail, dict)]
-    if ended and "bad_messages" in ended[-1].detail:
+    if ended and isinstance(ended[-1].detail, dict) and "bad_messages" in ended[-1].detail:
         d = ended[-1].detail
         out["bad_messages"] = d["bad_messages"]
         # what the plant says it published against what the file holds (the run_ended event itself
@@ -216,7 +219,7 @@ def timing_report(data: RunData) -> dict:
     n = len(data.stats)
     late_answers = sum(1 for s in data.stats for a in s.answered if a < s.step)
     # every live ship owes an answer each step: on time, or stale (late answers count as stale there)
-    on_time = sum(len(s.ships) - sum(1 for a in s.answered if a < s.step) for s in data.stats)
+    on_time = sum(len(s.ships) for s in data.stats) - late_answers
     out = {"timing": {"steps_measured": n, "late_steps": late, "late_share": late / n,
                       "stale_commands": stale, "stale_share": stale / max(on_time + stale, 1),
                       "late_answers": late_answers}}

@@ -5,12 +5,23 @@ Used as is by the in-process engine and wrapped by the plant node.
 
 from __future__ import annotations
 
+import math
+
 import msgspec
 import numpy as np
 
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
 from fleet.scenario import CommandDelayFault, CommandLossFault, DisturbanceFault, Scenario, ThrustLimitFault
 from plant.model import SHIP_MODELS, disturbance_from, rk4_step, saturate
+
+
+def fault_step(t: float, dt: float) -> int:
+    """The plant step a fault due at time t lands on: the step k with k dt - dt/2 <= t < k dt + dt/2."""
+    k = math.floor(t / dt + 0.5)
+    for c in (k, k - 1, k + 1):  # the rounding above may be one off at a boundary
+        if c * dt - 0.5 * dt <= t < c * dt + 0.5 * dt:
+            return c
+    return k
 
 
 class PlantCore:
@@ -52,10 +63,9 @@ class PlantCore:
     def apply_due_faults(self) -> list[tuple[str, int | None, dict]]:
         """Plant-side faults due at this step: a thrust limit or a disturbance change is applied here;
         every one is returned as (kind, ship, detail) for the caller to publish as an event."""
-        lo, hi = self.t - 0.5 * self.dt, self.t + 0.5 * self.dt
         out = []
         for f in self.plant_faults:
-            if not (lo <= f.t < hi):
+            if fault_step(f.t, self.dt) != self.step:
                 continue
             if isinstance(f, ThrustLimitFault):
                 self.set_thrust_limit(f.ship, f.limit)

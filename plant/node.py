@@ -304,7 +304,8 @@ class PlantNode:
         self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
         return t_pub
 
-    def gather(self, step: int, until: float, wait_all: bool) -> tuple[dict, dict]:
+    def gather(self, step: int, until: float, wait_all: bool
+               ) -> tuple[dict[int, m.Command | None], list[tuple[int, int, float]]]:
         """Commands for `step` until every live vessel answered (lockstep) or the wall time `until`."""
         got: dict[int, m.Command | None] = {}
         answers: list[tuple[int, int, float]] = []  # (ship, step answered, latency ms)

@@ -168,7 +168,10 @@ def test_an_inprocess_fault_run_prints_the_fault_report(tmp_path):
     out = fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet").stdout
     assert "faults:" in out and "ship 1 (no fault): undisturbed" in out
     # the sea changed for every ship alike: each moved exactly as in its own run with that change
-    unf = summary(run_dir(tmp_path / "runs"))["fault_report"]["unfaulted"]
+    d = run_dir(tmp_path / "runs")
+    from_log = json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)
+    assert summary(d)["fault_report"] == from_log["fault_report"]  # the engine's arrays and the file agree
+    unf = summary(d)["fault_report"]["unfaulted"]
     assert sorted(unf) == ["1", "2", "3"]
     assert all(u["deviation_from_fault_free_m"] == 0.0 and u["disturbed"] is False for u in unf.values())
 

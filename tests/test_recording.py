@@ -85,6 +85,7 @@ def test_fleet_run_and_report_agree(tmp_path):
     assert rep.returncode == 0, rep.stderr
     recomputed = json.loads(rep.stdout)
     assert recomputed["steps"] == summary["steps"] == 3000
+    assert recomputed["messages"] == summary["messages"] and recomputed["completed"] is summary["completed"] is True
     for a, b in zip(summary["ships"], recomputed["ships"], strict=True):
         assert a == b
     table = subprocess.run([sys.executable, "-m", "launch.cli", "report", str(run_dir / "run.mcap")],
