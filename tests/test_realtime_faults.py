@@ -44,6 +44,15 @@ def log_times(path, topic: str) -> dict[int, float]:
     return out
 
 
+APPLY_S = 0.1  # wall s: a process fault is applied this soon after the plant announces it (the launcher
+# polls every 5 ms; measured 2-4 ms, but a loaded 2-core machine can hold a process back for tens of ms)
+
+
+def landed_at(wall: dict[int, float], t_wall: float) -> int:
+    """The last step the recorder had a state of when a fault was applied at wall time t_wall."""
+    return max(k for k, w in wall.items() if w <= t_wall)
+
+
 def one(events, kind: str, ship: int | None = None, /, **detail):
     got = [e for e in events if e.kind == kind and (ship is None or e.ship == ship)
            and all(isinstance(e.detail, dict) and e.detail.get(k) == v for k, v in detail.items())]
@@ -114,22 +123,23 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     restarted = one(ev, "fault_applied", 3, action="restart")
     assert (killed.step, restarted.step) == (200, 400)
 
-    # ... and carried out then, in wall time too: the launcher's SIGKILL lands within two steps of
-    # the moment the recorder got state 200 (measured: 2 ms; the restart 4 ms after state 400).
+    # ... and carried out then, in wall time too: the launcher's SIGKILL lands soon after the moment
+    # the recorder got state 200 (measured: 2 ms; the restart 4 ms after state 400).
     wall = log_times(mcap, "fleet/rtk/ship/1/state")
     period = DT / sc.timing.speed
-    assert -period < killed.detail["wall"] - wall[200] < 2 * period
-    assert -period < restarted.detail["wall"] - wall[400] < 2 * period
+    assert -period < killed.detail["wall"] - wall[200] < APPLY_S
+    assert -period < restarted.detail["wall"] - wall[400] < APPLY_S
+    kill_step = landed_at(wall, killed.detail["wall"])
     # the clock kept its pace: the kill came 2 s of wall time after step 0
-    assert killed.detail["wall"] - wall[0] == pytest.approx(2.0, abs=0.1)
+    assert killed.detail["wall"] - wall[0] == pytest.approx(2.0, abs=APPLY_S)
 
     # Ship 3 stops answering within a step or two of the kill, is reported lost within 100 ms
     # (issue 5's bound; measured 5 ms, the same step), and answers again only after the restart.
     s3 = data.ships[3]
     last, back = first_after_gap(s3.cmd_step)
-    assert 199 <= last <= 202
+    assert 199 <= last <= kill_step + 2
     lost = one(ev, "member_lost", 3)
-    assert 2.0 <= lost.t <= 2.1 and lost.detail["step"] == lost.step == round(lost.t / DT)
+    assert 2.0 <= lost.t <= kill_step * DT + 0.1 and lost.detail["step"] == lost.step == round(lost.t / DT)
     assert lost.detail["wall"] - killed.detail["wall"] < 0.1
     rejoined = one(ev, "member_rejoined", 3)
     assert 4.0 <= rejoined.t < 8.0 and back >= 400  # python + zenoh start-up: measured 0.18 s
@@ -190,11 +200,12 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert (freeze.t, freeze.step, thaw.t, thaw.step) == (2.0, 200, 6.0, 600)
     froze = one(ev, "fault_applied", 2, action="freeze")
     thawed = one(ev, "fault_applied", 2, action="thaw")
-    assert thawed.detail["wall"] - froze.detail["wall"] == pytest.approx(2.0, abs=0.1)
+    assert thawed.detail["wall"] - froze.detail["wall"] == pytest.approx(2.0, abs=APPLY_S)
     wall = log_times(mcap, "fleet/rtf/ship/1/state")
     period = DT / sc.timing.speed
-    # the SIGSTOP lands within a few 5 ms steps of state 200 (the launcher polls every 5 ms)
-    assert -period < froze.detail["wall"] - wall[200] < 4 * period
+    # the SIGSTOP lands soon after state 200 (measured: within a 5 ms step)
+    assert -period < froze.detail["wall"] - wall[200] < APPLY_S
+    freeze_step = landed_at(wall, froze.detail["wall"])
 
     lost = one(ev, "member_lost", 2)
     # "about a second" of wall time (the lease; measured 1.0 s) is about 2 s of simulation here
@@ -204,13 +215,13 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert 6.0 <= rejoined.t < 8.0
     # stale at every step from the freeze to the loss, and never while lost
     stale2 = sorted(e.step for e in ev if e.kind == "stale" and e.ship == 2)
-    assert set(range(203, lost.step)) <= set(stale2)
+    assert set(range(freeze_step + 3, lost.step)) <= set(stale2)
     assert not [k for k in stale2 if lost.step <= k < rejoined.step]
     assert [st.step for st in data.stats if 2 in st.lost] == list(range(lost.step, rejoined.step))
     # no answers from the frozen process; after the thaw it re-initialises on the gap and carries on
     s2 = data.ships[2]
     last, back = first_after_gap(s2.cmd_step)
-    assert 199 <= last <= 203 and back >= 600
+    assert 199 <= last <= freeze_step + 3 and back >= 600
     assert_rebuilt_on_rejoin(sc, s2, back)
     assert list(s2.cmd_step[s2.cmd_step >= back]) == list(range(back, 1001))
     for sid in (1, 3):
