@@ -13,6 +13,7 @@ import math
 import queue
 import random
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import msgspec
@@ -39,7 +40,7 @@ from launch.zsession import (
 from plant.core import PlantCore
 
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
-LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step its ship was marked stale for; not bad
+LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
              "wrong_key")
 
@@ -50,7 +51,8 @@ class CommandGate:
 
     sc: Scenario
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
-    awaited: dict[int, set[int]] = field(default_factory=dict)  # ship -> steps it was stale for, unanswered
+    # ship -> the steps the plant went on without its answer (stale or lost), oldest first, unanswered
+    awaited: dict[int, OrderedDict[int, None]] = field(default_factory=dict)
     late_answers: int = 0
 
     def check(self, key: str, data: bytes, step: int, accept_older: bool = False
@@ -66,12 +68,13 @@ class CommandGate:
             return None, reason
         return reason, None
 
-    def mark_stale(self, ship: int, step: int) -> None:
-        """The plant went on without this ship's answer to `step`: its answer may still come, late."""
-        steps = self.awaited.setdefault(ship, set())
-        steps.add(step)
+    def went_on_without(self, ship: int, step: int) -> None:
+        """The plant went on without this ship's answer to `step` (it was stale or lost): the answer
+        may still come, late (a thawed member works through the states it slept over)."""
+        steps = self.awaited.setdefault(ship, OrderedDict())
+        steps[step] = None
         if len(steps) > KEEP_PUBLISH_TIMES:  # a member that never answers again: forget the oldest
-            steps.difference_update(sorted(steps)[: len(steps) - KEEP_PUBLISH_TIMES])
+            steps.popitem(last=False)
 
     def _reason(self, key: str, data: bytes, step: int, accept_older: bool) -> m.Command | str:
         try:
@@ -90,7 +93,7 @@ class CommandGate:
         if cmd.step < step and not accept_older:
             late = self.awaited.get(cmd.ship)
             if late is not None and cmd.step in late:
-                late.discard(cmd.step)  # once: the same step again is a stale message
+                del late[cmd.step]  # once: the same step again is a stale message
                 return LATE_ANSWER
             return "stale_step"
         if cmd.step > step:
@@ -339,8 +342,10 @@ class PlantNode:
         if stale:
             self.stale_total += len(stale)
             for sid in stale:
-                self.gate.mark_stale(sid, step)
+                self.gate.went_on_without(sid, step)
                 self.event("stale", sid, {"step": step, "wall": time.time()})
+        for sid in self.lost:
+            self.gate.went_on_without(sid, step)
         self.late_steps += int(late)
         if not wait_all or stale or self.lost:
             self._put(self.pub_stats, self.keys.stats, m.StepStats(

@@ -80,6 +80,38 @@ def test_frozen_vessel_is_noticed_within_a_second_and_the_run_goes_on(tmp_path):
     data = read_run(d / "run.mcap")
     stale = [e for e in data.events if e.kind == "stale"]
     assert all(e.ship == 2 for e in stale)
+    # whatever the thawed vessel sent for the states it slept over is a late answer, not a bad message
+    assert s["bad_messages"] == dict.fromkeys(s["bad_messages"], 0)
+
+
+def test_answers_to_steps_the_plant_went_on_without_are_late_once_and_bounded():
+    """The plant's command gate: a member marked stale at one step and lost for the next ones may
+    answer all of them when it thaws. Each is a late answer once (dropped, not bad); the same step
+    again, or a step the plant never went on without, is a stale message; a member that never
+    answers again costs at most KEEP_PUBLISH_TIMES remembered steps."""
+    from fleet import messages as m
+    from plant.node import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
+
+    gate = CommandGate(parse_scenario(PAPER))
+    keys = m.Keys("gate")
+
+    def cmd(ship: int, step: int) -> tuple[str, bytes]:
+        return keys.cmd(ship), m.encode(m.Command(m.SCHEMA_VERSION, ship, step, step * 0.01, (1.0, 0.0, 0.0)))
+
+    for step in range(100, 110):  # stale at 100, lost from 101 on
+        gate.went_on_without(2, step)
+    reasons = [gate.check(*cmd(2, k), step=110)[1] for k in (100, 105, 109, 105, 99)]
+    assert reasons == [LATE_ANSWER, LATE_ANSWER, LATE_ANSWER, "stale_step", "stale_step"]
+    assert gate.late_answers == 3 and gate.bad["stale_step"] == 2
+    assert gate.check(*cmd(1, 105), step=110)[1] == "stale_step"  # ship 1 was never gone
+    c, why = gate.check(*cmd(2, 110), step=110)
+    assert why is None and c is not None and c.step == 110
+    for step in range(200, 200 + 3 * KEEP_PUBLISH_TIMES):
+        gate.went_on_without(3, step)
+    assert len(gate.awaited[3]) == KEEP_PUBLISH_TIMES
+    last = 200 + 3 * KEEP_PUBLISH_TIMES
+    assert gate.check(*cmd(3, last - 1), step=last)[1] == LATE_ANSWER
+    assert gate.check(*cmd(3, last - KEEP_PUBLISH_TIMES - 1), step=last)[1] == "stale_step"  # forgotten
 
 
 def test_command_loss_and_delay_counts_match_the_seed_and_the_formation_converges(tmp_path):
