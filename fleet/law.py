@@ -280,12 +280,12 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     Ma = mass_times(m, alpha_u_dot, alpha_v_dot, alpha_r_dot)
     Ca = coriolis_times(m, u, v, r, *alpha)
     Da = damping_times(m, u, v, r, *alpha)
-    Rb = body_from_earth(psi, *b_hat)
+    Rb = body_from_earth(cp, sp, *b_hat)
     Kz = mat3_vec(g.K_nu, *z_nu)
     tau = (Ma[0] + Ca[0] + Da[0] - Rb[0] - Kz[0],
            Ma[1] + Ca[1] + Da[1] - Rb[1] - Kz[1],
            Ma[2] + Ca[2] + Da[2] - Rb[2] - z_psi - Kz[2])
-    b_hat_dot = mat3_vec(g.Gamma, *earth_from_body(psi, *z_nu))
+    b_hat_dot = mat3_vec(g.Gamma, *earth_from_body(cp, sp, *z_nu))
     Mz = mass_times(m, *z_nu)
     V_g = 0.5 * (z_psi * z_psi + z_nu[0] * Mz[0] + z_nu[1] * Mz[1] + z_nu[2] * Mz[2])
     return LawOutput(tau, b_hat_dot, varpi_c_dot, a_1, s_tilde, e_tilde, omega_tilde, z_psi, z_nu, chi_d,

@@ -12,7 +12,7 @@ import numpy as np
 
 from fleet import messages as m
 from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
-from fleet.vessel import VesselCore
+from fleet.vessel import FleetBatch
 from launch.runinfo import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
 from plant.core import PlantCore
@@ -59,7 +59,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     n_steps = sc.steps if steps is None else steps
     plant = PlantCore(sc)
     ids = sc.ship_ids
-    vessels = VesselCore(sc, ids)  # every ship's controller, each on its own state
+    vessels = FleetBatch(sc, ids)  # every ship's controller, each on its own state, evaluated together
     n = len(ids)
     eta = np.empty((n_steps + 1, n, 3))
     nu = np.empty((n_steps + 1, n, 3))
@@ -67,6 +67,9 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     prog = Progress(n_steps, sc.timing.dt, progress)
     mode = sc.timing.mode
     events: list[m.Event] = []
+    state_keys = {sid: keys.state(sid) for sid in ids}
+    cmd_keys = {sid: keys.cmd(sid) for sid in ids}
+    guidance_keys = {sid: keys.guidance(sid) for sid in ids}
 
     def event(ev: m.Event, ns: int) -> None:
         events.append(ev)
@@ -78,17 +81,17 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         for kind, ship, detail in plant.apply_due_faults():
             event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, detail, step), ns)
         sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, mode)), ns)
-        states = plant.states()
         eta[step] = plant.x[:, :3]
         nu[step] = plant.x[:, 3:]
-        for st in states:
-            sink(keys.state(st.ship), m.encode(st), ns)
-        cmds, guid = vessels.answer(states)
+        for st in plant.states():
+            sink(state_keys[st.ship], m.encode(st), ns)
+        tau_k, cmds, guid = vessels.answer(step, plant.t, plant.x)
         for c, gd in zip(cmds, guid, strict=True):
-            data = m.encode(c)
-            sink(keys.cmd(c.ship), data, ns)
-            sink(keys.guidance(gd.ship), m.encode(gd), ns)
-            plant.apply(m.decode("cmd", data))  # what the plant would get off the wire
+            sink(cmd_keys[c.ship], m.encode(c), ns)
+            sink(guidance_keys[gd.ship], m.encode(gd), ns)
+        # what the plant gets off the wire: JSON floats read back exactly (msgspec writes the
+        # shortest repr that round-trips), as the distributed-equals-in-process tests show
+        plant.tau[:] = tau_k
         tau[step] = plant.tau
         if step < n_steps:
             plant.advance()

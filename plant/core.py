@@ -47,8 +47,9 @@ class PlantCore:
 
     def states(self) -> list[ShipState]:
         t = self.t
-        return [ShipState(SCHEMA_VERSION, sid, self.step, t, tuple(self.x[i, :3].tolist()),
-                          tuple(self.x[i, 3:].tolist())) for i, sid in enumerate(self.ids)]
+        step = self.step
+        return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]))
+                for sid, row in zip(self.ids, self.x.tolist(), strict=True)]
 
     def apply(self, cmd: Command) -> None:
         self.tau[self.index[cmd.ship]] = cmd.tau

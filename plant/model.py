@@ -140,15 +140,13 @@ def damping_times(p: ShipParameters, u: num.Num, v: num.Num, r: num.Num,
     return (d11 * x0, d22 * x1 + d23 * x2, d32 * x1 + d33 * x2)
 
 
-def body_from_earth(psi: num.Num, b0: num.Num, b1: num.Num, b2: num.Num) -> tuple:
-    """R(psi)^T b."""
-    c, s = num.cos(psi), num.sin(psi)
+def body_from_earth(c: num.Num, s: num.Num, b0: num.Num, b1: num.Num, b2: num.Num) -> tuple:
+    """R(psi)^T b, given c, s = cos psi, sin psi."""
     return (c * b0 + s * b1, -s * b0 + c * b1, b2)
 
 
-def earth_from_body(psi: num.Num, x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
-    """R(psi) x."""
-    c, s = num.cos(psi), num.sin(psi)
+def earth_from_body(c: num.Num, s: num.Num, x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
+    """R(psi) x, given c, s = cos psi, sin psi."""
     return (c * x0 - s * x1, s * x0 + c * x1, x2)
 
 
@@ -156,12 +154,13 @@ def ship_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple) -> tuple:
     """d/dt (x, y, psi, u, v, r) of (1)-(2) on components (floats for one ship, arrays for many):
     eta_dot = R nu, M nu_dot = tau + R^T b - C(nu) nu - D(nu) nu."""
     _, _, psi, u, v, r = s
-    bb = body_from_earth(psi, *b)
+    cp, sp = num.cos(psi), num.sin(psi)
+    bb = body_from_earth(cp, sp, *b)
     cc = coriolis_times(p, u, v, r, u, v, r)
     dd = damping_times(p, u, v, r, u, v, r)
     nd = mat3_vec(p.M_inv_rows, tau[0] + bb[0] - cc[0] - dd[0], tau[1] + bb[1] - cc[1] - dd[1],
                   tau[2] + bb[2] - cc[2] - dd[2])
-    return (*earth_from_body(psi, u, v, r), *nd)
+    return (*earth_from_body(cp, sp, u, v, r), *nd)
 
 
 def rk4_components(p: ShipParameters, s: tuple, tau: tuple, b: tuple, dt: float) -> tuple:
@@ -188,7 +187,7 @@ def rk4_step(p: ShipParameters, x: Array, tau: Array, b: Array, dt: float) -> Ar
     """One RK4 step of every ship (rows of x (n, 6)) with tau and b held over the step.
 
     Small fleets step ship by ship on floats, large ones on arrays; the arithmetic is the same
-    element-wise operations either way (and sin/cos agree bit for bit between libm and numpy)."""
+    element-wise operations either way (and num takes sin/cos from libm for arrays too)."""
     b = np.broadcast_to(np.asarray(b, dtype=float), tau.shape)
     if len(x) <= SCALAR_FLEET:
         rows = [rk4_components(p, tuple(xi), tuple(ti), tuple(bi), dt)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import random_states
+from conftest import ROOT, random_states
 from oracle import law_at, oracle_run
 
 from fleet.law import Controller, ControllerState, guided_law, initial_state, split, stack
@@ -111,15 +111,16 @@ def test_initial_collaborator_is_the_projection_of_the_mediator(paper):
 
 
 def test_float_path_and_array_path_are_the_same_law(paper):
-    """One vessel on floats and the same vessel in a numpy batch: equal to rounding (arctan may
-    differ in the last bit between libm and numpy's SIMD); rows never depend on each other."""
+    """One vessel on floats and the same vessel in a numpy batch: bit for bit (fleet.num takes the
+    transcendental functions from libm for arrays too); rows never depend on each other."""
     ctl, st, eta, nu, _ = _random_setup(paper, n=12, seed=4)
     whole = guided_law(ctl, st, split(eta), split(nu))
     for i in range(12):
         one = Controller(ctl.path, ctl.leader_speed, tuple(ctl.slot[i]), ctl.gains, ctl.model, ctl.dt)
         s1 = ControllerState(tuple(float(c[i]) for c in st.b_hat), float(st.varpi_c[i]), float(st.varpi_1[i]))
         o = guided_law(one, s1, tuple(eta[i].tolist()), tuple(nu[i].tolist()))
-        assert np.allclose(o.tau, stack(whole.tau)[i], rtol=1e-12, atol=1e-12)
+        assert np.array_equal(np.array(o.tau).view(np.int64), stack(whole.tau)[i].view(np.int64))
+        assert np.array_equal(np.array(o.alpha_dot).view(np.int64), stack(whole.alpha_dot)[i].view(np.int64))
         sub = Controller(ctl.path, ctl.leader_speed, ctl.slot[i:i + 1], ctl.gains, ctl.model, ctl.dt)
         s2 = ControllerState(tuple(c[i:i + 1] for c in st.b_hat), st.varpi_c[i:i + 1], st.varpi_1[i:i + 1])
         o2 = guided_law(sub, s2, split(eta[i:i + 1]), split(nu[i:i + 1]))
@@ -141,3 +142,27 @@ def test_oracle_V_g_never_increases_and_sampled_engine_stays_close(paper):
     # 60 N transient of ship 3), 1.2 mm at 60 s.
     assert dev.max() < 0.01
     assert dev[-1].max() < 0.002
+
+
+@pytest.mark.parametrize("name", ["paper", "line", "circle", "waypoints", "ten_ships", "hundred_ships"])
+def test_fleet_evaluated_together_answers_as_each_vessel_alone(name):
+    """The in-process engine's FleetBatch (the law once per step on arrays, one row per ship) against
+    VesselCore (each vessel's own controller on floats, as a vessel process runs it), along 300 steps
+    of a closed loop: every command and guidance message encodes to the same bytes."""
+    from fleet import messages as m
+    from fleet.scenario import load_scenario
+    from fleet.vessel import FleetBatch, VesselCore
+    from plant.core import PlantCore
+
+    sc, _ = load_scenario(ROOT / "scenarios" / f"{name}.toml")
+    plant = PlantCore(sc)
+    batch, alone = FleetBatch(sc, sc.ship_ids), VesselCore(sc, sc.ship_ids)
+    for _ in range(300):
+        tau, cmds_b, guid_b = batch.answer(plant.step, plant.t, plant.x)
+        cmds_a, guid_a = alone.answer(plant.states())
+        assert [m.encode(c) for c in cmds_b] == [m.encode(c) for c in cmds_a]
+        assert [m.encode(g) for g in guid_b] == [m.encode(g) for g in guid_a]
+        assert np.array_equal(tau, np.array([c.tau for c in cmds_a]))
+        plant.tau[:] = tau
+        plant.advance()
+    assert np.abs(plant.tau).max() > 0.0  # the loop was closed, not idle
