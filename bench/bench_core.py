@@ -60,27 +60,31 @@ def main() -> None:
     t_msgs = best_of(engine_no_sink, 2)
     t_engine = best_of(engine, 2)
 
-    # 100 ships: the in-process engine (one float controller per ship, recorded) and the law
-    # vectorized across ships on arrays (numerics only, one call per step for the whole fleet).
+    # 100 ships: the in-process engine (the fleet's law once per step on arrays, bit for bit the
+    # per-vessel float law; messages encoded, then recorded or not) and the bare numerics (plant and
+    # law on arrays, no messages), same steps. The first step's collaborator projection (about 2 ms
+    # per ship, once per run) is in every figure.
     sc100, text100 = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")
-    steps100 = 500
+    steps100 = 1000
 
-    def engine100() -> None:
+    def engine100(record: bool) -> None:
         with tempfile.TemporaryDirectory() as d:
             w = RunWriter(f"{d}/run.mcap", text100, run_metadata(sc100, "bench", "inprocess", "lockstep"))
-            run_inprocess(sc100, "bench", lambda k, data, ns: w.write(k, data, ns, ns), steps=steps100, progress=False)
+            sink = (lambda k, data, ns: w.write(k, data, ns, ns)) if record else (lambda k, data, ns: None)
+            run_inprocess(sc100, "bench", sink, steps=steps100, progress=False)
             w.close()
 
     def vector100() -> None:
         plant = PlantCore(sc100)
         ctlv = sc100.controller()
         st = initial_state(ctlv, split(plant.x[:, :3]))
-        for _ in range(steps100):
+        for _ in range(steps100 + 1):
             tau, _, st = controller_step(ctlv, st, split(plant.x[:, :3]), split(plant.x[:, 3:]))
             plant.tau[:] = np.stack(tau, axis=-1)
             plant.advance()
 
-    t_e100 = best_of(engine100, 2)
+    t_e100 = best_of(lambda: engine100(True), 2)
+    t_m100 = best_of(lambda: engine100(False), 2)
     t_v100 = best_of(vector100, 2)
     sim100 = steps100 * sc100.timing.dt
     report("core numerics and in-process engine", [
@@ -92,8 +96,9 @@ def main() -> None:
         ("engine overhead over bare step functions", f"{t_msgs / t_bare:8.2f}x  (goal < 1.5x)"),
         ("engine + MCAP recording over bare step functions", f"{t_engine / t_bare:8.2f}x"),
         ("100 ships, in-process engine + MCAP (goal >= 10x)", f"{sim100 / t_e100:8.2f}x real time"),
-        ("100 ships, law vectorized across ships, numerics only", f"{sim100 / t_v100:8.2f}x real time"),
-        ("vectorized / engine speed-up at 100 ships", f"{t_e100 / t_v100:8.2f}x"),
+        ("100 ships, in-process engine, messages, no sink", f"{sim100 / t_m100:8.2f}x real time"),
+        ("100 ships, plant + law on arrays, numerics only", f"{sim100 / t_v100:8.2f}x real time"),
+        ("100 ships, engine (no sink) over bare numerics", f"{t_m100 / t_v100:8.2f}x"),
     ])
 
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from fleet import num
-from fleet.paths import Path, path_angle
+from fleet.paths import Path, path_angle, path_speed
 from plant.model import (
     ShipParameters,
     body_from_earth,
@@ -132,7 +132,7 @@ def ssa(angle: num.Num) -> num.Num:
 
 def leader_rate(ctl: Controller, varpi_1: num.Num) -> num.Num:
     """(5): varpi_1_dot = U_1 / |p'(varpi_1)|."""
-    return ctl.leader_speed / path_angle(ctl.path.jet(varpi_1)).speed
+    return ctl.leader_speed / path_speed(ctl.path.jet(varpi_1))
 
 
 def leader_step(ctl: Controller, varpi_1: num.Num) -> num.Num:

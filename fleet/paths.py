@@ -184,6 +184,11 @@ class PathAngle(NamedTuple):
     speed1: object  # |p'|'
 
 
+def path_speed(j: PathJet) -> num.Num:
+    """|p'|, as path_angle gives it (the same operations, the same bits), without the angle."""
+    return num.sqrt(j.x1 * j.x1 + j.y1 * j.y1)
+
+
 def path_angle(j: PathJet) -> PathAngle:
     x1, y1, x2, y2 = j.x1, j.y1, j.x2, j.y2
     n2 = x1 * x1 + y1 * y1

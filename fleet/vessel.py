@@ -2,8 +2,8 @@
 
 Each controller only ever sees its own ship's state. A vessel process runs the law on plain floats
 (VesselCore: a group of ships in one process is a list of independent controllers). The in-process
-engine, where every ship answers every step, evaluates the same law once per step on arrays, one
-row per ship (FleetBatch): each row is still its own controller, with its own state, fed its own
+engine, where every ship answers every step, evaluates a large fleet's law once per step on arrays,
+one row per ship (FleetBatch): each row is still its own controller, with its own state, fed its own
 ship's sample alone, and its answers are bit for bit those of the float controller (see fleet.num).
 """
 
@@ -75,17 +75,29 @@ def _columns(v: tuple, n: int) -> list[tuple]:
     return list(zip(*(_floats(c, n) for c in v), strict=True))
 
 
+BATCH_FLEET = 20  # from this many ships, one array evaluation beats a float controller per ship
+# (measured per ship-step: floats 19 us at any size; arrays 96 us at 3 ships, 33 at 10, 13 at 30, 5.5 at 100)
+
+
 class FleetBatch:
-    """Every ship's controller evaluated together, one array row per ship, sampled every step from
-    step 0 (no gaps: the in-process engine's fleet, not a member that restarts)."""
+    """Every ship's controller, sampled every step from step 0 (no gaps: the in-process engine's
+    fleet, not a member that restarts). From BATCH_FLEET ships on, the law is evaluated once per
+    step on arrays, one row per ship; below, each vessel's own float controller answers. The two
+    give the same bytes, so the choice is speed alone."""
 
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
+        self.alone = VesselCore(sc, self.ids) if len(self.ids) < BATCH_FLEET else None
         self.ctl = sc.controller(self.ids)
         self.state: ControllerState | None = None
 
-    def answer(self, step: int, t: float, x: np.ndarray) -> tuple[np.ndarray, list[Command], list[Guidance]]:
-        """tau (n, 3), commands and telemetry answering every ship's state x (n, 6) at `step`."""
+    def answer(self, states: list[ShipState], x: np.ndarray) -> tuple[np.ndarray, list[Command], list[Guidance]]:
+        """tau (n, 3), commands and telemetry answering one sample of every ship: its states (in
+        ship order) and the same as rows of x (n, 6)."""
+        if self.alone is not None:
+            cmds, guid = self.alone.answer(states)
+            return np.array([c.tau for c in cmds], dtype=float), cmds, guid
+        step, t = states[0].step, states[0].t
         eta, nu = split(x[:, :3]), split(x[:, 3:])
         if self.state is None:
             self.state = initial_state(self.ctl, eta, step)

@@ -83,9 +83,10 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, mode)), ns)
         eta[step] = plant.x[:, :3]
         nu[step] = plant.x[:, 3:]
-        for st in plant.states():
+        states = plant.states()
+        for st in states:
             sink(state_keys[st.ship], m.encode(st), ns)
-        tau_k, cmds, guid = vessels.answer(step, plant.t, plant.x)
+        tau_k, cmds, guid = vessels.answer(states, plant.x)
         for c, gd in zip(cmds, guid, strict=True):
             sink(cmd_keys[c.ship], m.encode(c), ns)
             sink(guidance_keys[gd.ship], m.encode(gd), ns)

@@ -157,8 +157,9 @@ def test_fleet_evaluated_together_answers_as_each_vessel_alone(name):
     sc, _ = load_scenario(ROOT / "scenarios" / f"{name}.toml")
     plant = PlantCore(sc)
     batch, alone = FleetBatch(sc, sc.ship_ids), VesselCore(sc, sc.ship_ids)
+    batch.alone = None  # arrays at every fleet size (small fleets would take the float path)
     for _ in range(300):
-        tau, cmds_b, guid_b = batch.answer(plant.step, plant.t, plant.x)
+        tau, cmds_b, guid_b = batch.answer(plant.states(), plant.x)
         cmds_a, guid_a = alone.answer(plant.states())
         assert [m.encode(c) for c in cmds_b] == [m.encode(c) for c in cmds_a]
         assert [m.encode(g) for g in guid_b] == [m.encode(g) for g in guid_a]
