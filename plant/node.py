@@ -342,10 +342,10 @@ class PlantNode:
         if stale:
             self.stale_total += len(stale)
             for sid in stale:
-                self.gate.went_on_without(sid, step)
                 self.event("stale", sid, {"step": step, "wall": time.time()})
-        for sid in self.lost:
-            self.gate.went_on_without(sid, step)
+        if wait_all:  # lockstep: an answer to this step may still come, late (realtime takes any older answer)
+            for sid in (*stale, *(s for s in self.lost if s not in got)):
+                self.gate.went_on_without(sid, step)
         self.late_steps += int(late)
         if not wait_all or stale or self.lost:
             self._put(self.pub_stats, self.keys.stats, m.StepStats(
