@@ -7,6 +7,7 @@ own record classes (`Chunk`, `MessageIndex`, `ChunkIndex`, `Statistics`, ...) fo
 in the library's order, so its file is identical to the library's for the same calls (a test
 checks this) and every MCAP tool reads it. Only what fleetsim uses is here: zstd chunks, all
 indexes, statistics and summary offsets, summary CRC on, data-section CRC off (the library's defaults).
+The zstd level is a parameter: the library's is 3, a run's is 1 (see mcap_io.ZSTD_LEVEL).
 """
 
 from __future__ import annotations
@@ -42,9 +43,11 @@ _MESSAGE_FIXED = 22  # bytes of a message record's body before its data
 class ChunkedWriter:
     """Schemas, channels, messages, attachments and metadata into a zstd-chunked, indexed MCAP."""
 
-    def __init__(self, stream: IO[bytes], chunk_size: int = 1024 * 1024) -> None:
+    def __init__(self, stream: IO[bytes], chunk_size: int = 1024 * 1024, zstd_level: int = 3) -> None:
+        """zstd_level 3 is what `zstandard.compress`, and so the library's writer, uses."""
         self._stream = stream
         self._chunk_size = chunk_size
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._records = RecordBuilder()  # records outside chunks, flushed to the stream at once
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
@@ -119,7 +122,7 @@ class ChunkedWriter:
         if self._chunk_messages == 0:
             return
         data = bytes(self._chunk)
-        compressed = zstandard.compress(data)
+        compressed = self._zstd.compress(data)
         chunk = Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_start,
                       message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(data),
                       uncompressed_size=len(data))

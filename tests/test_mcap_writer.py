@@ -39,9 +39,30 @@ def test_same_bytes_as_the_library_writer(chunk_size):
     assert ours.getvalue() == theirs.getvalue()
 
 
-def test_reads_back_with_crcs_checked():
+def test_at_a_run_s_zstd_level_the_bytes_are_the_library_s_at_that_level(monkeypatch):
+    """Runs compress at level 1 (mcap_io.ZSTD_LEVEL); the library's writer, made to compress at that
+    level too, writes the same bytes."""
+    import zstandard
+    from mcap import writer as library
+
+    from logging_tools.mcap_io import ZSTD_LEVEL
+
+    assert ZSTD_LEVEL != 3
+    at_level = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+    monkeypatch.setattr(library.zstandard, "compress", at_level.compress)
+    ours, theirs = io.BytesIO(), io.BytesIO()
+    _calls(Writer(theirs, chunk_size=32768, compression=CompressionType.ZSTD), random.Random(5), 3000)
+    _calls(ChunkedWriter(ours, chunk_size=32768, zstd_level=ZSTD_LEVEL), random.Random(5), 3000)
+    assert ours.getvalue() == theirs.getvalue()
+    default = io.BytesIO()
+    _calls(ChunkedWriter(default, chunk_size=32768), random.Random(5), 3000)
+    assert default.getvalue() != ours.getvalue()  # the level really changed what was written
+
+
+@pytest.mark.parametrize("level", [1, 3])
+def test_reads_back_with_crcs_checked(level):
     buf = io.BytesIO()
-    _calls(ChunkedWriter(buf, chunk_size=4096), random.Random(3), 2000)
+    _calls(ChunkedWriter(buf, chunk_size=4096, zstd_level=level), random.Random(3), 2000)
     buf.seek(0)
     reader = make_reader(buf, validate_crcs=True)
     summary = reader.get_summary()
