@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
 from launch.zsession import positive_number
@@ -73,7 +74,10 @@ def cmd_run(a: argparse.Namespace) -> int:
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     (rdir / "summary.json").write_text(_summary_json(summary))
     print(format_report(summary))
+    from logging_tools.figure import figure_line
+
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
+    print(figure_line(res.run_data(sc, rdir / "run.mcap", text, w.topic_counts), rdir / "run.svg"))
     print(f"replay it: fleet replay {rdir / 'run.mcap'}")
     return 0
 
@@ -114,6 +118,20 @@ def cmd_replay(a: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_figure(a: argparse.Namespace) -> int:
+    from logging_tools.figure import write_figure
+    from logging_tools.mcap_io import RunReadError, read_run
+
+    out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
+    try:
+        path = write_figure(read_run(a.mcap), out)
+    except (RunReadError, ScenarioError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
     return 0
 
 
@@ -161,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("-o", "--output", default=None)
     rl.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer")
     rl.set_defaults(func=cmd_replay)
+    rf = sub.add_parser("figure", help="draw a recorded run as an SVG picture (map and formation errors)")
+    rf.add_argument("mcap")
+    rf.add_argument("-o", "--output", default=None, help="SVG file (default: beside the MCAP, RUN.svg)")
+    rf.set_defaults(func=cmd_figure)
     try:
         from launch.nodes import add_node_parsers
 

@@ -1,0 +1,251 @@
+"""A picture of a run with no viewer: the map and the formation errors in one SVG file.
+
+Rerun is where a run is explored; this is how one is looked at in a browser, a report or a CI
+artifact. `fleet run` writes `runs/<run>/run.svg` beside the MCAP; `fleet figure RUN.mcap [-o F.svg]`
+draws any recorded run. `run_svg(data)` is pure: the SVG text from the run's arrays.
+
+Left, the map as the paper's Figure 3 draws it (north up, east right, one scale for both): the path,
+each ship's track in its replay colour, its hull every 20 s and at the end, where it started, its
+slot and the virtual leader at the end. Right, each ship's formation error |R(chi_1)^T (p - p_1) - eps_f|
+(from the states and the scenario alone, as the report computes it) against time on a log scale,
+the 0.1 m slot tolerance, and the run's faults and membership events as marks on the time axis.
+Long series are thinned to about MAX_POINTS vertices; for the errors each kept vertex is the largest
+of its stretch, so no peak is lost. Each panel's group carries its axes (`data-*` attributes), so
+what is drawn can be read back as numbers (the tests do).
+"""
+
+from __future__ import annotations
+
+import math
+from html import escape
+from pathlib import Path
+
+import numpy as np
+
+from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track
+from fleet.paths import path_angle
+from logging_tools.mcap_io import RunData
+from logging_tools.replay import HULL, colour, shade
+
+MAX_POINTS = 1500
+HULL_EVERY_S = 20.0
+WIDTH, HEIGHT = 1140, 570
+MAP_BOX = (60.0, 60.0, 460.0, 460.0)  # x, y, width, height of the map panel (px)
+ERR_BOX = (610.0, 60.0, 500.0, 420.0)
+EVENT_KINDS = {"fault", "member_lost", "member_rejoined"}
+LEGEND_MAX = 7  # ship names in the legend row
+
+
+def _rgb(col: tuple[int, int, int]) -> str:
+    return f"rgb({col[0]},{col[1]},{col[2]})"
+
+
+def _points(xy: np.ndarray) -> str:
+    return " ".join(f"{x:.2f},{y:.2f}" for x, y in xy)
+
+
+def thin_stride(n: int, most: int = MAX_POINTS) -> np.ndarray:
+    """Indices of about `most` evenly spaced samples of n, the first and the last included."""
+    if n <= most:
+        return np.arange(n)
+    return np.unique(np.r_[np.arange(0, n, int(math.ceil(n / most))), n - 1])
+
+
+def thin_peaks(y: np.ndarray, most: int = MAX_POINTS) -> np.ndarray:
+    """Indices of about `most` samples: the largest of each stretch, and the first and the last."""
+    n = len(y)
+    if n <= most:
+        return np.arange(n)
+    k = int(math.ceil(n / most))
+    starts = np.arange(0, n, k)
+    peaks = [s + int(np.argmax(y[s:s + k])) for s in starts]
+    return np.unique(np.r_[0, peaks, n - 1])
+
+
+class MapAxes:
+    """(north, east) in metres to panel pixels: east to the right, north up, one scale."""
+
+    def __init__(self, north: np.ndarray, east: np.ndarray, box: tuple[float, float, float, float] = MAP_BOX):
+        x, y, w, h = box
+        n0, n1, e0, e1 = float(north.min()), float(north.max()), float(east.min()), float(east.max())
+        span = max(n1 - n0, e1 - e0, 1.0) * 1.08
+        self.scale = min(w, h) / span  # px per metre
+        self.north_c, self.east_c = 0.5 * (n0 + n1), 0.5 * (e0 + e1)
+        self.cx, self.cy = x + 0.5 * w, y + 0.5 * h
+        self.box = box
+
+    def px(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
+        return np.stack([self.cx + (np.asarray(east) - self.east_c) * self.scale,
+                         self.cy - (np.asarray(north) - self.north_c) * self.scale], axis=-1)
+
+    def attrs(self) -> str:
+        return (f'data-scale="{self.scale!r}" data-north-c="{self.north_c!r}" data-east-c="{self.east_c!r}" '
+                f'data-cx="{self.cx!r}" data-cy="{self.cy!r}"')
+
+
+class LogAxes:
+    """(t, value) to panel pixels: time to the right, log10 of the value up."""
+
+    def __init__(self, t1: float, lo: float, hi: float, box: tuple[float, float, float, float] = ERR_BOX):
+        self.x, self.y, self.w, self.h = box
+        self.t1 = max(t1, 1e-9)
+        self.dec_lo, self.dec_hi = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
+        if self.dec_hi <= self.dec_lo:
+            self.dec_hi = self.dec_lo + 1
+
+    def px(self, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+        lv = np.log10(np.clip(np.asarray(v, dtype=float), 10.0 ** self.dec_lo, None))
+        return np.stack([self.x + np.asarray(t) / self.t1 * self.w,
+                         self.y + self.h - (lv - self.dec_lo) / (self.dec_hi - self.dec_lo) * self.h], axis=-1)
+
+    def attrs(self) -> str:
+        return (f'data-x="{self.x!r}" data-y="{self.y!r}" data-w="{self.w!r}" data-h="{self.h!r}" '
+                f'data-t1="{self.t1!r}" data-log-lo="{self.dec_lo}" data-log-hi="{self.dec_hi}"')
+
+
+def _hull(north: float, east: float, psi: float, axes: MapAxes) -> np.ndarray:
+    c, s = math.cos(psi), math.sin(psi)
+    n = north + c * HULL[:, 0] - s * HULL[:, 1]
+    e = east + s * HULL[:, 0] + c * HULL[:, 1]
+    return axes.px(n, e)
+
+
+def _event_label(ev: object) -> str:
+    detail = getattr(ev, "detail", None)
+    ship = getattr(ev, "ship", None)
+    who = "" if ship is None else f" {ship}"
+    if ev.kind == "fault" and isinstance(detail, dict):
+        return f"{detail.get('kind', 'fault')}{who}"
+    return {"member_lost": "lost", "member_rejoined": "rejoined"}.get(ev.kind, ev.kind) + who
+
+
+def run_svg(data: RunData) -> str:
+    """The run's map and formation errors as SVG text."""
+    sc = data.scenario
+    ids = [sid for sid in sc.ship_ids if sid in data.ships and len(data.ships[sid].state_step)]
+    if not ids:
+        raise ValueError(f"{data.path}: no ship states recorded, nothing to draw")
+    n_steps = max(int(data.ships[sid].state_step.max()) for sid in ids) + 1
+    leader = leader_track(sc, n_steps)
+    path = sc.build_path()
+    errs = {sid: formation_error(sc, sid, data.ships[sid].state_step, data.ships[sid].eta, leader) for sid in ids}
+    all_eta = np.concatenate([data.ships[sid].eta for sid in ids])
+    axes = MapAxes(all_eta[:, 0], all_eta[:, 1])
+    t_end = max(float(data.ships[sid].state_t[-1]) for sid in ids)
+    positive = np.concatenate([e[e > 0] for e in errs.values()])
+    lo = max(float(positive.min()), 1e-6) if len(positive) else 1e-6  # a floor of a micrometre
+    lax = LogAxes(max(t_end, sc.timing.dt), lo, max(float(positive.max()) if len(positive) else 0.0,
+                                                     2 * SLOT_TOLERANCE))
+    out: list[str] = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" '
+        f'viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">',
+        f'<rect width="{WIDTH}" height="{HEIGHT}" fill="white"/>',
+        f'<text x="{WIDTH / 2}" y="24" text-anchor="middle" font-size="16">{escape(sc.name)}: '
+        f'{len(ids)} ships, {t_end:g} s, {escape(str(sc.timing.mode))}</text>',
+    ]
+    # -- the map ---------------------------------------------------------------------------------
+    mx, my, mw, mh = MAP_BOX
+    out.append(f'<clipPath id="map-clip"><rect x="{mx}" y="{my}" width="{mw}" height="{mh}"/></clipPath>')
+    out.append(f'<g id="map" {axes.attrs()}>')
+    out.append(f'<rect x="{mx}" y="{my}" width="{mw}" height="{mh}" fill="none" stroke="#999"/>')
+    out.append(f'<text x="{mx + mw / 2}" y="{my - 8}" text-anchor="middle">map: north up, east right '
+               f'(the path, the tracks, hulls every {HULL_EVERY_S:g} s)</text>')
+    reach = float(np.hypot(*(np.array([s.slot for s in sc.ships]).T)).max()) + mw / axes.scale
+    w_path = np.linspace(float(leader.min()) - reach, float(leader.max()) + reach, 2000)
+    jet = path.jet(w_path)
+    out.append(f'<polyline id="path" clip-path="url(#map-clip)" fill="none" stroke="#888" stroke-dasharray="6 4" '
+               f'points="{_points(axes.px(jet.x, jet.y))}"/>')
+    every = max(1, int(round(HULL_EVERY_S / sc.timing.dt)))
+    for sid in ids:
+        s = data.ships[sid]
+        col = colour(sc.ship_ids.index(sid))
+        keep = thin_stride(len(s.state_step))
+        out.append(f'<polyline id="track-{sid}" clip-path="url(#map-clip)" fill="none" stroke="{_rgb(col)}" '
+                   f'stroke-width="1.5" points="{_points(axes.px(s.eta[keep, 0], s.eta[keep, 1]))}"/>')
+        start = axes.px(s.eta[0, 0], s.eta[0, 1])
+        out.append(f'<circle id="start-{sid}" cx="{start[0]:.2f}" cy="{start[1]:.2f}" r="3" fill="none" '
+                   f'stroke="{_rgb(col)}"/>')
+        rows = [*range(0, len(s.state_step) - 1, every), len(s.state_step) - 1]
+        for r in rows:
+            out.append(f'<polygon class="hull hull-{sid}" clip-path="url(#map-clip)" fill="{_rgb(col)}" '
+                       f'points="{_points(_hull(*s.eta[r], axes))}"/>')
+        # where its slot is at the end: p_1 + R(chi_1) eps_f
+        k = int(s.state_step[-1])
+        j1 = path.jet(float(leader[k]))
+        chi = path_angle(j1).chi
+        sf, ef = sc.ship(sid).slot
+        slot = axes.px(j1.x + math.cos(chi) * sf - math.sin(chi) * ef, j1.y + math.sin(chi) * sf + math.cos(chi) * ef)
+        out.append(f'<circle id="slot-{sid}" cx="{slot[0]:.2f}" cy="{slot[1]:.2f}" r="5" fill="none" '
+                   f'stroke="{_rgb(shade(col, 0.55))}" stroke-width="1.5"/>')
+    j_end = path.jet(float(leader[n_steps - 1]))
+    lead = axes.px(j_end.x, j_end.y)
+    out.append(f'<circle id="leader" cx="{lead[0]:.2f}" cy="{lead[1]:.2f}" r="3" fill="black"/>')
+    right = lead[0] > mx + mw / 2  # label on the side with room
+    out.append(f'<text x="{lead[0] + (-6 if right else 6):.2f}" y="{lead[1] + 16:.2f}" '
+               f'text-anchor="{"end" if right else "start"}" clip-path="url(#map-clip)">virtual leader</text>')
+    quarter = mw / axes.scale / 4  # a scale bar of a round length, at most a quarter of the map
+    bar = max(m * 10.0 ** math.floor(math.log10(quarter / m)) for m in (1.0, 2.0, 5.0))
+    out.append(f'<line x1="{mx + 10}" y1="{my + mh - 12}" x2="{mx + 10 + bar * axes.scale:.2f}" '
+               f'y2="{my + mh - 12}" stroke="black" stroke-width="2"/>')
+    out.append(f'<text x="{mx + 10}" y="{my + mh - 18}">{bar:g} m</text>')
+    out.append('</g>')
+    # -- the formation errors --------------------------------------------------------------------
+    ex, ey, ew, eh = ERR_BOX
+    out.append(f'<g id="errors" {lax.attrs()}>')
+    out.append(f'<rect x="{ex}" y="{ey}" width="{ew}" height="{eh}" fill="none" stroke="#999"/>')
+    out.append(f'<text x="{ex + ew / 2}" y="{ey - 8}" text-anchor="middle">formation error '
+               '|R(chi_1)^T (p - p_1) - eps_f| [m], log scale</text>')
+    for d in range(lax.dec_lo, lax.dec_hi + 1):
+        yy = lax.px(np.array([0.0]), np.array([10.0 ** d]))[0, 1]
+        out.append(f'<line x1="{ex}" y1="{yy:.2f}" x2="{ex + ew}" y2="{yy:.2f}" stroke="#eee"/>')
+        out.append(f'<text x="{ex - 6}" y="{yy + 4:.2f}" text-anchor="end">1e{d}</text>')
+    step_t = 10.0 ** math.floor(math.log10(t_end / 2)) if t_end > 0 else 1.0
+    for tt in np.arange(0.0, t_end + 1e-9, step_t * (2 if t_end / step_t > 10 else 1)):
+        xx = lax.px(np.array([tt]), np.array([1.0]))[0, 0]
+        out.append(f'<text x="{xx:.2f}" y="{ey + eh + 16}" text-anchor="middle">{tt:g}</text>')
+    out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 34}" text-anchor="middle">time [s]</text>')
+    tol = lax.px(np.array([0.0]), np.array([SLOT_TOLERANCE]))[0, 1]
+    out.append(f'<line id="tolerance" x1="{ex}" y1="{tol:.2f}" x2="{ex + ew}" y2="{tol:.2f}" stroke="#555" '
+               f'stroke-dasharray="4 3"/><text x="{ex + ew - 4}" y="{tol - 4:.2f}" text-anchor="end">'
+               f'{SLOT_TOLERANCE:g} m: in its slot</text>')
+    marks = [e for e in data.events if e.kind in EVENT_KINDS][:40]
+    for ev in marks:
+        xx = lax.px(np.array([ev.t]), np.array([1.0]))[0, 0]
+        col = _rgb(colour(sc.ship_ids.index(ev.ship))) if ev.ship in sc.ship_ids else "#555"
+        label = escape(_event_label(ev))
+        out.append(f'<g class="event" data-t="{ev.t!r}"><line x1="{xx:.2f}" y1="{ey}" x2="{xx:.2f}" '
+                   f'y2="{ey + eh}" stroke="{col}" stroke-dasharray="2 3"/><text x="{xx + 3:.2f}" y="{ey + 14}" '
+                   f'fill="{col}" font-size="11">{label}</text></g>')
+    for sid in ids:
+        s, err = data.ships[sid], errs[sid]
+        col = colour(sc.ship_ids.index(sid))
+        keep = thin_peaks(err)
+        out.append(f'<polyline id="error-{sid}" fill="none" stroke="{_rgb(col)}" stroke-width="1.5" '
+                   f'points="{_points(lax.px(s.state_t[keep], err[keep]))}"/>')
+    legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]
+    for i, sid in enumerate(legend):  # below the time axis, one row
+        col = _rgb(colour(sc.ship_ids.index(sid)))
+        lx, ly = ex + i * (ew / LEGEND_MAX), ey + eh + 56
+        out.append(f'<line x1="{lx:.1f}" y1="{ly - 4}" x2="{lx + 16:.1f}" y2="{ly - 4}" stroke="{col}" '
+                   f'stroke-width="2"/><text x="{lx + 20:.1f}" y="{ly}">ship {sid}</text>')
+    if len(legend) < len(ids):
+        out.append(f'<text x="{ex + (LEGEND_MAX - 1) * ew / LEGEND_MAX:.1f}" y="{ey + eh + 56}">'
+                   f'+{len(ids) - len(legend)} more</text>')
+    out.append('</g>')
+    out.append('</svg>')
+    return "\n".join(out) + "\n"
+
+
+def write_figure(data: RunData, out: str | Path) -> Path:
+    out = Path(out)
+    out.write_text(run_svg(data), encoding="utf-8")
+    return out
+
+
+def figure_line(data: RunData, out: Path) -> str:
+    """Write the run's picture; the line that says where it is (or why there is none)."""
+    try:
+        write_figure(data, out)
+    except ValueError as exc:
+        return f"no picture: {exc}"
+    return f"picture: {out} (map and formation errors; opens in any browser)"

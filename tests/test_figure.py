@@ -1,0 +1,129 @@
+"""The run's picture (SVG): what it draws, read back as numbers, equals what the run did."""
+
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from fleetrun import ROOT, fleet, paper_scenario, run_dir
+
+from fleet.metrics import formation_error, leader_track
+from logging_tools.figure import MAX_POINTS, run_svg, thin_peaks
+from logging_tools.mcap_io import read_run
+from logging_tools.replay import colour
+
+SVG = "{http://www.w3.org/2000/svg}"
+
+
+def _points(el: ET.Element) -> np.ndarray:
+    return np.array([[float(v) for v in p.split(",")] for p in el.get("points").split()])
+
+
+def _by_id(root: ET.Element) -> dict[str, ET.Element]:
+    return {el.get("id"): el for el in root.iter() if el.get("id")}
+
+
+@pytest.fixture(scope="module")
+def lockstep_fig_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("figdist")
+    p = fleet("run", "--duration", "5", "--out", str(out), "--quiet")
+    return run_dir(out), p
+
+
+@pytest.fixture(scope="module")
+def case_study_figure(paper_run):
+    sc, res, mcap, _ = paper_run
+    data = read_run(mcap)
+    return sc, res, data, ET.fromstring(run_svg(data))
+
+
+def test_the_error_curves_are_the_formation_errors_on_a_log_scale(case_study_figure):
+    """Each ship's curve, mapped back through the panel's own axes, is its formation error computed
+    independently from the engine's states, at the times drawn; its peak and its last value are there."""
+    sc, res, _, root = case_study_figure
+    ids = _by_id(root)
+    ax = {k: float(ids["errors"].get(f"data-{k}")) for k in ("x", "y", "w", "h", "t1", "log-lo", "log-hi")}
+    leader = leader_track(sc, len(res.steps))
+    for i, sid in enumerate(sc.ship_ids):
+        err = formation_error(sc, sid, res.steps, res.eta[:, i], leader)
+        el = ids[f"error-{sid}"]
+        assert el.get("stroke") == "rgb({},{},{})".format(*colour(i))
+        px = _points(el)
+        assert 100 < len(px) <= MAX_POINTS + 2  # thinned, not the 20001 samples
+        t = (px[:, 0] - ax["x"]) / ax["w"] * ax["t1"]
+        k = np.rint(t / sc.timing.dt).astype(int)
+        half_px = 0.005 * ax["t1"] / ax["w"]  # the file writes pixels to 0.01
+        assert np.abs(t - k * sc.timing.dt).max() <= half_px + 1e-9 < sc.timing.dt / 2  # on recorded steps
+        log_drawn = ax["log-lo"] + (ax["y"] + ax["h"] - px[:, 1]) / ax["h"] * (ax["log-hi"] - ax["log-lo"])
+        assert np.abs(log_drawn - np.log10(err[k])).max() < 1e-3  # to the 0.01 px the file writes
+        assert k[-1] == len(err) - 1 and np.isclose(10 ** log_drawn.max(), err.max(), rtol=1e-3)
+        # no bump is cut off: between two drawn vertices the error never exceeds both of them
+        for a, b in zip(k[:-1], k[1:], strict=True):
+            if b > a + 1:
+                assert err[a + 1:b].max() <= max(err[a], err[b]), (sid, a, b)
+    tol = ids["tolerance"]
+    assert float(tol.get("y1")) == pytest.approx(ax["y"] + ax["h"] * (1 - (-1 - ax["log-lo"]) /
+                                                                       (ax["log-hi"] - ax["log-lo"])), abs=0.01)
+
+
+def test_the_map_is_north_up_east_right_and_the_tracks_are_the_states(case_study_figure):
+    sc, res, _, root = case_study_figure
+    ids = _by_id(root)
+    m = {k: float(ids["map"].get(f"data-{k}")) for k in ("scale", "north-c", "east-c", "cx", "cy")}
+    for i, sid in enumerate(sc.ship_ids):
+        px = _points(ids[f"track-{sid}"])
+        east = m["east-c"] + (px[:, 0] - m["cx"]) / m["scale"]
+        north = m["north-c"] - (px[:, 1] - m["cy"]) / m["scale"]
+        for j in (0, -1):  # first and last vertex: the start and the end of the run
+            assert north[j] == pytest.approx(res.eta[j, i, 0], abs=0.01 / m["scale"] + 1e-9)
+            assert east[j] == pytest.approx(res.eta[j, i, 1], abs=0.01 / m["scale"] + 1e-9)
+        # north up, east right, seen without the panel's formulas: the drawn displacement from start
+        # to end has the sign of the eastward and of minus the northward displacement
+        d_north, d_east = res.eta[-1, i, 0] - res.eta[0, i, 0], res.eta[-1, i, 1] - res.eta[0, i, 1]
+        assert np.sign(px[-1, 0] - px[0, 0]) == np.sign(d_east) != 0
+        assert np.sign(px[-1, 1] - px[0, 1]) == -np.sign(d_north) != 0
+    hulls = [el for el in root.iter(f"{SVG}polygon") if "hull-1" in el.get("class", "")]
+    assert len(hulls) == 200 // 20 + 1  # every 20 s and at the end
+
+
+def test_thinning_keeps_every_peak():
+    rng = np.random.default_rng(1)
+    y = rng.exponential(size=20000)
+    y[12345] = 100.0
+    keep = thin_peaks(y, 1000)
+    assert len(keep) <= 1002 and keep[0] == 0 and keep[-1] == len(y) - 1
+    assert 12345 in keep
+    # every stretch's maximum is kept
+    for s in range(0, len(y), 20):
+        assert y[keep[(keep >= s) & (keep < s + 20)]].max() == y[s:s + 20].max()
+
+
+def test_fleet_run_draws_its_picture_with_the_fault_marked(tmp_path):
+    fault = '[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 20.0\nlimit = [0.02, 5.0, 5.0]\n'
+    f = paper_scenario(tmp_path, 40.0, fault)
+    out = fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet").stdout
+    d = run_dir(tmp_path / "runs")
+    assert f"picture: {d / 'run.svg'}" in out
+    root = ET.parse(d / "run.svg").getroot()
+    marks = [el for el in root.iter(f"{SVG}g") if el.get("class") == "event"]
+    assert [(float(g.get("data-t")), "".join(g.itertext())) for g in marks] == [(20.0, "thrust_limit 3")]
+    # `fleet figure` draws the same picture from the file
+    fleet("figure", str(d / "run.mcap"), "-o", str(tmp_path / "again.svg"))
+    assert (tmp_path / "again.svg").read_text() == (d / "run.svg").read_text()
+
+
+def test_figure_of_a_bad_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "not.mcap"
+    bad.write_bytes(b"hello")
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "figure", str(bad)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2
+    assert "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "not.svg").exists()
+
+
+def test_a_distributed_run_draws_the_same_picture_as_its_file(lockstep_fig_run):
+    d, p = lockstep_fig_run
+    assert f"picture: {d / 'run.svg'}" in p.stdout
+    assert (d / "run.svg").read_text() == run_svg(read_run(d / "run.mcap"))
