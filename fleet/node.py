@@ -20,13 +20,17 @@ from launch.zsession import (
     fetch_scenario,
     install_signal_handlers,
     node_session,
+    non_negative_number,
     on_token_loss,
     publisher,
 )
 
+RECORDER_WAIT_S = 10.0  # a vessel waits this long for a recorder before it declares itself alive
+
 
 class VesselNode:
-    def __init__(self, session: zenoh.Session, scenario_text: str, run: str, ships: list[int]):
+    def __init__(self, session: zenoh.Session, scenario_text: str, run: str, ships: list[int],
+                 recorder_wait_s: float = RECORDER_WAIT_S):
         self.keys = m.Keys(run)
         sc = parse_scenario(scenario_text, self.keys.scenario)
         unknown = [s for s in ships if s not in sc.ship_ids]
@@ -47,7 +51,32 @@ class VesselNode:
         self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
         self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
+        self.recorder_seen = self._wait_for_recorder(session, recorder_wait_s)
+        # The plant starts (or takes this member back) once it sees these tokens
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
+
+    def _wait_for_recorder(self, session: zenoh.Session, wait_s: float) -> bool:
+        """Wait (at most wait_s) until this session sees a recorder's liveliness token. The recorder
+        declares its subscriber before its token, and a session learns one peer's declarations in
+        the order they were made, so from then on this vessel's first answer is routed to the
+        recorder too. Without this wait a vessel could answer step 0 before it knew of the
+        recorder's subscription, and that answer went unrecorded (seen once in a fresh clone)."""
+        if wait_s <= 0:  # told there is no recorder to wait for
+            return False
+        seen = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.set()
+
+        sub = session.liveliness().declare_subscriber(self.keys.alive("recorder", "*"), on_token, history=True)
+        try:
+            if not seen.wait(wait_s):
+                print(f"vessel: no recorder seen after {wait_s:g} s; going on (its answers may go unrecorded)",
+                      flush=True)
+        finally:
+            sub.undeclare()
+        return seen.is_set()
 
     def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
         pub.put(data)
@@ -111,6 +140,9 @@ class VesselNode:
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     add_node_arguments(ap)
     ap.add_argument("--ship", required=True, help="ship id, or several: 1,2,3")
+    ap.add_argument("--recorder-wait", type=non_negative_number, default=RECORDER_WAIT_S, metavar="S",
+                    help=f"seconds to wait for a recorder before declaring itself alive (default {RECORDER_WAIT_S:g}; "
+                         "0 with a plant run with --no-recorder)")
 
 
 def run_from_args(a: argparse.Namespace) -> int:
@@ -123,7 +155,7 @@ def run_from_args(a: argparse.Namespace) -> int:
         raise ValueError("--ship needs at least one ship id")
     with node_session(a.connect, a.node_mode) as s:
         text = fetch_scenario(s, m.Keys(a.run).scenario)
-        node = VesselNode(s, text, a.run, ships)
+        node = VesselNode(s, text, a.run, ships, a.recorder_wait)
         print(f"vessel {ships}: subscribed to {node.subscribed}", flush=True)
         try:
             node.run()

@@ -31,7 +31,7 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
-from launch.runinfo import new_run_dir
+from launch.runinfo import new_run_dir, node_counts
 from launch.zsession import free_port, open_hub, publisher
 
 if TYPE_CHECKING:
@@ -305,6 +305,8 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
                 if c.alive():
                     c.signal(signal.SIGKILL)
                     c.proc.wait(5)
+                if not fleet.children["recorder"].alive() and "--recorder-wait" not in c.argv:
+                    c.argv = [*c.argv, "--recorder-wait", "0"]  # a recorder_kill came first: none to wait for
                 c.start(root)
                 info["pid"] = c.pid
             elif action == "freeze":
@@ -354,7 +356,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
             live: LiveView | None = None) -> int:
     from logging_tools.figure import figure_line
     from logging_tools.mcap_io import RunReadError, read_run
-    from logging_tools.report import format_report, summarize
+    from logging_tools.report import format_report, summarize, unrecorded
 
     # Stopping and reporting must not be cut short by a second Ctrl-C.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -398,6 +400,14 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     elif not interrupted and rc == 0:
         print("error: the run did not reach its end", file=sys.stderr)
         rc = 1
+    if summary.get("completed") and not summary.get("log_cut_by_recorder_kill"):
+        # what the vessels say they published against what the file holds
+        published: dict[str, int] = {}
+        for node, c in node_counts(fleet.rdir / "logs").items():
+            if node.startswith("vessel-"):
+                for k, v in c.get("published", {}).items():
+                    published[k] = published.get(k, 0) + v
+        summary["lost_from_vessels"] = unrecorded(published, data.counts)
     (fleet.rdir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(format_report(summary))
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""

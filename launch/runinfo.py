@@ -67,3 +67,19 @@ class Progress:
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.start
+
+
+def node_counts(logs: Path) -> dict[str, dict]:
+    """The COUNTS line each node prints as it leaves (its own count of what it published), by node.
+    A node killed with SIGKILL has none."""
+    out = {}
+    for log in sorted(logs.glob("*.log")):
+        for line in log.read_text(errors="replace").splitlines():
+            if line.startswith("COUNTS "):
+                try:
+                    c = json.loads(line[len("COUNTS "):])
+                except json.JSONDecodeError:
+                    continue
+                out[c.get("node", log.stem)] = c
+    return out
+

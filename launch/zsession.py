@@ -33,15 +33,24 @@ def add_node_arguments(ap: argparse.ArgumentParser) -> None:
                     help="client (through the hub; default across hosts) or peer (direct links)")
 
 
-def positive_number(text: str) -> float:
-    """argparse type: a finite number > 0 (a duration, a speed)."""
+def _number(text: str, zero_ok: bool) -> float:
     try:
         x = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(x) and x > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    if not (math.isfinite(x) and (x > 0 or (zero_ok and x == 0))):
+        raise argparse.ArgumentTypeError(f"must be a finite number {'>=' if zero_ok else '>'} 0, got {text}")
     return x
+
+
+def positive_number(text: str) -> float:
+    """argparse type: a finite number > 0 (a duration, a speed)."""
+    return _number(text, zero_ok=False)
+
+
+def non_negative_number(text: str) -> float:
+    """argparse type: a finite number >= 0 (a wait that may be none)."""
+    return _number(text, zero_ok=True)
 
 
 def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,

@@ -202,11 +202,18 @@ def summarize(data: RunData) -> dict:
         out["bad_messages"] = d["bad_messages"]
         # what the plant says it published against what the file holds (the run_ended event itself
         # is counted after it is sent, so events are left out)
-        pub = {k: v for k, v in d.get("published", {}).items() if not k.endswith("/events")}
-        out["lost_messages"] = {k: v - data.counts.get(k, 0) for k, v in pub.items() if v != data.counts.get(k, 0)}
+        out["lost_messages"] = unrecorded(d.get("published", {}), data.counts)
         out["link_faults"] = {"dropped": d.get("dropped_by_fault", {}), "delayed": d.get("delayed_by_fault", {})}
         out["late_answers_dropped"] = d.get("late_answers", 0)
     return out
+
+
+def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str, int]:
+    """Per key, how many of the messages a node says it published the file does not hold. Events
+    are left out (the run_ended event counts itself after it is sent); a key the file holds more
+    of (someone else published there too) lost nothing."""
+    return {k: v - recorded.get(k, 0) for k, v in published.items()
+            if not k.endswith("/events") and v > recorded.get(k, 0)}
 
 
 def timing_report(data: RunData) -> dict:
@@ -284,6 +291,10 @@ def format_report(summary: dict) -> str:
     if "lost_messages" in summary:
         lost = summary["lost_messages"]
         lines.append("messages lost between the plant and the recorder: "
+                     + (", ".join(f"{k} {v}" for k, v in lost.items()) if lost else "none"))
+    if "lost_from_vessels" in summary:
+        lost = summary["lost_from_vessels"]
+        lines.append("messages lost between the vessels and the recorder: "
                      + (", ".join(f"{k} {v}" for k, v in lost.items()) if lost else "none"))
     bad = summary.get("bad_messages")
     if bad and any(bad.values()):

@@ -73,14 +73,10 @@ def summary(d: Path) -> dict:
 
 
 def node_counts(d: Path) -> dict[str, dict]:
-    """The COUNTS line each node prints when it leaves (its own count of what it published)."""
-    out = {}
-    for log in (d / "logs").glob("*.log"):
-        for line in log.read_text().splitlines():
-            if line.startswith("COUNTS "):
-                c = json.loads(line[len("COUNTS "):])
-                out[c["node"]] = c
-    return out
+    """The COUNTS line each node of run directory d printed when it left."""
+    from launch.runinfo import node_counts as counts
+
+    return counts(d / "logs")
 
 
 def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[zenoh.Session, Callable[[], int]], None],

@@ -11,6 +11,7 @@ import pytest
 from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, node_counts, run_dir, summary
 from mcap.reader import make_reader
 
+from fleet.messages import Keys
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
@@ -66,6 +67,21 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
         assert in_file[key] == n, key
     assert counts["recorder"]["received"] == {k: v for k, v in in_file.items() if not k.endswith("foxglove/ships")}
     assert summary(d)["lost_messages"] == {}  # the report's own check, from the log alone
+    assert summary(d)["lost_from_vessels"] == {}  # the launcher's, from the vessels' own counts
+    assert "messages lost between the vessels and the recorder: none" in lockstep_run[1].stdout
+
+
+def test_what_a_node_published_and_the_file_lacks_is_reported_per_key():
+    from logging_tools.report import format_report, unrecorded
+
+    published = {"fleet/r/ship/1/cmd": 101, "fleet/r/ship/3/cmd": 101, "fleet/r/ship/2/state": 5,
+                 "fleet/r/events": 9}
+    recorded = {"fleet/r/ship/1/cmd": 101, "fleet/r/ship/3/cmd": 100, "fleet/r/ship/2/state": 8}
+    lost = unrecorded(published, recorded)
+    assert lost == {"fleet/r/ship/3/cmd": 1}  # more in the file than published (injected) is no loss
+    text = format_report({"run": "r", "scenario": "paper", "engine": "distributed", "mode": "lockstep", "steps": 100,
+                          "ships": [], "lost_from_vessels": lost})
+    assert "messages lost between the vessels and the recorder: fleet/r/ship/3/cmd 1" in text
 
 
 def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
@@ -185,3 +201,46 @@ def test_nodes_started_by_hand_leave_when_the_plant_dies(tmp_path):
                 p.wait()
     with open(tmp_path / "run.mcap", "rb") as fh:  # the recorder finished its file
         assert make_reader(fh).get_summary().statistics.message_count > 1000
+
+
+def test_a_vessel_declares_itself_alive_only_once_it_sees_a_recorder(tmp_path):
+    """The plant starts when every vessel's token is up, and a vessel's first answer must reach the
+    recorder: so a vessel waits for a recorder's token before declaring its own (at most
+    --recorder-wait seconds, then it says so and goes on)."""
+    from launch.zsession import open_hub
+
+    hub_ep = f"tcp/127.0.0.1:{free_port()}"
+    run = f"recwait{os.getpid()}"
+    keys = Keys(run)
+    hub = open_hub(hub_ep)
+    text = (ROOT / "scenarios" / "paper.toml").read_text()
+    alive: list[tuple[str, float]] = []
+    procs = []
+    try:
+        q = hub.declare_queryable(keys.scenario, lambda query: query.reply(keys.scenario, text.encode()))
+        lv = hub.liveliness().declare_subscriber(f"{keys.root}/alive/vessel/*",
+                                                 lambda s: alive.append((str(s.key_expr), time.monotonic())))
+        base = [sys.executable, "-m", "launch.cli", "vessel", "--connect", hub_ep, "--run", run]
+        waiting = subprocess.Popen(base + ["--ship", "1", "--recorder-wait", "60"], cwd=ROOT,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        impatient = subprocess.Popen(base + ["--ship", "2", "--recorder-wait", "1"], cwd=ROOT,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        procs = [waiting, impatient]
+        time.sleep(5.0)
+        # ship 2 gave up waiting and declared itself; ship 1 still waits
+        assert [k for k, _ in alive] == [keys.alive("vessel", 2)]
+        t_rec = time.monotonic()
+        token = hub.liveliness().declare_token(keys.alive("recorder", 0))
+        deadline = time.monotonic() + 10.0
+        while len(alive) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert [k for k, _ in alive] == [keys.alive("vessel", 2), keys.alive("vessel", 1)]
+        assert alive[1][1] - t_rec < 3.0  # it went on once the recorder appeared
+        _ = (q, lv, token)
+    finally:
+        for p in procs:
+            p.terminate()
+        outs = [p.communicate(timeout=20)[0] for p in procs]
+        hub.close()
+    assert "no recorder seen" not in outs[0]
+    assert "vessel: no recorder seen after 1 s; going on (its answers may go unrecorded)" in outs[1]

@@ -356,3 +356,22 @@ def test_a_member_killed_for_good_is_faulted_to_the_end(tmp_path):
     assert r["lost_at"] == [5.0] and r["rejoined_at"] == []
     assert r["error_during_max_m"] >= r["error_final_m"] > 0.1  # the window runs to the end of the run
     assert "stayed within" not in out and "ship 1 (no fault): undisturbed" in out
+
+
+def test_a_member_restarted_after_the_recorder_was_killed_does_not_wait_for_it(tmp_path):
+    """A restarted vessel waits for a recorder before declaring itself alive, unless a recorder_kill
+    came first: then the launcher tells it there is none, and it rejoins at once."""
+    faults = ('[[faults]]\nkind = "kill"\nship = 3\nt = 1.0\n\n[[faults]]\nkind = "recorder_kill"\nt = 2.0\n\n'
+              '[[faults]]\nkind = "restart"\nship = 3\nt = 3.0\n')
+    f = scenario(tmp_path, 6.0, faults)
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    assert s["completed"] and s["plant"]["steps"] == 600
+    restart = next(a for a in s["faults_applied"] if a["action"] == "restart")
+    log = (d / "logs" / "vessel-3.log").read_text()
+    assert log.count("subscribed to") == 2  # the first life and the restarted one
+    assert "no recorder seen" not in log
+    # the plant waited for the restarted member before going on: well under the 10 s a vessel
+    # waits for a recorder that never comes
+    assert s["plant"]["wall_s"] < 8.0, (s["plant"]["wall_s"], restart)
