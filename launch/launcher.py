@@ -322,6 +322,8 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
                 c = fleet.children["recorder"]
                 c.expected_exit = True
                 c.signal(signal.SIGKILL)
+                if c.proc is not None:
+                    c.proc.wait(5)  # gone before a restart in the same batch asks whether it is alive
         except KeyError:
             info["error"] = f"no process for ship {ship}"
         fleet.applied.append(info)

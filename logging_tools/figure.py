@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track
+from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
+from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData
 from logging_tools.replay import HULL, colour, shade
 
@@ -34,6 +36,11 @@ MAP_BOX = (60.0, 60.0, 460.0, 460.0)  # x, y, width, height of the map panel (px
 ERR_BOX = (610.0, 60.0, 500.0, 420.0)
 EVENT_KINDS = {"fault", "member_lost", "member_rejoined"}
 LEGEND_MAX = 7  # ship names in the legend row
+
+
+def _text(value: object) -> str:
+    """Text for the SVG: escaped, and with the control characters XML 1.0 forbids made visible."""
+    return escape("".join(ch if ch >= " " or ch in "\t\n\r" else "\ufffd" for ch in str(value)))
 
 
 def _rgb(col: tuple[int, int, int]) -> str:
@@ -119,6 +126,14 @@ def _event_label(ev: object) -> str:
     return {"member_lost": "lost", "member_rejoined": "rejoined"}.get(ev.kind, ev.kind) + who
 
 
+def final_slot(sc: Scenario, sid: int, path: FleetPath, varpi_1: float) -> tuple[float, float]:
+    """(north, east) of the ship's slot with the leader at varpi_1: p_1 + R(chi_1) eps_f."""
+    j1 = path.jet(varpi_1)
+    chi = path_angle(j1).chi
+    sf, ef = sc.ship(sid).slot
+    return (j1.x + math.cos(chi) * sf - math.sin(chi) * ef, j1.y + math.sin(chi) * sf + math.cos(chi) * ef)
+
+
 def run_svg(data: RunData) -> str:
     """The run's map and formation errors as SVG text."""
     sc = data.scenario
@@ -129,19 +144,23 @@ def run_svg(data: RunData) -> str:
     leader = leader_track(sc, n_steps)
     path = sc.build_path()
     errs = {sid: formation_error(sc, sid, data.ships[sid].state_step, data.ships[sid].eta, leader) for sid in ids}
-    all_eta = np.concatenate([data.ships[sid].eta for sid in ids])
-    axes = MapAxes(all_eta[:, 0], all_eta[:, 1])
+    j_end = path.jet(float(leader[n_steps - 1]))
+    slots = {sid: final_slot(sc, sid, path, float(leader[int(data.ships[sid].state_step[-1])])) for sid in ids}
+    pts = np.concatenate([data.ships[sid].eta[:, :2] for sid in ids]
+                         + [np.array(list(slots.values())), np.array([[j_end.x, j_end.y]])])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    axes = MapAxes(pts[:, 0], pts[:, 1])
     t_end = max(float(data.ships[sid].state_t[-1]) for sid in ids)
-    positive = np.concatenate([e[e > 0] for e in errs.values()])
+    positive = np.concatenate([e[(e > 0) & np.isfinite(e)] for e in errs.values()])
     lo = max(float(positive.min()), 1e-6) if len(positive) else 1e-6  # a floor of a micrometre
-    lax = LogAxes(max(t_end, sc.timing.dt), lo, max(float(positive.max()) if len(positive) else 0.0,
-                                                     2 * SLOT_TOLERANCE))
+    hi = min(float(positive.max()), 1e12) if len(positive) else 0.0  # a diverged run still draws
+    lax = LogAxes(max(t_end, sc.timing.dt), min(lo, SLOT_TOLERANCE / 2), max(hi, 2 * SLOT_TOLERANCE))
     out: list[str] = [
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" '
         f'viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">',
         f'<rect width="{WIDTH}" height="{HEIGHT}" fill="white"/>',
-        f'<text x="{WIDTH / 2}" y="24" text-anchor="middle" font-size="16">{escape(sc.name)}: '
-        f'{len(ids)} ships, {t_end:g} s, {escape(str(sc.timing.mode))}</text>',
+        f'<text x="{WIDTH / 2}" y="24" text-anchor="middle" font-size="16">{_text(sc.name)}: '
+        f'{len(ids)} ships, {t_end:g} s, {_text(sc.timing.mode)}</text>',
     ]
     # -- the map ---------------------------------------------------------------------------------
     mx, my, mw, mh = MAP_BOX
@@ -169,15 +188,9 @@ def run_svg(data: RunData) -> str:
         for r in rows:
             out.append(f'<polygon class="hull hull-{sid}" clip-path="url(#map-clip)" fill="{_rgb(col)}" '
                        f'points="{_points(_hull(*s.eta[r], axes))}"/>')
-        # where its slot is at the end: p_1 + R(chi_1) eps_f
-        k = int(s.state_step[-1])
-        j1 = path.jet(float(leader[k]))
-        chi = path_angle(j1).chi
-        sf, ef = sc.ship(sid).slot
-        slot = axes.px(j1.x + math.cos(chi) * sf - math.sin(chi) * ef, j1.y + math.sin(chi) * sf + math.cos(chi) * ef)
+        slot = axes.px(*slots[sid])
         out.append(f'<circle id="slot-{sid}" cx="{slot[0]:.2f}" cy="{slot[1]:.2f}" r="5" fill="none" '
                    f'stroke="{_rgb(shade(col, 0.55))}" stroke-width="1.5"/>')
-    j_end = path.jet(float(leader[n_steps - 1]))
     lead = axes.px(j_end.x, j_end.y)
     out.append(f'<circle id="leader" cx="{lead[0]:.2f}" cy="{lead[1]:.2f}" r="3" fill="black"/>')
     right = lead[0] > mx + mw / 2  # label on the side with room
@@ -212,7 +225,7 @@ def run_svg(data: RunData) -> str:
     for ev in marks:
         xx = lax.px(np.array([ev.t]), np.array([1.0]))[0, 0]
         col = _rgb(colour(sc.ship_ids.index(ev.ship))) if ev.ship in sc.ship_ids else "#555"
-        label = escape(_event_label(ev))
+        label = _text(_event_label(ev))
         out.append(f'<g class="event" data-t="{ev.t!r}"><line x1="{xx:.2f}" y1="{ey}" x2="{xx:.2f}" '
                    f'y2="{ey + eh}" stroke="{col}" stroke-dasharray="2 3"/><text x="{xx + 3:.2f}" y="{ey + 14}" '
                    f'fill="{col}" font-size="11">{label}</text></g>')
@@ -246,6 +259,6 @@ def figure_line(data: RunData, out: Path) -> str:
     """Write the run's picture; the line that says where it is (or why there is none)."""
     try:
         write_figure(data, out)
-    except ValueError as exc:
-        return f"no picture: {exc}"
+    except Exception as exc:  # noqa: BLE001 - the run is over and reported; its picture must not fail it
+        return f"no picture: {type(exc).__name__}: {exc}"
     return f"picture: {out} (map and formation errors; opens in any browser)"

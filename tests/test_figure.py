@@ -9,7 +9,7 @@ import pytest
 from fleetrun import ROOT, fleet, paper_scenario, run_dir
 
 from fleet.metrics import formation_error, leader_track
-from logging_tools.figure import MAX_POINTS, run_svg, thin_peaks
+from logging_tools.figure import MAP_BOX, MAX_POINTS, figure_line, run_svg, thin_peaks
 from logging_tools.mcap_io import read_run
 from logging_tools.replay import colour
 
@@ -127,3 +127,29 @@ def test_a_distributed_run_draws_the_same_picture_as_its_file(lockstep_fig_run):
     d, p = lockstep_fig_run
     assert f"picture: {d / 'run.svg'}" in p.stdout
     assert (d / "run.svg").read_text() == run_svg(read_run(d / "run.mcap"))
+
+
+def test_a_short_run_with_an_odd_name_still_draws_a_whole_valid_picture(tmp_path):
+    """20 s: nobody is in their slot yet, and the final slots and the leader lie ahead of the
+    tracks; a control character in the scenario's name. The tolerance is still on the error axis,
+    every mark lies inside the map, and the file is valid XML."""
+    f = paper_scenario(tmp_path, 20.0, name="odd\\u0001name <&>")
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--run-name", "odd", "--quiet")
+    root = ET.parse(run_dir(tmp_path / "runs") / "run.svg").getroot()  # parses: valid XML
+    ids = _by_id(root)
+    ax = {k: float(ids["errors"].get(f"data-{k}")) for k in ("y", "h", "log-lo", "log-hi")}
+    assert ax["log-lo"] <= -1 < ax["log-hi"]
+    y_tol = float(ids["tolerance"].get("y1"))
+    assert ax["y"] < y_tol < ax["y"] + ax["h"]
+    x0, y0, w, h = MAP_BOX
+    for key in ("leader", "slot-1", "slot-2", "slot-3", "start-1", "start-2", "start-3"):
+        cx, cy = float(ids[key].get("cx")), float(ids[key].get("cy"))
+        assert x0 <= cx <= x0 + w and y0 <= cy <= y0 + h, key
+    title = "".join(next(root.iter(f"{SVG}text")).itertext())
+    assert title.startswith("odd\ufffdname <&>: 3 ships")
+
+
+def test_a_picture_that_cannot_be_written_does_not_fail_the_run(case_study_figure, tmp_path):
+    _, _, data, _ = case_study_figure
+    line = figure_line(data, tmp_path / "no such dir" / "run.svg")
+    assert line.startswith("no picture: FileNotFoundError")
