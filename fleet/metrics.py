@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from fleet.law import leader_step
-from fleet.paths import path_angle
+from fleet.paths import Path, path_angle
 from fleet.scenario import Scenario
 
 SLOT_TOLERANCE = 0.1  # m: "in its slot"
@@ -36,6 +36,14 @@ def formation_error(sc: Scenario, ship: int, step: np.ndarray, eta: np.ndarray,
     dx, dy = eta[:, 0] - jet.x, eta[:, 1] - jet.y
     slot = sc.ship(ship).slot
     return np.hypot(c * dx + s * dy - slot[0], -s * dx + c * dy - slot[1])
+
+
+def slot_position(path: Path, slot: tuple[float, float], varpi_1: np.ndarray | float) -> tuple:
+    """(north, east) of a formation slot eps_f with the leader at varpi_1: p_1 + R(chi_1) eps_f."""
+    jl = path.jet(varpi_1)
+    chi_1 = path_angle(jl).chi
+    c1, s1 = np.cos(chi_1), np.sin(chi_1)
+    return jl.x + c1 * slot[0] - s1 * slot[1], jl.y + s1 * slot[0] + c1 * slot[1]
 
 
 def time_to_slot(t: np.ndarray, err: np.ndarray, tol: float = SLOT_TOLERANCE) -> float | None:

@@ -51,18 +51,18 @@ class VesselNode:
         self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
         self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
-        self.recorder_seen = self._wait_for_recorder(session, recorder_wait_s)
+        self._wait_for_recorder(session, recorder_wait_s)
         # The plant starts (or takes this member back) once it sees these tokens
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
 
-    def _wait_for_recorder(self, session: zenoh.Session, wait_s: float) -> bool:
+    def _wait_for_recorder(self, session: zenoh.Session, wait_s: float) -> None:
         """Wait (at most wait_s) until this session sees a recorder's liveliness token. The recorder
         declares its subscriber before its token, and a session learns one peer's declarations in
         the order they were made, so from then on this vessel's first answer is routed to the
         recorder too. Without this wait a vessel could answer step 0 before it knew of the
         recorder's subscription, and that answer went unrecorded (seen once in a fresh clone)."""
         if wait_s <= 0:  # told there is no recorder to wait for
-            return False
+            return
         seen = threading.Event()
 
         def on_token(sample: zenoh.Sample) -> None:
@@ -76,7 +76,6 @@ class VesselNode:
                       flush=True)
         finally:
             sub.undeclare()
-        return seen.is_set()
 
     def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
         pub.put(data)

@@ -66,18 +66,18 @@ def cmd_run(a: argparse.Namespace) -> int:
         return 130
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
+    from logging_tools.figure import figure_line
     from logging_tools.report import format_report, summarize
 
     # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
-    summary = summarize(res.run_data(sc, rdir / "run.mcap", text, w.topic_counts))
+    data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
+    summary = summarize(data)
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     (rdir / "summary.json").write_text(_summary_json(summary))
     print(format_report(summary))
-    from logging_tools.figure import figure_line
-
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
-    print(figure_line(res.run_data(sc, rdir / "run.mcap", text, w.topic_counts), rdir / "run.svg"))
+    print(figure_line(data, rdir / "run.svg"))
     print(f"replay it: fleet replay {rdir / 'run.mcap'}")
     return 0
 

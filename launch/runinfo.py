@@ -82,4 +82,3 @@ def node_counts(logs: Path) -> dict[str, dict]:
                     continue
                 out[c.get("node", log.stem)] = c
     return out
-

@@ -22,12 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track
-from fleet.paths import Path as FleetPath
-from fleet.paths import path_angle
-from fleet.scenario import Scenario
+from fleet.messages import Event
+from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track, slot_position
 from logging_tools.mcap_io import RunData
-from logging_tools.replay import HULL, colour, shade
+from logging_tools.replay import colour, hull_world, shade
 
 MAX_POINTS = 1500
 HULL_EVERY_S = 20.0
@@ -110,28 +108,11 @@ class LogAxes:
                 f'data-t1="{self.t1!r}" data-log-lo="{self.dec_lo}" data-log-hi="{self.dec_hi}"')
 
 
-def _hull(north: float, east: float, psi: float, axes: MapAxes) -> np.ndarray:
-    c, s = math.cos(psi), math.sin(psi)
-    n = north + c * HULL[:, 0] - s * HULL[:, 1]
-    e = east + s * HULL[:, 0] + c * HULL[:, 1]
-    return axes.px(n, e)
-
-
-def _event_label(ev: object) -> str:
-    detail = getattr(ev, "detail", None)
-    ship = getattr(ev, "ship", None)
-    who = "" if ship is None else f" {ship}"
-    if ev.kind == "fault" and isinstance(detail, dict):
-        return f"{detail.get('kind', 'fault')}{who}"
+def _event_label(ev: Event) -> str:
+    who = "" if ev.ship is None else f" {ev.ship}"
+    if ev.kind == "fault" and isinstance(ev.detail, dict):
+        return f"{ev.detail.get('kind', 'fault')}{who}"
     return {"member_lost": "lost", "member_rejoined": "rejoined"}.get(ev.kind, ev.kind) + who
-
-
-def final_slot(sc: Scenario, sid: int, path: FleetPath, varpi_1: float) -> tuple[float, float]:
-    """(north, east) of the ship's slot with the leader at varpi_1: p_1 + R(chi_1) eps_f."""
-    j1 = path.jet(varpi_1)
-    chi = path_angle(j1).chi
-    sf, ef = sc.ship(sid).slot
-    return (j1.x + math.cos(chi) * sf - math.sin(chi) * ef, j1.y + math.sin(chi) * sf + math.cos(chi) * ef)
 
 
 def run_svg(data: RunData) -> str:
@@ -145,7 +126,8 @@ def run_svg(data: RunData) -> str:
     path = sc.build_path()
     errs = {sid: formation_error(sc, sid, data.ships[sid].state_step, data.ships[sid].eta, leader) for sid in ids}
     j_end = path.jet(float(leader[n_steps - 1]))
-    slots = {sid: final_slot(sc, sid, path, float(leader[int(data.ships[sid].state_step[-1])])) for sid in ids}
+    slots = {sid: slot_position(path, sc.ship(sid).slot, float(leader[int(data.ships[sid].state_step[-1])]))
+             for sid in ids}
     pts = np.concatenate([data.ships[sid].eta[:, :2] for sid in ids]
                          + [np.array(list(slots.values())), np.array([[j_end.x, j_end.y]])])
     pts = pts[np.isfinite(pts).all(axis=1)]
@@ -185,9 +167,9 @@ def run_svg(data: RunData) -> str:
         out.append(f'<circle id="start-{sid}" cx="{start[0]:.2f}" cy="{start[1]:.2f}" r="3" fill="none" '
                    f'stroke="{_rgb(col)}"/>')
         rows = [*range(0, len(s.state_step) - 1, every), len(s.state_step) - 1]
-        for r in rows:
+        for hull in hull_world(s.eta[rows]):  # (east, -north) of each outline, as the replay draws it
             out.append(f'<polygon class="hull hull-{sid}" clip-path="url(#map-clip)" fill="{_rgb(col)}" '
-                       f'points="{_points(_hull(*s.eta[r], axes))}"/>')
+                       f'points="{_points(axes.px(-hull[:, 1], hull[:, 0]))}"/>')
         slot = axes.px(*slots[sid])
         out.append(f'<circle id="slot-{sid}" cx="{slot[0]:.2f}" cy="{slot[1]:.2f}" r="5" fill="none" '
                    f'stroke="{_rgb(shade(col, 0.55))}" stroke-width="1.5"/>')

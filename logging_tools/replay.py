@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from fleet.messages import Event
-from fleet.metrics import formation_error, leader_track
+from fleet.metrics import formation_error, leader_track, slot_position
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
@@ -210,12 +210,7 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
     """Hull, position, trail and slot of one ship at the map rows (steps, t, eta, w1 = varpi_1);
     hist_* are the states the trail is drawn from (sorted by step)."""
     name, n = ship_name(sid), len(steps)
-    slot = np.array(sc.ship(sid).slot)
-    jl = path.jet(np.asarray(w1, dtype=float))
-    chi_1 = path_angle(jl).chi
-    c1, s1 = np.cos(chi_1), np.sin(chi_1)
-    slot_n = jl.x + c1 * slot[0] - s1 * slot[1]
-    slot_e = jl.y + s1 * slot[0] + c1 * slot[1]
+    slot_n, slot_e = slot_position(path, sc.ship(sid).slot, np.asarray(w1, dtype=float))
     return [
         Layer(f"/map/{name}/hull", "LineStrips2D", steps, t,
               {"strips": hull_world(eta), "colors": _tile(shade(col, SHADE["hull"]), n)}),
