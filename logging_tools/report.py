@@ -301,7 +301,8 @@ def format_report(summary: dict) -> str:
         lines.append("bad messages counted and dropped by the plant: "
                      + ", ".join(f"{k} {v}" for k, v in bad.items() if v))
     if summary.get("late_answers_dropped"):
-        lines.append(f"answers that came after the step's deadline (timing.deadline_ms), dropped: "
+        lines.append(f"answers too late to use (after the step's deadline, or from a member marked lost "
+                     f"or to a state sent before its loss), dropped: "
                      f"{summary['late_answers_dropped']}")
     lf = summary.get("link_faults")
     if lf and (lf["dropped"] or lf["delayed"]):

@@ -111,6 +111,7 @@ class PlantNode:
         self.q: queue.Queue = queue.Queue()
         self.live: set[int] = set()
         self.lost: set[int] = set()
+        self.lost_at: dict[int, int] = {}  # the step each member was last marked lost at
         self.recorders: set[str] = set()
         self.wait_recorder = wait_recorder
         self.startup_timeout_s = startup_timeout_s
@@ -201,6 +202,7 @@ class PlantNode:
             elif not alive and sid in self.live:
                 self.live.discard(sid)
                 self.lost.add(sid)
+                self.lost_at[sid] = step
                 self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
                 if self.sc.lost_command == "zero":
                     self.core.tau[self.core.index[sid]] = 0.0
@@ -217,7 +219,12 @@ class PlantNode:
         # Faults on the vessel -> plant link, in simulation time: a lost command never arrives (the
         # ship keeps its last command), a delayed one takes effect delay_ms of simulation time later.
         sid = cmd.ship
-        if sid in self.lost:  # a member marked lost keeps its lost-command policy until it rejoins
+        if sid in self.lost or cmd.step <= self.lost_at.get(sid, -1):
+            # A member marked lost keeps its lost-command policy until it rejoins, and once back it
+            # is not answered for by its earlier life: a thawed process may still answer states it
+            # was sent before its link was dropped (seen in realtime: steps 398-400 after a 2 s freeze
+            # from step 200, applied at step 600). Both are answers too late to use.
+            self.gate.late_answers += 1
             return
         loss = self._fault_window(CommandLossFault, sid)
         if loss is not None and self.loss_rng[loss[0]].random() < loss[1].probability:

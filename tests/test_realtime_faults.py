@@ -36,11 +36,11 @@ def valid_mcap(path) -> dict[str, int]:
 
 
 def log_times(path, topic: str) -> dict[int, float]:
-    """Wall time (s) at which the recorder received each step's message on `topic`."""
+    """Wall time (s) at which the recorder received each step's message on `topic` (state or cmd)."""
     out = {}
     with open(path, "rb") as fh:
         for _, _, msg in make_reader(fh).iter_messages(topics=[topic]):
-            out[m.decode("state", msg.data).step] = msg.log_time / 1e9
+            out[m.decode(topic.rsplit("/", 1)[1], msg.data).step] = msg.log_time / 1e9
     return out
 
 
@@ -218,12 +218,24 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert set(range(freeze_step + 3, lost.step)) <= set(stale2)
     assert not [k for k in stale2 if lost.step <= k < rejoined.step]
     assert [st.step for st in data.stats if 2 in st.lost] == list(range(lost.step, rejoined.step))
-    # no answers from the frozen process; after the thaw it re-initialises on the gap and carries on
+    # no answers from the frozen process while it is stopped
+    answered_at = log_times(mcap, "fleet/rtf/ship/2/cmd")
+    assert not [k for k, w in answered_at.items() if froze.detail["wall"] + APPLY_S < w < thawed.detail["wall"]]
     s2 = data.ships[2]
-    last, back = first_after_gap(s2.cmd_step)
-    assert 199 <= last <= freeze_step + 3 and back >= 600
+    steps2 = s2.cmd_step
+    gaps = np.nonzero(np.diff(steps2) > 1)[0]
+    last = int(steps2[gaps[0]])
+    assert 199 <= last <= freeze_step + 3 and list(steps2[: gaps[0] + 1]) == list(range(last + 1))
+    # Once thawed it may first answer a few states it was sent before its link was dropped at the
+    # loss (seen once: 398-400); the plant drops those as late answers, not applied and not bad.
+    # Then it re-initialises on the gap at the first state of its new link and carries on.
+    back = int(steps2[steps2 >= thaw.step][0])
+    earlier_life = steps2[(steps2 > last) & (steps2 < back)]
+    assert all(last < k <= lost.step for k in earlier_life), earlier_life
+    assert s["late_answers_dropped"] == len(earlier_life)
+    assert s["bad_messages"] == dict.fromkeys(s["bad_messages"], 0)
     assert_rebuilt_on_rejoin(sc, s2, back)
-    assert list(s2.cmd_step[s2.cmd_step >= back]) == list(range(back, 1001))
+    assert list(steps2[steps2 >= back]) == list(range(back, 1001))
     for sid in (1, 3):
         assert list(data.ships[sid].cmd_step) == list(range(1001)), sid
 
@@ -235,6 +247,44 @@ class HeldThrust(AssertionError):
 
 
 L_STEP = 100  # the step whose answer is the lost vessel's last word
+
+
+def play_plant(f, run: str, hub: zenoh.Session, hub_ep: str, on_state, events: list[m.Event]) -> None:
+    """The plant node as a real process, realtime, no recorder; this test is the hub and the
+    vessels (`on_state` answers every state sample); the run's events are collected."""
+    keys = m.Keys(run)
+    plant = None
+    try:
+        subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
+                hub.declare_subscriber(keys.events,
+                                       lambda smp: events.append(m.decode("events", smp.payload.to_bytes())))]
+        plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", hub_ep,
+                                  "--run", run, "--scenario", f, "--no-recorder", "--quiet"], cwd=ROOT,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out, _ = plant.communicate(timeout=60)
+        assert plant.returncode == 0, out
+        time.sleep(0.2)
+        _ = subs
+    finally:
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+            plant.wait()
+
+
+def rk4_next(sc, st: m.ShipState, tau) -> np.ndarray:
+    """The plant's own RK4 step from a recorded state under a held tau."""
+    core = PlantCore(sc)
+    x = np.array([[*st.eta, *st.nu]])
+    return rk4_step(core.model, x, np.array([tau], dtype=float), core.b, sc.timing.dt)[0]
+
+
+def as_x(st: m.ShipState) -> np.ndarray:
+    return np.array([*st.eta, *st.nu])
+
+
+def answer(hub: zenoh.Session, keys: m.Keys, st: m.ShipState, tau, step: int | None = None) -> None:
+    step = st.step if step is None else step
+    hub.put(keys.cmd(st.ship), m.encode(m.Command(m.SCHEMA_VERSION, st.ship, step, st.t, tau)))
 
 
 @pytest.mark.parametrize("policy", ["zero", "hold"])
@@ -256,7 +306,6 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
     events: list[m.Event] = []
     surge = (3.0, 0.0, 0.0)
     gone = threading.Event()
-    plant = None
     try:
         tokens = {i: hub.liveliness().declare_token(keys.alive("vessel", i)) for i in (1, 2, 3)}
 
@@ -265,48 +314,100 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
             states[st.ship][st.step] = st
             if st.ship == 3 and gone.is_set():
                 return  # a dead vessel says nothing more
-            tau = surge if (st.ship == 3 and st.step == L_STEP) else (0.0, 0.0, 0.0)
-            hub.put(keys.cmd(st.ship), m.encode(m.Command(m.SCHEMA_VERSION, st.ship, st.step, st.t, tau)))
+            answer(hub, keys, st, surge if (st.ship == 3 and st.step == L_STEP) else (0.0, 0.0, 0.0))
             if st.ship == 3 and st.step == L_STEP:
                 time.sleep(0.002)
                 tokens[3].undeclare()
                 gone.set()
 
-        subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
-                hub.declare_subscriber(keys.events,
-                                       lambda smp: events.append(m.decode("events", smp.payload.to_bytes())))]
-        plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", hub_ep, "--run", run,
-                                  "--scenario", f, "--no-recorder", "--quiet"], cwd=ROOT,
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        out, _ = plant.communicate(timeout=60)
-        assert plant.returncode == 0, out
-        time.sleep(0.2)
-        _ = subs
+        play_plant(f, run, hub, hub_ep, on_state, events)
     finally:
-        if plant is not None and plant.poll() is None:
-            plant.kill()
-            plant.wait()
         hub.close()
     assert gone.is_set() and len(states[3]) == sc.steps + 1
     lost = [e for e in events if e.kind == "member_lost"]
     assert [(e.ship, e.step) for e in lost] == [(3, L_STEP)], lost  # lost in the step it last answered
-    core = PlantCore(sc)
-
-    def next_state(st: m.ShipState, tau) -> np.ndarray:
-        x = np.array([[*st.eta, *st.nu]])
-        return rk4_step(core.model, x, np.array([tau], dtype=float), core.b, sc.timing.dt)[0]
-
     want, other = ((0.0, 0.0, 0.0), surge) if policy == "zero" else (surge, (0.0, 0.0, 0.0))
     for k in range(L_STEP + 1, sc.steps):
-        got = np.array([*states[3][k + 1].eta, *states[3][k + 1].nu])
-        if np.array_equal(got, next_state(states[3][k], want)):
+        got = as_x(states[3][k + 1])
+        if np.array_equal(got, rk4_next(sc, states[3][k], want)):
             continue
-        if np.array_equal(got, next_state(states[3][k], other)):
+        if np.array_equal(got, rk4_next(sc, states[3][k], other)):
             raise HeldThrust(f"step {k}: ship 3, lost at step {L_STEP}, gets tau = {other} "
                              f"(lost_command = {policy!r})")
         raise AssertionError(f"step {k}: ship 3's state follows neither zero thrust nor its last command")
     # ships 1 and 2, never lost, got zero thrust from their (played) vessels all along: a sanity check
     # that the recorded states are the plant's RK4 of what it was sent
     for k in range(0, sc.steps, 37):
-        assert np.array_equal(np.array([*states[1][k + 1].eta, *states[1][k + 1].nu]),
-                              next_state(states[1][k], (0.0, 0.0, 0.0)))
+        assert np.array_equal(as_x(states[1][k + 1]), rk4_next(sc, states[1][k], (0.0, 0.0, 0.0)))
+
+
+def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_path):
+    """A frozen process, thawed, may still answer states it was sent before its link was dropped
+    (seen on CI: answers to steps 398-400 after a freeze from step 200, lost at 400, back at 600).
+    Played here: vessel 3 falls silent after step L_STEP (zero thrust), its token vanishes at
+    L_STEP + 5, comes back at L_STEP + 50, and only once the plant has announced the rejoin does the
+    'thawed' vessel send a strong surge answering step L_STEP + 3, which is newer than any command
+    the ship holds. The plant must drop it as a late answer: ship 3 drifts with zero thrust from
+    its last answer to the end, and the run's count of late answers is exactly that one."""
+    f = paper_scenario(tmp_path, 3.0, name="rtlife", faults="", mode="realtime", speed=0.5)
+    sc, _ = load_scenario(f)
+    assert sc.lost_command == "zero"
+    run = f"rtlife{os.getpid()}"
+    keys = m.Keys(run)
+    hub_ep = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_hub(hub_ep)
+    states: dict[int, dict[int, m.ShipState]] = {1: {}, 2: {}, 3: {}}
+    events: list[m.Event] = []
+    rejoined, back = threading.Event(), threading.Event()
+    zero, surge = (0.0, 0.0, 0.0), (3.0, 0.0, 0.0)
+    lost_step, rejoin_step = L_STEP + 5, L_STEP + 50
+    try:
+        tokens = {i: hub.liveliness().declare_token(keys.alive("vessel", i)) for i in (1, 2, 3)}
+
+        def earlier_life(st: m.ShipState) -> None:
+            if rejoined.wait(5.0):
+                answer(hub, keys, st, surge, step=L_STEP + 3)
+            back.set()
+
+        def on_state(sample: zenoh.Sample) -> None:
+            st = m.decode("state", sample.payload.to_bytes())
+            states[st.ship][st.step] = st
+            if st.ship != 3 or st.step <= L_STEP or back.is_set():
+                answer(hub, keys, st, zero)
+            elif st.step == lost_step:
+                tokens[3].undeclare()
+            elif st.step == rejoin_step:
+                tokens[3] = hub.liveliness().declare_token(keys.alive("vessel", 3))
+                threading.Thread(target=earlier_life, args=(st,)).start()
+
+        def on_event(ev: m.Event) -> None:
+            if ev.kind == "member_rejoined" and ev.ship == 3:
+                rejoined.set()
+
+        events = EventList(on_event)
+        play_plant(f, run, hub, hub_ep, on_state, events)
+    finally:
+        hub.close()
+    assert rejoined.is_set() and back.is_set() and len(states[3]) == sc.steps + 1
+    assert [(e.kind, e.ship) for e in events if e.kind.startswith("member_")] == [
+        ("member_lost", 3), ("member_rejoined", 3)]
+    for k in range(L_STEP, sc.steps):
+        got = as_x(states[3][k + 1])
+        if np.array_equal(got, rk4_next(sc, states[3][k], surge)):
+            raise HeldThrust(f"step {k}: ship 3 got the surge its earlier life sent for step {L_STEP + 3}")
+        assert np.array_equal(got, rk4_next(sc, states[3][k], zero)), k
+    (ended,) = [e for e in events if e.kind == "run_ended"]
+    assert ended.detail["late_answers"] == 1
+    assert ended.detail["bad_messages"] == dict.fromkeys(ended.detail["bad_messages"], 0)
+
+
+class EventList(list):
+    """The run's events, each also handed to a callback as it arrives."""
+
+    def __init__(self, on_event) -> None:
+        super().__init__()
+        self.on_event = on_event
+
+    def append(self, ev: m.Event) -> None:
+        super().append(ev)
+        self.on_event(ev)
