@@ -249,26 +249,57 @@ class HeldThrust(AssertionError):
 L_STEP = 100  # the step whose answer is the lost vessel's last word
 
 
-def play_plant(f, run: str, hub: zenoh.Session, hub_ep: str, on_state, events: list[m.Event]) -> None:
-    """The plant node as a real process, realtime, no recorder; this test is the hub and the
-    vessels (`on_state` answers every state sample); the run's events are collected."""
-    keys = m.Keys(run)
-    plant = None
-    try:
-        subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
-                hub.declare_subscriber(keys.events,
-                                       lambda smp: events.append(m.decode("events", smp.payload.to_bytes())))]
-        plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", hub_ep,
-                                  "--run", run, "--scenario", f, "--no-recorder", "--quiet"], cwd=ROOT,
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        out, _ = plant.communicate(timeout=60)
-        assert plant.returncode == 0, out
-        time.sleep(0.2)
-        _ = subs
-    finally:
-        if plant is not None and plant.poll() is None:
-            plant.kill()
-            plant.wait()
+class PlayedRun:
+    """A realtime run at half speed (20 ms per step) of the plant node as a real process, no
+    recorder; this test is the hub and the three vessels (each declares its token at start)."""
+
+    def __init__(self, tmp_path, name: str, base: str = PAPER) -> None:
+        self.f = paper_scenario(tmp_path, 3.0, name=name, faults="", mode="realtime", speed=0.5, base=base)
+        self.sc, _ = load_scenario(self.f)
+        assert self.sc.timing.mode == "realtime"
+        self.run = f"{name}{os.getpid()}"
+        self.keys = m.Keys(self.run)
+        self.hub_ep = f"tcp/127.0.0.1:{free_port()}"
+        self.hub = open_hub(self.hub_ep)
+        self.states: dict[int, dict[int, m.ShipState]] = {1: {}, 2: {}, 3: {}}
+        self.tokens = {i: self.hub.liveliness().declare_token(self.keys.alive("vessel", i)) for i in (1, 2, 3)}
+
+    def state(self, sample: zenoh.Sample) -> m.ShipState:
+        """Decode a state sample and keep it."""
+        st = m.decode("state", sample.payload.to_bytes())
+        self.states[st.ship][st.step] = st
+        return st
+
+    def answer(self, st: m.ShipState, tau, step: int | None = None) -> None:
+        step = st.step if step is None else step
+        self.hub.put(self.keys.cmd(st.ship), m.encode(m.Command(m.SCHEMA_VERSION, st.ship, step, st.t, tau)))
+
+    def play(self, on_state, events: list[m.Event]) -> None:
+        """Run the plant to its end (`on_state` answers every state sample), collecting the run's
+        events."""
+        keys, hub = self.keys, self.hub
+        plant = None
+        try:
+            subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
+                    hub.declare_subscriber(keys.events,
+                                           lambda smp: events.append(m.decode("events", smp.payload.to_bytes())))]
+            plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", self.hub_ep,
+                                      "--run", self.run, "--scenario", self.f, "--no-recorder", "--quiet"],
+                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            out, _ = plant.communicate(timeout=60)
+            assert plant.returncode == 0, out
+            time.sleep(0.2)
+            _ = subs
+        finally:
+            if plant is not None and plant.poll() is None:
+                plant.kill()
+                plant.wait()
+
+    def __enter__(self) -> PlayedRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.hub.close()  # a hub with callback subscribers left open would keep pytest from exiting
 
 
 def rk4_next(sc, st: m.ShipState, tau) -> np.ndarray:
@@ -282,11 +313,6 @@ def as_x(st: m.ShipState) -> np.ndarray:
     return np.array([*st.eta, *st.nu])
 
 
-def answer(hub: zenoh.Session, keys: m.Keys, st: m.ShipState, tau, step: int | None = None) -> None:
-    step = st.step if step is None else step
-    hub.put(keys.cmd(st.ship), m.encode(m.Command(m.SCHEMA_VERSION, st.ship, step, st.t, tau)))
-
-
 @pytest.mark.parametrize("policy", ["zero", "hold"])
 def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that_step(tmp_path, policy):
     """The plant node as a real process in realtime (half speed: 20 ms per step); this test is the
@@ -295,34 +321,24 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
     must drift with zero thrust: each recorded state follows from the one before by the plant's own
     RK4 with tau = 0; with 'hold' it keeps that last command, the surge."""
     base = PAPER.replace('lost_command = "zero"', f'lost_command = "{policy}"')
-    f = paper_scenario(tmp_path, 3.0, name="rtzero", faults="", mode="realtime", speed=0.5, base=base)
-    sc, _ = load_scenario(f)
-    assert sc.timing.mode == "realtime" and sc.lost_command == policy
-    run = f"rtzero{os.getpid()}"
-    keys = m.Keys(run)
-    hub_ep = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_hub(hub_ep)
-    states: dict[int, dict[int, m.ShipState]] = {1: {}, 2: {}, 3: {}}
-    events: list[m.Event] = []
-    surge = (3.0, 0.0, 0.0)
-    gone = threading.Event()
-    try:
-        tokens = {i: hub.liveliness().declare_token(keys.alive("vessel", i)) for i in (1, 2, 3)}
+    with PlayedRun(tmp_path, "rtzero", base) as r:
+        sc, states = r.sc, r.states
+        assert sc.lost_command == policy
+        events: list[m.Event] = []
+        surge = (3.0, 0.0, 0.0)
+        gone = threading.Event()
 
         def on_state(sample: zenoh.Sample) -> None:
-            st = m.decode("state", sample.payload.to_bytes())
-            states[st.ship][st.step] = st
+            st = r.state(sample)
             if st.ship == 3 and gone.is_set():
                 return  # a dead vessel says nothing more
-            answer(hub, keys, st, surge if (st.ship == 3 and st.step == L_STEP) else (0.0, 0.0, 0.0))
+            r.answer(st, surge if (st.ship == 3 and st.step == L_STEP) else (0.0, 0.0, 0.0))
             if st.ship == 3 and st.step == L_STEP:
                 time.sleep(0.002)
-                tokens[3].undeclare()
+                r.tokens[3].undeclare()
                 gone.set()
 
-        play_plant(f, run, hub, hub_ep, on_state, events)
-    finally:
-        hub.close()
+        r.play(on_state, events)
     assert gone.is_set() and len(states[3]) == sc.steps + 1
     lost = [e for e in events if e.kind == "member_lost"]
     assert [(e.ship, e.step) for e in lost] == [(3, L_STEP)], lost  # lost in the step it last answered
@@ -349,35 +365,26 @@ def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_pa
     'thawed' vessel send a strong surge answering step L_STEP + 3, which is newer than any command
     the ship holds. The plant must drop it as a late answer: ship 3 drifts with zero thrust from
     its last answer to the end, and the run's count of late answers is exactly that one."""
-    f = paper_scenario(tmp_path, 3.0, name="rtlife", faults="", mode="realtime", speed=0.5)
-    sc, _ = load_scenario(f)
-    assert sc.lost_command == "zero"
-    run = f"rtlife{os.getpid()}"
-    keys = m.Keys(run)
-    hub_ep = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_hub(hub_ep)
-    states: dict[int, dict[int, m.ShipState]] = {1: {}, 2: {}, 3: {}}
-    events: list[m.Event] = []
-    rejoined, back = threading.Event(), threading.Event()
-    zero, surge = (0.0, 0.0, 0.0), (3.0, 0.0, 0.0)
-    lost_step, rejoin_step = L_STEP + 5, L_STEP + 50
-    try:
-        tokens = {i: hub.liveliness().declare_token(keys.alive("vessel", i)) for i in (1, 2, 3)}
+    with PlayedRun(tmp_path, "rtlife") as r:
+        sc, states = r.sc, r.states
+        assert sc.lost_command == "zero"
+        rejoined, back = threading.Event(), threading.Event()
+        zero, surge = (0.0, 0.0, 0.0), (3.0, 0.0, 0.0)
+        lost_step, rejoin_step = L_STEP + 5, L_STEP + 50
 
         def earlier_life(st: m.ShipState) -> None:
             if rejoined.wait(5.0):
-                answer(hub, keys, st, surge, step=L_STEP + 3)
+                r.answer(st, surge, step=L_STEP + 3)
             back.set()
 
         def on_state(sample: zenoh.Sample) -> None:
-            st = m.decode("state", sample.payload.to_bytes())
-            states[st.ship][st.step] = st
+            st = r.state(sample)
             if st.ship != 3 or st.step <= L_STEP or back.is_set():
-                answer(hub, keys, st, zero)
+                r.answer(st, zero)
             elif st.step == lost_step:
-                tokens[3].undeclare()
+                r.tokens[3].undeclare()
             elif st.step == rejoin_step:
-                tokens[3] = hub.liveliness().declare_token(keys.alive("vessel", 3))
+                r.tokens[3] = r.hub.liveliness().declare_token(r.keys.alive("vessel", 3))
                 threading.Thread(target=earlier_life, args=(st,)).start()
 
         def on_event(ev: m.Event) -> None:
@@ -385,9 +392,7 @@ def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_pa
                 rejoined.set()
 
         events = EventList(on_event)
-        play_plant(f, run, hub, hub_ep, on_state, events)
-    finally:
-        hub.close()
+        r.play(on_state, events)
     assert rejoined.is_set() and back.is_set() and len(states[3]) == sc.steps + 1
     assert [(e.kind, e.ship) for e in events if e.kind.startswith("member_")] == [
         ("member_lost", 3), ("member_rejoined", 3)]
