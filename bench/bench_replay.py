@@ -6,16 +6,19 @@
 
 from __future__ import annotations
 
+import io
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 from common import ROOT, report
+from mcap.stream_reader import StreamReader
 
 from launch.inprocess import run_inprocess
 from launch.runinfo import run_metadata
 from logging_tools.mcap_io import RunWriter, read_run
+from logging_tools.mcap_reader import records
 from logging_tools.replay import replay
 
 
@@ -33,6 +36,14 @@ def main() -> None:
         t0 = time.perf_counter()
         data = read_run(mcap)
         t_read = time.perf_counter() - t0
+        # The records alone: the mcap library's stream reader against fleetsim's (logging_tools.mcap_reader).
+        raw = mcap.read_bytes()
+        t0 = time.perf_counter()
+        n_lib = sum(1 for _ in StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=False).records)
+        t_lib = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        n_fast = len(records(raw)[0])
+        t_fast = time.perf_counter() - t0
         # Bare columnar logging of the same arrays (every series the replay sends, no computation).
         t0 = time.perf_counter()
         rec = rr.RecordingStream("bench", recording_id="bare")
@@ -54,7 +65,9 @@ def main() -> None:
         size = out.stat().st_size
         msize = mcap.stat().st_size
     report("replay of the 200 s, 3-ship case study", [
-        ("read the MCAP (read_run)", f"{t_read:6.2f} s"),
+        ("records, mcap library StreamReader", f"{t_lib:6.2f} s  ({n_lib} records, indexes included)"),
+        ("records, fleetsim's reader", f"{t_fast:6.2f} s  ({n_fast} records)  {t_lib / t_fast:4.1f}x faster"),
+        ("read the MCAP (read_run: records and decoding)", f"{t_read:6.2f} s"),
         ("bare send_columns of the same arrays", f"{t_bare:6.2f} s"),
         ("fleet replay end to end", f"{t_replay:6.2f} s"),
         ("replay / (read + bare logging)", f"{t_replay / (t_read + t_bare):6.2f}x  (goal <= 2x)"),

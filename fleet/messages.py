@@ -142,6 +142,22 @@ def decode(kind: str, data: bytes) -> msgspec.Struct:
     return _decoders[kind].decode(data)
 
 
+def decode_all(kind: str, payloads: list[bytes]) -> tuple[list[msgspec.Struct], int]:
+    """Decode many payloads of one kind: (the messages that decode, in order; how many did not)."""
+    dec = _decoders[kind].decode
+    try:
+        return [dec(p) for p in payloads], 0
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        pass
+    out = []
+    for p in payloads:
+        try:
+            out.append(dec(p))
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            pass
+    return out, len(payloads) - len(out)
+
+
 def json_schema(kind: str) -> dict:
     """The message's JSON Schema with the struct hoisted to the top level (as MCAP tools expect)."""
     schema = msgspec.json.schema(MESSAGE_TYPES[kind])

@@ -122,12 +122,12 @@ def cmd_replay(a: argparse.Namespace) -> int:
 
 
 def cmd_figure(a: argparse.Namespace) -> int:
-    from logging_tools.figure import write_figure
+    from logging_tools.figure import KINDS, write_figure
     from logging_tools.mcap_io import RunReadError, read_run
 
     out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
     try:
-        path = write_figure(read_run(a.mcap), out)
+        path = write_figure(read_run(a.mcap, kinds=KINDS), out)
     except (RunReadError, ScenarioError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

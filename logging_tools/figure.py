@@ -231,6 +231,9 @@ def run_svg(data: RunData) -> str:
     return "\n".join(out) + "\n"
 
 
+KINDS = ("state", "events")  # the channels the picture is drawn from (read_run(..., kinds=KINDS))
+
+
 def write_figure(data: RunData, out: str | Path) -> Path:
     out = Path(out)
     out.write_text(run_svg(data), encoding="utf-8")

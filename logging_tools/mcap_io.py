@@ -10,21 +10,22 @@ from __future__ import annotations
 import json
 import math
 import sys
-import warnings
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from functools import cached_property
+from io import BytesIO
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 import msgspec
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
+from logging_tools.mcap_reader import MAGIC, RawMessage
+from logging_tools.mcap_reader import records as read_records
 from logging_tools.mcap_writer import ChunkedWriter
 
 if TYPE_CHECKING:
@@ -262,54 +263,48 @@ class RunData:
 
 
 def iter_records(path: Path) -> tuple[list, bool]:
-    """All records of a file: the indexed reader for a whole file, the stream reader for a cut one."""
-    with open(path, "rb") as f:
-        head = f.read(8)
-    if len(head) == 0:
+    """All records of a file in order (messages as RawMessage tuples, see mcap_reader), and whether
+    it is complete: read to its footer, and its summary readable by the library's indexed reader.
+    A cut file gives the records before the cut."""
+    data = path.read_bytes()
+    if len(data) == 0:
         raise RunReadError(f"{path}: empty file, not an MCAP run")
-    if head != b"\x89MCAP0\r\n":
+    if data[:8] != MAGIC:
         raise RunReadError(f"{path}: not an MCAP file (bad magic bytes)")
-    records = []
-    complete = True
-    with open(path, "rb") as f:
-        try:
-            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-                records.append(rec)
-        except (McapError, EOFError, ValueError, OSError):  # a cut file: keep what came before
-            complete = False
-        except Exception as exc:  # noqa: BLE001 - the reader's other failures on a damaged file
-            complete = False
-            warnings.warn(f"{path}: stopped reading at {type(exc).__name__}: {exc}", stacklevel=2)
+    records, complete = read_records(data)
     if complete:
         try:
-            with open(path, "rb") as f:
-                make_reader(f).get_summary()
-        except Exception:  # noqa: BLE001
+            make_reader(BytesIO(data)).get_summary()
+        except Exception:  # noqa: BLE001 - any failure of the summary means the file is not whole
             complete = False
     return records, complete
 
 
-def read_run(path: str | Path, quiet: bool = False) -> RunData:
+def read_run(path: str | Path, quiet: bool = False, kinds: Collection[str] | None = None) -> RunData:
+    """A recorded run as arrays. With `kinds` (channel kinds such as 'state', 'events'), only those
+    channels are decoded; the others are still counted."""
     path = Path(path)
     records, complete = iter_records(path)
-    schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    per_topic: dict[str, list[Message]] = {}
+    by_channel: dict[int, list[bytes]] = {}  # message payloads per channel id, in file order
     scenario_text = ""
     metadata: dict[str, dict[str, str]] = {}
     for rec in records:
-        if isinstance(rec, Schema):
-            schemas[rec.id] = rec
+        if type(rec) is RawMessage:  # most records: checked first
+            ch = by_channel.get(rec[0])
+            if ch is None:
+                ch = by_channel[rec[0]] = []
+            ch.append(rec[4])
         elif isinstance(rec, Channel):
             channels[rec.id] = rec
-        elif isinstance(rec, Message):
-            ch = channels.get(rec.channel_id)
-            if ch is not None:
-                per_topic.setdefault(ch.topic, []).append(rec)
         elif isinstance(rec, Attachment) and rec.name == SCENARIO_ATTACHMENT:
             scenario_text = rec.data.decode()
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)
+    per_topic: dict[str, list[bytes]] = {}
+    for cid, payloads in by_channel.items():  # a message whose channel record never came has no topic
+        if cid in channels:
+            per_topic.setdefault(channels[cid].topic, []).extend(payloads)
     fleet_topics = [t for t in per_topic if t.startswith("fleet/") and m.kind_of_key(t)]
     if not fleet_topics and not any(c.topic.startswith("fleet/") for c in channels.values()):
         raise RunReadError(f"{path}: an MCAP file with no fleet channels (topics: "
@@ -327,14 +322,11 @@ def read_run(path: str | Path, quiet: bool = False) -> RunData:
     clock_steps = 0
     for topic, msgs in per_topic.items():
         kind = m.kind_of_key(topic)
-        if kind is None:
+        if kind is None or (kinds is not None and kind not in kinds):
             continue
-        decoded = []
-        for rec in msgs:
-            try:
-                decoded.append(m.decode(kind, rec.data))
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                undecodable[topic] = undecodable.get(topic, 0) + 1
+        decoded, bad = m.decode_all(kind, msgs)
+        if bad:
+            undecodable[topic] = bad
         if kind == "clock":
             clock_steps = len(decoded)
         elif kind == "events":
@@ -383,7 +375,7 @@ def raw_messages(path: str | Path) -> dict[str, list[bytes]]:
     for rec in records:
         if isinstance(rec, Channel):
             channels[rec.id] = rec.topic
-        elif isinstance(rec, Message) and rec.channel_id in channels:
+        elif isinstance(rec, RawMessage) and rec.channel_id in channels:
             out.setdefault(channels[rec.channel_id], []).append(rec.data)
     return out
 
@@ -408,7 +400,7 @@ def recover(broken: str | Path, fixed: str | Path) -> tuple[int, bool]:
             elif isinstance(rec, Channel):
                 channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
                                                          schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
-            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+            elif isinstance(rec, RawMessage) and rec.channel_id in channel_ids:
                 w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                 n += 1
             elif isinstance(rec, Attachment):

@@ -9,7 +9,7 @@ import pytest
 from fleetrun import ROOT, fleet, paper_scenario, run_dir
 
 from fleet.metrics import formation_error, leader_track
-from logging_tools.figure import MAP_BOX, MAX_POINTS, figure_line, run_svg, thin_peaks
+from logging_tools.figure import KINDS, MAP_BOX, MAX_POINTS, figure_line, run_svg, thin_peaks
 from logging_tools.mcap_io import read_run
 from logging_tools.replay import colour
 
@@ -127,6 +127,17 @@ def test_a_distributed_run_draws_the_same_picture_as_its_file(lockstep_fig_run):
     d, p = lockstep_fig_run
     assert f"picture: {d / 'run.svg'}" in p.stdout
     assert (d / "run.svg").read_text() == run_svg(read_run(d / "run.mcap"))
+
+
+def test_the_picture_needs_only_the_channels_it_reads(case_study_figure, paper_run):
+    """`fleet figure` decodes only states and events (KINDS): the same picture, every topic still
+    counted, nothing else decoded."""
+    full = case_study_figure[2]
+    part = read_run(paper_run[2], kinds=KINDS)
+    assert run_svg(part) == run_svg(full)
+    assert part.counts == full.counts and part.events == full.events
+    assert all(len(s.tau) == 0 and not s.guidance for s in part.ships.values())
+    assert all(np.array_equal(part.ships[i].eta, full.ships[i].eta) for i in full.ships)
 
 
 def test_a_short_run_with_an_odd_name_still_draws_a_whole_valid_picture(tmp_path):
