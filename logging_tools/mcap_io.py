@@ -24,7 +24,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
-from logging_tools.mcap_reader import MAGIC, RawMessage
+from logging_tools.mcap_reader import MAGIC, RawMessage, bulk
 from logging_tools.mcap_reader import records as read_records
 from logging_tools.mcap_writer import ChunkedWriter
 
@@ -283,7 +283,11 @@ def iter_records(path: Path) -> tuple[list, bool]:
 def read_run(path: str | Path, quiet: bool = False, kinds: Collection[str] | None = None) -> RunData:
     """A recorded run as arrays. With `kinds` (channel kinds such as 'state', 'events'), only those
     channels are decoded; the others are still counted."""
-    path = Path(path)
+    with bulk():  # a million records and their decoded messages: no collector passes over them
+        return _read_run(Path(path), quiet, kinds)
+
+
+def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData:
     records, complete = iter_records(path)
     channels: dict[int, Channel] = {}
     by_channel: dict[int, list[bytes]] = {}  # message payloads per channel id, in file order
@@ -306,6 +310,9 @@ def read_run(path: str | Path, quiet: bool = False, kinds: Collection[str] | Non
         if cid in channels:
             per_topic.setdefault(channels[cid].topic, []).extend(payloads)
     fleet_topics = [t for t in per_topic if t.startswith("fleet/") and m.kind_of_key(t)]
+    if not complete and not channels:
+        raise RunReadError(f"{path}: cut or damaged before its first channel ({len(records)} records "
+                           f"readable); nothing to recover")
     if not fleet_topics and not any(c.topic.startswith("fleet/") for c in channels.values()):
         raise RunReadError(f"{path}: an MCAP file with no fleet channels (topics: "
                            f"{sorted(c.topic for c in channels.values()) or 'none'})")

@@ -13,13 +13,18 @@ CRC does not match its bytes (the library checks it only when asked) ends the re
 
 from __future__ import annotations
 
+import gc
 import struct
+import warnings
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from io import BytesIO
 from typing import NamedTuple
 
 import zstandard
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Footer, Metadata, Schema
 
@@ -44,7 +49,13 @@ class RawMessage(NamedTuple):
 
 
 class CutFile(Exception):
-    """The bytes end inside a record, or a chunk cannot be decompressed: the file was cut."""
+    """The bytes end inside a record, or a record does not hold together: the file was cut there."""
+
+
+MAX_CHUNK_BYTES = 1 << 30  # a chunk said to be larger uncompressed is taken for a damaged size field
+# what a cut or damaged record raises on the way: the reading ends there, quietly
+DAMAGE = (CutFile, struct.error, UnicodeDecodeError, EOFError, ValueError, OverflowError, MemoryError,
+          McapError, zstandard.ZstdError, RuntimeError)
 
 
 def _chunk_records(buf: bytes, start: int, end: int, out: list) -> None:
@@ -61,6 +72,8 @@ def _chunk_records(buf: bytes, start: int, end: int, out: list) -> None:
         if pos > end:
             raise CutFile
         if opcode == message:
+            if length < 22:  # too short for its own fixed fields
+                raise CutFile
             append(new(RawMessage, (*unpack_msg(buf, body), buf[body + 22:pos])))
         elif opcode == Opcode.SCHEMA or opcode == Opcode.CHANNEL:
             append(_LIBRARY_RECORDS[opcode].read(ReadDataStream(BytesIO(buf[body:pos]))))
@@ -78,11 +91,49 @@ def _decompress(compression: str, data: memoryview, size: int) -> bytes:
     raise CutFile(f"unsupported chunk compression {compression!r}")
 
 
+def _chunk(buf: memoryview, body: int, end: int) -> bytes:
+    """A chunk record's records, decompressed and checked against the chunk's own sizes and CRC."""
+    if body + 40 > end:
+        raise CutFile
+    _, _, size, crc, clen = _CHUNK_FIXED.unpack_from(buf, body)
+    rlen_at = body + 32 + clen
+    if rlen_at + 8 > end:
+        raise CutFile
+    compression = bytes(buf[body + 32:rlen_at]).decode()
+    (rlen,) = _U64.unpack_from(buf, rlen_at)
+    rstart = rlen_at + 8
+    if rstart + rlen > end or size > MAX_CHUNK_BYTES:
+        raise CutFile
+    inner = _decompress(compression, buf[rstart:rstart + rlen], size)
+    if len(inner) != size or (crc and zlib.crc32(inner) != crc):  # zstd raw blocks carry no check
+        raise CutFile
+    return inner
+
+
+@contextmanager
+def bulk() -> Iterator[None]:
+    """The cyclic garbage collector paused while millions of small acyclic objects are made: each of
+    its passes would walk all of them again (reading a 100-ship run: 2.2 s with it, 1.35 s without)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def records(data: bytes) -> tuple[list, bool]:
     """(records in file order, whether the reading reached the footer) for a whole file's bytes.
     Messages are RawMessage tuples; Schema, Channel, Attachment, Metadata and Footer are the
-    library's records; index, statistics and summary records are skipped. Raises ValueError if the
-    bytes do not start with the MCAP magic."""
+    library's records; index, statistics and summary records are skipped. A chunk's records come
+    all or none. Raises ValueError if the bytes do not start with the MCAP magic; never for what
+    follows it (a cut or damaged file is read up to the first record that does not hold)."""
+    with bulk():
+        return _records(data)
+
+
+def _records(data: bytes) -> tuple[list, bool]:
     if len(data) < 8 and MAGIC.startswith(data):
         return [], False  # cut inside the magic
     if data[:8] != MAGIC:
@@ -100,17 +151,10 @@ def records(data: bytes) -> tuple[list, bool]:
             if pos > n:
                 raise CutFile
             if opcode == Opcode.CHUNK:
-                _, _, size, crc, clen = _CHUNK_FIXED.unpack_from(buf, body)
-                compression = bytes(buf[body + 32:body + 32 + clen]).decode()
-                rstart = body + 32 + clen + 8
-                (rlen,) = _U64.unpack_from(buf, rstart - 8)
-                try:
-                    inner = _decompress(compression, buf[rstart:rstart + rlen], size)
-                except zstandard.ZstdError as exc:
-                    raise CutFile(str(exc)) from exc
-                if crc and zlib.crc32(inner) != crc:  # damaged (zstd blocks of raw bytes carry no check)
-                    raise CutFile("chunk CRC mismatch")
-                _chunk_records(inner, 0, len(inner), out)
+                inner = _chunk(buf, body, pos)
+                chunk: list = []
+                _chunk_records(inner, 0, len(inner), chunk)
+                out.extend(chunk)
             elif opcode == Opcode.MESSAGE:
                 _chunk_records(data, body - 9, pos, out)
             elif opcode in _LIBRARY_RECORDS:
@@ -118,5 +162,8 @@ def records(data: bytes) -> tuple[list, bool]:
                 out.append(rec)
                 if opcode == Opcode.FOOTER:
                     return out, bytes(buf[pos:pos + 8]) == MAGIC
-    except (CutFile, struct.error, UnicodeDecodeError, EOFError, ValueError, RuntimeError):
+    except DAMAGE:
         return out, False  # cut or damaged from here: what came before is kept
+    except Exception as exc:  # noqa: BLE001 - a reader of broken files must not fail on one
+        warnings.warn(f"stopped reading at {type(exc).__name__}: {exc}", stacklevel=2)
+        return out, False

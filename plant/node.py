@@ -111,7 +111,7 @@ class PlantNode:
         self.q: queue.Queue = queue.Queue()
         self.live: set[int] = set()
         self.lost: set[int] = set()
-        self.lost_at: dict[int, int] = {}  # the step each member was last marked lost at
+        self.lost_at: dict[int, int] = {}  # per member: the newest step published when it was last lost
         self.recorders: set[str] = set()
         self.wait_recorder = wait_recorder
         self.startup_timeout_s = startup_timeout_s
@@ -202,7 +202,9 @@ class PlantNode:
             elif not alive and sid in self.live:
                 self.live.discard(sid)
                 self.lost.add(sid)
-                self.lost_at[sid] = step
+                # the newest step whose states went out: in lockstep a kill (or a loss while waiting
+                # for the fleet) is handled before this step's states are published
+                self.lost_at[sid] = step if step in self.t_pub else step - 1
                 self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
                 if self.sc.lost_command == "zero":
                     self.core.tau[self.core.index[sid]] = 0.0

@@ -64,6 +64,24 @@ def test_killed_ship_is_lost_fast_and_rejoins_its_slot(kill_restart):
     assert rows[3]["status"] == "lost at 10.00 s, rejoined at 20.00 s"
     rep = fleet("report", str(kill_restart / "run.mcap")).stdout
     assert "ship 3: kill at 10 s, restart at 20 s" in rep and "undisturbed" in rep
+    # in lockstep the plant waits for the kill and for the restarted vessel: no step goes unanswered
+    assert r["stale_steps"] == 0 and s["late_answers_dropped"] == 0
+
+
+def test_a_vessel_killed_and_restarted_in_one_step_answers_that_step(tmp_path):
+    """Kill and restart at the same time (lockstep): the plant marks ship 3 lost and takes the new
+    process back before it publishes that step's states, so the new life's answer to that step is
+    its first, on time, not an answer from before its loss."""
+    f = scenario(tmp_path, 4.0, '[[faults]]\nkind = "kill"\nship = 3\nt = 2.0\n\n'
+                                '[[faults]]\nkind = "restart"\nship = 3\nt = 2.0\n')
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    r = s["fault_report"]["ships"]["3"]
+    assert r["lost_at"] == [2.0] and r["rejoined_at"] == [2.0]
+    assert r["stale_steps"] == 0 and s["late_answers_dropped"] == 0
+    data = read_run(d / "run.mcap")
+    assert list(data.ships[3].cmd_step) == list(range(401))  # the first life to 199, the second from 200
 
 
 def test_frozen_vessel_is_noticed_within_a_second_and_the_run_goes_on(tmp_path):

@@ -4,8 +4,11 @@ a recorded run, and for every cut of a file a killed writer could leave."""
 
 import io
 import random
+import struct
+import warnings
 
 import pytest
+from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -100,3 +103,65 @@ def test_damaged_chunk_keeps_what_came_before():
 def test_not_mcap_is_refused():
     with pytest.raises(ValueError, match="not an MCAP file"):
         records(b"PK\x03\x04 a zip, not a run")
+
+
+def _top_level(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of each top-level record of a whole file."""
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        out.append((pos, op, length))
+        if op == Opcode.FOOTER:
+            break
+        pos += 9 + length
+    return out
+
+
+def _first(data: bytes, opcode: int) -> int:
+    return next(off for off, op, _ in _top_level(data) if op == opcode)
+
+
+def test_a_message_record_too_short_for_its_fields_ends_the_reading():
+    """Unchunked: a message whose length (10) cannot hold channel, sequence and times is damage,
+    not a message with empty data and times borrowed from the next record."""
+    data = bytearray(written(CompressionType.NONE, chunked=False, messages=50))
+    off = _first(bytes(data), Opcode.MESSAGE)
+    before = records(bytes(data[:off]))[0]
+    struct.pack_into("<Q", data, off + 1, 10)
+    got, complete = records(bytes(data))
+    assert not complete and [_key(r) for r in got] == [_key(r) for r in before]
+
+
+@pytest.mark.parametrize("field", ["compression_length", "records_length", "uncompressed_size"])
+def test_a_chunk_whose_sizes_do_not_hold_ends_the_reading(field):
+    """A chunk's own size fields pointing past its record, or an absurd uncompressed size (which
+    would allocate 2**60 bytes): the reading stops before that chunk, without an exception."""
+    data = bytearray(written(CompressionType.ZSTD, messages=300))
+    off = _first(bytes(data), Opcode.CHUNK)
+    body = off + 9
+    (clen,) = struct.unpack_from("<I", data, body + 28)
+    at = {"uncompressed_size": (body + 16, "<Q", 2**60), "compression_length": (body + 28, "<I", 2**31),
+          "records_length": (body + 32 + clen, "<Q", 2**40)}[field]
+    struct.pack_into(at[1], data, at[0], at[2])
+    got, complete = records(bytes(data))
+    assert not complete
+    assert not any(isinstance(r, RawMessage) for r in got)  # everything before the first chunk only
+    assert [_key(r) for r in got] == [_key(r) for r in records(bytes(data[:off]))[0]]
+
+
+def test_random_damage_never_raises():
+    """2000 files, each with 1-4 random bytes overwritten, in all four layouts: the reader always
+    returns (what it could read, complete or not); it never raises, and every failure on the way is
+    one it expects of damage (no warning about an unexpected one)."""
+    rnd = random.Random(17)
+    files = [written(c, ch, messages=200, seed=1) for c, ch in
+             ((CompressionType.ZSTD, True), (CompressionType.LZ4, True), (CompressionType.NONE, True),
+              (CompressionType.NONE, False))]
+    for i in range(2000):
+        data = bytearray(files[i % 4])
+        for _ in range(rnd.randint(1, 4)):
+            data[rnd.randrange(8, len(data))] = rnd.randrange(256)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            got, complete = records(bytes(data))
+        assert isinstance(got, list) and isinstance(complete, bool)

@@ -218,24 +218,28 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert set(range(freeze_step + 3, lost.step)) <= set(stale2)
     assert not [k for k in stale2 if lost.step <= k < rejoined.step]
     assert [st.step for st in data.stats if 2 in st.lost] == list(range(lost.step, rejoined.step))
-    # no answers from the frozen process while it is stopped
+    # no answers from the frozen process while it is stopped (the recorder's receive times)
     answered_at = log_times(mcap, "fleet/rtf/ship/2/cmd")
-    assert not [k for k, w in answered_at.items() if froze.detail["wall"] + APPLY_S < w < thawed.detail["wall"]]
-    s2 = data.ships[2]
-    steps2 = s2.cmd_step
-    gaps = np.nonzero(np.diff(steps2) > 1)[0]
-    last = int(steps2[gaps[0]])
-    assert 199 <= last <= freeze_step + 3 and list(steps2[: gaps[0] + 1]) == list(range(last + 1))
+    froze_w, thawed_w = froze.detail["wall"], thawed.detail["wall"]
+    assert not [k for k, w in answered_at.items() if froze_w + APPLY_S < w < thawed_w]
+    before = sorted(k for k, w in answered_at.items() if w <= froze_w + APPLY_S)
+    after = sorted(k for k, w in answered_at.items() if w >= thawed_w)
+    assert before == list(range(len(before))) and 199 <= before[-1] <= freeze_step + 3
     # Once thawed it may first answer a few states it was sent before its link was dropped at the
-    # loss (seen once: 398-400); the plant drops those as late answers, not applied and not bad.
-    # Then it re-initialises on the gap at the first state of its new link and carries on.
-    back = int(steps2[steps2 >= thaw.step][0])
-    earlier_life = steps2[(steps2 > last) & (steps2 < back)]
-    assert all(last < k <= lost.step for k in earlier_life), earlier_life
-    assert s["late_answers_dropped"] == len(earlier_life)
-    assert s["bad_messages"] == dict.fromkeys(s["bad_messages"], 0)
+    # loss (seen once on CI: 398-400); then it re-initialises on the gap at the first state of its
+    # new link and answers every step.
+    back = next(k for k in after if k >= thaw.step)
+    earlier_life = [k for k in after if k < back]
+    assert all(before[-1] < k <= lost.step for k in earlier_life), earlier_life
+    assert after[len(earlier_life):] == list(range(back, 1001))
+    s2 = data.ships[2]
     assert_rebuilt_on_rejoin(sc, s2, back)
-    assert list(steps2[steps2 >= back]) == list(range(back, 1001))
+    # The plant applies none of the earlier life's answers, and every answer it dropped (those, and
+    # any of the new life's that came before its token) is counted as a late answer, none as bad.
+    accepted = {k for st in data.stats for sid, k in zip(st.ships, st.answered, strict=True) if sid == 2}
+    assert not accepted & set(earlier_life)
+    assert s["late_answers_dropped"] == len(set(answered_at) - accepted)
+    assert s["bad_messages"] == dict.fromkeys(s["bad_messages"], 0)
     for sid in (1, 3):
         assert list(data.ships[sid].cmd_step) == list(range(1001)), sid
 

@@ -1,6 +1,8 @@
 """Replay in Rerun, the report, Foxglove channels, crash recovery, bad input."""
 
+import io
 import os
+import struct
 import subprocess
 import sys
 
@@ -12,7 +14,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from fleet.metrics import formation_error, leader_track
-from logging_tools.mcap_io import read_run
+from logging_tools.mcap_io import SCENARIO_ATTACHMENT, read_run
 from logging_tools.replay import MAP_RATE_HZ, colour, to_map
 from logging_tools.rrd_read import colours_by_entity, entity_paths, read_component
 
@@ -202,7 +204,21 @@ def _bad_inputs(tmp_path):
         cid = w.register_channel("/camera/image", "json", sid)
         w.add_message(cid, log_time=0, data=b"{}", publish_time=0)
         w.finish()
-    return {empty: "empty file", text: "not an MCAP file", other: "no fleet channels"}
+    # a run's file whose scenario attachment says it holds 10 MB more than the file has
+    damaged = tmp_path / "damaged.mcap"
+    buf = io.BytesIO()
+    w = Writer(buf)
+    w.start()
+    w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", (ROOT / "scenarios" / "paper.toml").read_bytes())
+    sid = w.register_schema("x", "jsonschema", b"{}")
+    w.add_message(w.register_channel("fleet/r/clock", "json", sid), log_time=0, data=b"{}", publish_time=0)
+    w.finish()
+    data = bytearray(buf.getvalue())
+    at = data.index(SCENARIO_ATTACHMENT.encode()) + len(SCENARIO_ATTACHMENT) + 4 + len("application/toml")
+    struct.pack_into("<Q", data, at, struct.unpack_from("<Q", data, at)[0] + 10**7)
+    damaged.write_bytes(bytes(data))
+    return {empty: "empty file", text: "not an MCAP file", other: "no fleet channels",
+            damaged: "cut or damaged before its first channel"}
 
 
 @pytest.mark.parametrize("command", ["report", "replay"])
