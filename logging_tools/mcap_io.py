@@ -367,10 +367,12 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
 def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
     """Guidance messages as one array per field (rows in the messages' order): step, t, and each
     telemetry field as floats."""
-    g = {"step": np.array([d.step for d in msgs]), "t": np.array([d.t for d in msgs])}
-    for name in m.Guidance.__struct_fields__:
+    names = m.Guidance.__struct_fields__
+    columns = list(zip(*map(msgspec.structs.astuple, msgs), strict=True)) or [()] * len(names)
+    g = {"step": np.array(columns[names.index("step")], dtype=int), "t": np.array(columns[names.index("t")])}
+    for name, column in zip(names, columns, strict=True):
         if name not in ("version", "ship", "step", "t"):
-            g[name] = np.array([getattr(d, name) for d in msgs], dtype=float)
+            g[name] = np.array(column, dtype=float)
     return g
 
 
