@@ -287,7 +287,13 @@ def read_run(path: str | Path, quiet: bool = False, kinds: Collection[str] | Non
         return _read_run(Path(path), quiet, kinds)
 
 
+BIG_FILE = 50_000_000  # bytes: reading a file this large takes seconds, so say so first
+
+
 def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData:
+    size = path.stat().st_size if path.exists() else 0
+    if not quiet and size >= BIG_FILE:
+        print(f"reading {path} ({size / 1e6:.0f} MB)...", file=sys.stderr, flush=True)
     records, complete = iter_records(path)
     channels: dict[int, Channel] = {}
     by_channel: dict[int, list[bytes]] = {}  # message payloads per channel id, in file order

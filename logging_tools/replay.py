@@ -384,6 +384,9 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     return sent
 
 
+BIG_RUN_MESSAGES = 200_000  # a run this large takes seconds to convert: say where it is in between
+
+
 def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False) -> Path:
     """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer."""
     import rerun as rr
@@ -403,6 +406,9 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
         rec.spawn(default_blueprint=bp)
     if output is not None or not spawn:
         rec.save(str(out), default_blueprint=bp)
+    if not quiet and sum(data.counts.values()) >= BIG_RUN_MESSAGES:
+        print(f"replay: read in {t_read:.1f} s; sending {len(data.ships)} ships to Rerun...", file=sys.stderr,
+              flush=True)
     sent = log_run(rec, data)
     rec.flush()
     rec.disconnect()
