@@ -39,6 +39,7 @@ from launch.zsession import (
 )
 from plant.core import PlantCore
 
+FINAL_GRACE_S = 0.5  # wall s: how long a realtime run's last step waits for its answers beyond its tick
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
 LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
@@ -332,15 +333,22 @@ class PlantNode:
                 self._handle(item, step, got, answers)
         return got, answers
 
-    def step_once(self, wait_all: bool, until: float) -> None:
+    def step_once(self, wait_all: bool, until: float, last: bool = False) -> None:
+        """One step: faults due, states out, answers in, commands applied. In realtime the last step
+        also waits (FINAL_GRACE_S at most) for every live member's answer to it, so that every answer
+        the fleet sent during the run is taken, timed or counted before the plant leaves."""
         step = self.core.step
         self._launcher_faults(wait_all)
         self._plant_faults()
         period = self.sc.timing.dt / self.sc.timing.speed
         t_pub = self.publish_step()
         late = (not wait_all) and (t_pub - (until - period) > 0.5 * period)
-        got, answers = self.gather(step, until if not wait_all else t_pub + self.sc.timing.deadline_ms / 1000.0,
-                                  wait_all)
+        if wait_all:
+            got, answers = self.gather(step, t_pub + self.sc.timing.deadline_ms / 1000.0, True)
+        elif last:
+            got, answers = self.gather(step, until + FINAL_GRACE_S, True)
+        else:
+            got, answers = self.gather(step, until, False)
         for cmd in got.values():
             # a member lost during this gather gets zero thrust, not the command it sent just before
             # (under "hold" it holds that command: its last word)
@@ -375,7 +383,7 @@ class PlantNode:
         for k in range(n + 1):
             until = t0 + (k + 1) * period
             # realtime: gather until the next tick, then integrate with each ship's latest command
-            self.step_once(not realtime, until)
+            self.step_once(not realtime, until, last=k == n)
             if k < n:
                 self.core.advance()
             prog.update(k)
