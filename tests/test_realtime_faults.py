@@ -278,15 +278,20 @@ class PlayedRun:
         step = st.step if step is None else step
         self.hub.put(self.keys.cmd(st.ship), m.encode(m.Command(m.SCHEMA_VERSION, st.ship, step, st.t, tau)))
 
-    def play(self, on_state, events: list[m.Event]) -> None:
+    def play(self, on_state, events: list[m.Event], on_event=None) -> None:
         """Run the plant to its end (`on_state` answers every state sample), collecting the run's
-        events."""
+        events (each also handed to `on_event`, if given, as it comes)."""
         keys, hub = self.keys, self.hub
         plant = None
+
+        def event(smp: zenoh.Sample) -> None:
+            events.append(ev := m.decode("events", smp.payload.to_bytes()))
+            if on_event is not None:
+                on_event(ev)
+
         try:
             subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
-                    hub.declare_subscriber(keys.events,
-                                           lambda smp: events.append(m.decode("events", smp.payload.to_bytes())))]
+                    hub.declare_subscriber(keys.events, event)]
             plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", self.hub_ep,
                                       "--run", self.run, "--scenario", self.f, "--no-recorder", "--quiet"],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -306,11 +311,10 @@ class PlayedRun:
         self.hub.close()  # a hub with callback subscribers left open would keep pytest from exiting
 
 
-def rk4_next(sc, st: m.ShipState, tau) -> np.ndarray:
+def rk4_next(core: PlantCore, st: m.ShipState, tau) -> np.ndarray:
     """The plant's own RK4 step from a recorded state under a held tau."""
-    core = PlantCore(sc)
     x = np.array([[*st.eta, *st.nu]])
-    return rk4_step(core.model, x, np.array([tau], dtype=float), core.b, sc.timing.dt)[0]
+    return rk4_step(core.model, x, np.array([tau], dtype=float), core.b, core.dt)[0]
 
 
 def as_x(st: m.ShipState) -> np.ndarray:
@@ -346,19 +350,20 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
     assert gone.is_set() and len(states[3]) == sc.steps + 1
     lost = [e for e in events if e.kind == "member_lost"]
     assert [(e.ship, e.step) for e in lost] == [(3, L_STEP)], lost  # lost in the step it last answered
+    core = PlantCore(sc)
     want, other = ((0.0, 0.0, 0.0), surge) if policy == "zero" else (surge, (0.0, 0.0, 0.0))
     for k in range(L_STEP + 1, sc.steps):
         got = as_x(states[3][k + 1])
-        if np.array_equal(got, rk4_next(sc, states[3][k], want)):
+        if np.array_equal(got, rk4_next(core, states[3][k], want)):
             continue
-        if np.array_equal(got, rk4_next(sc, states[3][k], other)):
+        if np.array_equal(got, rk4_next(core, states[3][k], other)):
             raise HeldThrust(f"step {k}: ship 3, lost at step {L_STEP}, gets tau = {other} "
                              f"(lost_command = {policy!r})")
         raise AssertionError(f"step {k}: ship 3's state follows neither zero thrust nor its last command")
     # ships 1 and 2, never lost, got zero thrust from their (played) vessels all along: a sanity check
     # that the recorded states are the plant's RK4 of what it was sent
     for k in range(0, sc.steps, 37):
-        assert np.array_equal(as_x(states[1][k + 1]), rk4_next(sc, states[1][k], (0.0, 0.0, 0.0)))
+        assert np.array_equal(as_x(states[1][k + 1]), rk4_next(core, states[1][k], (0.0, 0.0, 0.0)))
 
 
 def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_path):
@@ -395,28 +400,17 @@ def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_pa
             if ev.kind == "member_rejoined" and ev.ship == 3:
                 rejoined.set()
 
-        events = EventList(on_event)
-        r.play(on_state, events)
+        events: list[m.Event] = []
+        r.play(on_state, events, on_event)
     assert rejoined.is_set() and back.is_set() and len(states[3]) == sc.steps + 1
     assert [(e.kind, e.ship) for e in events if e.kind.startswith("member_")] == [
         ("member_lost", 3), ("member_rejoined", 3)]
+    core = PlantCore(sc)
     for k in range(L_STEP, sc.steps):
         got = as_x(states[3][k + 1])
-        if np.array_equal(got, rk4_next(sc, states[3][k], surge)):
+        if np.array_equal(got, rk4_next(core, states[3][k], surge)):
             raise HeldThrust(f"step {k}: ship 3 got the surge its earlier life sent for step {L_STEP + 3}")
-        assert np.array_equal(got, rk4_next(sc, states[3][k], zero)), k
+        assert np.array_equal(got, rk4_next(core, states[3][k], zero)), k
     (ended,) = [e for e in events if e.kind == "run_ended"]
     assert ended.detail["late_answers"] == 1
     assert ended.detail["bad_messages"] == dict.fromkeys(ended.detail["bad_messages"], 0)
-
-
-class EventList(list):
-    """The run's events, each also handed to a callback as it arrives."""
-
-    def __init__(self, on_event) -> None:
-        super().__init__()
-        self.on_event = on_event
-
-    def append(self, ev: m.Event) -> None:
-        super().append(ev)
-        self.on_event(ev)
