@@ -384,7 +384,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     return sent
 
 
-BIG_RUN_MESSAGES = 200_000  # a run this large takes seconds to convert: say where it is in between
+BIG_RUN_MESSAGES = 1_000_000  # a run this large takes seconds to convert (the case study, 0.2 M: 0.8 s)
 
 
 def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False) -> Path:
