@@ -105,8 +105,20 @@ _encoder = msgspec.json.Encoder()
 _decoders = {name: msgspec.json.Decoder(t) for name, t in MESSAGE_TYPES.items()}
 
 
-class NonFiniteError(ValueError):
+class DivergedError(ValueError):
+    """The simulation has blown up: a number no sender may send."""
+
+
+class NonFiniteError(DivergedError):
     pass
+
+
+class ImplausibleThrust(DivergedError):
+    """A command beyond the hull's physical bound (plant.model.command_bound)."""
+
+
+def never_sent(exc: DivergedError) -> str:
+    return "no such command is ever sent" if isinstance(exc, ImplausibleThrust) else "no non-finite number is ever sent"
 
 
 def _check_finite(value: object, path: str) -> None:
@@ -137,23 +149,69 @@ def encode(msg: msgspec.Struct) -> bytes:
     return data
 
 
+# The largest payload each kind may have: well above what the biggest fleet sends (events and stats
+# carry per-ship tables), far below what could hurt a node. Kinds not listed get DEFAULT_MAX_PAYLOAD.
+MAX_PAYLOAD = {"state": 1024, "cmd": 1024, "guidance": 4096, "clock": 512,
+               "events": 1 << 20, "stats": 1 << 20}
+DEFAULT_MAX_PAYLOAD = 4096
+MAX_DETAIL_DEPTH = 4  # an event's detail is a small JSON object: {"bad_messages": {"cmd": {...}}} at most
+BAD_REASONS = ("oversized", "undecodable", "too_deep", "wrong_schema", "non_finite")
+
+
+class BadMessage(ValueError):
+    """A payload that is not a valid message of its kind; `reason` is one of BAD_REASONS."""
+
+    def __init__(self, kind: str, reason: str, text: str):
+        super().__init__(f"bad {kind} message ({reason}): {text}")
+        self.kind = kind
+        self.reason = reason
+
+
+def _depth(value: object, limit: int) -> bool:
+    """True if `value` nests no deeper than `limit` containers."""
+    if isinstance(value, dict):
+        return limit > 0 and all(_depth(v, limit - 1) for v in value.values())
+    if isinstance(value, list | tuple):
+        return limit > 0 and all(_depth(v, limit - 1) for v in value)
+    return True
+
+
+def max_payload(kind: str) -> int:
+    return MAX_PAYLOAD.get(kind, DEFAULT_MAX_PAYLOAD)
+
+
 def decode(kind: str, data: bytes) -> msgspec.Struct:
-    """Decode bytes of a channel kind ('state', 'cmd', ...); raises msgspec.ValidationError/DecodeError."""
-    return _decoders[kind].decode(data)
+    """The message of channel kind `kind` ('state', 'cmd', ...) in `data`, or BadMessage: the only
+    exception any payload can raise, whatever it holds (size, nesting, types, non-finite numbers)."""
+    if len(data) > max_payload(kind):
+        raise BadMessage(kind, "oversized", f"{len(data)} bytes")
+    try:
+        msg = _decoders[kind].decode(data)
+    except msgspec.ValidationError as exc:
+        # JSON has no NaN/inf; a number that overflows float (1e999) is how one arrives
+        raise BadMessage(kind, "non_finite" if "out of range" in str(exc) else "wrong_schema", str(exc)) from None
+    except msgspec.DecodeError as exc:
+        raise BadMessage(kind, "undecodable", str(exc)) from None
+    except RecursionError:
+        raise BadMessage(kind, "too_deep", "nested beyond the decoder's limit") from None
+    if kind == "events" and not _depth(msg.detail, MAX_DETAIL_DEPTH):
+        raise BadMessage(kind, "too_deep", f"detail nested deeper than {MAX_DETAIL_DEPTH}")
+    return msg
 
 
 def decode_all(kind: str, payloads: list[bytes]) -> tuple[list[msgspec.Struct], int]:
     """Decode many payloads of one kind: (the messages that decode, in order; how many did not)."""
-    dec = _decoders[kind].decode
-    try:
-        return [dec(p) for p in payloads], 0
-    except (msgspec.DecodeError, msgspec.ValidationError):
-        pass
+    if kind != "events" and payloads and max(map(len, payloads)) <= max_payload(kind):
+        dec = _decoders[kind].decode
+        try:  # the common case, a whole file of good messages, in one pass
+            return [dec(p) for p in payloads], 0
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+            pass
     out = []
     for p in payloads:
         try:
-            out.append(dec(p))
-        except (msgspec.DecodeError, msgspec.ValidationError):
+            out.append(decode(kind, p))
+        except BadMessage:
             pass
     return out, len(payloads) - len(out)
 

@@ -9,7 +9,6 @@ import json
 import threading
 import traceback
 
-import msgspec
 import zenoh
 
 from fleet import messages as m
@@ -41,6 +40,8 @@ class VesselNode:
         self.pending: dict[int, dict[int, m.ShipState]] = {}
         self.counts: dict[str, int] = {}
         self.bad = 0
+        self.bad_by_reason: dict[str, int] = {}  # "kind/reason" -> messages counted and dropped
+        self.last_step = sc.steps
         self.cmd_pubs = {sid: publisher(session, self.keys.cmd(sid)) for sid in ships}
         self.guid_pubs = {sid: publisher(session, self.keys.guidance(sid)) for sid in ships}
         self.subscribed = [self.keys.state(sid) for sid in ships] + [self.keys.events]
@@ -77,6 +78,10 @@ class VesselNode:
         finally:
             sub.undeclare()
 
+    def _bad(self, kind: str, reason: str) -> None:
+        self.bad += 1
+        self.bad_by_reason[f"{kind}/{reason}"] = self.bad_by_reason.get(f"{kind}/{reason}", 0) + 1
+
     def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
         pub.put(data)
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -88,16 +93,21 @@ class VesselNode:
         if key == self.keys.events:
             try:
                 ev = m.decode("events", data)
-            except (msgspec.DecodeError, msgspec.ValidationError):
+            except m.BadMessage as exc:
+                self._bad("events", exc.reason)
+                return True
+            # the plant ends a run after its last step; an end announced earlier is not the plant's
+            if ev.kind == "run_ended" and (ev.step is None or ev.step < self.last_step):
+                self._bad("events", "out_of_place")
                 return True
             return ev.kind != "run_ended"
         try:
             st = m.decode("state", data)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            self.bad += 1
+        except m.BadMessage as exc:
+            self._bad("state", exc.reason)
             return True
-        if st.ship not in self.core.ids:
-            self.bad += 1
+        if st.ship not in self.core.ids or key != self.keys.state(st.ship):
+            self._bad("state", "wrong_key")
             return True
         slot = self.pending.setdefault(st.step, {})
         slot[st.ship] = st
@@ -118,8 +128,8 @@ class VesselNode:
             try:
                 if not self.handle(sample):
                     self.ended.set()
-            except m.NonFiniteError as exc:  # the law blew up: say so as the plant does, send nothing
-                print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", flush=True)
+            except m.DivergedError as exc:  # the law blew up: say so as the plant does, send nothing
+                print(f"error: the simulation diverged ({exc}); {m.never_sent(exc)}", flush=True)
                 self.failed = 3
                 self.ended.set()
             except Exception:  # noqa: BLE001 - a vessel that cannot answer must leave, not linger stale
@@ -159,6 +169,7 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             node.run()
         finally:
-            print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad}),
+            print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad,
+                                          "bad_by_reason": node.bad_by_reason}),
                   flush=True)
     return node.failed

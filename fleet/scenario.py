@@ -242,6 +242,44 @@ MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path param
 
 MAX_STEPS = 10_000_000  # 28 h at dt = 0.01 s; a run keeps every step's state in memory
 MAX_MAGNITUDE = 1e9  # any number in a scenario (m, s, N, gains): beyond this it is a typo, not a ship
+MAX_SHIPS = 1000  # a fleet larger than this is not a formation one machine can simulate
+MAX_SCENARIO_BYTES = 16 << 20  # a thousand ships with faults take well under 1 MiB
+SLOT_TOLERANCE = 1e-9  # m: two slots closer than this in both coordinates are one slot
+NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+MAX_NAME = 64
+
+
+def name_problem(name: str) -> str | None:
+    """Why `name` cannot name a run (it becomes a directory and a Zenoh key chunk), or None.
+
+    One rule for scenario names and --run-name: 1-64 of letters, digits, '.', '_', '-', starting
+    with a letter or digit, no '..': no path separators, wildcards, key-expression or control
+    characters, so a run never reaches outside its output directory nor another run's keys."""
+    if not 1 <= len(name) <= MAX_NAME:
+        return f"must be 1 to {MAX_NAME} characters, got {len(name)}"
+    bad = sorted(set(name) - NAME_CHARS)
+    if bad:
+        return f"may hold only letters, digits, '.', '_' and '-'; got {''.join(bad)!r} in {name!r}"
+    if not name[0].isalnum():
+        return f"must start with a letter or digit, got {name!r}"
+    if ".." in name:
+        return f"must not contain '..', got {name!r}"
+    return None
+
+
+def first_duplicate_slot(slots: list[tuple[float, float]], tol: float = SLOT_TOLERANCE) -> tuple[int, int] | None:
+    """(i, j), j < i, of the first slot within `tol` of an earlier one in both coordinates, or None.
+    O(n): slots are binned on a grid of cell `tol`, so a neighbour can only be in the 3x3 cells around."""
+    cells: dict[tuple[int, int], list[int]] = {}
+    for i, (x, y) in enumerate(slots):
+        cx, cy = math.floor(x / tol), math.floor(y / tol)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for j in cells.get((cx + dx, cy + dy), ()):
+                    if abs(slots[j][0] - x) <= tol and abs(slots[j][1] - y) <= tol:
+                        return i, j
+        cells.setdefault((cx, cy), []).append(i)
+    return None
 
 
 def _finite_numbers(value: object, field: str) -> None:
@@ -280,21 +318,28 @@ def validate(sc: Scenario) -> Scenario:
         _fail("timing.duration", f"must be 1 to {MAX_STEPS:,} steps of timing.dt = {t.dt}, got {round(n):,}")
     if g.gamma * t.dt > 1.0:
         _fail("gains.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * t.dt}")
+    problem = name_problem(sc.name)
+    if problem:
+        _fail("name", problem)
     if not sc.ships:
         _fail("ships", "needs at least one ship")
-    ids = [s.id for s in sc.ships]
+    if len(sc.ships) > MAX_SHIPS:
+        _fail("ships", f"at most {MAX_SHIPS} ships, got {len(sc.ships)}")
+    first_of: dict[int, int] = {}
     for i, s in enumerate(sc.ships):
-        if s.id in ids[:i]:
-            _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} is also ships[{ids.index(s.id)}].id")
+        if s.id in first_of:
+            _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} is also ships[{first_of[s.id]}].id")
+        first_of[s.id] = i
         if s.id < 0:
             _fail(f"ships[{i}].id", f"must be >= 0, got {s.id}")
         if s.model not in SHIP_MODELS:
             _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
         if s.thrust_limit is not None and min(s.thrust_limit) <= 0:
             _fail(f"ships[{i}].thrust_limit", "every axis limit must be > 0")
-        for j in range(i):
-            if np.allclose(s.slot, sc.ships[j].slot, atol=1e-9):
-                _fail(f"ships[{i}].slot", f"no two formation slots may be equal (same as ships[{j}])")
+    dup = first_duplicate_slot([tuple(s.slot) for s in sc.ships])
+    if dup is not None:
+        _fail(f"ships[{dup[0]}].slot", f"no two formation slots may be equal (same as ships[{dup[1]}], "
+                                       f"within {SLOT_TOLERANCE:g} m)")
     if len({s.model for s in sc.ships}) > 1:
         _fail("ships", "all ships of a scenario share one ship model for now")
     d = sc.disturbance
@@ -451,9 +496,18 @@ def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
     """Read, decode and validate a scenario file; returns the scenario and its text."""
     p = FsPath(path)
     try:
-        text = p.read_text()
+        with p.open("rb") as f:
+            raw = f.read(MAX_SCENARIO_BYTES + 1)
     except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read scenario file: {exc.strerror}") from None
+        raise ScenarioError(f"{p}: cannot read scenario file: {exc.strerror or exc}") from None
+    if len(raw) > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{p}: a scenario file is at most {MAX_SCENARIO_BYTES >> 20} MiB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ScenarioError(f"{p}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at line {line}); "
+                            "TOML files are UTF-8") from None
     return parse_scenario(text, str(p)), text
 
 

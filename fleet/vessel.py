@@ -12,15 +12,20 @@ from __future__ import annotations
 import numpy as np
 
 from fleet.law import Controller, ControllerState, controller_step, initial_state, split
-from fleet.messages import SCHEMA_VERSION, Command, Guidance, ShipState
+from fleet.messages import SCHEMA_VERSION, Command, Guidance, ImplausibleThrust, ShipState
 from fleet.scenario import Scenario
+from plant.model import command_bound
 
 
 def answer_messages(ship: int, step: int, t: float, tau: tuple, now: ControllerState, s_tilde: float,
                     e_tilde: float, omega_tilde: float, z_psi: float, z_nu: tuple, chi_d: float, U_dm: float,
-                    psi_d: float, V_g: float) -> tuple[Command, Guidance]:
+                    psi_d: float, V_g: float, bound: tuple[float, float, float]) -> tuple[Command, Guidance]:
     """The command and the guidance telemetry answering one state (`now` is the controller's state
-    the law was evaluated at)."""
+    the law was evaluated at). A thrust beyond the hull's physical bound is never sent: the law has
+    blown up (ImplausibleThrust), as a non-finite number would say."""
+    if not (abs(tau[0]) <= bound[0] and abs(tau[1]) <= bound[1] and abs(tau[2]) <= bound[2]):
+        raise ImplausibleThrust(f"ship {ship} at step {step} asked for tau = {list(tau)}, beyond the hull's "
+                                f"physical bound {[round(b) for b in bound]}")
     return (Command(SCHEMA_VERSION, ship, step, t, tau),
             Guidance(SCHEMA_VERSION, ship, step, t, now.varpi_1, now.varpi_c, s_tilde, e_tilde, omega_tilde,
                      z_psi, z_nu, now.b_hat, chi_d, U_dm, psi_d, V_g, tau))
@@ -31,6 +36,7 @@ class VesselController:
 
     def __init__(self, ctl: Controller, ship: int):
         self.ctl, self.ship = ctl, ship
+        self.bound = command_bound(ctl.model)
         self.state: ControllerState | None = None
         self.last_step: int | None = None
 
@@ -43,7 +49,7 @@ class VesselController:
         tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu)
         self.last_step = st.step
         return answer_messages(self.ship, st.step, st.t, tau, now, out.s_tilde, out.e_tilde, out.omega_tilde,
-                               out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g)
+                               out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g, self.bound)
 
 
 class VesselCore:
@@ -89,6 +95,7 @@ class FleetBatch:
         self.ids = list(ship_ids)
         self.alone = VesselCore(sc, self.ids) if len(self.ids) < BATCH_FLEET else None
         self.ctl = sc.controller(self.ids)
+        self.bound = command_bound(self.ctl.model)
         self.state: ControllerState | None = None
 
     def answer(self, states: list[ShipState], x: np.ndarray) -> tuple[np.ndarray, list[Command], list[Guidance]]:
@@ -112,7 +119,7 @@ class FleetBatch:
         cmds, guid = [], []
         for sid, tau_i, w1, wc, bh, s_t, e_t, o_t, zp, zn, cd, ud, pd, vg in rows:
             c, g = answer_messages(sid, step, t, tau_i, ControllerState(bh, wc, w1), s_t, e_t, o_t, zp, zn, cd,
-                                   ud, pd, vg)
+                                   ud, pd, vg, self.bound)
             cmds.append(c)
             guid.append(g)
         return np.array(taus, dtype=float), cmds, guid

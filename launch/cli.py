@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
+from launch import exitcodes
 from launch.zsession import positive_number
 
 
@@ -20,6 +22,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     from launch.runinfo import new_run_dir, run_metadata
     from logging_tools.mcap_io import RunWriter
 
+    a.out = str(Path(a.out).resolve())  # once, before any child starts: children run elsewhere
     source = str(a.scenario or default_scenario_path())
     try:
         sc, text = load_scenario(source)
@@ -27,7 +30,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             sc, text = with_overrides(sc, source, duration=a.duration, mode=a.mode, speed=a.speed)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
     mode = sc.timing.mode
     if a.engine == "distributed":
         from launch.launcher import launch
@@ -53,17 +56,26 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"error: faults {', '.join(needs_processes)} act on processes and links; "
               "run them with --engine distributed", file=sys.stderr)
         return 2
+    from launch.stopping import StopRequest
+
+    stop = StopRequest()
+    stop.install()
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.USAGE
+    except OSError as exc:
+        print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
     try:
-        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet)
+        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet,
+                            stop=stop.check)
     except KeyboardInterrupt:
-        print(f"interrupted; partial run kept in {rdir}", file=sys.stderr)
-        return 130
+        print(f"{signal.Signals(stop.signum or signal.SIGINT).name}: stopped; partial run kept in {rdir}",
+              file=sys.stderr)
+        return stop.exit_code
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
     from logging_tools.figure import figure_line
@@ -195,13 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     import zenoh
 
-    from fleet.messages import NonFiniteError
+    from fleet.messages import DivergedError, never_sent
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except NonFiniteError as exc:
-        print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", file=sys.stderr)
+    except DivergedError as exc:
+        print(f"error: the simulation diverged ({exc}); {never_sent(exc)}", file=sys.stderr)
         return 3
     except (ScenarioError, TimeoutError, ConnectionError, ValueError, zenoh.ZError) as exc:
         print(f"error: {exc}", file=sys.stderr)

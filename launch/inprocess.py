@@ -51,10 +51,11 @@ def unsupported_faults(sc: Scenario) -> list[str]:
     return sorted({f.__struct_config__.tag for f in sc.faults if not isinstance(f, plant_side)})
 
 
-def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True
-                  ) -> InprocessResult:
+def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,
+                  stop: Callable[[], None] | None = None) -> InprocessResult:
     """Run the scenario for `steps` plant steps (default: its duration). States 0..N and the
-    commands answering each are emitted, like the distributed fleet does."""
+    commands answering each are emitted, like the distributed fleet does. `stop` is called between
+    steps and may raise to end the run there (a StopRequest's `check`)."""
     keys = m.Keys(run)
     n_steps = sc.steps if steps is None else steps
     plant = PlantCore(sc)
@@ -77,6 +78,8 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
 
     event(m.Event(m.SCHEMA_VERSION, 0.0, "run_started", None, {"engine": "inprocess"}, 0), 0)
     for step in range(n_steps + 1):
+        if stop is not None:
+            stop()
         ns = t_ns(step, sc.timing.dt)
         for kind, ship, detail in plant.apply_due_faults():
             event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, detail, step), ns)

@@ -25,20 +25,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
+from fleet.scenario import PROCESS_FAULT_KINDS, Scenario, process_faults
+from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts
+from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
 
 if TYPE_CHECKING:
     from logging_tools.live import LiveView
 
 ROOT = Path(__file__).resolve().parent.parent
-EXIT_DIVERGED = 3  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
+EXIT_DIVERGED = exitcodes.DIVERGED  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
+MAX_VESSEL_PROCESSES = 128  # beyond this a host spends its time switching processes: group vessels
 DIVERGED_PREFIX = "error: the simulation diverged"
 
 
@@ -102,6 +104,18 @@ class Fleet:
     fault_queue: list = field(default_factory=list)
     applied: list[dict] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # (action, index) -> (t, ship) of every process fault the scenario orders and not yet carried out:
+    # the launcher obeys only these, each once
+    orders: dict[tuple[str, int], tuple[float, int | None]] = field(default_factory=dict)
+    refused: dict[str, int] = field(default_factory=dict)  # events not obeyed, by why
+    plant_completed: bool = False  # the plant left with 0: it ran its last step
+
+    def __post_init__(self) -> None:
+        self.orders = {(action, index): (t, ship) for t, action, ship, index in process_faults(self.sc)}
+
+    def refuse(self, why: str) -> None:
+        with self.lock:
+            self.refused[why] = self.refused.get(why, 0) + 1
 
     def node_argv(self, role: str, *extra: str) -> list[str]:
         return [sys.executable, "-m", "launch.cli", role, "--connect", self.hub, "--run", self.run,
@@ -143,20 +157,42 @@ class Fleet:
             return
         try:
             self.clock_step = m.decode("clock", sample.payload.to_bytes()).step
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            pass
+        except m.BadMessage as exc:
+            self.refuse(f"clock/{exc.reason}")
 
     def on_event(self, sample: zenoh.Sample) -> None:
         try:
             ev = m.decode("events", sample.payload.to_bytes())
-        except (msgspec.DecodeError, msgspec.ValidationError):
+        except m.BadMessage as exc:
+            self.refuse(f"events/{exc.reason}")
             return
         if ev.kind == "fault_due":
+            order = self.ordered(ev)
+            if order is None:
+                self.refuse("fault_due/not_ordered")
+                return
             with self.lock:
-                self.fault_queue.append(ev)
+                self.fault_queue.append((ev, order))
         elif ev.kind == "run_ended":
+            if ev.step is None or ev.step < self.sc.steps:  # the plant ends a run after its last step
+                self.refuse("run_ended/early")
+                return
             self.end_detail = ev.detail if isinstance(ev.detail, dict) else {}
             self.ended.set()
+
+    def ordered(self, ev: m.Event) -> str | None:
+        """The action of a fault_due event if it is one of the scenario's process faults, for its
+        ship, due by the event's time and not yet carried out (it is then taken off the list)."""
+        d = ev.detail if isinstance(ev.detail, dict) else {}
+        action, index = d.get("action"), d.get("index")
+        if not isinstance(action, str) or not isinstance(index, int):
+            return None
+        with self.lock:
+            due = self.orders.get((action, index))
+            if due is None or due[1] != ev.ship or ev.t < due[0] - 0.5 * self.sc.timing.dt:
+                return None
+            del self.orders[(action, index)]
+        return action
 
     def expected_alive(self) -> set[str]:
         keys = m.Keys(self.run)
@@ -167,25 +203,36 @@ class Fleet:
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     from launch.runinfo import Progress
 
+    stop = StopRequest()
+    stop.install()
     if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) for f in sc.faults):
         print("error: kill, restart and freeze act on a vessel's whole process; run them with "
               "--vessels-per-process 1", file=sys.stderr)
-        return 2
+        return exitcodes.USAGE
+    n_proc = -(-len(sc.ship_ids) // max(1, a.vessels_per_process))
+    if n_proc > MAX_VESSEL_PROCESSES:
+        print(f"error: {len(sc.ship_ids)} ships at {a.vessels_per_process} per process would be {n_proc} vessel "
+              f"processes (at most {MAX_VESSEL_PROCESSES}); give --vessels-per-process "
+              f"{-(-len(sc.ship_ids) // MAX_VESSEL_PROCESSES)} or more", file=sys.stderr)
+        return exitcodes.USAGE
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     t_launch = time.perf_counter()
     try:
         session = open_hub(hub)
     except zenoh.ZError as exc:
         print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.NETWORK
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
         session.close()
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.USAGE
+    except OSError as exc:
+        session.close()
+        print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
-    signal.signal(signal.SIGTERM, _terminate)  # SIGTERM stops the fleet like Ctrl-C does
     fleet.build()
     keys = m.Keys(run)
     rc = 0
@@ -215,7 +262,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
             with fleet.lock:
                 up = len(want & fleet.alive_keys)
             fleet.poll_clock(subs[1])
-            if up == len(want) or fleet.clock_step >= 0:
+            if up == len(want) or fleet.clock_step >= 0 or stop.event.is_set():
                 break
             dead = [c for c in fleet.children.values() if not c.alive()]
             if dead:
@@ -228,11 +275,16 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
             time.sleep(0.01)
         t_alive = time.perf_counter() - t_launch
         prog = Progress(sc.steps, sc.timing.dt, not a.quiet, "")
-        while not fleet.ended.is_set():
+        while not (fleet.ended.is_set() or fleet.plant_completed or stop.event.is_set()):
             _apply_due_faults(fleet, pub_events, ROOT)
-            for c in list(fleet.children.values()):
+            # the plant first: once it has finished, the others leaving is the run's normal end
+            for c in sorted(fleet.children.values(), key=lambda c: c.name != "plant"):
                 if not c.alive() and not c.expected_exit and c.proc is not None:
-                    if c.name == "plant" and fleet.ended.wait(1.0):
+                    # a plant leaves with 0 only after its last step: the run is complete even if
+                    # its run_ended never reached this launcher (stopped, say, while the run ended)
+                    if c.name == "plant" and (c.proc.returncode == 0 or fleet.ended.wait(1.0)):
+                        c.expected_exit = True
+                        fleet.plant_completed = c.proc.returncode == 0
                         break
                     rc = _report_death(c, rc)
                     c.expected_exit = True
@@ -245,19 +297,15 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         _ = (q_scenario, subs)
     except _RunFailed:
         pass  # rc says how (1, or 3 if the plant's simulation diverged)
-    except KeyboardInterrupt:
+    if stop.event.is_set() and not fleet.ended.is_set():
         interrupted = True
-        rc = 130
-        print("\ninterrupted: stopping the fleet", file=sys.stderr)
+        rc = stop.exit_code
+        print(f"\n{signal.Signals(stop.signum).name}: stopping the fleet", file=sys.stderr)
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
 
 
 class _RunFailed(Exception):
     pass
-
-
-def _terminate(_signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt
 
 
 def _diverged_line(c: Child) -> str | None:
@@ -289,9 +337,9 @@ def _report_death(c: Child, rc: int) -> int:
 def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> None:
     with fleet.lock:
         due, fleet.fault_queue = fleet.fault_queue, []
-    for ev in due:
+    for ev, action in due:
         d = ev.detail if isinstance(ev.detail, dict) else {}
-        action, ship = d.get("action"), ev.ship
+        ship = ev.ship
         t_wall = time.time()
         info = {"action": action, "index": d.get("index"), "t": ev.t, "wall": t_wall}
         try:
@@ -360,12 +408,10 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize, unrecorded
 
-    # Stopping and reporting must not be cut short by a second Ctrl-C.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Stopping and reporting are never cut short: a further signal only sets the StopRequest again.
     if live is not None:
         live.close()  # what the view got so far, whatever ended the run
-    if fleet.ended.is_set():
+    if fleet.ended.is_set() or fleet.plant_completed:
         # normal end: every node leaves by itself; give them a moment, then stop stragglers
         deadline = time.monotonic() + 10.0
         for c in fleet.children.values():
@@ -379,7 +425,8 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     wall = time.perf_counter() - t_launch
     for c in fleet.children.values():
         code = c.proc.returncode if c.proc else None
-        if code not in (0, None) and not c.expected_exit and not interrupted and rc == 0:
+        # every divergence is said (the law may blow up in several vessels), other deaths only if none came first
+        if code not in (0, None) and not c.expected_exit and not interrupted and (rc == 0 or code == EXIT_DIVERGED):
             rc = _report_death(c, rc)
     mcap = fleet.rdir / "run.mcap"
     try:
@@ -392,8 +439,12 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
                     "time_to_step0_s": t_alive, "interrupted": interrupted, "faults_applied": fleet.applied,
                     "pids": {n: c.pid for n, c in fleet.children.items()},
                     "exit_codes": {n: (c.proc.returncode if c.proc else None) for n, c in fleet.children.items()}})
-    # The end as the launcher saw it (the log may stop early: a recorder_kill fault)
-    if fleet.ended.is_set():
+    # The end as the launcher saw it (the log may stop early: a recorder_kill fault), else as recorded
+    if not fleet.ended.is_set() and fleet.plant_completed:
+        ends = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= fleet.sc.steps]
+        fleet.end_detail = ends[-1].detail if ends and isinstance(ends[-1].detail, dict) else {}
+    summary["refused_events"] = dict(fleet.refused)
+    if fleet.ended.is_set() or fleet.plant_completed:
         summary["plant"] = fleet.end_detail
         summary["completed"] = True
         sim_wall = fleet.end_detail.get("wall_s")

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from fleet.scenario import Scenario
+from fleet.scenario import Scenario, name_problem
 from plant.model import SHIP_MODELS
 
 
@@ -34,17 +34,27 @@ def run_metadata(sc: Scenario, run: str, engine: str, mode: str, extra: dict | N
 
 
 def new_run_dir(out: str | Path, name: str, run: str | None = None) -> tuple[str, Path]:
-    """runs/<run>/ with a fresh run name (or the given one, suffixed if taken)."""
-    if run is not None and (not run or any(c in run for c in "/*?$# ")):
-        raise ValueError(f"run name {run!r} must be non-empty and free of / * ? $ # and spaces")
+    """A new directory `out`/<run> (absolute) for one run, never one that exists: the given run name
+    or <scenario>-<date>-<time>, suffixed -2, -3, ... if taken (created atomically, so two launches at
+    once cannot share one). Says so on stdout when the name had to change. ValueError for a name
+    that breaks the naming rule, OSError when `out` cannot hold a new directory."""
+    if run is not None:
+        problem = name_problem(run)
+        if problem:
+            raise ValueError(f"--run-name {problem}")
     base = run or f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run, i = base, 1
-    while (Path(out) / run).exists():
-        i += 1
-        run = f"{base}-{i}"
-    d = Path(out) / run
-    d.mkdir(parents=True)
-    return run, d
+    root = Path(out).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    for i in range(1, 10_000):
+        candidate = base if i == 1 else f"{base}-{i}"
+        try:
+            (root / candidate).mkdir()
+        except FileExistsError:
+            continue
+        if i > 1 and run is not None:
+            print(f"run name {base!r} is taken in {root}: this run is {candidate!r}", flush=True)
+        return candidate, root / candidate
+    raise OSError(f"no free run name {base}-N in {root}")
 
 
 class Progress:

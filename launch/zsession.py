@@ -80,6 +80,10 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def _raise_exit(signum: int, _frame: object) -> None:
+    # Once: a second signal while `finally` blocks close the session would cut that short and leave
+    # a process that never exits (its session still open).
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
 

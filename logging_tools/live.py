@@ -26,7 +26,6 @@ import threading
 from collections import deque
 from typing import TYPE_CHECKING
 
-import msgspec
 import numpy as np
 
 from fleet import messages as m
@@ -170,7 +169,7 @@ class LiveView:
             return
         try:
             msg = m.decode(kind, data)
-        except (msgspec.DecodeError, msgspec.ValidationError):
+        except m.BadMessage:
             return
         if kind != "events" and msg.ship not in self.index:
             return

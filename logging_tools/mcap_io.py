@@ -186,8 +186,8 @@ class RunWriter:
         """Collect each step's ship poses into one foxglove.PosesInFrame message for the fleet."""
         try:
             st = _pose_decoder.decode(data)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            return
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+            return  # written as received; only a state that decodes is drawn
         if self._poses and (self._poses[0] != st.step or len(self._poses[2]) >= MAX_POSES):
             self._flush_poses()
         if st.step % self.foxglove_every:

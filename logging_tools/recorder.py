@@ -13,7 +13,6 @@ import time
 import traceback
 from pathlib import Path
 
-import msgspec
 import zenoh
 
 from fleet import messages as m
@@ -30,11 +29,13 @@ class Recorder:
                  extra_meta: dict | None = None):
         self.keys = m.Keys(run)
         self.events_key = self.keys.events
+        self.last_step = sc.steps
         mode = sc.timing.mode
         self.writer = RunWriter.for_scenario(out, sc, scenario_text, run_metadata(sc, run, engine, mode, extra_meta))
         self.lock = threading.Lock()
         self.ended = threading.Event()
         self.ignored = 0
+        self.oversized: dict[str, int] = {}
         self.failed = False
         self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
         self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
@@ -58,23 +59,31 @@ class Recorder:
         data = sample.payload.to_bytes()
         ts = sample.timestamp
         pub = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv
+        kind = m.kind_of_key(key)
         with self.lock:
             if self.writer.closed:
+                return
+            if kind is not None and len(data) > m.max_payload(kind):
+                # no node would take it either; kept out of the file, counted in its metadata
+                self.oversized[key] = self.oversized.get(key, 0) + 1
                 return
             if not self.writer.write(key, data, recv, pub):
                 self.ignored += 1
         if key == self.events_key:
             try:
-                if m.decode("events", data).kind == "run_ended":
-                    self.ended.set()
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                pass
+                ev = m.decode("events", data)
+            except m.BadMessage:
+                return  # recorded as it came; the report counts what does not decode
+            # the plant ends a run after its last step: an earlier end is not the plant's, and ignored
+            if ev.kind == "run_ended" and ev.step is not None and ev.step >= self.last_step:
+                self.ended.set()
 
     def close(self) -> dict[str, int]:
         with self.lock:
             counts = dict(self.writer.counts)
             if not self.writer.closed:
-                self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored)})
+                self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored),
+                                                        "oversized": json.dumps(self.oversized)})
                 self.writer.close()
         return counts
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
 from fleet.scenario import CommandDelayFault, CommandLossFault, DisturbanceFault, Scenario, ThrustLimitFault
-from plant.model import SHIP_MODELS, disturbance_from, rk4_step, saturate
+from plant.model import SHIP_MODELS, command_bound, disturbance_from, rk4_step, saturate
 
 
 def fault_step(t: float, dt: float) -> int:
@@ -37,6 +37,7 @@ class PlantCore:
         self.limit = np.array(lim, dtype=float)
         self.limited = bool(np.isfinite(self.limit).any())  # no limit anywhere: no clipping to do
         self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
+        self.command_bound = command_bound(self.model)
         self.step = 0
         plant_side = ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
         self.plant_faults = [f for f in sc.faults if isinstance(f, plant_side)]
@@ -50,6 +51,10 @@ class PlantCore:
         step = self.step
         return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]))
                 for sid, row in zip(self.ids, self.x.tolist(), strict=True)]
+
+    def plausible(self, tau: tuple[float, float, float]) -> bool:
+        """False for a thrust beyond the hull's physical bound (`command_bound`): never applied."""
+        return all(abs(x) <= b for x, b in zip(tau, self.command_bound, strict=True))
 
     def apply(self, cmd: Command) -> None:
         self.tau[self.index[cmd.ship]] = cmd.tau

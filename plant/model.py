@@ -47,6 +47,7 @@ class ShipParameters:
     N_r: float
     N_vr: float
     N_rr: float
+    length: float  # length overall, m
 
     @cached_property
     def M(self) -> Array:
@@ -101,6 +102,7 @@ CYBERSHIP_II = ShipParameters(
     N_r=-1.900,
     N_vr=0.080,
     N_rr=-0.750,
+    length=1.255,
 )
 
 SHIP_MODELS: dict[str, ShipParameters] = {"cybership2": CYBERSHIP_II}
@@ -194,6 +196,20 @@ def rk4_step(p: ShipParameters, x: Array, tau: Array, b: Array, dt: float) -> Ar
                 for xi, ti, bi in zip(x.tolist(), tau.tolist(), b.tolist(), strict=True)]
         return np.array(rows, dtype=float).reshape(x.shape)
     return np.stack(rk4_components(p, tuple(x.T), tuple(tau.T), tuple(b.T), dt), axis=-1)
+
+
+G = 9.81  # m/s^2
+IMPLAUSIBLE_ACCELERATION_G = 100.0
+
+
+def command_bound(p: ShipParameters) -> tuple[float, float, float]:
+    """|X|, |Y|, |N| beyond which a command is not a thrust any actuator of this hull could give:
+    it would accelerate the ship at rest by more than 100 g along the axis (N: 100 g at the bow).
+    The guided law asks for far less even from starts tens of metres off its slot (gains of the
+    paper); a scenario's own actuator limits are `thrust_limit`, which saturates instead."""
+    a = IMPLAUSIBLE_ACCELERATION_G * G
+    M = p.M
+    return (float(a * M[0, 0]), float(a * M[1, 1]), float(a * M[2, 2] / (0.5 * p.length)))
 
 
 def saturate(tau: Array, limit: Array | None) -> Array:

@@ -9,11 +9,11 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
-import math
 import queue
 import random
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import msgspec
@@ -42,8 +42,7 @@ from plant.core import PlantCore
 FINAL_GRACE_S = 0.5  # wall s: how long a realtime run's last step waits for its answers beyond its tick
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
 LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
-BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "stale_step", "future_step", "unknown_ship",
-             "wrong_key")
+BAD_KINDS = (*m.BAD_REASONS, "implausible_thrust", "stale_step", "future_step", "unknown_ship", "wrong_key")
 
 
 @dataclass
@@ -51,10 +50,14 @@ class CommandGate:
     """What a command goes through between arriving and being valid for a step (pure, testable)."""
 
     sc: Scenario
+    plausible: Callable[[tuple[float, float, float]], bool]  # the hull's physical bound on a command
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
     # ship -> the steps the plant went on without its answer (stale or lost), oldest first, unanswered
     awaited: dict[int, OrderedDict[int, None]] = field(default_factory=dict)
     late_answers: int = 0
+
+    def __post_init__(self) -> None:
+        self.ship_ids = set(self.sc.ship_ids)
 
     def check(self, key: str, data: bytes, step: int, accept_older: bool = False
               ) -> tuple[m.Command | None, str | None]:
@@ -80,17 +83,14 @@ class CommandGate:
     def _reason(self, key: str, data: bytes, step: int, accept_older: bool) -> m.Command | str:
         try:
             cmd = m.decode("cmd", data)
-        except msgspec.ValidationError as exc:
-            # JSON has no NaN/inf; a number that overflows float (1e999) is how one arrives
-            return "non_finite" if "out of range" in str(exc) else "wrong_schema"
-        except msgspec.DecodeError:
-            return "undecodable"
-        if not all(math.isfinite(x) for x in cmd.tau) or not math.isfinite(cmd.t):
-            return "non_finite"
-        if cmd.ship not in self.sc.ship_ids:
+        except m.BadMessage as exc:
+            return exc.reason
+        if cmd.ship not in self.ship_ids:
             return "unknown_ship"
         if m.ship_of_key(key) != cmd.ship:
             return "wrong_key"
+        if not self.plausible(cmd.tau):
+            return "implausible_thrust"
         if cmd.step < step and not accept_older:
             late = self.awaited.get(cmd.ship)
             if late is not None and cmd.step in late:
@@ -108,7 +108,8 @@ class PlantNode:
         self.sc = sc
         self.keys = m.Keys(run)
         self.core = PlantCore(sc)
-        self.gate = CommandGate(sc)
+        self.gate = CommandGate(sc, self.core.plausible)
+        self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
         self.q: queue.Queue = queue.Queue()
         self.live: set[int] = set()
         self.lost: set[int] = set()
@@ -140,6 +141,7 @@ class PlantNode:
         self.launcher_faults = process_faults(sc)
         self.next_fault = 0
         self.acked: set[tuple[str, int]] = set()
+        self.issued: set[tuple[str, int]] = set()  # the fault orders this plant has given
         self.token = session.liveliness().declare_token(self.keys.alive("plant", 0))
 
     # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
@@ -149,7 +151,8 @@ class PlantNode:
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
             ev = m.decode("events", sample.payload.to_bytes())
-        except (msgspec.DecodeError, msgspec.ValidationError):
+        except m.BadMessage as exc:
+            self.bad_events[exc.reason] += 1
             return
         if ev.kind == "fault_applied" and isinstance(ev.detail, dict):
             self.q.put(("ack", ev.detail.get("action"), ev.detail.get("index")))
@@ -180,7 +183,8 @@ class PlantNode:
     def _handle(self, item: tuple, step: int, got: dict[int, m.Command | None],
                 answers: list[tuple[int, int, float]]) -> None:
         if item[0] == "ack":
-            self.acked.add((item[1], item[2]))
+            if (item[1], item[2]) in self.issued:  # an acknowledgement of an order never given is void
+                self.acked.add((item[1], item[2]))
             return
         if item[0] == "alive":
             _, role, ident, alive = item
@@ -274,6 +278,7 @@ class PlantNode:
             if t > self.core.t + 1e-9:
                 return
             self.next_fault += 1
+            self.issued.add((action, index))
             self.event("fault_due", ship, {"action": action, "index": index})
             self.event("fault", ship, {"kind": action, "index": index})
             if not lockstep:
@@ -388,6 +393,7 @@ class PlantNode:
                 self.core.advance()
             prog.update(k)
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
+                                       "bad_events": self.bad_events,
                                        "stale_commands": self.stale_total, "late_steps": self.late_steps,
                                        "late_answers": self.gate.late_answers,
                                        "dropped_by_fault": self.dropped_by_fault,

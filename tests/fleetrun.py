@@ -99,7 +99,10 @@ def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[z
         clock = {"step": -1}
 
         def on_clock(sample: zenoh.Sample) -> None:
-            clock["step"] = max(clock["step"], m.decode("clock", sample.payload.to_bytes()).step)
+            try:
+                clock["step"] = max(clock["step"], m.decode("clock", sample.payload.to_bytes()).step)
+            except m.BadMessage:  # a test may send hostile clocks itself
+                pass
 
         with session as s:
             sub = s.declare_subscriber(m.Keys(run).clock, on_clock)

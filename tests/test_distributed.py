@@ -160,7 +160,7 @@ def test_node_commands_fail_with_a_clear_error(tmp_path):
     for args, message in cases:
         p = subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, capture_output=True, text=True,
                            timeout=60)
-        assert p.returncode == 2, (args, p.stderr)
+        assert p.returncode == (6 if args[0] == "run" else 2), (args, p.stderr)  # 6: no network (exitcodes)
         assert message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not (tmp_path / "runs").exists()  # nothing left behind by the failed run
 

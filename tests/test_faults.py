@@ -108,9 +108,11 @@ def test_answers_to_steps_the_plant_went_on_without_are_late_once_and_bounded():
     again, or a step the plant never went on without, is a stale message; a member that never
     answers again costs at most KEEP_PUBLISH_TIMES remembered steps."""
     from fleet import messages as m
+    from plant.core import PlantCore
     from plant.node import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
 
-    gate = CommandGate(parse_scenario(PAPER))
+    sc = parse_scenario(PAPER)
+    gate = CommandGate(sc, PlantCore(sc).plausible)
     keys = m.Keys("gate")
 
     def cmd(ship: int, step: int) -> tuple[str, bytes]:
@@ -234,6 +236,8 @@ BAD_MESSAGES = {
     "future_step": (1, b'{"version":1,"ship":1,"step":1000000000,"t":1e7,"tau":[5.0,0.0,0.0]}'),
     "unknown_ship": (99, b'{"version":1,"ship":99,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}'),
     "wrong_key": (1, b'{"version":1,"ship":2,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}'),
+    "oversized": (1, b'{"version":1,"ship":1,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}' + b" " * 2048),
+    "implausible_thrust": (1, b'{"version":1,"ship":1,"step":10,"t":0.1,"tau":[1e6,0.0,0.0]}'),
 }
 
 
@@ -253,7 +257,8 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     out = p.stdout
     d = run_dir(tmp_path / "runs")
     s = summary(d)
-    assert s["bad_messages"] == {k: 1 for k in BAD_MESSAGES}
+    # (too_deep needs a field of free form: a command has none, so nesting there is a wrong schema)
+    assert s["bad_messages"] == {**{k: 1 for k in BAD_MESSAGES}, "too_deep": 0}
     assert "bad messages counted and dropped by the plant" in out
     with open(d / "run.mcap", "rb") as fh:  # a valid file, with the bad messages in it as received
         summ = make_reader(fh).get_summary()
@@ -262,7 +267,8 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     # the last valid commands were held: every ship's states are those of a clean run
     sc, _ = paper
     assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, "bad", 3000), "bad", (1, 2, 3), ("state",))
-    # garbage, wrong schema and the overflowing number do not decode as commands when read back either
+    # garbage, wrong schema and the overflowing number do not decode as commands when read back either;
+    # the oversized one the recorder kept out of the file
     assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable"] == 3
 
 

@@ -18,7 +18,7 @@ from launch.nodes import DEATH_SIGNAL_ENV, EXIT_PARENT_GONE, PARENT_PID_ENV
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
-DIVERGED = "error: the simulation diverged (non-finite number"
+DIVERGED = "error: the simulation diverged ("  # a non-finite number or a thrust beyond the hull
 
 
 def _gone(pid: int) -> bool:
@@ -82,7 +82,9 @@ def test_a_diverging_distributed_run_exits_3_like_the_inprocess_engine(tmp_path)
     data = read_run(d / "run.mcap")
     assert not data.recovered and data.clock_steps >= 1
     s = summary(d)
-    assert s["exit_codes"]["plant"] == 3
+    # the law blew up in the vessels (a thrust beyond the hull's bound is never sent): they exit 3,
+    # and the plant, which never got such a command, ran to the end
+    assert {s["exit_codes"][f"vessel-{i}"] for i in (1, 2, 3)} == {3} and s["exit_codes"]["plant"] == 0
     assert _wait_gone(list(s["pids"].values()), 5.0) == []
 
 

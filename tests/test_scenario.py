@@ -118,11 +118,12 @@ def test_command_line_overrides_are_applied_to_the_decoded_scenario():
 
 
 def test_recorded_toml_keeps_any_text():
-    odd = PAPER.replace('name = "paper"', 'name = "paper 🚢 ü"').replace(
-        'description = "Paper case study', 'description = "a \\"quote\\", \\\\, \\t: Paper case study')
+    # (a run's name follows the naming rule; its description may hold any text)
+    odd = PAPER.replace(
+        'description = "Paper case study', 'description = "paper 🚢 ü a \\"quote\\", \\\\, \\t: Paper case study')
     sc = parse_scenario(odd)
     new, text = with_overrides(sc, "odd\x7fpath\x01.toml", duration=10.0)  # the source path is in a comment
-    assert parse_scenario(text) == new and new.name == "paper 🚢 ü" and new.description.startswith('a "quote", \\, \t:')
+    assert parse_scenario(text) == new and new.description.startswith('paper 🚢 ü a "quote", \\, \t:')
 
 
 @pytest.mark.parametrize("duration, message", [(1e-9, "must be 1 to 10,000,000 steps"),
@@ -175,13 +176,13 @@ def test_bad_scenario_on_the_command_line_leaves_no_run_directory(tmp_path):
     out = tmp_path / "runs"
     p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(bad), "--engine", "inprocess",
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2
+    assert p.returncode == 4  # bad input (launch/exitcodes.py)
     assert "gains.sigma: must be in (0, 1]" in p.stderr
     assert "Traceback" not in p.stderr
     assert not out.exists() or not any(out.iterdir())
     missing = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(tmp_path / "nope.toml"),
                               "--engine", "inprocess", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
-    assert missing.returncode == 2 and "cannot read scenario file" in missing.stderr
+    assert missing.returncode == 4 and "cannot read scenario file" in missing.stderr
 
 
 def test_a_diverging_run_stops_with_a_clear_error_and_a_valid_file(tmp_path):
@@ -194,7 +195,7 @@ def test_a_diverging_run_stops_with_a_clear_error_and_a_valid_file(tmp_path):
     p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(f), "--engine", "inprocess", "--out", str(out),
                         "--quiet"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 3, p.stderr
-    assert "error: the simulation diverged (non-finite number" in p.stderr and "Traceback" not in p.stderr
+    assert "error: the simulation diverged (" in p.stderr and "Traceback" not in p.stderr
     (run,) = list(out.iterdir())
     with open(run / "run.mcap", "rb") as fh:
         assert make_reader(fh).get_summary().statistics.message_count > 0
