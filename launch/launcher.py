@@ -461,6 +461,11 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
                 for k, v in c.get("published", {}).items():
                     published[k] = published.get(k, 0) + v
         summary["lost_from_vessels"] = unrecorded(published, data.counts)
+    vessel_bad: dict[str, int] = {}
+    for node, c in node_counts(fleet.rdir / "logs").items():
+        for k, v in (c.get("bad_by_reason") or {}).items() if node.startswith("vessel-") else ():
+            vessel_bad[k] = vessel_bad.get(k, 0) + v
+    summary["vessel_bad_messages"] = vessel_bad
     (fleet.rdir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(format_report(summary))
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""

@@ -16,8 +16,10 @@ from fleet.scenario import (
     KillFault,
     RecorderKillFault,
     RestartFault,
+    Scenario,
 )
 from logging_tools.mcap_io import RunData
+from plant.model import SHIP_MODELS, command_bound
 
 
 def ship_status(data: RunData, ship: int) -> str:
@@ -166,6 +168,18 @@ def _fields(f: FaultSpec) -> dict:
     return {k: v for k, v in msgspec.to_builtins(f).items() if k not in ("kind", "ship")}
 
 
+def applicable_commands(sc: Scenario, step: np.ndarray, t: np.ndarray, tau: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded commands a plant could have applied (times and thrusts): within the hull's
+    physical bound, and the first one to each step (a later one to the same step is stale)."""
+    if not len(tau):
+        return t, tau
+    ok = np.all(np.abs(tau) <= np.array(command_bound(SHIP_MODELS[sc.ships[0].model])), axis=1)
+    step, t, tau = step[ok], t[ok], tau[ok]
+    _, first = np.unique(step, return_index=True)
+    return t[first], tau[first]
+
+
 def summarize(data: RunData) -> dict:
     sc = data.scenario
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
@@ -179,7 +193,8 @@ def summarize(data: RunData) -> dict:
                          "max_formation_error_m": None, "max_abs_tau": [0.0, 0.0, 0.0],
                          "max_abs_tau_commanded": [0.0, 0.0, 0.0], "status": "no data"})
             continue
-        rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, s.cmd_t, s.tau, leader,
+        cmd_t, tau = applicable_commands(sc, s.cmd_step, s.cmd_t, s.tau)
+        rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, cmd_t, tau, leader,
                                  ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
@@ -200,6 +215,7 @@ def summarize(data: RunData) -> dict:
     if ended and isinstance(ended[-1].detail, dict) and "bad_messages" in ended[-1].detail:
         d = ended[-1].detail
         out["bad_messages"] = d["bad_messages"]
+        out["bad_events"] = d.get("bad_events", {})
         # what the plant says it published against what the file holds (the run_ended event itself
         # is counted after it is sent, so events are left out)
         out["lost_messages"] = unrecorded(d.get("published", {}), data.counts)
@@ -296,10 +312,12 @@ def format_report(summary: dict) -> str:
         lost = summary["lost_from_vessels"]
         lines.append("messages lost between the vessels and the recorder: "
                      + (", ".join(f"{k} {v}" for k, v in lost.items()) if lost else "none"))
-    bad = summary.get("bad_messages")
-    if bad and any(bad.values()):
-        lines.append("bad messages counted and dropped by the plant: "
-                     + ", ".join(f"{k} {v}" for k, v in bad.items() if v))
+    for key, who in (("bad_messages", "the plant's commands"), ("bad_events", "the plant's events"),
+                     ("vessel_bad_messages", "the vessels"), ("refused_events", "the launcher")):
+        bad = summary.get(key)
+        if bad and any(bad.values()):
+            lines.append(f"bad messages counted and dropped by {who}: "
+                         + ", ".join(f"{k} {v}" for k, v in bad.items() if v))
     if summary.get("late_answers_dropped"):
         lines.append(f"answers too late to use (after the step's deadline, or from a member marked lost "
                      f"or to a state sent before its loss), dropped: "
