@@ -11,12 +11,13 @@ import numpy as np
 from common import ROOT, best_of, report
 
 from fleet.law import controller_step, initial_state, split
+from fleet.model import CYBERSHIP_II
 from fleet.scenario import load_scenario
 from launch.inprocess import run_inprocess
 from launch.runinfo import run_metadata
 from logging_tools.mcap_io import RunWriter
 from plant.core import PlantCore
-from plant.model import CYBERSHIP_II, rk4_step
+from plant.integrator import rk4_step
 
 
 def main() -> None:

@@ -18,8 +18,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from fleet import num
-from fleet.paths import Path, path_angle, path_speed
-from plant.model import (
+from fleet.model import (
     ShipParameters,
     body_from_earth,
     coriolis_times,
@@ -28,6 +27,7 @@ from plant.model import (
     mass_times,
     mat3_vec,
 )
+from fleet.paths import Path, path_angle, path_speed
 
 if TYPE_CHECKING:
     import numpy.typing as npt

@@ -114,7 +114,7 @@ class NonFiniteError(DivergedError):
 
 
 class ImplausibleThrust(DivergedError):
-    """A command beyond the hull's physical bound (plant.model.command_bound)."""
+    """A command beyond the hull's physical bound (fleet.model.command_bound)."""
 
 
 def never_sent(exc: DivergedError) -> str:
@@ -234,7 +234,6 @@ class Keys:
     """Key expressions of one run (DESIGN.md)."""
 
     def __init__(self, run: str):
-        self.run = run
         self.root = f"fleet/{run}"
 
     def state(self, ship: int) -> str:

@@ -15,8 +15,8 @@ import msgspec
 import numpy as np
 
 from fleet.law import Controller, Gains
+from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline, path_angle
-from plant.model import SHIP_MODELS, disturbance_from
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 Vec2 = tuple[float, float]
@@ -396,6 +396,16 @@ def _validate_faults(sc: Scenario) -> None:
             _positive(f"{where}.delay_ms", f.delay_ms)
         if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
             _fail(f"{where}.limit", "every axis limit must be > 0")
+
+
+def fault_step(t: float, dt: float) -> int:
+    """The step a fault due at time t lands on, whatever acts on it (the plant, the launcher, the
+    replay): the step k with k dt - dt/2 <= t < k dt + dt/2."""
+    k = math.floor(t / dt + 0.5)
+    for c in (k, k - 1, k + 1):  # the rounding above may be one off at a boundary
+        if c * dt - 0.5 * dt <= t < c * dt + 0.5 * dt:
+            return c
+    return k
 
 
 def process_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:

@@ -13,8 +13,8 @@ import numpy as np
 
 from fleet.law import Controller, ControllerState, controller_step, initial_state, split
 from fleet.messages import SCHEMA_VERSION, Command, Guidance, ImplausibleThrust, ShipState
+from fleet.model import command_bound
 from fleet.scenario import Scenario
-from plant.model import command_bound
 
 
 def answer_messages(ship: int, step: int, t: float, tau: tuple, now: ControllerState, s_tilde: float,

@@ -78,12 +78,13 @@ def cmd_run(a: argparse.Namespace) -> int:
         return stop.exit_code
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
+    from launch.inprocess import fault_free_eta
     from logging_tools.figure import figure_line
     from logging_tools.report import format_report, summarize
 
     # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
     data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
-    summary = summarize(data)
+    summary = summarize(data, fault_free_eta)
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     (rdir / "summary.json").write_text(_summary_json(summary))
@@ -95,12 +96,13 @@ def cmd_run(a: argparse.Namespace) -> int:
 
 
 def cmd_report(a: argparse.Namespace) -> int:
+    from launch.inprocess import fault_free_eta
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
 
     try:
         data = read_run(a.mcap)
-        summary = summarize(data)
+        summary = summarize(data, fault_free_eta)
     except (RunReadError, ScenarioError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -195,12 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("mcap")
     rf.add_argument("-o", "--output", default=None, help="SVG file (default: beside the MCAP, RUN.svg)")
     rf.set_defaults(func=cmd_figure)
-    try:
-        from launch.nodes import add_node_parsers
+    from launch.nodes import add_node_parsers
 
-        add_node_parsers(sub)
-    except ImportError:
-        pass
+    add_node_parsers(sub)
     return p
 
 

@@ -104,3 +104,10 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     event(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps}, n_steps), end)
     s = np.arange(n_steps + 1)
     return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), events)
+
+
+def fault_free_eta(sc: Scenario, steps: int) -> np.ndarray:
+    """Every ship's eta at steps 0..`steps` of the scenario, unrecorded: what the report compares a
+    faulty run's other members with (logging_tools.report.FaultFreeRun)."""
+    return run_inprocess(sc, "fault-free", lambda *_: None, steps=steps,
+                         progress=steps * len(sc.ship_ids) >= 500_000).eta

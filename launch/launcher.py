@@ -250,7 +250,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
 
             live = start_live_view(sc, run, getattr(a, "rerun_save", None))
             if live is not None:
-                subs.extend(live.subscribe(session, run))  # states, guidance, commands, events
+                subs.extend(subscribe_live(session, live, run))  # states, guidance, commands, events
         for c in fleet.children.values():
             c.start(ROOT)
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
@@ -302,6 +302,15 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         rc = stop.exit_code
         print(f"\n{signal.Signals(stop.signum).name}: stopping the fleet", file=sys.stderr)
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
+
+
+def subscribe_live(session: zenoh.Session, live: LiveView, run: str) -> list:
+    """Subscribers feeding the live view every kind it draws (keep them alive while the run goes)."""
+    from logging_tools.live import LIVE_KINDS
+
+    keys = m.Keys(run)
+    return [session.declare_subscriber(key, lambda smp: live.on_sample(str(smp.key_expr), smp.payload.to_bytes()))
+            for key in [f"{keys.root}/ship/*/{k}" for k in LIVE_KINDS if k != "events"] + [keys.events]]
 
 
 class _RunFailed(Exception):
@@ -404,6 +413,7 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
 
 def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
             live: LiveView | None = None) -> int:
+    from launch.inprocess import fault_free_eta
     from logging_tools.figure import figure_line
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize, unrecorded
@@ -431,7 +441,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     mcap = fleet.rdir / "run.mcap"
     try:
         data = read_run(mcap)
-        summary = summarize(data)
+        summary = summarize(data, fault_free_eta)
     except (RunReadError, OSError) as exc:
         print(f"error: no readable run recorded: {exc}", file=sys.stderr)
         return rc or 1

@@ -87,9 +87,9 @@ def add_node_parsers(sub: argparse._SubParsersAction) -> None:
     # The earliest point a node started by the launcher reaches in this package: before the node
     # modules (numpy, the numerics) are imported. A no-op in any other process.
     die_with_launcher()
-    from fleet import node as vessel
-    from logging_tools import recorder
-    from plant import node as plant
+    from launch import plant_node as plant
+    from launch import recorder_node as recorder
+    from launch import vessel_node as vessel
 
     for name, mod, help_ in (("plant", plant, "the plant node (integrates every ship)"),
                              ("vessel", vessel, "a vessel controller node"),

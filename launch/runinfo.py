@@ -9,8 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from fleet.model import SHIP_MODELS
 from fleet.scenario import Scenario, name_problem
-from plant.model import SHIP_MODELS
 
 
 def versions() -> dict[str, str]:

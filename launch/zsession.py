@@ -22,7 +22,6 @@ from collections.abc import Callable, Iterator
 import zenoh
 
 LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
-DEFAULT_PORT = 7447
 
 
 def add_node_arguments(ap: argparse.ArgumentParser) -> None:

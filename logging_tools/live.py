@@ -55,7 +55,6 @@ from logging_tools.replay import (
 )
 
 if TYPE_CHECKING:
-    import zenoh
     from rerun import RecordingStream
 
 LIVE_RATE_HZ = 5.0
@@ -95,15 +94,6 @@ class LiveView:
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="live-view-flush", daemon=True)
         self._flusher.start()
-
-    def subscribe(self, session: zenoh.Session, run: str) -> list:
-        """Subscribers feeding this view every kind it draws (keep them alive while the run goes)."""
-        keys = m.Keys(run)
-        subs = []
-        for key in [f"{keys.root}/ship/*/{k}" for k in LIVE_KINDS if k != "events"] + [keys.events]:
-            subs.append(session.declare_subscriber(key, lambda smp: self.on_sample(str(smp.key_expr),
-                                                                                  smp.payload.to_bytes())))
-        return subs
 
     # -- sending -----------------------------------------------------------------------------------
     def _flush_loop(self) -> None:

@@ -24,12 +24,11 @@ import numpy as np
 
 from fleet.messages import Event
 from fleet.metrics import formation_error, leader_track, slot_position
+from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
-from fleet.scenario import DisturbanceFault, Scenario
+from fleet.scenario import DisturbanceFault, Scenario, fault_step
 from logging_tools.mcap_io import RunData, read_run
-from plant.core import fault_step
-from plant.model import disturbance_from
 
 if TYPE_CHECKING:
     from types import ModuleType

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 
 import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
+from fleet.model import SHIP_MODELS, command_bound
 from fleet.scenario import (
     CommandDelayFault,
     CommandLossFault,
@@ -19,7 +21,6 @@ from fleet.scenario import (
     Scenario,
 )
 from logging_tools.mcap_io import RunData
-from plant.model import SHIP_MODELS, command_bound
 
 
 def ship_status(data: RunData, ship: int) -> str:
@@ -53,7 +54,13 @@ def _window_max(t: np.ndarray, err: np.ndarray, lo: float, hi: float) -> float |
     return float(err[sel].max()) if np.any(sel) else None
 
 
-def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+# Where the ships of a scenario are at every step of a run of it: eta (steps + 1, ships, 3). The
+# report asks this of a run without the other members' faults; the caller provides the engine.
+FaultFreeRun = Callable[[Scenario, int], np.ndarray]
+
+
+def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]],
+                 fault_free: FaultFreeRun | None = None) -> dict:
     """Per ship: its faults, when it was lost and rejoined, how fast that was noticed, its formation
     error before, during and after; and whether the ships without faults were disturbed."""
     sc = data.scenario
@@ -104,10 +111,10 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         windows.append((f.t, _fault_end(f, T, sc.faults)))
     unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and len(errors.get(sid, ((), ()))[0])]
     lockstep = sc.timing.mode == "lockstep"
-    if lockstep and windows and unfaulted:
+    if lockstep and windows and unfaulted and fault_free is not None:
         # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone
         # (a disturbance change is in its fault-free run too: it is the sea, not another member).
-        deviation = deviation_from_fault_free(data, unfaulted)
+        deviation = deviation_from_fault_free(data, unfaulted, fault_free)
         first = min(a for a, _ in windows)
         for sid in unfaulted:
             out["unfaulted"][sid] = _unfaulted_entry(errors[sid], first, T, deviation[sid],
@@ -139,13 +146,11 @@ def _unfaulted_entry(series: tuple[np.ndarray, np.ndarray], first: float, last: 
 DEVIATION_TOLERANCE = 1e-9  # m: lockstep runs are bit-for-bit reproducible
 
 
-def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, float]:
+def deviation_from_fault_free(data: RunData, ships: list[int], fault_free: FaultFreeRun) -> dict[int, float]:
     """Largest distance of each ship (with recorded states) from where it is, step for step, in a run
     of the same scenario without the faults of other members (the in-process engine, the ships
     alone: with no communication between ships, that is exactly where an undisturbed ship would be)."""
     import msgspec
-
-    from launch.inprocess import run_inprocess
 
     sc = data.scenario
     alone = msgspec.structs.replace(sc, ships=[sc.ship(s) for s in ships],
@@ -154,11 +159,11 @@ def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, floa
     if last * len(ships) >= 50_000:  # a few seconds or more: say what the wait is
         print(f"report: re-running ship(s) {', '.join(map(str, ships))} alone without the faults, {last} steps, "
               "to tell whether they were disturbed", file=sys.stderr, flush=True)
-    ref = run_inprocess(alone, "fault-free", lambda *_: None, steps=last, progress=last * len(ships) >= 500_000)
+    ref = fault_free(alone, last)
     out = {}
     for i, sid in enumerate(ships):
         s = data.ships[sid]
-        out[sid] = float(np.hypot(*(s.eta[:, :2] - ref.eta[s.state_step, i, :2]).T).max())
+        out[sid] = float(np.hypot(*(s.eta[:, :2] - ref[s.state_step, i, :2]).T).max())
     return out
 
 
@@ -180,7 +185,10 @@ def applicable_commands(sc: Scenario, step: np.ndarray, t: np.ndarray, tau: np.n
     return t[first], tau[first]
 
 
-def summarize(data: RunData) -> dict:
+def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
+    """The run's summary (`fleet report`). In lockstep, with `fault_free` (an engine), whether a
+    ship without faults was disturbed is told step by step against a run of it without the others'
+    faults; without it, that question is left open (None)."""
     sc = data.scenario
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
     leader = leader_track(sc, last + 1)
@@ -211,7 +219,7 @@ def summarize(data: RunData) -> dict:
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
-        out["fault_report"] = fault_report(data, errors)
+        out["fault_report"] = fault_report(data, errors, fault_free)
     if ended and isinstance(ended[-1].detail, dict) and "bad_messages" in ended[-1].detail:
         d = ended[-1].detail
         out["bad_messages"] = d["bad_messages"]

@@ -5,23 +5,13 @@ Used as is by the in-process engine and wrapped by the plant node.
 
 from __future__ import annotations
 
-import math
-
 import msgspec
 import numpy as np
 
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
-from fleet.scenario import CommandDelayFault, CommandLossFault, DisturbanceFault, Scenario, ThrustLimitFault
-from plant.model import SHIP_MODELS, command_bound, disturbance_from, rk4_step, saturate
-
-
-def fault_step(t: float, dt: float) -> int:
-    """The plant step a fault due at time t lands on: the step k with k dt - dt/2 <= t < k dt + dt/2."""
-    k = math.floor(t / dt + 0.5)
-    for c in (k, k - 1, k + 1):  # the rounding above may be one off at a boundary
-        if c * dt - 0.5 * dt <= t < c * dt + 0.5 * dt:
-            return c
-    return k
+from fleet.model import SHIP_MODELS, command_bound, disturbance_from
+from fleet.scenario import CommandDelayFault, CommandLossFault, DisturbanceFault, Scenario, ThrustLimitFault, fault_step
+from plant.integrator import rk4_step, saturate
 
 
 class PlantCore:

@@ -8,7 +8,13 @@ from __future__ import annotations
 import numpy as np
 
 from fleet.law import Controller, ControllerState, guided_law, lyapunov_g, split, stack
-from plant.model import ship_derivative
+from fleet.model import ShipParameters, ship_rates
+
+
+def ship_derivative(p: ShipParameters, x: np.ndarray, tau: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """ship_rates for every ship at once: rows of x (n, 6), tau (n, 3); b (3,) or (n, 3)."""
+    b = np.broadcast_to(b, tau.shape)
+    return np.stack(ship_rates(p, tuple(x.T), tuple(tau.T), tuple(b.T)), axis=-1)
 
 
 def law_at(ctl: Controller, z: np.ndarray):

@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
 from fleet.scenario import parse_scenario
-from launch.inprocess import run_inprocess
+from launch.inprocess import fault_free_eta, run_inprocess
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
@@ -109,7 +109,7 @@ def test_answers_to_steps_the_plant_went_on_without_are_late_once_and_bounded():
     answers again costs at most KEEP_PUBLISH_TIMES remembered steps."""
     from fleet import messages as m
     from plant.core import PlantCore
-    from plant.node import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
+    from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
 
     sc = parse_scenario(PAPER)
     gate = CommandGate(sc, PlantCore(sc).plausible)
@@ -208,9 +208,9 @@ def test_a_member_moved_by_something_else_is_reported_disturbed(tmp_path):
     f = scenario(tmp_path, 20.0, '[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 5.0\nlimit = [2.0, 2.0, 2.0]\n')
     fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
     data = read_run(run_dir(tmp_path / "runs") / "run.mcap")
-    assert summarize(data)["fault_report"]["unfaulted"][1]["disturbed"] is False
+    assert summarize(data, fault_free_eta)["fault_report"]["unfaulted"][1]["disturbed"] is False
     data.ships[1].eta[1500, 1] += 0.005
-    u = summarize(data)["fault_report"]["unfaulted"]
+    u = summarize(data, fault_free_eta)["fault_report"]["unfaulted"]
     assert u[1]["disturbed"] is True and u[1]["deviation_from_fault_free_m"] == pytest.approx(0.005, rel=1e-6)
     assert u[2]["disturbed"] is False
 

@@ -18,10 +18,10 @@ import pytest
 from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, run_with_side_session
 
 from fleet import messages as m
+from fleet.model import CYBERSHIP_II, command_bound
 from fleet.scenario import MAX_SHIPS, ScenarioError, first_duplicate_slot, load_scenario, parse_scenario
 from launch.zsession import BLOCK
 from plant.core import PlantCore
-from plant.model import CYBERSHIP_II, command_bound
 
 KINDS = tuple(m.MESSAGE_TYPES)
 

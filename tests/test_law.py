@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
-from oracle import law_at, oracle_run
+from oracle import law_at, oracle_run, ship_derivative
 
 from fleet.law import Controller, ControllerState, guided_law, initial_state, split, stack
-from plant.model import damping_times, mass_times, ship_derivative
+from fleet.model import damping_times, mass_times
 
 
 def _random_setup(paper, n=40, seed=0):

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 from conftest import random_states
 
-from plant.model import CYBERSHIP_II as P
-from plant.model import coriolis_times, disturbance_from, rk4_step, saturate
+from fleet.model import CYBERSHIP_II as P
+from fleet.model import coriolis_times, disturbance_from
+from plant.integrator import rk4_step, saturate
 
 
 def test_mass_matrix_symmetric_positive_definite():

@@ -22,7 +22,7 @@ from fleet.scenario import load_scenario
 from launch.zsession import free_port, open_hub
 from logging_tools.mcap_io import read_run
 from plant.core import PlantCore
-from plant.model import rk4_step
+from plant.integrator import rk4_step
 
 DT = 0.01
 

@@ -1,9 +1,9 @@
-"""3-DOF ship model (1)-(3): kinematics, kinetics, Cybership II parameters, RK4.
+"""3-DOF ship model, eqs. (1)-(3): kinematics, kinetics, the Cybership II parameters.
 
-Pure numerics. The matrix products work on components (floats or arrays, one row per ship) and are
-written out term by term (no BLAS), so a ship's numbers do not depend on how many ships are stepped
-together: a batch of one and a batch of a hundred give the same bits. The plant integrates every
-ship at once with `rk4_step` on arrays of shape (n, 6).
+Pure numerics, shared by the plant (which integrates it) and the law (which cancels it). The matrix
+products work on components (floats or arrays, one row per ship) and are written out term by term
+(no BLAS), so a ship's numbers do not depend on how many ships are evaluated together: a batch of
+one and a batch of a hundred give the same bits.
 """
 
 from __future__ import annotations
@@ -165,39 +165,6 @@ def ship_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple) -> tuple:
     return (*earth_from_body(cp, sp, u, v, r), *nd)
 
 
-def rk4_components(p: ShipParameters, s: tuple, tau: tuple, b: tuple, dt: float) -> tuple:
-    """One classical RK4 step with tau and b held over the step, on components."""
-    h2 = 0.5 * dt
-    k1 = ship_rates(p, s, tau, b)
-    k2 = ship_rates(p, tuple(a + h2 * k for a, k in zip(s, k1, strict=True)), tau, b)
-    k3 = ship_rates(p, tuple(a + h2 * k for a, k in zip(s, k2, strict=True)), tau, b)
-    k4 = ship_rates(p, tuple(a + dt * k for a, k in zip(s, k3, strict=True)), tau, b)
-    d6 = dt / 6.0
-    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
-
-
-def ship_derivative(p: ShipParameters, x: Array, tau: Array, b: Array) -> Array:
-    """ship_rates for every ship at once: rows of x (n, 6), tau (n, 3); b (3,) or (n, 3)."""
-    b = np.broadcast_to(b, tau.shape)
-    return np.stack(ship_rates(p, tuple(x.T), tuple(tau.T), tuple(b.T)), axis=-1)
-
-
-SCALAR_FLEET = 12  # up to this many ships, stepping each on floats beats numpy's per-call overhead
-
-
-def rk4_step(p: ShipParameters, x: Array, tau: Array, b: Array, dt: float) -> Array:
-    """One RK4 step of every ship (rows of x (n, 6)) with tau and b held over the step.
-
-    Small fleets step ship by ship on floats, large ones on arrays; the arithmetic is the same
-    element-wise operations either way (and num takes sin/cos from libm for arrays too)."""
-    b = np.broadcast_to(np.asarray(b, dtype=float), tau.shape)
-    if len(x) <= SCALAR_FLEET:
-        rows = [rk4_components(p, tuple(xi), tuple(ti), tuple(bi), dt)
-                for xi, ti, bi in zip(x.tolist(), tau.tolist(), b.tolist(), strict=True)]
-        return np.array(rows, dtype=float).reshape(x.shape)
-    return np.stack(rk4_components(p, tuple(x.T), tuple(tau.T), tuple(b.T), dt), axis=-1)
-
-
 G = 9.81  # m/s^2
 IMPLAUSIBLE_ACCELERATION_G = 100.0
 
@@ -210,13 +177,6 @@ def command_bound(p: ShipParameters) -> tuple[float, float, float]:
     a = IMPLAUSIBLE_ACCELERATION_G * G
     M = p.M
     return (float(a * M[0, 0]), float(a * M[1, 1]), float(a * M[2, 2] / (0.5 * p.length)))
-
-
-def saturate(tau: Array, limit: Array | None) -> Array:
-    """Clip each thrust axis to [-limit, limit]; limit is (3,) or (n, 3) with inf meaning none."""
-    if limit is None:
-        return tau
-    return np.clip(tau, -limit, limit)
 
 
 def disturbance_from(magnitude: float, from_deg: float) -> Array:

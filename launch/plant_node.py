@@ -12,9 +12,6 @@ import json
 import queue
 import random
 import time
-from collections import OrderedDict
-from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import msgspec
 import zenoh
@@ -24,6 +21,7 @@ from fleet.scenario import (
     CommandDelayFault,
     CommandLossFault,
     Scenario,
+    fault_step,
     load_scenario,
     parse_scenario,
     process_faults,
@@ -38,70 +36,9 @@ from launch.zsession import (
     publisher,
 )
 from plant.core import PlantCore
+from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
 
 FINAL_GRACE_S = 0.5  # wall s: how long a realtime run's last step waits for its answers beyond its tick
-KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
-LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
-BAD_KINDS = (*m.BAD_REASONS, "implausible_thrust", "stale_step", "future_step", "unknown_ship", "wrong_key")
-
-
-@dataclass
-class CommandGate:
-    """What a command goes through between arriving and being valid for a step (pure, testable)."""
-
-    sc: Scenario
-    plausible: Callable[[tuple[float, float, float]], bool]  # the hull's physical bound on a command
-    bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
-    # ship -> the steps the plant went on without its answer (stale or lost), oldest first, unanswered
-    awaited: dict[int, OrderedDict[int, None]] = field(default_factory=dict)
-    late_answers: int = 0
-
-    def __post_init__(self) -> None:
-        self.ship_ids = set(self.sc.ship_ids)
-
-    def check(self, key: str, data: bytes, step: int, accept_older: bool = False
-              ) -> tuple[m.Command | None, str | None]:
-        """(command, None) if valid for `step` (or, in realtime, an older step), else (None, reason);
-        the reason is counted: as a bad message, or as a late answer (dropped, but not bad)."""
-        reason = self._reason(key, data, step, accept_older)
-        if isinstance(reason, str):
-            if reason == LATE_ANSWER:
-                self.late_answers += 1
-            else:
-                self.bad[reason] += 1
-            return None, reason
-        return reason, None
-
-    def went_on_without(self, ship: int, step: int) -> None:
-        """The plant went on without this ship's answer to `step` (it was stale or lost): the answer
-        may still come, late (a thawed member works through the states it slept over)."""
-        steps = self.awaited.setdefault(ship, OrderedDict())
-        steps[step] = None
-        if len(steps) > KEEP_PUBLISH_TIMES:  # a member that never answers again: forget the oldest
-            steps.popitem(last=False)
-
-    def _reason(self, key: str, data: bytes, step: int, accept_older: bool) -> m.Command | str:
-        try:
-            cmd = m.decode("cmd", data)
-        except m.BadMessage as exc:
-            return exc.reason
-        if cmd.ship not in self.ship_ids:
-            return "unknown_ship"
-        if m.ship_of_key(key) != cmd.ship:
-            return "wrong_key"
-        if not self.plausible(cmd.tau):
-            return "implausible_thrust"
-        if cmd.step < step and not accept_older:
-            late = self.awaited.get(cmd.ship)
-            if late is not None and cmd.step in late:
-                del late[cmd.step]  # once: the same step again is a stale message
-                return LATE_ANSWER
-            return "stale_step"
-        if cmd.step > step:
-            return "future_step"
-        return cmd
-
-
 class PlantNode:
     def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True,
                  startup_timeout_s: float = 120.0):
@@ -275,7 +212,7 @@ class PlantNode:
         launcher's acknowledgement (and, for a kill, for the token to vanish) so they land on that step."""
         while self.next_fault < len(self.launcher_faults):
             t, action, ship, index = self.launcher_faults[self.next_fault]
-            if t > self.core.t + 1e-9:
+            if fault_step(t, self.core.dt) > self.core.step:
                 return
             self.next_fault += 1
             self.issued.add((action, index))
