@@ -83,56 +83,82 @@ def cmd_run(a: argparse.Namespace) -> int:
 
 
 def cmd_report(a: argparse.Namespace) -> int:
+    from launch import exitcodes
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
 
     try:
         data = read_run(a.mcap)
         summary = summarize(data)
-    except (RunReadError, ScenarioError, OSError) as exc:
+    except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
     print(_summary_json(summary) if a.json else format_report(summary))
-    return 0
+    return exitcodes.OK
 
 
 def cmd_recover(a: argparse.Namespace) -> int:
-    from logging_tools.mcap_io import RunReadError, recover
+    from launch import exitcodes
+    from logging_tools.mcap_io import RunReadError, damage_line, recover
+    from logging_tools.outputs import OutputError
 
     try:
-        n, complete = recover(a.mcap, a.output)
-    except (RunReadError, OSError) as exc:
+        n, reading = recover(a.mcap, a.output)
+    except RunReadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{'file was complete; ' if complete else ''}wrote {n} messages to {a.output}")
-    return 0
+        return exitcodes.BAD_INPUT
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
+    how = ("file was complete; " if reading.complete else
+           "no footer (writer killed?): kept every complete chunk; " if reading.cut else "")
+    print(f"{how}wrote {n} messages to {a.output}")
+    for line in (damage_line(a.mcap, reading), reading.note and f"{a.mcap}: {reading.note}"):
+        if line:
+            print(f"warning: {line}", file=sys.stderr)
+    return exitcodes.OK
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
+    from launch import exitcodes
     from logging_tools.mcap_io import RunReadError
+    from logging_tools.outputs import OutputError
     from logging_tools.replay import replay
 
     try:
         out = replay(a.mcap, a.output, spawn=a.spawn)
-    except (RunReadError, ScenarioError, OSError) as exc:
+    except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     print(f"wrote {out}")
-    return 0
+    return exitcodes.OK
 
 
 def cmd_figure(a: argparse.Namespace) -> int:
+    from launch import exitcodes
     from logging_tools.figure import KINDS, write_figure
     from logging_tools.mcap_io import RunReadError, read_run
+    from logging_tools.outputs import OutputError
 
     out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
     try:
-        path = write_figure(read_run(a.mcap, kinds=KINDS), out)
-    except (RunReadError, ScenarioError, OSError, ValueError) as exc:
+        data = read_run(a.mcap, kinds=KINDS)
+    except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
+    try:
+        path = write_figure(data, out)
+    except ValueError as exc:  # nothing to draw
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     print(f"wrote {path}")
-    return 0
+    return exitcodes.OK
 
 
 def _positive_int(text: str) -> int:

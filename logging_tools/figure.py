@@ -25,6 +25,7 @@ import numpy as np
 from fleet.messages import Event
 from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track, slot_position
 from logging_tools.mcap_io import RunData
+from logging_tools.outputs import same_kind, write_atomic
 from logging_tools.replay import colour, hull_world, shade
 
 MAX_POINTS = 1500
@@ -235,9 +236,9 @@ KINDS = ("state", "events")  # the channels the picture is drawn from (read_run(
 
 
 def write_figure(data: RunData, out: str | Path) -> Path:
-    out = Path(out)
-    out.write_text(run_svg(data), encoding="utf-8")
-    return out
+    """Write the picture to `out`, whole or not at all; an earlier picture there is replaced, any other
+    file refused (OutputError). Raises ValueError if there is nothing to draw."""
+    return write_atomic(out, run_svg(data), replace=same_kind(b"<svg", b"<?xml"))
 
 
 def figure_line(data: RunData, out: Path) -> str:

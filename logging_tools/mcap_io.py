@@ -2,7 +2,8 @@
 
 `RunWriter` is used by the in-process engine and by the recorder node; `read_run` turns a file back
 into typed messages and numpy arrays for the report, the replay and the tests. A file without a
-footer (a recorder killed with SIGKILL) is read record by record, all complete chunks kept.
+footer (a recorder killed with SIGKILL) is read record by record, all complete chunks kept; in a
+file with its summary a damaged chunk costs that chunk alone, and the reading says what it lost.
 """
 
 from __future__ import annotations
@@ -13,20 +14,19 @@ import sys
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from functools import cached_property
-from io import BytesIO
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import msgspec
 import numpy as np
-from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
-from logging_tools.mcap_reader import MAGIC, RawMessage, bulk
-from logging_tools.mcap_reader import records as read_records
+from logging_tools.mcap_reader import MAGIC, Damage, RawMessage, Reading, bulk
+from logging_tools.mcap_reader import read as read_bytes
 from logging_tools.mcap_writer import ChunkedWriter
+from logging_tools.outputs import OutputError, Recording, atomic_path, cause, never
 
 if TYPE_CHECKING:
     from fleet.scenario import Scenario
@@ -112,12 +112,15 @@ _pose_decoder = msgspec.json.Decoder(_StatePose)
 
 
 class RunWriter:
-    """Writes a run's traffic to MCAP with zstd chunks; log/publish times are given by the caller."""
+    """Writes a run's traffic to MCAP with zstd chunks; log/publish times are given by the caller.
+
+    The file must not exist yet. A failed write (a full disk) raises OutputError once and closes the
+    writer (`closed`, `failure`): the file keeps every chunk completed before it."""
 
     def __init__(self, path: str | Path, scenario_text: str, metadata: dict[str, str],
                  chunk_size: int = 262144, foxglove_every: int = 10):
         self.path = Path(path)
-        self._f: IO[bytes] = open(self.path, "wb")
+        self._f = Recording(self.path)
         self._w = ChunkedWriter(self._f, chunk_size=chunk_size, zstd_level=ZSTD_LEVEL)
         self._w.start(profile="", library=f"fleetsim {metadata.get('fleetsim', '')}")
         self._schemas: dict[str, int] = {}
@@ -128,7 +131,16 @@ class RunWriter:
         self._poses: list = []  # [step, t, poses, log time, publish time, topic] of the step being collected
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
         self._w.add_metadata("fleetsim", {k: str(v) for k, v in metadata.items()})
-        self.closed = False
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        """Closed by `close`, or by a write that failed (nothing more is written then)."""
+        return self._closed or self._f.closed
+
+    @property
+    def failure(self) -> OutputError | None:
+        return self._f.failure
 
     def _schema(self, kind: str) -> int:
         if kind not in self._schemas:
@@ -215,11 +227,15 @@ class RunWriter:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
 
     def close(self) -> None:
+        """The last chunk, the summary and the footer. Raises OutputError if they cannot be written
+        (the file then ends after its last complete chunk); once the writer has failed, does nothing."""
         if not self.closed:
-            self._flush_poses()
-            self.closed = True
-            self._w.finish()
-            self._f.close()
+            self._closed = True
+            try:
+                self._flush_poses()
+                self._w.finish()
+            finally:
+                self._f.close()
 
 
 class RunReadError(Exception):
@@ -254,6 +270,9 @@ class RunData:
     undecodable: dict[str, int]  # messages per topic that did not decode
     recovered: bool = False  # True if the file had no footer and was read record by record
     topics: list[str] = field(default_factory=list)
+    damage: list[Damage] = field(default_factory=list)  # unreadable chunks/records of a file with a footer
+    messages_lost: int | None = 0  # messages written but not read (None: not known)
+    read_note: str = ""  # why a file with a footer was read without its summary
 
     @cached_property
     def scenario(self) -> Scenario:
@@ -262,22 +281,41 @@ class RunData:
         return parse_scenario(self.scenario_text, f"{self.path}:{SCENARIO_ATTACHMENT}")
 
 
-def iter_records(path: Path) -> tuple[list, bool]:
-    """All records of a file in order (messages as RawMessage tuples, see mcap_reader), and whether
-    it is complete: read to its footer, and its summary readable by the library's indexed reader.
-    A cut file gives the records before the cut."""
-    data = path.read_bytes()
+def read_file(path: str | Path) -> Reading:
+    """All records of a file in order (messages as RawMessage tuples, see mcap_reader), by its
+    summary's chunk index when it has one that holds; what was cut or damaged, and how it was read.
+    Raises RunReadError, one line naming the file, for a file that cannot be read or is no MCAP."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RunReadError(f"{path}: cannot read: {cause(exc)}") from None
     if len(data) == 0:
         raise RunReadError(f"{path}: empty file, not an MCAP run")
     if data[:8] != MAGIC:
         raise RunReadError(f"{path}: not an MCAP file (bad magic bytes)")
-    records, complete = read_records(data)
-    if complete:
-        try:
-            make_reader(BytesIO(data)).get_summary()
-        except Exception:  # noqa: BLE001 - any failure of the summary means the file is not whole
-            complete = False
-    return records, complete
+    return read_bytes(data)
+
+
+def iter_records(path: Path) -> tuple[list, bool]:
+    """All records of a file in order, and whether every record written was read (see read_file)."""
+    r = read_file(path)
+    return r.records, r.complete
+
+
+def damage_line(path: str | Path, r: Reading | RunData) -> str:
+    """One line on what a damaged file lost and where, or "" if nothing was lost."""
+    damage = r.damage
+    if not damage:
+        return ""
+    lost = r.messages_lost
+    chunks = [d for d in damage if d.what == "chunk"]
+    where = ", ".join(f"{d.what} at byte {d.offset} ({d.length} bytes: {d.reason})" for d in damage[:3])
+    more = f" and {len(damage) - 3} more" if len(damage) > 3 else ""
+    lost_text = "an unknown number of" if lost is None else f"{lost}"
+    return (f"{path} is damaged: {lost_text} messages lost in {len(chunks)} unreadable chunk(s) and "
+            f"{len(damage) - len(chunks)} unreadable stretch(es) of other records: {where}{more}; "
+            f"everything else was read")
 
 
 def read_run(path: str | Path, quiet: bool = False, kinds: Collection[str] | None = None) -> RunData:
@@ -294,7 +332,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     size = path.stat().st_size if path.exists() else 0
     if not quiet and size >= BIG_FILE:
         print(f"reading {path} ({size / 1e6:.0f} MB)...", file=sys.stderr, flush=True)
-    records, complete = iter_records(path)
+    reading = read_file(path)
+    records, complete = reading.records, not reading.cut
     channels: dict[int, Channel] = {}
     by_channel: dict[int, list[bytes]] = {}  # message payloads per channel id, in file order
     scenario_text = ""
@@ -323,11 +362,17 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
         raise RunReadError(f"{path}: an MCAP file with no fleet channels (topics: "
                            f"{sorted(c.topic for c in channels.values()) or 'none'})")
     if not scenario_text:
-        raise RunReadError(f"{path}: no scenario attachment; not a complete fleetsim run")
-    if not complete and not quiet:
-        n = sum(len(v) for v in per_topic.values())
-        print(f"warning: {path} has no valid footer (writer killed?); recovered {n} messages "
-              f"from complete chunks", file=sys.stderr)
+        lost = f" ({damage_line(path, reading)})" if reading.damage else ""
+        raise RunReadError(f"{path}: no scenario attachment; not a complete fleetsim run{lost}")
+    if not quiet:
+        if not complete:
+            n = sum(len(v) for v in per_topic.values())
+            print(f"warning: {path} has no valid footer (writer killed?); recovered {n} messages "
+                  f"from complete chunks", file=sys.stderr)
+        if reading.damage:
+            print(f"warning: {damage_line(path, reading)}", file=sys.stderr)
+        if reading.note:
+            print(f"warning: {path}: {reading.note}", file=sys.stderr)
     ships: dict[int, ShipSeries] = {}
     events: list[m.Event] = []
     stats: list[m.StepStats] = []
@@ -367,7 +412,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     events.sort(key=lambda e: e.t)
     stats.sort(key=lambda s: s.step)
     return RunData(path, scenario_text, metadata, dict(sorted(ships.items())), events, stats, clock_steps,
-                   {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic))
+                   {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic),
+                   reading.damage, reading.messages_lost, reading.note)
 
 
 def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
@@ -395,32 +441,43 @@ def raw_messages(path: str | Path) -> dict[str, list[bytes]]:
     return out
 
 
-def recover(broken: str | Path, fixed: str | Path) -> tuple[int, bool]:
-    """Rewrite every record a (possibly footer-less) file still holds into a valid MCAP file.
+class Recovered(NamedTuple):
+    messages: int  # messages written to the fixed file
+    reading: Reading  # how the broken file was read: cut, damage, note
 
-    Returns (messages written, whether the source was already complete).
-    """
-    records, complete = iter_records(Path(broken))
-    with open(fixed, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        w.start(profile="", library="fleetsim recover")
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        schemas: dict[int, Schema] = {}
-        n = 0
-        for rec in records:
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-            elif isinstance(rec, Channel):
-                channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
-                                                         schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
-            elif isinstance(rec, RawMessage) and rec.channel_id in channel_ids:
-                w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
-                n += 1
-            elif isinstance(rec, Attachment):
-                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-            elif isinstance(rec, Metadata):
-                w.add_metadata(rec.name, dict(rec.metadata))
-        w.finish()
-    return n, complete
+
+def recover(broken: str | Path, fixed: str | Path) -> Recovered:
+    """Rewrite every record a cut or damaged file still holds into a valid MCAP file: every complete
+    chunk of a file without a footer, every intact chunk of a file with one. `fixed` must not exist;
+    it appears only once complete. Raises RunReadError (the input) or OutputError (the output)."""
+    reading = read_file(broken)
+    records = reading.records
+    # schemas and channels first: a damaged chunk may have held the first copy of a channel whose
+    # messages are in later chunks (the summary's copy comes last)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    for rec in records:
+        if isinstance(rec, Schema):
+            schemas.setdefault(rec.id, rec)
+        elif isinstance(rec, Channel):
+            channels.setdefault(rec.id, rec)
+    with atomic_path(fixed, never) as tmp:
+        with open(tmp, "wb") as f:
+            w = Writer(f, compression=CompressionType.ZSTD)
+            w.start(profile="", library="fleetsim recover")
+            schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in sorted(schemas.items())}
+            channel_ids = {cid: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
+                                                   dict(c.metadata)) for cid, c in sorted(channels.items())}
+            n = 0
+            for rec in records:
+                if type(rec) is RawMessage:
+                    if rec.channel_id in channel_ids:
+                        w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time,
+                                      rec.sequence)
+                        n += 1
+                elif isinstance(rec, Attachment):
+                    w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, dict(rec.metadata))
+            w.finish()
+    return Recovered(n, reading)

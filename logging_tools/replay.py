@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -28,6 +29,7 @@ from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
 from logging_tools.mcap_io import RunData, read_run
+from logging_tools.outputs import atomic_path, same_kind
 from plant.core import fault_step
 from plant.model import disturbance_from
 
@@ -384,6 +386,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     return sent
 
 
+RRD_MAGIC = b"RRF2"  # the first bytes of a Rerun .rrd file (an earlier replay's may be replaced)
 BIG_RUN_MESSAGES = 1_000_000  # a run this large takes seconds to convert (the case study, 0.2 M: 0.8 s)
 
 
@@ -404,14 +407,22 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
         spawn = False
     if spawn:
         rec.spawn(default_blueprint=bp)
-    if output is not None or not spawn:
-        rec.save(str(out), default_blueprint=bp)
-    if not quiet and sum(data.counts.values()) >= BIG_RUN_MESSAGES:
-        print(f"replay: read in {t_read:.1f} s; sending {len(data.ships)} ships to Rerun...", file=sys.stderr,
-              flush=True)
-    sent = log_run(rec, data)
-    rec.flush()
-    rec.disconnect()
+    write = output is not None or not spawn
+    # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
+    # that sink blocks its flush forever, where a write here fails at once (OutputError).
+    with atomic_path(out, same_kind(RRD_MAGIC)) if write else nullcontext() as tmp:
+        stream = rec.binary_stream() if write else None
+        if stream is not None:
+            rec.send_blueprint(bp, make_active=False, make_default=True)
+        if not quiet and sum(data.counts.values()) >= BIG_RUN_MESSAGES:
+            print(f"replay: read in {t_read:.1f} s; sending {len(data.ships)} ships to Rerun...", file=sys.stderr,
+                  flush=True)
+        sent = log_run(rec, data)
+        rec.flush()
+        if stream is not None and tmp is not None:
+            with open(tmp, "wb") as f:
+                f.write(stream.read() or b"")
+        rec.disconnect()
     if not quiet:
         rows = sum(sent.values())
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
