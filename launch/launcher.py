@@ -356,8 +356,10 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
 
 def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
             live: LiveView | None = None) -> int:
+    from launch import exitcodes
     from logging_tools.figure import figure_line
     from logging_tools.mcap_io import RunReadError, read_run
+    from logging_tools.outputs import OutputError, always, write_atomic
     from logging_tools.report import format_report, summarize, unrecorded
 
     # Stopping and reporting must not be cut short by a second Ctrl-C.
@@ -410,7 +412,11 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
                 for k, v in c.get("published", {}).items():
                     published[k] = published.get(k, 0) + v
         summary["lost_from_vessels"] = unrecorded(published, data.counts)
-    (fleet.rdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    try:  # whole or not at all: a full disk leaves no 0-byte summary.json
+        write_atomic(fleet.rdir / "summary.json", json.dumps(summary, indent=2), replace=always)
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        rc = rc or exitcodes.OUTPUT_FAILED
     print(format_report(summary))
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
     print(f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}")

@@ -25,7 +25,7 @@ import numpy as np
 from fleet.messages import Event
 from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track, slot_position
 from logging_tools.mcap_io import RunData
-from logging_tools.outputs import same_kind, write_atomic
+from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import colour, hull_world, shade
 
 MAX_POINTS = 1500
@@ -245,6 +245,8 @@ def figure_line(data: RunData, out: Path) -> str:
     """Write the run's picture; the line that says where it is (or why there is none)."""
     try:
         write_figure(data, out)
+    except OutputError as exc:
+        return f"no picture: {exc}"
     except Exception as exc:  # noqa: BLE001 - the run is over and reported; its picture must not fail it
         return f"no picture: {type(exc).__name__}: {exc}"
     return f"picture: {out} (map and formation errors; opens in any browser)"

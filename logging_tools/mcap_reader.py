@@ -305,6 +305,8 @@ def _sequential(data: bytes, why: str) -> Reading:
         return Reading(out, cut=False, note=f"{why}: read sequentially" if why else "")
     if data[-8:] != MAGIC or len(data) <= 8 + 9:
         return Reading(out, cut=True)  # a writer killed before its footer: today's reading up to the cut
+    if stop == len(data) - 8:  # every record read; only the footer itself did not hold
+        return Reading(out, cut=False, note=f"{why or 'the footer is damaged'}: read sequentially")
     # it ends with the magic but the scan stopped: a finished file damaged where the scan stopped
     note = f"{why or 'the footer is damaged'}: read sequentially, nothing after the first damage could be located"
     return Reading(out, cut=False, note=note,

@@ -31,7 +31,7 @@ def cause(exc: OSError) -> str:
         return "no space left on the device"
     if exc.errno == errno.EDQUOT:
         return "disk quota exceeded"
-    return (exc.strerror or str(exc)).lower()
+    return exc.strerror or str(exc)
 
 
 Replace = Callable[[Path], bool]  # whether an existing file at the path may be replaced

@@ -18,9 +18,11 @@ import zenoh
 
 from fleet import messages as m
 from fleet.scenario import Scenario, parse_scenario
+from launch import exitcodes
 from launch.runinfo import run_metadata
 from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, on_token_loss
 from logging_tools.mcap_io import RunWriter
+from logging_tools.outputs import OutputError
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
 
@@ -35,7 +37,7 @@ class Recorder:
         self.lock = threading.Lock()
         self.ended = threading.Event()
         self.ignored = 0
-        self.failed = False
+        self.failed = 0  # the exit code a failure gives (0: none)
         self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
         self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
         self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
@@ -47,9 +49,13 @@ class Recorder:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             self._record(sample)
+        except OutputError as exc:  # a full disk: the file keeps what was written; say so in one line
+            print(f"recorder: {exc}", flush=True)
+            self.failed = exitcodes.OUTPUT_FAILED
+            self.ended.set()
         except Exception:  # noqa: BLE001 - a recorder that cannot write must say so and stop
             traceback.print_exc()
-            self.failed = True
+            self.failed = exitcodes.RUN_FAILED
             self.ended.set()
 
     def _record(self, sample: zenoh.Sample) -> None:
@@ -74,8 +80,12 @@ class Recorder:
         with self.lock:
             counts = dict(self.writer.counts)
             if not self.writer.closed:
-                self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored)})
-                self.writer.close()
+                try:
+                    self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored)})
+                    self.writer.close()
+                except OutputError as exc:
+                    print(f"recorder: {exc}", flush=True)
+                    self.failed = exitcodes.OUTPUT_FAILED
         return counts
 
 
@@ -90,7 +100,11 @@ def run_from_args(a: argparse.Namespace) -> int:
     with node_session(a.connect, a.node_mode) as s:
         text = fetch_scenario(s, m.Keys(a.run).scenario)
         sc = parse_scenario(text, m.Keys(a.run).scenario)
-        rec = Recorder(s, a.run, Path(a.out), sc, text, a.engine, {"zenoh_mode": a.node_mode})
+        try:
+            rec = Recorder(s, a.run, Path(a.out), sc, text, a.engine, {"zenoh_mode": a.node_mode})
+        except OutputError as exc:
+            print(f"recorder: {exc}", flush=True)
+            return exitcodes.OUTPUT_FAILED
         print(f"recorder: writing {a.out}", flush=True)
         try:
             while not rec.ended.wait(0.5):
@@ -100,4 +114,4 @@ def run_from_args(a: argparse.Namespace) -> int:
             rec.sub.undeclare()
             counts = rec.close()
             print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
-    return 1 if rec.failed else 0
+    return rec.failed

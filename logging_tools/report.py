@@ -186,7 +186,9 @@ def summarize(data: RunData) -> dict:
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
            "messages": sum(data.counts.values()), "undecodable": sum(data.undecodable.values()),
-           "recovered_from_truncated_file": data.recovered}
+           "recovered_from_truncated_file": data.recovered,
+           "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
+           "file_read_note": data.read_note}
     ended = [e for e in data.events if e.kind == "run_ended"]
     out["completed"] = bool(ended)
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
@@ -317,4 +319,13 @@ def format_report(summary: dict) -> str:
                      "interrupted); the table covers what was recorded")
     if summary.get("recovered_from_truncated_file"):
         lines.append("note: the file had no footer (recorder killed?); this report covers its complete chunks")
+    damaged = summary.get("damaged_file")
+    if damaged:
+        lost = summary.get("messages_lost_to_damage")
+        chunks = sum(1 for d in damaged if d["what"] == "chunk")
+        lines.append(f"note: the file is damaged: {'an unknown number of' if lost is None else lost} messages lost "
+                     f"in {chunks} unreadable chunk(s) (from byte {damaged[0]['offset']}: {damaged[0]['reason']}); "
+                     "this report covers every other chunk")
+    if summary.get("file_read_note"):
+        lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)

@@ -9,6 +9,7 @@ import pytest
 from fleetrun import ROOT, fleet, paper_scenario, run_dir
 
 from fleet.metrics import formation_error, leader_track
+from launch import exitcodes
 from logging_tools.figure import KINDS, MAP_BOX, MAX_POINTS, figure_line, run_svg, thin_peaks
 from logging_tools.mcap_io import read_run
 from logging_tools.replay import colour
@@ -118,7 +119,7 @@ def test_figure_of_a_bad_file_is_a_clear_error(tmp_path):
     bad.write_bytes(b"hello")
     p = subprocess.run([sys.executable, "-m", "launch.cli", "figure", str(bad)], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
-    assert p.returncode == 2
+    assert p.returncode == exitcodes.BAD_INPUT
     assert "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "not.svg").exists()
 
@@ -163,4 +164,4 @@ def test_a_short_run_with_an_odd_name_still_draws_a_whole_valid_picture(tmp_path
 def test_a_picture_that_cannot_be_written_does_not_fail_the_run(case_study_figure, tmp_path):
     _, _, data, _ = case_study_figure
     line = figure_line(data, tmp_path / "no such dir" / "run.svg")
-    assert line.startswith("no picture: FileNotFoundError")
+    assert line.startswith("no picture: ") and line.endswith("run.svg: cannot write there: No such file or directory")

@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from fleet.metrics import formation_error, leader_track
+from launch import exitcodes
 from logging_tools.mcap_io import SCENARIO_ATTACHMENT, read_run
 from logging_tools.replay import MAP_RATE_HZ, colour, to_map
 from logging_tools.rrd_read import colours_by_entity, entity_paths, read_component
@@ -218,17 +219,18 @@ def _bad_inputs(tmp_path):
     struct.pack_into("<Q", data, at, struct.unpack_from("<Q", data, at)[0] + 10**7)
     damaged.write_bytes(bytes(data))
     return {empty: "empty file", text: "not an MCAP file", other: "no fleet channels",
-            damaged: "cut or damaged before its first channel"}
+            damaged: "scenario attachment"}
 
 
 @pytest.mark.parametrize("command", ["report", "replay"])
 def test_bad_input_files_get_a_clear_error(tmp_path, command):
     for path, message in _bad_inputs(tmp_path).items():
         p = fleet(command, str(path), check=False)
-        assert p.returncode == 2, (path, p.stdout, p.stderr)
+        assert p.returncode == exitcodes.BAD_INPUT, (path, p.stdout, p.stderr)
         assert message in p.stderr and "Traceback" not in p.stderr, p.stderr
     missing = fleet(command, str(tmp_path / "nope.mcap"), check=False)
-    assert missing.returncode == 2 and "No such file" in missing.stderr and "Traceback" not in missing.stderr
+    assert missing.returncode == exitcodes.BAD_INPUT
+    assert "No such file" in missing.stderr and "Traceback" not in missing.stderr
 
 
 def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
