@@ -13,12 +13,13 @@ from pathlib import Path
 
 import numpy as np
 from common import ROOT, report
+from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from launch.inprocess import run_inprocess
 from launch.runinfo import run_metadata
 from logging_tools.mcap_io import RunWriter, read_run
-from logging_tools.mcap_reader import records
+from logging_tools.mcap_reader import read, records
 from logging_tools.replay import replay
 
 
@@ -44,6 +45,20 @@ def main() -> None:
         t0 = time.perf_counter()
         n_fast = len(records(raw)[0])
         t_fast = time.perf_counter() - t0
+        # What the file check cost before the chunk index was used (the scan, then the library's
+        # summary read to tell a whole file), against the reading by the summary's chunk index.
+        t0 = time.perf_counter()
+        make_reader(io.BytesIO(raw)).get_summary()
+        t_summary = time.perf_counter() - t0
+        best_scan, best_indexed = float("inf"), float("inf")
+        for _ in range(5):  # alternated, best of five: the two read the same bytes under the same load
+            t0 = time.perf_counter()
+            records(raw)
+            best_scan = min(best_scan, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            reading = read(raw)
+            best_indexed = min(best_indexed, time.perf_counter() - t0)
+        assert reading.indexed and reading.complete
         # Bare columnar logging of the same arrays (every series the replay sends, no computation).
         t0 = time.perf_counter()
         rec = rr.RecordingStream("bench", recording_id="bare")
@@ -67,6 +82,10 @@ def main() -> None:
     report("replay of the 200 s, 3-ship case study", [
         ("records, mcap library StreamReader", f"{t_lib:6.2f} s  ({n_lib} records, indexes included)"),
         ("records, fleetsim's reader", f"{t_fast:6.2f} s  ({n_fast} records)  {t_lib / t_fast:4.1f}x faster"),
+        ("records, sequential scan + library summary check (before)", f"{best_scan + t_summary:6.3f} s  "
+         f"(scan {best_scan:.3f} s, summary {t_summary:.3f} s)"),
+        ("records, by the summary's chunk index (now)", f"{best_indexed:6.3f} s  "
+         f"({(best_scan + t_summary) / best_indexed:4.2f}x the before; {len(reading.records)} records)"),
         ("read the MCAP (read_run: records and decoding)", f"{t_read:6.2f} s"),
         ("bare send_columns of the same arrays", f"{t_bare:6.2f} s"),
         ("fleet replay end to end", f"{t_replay:6.2f} s"),

@@ -13,6 +13,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -328,3 +329,50 @@ def test_the_in_process_writer_on_a_full_disk_stops_with_one_error_and_a_readabl
     got = [(topics[m.channel_id], m.data) for m in r.records if type(m) is RawMessage
            and not topics[m.channel_id].endswith("foxglove/ships")]
     assert len(got) > 100 and got == sent[:len(got)]  # a prefix of what was sent, in order, nothing invented
+
+
+@pytest.mark.timeout(180)
+def test_the_recorder_node_on_a_full_disk_says_one_line_and_leaves_a_readable_file(full_disk, tmp_path):
+    """`fleet record` as its own process, fed by this test's hub until the 256 KiB disk is full: it
+    ends with one line and OUTPUT_FAILED, and its file holds a prefix of what was published."""
+
+    from fleet import messages as m
+    from launch.zsession import free_port, open_hub, publisher
+
+    text = Path(paper_scenario(tmp_path, 30.0, name="recfull", faults="[recording]\nchunk_size = 16384")).read_text()
+    keys = m.Keys("recfull")
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    out = full_disk / "run.mcap"
+    with open_hub(hub) as s:
+        queryable = s.declare_queryable(keys.scenario, lambda q: q.reply(keys.scenario, text.encode()))
+        p = subprocess.Popen([sys.executable, "-m", "launch.cli", "record", "--connect", hub, "--run", "recfull",
+                              "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            for _ in range(300):
+                if any(r.ok is not None for r in s.liveliness().get(keys.alive("recorder", 0), timeout=1.0)):
+                    break
+                time.sleep(0.1)
+            else:
+                raise AssertionError("the recorder never came up")
+            pub = publisher(s, keys.state(1))
+            sent = []
+            for i in range(20000):  # about 20 MB: far more than the disk holds
+                if p.poll() is not None:
+                    break
+                payload = b'{"i": %d, "pad": "%s"}' % (i, os.urandom(400).hex().encode())
+                sent.append(payload)
+                pub.put(payload)
+            stdout, stderr = p.communicate(timeout=60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            queryable.undeclare()
+    assert p.returncode == exitcodes.OUTPUT_FAILED, (stdout, stderr)
+    assert "Traceback" not in stdout + stderr
+    errors = [ln for ln in stdout.splitlines() if "no space left" in ln]
+    assert len(errors) == 1 and errors[0].startswith(f"recorder: {out}: no space left on the device"), stdout
+    r = read_file(out)
+    assert r.cut and not r.damage
+    got = [x.data for x in r.records if type(x) is RawMessage]
+    assert len(got) > 10 and got == sent[:len(got)]
