@@ -313,9 +313,10 @@ def damage_line(path: str | Path, r: Reading | RunData) -> str:
     where = ", ".join(f"{d.what} at byte {d.offset} ({d.length} bytes: {d.reason})" for d in damage[:3])
     more = f" and {len(damage) - 3} more" if len(damage) > 3 else ""
     lost_text = "an unknown number of" if lost is None else f"{lost}"
-    return (f"{path} is damaged: {lost_text} messages lost in {len(chunks)} unreadable chunk(s) and "
-            f"{len(damage) - len(chunks)} unreadable stretch(es) of other records: {where}{more}; "
-            f"everything else was read")
+    others = len(damage) - len(chunks)
+    stretches = f" and {others} unreadable stretch(es) of other records" if others else ""
+    return (f"{path} is damaged: {lost_text} messages lost in {len(chunks)} unreadable chunk(s){stretches}: "
+            f"{where}{more}; everything else was read")
 
 
 def read_run(path: str | Path, quiet: bool = False, kinds: Collection[str] | None = None) -> RunData:

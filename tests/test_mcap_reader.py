@@ -14,7 +14,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from test_mcap_writer import _calls
 
-from logging_tools.mcap_reader import RawMessage, records
+from logging_tools.mcap_reader import RawMessage, read, records
 
 KEPT = (Schema, Channel, Attachment, Metadata, Footer)  # what the fast reader keeps besides messages
 
@@ -165,3 +165,28 @@ def test_random_damage_never_raises():
             warnings.simplefilter("error")
             got, complete = records(bytes(data))
         assert isinstance(got, list) and isinstance(complete, bool)
+
+
+def test_random_damage_by_the_index_never_raises_nor_invents():
+    """The same damage read by `read` (the summary's chunk index): it never raises nor warns, and in
+    chunked files (every message under its chunk's CRC, the summary under its own) every message it
+    returns is the intact file's, in the intact file's order: damage drops messages, never alters one;
+    and read by the index, nothing is lost that is not reported as damage."""
+    rnd = random.Random(23)
+    layouts = ((CompressionType.ZSTD, True), (CompressionType.LZ4, True), (CompressionType.NONE, True),
+               (CompressionType.NONE, False))
+    files = [written(c, ch, messages=200, seed=1) for c, ch in layouts]
+    intact = [[_key(r) for r in read(f).records if isinstance(r, RawMessage)] for f in files]
+    for i in range(2000):
+        data = bytearray(files[i % 4])
+        for _ in range(rnd.randint(1, 4)):
+            data[rnd.randrange(8, len(data))] = rnd.randrange(256)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            r = read(bytes(data))
+        if layouts[i % 4][1]:
+            got = iter(intact[i % 4])
+            assert all(any(k == x for x in got) for k in (_key(m) for m in r.records if isinstance(m, RawMessage)))
+            n = sum(1 for m in r.records if isinstance(m, RawMessage))
+            if r.indexed:
+                assert n + r.messages_lost == 200 and (r.damage or n == 200)
