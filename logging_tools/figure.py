@@ -25,6 +25,7 @@ import numpy as np
 from fleet.messages import Event
 from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track, slot_position
 from logging_tools.mcap_io import RunData
+from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import colour, hull_world, shade
 
 MAX_POINTS = 1500
@@ -235,15 +236,17 @@ KINDS = ("state", "events")  # the channels the picture is drawn from (read_run(
 
 
 def write_figure(data: RunData, out: str | Path) -> Path:
-    out = Path(out)
-    out.write_text(run_svg(data), encoding="utf-8")
-    return out
+    """Write the picture to `out`, whole or not at all; an earlier picture there is replaced, any other
+    file refused (OutputError). Raises ValueError if there is nothing to draw."""
+    return write_atomic(out, run_svg(data), replace=same_kind(b"<svg", b"<?xml"))
 
 
 def figure_line(data: RunData, out: Path) -> str:
     """Write the run's picture; the line that says where it is (or why there is none)."""
     try:
         write_figure(data, out)
+    except OutputError as exc:
+        return f"no picture: {exc}"
     except Exception as exc:  # noqa: BLE001 - the run is over and reported; its picture must not fail it
         return f"no picture: {type(exc).__name__}: {exc}"
     return f"picture: {out} (map and formation errors; opens in any browser)"
