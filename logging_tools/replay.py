@@ -2,18 +2,25 @@
 
 Everything is sent columnar (whole series per entity, `send_columns`), on two timelines: simulation
 time `sim_time` and plant `step`. The formation error is recomputed from the recorded states and the
-scenario alone; the CLF V from the vessels' telemetry and the scenario's true disturbance; the other
-series are the vessels' telemetry. Map coordinates: Rerun's 2D view has y pointing down, so a NED
-point (north, east) is drawn at (east, -north): north up, east right.
+scenario alone; the CLF V from the vessels' telemetry and the scenario's true disturbance; the
+thrust is what the plant applied, derived from the commands and the events (`applied_thrust`); the
+other series are the vessels' telemetry. Map coordinates: Rerun's 2D view has y pointing down, so a
+NED point (north, east) is drawn at (east, -north): north up, east right.
+
+A series breaks where its source was lost: where a ship's rows stop for more than one row's
+stride (a killed or frozen vessel sends no guidance) a `Clear` is logged at the first missing step,
+which Rerun's time series draw as a hole instead of joining the points across it.
 
 The layers are computed by functions of arrays (`map_layers`, `guidance_series_layers`, ...) that
 return `Layer`s, sent with `send_layers`: by the replay as whole columns, by the live view
-(`logging_tools.live`) in blocks of the rows that arrived. Each ship has one colour everywhere; its layers use shades of
-it (`SHADE`: mixed towards white or black, the hue kept).
+(`logging_tools.live`) in blocks of the rows that arrived. Each ship has one colour everywhere; its
+layers use lighter shades of it (`SHADE`: mixed towards white, the hue kept), and every colour
+stays readable on Rerun's dark and light themes.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -23,7 +30,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from fleet.messages import Event
-from fleet.metrics import formation_error, leader_track, slot_position
+from fleet.metrics import formation_error, leader_track, slot_position, thrust_applied
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
@@ -40,25 +47,32 @@ if TYPE_CHECKING:
 APP_ID = "fleetsim"
 PALETTE = [(230, 60, 60), (40, 120, 230), (40, 170, 80), (240, 160, 20), (150, 80, 200), (20, 180, 190),
            (200, 90, 150), (120, 120, 120), (160, 120, 40), (90, 60, 30)]
+LEADER_COLOUR = (230, 40, 230)  # magenta: no ship's colour, readable on dark and light backgrounds
+TRUE_B_COLOUR = (150, 150, 150)  # the true disturbance, one grey line per axis
+PATH_COLOUR = (150, 150, 150)
+GRID_COLOUR = (128, 128, 128, 70)
 HULL = np.array([[0.63, 0.0], [0.35, 0.145], [-0.63, 0.145], [-0.63, -0.145], [0.35, -0.145], [0.63, 0.0]])
 MAP_RATE_HZ = 10.0  # map layers are sent at this rate; the time series at every step
 TRAIL_S, TRAIL_POINTS = 20.0, 40
-# Shade of the ship's colour per layer: f > 0 mixes towards white, f < 0 towards black (see `shade`).
-SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.55, "mediator": 0.3,
-         "collaborator": -0.45, "desired_velocity": -0.25, "e_tilde": -0.5, "b_true": -0.6,
-         "tau_Y": -1 / 3, "tau_N": -2 / 3}
+HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
+# Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
+# which vanishes on the dark theme, and not so pale that it vanishes on the light one.
+SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.25,
+         "collaborator": 0.45, "desired_velocity": 0.2, "e_tilde": 0.45}
+AXES_B = ("x", "y", "N")  # earth-fixed b = [b_x, b_y, b_N]
+AXES_TAU = ("X", "Y", "N")  # body-fixed tau = [X, Y, N]
 V_ENTITY = "/errors/log10_V"
-V_LABEL = "log10 V, V = V_g + b~^T Gamma^-1 b~ / 2: the full CLF (7), b~ = b_hat - true b"
-SERIES_VIEWS = [
-    ("Formation error |R(chi_1)^T (p - p_1) - eps_f| [m]", "/errors/formation"),
-    ("Along-track s~ and cross-track e~ [m]", "/errors/along_cross"),
-    ("Synchronization omega~", "/errors/omega_tilde"),
-    ("Heading error z_psi [rad]", "/errors/z_psi"),
-    ("|z_nu|", "/errors/z_nu_norm"),
-    (V_LABEL, V_ENTITY),
-    ("Disturbance estimate b_hat and true b", "/estimate/b"),
-    ("Thrust tau [N, N, Nm]", "/thrust"),
-]
+MAP_TITLE = "Map: north up, east right; magenta ring: the virtual leader"
+EVENTS_MARKED = {"fault": "fault", "member_lost": "member lost", "member_rejoined": "member rejoined",
+                 "stale": "stale command", "bad_message": "bad message"}  # markers on the error plots
+EVENT_ENTITIES = ("/errors/formation/events", "/errors/log10_formation/events")
+# (tab title, entity origin): titles short, in the README's symbols
+ERROR_VIEWS = [("log₁₀ formation error", "/errors/log10_formation"), ("formation error [m]", "/errors/formation")]
+LAW_VIEWS = [("s̃, ẽ [m]", "/errors/along_cross"), ("ω̃", "/errors/omega_tilde"), ("z_ψ [rad]", "/errors/z_psi"),
+             ("|z_ν|", "/errors/z_nu_norm"), ("log₁₀ V", V_ENTITY)]
+B_VIEWS = [(f"b̂_{a}, b_{a} [{'Nm' if a == 'N' else 'N'}]", f"/disturbance/{a}") for a in AXES_B]
+TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") for a in AXES_TAU]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS
 
 
 def colour(i: int) -> tuple[int, int, int]:
@@ -66,10 +80,10 @@ def colour(i: int) -> tuple[int, int, int]:
 
 
 def shade(col: tuple[int, int, int], f: float) -> tuple[int, int, int]:
-    """The colour mixed towards white by f (0 < f <= 1) or towards black by -f (f < 0)."""
-    if f >= 0:
-        return tuple(int(round(c + f * (255 - c))) for c in col)
-    return tuple(int(round(c * (1.0 + f))) for c in col)
+    """The colour mixed towards white by f (0 <= f <= 1)."""
+    if not 0.0 <= f <= 1.0:
+        raise ValueError(f"shade {f} not in [0, 1]")
+    return tuple(int(round(c + f * (255 - c))) for c in col)
 
 
 def ship_name(sid: int) -> str:
@@ -89,18 +103,36 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
-def blueprint() -> Blueprint:
+def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0)) -> Blueprint:
+    """The layout: map and events left, the errors in the middle, disturbance and thrust right.
+    Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
+    `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau)."""
     import rerun.blueprint as rrb
 
-    views = [rrb.TimeSeriesView(origin=o, name=n) for n, o in SERIES_VIEWS]
+    axis_x = None
+    if duration is not None:
+        axis_x = rrb.TimeAxis(link="Independent", view_range=rrb.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+            end=rrb.TimeRangeBoundary.absolute(seconds=float(duration))))
+    whole = [rrb.VisibleTimeRange(tl, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+             for tl in ("sim_time", "step")]
+
+    def series(name: str, origin: str, corner: str = "RightTop") -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=origin, name=name, axis_x=axis_x, time_ranges=whole,
+                                  plot_legend=rrb.PlotLegend(corner=corner))
+
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial2DView(origin="/map", name="Map (north up, east right)"),
-                         rrb.TextLogView(origin="/events", name="Events"), row_shares=[4, 1]),
-            rrb.Tabs(*views[:6], name="Errors"),
-            rrb.Tabs(*views[6:], name="Estimate and thrust"),
-            column_shares=[3, 2, 2]),
-        rrb.TimePanel(timeline="sim_time"),
+            rrb.Vertical(rrb.Spatial2DView(origin="/map", name=MAP_TITLE),
+                         rrb.TextLogView(origin="/events", name="Events"), row_shares=[3, 1]),
+            rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
+                         rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS], active_tab=active[1]), row_shares=[1, 1]),
+            rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
+                     rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
+            column_shares=[5, 4, 3]),
+        rrb.TimePanel(timeline="sim_time", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
         collapse_panels=True)
 
 
@@ -119,7 +151,7 @@ class Layer(NamedTuple):
     """Rows of one entity: a Rerun archetype (by name) and its per-row fields, at steps and times t."""
 
     entity: str
-    archetype: str  # "Points2D", "LineStrips2D", "Arrows2D", "Scalars", "TextLog"
+    archetype: str  # "Points2D", "LineStrips2D", "Arrows2D", "Scalars", "TextLog", "Clear"
     step: np.ndarray
     t: np.ndarray
     fields: dict[str, np.ndarray]
@@ -133,20 +165,21 @@ def send_layers(rec: RecordingStream, rr: ModuleType, layers: list[Layer], sent:
         arch = getattr(rr, ly.archetype)
         rec.send_columns(ly.entity, indexes=_time_cols(rr, ly.t, ly.step), columns=arch.columns(**ly.fields))
         if sent is not None:
-            sent[ly.entity] = len(ly.step)
+            sent[ly.entity] = sent.get(ly.entity, 0) + len(ly.step)
 
 
 def merge_layers(layers: list[Layer]) -> list[Layer]:
-    """Layers of the same entity joined into one (rows in the order given): blocks for `send_layers`."""
-    by: dict[str, list[Layer]] = {}
+    """Layers of the same entity and archetype joined into one (rows in the order given): blocks for
+    `send_layers`."""
+    by: dict[tuple[str, str], list[Layer]] = {}
     for ly in layers:
-        by.setdefault(ly.entity, []).append(ly)
+        by.setdefault((ly.entity, ly.archetype), []).append(ly)
     out = []
-    for ent, ls in by.items():
+    for (ent, arch), ls in by.items():
         if len(ls) == 1:
             out.append(ls[0])
             continue
-        out.append(Layer(ent, ls[0].archetype, np.concatenate([x.step for x in ls]), np.concatenate([x.t for x in ls]),
+        out.append(Layer(ent, arch, np.concatenate([x.step for x in ls]), np.concatenate([x.t for x in ls]),
                          {k: np.concatenate([x.fields[k] for x in ls]) for k in ls[0].fields}))
     return out
 
@@ -155,44 +188,119 @@ def _tile(col: tuple[int, ...], n: int) -> np.ndarray:
     return np.tile(np.asarray(col, dtype=np.uint8), (n, 1))
 
 
+def gap_starts(steps: np.ndarray, stride: int) -> np.ndarray:
+    """The first missing step of every gap: where consecutive rows are more than `stride` apart."""
+    steps = np.asarray(steps, dtype=np.int64)
+    if len(steps) < 2:
+        return np.zeros(0, np.int64)
+    d = np.diff(steps)
+    return steps[:-1][d > stride] + stride
+
+
+def break_layers(entities: list[str], steps: np.ndarray, dt: float, stride: int) -> list[Layer]:
+    """A `Clear` on each entity at the first missing step of every gap in `steps` (see `gap_starts`):
+    Rerun's time series leave a hole there instead of joining the points across the gap."""
+    b = gap_starts(steps, stride)
+    if len(b) == 0:
+        return []
+    return [Layer(e, "Clear", b, b * dt, {"is_recursive": np.zeros(len(b), bool)}) for e in entities]
+
+
+def round_length(most: float) -> float:
+    """The largest 1, 2 or 5 x 10^k not above `most` (> 0)."""
+    return max(m * 10.0 ** math.floor(math.log10(most / m)) for m in (1.0, 2.0, 5.0))
+
+
+def log_map_frame(rec: RecordingStream, rr: ModuleType, north: tuple[float, float], east: tuple[float, float]) -> float:
+    """A grid of round spacing over the map's extent (north and east ranges, metres) and a scale bar
+    one grid square long in its south-west corner, labelled; returns the spacing."""
+    span = max(north[1] - north[0], east[1] - east[0], 1.0)
+    g = round_length(span / 6.0)
+    n0, n1 = math.floor(north[0] / g) * g, math.ceil(north[1] / g) * g
+    e0, e1 = math.floor(east[0] / g) * g, math.ceil(east[1] / g) * g
+    strips = [to_map(np.array([n, n]), np.array([e0, e1])) for n in np.arange(n0, n1 + g / 2, g)]
+    strips += [to_map(np.array([n0, n1]), np.array([e, e])) for e in np.arange(e0, e1 + g / 2, g)]
+    rec.log("/map/grid", rr.LineStrips2D(strips, colors=[GRID_COLOUR], radii=rr.Radius.ui_points(0.5),
+                                         draw_order=-10.0), static=True)
+    bar = to_map(np.array([n0 + g / 4, n0 + g / 4]), np.array([e0 + g / 4, e0 + g / 4 + g]))
+    rec.log("/map/scale", rr.LineStrips2D([bar], colors=[(128, 128, 128)], radii=rr.Radius.ui_points(2.0),
+                                          labels=[f"{g:g} m (grid {g:g} m)"], show_labels=True), static=True)
+    return g
+
+
 def log_path(rec: RecordingStream, rr: ModuleType, path: FleetPath, lo: float, hi: float) -> None:
     jp = path.jet(np.linspace(lo, hi, 2000))
-    rec.log("/map/path", rr.LineStrips2D([to_map(jp.x, jp.y)], colors=[(150, 150, 150)], radii=0.05), static=True)
+    rec.log("/map/path", rr.LineStrips2D([to_map(jp.x, jp.y)], colors=[PATH_COLOUR], radii=rr.Radius.ui_points(1.0),
+                                         labels=["path"], show_labels=False), static=True)
 
 
 def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
-    """Static series styling of one ship: its colour (and shades of it) on every plot."""
+    """Static series styling of one ship: its colour (and a lighter shade of it) on every plot."""
     name = ship_name(sid)
-    for ent in ("/errors/formation", "/errors/omega_tilde", "/errors/z_psi", "/errors/z_nu_norm", V_ENTITY):
-        rec.log(f"{ent}/{name}", rr.SeriesLines(colors=[col], names=[name]), static=True)
+    for ent in ("/errors/formation", "/errors/log10_formation", "/errors/omega_tilde", "/errors/z_psi",
+                "/errors/z_nu_norm", V_ENTITY):
+        rec.log(f"{ent}/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.5]), static=True)
     rec.log(f"/errors/along_cross/{name}", rr.SeriesLines(colors=[col, shade(col, SHADE["e_tilde"])],
-                                                          names=[f"{name} s~", f"{name} e~"]), static=True)
-    rec.log(f"/estimate/b/{name}", rr.SeriesLines(colors=[col] * 3 + [shade(col, SHADE["b_true"])] * 3,
-                                                  names=[f"{name} b_hat_{a}" for a in "xyN"]
-                                                  + [f"{name} b_{a} (true)" for a in "xyN"]), static=True)
-    rec.log(f"/thrust/{name}", rr.SeriesLines(colors=[col, shade(col, SHADE["tau_Y"]), shade(col, SHADE["tau_N"])],
-                                              names=[f"{name} X", f"{name} Y", f"{name} N"]), static=True)
+                                                          names=[f"{name} s̃", f"{name} ẽ"], widths=[1.5]),
+            static=True)
+    for a in AXES_B:
+        rec.log(f"/disturbance/{a}/{name}", rr.SeriesLines(colors=[col], names=[f"{name} b̂_{a}"], widths=[1.5]),
+                static=True)
+    for a in AXES_TAU:
+        rec.log(f"/thrust/{a}/{name}", rr.SeriesLines(colors=[col], names=[f"{name} τ_{a}"], widths=[1.5]),
+                static=True)
 
 
-def log_event_style(rec: RecordingStream, rr: ModuleType) -> None:
-    rec.log("/errors/formation/events", rr.SeriesPoints(colors=[(255, 160, 0)], markers=["Diamond"],
-                                                        marker_sizes=[6.0], names=["events"]), static=True)
+def log_true_b_style(rec: RecordingStream, rr: ModuleType) -> None:
+    for a in AXES_B:
+        rec.log(f"/disturbance/{a}/true", rr.SeriesLines(colors=[TRUE_B_COLOUR], names=[f"true b_{a}"], widths=[3.0]),
+                static=True)
+
+
+def log_event_styles(rec: RecordingStream, rr: ModuleType) -> None:
+    """One marker style per kind of event on the error plots, named for what it marks."""
+    marks = {"fault": ((255, 160, 0), "Diamond"), "member_lost": ((255, 80, 80), "Cross"),
+             "member_rejoined": ((60, 200, 120), "Plus"), "stale": ((200, 200, 60), "Circle"),
+             "bad_message": ((200, 120, 255), "Asterisk")}
+    for kind, (col, marker) in marks.items():
+        for ent in EVENT_ENTITIES:
+            rec.log(f"{ent}/{kind}", rr.SeriesPoints(colors=[col], markers=[marker], marker_sizes=[7.0],
+                                                     names=[EVENTS_MARKED[kind]]), static=True)
+
+
+def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], sc: Scenario, run: str) -> None:
+    """The recording's name and properties (shown in the viewer's recording panel)."""
+    from launch.runinfo import versions
+
+    rec.send_recording_name(run)
+    props = {"run": run, "scenario": sc.name, "engine": meta.get("engine", "unknown"),
+             "mode": meta.get("mode", sc.timing.mode), "fleetsim": meta.get("fleetsim", versions()["fleetsim"]),
+             "ships": ", ".join(str(s) for s in sc.ship_ids), "dt_s": repr(sc.timing.dt),
+             "duration_s": repr(sc.timing.duration), "lost_command": sc.lost_command}
+    rec.send_property("fleetsim", rr.AnyValues(**props))
 
 
 def leader_layer(path: FleetPath, steps: np.ndarray, t: np.ndarray, w1: np.ndarray) -> Layer:
-    """The virtual leader p_p(varpi_1) at the given steps (w1 = varpi_1 there)."""
+    """The virtual leader p_p(varpi_1) at the given steps (w1 = varpi_1 there): a ring drawn under
+    the ships, larger than their position dots, so the ship on it stays visible inside it (no label:
+    it would cover that ship's; the map's title names it)."""
     jl = path.jet(np.asarray(w1, dtype=float))
     n = len(steps)
     return Layer("/map/leader", "Points2D", steps, t,
-                 {"positions": to_map(jl.x, jl.y), "radii": np.full(n, 0.25), "colors": _tile((0, 0, 0), n)})
+                 {"positions": to_map(jl.x, jl.y), "radii": np.full(n, -7.0, np.float32),
+                  "colors": _tile(LEADER_COLOUR, n), "draw_order": np.full(n, 5.0, np.float32)})
 
 
-def formation_layer(sc: Scenario, sid: int, steps: np.ndarray, t: np.ndarray, eta: np.ndarray,
-                    w1: np.ndarray) -> Layer:
-    """The formation error recomputed from states and the scenario; w1 = varpi_1 at each row."""
+def formation_layers(sc: Scenario, sid: int, steps: np.ndarray, t: np.ndarray, eta: np.ndarray,
+                     w1: np.ndarray) -> list[Layer]:
+    """The formation error recomputed from states and the scenario, and its log10; w1 = varpi_1 at
+    each row."""
     # formation_error reads the leader at leader[step]: give it the rows' own leader values
     err = formation_error(sc, sid, np.arange(len(steps)), eta, np.asarray(w1, dtype=float))
-    return Layer(f"/errors/formation/{ship_name(sid)}", "Scalars", steps, t, {"scalars": err})
+    name = ship_name(sid)
+    return [Layer(f"/errors/formation/{name}", "Scalars", steps, t, {"scalars": err}),
+            Layer(f"/errors/log10_formation/{name}", "Scalars", steps, t,
+                  {"scalars": np.log10(np.maximum(err, 1e-300))})]
 
 
 def trail_strips(hist_steps: np.ndarray, hist_eta: np.ndarray, at_steps: np.ndarray, gap: int) -> np.ndarray:
@@ -207,22 +315,29 @@ def trail_strips(hist_steps: np.ndarray, hist_eta: np.ndarray, at_steps: np.ndar
 def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int], steps: np.ndarray, t: np.ndarray,
                eta: np.ndarray, w1: np.ndarray, hist_steps: np.ndarray, hist_eta: np.ndarray,
                gap: int) -> list[Layer]:
-    """Hull, position, trail and slot of one ship at the map rows (steps, t, eta, w1 = varpi_1);
-    hist_* are the states the trail is drawn from (sorted by step)."""
+    """Hull, position (a dot of fixed screen size, labelled with the ship's id), heading tick, trail
+    and slot of one ship at the map rows (steps, t, eta, w1 = varpi_1); hist_* are the states the
+    trail is drawn from (sorted by step)."""
     name, n = ship_name(sid), len(steps)
     slot_n, slot_e = slot_position(path, sc.ship(sid).slot, np.asarray(w1, dtype=float))
+    pos = to_map(eta[:, 0], eta[:, 1])
     return [
         Layer(f"/map/{name}/hull", "LineStrips2D", steps, t,
-              {"strips": hull_world(eta), "colors": _tile(shade(col, SHADE["hull"]), n)}),
+              {"strips": hull_world(eta), "colors": _tile(shade(col, SHADE["hull"]), n),
+               "radii": np.full(n, -1.0, np.float32)}),
         Layer(f"/map/{name}/position", "Points2D", steps, t,
-              {"positions": to_map(eta[:, 0], eta[:, 1]), "colors": _tile(shade(col, SHADE["position"]), n),
-               "radii": np.full(n, 0.08)}),
+              {"positions": pos, "colors": _tile(shade(col, SHADE["position"]), n),
+               "radii": np.full(n, -4.0, np.float32), "labels": np.array([str(sid)] * n, dtype=object),
+               "draw_order": np.full(n, 40.0, np.float32)}),
+        Layer(f"/map/{name}/heading", "Arrows2D", steps, t,
+              {"origins": pos, "vectors": to_map(HEADING_M * np.cos(eta[:, 2]), HEADING_M * np.sin(eta[:, 2])),
+               "colors": _tile(shade(col, SHADE["hull"]), n), "radii": np.full(n, -1.5, np.float32)}),
         Layer(f"/map/{name}/trail", "LineStrips2D", steps, t,
               {"strips": trail_strips(hist_steps, hist_eta, steps, gap),
-               "colors": _tile(shade(col, SHADE["trail"]), n)}),
+               "colors": _tile(shade(col, SHADE["trail"]), n), "radii": np.full(n, -1.5, np.float32)}),
         Layer(f"/map/{name}/slot", "Points2D", steps, t,
               {"positions": to_map(slot_n, slot_e), "colors": _tile(shade(col, SHADE["slot"]), n),
-               "radii": np.full(n, 0.15)}),
+               "radii": np.full(n, -3.0, np.float32)}),
     ]
 
 
@@ -237,9 +352,16 @@ def full_clf(sc: Scenario, V_g: np.ndarray, b_hat: np.ndarray, b_true: np.ndarra
     return np.asarray(V_g, dtype=float) + 0.5 * np.einsum("ni,ij,nj->n", bt, gamma_inv, bt)
 
 
+def guidance_entities(sid: int) -> list[str]:
+    """The series drawn from one ship's guidance: they break where its guidance stops."""
+    name = ship_name(sid)
+    return ([f"/errors/along_cross/{name}", f"/errors/omega_tilde/{name}", f"/errors/z_psi/{name}",
+             f"/errors/z_nu_norm/{name}", f"{V_ENTITY}/{name}"] + [f"/disturbance/{a}/{name}" for a in AXES_B])
+
+
 def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_true: np.ndarray) -> list[Layer]:
-    """s~ and e~, omega~, z_psi, |z_nu|, log10 V and b_hat beside the true b, at every guidance row
-    (gd: the guidance fields as arrays, as `read_run` gives them; b_true: b at each row)."""
+    """s~ and e~, omega~, z_psi, |z_nu|, log10 V and each axis of b_hat at every guidance row (gd:
+    the guidance fields as arrays, as `read_run` gives them; b_true: b at each row)."""
     name, steps, t = ship_name(sid), gd["step"], gd["t"]
     V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true)
     return [
@@ -249,8 +371,14 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
         Layer(f"/errors/z_psi/{name}", "Scalars", steps, t, {"scalars": gd["z_psi"]}),
         Layer(f"/errors/z_nu_norm/{name}", "Scalars", steps, t, {"scalars": np.linalg.norm(gd["z_nu"], axis=1)}),
         Layer(f"{V_ENTITY}/{name}", "Scalars", steps, t, {"scalars": np.log10(np.maximum(V, 1e-300))}),
-        Layer(f"/estimate/b/{name}", "Scalars", steps, t, {"scalars": np.column_stack([gd["b_hat"], b_true])}),
-    ]
+    ] + [Layer(f"/disturbance/{a}/{name}", "Scalars", steps, t, {"scalars": gd["b_hat"][:, j]})
+         for j, a in enumerate(AXES_B)]
+
+
+def true_b_layers(steps: np.ndarray, t: np.ndarray, b_true: np.ndarray) -> list[Layer]:
+    """The true disturbance, once per axis (not per ship)."""
+    return [Layer(f"/disturbance/{a}/true", "Scalars", steps, t, {"scalars": b_true[:, j]})
+            for j, a in enumerate(AXES_B)]
 
 
 def positions_at(steps: np.ndarray, eta: np.ndarray, want: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -271,7 +399,7 @@ def guidance_map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int,
     jc = path.jet(gd["varpi_c"])
     out = [Layer(f"/map/{name}/collaborator", "Points2D", steps, t,
                  {"positions": to_map(jc.x, jc.y), "colors": _tile(shade(col, SHADE["collaborator"]), n),
-                  "radii": np.full(n, 0.1)})]
+                  "radii": np.full(n, -2.5, np.float32)})]
     ok, pe = positions_at(state_steps, state_eta, steps)
     k = int(ok.sum())
     slot = np.array(sc.ship(sid).slot)
@@ -281,32 +409,161 @@ def guidance_map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int,
     med_e = pe[:, 1] - (scc * slot[0] + cc * slot[1])
     out.append(Layer(f"/map/{name}/mediator", "Points2D", steps[ok], t[ok],
                      {"positions": to_map(med_n, med_e), "colors": _tile(shade(col, SHADE["mediator"]), k),
-                      "radii": np.full(k, 0.1)}))
+                      "radii": np.full(k, -2.5, np.float32)}))
     chi_d, U_dm = gd["chi_d"][ok], gd["U_dm"][ok]
     out.append(Layer(f"/map/{name}/desired_velocity", "Arrows2D", steps[ok], t[ok],
                      {"origins": to_map(pe[:, 0], pe[:, 1]),
                       "vectors": to_map(4.0 * U_dm * np.cos(chi_d), 4.0 * U_dm * np.sin(chi_d)),
-                      "colors": _tile(shade(col, SHADE["desired_velocity"]), k)}))
+                      "colors": _tile(shade(col, SHADE["desired_velocity"]), k),
+                      "radii": np.full(k, -1.0, np.float32)}))
     return out
 
 
-def thrust_layer(sid: int, steps: np.ndarray, t: np.ndarray, tau: np.ndarray) -> Layer:
-    return Layer(f"/thrust/{ship_name(sid)}", "Scalars", steps, t, {"scalars": tau})
+# -- the thrust the plant applied ------------------------------------------------------------------
+
+class Membership(NamedTuple):
+    """What the events say about a ship's link: steps it was lost (half-open [from, to) intervals,
+    `to` None while still lost at the end) and steps it was marked stale."""
+
+    lost: list[tuple[int, int | None]]
+    stale: set[int]
 
 
-def event_layers(events: list[Event], dt: float) -> list[Layer]:
-    """The events as a text log, and a marker on the formation-error plot at each."""
+def membership(events: list[Event], sid: int, dt: float) -> Membership:
+    lost: list[tuple[int, int | None]] = []
+    stale: set[int] = set()
+    for e in events:
+        if e.ship != sid:
+            continue
+        step = e.step if e.step is not None else int(round(e.t / dt))
+        if e.kind == "member_lost" and not (lost and lost[-1][1] is None):
+            lost.append((step, None))
+        elif e.kind == "member_rejoined" and lost and lost[-1][1] is None:
+            lost[-1] = (lost[-1][0], step)
+        elif e.kind == "stale":
+            d = e.detail
+            stale.add(int(d["step"]) if isinstance(d, dict) and isinstance(d.get("step"), int) else step)
+    return Membership(lost, stale)
+
+
+def applied_thrust(sc: Scenario, sid: int, steps: np.ndarray, t: np.ndarray, cmd_step: np.ndarray,
+                   tau: np.ndarray, mem: Membership) -> np.ndarray:
+    """(N, 3) tau the plant held over each of `steps` (at times t), by the plant's rules: a command
+    answering step k takes effect at k; a step marked stale holds the last command; while the ship
+    is lost its commands are dropped and it gets the scenario's `lost_command` (zero, or the last
+    command held); before any command, zero; saturated by the ship's thrust limit at that step.
+    What the log cannot tell is left out: a command dropped or delayed by a `command_loss` or
+    `command_delay` fault shows as if it had landed at its step, and in realtime a command shows
+    from the step it answers (the plant takes it at arrival, a step or more later)."""
+    steps, cmd_step = np.asarray(steps, dtype=np.int64), np.asarray(cmd_step, dtype=np.int64)
+
+    def lost_mask(s: np.ndarray) -> np.ndarray:
+        m = np.zeros(len(s), bool)
+        for a, b in mem.lost:
+            m |= (s >= a) & (s < (b if b is not None else np.iinfo(np.int64).max))
+        return m
+
+    ok = ~lost_mask(cmd_step)
+    if mem.stale:
+        ok &= ~np.isin(cmd_step, np.fromiter(mem.stale, np.int64))
+    vs, vt = cmd_step[ok], np.asarray(tau, dtype=float).reshape(-1, 3)[ok]
+    src = np.searchsorted(vs, steps, side="right") - 1  # newest valid command at or before each step
+    out = np.where((src >= 0)[:, None], vt[np.maximum(src, 0)] if len(vt) else 0.0, 0.0)
+    if sc.lost_command == "zero":
+        out[lost_mask(steps)] = 0.0
+    return thrust_applied(sc, sid, np.asarray(t, dtype=float), out)
+
+
+def thrust_layers(sid: int, steps: np.ndarray, t: np.ndarray, tau: np.ndarray) -> list[Layer]:
+    name = ship_name(sid)
+    return [Layer(f"/thrust/{a}/{name}", "Scalars", steps, t, {"scalars": tau[:, j]}) for j, a in enumerate(AXES_TAU)]
+
+
+# -- events ----------------------------------------------------------------------------------------
+
+def _num(x: object) -> str:
+    return f"{x:.3g}" if isinstance(x, float) else str(x)
+
+
+def _vec(v: object) -> str:
+    return "[" + ", ".join(_num(x) for x in v) + "]" if isinstance(v, list | tuple) else str(v)
+
+
+def event_text(e: Event) -> str:
+    """One readable line: simulation time, kind, ship, what happened (no raw dicts, no wall times)."""
+    d = e.detail if isinstance(e.detail, dict) else {}
+    who = f" ship {e.ship}" if e.ship is not None else ""
+    kind = e.kind
+    if kind == "fault":
+        fk = d.get("kind", "fault")
+        extra = {"thrust_limit": lambda: f": thrust limited to {_vec(d.get('limit'))} (X N, Y N, N Nm)",
+                 "disturbance": lambda: f": disturbance now b = {_vec(d.get('b'))} (N, N, Nm)",
+                 "command_loss": lambda: f": commands lost with probability {_num(d.get('probability'))} "
+                                         f"for {_num(d.get('duration'))} s",
+                 "command_delay": lambda: f": commands delayed {_num(d.get('delay_ms'))} ms "
+                                          f"for {_num(d.get('duration'))} s",
+                 "freeze": lambda: f" for {_num(d.get('duration'))} s" if "duration" in d else ""}.get(fk, lambda: "")()
+        body = f"fault: {fk}{who}{extra}"
+    elif kind == "member_lost":
+        body = f"member lost:{who}" + {"zero": ", its thrust set to zero",
+                                       "hold": ", its last command held"}.get(d.get("policy"), "")
+    elif kind == "member_rejoined":
+        body = f"member rejoined:{who}"
+    elif kind == "stale":
+        body = f"stale:{who} missed its deadline, its last command held"
+    elif kind == "bad_message":
+        body = f"bad message{who}: {d.get('reason', '?')} on {d.get('key', '?')}"
+    elif kind == "run_started":
+        parts = [str(d[k]) for k in ("mode", "engine") if k in d]
+        if "steps" in d:
+            parts.append(f"{d['steps']} steps")
+        if "ships" in d:
+            parts.append("ships " + ", ".join(str(s) for s in d["ships"]))
+        body = "run started" + (": " + ", ".join(parts) if parts else "")
+    elif kind == "run_ended":
+        parts = [f"{d['steps']} steps"] if "steps" in d else []
+        for k, word in (("stale_commands", "stale commands"), ("late_answers", "late answers")):
+            if d.get(k):
+                parts.append(f"{d[k]} {word}")
+        bad = sum(v for v in d.get("bad_messages", {}).values() if isinstance(v, int))
+        if bad:
+            parts.append(f"{bad} bad messages")
+        body = "run ended" + (": " + ", ".join(parts) if parts else "")
+    else:
+        text = e.detail if isinstance(e.detail, str) else ", ".join(f"{k} {_vec(v)}" for k, v in d.items()
+                                                                      if k != "wall")
+        body = f"{kind.replace('_', ' ')}{who}" + (f": {text}" if text else "")
+    return f"t = {e.t:.2f} s  {body}"
+
+
+def event_layers(events: list[Event], dt: float, y: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
+                 ) -> list[Layer]:
+    """The events as a text log, one line each, and a marker per marked kind on both formation-error
+    plots: on the ship's own curve where `y` gives it (ship -> (steps, formation error)), else at 0
+    (at the bottom of the log plot, log10 of a millimetre)."""
     evs = [e for e in events if e.kind not in ("fault_due", "fault_applied")]
     if not evs:
         return []
     t = np.array([e.t for e in evs])
     step = np.array([e.step if e.step is not None else int(round(e.t / dt)) for e in evs])
     levels = ["WARN" if e.kind in ("fault", "member_lost", "stale", "bad_message") else "INFO" for e in evs]
-    text = [f"{e.kind}" + (f" ship {e.ship}" if e.ship is not None else "") + (f": {e.detail}" if e.detail else "")
-            for e in evs]
-    return [Layer("/events", "TextLog", step, t, {"text": np.array(text, dtype=object),
-                                                  "level": np.array(levels, dtype=object)}),
-            Layer("/errors/formation/events", "Scalars", step, t, {"scalars": np.zeros(len(t))})]
+    out = [Layer("/events", "TextLog", step, t, {"text": np.array([event_text(e) for e in evs], dtype=object),
+                                                 "level": np.array(levels, dtype=object)})]
+    for kind in EVENTS_MARKED:
+        idx = [i for i, e in enumerate(evs) if e.kind == kind]
+        if not idx:
+            continue
+        val = np.zeros(len(idx))
+        for j, i in enumerate(idx):
+            s = evs[i].ship
+            if y is not None and s in y and len(y[s][0]):
+                ys, ye = y[s]
+                val[j] = ye[min(int(np.searchsorted(ys, step[i])), len(ys) - 1)]
+        ii = np.array(idx)
+        out.append(Layer(f"{EVENT_ENTITIES[0]}/{kind}", "Scalars", step[ii], t[ii], {"scalars": val}))
+        out.append(Layer(f"{EVENT_ENTITIES[1]}/{kind}", "Scalars", step[ii], t[ii],
+                         {"scalars": np.log10(np.where(val > 0, val, 1e-3))}))
+    return out
 
 
 # -- the true disturbance --------------------------------------------------------------------------
@@ -347,14 +604,26 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     sent: dict[str, int] = {}
     every = max(1, int(round(1.0 / (MAP_RATE_HZ * dt))))
     gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
+    run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
+    log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run)
 
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
     leader = leader_track(sc, last + 1)
     # The path over everything the leader and the collaborators visited.
     ws = [leader] + [s.guidance["varpi_c"] for s in data.ships.values() if "varpi_c" in s.guidance]
-    log_path(rec, rr, path, min(float(w.min()) for w in ws) - 5.0, max(float(w.max()) for w in ws) + 5.0)
+    w_lo, w_hi = min(float(w.min()) for w in ws) - 5.0, max(float(w.max()) for w in ws) + 5.0
+    log_path(rec, rr, path, w_lo, w_hi)
+    jp = path.jet(np.linspace(w_lo, w_hi, 500))
+    norths = [jp.x] + [s.eta[:, 0] for s in data.ships.values() if len(s.state_step)]
+    easts = [jp.y] + [s.eta[:, 1] for s in data.ships.values() if len(s.state_step)]
+    log_map_frame(rec, rr, (min(float(np.min(n)) for n in norths), max(float(np.max(n)) for n in norths)),
+                  (min(float(np.min(e)) for e in easts), max(float(np.max(e)) for e in easts)))
     lsteps = np.arange(0, last + 1, every)
     send_layers(rec, rr, [leader_layer(path, lsteps, lsteps * dt, leader[lsteps])], sent)
+    log_true_b_style(rec, rr)
+    tsteps = np.arange(0, last + 1)
+    send_layers(rec, rr, true_b_layers(tsteps, tsteps * dt, true_disturbance(sc, data.events, tsteps)), sent)
+    errors: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for i, sid in enumerate(sc.ship_ids):
         s = data.ships.get(sid)
         if s is None or len(s.state_step) == 0:
@@ -363,23 +632,26 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         name = ship_name(sid)
         steps, t, eta = s.state_step, s.state_t, s.eta
         log_ship_styles(rec, rr, sid, col)
-        layers = [formation_layer(sc, sid, steps, t, eta, leader[steps])]
+        layers = formation_layers(sc, sid, steps, t, eta, leader[steps])
+        errors[sid] = (steps, layers[0].fields["scalars"])
+        layers += break_layers([ly.entity for ly in layers], steps, dt, 1)
         rec.log(f"/map/{name}/track", rr.LineStrips2D([to_map(eta[:, 0], eta[:, 1])],
-                                                      colors=[shade(col, SHADE["track"]) + (90,)], radii=0.02),
-                static=True)
+                                                      colors=[shade(col, SHADE["track"]) + (90,)],
+                                                      radii=rr.Radius.ui_points(1.0)), static=True)
         mk = steps % every == 0
         layers += map_layers(sc, path, sid, col, steps[mk], t[mk], eta[mk], leader[steps[mk]], steps, eta, gap)
         gd = s.guidance
         if gd:
             layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, data.events, gd["step"]))
+            layers += break_layers(guidance_entities(sid), gd["step"], dt, 1)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
-        if len(s.cmd_step):
-            layers.append(thrust_layer(sid, s.cmd_step, s.cmd_t, s.tau))
+        layers += thrust_layers(sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
+                                                              membership(data.events, sid, dt)))
         send_layers(rec, rr, layers, sent)
-    ev = event_layers(data.events, dt)
+    ev = event_layers(data.events, dt, errors)
     if ev:
-        log_event_style(rec, rr)
+        log_event_styles(rec, rr)
         send_layers(rec, rr, ev, sent)
     return sent
 
@@ -397,7 +669,7 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
     out = Path(output) if output else Path(mcap).with_suffix(".rrd")
     run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
-    bp = blueprint()
+    bp = blueprint(data.scenario.timing.duration)
     if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         print(f"replay: no display here to open a viewer on; writing {out} instead (open it with `rerun {out}`)",
               file=sys.stderr)
