@@ -10,10 +10,13 @@ colours and blueprint are the replay's. What the live data cannot give: the whol
 drawn by the replay only; the trail is here) and the path's extent (estimated from the scenario
 instead of from where the collaborators went).
 
-Layers and the messages they need: map hull, position, trail, slot, leader and the formation error
-from states; s~, e~, omega~, z_psi, |z_nu|, log10 V, b_hat, collaborator, mediator and desired
-velocity from guidance (mediator and arrow also need the state of the same step; a guidance row
-that comes first waits for it); tau from commands; the text log from events. `subscribe(session,
+Layers and the messages they need: map hull, position, heading, trail, slot, leader, the true b and
+the formation error from states; s~, e~, omega~, z_psi, |z_nu|, log10 V, b_hat, collaborator,
+mediator and desired velocity from guidance (mediator and arrow also need the state of the same
+step; a guidance row that comes first waits for it); the applied tau from commands and, while a
+ship is lost, from its states and the events (`replay.applied_thrust`); the text log and the
+markers from events (a marker waits for its ship's next state, which places it on the curve). A
+series breaks (a `Clear`) where a ship's drawn rows skip one: its source was lost. `subscribe(session,
 run)` declares the subscribers for all of them on a Zenoh session (the launcher's hub session).
 `close()` waits a moment for the run's last rows, which the subscribers' threads may still be
 taking in, then sends everything.
@@ -38,20 +41,29 @@ from logging_tools.replay import (
     TRAIL_POINTS,
     TRAIL_S,
     Layer,
+    Membership,
+    applied_thrust,
     blueprint,
+    break_layers,
     colour,
     event_layers,
-    formation_layer,
+    formation_layers,
+    guidance_entities,
     guidance_map_layers,
     guidance_series_layers,
     leader_layer,
-    log_event_style,
+    log_event_styles,
+    log_map_frame,
     log_path,
+    log_properties,
     log_ship_styles,
+    log_true_b_style,
     map_layers,
+    membership,
     merge_layers,
     send_layers,
-    thrust_layer,
+    thrust_layers,
+    true_b_layers,
     true_disturbance,
 )
 
@@ -62,10 +74,11 @@ if TYPE_CHECKING:
 LIVE_RATE_HZ = 5.0
 FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
 LIVE_KINDS = ("state", "guidance", "cmd", "events")
+KEEP_CMDS = 1000  # commands kept per ship: the newest one before a loss is what "hold" holds
 
 
 class LiveView:
-    def __init__(self, rec: RecordingStream, sc: Scenario):
+    def __init__(self, rec: RecordingStream, sc: Scenario, run: str = "live", engine: str | None = None):
         import rerun as rr
 
         self.rr, self.stream, self.sc = rr, rec, sc
@@ -86,13 +99,26 @@ class LiveView:
         self.waiting: dict[int, list] = {sid: [] for sid in sc.ship_ids}  # guidance rows before their state
         self.last: dict[str, dict[int, int]] = {k: {} for k in ("state", "guidance", "cmd")}  # newest step seen
         self.events: list[m.Event] = []
+        self.mem: dict[int, Membership] = {sid: Membership([], set()) for sid in sc.ship_ids}
+        self.cmds: dict[int, deque] = {sid: deque(maxlen=KEEP_CMDS) for sid in sc.ship_ids}  # (step, tau)
+        self.drawn: dict[str, dict[int, int]] = {"state": {}, "guidance": {}}  # newest drawn row's step
+        self.marks: list[m.Event] = []  # events whose marker waits for its ship's next state
+        self.errors: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # ship -> (step, formation error) of the newest
         self.pending: list[Layer] = []  # layers not sent yet
         self.closed = False
         w0 = sc.leader.varpi0
-        log_path(rec, rr, self.path, w0 - 20, w0 + sc.leader.speed * sc.timing.duration * 1.5 + 20)
+        w_lo, w_hi = w0 - 20, w0 + sc.leader.speed * sc.timing.duration * 1.5 + 20
+        log_path(rec, rr, self.path, w_lo, w_hi)
+        jp = self.path.jet(np.linspace(w_lo, w_hi, 500))
+        north = np.r_[jp.x, [s.eta0[0] for s in sc.ships]]
+        east = np.r_[jp.y, [s.eta0[1] for s in sc.ships]]
+        log_map_frame(rec, rr, (float(north.min()), float(north.max())), (float(east.min()), float(east.max())))
+        meta = {"mode": sc.timing.mode} | ({"engine": engine} if engine else {})
+        log_properties(rec, rr, meta, sc, run)
         for i, sid in enumerate(sc.ship_ids):
             log_ship_styles(rec, rr, sid, colour(i))
-        log_event_style(rec, rr)
+        log_true_b_style(rec, rr)
+        log_event_styles(rec, rr)
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="live-view-flush", daemon=True)
         self._flusher.start()
@@ -181,31 +207,79 @@ class LiveView:
                 last[msg.ship] = max(last.get(msg.ship, -1), msg.step)
                 self.arrived.notify_all()
 
+    def _lost(self, sid: int, step: int) -> bool:
+        return any(a <= step and (b is None or step < b) for a, b in self.mem[sid].lost)
+
+    def _thrust(self, sid: int, step: int, t: float) -> list[Layer]:
+        """The applied tau at one step, by the replay's rules, from the commands seen so far."""
+        h = self.cmds[sid]
+        cs = np.array([s for s, _ in h], dtype=np.int64)
+        ct = np.array([x for _, x in h], dtype=float).reshape(-1, 3)
+        tau = applied_thrust(self.sc, sid, np.array([step]), np.array([t]), cs, ct, self.mem[sid])
+        return thrust_layers(sid, np.array([step]), np.array([t]), tau)
+
     def _cmd(self, c: m.Command) -> None:
-        if c.step % self.every == 0:
-            self._emit([thrust_layer(c.ship, np.array([c.step]), np.array([c.t]), np.array([c.tau]))], c.step)
+        h = self.cmds[c.ship]
+        if not h or c.step > h[-1][0]:
+            h.append((c.step, c.tau))
+        if c.step % self.every == 0 and not self._lost(c.ship, c.step):
+            self._emit(self._thrust(c.ship, c.step, c.t), c.step)
 
     def _event(self, e: m.Event) -> None:
         self.events.append(e)
-        self._emit(event_layers([e], self.sc.timing.dt), self.sc.steps if e.kind == "run_ended" else -1)
+        if e.ship in self.mem and e.kind in ("member_lost", "member_rejoined", "stale"):
+            self.mem[e.ship] = membership(self.events, e.ship, self.sc.timing.dt)
+        if e.ship in self.index and e.kind in ("fault", "member_lost", "member_rejoined", "stale", "bad_message"):
+            self.marks.append(e)  # its marker goes on the ship's curve at its next state
+            log = [ly for ly in event_layers([e], self.sc.timing.dt) if ly.entity == "/events"]
+        else:
+            log = event_layers([e], self.sc.timing.dt)
+        self._emit(log, self.sc.steps if e.kind == "run_ended" else -1)
+
+    def _place_marks(self, st: m.ShipState, w1: float) -> list[Layer]:
+        """Markers of this ship's events up to this step, on its formation error at this state."""
+        mine = [e for e in self.marks if e.ship == st.ship and (e.step if e.step is not None else -1) <= st.step]
+        if not mine:
+            return []
+        self.marks = [e for e in self.marks if e not in mine]
+        err = formation_layers(self.sc, st.ship, np.array([st.step]), np.array([st.t]), np.array([st.eta]),
+                               np.array([w1]))[0].fields["scalars"]
+        y = {st.ship: (np.array([st.step]), err)}
+        return [ly for ly in event_layers(mine, self.sc.timing.dt, y) if ly.entity != "/events"]
+
+    def _breaks(self, kind: str, sid: int, step: int, entities: list[str]) -> list[Layer]:
+        """A Clear on the entities if this drawn row comes more than one stride after the last."""
+        last = self.drawn[kind].get(sid)
+        self.drawn[kind][sid] = step
+        if last is None:
+            return []
+        return break_layers(entities, np.array([last, step]), self.sc.timing.dt, self.every)
 
     def _state(self, st: m.ShipState) -> None:
         sc, sid = self.sc, st.ship
+        layers = self._place_marks(st, self._leader_at(st.step)) if self.marks else []
         h = self.hist[sid]
         if st.step % self.keep or (h and st.step <= h[-1][0]):  # every is a multiple of keep
+            if layers:
+                self._emit(layers, st.step)
             return
         h.append((st.step, st.eta))
         if st.step % self.every:
+            if layers:
+                self._emit(layers, st.step)
             return
         w1 = np.array([self._leader_at(st.step)])
         steps, t, eta = np.array([st.step]), np.array([st.t]), np.array([st.eta])
-        layers = []
         if st.step > self.leader_logged:
             self.leader_logged = st.step
             layers.append(leader_layer(self.path, steps, t, w1))
+            layers += true_b_layers(steps, t, true_disturbance(sc, self.events, steps))
         hs, he = self._hist_arrays(sid)
-        layers.append(formation_layer(sc, sid, steps, t, eta, w1))
+        form = formation_layers(sc, sid, steps, t, eta, w1)
+        layers += self._breaks("state", sid, st.step, [ly.entity for ly in form]) + form
         layers += map_layers(sc, self.path, sid, colour(self.index[sid]), steps, t, eta, w1, hs, he, self.gap)
+        if self._lost(sid, st.step):  # no commands come: the policy's thrust, from the states
+            layers += self._thrust(sid, st.step, st.t)
         # guidance rows that came before their state (another subscriber's thread): drawn now
         ready = [gd for gd in self.waiting[sid] if gd["step"][0] <= st.step]
         if ready:
@@ -218,7 +292,8 @@ class LiveView:
             return
         sc, sid = self.sc, g.ship
         gd = guidance_arrays([g])
-        layers = guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
+        layers = self._breaks("guidance", sid, g.step, guidance_entities(sid))
+        layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
         h = self.hist[sid]
         if h and h[-1][0] >= g.step:  # the state of this step is in (the mediator and arrow need it)
             layers += self._guidance_map(sid, [gd])
@@ -232,7 +307,7 @@ class LiveView:
         return guidance_map_layers(self.sc, self.path, sid, colour(self.index[sid]), gd, hs, he)
 
 
-def start_live_view(sc: Scenario, run: str, save: str | None = None) -> LiveView | None:
+def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str | None = None) -> LiveView | None:
     """A LiveView on a spawned viewer (or, for tests and headless machines, an .rrd file).
     Returns None, with the reason printed, when no viewer can be started."""
     import os
@@ -241,15 +316,16 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None) -> LiveView
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
+    bp = blueprint(sc.timing.duration)
     if save:
-        rec.save(save, default_blueprint=blueprint())
+        rec.save(save, default_blueprint=bp)
     else:
         if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
             print("live view: no display here; replay the run afterwards with `fleet replay`", file=sys.stderr)
             return None
         try:
-            rec.spawn(default_blueprint=blueprint())
+            rec.spawn(default_blueprint=bp)
         except Exception as exc:  # noqa: BLE001 - the viewer binary may be missing
             print(f"live view: could not start the Rerun viewer ({exc}); continuing without it", file=sys.stderr)
             return None
-    return LiveView(rec, sc)
+    return LiveView(rec, sc, f"{run}-live", engine)

@@ -46,7 +46,7 @@ if TYPE_CHECKING:
 
 APP_ID = "fleetsim"
 PALETTE = [(230, 60, 60), (40, 120, 230), (40, 170, 80), (240, 160, 20), (150, 80, 200), (20, 180, 190),
-           (200, 90, 150), (120, 120, 120), (160, 120, 40), (90, 60, 30)]
+           (200, 90, 150), (150, 150, 40), (160, 120, 40), (140, 140, 255)]
 LEADER_COLOUR = (230, 40, 230)  # magenta: no ship's colour, readable on dark and light backgrounds
 TRUE_B_COLOUR = (150, 150, 150)  # the true disturbance, one grey line per axis
 PATH_COLOUR = (150, 150, 150)
@@ -57,8 +57,8 @@ TRAIL_S, TRAIL_POINTS = 20.0, 40
 HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
 # Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
 # which vanishes on the dark theme, and not so pale that it vanishes on the light one.
-SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.25,
-         "collaborator": 0.45, "desired_velocity": 0.2, "e_tilde": 0.45}
+SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.2,
+         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35}
 AXES_B = ("x", "y", "N")  # earth-fixed b = [b_x, b_y, b_N]
 AXES_TAU = ("X", "Y", "N")  # body-fixed tau = [X, Y, N]
 V_ENTITY = "/errors/log10_V"

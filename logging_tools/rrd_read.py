@@ -112,3 +112,67 @@ def temporal_rows(path: str | Path) -> dict[tuple[str, str], list[tuple[int, int
             rows = out.setdefault((c.entity_path, name), [])
             rows += [(s, t, v) for s, t, v in zip(steps, ns, vals, strict=True) if v is not None]
     return out
+
+
+def clear_steps(path: str | Path, entity: str) -> np.ndarray:
+    """The steps at which a `Clear` was logged on one entity (a hole in its time series), sorted."""
+    steps, _ = read_component(path, entity, "Clear:is_recursive")
+    return steps
+
+
+def text_log(path: str | Path, entity: str = "/events") -> list[tuple[int, str, str]]:
+    """(step, level, text) of every TextLog row of one entity, by step."""
+    rows = temporal_rows(path)
+    text = rows.get((entity, "TextLog:text"), [])
+    level = rows.get((entity, "TextLog:level"), [])  # logged with the text, row for row
+    out = [(s, lv[2][0], v[0]) for (s, _, v), lv in zip(text, level, strict=True)]
+    return sorted(out, key=lambda r: r[0])
+
+
+def properties(path: str | Path, name: str) -> dict[str, str]:
+    """The recording property `name` (`RecordingStream.send_property`) as field -> text."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, str] = {}
+    for c in RrdReader(str(path)).stream().to_chunks():
+        if c.entity_path != f"/__properties/{name}":
+            continue
+        rb = c.to_record_batch()
+        for col in rb.schema.names:
+            if col.startswith("rerun."):
+                continue
+            v = rb.column(col).to_pylist()[-1]
+            out[col] = v[0] if isinstance(v, list) and len(v) == 1 else v
+    return out
+
+
+def recording_name(path: str | Path) -> str | None:
+    from rerun.chunk import RrdReader
+
+    name = None
+    for c in RrdReader(str(path)).stream().to_chunks():
+        rb = c.to_record_batch()
+        if c.entity_path == "/__properties" and "RecordingInfo:name" in rb.schema.names:
+            name = rb.column("RecordingInfo:name").to_pylist()[-1][0]
+    return name
+
+
+def blueprint_views(path: str | Path) -> dict[str, dict[str, object]]:
+    """The default blueprint's views by display name: their class, origin, the time axis' view
+    range and the visible time ranges, as stored in the file."""
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(str(path))
+    by_path: dict[str, dict[str, object]] = {}
+    for store in r.blueprints():
+        for c in r.stream(store=store).to_chunks():
+            rb = c.to_record_batch()
+            base = c.entity_path.split("/TimeAxis")[0].split("/VisibleTimeRanges")[0]
+            row = by_path.setdefault(base, {})
+            for col, key in (("ViewBlueprint:display_name", "name"), ("ViewBlueprint:class_identifier", "class"),
+                             ("ViewBlueprint:space_origin", "origin"), ("TimeAxis:view_range", "view_range"),
+                             ("VisibleTimeRanges:ranges", "time_ranges")):
+                if col in rb.schema.names:
+                    v = rb.column(col).to_pylist()[-1]
+                    row[key] = v[0] if isinstance(v, list) and len(v) == 1 and key != "time_ranges" else v
+    return {str(v["name"]): v for k, v in by_path.items() if k.startswith("/view/") and "name" in v}

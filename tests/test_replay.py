@@ -15,8 +15,18 @@ from mcap.writer import Writer
 
 from fleet.metrics import formation_error, leader_track
 from logging_tools.mcap_io import SCENARIO_ATTACHMENT, read_run
-from logging_tools.replay import MAP_RATE_HZ, colour, to_map
-from logging_tools.rrd_read import colours_by_entity, entity_paths, read_component
+from logging_tools.replay import MAP_RATE_HZ, PALETTE, SHADE, colour, shade, to_map
+from logging_tools.rrd_read import (
+    blueprint_views,
+    clear_steps,
+    colours_by_entity,
+    entity_paths,
+    properties,
+    read_component,
+    read_static,
+    recording_name,
+    text_log,
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +45,14 @@ def test_rrd_has_every_view_and_the_values_of_the_mcap(short_run):
     ents = entity_paths(d / "run.rrd")
     for sid in sc.ship_ids:
         n = f"ship{sid}"
-        for e in (f"/map/{n}/hull", f"/map/{n}/position", f"/map/{n}/trail", f"/map/{n}/slot",
+        for e in (f"/map/{n}/hull", f"/map/{n}/position", f"/map/{n}/heading", f"/map/{n}/trail", f"/map/{n}/slot",
                   f"/map/{n}/collaborator", f"/map/{n}/mediator", f"/map/{n}/desired_velocity",
-                  f"/errors/formation/{n}", f"/errors/along_cross/{n}", f"/errors/omega_tilde/{n}",
-                  f"/errors/z_psi/{n}", f"/errors/z_nu_norm/{n}", f"/errors/log10_V/{n}", f"/estimate/b/{n}",
-                  f"/thrust/{n}"):
+                  f"/errors/formation/{n}", f"/errors/log10_formation/{n}", f"/errors/along_cross/{n}",
+                  f"/errors/omega_tilde/{n}", f"/errors/z_psi/{n}", f"/errors/z_nu_norm/{n}", f"/errors/log10_V/{n}",
+                  *(f"/disturbance/{a}/{n}" for a in "xyN"), *(f"/thrust/{a}/{n}" for a in "XYN")):
             assert e in ents, e
-    assert {"/map/path", "/map/leader", "/events"} <= ents
+    assert {"/map/path", "/map/grid", "/map/scale", "/map/leader", "/events"} <= ents
+    assert {f"/disturbance/{a}/true" for a in "xyN"} <= ents
     leader = leader_track(sc, 4001)
     every = int(round(1 / (MAP_RATE_HZ * sc.timing.dt)))
     for sid in sc.ship_ids:
@@ -54,10 +65,18 @@ def test_rrd_has_every_view_and_the_values_of_the_mcap(short_run):
         assert np.array_equal(steps, s.state_step[::every])
         want = to_map(s.eta[::every, 0], s.eta[::every, 1])
         assert np.allclose(pos, want, rtol=0, atol=1e-5)  # Rerun stores positions as float32
-        steps, b = read_component(d / "run.rrd", f"/estimate/b/{n}", "Scalars:scalars")
-        assert np.array_equal(b[:, :3], s.guidance["b_hat"]) and np.array_equal(b[:, 3:], np.tile(sc.b(), (len(b), 1)))
-        steps, tau = read_component(d / "run.rrd", f"/thrust/{n}", "Scalars:scalars")
-        assert np.array_equal(steps, s.cmd_step) and np.array_equal(tau, s.tau)
+        steps, _ = read_component(d / "run.rrd", f"/errors/log10_formation/{n}", "Scalars:scalars")
+        assert np.array_equal(steps, s.state_step)
+        for j, a in enumerate("xyN"):
+            steps, b = read_component(d / "run.rrd", f"/disturbance/{a}/{n}", "Scalars:scalars")
+            assert np.array_equal(steps, s.guidance["step"]) and np.array_equal(b[:, 0], s.guidance["b_hat"][:, j])
+            # no fault, no loss, no thrust limit: the plant applied every command at its own step
+            steps, tau = read_component(d / "run.rrd", f"/thrust/{'XYN'[j]}/{n}", "Scalars:scalars")
+            assert np.array_equal(steps, s.cmd_step) and np.array_equal(tau[:, 0], s.tau[:, j])
+        assert len(clear_steps(d / "run.rrd", f"/errors/z_psi/{n}")) == 0  # nothing was lost: no break
+    for j, a in enumerate("xyN"):  # the true b once per axis, at every step
+        steps, b = read_component(d / "run.rrd", f"/disturbance/{a}/true", "Scalars:scalars")
+        assert np.array_equal(steps, np.arange(4001)) and np.all(b[:, 0] == sc.b()[j])
 
 
 def test_formation_error_series_agrees_with_the_run_summary(short_run):
@@ -135,8 +154,11 @@ def test_clf_follows_a_disturbance_change(tmp_path):
         gd = data.ships[sid].guidance
         b = np.where((gd["step"] >= ev.step)[:, None], np.array(ev.detail["b"]), sc.b())
         assert np.array_equal(true_disturbance(sc, [], gd["step"]), b)  # from the scenario alone, too
-        steps, bb = read_component(d / "run.rrd", f"/estimate/b/ship{sid}", "Scalars:scalars")
-        assert np.array_equal(steps, gd["step"]) and np.array_equal(bb[:, 3:], b)
+        steps, bb = read_component(d / "run.rrd", f"/disturbance/y/ship{sid}", "Scalars:scalars")
+        assert np.array_equal(steps, gd["step"]) and np.array_equal(bb[:, 0], gd["b_hat"][:, 1])
+    for j, a in enumerate("xyN"):
+        steps, bt = read_component(d / "run.rrd", f"/disturbance/{a}/true", "Scalars:scalars")
+        assert np.array_equal(bt[:, 0], np.where(steps >= ev.step, ev.detail["b"][j], sc.b()[j]))
         _, logv = read_component(d / "run.rrd", f"/errors/log10_V/ship{sid}", "Scalars:scalars")
         V = _clf_numpy(sc, gd, b)
         assert np.allclose(logv[:, 0], np.log10(V), rtol=0, atol=1e-12)
@@ -150,14 +172,42 @@ def test_clf_follows_a_disturbance_change(tmp_path):
 
 
 def _is_shade(c: np.ndarray, base: np.ndarray) -> bool:
-    """c is base mixed towards white or towards black (hue kept), to rounding."""
+    """c is base mixed towards white (hue kept), to rounding; never towards black."""
     c, base = c[:3].astype(float), base[:3].astype(float)
-    for target in (255.0, 0.0):
-        room = target - base
-        f = float((c - base) @ room / (room @ room)) if room @ room > 0 else 0.0  # least squares
-        if 0.0 <= f <= 1.0 and np.abs(np.round(base + f * room) - c).max() <= 1.0:
-            return True
-    return False
+    room = 255.0 - base
+    f = float((c - base) @ room / (room @ room)) if room @ room > 0 else 0.0  # least squares
+    return 0.0 <= f <= 1.0 and np.abs(np.round(base + f * room) - c).max() <= 1.0
+
+
+def _contrast(a, b) -> float:
+    """WCAG 2 contrast ratio of two sRGB colours (1: the same luminance, 21: black on white)."""
+    def lum(c):
+        x = np.asarray(c[:3], float) / 255
+        x = np.where(x <= 0.03928, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+        return 0.2126 * x[0] + 0.7152 * x[1] + 0.0722 * x[2]
+    lo, hi = sorted([lum(a), lum(b)])
+    return (hi + 0.05) / (lo + 0.05)
+
+
+# Rerun's dark theme draws on near-black (the screenshots: about rgb(12, 12, 12)), its light theme on
+# white. A line of contrast 1.6 against both is still told from the background at a glance (the
+# team's floor, picked by looking; the old black leader had 1.0 on the dark theme, the old shades
+# mixed to black 1.3).
+DARK, LIGHT, MIN_CONTRAST = (18, 18, 18), (255, 255, 255), 1.6
+
+
+def test_every_colour_reads_on_dark_and_light_themes(short_run):
+    cols = colours_by_entity(short_run / "run.rrd")
+    for e, cs in cols.items():
+        for c in np.unique(cs, axis=0):
+            assert min(_contrast(c, DARK), _contrast(c, LIGHT)) >= MIN_CONTRAST, (e, c)
+    leader = np.unique(cols["/map/leader"], axis=0)
+    assert len(leader) == 1 and _contrast(leader[0], DARK) > 4 and _contrast(leader[0], LIGHT) > 3
+    # and every ship the palette could give, with every shade the replay uses
+    for base in PALETTE:
+        for f in SHADE.values():
+            c = shade(base, f)
+            assert min(_contrast(c, DARK), _contrast(c, LIGHT)) >= MIN_CONTRAST, (base, f)
 
 
 def test_each_ship_has_one_colour_everywhere(short_run):
@@ -173,9 +223,10 @@ def test_each_ship_has_one_colour_everywhere(short_run):
         mine = [e for e in cols if f"ship{sid}" in e.split("/")]
         want = {f"/map/ship{sid}/{x}" for x in ("hull", "position", "trail", "track", "slot", "collaborator",
                                                 "mediator", "desired_velocity")}
-        want |= {f"{p}/ship{sid}" for p in ("/errors/formation", "/errors/along_cross", "/errors/omega_tilde",
-                                             "/errors/z_psi", "/errors/z_nu_norm", "/errors/log10_V",
-                                             "/estimate/b", "/thrust")}
+        want |= {f"{p}/ship{sid}" for p in ("/errors/formation", "/errors/log10_formation", "/errors/along_cross",
+                                             "/errors/omega_tilde", "/errors/z_psi", "/errors/z_nu_norm",
+                                             "/errors/log10_V", "/disturbance/x", "/disturbance/N", "/thrust/X",
+                                             "/thrust/N")}
         assert want <= set(mine), want - set(mine)
         for e in mine:
             for c in np.unique(cols[e], axis=0):
@@ -274,3 +325,123 @@ def test_spawn_without_a_display_writes_the_file_instead(short_run):
     assert p.returncode == 0, p.stderr
     assert "no display here" in p.stderr
     assert "/map/ship1/hull" in entity_paths(short_run / "run.rrd")
+
+
+KILL = ('[[faults]]\nkind = "kill"\nship = 3\nt = 5.0\n\n'
+        '[[faults]]\nkind = "restart"\nship = 3\nt = 9.0\n')
+
+
+@pytest.fixture(scope="module")
+def kill_run(tmp_path_factory):
+    """Ship 3 killed at 5 s and restarted at 9 s, distributed (real processes), replayed."""
+    tmp = tmp_path_factory.mktemp("killreplay")
+    f = paper_scenario(tmp, 12.0, KILL, name="killed")
+    fleet("run", f, "--out", str(tmp / "runs"), "--quiet", timeout=300)
+    d = run_dir(tmp / "runs")
+    fleet("replay", str(d / "run.mcap"), "-o", str(d / "run.rrd"))
+    return d, read_run(d / "run.mcap")
+
+
+def _loss(data) -> tuple[int, int]:
+    (lost,) = [e.step for e in data.events if e.kind == "member_lost" and e.ship == 3]
+    (back,) = [e.step for e in data.events if e.kind == "member_rejoined" and e.ship == 3]
+    return lost, back
+
+
+@pytest.mark.timeout(400)
+def test_a_killed_ships_series_break_where_its_vessel_was_lost(kill_run):
+    """Ship 3 sends no guidance from its kill to its restart: every series drawn from its guidance
+    has a Clear (Rerun's hole in a line) at the first step missing and no row inside the gap; the
+    other ships' series and every formation error (the plant keeps publishing states) are unbroken."""
+    d, data = kill_run
+    lost, back = _loss(data)
+    g3 = data.ships[3].guidance["step"]
+    gaps = np.nonzero(np.diff(g3) > 1)[0]
+    assert len(gaps) == 1 and g3[gaps[0]] + 1 == lost == 500 and g3[gaps[0] + 1] == back == 900  # from the MCAP
+    series = ["/errors/along_cross", "/errors/omega_tilde", "/errors/z_psi", "/errors/z_nu_norm", "/errors/log10_V",
+              "/disturbance/x", "/disturbance/y", "/disturbance/N"]
+    for p in series:
+        assert clear_steps(d / "run.rrd", f"{p}/ship3").tolist() == [lost], p
+        steps, _ = read_component(d / "run.rrd", f"{p}/ship3", "Scalars:scalars")
+        assert not np.any((steps >= lost) & (steps < back)) and steps[-1] == 1200, p
+        for sid in (1, 2):
+            assert len(clear_steps(d / "run.rrd", f"{p}/ship{sid}")) == 0, (p, sid)
+    for sid in (1, 2, 3):
+        assert len(clear_steps(d / "run.rrd", f"/errors/formation/ship{sid}")) == 0
+
+
+@pytest.mark.timeout(400)
+def test_the_thrust_shown_is_what_the_plant_applied(kill_run):
+    """Under `lost_command = "zero"` the plant gives a lost ship zero thrust: ship 3's tau is 0 from
+    its loss to its rejoin, its own command (the MCAP's) at every other step; the other ships get
+    their commands at every step. One row per plant step, not per command received."""
+    d, data = kill_run
+    lost, back = _loss(data)
+    assert data.scenario.lost_command == "zero"
+    for sid in (1, 2, 3):
+        s = data.ships[sid]
+        cmd = dict(zip(s.cmd_step.tolist(), map(tuple, s.tau), strict=True))
+        for j, a in enumerate("XYN"):
+            steps, tau = read_component(d / "run.rrd", f"/thrust/{a}/ship{sid}", "Scalars:scalars")
+            assert np.array_equal(steps, np.arange(1201))
+            for k, v in zip(steps.tolist(), tau[:, 0], strict=True):
+                want = 0.0 if sid == 3 and lost <= k < back else cmd[k][j]
+                assert v == want, (sid, a, k, v, want)
+    _, tau_x = read_component(d / "run.rrd", "/thrust/X/ship3", "Scalars:scalars")
+    assert np.all(tau_x[lost:back, 0] == 0.0) and np.any(tau_x[:lost, 0] != 0.0)
+
+
+@pytest.mark.timeout(400)
+def test_events_are_one_readable_line_each_and_markers_say_what_they_mark(kill_run):
+    import re
+
+    d, data = kill_run
+    lines = text_log(d / "run.rrd")
+    texts = [t for _, _, t in lines]
+    assert "t = 5.00 s  fault: kill ship 3" in texts
+    assert "t = 5.00 s  member lost: ship 3, its thrust set to zero" in texts
+    assert "t = 9.00 s  fault: restart ship 3" in texts and "t = 9.00 s  member rejoined: ship 3" in texts
+    assert texts[-1] == "t = 12.00 s  run ended: 1200 steps"
+    for step, level, t in lines:
+        assert "\n" not in t and "{" not in t and "wall" not in t and "published" not in t, t
+        assert not re.search(r"\d{7,}", t), t  # no epoch seconds, no raw counters
+        assert level in ("INFO", "WARN")
+        assert t.startswith(f"t = {step * data.scenario.timing.dt:.2f} s  "), (step, t)
+    # one marker series per kind, named for it, each marker on ship 3's own formation error
+    leader = leader_track(data.scenario, 1201)
+    s3 = data.ships[3]
+    err3 = formation_error(data.scenario, 3, s3.state_step, s3.eta, leader)
+    lost, back = _loss(data)
+    for kind, name, step in (("fault", "fault", [lost, back]), ("member_lost", "member lost", [lost]),
+                             ("member_rejoined", "member rejoined", [back])):
+        ent = f"/errors/formation/events/{kind}"
+        assert read_static(d / "run.rrd", ent, "SeriesPoints:names").tolist() == [name]
+        steps, y = read_component(d / "run.rrd", ent, "Scalars:scalars")
+        assert steps.tolist() == step and np.array_equal(y[:, 0], err3[step])
+        steps, ly = read_component(d / "run.rrd", f"/errors/log10_formation/events/{kind}", "Scalars:scalars")
+        assert np.allclose(ly[:, 0], np.log10(err3[step]), rtol=0, atol=1e-12)
+
+
+def test_the_recording_says_which_run_it_is(short_run):
+    data = read_run(short_run / "run.mcap")
+    meta = data.metadata["fleetsim"]
+    p = properties(short_run / "run.rrd", "fleetsim")
+    assert p["scenario"] == "paper" == data.scenario.name and p["engine"] == "inprocess" and p["mode"] == "lockstep"
+    assert p["fleetsim"] == meta["fleetsim"] and p["run"] == meta["run"] and p["ships"] == "1, 2, 3"
+    assert recording_name(short_run / "run.rrd") == meta["run"]
+
+
+def test_every_series_view_shows_the_whole_run(short_run):
+    """Each time series view's time axis spans the run (0 to its 40 s) and shows every row, whatever
+    the cursor; the titles are the README's symbols, short."""
+    views = blueprint_views(short_run / "run.rrd")
+    series = {n: v for n, v in views.items() if v.get("class") == "TimeSeries"}
+    assert len(series) == 2 + 5 + 3 + 3  # formation error (log, linear), the law, b per axis, tau per axis
+    for n, v in series.items():
+        assert v["view_range"] == {"start": 0, "end": 40_000_000_000}, n
+        assert {r["timeline"]: r["range"] for r in v["time_ranges"]} == {
+            "sim_time": {"start": None, "end": None}, "step": {"start": None, "end": None}}, n  # infinite
+        assert len(n) <= 24 and "~" not in n and "omega" not in n, n
+    assert {"log₁₀ formation error", "formation error [m]", "s̃, ẽ [m]", "ω̃", "z_ψ [rad]", "|z_ν|",
+            "log₁₀ V"} <= set(series)
+    assert views["log₁₀ formation error"]["origin"] == "/errors/log10_formation"
