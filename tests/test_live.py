@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 from fleetrun import fleet, paper_scenario, run_dir
-from test_replay import GUST
+from test_replay import GUST, KILL
 
 from fleet.metrics import formation_error, leader_track
 from fleet.scenario import parse_scenario
@@ -15,10 +15,11 @@ from logging_tools.mcap_io import read_run
 from logging_tools.replay import hull_world, to_map
 from logging_tools.rrd_read import entity_paths, read_component, temporal_rows
 
-STATE_MAP = ("hull", "position", "trail", "slot")  # map layers drawn from states alone
+STATE_MAP = ("hull", "position", "heading", "trail", "slot")  # map layers drawn from states alone
 GUIDANCE_MAP = ("collaborator", "mediator", "desired_velocity")
 GUIDANCE_SERIES = ("/errors/along_cross", "/errors/omega_tilde", "/errors/z_psi", "/errors/z_nu_norm",
-                   "/errors/log10_V", "/estimate/b")
+                   "/errors/log10_V", "/disturbance/x", "/disturbance/y", "/disturbance/N")
+THRUST = ("/thrust/X", "/thrust/Y", "/thrust/N")
 
 
 def _every(sc) -> int:
@@ -32,7 +33,9 @@ def _live_rows_are_the_replays(live_rrd: Path, replay_rrd: Path, every: int) -> 
     assert set(live) == set(rep), set(live) ^ set(rep)
     n = 0
     for key, rows in live.items():
-        want = rep[key] if key[0].endswith("events") else [r for r in rep[key] if r[0] % every == 0]
+        if key[1].startswith("Clear:"):
+            continue  # breaks: where the drawn rows skip one, compared on their own (test below)
+        want = rep[key] if "/events" in key[0] else [r for r in rep[key] if r[0] % every == 0]
         assert sorted(rows, key=repr) == sorted(want, key=repr), key
         n += len(rows)
     return n
@@ -69,7 +72,7 @@ def test_fleet_run_rerun_save_streams_the_replay_layout(tmp_path):
     # The guidance, command and event layers: the launcher feeds the view every kind it draws
     # (LiveView.subscribe), so all of them are there, row for row the replay's.
     drawn = {e for e, _ in temporal_rows(rrd)}  # entities with rows (the series' styles are static)
-    fed = {f"{p}/ship{sid}" in drawn for sid in sc.ship_ids for p in GUIDANCE_SERIES + ("/thrust",)}
+    fed = {f"{p}/ship{sid}" in drawn for sid in sc.ship_ids for p in GUIDANCE_SERIES + THRUST}
     fed |= {f"/map/ship{sid}/collaborator" in drawn for sid in sc.ship_ids} | {"/events" in drawn}
     assert fed == {True}, "the live view is missing guidance, thrust or events"
     fleet("replay", str(d / "run.mcap"), "-o", str(d / "run.rrd"))
@@ -108,11 +111,51 @@ def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
     for sid in sc.ship_ids:
         n = f"ship{sid}"
         assert {f"/map/{n}/{x}" for x in STATE_MAP + GUIDANCE_MAP} <= ents_live
-        assert {f"{p}/{n}" for p in GUIDANCE_SERIES + ("/errors/formation", "/thrust")} <= ents_live
-    assert {"/map/path", "/map/leader", "/events", "/errors/formation/events"} <= ents_live
+        assert {f"{p}/{n}" for p in GUIDANCE_SERIES + THRUST + ("/errors/formation",)} <= ents_live
+    assert {"/map/path", "/map/grid", "/map/leader", "/events", "/errors/formation/events/fault"} <= ents_live
     rows = _live_rows_are_the_replays(tmp_path / "live.rrd", tmp_path / "run.rrd", _every(sc))
-    assert rows > 8000  # measured 8493: 101 rows of 84 entity components, and the events
+    assert rows > 8000  # 101 rows of over 80 entity components, and the events
     # the true b in the live view switched at the fault, as in the replay
-    steps, b = read_component(tmp_path / "live.rrd", "/estimate/b/ship1", "Scalars:scalars")
-    assert np.array_equal(b[steps < 1000, 3:], np.tile(sc.b(), ((steps < 1000).sum(), 1)))
-    assert np.allclose(b[steps >= 1000, 3:], [0.0, -2.0, 0.0], rtol=0, atol=1e-12)
+    for j, a in enumerate("xyN"):
+        steps, b = read_component(tmp_path / "live.rrd", f"/disturbance/{a}/true", "Scalars:scalars")
+        assert np.all(b[steps < 1000, 0] == sc.b()[j])
+        assert np.allclose(b[steps >= 1000, 0], [0.0, -2.0, 0.0][j], rtol=0, atol=1e-12)
+
+
+def test_live_view_of_a_killed_ship_breaks_and_shows_zero_thrust(tmp_path):
+    """A real distributed run with ship 3 killed at 5 s and restarted at 9 s, its recorded messages
+    fed to a live view in the recorder's order (the launcher feeds the view the same bytes as they
+    arrive): the view breaks ship 3's guidance series at the first drawn step it lost, shows it zero
+    thrust while lost, and every other row is the replay's."""
+    import rerun as rr
+    from mcap.reader import make_reader
+
+    from logging_tools.replay import APP_ID, blueprint, replay
+    from logging_tools.rrd_read import clear_steps
+
+    f = paper_scenario(tmp_path, 12.0, KILL, name="killed")
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", timeout=300)
+    d = run_dir(tmp_path / "runs")
+    data = read_run(d / "run.mcap")
+    sc, run = data.scenario, data.metadata["fleetsim"]["run"]
+    every = _every(sc)
+    rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
+    rec.save(str(tmp_path / "live.rrd"), default_blueprint=blueprint(sc.timing.duration))
+    live = LiveView(rec, sc, run)
+    with open(d / "run.mcap", "rb") as fh:
+        for _, ch, msg in make_reader(fh).iter_messages():
+            key = ch.topic if ch.topic.startswith("fleet/") else f"fleet/{run}/{ch.topic}"
+            live.on_sample(key, msg.data)
+    live.close()
+    replay(d / "run.mcap", tmp_path / "run.rrd", quiet=True)
+    _live_rows_are_the_replays(tmp_path / "live.rrd", tmp_path / "run.rrd", every)
+    (lost,) = [e.step for e in data.events if e.kind == "member_lost"]
+    (back,) = [e.step for e in data.events if e.kind == "member_rejoined"]
+    first_missing = (lost + every - 1) // every * every  # the first drawn step without guidance
+    for p in GUIDANCE_SERIES:
+        assert clear_steps(tmp_path / "live.rrd", f"{p}/ship3").tolist() == [first_missing], p
+        assert len(clear_steps(tmp_path / "live.rrd", f"{p}/ship1")) == 0
+    for p in THRUST:
+        steps, tau = read_component(tmp_path / "live.rrd", f"{p}/ship3", "Scalars:scalars")
+        assert np.array_equal(steps, np.arange(0, sc.steps + 1, every))  # a row at every drawn step
+        assert np.all(tau[(steps >= lost) & (steps < back), 0] == 0.0)
