@@ -6,9 +6,11 @@ draws any recorded run. `run_svg(data)` is pure: the SVG text from the run's arr
 
 Left, the map as the paper's Figure 3 draws it (north up, east right, one scale for both): the path,
 each ship's track in its replay colour, its hull every 20 s and at the end, where it started, its
-slot and the virtual leader at the end. Right, each ship's formation error |R(chi_1)^T (p - p_1) - eps_f|
+slot and the virtual leader at the end. Right, each ship's formation error |R(χ₁)ᵀ(p − p₁) − ε_f|
 (from the states and the scenario alone, as the report computes it) against time on a log scale,
-the 0.1 m slot tolerance, and the run's faults and membership events as marks on the time axis.
+the 0.1 m slot tolerance, and the run's faults and membership events as marks on the time axis
+(events at one time share a mark; labels are stacked and kept inside the panel, see
+`place_event_labels`, and none covers another: `text_box` estimates each one's box).
 Long series are thinned to about MAX_POINTS vertices; for the errors each kept vertex is the largest
 of its stretch, so no peak is lost. Each panel's group carries its axes (`data-*` attributes), so
 what is drawn can be read back as numbers (the tests do).
@@ -34,6 +36,59 @@ MAP_BOX = (60.0, 60.0, 460.0, 460.0)  # x, y, width, height of the map panel (px
 ERR_BOX = (610.0, 60.0, 500.0, 420.0)
 EVENT_KINDS = {"fault", "member_lost", "member_rejoined"}
 LEGEND_MAX = 7  # ship names in the legend row
+EVENT_FONT = 11.0  # px, the event labels
+EVENT_ROW = 13.0  # px between stacked event labels
+# A text's box is estimated from its length: CHAR_EM font sizes per character (DejaVu Sans, the usual
+# sans-serif, draws a digit 0.636 wide and most labels narrower on average), ASCENT above the
+# baseline and DESCENT below it.
+CHAR_EM, ASCENT, DESCENT = 0.64, 0.8, 0.25
+Box = tuple[float, float, float, float]  # x0, y0, x1, y1 (px)
+
+
+def text_box(x: float, y: float, size: float, text: str, anchor: str = "start") -> Box:
+    """The estimated box of a text drawn at (x, y) (its baseline) with this font size and anchor."""
+    w = CHAR_EM * size * len(text)
+    x0 = {"start": x, "middle": x - w / 2, "end": x - w}[anchor]
+    return (x0, y - ASCENT * size, x0 + w, y + DESCENT * size)
+
+
+def overlaps(a: Box, b: Box, pad: float = 1.0) -> bool:
+    return a[0] < b[2] + pad and b[0] < a[2] + pad and a[1] < b[3] + pad and b[1] < a[3] + pad
+
+
+def inside(a: Box, box: tuple[float, float, float, float]) -> bool:
+    x, y, w, h = box
+    return a[0] >= x and a[1] >= y and a[2] <= x + w and a[3] <= y + h
+
+
+def place_event_labels(xs: list[float], labels: list[str], box: tuple[float, float, float, float],
+                       taken: list[Box]) -> list[tuple[float, float, str]]:
+    """(x, y, anchor) for each label of a mark at xs (sorted), in the panel `box`: right of its line,
+    or left of it where it would leave the panel, in the top row where it meets no other label and
+    nothing in `taken`; a label that finds no free row in the panel's top half goes in the last."""
+    x0, y0, w, h = box
+    rows = max(1, int((h / 2) // EVENT_ROW))
+    placed: list[Box] = list(taken)
+    out = []
+    for xx, label in zip(xs, labels, strict=True):
+        choice = None
+        for r in range(rows):
+            y = y0 + 14 + r * EVENT_ROW
+            for anchor, x in (("start", xx + 3), ("end", xx - 3)):
+                b = text_box(x, y, EVENT_FONT, label, anchor)
+                if inside(b, box) and not any(overlaps(b, p) for p in placed):
+                    choice = (x, y, anchor, b)
+                    break
+            if choice:
+                break
+        if choice is None:  # no room: the last row, on the side that stays in the panel
+            y = y0 + 14 + (rows - 1) * EVENT_ROW
+            anchor = "start" if text_box(xx + 3, y, EVENT_FONT, label)[2] <= x0 + w else "end"
+            x = xx + 3 if anchor == "start" else xx - 3
+            choice = (x, y, anchor, text_box(x, y, EVENT_FONT, label, anchor))
+        placed.append(choice[3])
+        out.append(choice[:3])
+    return out
 
 
 def _text(value: object) -> str:
@@ -175,21 +230,35 @@ def run_svg(data: RunData) -> str:
                    f'stroke="{_rgb(shade(col, 0.55))}" stroke-width="1.5"/>')
     lead = axes.px(j_end.x, j_end.y)
     out.append(f'<circle id="leader" cx="{lead[0]:.2f}" cy="{lead[1]:.2f}" r="3" fill="black"/>')
-    right = lead[0] > mx + mw / 2  # label on the side with room
-    out.append(f'<text x="{lead[0] + (-6 if right else 6):.2f}" y="{lead[1] + 16:.2f}" '
-               f'text-anchor="{"end" if right else "start"}" clip-path="url(#map-clip)">virtual leader</text>')
     quarter = mw / axes.scale / 4  # a scale bar of a round length, at most a quarter of the map
     bar = max(m * 10.0 ** math.floor(math.log10(quarter / m)) for m in (1.0, 2.0, 5.0))
     out.append(f'<line x1="{mx + 10}" y1="{my + mh - 12}" x2="{mx + 10 + bar * axes.scale:.2f}" '
                f'y2="{my + mh - 12}" stroke="black" stroke-width="2"/>')
-    out.append(f'<text x="{mx + 10}" y="{my + mh - 18}">{bar:g} m</text>')
+    bar_label = f"{bar:g} m"
+    out.append(f'<text x="{mx + 10}" y="{my + mh - 18}">{bar_label}</text>')
+    # the leader's label where it covers no slot, start, hull at the end or the scale bar's label
+    marks: list[Box] = [text_box(mx + 10, my + mh - 18, 12, bar_label)]
+    for sid in ids:
+        for c, r in ((axes.px(*slots[sid]), 5.0), (axes.px(*data.ships[sid].eta[-1, :2]), 4.0),
+                     (axes.px(*data.ships[sid].eta[0, :2]), 3.0)):
+            marks.append((c[0] - r - 1, c[1] - r - 1, c[0] + r + 1, c[1] + r + 1))
+    label = "virtual leader"
+    spots = [(dx, dy, a) for dy in (16, -9, 28, -21, 40, -33) for dx, a in ((6, "start"), (-6, "end"))]
+    spot = spots[0]
+    for dx, dy, a in spots:
+        b = text_box(lead[0] + dx, lead[1] + dy, 12, label, a)
+        if inside(b, MAP_BOX) and not any(overlaps(b, m) for m in marks):
+            spot = (dx, dy, a)
+            break
+    out.append(f'<text id="leader-label" x="{lead[0] + spot[0]:.2f}" y="{lead[1] + spot[1]:.2f}" '
+               f'text-anchor="{spot[2]}" clip-path="url(#map-clip)">{label}</text>')
     out.append('</g>')
     # -- the formation errors --------------------------------------------------------------------
     ex, ey, ew, eh = ERR_BOX
     out.append(f'<g id="errors" {lax.attrs()}>')
     out.append(f'<rect x="{ex}" y="{ey}" width="{ew}" height="{eh}" fill="none" stroke="#999"/>')
     out.append(f'<text x="{ex + ew / 2}" y="{ey - 8}" text-anchor="middle">formation error '
-               '|R(chi_1)^T (p - p_1) - eps_f| [m], log scale</text>')
+               '|R(χ₁)ᵀ(p − p₁) − ε_f| [m], log scale</text>')
     for d in range(lax.dec_lo, lax.dec_hi + 1):
         yy = lax.px(np.array([0.0]), np.array([10.0 ** d]))[0, 1]
         out.append(f'<line x1="{ex}" y1="{yy:.2f}" x2="{ex + ew}" y2="{yy:.2f}" stroke="#eee"/>')
@@ -200,17 +269,25 @@ def run_svg(data: RunData) -> str:
         out.append(f'<text x="{xx:.2f}" y="{ey + eh + 16}" text-anchor="middle">{tt:g}</text>')
     out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 34}" text-anchor="middle">time [s]</text>')
     tol = lax.px(np.array([0.0]), np.array([SLOT_TOLERANCE]))[0, 1]
+    tol_label = f"{SLOT_TOLERANCE:g} m: in its slot"
     out.append(f'<line id="tolerance" x1="{ex}" y1="{tol:.2f}" x2="{ex + ew}" y2="{tol:.2f}" stroke="#555" '
                f'stroke-dasharray="4 3"/><text x="{ex + ew - 4}" y="{tol - 4:.2f}" text-anchor="end">'
-               f'{SLOT_TOLERANCE:g} m: in its slot</text>')
-    marks = [e for e in data.events if e.kind in EVENT_KINDS][:40]
-    for ev in marks:
-        xx = lax.px(np.array([ev.t]), np.array([1.0]))[0, 0]
-        col = _rgb(colour(sc.ship_ids.index(ev.ship))) if ev.ship in sc.ship_ids else "#555"
-        label = _text(_event_label(ev))
-        out.append(f'<g class="event" data-t="{ev.t!r}"><line x1="{xx:.2f}" y1="{ey}" x2="{xx:.2f}" '
-                   f'y2="{ey + eh}" stroke="{col}" stroke-dasharray="2 3"/><text x="{xx + 3:.2f}" y="{ey + 14}" '
-                   f'fill="{col}" font-size="11">{label}</text></g>')
+               f'{tol_label}</text>')
+    # the marks: events at one time share a line and a label ("kill 3, lost 3"), the labels stacked
+    groups: dict[float, list[Event]] = {}
+    for ev in [e for e in data.events if e.kind in EVENT_KINDS][:40]:
+        groups.setdefault(ev.t, []).append(ev)
+    times = sorted(groups)
+    xs = [float(lax.px(np.array([t]), np.array([1.0]))[0, 0]) for t in times]
+    labels = [", ".join(dict.fromkeys(_event_label(e) for e in groups[t])) for t in times]
+    spots = place_event_labels(xs, labels, ERR_BOX, [text_box(ex + ew - 4, tol - 4, 12, tol_label, "end")])
+    for t, xx, label, (lx, ly, anchor) in zip(times, xs, labels, spots, strict=True):
+        ships = {e.ship for e in groups[t]}
+        (only,) = ships if len(ships) == 1 else (None,)
+        col = _rgb(colour(sc.ship_ids.index(only))) if only in sc.ship_ids else "#555"
+        out.append(f'<g class="event" data-t="{t!r}"><line x1="{xx:.2f}" y1="{ey}" x2="{xx:.2f}" '
+                   f'y2="{ey + eh}" stroke="{col}" stroke-dasharray="2 3"/><text x="{lx:.2f}" y="{ly:.2f}" '
+                   f'text-anchor="{anchor}" fill="{col}" font-size="{EVENT_FONT:g}">{_text(label)}</text></g>')
     for sid in ids:
         s, err = data.ships[sid], errs[sid]
         col = colour(sc.ship_ids.index(sid))

@@ -164,3 +164,99 @@ def test_a_picture_that_cannot_be_written_does_not_fail_the_run(case_study_figur
     _, _, data, _ = case_study_figure
     line = figure_line(data, tmp_path / "no such dir" / "run.svg")
     assert line.startswith("no picture: FileNotFoundError")
+
+
+# -- labels: read back as boxes, none over another, none off its panel ----------------------------
+
+TEXT_EM = 0.64  # width per character, in font sizes: at least DejaVu Sans's (checked below where it is installed)
+
+
+def _text_boxes(root: ET.Element) -> list[tuple[str, tuple[float, float, float, float]]]:
+    """(text, box) of every <text>, the box estimated from its position, font size, anchor and length
+    (ascent 0.8, descent 0.25 font sizes about the baseline)."""
+    out = []
+    size0 = float(root.get("font-size", "12"))
+
+    def walk(el: ET.Element, size: float) -> None:
+        size = float(el.get("font-size", size))
+        if el.tag == f"{SVG}text":
+            text = "".join(el.itertext())
+            x, y = float(el.get("x")), float(el.get("y"))
+            w = TEXT_EM * size * len(text)
+            x0 = {"start": x, "middle": x - w / 2, "end": x - w}[el.get("text-anchor", "start")]
+            out.append((text, (x0, y - 0.8 * size, x0 + w, y + 0.25 * size)))
+        for ch in el:
+            walk(ch, size)
+
+    walk(root, size0)
+    return out
+
+
+def _assert_labels_readable(root: ET.Element) -> None:
+    boxes = _text_boxes(root)
+    W, H = float(root.get("width")), float(root.get("height"))
+    for i, (ta, a) in enumerate(boxes):
+        assert 0 <= a[0] and a[2] <= W and 0 <= a[1] and a[3] <= H, (ta, a)
+        for tb, b in boxes[i + 1:]:
+            assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]), (ta, a, tb, b)
+    ids = _by_id(root)
+    err = {k: float(ids["errors"].get(f"data-{k}")) for k in ("x", "y", "w", "h")}
+    for g in root.iter(f"{SVG}g"):
+        if g.get("class") == "event":  # every mark's label inside the error panel
+            ((t, (x0, y0, x1, y1)),) = _text_boxes(g)
+            assert err["x"] <= x0 and x1 <= err["x"] + err["w"] and err["y"] <= y0 and y1 <= err["y"] + err["h"], t
+    x, y, w, h = MAP_BOX
+    ((_, (x0, y0, x1, y1)),) = _text_boxes(ids["leader-label"])
+    assert x <= x0 and x1 <= x + w and y <= y0 and y1 <= y + h
+    for key in [k for k in ids if k.startswith("slot-")]:  # the leader's label covers no slot circle
+        cx, cy, r = (float(ids[key].get(a)) for a in ("cx", "cy", "r"))
+        assert not (x0 < cx + r and cx - r < x1 and y0 < cy + r and cy - r < y1), key
+
+
+def test_the_text_width_estimate_bounds_the_real_font():
+    """The tests' box estimate is no narrower than DejaVu Sans (what rsvg and browsers here draw
+    sans-serif with) for the labels the picture writes."""
+    from pathlib import Path
+
+    font = Path("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf")
+    if not font.exists():
+        pytest.skip("DejaVu Sans not installed")
+    from PIL import ImageFont
+
+    f = ImageFont.truetype(str(font), 110)
+    for text in ("kill 3, lost 3", "restart 3, rejoined 3", "virtual leader", "0.1 m: in its slot",
+                 "thrust_limit 3, disturbance", "ship 10", "1e-6", "200", "freeze 2, lost 2"):
+        assert f.getlength(text) <= TEXT_EM * 110 * len(text), text
+
+
+def test_crowded_marks_stack_and_stay_in_the_panel(tmp_path):
+    """Faults close together and one at the very end (in-process: thrust limits and disturbances):
+    every label is inside the error panel and none covers another or any other text."""
+    faults = "".join(f'[[faults]]\nkind = "thrust_limit"\nship = {s}\nt = {t}\nlimit = [5.0, 5.0, 5.0]\n\n'
+                     for s, t in ((1, 10.0), (2, 10.5), (3, 11.0), (1, 39.9)))
+    faults += '[[faults]]\nkind = "disturbance"\nt = 10.2\nmagnitude = 0.5\nfrom_deg = 90.0\n'
+    f = paper_scenario(tmp_path, 40.0, faults, name="crowded")
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
+    root = ET.parse(run_dir(tmp_path / "runs") / "run.svg").getroot()
+    marks = [(float(g.get("data-t")), "".join(g.itertext())) for g in root.iter(f"{SVG}g") if g.get("class") == "event"]
+    assert [m[1] for m in marks] == ["thrust_limit 1", "disturbance", "thrust_limit 2", "thrust_limit 3",
+                                     "thrust_limit 1"]
+    assert [m[0] for m in marks] == pytest.approx([10.0, 10.2, 10.5, 11.0, 39.9], abs=1e-9)  # the plant's t
+    _assert_labels_readable(root)
+
+
+@pytest.mark.timeout(400)
+def test_a_kill_and_restart_are_labelled_readably(tmp_path):
+    """The issue's picture: a kill and the loss it causes at one time, a restart and the rejoin at
+    another, the restart near the end of the run (its label must turn left to stay on the plot)."""
+    faults = ('[[faults]]\nkind = "kill"\nship = 3\nt = 4.0\n\n'
+              '[[faults]]\nkind = "restart"\nship = 3\nt = 11.0\n')
+    f = paper_scenario(tmp_path, 12.0, faults, name="killfig")
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", timeout=300)
+    root = ET.parse(run_dir(tmp_path / "runs") / "run.svg").getroot()
+    marks = [(float(g.get("data-t")), "".join(g.itertext())) for g in root.iter(f"{SVG}g") if g.get("class") == "event"]
+    assert [m[1] for m in marks] == ["kill 3, lost 3", "restart 3, rejoined 3"]
+    assert [m[0] for m in marks] == pytest.approx([4.0, 11.0], abs=1e-9)
+    _assert_labels_readable(root)
+    restart = [g for g in root.iter(f"{SVG}g") if g.get("class") == "event"][1]
+    assert restart.find(f"{SVG}text").get("text-anchor") == "end"  # turned left at the right edge
