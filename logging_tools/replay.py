@@ -259,12 +259,13 @@ def log_true_b_style(rec: RecordingStream, rr: ModuleType) -> None:
 
 def log_event_styles(rec: RecordingStream, rr: ModuleType) -> None:
     """One marker style per kind of event on the error plots, named for what it marks."""
-    marks = {"fault": ((255, 160, 0), "Diamond"), "member_lost": ((255, 80, 80), "Cross"),
-             "member_rejoined": ((60, 200, 120), "Plus"), "stale": ((200, 200, 60), "Circle"),
-             "bad_message": ((200, 120, 255), "Asterisk")}
+    # hues away from the first ships' red, blue and green, and each its own marker shape
+    marks = {"fault": ((240, 190, 0), "Diamond"), "member_lost": ((230, 40, 230), "Cross"),
+             "member_rejoined": ((0, 200, 200), "Plus"), "stale": ((150, 150, 150), "Circle"),
+             "bad_message": ((180, 120, 255), "Asterisk")}
     for kind, (col, marker) in marks.items():
         for ent in EVENT_ENTITIES:
-            rec.log(f"{ent}/{kind}", rr.SeriesPoints(colors=[col], markers=[marker], marker_sizes=[7.0],
+            rec.log(f"{ent}/{kind}", rr.SeriesPoints(colors=[col], markers=[marker], marker_sizes=[8.0],
                                                      names=[EVENTS_MARKED[kind]]), static=True)
 
 
@@ -281,14 +282,15 @@ def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], s
 
 
 def leader_layer(path: FleetPath, steps: np.ndarray, t: np.ndarray, w1: np.ndarray) -> Layer:
-    """The virtual leader p_p(varpi_1) at the given steps (w1 = varpi_1 there): a ring drawn under
-    the ships, larger than their position dots, so the ship on it stays visible inside it (no label:
+    """The virtual leader p_p(varpi_1) at the given steps (w1 = varpi_1 there): a disc over the
+    lines (Rerun draws lines at 20, points at 30) and under the ships' position dots (40), larger
+    than those, so it shows as a ring round the ship on it (no label:
     it would cover that ship's; the map's title names it)."""
     jl = path.jet(np.asarray(w1, dtype=float))
     n = len(steps)
     return Layer("/map/leader", "Points2D", steps, t,
-                 {"positions": to_map(jl.x, jl.y), "radii": np.full(n, -7.0, np.float32),
-                  "colors": _tile(LEADER_COLOUR, n), "draw_order": np.full(n, 5.0, np.float32)})
+                 {"positions": to_map(jl.x, jl.y), "radii": np.full(n, -8.0, np.float32),
+                  "colors": _tile(LEADER_COLOUR, n), "draw_order": np.full(n, 35.0, np.float32)})
 
 
 def formation_layers(sc: Scenario, sid: int, steps: np.ndarray, t: np.ndarray, eta: np.ndarray,
