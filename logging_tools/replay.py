@@ -623,7 +623,10 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     lsteps = np.arange(0, last + 1, every)
     send_layers(rec, rr, [leader_layer(path, lsteps, lsteps * dt, leader[lsteps])], sent)
     log_true_b_style(rec, rr)
-    tsteps = np.arange(0, last + 1)
+    # the true b is a step function: drawn at the map's rate and on both sides of every change
+    ch = np.array([k for k, _ in disturbance_changes(sc, data.events)], dtype=np.int64)
+    tsteps = np.unique(np.r_[lsteps, ch - 1, ch, last])
+    tsteps = tsteps[(tsteps >= 0) & (tsteps <= last)]
     send_layers(rec, rr, true_b_layers(tsteps, tsteps * dt, true_disturbance(sc, data.events, tsteps)), sent)
     errors: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for i, sid in enumerate(sc.ship_ids):

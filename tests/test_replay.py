@@ -74,9 +74,9 @@ def test_rrd_has_every_view_and_the_values_of_the_mcap(short_run):
             steps, tau = read_component(d / "run.rrd", f"/thrust/{'XYN'[j]}/{n}", "Scalars:scalars")
             assert np.array_equal(steps, s.cmd_step) and np.array_equal(tau[:, 0], s.tau[:, j])
         assert len(clear_steps(d / "run.rrd", f"/errors/z_psi/{n}")) == 0  # nothing was lost: no break
-    for j, a in enumerate("xyN"):  # the true b once per axis, at every step
+    for j, a in enumerate("xyN"):  # the true b once per axis, from the first step to the last
         steps, b = read_component(d / "run.rrd", f"/disturbance/{a}/true", "Scalars:scalars")
-        assert np.array_equal(steps, np.arange(4001)) and np.all(b[:, 0] == sc.b()[j])
+        assert steps[0] == 0 and steps[-1] == 4000 and np.all(b[:, 0] == sc.b()[j])
 
 
 def test_formation_error_series_agrees_with_the_run_summary(short_run):
@@ -156,8 +156,9 @@ def test_clf_follows_a_disturbance_change(tmp_path):
         assert np.array_equal(true_disturbance(sc, [], gd["step"]), b)  # from the scenario alone, too
         steps, bb = read_component(d / "run.rrd", f"/disturbance/y/ship{sid}", "Scalars:scalars")
         assert np.array_equal(steps, gd["step"]) and np.array_equal(bb[:, 0], gd["b_hat"][:, 1])
-    for j, a in enumerate("xyN"):
+    for j, a in enumerate("xyN"):  # a step at the fault: rows on both sides of it, so no ramp is drawn
         steps, bt = read_component(d / "run.rrd", f"/disturbance/{a}/true", "Scalars:scalars")
+        assert {ev.step - 1, ev.step} <= set(steps.tolist()) and steps[0] == 0 and steps[-1] == 2000
         assert np.array_equal(bt[:, 0], np.where(steps >= ev.step, ev.detail["b"][j], sc.b()[j]))
         _, logv = read_component(d / "run.rrd", f"/errors/log10_V/ship{sid}", "Scalars:scalars")
         V = _clf_numpy(sc, gd, b)
