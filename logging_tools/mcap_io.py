@@ -330,7 +330,10 @@ BIG_FILE = 50_000_000  # bytes: reading a file this large takes seconds, so say 
 
 
 def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData:
-    size = path.stat().st_size if path.exists() else 0
+    try:
+        size = path.stat().st_size
+    except OSError:
+        size = 0  # read_file says why it cannot be read
     if not quiet and size >= BIG_FILE:
         print(f"reading {path} ({size / 1e6:.0f} MB)...", file=sys.stderr, flush=True)
     reading = read_file(path)

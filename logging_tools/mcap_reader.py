@@ -336,7 +336,8 @@ def _indexed(data: bytes, s: _Summary) -> Reading:
                 damage.append(Damage(pos, c.chunk_length, "chunk", str(exc) or type(exc).__name__,
                                      _indexed_messages(buf, c, s.start)))
             pos = end
-            if c.message_index_length and end + c.message_index_length <= marks[bisect_right(marks, pos)]:
+            if c.message_index_length and pos < s.start and \
+                    end + c.message_index_length <= marks[bisect_right(marks, pos)]:
                 pos = end + c.message_index_length  # the chunk's message index records: not needed here
             continue
         nxt = marks[bisect_right(marks, pos)]  # the next record the summary locates (the summary last)

@@ -51,11 +51,13 @@ def same_kind(*magics: bytes) -> Replace:
 
     def check(path: Path) -> bool:
         try:
+            if not path.is_file():
+                return False
             with open(path, "rb") as f:
                 head = f.read(max(map(len, magics)))
         except OSError:
             return False
-        return path.is_file() and any(head.startswith(m) for m in magics)
+        return any(head.startswith(m) for m in magics)
 
     return check
 
@@ -67,10 +69,13 @@ def atomic_path(path: str | Path, replace: Replace = never) -> Iterator[Path]:
     directory is not writable, or if the writing or the renaming fails (the temporary file is then
     removed, and nothing is left under `path`)."""
     path = Path(path)
-    if path.is_dir():
-        raise OutputError(f"{path}: is a directory; give a file name")
-    if path.exists() and not replace(path):
-        raise OutputError(f"{path}: already exists; not overwritten (remove it or give another name)")
+    try:
+        if path.is_dir():
+            raise OutputError(f"{path}: is a directory; give a file name")
+        if path.exists() and not replace(path):
+            raise OutputError(f"{path}: already exists; not overwritten (remove it or give another name)")
+    except OSError as exc:  # a directory on the way that may not be searched
+        raise OutputError(f"{path}: cannot write there: {cause(exc)}") from None
     try:
         fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     except OSError as exc:

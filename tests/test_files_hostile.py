@@ -212,6 +212,8 @@ def shared_dir():
     d = Path(tempfile.mkdtemp(prefix="fleetsim-hostile-"))
     d.chmod(0o755)
     yield d
+    for child in d.iterdir():
+        child.chmod(0o700)
     shutil.rmtree(d, ignore_errors=True)
 
 
@@ -223,14 +225,18 @@ def test_unreadable_inputs_are_one_line_and_bad_input(recorded, shared_dir):
     text.write_text("not a run\n")
     shutil.copy(path, denied)
     denied.chmod(0)
+    hidden = shared_dir / "hidden"  # a directory that may not be searched
+    hidden.mkdir()
+    shutil.copy(path, hidden / "run.mcap")
+    hidden.chmod(0)
     cases = {str(shared_dir): "Is a directory", str(text): "not an MCAP file", str(empty): "empty file",
-             str(denied): "Permission denied"}
+             str(denied): "Permission denied", str(hidden / "run.mcap"): "Permission denied"}
     for command in ("report", "figure", "replay", "recover"):
         for arg, why in cases.items():
             extra = ["-o", str(shared_dir / "out.mcap")] if command == "recover" else []
             p = _fleet(command, arg, *extra, unprivileged=True)
             _one_line_error(p, exitcodes.BAD_INPUT, why, arg)
-    assert sorted(os.listdir(shared_dir)) == ["denied.mcap", "empty.mcap", "text.mcap"]  # nothing written
+    assert sorted(os.listdir(shared_dir)) == ["denied.mcap", "empty.mcap", "hidden", "text.mcap"]  # nothing written
 
 
 @pytest.mark.timeout(300)
@@ -245,8 +251,12 @@ def test_unwritable_and_taken_outputs_are_one_line_and_output_failed(recorded, s
     taken = shared_dir / "taken.mcap"
     taken.write_bytes(b"an earlier output")
     taken.chmod(0o666)
+    hidden = shared_dir / "hidden"  # a directory that may not be searched
+    hidden.mkdir()
+    hidden.chmod(0)
     for command, out in (("replay", locked / "x.rrd"), ("figure", locked / "x.svg"), ("recover", locked / "x.mcap"),
-                         ("replay", shared_dir / "no" / "such" / "dir.rrd")):
+                         ("replay", shared_dir / "no" / "such" / "dir.rrd"), ("figure", hidden / "x.svg"),
+                         ("recover", hidden / "x.mcap")):
         p = _fleet(command, str(run), "-o", str(out), unprivileged=True)
         _one_line_error(p, exitcodes.OUTPUT_FAILED, str(out), "cannot write")
     # a name already taken: refused, the earlier file untouched (the recorded run among them)
@@ -254,7 +264,9 @@ def test_unwritable_and_taken_outputs_are_one_line_and_output_failed(recorded, s
         p = _fleet(command, str(run), "-o", str(out))
         _one_line_error(p, exitcodes.OUTPUT_FAILED, str(out), "already exists")
     assert taken.read_bytes() == b"an earlier output" and run.read_bytes() == path.read_bytes()
-    assert os.listdir(locked) == [] and sorted(os.listdir(shared_dir)) == ["locked", "run.mcap", "taken.mcap"]
+    hidden.chmod(0o700)
+    assert os.listdir(locked) == os.listdir(hidden) == []
+    assert sorted(os.listdir(shared_dir)) == ["hidden", "locked", "run.mcap", "taken.mcap"]
     # a picture made again replaces the earlier picture
     assert _fleet("figure", str(run), "-o", str(shared_dir / "a.svg")).returncode == 0
     assert _fleet("figure", str(run), "-o", str(shared_dir / "a.svg")).returncode == 0
