@@ -80,6 +80,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         w.close()  # a valid file up to where the run got, whatever stopped it
     from launch.inprocess import fault_free_eta
     from logging_tools.figure import figure_line
+    from logging_tools.outputs import always, write_atomic
     from logging_tools.report import format_report, summarize
 
     # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
@@ -87,7 +88,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     summary = summarize(data, fault_free_eta)
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
-    (rdir / "summary.json").write_text(_summary_json(summary))
+    write_atomic(rdir / "summary.json", _summary_json(summary), replace=always)  # whole or not at all
     print(format_report(summary))
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
     print(figure_line(data, rdir / "run.svg"))
