@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
@@ -60,7 +61,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         return 2
     w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
     try:
-        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet)
+        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, time.time_ns(), ns), progress=not a.quiet)
     except KeyboardInterrupt:
         print(f"interrupted; partial run kept in {rdir}", file=sys.stderr)
         return 130

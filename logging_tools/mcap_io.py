@@ -10,7 +10,8 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Collection
+import time
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from functools import cached_property
 from io import BytesIO
@@ -24,6 +25,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
+from logging_tools import foxglove as fox
 from logging_tools.mcap_reader import MAGIC, RawMessage, bulk
 from logging_tools.mcap_reader import records as read_records
 from logging_tools.mcap_writer import ChunkedWriter
@@ -31,73 +33,37 @@ from logging_tools.mcap_writer import ChunkedWriter
 if TYPE_CHECKING:
     from fleet.scenario import Scenario
 
-FOXGLOVE_POSES = "foxglove.PosesInFrame"
-FOXGLOVE_TOPIC_SUFFIX = "foxglove/ships"
 SCENARIO_ATTACHMENT = "scenario.toml"
 # zstd level 1, not the library's 3: on fleetsim's JSON chunks it is twice as fast and the file is
 # smaller, not larger (measured on 256 KiB chunks of the case study: ratio 3.67 against 3.11; of 100 ships:
 # 3.59 against 3.07, 0.55 against 1.1 us per message)
 ZSTD_LEVEL = 1
-MAX_POSES = 1000  # poses per Foxglove message at most (a stream that repeats a step cannot grow one forever)
+# A message's log time is LOG_TIME_EPOCH_NS plus the run's simulation time when it was written. The epoch
+# is 0 and not the run's start: a lockstep run then has the same log times every time it is run, and
+# a viewer's clock (Foxglove's "seconds" format, `mcap info`) reads simulation seconds directly. The
+# wall time a message was received is its publish time; the run's wall-clock start is in its metadata.
+LOG_TIME_EPOCH_NS = 0
 
 
-def foxglove_poses_schema() -> dict:
-    time = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                              "nsec": {"type": "integer", "minimum": 0}},
-            "required": ["sec", "nsec"]}
-    vec = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}, "required": list("xyz")}
-    quat = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}, "required": list("xyzw")}
-    pose = {"type": "object", "properties": {"position": vec, "orientation": quat},
-            "required": ["position", "orientation"]}
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": FOXGLOVE_POSES,
-            "type": "object",
-            "properties": {"timestamp": time, "frame_id": {"type": "string"},
-                           "poses": {"type": "array", "items": pose}},
-            "required": ["timestamp", "frame_id", "poses"]}
+def topic_of_key(key: str, root: str) -> str | None:
+    """The file's topic for a key of the run: 'fleet/<run>/ship/1/state' -> 'ship/1/state', so one
+    viewer layout serves every run. None for a key outside the run."""
+    prefix = root + "/"
+    return key[len(prefix):] if key.startswith(prefix) and len(key) > len(prefix) else None
 
 
-class _Time(msgspec.Struct):
-    sec: int
-    nsec: int
+def key_of_topic(topic: str, root: str) -> str:
+    """The key a file's topic was recorded from. Files written before topics were relative hold the
+    key itself ('fleet/<run>/...'); the derived Foxglove channels keep their topic."""
+    if topic.startswith("fleet/") or topic.startswith(fox.TOPIC_PREFIX):
+        return topic
+    return f"{root}/{topic}"
 
 
-class _Vec(msgspec.Struct):
-    x: float
-    y: float
-    z: float
+class _SimTime(msgspec.Struct):
+    """The simulation time a fleet message carries (other fields are skipped while decoding)."""
 
-
-class _Quat(msgspec.Struct):
-    x: float
-    y: float
-    z: float
-    w: float
-
-
-class _Pose(msgspec.Struct):
-    position: _Vec
-    orientation: _Quat
-
-
-class _PosesInFrame(msgspec.Struct):
-    timestamp: _Time
-    frame_id: str
-    poses: list[_Pose]
-
-
-def foxglove_pose(eta: tuple[float, float, float]) -> _Pose:
-    """A ship's pose for Foxglove's 3D panel. Foxglove frames are ENU-like (x, y, z up); NED x north,
-    y east, psi clockwise maps to x = east, y = north, yaw = pi/2 - psi."""
-    half = 0.5 * (math.pi / 2 - eta[2])
-    return _Pose(_Vec(eta[1], eta[0], 0.0), _Quat(0.0, 0.0, math.sin(half), math.cos(half)))
-
-
-def foxglove_poses_message(t: float, poses: list[_Pose]) -> bytes:
-    ns = int(round(t * 1e9))
-    return _fox_encoder.encode(_PosesInFrame(_Time(ns // 1_000_000_000, ns % 1_000_000_000), "ned_enu", poses))
-
-
-_fox_encoder = msgspec.json.Encoder()
+    t: float | None = None
 
 
 class _StatePose(msgspec.Struct):
@@ -108,32 +74,61 @@ class _StatePose(msgspec.Struct):
     eta: tuple[float, float, float]
 
 
+_time_decoder = msgspec.json.Decoder(_SimTime)
 _pose_decoder = msgspec.json.Decoder(_StatePose)
+T_SLACK_S = 1.0  # a message's t may move the log clock up to this past the scenario's duration
+
+
+def scene_of(sc: Scenario) -> Callable[[int], bytes]:
+    """The run's foxglove.SceneUpdate at a simulation time: the path the leader covers (with room behind
+    the slots' along-track offsets) and each ship's hull."""
+    from fleet.metrics import leader_track
+    from logging_tools.replay import HULL, colour
+
+    w1 = leader_track(sc, sc.steps + 1)
+    back = 10.0 + max(abs(s.slot[0]) for s in sc.ships)
+    jp = sc.build_path().jet(np.linspace(float(w1.min()) - back, float(w1.max()) + 5.0, 1000))
+    path = np.column_stack([jp.x, jp.y])
+    colours = [colour(i) for i in range(len(sc.ship_ids))]
+    return lambda t_ns: fox.scene_message(t_ns, path, HULL, sc.ship_ids, colours)
 
 
 class RunWriter:
-    """Writes a run's traffic to MCAP with zstd chunks; log/publish times are given by the caller."""
+    """Writes a run's traffic to MCAP with zstd chunks. Topics are the keys relative to the run's root
+    (the run name is in the metadata); log time is simulation time (see LOG_TIME_EPOCH_NS), publish
+    time the wall time the caller gives."""
 
     def __init__(self, path: str | Path, scenario_text: str, metadata: dict[str, str],
-                 chunk_size: int = 262144, foxglove_every: int = 10):
+                 chunk_size: int = 262144, foxglove_every: int = 10,
+                 scene: Callable[[int], bytes] | None = None):
         self.path = Path(path)
+        self.root = m.Keys(str(metadata["run"])).root
+        duration = float(metadata.get("duration", "inf"))
+        self._t_max_ns = int((duration + T_SLACK_S) * 1e9) if math.isfinite(duration) else 2 ** 62
         self._f: IO[bytes] = open(self.path, "wb")
         self._w = ChunkedWriter(self._f, chunk_size=chunk_size, zstd_level=ZSTD_LEVEL)
         self._w.start(profile="", library=f"fleetsim {metadata.get('fleetsim', '')}")
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._channels: dict[str, int] = {}  # key (or Foxglove topic) -> channel id
         self._seq: dict[int, int] = {}
-        self._state_channels: set[int] = set()
-        self.foxglove_every = foxglove_every  # a Foxglove poses message every this many steps (0: none)
-        self._poses: list = []  # [step, t, poses, log time, publish time, topic] of the step being collected
+        self._state_ship: dict[int, int] = {}  # state channel -> its ship (for the Foxglove poses)
+        self.foxglove_every = foxglove_every  # Foxglove poses every this many steps (0: none)
+        self._scene = scene
+        self._next_scene_ns = 0
+        self._clock_ns = 0  # the newest simulation time seen; log times never go back
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
-        self._w.add_metadata("fleetsim", {k: str(v) for k, v in metadata.items()})
+        meta = {k: str(v) for k, v in metadata.items()}
+        meta.update({"topics": f"relative to {self.root}/", "log_time": "simulation time in ns since "
+                     "log_time_epoch_ns", "log_time_epoch_ns": str(LOG_TIME_EPOCH_NS),
+                     "publish_time": "wall time in Unix ns when the message was received (recorder) or made "
+                     "(in-process engine)", "started_wall_ns": str(time.time_ns())})
+        self._w.add_metadata("fleetsim", meta)
         self.closed = False
 
     def _schema(self, kind: str) -> int:
         if kind not in self._schemas:
-            if kind == FOXGLOVE_POSES:
-                sch, name = foxglove_poses_schema(), FOXGLOVE_POSES
+            if kind.startswith("foxglove."):
+                sch, name = fox.schema(kind), kind
             else:
                 sch, name = m.json_schema(kind), f"fleetsim.{m.MESSAGE_TYPES[kind].__name__}"
             self._schemas[kind] = self._w.register_schema(name, "jsonschema", json.dumps(sch).encode())
@@ -141,82 +136,86 @@ class RunWriter:
 
     @classmethod
     def for_scenario(cls, path: str | Path, sc: Scenario, scenario_text: str, metadata: dict[str, str]) -> RunWriter:
-        """A writer with the scenario's recording options (chunk size, Foxglove pose rate)."""
+        """A writer with the scenario's recording options (chunk size, Foxglove pose rate) and its scene."""
         r = sc.recording
         every = 0 if r.foxglove_hz <= 0 else max(1, int(round(1.0 / (r.foxglove_hz * sc.timing.dt))))
-        return cls(path, scenario_text, metadata, r.chunk_size, every)
+        return cls(path, scenario_text, metadata, r.chunk_size, every, scene_of(sc) if every else None)
 
-    def _channel(self, key: str, kind: str) -> int:
-        ch = self._channels.get(key)
+    def _channel(self, name: str, topic: str, kind: str) -> int:
+        ch = self._channels.get(name)
         if ch is None:
-            ch = self._w.register_channel(key, "json", self._schema(kind))
-            self._channels[key] = ch
+            ch = self._w.register_channel(topic, "json", self._schema(kind))
+            self._channels[name] = ch
             self._seq[ch] = 0
         return ch
 
-    def write(self, key: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> bool:
-        """Write one sample as received. Returns False (and writes nothing) for a key of no known kind."""
-        ch = self._channels.get(key)
-        if ch is None:
-            kind = m.kind_of_key(key)
-            if kind is None:
-                return False
-            ch = self._channel(key, kind)
-            if kind == "state" and self.foxglove_every > 0:
-                self._state_channels.add(ch)
+    def _add(self, ch: int, data: bytes, log_ns: int, publish_ns: int) -> None:
         seq = self._seq[ch]
         self._seq[ch] = seq + 1
-        pub = log_time_ns if publish_time_ns is None else publish_time_ns
-        self._w.add_message(ch, log_time=log_time_ns, data=data, publish_time=pub, sequence=seq)
-        if ch in self._state_channels:
-            self._foxglove(key, data, log_time_ns, pub)
+        self._w.add_message(ch, log_time=log_ns, data=data, publish_time=publish_ns, sequence=seq)
+
+    def write(self, key: str, data: bytes, publish_time_ns: int, sim_time_ns: int | None = None) -> bool:
+        """Write one sample as received, at the newest simulation time seen: `sim_time_ns` if given,
+        else the message's own `t` (a message without one, or older than what was seen, is logged at
+        the newest). Returns False (and writes nothing) for a key of no known kind or outside the run."""
+        ch = self._channels.get(key)
+        if ch is None:
+            kind, topic = m.kind_of_key(key), topic_of_key(key, self.root)
+            if kind is None or topic is None:
+                return False
+            ch = self._channel(key, topic, kind)
+            ship = m.ship_of_key(key)
+            if kind == "state" and ship is not None:
+                self._state_ship[ch] = ship
+        st = None
+        if ch in self._state_ship:
+            try:
+                st = _pose_decoder.decode(data)
+                t: float | None = st.t
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                t = None
+        elif sim_time_ns is None:
+            try:
+                t = _time_decoder.decode(data).t
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                t = None
+        if sim_time_ns is None and t is not None and 0.0 <= t < 1e10:  # not NaN, not absurd
+            sim_time_ns = int(round(t * 1e9))
+        if sim_time_ns is not None and self._clock_ns < sim_time_ns <= self._t_max_ns:
+            self._clock_ns = sim_time_ns
+        log_ns = LOG_TIME_EPOCH_NS + self._clock_ns
+        if self._scene is not None and self._clock_ns >= self._next_scene_ns:
+            self._next_scene_ns = self._clock_ns + int(fox.SCENE_EVERY_S * 1e9)
+            self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(self._clock_ns),
+                      log_ns, publish_time_ns)
+        self._add(ch, data, log_ns, publish_time_ns)
+        if st is not None and self.foxglove_every > 0 and st.step % self.foxglove_every == 0:
+            self._foxglove(self._state_ship[ch], st, log_ns, publish_time_ns)
         return True
+
+    def _foxglove(self, ship: int, st: _StatePose, log_ns: int, publish_ns: int) -> None:
+        """The ship's pose and frame for Foxglove, stamped with the state's own time."""
+        t_ns = int(round(st.t * 1e9)) if 0.0 <= st.t < 1e10 else log_ns - LOG_TIME_EPOCH_NS
+        topic = fox.pose_topic(ship)
+        self._add(self._channel(topic, topic, fox.POSE), fox.pose_message(ship, t_ns, st.eta), log_ns, publish_ns)
+        self._add(self._channel(fox.TF_TOPIC, fox.TF_TOPIC, fox.FRAME_TRANSFORM),
+                  fox.transform_message(ship, t_ns, st.eta), log_ns, publish_ns)
 
     @property
     def topic_counts(self) -> dict[str, int]:
-        """Messages written per topic, the derived Foxglove channel included (what a reader counts)."""
+        """Messages written per key (per topic for the derived Foxglove channels): what `read_run` counts."""
         return {k: self._seq[c] for k, c in self._channels.items()}
 
     @property
     def counts(self) -> dict[str, int]:
-        """Messages written per contract channel (the derived Foxglove channel not included)."""
-        return {k: n for k, n in self.topic_counts.items() if not k.endswith(FOXGLOVE_TOPIC_SUFFIX)}
-
-    def _foxglove(self, key: str, data: bytes, log_time_ns: int, pub: int) -> None:
-        """Collect each step's ship poses into one foxglove.PosesInFrame message for the fleet."""
-        try:
-            st = _pose_decoder.decode(data)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            return
-        if self._poses and (self._poses[0] != st.step or len(self._poses[2]) >= MAX_POSES):
-            self._flush_poses()
-        if st.step % self.foxglove_every:
-            return
-        if not self._poses:
-            root = key.split("/ship/", 1)[0]
-            self._poses = [st.step, st.t, [], log_time_ns, pub, f"{root}/{FOXGLOVE_TOPIC_SUFFIX}"]
-        self._poses[2].append(foxglove_pose(st.eta))
-
-    def _flush_poses(self) -> None:
-        if not self._poses:
-            return
-        _, t, poses, log_ns, pub, fkey = self._poses
-        self._poses = []
-        ch = self._channels.get(fkey)
-        if ch is None:
-            ch = self._w.register_channel(fkey, "json", self._schema(FOXGLOVE_POSES))
-            self._channels[fkey] = ch
-            self._seq[ch] = 0
-        self._seq[ch] += 1
-        self._w.add_message(ch, log_time=log_ns, data=foxglove_poses_message(t, poses), publish_time=pub,
-                            sequence=self._seq[ch])
+        """Messages written per contract key (the derived Foxglove channels not included)."""
+        return {k: n for k, n in self.topic_counts.items() if not k.startswith(fox.TOPIC_PREFIX)}
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
 
     def close(self) -> None:
         if not self.closed:
-            self._flush_poses()
             self.closed = True
             self._w.finish()
             self._f.close()
@@ -311,15 +310,15 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
             scenario_text = rec.data.decode()
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)
-    per_topic: dict[str, list[bytes]] = {}
+    root = run_root(metadata, path)
+    per_topic: dict[str, list[bytes]] = {}  # by key: the file's topic under the run's root
     for cid, payloads in by_channel.items():  # a message whose channel record never came has no topic
         if cid in channels:
-            per_topic.setdefault(channels[cid].topic, []).extend(payloads)
-    fleet_topics = [t for t in per_topic if t.startswith("fleet/") and m.kind_of_key(t)]
+            per_topic.setdefault(key_of_topic(channels[cid].topic, root), []).extend(payloads)
     if not complete and not channels:
         raise RunReadError(f"{path}: cut or damaged before its first channel ({len(records)} records "
                            f"readable); nothing to recover")
-    if not fleet_topics and not any(c.topic.startswith("fleet/") for c in channels.values()):
+    if not any(is_fleet_topic(c.topic) for c in channels.values()):
         raise RunReadError(f"{path}: an MCAP file with no fleet channels (topics: "
                            f"{sorted(c.topic for c in channels.values()) or 'none'})")
     if not scenario_text:
@@ -370,6 +369,16 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                    {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic))
 
 
+def run_root(metadata: dict[str, dict[str, str]], path: Path) -> str:
+    """The root key of a file's run, from its metadata (a file without one: its folder's name)."""
+    return m.Keys(metadata.get("fleetsim", {}).get("run") or path.parent.name).root
+
+
+def is_fleet_topic(topic: str) -> bool:
+    """A topic of the fleet's own channels, relative ('ship/1/state') or, in older files, a whole key."""
+    return m.kind_of_key(topic) is not None and not topic.startswith(fox.TOPIC_PREFIX)
+
+
 def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
     """Guidance messages as one array per field (rows in the messages' order): step, t, and each
     telemetry field as floats."""
@@ -383,16 +392,20 @@ def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
 
 
 def raw_messages(path: str | Path) -> dict[str, list[bytes]]:
-    """topic -> message bytes in file order (for byte-for-byte comparisons)."""
+    """key -> message bytes in file order (for byte-for-byte comparisons); keys as in `read_run`."""
     records, _ = iter_records(Path(path))
     channels: dict[int, str] = {}
-    out: dict[str, list[bytes]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    out: dict[int, list[bytes]] = {}
     for rec in records:
         if isinstance(rec, Channel):
             channels[rec.id] = rec.topic
+        elif isinstance(rec, Metadata):
+            metadata[rec.name] = dict(rec.metadata)
         elif isinstance(rec, RawMessage) and rec.channel_id in channels:
-            out.setdefault(channels[rec.channel_id], []).append(rec.data)
-    return out
+            out.setdefault(rec.channel_id, []).append(rec.data)
+    root = run_root(metadata, Path(path))
+    return {key_of_topic(channels[c], root): v for c, v in out.items()}
 
 
 def recover(broken: str | Path, fixed: str | Path) -> tuple[int, bool]:

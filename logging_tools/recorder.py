@@ -1,6 +1,7 @@
 """The recorder node: every sample under fleet/<run>/** into run.mcap, bytes as received.
 
-Log time is the receive time, publish time the sample's timestamp (HLC, Unix ns). It finishes the
+Log time is simulation time (the newest the recorder has seen, see mcap_io.LOG_TIME_EPOCH_NS), publish
+time the wall time the sample was received (Unix ns), for latency analysis. It finishes the
 file cleanly when the run ends, on SIGINT and on SIGTERM, and counts what it got per channel.
 """
 
@@ -56,12 +57,10 @@ class Recorder:
         recv = time.time_ns()
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
-        ts = sample.timestamp
-        pub = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv
         with self.lock:
             if self.writer.closed:
                 return
-            if not self.writer.write(key, data, recv, pub):
+            if not self.writer.write(key, data, recv):
                 self.ignored += 1
         if key == self.events_key:
             try:

@@ -29,7 +29,7 @@ def paper_run(paper, tmp_path_factory):
     d = tmp_path_factory.mktemp("paper")
     sent: dict[str, list[bytes]] = {}
 
-    w = RunWriter(d / "run.mcap", text, run_metadata(sc, "paper-test", "inprocess", "lockstep"))
+    w = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, "paper-test", "inprocess", "lockstep"))
 
     def sink(key: str, data: bytes, ns: int) -> None:
         sent.setdefault(key, []).append(data)

@@ -169,8 +169,9 @@ EXPECTED_SCHEMA = {kind: f"fleetsim.{t.__name__}" for kind, t in m.MESSAGE_TYPES
 
 
 def _schema_name_for(topic: str) -> str:
-    if topic.endswith("/foxglove/ships"):
-        return "foxglove.PosesInFrame"
+    if topic.startswith("foxglove/"):
+        return {"foxglove/tf": "foxglove.FrameTransform", "foxglove/scene": "foxglove.SceneUpdate"}.get(
+            topic, "foxglove.PoseInFrame")
     kind = m.kind_of_key(topic)
     assert kind is not None, topic
     return EXPECTED_SCHEMA[kind]
@@ -215,7 +216,7 @@ def test_every_message_of_a_faulty_run_validates_against_its_channel_schema(tmp_
             assert not errors, (ch.topic, msg.data, errors[0].message)
             first.setdefault(schema.id, doc)
             per_topic[ch.topic] = per_topic.get(ch.topic, 0) + 1
-            if ch.topic == keys.events:
+            if ch.topic == "events":  # topics are relative to the run
                 kinds.add(doc["kind"])
     # all of them were seen: the file's own statistics count no message we did not validate
     assert sum(per_topic.values()) == summ.statistics.message_count
@@ -223,9 +224,10 @@ def test_every_message_of_a_faulty_run_validates_against_its_channel_schema(tmp_
     # ... and the run had every kind of message this contract is about
     assert {"fault", "fault_due", "fault_applied", "member_lost", "member_rejoined", "stale", "bad_message",
             "run_started", "run_ended"} <= kinds, kinds
-    assert per_topic[keys.stats] > 0 and per_topic[keys.cmd(99)] == 1 and per_topic[f"{keys.root}/foxglove/ships"]
+    assert per_topic["stats"] > 0 and per_topic["ship/99/cmd"] == 1 and per_topic["foxglove/ship/1/pose"]
+    assert per_topic["foxglove/scene"] and per_topic["foxglove/tf"]
     if mode == "realtime":
-        assert per_topic[keys.stats] == 801  # one per step
+        assert per_topic["stats"] == 801  # one per step
     # The schemas have teeth: each rejects its own first message with a required field removed.
     for sid, v in validators.items():
         doc = dict(first[sid])

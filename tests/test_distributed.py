@@ -55,7 +55,8 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
     counts = node_counts(d)
     with open(d / "run.mcap", "rb") as f:
         summ = make_reader(f).get_summary()
-    in_file = {ch.topic: summ.statistics.channel_message_counts.get(cid, 0) for cid, ch in summ.channels.items()}
+    in_file = {f"fleet/{summary(d)['run']}/{ch.topic}": summ.statistics.channel_message_counts.get(cid, 0)
+               for cid, ch in summ.channels.items() if not ch.topic.startswith("foxglove/")}  # topics relative to the run
     published: dict[str, int] = {}
     for node in ("plant", "vessel-1", "vessel-2", "vessel-3"):
         for key, n in counts[node]["published"].items():
@@ -65,7 +66,7 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
         if key.endswith("/events"):
             continue  # the plant's last event is counted after it is sent; launcher events too
         assert in_file[key] == n, key
-    assert counts["recorder"]["received"] == {k: v for k, v in in_file.items() if not k.endswith("foxglove/ships")}
+    assert counts["recorder"]["received"] == in_file
     assert summary(d)["lost_messages"] == {}  # the report's own check, from the log alone
     assert summary(d)["lost_from_vessels"] == {}  # the launcher's, from the vessels' own counts
     assert "messages lost between the vessels and the recorder: none" in lockstep_run[1].stdout

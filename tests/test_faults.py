@@ -258,7 +258,7 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     with open(d / "run.mcap", "rb") as fh:  # a valid file, with the bad messages in it as received
         summ = make_reader(fh).get_summary()
     topics = {ch.topic for ch in summ.channels.values()}
-    assert "fleet/bad/ship/99/cmd" in topics
+    assert "ship/99/cmd" in topics  # topics are relative to the run
     # the last valid commands were held: every ship's states are those of a clean run
     sc, _ = paper
     assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, "bad", 3000), "bad", (1, 2, 3), ("state",))

@@ -28,7 +28,7 @@ DT = 0.01
 
 
 def valid_mcap(path) -> dict[str, int]:
-    """Messages per topic from the file's summary: footer, index and statistics all there."""
+    """Messages per topic (relative to the run) from the file's summary: footer, index and statistics all there."""
     with open(path, "rb") as fh:
         summ = make_reader(fh).get_summary()
     assert summ is not None and summ.statistics is not None
@@ -36,11 +36,12 @@ def valid_mcap(path) -> dict[str, int]:
 
 
 def log_times(path, topic: str) -> dict[int, float]:
-    """Wall time (s) at which the recorder received each step's message on `topic` (state or cmd)."""
+    """Wall time (s) at which the recorder received each step's message on `topic` (state or cmd): the
+    publish time (the log time is simulation time)."""
     out = {}
     with open(path, "rb") as fh:
         for _, _, msg in make_reader(fh).iter_messages(topics=[topic]):
-            out[m.decode(topic.rsplit("/", 1)[1], msg.data).step] = msg.log_time / 1e9
+            out[m.decode(topic.rsplit("/", 1)[1], msg.data).step] = msg.publish_time / 1e9
     return out
 
 
@@ -110,7 +111,7 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     assert sc.timing.mode == "realtime"
     s = summary(d)
     assert s["steps"] == 1000 and s["plant"]["steps"] == 1000 and s["lost_messages"] == {}
-    assert counts["fleet/rtk/clock"] == 1001 and counts["fleet/rtk/stats"] == 1001
+    assert counts["clock"] == 1001 and counts["stats"] == 1001
     assert [st.step for st in data.stats] == list(range(1001))
     ev = data.events
 
@@ -125,7 +126,7 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
 
     # ... and carried out then, in wall time too: the launcher's SIGKILL lands soon after the moment
     # the recorder got state 200 (measured: 2 ms; the restart 4 ms after state 400).
-    wall = log_times(mcap, "fleet/rtk/ship/1/state")
+    wall = log_times(mcap, "ship/1/state")
     period = DT / sc.timing.speed
     assert -period < killed.detail["wall"] - wall[200] < APPLY_S
     assert -period < restarted.detail["wall"] - wall[400] < APPLY_S
@@ -192,7 +193,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     sc = data.scenario
     assert (sc.timing.mode, sc.timing.speed) == ("realtime", 2.0)
     s = summary(d)
-    assert s["steps"] == 1000 and counts["fleet/rtf/stats"] == 1001 and s["lost_messages"] == {}
+    assert s["steps"] == 1000 and counts["stats"] == 1001 and s["lost_messages"] == {}
     assert 4.5 < s["plant"]["wall_s"] < 6.5  # 10 s of simulation at twice real time
     ev = data.events
     freeze = one(ev, "fault", 2, kind="freeze")
@@ -201,7 +202,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     froze = one(ev, "fault_applied", 2, action="freeze")
     thawed = one(ev, "fault_applied", 2, action="thaw")
     assert thawed.detail["wall"] - froze.detail["wall"] == pytest.approx(2.0, abs=APPLY_S)
-    wall = log_times(mcap, "fleet/rtf/ship/1/state")
+    wall = log_times(mcap, "ship/1/state")
     period = DT / sc.timing.speed
     # the SIGSTOP lands soon after state 200 (measured: within a 5 ms step)
     assert -period < froze.detail["wall"] - wall[200] < APPLY_S
@@ -219,7 +220,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert not [k for k in stale2 if lost.step <= k < rejoined.step]
     assert [st.step for st in data.stats if 2 in st.lost] == list(range(lost.step, rejoined.step))
     # no answers from the frozen process while it is stopped (the recorder's receive times)
-    answered_at = log_times(mcap, "fleet/rtf/ship/2/cmd")
+    answered_at = log_times(mcap, "ship/2/cmd")
     froze_w, thawed_w = froze.detail["wall"], thawed.detail["wall"]
     assert not [k for k, w in answered_at.items() if froze_w + APPLY_S < w < thawed_w]
     before = sorted(k for k, w in answered_at.items() if w <= froze_w + APPLY_S)

@@ -27,16 +27,15 @@ def test_mcap_channels_schemas_counts(paper_run):
         n = sc.steps + 1
         for sid in sc.ship_ids:
             for kind in ("state", "cmd", "guidance"):
-                key = f"fleet/paper-test/ship/{sid}/{kind}"
-                assert counts[topics[key].id] == n
-        assert counts[topics["fleet/paper-test/clock"].id] == n
+                assert counts[topics[f"ship/{sid}/{kind}"].id] == n  # topics relative to the run
+        assert counts[topics["clock"].id] == n
         attachments = list(reader.iter_attachments())
         assert attachments[0].name == "scenario.toml"
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert meta["fleetsim"]["ship_model"] == "cybership2-skjetne2004"
-        assert meta["fleetsim"]["engine"] == "inprocess"
-        # log time and publish time are simulation time
-        times = [m.log_time for _, ch, m in reader.iter_messages(topics=["fleet/paper-test/ship/1/state"])]
+        assert meta["fleetsim"]["engine"] == "inprocess" and meta["fleetsim"]["run"] == "paper-test"
+        # log time is simulation time (epoch 0)
+        times = [m.log_time for _, ch, m in reader.iter_messages(topics=["ship/1/state"])]
         assert times[:3] == [0, 10_000_000, 20_000_000] and times[-1] == 200_000_000_000
 
 
@@ -69,8 +68,9 @@ def test_every_message_validates_against_its_channel_schema(paper_run):
                 jsonschema.Draft202012Validator.check_schema(s)
                 v = validators[schema.id] = jsonschema.Draft202012Validator(s)
             v.validate(json.loads(msg.data))
-    assert any(t.endswith("foxglove/ships") for t in seen)
-    assert len(seen) == 3 * 3 + 2 + 1  # state/cmd/guidance per ship, clock, events, the fleet's foxglove poses
+    # state/cmd/guidance per ship, clock, events; Foxglove: a pose per ship, the frames, the scene
+    assert set(seen) == ({f"ship/{i}/{k}" for i in (1, 2, 3) for k in ("state", "cmd", "guidance")}
+                         | {"clock", "events", "foxglove/tf", "foxglove/scene"} | {f"foxglove/ship/{i}/pose" for i in (1, 2, 3)})
 
 
 def test_fleet_run_and_report_agree(tmp_path):

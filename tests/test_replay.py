@@ -260,7 +260,7 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     # The recorder died at step 1000 (the plant waits for the kill in lockstep): every state, cmd,
     # guidance and clock message up to then was received; at most one 32 KiB chunk of them is lost.
     per_step = 3 * 3 + 1  # state, cmd, guidance per ship, clock
-    expected = 1000 * per_step + 100  # and the fleet's Foxglove poses at 10 Hz
+    expected = 1000 * per_step + 600 + 1  # and per ship a Foxglove pose and frame at 10 Hz, the scene every 10 s
     max_chunk_msgs = 32768 // 60 + 1  # no message is smaller than 60 bytes
     assert expected - max_chunk_msgs <= n <= expected + 2 * per_step + 20, (n, expected)
     data = read_run(fixed)
