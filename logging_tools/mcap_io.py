@@ -7,6 +7,7 @@ footer (a recorder killed with SIGKILL) is read record by record, all complete c
 
 from __future__ import annotations
 
+import heapq
 import json
 import math
 import sys
@@ -76,7 +77,9 @@ class _StatePose(msgspec.Struct):
 
 _time_decoder = msgspec.json.Decoder(_SimTime)
 _pose_decoder = msgspec.json.Decoder(_StatePose)
-T_SLACK_S = 1.0  # a message's t may move the log clock up to this past the scenario's duration
+T_SLACK_S = 1.0  # a message's t beyond the scenario's duration by more than this is not believed
+REORDER_S = 0.5  # samples are held this long in simulation time to be written in order (see RunWriter.write)
+MAX_HELD = 200_000  # samples held at most (a clock that stops moving cannot grow the buffer forever)
 
 
 def scene_of(sc: Scenario) -> Callable[[int], bytes]:
@@ -115,7 +118,12 @@ class RunWriter:
         self.foxglove_every = foxglove_every  # Foxglove poses every this many steps (0: none)
         self._scene = scene
         self._next_scene_ns = 0
-        self._clock_ns = 0  # the newest simulation time seen; log times never go back
+        self._newest_ns = 0  # the newest simulation time seen
+        self._written_ns = 0  # the simulation time of the last message written; log times never go back
+        self._reorder_ns = int(REORDER_S * 1e9)
+        self._held: list[tuple] = []  # heap of (sim ns, arrival, channel, data, publish ns, state or None)
+        self._arrivals = 0
+        self._accepted: dict[str, int] = {}  # samples taken per key
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
         meta = {k: str(v) for k, v in metadata.items()}
         meta.update({"topics": f"relative to {self.root}/", "log_time": "simulation time in ns since "
@@ -155,43 +163,67 @@ class RunWriter:
         self._w.add_message(ch, log_time=log_ns, data=data, publish_time=publish_ns, sequence=seq)
 
     def write(self, key: str, data: bytes, publish_time_ns: int, sim_time_ns: int | None = None) -> bool:
-        """Write one sample as received, at the newest simulation time seen: `sim_time_ns` if given,
-        else the message's own `t` (a message without one, or older than what was seen, is logged at
-        the newest). Returns False (and writes nothing) for a key of no known kind or outside the run."""
+        """Take one sample as received; it is written at its simulation time: `sim_time_ns` if given
+        (the in-process engine, whose messages come in simulation-time order), else the message's own
+        `t`, else the newest simulation time seen. Samples from many publishers arrive a little out of
+        order, so they are held for REORDER_S of simulation time and written in order; one later than
+        that, or older than what was written, is written at the time of the last one written. Returns
+        False (and takes nothing) for a key of no known kind or outside the run."""
         ch = self._channels.get(key)
         if ch is None:
             kind, topic = m.kind_of_key(key), topic_of_key(key, self.root)
             if kind is None or topic is None:
                 return False
             ch = self._channel(key, topic, kind)
+            self._accepted[key] = 0
             ship = m.ship_of_key(key)
             if kind == "state" and ship is not None:
                 self._state_ship[ch] = ship
+        self._accepted[key] += 1
         st = None
+        t: float | None = None
         if ch in self._state_ship:
             try:
                 st = _pose_decoder.decode(data)
-                t: float | None = st.t
+                t = st.t
             except (msgspec.DecodeError, msgspec.ValidationError):
-                t = None
-        elif sim_time_ns is None:
+                pass
+        if sim_time_ns is not None:
+            self._newest_ns = max(self._newest_ns, sim_time_ns)
+            self._emit(ch, data, sim_time_ns, publish_time_ns, st)  # in order already: nothing to hold
+            return True
+        if st is None:
             try:
                 t = _time_decoder.decode(data).t
             except (msgspec.DecodeError, msgspec.ValidationError):
                 t = None
-        if sim_time_ns is None and t is not None and 0.0 <= t < 1e10:  # not NaN, not absurd
-            sim_time_ns = int(round(t * 1e9))
-        if sim_time_ns is not None and self._clock_ns < sim_time_ns <= self._t_max_ns:
-            self._clock_ns = sim_time_ns
-        log_ns = LOG_TIME_EPOCH_NS + self._clock_ns
-        if self._scene is not None and self._clock_ns >= self._next_scene_ns:
-            self._next_scene_ns = self._clock_ns + int(fox.SCENE_EVERY_S * 1e9)
-            self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(self._clock_ns),
-                      log_ns, publish_time_ns)
-        self._add(ch, data, log_ns, publish_time_ns)
-        if st is not None and self.foxglove_every > 0 and st.step % self.foxglove_every == 0:
-            self._foxglove(self._state_ship[ch], st, log_ns, publish_time_ns)
+        sim = int(round(t * 1e9)) if t is not None and 0.0 <= t < 1e10 else -1  # not NaN, not absurd
+        if not 0 <= sim <= self._t_max_ns:
+            sim = self._newest_ns
+        self._newest_ns = max(self._newest_ns, sim)
+        self._arrivals += 1
+        heapq.heappush(self._held, (sim, self._arrivals, ch, data, publish_time_ns, st))
+        self._release(self._newest_ns - self._reorder_ns)
         return True
+
+    def _release(self, upto_ns: int) -> None:
+        """Write every held sample of simulation time <= upto_ns (all of them past MAX_HELD)."""
+        held = self._held
+        while held and (held[0][0] <= upto_ns or len(held) > MAX_HELD):
+            sim, _, ch, data, pub, st = heapq.heappop(held)
+            self._emit(ch, data, sim, pub, st)
+
+    def _emit(self, ch: int, data: bytes, sim_ns: int, publish_ns: int, st: _StatePose | None) -> None:
+        sim_ns = max(sim_ns, self._written_ns)  # log times never go back
+        self._written_ns = sim_ns
+        log_ns = LOG_TIME_EPOCH_NS + sim_ns
+        if self._scene is not None and sim_ns >= self._next_scene_ns:
+            self._next_scene_ns = sim_ns + int(fox.SCENE_EVERY_S * 1e9)
+            self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(sim_ns),
+                      log_ns, publish_ns)
+        self._add(ch, data, log_ns, publish_ns)
+        if st is not None and self.foxglove_every > 0 and st.step % self.foxglove_every == 0:
+            self._foxglove(self._state_ship[ch], st, log_ns, publish_ns)
 
     def _foxglove(self, ship: int, st: _StatePose, log_ns: int, publish_ns: int) -> None:
         """The ship's pose and frame for Foxglove, stamped with the state's own time."""
@@ -202,14 +234,16 @@ class RunWriter:
                   fox.transform_message(ship, t_ns, st.eta), log_ns, publish_ns)
 
     @property
-    def topic_counts(self) -> dict[str, int]:
-        """Messages written per key (per topic for the derived Foxglove channels): what `read_run` counts."""
-        return {k: self._seq[c] for k, c in self._channels.items()}
+    def counts(self) -> dict[str, int]:
+        """Samples taken per contract key (held ones included: all are written by `close`)."""
+        return dict(self._accepted)
 
     @property
-    def counts(self) -> dict[str, int]:
-        """Messages written per contract key (the derived Foxglove channels not included)."""
-        return {k: n for k, n in self.topic_counts.items() if not k.startswith(fox.TOPIC_PREFIX)}
+    def topic_counts(self) -> dict[str, int]:
+        """What `read_run` counts once the file is closed: messages per key, and per topic for the
+        derived Foxglove channels (those written so far)."""
+        fox_counts = {k: self._seq[c] for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
+        return {**self._accepted, **fox_counts}
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
@@ -217,6 +251,7 @@ class RunWriter:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
+            self._release(2 ** 63)
             self._w.finish()
             self._f.close()
 

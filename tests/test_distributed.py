@@ -1,5 +1,6 @@
 """The distributed fleet: real processes, a real Zenoh hub, a real recorder."""
 
+import json
 import os
 import signal
 import subprocess
@@ -34,6 +35,25 @@ def test_distributed_lockstep_equals_inprocess_byte_for_byte(lockstep_run, paper
     assert all(len(got[f"fleet/{run}/ship/{s}/state"]) == 2001 for s in sc.ship_ids)
 
 
+def test_recorded_log_time_is_simulation_time_in_order_and_publish_time_the_receive_wall_time(lockstep_run):
+    """Messages reach the recorder from many publishers in wall-clock order; the file still holds them
+    in simulation-time order on every channel and across the file, as the mcap library reads it."""
+    from test_mcap_for_tools import assert_log_time_order
+
+    d, _ = lockstep_run
+    msgs = assert_log_time_order(d / "run.mcap")
+    with open(d / "run.mcap", "rb") as f:
+        meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    started = int(meta["fleetsim"]["started_wall_ns"])
+    ended = (d / "run.mcap").stat().st_mtime_ns
+    assert all(started <= pub <= ended for _, _, pub, _ in msgs)
+    for topic, log_t, _, data in msgs:
+        if topic.endswith("/state") or topic == "clock":  # the plant's own: logged at their own time
+            doc = json.loads(data)
+            assert log_t == doc["step"] * 10_000_000, topic
+    assert msgs[-1][1] == int(DURATION) * 10**9
+
+
 def test_every_vessel_is_its_own_process_and_hears_only_its_own_ship(lockstep_run):
     d, _ = lockstep_run
     s = summary(d)
@@ -56,7 +76,7 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
     with open(d / "run.mcap", "rb") as f:
         summ = make_reader(f).get_summary()
     in_file = {f"fleet/{summary(d)['run']}/{ch.topic}": summ.statistics.channel_message_counts.get(cid, 0)
-               for cid, ch in summ.channels.items() if not ch.topic.startswith("foxglove/")}  # topics relative to the run
+               for cid, ch in summ.channels.items() if not ch.topic.startswith("foxglove/")}  # relative topics
     published: dict[str, int] = {}
     for node in ("plant", "vessel-1", "vessel-2", "vessel-3"):
         for key, n in counts[node]["published"].items():

@@ -70,7 +70,8 @@ def test_every_message_validates_against_its_channel_schema(paper_run):
             v.validate(json.loads(msg.data))
     # state/cmd/guidance per ship, clock, events; Foxglove: a pose per ship, the frames, the scene
     assert set(seen) == ({f"ship/{i}/{k}" for i in (1, 2, 3) for k in ("state", "cmd", "guidance")}
-                         | {"clock", "events", "foxglove/tf", "foxglove/scene"} | {f"foxglove/ship/{i}/pose" for i in (1, 2, 3)})
+                         | {"clock", "events", "foxglove/tf", "foxglove/scene"}
+                         | {f"foxglove/ship/{i}/pose" for i in (1, 2, 3)})
 
 
 def test_fleet_run_and_report_agree(tmp_path):

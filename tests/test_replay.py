@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from fleet.metrics import formation_error, leader_track
-from logging_tools.mcap_io import SCENARIO_ATTACHMENT, read_run
+from logging_tools.mcap_io import REORDER_S, SCENARIO_ATTACHMENT, read_run
 from logging_tools.replay import MAP_RATE_HZ, colour, to_map
 from logging_tools.rrd_read import colours_by_entity, entity_paths, read_component
 
@@ -258,11 +258,13 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     n = summ.statistics.message_count
     assert f"wrote {n} messages" in rec.stdout
     # The recorder died at step 1000 (the plant waits for the kill in lockstep): every state, cmd,
-    # guidance and clock message up to then was received; at most one 32 KiB chunk of them is lost.
+    # guidance and clock message up to then was received; at most one 32 KiB chunk of them is lost, and
+    # what the recorder held to write in order (REORDER_S of simulation time).
     per_step = 3 * 3 + 1  # state, cmd, guidance per ship, clock
     expected = 1000 * per_step + 600 + 1  # and per ship a Foxglove pose and frame at 10 Hz, the scene every 10 s
     max_chunk_msgs = 32768 // 60 + 1  # no message is smaller than 60 bytes
-    assert expected - max_chunk_msgs <= n <= expected + 2 * per_step + 20, (n, expected)
+    held = int(REORDER_S / 0.01 + 1) * per_step
+    assert expected - max_chunk_msgs - held <= n <= expected + 2 * per_step + 20, (n, expected)
     data = read_run(fixed)
     assert data.recovered is False and data.scenario.timing.duration == 20.0
 
