@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
+from launch import exitcodes
 from launch.zsession import positive_number
 
 
@@ -28,7 +29,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             sc, text = with_overrides(sc, source, duration=a.duration, mode=a.mode, speed=a.speed)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
     mode = sc.timing.mode
     if a.engine == "distributed":
         from launch.launcher import launch
@@ -62,11 +63,12 @@ def cmd_run(a: argparse.Namespace) -> int:
     w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
     try:
         res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, time.time_ns(), ns), progress=not a.quiet)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print(f"interrupted; partial run kept in {rdir}", file=sys.stderr)
-        return 130
+        return exitcodes.interrupted_code(exc)
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
+    from launch.commands import replay_hint
     from logging_tools.figure import figure_line
     from logging_tools.report import format_report, summarize
 
@@ -79,7 +81,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     print(format_report(summary))
     print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
     print(figure_line(data, rdir / "run.svg"))
-    print(f"replay it: fleet replay {rdir / 'run.mcap'}")
+    print(replay_hint(rdir / "run.mcap"))
     return 0
 
 
@@ -92,7 +94,7 @@ def cmd_report(a: argparse.Namespace) -> int:
         summary = summarize(data)
     except (RunReadError, ScenarioError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
     print(_summary_json(summary) if a.json else format_report(summary))
     return 0
 
@@ -104,7 +106,7 @@ def cmd_recover(a: argparse.Namespace) -> int:
         n, complete = recover(a.mcap, a.output)
     except (RunReadError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return _input_or_output(exc, a.output)
     print(f"{'file was complete; ' if complete else ''}wrote {n} messages to {a.output}")
     return 0
 
@@ -117,8 +119,11 @@ def cmd_replay(a: argparse.Namespace) -> int:
         out = replay(a.mcap, a.output, spawn=a.spawn)
     except (RunReadError, ScenarioError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
+        return _input_or_output(exc, a.output or Path(a.mcap).with_suffix(".rrd"))
+    if out is not None:
+        from launch.commands import shown
+
+        print(f"wrote {out} (open it with `{shown('rerun')} {out}`)")
     return 0
 
 
@@ -131,9 +136,30 @@ def cmd_figure(a: argparse.Namespace) -> int:
         path = write_figure(read_run(a.mcap, kinds=KINDS), out)
     except (RunReadError, ScenarioError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return _input_or_output(exc, out)
     print(f"wrote {path}")
     return 0
+
+
+def _input_or_output(exc: Exception, output: str | Path | None) -> int:
+    """BAD_INPUT, or OUTPUT_FAILED for an OS error on the output file."""
+    if isinstance(exc, OSError) and output is not None and exc.filename is not None \
+            and Path(exc.filename) == Path(output):
+        return exitcodes.OUTPUT_FAILED
+    return exitcodes.BAD_INPUT
+
+
+def _version() -> str:
+    from launch.runinfo import versions
+
+    v = versions()
+    return (f"fleet (fleetsim) {v['fleetsim']}: Python {v['python']}, eclipse-zenoh {v['eclipse-zenoh']}, "
+            f"mcap {v['mcap']}, rerun-sdk {v['rerun-sdk']}")
+
+
+def exit_code_epilog() -> str:
+    """The exit codes, from launch.exitcodes.TABLE (the README's table is the same)."""
+    return "exit codes:\n" + "\n".join(f"  {code:>3}  {meaning}" for code, meaning in exitcodes.TABLE)
 
 
 def _positive_int(text: str) -> int:
@@ -147,13 +173,20 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fleet", description="fleetsim: guided leader-follower ship formations")
-    sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run a scenario (default: the paper's case study)")
+    p = argparse.ArgumentParser(prog="fleet", description="fleetsim: guided leader-follower ship formations",
+                                epilog=exit_code_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=_version(), help="print the versions and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    r = sub.add_parser("run", help="run a scenario (default: the paper's case study)", epilog=exit_code_epilog(),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("scenario", nargs="?", help="scenario TOML (default scenarios/paper.toml)")
     r.add_argument("--out", default="runs", help="directory for run folders (default runs/)")
-    r.add_argument("--engine", choices=["distributed", "inprocess"], default="distributed")
-    r.add_argument("--mode", choices=["lockstep", "realtime"], default=None)
+    r.add_argument("--engine", choices=["distributed", "inprocess"], default="distributed",
+                   help="distributed: one OS process per node over Zenoh (default); inprocess: one loop, "
+                        "lockstep only, for tests and sweeps")
+    r.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
+                   help="lockstep: the plant waits for every answer (deterministic); realtime: it steps on "
+                        "the wall clock (default: the scenario's timing.mode)")
     r.add_argument("--speed", type=positive_number, default=None,
                    help="realtime: simulated seconds per wall second")
     r.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
@@ -165,23 +198,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh mode of the nodes (peer: measured faster on one host; client: through the hub)")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
-    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=cmd_run)
     rp = sub.add_parser("report", help="the summary table of a recorded run")
-    rp.add_argument("mcap")
-    rp.add_argument("--json", action="store_true")
+    rp.add_argument("mcap", help="a run's MCAP file (runs/<run>/run.mcap)")
+    rp.add_argument("--json", action="store_true", help="the summary as JSON (fields: docs/report-json.md)")
     rp.set_defaults(func=cmd_report)
     rv = sub.add_parser("recover", help="rewrite a cut MCAP file (no footer) into a valid one")
-    rv.add_argument("mcap")
-    rv.add_argument("-o", "--output", required=True)
+    rv.add_argument("mcap", help="the cut MCAP file")
+    rv.add_argument("-o", "--output", required=True, help="the valid MCAP file to write")
     rv.set_defaults(func=cmd_recover)
-    rl = sub.add_parser("replay", help="open a recorded run in Rerun (or write RUN.rrd)")
-    rl.add_argument("mcap")
-    rl.add_argument("-o", "--output", default=None)
-    rl.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer")
+    rl = sub.add_parser("replay", help="convert a recorded run for Rerun: write RUN.rrd, or open a viewer")
+    rl.add_argument("mcap", help="a run's MCAP file")
+    rl.add_argument("-o", "--output", default=None,
+                    help="the .rrd file to write (default: beside the MCAP, RUN.rrd; without --spawn it is "
+                         "always written)")
+    rl.add_argument("--spawn", action="store_true",
+                    help="open a Rerun viewer on the run instead of writing RUN.rrd (with -o: both)")
     rl.set_defaults(func=cmd_replay)
     rf = sub.add_parser("figure", help="draw a recorded run as an SVG picture (map and formation errors)")
-    rf.add_argument("mcap")
+    rf.add_argument("mcap", help="a run's MCAP file")
     rf.add_argument("-o", "--output", default=None, help="SVG file (default: beside the MCAP, RUN.svg)")
     rf.set_defaults(func=cmd_figure)
     try:
@@ -194,19 +230,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     import zenoh
 
     from fleet.messages import NonFiniteError
 
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)  # a wrong command line exits USAGE (argparse's 2)
+
+    def terminate(_signum: int, _frame: object) -> None:
+        raise exitcodes.Terminated
+
+    signal.signal(signal.SIGTERM, terminate)  # nodes install their own
     try:
         return int(args.func(args) or 0)
     except NonFiniteError as exc:
         print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", file=sys.stderr)
-        return 3
-    except (ScenarioError, TimeoutError, ConnectionError, ValueError, zenoh.ZError) as exc:
+        return exitcodes.DIVERGED
+    except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
+    except (TimeoutError, ConnectionError, zenoh.ZError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.NETWORK
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    except KeyboardInterrupt as exc:
+        print("terminated" if isinstance(exc, exitcodes.Terminated) else "interrupted", file=sys.stderr)
+        return exitcodes.interrupted_code(exc)
 
 
 if __name__ == "__main__":

@@ -23,3 +23,11 @@ TABLE = (
     (INTERRUPTED, "interrupted (SIGINT)"),
     (TERMINATED, "terminated (SIGTERM)"),
 )
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised by a SIGTERM handler: stops a command as Ctrl-C does, and it exits TERMINATED."""
+
+
+def interrupted_code(exc: KeyboardInterrupt) -> int:
+    return TERMINATED if isinstance(exc, Terminated) else INTERRUPTED

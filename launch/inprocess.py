@@ -13,7 +13,7 @@ import numpy as np
 from fleet import messages as m
 from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
 from fleet.vessel import FleetBatch
-from launch.runinfo import Progress
+from launch.progress import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
 from plant.core import PlantCore
 
@@ -97,6 +97,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         if step < n_steps:
             plant.advance()
         prog.update(step)
+    prog.close()
     end = t_ns(n_steps, sc.timing.dt)
     event(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps}, n_steps), end)
     s = np.arange(n_steps + 1)

@@ -30,6 +30,7 @@ import zenoh
 
 from fleet import messages as m
 from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
+from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts
 from launch.zsession import free_port, open_hub, publisher
@@ -165,7 +166,7 @@ class Fleet:
 
 
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
-    from launch.runinfo import Progress
+    from launch.progress import Progress
 
     if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) for f in sc.faults):
         print("error: kill, restart and freeze act on a vessel's whole process; run them with "
@@ -190,6 +191,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     keys = m.Keys(run)
     rc = 0
     interrupted = False
+    prog: Progress | None = None
     try:
         q_scenario = session.declare_queryable(keys.scenario, lambda q: q.reply(keys.scenario, text.encode()))
         subs = [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", fleet.on_alive, history=True),
@@ -211,6 +213,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         # Wait until every node is alive before step 0 (the plant waits for the same tokens).
         want = fleet.expected_alive()
         last = 0.0
+        prog = Progress(sc.steps, sc.timing.dt, not a.quiet)
         while True:
             with fleet.lock:
                 up = len(want & fleet.alive_keys)
@@ -219,15 +222,16 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 break
             dead = [c for c in fleet.children.values() if not c.alive()]
             if dead:
+                prog.close()
                 for c in dead:
                     rc = _report_death(c, rc)
                 return _finish(fleet, session, rc, t_launch, None, False, live)
-            if time.perf_counter() - last > 1.0 and not a.quiet:
-                print(f"waiting for the fleet: {up}/{len(want)} alive", file=sys.stderr)
+            if time.perf_counter() - last > 1.0:
+                prog.show(f"waiting for the fleet: {up}/{len(want)} alive")
                 last = time.perf_counter()
             time.sleep(0.01)
         t_alive = time.perf_counter() - t_launch
-        prog = Progress(sc.steps, sc.timing.dt, not a.quiet, "")
+        prog.start = prog.last = time.perf_counter()  # steps per second from step 0 on
         while not fleet.ended.is_set():
             _apply_due_faults(fleet, pub_events, ROOT)
             for c in list(fleet.children.values()):
@@ -245,10 +249,14 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         _ = (q_scenario, subs)
     except _RunFailed:
         pass  # rc says how (1, or 3 if the plant's simulation diverged)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        if prog is not None:
+            prog.close()
         interrupted = True
-        rc = 130
-        print("\ninterrupted: stopping the fleet", file=sys.stderr)
+        rc = exitcodes.interrupted_code(exc)
+        print(f"{'terminated' if rc == exitcodes.TERMINATED else 'interrupted'}: stopping the fleet", file=sys.stderr)
+    if prog is not None:
+        prog.close()
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
 
 
@@ -257,7 +265,7 @@ class _RunFailed(Exception):
 
 
 def _terminate(_signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt
+    raise exitcodes.Terminated  # stops the fleet as Ctrl-C does; exits 143
 
 
 def _diverged_line(c: Child) -> str | None:
@@ -356,6 +364,7 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
 
 def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
             live: LiveView | None = None) -> int:
+    from launch.commands import replay_hint
     from logging_tools.figure import figure_line
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize, unrecorded
@@ -415,5 +424,5 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
     print(f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}")
     print(figure_line(data, fleet.rdir / "run.svg"))
-    print(f"replay it: fleet replay {mcap}")
+    print(replay_hint(mcap))
     return rc

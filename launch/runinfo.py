@@ -1,11 +1,10 @@
-"""Run naming, run directories, metadata and progress lines shared by both engines."""
+"""Run naming, run directories and metadata shared by both engines (progress: launch.progress)."""
 
 from __future__ import annotations
 
 import importlib.metadata as md
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -45,28 +44,6 @@ def new_run_dir(out: str | Path, name: str, run: str | None = None) -> tuple[str
     d = Path(out) / run
     d.mkdir(parents=True)
     return run, d
-
-
-class Progress:
-    """A line a second on stderr for long runs: simulated time, share done, steps per second."""
-
-    def __init__(self, total_steps: int, dt: float, enabled: bool = True, label: str = ""):
-        self.total, self.dt, self.enabled, self.label = total_steps, dt, enabled, label
-        self.start = self.last = time.perf_counter()
-
-    def update(self, step: int) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self.last >= 1.0:
-            self.last = now
-            rate = step / (now - self.start)
-            print(f"{self.label}t = {step * self.dt:7.2f} / {self.total * self.dt:.2f} s "
-                  f"({100 * step / max(self.total, 1):5.1f} %)  {rate:8.0f} steps/s  "
-                  f"{rate * self.dt:6.1f}x real time", file=sys.stderr, flush=True)
-
-    def elapsed(self) -> float:
-        return time.perf_counter() - self.start
 
 
 def node_counts(logs: Path) -> dict[str, dict]:

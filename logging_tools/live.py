@@ -240,6 +240,8 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None) -> LiveView
 
     import rerun as rr
 
+    from launch.commands import rerun_viewer
+
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     if save:
         rec.save(save, default_blueprint=blueprint())
@@ -248,7 +250,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None) -> LiveView
             print("live view: no display here; replay the run afterwards with `fleet replay`", file=sys.stderr)
             return None
         try:
-            rec.spawn(default_blueprint=blueprint())
+            rr.spawn(executable_path=rerun_viewer(), recording=rec, default_blueprint=blueprint())
         except Exception as exc:  # noqa: BLE001 - the viewer binary may be missing
             print(f"live view: could not start the Rerun viewer ({exc}); continuing without it", file=sys.stderr)
             return None

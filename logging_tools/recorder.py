@@ -81,7 +81,7 @@ class Recorder:
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     add_node_arguments(ap)
     ap.add_argument("--out", required=True, help="MCAP file to write")
-    ap.add_argument("--engine", default="distributed")
+    ap.add_argument("--engine", default="distributed", help="engine name written to the metadata (default distributed)")
 
 
 def run_from_args(a: argparse.Namespace) -> int:

@@ -27,6 +27,7 @@ from fleet.metrics import formation_error, leader_track, slot_position
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
+from launch.commands import rerun_viewer
 from logging_tools.mcap_io import RunData, read_run
 from plant.core import fault_step
 from plant.model import disturbance_from
@@ -387,8 +388,10 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
 BIG_RUN_MESSAGES = 1_000_000  # a run this large takes seconds to convert (the case study, 0.2 M: 0.8 s)
 
 
-def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False) -> Path:
-    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer."""
+def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False
+           ) -> Path | None:
+    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer.
+    Returns the file written (None if a viewer was spawned and no `output` given)."""
     import rerun as rr
 
     t0 = time.perf_counter()
@@ -398,12 +401,15 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
     run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
     bp = blueprint()
+    viewer = rerun_viewer()
     if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        print(f"replay: no display here to open a viewer on; writing {out} instead (open it with `rerun {out}`)",
-              file=sys.stderr)
+        print(f"replay: no display here to open a viewer on; writing {out} instead", file=sys.stderr)
+        spawn = False
+    elif spawn and viewer is None:
+        print(f"replay: no Rerun viewer beside {sys.executable} or on PATH; writing {out} instead", file=sys.stderr)
         spawn = False
     if spawn:
-        rec.spawn(default_blueprint=bp)
+        rr.spawn(executable_path=viewer, recording=rec, default_blueprint=bp)
     if output is not None or not spawn:
         rec.save(str(out), default_blueprint=bp)
     if not quiet and sum(data.counts.values()) >= BIG_RUN_MESSAGES:
@@ -416,4 +422,4 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
         rows = sum(sent.values())
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
               f"{time.perf_counter() - t0:.2f} s in all", flush=True)
-    return out
+    return out if output is not None or not spawn else None

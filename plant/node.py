@@ -370,7 +370,7 @@ class PlantNode:
                 [a[2] for a in answers], [a[0] for a in answers], [a[1] for a in answers]))
 
     def run(self, steps: int | None = None, progress: bool = True) -> None:
-        from launch.runinfo import Progress
+        from launch.progress import Progress
 
         n = self.sc.steps if steps is None else steps
         tm = self.sc.timing
@@ -403,7 +403,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--speed", type=positive_number, default=None, help="realtime: simulated s per wall s")
     ap.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
     ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before step 0")
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def run_from_args(a: argparse.Namespace) -> int:
