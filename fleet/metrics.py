@@ -68,20 +68,30 @@ def thrust_applied(sc: Scenario, ship: int, t: np.ndarray, tau: np.ndarray) -> n
     return np.clip(tau, -lim, lim)
 
 
+AXES = ("X", "Y", "N")  # surge force, sway force, yaw moment: the components of tau
+
+
+def by_axis(v: np.ndarray) -> dict[str, float]:
+    return {a: float(x) for a, x in zip(AXES, v, strict=True)}
+
+
 def ship_summary(sc: Scenario, ship: int, step: np.ndarray, t: np.ndarray, eta: np.ndarray,
-                 cmd_t: np.ndarray, tau: np.ndarray, leader: np.ndarray | None = None, status: str = "ok") -> dict:
+                 cmd_t: np.ndarray, tau: np.ndarray, leader: np.ndarray | None = None, status: str = "ok",
+                 status_detail: str = "") -> dict:
     """One row of the run table; thrust is what the ship got (after saturation), not what was asked."""
     err = formation_error(sc, ship, step, eta, leader)
     tau_max = np.abs(thrust_applied(sc, ship, cmd_t, tau)).max(axis=0) if len(tau) else np.zeros(3)
     asked = np.abs(tau).max(axis=0) if len(tau) else np.zeros(3)
     return {
         "ship": ship,
+        "status": status,
+        "status_detail": status_detail,
         "time_to_slot_s": time_to_slot(t, err),
         "final_formation_error_m": float(err[-1]) if len(err) else None,
         "max_formation_error_m": float(err.max()) if len(err) else None,
-        "max_abs_tau": [float(x) for x in tau_max],
-        "max_abs_tau_commanded": [float(x) for x in asked],
-        "status": status,
+        "max_abs_tau": by_axis(tau_max),
+        "max_abs_tau_commanded": by_axis(asked),
+        "thrust_saturated": bool(np.any(asked > tau_max * (1 + 1e-12))),
     }
 
 
@@ -94,10 +104,9 @@ def format_table(rows: list[dict]) -> str:
         ts = "never" if r["time_to_slot_s"] is None else f"{r['time_to_slot_s']:.2f} s"
         fe = r["final_formation_error_m"]
         fe_s = "-" if fe is None else f"{fe:.2e} m"
-        X, Y, N = r["max_abs_tau"]
-        status = r["status"]
-        if any(a > b * (1 + 1e-12) for a, b in zip(r.get("max_abs_tau_commanded", r["max_abs_tau"]),
-                                                   r["max_abs_tau"], strict=True)):
+        X, Y, N = (r["max_abs_tau"][a] for a in AXES)
+        status = r["status_detail"] or r["status"]
+        if r["thrust_saturated"]:
             status += " (thrust saturated)"
         lines.append(f"{r['ship']:>4}  {ts:>18}  {fe_s:>12}  {X:>6.3g} N  {Y:>6.3g} N  {N:>5.3g} Nm  {status}")
     return "\n".join(lines)

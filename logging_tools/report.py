@@ -6,7 +6,15 @@ import sys
 
 import numpy as np
 
-from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
+from fleet.metrics import (
+    SLOT_TOLERANCE,
+    by_axis,
+    format_table,
+    formation_error,
+    leader_track,
+    ship_summary,
+    time_to_slot,
+)
 from fleet.scenario import (
     CommandDelayFault,
     CommandLossFault,
@@ -19,18 +27,24 @@ from fleet.scenario import (
 )
 from logging_tools.mcap_io import RunData
 
+STATUSES = ("ok", "lost", "rejoined", "no_data")  # a ship's status in the report, with a detail string
 
-def ship_status(data: RunData, ship: int) -> str:
-    """ok, or what happened to the ship: 'lost at 60.00 s, rejoined at 90.12 s'."""
+
+def ship_status(data: RunData, ship: int) -> tuple[str, str]:
+    """(status, detail): 'ok' (never lost), 'lost' (lost at the end of the log), 'rejoined' (lost and
+    back at the end), with what happened when: 'lost at 60.00 s, rejoined at 90.12 s'."""
     parts = []
+    status = "ok"
     for e in data.events:
         if e.ship != ship:
             continue
         if e.kind == "member_lost":
             parts.append(f"lost at {e.t:.2f} s")
+            status = "lost"
         elif e.kind == "member_rejoined":
             parts.append(f"rejoined at {e.t:.2f} s")
-    return ", ".join(parts) if parts else "ok"
+            status = "rejoined"
+    return status, ", ".join(parts)
 
 
 def _fault_end(f: FaultSpec, duration: float, faults: list) -> float:
@@ -58,7 +72,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
     T = sc.timing.duration
     applied = {(e.detail.get("action"), e.detail.get("index")): e.detail for e in data.events
                if e.kind == "fault_applied" and isinstance(e.detail, dict)}
-    out: dict = {"ships": {}, "unfaulted": {}}
+    out: dict = {"ships": [], "unfaulted": []}
     windows = []
     for sid in sc.ship_ids:
         mine = [(i, f) for i, f in enumerate(sc.faults) if getattr(f, "ship", None) == sid]
@@ -86,7 +100,8 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         if len(after_t):
             ts = time_to_slot(after_t, err[t >= t1])
             rejoin = None if ts is None else ts - t1
-        out["ships"][sid] = {
+        out["ships"].append({
+            "ship": sid,
             "faults": [{"kind": f.__struct_config__.tag, **_fields(f)} for _, f in mine],
             "lost_at": [e.t for e in lost], "rejoined_at": [e.t for e in back], "stale_steps": len(stale),
             "noticed": notice,
@@ -94,13 +109,14 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
             "error_during_max_m": _window_max(t, err, t0, t1) if len(t) else None,
             "error_final_m": float(err[-1]) if len(err) else None,
             "back_in_slot_after_s": rejoin,
-        }
+        })
     glob = [f for f in sc.faults if getattr(f, "ship", None) is None]
     member_windows = list(windows)  # faults of members, not fleet-wide ones (disturbance, recorder)
     out["fleet_wide"] = [{"kind": f.__struct_config__.tag, "t": f.t} for f in glob]
     for f in glob:
         windows.append((f.t, _fault_end(f, T, sc.faults)))
-    unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and len(errors.get(sid, ((), ()))[0])]
+    faulted = {r["ship"] for r in out["ships"]}
+    unfaulted = [sid for sid in sc.ship_ids if sid not in faulted and len(errors.get(sid, ((), ()))[0])]
     lockstep = sc.timing.mode == "lockstep"
     if lockstep and windows and unfaulted:
         # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone
@@ -108,8 +124,8 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         deviation = deviation_from_fault_free(data, unfaulted)
         first = min(a for a, _ in windows)
         for sid in unfaulted:
-            out["unfaulted"][sid] = _unfaulted_entry(errors[sid], first, T, deviation[sid],
-                                                     deviation[sid] > DEVIATION_TOLERANCE)
+            out["unfaulted"].append(_unfaulted_entry(sid, errors[sid], first, T, deviation[sid],
+                                                     deviation[sid] > DEVIATION_TOLERANCE))
     elif member_windows and unfaulted:
         # Realtime runs are not reproducible: a ship is disturbed if it leaves the slot it had settled
         # in before the first member's fault. A change of the sea moves every ship: with one in the
@@ -117,20 +133,21 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         first = min(a for a, _ in member_windows)
         sea_changed = any(isinstance(f, DisturbanceFault) for f in glob)
         for sid in unfaulted:
-            entry = _unfaulted_entry(errors[sid], first, T, None, None)
+            entry = _unfaulted_entry(sid, errors[sid], first, T, None, None)
             if entry["in_slot_before_faults_from_s"] is not None and not sea_changed:
                 worst = entry["error_after_first_fault_max_m"]
                 entry["disturbed"] = bool(worst is not None and worst > SLOT_TOLERANCE)
-            out["unfaulted"][sid] = entry
+            out["unfaulted"].append(entry)
     return out
 
 
-def _unfaulted_entry(series: tuple[np.ndarray, np.ndarray], first: float, last: float, deviation: float | None,
-                     disturbed: bool | None) -> dict:
+def _unfaulted_entry(ship: int, series: tuple[np.ndarray, np.ndarray], first: float, last: float,
+                     deviation: float | None, disturbed: bool | None) -> dict:
     t, err = series
     before = t < first
     settled = time_to_slot(t[before], err[before]) if np.any(before) else None
-    return {"in_slot_before_faults_from_s": settled, "error_after_first_fault_max_m": _window_max(t, err, first, last),
+    return {"ship": ship, "in_slot_before_faults_from_s": settled,
+            "error_after_first_fault_max_m": _window_max(t, err, first, last),
             "deviation_from_fault_free_m": deviation, "disturbed": disturbed}
 
 
@@ -175,17 +192,18 @@ def summarize(data: RunData) -> dict:
     for sid in sc.ship_ids:
         s = data.ships.get(sid)
         if s is None:
-            rows.append({"ship": sid, "time_to_slot_s": None, "final_formation_error_m": None,
-                         "max_formation_error_m": None, "max_abs_tau": [0.0, 0.0, 0.0],
-                         "max_abs_tau_commanded": [0.0, 0.0, 0.0], "status": "no data"})
+            rows.append({"ship": sid, "status": "no_data", "status_detail": "no states recorded",
+                         "time_to_slot_s": None, "final_formation_error_m": None, "max_formation_error_m": None,
+                         "max_abs_tau": by_axis(np.zeros(3)), "max_abs_tau_commanded": by_axis(np.zeros(3)),
+                         "thrust_saturated": False})
             continue
         rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, s.cmd_t, s.tau, leader,
-                                 ship_status(data, sid)))
+                                 *ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
-           "messages": sum(data.counts.values()), "undecodable": sum(data.undecodable.values()),
+           "messages": sum(data.counts.values()), "undecodable_in_log": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered}
     ended = [e for e in data.events if e.kind == "run_ended"]
     out["completed"] = bool(ended)
@@ -257,7 +275,8 @@ def format_report(summary: dict) -> str:
     if fr:
         fleet_wide = "".join(f" {g['kind']} at {g['t']:g} s (fleet-wide);" for g in fr.get("fleet_wide", []))
         lines.append("faults:" + fleet_wide)
-        for sid, r in fr["ships"].items():
+        for r in fr["ships"]:
+            sid = r["ship"]
             kinds = ", ".join(f"{f['kind']} at {f['t']:g} s" for f in r["faults"])
             parts = [f"ship {sid}: {kinds}"]
             if r["lost_at"]:
@@ -278,7 +297,8 @@ def format_report(summary: dict) -> str:
             elif r["back_in_slot_after_s"] is not None:
                 parts.append(f"back within 0.1 m {r['back_in_slot_after_s']:.2f} s after the fault ended")
             lines.append("  " + "; ".join(parts))
-        for sid, u in fr["unfaulted"].items():
+        for u in fr["unfaulted"]:
+            sid = u["ship"]
             dev = u["deviation_from_fault_free_m"]
             same = ("settled before the first fault" if u["in_slot_before_faults_from_s"] is not None
                     else "not yet settled at the first fault") if dev is None else \
@@ -307,8 +327,8 @@ def format_report(summary: dict) -> str:
     lf = summary.get("link_faults")
     if lf and (lf["dropped"] or lf["delayed"]):
         lines.append(f"link faults: dropped commands {lf['dropped']}, delayed commands {lf['delayed']}")
-    if summary.get("undecodable"):
-        lines.append(f"undecodable messages in the log: {summary['undecodable']}")
+    if summary.get("undecodable_in_log"):
+        lines.append(f"undecodable messages in the log: {summary['undecodable_in_log']}")
     if summary.get("log_cut_by_recorder_kill") is not None:
         lines.append(f"note: the log stops at step {summary['steps']}: the recorder was killed by a recorder_kill "
                      f"fault at {summary['log_cut_by_recorder_kill']:g} s (the table covers what was recorded)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -72,6 +73,11 @@ def summary(d: Path) -> dict:
     return json.loads((d / "summary.json").read_text())
 
 
+def by_ship(rows: list[dict]) -> dict[int, dict]:
+    """A report's list of per-ship objects by ship id."""
+    return {r["ship"]: r for r in rows}
+
+
 def node_counts(d: Path) -> dict[str, dict]:
     """The COUNTS line each node of run directory d printed when it left."""
     from launch.runinfo import node_counts as counts
@@ -112,3 +118,37 @@ def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[z
             p.wait()
     assert p.returncode == 0, f"{stdout}\n{stderr}"
     return subprocess.CompletedProcess(argv, p.returncode, stdout, stderr)
+
+
+def documented_report_fields() -> list[re.Pattern]:
+    """The report's JSON fields as docs/report-json.md lists them, as patterns (`<name>`: any key)."""
+    paths = []
+    for line in (ROOT / "docs" / "report-json.md").read_text().splitlines():
+        if not line.startswith("| `"):
+            continue
+        first = line.split(" | ", 1)[0]
+        names = re.findall(r"`([^`]+)`", first)
+        for n in names:
+            paths.append(names[0].rsplit(".", 1)[0] + n if n.startswith(".") else n)
+    return [re.compile("[^.]+".join(re.escape(part) for part in re.split(r"<[^>]+>", p)) + "$") for p in paths]
+
+
+def undocumented_report_fields(summary: dict) -> list[str]:
+    """Every field path in a report (`a.b`, `a[].b`) that docs/report-json.md does not list."""
+    seen: set[str] = set()
+
+    def walk(o: object, path: str) -> None:
+        if path:
+            seen.add(path)
+        if isinstance(o, dict):
+            for k, v in o.items():
+                walk(v, f"{path}.{k}" if path else k)
+        elif isinstance(o, list) and o and all(isinstance(v, dict) for v in o):
+            seen.add(path + "[]")
+            for v in o:
+                walk(v, path + "[]")
+
+    walk(summary, "")
+    seen = {p for p in seen if p + "[]" not in seen}  # a list of objects is documented as `name[]`
+    pats = documented_report_fields()
+    return sorted(p for p in seen if not any(r.match(p) or r.match(p + "[]") for r in pats))  # [] or empty

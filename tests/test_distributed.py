@@ -9,7 +9,16 @@ import time
 
 import numpy as np
 import pytest
-from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, node_counts, run_dir, summary
+from fleetrun import (
+    ROOT,
+    assert_same_bytes,
+    fleet,
+    inprocess_bytes,
+    node_counts,
+    run_dir,
+    summary,
+    undocumented_report_fields,
+)
 from mcap.reader import make_reader
 
 from fleet.messages import Keys
@@ -88,6 +97,7 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
         assert in_file[key] == n, key
     assert counts["recorder"]["received"] == in_file
     assert summary(d)["lost_messages"] == {}  # the report's own check, from the log alone
+    assert not undocumented_report_fields(summary(d))  # docs/report-json.md lists every field
     assert summary(d)["lost_from_vessels"] == {}  # the launcher's, from the vessels' own counts
     assert "messages lost between the vessels and the recorder: none" in lockstep_run[1].stdout
 
@@ -165,7 +175,7 @@ def test_a_vessel_that_dies_is_reported_with_its_exit_code_and_log(tmp_path):
     assert "vessel [2]: subscribed to" in err  # the tail of its log
     assert "lost at" in out  # the run went on without it and says so
     s = summary(run_dir(tmp_path))
-    assert s["ships"][1]["status"].startswith("lost at")
+    assert s["ships"][1]["status"] == "lost" and s["ships"][1]["status_detail"].startswith("lost at")
 
 
 def test_node_commands_fail_with_a_clear_error(tmp_path):

@@ -14,12 +14,14 @@ from fleetrun import (
     PAPER,
     ROOT,
     assert_same_bytes,
+    by_ship,
     fleet,
     inprocess_bytes,
     paper_scenario,
     run_dir,
     run_with_side_session,
     summary,
+    undocumented_report_fields,
 )
 from mcap.reader import make_reader
 
@@ -51,7 +53,7 @@ def test_killing_ship_3_leaves_ships_1_and_2_bit_identical(kill_restart, paper):
 
 def test_killed_ship_is_lost_fast_and_rejoins_its_slot(kill_restart):
     s = summary(kill_restart)
-    r = s["fault_report"]["ships"]["3"]
+    r = by_ship(s["fault_report"]["ships"])[3]
     assert r["lost_at"] == [10.0] and r["rejoined_at"] == [20.0]
     (notice,) = r["noticed"]
     assert notice["lost_after_ms"] < 100.0  # measured 2-5 ms: the socket closes
@@ -59,11 +61,17 @@ def test_killed_ship_is_lost_fast_and_rejoins_its_slot(kill_restart):
     # thrust for 10 s and must catch up with the leader at most (1 + sigma) U_1).
     assert r["back_in_slot_after_s"] is not None and r["back_in_slot_after_s"] < 60.0
     assert r["error_during_max_m"] > 1.0
-    assert not any(u["disturbed"] for u in s["fault_report"]["unfaulted"].values())
-    rows = {row["ship"]: row for row in s["ships"]}
-    assert rows[3]["status"] == "lost at 10.00 s, rejoined at 20.00 s"
+    assert not any(u["disturbed"] for u in s["fault_report"]["unfaulted"])
+    rows = by_ship(s["ships"])
+    assert (rows[3]["status"], rows[3]["status_detail"]) == ("rejoined", "lost at 10.00 s, rejoined at 20.00 s")
+    assert rows[1]["status"] == "ok" and rows[1]["status_detail"] == ""
     rep = fleet("report", str(kill_restart / "run.mcap")).stdout
     assert "ship 3: kill at 10 s, restart at 20 s" in rep and "undisturbed" in rep
+    # the JSON: one shape for ships everywhere, every field documented (the launcher's too)
+    assert not undocumented_report_fields(s)
+    from_log = json.loads(fleet("report", str(kill_restart / "run.mcap"), "--json").stdout)
+    assert not undocumented_report_fields(from_log) and from_log["fault_report"] == s["fault_report"]
+    assert [r["ship"] for r in s["fault_report"]["ships"]] == [3] and [r["ship"] for r in s["ships"]] == [1, 2, 3]
     # in lockstep the plant waits for the kill and for the restarted vessel: no step goes unanswered
     assert r["stale_steps"] == 0 and s["late_answers_dropped"] == 0
 
@@ -77,7 +85,7 @@ def test_a_vessel_killed_and_restarted_in_one_step_answers_that_step(tmp_path):
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet")
     d = run_dir(tmp_path / "runs")
     s = summary(d)
-    r = s["fault_report"]["ships"]["3"]
+    r = by_ship(s["fault_report"]["ships"])[3]
     assert r["lost_at"] == [2.0] and r["rejoined_at"] == [2.0]
     assert r["stale_steps"] == 0 and s["late_answers_dropped"] == 0
     data = read_run(d / "run.mcap")
@@ -89,7 +97,7 @@ def test_frozen_vessel_is_noticed_within_a_second_and_the_run_goes_on(tmp_path):
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet")
     d = run_dir(tmp_path / "runs")
     s = summary(d)
-    r = s["fault_report"]["ships"]["2"]
+    r = by_ship(s["fault_report"]["ships"])[2]
     assert r["stale_steps"] >= 1  # the plant waited its deadline and went on without it
     assert r["lost_at"] and r["lost_at"][0] >= 5.0
     (notice,) = r["noticed"]
@@ -190,13 +198,17 @@ def test_thrust_limited_ship_falls_behind_yet_keeps_its_offset_path(tmp_path):
     (fault,) = sc.faults
     limited = (s3.cmd_t >= fault.t - 0.005)[:, None]
     got = np.where(limited, np.clip(s3.tau, -np.array(fault.limit), fault.limit), s3.tau)
-    assert row3["max_abs_tau"] == pytest.approx(np.abs(got).max(axis=0).tolist(), rel=1e-12)
-    assert row3["max_abs_tau_commanded"] == pytest.approx(np.abs(s3.tau).max(axis=0).tolist(), rel=1e-12)
+    X, Y, N = np.abs(got).max(axis=0)  # labelled by axis: surge force, sway force, yaw moment
+    assert row3["max_abs_tau"] == pytest.approx({"X": X, "Y": Y, "N": N}, rel=1e-12)
+    X, Y, N = np.abs(s3.tau).max(axis=0)
+    assert row3["max_abs_tau_commanded"] == pytest.approx({"X": X, "Y": Y, "N": N}, rel=1e-12)
+    assert row3["thrust_saturated"] is True and not any(r["thrust_saturated"] for r in rep["ships"] if r["ship"] != 3)
     assert np.abs(got[s3.cmd_t >= 30.0, 0]).max() <= fault.limit[0]
     unf = rep["fault_report"]["unfaulted"]
-    assert {sid: u["disturbed"] for sid, u in unf.items()} == {"1": False, "2": False}
-    assert all(u["deviation_from_fault_free_m"] == 0.0 for u in unf.values())
+    assert {u["ship"]: u["disturbed"] for u in unf} == {1: False, 2: False}
+    assert all(u["deviation_from_fault_free_m"] == 0.0 for u in unf)
     assert "(thrust saturated)" in fleet("report", str(d / "run.mcap")).stdout
+    assert not undocumented_report_fields(rep)
 
 
 def test_a_member_moved_by_something_else_is_reported_disturbed(tmp_path):
@@ -206,9 +218,9 @@ def test_a_member_moved_by_something_else_is_reported_disturbed(tmp_path):
     f = scenario(tmp_path, 20.0, '[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 5.0\nlimit = [2.0, 2.0, 2.0]\n')
     fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
     data = read_run(run_dir(tmp_path / "runs") / "run.mcap")
-    assert summarize(data)["fault_report"]["unfaulted"][1]["disturbed"] is False
+    assert by_ship(summarize(data)["fault_report"]["unfaulted"])[1]["disturbed"] is False
     data.ships[1].eta[1500, 1] += 0.005
-    u = summarize(data)["fault_report"]["unfaulted"]
+    u = by_ship(summarize(data)["fault_report"]["unfaulted"])
     assert u[1]["disturbed"] is True and u[1]["deviation_from_fault_free_m"] == pytest.approx(0.005, rel=1e-6)
     assert u[2]["disturbed"] is False
 
@@ -222,8 +234,8 @@ def test_an_inprocess_fault_run_prints_the_fault_report(tmp_path):
     from_log = json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)
     assert summary(d)["fault_report"] == from_log["fault_report"]  # the engine's arrays and the file agree
     unf = summary(d)["fault_report"]["unfaulted"]
-    assert sorted(unf) == ["1", "2", "3"]
-    assert all(u["deviation_from_fault_free_m"] == 0.0 and u["disturbed"] is False for u in unf.values())
+    assert [u["ship"] for u in unf] == [1, 2, 3]
+    assert all(u["deviation_from_fault_free_m"] == 0.0 and u["disturbed"] is False for u in unf)
 
 
 BAD_MESSAGES = {
@@ -263,7 +275,7 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     sc, _ = paper
     assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, "bad", 3000), "bad", (1, 2, 3), ("state",))
     # garbage, wrong schema and the overflowing number do not decode as commands when read back either
-    assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable"] == 3
+    assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable_in_log"] == 3
 
 
 def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_path):
@@ -351,12 +363,12 @@ def test_the_report_judges_only_what_the_log_can_tell(tmp_path):
 
     # realtime: a ship settled before ship 3's fault is judged by its slot; with a change of the sea in
     # the run too, every ship moved and the report cannot tell
-    rt = summarize(as_if(timing={"mode": "realtime"}))["fault_report"]["unfaulted"]
+    rt = by_ship(summarize(as_if(timing={"mode": "realtime"}))["fault_report"]["unfaulted"])
     assert rt[2]["in_slot_before_faults_from_s"] < 42.0 and rt[2]["disturbed"] is False
     assert rt[1]["in_slot_before_faults_from_s"] is None and rt[1]["disturbed"] is None  # still assembling
     assert rt[2]["deviation_from_fault_free_m"] is None  # no reference for a realtime run
     sea = summarize(as_if(timing={"mode": "realtime"}, faults=[DisturbanceFault(t=50.0, magnitude=2.0, from_deg=0.0)]))
-    assert [u["disturbed"] for u in sea["fault_report"]["unfaulted"].values()] == [None, None]
+    assert [u["disturbed"] for u in sea["fault_report"]["unfaulted"]] == [None, None]
     assert sea["fault_report"]["fleet_wide"] == [{"kind": "disturbance", "t": 50.0}]
     # a run cut short with a recorder_kill still to come: not blamed on the recorder unless the file
     # lost its footer (as a killed recorder's does)
@@ -370,7 +382,7 @@ def test_the_report_judges_only_what_the_log_can_tell(tmp_path):
 def test_a_member_killed_for_good_is_faulted_to_the_end(tmp_path):
     f = scenario(tmp_path, 15.0, '[[faults]]\nkind = "kill"\nship = 2\nt = 5.0\n')
     out = fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet").stdout
-    r = summary(run_dir(tmp_path / "runs"))["fault_report"]["ships"]["2"]
+    r = by_ship(summary(run_dir(tmp_path / "runs"))["fault_report"]["ships"])[2]
     assert r["lost_at"] == [5.0] and r["rejoined_at"] == []
     assert r["error_during_max_m"] >= r["error_final_m"] > 0.1  # the window runs to the end of the run
     assert "stayed within" not in out and "ship 1 (no fault): undisturbed" in out

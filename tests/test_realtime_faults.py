@@ -153,8 +153,8 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     after = [3 in st.ships for st in data.stats[max(back, rejoined.step):]]
     assert sum(after) > 0.8 * len(after)
     assert_rebuilt_on_rejoin(sc, s3, back)
-    assert [row["status"] for row in s["ships"]] == ["ok", "ok", f"lost at {lost.t:.2f} s, rejoined at "
-                                                                 f"{rejoined.t:.2f} s"]
+    assert [row["status"] for row in s["ships"]] == ["ok", "ok", "rejoined"]
+    assert s["ships"][2]["status_detail"] == f"lost at {lost.t:.2f} s, rejoined at {rejoined.t:.2f} s"
 
     # Command loss: the seeded draws over ship 1's commands in [3 s, 5 s). In realtime one command
     # answers each step (within a few at the window's edges), so the count is the seed's count over
