@@ -1,4 +1,7 @@
-"""Runs as MCAP: one channel per key expression, JSON messages with their JSON Schema.
+"""Runs as MCAP: one channel per key expression, its topic the key relative to the run's root
+(`ship/1/state`; the run is named in the metadata), JSON messages with their JSON Schema, log time
+the simulation time, publish time the wall time received; and the derived Foxglove channels
+(logging_tools.foxglove).
 
 `RunWriter` is used by the in-process engine and by the recorder node; `read_run` turns a file back
 into typed messages and numpy arrays for the report, the replay and the tests. A file without a
