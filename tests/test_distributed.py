@@ -183,15 +183,15 @@ def test_node_commands_fail_with_a_clear_error(tmp_path):
     cases = [
         (["vessel", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--ship", "a"], "--ship takes ship ids"),
         (["plant", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--scenario", "nope.toml"],
-         "cannot read scenario file"),
+         "cannot read scenario file", 4),  # bad input
         (["record", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--out", str(tmp_path / "r.mcap")],
-         "cannot reach the hub at"),  # a client with no hub fails at once
-        (["run", "--listen", "tcp/nonsense", "--out", str(tmp_path / "runs")], "cannot open the hub"),
+         "cannot reach the hub at", 6),  # a client with no hub fails at once: network
+        (["run", "--listen", "tcp/nonsense", "--out", str(tmp_path / "runs")], "cannot open the hub", 2),  # usage
     ]
-    for args, message in cases:
+    for args, message, code in cases:
         p = subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, capture_output=True, text=True,
                            timeout=60)
-        assert p.returncode == 2, (args, p.stderr)
+        assert p.returncode == code, (args, p.stderr)
         assert message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not (tmp_path / "runs").exists()  # nothing left behind by the failed run
 

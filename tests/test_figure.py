@@ -118,7 +118,7 @@ def test_figure_of_a_bad_file_is_a_clear_error(tmp_path):
     bad.write_bytes(b"hello")
     p = subprocess.run([sys.executable, "-m", "launch.cli", "figure", str(bad)], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
-    assert p.returncode == 2
+    assert p.returncode == 4  # bad input
     assert "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "not.svg").exists()
 

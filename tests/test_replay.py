@@ -225,10 +225,10 @@ def _bad_inputs(tmp_path):
 def test_bad_input_files_get_a_clear_error(tmp_path, command):
     for path, message in _bad_inputs(tmp_path).items():
         p = fleet(command, str(path), check=False)
-        assert p.returncode == 2, (path, p.stdout, p.stderr)
+        assert p.returncode == 4, (path, p.stdout, p.stderr)  # bad input
         assert message in p.stderr and "Traceback" not in p.stderr, p.stderr
     missing = fleet(command, str(tmp_path / "nope.mcap"), check=False)
-    assert missing.returncode == 2 and "No such file" in missing.stderr and "Traceback" not in missing.stderr
+    assert missing.returncode == 4 and "No such file" in missing.stderr and "Traceback" not in missing.stderr
 
 
 def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):

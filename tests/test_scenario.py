@@ -175,13 +175,13 @@ def test_bad_scenario_on_the_command_line_leaves_no_run_directory(tmp_path):
     out = tmp_path / "runs"
     p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(bad), "--engine", "inprocess",
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2
+    assert p.returncode == 4  # bad input
     assert "gains.sigma: must be in (0, 1]" in p.stderr
     assert "Traceback" not in p.stderr
     assert not out.exists() or not any(out.iterdir())
     missing = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(tmp_path / "nope.toml"),
                               "--engine", "inprocess", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
-    assert missing.returncode == 2 and "cannot read scenario file" in missing.stderr
+    assert missing.returncode == 4 and "cannot read scenario file" in missing.stderr
 
 
 def test_a_diverging_run_stops_with_a_clear_error_and_a_valid_file(tmp_path):
