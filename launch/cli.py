@@ -253,9 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     except (TimeoutError, ConnectionError, zenoh.ZError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.NETWORK
-    except ValueError as exc:
+    except ValueError as exc:  # what reaches here is a command-line value a node refused (e.g. --ship a)
         print(f"error: {exc}", file=sys.stderr)
-        return exitcodes.BAD_INPUT
+        return exitcodes.USAGE
     except KeyboardInterrupt as exc:
         print("terminated" if isinstance(exc, exitcodes.Terminated) else "interrupted", file=sys.stderr)
         return exitcodes.interrupted_code(exc)

@@ -181,7 +181,7 @@ def test_a_vessel_that_dies_is_reported_with_its_exit_code_and_log(tmp_path):
 def test_node_commands_fail_with_a_clear_error(tmp_path):
     port = free_port()
     cases = [
-        (["vessel", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--ship", "a"], "--ship takes ship ids"),
+        (["vessel", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--ship", "a"], "--ship takes ship ids", 2),
         (["plant", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--scenario", "nope.toml"],
          "cannot read scenario file", 4),  # bad input
         (["record", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--out", str(tmp_path / "r.mcap")],
