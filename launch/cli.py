@@ -124,6 +124,8 @@ def cmd_replay(a: argparse.Namespace) -> int:
         from launch.commands import shown
 
         print(f"wrote {out} (open it with `{shown('rerun')} {out}`)")
+    else:
+        print("sent the run to a Rerun viewer")
     return 0
 
 
