@@ -1,25 +1,13 @@
-"""The commands fleetsim tells a person to run, as they can be run from here: `fleet` and Rerun's
-viewer are looked for beside the running interpreter first (a virtual environment's bin/, which need
-not be on PATH), then on PATH."""
+"""The commands fleetsim tells a person to run, written so they run from here: `fleet` and Rerun's
+viewer as found beside the running interpreter (logging_tools.viewer)."""
 
 from __future__ import annotations
 
 import os
 import shutil
-import sys
 from pathlib import Path
 
-
-def beside_interpreter(name: str) -> Path | None:
-    """bin/<name> next to the running Python (not resolved: a venv's python is a symlink), if it is there."""
-    p = Path(sys.executable).parent / name
-    return p if p.is_file() and os.access(p, os.X_OK) else None
-
-
-def executable(name: str) -> str | None:
-    """The program to start: beside the interpreter, else on PATH, else None."""
-    p = beside_interpreter(name)
-    return str(p) if p is not None else shutil.which(name)
+from logging_tools.viewer import beside_interpreter
 
 
 def shown(name: str) -> str:
@@ -33,11 +21,6 @@ def shown(name: str) -> str:
     except ValueError:  # another drive
         return str(p)
     return rel if len(rel) < len(str(p)) else str(p)
-
-
-def rerun_viewer() -> str | None:
-    """Rerun's viewer program, for `rerun.spawn(executable_path=...)`."""
-    return executable("rerun")
 
 
 def replay_hint(mcap: Path) -> str:

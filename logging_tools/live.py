@@ -240,7 +240,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None) -> LiveView
 
     import rerun as rr
 
-    from launch.commands import rerun_viewer
+    from logging_tools.viewer import rerun_viewer
 
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     if save:

@@ -27,8 +27,8 @@ from fleet.metrics import formation_error, leader_track, slot_position
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario
-from launch.commands import rerun_viewer
 from logging_tools.mcap_io import RunData, read_run
+from logging_tools.viewer import rerun_viewer
 from plant.core import fault_step
 from plant.model import disturbance_from
 

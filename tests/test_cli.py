@@ -108,7 +108,7 @@ def test_a_run_s_hints_work_without_the_environment_activated_and_output_failure
 
 
 def test_the_viewer_is_found_beside_the_interpreter_with_path_bare():
-    code = "from launch.commands import rerun_viewer; print(rerun_viewer())"
+    code = "from logging_tools.viewer import rerun_viewer; print(rerun_viewer())"
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=bare_env(), cwd=ROOT,
                        timeout=60)
     assert p.stdout.strip() == str(BIN / "rerun"), p
