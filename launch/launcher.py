@@ -201,7 +201,7 @@ class Fleet:
 
 
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
-    from launch.runinfo import Progress
+    from launch.progress import Progress
 
     stop = StopRequest()
     stop.install()
@@ -237,6 +237,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     keys = m.Keys(run)
     rc = 0
     interrupted = False
+    prog: Progress | None = None
     try:
         q_scenario = session.declare_queryable(keys.scenario, lambda q: q.reply(keys.scenario, text.encode()))
         subs = [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", fleet.on_alive, history=True),
@@ -258,6 +259,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         # Wait until every node is alive before step 0 (the plant waits for the same tokens).
         want = fleet.expected_alive()
         last = 0.0
+        prog = Progress(sc.steps, sc.timing.dt, not a.quiet)
         while True:
             with fleet.lock:
                 up = len(want & fleet.alive_keys)
@@ -266,15 +268,16 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 break
             dead = [c for c in fleet.children.values() if not c.alive()]
             if dead:
+                prog.close()
                 for c in dead:
                     rc = _report_death(c, rc)
                 return _finish(fleet, session, rc, t_launch, None, False, live)
-            if time.perf_counter() - last > 1.0 and not a.quiet:
-                print(f"waiting for the fleet: {up}/{len(want)} alive", file=sys.stderr)
+            if time.perf_counter() - last > 1.0:
+                prog.show(f"waiting for the fleet: {up}/{len(want)} alive")
                 last = time.perf_counter()
             time.sleep(0.01)
         t_alive = time.perf_counter() - t_launch
-        prog = Progress(sc.steps, sc.timing.dt, not a.quiet, "")
+        prog.start = prog.last = time.perf_counter()  # steps per second from step 0 on
         while not (fleet.ended.is_set() or fleet.plant_completed or stop.event.is_set()):
             _apply_due_faults(fleet, pub_events, ROOT)
             # the plant first: once it has finished, the others leaving is the run's normal end
@@ -297,10 +300,12 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         _ = (q_scenario, subs)
     except _RunFailed:
         pass  # rc says how (1, or 3 if the plant's simulation diverged)
+    if prog is not None:
+        prog.close()
     if stop.event.is_set() and not fleet.ended.is_set():
         interrupted = True
         rc = stop.exit_code
-        print(f"\n{signal.Signals(stop.signum).name}: stopping the fleet", file=sys.stderr)
+        print(f"{'terminated' if rc == exitcodes.TERMINATED else 'interrupted'}: stopping the fleet", file=sys.stderr)
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
 
 
@@ -413,7 +418,7 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
 
 def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
             live: LiveView | None = None) -> int:
-    from launch import exitcodes
+    from launch.commands import replay_hint
     from launch.inprocess import fault_free_eta
     from logging_tools.figure import figure_line
     from logging_tools.mcap_io import RunReadError, read_run
@@ -487,5 +492,5 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
     print(f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}")
     print(figure_line(data, fleet.rdir / "run.svg"))
-    print(f"replay it: fleet replay {mcap}")
+    print(replay_hint(mcap))
     return rc

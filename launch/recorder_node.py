@@ -1,6 +1,7 @@
 """The recorder node: every sample under fleet/<run>/** into run.mcap, bytes as received.
 
-Log time is the receive time, publish time the sample's timestamp (HLC, Unix ns). It finishes the
+Log time is simulation time (the newest the recorder has seen, see mcap_io.LOG_TIME_EPOCH_NS), publish
+time the wall time the sample was received (Unix ns), for latency analysis. It finishes the
 file cleanly when the run ends, on SIGINT and on SIGTERM, and counts what it got per channel.
 """
 
@@ -63,8 +64,6 @@ class Recorder:
         recv = time.time_ns()
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
-        ts = sample.timestamp
-        pub = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv
         kind = m.kind_of_key(key)
         with self.lock:
             if self.writer.closed:
@@ -73,7 +72,7 @@ class Recorder:
                 # no node would take it either; kept out of the file, counted in its metadata
                 self.oversized[key] = self.oversized.get(key, 0) + 1
                 return
-            if not self.writer.write(key, data, recv, pub):
+            if not self.writer.write(key, data, recv):
                 self.ignored += 1
         if key == self.events_key:
             try:
@@ -101,7 +100,7 @@ class Recorder:
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     add_node_arguments(ap)
     ap.add_argument("--out", required=True, help="MCAP file to write")
-    ap.add_argument("--engine", default="distributed")
+    ap.add_argument("--engine", default="distributed", help="engine name written to the metadata (default distributed)")
 
 
 def run_from_args(a: argparse.Namespace) -> int:

@@ -28,7 +28,8 @@ from fleet.messages import Event
 from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track, slot_position
 from logging_tools.mcap_io import RunData
 from logging_tools.outputs import OutputError, same_kind, write_atomic
-from logging_tools.replay import colour, hull_world, shade
+from logging_tools.replay import hull_world
+from logging_tools.style import colour, shade
 
 MAX_POINTS = 1500
 HULL_EVERY_S = 20.0

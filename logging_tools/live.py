@@ -304,6 +304,8 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
 
     import rerun as rr
 
+    from logging_tools.viewer import rerun_viewer
+
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     bp = blueprint(sc.timing.duration)
     if save:
@@ -313,7 +315,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
             print("live view: no display here; replay the run afterwards with `fleet replay`", file=sys.stderr)
             return None
         try:
-            rec.spawn(default_blueprint=bp)
+            rr.spawn(executable_path=rerun_viewer(), recording=rec, default_blueprint=blueprint())
         except Exception as exc:  # noqa: BLE001 - the viewer binary may be missing
             print(f"live view: could not start the Rerun viewer ({exc}); continuing without it", file=sys.stderr)
             return None

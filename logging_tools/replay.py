@@ -38,6 +38,8 @@ from fleet.paths import path_angle
 from fleet.scenario import DisturbanceFault, Scenario, fault_step
 from logging_tools.mcap_io import RunData, read_run
 from logging_tools.outputs import atomic_path, same_kind
+from logging_tools.style import HULL, colour, shade
+from logging_tools.viewer import rerun_viewer
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -46,13 +48,10 @@ if TYPE_CHECKING:
     from rerun.blueprint import Blueprint
 
 APP_ID = "fleetsim"
-PALETTE = [(230, 60, 60), (40, 120, 230), (40, 170, 80), (240, 160, 20), (150, 80, 200), (20, 180, 190),
-           (200, 90, 150), (150, 150, 40), (160, 120, 40), (140, 140, 255)]
 LEADER_COLOUR = (230, 40, 230)  # magenta: no ship's colour, readable on dark and light backgrounds
 TRUE_B_COLOUR = (150, 150, 150)  # the true disturbance, one grey line per axis
 PATH_COLOUR = (150, 150, 150)
 GRID_COLOUR = (128, 128, 128, 70)
-HULL = np.array([[0.63, 0.0], [0.35, 0.145], [-0.63, 0.145], [-0.63, -0.145], [0.35, -0.145], [0.63, 0.0]])
 MAP_RATE_HZ = 10.0  # map layers are sent at this rate; the time series at every step
 TRAIL_S, TRAIL_POINTS = 20.0, 40
 HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
@@ -74,17 +73,6 @@ LAW_VIEWS = [("s̃, ẽ [m]", "/errors/along_cross"), ("ω̃", "/errors/omega_ti
 B_VIEWS = [(f"b̂_{a}, b_{a} [{'Nm' if a == 'N' else 'N'}]", f"/disturbance/{a}") for a in AXES_B]
 TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") for a in AXES_TAU]
 SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS
-
-
-def colour(i: int) -> tuple[int, int, int]:
-    return PALETTE[i % len(PALETTE)]
-
-
-def shade(col: tuple[int, int, int], f: float) -> tuple[int, int, int]:
-    """The colour mixed towards white by f (0 <= f <= 1)."""
-    if not 0.0 <= f <= 1.0:
-        raise ValueError(f"shade {f} not in [0, 1]")
-    return tuple(int(round(c + f * (255 - c))) for c in col)
 
 
 def ship_name(sid: int) -> str:
@@ -272,11 +260,11 @@ def log_event_styles(rec: RecordingStream, rr: ModuleType) -> None:
 
 def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], sc: Scenario, run: str) -> None:
     """The recording's name and properties (shown in the viewer's recording panel)."""
-    from launch.runinfo import versions
+    import importlib.metadata as md
 
     rec.send_recording_name(run)
     props = {"run": run, "scenario": sc.name, "engine": meta.get("engine", "unknown"),
-             "mode": meta.get("mode", sc.timing.mode), "fleetsim": meta.get("fleetsim", versions()["fleetsim"]),
+             "mode": meta.get("mode", sc.timing.mode), "fleetsim": meta.get("fleetsim") or md.version("fleetsim"),
              "ships": ", ".join(str(s) for s in sc.ship_ids), "dt_s": repr(sc.timing.dt),
              "duration_s": repr(sc.timing.duration), "lost_command": sc.lost_command}
     rec.send_property("fleetsim", rr.AnyValues(**props))
@@ -666,8 +654,10 @@ RRD_MAGIC = b"RRF2"  # the first bytes of a Rerun .rrd file (an earlier replay's
 BIG_RUN_MESSAGES = 1_000_000  # a run this large takes seconds to convert (the case study, 0.2 M: 0.8 s)
 
 
-def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False) -> Path:
-    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer."""
+def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False
+           ) -> Path | None:
+    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer.
+    Returns the file written (None if a viewer was spawned and no `output` given)."""
     import rerun as rr
 
     t0 = time.perf_counter()
@@ -677,12 +667,15 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
     run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
     bp = blueprint(data.scenario.timing.duration)
+    viewer = rerun_viewer()
     if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        print(f"replay: no display here to open a viewer on; writing {out} instead (open it with `rerun {out}`)",
-              file=sys.stderr)
+        print(f"replay: no display here to open a viewer on; writing {out} instead", file=sys.stderr)
+        spawn = False
+    elif spawn and viewer is None:
+        print(f"replay: no Rerun viewer beside {sys.executable} or on PATH; writing {out} instead", file=sys.stderr)
         spawn = False
     if spawn:
-        rec.spawn(default_blueprint=bp)
+        rr.spawn(executable_path=viewer, recording=rec, default_blueprint=bp)
     write = output is not None or not spawn
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
@@ -703,4 +696,4 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
         rows = sum(sent.values())
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
               f"{time.perf_counter() - t0:.2f} s in all", flush=True)
-    return out
+    return out if output is not None or not spawn else None

@@ -1,5 +1,6 @@
 """The distributed fleet: real processes, a real Zenoh hub, a real recorder."""
 
+import json
 import os
 import signal
 import subprocess
@@ -8,7 +9,16 @@ import time
 
 import numpy as np
 import pytest
-from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, node_counts, run_dir, summary
+from fleetrun import (
+    ROOT,
+    assert_same_bytes,
+    fleet,
+    inprocess_bytes,
+    node_counts,
+    run_dir,
+    summary,
+    undocumented_report_fields,
+)
 from mcap.reader import make_reader
 
 from fleet.messages import Keys
@@ -34,6 +44,25 @@ def test_distributed_lockstep_equals_inprocess_byte_for_byte(lockstep_run, paper
     assert all(len(got[f"fleet/{run}/ship/{s}/state"]) == 2001 for s in sc.ship_ids)
 
 
+def test_recorded_log_time_is_simulation_time_in_order_and_publish_time_the_receive_wall_time(lockstep_run):
+    """Messages reach the recorder from many publishers in wall-clock order; the file still holds them
+    in simulation-time order on every channel and across the file, as the mcap library reads it."""
+    from test_mcap_for_tools import assert_log_time_order
+
+    d, _ = lockstep_run
+    msgs = assert_log_time_order(d / "run.mcap")
+    with open(d / "run.mcap", "rb") as f:
+        meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    started = int(meta["fleetsim"]["started_wall_ns"])
+    ended = (d / "run.mcap").stat().st_mtime_ns
+    assert all(started <= pub <= ended for _, _, pub, _ in msgs)
+    for topic, log_t, _, data in msgs:
+        if topic.endswith("/state") or topic == "clock":  # the plant's own: logged at their own time
+            doc = json.loads(data)
+            assert log_t == doc["step"] * 10_000_000, topic
+    assert msgs[-1][1] == int(DURATION) * 10**9
+
+
 def test_every_vessel_is_its_own_process_and_hears_only_its_own_ship(lockstep_run):
     d, _ = lockstep_run
     s = summary(d)
@@ -55,7 +84,8 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
     counts = node_counts(d)
     with open(d / "run.mcap", "rb") as f:
         summ = make_reader(f).get_summary()
-    in_file = {ch.topic: summ.statistics.channel_message_counts.get(cid, 0) for cid, ch in summ.channels.items()}
+    in_file = {f"fleet/{summary(d)['run']}/{ch.topic}": summ.statistics.channel_message_counts.get(cid, 0)
+               for cid, ch in summ.channels.items() if not ch.topic.startswith("foxglove/")}  # relative topics
     published: dict[str, int] = {}
     for node in ("plant", "vessel-1", "vessel-2", "vessel-3"):
         for key, n in counts[node]["published"].items():
@@ -65,8 +95,9 @@ def test_recorder_has_every_message_that_was_published(lockstep_run):
         if key.endswith("/events"):
             continue  # the plant's last event is counted after it is sent; launcher events too
         assert in_file[key] == n, key
-    assert counts["recorder"]["received"] == {k: v for k, v in in_file.items() if not k.endswith("foxglove/ships")}
+    assert counts["recorder"]["received"] == in_file
     assert summary(d)["lost_messages"] == {}  # the report's own check, from the log alone
+    assert not undocumented_report_fields(summary(d))  # docs/report-json.md lists every field
     assert summary(d)["lost_from_vessels"] == {}  # the launcher's, from the vessels' own counts
     assert "messages lost between the vessels and the recorder: none" in lockstep_run[1].stdout
 
@@ -144,23 +175,23 @@ def test_a_vessel_that_dies_is_reported_with_its_exit_code_and_log(tmp_path):
     assert "vessel [2]: subscribed to" in err  # the tail of its log
     assert "lost at" in out  # the run went on without it and says so
     s = summary(run_dir(tmp_path))
-    assert s["ships"][1]["status"].startswith("lost at")
+    assert s["ships"][1]["status"] == "lost" and s["ships"][1]["status_detail"].startswith("lost at")
 
 
 def test_node_commands_fail_with_a_clear_error(tmp_path):
     port = free_port()
     cases = [
-        (["vessel", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--ship", "a"], "--ship takes ship ids"),
+        (["vessel", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--ship", "a"], "--ship takes ship ids", 2),
         (["plant", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--scenario", "nope.toml"],
-         "cannot read scenario file"),
+         "cannot read scenario file", 4),  # bad input
         (["record", "--connect", f"tcp/127.0.0.1:{port}", "--run", "x", "--out", str(tmp_path / "r.mcap")],
-         "cannot reach the hub at"),  # a client with no hub fails at once
-        (["run", "--listen", "tcp/nonsense", "--out", str(tmp_path / "runs")], "cannot open the hub"),
+         "cannot reach the hub at", 6),  # a client with no hub fails at once: network
+        (["run", "--listen", "tcp/nonsense", "--out", str(tmp_path / "runs")], "cannot open the hub", 6),  # network
     ]
-    for args, message in cases:
+    for args, message, code in cases:
         p = subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, capture_output=True, text=True,
                            timeout=60)
-        assert p.returncode == (6 if args[0] == "run" else 2), (args, p.stderr)  # 6: no network (exitcodes)
+        assert p.returncode == code, (args, p.stderr)
         assert message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not (tmp_path / "runs").exists()  # nothing left behind by the failed run
 

@@ -12,7 +12,7 @@ from fleet.metrics import formation_error, leader_track
 from launch import exitcodes
 from logging_tools.figure import KINDS, MAP_BOX, MAX_POINTS, figure_line, run_svg, thin_peaks
 from logging_tools.mcap_io import read_run
-from logging_tools.replay import colour
+from logging_tools.style import colour
 
 SVG = "{http://www.w3.org/2000/svg}"
 

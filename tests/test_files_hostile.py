@@ -23,7 +23,7 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from launch import exitcodes
-from logging_tools.mcap_io import RunWriter, read_file, read_run
+from logging_tools.mcap_io import RunWriter, key_of_topic, read_file, read_run
 from logging_tools.mcap_reader import RawMessage, read, records
 from logging_tools.outputs import OutputError, write_atomic
 
@@ -129,8 +129,10 @@ def test_read_run_counts_what_a_damaged_chunk_lost(recorded, tmp_path):
     bad.write_bytes(_flip(data, chunks[i].chunk_start_offset + chunks[i].chunk_length // 2))
     whole, broken = read_run(path, quiet=True), read_run(bad, quiet=True)
     lost: dict[str, int] = {}
+    root = f"fleet/{whole.metadata['fleetsim']['run']}"
     for m in per_chunk[i]:
-        lost[topics[m[0]]] = lost.get(topics[m[0]], 0) + 1
+        key = key_of_topic(topics[m[0]], root)  # read_run counts by key (topics are relative to the run)
+        lost[key] = lost.get(key, 0) + 1
     assert broken.counts == {t: n - lost.get(t, 0) for t, n in whole.counts.items() if n - lost.get(t, 0)}
     assert not broken.recovered and broken.messages_lost == len(per_chunk[i]) and len(broken.damage) == 1
 
@@ -338,8 +340,8 @@ def test_the_in_process_writer_on_a_full_disk_stops_with_one_error_and_a_readabl
     r = read_file(out)  # what was written: every chunk completed before the disk filled
     assert r.cut and not r.damage
     topics = {x.id: x.topic for x in r.records if isinstance(x, Channel)}
-    got = [(topics[m.channel_id], m.data) for m in r.records if type(m) is RawMessage
-           and not topics[m.channel_id].endswith("foxglove/ships")]
+    got = [(key_of_topic(topics[m.channel_id], "fleet/fulldisk"), m.data) for m in r.records if type(m) is RawMessage
+           and not topics[m.channel_id].startswith("foxglove/")]
     assert len(got) > 100 and got == sent[:len(got)]  # a prefix of what was sent, in order, nothing invented
 
 
@@ -371,7 +373,10 @@ def test_the_recorder_node_on_a_full_disk_says_one_line_and_leaves_a_readable_fi
             for i in range(20000):  # about 20 MB: far more than the disk holds
                 if p.poll() is not None:
                     break
-                payload = b'{"i": %d, "pad": "%s"}' % (i, os.urandom(400).hex().encode())
+                # states with a moving t (the writer orders by simulation time) and numbers that
+                # do not compress
+                noise = [int.from_bytes(os.urandom(6)) / 7.0 for _ in range(6)]
+                payload = m.encode(m.ShipState(1, 1, i, i * 0.01, tuple(noise[:3]), tuple(noise[3:])))
                 sent.append(payload)
                 pub.put(payload)
             stdout, stderr = p.communicate(timeout=60)
@@ -386,5 +391,6 @@ def test_the_recorder_node_on_a_full_disk_says_one_line_and_leaves_a_readable_fi
     assert len(errors) == 1 and errors[0].startswith(f"recorder: {out}: no space left on the device"), stdout
     r = read_file(out)
     assert r.cut and not r.damage
-    got = [x.data for x in r.records if type(x) is RawMessage]
+    fox = {x.id for x in r.records if isinstance(x, Channel) and x.topic.startswith("foxglove/")}
+    got = [x.data for x in r.records if type(x) is RawMessage and x.channel_id not in fox]
     assert len(got) > 10 and got == sent[:len(got)]

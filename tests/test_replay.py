@@ -15,8 +15,8 @@ from mcap.writer import Writer
 
 from fleet.metrics import formation_error, leader_track
 from launch import exitcodes
-from logging_tools.mcap_io import SCENARIO_ATTACHMENT, read_run
-from logging_tools.replay import MAP_RATE_HZ, PALETTE, SHADE, colour, shade, to_map
+from logging_tools.mcap_io import REORDER_S, SCENARIO_ATTACHMENT, read_run
+from logging_tools.replay import MAP_RATE_HZ, SHADE, to_map
 from logging_tools.rrd_read import (
     blueprint_views,
     clear_steps,
@@ -28,6 +28,7 @@ from logging_tools.rrd_read import (
     recording_name,
     text_log,
 )
+from logging_tools.style import PALETTE, colour, shade
 
 
 @pytest.fixture(scope="module")
@@ -312,11 +313,13 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     n = summ.statistics.message_count
     assert f"wrote {n} messages" in rec.stdout
     # The recorder died at step 1000 (the plant waits for the kill in lockstep): every state, cmd,
-    # guidance and clock message up to then was received; at most one 32 KiB chunk of them is lost.
+    # guidance and clock message up to then was received; at most one 32 KiB chunk of them is lost, and
+    # what the recorder held to write in order (REORDER_S of simulation time).
     per_step = 3 * 3 + 1  # state, cmd, guidance per ship, clock
-    expected = 1000 * per_step + 100  # and the fleet's Foxglove poses at 10 Hz
+    expected = 1000 * per_step + 600 + 1  # and per ship a Foxglove pose and frame at 10 Hz, the scene every 10 s
     max_chunk_msgs = 32768 // 60 + 1  # no message is smaller than 60 bytes
-    assert expected - max_chunk_msgs <= n <= expected + 2 * per_step + 20, (n, expected)
+    held = int(REORDER_S / 0.01 + 1) * per_step
+    assert expected - max_chunk_msgs - held <= n <= expected + 2 * per_step + 20, (n, expected)
     data = read_run(fixed)
     assert data.recovered is False and data.scenario.timing.duration == 20.0
 
