@@ -152,7 +152,7 @@ def run_from_args(a: argparse.Namespace) -> int:
         raise ValueError(f"--ship takes ship ids like 3 or 1,2,3; got {a.ship!r}") from None
     if not ships:
         raise ValueError("--ship needs at least one ship id")
-    with node_session(a.connect, a.node_mode) as s:
+    with node_session(a.connect, a.node_mode, auth=a) as s:
         text = fetch_scenario(s, m.Keys(a.run).scenario)
         node = VesselNode(s, text, a.run, ships, a.recorder_wait)
         print(f"vessel {ships}: subscribed to {node.subscribed}", flush=True)

@@ -32,7 +32,11 @@ def cmd_run(a: argparse.Namespace) -> int:
     if a.engine == "distributed":
         from launch.launcher import launch
 
-        a.node_mode = a.node_mode or "peer"
+        if not a.no_auth and a.node_mode == "peer":
+            print("error: an authenticated run's nodes are Zenoh clients (the hub enforces who may say what; "
+                  "peer links would bypass it): drop --node-mode peer, or add --no-auth", file=sys.stderr)
+            return 2
+        a.node_mode = a.node_mode or ("peer" if a.no_auth else "client")
         a.vessels_per_process = a.vessels_per_process or 1
         return launch(sc, text, a)
     distributed_only = [flag for flag, given in (("--rerun", a.rerun or a.rerun_save), ("--listen", a.listen),
@@ -165,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.add_argument("--no-auth", action="store_true",
+                   help="an open hub: no credentials, no access control (benchmarks, tests of the nodes' own checks)")
     r.set_defaults(func=cmd_run)
     rp = sub.add_parser("report", help="the summary table of a recorded run")
     rp.add_argument("mcap")
@@ -196,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from fleet.messages import NonFiniteError
+    from launch.exitcodes import NETWORK
 
     args = build_parser().parse_args(argv)
     try:
@@ -203,7 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     except NonFiniteError as exc:
         print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", file=sys.stderr)
         return 3
-    except (ScenarioError, TimeoutError, ConnectionError, ValueError, zenoh.ZError) as exc:
+    except ConnectionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return NETWORK
+    except (ScenarioError, TimeoutError, ValueError, zenoh.ZError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

@@ -32,6 +32,8 @@ from fleet import messages as m
 from fleet.scenario import PROCESS_FAULT_KINDS, Scenario
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts
+from launch.security import CREDENTIALS_ENV, RunAuth, run_auth
+from launch.security import remove as remove_auth
 from launch.zsession import free_port, open_hub, publisher
 
 if TYPE_CHECKING:
@@ -50,6 +52,8 @@ class Child:
     proc: subprocess.Popen | None = None
     expected_exit: bool = False
     frozen: bool = False
+    credentials: Path | None = None  # its credentials file, named to it by $FLEET_CREDENTIALS
+
 
     def start(self, cwd: Path) -> None:
         # The recorder gets SIGTERM when the launcher dies, so it finishes its file; the others get
@@ -57,6 +61,9 @@ class Child:
         # children from the main thread only: the signal comes when the *thread* that forked the child ends.
         sig = signal.SIGTERM if self.name == "recorder" else signal.SIGKILL
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name})
+        env.pop(CREDENTIALS_ENV, None)
+        if self.credentials is not None:
+            env[CREDENTIALS_ENV] = str(self.credentials)
         with open(self.log, "ab") as f:
             # own process group: a Ctrl-C in the terminal reaches the launcher only, which stops the
             # fleet in order
@@ -94,6 +101,7 @@ class Fleet:
     hub: str
     node_mode: str
     vessels_per_process: int
+    auth: RunAuth | None = None
     children: dict[str, Child] = field(default_factory=dict)
     alive_keys: set[str] = field(default_factory=set)
     clock_step: int = -1
@@ -121,6 +129,9 @@ class Fleet:
             name = "vessel-" + "-".join(map(str, g))
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
                                         logs / f"{name}.log")
+        if self.auth is not None:  # each child's name is its user's (launch/security.py run_roles)
+            for name, c in self.children.items():
+                c.credentials = self.auth.credentials[name]
 
     def vessel_child(self, ship: int) -> Child:
         for name, c in self.children.items():
@@ -174,17 +185,19 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     t_launch = time.perf_counter()
     try:
-        session = open_hub(hub)
-    except zenoh.ZError as exc:
-        print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
-        return 2
-    try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
-        session.close()
         print(f"error: {exc}", file=sys.stderr)
         return 2
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
+    auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups())
+    fleet.auth = auth
+    try:
+        session = open_hub(hub, auth=auth)
+    except zenoh.ZError as exc:
+        remove_auth(auth)
+        print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
+        return 2
     signal.signal(signal.SIGTERM, _terminate)  # SIGTERM stops the fleet like Ctrl-C does
     fleet.build()
     keys = m.Keys(run)
@@ -376,6 +389,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
                     pass
     _stop_children(fleet)
     session.close()
+    remove_auth(fleet.auth)  # the passwords opened this run's hub only, which is gone now
     wall = time.perf_counter() - t_launch
     for c in fleet.children.values():
         code = c.proc.returncode if c.proc else None

@@ -71,10 +71,12 @@ def run_hub(a: argparse.Namespace) -> int:
     """A Zenoh router for a fleet spread over several hosts (what `fleet run` hosts itself)."""
     import time
 
+    from launch.security import hub_security
     from launch.zsession import install_signal_handlers, open_hub
 
     install_signal_handlers()
-    session = open_hub(a.listen)
+    auth, cert, key = hub_security(a)
+    session = open_hub(a.listen, auth=auth, tls_cert=cert, tls_key=key)
     print(f"hub: listening on {a.listen}", flush=True)
     try:
         while True:
@@ -99,4 +101,16 @@ def add_node_parsers(sub: argparse._SubParsersAction) -> None:
         p.set_defaults(func=mod.run_from_args)
     h = sub.add_parser("hub", help="a Zenoh router for nodes on several hosts")
     h.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    h.add_argument("--auth", default=None, metavar="DIR",
+                   help="admit only the users in DIR (made there with --run and --vessels if DIR does not exist) "
+                        "and enforce the run's access rules; without it the hub is open to anyone who reaches it")
+    h.add_argument("--run", default=None, help="with --auth: the run the credentials are made for")
+    h.add_argument("--vessels", nargs="+", default=None, metavar="IDS",
+                   help="with --auth: one vessel user per process, e.g. `--vessels 1 2,3`")
+    h.add_argument("--tls-cert", default=None, metavar="FILE", help="the hub's TLS certificate (tls/ endpoints)")
+    h.add_argument("--tls-key", default=None, metavar="FILE", help="the hub's TLS private key")
+    h.add_argument("--make-tls", default=None, metavar="DIR",
+                   help="make a CA (DIR/ca.pem, for the nodes' --tls-ca) and a hub certificate for --tls-name")
+    h.add_argument("--tls-name", action="append", default=None, metavar="HOST",
+                   help="an address or DNS name the nodes reach the hub by (repeat for several)")
     h.set_defaults(func=run_hub)

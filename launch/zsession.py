@@ -21,6 +21,8 @@ from collections.abc import Callable, Iterator
 
 import zenoh
 
+from launch.security import CREDENTIALS_ENV, Credentials, RunAuth, configure_hub, configure_node, load_credentials
+
 LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
 DEFAULT_PORT = 7447
 
@@ -31,6 +33,10 @@ def add_node_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--run", required=True, help="run name (key prefix fleet/<run>/)")
     ap.add_argument("--node-mode", choices=["client", "peer"], default="client",
                     help="client (through the hub; default across hosts) or peer (direct links)")
+    ap.add_argument("--credentials", default=None, metavar="FILE",
+                    help=f"credentials for an authenticated hub (JSON, mode 0600; default ${CREDENTIALS_ENV})")
+    ap.add_argument("--tls-ca", default=None, metavar="FILE",
+                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub)")
 
 
 def _number(text: str, zero_ok: bool) -> float:
@@ -89,24 +95,44 @@ def install_signal_handlers() -> None:
     signal.signal(signal.SIGINT, _raise_exit)
 
 
+def node_credentials(auth: argparse.Namespace | None) -> Credentials | None:
+    """The credentials a node presents: `--credentials FILE`, else the file named by $FLEET_CREDENTIALS,
+    else none (an open hub)."""
+    path = getattr(auth, "credentials", None) or os.environ.get(CREDENTIALS_ENV)
+    return load_credentials(path) if path else None
+
+
 @contextlib.contextmanager
-def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEASE_MS) -> Iterator[zenoh.Session]:
-    """A node's session to the hub; always closed on the way out."""
+def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEASE_MS,
+                 auth: argparse.Namespace | None = None) -> Iterator[zenoh.Session]:
+    """A node's session to the hub; always closed on the way out. `auth`: the node's parsed arguments
+    (`--credentials`, `--tls-ca`); the credentials may also come from $FLEET_CREDENTIALS."""
     if os.environ.get("FLEET_ZENOH_LOG"):
         zenoh.init_log_from_env_or(os.environ["FLEET_ZENOH_LOG"])
+    creds = node_credentials(auth)
+    if creds is not None and mode != "client":
+        raise ValueError("an authenticated node runs with --node-mode client: the hub enforces the access "
+                         "rules, and a peer's own links would bypass them")
+    config = make_config(mode, connect=[connect], lease_ms=lease_ms)
+    configure_node(config, creds, getattr(auth, "tls_ca", None))
     try:
-        session = zenoh.open(make_config(mode, connect=[connect], lease_ms=lease_ms))
+        session = zenoh.open(config)
     except zenoh.ZError as exc:
-        raise ConnectionError(f"cannot reach the hub at {connect} ({mode} mode): {exc}") from None
+        who = f"; or it refused user {creds.user!r}" if creds else "; or it requires credentials (--credentials)"
+        raise ConnectionError(f"cannot reach the hub at {connect} ({mode} mode){who}: {exc}") from None
     try:
         yield session
     finally:
         session.close()
 
 
-def open_hub(listen: str, lease_ms: int | None = LEASE_MS) -> zenoh.Session:
-    """The router session the launcher hosts: nodes connect to it."""
-    return zenoh.open(make_config("router", listen=[listen], lease_ms=lease_ms))
+def open_hub(listen: str, lease_ms: int | None = LEASE_MS, auth: RunAuth | None = None,
+             tls_cert: str | None = None, tls_key: str | None = None) -> zenoh.Session:
+    """The router session the launcher hosts: nodes connect to it. With `auth`, it admits only the
+    run's users and enforces the run's access-control list (launch/security.py)."""
+    config = make_config("router", listen=[listen], lease_ms=lease_ms)
+    configure_hub(config, auth, tls_cert, tls_key)
+    return zenoh.open(config)
 
 
 BLOCK = zenoh.CongestionControl.BLOCK

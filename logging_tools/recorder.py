@@ -87,7 +87,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def run_from_args(a: argparse.Namespace) -> int:
     install_signal_handlers()
-    with node_session(a.connect, a.node_mode) as s:
+    with node_session(a.connect, a.node_mode, auth=a) as s:
         text = fetch_scenario(s, m.Keys(a.run).scenario)
         sc = parse_scenario(text, m.Keys(a.run).scenario)
         rec = Recorder(s, a.run, Path(a.out), sc, text, a.engine, {"zenoh_mode": a.node_mode})

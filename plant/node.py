@@ -413,7 +413,7 @@ def run_from_args(a: argparse.Namespace) -> int:
         served = with_overrides(served[0], a.scenario, duration=a.duration, mode=a.mode, speed=a.speed)
     elif served is None and (a.duration, a.mode, a.speed) != (None, None, None):
         raise ValueError("--duration, --mode and --speed change the scenario the plant serves: give --scenario")
-    with node_session(a.connect, a.node_mode) as s:
+    with node_session(a.connect, a.node_mode, auth=a) as s:
         queryable = None
         key = m.Keys(a.run).scenario
         if served is not None:
