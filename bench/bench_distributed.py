@@ -1,4 +1,5 @@
-"""The distributed fleet (the distributed-fleet issue), measured side by side in one run.
+"""The distributed fleet (the distributed-fleet issue), measured side by side in one run. Open hubs
+(`--no-auth`) as these figures were first taken; bench/bench_auth.py measures what authentication costs.
 
     .venv/bin/python bench/bench_distributed.py [--quick]
 """
@@ -133,7 +134,8 @@ def main() -> None:
     for _ in range(reps):
         for mode in ("client", "peer"):
             res.setdefault(f"floor {mode}", []).append(floor_run(3, steps_floor, mode))
-            res.setdefault(f"sim {mode}", []).append(fleet_run("paper.toml", 40.0, "--node-mode", mode)["steps_per_s"])
+            sim = fleet_run("paper.toml", 40.0, "--node-mode", mode, "--no-auth")
+            res.setdefault(f"sim {mode}", []).append(sim["steps_per_s"])
     for mode in ("client", "peer"):
         f, s = median_of(res[f"floor {mode}"]), median_of(res[f"sim {mode}"])
         rows.append((f"3 ships, {mode} nodes: floor / simulator", f"{f:7.0f} / {s:7.0f} steps/s  ratio {s / f:.2f} "
@@ -142,7 +144,8 @@ def main() -> None:
     # 2. Realtime at 100 Hz.
     rows = []
     for scen, n in (("paper.toml", 3), ("ten_ships.toml", 10)):
-        ts = [fleet_run(scen, 10.0, "--mode", "realtime", "--node-mode", "peer")["timing"] for _ in range(reps)]
+        ts = [fleet_run(scen, 10.0, "--mode", "realtime", "--node-mode", "peer", "--no-auth")["timing"]
+              for _ in range(reps)]
         p50, p99 = (median_of([t["latency_ms"][q] for t in ts]) for q in ("p50", "p99"))
         late, stale = (median_of([100 * t[k] for t in ts]) for k in ("late_share", "stale_share"))
         worst = max(100 * max(t["late_share"], t["stale_share"]) for t in ts)
@@ -154,7 +157,7 @@ def main() -> None:
     for scen, n, dur, extra in (("paper.toml", 3, 20.0, ()), ("ten_ships.toml", 10, 10.0, ()),
                                 ("thirty_ships.toml", 30, 5.0, ()),
                                 ("hundred_ships.toml", 100, 3.0, ("--vessels-per-process", "25"))):
-        s = fleet_run(scen, dur, "--node-mode", "peer", *extra)
+        s = fleet_run(scen, dur, "--node-mode", "peer", "--no-auth", *extra)
         procs = len([k for k in s["pids"] if k.startswith("vessel-")])
         rows.append((f"{n} ships, {procs} vessel processes", f"{s['steps_per_s']:7.0f} steps/s "
                      f"({s['steps_per_s'] * 0.01:.2f}x real time); step 0 after {s['time_to_step0_s']:.2f} s"))

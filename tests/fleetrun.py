@@ -82,10 +82,13 @@ def node_counts(d: Path) -> dict[str, dict]:
 def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[zenoh.Session, Callable[[], int]], None],
                           timeout: float = 120.0) -> subprocess.CompletedProcess:
     """`fleet run ARGS` with its hub on a known port; `act(session, clock_step)` runs in a separate
-    client session of this test while the fleet runs. Returns once the run has ended."""
+    client session of this test while the fleet runs. Returns once the run has ended. The hub is an open
+    one (`--no-auth`): these tests reach past the access control to the nodes' own checks (an
+    authenticated member may still send malformed messages on its own keys);
+    tests/test_hostile_network.py plays against the access control itself."""
     hub = f"tcp/127.0.0.1:{free_port()}"
     argv = [sys.executable, "-m", "launch.cli", "run", *args, "--out", str(out), "--quiet", "--listen", hub,
-            "--run-name", run]
+            "--run-name", run, "--no-auth"]
     p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         session = None
