@@ -255,7 +255,7 @@ def make_tls(directory: Path, names: Sequence[str]) -> tuple[Path, Path, Path]:
                 raise ValueError(f"openssl {args[0]} failed: {p.stderr.strip().splitlines()[-1:]}")
     finally:
         os.umask(old)
-    for f in (csr, ext):
+    for f in (csr, ext, d / "ca.srl"):
         f.unlink(missing_ok=True)
     return ca, cert, key
 

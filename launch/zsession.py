@@ -119,6 +119,8 @@ def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEAS
         session = zenoh.open(config)
     except zenoh.ZError as exc:
         who = f"; or it refused user {creds.user!r}" if creds else "; or it requires credentials (--credentials)"
+        if connect.startswith("tls/") and not getattr(auth, "tls_ca", None):
+            who += "; a tls/ hub needs --tls-ca"
         raise ConnectionError(f"cannot reach the hub at {connect} ({mode} mode){who}: {exc}") from None
     try:
         yield session

@@ -1,5 +1,6 @@
 """Several hosts: hub, plant and recorder in one network namespace, each vessel in its own,
-joined by veth pairs. Nothing but the veth links connects them (no shared loopback)."""
+joined by veth pairs. Nothing but the veth links connects them (no shared loopback). The commands are
+the README's: a TLS hub that admits only the run's users, each node with its own credentials file."""
 
 import os
 import shutil
@@ -11,6 +12,7 @@ import pytest
 from fleetrun import ROOT, assert_same_bytes, inprocess_bytes
 
 from fleet.scenario import load_scenario
+from launch.exitcodes import NETWORK
 
 PORT = 17801
 
@@ -80,15 +82,31 @@ def test_fleet_across_network_namespaces(hosts, tmp_path):
         procs.append(_node(ns, *args, log=logs[name]))
         return procs[-1]
 
+    auth, tls = tmp_path / "auth", tmp_path / "tls"
+    names = [a for i in (1, 2, 3) for a in ("--tls-name", f"10.77.{i}.1")]
     try:
-        start("hub", hub_ns, "hub", "--listen", f"tcp/0.0.0.0:{PORT}")
-        time.sleep(1.0)
-        local = f"tcp/127.0.0.1:{PORT}"
-        plant = start("plant", hub_ns, "plant", "--connect", local, "--run", run, "--scenario", str(scen), "--quiet")
-        rec = start("recorder", hub_ns, "record", "--connect", local, "--run", run, "--out", str(tmp_path / "run.mcap"))
+        start("hub", hub_ns, "hub", "--listen", f"tls/0.0.0.0:{PORT}", "--auth", str(auth), "--run", run,
+              "--vessels", "1", "2", "3", "--make-tls", str(tls), "--tls-name", "127.0.0.1", *names)
+        deadline = time.monotonic() + 60
+        while b"listening" not in (tmp_path / "hub.log").read_bytes():
+            assert time.monotonic() < deadline and procs[0].poll() is None, (tmp_path / "hub.log").read_text()
+            time.sleep(0.1)
+        local = f"tls/127.0.0.1:{PORT}"
+        ca = ["--tls-ca", str(tls / "ca.pem")]
+        # without credentials a node is refused, in one line (the same from a vessel's host)
+        for ns, ep in ((hub_ns, local), (vessel_ns[0], f"tls/10.77.1.1:{PORT}")):
+            refused = subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-m", "launch.cli", "vessel",
+                                      "--connect", ep, "--run", run, "--ship", "1", *ca], cwd=ROOT,
+                                     capture_output=True, text=True, timeout=60)
+            assert refused.returncode == NETWORK and "requires credentials" in refused.stderr, refused.stderr
+        plant = start("plant", hub_ns, "plant", "--connect", local, "--run", run, "--scenario", str(scen), "--quiet",
+                      "--credentials", str(auth / "plant.json"), *ca)
+        rec = start("recorder", hub_ns, "record", "--connect", local, "--run", run, "--out", str(tmp_path / "run.mcap"),
+                    "--credentials", str(auth / "recorder.json"), *ca)
         for i, ns in enumerate(vessel_ns, start=1):
             # the only way from a vessel's namespace to the hub is its veth link
-            start(f"vessel{i}", ns, "vessel", "--connect", f"tcp/10.77.{i}.1:{PORT}", "--run", run, "--ship", str(i))
+            start(f"vessel{i}", ns, "vessel", "--connect", f"tls/10.77.{i}.1:{PORT}", "--run", run, "--ship", str(i),
+                  "--credentials", str(auth / f"vessel-{i}.json"), *ca)
         assert plant.wait(timeout=180) == 0, (tmp_path / "plant.log").read_text()
         assert rec.wait(timeout=60) == 0, (tmp_path / "recorder.log").read_text()
         # The hub is still up: from a vessel's namespace it answers on the veth address and nowhere
