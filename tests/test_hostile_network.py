@@ -232,3 +232,39 @@ def test_with_vessel_1s_credentials_a_rogue_steers_nothing(tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def test_credentials_files_are_private_and_checked(tmp_path):
+    from launch.security import generate, run_roles
+
+    auth = generate(tmp_path / "a", "r", run_roles([[1], [2, 3]]))
+    assert stat.S_IMODE(auth.directory.stat().st_mode) == 0o700
+    assert sorted(auth.credentials) == ["plant", "recorder", "vessel-1", "vessel-2-3"]
+    assert {stat.S_IMODE(f.stat().st_mode) for f in auth.directory.iterdir()} == {0o600}
+    users = [ln.split(":")[0] for ln in auth.dictionary.read_text().splitlines()]
+    assert users == ["plant", "recorder", "vessel-1", "vessel-2-3"]
+    passwords = {load_credentials(f).password for f in auth.credentials.values()}
+    assert len(passwords) == 4  # one secret each
+    with pytest.raises(FileExistsError):
+        generate(tmp_path / "a", "r", run_roles([[1]]))  # never over an earlier run's files
+    f = auth.credentials["vessel-1"]
+    f.chmod(0o640)
+    with pytest.raises(ValueError, match="readable by its owner only"):
+        load_credentials(f)
+    for text, rule in (("{", "not JSON"), ('{"user": "a/b", "password": "' + "x" * 20 + '"}', r"\$\.user"),
+                       ('{"user": "a", "password": "short"}', r"\$\.password"), ("[]", r"\$\.user")):
+        g = tmp_path / "bad.json"
+        g.unlink(missing_ok=True)
+        g.write_text(text)
+        g.chmod(0o600)
+        with pytest.raises(ValueError, match=rule):
+            load_credentials(g)
+    with pytest.raises(ValueError, match="No such file"):
+        load_credentials(tmp_path / "none.json")
+
+
+def test_an_authenticated_run_refuses_peer_nodes_in_one_line(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--node-mode", "peer", "--duration", "1",
+                        "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == exitcodes.USAGE and "--no-auth" in p.stderr and p.stderr.count("\n") == 1
+    assert not any(tmp_path.iterdir())  # nothing started, nothing written
