@@ -12,6 +12,7 @@ from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, node_count
 from mcap.reader import make_reader
 
 from fleet.messages import Keys
+from launch.exitcodes import NETWORK
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
@@ -160,7 +161,7 @@ def test_node_commands_fail_with_a_clear_error(tmp_path):
     for args, message in cases:
         p = subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, capture_output=True, text=True,
                            timeout=60)
-        assert p.returncode == 2, (args, p.stderr)
+        assert p.returncode == (NETWORK if "hub at" in message else 2), (args, p.stderr)
         assert message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not (tmp_path / "runs").exists()  # nothing left behind by the failed run
 
