@@ -184,6 +184,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         return 2
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     t_launch = time.perf_counter()
+    out_existed = Path(a.out).exists()
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
@@ -196,6 +197,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         session = open_hub(hub, auth=auth)
     except zenoh.ZError as exc:
         remove_auth(auth)
+        _remove_unused_run_dir(rdir, None if out_existed else Path(a.out))
         print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, _terminate)  # SIGTERM stops the fleet like Ctrl-C does
@@ -263,6 +265,16 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         rc = 130
         print("\ninterrupted: stopping the fleet", file=sys.stderr)
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
+
+
+def _remove_unused_run_dir(rdir: Path, out: Path | None) -> None:
+    """Undo new_run_dir for a run that never started (its directory is empty; `out` if it made it)."""
+    for d in (rdir, out):
+        if d is not None:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
 
 
 class _RunFailed(Exception):
