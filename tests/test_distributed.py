@@ -161,7 +161,7 @@ def test_node_commands_fail_with_a_clear_error(tmp_path):
     for args, message in cases:
         p = subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, capture_output=True, text=True,
                            timeout=60)
-        assert p.returncode == (NETWORK if "hub at" in message else 2), (args, p.stderr)
+        assert p.returncode == (NETWORK if "hub" in message else 2), (args, p.stderr)
         assert message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not (tmp_path / "runs").exists()  # nothing left behind by the failed run
 
