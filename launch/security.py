@@ -264,7 +264,7 @@ def run_auth(rdir: Path, run: str, ship_groups: Iterable[Sequence[int]]) -> RunA
     """The credentials of a run that `fleet run` starts, in <rdir>/.auth (mode 0700, files 0600),
     removed by the launcher when the run ends. Kept inside the run directory so that a launcher
     killed outright leaves nothing outside it; they open that run's hub only, which dies with it."""
-    return generate(Path(rdir) / ".auth", run, run_roles(ship_groups))
+    return generate(Path(rdir).resolve() / ".auth", run, run_roles(ship_groups))
 
 
 def _ship_groups(texts: Sequence[str]) -> list[tuple[int, ...]]:

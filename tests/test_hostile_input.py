@@ -303,10 +303,10 @@ def test_a_run_under_every_hostile_payload_on_every_key_equals_a_clean_run_bit_f
 
 # -- signals -------------------------------------------------------------------------------------
 
-def start_run(tmp_path: Path, duration: float, name: str) -> subprocess.Popen:
+def start_run(tmp_path: Path, duration: float, name: str, *extra: str) -> subprocess.Popen:
     f = paper_scenario(tmp_path, duration, name=name)
-    return subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"), "--quiet"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"), "--quiet",
+                             *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def wait_for_clock(tmp_path: Path, p: subprocess.Popen, timeout: float = 90) -> Path:
@@ -362,8 +362,10 @@ def test_any_number_of_signals_a_few_ms_apart_stop_the_whole_fleet_and_exit(tmp_
 @pytest.mark.timeout(200)
 def test_a_launcher_stopped_and_continued_reports_the_completed_run_as_completed(tmp_path):
     """SIGSTOP the launcher (it hosts the hub) for longer than the rest of the run, then SIGCONT:
-    the fleet finishes meanwhile, and the launcher tells that completed run from a dead node."""
-    p = start_run(tmp_path, 4.0, "stopcont")
+    the fleet finishes meanwhile, and the launcher tells that completed run from a dead node. An open
+    hub with peer nodes (`--no-auth`): an authenticated fleet's traffic all goes through the hub the
+    launcher hosts, so it stops with the launcher (README, Who may join a run)."""
+    p = start_run(tmp_path, 4.0, "stopcont", "--no-auth")
     try:
         d = wait_for_clock(tmp_path, p)
         p.send_signal(signal.SIGSTOP)
