@@ -32,6 +32,8 @@ from fleet.scenario import PROCESS_FAULT_KINDS, Scenario, process_faults
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts
+from launch.security import CREDENTIALS_ENV, RunAuth, run_auth
+from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
 
@@ -52,6 +54,8 @@ class Child:
     proc: subprocess.Popen | None = None
     expected_exit: bool = False
     frozen: bool = False
+    credentials: Path | None = None  # its credentials file, named to it by $FLEET_CREDENTIALS
+
 
     def start(self, cwd: Path) -> None:
         # The recorder gets SIGTERM when the launcher dies, so it finishes its file; the others get
@@ -59,6 +63,9 @@ class Child:
         # children from the main thread only: the signal comes when the *thread* that forked the child ends.
         sig = signal.SIGTERM if self.name == "recorder" else signal.SIGKILL
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name})
+        env.pop(CREDENTIALS_ENV, None)
+        if self.credentials is not None:
+            env[CREDENTIALS_ENV] = str(self.credentials)
         with open(self.log, "ab") as f:
             # own process group: a Ctrl-C in the terminal reaches the launcher only, which stops the
             # fleet in order
@@ -96,6 +103,7 @@ class Fleet:
     hub: str
     node_mode: str
     vessels_per_process: int
+    auth: RunAuth | None = None
     children: dict[str, Child] = field(default_factory=dict)
     alive_keys: set[str] = field(default_factory=set)
     clock_step: int = -1
@@ -135,6 +143,9 @@ class Fleet:
             name = "vessel-" + "-".join(map(str, g))
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
                                         logs / f"{name}.log")
+        if self.auth is not None:  # each child's name is its user's (launch/security.py run_roles)
+            for name, c in self.children.items():
+                c.credentials = self.auth.credentials[name]
 
     def vessel_child(self, ship: int) -> Child:
         for name, c in self.children.items():
@@ -217,22 +228,25 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         return exitcodes.USAGE
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     t_launch = time.perf_counter()
-    try:
-        session = open_hub(hub)
-    except zenoh.ZError as exc:
-        print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
-        return exitcodes.NETWORK
+    out_existed = Path(a.out).exists()
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
-        session.close()
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.USAGE
     except OSError as exc:
-        session.close()
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
+    auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups())
+    fleet.auth = auth
+    try:
+        session = open_hub(hub, auth=auth)
+    except zenoh.ZError as exc:
+        remove_auth(auth)
+        _remove_unused_run_dir(rdir, None if out_existed else Path(a.out))
+        print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
+        return exitcodes.NETWORK
     fleet.build()
     keys = m.Keys(run)
     rc = 0
@@ -307,6 +321,16 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         rc = stop.exit_code
         print(f"{'terminated' if rc == exitcodes.TERMINATED else 'interrupted'}: stopping the fleet", file=sys.stderr)
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
+
+
+def _remove_unused_run_dir(rdir: Path, out: Path | None) -> None:
+    """Undo new_run_dir for a run that never started (its directory is empty; `out` if it made it)."""
+    for d in (rdir, out):
+        if d is not None:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
 
 
 def subscribe_live(session: zenoh.Session, live: LiveView, run: str) -> list:
@@ -439,6 +463,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
                     pass
     _stop_children(fleet)
     session.close()
+    remove_auth(fleet.auth)  # the passwords opened this run's hub only, which is gone now
     wall = time.perf_counter() - t_launch
     for c in fleet.children.values():
         code = c.proc.returncode if c.proc else None
