@@ -22,7 +22,6 @@ from fleetrun import (
 from mcap.reader import make_reader
 
 from fleet.messages import Keys
-from launch.exitcodes import NETWORK
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 

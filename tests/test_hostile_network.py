@@ -138,7 +138,8 @@ def _finish_and_check(p: subprocess.Popen, out: Path, run: str, scen_path: Path)
     sc, _ = load_scenario(scen_path)
     got = assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, run), run, sc.ship_ids)
     for key, payloads in got.items():
-        assert key.startswith(f"fleet/{run}/") and "/extra" not in key, key
+        # the run's keys and the recorder's own Foxglove channels, nothing a rogue could add
+        assert (key.startswith(f"fleet/{run}/") or key.startswith("foxglove/")) and "/extra" not in key, key
         assert not any(MARK.encode() in b for b in payloads), key
     ev_kinds = {msgspec.json.decode(b)["kind"] for b in got[m.Keys(run).events]}
     assert "fault_due" not in ev_kinds and "fault_applied" not in ev_kinds
