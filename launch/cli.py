@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("mcap")
     rf.add_argument("-o", "--output", default=None, help="SVG file (default: beside the MCAP, RUN.svg)")
     rf.set_defaults(func=cmd_figure)
+    from launch.sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
     try:
         from launch.nodes import add_node_parsers
 

@@ -1,0 +1,409 @@
+"""Sweep files: a base scenario and what varies over a study of many runs (grid x seeded draws).
+
+Pure: the file's schema and rules, the field paths into a scenario, the seeded draws, the drawn
+scenarios (each through the scenario file's own validation), the result row of one run and the
+summary of many. `launch/sweep.py` is the process shell that runs them on Dask.
+
+A field path names a scenario field as the TOML spells it: `gains.gamma`, `ships[0].eta0`,
+`ships[*].eta0` (every ship), `gains.K_nu[1][1]`. Runs are the full factorial of the [[grid]] axes
+times `samples` draws; the draw of sample s comes from a numpy Generator seeded with (seed, s)
+alone, so a run's scenario depends on neither the order runs finish in nor the grid point (every
+grid point sees the same draws: common random numbers).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import itertools
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from fleet.metrics import ship_summary
+from fleet.scenario import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_toml, validate
+
+STATUSES = ("ok", "not_settled", "diverged", "failed")
+RUN_NAME_FORBIDDEN = "/*?$# "  # as for run names: the sweep's name becomes a directory and a key prefix
+MAX_RUNS = 1_000_000
+_SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[(?:\d+|\*)\])*)$")
+_INDEX = re.compile(r"\[(\d+|\*)\]")
+
+
+class SweepError(ScenarioError):
+    """A sweep file broke a rule; the message names the field and the rule."""
+
+
+class _Base(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    pass
+
+
+class GridAxis(_Base):
+    """One axis of the full factorial: every value is set at every named field."""
+
+    field: str | list[str]
+    values: list[Any]
+    name: str | None = None  # the column's name in results.csv (default: the field)
+
+
+class RandomAxis(_Base):
+    """Drawn per sample, uniform per component in [low, high]."""
+
+    field: str
+    low: float | list[float]
+    high: float | list[float]
+
+
+class SweepSpec(_Base):
+    name: str
+    base: str  # the base scenario, relative to the sweep file
+    samples: int = 1
+    seed: int = 0
+    duration: float | None = None  # overrides the base's timing.duration
+    description: str = ""
+    grid: list[GridAxis] = []
+    random: list[RandomAxis] = []
+
+
+Key = str | int
+Where = tuple[Key, ...]
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    run_id: int
+    grid_index: int
+    sample: int
+    values: dict[str, object]  # column -> the value it was given (grid values as given, draws as floats)
+    scenario: Scenario
+    text: str  # the drawn scenario's TOML: what the run records and `fleet run` reads back equal
+
+
+@dataclass(frozen=True)
+class Sweep:
+    spec: SweepSpec
+    source: str
+    text: str
+    base_path: Path
+    base: Scenario
+    runs: list[SweepRun]
+    grid_columns: list[str]
+    random_columns: list[str]
+
+    @property
+    def columns(self) -> list[str]:
+        return self.grid_columns + self.random_columns
+
+    def fingerprint(self) -> str:
+        """A digest of every run's scenario: a resumed sweep must be the same study."""
+        h = hashlib.sha256()
+        for r in self.runs:
+            h.update(f"{r.run_id}\n".encode())
+            h.update(r.text.encode())
+        return h.hexdigest()
+
+
+def _fail(field: str, rule: str) -> None:
+    raise SweepError(f"$.{field}: {rule}")
+
+
+def _show(where: Where) -> str:
+    out = ""
+    for k in where:
+        out += f"[{k}]" if isinstance(k, int) else (f".{k}" if out else k)
+    return out
+
+
+def parse_field(path: str) -> list[Key]:
+    """`ships[*].eta0` -> ['ships', '*', 'eta0']; indices as ints. Raises ValueError on bad syntax."""
+    if not path:
+        raise ValueError("empty field path")
+    out: list[Key] = []
+    for seg in path.split("."):
+        mt = _SEGMENT.match(seg)
+        if not mt:
+            raise ValueError(f"bad field path {path!r} (fields joined by '.', indices as [N] or [*])")
+        out.append(mt.group(1))
+        out += [i if i == "*" else int(i) for i in _INDEX.findall(mt.group(2))]
+    return out
+
+
+def resolve(tree: dict, path: str) -> list[Where]:
+    """Every concrete place a field path names in the scenario's tree (a `*` expands to each index).
+    Raises ValueError naming the first part of the path that does not exist."""
+    keys = parse_field(path)
+    places: list[Where] = [()]
+    for k in keys:
+        nxt: list[Where] = []
+        for where in places:
+            node = _get(tree, where)
+            if k == "*" or isinstance(k, int):
+                if not isinstance(node, list):
+                    raise ValueError(f"{path!r}: {_show(where)} is not a list")
+                if k == "*":
+                    if not node:
+                        raise ValueError(f"{path!r}: {_show(where)} is empty")
+                    nxt += [(*where, i) for i in range(len(node))]
+                elif k >= len(node):
+                    raise ValueError(f"{path!r}: {_show(where)} has {len(node)} entries, no index {k}")
+                else:
+                    nxt.append((*where, k))
+            else:
+                if not isinstance(node, dict):
+                    raise ValueError(f"{path!r}: {_show(where)} has no fields (it is a value)")
+                if k not in node:
+                    known = ", ".join(sorted(node))
+                    at = f"in {_show(where)} " if where else ""
+                    raise ValueError(f"{path!r}: no field `{k}` {at}(fields: {known})")
+                nxt.append((*where, k))
+        places = nxt
+    return places
+
+
+def _get(tree: object, where: Where) -> Any:
+    node: Any = tree
+    for k in where:
+        node = node[k]
+    return node
+
+
+def _set(tree: object, where: Where, value: object) -> None:
+    _get(tree, where[:-1])[where[-1]] = copy.deepcopy(value)
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _check_draw(i: int, ax: RandomAxis, leaves: list[object]) -> int:
+    """The number of components of the axis's draw; raises naming the rule it breaks."""
+    where = f"random[{i}]"
+    lo, hi = ax.low, ax.high
+    lo_v = [lo] if _number(lo) else lo
+    hi_v = [hi] if _number(hi) else hi
+    if _number(lo) != _number(hi) or len(lo_v) != len(hi_v):  # type: ignore[arg-type]
+        _fail(f"{where}.high", f"must have the shape of low ({lo!r}), got {hi!r}")
+    for j, (a, b) in enumerate(zip(lo_v, hi_v, strict=True)):  # type: ignore[arg-type]
+        if not (math.isfinite(a) and math.isfinite(b)):
+            _fail(f"{where}.low", f"low and high must be finite, got {a} and {b}")
+        if a > b:
+            _fail(f"{where}.low", f"must be <= high, component {j}: {a} > {b}")
+    n = 0 if _number(lo) else len(lo_v)  # type: ignore[arg-type]
+    for leaf in leaves:
+        if leaf is None:
+            continue  # an unset optional field: the drawn value sets it (validation judges it)
+        shape = 0 if _number(leaf) else len(leaf) if isinstance(leaf, list) and all(map(_number, leaf)) else -1
+        if shape != n:
+            what = "a number" if shape == 0 else f"a list of {shape} numbers" if shape > 0 else "not numbers"
+            _fail(f"{where}.low", f"{ax.field!r} is {what}; low and high must match it, got {lo!r}")
+    return n
+
+
+def decode_sweep(text: str, source: str) -> SweepSpec:
+    try:
+        tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"{source}: TOML syntax error: {exc}") from None
+    try:
+        return msgspec.toml.decode(text, type=SweepSpec)
+    except msgspec.ValidationError as exc:
+        raise SweepError(f"{source}: {exc}") from None
+
+
+def build_sweep(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
+    """Every run of the sweep, each scenario drawn and validated. Raises SweepError (or the base's
+    ScenarioError) with one line naming the file, the field and the rule."""
+    try:
+        return _build(spec, text, source, base_dir)
+    except SweepError as exc:
+        raise SweepError(f"{source}: {exc}") from None
+
+
+def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
+    if not spec.name or any(c in spec.name for c in RUN_NAME_FORBIDDEN) or not spec.name.isprintable():
+        _fail("name", f"must be non-empty, printable and free of {RUN_NAME_FORBIDDEN.strip()} and spaces, "
+                      f"got {spec.name!r}")
+    if spec.samples < 1:
+        _fail("samples", f"must be >= 1, got {spec.samples}")
+    if spec.samples > 1 and not spec.random:
+        _fail("samples", f"{spec.samples} samples with no [[random]] axis would repeat one run")
+    if spec.seed < 0:
+        _fail("seed", f"must be >= 0, got {spec.seed}")
+    base_path = (base_dir / spec.base).resolve()
+    try:
+        base, _ = load_scenario(base_path)
+    except ScenarioError as exc:
+        raise SweepError(f"$.base: {exc}") from None
+    tree = msgspec.json.decode(msgspec.json.encode(base))  # plain dicts and lists, every field
+    if spec.duration is not None:
+        tree["timing"]["duration"] = spec.duration
+    grid_places: list[list[Where]] = []
+    grid_columns: list[str] = []
+    for i, ax in enumerate(spec.grid):
+        fields = [ax.field] if isinstance(ax.field, str) else ax.field
+        if not fields:
+            _fail(f"grid[{i}].field", "names no field")
+        places: list[Where] = []
+        for f in fields:
+            try:
+                places += resolve(tree, f)
+            except ValueError as exc:
+                _fail(f"grid[{i}].field", str(exc))
+        if not ax.values:
+            _fail(f"grid[{i}].values", "must hold at least one value")
+        col = ax.name or "+".join(fields)
+        if col in grid_columns:
+            _fail(f"grid[{i}]", f"the column {col!r} is already another grid axis (give `name`)")
+        grid_places.append(places)
+        grid_columns.append(col)
+    rand_places: list[list[Where]] = []
+    rand_columns: list[str] = []
+    for i, ax in enumerate(spec.random):
+        try:
+            places = resolve(tree, ax.field)
+        except ValueError as exc:
+            _fail(f"random[{i}].field", str(exc))
+        n = _check_draw(i, ax, [_get(tree, w) for w in places])
+        rand_places.append(places)
+        for w in places:
+            rand_columns += [_show(w)] if n == 0 else [f"{_show(w)}[{j}]" for j in range(n)]
+    if len(set(rand_columns)) != len(rand_columns) or set(rand_columns) & set(grid_columns):
+        dup = sorted({c for c in rand_columns if rand_columns.count(c) > 1 or c in grid_columns})
+        _fail("random", f"a field is varied twice: {', '.join(dup)}")
+    n_grid = math.prod(len(ax.values) for ax in spec.grid)
+    if n_grid * spec.samples > MAX_RUNS:
+        _fail("samples", f"grid x samples = {n_grid * spec.samples:,} runs, more than {MAX_RUNS:,}")
+    draws = [draw(spec, tree, rand_places, s) for s in range(spec.samples)]
+    runs: list[SweepRun] = []
+    for g, point in enumerate(itertools.product(*(ax.values for ax in spec.grid))):
+        for s in range(spec.samples):
+            run_id = g * spec.samples + s
+            t = copy.deepcopy(tree)
+            values: dict[str, object] = {}
+            for col, places, v in zip(grid_columns, grid_places, point, strict=True):
+                for w in places:
+                    _set(t, w, v)
+                values[col] = v
+            for w, v in draws[s]:
+                _set(t, w, v)
+                if isinstance(v, list):
+                    values.update({f"{_show(w)}[{j}]": x for j, x in enumerate(v)})
+                else:
+                    values[_show(w)] = v
+            t["name"] = f"{spec.name}-{run_id}"
+            runs.append(_drawn_scenario(source, spec, run_id, g, s, values, t))
+    return Sweep(spec, source, text, base_path, base, runs, grid_columns, rand_columns)
+
+
+def draw(spec: SweepSpec, tree: dict, places: list[list[Where]], sample: int) -> list[tuple[Where, object]]:
+    """Sample `sample`'s draw: (place, value) for every place of every [[random]] axis, in file order,
+    from a Generator seeded with (seed, sample) alone."""
+    rng = np.random.default_rng([spec.seed, sample])
+    out: list[tuple[Where, object]] = []
+    for ax, ps in zip(spec.random, places, strict=True):
+        for w in ps:
+            v = np.asarray(rng.uniform(np.asarray(ax.low, dtype=float), np.asarray(ax.high, dtype=float)))
+            out.append((w, [float(x) for x in v] if v.ndim else float(v)))
+    return out
+
+
+def _drawn_scenario(source: str, spec: SweepSpec, run_id: int, g: int, s: int, values: dict[str, object],
+                    tree: dict) -> SweepRun:
+    said = ", ".join(f"{k} = {v!r}" for k, v in values.items() if k in _first_columns(values))
+    where = f"run {run_id}" + (f" ({said})" if said else "")
+    try:
+        sc = validate(msgspec.convert(tree, Scenario))
+    except (ScenarioError, msgspec.ValidationError) as exc:
+        raise SweepError(f"{where}: {exc}") from None
+    text = scenario_toml(sc, f"run {run_id} of sweep {spec.name} ({source})")
+    if parse_scenario(text, where) != sc:  # what the run records must be what it runs
+        raise RuntimeError(f"internal error: the TOML of {where} does not read back equal")
+    return SweepRun(run_id, g, s, values, sc, text)
+
+
+def _first_columns(values: dict[str, object], most: int = 4) -> list[str]:
+    return list(values)[:most]
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise SweepError(f"{p}: cannot read sweep file: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise SweepError(f"{p}: not UTF-8 text") from None
+    return build_sweep(decode_sweep(text, str(p)), text, str(p), p.parent)
+
+
+# -- one run's row, many runs' summary ---------------------------------------------------------------
+
+SHIP_FIELDS = ("settle_s", "final_error_m", "max_error_m", "max_tau_X", "max_tau_Y", "max_tau_N")
+
+
+def row_columns(sweep: Sweep) -> list[str]:
+    ships = [f"ship{sid}_{f}" for sid in sweep.base.ship_ids for f in SHIP_FIELDS]
+    return ["run_id", *sweep.columns, "status", "settle_s", *ships, "wall_s", "error"]
+
+
+def result_row(sc: Scenario, step: np.ndarray, t: np.ndarray, eta: np.ndarray, tau: np.ndarray) -> dict:
+    """A finished run's numbers, as `fleet run`'s report computes them (fleet.metrics.ship_summary):
+    per ship the time it is within the slot tolerance for good, final and max formation error, max
+    |tau| per axis as applied (after saturation); the run's settle time is its slowest ship's."""
+    row: dict[str, object] = {}
+    settled = []
+    for i, sid in enumerate(sc.ship_ids):
+        s = ship_summary(sc, sid, step, t, eta[:, i], t, tau[:, i])
+        X, Y, N = s["max_abs_tau"]
+        row.update({f"ship{sid}_settle_s": s["time_to_slot_s"], f"ship{sid}_final_error_m": s["final_formation_error_m"],
+                    f"ship{sid}_max_error_m": s["max_formation_error_m"], f"ship{sid}_max_tau_X": X,
+                    f"ship{sid}_max_tau_Y": Y, f"ship{sid}_max_tau_N": N})
+        settled.append(s["time_to_slot_s"])
+    ok = all(x is not None for x in settled)
+    row["settle_s"] = max(settled) if ok else None  # type: ignore[type-var]
+    row["status"] = "ok" if ok else "not_settled"
+    return row
+
+
+def _percentile(xs: list[float], q: float) -> float | None:
+    return float(np.percentile(np.array(xs), q)) if xs else None
+
+
+def summarize_rows(sweep: Sweep, rows: list[dict], wall_s: float, interrupted: bool) -> dict:
+    """Counts by status, the settle-time distribution of the runs that settled, the runs that did not,
+    and per grid point the same in short."""
+    by_id = {int(r["run_id"]): r for r in rows}
+    counts = {s: sum(1 for r in by_id.values() if r["status"] == s) for s in STATUSES}
+    settle = [float(r["settle_s"]) for r in by_id.values() if r["status"] == "ok"]
+    worst = max((r for r in by_id.values() if r["status"] == "ok"), key=lambda r: float(r["settle_s"]), default=None)
+    out: dict[str, object] = {
+        "sweep": sweep.spec.name, "file": sweep.source, "base": str(sweep.base_path), "runs": len(sweep.runs),
+        "done": len(by_id), "missing": len(sweep.runs) - len(by_id), "interrupted": interrupted,
+        "counts": counts, "wall_time_s": wall_s,
+        "settle_s": {"min": min(settle, default=None), "p50": _percentile(settle, 50),
+                     "p90": _percentile(settle, 90), "p99": _percentile(settle, 99), "max": max(settle, default=None),
+                     "worst_run": None if worst is None else int(worst["run_id"])},
+        "not_ok": [{"run_id": int(r["run_id"]), "status": r["status"], "error": r.get("error") or None,
+                    **{c: r.get(c) for c in sweep.columns}}
+                   for _, r in sorted(by_id.items()) if r["status"] != "ok"],
+        "fingerprint": sweep.fingerprint(),
+    }
+    if sweep.spec.grid:
+        points = []
+        for g, point in enumerate(itertools.product(*(ax.values for ax in sweep.spec.grid))):
+            mine = [r for r in by_id.values() if int(r["run_id"]) // sweep.spec.samples == g]
+            ok = [r for r in mine if r["status"] == "ok"]
+            tau = {ax: max((float(r[f"ship{sid}_max_tau_{ax}"]) for r in mine if r["status"] in ("ok", "not_settled")
+                            for sid in sweep.base.ship_ids), default=None) for ax in "XYN"}
+            points.append({**dict(zip(sweep.grid_columns, point, strict=True)), "runs": len(mine), "ok": len(ok),
+                           "settle_max_s": max((float(r["settle_s"]) for r in ok), default=None),
+                           "settle_p50_s": _percentile([float(r["settle_s"]) for r in ok], 50),
+                           "max_abs_tau": tau})
+        out["grid"] = points
+    return out

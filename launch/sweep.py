@@ -1,0 +1,344 @@
+"""`fleet sweep`: the runs of a sweep file on Dask distributed, one task per whole in-process run.
+
+The embedded default is a local cluster (one worker process per core, one thread each, on loopback,
+no dashboard); `--scheduler tcp://HOST:8786` uses a running one (every worker needs fleetsim
+installed, and with `--record` a file system shared with the machine running `fleet sweep`).
+A worker that dies mid-task has its task run again elsewhere by the scheduler (up to Dask's
+`distributed.scheduler.allowed-failures`); a task that raises is retried (RETRIES). Each row is
+appended to results.csv and flushed as it arrives, keyed by run id, so a row is never lost or
+written twice; summary.json is replaced atomically at the end, and on an interrupt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import logging
+import os
+import sys
+import time
+import uuid
+from pathlib import Path
+
+from fleet.scenario import ScenarioError
+from fleet.sweep import STATUSES, Sweep, SweepError, load_sweep, result_row, row_columns, summarize_rows
+from launch import exitcodes
+
+RETRIES = 2
+RECORD_MODES = ("none", "failures", "all")
+
+
+def run_one(run_id: int, text: str, record: str, record_dir: str | None) -> dict:
+    """One whole run (the Dask task): the drawn scenario in the in-process engine, its result row.
+    With record 'all' the run writes its MCAP; with 'failures' a run that is not ok is run again with
+    it (the engine is deterministic: the same run, now recorded)."""
+    from fleet.scenario import parse_scenario
+
+    sc = parse_scenario(text, f"run {run_id}")
+    t0 = time.perf_counter()
+    row = _simulate(sc, text, run_id, record == "all", record_dir)
+    if record == "failures" and row["status"] != "ok":
+        _simulate(sc, text, run_id, True, record_dir)
+    row["run_id"] = run_id
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str | None) -> dict:
+    from fleet.messages import NonFiniteError
+    from fleet.scenario import Scenario
+    from launch.inprocess import run_inprocess
+    from launch.runinfo import run_metadata
+    from logging_tools.mcap_io import RunWriter
+
+    assert isinstance(sc, Scenario)
+    run = sc.name
+    writer = None
+    sink = _discard
+    if record and record_dir is not None:
+        d = Path(record_dir) / str(run_id)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "scenario.toml").write_text(text)
+        writer = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
+        w = writer
+
+        def sink(k: str, data: bytes, ns: int) -> None:
+            w.write(k, data, ns, ns)
+    try:
+        res = run_inprocess(sc, run, sink, progress=False)
+    except NonFiniteError as exc:
+        return {"status": "diverged", "error": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - any other failure of one run is that run's row, not the sweep's end
+        return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+    finally:
+        if writer is not None:
+            writer.close()
+    return result_row(sc, res.steps, res.t, res.eta, res.tau)
+
+
+def _discard(key: str, data: bytes, ns: int) -> None:
+    pass
+
+
+# -- results on disk ----------------------------------------------------------------------------------
+
+def _cell(v: object) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)  # the shortest text that reads back to the same float
+    if isinstance(v, list | tuple | dict):
+        return json.dumps(v)
+    return " ".join(str(v).split())  # one line
+
+
+def format_row(columns: list[str], row: dict) -> dict[str, str]:
+    return {c: _cell(row.get(c)) for c in columns}
+
+
+def read_results(path: Path, columns: list[str]) -> dict[int, dict[str, str]]:
+    """The rows of an earlier (maybe interrupted) sweep, by run id; a last line cut short is dropped
+    (and cut from the file, so appending goes on at a line's start)."""
+    if not path.exists():
+        return {}
+    raw = path.read_bytes()
+    if raw and not raw.endswith(b"\n"):
+        raw = raw[: raw.rfind(b"\n") + 1]
+        path.write_bytes(raw)
+    reader = csv.DictReader(io.StringIO(raw.decode()))
+    if reader.fieldnames is not None and list(reader.fieldnames) != columns:
+        raise SweepError(f"{path}: its columns are not this sweep's; it holds another study")
+    out = {}
+    for r in reader:
+        if r.get("status") in STATUSES and r.get("run_id", "").isdigit():
+            out[int(r["run_id"])] = r
+    return out
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# -- progress -------------------------------------------------------------------------------------------
+
+class SweepProgress:
+    """done/total, runs not ok so far, time left: one updating line on a terminal, else a plain
+    line at most every `every` seconds (and the last)."""
+
+    def __init__(self, total: int, done: int, tty: bool, every: float = 5.0):
+        self.total, self.start_done, self.tty, self.every = total, done, tty, every
+        self.t0 = self.last = time.perf_counter()
+        self.shown = False
+
+    def update(self, done: int, counts: dict[str, int], force: bool = False) -> None:
+        now = time.perf_counter()
+        if not (self.tty or force or now - self.last >= self.every or done == self.total):
+            return
+        self.last = now
+        new = done - self.start_done
+        el = now - self.t0
+        left = f"about {el / new * (self.total - done):.0f} s left" if new else "time left unknown yet"
+        bad = ", ".join(f"{counts[s]} {s}" for s in STATUSES[1:] if counts.get(s))
+        line = (f"sweep: {done}/{self.total} runs, {sum(counts.get(s, 0) for s in STATUSES[1:])} not ok"
+                f"{f' ({bad})' if bad else ''}, {el:.0f} s, {left}")
+        if self.tty:
+            sys.stdout.write("\r\x1b[2K" + line)
+            self.shown = True
+        else:
+            sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+    def close(self) -> None:
+        if self.tty and self.shown:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+
+
+# -- the command ----------------------------------------------------------------------------------------
+
+def _err(msg: str) -> None:
+    print(f"error: {msg}", file=sys.stderr, flush=True)
+
+
+def check_inprocess(sweep: Sweep) -> None:
+    """Every run can go through the in-process engine (lockstep, plant-side faults only)."""
+    from launch.inprocess import unsupported_faults
+
+    for r in sweep.runs:
+        if r.scenario.timing.mode != "lockstep":
+            raise SweepError(f"{sweep.source}: run {r.run_id}: $.timing.mode: a sweep runs lockstep only "
+                             f"(the in-process engine), got {r.scenario.timing.mode!r}")
+        bad = unsupported_faults(r.scenario)
+        if bad:
+            raise SweepError(f"{sweep.source}: run {r.run_id}: $.faults: {', '.join(bad)} act on processes and "
+                             "links, which a sweep's in-process runs do not have")
+
+
+def _client(a: argparse.Namespace) -> tuple[object, object | None]:
+    from distributed import Client, LocalCluster
+
+    if a.scheduler:
+        return Client(a.scheduler, timeout=a.connect_timeout), None
+    n = a.workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           host="127.0.0.1", silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    try:
+        sweep = load_sweep(a.sweep)
+        check_inprocess(sweep)
+    except ScenarioError as exc:  # the sweep file's, its base scenario's or a drawn run's: one line
+        _err(str(exc))
+        return exitcodes.BAD_INPUT
+    out = Path(a.out) / sweep.spec.name
+    columns = row_columns(sweep)
+    meta_path = out / "sweep.json"
+    fingerprint = sweep.fingerprint()
+    if out.exists() and not a.resume:
+        _err(f"{out} already exists (an earlier sweep): give --resume to finish it, or another --out")
+        return exitcodes.OUTPUT_FAILED
+    try:
+        if a.resume and out.exists():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (OSError, ValueError):
+                _err(f"{out} holds no sweep to resume (no readable sweep.json)")
+                return exitcodes.BAD_INPUT
+            if meta.get("fingerprint") != fingerprint:
+                _err(f"{out} holds another study (its runs differ from {sweep.source}'s): "
+                     "not resumed; give another --out")
+                return exitcodes.BAD_INPUT
+            done = read_results(out / "results.csv", columns)
+        else:
+            out.mkdir(parents=True)
+            (out / "sweep.toml").write_text(sweep.text)
+            write_atomic(meta_path, json.dumps({"sweep": sweep.spec.name, "file": sweep.source,
+                                                "base": str(sweep.base_path), "runs": len(sweep.runs),
+                                                "columns": columns, "fingerprint": fingerprint}, indent=2))
+            done = {}
+    except SweepError as exc:
+        _err(str(exc))
+        return exitcodes.BAD_INPUT
+    except OSError as exc:
+        _err(f"{out}: {exc.strerror or exc}")
+        return exitcodes.OUTPUT_FAILED
+    todo = [r for r in sweep.runs if r.run_id not in done]
+    csv_path = out / "results.csv"
+    fresh = not csv_path.exists() or csv_path.stat().st_size == 0
+    record_dir = str((out / "runs").resolve()) if a.record != "none" else None
+    print(f"sweep {sweep.spec.name}: {len(sweep.runs)} runs ({len(done)} done before, {len(todo)} to run), "
+          f"{sweep.base.timing.dt:g} s steps, results in {csv_path}", flush=True)
+    t0 = time.perf_counter()
+    interrupted = False
+    client = cluster = None
+    rows = dict(done)
+    try:
+        with open(csv_path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
+            if fresh:
+                writer.writeheader()
+                f.flush()
+            if todo:
+                try:
+                    client, cluster = _client(a)
+                except (OSError, TimeoutError) as exc:
+                    _err(f"cannot reach the Dask scheduler {a.scheduler or '(local cluster)'}: {exc}")
+                    return exitcodes.NETWORK
+                interrupted = _run_all(client, sweep, todo, rows, writer, f, a.record, record_dir)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        for c in (client, cluster):
+            if c is not None:
+                try:
+                    c.close()  # type: ignore[attr-defined]
+                except Exception:  # noqa: BLE001, S110 - closing after an interrupt: nothing left to save
+                    pass
+    wall = time.perf_counter() - t0
+    summary = summarize_rows(sweep, list(rows.values()), wall, interrupted)
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    if interrupted:
+        print(f"interrupted: {len(rows)} of {len(sweep.runs)} runs done and kept in {csv_path}; "
+              f"finish with: fleet sweep {a.sweep} --out {a.out} --resume", file=sys.stderr, flush=True)
+        return exitcodes.INTERRUPTED
+    from logging_tools.sweep_figure import format_outcomes, sweep_figure_line
+
+    print(format_outcomes(sweep, summary))
+    print(f"results: {csv_path}; summary: {out / 'summary.json'}")
+    print(sweep_figure_line(sweep, list(rows.values()), out / "sweep.svg"))
+    if record_dir is not None and any((Path(record_dir)).glob("*/run.mcap")):
+        print(f"recorded runs: {record_dir}/<run id>/run.mcap (open one with fleet replay)")
+    return exitcodes.RUN_FAILED if summary["counts"]["failed"] else exitcodes.OK  # type: ignore[index]
+
+
+def _run_all(client: object, sweep: Sweep, todo: list, rows: dict, writer: csv.DictWriter, f: io.TextIOBase,
+             record: str, record_dir: str | None) -> bool:
+    """Submit every missing run, write each row as it arrives; False when all are done."""
+    from distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]  # keys unique to this invocation (a shared scheduler may know older ones)
+    futures = {}
+    for r in todo:
+        fut = client.submit(run_one, r.run_id, r.text, record, record_dir,  # type: ignore[attr-defined]
+                            key=f"fleet-run-{sweep.spec.name}-{r.run_id}-{token}", pure=False, retries=RETRIES)
+        futures[fut] = r.run_id
+    counts = {s: sum(1 for x in rows.values() if x["status"] == s) for s in STATUSES}
+    prog = SweepProgress(len(sweep.runs), len(rows), sys.stdout.isatty())
+    prog.update(len(rows), counts, force=True)
+    try:
+        for fut in as_completed(list(futures)):
+            run_id = futures[fut]
+            try:
+                row = fut.result()
+            except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: the task's workers kept dying
+                row = {"run_id": run_id, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+            if run_id in rows:
+                continue  # never twice (a task is one key: Dask returns it once; this is the file's rule)
+            row = {**sweep.runs[run_id].values, **row}
+            cells = format_row(writer.fieldnames, row)  # type: ignore[arg-type]
+            writer.writerow(cells)
+            f.flush()
+            rows[run_id] = cells
+            counts[cells["status"]] += 1
+            prog.update(len(rows), counts)
+    finally:
+        prog.close()
+        for fut in futures:
+            if not fut.done():
+                fut.cancel()
+    return False
+
+
+def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
+    from launch.zsession import positive_number
+
+    s = sub.add_parser("sweep", help="run a Monte-Carlo / grid study of a scenario on Dask")
+    s.add_argument("sweep", help="sweep TOML (see scenarios/sweeps/)")
+    s.add_argument("--workers", type=_positive_int, default=None,
+                   help="local cluster: worker processes (default: one per core)")
+    s.add_argument("--scheduler", default=None, help="an existing Dask scheduler, e.g. tcp://HOST:8786")
+    s.add_argument("--connect-timeout", type=positive_number, default=30.0, help=argparse.SUPPRESS)
+    s.add_argument("--out", default="runs", help="directory for the sweep's folder (default runs/)")
+    s.add_argument("--resume", action="store_true", help="finish an earlier, interrupted sweep: only missing runs")
+    s.add_argument("--record", choices=RECORD_MODES, default="none",
+                   help="write the MCAP of no run, of the runs that are not ok, or of all")
+    s.set_defaults(func=cmd_sweep)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
