@@ -19,7 +19,7 @@ from fleet.metrics import SLOT_TOLERANCE, slot_position
 from fleet.sweep import STATUSES, Sweep
 from logging_tools.figure import MapAxes, _rgb, _text
 
-WIDTH, HEIGHT = 1140, 590
+WIDTH, HEIGHT = 1140, 545
 HIST_BOX = (60.0, 60.0, 460.0, 420.0)
 MAP_BOX = (610.0, 60.0, 420.0, 420.0)
 BAR_BOX = (1050.0, 60.0, 16.0, 420.0)  # the colour bar of the map
@@ -67,15 +67,16 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     edges = np.linspace(lo_t, max(hi_t, 1e-6), BINS + 1)
     hist = np.histogram(settle, bins=edges)[0] if len(settle) else np.zeros(BINS, dtype=int)
     extra = [(s, counts[s]) for s in STATUSES[1:] if counts[s]]
-    n_max = max([int(hist.max()) if len(hist) else 0, *(c for _, c in extra), 1])
+    n_top = max([int(hist.max()) if len(hist) else 0, *(c for _, c in extra), 1])
+    n_max = n_top * 1.1  # room above the tallest bar for its count
     plot_w = hw * (0.78 if extra else 1.0)
     out.append(f'<g id="settle-histogram" data-x="{hx!r}" data-y="{hy!r}" data-w="{plot_w!r}" data-h="{hh!r}" '
-               f'data-t0="{edges[0]!r}" data-t1="{edges[-1]!r}" data-n-max="{n_max}">')
+               f'data-t0="{edges[0]!r}" data-t1="{edges[-1]!r}" data-n-max="{n_max!r}">')
     out.append(f'<rect x="{hx}" y="{hy}" width="{hw}" height="{hh}" fill="none" stroke="#999"/>')
     out.append(f'<text x="{hx + hw / 2}" y="{hy - 8}" text-anchor="middle">settle time of each run '
                '(its slowest ship), runs per bin</text>')
-    n_step = max(1.0, _nice_step(n_max, 6))
-    for n in np.arange(0.0, n_max + 1e-9, n_step):
+    n_step = max(1.0, _nice_step(n_top, 6))
+    for n in np.arange(0.0, n_top + 1e-9, n_step):
         yy = hy + hh - n / n_max * hh
         out.append(f'<line x1="{hx}" y1="{yy:.2f}" x2="{hx + hw}" y2="{yy:.2f}" stroke="#eee"/>')
         out.append(f'<text x="{hx - 6}" y="{yy + 4:.2f}" text-anchor="end">{n:g}</text>')
@@ -85,7 +86,7 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
             h = n / n_max * hh
             out.append(f'<rect class="bin" data-n="{int(n)}" data-t0="{edges[i]!r}" data-t1="{edges[i + 1]!r}" '
                        f'x="{hx + i * bw:.2f}" y="{hy + hh - h:.2f}" width="{bw - 1:.2f}" height="{h:.2f}" '
-                       f'fill="{_rgb(colourmap(0.5 * (edges[i] + edges[i + 1]) / edges[-1]))}"/>')
+                       'fill="rgb(70,110,160)"/>')
     t_step = _nice_step(edges[-1] - edges[0])
     for tt in np.arange(0.0, edges[-1] + 1e-9, t_step):
         xx = hx + (tt - edges[0]) / (edges[-1] - edges[0]) * plot_w
@@ -140,7 +141,7 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     s_hi = max(settled) if settled else 1.0
     s_lo = min(settled) if settled else 0.0
     span = max(s_hi - s_lo, 1e-9)
-    for n, e, ts, st in starts:
+    for n, e, ts, _ in starts:
         x, y = axes.px(n, e)
         if ts is not None:
             out.append(f'<circle class="start" data-settle="{ts!r}" cx="{x:.2f}" cy="{y:.2f}" r="3" '
@@ -156,8 +157,8 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     for i, p in enumerate(slots):
         x, y = axes.px(*p)
         out.append(f'<circle class="slot" cx="{x:.2f}" cy="{y:.2f}" r="6" fill="none" stroke="black" '
-                   f'stroke-width="1.5"/><text x="{x + 8:.2f}" y="{y - 6:.2f}" font-size="11">slot of ship '
-                   f'{base.ships[i].id} at t = 0</text>')
+                   f'stroke-width="1.5"/><text x="{x + 7:.2f}" y="{y - 5:.2f}" font-size="10">'
+                   f'{base.ships[i].id}</text>')
     quarter = mw / axes.scale / 4
     bar = max(m * 10.0 ** math.floor(math.log10(quarter / m)) for m in (1.0, 2.0, 5.0))
     out.append(f'<line x1="{mx + 10}" y1="{my + mh - 12}" x2="{mx + 10 + bar * axes.scale:.2f}" '
@@ -170,15 +171,18 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     for k in range(40):
         out.append(f'<rect x="{bx}" y="{by + bh - (k + 1) * bh / 40:.2f}" width="{bw_}" height="{bh / 40 + 0.5:.2f}" '
                    f'fill="{_rgb(colourmap((k + 0.5) / 40))}"/>')
+    out.append(f'<text x="{bx + bw_ / 2}" y="{by - 8}" text-anchor="middle" font-size="11">settle</text>')
     out.append(f'<text x="{bx + bw_ + 4}" y="{by + 10}" font-size="11">{s_hi:.1f} s</text>')
     out.append(f'<text x="{bx + bw_ + 4}" y="{by + bh}" font-size="11">{s_lo:.1f} s</text>')
     out.append('</g>')
-    ly = my + mh + 30
+    ly = my + mh + 26
     out.append(f'<circle cx="{mx + 8}" cy="{ly - 4}" r="3" fill="{_rgb(colourmap(0.5))}"/>'
                f'<text x="{mx + 16}" y="{ly}">a ship\'s start (settled)</text>')
-    for j, (s, label) in enumerate((("not_settled", "that ship never settled"),
-                                    ("diverged", "run diverged or failed"))):
-        x = mx + 190 + j * 180
+    out.append(f'<circle cx="{mx + 168}" cy="{ly - 4}" r="6" fill="none" stroke="black" stroke-width="1.5"/>'
+               f'<text x="{mx + 178}" y="{ly}">slot N at t = 0</text>')
+    for j, (s, label) in enumerate((("not_settled", "ship never settled"),
+                                    ("diverged", "run diverged/failed"))):
+        x = mx + 290 + j * 160
         out.append(f'<path d="M{x - 4},{ly - 8}L{x + 4},{ly}M{x - 4},{ly}L{x + 4},{ly - 8}" '
                    f'stroke="{_rgb(STATUS_COLOURS[s])}" stroke-width="2"/><text x="{x + 8}" y="{ly}">{label}</text>')
     out.append('</svg>')
@@ -218,11 +222,13 @@ def format_outcomes(sweep: Sweep, summary: dict) -> str:
                      "(summary.json lists them with their values)")
     if "grid" in summary:
         cols = sweep.grid_columns
-        head = "  ".join(f"{c[:22]:>22}" for c in cols) + f"  {'ok/runs':>8}  {'settle p50':>10}  " \
-            f"{'settle max':>10}  {'max |X|':>8}  {'max |Y|':>8}  {'max |N|':>8}"
+        wid = [min(22, max(len(c), 8)) for c in cols]
+        head = "  ".join(f"{c[:w]:>{w}}" for c, w in zip(cols, wid, strict=True)) \
+            + f"  {'ok/runs':>8}  {'settle p50':>10}  {'settle max':>10}" \
+            + "".join(f"  {h:>8}" for h in ("max |X|", "max |Y|", "max |N|"))
         lines += ["", head, "-" * len(head)]
         for p in summary["grid"]:
-            vals = "  ".join(f"{str(p[c])[:22]:>22}" for c in cols)
+            vals = "  ".join(f"{str(p[c])[:w]:>{w}}" for c, w in zip(cols, wid, strict=True))
             tau = p["max_abs_tau"]
             taus = "  ".join("-".rjust(8) if tau[a] is None else f"{tau[a]:>6.3g} {'Nm' if a == 'N' else 'N '}"
                              for a in "XYN")
