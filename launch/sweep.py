@@ -17,6 +17,7 @@ import io
 import json
 import logging
 import os
+import signal
 import sys
 import time
 import uuid
@@ -163,6 +164,14 @@ class SweepProgress:
 
 # -- the command ----------------------------------------------------------------------------------------
 
+class _Terminated(Exception):
+    pass
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 def _err(msg: str) -> None:
     print(f"error: {msg}", file=sys.stderr, flush=True)
 
@@ -202,87 +211,104 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     out = Path(a.out) / sweep.spec.name
     columns = row_columns(sweep)
     meta_path = out / "sweep.json"
+    csv_path = out / "results.csv"
     fingerprint = sweep.fingerprint()
+    resuming = a.resume and out.exists()
     if out.exists() and not a.resume:
         _err(f"{out} already exists (an earlier sweep): give --resume to finish it, or another --out")
         return exitcodes.OUTPUT_FAILED
-    try:
-        if a.resume and out.exists():
-            try:
-                meta = json.loads(meta_path.read_text())
-            except (OSError, ValueError):
-                _err(f"{out} holds no sweep to resume (no readable sweep.json)")
-                return exitcodes.BAD_INPUT
-            if meta.get("fingerprint") != fingerprint:
-                _err(f"{out} holds another study (its runs differ from {sweep.source}'s): "
-                     "not resumed; give another --out")
-                return exitcodes.BAD_INPUT
-            done = read_results(out / "results.csv", columns)
-        else:
-            out.mkdir(parents=True)
-            (out / "sweep.toml").write_text(sweep.text)
-            write_atomic(meta_path, json.dumps({"sweep": sweep.spec.name, "file": sweep.source,
-                                                "base": str(sweep.base_path), "runs": len(sweep.runs),
-                                                "columns": columns, "fingerprint": fingerprint}, indent=2))
-            done = {}
-    except SweepError as exc:
-        _err(str(exc))
-        return exitcodes.BAD_INPUT
-    except OSError as exc:
-        _err(f"{out}: {exc.strerror or exc}")
-        return exitcodes.OUTPUT_FAILED
+    done: dict[int, dict[str, str]] = {}
+    if resuming:
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            _err(f"{out} holds no sweep to resume (no readable sweep.json)")
+            return exitcodes.BAD_INPUT
+        if meta.get("fingerprint") != fingerprint:
+            _err(f"{out} holds another study (its runs differ from {sweep.source}'s): not resumed; give another --out")
+            return exitcodes.BAD_INPUT
+        try:
+            done = read_results(csv_path, columns)
+        except SweepError as exc:
+            _err(str(exc))
+            return exitcodes.BAD_INPUT
+        except OSError as exc:
+            _err(f"{csv_path}: {exc.strerror or exc}")
+            return exitcodes.OUTPUT_FAILED
     todo = [r for r in sweep.runs if r.run_id not in done]
-    csv_path = out / "results.csv"
-    fresh = not csv_path.exists() or csv_path.stat().st_size == 0
     record_dir = str((out / "runs").resolve()) if a.record != "none" else None
     print(f"sweep {sweep.spec.name}: {len(sweep.runs)} runs ({len(done)} done before, {len(todo)} to run), "
           f"{sweep.base.timing.dt:g} s steps, results in {csv_path}", flush=True)
     t0 = time.perf_counter()
-    interrupted = False
     client = cluster = None
+    t_cluster = 0.0
+    interrupted = terminated = False
+    old_term = signal.signal(signal.SIGTERM, _on_sigterm)  # a SIGTERM also keeps the rows and writes the summary
     rows = dict(done)
     try:
-        with open(csv_path, "a", newline="") as f:
+        if todo:  # the cluster first: a scheduler out of reach leaves no folder behind
+            try:
+                client, cluster = _client(a)
+            except (OSError, TimeoutError) as exc:
+                _err(f"cannot reach the Dask scheduler {a.scheduler or '(local cluster)'}: {exc}")
+                return exitcodes.NETWORK
+            t_cluster = time.perf_counter() - t0
+        try:
+            if not resuming:
+                out.mkdir(parents=True)
+                (out / "sweep.toml").write_text(sweep.text)
+                write_atomic(meta_path, json.dumps({"sweep": sweep.spec.name, "file": sweep.source,
+                                                    "base": str(sweep.base_path), "runs": len(sweep.runs),
+                                                    "columns": columns, "fingerprint": fingerprint}, indent=2))
+            fresh = not csv_path.exists() or csv_path.stat().st_size == 0
+            f = open(csv_path, "a", newline="")  # noqa: SIM115 - closed below, after the last row
+        except OSError as exc:
+            _err(f"{out}: {exc.strerror or exc}")
+            return exitcodes.OUTPUT_FAILED
+        with f:
             writer = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
             if fresh:
                 writer.writeheader()
                 f.flush()
             if todo:
-                try:
-                    client, cluster = _client(a)
-                except (OSError, TimeoutError) as exc:
-                    _err(f"cannot reach the Dask scheduler {a.scheduler or '(local cluster)'}: {exc}")
-                    return exitcodes.NETWORK
-                interrupted = _run_all(client, sweep, todo, rows, writer, f, a.record, record_dir)
+                _run_all(client, sweep, todo, rows, writer, f, a.record, record_dir)
     except KeyboardInterrupt:
         interrupted = True
+    except _Terminated:
+        interrupted = terminated = True
     finally:
+        signal.signal(signal.SIGTERM, old_term)
         for c in (client, cluster):
             if c is not None:
                 try:
                     c.close()  # type: ignore[attr-defined]
-                except Exception:  # noqa: BLE001, S110 - closing after an interrupt: nothing left to save
+                except (Exception, KeyboardInterrupt):  # noqa: BLE001 - after an interrupt: nothing left to save
                     pass
+    if not out.exists():  # stopped while the cluster was starting: nothing written
+        print("interrupted before any run", file=sys.stderr, flush=True)
+        return exitcodes.TERMINATED if terminated else exitcodes.INTERRUPTED
     wall = time.perf_counter() - t0
     summary = summarize_rows(sweep, list(rows.values()), wall, interrupted)
+    summary["cluster_start_s"] = t_cluster  # of wall_time_s: connecting to (or starting) the cluster
     write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     if interrupted:
-        print(f"interrupted: {len(rows)} of {len(sweep.runs)} runs done and kept in {csv_path}; "
-              f"finish with: fleet sweep {a.sweep} --out {a.out} --resume", file=sys.stderr, flush=True)
-        return exitcodes.INTERRUPTED
+        print(f"{'terminated' if terminated else 'interrupted'}: {len(rows)} of {len(sweep.runs)} runs done "
+              f"and kept in {csv_path}; finish with: fleet sweep {a.sweep} --out {a.out} --resume",
+              file=sys.stderr, flush=True)
+        return exitcodes.TERMINATED if terminated else exitcodes.INTERRUPTED
     from logging_tools.sweep_figure import format_outcomes, sweep_figure_line
 
     print(format_outcomes(sweep, summary))
     print(f"results: {csv_path}; summary: {out / 'summary.json'}")
     print(sweep_figure_line(sweep, list(rows.values()), out / "sweep.svg"))
-    if record_dir is not None and any((Path(record_dir)).glob("*/run.mcap")):
+    if record_dir is not None and any(Path(record_dir).glob("*/run.mcap")):
         print(f"recorded runs: {record_dir}/<run id>/run.mcap (open one with fleet replay)")
     return exitcodes.RUN_FAILED if summary["counts"]["failed"] else exitcodes.OK  # type: ignore[index]
 
 
 def _run_all(client: object, sweep: Sweep, todo: list, rows: dict, writer: csv.DictWriter, f: io.TextIOBase,
-             record: str, record_dir: str | None) -> bool:
-    """Submit every missing run, write each row as it arrives; False when all are done."""
+             record: str, record_dir: str | None) -> None:
+    """Submit every missing run, write each row as it arrives."""
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]  # keys unique to this invocation (a shared scheduler may know older ones)
@@ -315,7 +341,6 @@ def _run_all(client: object, sweep: Sweep, todo: list, rows: dict, writer: csv.D
         for fut in futures:
             if not fut.done():
                 fut.cancel()
-    return False
 
 
 def add_sweep_parser(sub: argparse._SubParsersAction) -> None:

@@ -343,3 +343,16 @@ def test_draws_depend_on_the_seed_and_the_sample_alone(tmp_path):
         for s in r.scenario.ships:
             assert all(lo <= x <= hi for x, lo, hi in zip(s.eta0, (-20, -20, -3.14159), (20, 20, 3.14159),
                                                           strict=True))
+
+
+@pytest.mark.timeout(60)
+def test_a_scheduler_out_of_reach_is_one_line_and_leaves_no_folder(tmp_path):
+    from launch.zsession import free_port
+
+    f = write_sweep(tmp_path, SMALL, name="small", seed=1)
+    out = tmp_path / "runs"
+    p = fleet("sweep", str(f), "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--connect-timeout", "2",
+              "--out", str(out))
+    assert p.returncode == exitcodes.NETWORK, p.stdout + p.stderr
+    assert p.stderr.count("\n") == 1 and "cannot reach the Dask scheduler" in p.stderr
+    assert not out.exists()
