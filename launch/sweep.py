@@ -19,6 +19,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -130,33 +131,51 @@ def write_atomic(path: Path, text: str) -> None:
 # -- progress -------------------------------------------------------------------------------------------
 
 class SweepProgress:
-    """done/total, runs not ok so far, time left: one updating line on a terminal, else a plain
-    line at most every `every` seconds (and the last)."""
+    """done/total, runs not ok so far, time left: one line on a terminal rewritten as runs finish and
+    every second; else a plain line every `every` seconds, and the last."""
 
     def __init__(self, total: int, done: int, tty: bool, every: float = 5.0):
-        self.total, self.start_done, self.tty, self.every = total, done, tty, every
-        self.t0 = self.last = time.perf_counter()
+        self.total, self.start_done, self.tty = total, done, tty
+        self.every = 1.0 if tty else every
+        self.t0 = time.perf_counter()
+        self.done, self.counts = done, {s: 0 for s in STATUSES}
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
         self.shown = False
+        self.thread = threading.Thread(target=self._tick, daemon=True)
+        self.thread.start()
 
-    def update(self, done: int, counts: dict[str, int], force: bool = False) -> None:
-        now = time.perf_counter()
-        if not (self.tty or force or now - self.last >= self.every or done == self.total):
-            return
-        self.last = now
-        new = done - self.start_done
-        el = now - self.t0
-        left = f"about {el / new * (self.total - done):.0f} s left" if new else "time left unknown yet"
-        bad = ", ".join(f"{counts[s]} {s}" for s in STATUSES[1:] if counts.get(s))
-        line = (f"sweep: {done}/{self.total} runs, {sum(counts.get(s, 0) for s in STATUSES[1:])} not ok"
-                f"{f' ({bad})' if bad else ''}, {el:.0f} s, {left}")
-        if self.tty:
-            sys.stdout.write("\r\x1b[2K" + line)
-            self.shown = True
-        else:
-            sys.stdout.write(line + "\n")
-        sys.stdout.flush()
+    def _tick(self) -> None:
+        while not self.stop.wait(self.every):
+            self.show()
+
+    def update(self, done: int, counts: dict[str, int]) -> None:
+        with self.lock:
+            self.done, self.counts = done, dict(counts)
+        if self.tty or done == self.total:
+            self.show()
+
+    def line(self) -> str:
+        el = time.perf_counter() - self.t0
+        new = self.done - self.start_done
+        left = f"about {el / new * (self.total - self.done):.0f} s left" if new else "time left unknown yet"
+        bad = ", ".join(f"{self.counts[s]} {s}" for s in STATUSES[1:] if self.counts.get(s))
+        n_bad = sum(self.counts.get(s, 0) for s in STATUSES[1:])
+        return f"sweep: {self.done}/{self.total} runs, {n_bad} not ok{f' ({bad})' if bad else ''}, {el:.0f} s, {left}"
+
+    def show(self) -> None:
+        with self.lock:
+            line = self.line()
+            if self.tty:
+                sys.stdout.write("\r\x1b[2K" + line)
+                self.shown = True
+            else:
+                sys.stdout.write(line + "\n")
+            sys.stdout.flush()
 
     def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
         if self.tty and self.shown:
             sys.stdout.write("\n")
             sys.stdout.flush()
@@ -196,8 +215,10 @@ def _client(a: argparse.Namespace) -> tuple[object, object | None]:
     if a.scheduler:
         return Client(a.scheduler, timeout=a.connect_timeout), None
     n = a.workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           host="127.0.0.1", silence_logs=logging.ERROR)
+    # no dashboard; the scheduler's HTTP endpoints (health, metrics) on a free loopback port
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                           dashboard_address=None, silence_logs=logging.ERROR,
+                           scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"})
     return Client(cluster), cluster
 
 
@@ -319,7 +340,7 @@ def _run_all(client: object, sweep: Sweep, todo: list, rows: dict, writer: csv.D
         futures[fut] = r.run_id
     counts = {s: sum(1 for x in rows.values() if x["status"] == s) for s in STATUSES}
     prog = SweepProgress(len(sweep.runs), len(rows), sys.stdout.isatty())
-    prog.update(len(rows), counts, force=True)
+    prog.update(len(rows), counts)
     try:
         for fut in as_completed(list(futures)):
             run_id = futures[fut]
