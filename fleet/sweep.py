@@ -372,6 +372,18 @@ def result_row(sc: Scenario, step: np.ndarray, t: np.ndarray, eta: np.ndarray, t
     return row
 
 
+def cell_value(cell: object) -> object:
+    """A results.csv cell as the value it holds: a number, a list (grid values), None, else the text."""
+    if not isinstance(cell, str):
+        return cell
+    if cell == "":
+        return None
+    try:
+        return msgspec.json.decode(cell)
+    except msgspec.DecodeError:
+        return cell
+
+
 def _percentile(xs: list[float], q: float) -> float | None:
     return float(np.percentile(np.array(xs), q)) if xs else None
 
@@ -391,7 +403,7 @@ def summarize_rows(sweep: Sweep, rows: list[dict], wall_s: float, interrupted: b
                      "p90": _percentile(settle, 90), "p99": _percentile(settle, 99), "max": max(settle, default=None),
                      "worst_run": None if worst is None else int(worst["run_id"])},
         "not_ok": [{"run_id": int(r["run_id"]), "status": r["status"], "error": r.get("error") or None,
-                    **{c: r.get(c) for c in sweep.columns}}
+                    **{c: cell_value(r.get(c)) for c in sweep.columns}}
                    for _, r in sorted(by_id.items()) if r["status"] != "ok"],
         "fingerprint": sweep.fingerprint(),
     }
