@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fleet.sweep import SweepError, load_sweep
@@ -139,6 +141,56 @@ def test_local_cluster_rows_equal_single_runs(local_sweep):
     assert again.returncode == exitcodes.OUTPUT_FAILED
     assert again.stderr.count("\n") == 1 and "already exists" in again.stderr and "--resume" in again.stderr
     assert (d / "runs" / "small" / "results.csv").read_bytes() == before
+
+
+def paper_formation_error(eta: np.ndarray, slot: tuple[float, float], steps: int, dt: float) -> np.ndarray:
+    """|R(chi_1)^T (p - p_1) - eps_f| written out for the paper's path (x = 10 sin(0.1 w), y = w),
+    the leader by its own RK4 of w' = U_1 / |p'(w)|, eq. (5): independent of fleet.metrics."""
+    def rate(w: float) -> float:
+        return 0.25 / math.hypot(math.cos(0.1 * w), 1.0)
+
+    w = np.empty(steps)
+    x = 0.0
+    for k in range(steps):
+        w[k] = x
+        k1 = rate(x)
+        k2 = rate(x + 0.5 * dt * k1)
+        k3 = rate(x + 0.5 * dt * k2)
+        k4 = rate(x + dt * k3)
+        x += dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    chi = np.arctan2(1.0, np.cos(0.1 * w))
+    dx, dy = eta[:, 0] - 10.0 * np.sin(0.1 * w), eta[:, 1] - w
+    along = np.cos(chi) * dx + np.sin(chi) * dy
+    cross = -np.sin(chi) * dx + np.cos(chi) * dy
+    return np.hypot(along - slot[0], cross - slot[1])
+
+
+@pytest.mark.timeout(60)
+def test_recorded_runs_hold_what_their_rows_say(local_sweep):
+    """The MCAP of each run that is not ok, read back: its states give the row's formation errors
+    (computed here from the path's formula), its commands the row's largest thrust."""
+    from logging_tools.mcap_io import read_run
+
+    d, f, _ = local_sweep
+    rows = {int(r["run_id"]): r for r in rows_of(d / "runs", "small")}
+    sweep = load_sweep(f)
+    for i in (0, 1):
+        sc = sweep.runs[i].scenario
+        data = read_run(d / "runs" / "small" / "runs" / str(i) / "run.mcap")
+        assert data.scenario == sc
+        for s in sc.ships:
+            series = data.ships[s.id]
+            assert len(series.state_step) == sc.steps + 1
+            err = paper_formation_error(series.eta, s.slot, sc.steps + 1, sc.timing.dt)
+            assert float(rows[i][f"ship{s.id}_final_error_m"]) == pytest.approx(err[-1], rel=1e-9, abs=1e-12)
+            assert float(rows[i][f"ship{s.id}_max_error_m"]) == pytest.approx(err.max(), rel=1e-9, abs=1e-12)
+            assert err[-1] > 0.1  # not settled after 5 s from a start up to 20 m away
+            tau = np.abs(series.tau).max(axis=0)  # no thrust limit: what was commanded is what it got
+            assert [float(rows[i][f"ship{s.id}_max_tau_{a}"]) for a in "XYN"] == list(tau)
+    # a diverged run's MCAP holds every step up to the divergence, and no non-finite number
+    data = read_run(d / "runs" / "small" / "runs" / "2" / "run.mcap")
+    s1 = data.ships[sweep.runs[2].scenario.ship_ids[0]]
+    assert 0 < len(s1.state_step) < sweep.runs[2].scenario.steps + 1 and np.isfinite(s1.eta).all()
 
 
 @pytest.fixture(scope="module")
