@@ -129,8 +129,8 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     out.append(f'<clipPath id="map-clip"><rect x="{mx}" y="{my}" width="{mw}" height="{mh}"/></clipPath>')
     out.append(f'<g id="starts" {axes.attrs()}>')
     out.append(f'<rect x="{mx}" y="{my}" width="{mw}" height="{mh}" fill="none" stroke="#999"/>')
-    out.append(f'<text x="{mx + mw / 2}" y="{my - 8}" text-anchor="middle">initial positions, coloured by the '
-               'ship\'s settle time (north up, east right)</text>')
+    out.append(f'<text x="{mx + mw / 2}" y="{my - 8}" text-anchor="middle">every ship\'s start, coloured by its '
+               'settle time (north up, east right)</text>')
     reach = mw / axes.scale
     ws = np.linspace(w0 - reach, w0 + reach, 1500)
     jet = path.jet(ws)
@@ -182,9 +182,9 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
                f'<text x="{mx + 178}" y="{ly}">slot N at t = 0</text>')
     for j, (s, label) in enumerate((("not_settled", "ship never settled"),
                                     ("diverged", "run diverged/failed"))):
-        x = mx + 290 + j * 160
-        out.append(f'<path d="M{x - 4},{ly - 8}L{x + 4},{ly}M{x - 4},{ly}L{x + 4},{ly - 8}" '
-                   f'stroke="{_rgb(STATUS_COLOURS[s])}" stroke-width="2"/><text x="{x + 8}" y="{ly}">{label}</text>')
+        x, y = mx + 8 + j * 168, ly + 18
+        out.append(f'<path d="M{x - 4},{y - 8}L{x + 4},{y}M{x - 4},{y}L{x + 4},{y - 8}" '
+                   f'stroke="{_rgb(STATUS_COLOURS[s])}" stroke-width="2"/><text x="{x + 8}" y="{y}">{label}</text>')
     out.append('</svg>')
     return "\n".join(out) + "\n"
 
