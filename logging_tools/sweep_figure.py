@@ -204,6 +204,15 @@ def _s(v: object) -> str:
     return "-" if v is None else f"{float(v):.2f} s"  # type: ignore[arg-type]
 
 
+def _grid_value(v: object) -> str:
+    """A grid value for the table: a number as %g, a list of equal numbers as `3 x 1.5`."""
+    if isinstance(v, float | int) and not isinstance(v, bool):
+        return f"{v:g}"
+    if isinstance(v, list) and v and all(isinstance(x, float | int) for x in v):
+        return f"{len(v)} x {v[0]:g}" if len(set(v)) == 1 else "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    return str(v)
+
+
 def format_outcomes(sweep: Sweep, summary: dict) -> str:
     """The table `fleet sweep` prints: outcomes by status, settle times, and per grid point."""
     counts = summary["counts"]
@@ -222,13 +231,14 @@ def format_outcomes(sweep: Sweep, summary: dict) -> str:
                      "(summary.json lists them with their values)")
     if "grid" in summary:
         cols = sweep.grid_columns
-        wid = [min(22, max(len(c), 8)) for c in cols]
+        shown = [[_grid_value(p[c]) for c in cols] for p in summary["grid"]]
+        wid = [min(24, max(len(c), 8, *(len(v[i]) for v in shown))) for i, c in enumerate(cols)]
         head = "  ".join(f"{c[:w]:>{w}}" for c, w in zip(cols, wid, strict=True)) \
             + f"  {'ok/runs':>8}  {'settle p50':>10}  {'settle max':>10}" \
             + "".join(f"  {h:>8}" for h in ("max |X|", "max |Y|", "max |N|"))
         lines += ["", head, "-" * len(head)]
-        for p in summary["grid"]:
-            vals = "  ".join(f"{str(p[c])[:w]:>{w}}" for c, w in zip(cols, wid, strict=True))
+        for p, v in zip(summary["grid"], shown, strict=True):
+            vals = "  ".join(f"{x[:w]:>{w}}" for x, w in zip(v, wid, strict=True))
             tau = p["max_abs_tau"]
             taus = "  ".join("-".rjust(8) if tau[a] is None else f"{tau[a]:>6.3g} {'Nm' if a == 'N' else 'N '}"
                              for a in "XYN")
