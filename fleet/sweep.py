@@ -27,10 +27,17 @@ import msgspec
 import numpy as np
 
 from fleet.metrics import ship_summary
-from fleet.scenario import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_toml, validate
+from fleet.scenario import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    name_problem,
+    parse_scenario,
+    scenario_toml,
+    validate,
+)
 
 STATUSES = ("ok", "not_settled", "diverged", "failed")
-RUN_NAME_FORBIDDEN = "/*?$# "  # as for run names: the sweep's name becomes a directory and a key prefix
 MAX_RUNS = 1_000_000
 _SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[(?:\d+|\*)\])*)$")
 _INDEX = re.compile(r"\[(\d+|\*)\]")
@@ -226,9 +233,9 @@ def build_sweep(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Swee
 
 
 def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
-    if not spec.name or any(c in spec.name for c in RUN_NAME_FORBIDDEN) or not spec.name.isprintable():
-        _fail("name", f"must be non-empty, printable and free of {RUN_NAME_FORBIDDEN.strip()} and spaces, "
-                      f"got {spec.name!r}")
+    problem = name_problem(spec.name)  # the run names' rule: the sweep's name is a folder and a key prefix
+    if problem:
+        _fail("name", problem)
     if spec.samples < 1:
         _fail("samples", f"must be >= 1, got {spec.samples}")
     if spec.samples > 1 and not spec.random:

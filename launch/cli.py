@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
+from launch import exitcodes
 from launch.zsession import positive_number
 
 
@@ -20,6 +22,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     from launch.runinfo import new_run_dir, run_metadata
     from logging_tools.mcap_io import RunWriter
 
+    a.out = str(Path(a.out).resolve())  # once, before any child starts: children run elsewhere
     source = str(a.scenario or default_scenario_path())
     try:
         sc, text = load_scenario(source)
@@ -27,7 +30,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             sc, text = with_overrides(sc, source, duration=a.duration, mode=a.mode, speed=a.speed)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
     mode = sc.timing.mode
     if a.engine == "distributed":
         from launch.launcher import launch
@@ -53,25 +56,35 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"error: faults {', '.join(needs_processes)} act on processes and links; "
               "run them with --engine distributed", file=sys.stderr)
         return 2
+    from launch.stopping import StopRequest
+
+    stop = StopRequest()
+    stop.install()
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.USAGE
+    except OSError as exc:
+        print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
     try:
-        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet)
+        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, ns, ns), progress=not a.quiet,
+                            stop=stop.check)
     except KeyboardInterrupt:
-        print(f"interrupted; partial run kept in {rdir}", file=sys.stderr)
-        return 130
+        print(f"{signal.Signals(stop.signum or signal.SIGINT).name}: stopped; partial run kept in {rdir}",
+              file=sys.stderr)
+        return stop.exit_code
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
+    from launch.inprocess import fault_free_eta
     from logging_tools.figure import figure_line
     from logging_tools.report import format_report, summarize
 
     # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
     data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
-    summary = summarize(data)
+    summary = summarize(data, fault_free_eta)
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     (rdir / "summary.json").write_text(_summary_json(summary))
@@ -83,56 +96,83 @@ def cmd_run(a: argparse.Namespace) -> int:
 
 
 def cmd_report(a: argparse.Namespace) -> int:
+    from launch import exitcodes
+    from launch.inprocess import fault_free_eta
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
 
     try:
         data = read_run(a.mcap)
-        summary = summarize(data)
-    except (RunReadError, ScenarioError, OSError) as exc:
+        summary = summarize(data, fault_free_eta)
+    except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
     print(_summary_json(summary) if a.json else format_report(summary))
-    return 0
+    return exitcodes.OK
 
 
 def cmd_recover(a: argparse.Namespace) -> int:
-    from logging_tools.mcap_io import RunReadError, recover
+    from launch import exitcodes
+    from logging_tools.mcap_io import RunReadError, damage_line, recover
+    from logging_tools.outputs import OutputError
 
     try:
-        n, complete = recover(a.mcap, a.output)
-    except (RunReadError, OSError) as exc:
+        n, reading = recover(a.mcap, a.output)
+    except RunReadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{'file was complete; ' if complete else ''}wrote {n} messages to {a.output}")
-    return 0
+        return exitcodes.BAD_INPUT
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
+    how = ("file was complete; " if reading.complete else
+           "no footer (writer killed?): kept every complete chunk; " if reading.cut else "")
+    print(f"{how}wrote {n} messages to {a.output}")
+    for line in (damage_line(a.mcap, reading), reading.note and f"{a.mcap}: {reading.note}"):
+        if line:
+            print(f"warning: {line}", file=sys.stderr)
+    return exitcodes.OK
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
+    from launch import exitcodes
     from logging_tools.mcap_io import RunReadError
+    from logging_tools.outputs import OutputError
     from logging_tools.replay import replay
 
     try:
         out = replay(a.mcap, a.output, spawn=a.spawn)
-    except (RunReadError, ScenarioError, OSError) as exc:
+    except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     print(f"wrote {out}")
-    return 0
+    return exitcodes.OK
 
 
 def cmd_figure(a: argparse.Namespace) -> int:
+    from launch import exitcodes
     from logging_tools.figure import KINDS, write_figure
     from logging_tools.mcap_io import RunReadError, read_run
+    from logging_tools.outputs import OutputError
 
     out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
     try:
-        path = write_figure(read_run(a.mcap, kinds=KINDS), out)
-    except (RunReadError, ScenarioError, OSError, ValueError) as exc:
+        data = read_run(a.mcap, kinds=KINDS)
+    except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exitcodes.BAD_INPUT
+    try:
+        path = write_figure(data, out)
+    except ValueError as exc:  # nothing to draw
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exitcodes.OUTPUT_FAILED
     print(f"wrote {path}")
-    return 0
+    return exitcodes.OK
 
 
 def _positive_int(text: str) -> int:
@@ -186,25 +226,22 @@ def build_parser() -> argparse.ArgumentParser:
     from launch.sweep import add_sweep_parser
 
     add_sweep_parser(sub)
-    try:
-        from launch.nodes import add_node_parsers
+    from launch.nodes import add_node_parsers
 
-        add_node_parsers(sub)
-    except ImportError:
-        pass
+    add_node_parsers(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     import zenoh
 
-    from fleet.messages import NonFiniteError
+    from fleet.messages import DivergedError, never_sent
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except NonFiniteError as exc:
-        print(f"error: the simulation diverged ({exc}); no non-finite number is ever sent", file=sys.stderr)
+    except DivergedError as exc:
+        print(f"error: the simulation diverged ({exc}); {never_sent(exc)}", file=sys.stderr)
         return 3
     except (ScenarioError, TimeoutError, ConnectionError, ValueError, zenoh.ZError) as exc:
         print(f"error: {exc}", file=sys.stderr)

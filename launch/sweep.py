@@ -27,6 +27,7 @@ from pathlib import Path
 from fleet.scenario import ScenarioError
 from fleet.sweep import STATUSES, Sweep, SweepError, load_sweep, result_row, row_columns, summarize_rows
 from launch import exitcodes
+from logging_tools.outputs import OutputError, always, cause, write_atomic
 
 RETRIES = 2
 RECORD_MODES = ("none", "failures", "all")
@@ -49,7 +50,7 @@ def run_one(run_id: int, text: str, record: str, record_dir: str | None) -> dict
 
 
 def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str | None) -> dict:
-    from fleet.messages import NonFiniteError
+    from fleet.messages import DivergedError
     from fleet.scenario import Scenario
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
@@ -62,6 +63,9 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
     if record and record_dir is not None:
         d = Path(record_dir) / str(run_id)
         d.mkdir(parents=True, exist_ok=True)
+        # a file left here is this run's own, unfinished (its row is missing: an interrupt, or a
+        # worker that died mid-run and whose task Dask runs again); the run is made again, whole
+        (d / "run.mcap").unlink(missing_ok=True)
         (d / "scenario.toml").write_text(text)
         writer = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
         w = writer
@@ -70,7 +74,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
             w.write(k, data, ns, ns)
     try:
         res = run_inprocess(sc, run, sink, progress=False)
-    except NonFiniteError as exc:
+    except DivergedError as exc:  # a non-finite number, or a thrust no hull could give
         return {"status": "diverged", "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - any other failure of one run is that run's row, not the sweep's end
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
@@ -117,15 +121,6 @@ def read_results(path: Path, columns: list[str]) -> dict[int, dict[str, str]]:
         if r.get("status") in STATUSES and r.get("run_id", "").isdigit():
             out[int(r["run_id"])] = r
     return out
-
-
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 # -- progress -------------------------------------------------------------------------------------------
@@ -284,7 +279,10 @@ def cmd_sweep(a: argparse.Namespace) -> int:
             fresh = not csv_path.exists() or csv_path.stat().st_size == 0
             f = open(csv_path, "a", newline="")  # noqa: SIM115 - closed below, after the last row
         except OSError as exc:
-            _err(f"{out}: {exc.strerror or exc}")
+            _err(f"{out}: cannot write there: {cause(exc)}")
+            return exitcodes.OUTPUT_FAILED
+        except OutputError as exc:
+            _err(str(exc))
             return exitcodes.OUTPUT_FAILED
         with f:
             writer = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
@@ -311,7 +309,11 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     summary = summarize_rows(sweep, list(rows.values()), wall, interrupted)
     summary["cluster_start_s"] = t_cluster  # of wall_time_s: connecting to (or starting) the cluster
-    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    try:
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n", replace=always)
+    except OutputError as exc:
+        _err(str(exc))
+        return exitcodes.OUTPUT_FAILED
     if interrupted:
         print(f"{'terminated' if terminated else 'interrupted'}: {len(rows)} of {len(sweep.runs)} runs done "
               f"and kept in {csv_path}; finish with: fleet sweep {a.sweep} --out {a.out} --resume",

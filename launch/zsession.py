@@ -22,7 +22,6 @@ from collections.abc import Callable, Iterator
 import zenoh
 
 LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
-DEFAULT_PORT = 7447
 
 
 def add_node_arguments(ap: argparse.ArgumentParser) -> None:
@@ -80,6 +79,10 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def _raise_exit(signum: int, _frame: object) -> None:
+    # Once: a second signal while `finally` blocks close the session would cut that short and leave
+    # a process that never exits (its session still open).
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
 

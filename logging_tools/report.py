@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 
 import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
+from fleet.model import SHIP_MODELS, command_bound
 from fleet.scenario import (
     CommandDelayFault,
     CommandLossFault,
@@ -16,6 +18,7 @@ from fleet.scenario import (
     KillFault,
     RecorderKillFault,
     RestartFault,
+    Scenario,
 )
 from logging_tools.mcap_io import RunData
 
@@ -51,7 +54,13 @@ def _window_max(t: np.ndarray, err: np.ndarray, lo: float, hi: float) -> float |
     return float(err[sel].max()) if np.any(sel) else None
 
 
-def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+# Where the ships of a scenario are at every step of a run of it: eta (steps + 1, ships, 3). The
+# report asks this of a run without the other members' faults; the caller provides the engine.
+FaultFreeRun = Callable[[Scenario, int], np.ndarray]
+
+
+def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]],
+                 fault_free: FaultFreeRun | None = None) -> dict:
     """Per ship: its faults, when it was lost and rejoined, how fast that was noticed, its formation
     error before, during and after; and whether the ships without faults were disturbed."""
     sc = data.scenario
@@ -102,10 +111,10 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         windows.append((f.t, _fault_end(f, T, sc.faults)))
     unfaulted = [sid for sid in sc.ship_ids if sid not in out["ships"] and len(errors.get(sid, ((), ()))[0])]
     lockstep = sc.timing.mode == "lockstep"
-    if lockstep and windows and unfaulted:
+    if lockstep and windows and unfaulted and fault_free is not None:
         # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone
         # (a disturbance change is in its fault-free run too: it is the sea, not another member).
-        deviation = deviation_from_fault_free(data, unfaulted)
+        deviation = deviation_from_fault_free(data, unfaulted, fault_free)
         first = min(a for a, _ in windows)
         for sid in unfaulted:
             out["unfaulted"][sid] = _unfaulted_entry(errors[sid], first, T, deviation[sid],
@@ -137,13 +146,11 @@ def _unfaulted_entry(series: tuple[np.ndarray, np.ndarray], first: float, last: 
 DEVIATION_TOLERANCE = 1e-9  # m: lockstep runs are bit-for-bit reproducible
 
 
-def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, float]:
+def deviation_from_fault_free(data: RunData, ships: list[int], fault_free: FaultFreeRun) -> dict[int, float]:
     """Largest distance of each ship (with recorded states) from where it is, step for step, in a run
     of the same scenario without the faults of other members (the in-process engine, the ships
     alone: with no communication between ships, that is exactly where an undisturbed ship would be)."""
     import msgspec
-
-    from launch.inprocess import run_inprocess
 
     sc = data.scenario
     alone = msgspec.structs.replace(sc, ships=[sc.ship(s) for s in ships],
@@ -152,11 +159,11 @@ def deviation_from_fault_free(data: RunData, ships: list[int]) -> dict[int, floa
     if last * len(ships) >= 50_000:  # a few seconds or more: say what the wait is
         print(f"report: re-running ship(s) {', '.join(map(str, ships))} alone without the faults, {last} steps, "
               "to tell whether they were disturbed", file=sys.stderr, flush=True)
-    ref = run_inprocess(alone, "fault-free", lambda *_: None, steps=last, progress=last * len(ships) >= 500_000)
+    ref = fault_free(alone, last)
     out = {}
     for i, sid in enumerate(ships):
         s = data.ships[sid]
-        out[sid] = float(np.hypot(*(s.eta[:, :2] - ref.eta[s.state_step, i, :2]).T).max())
+        out[sid] = float(np.hypot(*(s.eta[:, :2] - ref[s.state_step, i, :2]).T).max())
     return out
 
 
@@ -166,7 +173,22 @@ def _fields(f: FaultSpec) -> dict:
     return {k: v for k, v in msgspec.to_builtins(f).items() if k not in ("kind", "ship")}
 
 
-def summarize(data: RunData) -> dict:
+def applicable_commands(sc: Scenario, step: np.ndarray, t: np.ndarray, tau: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded commands a plant could have applied (times and thrusts): within the hull's
+    physical bound, and the first one to each step (a later one to the same step is stale)."""
+    if not len(tau):
+        return t, tau
+    ok = np.all(np.abs(tau) <= np.array(command_bound(SHIP_MODELS[sc.ships[0].model])), axis=1)
+    step, t, tau = step[ok], t[ok], tau[ok]
+    _, first = np.unique(step, return_index=True)
+    return t[first], tau[first]
+
+
+def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
+    """The run's summary (`fleet report`). In lockstep, with `fault_free` (an engine), whether a
+    ship without faults was disturbed is told step by step against a run of it without the others'
+    faults; without it, that question is left open (None)."""
     sc = data.scenario
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
     leader = leader_track(sc, last + 1)
@@ -179,14 +201,17 @@ def summarize(data: RunData) -> dict:
                          "max_formation_error_m": None, "max_abs_tau": [0.0, 0.0, 0.0],
                          "max_abs_tau_commanded": [0.0, 0.0, 0.0], "status": "no data"})
             continue
-        rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, s.cmd_t, s.tau, leader,
+        cmd_t, tau = applicable_commands(sc, s.cmd_step, s.cmd_t, s.tau)
+        rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, cmd_t, tau, leader,
                                  ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
            "messages": sum(data.counts.values()), "undecodable": sum(data.undecodable.values()),
-           "recovered_from_truncated_file": data.recovered}
+           "recovered_from_truncated_file": data.recovered,
+           "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
+           "file_read_note": data.read_note}
     ended = [e for e in data.events if e.kind == "run_ended"]
     out["completed"] = bool(ended)
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
@@ -196,10 +221,11 @@ def summarize(data: RunData) -> dict:
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
-        out["fault_report"] = fault_report(data, errors)
+        out["fault_report"] = fault_report(data, errors, fault_free)
     if ended and isinstance(ended[-1].detail, dict) and "bad_messages" in ended[-1].detail:
         d = ended[-1].detail
         out["bad_messages"] = d["bad_messages"]
+        out["bad_events"] = d.get("bad_events", {})
         # what the plant says it published against what the file holds (the run_ended event itself
         # is counted after it is sent, so events are left out)
         out["lost_messages"] = unrecorded(d.get("published", {}), data.counts)
@@ -296,10 +322,12 @@ def format_report(summary: dict) -> str:
         lost = summary["lost_from_vessels"]
         lines.append("messages lost between the vessels and the recorder: "
                      + (", ".join(f"{k} {v}" for k, v in lost.items()) if lost else "none"))
-    bad = summary.get("bad_messages")
-    if bad and any(bad.values()):
-        lines.append("bad messages counted and dropped by the plant: "
-                     + ", ".join(f"{k} {v}" for k, v in bad.items() if v))
+    for key, who in (("bad_messages", "the plant's commands"), ("bad_events", "the plant's events"),
+                     ("vessel_bad_messages", "the vessels"), ("refused_events", "the launcher")):
+        bad = summary.get(key)
+        if bad and any(bad.values()):
+            lines.append(f"bad messages counted and dropped by {who}: "
+                         + ", ".join(f"{k} {v}" for k, v in bad.items() if v))
     if summary.get("late_answers_dropped"):
         lines.append(f"answers too late to use (after the step's deadline, or from a member marked lost "
                      f"or to a state sent before its loss), dropped: "
@@ -317,4 +345,13 @@ def format_report(summary: dict) -> str:
                      "interrupted); the table covers what was recorded")
     if summary.get("recovered_from_truncated_file"):
         lines.append("note: the file had no footer (recorder killed?); this report covers its complete chunks")
+    damaged = summary.get("damaged_file")
+    if damaged:
+        lost = summary.get("messages_lost_to_damage")
+        chunks = sum(1 for d in damaged if d["what"] == "chunk")
+        lines.append(f"note: the file is damaged: {'an unknown number of' if lost is None else lost} messages lost "
+                     f"in {chunks} unreadable chunk(s) (from byte {damaged[0]['offset']}: {damaged[0]['reason']}); "
+                     "this report covers every other chunk")
+    if summary.get("file_read_note"):
+        lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)

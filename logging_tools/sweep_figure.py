@@ -18,6 +18,7 @@ import numpy as np
 from fleet.metrics import SLOT_TOLERANCE, slot_position
 from fleet.sweep import STATUSES, Sweep
 from logging_tools.figure import MapAxes, _rgb, _text
+from logging_tools.outputs import same_kind, write_atomic
 
 WIDTH, HEIGHT = 1140, 545
 HIST_BOX = (60.0, 60.0, 460.0, 420.0)
@@ -194,7 +195,7 @@ def sweep_figure_line(sweep: Sweep, rows: list[dict], out: Path) -> str:
     if not rows:
         return "no picture: no run finished"
     try:
-        out.write_text(sweep_svg(sweep, rows), encoding="utf-8")
+        write_atomic(out, sweep_svg(sweep, rows), replace=same_kind(b"<svg", b"<?xml"))
     except Exception as exc:  # noqa: BLE001 - the results are written; the picture must not fail the sweep
         return f"no picture: {type(exc).__name__}: {exc}"
     return f"picture: {out} (settle-time distribution and initial positions; opens in any browser)"

@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
 from fleet.scenario import parse_scenario
-from launch.inprocess import run_inprocess
+from launch.inprocess import fault_free_eta, run_inprocess
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
@@ -108,9 +108,11 @@ def test_answers_to_steps_the_plant_went_on_without_are_late_once_and_bounded():
     again, or a step the plant never went on without, is a stale message; a member that never
     answers again costs at most KEEP_PUBLISH_TIMES remembered steps."""
     from fleet import messages as m
-    from plant.node import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
+    from plant.core import PlantCore
+    from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
 
-    gate = CommandGate(parse_scenario(PAPER))
+    sc = parse_scenario(PAPER)
+    gate = CommandGate(sc, PlantCore(sc).plausible)
     keys = m.Keys("gate")
 
     def cmd(ship: int, step: int) -> tuple[str, bytes]:
@@ -206,9 +208,9 @@ def test_a_member_moved_by_something_else_is_reported_disturbed(tmp_path):
     f = scenario(tmp_path, 20.0, '[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 5.0\nlimit = [2.0, 2.0, 2.0]\n')
     fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
     data = read_run(run_dir(tmp_path / "runs") / "run.mcap")
-    assert summarize(data)["fault_report"]["unfaulted"][1]["disturbed"] is False
+    assert summarize(data, fault_free_eta)["fault_report"]["unfaulted"][1]["disturbed"] is False
     data.ships[1].eta[1500, 1] += 0.005
-    u = summarize(data)["fault_report"]["unfaulted"]
+    u = summarize(data, fault_free_eta)["fault_report"]["unfaulted"]
     assert u[1]["disturbed"] is True and u[1]["deviation_from_fault_free_m"] == pytest.approx(0.005, rel=1e-6)
     assert u[2]["disturbed"] is False
 
@@ -234,6 +236,8 @@ BAD_MESSAGES = {
     "future_step": (1, b'{"version":1,"ship":1,"step":1000000000,"t":1e7,"tau":[5.0,0.0,0.0]}'),
     "unknown_ship": (99, b'{"version":1,"ship":99,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}'),
     "wrong_key": (1, b'{"version":1,"ship":2,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}'),
+    "oversized": (1, b'{"version":1,"ship":1,"step":10,"t":0.1,"tau":[5.0,0.0,0.0]}' + b" " * 2048),
+    "implausible_thrust": (1, b'{"version":1,"ship":1,"step":10,"t":0.1,"tau":[1e6,0.0,0.0]}'),
 }
 
 
@@ -253,7 +257,8 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     out = p.stdout
     d = run_dir(tmp_path / "runs")
     s = summary(d)
-    assert s["bad_messages"] == {k: 1 for k in BAD_MESSAGES}
+    # (too_deep needs a field of free form: a command has none, so nesting there is a wrong schema)
+    assert s["bad_messages"] == {**{k: 1 for k in BAD_MESSAGES}, "too_deep": 0}
     assert "bad messages counted and dropped by the plant" in out
     with open(d / "run.mcap", "rb") as fh:  # a valid file, with the bad messages in it as received
         summ = make_reader(fh).get_summary()
@@ -262,7 +267,8 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
     # the last valid commands were held: every ship's states are those of a clean run
     sc, _ = paper
     assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, "bad", 3000), "bad", (1, 2, 3), ("state",))
-    # garbage, wrong schema and the overflowing number do not decode as commands when read back either
+    # garbage, wrong schema and the overflowing number do not decode as commands when read back either;
+    # the oversized one the recorder kept out of the file
     assert json.loads(fleet("report", str(d / "run.mcap"), "--json").stdout)["undecodable"] == 3
 
 

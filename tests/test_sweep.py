@@ -342,7 +342,7 @@ def test_bad_sweep_file_gets_its_specific_error(tmp_path, extra, message):
 
 
 HEADS = [
-    ('name = "a/b"\nbase = "base.toml"\n', "$.name: must be non-empty, printable and free of"),
+    ('name = "a/b"\nbase = "base.toml"\n', "$.name: may hold only letters, digits"),
     ('name = "a"\nbase = "base.toml"\nsamples = 3\n', "$.samples: 3 samples with no [[random]] axis"),
     ('name = "a"\nbase = "base.toml"\nsamples = 0\n', "$.samples: must be >= 1, got 0"),
     ('name = "a"\nbase = "nope.toml"\n', "$.base: "),
