@@ -71,6 +71,28 @@ class GainSpec(_Base):
     delta_e: float = 1.0
     delta_omega: float = 1.0
     sigma: float = 0.9
+    # b_hat under thrust saturation: "freeze" (conditional integration: no update over a step the
+    # plant clipped) or "none" (the paper's adaptation as printed). Without any limit both are one.
+    anti_windup: Literal["freeze", "none"] = "freeze"
+
+
+class FormationSpec(_Base):
+    """The formation-level strategy (paper, Section 3). "trajectory_tracking": the paper's case, the
+    virtual leader moves at U_1 whatever happens and every vessel rebuilds it from the clock.
+    "path_following": a leader participant slows the virtual leader for the weakest member and
+    broadcasts it (docs/strategic_path_following.md)."""
+
+    strategy: Literal["trajectory_tracking", "path_following"] = "trajectory_tracking"
+    kappa: float = 0.8  # how much the leader may slow: U >= (1 - kappa) U_1, in [0, 1)
+    lag_scale: float = 1.0  # Delta_L, path-parameter units: the lag at which the leader is half-way slowed
+    speed_rate: float = 0.5  # k_L, 1/s: how fast U follows its target U*
+
+
+class CommsSpec(_Base):
+    """Links between the leader and the ships: `range` (m) cuts leader <-> ship i while ship i is
+    farther than that from the virtual leader's point p_1 (none: unlimited)."""
+
+    range: float | None = None
 
 
 class DisturbanceSpec(_Base):
@@ -167,6 +189,12 @@ class Scenario(_Base):
     lost_command: Literal["zero", "hold"] = "zero"
     faults: list[FaultSpec] = []
     recording: RecordingSpec = RecordingSpec()
+    formation: FormationSpec = FormationSpec()
+    comms: CommsSpec = CommsSpec()
+
+    @property
+    def path_following(self) -> bool:
+        return self.formation.strategy == "path_following"
 
     # Derived objects (pure functions of the fields above).
     @property
@@ -320,6 +348,16 @@ def validate(sc: Scenario) -> Scenario:
         _fail("recording.chunk_size", f"must be >= 1024 bytes, got {sc.recording.chunk_size}")
     if sc.recording.foxglove_hz < 0:
         _fail("recording.foxglove_hz", f"must be >= 0, got {sc.recording.foxglove_hz}")
+    fm = sc.formation
+    if not (0.0 <= fm.kappa < 1.0):
+        _fail("formation.kappa", f"must be in [0, 1) (the leader never stops), got {fm.kappa}")
+    _positive("formation.lag_scale", fm.lag_scale)
+    _positive("formation.speed_rate", fm.speed_rate)
+    if fm.speed_rate * t.dt > 1.0:
+        _fail("formation.speed_rate",
+              f"speed_rate * dt must be <= 1 for the sampled leader, got {fm.speed_rate * t.dt}")
+    if sc.comms.range is not None:
+        _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
     return sc
 
