@@ -69,6 +69,8 @@ class Controller:
     model: ShipParameters
     dt: float
     varpi_1_0: float = 0.0
+    catch_up: bool = False  # strategic path following: a member behind catches up at U_1, not at U
+    anti_windup: bool = True  # conditional integration of b_hat: no update over a saturated step
     s_f: object = field(init=False, repr=False)
     e_f: object = field(init=False, repr=False)
     Gamma_inv: tuple = field(init=False, repr=False)
@@ -204,8 +206,34 @@ def initial_state(ctl: Controller, eta: Vec, step: int = 0) -> ControllerState:
     return ControllerState((z, z, z), varpi_c, varpi_1)
 
 
-def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> LawOutput:
-    """Evaluate control, guidance and synchronization at one state (GUIDED-LAW.md section 3)."""
+def _plus_nonzero(a: num.Num, test: num.Num, b: num.Num) -> num.Num:
+    """a + b where `test` is not zero, a itself (sign of zero included) where it is."""
+    if test.__class__ is float:
+        return a if test == 0.0 else a + b
+    return np.where(np.asarray(test) == 0.0, a, a + b)
+
+
+def catch_up_ratio(ctl: Controller, omega_tilde: num.Num, U: num.Num, U_dot: num.Num
+                   ) -> tuple[num.Num, num.Num | None]:
+    """rho = U_ref / U and its time derivative: a member behind (omega~ < 0) catches up at the nominal
+    speed, U_dm = |p'(varpi_c)|/|p'(varpi_1)| (U - sigma U_ref sat(omega~)) with U_ref = U_1, one
+    level with or ahead of the leader at U (then rho = 1 exactly and (52) is unchanged)."""
+    U_1 = ctl.leader_speed
+    if omega_tilde.__class__ is float:
+        if omega_tilde < 0.0 and (U != U_1 or U_dot != 0.0):
+            return U_1 / U, -U_1 * U_dot / (U * U)
+        return 1.0, None
+    behind = (np.asarray(omega_tilde) < 0.0) & ((np.asarray(U) != U_1) | (np.asarray(U_dot) != 0.0))
+    rho = np.where(behind, U_1 / U, 1.0)
+    return rho, np.where(behind, -U_1 * U_dot / (U * U), 0.0)
+
+
+def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,
+               U_dot: num.Num | None = None) -> LawOutput:
+    """Evaluate control, guidance and synchronization at one state (GUIDED-LAW.md section 3).
+
+    U, U_dot: the virtual leader's speed along the path and its rate, from a leader on the network
+    (strategic path following); None is the paper's leader, U = U_1 for ever."""
     g = ctl.gains
     b_hat, varpi_c, varpi_1 = state
     x, y, psi = eta
@@ -213,10 +241,15 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     s_f, e_f = ctl.s_f, ctl.e_f
     U_1, sigma, gamma, De, Dw = ctl.leader_speed, g.sigma, g.gamma, g.delta_e, g.delta_omega
 
-    # Leader (5) and desired heading psi_d = chi(varpi_1).
+    # Leader (5) and desired heading psi_d = chi(varpi_1). With a leader on the network the speed U
+    # varies: varpi_1_dot = U/|p'|, varpi_1_ddot = U_dot/|p'| - U |p'|' / |p'|^2 varpi_1_dot; the U_dot
+    # term is only added where it is not zero, so U = U_1, U_dot = 0 gives today's numbers bit for bit.
+    U = U_1 if U is None else U
     lead = path_angle(ctl.path.jet(varpi_1))
-    a_1 = U_1 / lead.speed  # varpi_1_dot
-    varpi_1_ddot = -U_1 * lead.speed1 / (lead.speed * lead.speed) * a_1
+    a_1 = U / lead.speed  # varpi_1_dot
+    varpi_1_ddot = -U * lead.speed1 / (lead.speed * lead.speed) * a_1
+    if U_dot is not None:
+        varpi_1_ddot = _plus_nonzero(varpi_1_ddot, U_dot, U_dot / lead.speed)
     psi_d = lead.chi
     psi_d_dot = lead.chi1 * a_1
     psi_d_ddot = lead.chi2 * a_1 * a_1 + lead.chi1 * varpi_1_ddot
@@ -225,7 +258,11 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     omega_tilde = varpi_c - varpi_1
     root_w = num.sqrt(omega_tilde * omega_tilde + Dw * Dw)
     sat = omega_tilde / root_w
-    g_sync = 1.0 - sigma * sat
+    if ctl.catch_up and U_dot is not None:
+        rho, rho_dot = catch_up_ratio(ctl, omega_tilde, U, U_dot)
+    else:
+        rho, rho_dot = 1.0, None  # rho_dot None: no rho_dot term at all (not even a zero)
+    g_sync = 1.0 - sigma * (rho * sat)  # rho = 1: (52) as printed, bit for bit
     jet_c = ctl.path.jet(varpi_c)
     col = path_angle(jet_c)
     n_c = col.speed
@@ -261,7 +298,8 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     omega_tilde_dot = varpi_c_dot - a_1
     sat_dot = Dw * Dw / (root_w * root_w * root_w) * omega_tilde_dot
     n_c_dot = col.speed1 * varpi_c_dot
-    U_dm_dot = n_c_dot * a_1 * g_sync + n_c * varpi_1_ddot * g_sync - n_c * a_1 * sigma * sat_dot
+    g_sync_dot_term = rho * sat_dot if rho_dot is None else rho * sat_dot + rho_dot * sat
+    U_dm_dot = n_c_dot * a_1 * g_sync + n_c * varpi_1_ddot * g_sync - n_c * a_1 * sigma * g_sync_dot_term
     chi_r_dot = -De / (De * De + e_tilde * e_tilde) * e_dot
     U_c_dot = U_dm_dot * cr - U_dm * sr * chi_r_dot + gamma * s_dot
     varpi_c_ddot = (U_c_dot - n_c_dot * varpi_c_dot) / n_c
@@ -299,16 +337,36 @@ def lyapunov_g(ctl: Controller, out: LawOutput, b_hat: Vec, b: Vec) -> num.Num:
     return out.V_g + 0.5 * (bt[0] * Gb[0] + bt[1] * Gb[1] + bt[2] * Gb[2])
 
 
-def controller_step(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec
+def controller_step(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,
+                    U_dot: num.Num | None = None, varpi_1_next: num.Num | None = None
                     ) -> tuple[Vec, LawOutput, ControllerState]:
     """One sampled step: tau to hold over [t_k, t_k + dt], telemetry, and the state at t_k + dt.
 
     b_hat and varpi_c advance by forward Euler on the sample; varpi_1 by RK4 of (5), which needs no
-    measurement, so it equals the leader rebuilt from the clock after a restart.
+    measurement, so it equals the leader rebuilt from the clock after a restart. With a leader on
+    the network (U, U_dot given) the caller says where varpi_1 goes (`varpi_1_next`: the vessel's
+    own dead-reckoned copy, replaced by the leader's next message when it comes).
     """
-    out = guided_law(ctl, state, eta, nu)
+    out = guided_law(ctl, state, eta, nu, U, U_dot)
     dt = ctl.dt
     b, bd = state.b_hat, out.b_hat_dot
+    w1 = leader_step(ctl, state.varpi_1) if varpi_1_next is None else varpi_1_next
     nxt = ControllerState((b[0] + dt * bd[0], b[1] + dt * bd[1], b[2] + dt * bd[2]),
-                          state.varpi_c + dt * out.varpi_c_dot, leader_step(ctl, state.varpi_1))
+                          state.varpi_c + dt * out.varpi_c_dot, w1)
     return out.tau, out, nxt
+
+
+def hold_adaptation(ctl: Controller, state: ControllerState, b_before: Vec, saturated: object) -> ControllerState:
+    """Conditional integration of b_hat (anti-windup): the update of the step [t_k, t_k+1] is undone
+    when the plant clipped tau on any axis over that step (`saturated`, known once state(k+1)
+    arrives, before step k+1 is evaluated). Saturation, not a late or lost command, is the criterion.
+    `saturated` is three flags for one vessel or an (n, 3) array for n rows."""
+    if not ctl.anti_windup:
+        return state
+    sat = np.asarray(saturated, dtype=bool)
+    if sat.ndim == 1:
+        return state._replace(b_hat=tuple(b_before)) if sat.any() else state
+    held = sat.any(axis=1)
+    if not held.any():
+        return state
+    return state._replace(b_hat=tuple(np.where(held, bb, b) for bb, b in zip(b_before, state.b_hat, strict=True)))

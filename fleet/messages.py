@@ -24,6 +24,10 @@ class ShipState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     t: float
     eta: Vec3  # [x north, y east, psi]
     nu: Vec3  # [u, v, r]
+    # the tau the plant held over the step that led to this state (after saturation and link
+    # faults) and which axes the plant clipped: what conditional integration of b_hat needs
+    tau_applied: Vec3 = (0.0, 0.0, 0.0)
+    saturated: tuple[bool, bool, bool] = (False, False, False)
 
 
 class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -57,6 +61,37 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     psi_d: float
     V_g: float
     tau: Vec3
+
+
+class Leader(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Leader -> every vessel (strategic path following): the virtual leader at step k. U_dot is the
+    left limit k_L (U_target_prev - U) (the target held over the step that led here); U_target is the
+    target the leader heads for from step k on given what it knew; lag is the weakest link's lag and
+    members the ships whose feedback it was computed from."""
+
+    version: int
+    step: int
+    t: float
+    varpi_1: float
+    U: float
+    U_dot: float
+    U_target: float
+    lag: float
+    members: list[int]
+
+
+class Feedback(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Vessel i -> leader: omega_tilde = varpi_c - varpi_1 at step k (the values the law used), and
+    the vessel's own copy of (varpi_1, U), from which a restarted leader rebuilds."""
+
+    version: int
+    ship: int
+    step: int
+    t: float
+    omega_tilde: float
+    varpi_c: float
+    varpi_1: float
+    U: float
 
 
 class Clock(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -99,6 +134,8 @@ MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {
     "clock": Clock,
     "events": Event,
     "stats": StepStats,
+    "leader": Leader,
+    "feedback": Feedback,
 }
 
 _encoder = msgspec.json.Encoder()
@@ -121,7 +158,8 @@ def _check_finite(value: object, path: str) -> None:
             _check_finite(v, f"{path}.{k}")
 
 
-_NO_NULLS = (ShipState, Command, Guidance, Clock)  # no field may be null: a null is a non-finite number
+# no field may be null: a null is a non-finite number
+_NO_NULLS = (ShipState, Command, Guidance, Clock, Leader, Feedback)
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -187,6 +225,13 @@ class Keys:
 
     def guidance(self, ship: int) -> str:
         return f"{self.root}/ship/{ship}/guidance"
+
+    @property
+    def leader(self) -> str:
+        return f"{self.root}/leader"
+
+    def feedback(self, ship: int) -> str:
+        return f"{self.root}/ship/{ship}/feedback"
 
     @property
     def clock(self) -> str:

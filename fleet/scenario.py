@@ -15,6 +15,7 @@ import msgspec
 import numpy as np
 
 from fleet.law import Controller, Gains
+from fleet.leader import LeaderParams
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline, path_angle
 from plant.model import SHIP_MODELS, disturbance_from
 
@@ -228,14 +229,21 @@ class Scenario(_Base):
         """One vessel's guided-law constants (evaluated on floats)."""
         s = self.ship(ship_id)
         return Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(), SHIP_MODELS[s.model],
-                          self.timing.dt, self.leader.varpi0)
+                          self.timing.dt, self.leader.varpi0, self.path_following, self.gains.anti_windup == "freeze")
+
+    def leader_params(self) -> LeaderParams:
+        """The formation leader's constants (strategic path following)."""
+        f = self.formation
+        return LeaderParams(self.build_path(), self.leader.speed, f.kappa, f.lag_scale, f.speed_rate, self.timing.dt,
+                            self.leader.varpi0)
 
     def controller(self, ship_ids: list[int] | None = None) -> Controller:
         """The guided-law constants of the given ships (all if None) for batch evaluation, one row each."""
         ids = self.ship_ids if ship_ids is None else ship_ids
         specs = [self.ship(i) for i in ids]
         return Controller(self.build_path(), self.leader.speed, np.array([s.slot for s in specs]),
-                          self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0)
+                          self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0,
+                          self.path_following, self.gains.anti_windup == "freeze")
 
 
 def build_path(spec: PathSpec) -> Path:

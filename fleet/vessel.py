@@ -11,8 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.law import Controller, ControllerState, controller_step, initial_state, split
-from fleet.messages import SCHEMA_VERSION, Command, Guidance, ShipState
+from fleet.law import (
+    Controller,
+    ControllerState,
+    controller_step,
+    hold_adaptation,
+    initial_state,
+    project_collaborator,
+    split,
+)
+from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
+from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, Leader, ShipState
 from fleet.scenario import Scenario
 
 
@@ -27,23 +36,72 @@ def answer_messages(ship: int, step: int, t: float, tau: tuple, now: ControllerS
 
 
 class VesselController:
-    """One ship's controller: constants, explicit state, and the step it last answered."""
+    """One ship's controller: constants, explicit state, and the step it last answered.
 
-    def __init__(self, ctl: Controller, ship: int):
-        self.ctl, self.ship = ctl, ship
+    Under strategic path following (`lead` given) it also keeps its own copy of the virtual leader
+    (varpi_1, U): taken from the leader's message of the step when there is one, dead-reckoned
+    from the last one otherwise (U* held at the last target received, or U_1 once the leader is
+    lost: the paper's open-loop leader, which every vessel then integrates alike)."""
+
+    def __init__(self, ctl: Controller, ship: int, lead: LeaderParams | None = None):
+        self.ctl, self.ship, self.lead = ctl, ship, lead
         self.state: ControllerState | None = None
         self.last_step: int | None = None
+        self.b_before: tuple | None = None  # b_hat the last step was evaluated with (anti-windup)
+        self.copy: LeaderState | None = None  # this vessel's copy of the leader (path following)
+        self.leader_lost = False  # the leader's token is gone: dead-reckon towards U_1
+        self.dead_reckoned = 0  # steps answered without a leader message of that step
 
-    def answer(self, st: ShipState) -> tuple[Command, Guidance]:
-        if self.state is None or self.last_step is None or st.step != self.last_step + 1:
-            # First sample, or a gap (restart/rejoin): rebuild the leader from the clock, project the
-            # collaborator, start the disturbance estimate from zero.
-            self.state = initial_state(self.ctl, st.eta, st.step)
-        now = self.state
-        tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu)
-        self.last_step = st.step
+    def _leader_at(self, step: int, msg: Leader | None) -> LeaderState:
+        """The leader at `step`: its message, else this vessel's copy carried forward."""
+        p = self.lead
+        if msg is not None and msg.step == step:
+            return LeaderState(step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
+        self.dead_reckoned += 1
+        c = self.copy
+        if c is None or c.step > step:  # nothing to go on: the paper's leader from the clock
+            c = leader_start(p)
+        if msg is not None and msg.step < step and msg.step > c.step:  # a late message: newer than the copy
+            c = LeaderState(msg.step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
+        while c.step < step:
+            c = leader_advance(p, c, p.U_1 if self.leader_lost else c.U_target)
+        return c
+
+    def answer(self, st: ShipState, leader: Leader | None = None) -> tuple[Command, Guidance]:
+        fresh = self.state is None or self.last_step is None or st.step != self.last_step + 1
+        U = U_dot = w_next = None
+        if self.lead is not None:
+            self.copy = c = self._leader_at(st.step, leader)
+            U, U_dot = c.U, c.U_dot
+            w_next = c.varpi_1  # replaced at the next step by the leader's message or the dead-reckoned copy
+        if fresh:
+            # First sample, or a gap (restart/rejoin): the leader rebuilt from the clock (or this
+            # vessel's copy of the leader on the network), the collaborator projected, the disturbance
+            # estimate from zero.
+            if self.copy is None or self.lead is None:
+                self.state = initial_state(self.ctl, st.eta, st.step)
+            else:
+                w1 = self.copy.varpi_1
+                self.state = ControllerState((0.0, 0.0, 0.0), project_collaborator(self.ctl, st.eta[0], st.eta[1], w1),
+                                             w1)
+        else:
+            if self.b_before is not None and self.ctl.anti_windup:
+                self.state = hold_adaptation(self.ctl, self.state, self.b_before, st.saturated)
+            if self.copy is not None:
+                self.state = self.state._replace(varpi_1=self.copy.varpi_1)
+        now = self.now = self.state
+        self.b_before = now.b_hat
+        tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu, U, U_dot, w_next)
+        self.last_step, self.t, self.out = st.step, st.t, out
         return answer_messages(self.ship, st.step, st.t, tau, now, out.s_tilde, out.e_tilde, out.omega_tilde,
                                out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g)
+
+    def feedback(self) -> Feedback:
+        """What this vessel tells the leader about the step it last answered."""
+        assert self.copy is not None and self.last_step is not None
+        c = self.copy
+        return Feedback(SCHEMA_VERSION, self.ship, self.last_step, self.t, float(self.out.omega_tilde),
+                        float(self.now.varpi_c), c.varpi_1, c.U)
 
 
 class VesselCore:
@@ -51,16 +109,24 @@ class VesselCore:
 
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
-        self.controllers = {sid: VesselController(sc.controller_of(sid), sid) for sid in self.ids}
+        lead = sc.leader_params() if sc.path_following else None
+        self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead) for sid in self.ids}
 
-    def answer(self, states: list[ShipState]) -> tuple[list[Command], list[Guidance]]:
-        """Commands and telemetry for one sample of every ship of this group."""
+    def answer(self, states: list[ShipState], leader: dict[int, Leader | None] | Leader | None = None
+               ) -> tuple[list[Command], list[Guidance]]:
+        """Commands and telemetry for one sample of every ship of this group; `leader`: the leader's
+        message of the step (path following), one for all or per ship (None: missing)."""
         cmds, guid = [], []
         for st in states:
-            c, g = self.controllers[st.ship].answer(st)
+            lm = leader.get(st.ship) if isinstance(leader, dict) else leader
+            c, g = self.controllers[st.ship].answer(st, lm)
             cmds.append(c)
             guid.append(g)
         return cmds, guid
+
+    def feedback(self, ships: list[int] | None = None) -> list[Feedback]:
+        """Each controller's feedback to the leader about the step it last answered."""
+        return [self.controllers[s].feedback() for s in (self.ids if ships is None else ships)]
 
 
 def _floats(v: object, n: int) -> list[float]:
@@ -87,21 +153,28 @@ class FleetBatch:
 
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
-        self.alone = VesselCore(sc, self.ids) if len(self.ids) < BATCH_FLEET else None
+        # path following: each vessel keeps its own copy of the leader, on floats
+        alone = len(self.ids) < BATCH_FLEET or sc.path_following
+        self.alone = VesselCore(sc, self.ids) if alone else None
         self.ctl = sc.controller(self.ids)
         self.state: ControllerState | None = None
+        self.b_before: tuple | None = None
 
-    def answer(self, states: list[ShipState], x: np.ndarray) -> tuple[np.ndarray, list[Command], list[Guidance]]:
+    def answer(self, states: list[ShipState], x: np.ndarray, leader: Leader | None = None
+               ) -> tuple[np.ndarray, list[Command], list[Guidance]]:
         """tau (n, 3), commands and telemetry answering one sample of every ship: its states (in
-        ship order) and the same as rows of x (n, 6)."""
+        ship order) and the same as rows of x (n, 6); `leader`: the leader's message (path following)."""
         if self.alone is not None:
-            cmds, guid = self.alone.answer(states)
+            cmds, guid = self.alone.answer(states, leader)
             return np.array([c.tau for c in cmds], dtype=float), cmds, guid
         step, t = states[0].step, states[0].t
         eta, nu = split(x[:, :3]), split(x[:, 3:])
         if self.state is None:
             self.state = initial_state(self.ctl, eta, step)
+        elif self.b_before is not None and self.ctl.anti_windup:
+            self.state = hold_adaptation(self.ctl, self.state, self.b_before, [st.saturated for st in states])
         now = self.state
+        self.b_before = now.b_hat
         tau, out, self.state = controller_step(self.ctl, now, eta, nu)
         n = len(self.ids)
         taus = _columns(tau, n)

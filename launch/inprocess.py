@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from fleet import messages as m
+from fleet.leader import LeaderCore
 from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
 from fleet.vessel import FleetBatch
 from launch.runinfo import Progress
@@ -67,6 +68,10 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     prog = Progress(n_steps, sc.timing.dt, progress)
     mode = sc.timing.mode
     events: list[m.Event] = []
+    lead = LeaderCore.fresh(sc.leader_params()) if sc.path_following else None
+    if lead is not None:
+        lead.live = set(ids)
+    feedback_keys = {sid: keys.feedback(sid) for sid in ids}
     state_keys = {sid: keys.state(sid) for sid in ids}
     cmd_keys = {sid: keys.cmd(sid) for sid in ids}
     guidance_keys = {sid: keys.guidance(sid) for sid in ids}
@@ -86,10 +91,23 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         states = plant.states()
         for st in states:
             sink(state_keys[st.ship], m.encode(st), ns)
-        tau_k, cmds, guid = vessels.answer(states, plant.x)
+        lm = None
+        if lead is not None:
+            # the leader of step k from every member's feedback of step k - 1, before the vessels answer
+            if step > 0:
+                lead.tick()
+            lm = lead.message()
+            sink(keys.leader, m.encode(lm), ns)
+        tau_k, cmds, guid = vessels.answer(states, plant.x, lm)
         for c, gd in zip(cmds, guid, strict=True):
             sink(cmd_keys[c.ship], m.encode(c), ns)
             sink(guidance_keys[gd.ship], m.encode(gd), ns)
+        if lead is not None:
+            assert vessels.alone is not None
+            for fb in vessels.alone.feedback():
+                sink(feedback_keys[fb.ship], m.encode(fb), ns)
+                for kind, ship in lead.take_feedback(fb):
+                    event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step}, step), ns)
         # what the plant gets off the wire: JSON floats read back exactly (msgspec writes the
         # shortest repr that round-trips), as the distributed-equals-in-process tests show
         plant.tau[:] = tau_k

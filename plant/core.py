@@ -37,6 +37,9 @@ class PlantCore:
         self.limit = np.array(lim, dtype=float)
         self.limited = bool(np.isfinite(self.limit).any())  # no limit anywhere: no clipping to do
         self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
+        # what the plant held over the step that led to the current state, and which axes it clipped
+        self.tau_applied = np.zeros((len(self.ids), 3))
+        self.saturated = np.zeros((len(self.ids), 3), dtype=bool)
         self.step = 0
         plant_side = ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
         self.plant_faults = [f for f in sc.faults if isinstance(f, plant_side)]
@@ -48,8 +51,9 @@ class PlantCore:
     def states(self) -> list[ShipState]:
         t = self.t
         step = self.step
-        return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]))
-                for sid, row in zip(self.ids, self.x.tolist(), strict=True)]
+        return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]), tuple(ta), tuple(sat))
+                for sid, row, ta, sat in zip(self.ids, self.x.tolist(), self.tau_applied.tolist(),
+                                             self.saturated.tolist(), strict=True)]
 
     def apply(self, cmd: Command) -> None:
         self.tau[self.index[cmd.ship]] = cmd.tau
@@ -82,5 +86,7 @@ class PlantCore:
     def advance(self) -> None:
         """Integrate every ship from step k to k+1 with its held (saturated) tau."""
         tau = saturate(self.tau, self.limit) if self.limited else self.tau
+        self.saturated = tau != self.tau if self.limited else np.zeros_like(self.saturated)
+        self.tau_applied = np.array(tau, dtype=float)
         self.x = rk4_step(self.model, self.x, tau, self.b, self.dt)
         self.step += 1
