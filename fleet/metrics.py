@@ -101,3 +101,50 @@ def format_table(rows: list[dict]) -> str:
             status += " (thrust saturated)"
         lines.append(f"{r['ship']:>4}  {ts:>18}  {fe_s:>12}  {X:>6.3g} N  {Y:>6.3g} N  {N:>5.3g} Nm  {status}")
     return "\n".join(lines)
+
+
+def composition_error(sc: Scenario, varpi_1: np.ndarray, positions: dict[int, np.ndarray]) -> np.ndarray:
+    """The formation's shape whatever the leader does: at each step, the max over pairs of ships of
+    |(p_i - p_j) - R(chi_1)(eps_f,i - eps_f,j)|. `positions`: ship -> (N, 2) north/east at the same N
+    steps as varpi_1 (the leader's path parameter there). Zero for a fleet of one."""
+    ids = sorted(positions)
+    chi = path_angle(sc.build_path().jet(varpi_1)).chi
+    c, s = np.cos(chi), np.sin(chi)
+    out = np.zeros(len(varpi_1))
+    for a, i in enumerate(ids):
+        for j in ids[a + 1:]:
+            d = np.asarray(positions[i]) - np.asarray(positions[j])
+            ds, de = np.subtract(sc.ship(i).slot, sc.ship(j).slot)
+            out = np.maximum(out, np.hypot(d[:, 0] - (c * ds - s * de), d[:, 1] - (s * ds + c * de)))
+    return out
+
+
+def schedule_lag(U: np.ndarray, U_1: float, dt: float) -> np.ndarray:
+    """How far (m of path) the leader is behind the paper's leader at each step: int (U_1 - U) dt,
+    by the trapezoid rule on the sampled speeds."""
+    d = U_1 - np.asarray(U, dtype=float)
+    out = np.zeros(len(d))
+    if len(d) > 1:
+        out[1:] = np.cumsum(0.5 * (d[1:] + d[:-1]) * dt)
+    return out
+
+
+def steady_speed(sc: Scenario, limit: tuple[float, float, float], heading: float) -> float:
+    """The surge speed a ship holding `heading` makes when its surge thrust is at `limit[0]` against
+    the scenario's disturbance (sway and yaw balanced): the root of X_damping(u) = limit_X + b along
+    the heading. What a thrust-limited member can make at most on that leg."""
+    from plant.model import SHIP_MODELS, damping_times
+
+    m = SHIP_MODELS[sc.ships[0].model]
+    b = sc.b()
+    push = limit[0] + b[0] * np.cos(heading) + b[1] * np.sin(heading)
+    if push <= 0:
+        return 0.0
+    lo, hi = 0.0, 10.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if damping_times(m, mid, 0.0, 0.0, mid, 0.0, 0.0)[0] < push:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)

@@ -189,3 +189,49 @@ def test_hold_adaptation_undoes_only_the_saturated_rows(paper):
     st = ControllerState((np.array([1.0, 2.0]),) * 3, np.zeros(2), np.zeros(2))
     out = hold_adaptation(ctl, st, (np.array([9.0, 9.0]),) * 3, [[False, True, False], [False, False, False]])
     assert [c.tolist() for c in out.b_hat] == [[9.0, 2.0]] * 3
+
+
+@pytest.mark.timeout(300)
+def test_trade_off_tracking_loses_the_laggard_path_following_keeps_the_shape():
+    """The design page's experiment, with bounds from the physics: ship 3, thrust-limited from 60 s,
+    makes at most u_max (its damping against the surge limit less the headwind) on the 45 degree
+    heading. Tracking: the leader keeps U_1, so ship 3 falls behind at about U_1 - u_max. Path
+    following: the leader settles at u_max, where U* = U_1 (1 - kappa lambda) with lambda =
+    lag / sqrt(lag^2 + Delta_L^2) fixes the laggard's steady lag, and the shape holds to about it."""
+    import msgspec
+
+    from fleet.metrics import composition_error, formation_error, steady_speed
+
+    steps = 20000
+    res = {}
+    for strat in ("trajectory_tracking", "path_following"):
+        text = _limited(strat, "freeze")
+        sc = parse_scenario(text)
+        s = _sent(text, steps)
+        eta = {i: np.array([msgspec.json.decode(b)["eta"] for b in s[f"fleet/r/ship/{i}/state"]]) for i in (1, 2, 3)}
+        w1 = np.array([msgspec.json.decode(b)["varpi_1"] for b in s["fleet/r/ship/1/guidance"]])
+        fe = {i: formation_error(sc, i, np.arange(steps + 1), eta[i], w1) for i in eta}
+        ce = composition_error(sc, w1, {i: e[:, :2] for i, e in eta.items()})
+        res[strat] = (sc, s, fe, ce)
+    sc = res["path_following"][0]
+    U_1, kappa, D_L = sc.leader.speed, sc.formation.kappa, sc.formation.lag_scale
+    u_max = steady_speed(sc, (0.8, 1.5, 0.2), math.radians(45.0))
+    assert (1 - kappa) * U_1 < u_max < U_1  # the case where path following can hold the formation
+    k120, k200 = 12000, 20000
+    # tracking: ship 3 keeps falling behind at about U_1 - u_max (80 % of it, for the transient), 1-2 hold
+    _, _, fe, _ = res["trajectory_tracking"]
+    assert fe[3][k200] - fe[3][k120] > 0.8 * (U_1 - u_max) * 80.0
+    assert np.all(np.diff(fe[3][9000::100]) > 0)
+    assert max(fe[1][k120:].max(), fe[2][k120:].max()) < 0.1
+    # path following: U >= (1 - kappa) U_1 always, settles near u_max; the shape error stays near the
+    # steady lag, ships 1-2 in their slots
+    _, s, fe, ce = res["path_following"]
+    lead = [msgspec.json.decode(b) for b in s["fleet/r/leader"]]
+    U = np.array([x["U"] for x in lead])
+    assert U.min() >= (1 - kappa) * U_1
+    assert abs(U[k200] - u_max) < 0.05 * u_max
+    lam = (1 - u_max / U_1) / kappa
+    lag_eq = D_L * lam / math.sqrt(1 - lam * lam)
+    assert ce[k120:].max() < 1.5 * lag_eq
+    assert abs(lead[k200]["lag"] - lag_eq) < 0.1 * lag_eq
+    assert max(fe[1][k120:].max(), fe[2][k120:].max()) < 0.1
