@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import threading
+import time
 import traceback
 
 import msgspec
@@ -37,6 +38,7 @@ class VesselNode:
         if unknown:
             raise SystemExit(f"error: ships {unknown} are not in scenario {sc.name!r} (ships {sc.ship_ids})")
         self.ships = ships
+        self.sc = sc
         self.core = VesselCore(sc, ships)
         self.pending: dict[int, dict[int, m.ShipState]] = {}
         self.counts: dict[str, int] = {}
@@ -51,7 +53,12 @@ class VesselNode:
         self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
         self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
+        self.follow = sc.path_following
+        if self.follow:
+            self._setup_leader(session)
         self._wait_for_recorder(session, recorder_wait_s)
+        if self.follow:
+            self._wait_for_leader(recorder_wait_s)
         # The plant starts (or takes this member back) once it sees these tokens
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
 
@@ -77,6 +84,57 @@ class VesselNode:
         finally:
             sub.undeclare()
 
+    # -- strategic path following: the leader's broadcast in, feedback out ----------------------
+    def _setup_leader(self, session: zenoh.Session) -> None:
+        self.leader_msgs: dict[int, m.Leader] = {}  # step -> the leader's message of that step
+        self.leader_seen = threading.Event()
+        self.leader_present = False
+        self.waiting: dict[int, float] = {}  # step -> wall time its states were complete, awaiting leader(k)
+        self.leader_wait_s = self.sc.timing.deadline_ms / 1000.0 / 2.0
+        self.fb_pubs = {sid: publisher(session, self.keys.feedback(sid)) for sid in self.ships}
+        self.ev_pub = publisher(session, self.keys.events)
+        self.realtime = self.sc.timing.mode == "realtime"
+        self.newest_leader: m.Leader | None = None
+        self.subs.append(session.declare_subscriber(self.keys.leader, self._on_sample))
+        self.subs.append(session.liveliness().declare_subscriber(self.keys.alive("leader", 0), self._on_leader_token,
+                                                                 history=True))
+        self.subscribed.append(self.keys.leader)
+
+    def _wait_for_leader(self, wait_s: float) -> None:
+        """A fresh fleet starts with its leader: wait (at most wait_s) for its token, so that the
+        first states are answered with leader(0); without one the vessels run the open-loop leader."""
+        if wait_s > 0 and not self.leader_seen.wait(wait_s):
+            print(f"vessel: no leader seen after {wait_s:g} s; dead-reckoning the open-loop leader", flush=True)
+
+    def _on_leader_token(self, sample: zenoh.Sample) -> None:
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self.lock:
+            if up == self.leader_present:
+                return
+            self.leader_present = up
+            if up:
+                self.leader_seen.set()
+            for sid, c in self.core.controllers.items():
+                c.leader_lost = not up
+                if c.last_step is not None:  # under way (not the first sight of the leader at start)
+                    self._event("leader_back" if up else "leader_lost", sid, c.last_step)
+            if not up:
+                self._answer_ready(force=True)
+
+    def _event(self, kind: str, ship: int | None, step: int | None, detail: dict | str = "") -> None:
+        t = step * self.sc.timing.dt if step is not None else 0.0
+        self._put(self.ev_pub, self.keys.events, m.encode(m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
+
+    def _answer_ready(self, force: bool = False) -> None:
+        """Answer every complete step whose leader message is in, or that has waited long enough
+        (or whose leader is gone): then the vessels dead-reckon."""
+        now = time.monotonic()
+        for step in sorted(self.waiting):
+            if (step in self.leader_msgs or force or not self.leader_present
+                    or now - self.waiting[step] > self.leader_wait_s):
+                del self.waiting[step]
+                self._answer_step(step)
+
     def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
         pub.put(data)
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -91,6 +149,9 @@ class VesselNode:
             except (msgspec.DecodeError, msgspec.ValidationError):
                 return True
             return ev.kind != "run_ended"
+        if self.follow and key == self.keys.leader:
+            self._take_leader(data)
+            return True
         try:
             st = m.decode("state", data)
         except (msgspec.DecodeError, msgspec.ValidationError):
@@ -102,14 +163,46 @@ class VesselNode:
         slot = self.pending.setdefault(st.step, {})
         slot[st.ship] = st
         if len(slot) == len(self.ships):
-            for old in [s for s in self.pending if s <= st.step]:
-                del self.pending[old]
-            cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids])
-            for c in cmds:  # commands first: they are on the plant's critical path, telemetry is not
-                self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
-            for g in guid:
-                self._put(self.guid_pubs[g.ship], self.keys.guidance(g.ship), m.encode(g))
+            if self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present:
+                self.waiting[st.step] = time.monotonic()  # lockstep: answer with leader(k) when it comes
+                return True
+            self._answer_step(st.step)
         return True
+
+    def _take_leader(self, data: bytes) -> None:
+        try:
+            lm = m.decode("leader", data)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            self.bad += 1
+            return
+        if self.newest_leader is None or lm.step > self.newest_leader.step:
+            self.newest_leader = lm
+        self.leader_msgs[lm.step] = lm
+        for old in [s for s in self.leader_msgs if s < lm.step - 1000]:
+            del self.leader_msgs[old]
+        if lm.step in self.waiting:
+            del self.waiting[lm.step]
+            self._answer_step(lm.step)
+
+    def _answer_step(self, step: int) -> None:
+        slot = self.pending.get(step)
+        if slot is None or len(slot) < len(self.ships):
+            return
+        for old in [s for s in self.pending if s <= step]:
+            del self.pending[old]
+        lm = None
+        if self.follow:
+            lm = self.leader_msgs.get(step)
+            if lm is None and self.realtime:
+                lm = self.newest_leader  # realtime: the newest broadcast, carried forward
+        cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids], lm)
+        for c in cmds:  # commands first: they are on the plant's critical path, telemetry is not
+            self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
+        if self.follow:
+            for fb in self.core.feedback():
+                self._put(self.fb_pubs[fb.ship], self.keys.feedback(fb.ship), m.encode(fb))
+        for g in guid:
+            self._put(self.guid_pubs[g.ship], self.keys.guidance(g.ship), m.encode(g))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self.ended.is_set():
@@ -132,8 +225,12 @@ class VesselNode:
         self.ended.set()
 
     def run(self) -> None:
-        while not self.ended.wait(0.5):
-            pass
+        tick = 0.005 if self.follow else 0.5  # path following: a step waiting for a late leader message
+        while not self.ended.wait(tick):
+            if self.follow:
+                with self.lock:
+                    if self.waiting:
+                        self._answer_ready()
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:

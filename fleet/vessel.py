@@ -49,22 +49,31 @@ class VesselController:
         self.last_step: int | None = None
         self.b_before: tuple | None = None  # b_hat the last step was evaluated with (anti-windup)
         self.copy: LeaderState | None = None  # this vessel's copy of the leader (path following)
+        self.last_msg: LeaderState | None = None  # the newest leader message received
+        self._reckoned: tuple[int, float] | None = None  # (base step, U*) the copy was carried forward with
         self.leader_lost = False  # the leader's token is gone: dead-reckon towards U_1
         self.dead_reckoned = 0  # steps answered without a leader message of that step
 
     def _leader_at(self, step: int, msg: Leader | None) -> LeaderState:
-        """The leader at `step`: its message, else this vessel's copy carried forward."""
+        """The leader at `step`: its message of that step, else carried forward from the newest
+        message received (U* held at its target, or U_1 once the leader is lost). Every vessel
+        that got the same last message computes the same copy, bit for bit."""
         p = self.lead
-        if msg is not None and msg.step == step:
-            return LeaderState(step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
+        if msg is not None and (self.last_msg is None or msg.step > self.last_msg.step):
+            self.last_msg = LeaderState(msg.step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
+        base = self.last_msg
+        if base is not None and base.step == step:
+            return base
         self.dead_reckoned += 1
+        if base is None or base.step > step:
+            base = leader_start(p)  # nothing received yet: the paper's leader from the clock
+        target = p.U_1 if (self.leader_lost or self.last_msg is None) else base.U_target
         c = self.copy
-        if c is None or c.step > step:  # nothing to go on: the paper's leader from the clock
-            c = leader_start(p)
-        if msg is not None and msg.step < step and msg.step > c.step:  # a late message: newer than the copy
-            c = LeaderState(msg.step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
+        if not (c is not None and self._reckoned == (base.step, target) and base.step <= c.step <= step):
+            c = base
         while c.step < step:
-            c = leader_advance(p, c, p.U_1 if self.leader_lost else c.U_target)
+            c = leader_advance(p, c, target)
+        self._reckoned = (base.step, target)
         return c
 
     def answer(self, st: ShipState, leader: Leader | None = None) -> tuple[Command, Guidance]:

@@ -117,6 +117,8 @@ class Fleet:
         self.children["recorder"] = Child("recorder", self.node_argv("record", "--out", str(self.rdir / "run.mcap")),
                                           logs / "recorder.log")
         self.children["plant"] = Child("plant", self.node_argv("plant", "--quiet"), logs / "plant.log")
+        if self.sc.path_following:
+            self.children["leader"] = Child("leader", self.node_argv("leader"), logs / "leader.log")
         for g in self.vessel_groups():
             name = "vessel-" + "-".join(map(str, g))
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
@@ -160,8 +162,9 @@ class Fleet:
 
     def expected_alive(self) -> set[str]:
         keys = m.Keys(self.run)
+        leader = {keys.alive("leader", 0)} if self.sc.path_following else set()
         return ({keys.alive("vessel", s) for s in self.sc.ship_ids} | {keys.alive("plant", 0)}
-                | {keys.alive("recorder", 0)})
+                | {keys.alive("recorder", 0)} | leader)
 
 
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
@@ -206,8 +209,10 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 subs.extend(live.subscribe(session, run))  # states, guidance, commands, events
         for c in fleet.children.values():
             c.start(ROOT)
+        n_vessel = sum(n.startswith("vessel-") for n in fleet.children)
+        others = ", leader" if "leader" in fleet.children else ""
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
-              f"(plant, recorder, {len(fleet.children) - 2} vessel) -> {rdir}", file=sys.stderr)
+              f"(plant, recorder{others}, {n_vessel} vessel) -> {rdir}", file=sys.stderr)
         # Wait until every node is alive before step 0 (the plant waits for the same tokens).
         want = fleet.expected_alive()
         last = 0.0
@@ -332,7 +337,8 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
 
 def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
     """Plant first (no more states), then vessels, then the recorder (finishes its file)."""
-    order = ["plant"] + [n for n in fleet.children if n.startswith("vessel-")] + ["recorder"]
+    order = (["plant"] + [n for n in fleet.children if n.startswith("vessel-")]
+             + [n for n in fleet.children if n == "leader"] + ["recorder"])
     for name in order:
         c = fleet.children[name]
         if c.frozen:

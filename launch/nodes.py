@@ -87,13 +87,15 @@ def add_node_parsers(sub: argparse._SubParsersAction) -> None:
     # The earliest point a node started by the launcher reaches in this package: before the node
     # modules (numpy, the numerics) are imported. A no-op in any other process.
     die_with_launcher()
+    from fleet import leader_node
     from fleet import node as vessel
     from logging_tools import recorder
     from plant import node as plant
 
     for name, mod, help_ in (("plant", plant, "the plant node (integrates every ship)"),
                              ("vessel", vessel, "a vessel controller node"),
-                             ("record", recorder, "the MCAP recorder node")):
+                             ("record", recorder, "the MCAP recorder node"),
+                             ("leader", leader_node, "the formation leader node (strategic path following)")):
         p = sub.add_parser(name, help=help_)
         mod.add_arguments(p)
         p.set_defaults(func=mod.run_from_args)

@@ -1,0 +1,265 @@
+"""The leader node (strategic path following): integrates the virtual leader with the members'
+feedback and broadcasts it on fleet/<run>/leader. A thin shell around `fleet.leader.LeaderCore`.
+
+Lockstep: leader(k) goes out once feedback(k - 1) has come from every live member (or the deadline
+passed: that member's last feedback is used and counted stale); leader(0) once every vessel and the
+recorder are up. Realtime: it ticks with the wall clock like the plant and uses each member's newest
+feedback, dropping a member whose feedback is older than the lease. A leader started while the fleet
+is already running (a restart) rebuilds (varpi_1, U) from the first round of feedback: the median of
+the members' copies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import time
+
+import msgspec
+import zenoh
+
+from fleet import messages as m
+from fleet.leader import LeaderCore, LeaderParams
+from fleet.scenario import Scenario, parse_scenario
+from launch.zsession import (
+    add_node_arguments,
+    fetch_scenario,
+    install_signal_handlers,
+    node_session,
+    on_token_loss,
+    publisher,
+)
+
+MEMBER_LEASE_S = 2.0  # wall s without feedback after which a live member (frozen) leaves the membership
+STARTUP_TIMEOUT_S = 120.0
+BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key")
+
+
+class LeaderNode:
+    def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True):
+        self.sc, self.keys = sc, m.Keys(run)
+        self.p: LeaderParams = sc.leader_params()
+        self.core = LeaderCore(self.p)  # no state until we know whether the run is fresh
+        self.q: queue.Queue = queue.Queue()
+        self.wait_recorder = wait_recorder
+        self.recorders: set[str] = set()
+        self.counts: dict[str, int] = {}
+        self.bad = dict.fromkeys(BAD_KINDS, 0)
+        self.stale_feedback = 0
+        self.heard: dict[int, float] = {}  # ship -> wall time of its newest feedback
+        self.expired: set[int] = set()  # live but dropped at their lease (frozen): not waited for
+        self.ended = False
+        self.pub = publisher(session, self.keys.leader)
+        self.pub_events = publisher(session, self.keys.events)
+        self.subs = [
+            session.declare_subscriber(f"{self.keys.root}/ship/*/feedback", self._on_feedback),
+            session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
+            session.declare_subscriber(self.keys.events, self._on_event),
+            on_token_loss(session, self.keys.alive("plant", 0), lambda: self.q.put(("end",))),
+        ]
+        self.token = session.liveliness().declare_token(self.keys.alive("leader", 0))
+
+    # -- callbacks (zenoh threads) -------------------------------------------------------------
+    def _on_feedback(self, sample: zenoh.Sample) -> None:
+        self.q.put(("fb", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        self.q.put(("alive", parts[-2], parts[-1], sample.kind == zenoh.SampleKind.PUT))
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = m.decode("events", sample.payload.to_bytes())
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return
+        if ev.kind == "run_ended":
+            self.q.put(("end",))
+
+    # -- bookkeeping ----------------------------------------------------------------------------
+    def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
+        st = self.core.state
+        step = st.step if st is not None else None
+        t = step * self.p.dt if step is not None else 0.0
+        self.pub_events.put(m.encode(m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
+        self.counts[self.keys.events] = self.counts.get(self.keys.events, 0) + 1
+
+    def _transitions(self, changes: list[tuple[str, int]], why: str) -> None:
+        for kind, ship in changes:
+            self.event(kind, ship, {"why": why, "wall": time.time()})
+
+    def _decode(self, key: str, data: bytes) -> m.Feedback | None:
+        try:
+            fb = m.decode("feedback", data)
+        except msgspec.ValidationError as exc:
+            self.bad["non_finite" if "out of range" in str(exc) else "wrong_schema"] += 1
+            return None
+        except msgspec.DecodeError:
+            self.bad["undecodable"] += 1
+            return None
+        if fb.ship not in self.sc.ship_ids:
+            self.bad["unknown_ship"] += 1
+            return None
+        if m.ship_of_key(key) != fb.ship:
+            self.bad["wrong_key"] += 1
+            return None
+        return fb
+
+    def _handle(self, item: tuple) -> None:
+        if item[0] == "end":
+            self.ended = True
+        elif item[0] == "alive":
+            _, role, ident, up = item
+            if role == "recorder":
+                (self.recorders.add if up else self.recorders.discard)(ident)
+            elif role == "vessel":
+                try:
+                    sid = int(ident)
+                except ValueError:
+                    return
+                if sid in self.sc.ship_ids:
+                    self.expired.discard(sid)
+                    self._transitions(self.core.set_live(sid, up), "killed" if not up else "")
+        elif item[0] == "fb":
+            fb = self._decode(item[1], item[2])
+            if fb is not None:
+                self.heard[fb.ship] = time.monotonic()
+                self.expired.discard(fb.ship)
+                self._transitions(self.core.take_feedback(fb), "feedback")
+
+    def _next(self, timeout: float) -> tuple | None:
+        try:
+            return self.q.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return None
+
+    def _expire(self) -> None:
+        """A member silent for longer than the lease (frozen) leaves the membership."""
+        now = time.monotonic()
+        for sid in sorted(self.core.members):
+            if now - self.heard.get(sid, now) > MEMBER_LEASE_S:
+                self.expired.add(sid)
+                self._transitions(self.core.drop(sid), "lease")
+
+    def publish(self) -> None:
+        self.pub.put(m.encode(self.core.message()))
+        self.counts[self.keys.leader] = self.counts.get(self.keys.leader, 0) + 1
+
+    # -- the run -------------------------------------------------------------------------------------
+    def wait_for_fleet(self) -> None:
+        """Every vessel (and the recorder) up, or feedback already flowing (a restarted leader)."""
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        want = set(self.sc.ship_ids)
+        while not (want <= self.core.live and (self.recorders or not self.wait_recorder)):
+            if self.core.feedback:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"leader: vessels {sorted(want - self.core.live)} not alive after "
+                                   f"{STARTUP_TIMEOUT_S} s")
+            item = self._next(0.2)
+            if item is not None:
+                self._handle(item)
+        # a short look for feedback from a fleet that is already under way
+        until = time.monotonic() + 0.3
+        while time.monotonic() < until and not self.core.feedback:
+            item = self._next(until - time.monotonic())
+            if item is not None:
+                self._handle(item)
+
+    def rebuild(self) -> None:
+        """A restarted leader: wait for one round of feedback of one step from every live member,
+        then rebuild from their median and go on from there."""
+        deadline = time.monotonic() + self.sc.timing.deadline_ms / 1000.0
+        while True:
+            steps = {f[0] for s, f in self.core.feedback.items() if s in self.core.live}
+            have = {s for s, f in self.core.feedback.items() if f[0] == max(steps, default=-1)}
+            if steps and (self.core.live <= have or time.monotonic() > deadline):
+                break
+            item = self._next(0.05)
+            if item is not None:
+                self._handle(item)
+        self.core.tick()  # rebuilt at the newest step, advanced one
+        self.event("leader_rebuilt", None, {"step": self.core.state.step, "members": sorted(self.core.members),
+                                            "varpi_1": self.core.state.varpi_1, "U": self.core.state.U})
+        self.publish()
+
+    def run_lockstep(self) -> None:
+        deadline_s = self.sc.timing.deadline_ms / 1000.0
+        n = self.sc.steps
+        while not self.ended and self.core.state is not None and self.core.state.step < n:
+            k = self.core.state.step
+            t_pub = time.monotonic()
+            while not self.ended:  # feedback(k) from every live vessel, or the deadline
+                missing = {s for s in self.core.live - self.expired if self.core.feedback.get(s, (-1,))[0] < k}
+                if not missing:
+                    break
+                left = t_pub + deadline_s - time.monotonic()
+                if left <= 0:
+                    self.stale_feedback += len(missing)
+                    self._expire()
+                    break
+                item = self._next(left)
+                if item is not None:
+                    self._handle(item)
+            if self.ended:
+                break
+            self.core.tick()
+            self.publish()
+
+    def run_realtime(self) -> None:
+        tm = self.sc.timing
+        period = tm.dt / tm.speed
+        n = self.sc.steps
+        t0 = time.perf_counter() - self.core.state.step * period
+        while not self.ended and self.core.state.step < n:
+            until = t0 + (self.core.state.step + 1) * period
+            while not self.ended:
+                left = until - time.perf_counter()
+                if left <= 0:
+                    break
+                item = self._next(left)
+                if item is not None:
+                    self._handle(item)
+            self._expire()
+            self.core.tick()
+            self.publish()
+
+    def run(self) -> None:
+        self.wait_for_fleet()
+        if self.core.feedback:
+            self.rebuild()
+        else:
+            self.core.state = LeaderCore.fresh(self.p).state
+            self.event("leader_started", None, {"members": sorted(self.core.live)})
+            self.publish()
+        if self.sc.timing.mode == "realtime":
+            self.run_realtime()
+        else:
+            self.run_lockstep()
+        while not self.ended:  # the last leader message is out: wait for the plant to end the run
+            item = self._next(0.5)
+            if item is not None:
+                self._handle(item)
+        time.sleep(0.3)  # let the last samples leave before the session closes
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    add_node_arguments(ap)
+    ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before leader(0)")
+
+
+def run_from_args(a: argparse.Namespace) -> int:
+    install_signal_handlers()
+    with node_session(a.connect, a.node_mode) as s:
+        key = m.Keys(a.run).scenario
+        sc = parse_scenario(fetch_scenario(s, key), key)
+        if not sc.path_following:
+            raise ValueError(f"scenario {sc.name!r} has [formation] strategy = {sc.formation.strategy!r}: "
+                             "no leader node to run")
+        node = LeaderNode(s, sc, a.run, wait_recorder=not a.no_recorder)
+        try:
+            node.run()
+        finally:
+            print("COUNTS " + json.dumps({"node": "leader", "published": node.counts, "bad": node.bad,
+                                          "stale_feedback": node.stale_feedback}), flush=True)
+    return 0
