@@ -125,6 +125,9 @@ class LeaderCore:
     def set_live(self, ship: int, up: bool) -> list[tuple[str, int]]:
         if up:
             self.live.add(ship)
+            if ship in self.feedback and ship not in self.members:  # its feedback came before its token
+                self.members.add(ship)
+                return [("leader_member_included", ship)]
             return []
         self.live.discard(ship)
         self.feedback.pop(ship, None)

@@ -58,7 +58,8 @@ class LeaderNode:
             session.declare_subscriber(self.keys.events, self._on_event),
             on_token_loss(session, self.keys.alive("plant", 0), lambda: self.q.put(("end",))),
         ]
-        self.token = session.liveliness().declare_token(self.keys.alive("leader", 0))
+        self.session = session
+        self.token: object | None = None  # declared once the leader can answer at once (see run)
 
     # -- callbacks (zenoh threads) -------------------------------------------------------------
     def _on_feedback(self, sample: zenoh.Sample) -> None:
@@ -146,23 +147,28 @@ class LeaderNode:
         self.counts[self.keys.leader] = self.counts.get(self.keys.leader, 0) + 1
 
     # -- the run -------------------------------------------------------------------------------------
+    def under_way(self, look_s: float = 0.5) -> bool:
+        """Is the fleet already running (feedback flowing: a restarted leader)? Looked at before the
+        token is declared: a fresh fleet's vessels wait for the token before they start."""
+        until = time.monotonic() + look_s
+        while time.monotonic() < until and not self.core.members:
+            item = self._next(until - time.monotonic())
+            if item is not None:
+                self._handle(item)
+        return bool(self.core.members)
+
+    def declare(self) -> None:
+        self.token = self.session.liveliness().declare_token(self.keys.alive("leader", 0))
+
     def wait_for_fleet(self) -> None:
-        """Every vessel (and the recorder) up, or feedback already flowing (a restarted leader)."""
+        """Every vessel (and the recorder) up before leader(0)."""
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         want = set(self.sc.ship_ids)
         while not (want <= self.core.live and (self.recorders or not self.wait_recorder)):
-            if self.core.feedback:
-                return
             if time.monotonic() > deadline:
                 raise TimeoutError(f"leader: vessels {sorted(want - self.core.live)} not alive after "
                                    f"{STARTUP_TIMEOUT_S} s")
             item = self._next(0.2)
-            if item is not None:
-                self._handle(item)
-        # a short look for feedback from a fleet that is already under way
-        until = time.monotonic() + 0.3
-        while time.monotonic() < until and not self.core.feedback:
-            item = self._next(until - time.monotonic())
             if item is not None:
                 self._handle(item)
 
@@ -171,17 +177,21 @@ class LeaderNode:
         then rebuild from their median and go on from there."""
         deadline = time.monotonic() + self.sc.timing.deadline_ms / 1000.0
         while True:
-            steps = {f[0] for s, f in self.core.feedback.items() if s in self.core.live}
+            steps = {f[0] for s, f in self.core.feedback.items() if s in self.core.members}
             have = {s for s, f in self.core.feedback.items() if f[0] == max(steps, default=-1)}
             if steps and (self.core.live <= have or time.monotonic() > deadline):
                 break
             item = self._next(0.05)
             if item is not None:
                 self._handle(item)
+        newest = max(f[0] for s, f in self.core.feedback.items() if s in self.core.members)
+        copies = sorted((s, f[2], f[3]) for s, f in self.core.feedback.items() if s in self.core.members
+                        and f[0] == newest)
         self.core.tick()  # rebuilt at the newest step, advanced one
-        self.event("leader_rebuilt", None, {"step": self.core.state.step, "members": sorted(self.core.members),
-                                            "varpi_1": self.core.state.varpi_1, "U": self.core.state.U})
-        self.publish()
+        st = self.core.state
+        self.event("leader_rebuilt", None, {"from_step": newest, "copies": [list(c) for c in copies],
+                                            "step": st.step, "members": sorted(self.core.members),
+                                            "varpi_1": st.varpi_1, "U": st.U})
 
     def run_lockstep(self) -> None:
         deadline_s = self.sc.timing.deadline_ms / 1000.0
@@ -225,10 +235,13 @@ class LeaderNode:
             self.publish()
 
     def run(self) -> None:
-        self.wait_for_fleet()
-        if self.core.feedback:
+        if self.under_way():
             self.rebuild()
+            self.declare()
+            self.publish()
         else:
+            self.declare()
+            self.wait_for_fleet()
             self.core.state = LeaderCore.fresh(self.p).state
             self.event("leader_started", None, {"members": sorted(self.core.live)})
             self.publish()

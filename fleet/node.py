@@ -89,6 +89,7 @@ class VesselNode:
         self.leader_msgs: dict[int, m.Leader] = {}  # step -> the leader's message of that step
         self.leader_seen = threading.Event()
         self.leader_present = False
+        self.leader_silent = False  # a leader message missed its deadline: answer without waiting till the next
         self.waiting: dict[int, float] = {}  # step -> wall time its states were complete, awaiting leader(k)
         self.leader_wait_s = self.sc.timing.deadline_ms / 1000.0 / 2.0
         self.fb_pubs = {sid: publisher(session, self.keys.feedback(sid)) for sid in self.ships}
@@ -107,6 +108,8 @@ class VesselNode:
             print(f"vessel: no leader seen after {wait_s:g} s; dead-reckoning the open-loop leader", flush=True)
 
     def _on_leader_token(self, sample: zenoh.Sample) -> None:
+        """The leader's token gone: fall back to the open-loop leader (U* = U_1) from the last message.
+        Back: its next message is taken (until then the fallback holds, so all vessels stay alike)."""
         up = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
             if up == self.leader_present:
@@ -114,12 +117,13 @@ class VesselNode:
             self.leader_present = up
             if up:
                 self.leader_seen.set()
+                self.leader_silent = False
+                return
             for sid, c in self.core.controllers.items():
-                c.leader_lost = not up
-                if c.last_step is not None:  # under way (not the first sight of the leader at start)
-                    self._event("leader_back" if up else "leader_lost", sid, c.last_step)
-            if not up:
-                self._answer_ready(force=True)
+                c.leader_lost = True
+                if c.last_step is not None:  # under way (not a leader that never came)
+                    self._event("leader_lost", sid, c.last_step)
+            self._answer_ready(force=True)
 
     def _event(self, kind: str, ship: int | None, step: int | None, detail: dict | str = "") -> None:
         t = step * self.sc.timing.dt if step is not None else 0.0
@@ -130,8 +134,12 @@ class VesselNode:
         (or whose leader is gone): then the vessels dead-reckon."""
         now = time.monotonic()
         for step in sorted(self.waiting):
-            if (step in self.leader_msgs or force or not self.leader_present
-                    or now - self.waiting[step] > self.leader_wait_s):
+            late = now - self.waiting[step] > self.leader_wait_s
+            if step in self.leader_msgs or force or not self.leader_present or late:
+                if late and step not in self.leader_msgs and not self.leader_silent:
+                    self.leader_silent = True
+                    for sid in self.ships:
+                        self._event("leader_silent", sid, step)
                 del self.waiting[step]
                 self._answer_step(step)
 
@@ -163,7 +171,8 @@ class VesselNode:
         slot = self.pending.setdefault(st.step, {})
         slot[st.ship] = st
         if len(slot) == len(self.ships):
-            if self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present:
+            if (self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present
+                    and not self.leader_silent):
                 self.waiting[st.step] = time.monotonic()  # lockstep: answer with leader(k) when it comes
                 return True
             self._answer_step(st.step)
@@ -177,6 +186,12 @@ class VesselNode:
             return
         if self.newest_leader is None or lm.step > self.newest_leader.step:
             self.newest_leader = lm
+        if self.leader_silent:
+            self.leader_silent = False
+        for sid, c in self.core.controllers.items():
+            if c.leader_lost:
+                c.leader_lost = False
+                self._event("leader_back", sid, lm.step)
         self.leader_msgs[lm.step] = lm
         for old in [s for s in self.leader_msgs if s < lm.step - 1000]:
             del self.leader_msgs[old]

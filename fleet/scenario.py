@@ -122,20 +122,23 @@ class ShipSpec(_Base):
 
 
 # Faults (the fault-injection issue), validated like the rest.
-class KillFault(_Base, tag="kill", tag_field="kind"):
-    ship: int
+class KillFault(_Base, tag="kill", tag_field="kind", kw_only=True):
+    ship: int | None = None  # the ship whose process it hits (target = "ship")
     t: float
+    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
 
 
-class RestartFault(_Base, tag="restart", tag_field="kind"):
-    ship: int
+class RestartFault(_Base, tag="restart", tag_field="kind", kw_only=True):
+    ship: int | None = None  # the ship whose process it hits (target = "ship")
     t: float
+    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
 
 
-class FreezeFault(_Base, tag="freeze", tag_field="kind"):
-    ship: int
+class FreezeFault(_Base, tag="freeze", tag_field="kind", kw_only=True):
+    ship: int | None = None
     t: float
     duration: float
+    target: Literal["ship", "leader"] = "ship"
 
 
 class CommandLossFault(_Base, tag="command_loss", tag_field="kind"):
@@ -372,24 +375,35 @@ def validate(sc: Scenario) -> Scenario:
 
 def _validate_faults(sc: Scenario) -> None:
     ids = set(sc.ship_ids)
-    killed: dict[int, float] = {}
+    killed: dict[int | str, float] = {}
     for idx, f in sorted(enumerate(sc.faults), key=lambda x: x[1].t):
         where = f"faults[{idx}]"
         if not (0.0 <= f.t < sc.timing.duration):
             _fail(f"{where}.t", f"must be within the run [0, {sc.timing.duration}), got {f.t}")
         ship = getattr(f, "ship", None)
-        if ship is not None and ship not in ids:
+        target = getattr(f, "target", "ship")
+        if isinstance(f, PROCESS_FAULT_KINDS):
+            if target == "ship" and ship is None:
+                _fail(f"{where}.ship", f"a {f.__struct_config__.tag} of a ship needs `ship` (or target = \"leader\")")
+            if target == "leader" and ship is not None:
+                _fail(f"{where}.ship", "a fault with target = \"leader\" takes no `ship`")
+            if target == "leader" and not sc.path_following:
+                _fail(f"{where}.target", "there is no leader process unless [formation] strategy = \"path_following\"")
+            if target == "leader":
+                ship = "leader"  # type: ignore[assignment]  # kill/restart pairing below
+        if ship is not None and ship != "leader" and ship not in ids:
             _fail(f"{where}.ship", f"no ship with id {ship} (ships: {sorted(ids)})")
         dur = getattr(f, "duration", None)
         if dur is not None:
             _positive(f"{where}.duration", dur)
+        who = "the leader" if ship == "leader" else f"ship {ship}"
         if isinstance(f, KillFault):
             if ship in killed:
-                _fail(f"{where}", f"ship {ship} is killed twice without a restart in between")
+                _fail(f"{where}", f"{who} is killed twice without a restart in between")
             killed[ship] = f.t
         if isinstance(f, RestartFault):
             if ship not in killed:
-                _fail(f"{where}", f"restart of ship {ship} without an earlier kill")
+                _fail(f"{where}", f"restart of {who} without an earlier kill")
             del killed[ship]
         if isinstance(f, CommandLossFault) and not (0.0 <= f.probability <= 1.0):
             _fail(f"{where}.probability", f"must be in [0, 1], got {f.probability}")
@@ -404,13 +418,14 @@ def process_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:
     a freeze becomes a 'freeze' and a 'thaw'."""
     out = []
     for i, f in enumerate(sc.faults):
+        pre = "leader_" if getattr(f, "target", "ship") == "leader" else ""
         if isinstance(f, KillFault):
-            out.append((f.t, "kill", f.ship, i))
+            out.append((f.t, pre + "kill", f.ship, i))
         elif isinstance(f, RestartFault):
-            out.append((f.t, "restart", f.ship, i))
+            out.append((f.t, pre + "restart", f.ship, i))
         elif isinstance(f, FreezeFault):
-            out.append((f.t, "freeze", f.ship, i))
-            out.append((min(f.t + f.duration, sc.timing.duration), "thaw", f.ship, i))
+            out.append((f.t, pre + "freeze", f.ship, i))
+            out.append((min(f.t + f.duration, sc.timing.duration), pre + "thaw", f.ship, i))
         elif isinstance(f, RecorderKillFault):
             out.append((f.t, "recorder_kill", None, i))
     return sorted(out)

@@ -170,7 +170,8 @@ class Fleet:
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     from launch.runinfo import Progress
 
-    if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) for f in sc.faults):
+    if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) and f.target == "ship"
+                                         for f in sc.faults):
         print("error: kill, restart and freeze act on a vessel's whole process; run them with "
               "--vessels-per-process 1", file=sys.stderr)
         return 2
@@ -300,7 +301,9 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
         t_wall = time.time()
         info = {"action": action, "index": d.get("index"), "t": ev.t, "wall": t_wall}
         try:
-            if action == "kill":
+            if isinstance(action, str) and action.startswith("leader_"):
+                _apply_leader_fault(fleet, action[len("leader_"):], info, root)
+            elif action == "kill":
                 c = fleet.vessel_child(ship)
                 c.expected_exit = True
                 c.signal(signal.SIGKILL)
@@ -333,6 +336,29 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
             info["error"] = f"no process for ship {ship}"
         fleet.applied.append(info)
         pub_events.put(m.encode(m.Event(m.SCHEMA_VERSION, ev.t, "fault_applied", ship, info, ev.step)))
+
+
+def _apply_leader_fault(fleet: Fleet, action: str, info: dict, root: Path) -> None:
+    """kill / restart / freeze / thaw of the formation leader's process (path following). A restarted
+    leader finds the fleet under way and rebuilds from the members' feedback."""
+    c = fleet.children["leader"]
+    if action == "kill":
+        c.expected_exit = True
+        c.signal(signal.SIGKILL)
+    elif action == "restart":
+        if c.alive():
+            c.signal(signal.SIGKILL)
+            c.proc.wait(5)
+        if not fleet.children["recorder"].alive() and "--no-recorder" not in c.argv:
+            c.argv = [*c.argv, "--no-recorder"]
+        c.start(root)
+    elif action == "freeze":
+        c.signal(signal.SIGSTOP)
+        c.frozen = True
+    elif action == "thaw":
+        c.signal(signal.SIGCONT)
+        c.frozen = False
+    info["pid"] = c.pid
 
 
 def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
