@@ -148,3 +148,69 @@ def steady_speed(sc: Scenario, limit: tuple[float, float, float], heading: float
         else:
             hi = mid
     return 0.5 * (lo + hi)
+
+
+def leader_from_broadcasts(sc: Scenario, msgs: list, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(varpi_1, U) at steps 0..steps-1 from the leader's broadcasts (path following); a step with
+    no broadcast (the leader dead or late) carried forward as the vessels do once the leader is lost:
+    the open-loop leader, U* = U_1, from the last broadcast."""
+    from fleet.leader import LeaderState, leader_advance, leader_start
+
+    p = sc.leader_params()
+    by_step = {x.step: x for x in msgs if 0 <= x.step < steps}
+    w, U = np.empty(steps), np.empty(steps)
+    st = leader_start(p)
+    for k in range(steps):
+        x = by_step.get(k)
+        if x is not None:
+            st = LeaderState(k, x.varpi_1, x.U, x.U_dot, x.U_target)
+        elif k > 0:
+            st = leader_advance(p, st, p.U_1)
+        w[k], U[k] = st.varpi_1, st.U
+    return w, U
+
+
+def limited_members(sc: Scenario) -> dict[int, tuple[float, float, float]]:
+    """Each ship's tightest thrust limit over the run (from the scenario and its thrust_limit faults)."""
+    from fleet.scenario import ThrustLimitFault
+
+    out: dict[int, tuple[float, float, float]] = {}
+    for s in sc.ships:
+        lims = [tuple(s.thrust_limit)] if s.thrust_limit is not None else []
+        lims += [tuple(f.limit) for f in sc.faults if isinstance(f, ThrustLimitFault) and f.ship == s.id]
+        if lims:
+            out[s.id] = tuple(float(min(v[i] for v in lims)) for i in range(3))
+    return out
+
+
+def formation_report(sc: Scenario, t: np.ndarray, varpi_1: np.ndarray, U: np.ndarray | None,
+                     positions: dict[int, np.ndarray], lag: np.ndarray | None = None) -> dict:
+    """The formation as a whole: composition error, schedule lag, leader speed, the weakest link's
+    lag, and for each thrust-limited member whether it can make the slowest speed the leader may
+    take ((1 - kappa) U_1 in path following, U_1 in tracking) on the path's headings in this run."""
+    U_1 = sc.leader.speed
+    pf = sc.path_following
+    ce = composition_error(sc, varpi_1, positions) if positions else np.zeros(len(varpi_1))
+    Us = np.full(len(varpi_1), U_1) if U is None else U
+    sl = schedule_lag(Us, U_1, sc.timing.dt)
+    chi = path_angle(sc.build_path().jet(varpi_1)).chi if len(varpi_1) else np.zeros(0)
+    floor = (1.0 - sc.formation.kappa) * U_1 if pf else U_1
+    verdicts = {}
+    for sid, lim in limited_members(sc).items():
+        worst = min((steady_speed(sc, lim, float(c)) for c in np.unique(np.round(chi, 3))), default=U_1)
+        verdicts[sid] = {"limit": list(lim), "speed_at_most_m_s": worst, "needs_m_s": floor,
+                         "can_keep_up": bool(worst > floor)}
+    quarter = len(ce) - max(1, len(ce) // 4)
+    return {
+        "strategy": sc.formation.strategy,
+        "kappa": sc.formation.kappa if pf else None,
+        "leader_speed_min_m_s": float(Us.min()) if len(Us) else U_1,
+        "leader_speed_final_m_s": float(Us[-1]) if len(Us) else U_1,
+        "schedule_lag_final_m": float(sl[-1]) if len(sl) else 0.0,
+        "lag_final": float(lag[-1]) if lag is not None and len(lag) else None,
+        "lag_max": float(lag.max()) if lag is not None and len(lag) else None,
+        "composition_error_final_m": float(ce[-1]) if len(ce) else None,
+        "composition_error_max_last_quarter_m": float(ce[quarter:].max()) if len(ce) else None,
+        "composition_error_max_m": float(ce.max()) if len(ce) else None,
+        "limited_members": verdicts,
+    }

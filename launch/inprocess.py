@@ -5,7 +5,7 @@ from the samples it gets), producing in memory the same encoded messages that tr
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,7 @@ class InprocessResult:
     tau: np.ndarray  # (N+1, n, 3): the command answering each state
     wall_s: float
     events: list[m.Event]
+    leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts (path following)
 
     def run_data(self, sc: Scenario, path: Path, scenario_text: str, counts: dict[str, int]) -> RunData:
         """The run as `read_run` would give it back from its file (states, commands, events; not
@@ -42,7 +43,7 @@ class InprocessResult:
         ships = {sid: ShipSeries(sid, self.steps, self.t, self.eta[:, i], self.nu[:, i], self.steps, self.t,
                                  self.tau[:, i]) for i, sid in enumerate(sc.ship_ids)}
         return RunData(path, scenario_text, {}, ships, sorted(self.events, key=lambda e: e.t), [],
-                       len(self.steps), counts, {})
+                       len(self.steps), counts, {}, leader=self.leader)
 
 
 def unsupported_faults(sc: Scenario) -> list[str]:
@@ -72,6 +73,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     if lead is not None:
         lead.live = set(ids)
     feedback_keys = {sid: keys.feedback(sid) for sid in ids}
+    leader_msgs: list[m.Leader] = []
     state_keys = {sid: keys.state(sid) for sid in ids}
     cmd_keys = {sid: keys.cmd(sid) for sid in ids}
     guidance_keys = {sid: keys.guidance(sid) for sid in ids}
@@ -97,6 +99,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
             if step > 0:
                 lead.tick()
             lm = lead.message()
+            leader_msgs.append(lm)
             sink(keys.leader, m.encode(lm), ns)
         tau_k, cmds, guid = vessels.answer(states, plant.x, lm)
         for c, gd in zip(cmds, guid, strict=True):
@@ -118,4 +121,4 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     end = t_ns(n_steps, sc.timing.dt)
     event(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps}, n_steps), end)
     s = np.arange(n_steps + 1)
-    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), events)
+    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), events, leader_msgs)

@@ -254,6 +254,7 @@ class RunData:
     undecodable: dict[str, int]  # messages per topic that did not decode
     recovered: bool = False  # True if the file had no footer and was read record by record
     topics: list[str] = field(default_factory=list)
+    leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts, by step (path following)
 
     @cached_property
     def scenario(self) -> Scenario:
@@ -331,6 +332,7 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     ships: dict[int, ShipSeries] = {}
     events: list[m.Event] = []
     stats: list[m.StepStats] = []
+    leader: list[m.Leader] = []
     undecodable: dict[str, int] = {}
     clock_steps = 0
     for topic, msgs in per_topic.items():
@@ -346,6 +348,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
             events.extend(decoded)
         elif kind == "stats":
             stats.extend(decoded)
+        elif kind == "leader":
+            leader.extend(decoded)
         else:
             sid = m.ship_of_key(topic)
             if sid is None:
@@ -366,8 +370,9 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                 s.guidance = guidance_arrays(decoded)
     events.sort(key=lambda e: e.t)
     stats.sort(key=lambda s: s.step)
+    leader.sort(key=lambda x: x.step)
     return RunData(path, scenario_text, metadata, dict(sorted(ships.items())), events, stats, clock_steps,
-                   {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic))
+                   {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic), leader)
 
 
 def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:

@@ -6,7 +6,16 @@ import sys
 
 import numpy as np
 
-from fleet.metrics import SLOT_TOLERANCE, format_table, formation_error, leader_track, ship_summary, time_to_slot
+from fleet.metrics import (
+    SLOT_TOLERANCE,
+    format_table,
+    formation_error,
+    formation_report,
+    leader_from_broadcasts,
+    leader_track,
+    ship_summary,
+    time_to_slot,
+)
 from fleet.scenario import (
     CommandDelayFault,
     CommandLossFault,
@@ -170,6 +179,9 @@ def summarize(data: RunData) -> dict:
     sc = data.scenario
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
     leader = leader_track(sc, last + 1)
+    leader_U = None
+    if data.leader:  # path following: formation errors against the leader that was broadcast
+        leader, leader_U = leader_from_broadcasts(sc, data.leader, last + 1)
     rows = []
     errors = {}
     for sid in sc.ship_ids:
@@ -194,6 +206,7 @@ def summarize(data: RunData) -> dict:
     last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
     kills = [f.t for f in sc.faults if isinstance(f, RecorderKillFault) and f.t <= last_t + 10.0]
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
+    out["formation"] = _formation(data, leader, leader_U, last)
     out.update(timing_report(data))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors)
@@ -206,6 +219,27 @@ def summarize(data: RunData) -> dict:
         out["link_faults"] = {"dropped": d.get("dropped_by_fault", {}), "delayed": d.get("delayed_by_fault", {})}
         out["late_answers_dropped"] = d.get("late_answers", 0)
     return out
+
+
+def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, last: int) -> dict:
+    """The formation-level figures over the steps every ship has a state for (composition error
+    needs them all at once)."""
+    sc = data.scenario
+    ships = {sid: s for sid, s in data.ships.items() if sid in sc.ship_ids and len(s.state_step)}
+    common = None
+    for s in ships.values():
+        st = set(s.state_step.tolist())
+        common = st if common is None else common & st
+    steps = np.array(sorted(k for k in (common or ()) if 0 <= k <= last), dtype=int)
+    pos = {}
+    for sid, s in ships.items():
+        idx = {k: i for i, k in enumerate(s.state_step.tolist())}
+        pos[sid] = s.eta[[idx[k] for k in steps], :2] if len(steps) else np.zeros((0, 2))
+    lag = None
+    if data.leader:
+        lag = np.array([x.lag for x in data.leader])
+    U = leader_U[steps] if leader_U is not None else None
+    return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag)
 
 
 def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str, int]:
@@ -288,6 +322,9 @@ def format_report(summary: dict) -> str:
             worst = u["error_after_first_fault_max_m"]
             lines.append(f"  ship {sid} (no fault): {verdict[u['disturbed']]}; {same}"
                          + ("" if worst is None else f"; largest formation error after the first fault {worst:.3g} m"))
+    fm = summary.get("formation")
+    if fm:
+        lines.extend(format_formation(fm))
     if "lost_messages" in summary:
         lost = summary["lost_messages"]
         lines.append("messages lost between the plant and the recorder: "
@@ -318,3 +355,29 @@ def format_report(summary: dict) -> str:
     if summary.get("recovered_from_truncated_file"):
         lines.append("note: the file had no footer (recorder killed?); this report covers its complete chunks")
     return "\n".join(lines)
+
+
+def format_formation(fm: dict) -> list[str]:
+    """The formation as a whole, in a few lines: strategy, leader, shape, and the limited members."""
+    ce = fm["composition_error_max_last_quarter_m"]
+    line = f"formation: {fm['strategy'].replace('_', ' ')}"
+    if fm["kappa"] is not None:
+        line += (f" (kappa {fm['kappa']:g}); leader speed min {fm['leader_speed_min_m_s']:.3f} m/s, "
+                 f"final {fm['leader_speed_final_m_s']:.3f} m/s; schedule lag {fm['schedule_lag_final_m']:.2f} m")
+        if fm["lag_final"] is not None:
+            line += f"; weakest link's lag {fm['lag_final']:.3g} (max {fm['lag_max']:.3g})"
+    if ce is not None:
+        line += (f"; composition error final {fm['composition_error_final_m']:.3g} m, "
+                 f"max over the last quarter {ce:.3g} m")
+    out = [line]
+    for sid, v in fm["limited_members"].items():
+        lim = ", ".join(f"{x:g}" for x in v["limit"])
+        pf = fm["kappa"] is not None
+        need = (f"the {v['needs_m_s']:.3f} m/s the leader may slow to ((1 - kappa) U_1)" if pf
+                else f"U_1 = {v['needs_m_s']:.3f} m/s, which the leader keeps")
+        what = ("can make " if v["can_keep_up"] else "cannot make ") + need
+        tail = ("" if v["can_keep_up"] else
+                ": it falls out of formation" + (" in both strategies" if pf else ""))
+        out.append(f"  ship {sid} thrust-limited to [{lim}]: at most {v['speed_at_most_m_s']:.3f} m/s on this run's "
+                   f"headings; {what}{tail}")
+    return out

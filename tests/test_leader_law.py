@@ -149,13 +149,11 @@ def test_kappa_zero_path_following_is_trajectory_tracking_in_every_byte():
 
 
 def _limited(strategy: str, anti_windup: str) -> str:
-    # The design page's trade-off: the paper's fleet on a straight path heading north-east into the
-    # 1 N disturbance from the north, ship 3 limited to [0.8 N, 1.5 N, 0.2 Nm] from 60 s.
-    text = PAPER.split("[path]")[0] + ('[path]\nkind = "line"\norigin = [0.0, 0.0]\nheading_deg = 45.0\n\n[leader]'
-                                       + PAPER.split("[leader]")[1])
-    text = text.replace("sigma = 0.9", f'sigma = 0.9\nanti_windup = "{anti_windup}"', 1)
-    return text + (f'\n[formation]\nstrategy = "{strategy}"\n'
-                   '\n[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 60.0\nlimit = [0.8, 1.5, 0.2]\n')
+    # The design page's trade-off as shipped: the paper's fleet on a straight path heading north-east
+    # into the 1 N disturbance from the north, ship 3 limited to [0.8 N, 1.5 N, 0.2 Nm] from 60 s.
+    name = {"trajectory_tracking": "tradeoff_tracking", "path_following": "tradeoff_path_following"}[strategy]
+    text = (ROOT / "scenarios" / f"{name}.toml").read_text()
+    return text.replace("sigma = 0.9", f'sigma = 0.9\nanti_windup = "{anti_windup}"', 1)
 
 
 def _b_hat(sent, ship):
