@@ -14,13 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import queue
+import statistics
 import time
 
 import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.leader import LeaderCore, LeaderParams
+from fleet.leader import LeaderCore, LeaderParams, LeaderState, leader_advance
+from fleet.links import Intake, leader_point
 from fleet.scenario import Scenario, parse_scenario
 from launch.zsession import (
     add_node_arguments,
@@ -33,12 +35,15 @@ from launch.zsession import (
 
 MEMBER_LEASE_S = 2.0  # wall s without feedback after which a live member (frozen) leaves the membership
 STARTUP_TIMEOUT_S = 120.0
+REBUILD_LOOK_S = 0.2  # wall s a restarted leader listens before it rebuilds
+REJOIN_STEPS = 200  # a restarted leader's first broadcast is for this many steps after the newest feedback
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key")
 
 
 class LeaderNode:
     def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True):
         self.sc, self.keys = sc, m.Keys(run)
+        self.realtime = sc.timing.mode == "realtime"
         self.p: LeaderParams = sc.leader_params()
         self.core = LeaderCore(self.p)  # no state until we know whether the run is fresh
         self.q: queue.Queue = queue.Queue()
@@ -49,6 +54,9 @@ class LeaderNode:
         self.stale_feedback = 0
         self.heard: dict[int, float] = {}  # ship -> wall time of its newest feedback
         self.expired: set[int] = set()  # live but dropped at their lease (frozen): not waited for
+        self.arrived: dict[int, int] = {}  # ship -> the newest step whose feedback arrived (used or not)
+        self.copies: dict[int, dict[int, tuple[float, float]]] = {}  # ship -> step -> its (varpi_1, U)
+        self.intake = Intake(sc, "feedback")  # loss, delay and range on the ships' feedback links
         self.ended = False
         self.pub = publisher(session, self.keys.leader)
         self.pub_events = publisher(session, self.keys.events)
@@ -126,6 +134,20 @@ class LeaderNode:
             if fb is not None:
                 self.heard[fb.ship] = time.monotonic()
                 self.expired.discard(fb.ship)
+                self.arrived[fb.ship] = max(self.arrived.get(fb.ship, -1), fb.step)
+                if self.core.state is None:  # a restarted leader: the members' recent copies, for the rebuild
+                    h = self.copies.setdefault(fb.ship, {})
+                    h[fb.step] = (fb.varpi_1, fb.U)
+                    for old in [k for k in h if k < fb.step - 1000]:
+                        del h[old]
+                self.intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, leader_point(self.sc, fb.varpi_1))
+                if self.core.state is None or self.realtime:  # not waiting on steps: usable when it comes
+                    self._release(fb.step)
+
+    def _release(self, step: int) -> None:
+        """Feedback that reaches the leader by `step` (in time, or delayed until then) is taken."""
+        for sid in self.sc.ship_ids:
+            for fb in self.intake.release(sid, step):
                 self._transitions(self.core.take_feedback(fb), "feedback")
 
     def _next(self, timeout: float) -> tuple | None:
@@ -173,22 +195,30 @@ class LeaderNode:
                 self._handle(item)
 
     def rebuild(self) -> None:
-        """A restarted leader: wait for one round of feedback of one step from every live member,
-        then rebuild from their median and go on from there."""
-        deadline = time.monotonic() + self.sc.timing.deadline_ms / 1000.0
+        """A restarted leader: one round of feedback of one step from every live member (the newest
+        step they have all reached), then the median of their copies of that step."""
+        t0 = time.monotonic()
+        deadline = t0 + self.sc.timing.deadline_ms / 1000.0
         while True:
-            steps = {f[0] for s, f in self.core.feedback.items() if s in self.core.members}
-            have = {s for s, f in self.core.feedback.items() if f[0] == max(steps, default=-1)}
-            if steps and (self.core.live <= have or time.monotonic() > deadline):
+            have = {s: h for s, h in self.copies.items() if s in self.core.live and h}
+            # (a short look first: the liveliness of every member reaches a new session soon, not at once)
+            settled = time.monotonic() > t0 + REBUILD_LOOK_S
+            if have and ((settled and self.core.live <= set(have)) or time.monotonic() > deadline):
                 break
             item = self._next(0.05)
             if item is not None:
                 self._handle(item)
-        newest = max(f[0] for s, f in self.core.feedback.items() if s in self.core.members)
-        copies = sorted((s, f[2], f[3]) for s, f in self.core.feedback.items() if s in self.core.members
-                        and f[0] == newest)
-        self.core.tick()  # rebuilt at the newest step, advanced one
-        st = self.core.state
+        newest = min(max(h) for h in have.values())
+        copies = sorted((s, *h[newest]) for s, h in have.items() if newest in h)
+        # Rebuilt at the newest step, then carried forward with U* = U_1, exactly as the vessels carry
+        # their copies while the leader is lost, to a step they have not reached yet: its broadcast of
+        # that step equals their copies, and every vessel takes it at the same step.
+        w = statistics.median(c[1] for c in copies)
+        U = statistics.median(c[2] for c in copies)
+        st = LeaderState(newest, float(w), float(U), 0.0, float(U))
+        for _ in range(REJOIN_STEPS):
+            st = leader_advance(self.p, st, self.p.U_1)
+        self.core.state = st
         self.event("leader_rebuilt", None, {"from_step": newest, "copies": [list(c) for c in copies],
                                             "step": st.step, "members": sorted(self.core.members),
                                             "varpi_1": st.varpi_1, "U": st.U})
@@ -200,7 +230,7 @@ class LeaderNode:
             k = self.core.state.step
             t_pub = time.monotonic()
             while not self.ended:  # feedback(k) from every live vessel, or the deadline
-                missing = {s for s in self.core.live - self.expired if self.core.feedback.get(s, (-1,))[0] < k}
+                missing = {s for s in self.core.live - self.expired if self.arrived.get(s, -1) < k}
                 if not missing:
                     break
                 left = t_pub + deadline_s - time.monotonic()
@@ -213,6 +243,7 @@ class LeaderNode:
                     self._handle(item)
             if self.ended:
                 break
+            self._release(k)
             self.core.tick()
             self.publish()
 
@@ -274,5 +305,6 @@ def run_from_args(a: argparse.Namespace) -> int:
             node.run()
         finally:
             print("COUNTS " + json.dumps({"node": "leader", "published": node.counts, "bad": node.bad,
-                                          "stale_feedback": node.stale_feedback}), flush=True)
+                                          "stale_feedback": node.stale_feedback,
+                                          "feedback_links": node.intake.faults.counts()}), flush=True)
     return 0

@@ -92,6 +92,7 @@ class Feedback(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     varpi_c: float
     varpi_1: float
     U: float
+    p: tuple[float, float]  # the ship's position (north, east) at step k: what the range model needs
 
 
 class Clock(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

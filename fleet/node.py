@@ -89,9 +89,10 @@ class VesselNode:
         self.leader_msgs: dict[int, m.Leader] = {}  # step -> the leader's message of that step
         self.leader_seen = threading.Event()
         self.leader_present = False
-        self.leader_silent = False  # a leader message missed its deadline: answer without waiting till the next
         self.waiting: dict[int, float] = {}  # step -> wall time its states were complete, awaiting leader(k)
-        self.leader_wait_s = self.sc.timing.deadline_ms / 1000.0 / 2.0
+        # lockstep: how long a vessel holding state(k) waits for leader(k) while the leader's token is
+        # there (a frozen leader's token goes at its lease, then the vessels fall back)
+        self.leader_wait_s = self.sc.timing.deadline_ms / 1000.0
         self.fb_pubs = {sid: publisher(session, self.keys.feedback(sid)) for sid in self.ships}
         self.ev_pub = publisher(session, self.keys.events)
         self.realtime = self.sc.timing.mode == "realtime"
@@ -117,7 +118,6 @@ class VesselNode:
             self.leader_present = up
             if up:
                 self.leader_seen.set()
-                self.leader_silent = False
                 return
             for sid, c in self.core.controllers.items():
                 c.leader_lost = True
@@ -129,6 +129,11 @@ class VesselNode:
         t = step * self.sc.timing.dt if step is not None else 0.0
         self._put(self.ev_pub, self.keys.events, m.encode(m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
 
+    def _any_lost(self) -> bool:
+        """A member still on the open-loop leader: it takes the leader back only at the step of a
+        broadcast it holds in time (a restarted leader's first one is for a step ahead), never waits."""
+        return any(c.leader_lost for c in self.core.controllers.values())
+
     def _answer_ready(self, force: bool = False) -> None:
         """Answer every complete step whose leader message is in, or that has waited long enough
         (or whose leader is gone): then the vessels dead-reckon."""
@@ -136,10 +141,9 @@ class VesselNode:
         for step in sorted(self.waiting):
             late = now - self.waiting[step] > self.leader_wait_s
             if step in self.leader_msgs or force or not self.leader_present or late:
-                if late and step not in self.leader_msgs and not self.leader_silent:
-                    self.leader_silent = True
+                if late and step not in self.leader_msgs:
                     for sid in self.ships:
-                        self._event("leader_silent", sid, step)
+                        self._event("leader_late", sid, step)
                 del self.waiting[step]
                 self._answer_step(step)
 
@@ -172,7 +176,7 @@ class VesselNode:
         slot[st.ship] = st
         if len(slot) == len(self.ships):
             if (self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present
-                    and not self.leader_silent):
+                    and not self._any_lost()):
                 self.waiting[st.step] = time.monotonic()  # lockstep: answer with leader(k) when it comes
                 return True
             self._answer_step(st.step)
@@ -186,12 +190,6 @@ class VesselNode:
             return
         if self.newest_leader is None or lm.step > self.newest_leader.step:
             self.newest_leader = lm
-        if self.leader_silent:
-            self.leader_silent = False
-        for sid, c in self.core.controllers.items():
-            if c.leader_lost:
-                c.leader_lost = False
-                self._event("leader_back", sid, lm.step)
         self.leader_msgs[lm.step] = lm
         for old in [s for s in self.leader_msgs if s < lm.step - 1000]:
             del self.leader_msgs[old]
@@ -210,7 +208,11 @@ class VesselNode:
             lm = self.leader_msgs.get(step)
             if lm is None and self.realtime:
                 lm = self.newest_leader  # realtime: the newest broadcast, carried forward
+        was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost} if self.follow else set()
         cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids], lm)
+        for sid in sorted(was_lost):
+            if not self.core.controllers[sid].leader_lost:
+                self._event("leader_back", sid, step)
         for c in cmds:  # commands first: they are on the plant's critical path, telemetry is not
             self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
         if self.follow:
@@ -271,6 +273,6 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             node.run()
         finally:
-            print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad}),
-                  flush=True)
+            print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad,
+                                          "leader_links": node.core.link_counts()}), flush=True)
     return node.failed

@@ -156,6 +156,43 @@ class CommandDelayFault(_Base, tag="command_delay", tag_field="kind"):
     delay_ms: float
 
 
+class LeaderLossFault(_Base, tag="leader_loss", tag_field="kind"):
+    """The leader's broadcast lost on its way to ship `ship` (seeded), where the vessel takes it in."""
+
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class LeaderDelayFault(_Base, tag="leader_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+class FeedbackLossFault(_Base, tag="feedback_loss", tag_field="kind"):
+    """Ship `ship`'s feedback lost on its way to the leader (seeded), where the leader takes it in."""
+
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class FeedbackDelayFault(_Base, tag="feedback_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+COORDINATION_LINK_FAULTS = (LeaderLossFault, LeaderDelayFault, FeedbackLossFault, FeedbackDelayFault)
+
+
 class ThrustLimitFault(_Base, tag="thrust_limit", tag_field="kind"):
     ship: int
     t: float
@@ -173,7 +210,8 @@ class RecorderKillFault(_Base, tag="recorder_kill", tag_field="kind"):
 
 
 FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | CommandDelayFault | ThrustLimitFault
-             | DisturbanceFault | RecorderKillFault)
+             | DisturbanceFault | RecorderKillFault | LeaderLossFault | LeaderDelayFault | FeedbackLossFault
+             | FeedbackDelayFault)
 
 
 class RecordingSpec(_Base):
@@ -405,10 +443,13 @@ def _validate_faults(sc: Scenario) -> None:
             if ship not in killed:
                 _fail(f"{where}", f"restart of {who} without an earlier kill")
             del killed[ship]
-        if isinstance(f, CommandLossFault) and not (0.0 <= f.probability <= 1.0):
+        if isinstance(f, CommandLossFault | LeaderLossFault | FeedbackLossFault) and not (0.0 <= f.probability <= 1.0):
             _fail(f"{where}.probability", f"must be in [0, 1], got {f.probability}")
-        if isinstance(f, CommandDelayFault):
+        if isinstance(f, CommandDelayFault | LeaderDelayFault | FeedbackDelayFault):
             _positive(f"{where}.delay_ms", f.delay_ms)
+        if isinstance(f, COORDINATION_LINK_FAULTS) and not sc.path_following:
+            _fail(f"{where}.kind", f"{f.__struct_config__.tag} acts on the leader's links: there are none unless "
+                                   "[formation] strategy = \"path_following\"")
         if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
             _fail(f"{where}.limit", "every axis limit must be > 0")
 

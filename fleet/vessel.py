@@ -21,6 +21,7 @@ from fleet.law import (
     split,
 )
 from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
+from fleet.links import Intake, leader_point
 from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, Leader, ShipState
 from fleet.scenario import Scenario
 
@@ -63,6 +64,7 @@ class VesselController:
             self.last_msg = LeaderState(msg.step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
         base = self.last_msg
         if base is not None and base.step == step:
+            self.leader_lost = False  # the leader's message of this very step: it is back
             return base
         self.dead_reckoned += 1
         if base is None or base.step > step:
@@ -101,7 +103,7 @@ class VesselController:
         now = self.now = self.state
         self.b_before = now.b_hat
         tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu, U, U_dot, w_next)
-        self.last_step, self.t, self.out = st.step, st.t, out
+        self.last_step, self.t, self.out, self.p = st.step, st.t, out, (st.eta[0], st.eta[1])
         return answer_messages(self.ship, st.step, st.t, tau, now, out.s_tilde, out.e_tilde, out.omega_tilde,
                                out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g)
 
@@ -110,7 +112,7 @@ class VesselController:
         assert self.copy is not None and self.last_step is not None
         c = self.copy
         return Feedback(SCHEMA_VERSION, self.ship, self.last_step, self.t, float(self.out.omega_tilde),
-                        float(self.now.varpi_c), c.varpi_1, c.U)
+                        float(self.now.varpi_c), c.varpi_1, c.U, self.p)
 
 
 class VesselCore:
@@ -120,6 +122,8 @@ class VesselCore:
         self.ids = list(ship_ids)
         lead = sc.leader_params() if sc.path_following else None
         self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead) for sid in self.ids}
+        self.sc = sc
+        self.intake = Intake(sc, "leader") if lead is not None else None
 
     def answer(self, states: list[ShipState], leader: dict[int, Leader | None] | Leader | None = None
                ) -> tuple[list[Command], list[Guidance]]:
@@ -128,10 +132,25 @@ class VesselCore:
         cmds, guid = [], []
         for st in states:
             lm = leader.get(st.ship) if isinstance(leader, dict) else leader
+            if self.intake is not None:
+                lm = self._through_link(st, lm)
             c, g = self.controllers[st.ship].answer(st, lm)
             cmds.append(c)
             guid.append(g)
         return cmds, guid
+
+    def _through_link(self, st: ShipState, lm: Leader | None) -> Leader | None:
+        """The leader's message as ship st.ship gets it at step st.step: lost, delayed or out of range
+        on its link (seeded faults, [comms] range), or as sent; a delayed one arrives steps later."""
+        if lm is not None and lm.step == st.step:
+            self.intake.offer(st.ship, lm, lm.step, lm.t, (st.eta[0], st.eta[1]), leader_point(self.sc, lm.varpi_1))
+        elif lm is not None:  # realtime: the newest broadcast, already judged when it was new
+            return lm
+        got = self.intake.release(st.ship, st.step)
+        return got[-1] if got else None
+
+    def link_counts(self) -> dict:
+        return self.intake.faults.counts() if self.intake is not None else {}
 
     def feedback(self, ships: list[int] | None = None) -> list[Feedback]:
         """Each controller's feedback to the leader about the step it last answered."""

@@ -12,7 +12,16 @@ import numpy as np
 
 from fleet import messages as m
 from fleet.leader import LeaderCore
-from fleet.scenario import DisturbanceFault, Scenario, ThrustLimitFault
+from fleet.links import Intake, leader_point
+from fleet.scenario import (
+    DisturbanceFault,
+    FeedbackDelayFault,
+    FeedbackLossFault,
+    LeaderDelayFault,
+    LeaderLossFault,
+    Scenario,
+    ThrustLimitFault,
+)
 from fleet.vessel import FleetBatch
 from launch.runinfo import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
@@ -49,7 +58,8 @@ class InprocessResult:
 def unsupported_faults(sc: Scenario) -> list[str]:
     """Faults that need real processes and links (the distributed engine): all but the plant's own
     thrust limits and disturbance changes."""
-    plant_side = ThrustLimitFault | DisturbanceFault
+    plant_side = ThrustLimitFault | DisturbanceFault | LeaderLossFault | LeaderDelayFault | FeedbackLossFault \
+        | FeedbackDelayFault  # the coordination links' faults are pure bookkeeping, the same in both engines
     return sorted({f.__struct_config__.tag for f in sc.faults if not isinstance(f, plant_side)})
 
 
@@ -74,6 +84,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         lead.live = set(ids)
     feedback_keys = {sid: keys.feedback(sid) for sid in ids}
     leader_msgs: list[m.Leader] = []
+    fb_intake = Intake(sc, "feedback") if lead is not None else None
     state_keys = {sid: keys.state(sid) for sid in ids}
     cmd_keys = {sid: keys.cmd(sid) for sid in ids}
     guidance_keys = {sid: keys.guidance(sid) for sid in ids}
@@ -97,6 +108,10 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         if lead is not None:
             # the leader of step k from every member's feedback of step k - 1, before the vessels answer
             if step > 0:
+                for sid in ids:  # feedback(k - 1) as it reaches the leader: lost, delayed or in time
+                    for fb in fb_intake.release(sid, step - 1):
+                        for kind, ship in lead.take_feedback(fb):
+                            event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step}, step), ns)
                 lead.tick()
             lm = lead.message()
             leader_msgs.append(lm)
@@ -109,8 +124,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
             assert vessels.alone is not None
             for fb in vessels.alone.feedback():
                 sink(feedback_keys[fb.ship], m.encode(fb), ns)
-                for kind, ship in lead.take_feedback(fb):
-                    event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step}, step), ns)
+                fb_intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, leader_point(sc, fb.varpi_1))
         # what the plant gets off the wire: JSON floats read back exactly (msgspec writes the
         # shortest repr that round-trips), as the distributed-equals-in-process tests show
         plant.tau[:] = tau_k

@@ -1,0 +1,103 @@
+"""Strategic path following as a distributed system: a leader process, real Zenoh, real faults."""
+
+import math
+import statistics
+
+import msgspec
+import pytest
+from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
+
+from fleet.scenario import load_scenario, parse_scenario
+from logging_tools.mcap_io import raw_messages
+
+PF = '\n[formation]\nstrategy = "path_following"\n'
+
+
+def _decode(got, key):
+    return [msgspec.json.decode(b) for b in got[key]]
+
+
+def _events(got, run, kind=None):
+    ev = _decode(got, f"fleet/{run}/events")
+    return [e for e in ev if kind is None or e["kind"] == kind]
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_with_a_leader_equals_inprocess_in_every_byte(tmp_path):
+    f = paper_scenario(tmp_path, 20.0, PF, name="pf")
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "pf")
+    d = run_dir(tmp_path / "runs")
+    sc = parse_scenario(open(f).read())
+    sent = inprocess_bytes(sc, "pf")
+    got = raw_messages(d / "run.mcap")
+    keys = [f"fleet/pf/ship/{s}/{k}" for s in sc.ship_ids for k in ("state", "cmd", "guidance", "feedback")]
+    for key in [*keys, "fleet/pf/leader"]:
+        assert len(got[key]) == 2001, key
+        assert got[key] == sent[key], key
+    assert "leader" in summary(d)["pids"]
+    assert summary(d)["formation"]["strategy"] == "path_following"
+
+
+@pytest.mark.timeout(600)
+def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from_the_median(tmp_path):
+    text = (ROOT / "scenarios" / "leader_kill_restart.toml").read_text().replace("duration = 200.0", "duration = 100.0")
+    f = tmp_path / "lkr.toml"
+    f.write_text(text)
+    sc = parse_scenario(text)
+    fleet("run", str(f), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "lkr")
+    got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
+    lost = _events(got, "lkr", "leader_lost")
+    assert sorted(e["ship"] for e in lost) == [1, 2, 3]
+    k_lost = {e["step"] for e in lost}
+    assert len(k_lost) == 1 and 6000 <= k_lost.pop() <= 6001  # the kill lands at 60 s
+    guid = {s: _decode(got, f"fleet/lkr/ship/{s}/guidance") for s in (1, 2, 3)}
+    fb = {s: _decode(got, f"fleet/lkr/ship/{s}/feedback") for s in (1, 2, 3)}
+    for k in range(10001):  # one virtual leader for all, to the bit, all run long
+        assert guid[1][k]["varpi_1"] == guid[2][k]["varpi_1"] == guid[3][k]["varpi_1"], k
+        assert fb[1][k]["U"] == fb[2][k]["U"] == fb[3][k]["U"], k
+    (rb,) = _events(got, "lkr", "leader_rebuilt")
+    k0, k1 = 6001, rb["detail"]["from_step"]
+    k_back = rb["detail"]["step"]  # its first broadcast: a step ahead, carried forward open-loop
+    assert 9000 <= k1 < 9600 and k_back > k1  # restarted at 90 s; rebuilt from the first round it heard
+    # Without the leader, U relaxes to U_1 as the open-loop ODE says: U_1 - (U_1 - U_0) e^{-k_L t}
+    U_1, k_L, dt = sc.leader.speed, sc.formation.speed_rate, sc.timing.dt
+    lead = {x["step"]: x for x in _decode(got, "fleet/lkr/leader")}
+    last = max(k for k in lead if k < k0)
+    U0 = lead[last]["U"]
+    assert U0 < 0.99 * U_1  # the leader was slowed when it died: the fallback has something to show
+    for k in range(last + 1, k_back, 50):
+        expect = U_1 - (U_1 - U0) * math.exp(-k_L * (k - last) * dt)
+        assert abs(fb[1][k]["U"] - expect) < 1e-9, k
+    # the rebuild: the median of the members' copies of that step, as recorded on their feedback
+    copies = {c[0]: (c[1], c[2]) for c in rb["detail"]["copies"]}
+    assert copies == {s: (fb[s][k1]["varpi_1"], fb[s][k1]["U"]) for s in (1, 2, 3)}
+    assert statistics.median(c[0] for c in copies.values()) == fb[1][k1]["varpi_1"]
+    # its first broadcast is what every vessel holds at that step, so they take it back together
+    assert lead[k_back]["varpi_1"] == fb[1][k_back]["varpi_1"] and lead[k_back]["U"] == fb[1][k_back]["U"]
+    assert all(e["step"] == k_back for e in _events(got, "lkr", "leader_back"))
+    assert sorted(e["ship"] for e in _events(got, "lkr", "leader_back")) == [1, 2, 3]
+
+
+@pytest.mark.timeout(900)
+def test_a_killed_member_leaves_at_once_and_the_leader_returns_to_U_1(tmp_path):
+    src = ROOT / "scenarios" / "tradeoff_path_following_kill.toml"
+    sc, _ = load_scenario(src)
+    fleet("run", str(src), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "kl")
+    got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
+    lead = _decode(got, "fleet/kl/leader")
+    (drop,) = _events(got, "kl", "leader_member_dropped")
+    assert drop["ship"] == 3
+    k_kill = 12000
+    first_without = next(x["step"] for x in lead if x["step"] > 6000 and 3 not in x["members"])
+    # lockstep: the plant publishes the kill's step only once the token is gone, so the leader's very
+    # next broadcast is without ship 3
+    assert k_kill <= first_without <= k_kill + 2
+    U_1, k_L, dt = sc.leader.speed, sc.formation.speed_rate, sc.timing.dt
+    U_kill = lead[k_kill]["U"]
+    # U* = U_1 once no member lags; U then relaxes at k_L: within 0.95 U_1 after ln((U_1 - U)/(0.05 U_1))/k_L,
+    # plus 2 s for the lag of ships 1-2, which closed up behind ship 3's collaborator
+    t95 = math.log((U_1 - U_kill) / (0.05 * U_1)) / k_L
+    k95 = next(x["step"] for x in lead if x["step"] > k_kill and x["U"] >= 0.95 * U_1)
+    assert (k95 - k_kill) * dt <= t95 + 2.0
+    assert lead[-1]["U"] > 0.99 * U_1
+    assert min(x["U"] for x in lead) >= (1 - sc.formation.kappa) * U_1
