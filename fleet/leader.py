@@ -27,6 +27,8 @@ from typing import NamedTuple
 from fleet.messages import SCHEMA_VERSION, Feedback, Leader
 from fleet.paths import Path, path_speed
 
+SILENCE_S = 2.0  # simulation s without usable feedback after which a member leaves the membership
+
 
 @dataclass(frozen=True)
 class LeaderParams:
@@ -151,6 +153,19 @@ class LeaderCore:
             self.members.add(ship)
             return [("leader_member_included", ship)]
         return []
+
+    def drop_silent(self, silence_s: float = SILENCE_S) -> list[tuple[str, int]]:
+        """Members whose newest usable feedback is older than silence_s of simulation time (their
+        link lost or out of range) leave the membership, as a dead member does; their next feedback
+        takes them back. In simulation time, so both engines drop the same members at the same step."""
+        if self.state is None:
+            return []
+        oldest = self.state.step - int(round(silence_s / self.p.dt))
+        out: list[tuple[str, int]] = []
+        for s in sorted(self.members):
+            if self.feedback.get(s, (-1,))[0] < oldest:
+                out += self.drop(s)
+        return out
 
     def tick(self) -> LeaderState:
         """The leader at the next step from the members' newest feedback (a restarted leader first

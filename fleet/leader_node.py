@@ -149,6 +149,7 @@ class LeaderNode:
         for sid in self.sc.ship_ids:
             for fb in self.intake.release(sid, step):
                 self._transitions(self.core.take_feedback(fb), "feedback")
+        self._transitions(self.core.drop_silent(), "silent")
 
     def _next(self, timeout: float) -> tuple | None:
         try:

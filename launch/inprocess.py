@@ -112,6 +112,8 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
                     for fb in fb_intake.release(sid, step - 1):
                         for kind, ship in lead.take_feedback(fb):
                             event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step}, step), ns)
+                for kind, ship in lead.drop_silent():
+                    event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step, "why": "silent"}, step), ns)
                 lead.tick()
             lm = lead.message()
             leader_msgs.append(lm)

@@ -5,7 +5,7 @@ import statistics
 
 import msgspec
 import pytest
-from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
+from fleetrun import ROOT, fleet, inprocess_bytes, node_counts, paper_scenario, run_dir, summary
 
 from fleet.scenario import load_scenario, parse_scenario
 from logging_tools.mcap_io import raw_messages
@@ -40,7 +40,7 @@ def test_lockstep_with_a_leader_equals_inprocess_in_every_byte(tmp_path):
 
 @pytest.mark.timeout(600)
 def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from_the_median(tmp_path):
-    text = (ROOT / "scenarios" / "leader_kill_restart.toml").read_text().replace("duration = 200.0", "duration = 100.0")
+    text = (ROOT / "scenarios" / "leader_kill_restart.toml").read_text().replace("duration = 200.0", "duration = 60.0")
     f = tmp_path / "lkr.toml"
     f.write_text(text)
     sc = parse_scenario(text)
@@ -49,16 +49,16 @@ def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from
     lost = _events(got, "lkr", "leader_lost")
     assert sorted(e["ship"] for e in lost) == [1, 2, 3]
     k_lost = {e["step"] for e in lost}
-    assert len(k_lost) == 1 and 6000 <= k_lost.pop() <= 6001  # the kill lands at 60 s
+    assert len(k_lost) == 1 and 2000 <= k_lost.pop() <= 2001  # the kill lands at 20 s
     guid = {s: _decode(got, f"fleet/lkr/ship/{s}/guidance") for s in (1, 2, 3)}
     fb = {s: _decode(got, f"fleet/lkr/ship/{s}/feedback") for s in (1, 2, 3)}
-    for k in range(10001):  # one virtual leader for all, to the bit, all run long
+    for k in range(6001):  # one virtual leader for all, to the bit, all run long
         assert guid[1][k]["varpi_1"] == guid[2][k]["varpi_1"] == guid[3][k]["varpi_1"], k
         assert fb[1][k]["U"] == fb[2][k]["U"] == fb[3][k]["U"], k
     (rb,) = _events(got, "lkr", "leader_rebuilt")
-    k0, k1 = 6001, rb["detail"]["from_step"]
+    k0, k1 = 2001, rb["detail"]["from_step"]
     k_back = rb["detail"]["step"]  # its first broadcast: a step ahead, carried forward open-loop
-    assert 9000 <= k1 < 9600 and k_back > k1  # restarted at 90 s; rebuilt from the first round it heard
+    assert 4000 <= k1 < 4600 and k_back > k1  # restarted at 40 s; rebuilt from the first round it heard
     # Without the leader, U relaxes to U_1 as the open-loop ODE says: U_1 - (U_1 - U_0) e^{-k_L t}
     U_1, k_L, dt = sc.leader.speed, sc.formation.speed_rate, sc.timing.dt
     lead = {x["step"]: x for x in _decode(got, "fleet/lkr/leader")}
@@ -101,3 +101,66 @@ def test_a_killed_member_leaves_at_once_and_the_leader_returns_to_U_1(tmp_path):
     assert (k95 - k_kill) * dt <= t95 + 2.0
     assert lead[-1]["U"] > 0.99 * U_1
     assert min(x["U"] for x in lead) >= (1 - sc.formation.kappa) * U_1
+
+
+LINK_FAULTS = '''
+[[faults]]
+kind = "feedback_loss"
+ship = 3
+t = 5.0
+duration = 10.0
+probability = 0.5
+seed = 3
+
+[[faults]]
+kind = "leader_loss"
+ship = 2
+t = 8.0
+duration = 10.0
+probability = 0.3
+seed = 5
+
+[[faults]]
+kind = "leader_delay"
+ship = 1
+t = 12.0
+duration = 5.0
+delay_ms = 50.0
+
+[[faults]]
+kind = "feedback_delay"
+ship = 2
+t = 14.0
+duration = 5.0
+delay_ms = 30.0
+'''
+
+
+def _expected_losses(times, t0, dur, p, seed):
+    """An independent draw: one uniform number per message in the window, in order, from the seed."""
+    import random
+
+    rng = random.Random(seed)
+    return sum(1 for t in times if t0 <= t < t0 + dur and rng.random() < p)
+
+
+@pytest.mark.timeout(600)
+def test_seeded_link_faults_count_exactly_and_lockstep_still_equals_inprocess(tmp_path):
+    f = paper_scenario(tmp_path, 25.0, PF + LINK_FAULTS, name="lf")
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "lf")
+    d = run_dir(tmp_path / "runs")
+    sc = parse_scenario(open(f).read())
+    sent = inprocess_bytes(sc, "lf")
+    got = raw_messages(d / "run.mcap")
+    keys = [f"fleet/lf/ship/{s}/{k}" for s in sc.ship_ids for k in ("state", "cmd", "guidance", "feedback")]
+    for key in [*keys, "fleet/lf/leader"]:
+        assert got[key] == sent[key], key
+    counts = node_counts(d)
+    fb_t = [x["t"] for x in _decode(got, "fleet/lf/ship/3/feedback")]
+    lead_t = [x["t"] for x in _decode(got, "fleet/lf/leader")]
+    links = counts["leader"]["feedback_links"]
+    assert links["dropped"] == {"3": _expected_losses(fb_t, 5.0, 10.0, 0.5, 3)}
+    assert links["delayed"] == {"2": sum(1 for t in fb_t if 14.0 <= t < 19.0)}
+    assert counts["vessel-2"]["leader_links"]["dropped"] == {"2": _expected_losses(lead_t, 8.0, 10.0, 0.3, 5)}
+    assert counts["vessel-1"]["leader_links"]["delayed"] == {"1": sum(1 for t in lead_t if 12.0 <= t < 17.0)}
+    assert 0 < links["dropped"]["3"] < 1000  # the faults did act
