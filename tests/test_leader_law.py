@@ -233,3 +233,30 @@ def test_trade_off_tracking_loses_the_laggard_path_following_keeps_the_shape():
     assert ce[k120:].max() < 1.5 * lag_eq
     assert abs(lead[k200]["lag"] - lag_eq) < 0.1 * lag_eq
     assert max(fe[1][k120:].max(), fe[2][k120:].max()) < 0.1
+
+
+@pytest.mark.timeout(300)
+def test_range_limit_cuts_a_laggard_off_and_the_leader_goes_back_to_U_1():
+    import msgspec
+
+    text = (ROOT / "scenarios" / "range_limited.toml").read_text()
+    sc = parse_scenario(text)
+    sent: dict[str, list[bytes]] = {}
+
+    def sink(k, b, ns):
+        sent.setdefault(k, []).append(b)
+
+    res = run_inprocess(sc, "r", sink, progress=False)
+    events = [e for e in res.events if e.kind == "leader_member_dropped" and e.ship == 3]
+    assert events, "ship 3 never left the membership"
+    k_drop = events[-1].step
+    lead = [msgspec.json.decode(b) for b in sent["fleet/r/leader"]]
+    path = sc.build_path()
+    eta3 = np.array([msgspec.json.decode(b)["eta"] for b in sent["fleet/r/ship/3/state"]])
+    # its feedback was cut for the 2 s before it was dropped: it was farther than the range from the
+    # broadcast leader's point p_1 all that time
+    w1 = np.array([x["varpi_1"] for x in lead])
+    j = path.jet(w1[k_drop - 1 - 200:k_drop - 1])
+    d = np.hypot(eta3[k_drop - 1 - 200:k_drop - 1, 0] - j.x, eta3[k_drop - 1 - 200:k_drop - 1, 1] - j.y)
+    assert d.min() > sc.comms.range
+    assert lead[-1]["U"] > 0.99 * sc.leader.speed and 3 not in lead[-1]["members"]
