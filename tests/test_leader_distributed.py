@@ -164,3 +164,19 @@ def test_seeded_link_faults_count_exactly_and_lockstep_still_equals_inprocess(tm
     assert counts["vessel-2"]["leader_links"]["dropped"] == {"2": _expected_losses(lead_t, 8.0, 10.0, 0.3, 5)}
     assert counts["vessel-1"]["leader_links"]["delayed"] == {"1": sum(1 for t in lead_t if 12.0 <= t < 17.0)}
     assert 0 < links["dropped"]["3"] < 1000  # the faults did act
+
+
+@pytest.mark.timeout(600)
+def test_a_frozen_member_leaves_at_its_lease_and_comes_back_after_the_thaw(tmp_path):
+    f = paper_scenario(tmp_path, 30.0, PF + '\n[[faults]]\nkind = "freeze"\nship = 2\nt = 10.0\nduration = 5.0\n',
+                       name="fz")
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "fz")
+    got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
+    drops = [e for e in _events(got, "fz", "leader_member_dropped") if e["ship"] == 2]
+    back = [e for e in _events(got, "fz", "leader_member_included") if e["ship"] == 2]
+    assert drops, "the frozen member was never dropped"
+    assert len(back) >= 2  # in at the start, and again after the thaw
+    lead = _decode(got, "fleet/fz/leader")
+    # the formation went on without it: broadcasts without ship 2 during the freeze, with it at the end
+    assert any(2 not in x["members"] for x in lead if 1000 < x["step"] < 1500)
+    assert 2 in lead[-1]["members"]
