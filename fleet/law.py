@@ -70,7 +70,7 @@ class Controller:
     dt: float
     varpi_1_0: float = 0.0
     catch_up: bool = False  # strategic path following: a member behind catches up at U_1, not at U
-    anti_windup: bool = True  # conditional integration of b_hat: no update over a saturated step
+    anti_windup: bool = False  # conditional integration of b_hat: no update over a saturated step
     s_f: object = field(init=False, repr=False)
     e_f: object = field(init=False, repr=False)
     Gamma_inv: tuple = field(init=False, repr=False)

@@ -72,9 +72,10 @@ class GainSpec(_Base):
     delta_e: float = 1.0
     delta_omega: float = 1.0
     sigma: float = 0.9
-    # b_hat under thrust saturation: "freeze" (conditional integration: no update over a step the
-    # plant clipped) or "none" (the paper's adaptation as printed). Without any limit both are one.
-    anti_windup: Literal["freeze", "none"] = "freeze"
+    # b_hat under thrust saturation: "none" (the paper's adaptation as printed, the default, so every
+    # existing run keeps its numbers) or "freeze" (conditional integration: no update over a step the
+    # plant clipped on any axis). Without any limit both are one.
+    anti_windup: Literal["freeze", "none"] = "none"
 
 
 class FormationSpec(_Base):

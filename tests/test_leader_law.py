@@ -153,7 +153,7 @@ def _limited(strategy: str, anti_windup: str) -> str:
     # into the 1 N disturbance from the north, ship 3 limited to [0.8 N, 1.5 N, 0.2 Nm] from 60 s.
     name = {"trajectory_tracking": "tradeoff_tracking", "path_following": "tradeoff_path_following"}[strategy]
     text = (ROOT / "scenarios" / f"{name}.toml").read_text()
-    return text.replace("sigma = 0.9", f'sigma = 0.9\nanti_windup = "{anti_windup}"', 1)
+    return text.replace('anti_windup = "freeze"', f'anti_windup = "{anti_windup}"', 1)
 
 
 def _b_hat(sent, ship):
@@ -164,7 +164,7 @@ def _b_hat(sent, ship):
 
 @pytest.mark.timeout(300)
 def test_anti_windup_changes_nothing_without_limits_and_bounds_b_hat_with_them():
-    free = PAPER.replace("sigma = 0.9", 'sigma = 0.9\nanti_windup = "none"', 1)
+    free = PAPER.replace("sigma = 0.9", 'sigma = 0.9\nanti_windup = "freeze"', 1)
     a, b = _sent(PAPER, 3000), _sent(free, 3000)
     assert all(a[k] == b[k] for k in a if not k.endswith("/events"))
     steps = 12000  # 120 s: 60 s limited
@@ -183,7 +183,9 @@ def test_anti_windup_changes_nothing_without_limits_and_bounds_b_hat_with_them()
 
 @pytest.mark.timeout(60)
 def test_hold_adaptation_undoes_only_the_saturated_rows(paper):
-    ctl = paper[0].controller([1, 2])
+    import dataclasses
+
+    ctl = dataclasses.replace(paper[0].controller([1, 2]), anti_windup=True)
     st = ControllerState((np.array([1.0, 2.0]),) * 3, np.zeros(2), np.zeros(2))
     out = hold_adaptation(ctl, st, (np.array([9.0, 9.0]),) * 3, [[False, True, False], [False, False, False]])
     assert [c.tolist() for c in out.b_hat] == [[9.0, 2.0]] * 3

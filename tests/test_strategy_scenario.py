@@ -54,7 +54,7 @@ def test_defaults_are_the_paper_case_and_round_trip():
     sc = parse_scenario(PAPER)
     assert sc.formation.strategy == "trajectory_tracking" and not sc.path_following
     assert (sc.formation.kappa, sc.formation.lag_scale, sc.formation.speed_rate) == (0.8, 1.0, 0.5)
-    assert sc.gains.anti_windup == "freeze" and sc.comms.range is None
+    assert sc.gains.anti_windup == "none" and sc.comms.range is None
     pf = parse_scenario(with_block('[formation]\nstrategy = "path_following"\nkappa = 0.5\n[comms]\nrange = 40.0\n'))
     assert pf.path_following and pf.formation.kappa == 0.5 and pf.comms.range == 40.0
     for s in (sc, pf):
