@@ -22,7 +22,7 @@ import zenoh
 
 from fleet import messages as m
 from fleet.leader import LeaderCore, LeaderParams, LeaderState, leader_advance
-from fleet.links import Intake, leader_point
+from fleet.links import Intake
 from fleet.scenario import Scenario, parse_scenario
 from launch.zsession import (
     add_node_arguments,
@@ -140,7 +140,7 @@ class LeaderNode:
                     h[fb.step] = (fb.varpi_1, fb.U)
                     for old in [k for k in h if k < fb.step - 1000]:
                         del h[old]
-                self.intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, leader_point(self.sc, fb.varpi_1))
+                self.intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, fb.varpi_1)
                 if self.core.state is None or self.realtime:  # not waiting on steps: usable when it comes
                     self._release(fb.step)
 

@@ -62,11 +62,6 @@ class LinkFaults:
         return {"dropped": self.dropped, "delayed": self.delayed, "out_of_range": self.out_of_range}
 
 
-def leader_point(sc: Scenario, varpi_1: float) -> tuple[float, float]:
-    j = sc.build_path().jet(varpi_1)
-    return float(j.x), float(j.y)
-
-
 @dataclass
 class Intake:
     """Messages on one direction's links, per ship, through loss, delay and range: `offer` a message
@@ -82,9 +77,16 @@ class Intake:
         self.faults = LinkFaults(self.sc, self.direction)
         self.path = self.sc.build_path()
 
-    def offer(self, ship: int, msg: object, step: int, t: float, p: tuple[float, float],
-              p_1: tuple[float, float]) -> None:
-        if not self.faults.in_range(ship, p, p_1):
+    def offer(self, ship: int, msg: object, step: int, t: float, p: tuple[float, float], varpi_1: float) -> None:
+        """A message of `step` sent at time t on ship `ship`'s link, the ship at p and the virtual
+        leader at varpi_1 (its point p_1 is only computed where there is a range to judge)."""
+        if self.sc.comms.range is not None:
+            j = self.path.jet(varpi_1)
+            if not self.faults.in_range(ship, p, (float(j.x), float(j.y))):
+                return
+        if not (self.faults.loss or self.faults.delay):
+            self._seq += 1
+            self.held.setdefault(ship, []).append((step, self._seq, msg))
             return
         d = self.faults.verdict(ship, t)
         if d is None:

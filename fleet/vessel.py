@@ -21,7 +21,7 @@ from fleet.law import (
     split,
 )
 from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
-from fleet.links import Intake, leader_point
+from fleet.links import Intake
 from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, Leader, ShipState
 from fleet.scenario import Scenario
 
@@ -143,7 +143,7 @@ class VesselCore:
         """The leader's message as ship st.ship gets it at step st.step: lost, delayed or out of range
         on its link (seeded faults, [comms] range), or as sent; a delayed one arrives steps later."""
         if lm is not None and lm.step == st.step:
-            self.intake.offer(st.ship, lm, lm.step, lm.t, (st.eta[0], st.eta[1]), leader_point(self.sc, lm.varpi_1))
+            self.intake.offer(st.ship, lm, lm.step, lm.t, (st.eta[0], st.eta[1]), lm.varpi_1)
         elif lm is not None:  # realtime: the newest broadcast, already judged when it was new
             return lm
         got = self.intake.release(st.ship, st.step)
