@@ -15,6 +15,7 @@ import msgspec
 import numpy as np
 
 from fleet.law import Controller, Gains
+from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline, path_angle
 
@@ -71,6 +72,29 @@ class GainSpec(_Base):
     delta_e: float = 1.0
     delta_omega: float = 1.0
     sigma: float = 0.9
+    # b_hat under thrust saturation: "none" (the paper's adaptation as printed, the default, so every
+    # existing run keeps its numbers) or "freeze" (conditional integration: no update over a step the
+    # plant clipped on any axis). Without any limit both are one.
+    anti_windup: Literal["freeze", "none"] = "none"
+
+
+class FormationSpec(_Base):
+    """The formation-level strategy (paper, Section 3). "trajectory_tracking": the paper's case, the
+    virtual leader moves at U_1 whatever happens and every vessel rebuilds it from the clock.
+    "path_following": a leader participant slows the virtual leader for the weakest member and
+    broadcasts it (docs/strategic_path_following.md)."""
+
+    strategy: Literal["trajectory_tracking", "path_following"] = "trajectory_tracking"
+    kappa: float = 0.8  # how much the leader may slow: U >= (1 - kappa) U_1, in [0, 1)
+    lag_scale: float = 1.0  # Delta_L, path-parameter units: the lag at which the leader is half-way slowed
+    speed_rate: float = 0.5  # k_L, 1/s: how fast U follows its target U*
+
+
+class CommsSpec(_Base):
+    """Links between the leader and the ships: `range` (m) cuts leader <-> ship i while ship i is
+    farther than that from the virtual leader's point p_1 (none: unlimited)."""
+
+    range: float | None = None
 
 
 class DisturbanceSpec(_Base):
@@ -99,20 +123,23 @@ class ShipSpec(_Base):
 
 
 # Faults (the fault-injection issue), validated like the rest.
-class KillFault(_Base, tag="kill", tag_field="kind"):
-    ship: int
+class KillFault(_Base, tag="kill", tag_field="kind", kw_only=True):
+    ship: int | None = None  # the ship whose process it hits (target = "ship")
     t: float
+    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
 
 
-class RestartFault(_Base, tag="restart", tag_field="kind"):
-    ship: int
+class RestartFault(_Base, tag="restart", tag_field="kind", kw_only=True):
+    ship: int | None = None  # the ship whose process it hits (target = "ship")
     t: float
+    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
 
 
-class FreezeFault(_Base, tag="freeze", tag_field="kind"):
-    ship: int
+class FreezeFault(_Base, tag="freeze", tag_field="kind", kw_only=True):
+    ship: int | None = None
     t: float
     duration: float
+    target: Literal["ship", "leader"] = "ship"
 
 
 class CommandLossFault(_Base, tag="command_loss", tag_field="kind"):
@@ -128,6 +155,43 @@ class CommandDelayFault(_Base, tag="command_delay", tag_field="kind"):
     t: float
     duration: float
     delay_ms: float
+
+
+class LeaderLossFault(_Base, tag="leader_loss", tag_field="kind"):
+    """The leader's broadcast lost on its way to ship `ship` (seeded), where the vessel takes it in."""
+
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class LeaderDelayFault(_Base, tag="leader_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+class FeedbackLossFault(_Base, tag="feedback_loss", tag_field="kind"):
+    """Ship `ship`'s feedback lost on its way to the leader (seeded), where the leader takes it in."""
+
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class FeedbackDelayFault(_Base, tag="feedback_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+COORDINATION_LINK_FAULTS = (LeaderLossFault, LeaderDelayFault, FeedbackLossFault, FeedbackDelayFault)
 
 
 class ThrustLimitFault(_Base, tag="thrust_limit", tag_field="kind"):
@@ -147,7 +211,8 @@ class RecorderKillFault(_Base, tag="recorder_kill", tag_field="kind"):
 
 
 FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | CommandDelayFault | ThrustLimitFault
-             | DisturbanceFault | RecorderKillFault)
+             | DisturbanceFault | RecorderKillFault | LeaderLossFault | LeaderDelayFault | FeedbackLossFault
+             | FeedbackDelayFault)
 
 
 class RecordingSpec(_Base):
@@ -167,6 +232,12 @@ class Scenario(_Base):
     lost_command: Literal["zero", "hold"] = "zero"
     faults: list[FaultSpec] = []
     recording: RecordingSpec = RecordingSpec()
+    formation: FormationSpec = FormationSpec()
+    comms: CommsSpec = CommsSpec()
+
+    @property
+    def path_following(self) -> bool:
+        return self.formation.strategy == "path_following"
 
     # Derived objects (pure functions of the fields above).
     @property
@@ -200,14 +271,21 @@ class Scenario(_Base):
         """One vessel's guided-law constants (evaluated on floats)."""
         s = self.ship(ship_id)
         return Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(), SHIP_MODELS[s.model],
-                          self.timing.dt, self.leader.varpi0)
+                          self.timing.dt, self.leader.varpi0, self.path_following, self.gains.anti_windup == "freeze")
+
+    def leader_params(self) -> LeaderParams:
+        """The formation leader's constants (strategic path following)."""
+        f = self.formation
+        return LeaderParams(self.build_path(), self.leader.speed, f.kappa, f.lag_scale, f.speed_rate, self.timing.dt,
+                            self.leader.varpi0)
 
     def controller(self, ship_ids: list[int] | None = None) -> Controller:
         """The guided-law constants of the given ships (all if None) for batch evaluation, one row each."""
         ids = self.ship_ids if ship_ids is None else ship_ids
         specs = [self.ship(i) for i in ids]
         return Controller(self.build_path(), self.leader.speed, np.array([s.slot for s in specs]),
-                          self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0)
+                          self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0,
+                          self.path_following, self.gains.anti_windup == "freeze")
 
 
 def build_path(spec: PathSpec) -> Path:
@@ -365,35 +443,59 @@ def validate(sc: Scenario) -> Scenario:
         _fail("recording.chunk_size", f"must be >= 1024 bytes, got {sc.recording.chunk_size}")
     if sc.recording.foxglove_hz < 0:
         _fail("recording.foxglove_hz", f"must be >= 0, got {sc.recording.foxglove_hz}")
+    fm = sc.formation
+    if not (0.0 <= fm.kappa < 1.0):
+        _fail("formation.kappa", f"must be in [0, 1) (the leader never stops), got {fm.kappa}")
+    _positive("formation.lag_scale", fm.lag_scale)
+    _positive("formation.speed_rate", fm.speed_rate)
+    if fm.speed_rate * t.dt > 1.0:
+        _fail("formation.speed_rate",
+              f"speed_rate * dt must be <= 1 for the sampled leader, got {fm.speed_rate * t.dt}")
+    if sc.comms.range is not None:
+        _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
     return sc
 
 
 def _validate_faults(sc: Scenario) -> None:
     ids = set(sc.ship_ids)
-    killed: dict[int, float] = {}
+    killed: dict[int | str, float] = {}
     for idx, f in sorted(enumerate(sc.faults), key=lambda x: x[1].t):
         where = f"faults[{idx}]"
         if not (0.0 <= f.t < sc.timing.duration):
             _fail(f"{where}.t", f"must be within the run [0, {sc.timing.duration}), got {f.t}")
         ship = getattr(f, "ship", None)
-        if ship is not None and ship not in ids:
+        target = getattr(f, "target", "ship")
+        if isinstance(f, PROCESS_FAULT_KINDS):
+            if target == "ship" and ship is None:
+                _fail(f"{where}.ship", f"a {f.__struct_config__.tag} of a ship needs `ship` (or target = \"leader\")")
+            if target == "leader" and ship is not None:
+                _fail(f"{where}.ship", "a fault with target = \"leader\" takes no `ship`")
+            if target == "leader" and not sc.path_following:
+                _fail(f"{where}.target", "there is no leader process unless [formation] strategy = \"path_following\"")
+            if target == "leader":
+                ship = "leader"  # type: ignore[assignment]  # kill/restart pairing below
+        if ship is not None and ship != "leader" and ship not in ids:
             _fail(f"{where}.ship", f"no ship with id {ship} (ships: {sorted(ids)})")
         dur = getattr(f, "duration", None)
         if dur is not None:
             _positive(f"{where}.duration", dur)
+        who = "the leader" if ship == "leader" else f"ship {ship}"
         if isinstance(f, KillFault):
             if ship in killed:
-                _fail(f"{where}", f"ship {ship} is killed twice without a restart in between")
+                _fail(f"{where}", f"{who} is killed twice without a restart in between")
             killed[ship] = f.t
         if isinstance(f, RestartFault):
             if ship not in killed:
-                _fail(f"{where}", f"restart of ship {ship} without an earlier kill")
+                _fail(f"{where}", f"restart of {who} without an earlier kill")
             del killed[ship]
-        if isinstance(f, CommandLossFault) and not (0.0 <= f.probability <= 1.0):
+        if isinstance(f, CommandLossFault | LeaderLossFault | FeedbackLossFault) and not (0.0 <= f.probability <= 1.0):
             _fail(f"{where}.probability", f"must be in [0, 1], got {f.probability}")
-        if isinstance(f, CommandDelayFault):
+        if isinstance(f, CommandDelayFault | LeaderDelayFault | FeedbackDelayFault):
             _positive(f"{where}.delay_ms", f.delay_ms)
+        if isinstance(f, COORDINATION_LINK_FAULTS) and not sc.path_following:
+            _fail(f"{where}.kind", f"{f.__struct_config__.tag} acts on the leader's links: there are none unless "
+                                   "[formation] strategy = \"path_following\"")
         if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
             _fail(f"{where}.limit", "every axis limit must be > 0")
 
@@ -413,13 +515,14 @@ def process_faults(sc: Scenario) -> list[tuple[float, str, int | None, int]]:
     a freeze becomes a 'freeze' and a 'thaw'."""
     out = []
     for i, f in enumerate(sc.faults):
+        pre = "leader_" if getattr(f, "target", "ship") == "leader" else ""
         if isinstance(f, KillFault):
-            out.append((f.t, "kill", f.ship, i))
+            out.append((f.t, pre + "kill", f.ship, i))
         elif isinstance(f, RestartFault):
-            out.append((f.t, "restart", f.ship, i))
+            out.append((f.t, pre + "restart", f.ship, i))
         elif isinstance(f, FreezeFault):
-            out.append((f.t, "freeze", f.ship, i))
-            out.append((min(f.t + f.duration, sc.timing.duration), "thaw", f.ship, i))
+            out.append((f.t, pre + "freeze", f.ship, i))
+            out.append((min(f.t + f.duration, sc.timing.duration), pre + "thaw", f.ship, i))
         elif isinstance(f, RecorderKillFault):
             out.append((f.t, "recorder_kill", None, i))
     return sorted(out)

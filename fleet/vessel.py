@@ -11,8 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.law import Controller, ControllerState, controller_step, initial_state, split
-from fleet.messages import SCHEMA_VERSION, Command, Guidance, ImplausibleThrust, ShipState
+from fleet.law import (
+    Controller,
+    ControllerState,
+    controller_step,
+    hold_adaptation,
+    initial_state,
+    project_collaborator,
+    split,
+)
+from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
+from fleet.links import Intake
+from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, ImplausibleThrust, Leader, ShipState
 from fleet.model import command_bound
 from fleet.scenario import Scenario
 
@@ -32,24 +42,83 @@ def answer_messages(ship: int, step: int, t: float, tau: tuple, now: ControllerS
 
 
 class VesselController:
-    """One ship's controller: constants, explicit state, and the step it last answered."""
+    """One ship's controller: constants, explicit state, and the step it last answered.
 
-    def __init__(self, ctl: Controller, ship: int):
-        self.ctl, self.ship = ctl, ship
+    Under strategic path following (`lead` given) it also keeps its own copy of the virtual leader
+    (varpi_1, U): taken from the leader's message of the step when there is one, dead-reckoned
+    from the last one otherwise (U* held at the last target received, or U_1 once the leader is
+    lost: the paper's open-loop leader, which every vessel then integrates alike)."""
+
+    def __init__(self, ctl: Controller, ship: int, lead: LeaderParams | None = None):
+        self.ctl, self.ship, self.lead = ctl, ship, lead
         self.bound = command_bound(ctl.model)
         self.state: ControllerState | None = None
         self.last_step: int | None = None
+        self.b_before: tuple | None = None  # b_hat the last step was evaluated with (anti-windup)
+        self.copy: LeaderState | None = None  # this vessel's copy of the leader (path following)
+        self.last_msg: LeaderState | None = None  # the newest leader message received
+        self._reckoned: tuple[int, float] | None = None  # (base step, U*) the copy was carried forward with
+        self.leader_lost = False  # the leader's token is gone: dead-reckon towards U_1
+        self.dead_reckoned = 0  # steps answered without a leader message of that step
 
-    def answer(self, st: ShipState) -> tuple[Command, Guidance]:
-        if self.state is None or self.last_step is None or st.step != self.last_step + 1:
-            # First sample, or a gap (restart/rejoin): rebuild the leader from the clock, project the
-            # collaborator, start the disturbance estimate from zero.
-            self.state = initial_state(self.ctl, st.eta, st.step)
-        now = self.state
-        tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu)
-        self.last_step = st.step
+    def _leader_at(self, step: int, msg: Leader | None) -> LeaderState:
+        """The leader at `step`: its message of that step, else carried forward from the newest
+        message received (U* held at its target, or U_1 once the leader is lost). Every vessel
+        that got the same last message computes the same copy, bit for bit."""
+        p = self.lead
+        if msg is not None and (self.last_msg is None or msg.step > self.last_msg.step):
+            self.last_msg = LeaderState(msg.step, msg.varpi_1, msg.U, msg.U_dot, msg.U_target)
+        base = self.last_msg
+        if base is not None and base.step == step:
+            self.leader_lost = False  # the leader's message of this very step: it is back
+            return base
+        self.dead_reckoned += 1
+        if base is None or base.step > step:
+            base = leader_start(p)  # nothing received yet: the paper's leader from the clock
+        target = p.U_1 if (self.leader_lost or self.last_msg is None) else base.U_target
+        c = self.copy
+        if not (c is not None and self._reckoned == (base.step, target) and base.step <= c.step <= step):
+            c = base
+        while c.step < step:
+            c = leader_advance(p, c, target)
+        self._reckoned = (base.step, target)
+        return c
+
+    def answer(self, st: ShipState, leader: Leader | None = None) -> tuple[Command, Guidance]:
+        fresh = self.state is None or self.last_step is None or st.step != self.last_step + 1
+        U = U_dot = w_next = None
+        if self.lead is not None:
+            self.copy = c = self._leader_at(st.step, leader)
+            U, U_dot = c.U, c.U_dot
+            w_next = c.varpi_1  # replaced at the next step by the leader's message or the dead-reckoned copy
+        if fresh:
+            # First sample, or a gap (restart/rejoin): the leader rebuilt from the clock (or this
+            # vessel's copy of the leader on the network), the collaborator projected, the disturbance
+            # estimate from zero.
+            if self.copy is None or self.lead is None:
+                self.state = initial_state(self.ctl, st.eta, st.step)
+            else:
+                w1 = self.copy.varpi_1
+                self.state = ControllerState((0.0, 0.0, 0.0), project_collaborator(self.ctl, st.eta[0], st.eta[1], w1),
+                                             w1)
+        else:
+            if self.b_before is not None and self.ctl.anti_windup:
+                self.state = hold_adaptation(self.ctl, self.state, self.b_before, st.saturated)
+            if self.copy is not None:
+                self.state = self.state._replace(varpi_1=self.copy.varpi_1)
+        now = self.now = self.state
+        self.b_before = now.b_hat
+        tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu, U, U_dot, w_next)
+        self.last_step, self.t, self.out, self.p = st.step, st.t, out, (st.eta[0], st.eta[1])
         return answer_messages(self.ship, st.step, st.t, tau, now, out.s_tilde, out.e_tilde, out.omega_tilde,
                                out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g, self.bound)
+
+    def feedback(self) -> Feedback:
+        """What this vessel tells the leader about the step it last answered."""
+        assert self.copy is not None and self.last_step is not None
+        c = self.copy
+        return Feedback(SCHEMA_VERSION, self.ship, self.last_step, self.t, float(self.out.omega_tilde),
+                        float(self.now.varpi_c), c.varpi_1, c.U, self.p)
 
 
 class VesselCore:
@@ -57,16 +126,41 @@ class VesselCore:
 
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
-        self.controllers = {sid: VesselController(sc.controller_of(sid), sid) for sid in self.ids}
+        lead = sc.leader_params() if sc.path_following else None
+        self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead) for sid in self.ids}
+        self.sc = sc
+        self.intake = Intake(sc, "leader") if lead is not None else None
 
-    def answer(self, states: list[ShipState]) -> tuple[list[Command], list[Guidance]]:
-        """Commands and telemetry for one sample of every ship of this group."""
+    def answer(self, states: list[ShipState], leader: dict[int, Leader | None] | Leader | None = None
+               ) -> tuple[list[Command], list[Guidance]]:
+        """Commands and telemetry for one sample of every ship of this group; `leader`: the leader's
+        message of the step (path following), one for all or per ship (None: missing)."""
         cmds, guid = [], []
         for st in states:
-            c, g = self.controllers[st.ship].answer(st)
+            lm = leader.get(st.ship) if isinstance(leader, dict) else leader
+            if self.intake is not None:
+                lm = self._through_link(st, lm)
+            c, g = self.controllers[st.ship].answer(st, lm)
             cmds.append(c)
             guid.append(g)
         return cmds, guid
+
+    def _through_link(self, st: ShipState, lm: Leader | None) -> Leader | None:
+        """The leader's message as ship st.ship gets it at step st.step: lost, delayed or out of range
+        on its link (seeded faults, [comms] range), or as sent; a delayed one arrives steps later."""
+        if lm is not None and lm.step == st.step:
+            self.intake.offer(st.ship, lm, lm.step, lm.t, (st.eta[0], st.eta[1]), lm.varpi_1)
+        elif lm is not None:  # realtime: the newest broadcast, already judged when it was new
+            return lm
+        got = self.intake.release(st.ship, st.step)
+        return got[-1] if got else None
+
+    def link_counts(self) -> dict:
+        return self.intake.faults.counts() if self.intake is not None else {}
+
+    def feedback(self, ships: list[int] | None = None) -> list[Feedback]:
+        """Each controller's feedback to the leader about the step it last answered."""
+        return [self.controllers[s].feedback() for s in (self.ids if ships is None else ships)]
 
 
 def _floats(v: object, n: int) -> list[float]:
@@ -93,22 +187,29 @@ class FleetBatch:
 
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
-        self.alone = VesselCore(sc, self.ids) if len(self.ids) < BATCH_FLEET else None
+        # path following: each vessel keeps its own copy of the leader, on floats
+        alone = len(self.ids) < BATCH_FLEET or sc.path_following
+        self.alone = VesselCore(sc, self.ids) if alone else None
         self.ctl = sc.controller(self.ids)
         self.bound = command_bound(self.ctl.model)
         self.state: ControllerState | None = None
+        self.b_before: tuple | None = None
 
-    def answer(self, states: list[ShipState], x: np.ndarray) -> tuple[np.ndarray, list[Command], list[Guidance]]:
+    def answer(self, states: list[ShipState], x: np.ndarray, leader: Leader | None = None
+               ) -> tuple[np.ndarray, list[Command], list[Guidance]]:
         """tau (n, 3), commands and telemetry answering one sample of every ship: its states (in
-        ship order) and the same as rows of x (n, 6)."""
+        ship order) and the same as rows of x (n, 6); `leader`: the leader's message (path following)."""
         if self.alone is not None:
-            cmds, guid = self.alone.answer(states)
+            cmds, guid = self.alone.answer(states, leader)
             return np.array([c.tau for c in cmds], dtype=float), cmds, guid
         step, t = states[0].step, states[0].t
         eta, nu = split(x[:, :3]), split(x[:, 3:])
         if self.state is None:
             self.state = initial_state(self.ctl, eta, step)
+        elif self.b_before is not None and self.ctl.anti_windup:
+            self.state = hold_adaptation(self.ctl, self.state, self.b_before, [st.saturated for st in states])
         now = self.state
+        self.b_before = now.b_hat
         tau, out, self.state = controller_step(self.ctl, now, eta, nu)
         n = len(self.ids)
         taus = _columns(tau, n)

@@ -139,6 +139,8 @@ class Fleet:
         self.children["recorder"] = Child("recorder", self.node_argv("record", "--out", str(self.rdir / "run.mcap")),
                                           logs / "recorder.log")
         self.children["plant"] = Child("plant", self.node_argv("plant", "--quiet"), logs / "plant.log")
+        if self.sc.path_following:
+            self.children["leader"] = Child("leader", self.node_argv("leader"), logs / "leader.log")
         for g in self.vessel_groups():
             name = "vessel-" + "-".join(map(str, g))
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
@@ -207,8 +209,9 @@ class Fleet:
 
     def expected_alive(self) -> set[str]:
         keys = m.Keys(self.run)
+        leader = {keys.alive("leader", 0)} if self.sc.path_following else set()
         return ({keys.alive("vessel", s) for s in self.sc.ship_ids} | {keys.alive("plant", 0)}
-                | {keys.alive("recorder", 0)})
+                | {keys.alive("recorder", 0)} | leader)
 
 
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
@@ -216,7 +219,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
 
     stop = StopRequest()
     stop.install()
-    if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) for f in sc.faults):
+    if a.vessels_per_process > 1 and any(isinstance(f, PROCESS_FAULT_KINDS) and f.target == "ship"
+                                         for f in sc.faults):
         print("error: kill, restart and freeze act on a vessel's whole process; run them with "
               "--vessels-per-process 1", file=sys.stderr)
         return exitcodes.USAGE
@@ -238,7 +242,7 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
-    auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups())
+    auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups(), sc.path_following)
     fleet.auth = auth
     try:
         session = open_hub(hub, auth=auth)
@@ -268,8 +272,10 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
                 subs.extend(subscribe_live(session, live, run))  # states, guidance, commands, events
         for c in fleet.children.values():
             c.start(ROOT)
+        n_vessel = sum(n.startswith("vessel-") for n in fleet.children)
+        others = ", leader" if "leader" in fleet.children else ""
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
-              f"(plant, recorder, {len(fleet.children) - 2} vessel) -> {rdir}", file=sys.stderr)
+              f"(plant, recorder{others}, {n_vessel} vessel) -> {rdir}", file=sys.stderr)
         # Wait until every node is alive before step 0 (the plant waits for the same tokens).
         want = fleet.expected_alive()
         last = 0.0
@@ -381,7 +387,9 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
         t_wall = time.time()
         info = {"action": action, "index": d.get("index"), "t": ev.t, "wall": t_wall}
         try:
-            if action == "kill":
+            if isinstance(action, str) and action.startswith("leader_"):
+                _apply_leader_fault(fleet, action[len("leader_"):], info, root)
+            elif action == "kill":
                 c = fleet.vessel_child(ship)
                 c.expected_exit = True
                 c.signal(signal.SIGKILL)
@@ -416,9 +424,33 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
         pub_events.put(m.encode(m.Event(m.SCHEMA_VERSION, ev.t, "fault_applied", ship, info, ev.step)))
 
 
+def _apply_leader_fault(fleet: Fleet, action: str, info: dict, root: Path) -> None:
+    """kill / restart / freeze / thaw of the formation leader's process (path following). A restarted
+    leader finds the fleet under way and rebuilds from the members' feedback."""
+    c = fleet.children["leader"]
+    if action == "kill":
+        c.expected_exit = True
+        c.signal(signal.SIGKILL)
+    elif action == "restart":
+        if c.alive():
+            c.signal(signal.SIGKILL)
+            c.proc.wait(5)
+        if not fleet.children["recorder"].alive() and "--no-recorder" not in c.argv:
+            c.argv = [*c.argv, "--no-recorder"]
+        c.start(root)
+    elif action == "freeze":
+        c.signal(signal.SIGSTOP)
+        c.frozen = True
+    elif action == "thaw":
+        c.signal(signal.SIGCONT)
+        c.frozen = False
+    info["pid"] = c.pid
+
+
 def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
     """Plant first (no more states), then vessels, then the recorder (finishes its file)."""
-    order = ["plant"] + [n for n in fleet.children if n.startswith("vessel-")] + ["recorder"]
+    order = (["plant"] + [n for n in fleet.children if n.startswith("vessel-")]
+             + [n for n in fleet.children if n == "leader"] + ["recorder"])
     for name in order:
         c = fleet.children[name]
         if c.frozen:

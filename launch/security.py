@@ -57,9 +57,10 @@ def vessel_user(ships: Sequence[int]) -> str:
     return "vessel-" + "-".join(str(s) for s in ships)
 
 
-def run_roles(ship_groups: Iterable[Sequence[int]]) -> list[Role]:
-    """The plant, the recorder and one vessel user per group of ships run in one process."""
-    return ([Role("plant", "plant"), Role("recorder", "recorder")]
+def run_roles(ship_groups: Iterable[Sequence[int]], leader: bool = True) -> list[Role]:
+    """The plant, the recorder, the formation leader (strategic path following) and one vessel user
+    per group of ships run in one process."""
+    return ([Role("plant", "plant"), Role("recorder", "recorder")] + ([Role("leader", "leader")] if leader else [])
             + [Role(vessel_user(g), "vessel", tuple(g)) for g in ship_groups])
 
 
@@ -101,11 +102,15 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
         elif role.kind == "recorder":
             grants = {"sub": [f"{r}/**"], "query": [f"{r}/scenario"], "token": [f"{r}/alive/recorder/0"],
                       "watch": [f"{r}/alive/plant/0"]}
+        elif role.kind == "leader":
+            grants = {"pub": [f"{r}/leader", f"{r}/events"], "sub": [f"{r}/ship/*/feedback", f"{r}/events"],
+                      "query": [f"{r}/scenario"], "token": [f"{r}/alive/leader/0"], "watch": [f"{r}/alive/**"]}
         elif role.kind == "vessel":
             grants = {"pub": [f"{r}/ship/{i}/**" for i in role.ships],
                       "sub": [f"{r}/ship/{i}/state" for i in role.ships] + [f"{r}/events"],
                       "query": [f"{r}/scenario"], "token": [f"{r}/alive/vessel/{i}" for i in role.ships],
-                      "watch": [f"{r}/alive/plant/0", f"{r}/alive/recorder/*"]}
+                      "watch": [f"{r}/alive/plant/0", f"{r}/alive/recorder/*", f"{r}/alive/leader/0"]}
+            grants["sub"].append(f"{r}/leader")
             denied = [f"{r}/ship/{i}/state" for i in role.ships]
         else:
             raise ValueError(f"unknown role kind {role.kind!r}")
@@ -260,11 +265,11 @@ def make_tls(directory: Path, names: Sequence[str]) -> tuple[Path, Path, Path]:
     return ca, cert, key
 
 
-def run_auth(rdir: Path, run: str, ship_groups: Iterable[Sequence[int]]) -> RunAuth:
+def run_auth(rdir: Path, run: str, ship_groups: Iterable[Sequence[int]], leader: bool = False) -> RunAuth:
     """The credentials of a run that `fleet run` starts, in <rdir>/.auth (mode 0700, files 0600),
     removed by the launcher when the run ends. Kept inside the run directory so that a launcher
     killed outright leaves nothing outside it; they open that run's hub only, which dies with it."""
-    return generate(Path(rdir).resolve() / ".auth", run, run_roles(ship_groups))
+    return generate(Path(rdir).resolve() / ".auth", run, run_roles(ship_groups, leader))
 
 
 def _ship_groups(texts: Sequence[str]) -> list[tuple[int, ...]]:

@@ -310,6 +310,7 @@ class RunData:
     damage: list[Damage] = field(default_factory=list)  # unreadable chunks/records of a file with a footer
     messages_lost: int | None = 0  # messages written but not read (None: not known)
     read_note: str = ""  # why a file with a footer was read without its summary
+    leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts, by step (path following)
 
     @cached_property
     def scenario(self) -> Scenario:
@@ -417,6 +418,7 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     ships: dict[int, ShipSeries] = {}
     events: list[m.Event] = []
     stats: list[m.StepStats] = []
+    leader: list[m.Leader] = []
     undecodable: dict[str, int] = {}
     clock_steps = 0
     for topic, msgs in per_topic.items():
@@ -432,6 +434,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
             events.extend(decoded)
         elif kind == "stats":
             stats.extend(decoded)
+        elif kind == "leader":
+            leader.extend(decoded)
         else:
             sid = m.ship_of_key(topic)
             if sid is None:
@@ -452,9 +456,10 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                 s.guidance = guidance_arrays(decoded)
     events.sort(key=lambda e: e.t)
     stats.sort(key=lambda s: s.step)
+    leader.sort(key=lambda x: x.step)
     return RunData(path, scenario_text, metadata, dict(sorted(ships.items())), events, stats, clock_steps,
                    {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic),
-                   reading.damage, reading.messages_lost, reading.note)
+                   reading.damage, reading.messages_lost, reading.note, leader)
 
 
 def run_root(metadata: dict[str, dict[str, str]], path: Path) -> str:
