@@ -18,7 +18,11 @@ def _decode(got, key):
 
 
 def _events(got, run, kind=None):
-    ev = _decode(got, f"fleet/{run}/events")
+    """The run's events and the vessels' own (each on its ship's key), in order of step."""
+    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
+                                                              and key.endswith("/events"))
+          for e in _decode(got, key)]
+    ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
     return [e for e in ev if kind is None or e["kind"] == kind]
 
 
