@@ -47,3 +47,42 @@ def oracle_run(ctl: Controller, eta0: np.ndarray, varpi_c0: np.ndarray, b: np.nd
         k4 = closed_loop_derivative(ctl, z + h * k3, b, adapt_sign)
         z = z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
     return Z, V
+
+
+def _gauss_arc(path, a: np.ndarray, b: np.ndarray, nodes: int = 16) -> np.ndarray:
+    """Arc length of the path from a to b (elementwise), Gauss-Legendre on |p'| over 8 panels."""
+    x, wts = np.polynomial.legendre.leggauss(nodes)
+    total = np.zeros(np.broadcast(a, b).shape)
+    edges = np.linspace(0.0, 1.0, 9)
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        pa, pb = a + lo * (b - a), a + hi * (b - a)
+        mid, half = 0.5 * (pa + pb), 0.5 * (pb - pa)
+        w = mid[..., None] + half[..., None] * x
+        j = path.jet(w)
+        total = total + half * np.sum(wts * np.hypot(j.x1, j.y1), axis=-1)
+    return total
+
+
+def leader_by_arc_length(path, U_1: float, varpi_0: float, t: np.ndarray, panel: float = 0.5) -> np.ndarray:
+    """varpi_1(t) from (5) solved as arc length: the leader has travelled U_1 t along the path.
+
+    Independent of fleet.law's leader (no ODE steps): the arc length from varpi_0 is built by
+    Gauss-Legendre quadrature on a grid of panels and inverted by Newton's method."""
+    t = np.asarray(t, dtype=float)
+    s_target = U_1 * t
+    # every panel [g_i, g_i + panel] of the parameter, far enough to hold the furthest target
+    n = int(np.ceil((s_target.max() + 1.0) / (panel * 0.5))) + 2  # |p'| >= 0.5 on the paths used here
+    grid = varpi_0 + panel * np.arange(n + 1)
+    S = np.concatenate([[0.0], np.cumsum(_gauss_arc(path, grid[:-1], grid[1:]))])
+    if S[-1] < s_target.max():
+        raise ValueError("grid too short for this path")
+    i = np.clip(np.searchsorted(S, s_target, side="right") - 1, 0, n - 1)
+    w = np.interp(s_target, S, grid)
+    for _ in range(30):
+        s = S[i] + _gauss_arc(path, grid[i], w)
+        j = path.jet(w)
+        step = (s - s_target) / np.hypot(j.x1, j.y1)
+        w = w - step
+        if np.abs(step).max() < 1e-14:
+            break
+    return w

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
-from oracle import law_at, oracle_run
+from oracle import closed_loop_derivative, law_at, oracle_run
 
 from fleet.law import Controller, ControllerState, guided_law, initial_state, split, stack
-from plant.model import damping_times, mass_times, ship_derivative
+from plant.model import damping_times, mass_times
 
 
 def _random_setup(paper, n=40, seed=0):
@@ -42,22 +42,65 @@ def test_alpha_dot_is_the_derivative_along_the_trajectory(paper):
     assert np.allclose(fd, stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
 
 
-def test_V_g_dot_equals_15_at_random_states(paper):
-    ctl, st, eta, nu, rng = _random_setup(paper, seed=1)
-    b = rng.normal(size=(len(eta), 3))
-    out = guided_law(ctl, st, split(eta), split(nu))
-    nu_dot = ship_derivative(ctl.model, np.concatenate([eta, nu], axis=1), stack(out.tau), b)[:, 3:]
+def _eq15(ctl, out, nu):
+    """The right-hand side of (15): -k_psi z_psi^2 - z_nu^T (D(nu) + K_nu) z_nu."""
     z_psi, z_nu = out.z_psi, stack(out.z_nu)
-    bt = stack(st.b_hat) - b
-    dz = nu_dot - stack(out.alpha_dot)
-    psi_d_dot = out.alpha[2] + ctl.gains.k_psi * z_psi  # alpha_r = psi_d_dot - k_psi z_psi
-    V_dot = (z_psi * (nu[:, 2] - psi_d_dot) + np.sum(z_nu * stack(mass_times(ctl.model, *split(dz))), axis=1)
-             + np.sum(bt * np.linalg.solve(np.array(ctl.gains.Gamma), stack(out.b_hat_dot).T).T, axis=1))
     K = np.array(ctl.gains.K_nu)
     Dz = stack(damping_times(ctl.model, *split(nu), *split(z_nu)))
-    eq15 = -ctl.gains.k_psi * z_psi**2 - np.sum(z_nu * (Dz + z_nu @ K.T), axis=1)
-    assert np.allclose(V_dot, eq15, rtol=1e-9, atol=1e-9)
+    return -ctl.gains.k_psi * z_psi**2 - np.sum(z_nu * (Dz + z_nu @ K.T), axis=1)
+
+
+def _V_full(ctl, z, b):
+    """The CLF (7) at closed-loop states z (rows [eta, nu, b_hat, varpi_c, varpi_1]), written out
+    here: (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2 with the law's errors z_psi, z_nu."""
+    out = law_at(ctl, z)
+    z_nu = stack(out.z_nu)
+    bt = z[:, 6:9] - b
+    M, Gamma = ctl.model.M, np.array(ctl.gains.Gamma)
+    return 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, M, z_nu)
+                  + np.einsum("ni,ij,nj->n", bt, np.linalg.inv(Gamma), bt))
+
+
+def test_V_g_dot_equals_15_at_random_states(paper):
+    """(15) against the derivative of the CLF (7) taken numerically along the closed-loop flow:
+    the plant's (1)-(2) driven by the law's tau, b_hat by (14), varpi_c by (33), varpi_1 by (5).
+    Nothing of the law's own alpha_dot enters but through tau, so a wrong alpha_dot fails here."""
+    ctl, st, eta, nu, rng = _random_setup(paper, seed=1)
+    b = rng.normal(size=(len(eta), 3))
+    z = np.concatenate([eta, nu, stack(st.b_hat), st.varpi_c[:, None], st.varpi_1[:, None]], axis=1)
+    f = closed_loop_derivative(ctl, z, b)
+    def V_dot_along(flow, h=1e-6):  # central difference, Richardson-extrapolated: O(h^4)
+        d = [(_V_full(ctl, z + k * flow, b) - _V_full(ctl, z - k * flow, b)) / (2 * k) for k in (h, h / 2)]
+        return (4 * d[1] - d[0]) / 3
+
+    V_dot = V_dot_along(f)
+    eq15 = _eq15(ctl, law_at(ctl, z), nu)
+    assert np.allclose(V_dot, eq15, rtol=1e-6, atol=1e-6), np.abs(V_dot / eq15 - 1).max()
     assert np.all(eq15 <= 0)  # sym(D + K_nu) > 0 along these states
+    # The check has teeth: with alpha_dot taken as zero in (13) the flow's V_dot is not (15).
+    out = law_at(ctl, z)
+    Ma = stack(mass_times(ctl.model, *out.alpha_dot))
+    f0 = f.copy()
+    f0[:, 3:6] -= np.linalg.solve(ctl.model.M, Ma.T).T  # tau without its M alpha_dot term
+    assert np.all(np.abs(V_dot_along(f0) / eq15 - 1) > 1e-3)
+
+
+def test_V_g_along_an_integrated_trajectory_falls_as_15_says(paper):
+    """Increments of V_g (7) along the theory's closed loop (RK4 at dt) against (15) integrated over
+    the same two steps by Simpson's rule: the CLF decreases by what the derivation says, not just
+    monotonically."""
+    sc, _ = paper
+    ctl, eta0, st = _paper_start(sc)
+    b = sc.b()
+    Z, V = oracle_run(ctl, eta0, st.varpi_c, b, 400)
+    dt = ctl.dt
+    eq15 = np.array([_eq15(ctl, law_at(ctl, z), z[:, 3:6]) for z in Z])
+    dV = V[2:] - V[:-2]
+    simpson = dt / 3 * (eq15[:-2] + 4 * eq15[1:-1] + eq15[2:])
+    err = np.abs(dV - simpson)
+    # RK4 against Simpson, both O(dt^4): relative differences of a few 1e-6 here; a wrong tau is O(1).
+    assert np.all(err <= 1e-4 * np.abs(dV) + 1e-12), (err / np.abs(dV)).max(axis=0)
+    assert np.all(eq15 <= 0)
 
 
 def test_control_loop_started_on_its_manifold_stays_there(paper):
@@ -167,3 +210,38 @@ def test_fleet_evaluated_together_answers_as_each_vessel_alone(name):
         plant.tau[:] = tau
         plant.advance()
     assert np.abs(plant.tau).max() > 0.0  # the loop was closed, not idle
+
+
+@pytest.mark.parametrize("name", ["line", "sinusoid", "sinusoid-tilted", "circle", "circle-ccw", "waypoints"])
+def test_leader_moves_at_U_1_along_every_path_kind(paper, name):
+    """(5): |p'(varpi_1)| varpi_1_dot = U_1, in the law's output and along the leader's RK4 steps:
+    the arc length between two steps (by quadrature) is U_1 dt, and the whole track agrees with the
+    leader solved independently as arc length U_1 t."""
+    from oracle import leader_by_arc_length
+    from test_paths import PATHS
+
+    from fleet.law import leader_at_step, leader_step
+    from fleet.paths import path_speed
+
+    sc, _ = paper
+    base = sc.controller()
+    path = PATHS[name]
+    U_1 = 0.3
+    ctl = Controller(path, U_1, base.slot, base.gains, base.model, base.dt, varpi_1_0=1.5)
+    rng = np.random.default_rng(11)
+    eta, nu = random_states(rng, 3)
+    w = np.array([1.5, 7.0, 22.0])
+    st = ControllerState(split(np.zeros((3, 3))), w + 0.5, w)
+    out = guided_law(ctl, st, split(eta), split(nu))
+    assert np.allclose(path_speed(path.jet(w)) * out.varpi_1_dot, U_1, rtol=1e-13, atol=0)
+    # one RK4 step of the leader covers U_1 dt of arc length
+    w1 = leader_step(ctl, w)
+    from oracle import _gauss_arc
+
+    assert np.allclose(_gauss_arc(path, w, w1), U_1 * ctl.dt, rtol=1e-9, atol=0)
+    # 60 s of steps against the independent leader
+    steps = 6000
+    one = Controller(path, U_1, (0.0, 0.0), base.gains, base.model, base.dt, varpi_1_0=1.5)
+    track = leader_at_step(one, steps)
+    want = leader_by_arc_length(path, U_1, 1.5, np.array([steps * ctl.dt]))[0]
+    assert track == pytest.approx(want, abs=1e-8)

@@ -1,0 +1,115 @@
+"""The plant's numerics without I/O: the fault-step rule, held tau, saturation, plant-side faults."""
+
+import math
+from fractions import Fraction
+
+import msgspec
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from fleet.messages import SCHEMA_VERSION, Command
+from fleet.scenario import (
+    CommandDelayFault,
+    CommandLossFault,
+    DisturbanceFault,
+    KillFault,
+    ThrustLimitFault,
+    load_scenario,
+)
+from plant.core import PlantCore, fault_step
+from plant.model import CYBERSHIP_II, rk4_step
+
+pytestmark = pytest.mark.timeout(60)  # pure numerics: seconds at most, even under load
+
+
+def _nearest_step(t: float, dt: float) -> int:
+    """The nearest step in exact decimal arithmetic (t and dt as written): floor(t/dt + 1/2)."""
+    return math.floor(Fraction(repr(t)) / Fraction(repr(dt)) + Fraction(1, 2))
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.05, 0.1, 0.03])
+def test_fault_step_is_the_nearest_step(dt):
+    """A fault due at t lands on the step nearest to t. Exactly half way between two steps the
+    answer depends on how t/dt rounds in binary (0.015 s lands on step 2, 0.145 s on step 14), so
+    the points checked here keep a millionth of a step away from the half-way points."""
+    rng = np.random.default_rng(7)
+    ts = [0.0, 3.0, 10.0, 99.99, 30.0]
+    ts += [round((k + 0.5 + d) * dt, 12) for k in range(0, 2000, 37) for d in (-1e-6, 1e-6)]
+    ts += [round(t, 6) for t in rng.uniform(0, 200, 500).tolist()]
+    for t in ts:
+        frac = Fraction(repr(t)) / Fraction(repr(dt))
+        if abs(frac - math.floor(frac) - Fraction(1, 2)) < Fraction(1, 10**7):
+            continue  # a random draw on a half-way point
+        assert fault_step(t, dt) == _nearest_step(t, dt), (t, dt)
+    for k in range(0, 5000, 101):  # on the grid: that step itself
+        assert fault_step(k * dt, dt) == k
+        assert fault_step(round(k * dt, 10), dt) == k
+
+
+@pytest.fixture(scope="module")
+def thrust_sc():
+    sc, _ = load_scenario(ROOT / "scenarios" / "paper.toml")
+    return sc
+
+
+def test_plant_starts_at_the_scenario_state_and_publishes_it(thrust_sc):
+    sc = thrust_sc
+    core = PlantCore(sc)
+    assert core.step == 0 and core.t == 0.0 and core.model is CYBERSHIP_II
+    assert np.array_equal(core.b, sc.b())
+    assert not core.limited and np.all(np.isinf(core.limit))
+    for st, ship in zip(core.states(), sc.ships, strict=True):
+        assert st.version == SCHEMA_VERSION and st.ship == ship.id and st.step == 0 and st.t == 0.0
+        assert st.eta == tuple(ship.eta0) and st.nu == tuple(ship.nu0)
+
+
+def test_advance_integrates_each_ship_with_its_own_held_tau(thrust_sc):
+    sc = thrust_sc
+    core = PlantCore(sc)
+    x0 = core.x.copy()
+    core.apply(Command(SCHEMA_VERSION, sc.ship_ids[1], 0, 0.0, (3.0, -1.0, 0.2)))
+    tau = np.zeros((3, 3))
+    tau[1] = (3.0, -1.0, 0.2)
+    core.advance()
+    assert core.step == 1 and core.t == pytest.approx(sc.timing.dt, abs=0)
+    assert np.array_equal(core.x, rk4_step(CYBERSHIP_II, x0, tau, sc.b(), sc.timing.dt))
+    # tau is held: the next step integrates with the same command
+    x1 = core.x.copy()
+    core.advance()
+    assert np.array_equal(core.x, rk4_step(CYBERSHIP_II, x1, tau, sc.b(), sc.timing.dt))
+    assert [s.step for s in core.states()] == [2, 2, 2]
+    assert core.states()[1].t == 2 * sc.timing.dt
+
+
+def test_plant_side_faults_land_on_their_step_and_act(thrust_sc):
+    dt = thrust_sc.timing.dt
+    faults = [ThrustLimitFault(ship=3, t=0.025, limit=(0.5, 100.0, 100.0)),  # half-step: lands on step 3
+              DisturbanceFault(t=0.04, magnitude=2.0, from_deg=90.0),
+              CommandLossFault(ship=2, t=0.04, duration=1.0, probability=0.5),
+              CommandDelayFault(ship=1, t=0.05, duration=1.0, delay_ms=20.0),
+              KillFault(ship=1, t=0.02)]  # a process fault: not the plant's
+    sc = msgspec.structs.replace(thrust_sc, faults=faults)
+    core = PlantCore(sc)
+    assert len(core.plant_faults) == 4
+    core.tau[:] = 5.0
+    seen = {}
+    for _ in range(6):
+        seen[core.step] = core.apply_due_faults()
+        x = core.x.copy()
+        lim = core.limit.copy()
+        core.advance()
+        assert np.array_equal(core.x, rk4_step(CYBERSHIP_II, x, np.clip(core.tau, -lim, lim), core.b, dt))
+    assert fault_step(0.025, dt) == 3
+    assert seen[0] == seen[1] == seen[2] == []
+    assert seen[3] == [("fault", 3, {"kind": "thrust_limit", "limit": [0.5, 100.0, 100.0]})]
+    assert [d["kind"] for _, _, d in seen[4]] == ["disturbance", "command_loss"]
+    assert seen[5] == [("fault", 1, {"kind": "command_delay", "ship": 1, "t": 0.05, "duration": 1.0,
+                                     "delay_ms": 20.0})]  # announced only: the plant node delays
+    assert np.array_equal(core.b, [0.0, -2.0, 0.0])  # 2 N from the east pushes west
+    assert seen[4][0] == ("fault", None, {"kind": "disturbance", "magnitude": 2.0, "from_deg": 90.0,
+                                          "b": [0.0, -2.0, 0.0]})
+    assert core.limited and np.array_equal(core.limit[2], [0.5, 100.0, 100.0])
+    assert np.all(np.isinf(core.limit[:2]))
+    # saturated: ship 3's surge thrust of 5 N was clipped to 0.5 N from step 3 on
+    assert math.isclose(np.clip(core.tau, -core.limit, core.limit)[2, 0], 0.5)
