@@ -1,4 +1,4 @@
-"""Core numerics and the in-process engine (the core issue), measured side by side in one run.
+"""Core numerics and the in-process engine, measured side by side in one run.
 
     .venv/bin/python bench/bench_core.py
 """

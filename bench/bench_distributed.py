@@ -1,4 +1,4 @@
-"""The distributed fleet (the distributed-fleet issue), measured side by side in one run.
+"""The distributed fleet, measured side by side in one run.
 
     .venv/bin/python bench/bench_distributed.py [--quick]
 """

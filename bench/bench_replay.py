@@ -1,4 +1,4 @@
-"""Replay (the replay issue), side by side in one run: reading the case study's MCAP, a bare
+"""Replay, side by side in one run: reading the case study's MCAP, a bare
 `send_columns` of the same arrays, and `fleet replay` end to end; the .rrd size.
 
     .venv/bin/python bench/bench_replay.py

@@ -1,9 +1,10 @@
 """The guided formation law of Breivik, Hovstein & Fossen (2008), per vessel, as pure numerics.
 
-Control (12)-(14) with the adaptive disturbance estimate, guidance (16)-(35) with collaborator and
-mediator, synchronization (47)-(52) with the virtual leader (5). Written once, on components: a
-single vessel evaluates it on Python floats, a sweep or a big fleet on numpy arrays (one row per
-vessel); every vessel's row depends on that vessel's inputs alone.
+Control eq. (12)-(14) with the adaptive disturbance estimate, guidance eq. (16)-(35) with
+collaborator and mediator, synchronization eq. (47)-(52) with the virtual leader eq. (5); every
+equation is on docs/guided-law.md. Written once, on components: a single vessel evaluates it on
+Python floats, a sweep or a big fleet on numpy arrays (one row per vessel); every vessel's row
+depends on that vessel's inputs alone.
 
 A vessel controller is `Controller` (constants) plus `ControllerState` (b_hat, varpi_c, varpi_1):
 `controller_step` takes one sampled ship state and returns tau, telemetry and the next state.
@@ -45,10 +46,10 @@ class Gains:
     k_psi: float
     K_nu: tuple  # 3x3 symmetric positive definite
     Gamma: tuple  # 3x3 symmetric positive definite (adaptation gain)
-    gamma: float  # collaborator along-track gain (30)
-    delta_e: float  # lookahead distance Delta_e~ (31)
-    delta_omega: float  # Delta_omega~ (50)
-    sigma: float  # (51), in (0, 1]
+    gamma: float  # collaborator along-track gain, eq. (30)
+    delta_e: float  # lookahead distance Delta_e~, eq. (31)
+    delta_omega: float  # Delta_omega~, eq. (50)
+    sigma: float  # eq. (51), in (0, 1]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "K_nu", _rows(self.K_nu))
@@ -109,7 +110,7 @@ class LawOutput(NamedTuple):
     chi_d: object
     U_dm: object
     psi_d: object
-    V_g: object  # the part of (7) a vessel can evaluate: (z_psi^2 + z_nu^T M z_nu)/2
+    V_g: object  # the part of eq. (7) a vessel can evaluate: (z_psi^2 + z_nu^T M z_nu)/2
     alpha: Vec
     alpha_dot: Vec
 
@@ -131,12 +132,12 @@ def ssa(angle: num.Num) -> num.Num:
 
 
 def leader_rate(ctl: Controller, varpi_1: num.Num) -> num.Num:
-    """(5): varpi_1_dot = U_1 / |p'(varpi_1)|."""
+    """eq. (5): varpi_1_dot = U_1 / |p'(varpi_1)|."""
     return ctl.leader_speed / path_speed(ctl.path.jet(varpi_1))
 
 
 def leader_step(ctl: Controller, varpi_1: num.Num) -> num.Num:
-    """One RK4 step of the leader ODE (5); autonomous, so any vessel reproduces it from the clock."""
+    """One RK4 step of the leader ODE, eq. (5); autonomous, so any vessel reproduces it from the clock."""
     h = ctl.dt
     k1 = leader_rate(ctl, varpi_1)
     k2 = leader_rate(ctl, varpi_1 + 0.5 * h * k1)
@@ -154,7 +155,7 @@ def leader_at_step(ctl: Controller, step: int) -> num.Num:
 
 
 def along_cross(path: Path, varpi: Array, px: num.Num, py: num.Num) -> tuple[Array, Array]:
-    """eps = R_C^T (p - p_p(varpi)) = [s, e] (18) at each path parameter."""
+    """eps = R_C^T (p - p_p(varpi)) = [s, e], eq. (18), at each path parameter."""
     j = path.jet(varpi)
     chi = np.arctan2(j.y1, j.x1)
     c, s = np.cos(chi), np.sin(chi)
@@ -184,7 +185,7 @@ def _project_one(path: Path, px: float, py: float, s_f: float, e_f: float, near:
 
 def project_collaborator(ctl: Controller, px: num.Num, py: num.Num, near: num.Num, span: float = 60.0,
                          grid: float = 0.05) -> num.Num:
-    """varpi_c with s~(varpi_c) = 0: the collaborator abeam of the mediator (GUIDED-LAW.md 4).
+    """varpi_c with s~(varpi_c) = 0: the collaborator abeam of the mediator (docs/guided-law.md section 6).
 
     Scans [near - span, near + span] for sign changes of s~, refines each by bisection and keeps the
     root with the smallest |e~| (ties: closest to `near`). Falls back to the smallest |s~| in range.
@@ -205,7 +206,7 @@ def initial_state(ctl: Controller, eta: Vec, step: int = 0) -> ControllerState:
 
 
 def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> LawOutput:
-    """Evaluate control, guidance and synchronization at one state (GUIDED-LAW.md section 3)."""
+    """Evaluate control, guidance and synchronization at one state (docs/guided-law.md section 4)."""
     g = ctl.gains
     b_hat, varpi_c, varpi_1 = state
     x, y, psi = eta
@@ -213,7 +214,7 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     s_f, e_f = ctl.s_f, ctl.e_f
     U_1, sigma, gamma, De, Dw = ctl.leader_speed, g.sigma, g.gamma, g.delta_e, g.delta_omega
 
-    # Leader (5) and desired heading psi_d = chi(varpi_1).
+    # Leader eq. (5) and desired heading psi_d = chi(varpi_1).
     lead = path_angle(ctl.path.jet(varpi_1))
     a_1 = U_1 / lead.speed  # varpi_1_dot
     varpi_1_ddot = -U_1 * lead.speed1 / (lead.speed * lead.speed) * a_1
@@ -221,7 +222,7 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     psi_d_dot = lead.chi1 * a_1
     psi_d_ddot = lead.chi2 * a_1 * a_1 + lead.chi1 * varpi_1_ddot
 
-    # Synchronization (48), (50)-(52).
+    # Synchronization eq. (48), eq. (50), eq. (51) (k_w = sigma varpi_1_dot, inside g_sync), eq. (52).
     omega_tilde = varpi_c - varpi_1
     root_w = num.sqrt(omega_tilde * omega_tilde + Dw * Dw)
     sat = omega_tilde / root_w
@@ -229,30 +230,30 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     jet_c = ctl.path.jet(varpi_c)
     col = path_angle(jet_c)
     n_c = col.speed
-    U_dm = n_c * a_1 * g_sync  # (52)
+    U_dm = n_c * a_1 * g_sync  # eq. (52)
 
-    # Guidance (17)-(35): collaborator frame, along-/cross-track errors, mediator's desired velocity.
+    # Guidance eq. (17)-(35): collaborator frame, along-/cross-track errors, mediator's desired velocity.
     cc, sc = num.cos(col.chi), num.sin(col.chi)
     dx, dy = x - jet_c.x, y - jet_c.y
-    s_along, e_cross = cc * dx + sc * dy, -sc * dx + cc * dy  # (18)
-    s_tilde, e_tilde = s_along - s_f, e_cross - e_f  # (17)
-    chi_r = num.arctan(-e_tilde / De)  # (31)
+    s_along, e_cross = cc * dx + sc * dy, -sc * dx + cc * dy  # eq. (18)
+    s_tilde, e_tilde = s_along - s_f, e_cross - e_f  # eq. (17)
+    chi_r = num.arctan(-e_tilde / De)  # eq. (31)
     cr, sr = num.cos(chi_r), num.sin(chi_r)
-    U_c = U_dm * cr + gamma * s_tilde  # (30)
-    varpi_c_dot = U_c / n_c  # (33)
+    U_c = U_dm * cr + gamma * s_tilde  # eq. (30)
+    varpi_c_dot = U_c / n_c  # eq. (33)
     chi_c_dot = col.chi1 * varpi_c_dot
-    chi_d = col.chi + chi_r  # (34)
+    chi_d = col.chi + chi_r  # eq. (34)
     cd, sd = num.cos(chi_d), num.sin(chi_d)
     Jx, Jy = -cc * e_f - sc * s_f, -sc * e_f + cc * s_f  # R_C J eps_f, J eps_f = [-e_f, s_f]
-    aIx = U_dm * cd + chi_c_dot * Jx  # (35): U_dm [cos chi_d, sin chi_d] + R_C S_C eps_f
+    aIx = U_dm * cd + chi_c_dot * Jx  # eq. (35): U_dm [cos chi_d, sin chi_d] + R_C S_C eps_f
     aIy = U_dm * sd + chi_c_dot * Jy
     cp, sp = num.cos(psi), num.sin(psi)
-    alpha_u, alpha_v = cp * aIx + sp * aIy, -sp * aIx + cp * aIy  # (42)
+    alpha_u, alpha_v = cp * aIx + sp * aIy, -sp * aIx + cp * aIy  # eq. (42)
 
-    # Heading loop (8), (12).
+    # Heading loop eq. (8), eq. (12).
     z_psi = ssa(psi - psi_d)
     alpha_r = psi_d_dot - g.k_psi * z_psi
-    z_nu = (u - alpha_u, v - alpha_v, r - alpha_r)  # (9)
+    z_nu = (u - alpha_u, v - alpha_v, r - alpha_r)  # eq. (9)
 
     # Exact alpha_dot along (R(psi) nu, varpi_c_dot, varpi_1_dot).
     px_dot, py_dot = cp * u - sp * v, sp * u + cp * v
@@ -274,7 +275,7 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
     alpha_v_dot = -sp * aIx_dot + cp * aIy_dot - r * alpha_u
     alpha_r_dot = psi_d_ddot - g.k_psi * (r - psi_d_dot)
 
-    # Control law (13) with b_hat (the paper's b~ is a typo) and adaptation (14): b_hat_dot = +Gamma R z_nu.
+    # Control law eq. (13) with b_hat (the paper's b~ is a typo) and adaptation eq. (14): b_hat_dot = +Gamma R z_nu.
     m = ctl.model
     alpha = (alpha_u, alpha_v, alpha_r)
     Ma = mass_times(m, alpha_u_dot, alpha_v_dot, alpha_r_dot)
@@ -293,7 +294,7 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec) -> La
 
 
 def lyapunov_g(ctl: Controller, out: LawOutput, b_hat: Vec, b: Vec) -> num.Num:
-    """The full CLF (7), V_g = (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2, given the true b."""
+    """The full CLF, eq. (7), V_g = (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2, given the true b."""
     bt = (b_hat[0] - b[0], b_hat[1] - b[1], b_hat[2] - b[2])
     Gb = mat3_vec(ctl.Gamma_inv, *bt)
     return out.V_g + 0.5 * (bt[0] * Gb[0] + bt[1] * Gb[1] + bt[2] * Gb[2])
@@ -303,7 +304,7 @@ def controller_step(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec
                     ) -> tuple[Vec, LawOutput, ControllerState]:
     """One sampled step: tau to hold over [t_k, t_k + dt], telemetry, and the state at t_k + dt.
 
-    b_hat and varpi_c advance by forward Euler on the sample; varpi_1 by RK4 of (5), which needs no
+    b_hat and varpi_c advance by forward Euler on the sample; varpi_1 by RK4 of eq. (5), which needs no
     measurement, so it equals the leader rebuilt from the clock after a restart.
     """
     out = guided_law(ctl, state, eta, nu)

@@ -1,4 +1,4 @@
-"""Messages between processes (DESIGN.md): msgspec Structs encoded as JSON, one schema version.
+"""Messages between processes (docs/architecture.md): msgspec Structs encoded as JSON, one schema version.
 
 Field names are a contract read by other tools: add fields, rename none. A non-finite number is an
 error at the sender (JSON has no NaN); `encode` refuses it instead of writing a silent null.
@@ -37,7 +37,7 @@ class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Vessel -> recorder: the law's internal signals. V_g is the part of (7) a vessel can evaluate,
+    """Vessel -> recorder: the law's internal signals. V_g is the part of eq. (7) a vessel can evaluate,
     (z_psi^2 + z_nu^T M z_nu)/2; the b~ term needs the true b, which only the plant knows."""
 
     version: int
@@ -173,7 +173,7 @@ def json_schema(kind: str) -> dict:
 
 
 class Keys:
-    """Key expressions of one run (DESIGN.md)."""
+    """Key expressions of one run (docs/architecture.md)."""
 
     def __init__(self, run: str):
         self.run = run

@@ -12,7 +12,7 @@ SLOT_TOLERANCE = 0.1  # m: "in its slot"
 
 
 def leader_track(sc: Scenario, steps: int) -> np.ndarray:
-    """varpi_1 at steps 0..steps-1, by the same RK4 the vessels run (5)."""
+    """varpi_1 at steps 0..steps-1, by the same RK4 the vessels run, eq. (5)."""
     ctl = sc.controller_of(sc.ship_ids[0])
     out = np.empty(steps)
     w = float(sc.leader.varpi0)

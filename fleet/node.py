@@ -44,7 +44,7 @@ class VesselNode:
         self.cmd_pubs = {sid: publisher(session, self.keys.cmd(sid)) for sid in ships}
         self.guid_pubs = {sid: publisher(session, self.keys.guidance(sid)) for sid in ships}
         self.subscribed = [self.keys.state(sid) for sid in ships] + [self.keys.events]
-        # The law runs right in the subscriber's callback (about 20 us): no hand-off to another thread
+        # The law runs right in the subscriber's callback (it takes microseconds): no hand-off to another thread
         # on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
         self.lock = threading.Lock()
         self.ended = threading.Event()
@@ -60,7 +60,7 @@ class VesselNode:
         declares its subscriber before its token, and a session learns one peer's declarations in
         the order they were made, so from then on this vessel's first answer is routed to the
         recorder too. Without this wait a vessel could answer step 0 before it knew of the
-        recorder's subscription, and that answer went unrecorded (seen once in a fresh clone)."""
+        recorder's subscription, and that answer would go unrecorded."""
         if wait_s <= 0:  # told there is no recorder to wait for
             return
         seen = threading.Event()

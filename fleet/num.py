@@ -4,8 +4,8 @@ The guided law and the paths are written once, on components, with these: a sing
 them on plain floats (math: fast, no numpy per-call overhead), the in-process engine and sweeps on
 arrays (one row per ship). The transcendental functions of an array are math's, element by element:
 numpy's SIMD arctan differs from libm's in the last bit, and that difference, grown over a run,
-would make a fleet evaluated together differ from the same vessels evaluated one by one
-(measured: tau 1.9e-9 apart after 300 steps at 100 ships). The arithmetic between them is the same
+would make a fleet evaluated together differ from the same vessels evaluated one by one, and
+the closed loop grows such a difference from step to step. The arithmetic between them is the same
 IEEE operations in numpy and in Python, so a row of the array law is bit for bit that vessel's
 float law (tests/test_law.py checks it along whole runs).
 """

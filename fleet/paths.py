@@ -2,7 +2,7 @@
 
 A path evaluates at a parameter w that is a float (one vessel) or an array (one row per vessel)
 and returns components in NED (x north, y east). `path_angle` turns the derivatives into chi,
-chi', chi'' of (19) and |p'|, |p'|'.
+chi', chi'' of eq. (19) and |p'|, |p'|'.
 """
 
 from __future__ import annotations
@@ -175,7 +175,7 @@ class WaypointSpline:
 
 
 class PathAngle(NamedTuple):
-    """chi = atan2(y', x') (19), its w-derivatives, |p'| and d|p'|/dw."""
+    """chi = atan2(y', x'), eq. (19), its w-derivatives, |p'| and d|p'|/dw."""
 
     chi: object
     chi1: object

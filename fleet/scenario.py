@@ -98,7 +98,7 @@ class ShipSpec(_Base):
     thrust_limit: Vec3 | None = None  # |X|, |Y|, |N| bounds; none in the paper's case
 
 
-# Faults (the fault-injection issue), validated like the rest.
+# Faults, validated like the rest.
 class KillFault(_Base, tag="kill", tag_field="kind"):
     ship: int
     t: float

@@ -76,7 +76,8 @@ def _columns(v: tuple, n: int) -> list[tuple]:
 
 
 BATCH_FLEET = 20  # from this many ships, one array evaluation beats a float controller per ship
-# (measured per ship-step: floats 19 us at any size; arrays 96 us at 3 ships, 33 at 10, 13 at 30, 5.5 at 100)
+# (a float controller costs the same per ship at any size; an array evaluation has a fixed per-call cost
+# that only a large fleet amortizes; bench/bench_core.py measures where the two cross)
 
 
 class FleetBatch:

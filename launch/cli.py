@@ -1,4 +1,4 @@
-"""The `fleet` command line (DESIGN.md): run, report, replay, recover, and the single nodes."""
+"""The `fleet` command line (docs/architecture.md): run, report, replay, recover, and the single nodes."""
 
 from __future__ import annotations
 

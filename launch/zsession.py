@@ -1,6 +1,6 @@
 """Zenoh sessions for fleetsim nodes: explicit endpoints, no multicast scouting, clean shutdown.
 
-Traps handled here (ECOSYSTEM-NOTES.md): a process with a callback subscriber never exits unless its
+Traps handled here (docs/ecosystem-notes.md): a process with a callback subscriber never exits unless its
 session is closed, so SIGTERM/SIGINT become SystemExit and `node_session` closes in `finally`; the
 default congestion control drops, so every stream that must not lose data is declared BLOCK; a
 frozen member is only noticed after *its own* lease, so every node sets a short lease.
@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterator
 
 import zenoh
 
-LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
+LEASE_MS = 1000  # a frozen member's token vanishes within about one lease after it stops
 DEFAULT_PORT = 7447
 
 

@@ -2,8 +2,7 @@
 
 Fed with the fleet's messages as they arrive (`on_sample(key, payload)`), throttled to
 LIVE_RATE_HZ rows per simulated second. It decodes every sample in the launcher's process, which
-costs the fleet some speed (measured: the case study at 8.3x real time without the view, 6.9x with
-it, on 2 cores). Every layer
+costs the fleet some speed (the README gives the figure). Every layer
 is computed by the replay's own functions (`logging_tools.replay`) on the rows that arrived and sent
 with the replay's `send_layers`, in blocks at most FLUSH_S wall seconds old; the entity layout,
 colours and blueprint are the replay's. What the live data cannot give: the whole-run track (static,

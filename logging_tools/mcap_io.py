@@ -34,9 +34,8 @@ if TYPE_CHECKING:
 FOXGLOVE_POSES = "foxglove.PosesInFrame"
 FOXGLOVE_TOPIC_SUFFIX = "foxglove/ships"
 SCENARIO_ATTACHMENT = "scenario.toml"
-# zstd level 1, not the library's 3: on fleetsim's JSON chunks it is twice as fast and the file is
-# smaller, not larger (measured on 256 KiB chunks of the case study: ratio 3.67 against 3.11; of 100 ships:
-# 3.59 against 3.07, 0.55 against 1.1 us per message)
+# zstd level 1, not the library's 3: on fleetsim's small, repetitive JSON chunks the lower level is
+# faster and compresses better, not worse (bench/ measures both side by side)
 ZSTD_LEVEL = 1
 MAX_POSES = 1000  # poses per Foxglove message at most (a stream that repeats a step cannot grow one forever)
 

@@ -113,7 +113,7 @@ def _chunk(buf: memoryview, body: int, end: int) -> bytes:
 @contextmanager
 def bulk() -> Iterator[None]:
     """The cyclic garbage collector paused while millions of small acyclic objects are made: each of
-    its passes would walk all of them again (reading a 100-ship run: 2.2 s with it, 1.35 s without)."""
+    its passes would walk all of them again, a large share of the time spent reading a big run."""
     was = gc.isenabled()
     gc.disable()
     try:

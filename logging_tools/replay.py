@@ -227,7 +227,7 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
 
 
 def full_clf(sc: Scenario, V_g: np.ndarray, b_hat: np.ndarray, b_true: np.ndarray) -> np.ndarray:
-    """The whole control-loop CLF (7) at each row: V = V_g + b~^T Gamma^-1 b~ / 2, b~ = b_hat - b.
+    """The whole control-loop CLF, eq. (7), at each row: V = V_g + b~^T Gamma^-1 b~ / 2, b~ = b_hat - b.
 
     V_g = (z_psi^2 + z_nu^T M z_nu)/2 is the part a vessel evaluates and reports (fleet.law.guided_law);
     b_hat (the vessel's estimate) and b (the true disturbance) are both earth-fixed, Gamma is the
@@ -264,7 +264,7 @@ def positions_at(steps: np.ndarray, eta: np.ndarray, want: np.ndarray) -> tuple[
 
 def guidance_map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int], gd: dict[str, np.ndarray],
                         state_steps: np.ndarray, state_eta: np.ndarray) -> list[Layer]:
-    """Collaborator p_p(varpi_c), mediator p_m = p - R_C eps_f (25) and the mediator's desired
+    """Collaborator p_p(varpi_c), mediator p_m = p - R_C eps_f, eq. (25), and the mediator's desired
     velocity U_dm [cos chi_d, sin chi_d] (drawn 4x, at the ship) at the guidance rows in gd; the
     last two only where the ship's state at that step is known (state_steps sorted)."""
     name, steps, t, n = ship_name(sid), gd["step"], gd["t"], len(gd["step"])
@@ -384,7 +384,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     return sent
 
 
-BIG_RUN_MESSAGES = 1_000_000  # a run this large takes seconds to convert (the case study, 0.2 M: 0.8 s)
+BIG_RUN_MESSAGES = 1_000_000  # from this size on a conversion takes long enough to announce
 
 
 def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False) -> Path:

@@ -1,4 +1,4 @@
-"""3-DOF ship model (1)-(3): kinematics, kinetics, Cybership II parameters, RK4.
+"""3-DOF ship model eq. (1)-(3) (docs/guided-law.md section 2): kinematics, kinetics, Cybership II parameters, RK4.
 
 Pure numerics. The matrix products work on components (floats or arrays, one row per ship) and are
 written out term by term (no BLAS), so a ship's numbers do not depend on how many ships are stepped
@@ -151,7 +151,7 @@ def earth_from_body(c: num.Num, s: num.Num, x0: num.Num, x1: num.Num, x2: num.Nu
 
 
 def ship_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple) -> tuple:
-    """d/dt (x, y, psi, u, v, r) of (1)-(2) on components (floats for one ship, arrays for many):
+    """d/dt (x, y, psi, u, v, r) of eq. (1)-(2) on components (floats for one ship, arrays for many):
     eta_dot = R nu, M nu_dot = tau + R^T b - C(nu) nu - D(nu) nu."""
     _, _, psi, u, v, r = s
     cp, sp = num.cos(psi), num.sin(psi)

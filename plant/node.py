@@ -225,8 +225,8 @@ class PlantNode:
         if sid in self.lost or cmd.step <= self.lost_at.get(sid, -1):
             # A member marked lost keeps its lost-command policy until it rejoins, and once back it
             # is not answered for by its earlier life: a thawed process may still answer states it
-            # was sent before its link was dropped (seen in realtime: steps 398-400 after a 2 s freeze
-            # from step 200, applied at step 600). Both are answers too late to use.
+            # was sent before its link was dropped (in realtime a frozen process, once thawed, answers
+            # the states queued for it during the freeze). Both are answers too late to use.
             self.gate.late_answers += 1
             return
         loss = self._fault_window(CommandLossFault, sid)

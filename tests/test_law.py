@@ -139,7 +139,7 @@ def test_adaptation_sign(paper):
 def test_initial_collaborator_is_the_projection_of_the_mediator(paper):
     sc, _ = paper
     ctl, eta0, st = _paper_start(sc)
-    assert st.varpi_c == pytest.approx([-0.5903, -3.0465, -2.5498], abs=1e-4)  # GUIDED-LAW.md section 4
+    assert st.varpi_c == pytest.approx([-0.5903, -3.0465, -2.5498], abs=1e-4)  # docs/guided-law.md section 6
     out = guided_law(ctl, st, split(eta0), split(np.zeros((3, 3))))
     assert np.abs(out.s_tilde).max() < 1e-9
     assert np.abs(out.z_psi - np.array([-0.485, 0.0, 0.515])).max() < 2e-3

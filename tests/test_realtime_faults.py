@@ -1,4 +1,4 @@
-"""Faults in realtime mode: they land at simulation time (issue 5), the plant notices, the members
+"""Faults in realtime mode: they land at simulation time, the plant notices, the members
 come back, and the run still ends with a valid MCAP. Real processes, signals, Zenoh links."""
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def first_after_gap(steps: np.ndarray) -> tuple[int, int]:
 
 def assert_rebuilt_on_rejoin(sc, s, step: int) -> None:
     """A vessel (re)starting at `step`: leader from the plant's clock, collaborator by projection
-    (s~ = 0), disturbance estimate from zero (issue 5, 'Rejoining')."""
+    (s~ = 0), disturbance estimate from zero."""
     g = s.guidance
     i = int(np.nonzero(g["step"] == step)[0][0])
     assert g["varpi_1"][i] == pytest.approx(leader_track(sc, step + 1)[step], abs=1e-9)
@@ -134,7 +134,7 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     assert killed.detail["wall"] - wall[0] == pytest.approx(2.0, abs=APPLY_S)
 
     # Ship 3 stops answering within a step or two of the kill, is reported lost within 100 ms
-    # (issue 5's bound; measured 5 ms, the same step), and answers again only after the restart.
+    # (measured 5 ms, the same step), and answers again only after the restart.
     s3 = data.ships[3]
     last, back = first_after_gap(s3.cmd_step)
     assert 199 <= last <= kill_step + 2

@@ -267,10 +267,17 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
     assert data.recovered is False and data.scenario.timing.duration == 20.0
 
 
-def test_spawn_without_a_display_writes_the_file_instead(short_run):
+@pytest.mark.timeout(180)
+def test_spawn_without_a_display_writes_the_file_instead(short_run, tmp_path):
+    """In a directory of its own, so the .rrd checked is the one --spawn wrote, not the fixture's."""
+    import shutil
+
+    mcap = tmp_path / "run.mcap"
+    shutil.copyfile(short_run / "run.mcap", mcap)
+    assert not (tmp_path / "run.rrd").exists()
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    p = subprocess.run([sys.executable, "-m", "launch.cli", "replay", str(short_run / "run.mcap"), "--spawn"],
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "replay", str(mcap), "--spawn"],
                        cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
     assert p.returncode == 0, p.stderr
-    assert "no display here" in p.stderr
-    assert "/map/ship1/hull" in entity_paths(short_run / "run.rrd")
+    assert "no display here" in p.stderr and str(tmp_path / "run.rrd") in p.stderr
+    assert "/map/ship1/hull" in entity_paths(tmp_path / "run.rrd")
