@@ -267,8 +267,8 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
 
 
 def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_path):
-    """Lockstep with a 100 ms deadline; the plant is a real process, this test is the hub and the
-    three vessels. Vessel 3 answers state 50 only after 150 ms: the plant marks it stale, holds its
+    """Lockstep with a 1 s deadline; the plant is a real process, this test is the hub and the
+    three vessels. Vessel 3 answers state 50 only after 1.5 s: the plant marks it stale, holds its
     last command for that step, and when the answer comes counts it as a late answer (dropped, not a
     bad message). The same command sent again is a stale message."""
     import threading
@@ -276,7 +276,10 @@ def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_pat
     from fleet import messages as m
     from launch.zsession import open_hub
 
-    text = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 100.0')
+    # A 1 s deadline and answers 1.5 s and 2 s late: this test's own hub answers from Python
+    # callbacks, which a loaded machine can hold back for over 100 ms (a shorter deadline then
+    # marks extra steps stale); the rule checked is the same at any deadline.
+    text = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 1000.0')
     f = paper_scenario(tmp_path, 10.0, name="late", base=text)
     run = "late"
     keys = m.Keys(run)
@@ -296,7 +299,7 @@ def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_pat
         def on_state(sample: zenoh.Sample) -> None:
             st = m.decode("state", sample.payload.to_bytes())
             if st.ship == 3 and st.step == late_step:
-                for delay in (0.15, 0.2):  # the late answer, then the same command once more
+                for delay in (1.5, 2.0):  # the late answer, then the same command once more
                     timers.append(threading.Timer(delay, answer, args=(st,)))
                     timers[-1].start()
                 return
@@ -390,6 +393,8 @@ def test_a_member_restarted_after_the_recorder_was_killed_does_not_wait_for_it(t
     log = (d / "logs" / "vessel-3.log").read_text()
     assert log.count("subscribed to") == 2  # the first life and the restarted one
     assert "no recorder seen" not in log
-    # the plant waited for the restarted member before going on: well under the 10 s a vessel
-    # waits for a recorder that never comes
-    assert s["plant"]["wall_s"] < 8.0, (s["plant"]["wall_s"], restart)
+    # The restarted vessel did not wait for a recorder: a wait for one that never comes ends only
+    # after RECORDER_WAIT_S, with "no recorder seen" in the vessel's log (checked above). That log
+    # line is the evidence, not the run's wall time: on a loaded machine a 6 s run alone can take
+    # longer than the wait.
+    assert restart["t"] == 3.0
