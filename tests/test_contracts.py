@@ -38,6 +38,8 @@ from fleet.scenario import (
 )
 from launch.zsession import BLOCK
 
+pytestmark = pytest.mark.timeout(120)  # no child processes: seconds, even under load
+
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
 
 

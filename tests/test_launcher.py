@@ -151,6 +151,7 @@ def test_a_second_ctrl_c_while_the_live_view_closes_still_stops_everything(tmp_p
         assert make_reader(fh).get_summary().statistics.message_count > 100
 
 
+@pytest.mark.timeout(90)  # the node is given 30 s, its sibling 3 s
 @pytest.mark.parametrize("role, extra, sig", [("vessel", ["--ship", "1"], "SIGKILL"),
                                               ("record", ["--out", "r.mcap"], "SIGTERM")])
 def test_a_node_whose_launcher_is_gone_leaves_at_once(tmp_path, role, extra, sig):

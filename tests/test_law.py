@@ -8,6 +8,8 @@ from oracle import closed_loop_derivative, law_at, oracle_run
 from fleet.law import Controller, ControllerState, guided_law, initial_state, split, stack
 from plant.model import damping_times, mass_times
 
+pytestmark = pytest.mark.timeout(120)  # pure numerics; the slowest (60 s of the closed loop) says its own
+
 
 def _random_setup(paper, n=40, seed=0):
     sc, _ = paper
@@ -130,9 +132,11 @@ def test_adaptation_sign(paper):
     assert np.all(np.diff(V_right, axis=0) <= 1e-12)
     assert np.any(np.diff(V_wrong, axis=0) > 1e-3)
     err_wrong = np.abs(Z_wrong[-1, :, 6:9] - b).max()
-    assert err_wrong > 2 * np.abs(b).max()  # runs away from b (measured 3.3 N after 15 s, from 1 N)
-    assert err_wrong > 2 * np.abs(Z_right[-1, :, 6:9] - b).max()  # measured 3.3 N against 1.0 N
-    assert np.all(V_wrong[-1] > 5 * V_right[-1])  # measured 6x to 48x
+    # Regression pins of the measured runs (after 15 s the wrong sign's estimate is 3.3 N off a 1 N
+    # force, the right one's 1.0 N; V_g ends 6x to 48x higher); the physics is the V_g growth above.
+    assert err_wrong > 2 * np.abs(b).max()  # runs away from b
+    assert err_wrong > 2 * np.abs(Z_right[-1, :, 6:9] - b).max()
+    assert np.all(V_wrong[-1] > 5 * V_right[-1])
     assert V_wrong[-1, 1] > V_wrong[0, 1]  # ship 2 starts near its slot: V_g grows above its start
 
 
@@ -170,6 +174,7 @@ def test_float_path_and_array_path_are_the_same_law(paper):
         assert np.array_equal(stack(o2.tau)[0].view(np.int64), stack(whole.tau)[i].view(np.int64))
 
 
+@pytest.mark.timeout(300)
 def test_oracle_V_g_never_increases_and_sampled_engine_stays_close(paper):
     """The continuous closed loop (theory) against the sampled simulator, 60 s of the case study."""
     from launch.inprocess import run_inprocess
@@ -181,8 +186,10 @@ def test_oracle_V_g_never_increases_and_sampled_engine_stays_close(paper):
     assert np.diff(V, axis=0).max() <= 0.0  # measured: max increment -4e-6 (strictly decreasing)
     res = run_inprocess(sc, "oracle", lambda *a: None, steps=steps, progress=False)
     dev = np.hypot(*(res.eta[:, :, :2] - Z[:, :, :2]).transpose(2, 0, 1))
-    # Zero-order hold of tau and Euler steps of b_hat, varpi_c: measured max 9.4 mm (during the
-    # 60 N transient of ship 3), 1.2 mm at 60 s.
+    # Regression pins: zero-order hold of tau and Euler steps of b_hat, varpi_c put the sampled run
+    # at most 9.4 mm off the continuous one (measured, during the 60 N transient of ship 3) and
+    # 1.2 mm at 60 s. The physics beside them: V_g (7) of the theory's loop never increases (above),
+    # and (15) holds along it step by step (test_V_g_along_an_integrated_trajectory_falls_as_15_says).
     assert dev.max() < 0.01
     assert dev[-1].max() < 0.002
 
@@ -245,3 +252,38 @@ def test_leader_moves_at_U_1_along_every_path_kind(paper, name):
     track = leader_at_step(one, steps)
     want = leader_by_arc_length(path, U_1, 1.5, np.array([steps * ctl.dt]))[0]
     assert track == pytest.approx(want, abs=1e-8)
+
+
+def test_controller_step_advances_its_states_by_euler_and_the_leader_by_rk4(paper):
+    """The sampled scheme: b_hat and varpi_c by one forward-Euler step of eq. (14) and eq. (33),
+    varpi_1 by one RK4 step of eq. (5); tau is the law's at the sample."""
+    from fleet.law import controller_step, leader_step
+
+    ctl, st, eta, nu, _ = _random_setup(paper, n=5, seed=9)
+    out = guided_law(ctl, st, split(eta), split(nu))
+    tau, out2, nxt = controller_step(ctl, st, split(eta), split(nu))
+    dt = ctl.dt
+    assert np.array_equal(stack(tau), stack(out.tau)) and np.array_equal(stack(out2.tau), stack(out.tau))
+    assert np.allclose(stack(nxt.b_hat), stack(st.b_hat) + dt * stack(out.b_hat_dot), rtol=0, atol=1e-15)
+    assert np.allclose(nxt.varpi_c, st.varpi_c + dt * out.varpi_c_dot, rtol=0, atol=1e-13)
+    assert np.array_equal(nxt.varpi_1, leader_step(ctl, st.varpi_1))
+
+
+def test_full_clf_with_a_non_identity_gamma(paper):
+    """lyapunov_g (7) against the quadratic form written out, with a Gamma that is not I."""
+    from fleet.law import Gains, lyapunov_g
+
+    ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=5)
+    g = ctl.gains
+    Gamma = np.array([[2.0, 0.3, 0.0], [0.3, 1.5, 0.2], [0.0, 0.2, 0.7]])
+    gains = Gains(g.k_psi, g.K_nu, Gamma, g.gamma, g.delta_e, g.delta_omega, g.sigma)
+    ctl = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt)
+    b = (0.4, -1.1, 0.25)
+    out = guided_law(ctl, st, split(eta), split(nu))
+    z_nu = stack(out.z_nu)
+    bt = stack(st.b_hat) - np.array(b)
+    want = 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)
+                  + np.einsum("ni,ij,nj->n", bt, np.linalg.inv(Gamma), bt))
+    assert np.allclose(lyapunov_g(ctl, out, st.b_hat, b), want, rtol=1e-12, atol=0)
+    assert np.allclose(out.V_g, 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)),
+                       rtol=1e-12, atol=0)

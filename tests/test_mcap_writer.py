@@ -10,6 +10,8 @@ from mcap.writer import CompressionType, Writer
 
 from logging_tools.mcap_writer import ChunkedWriter
 
+pytestmark = pytest.mark.timeout(60)  # no processes: seconds, even under load
+
 
 def _calls(w, rnd: random.Random, messages: int) -> None:
     """The same sequence of calls for both writers: attachments and metadata between chunks and inside

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from fleet.paths import Circle, PathJet, Sinusoid, StraightLine, WaypointSpline, path_angle
+from fleet.paths import Circle, PathJet, Sinusoid, StraightLine, WaypointSpline, path_angle, path_speed
+
+pytestmark = pytest.mark.timeout(60)  # no processes: seconds, even under load
 
 PATHS = {
     "line": StraightLine((1.0, -2.0), 0.7),
@@ -65,3 +67,59 @@ def test_spline_passes_through_waypoints_and_is_c2():
     # beyond the ends: straight continuation along the end tangent, still regular
     far = s.jet(np.array([-5.0, s.length + 5.0]))
     assert isinstance(far, PathJet) and np.all(np.hypot(far.x1, far.y1) > 0.5)
+
+
+def test_line_and_circle_geometry():
+    """Where the paths are, not only that their derivatives agree: a line through its origin along
+    its heading, a circle of its radius about its centre, both by arc length (|p'| = 1)."""
+    w = np.linspace(-30, 30, 25)
+    line = PATHS["line"]
+    j = line.jet(w)
+    assert np.allclose(j.x, 1.0 + np.cos(0.7) * w, atol=1e-12) and np.allclose(j.y, -2.0 + np.sin(0.7) * w, atol=1e-12)
+    assert np.allclose(path_angle(j).chi, 0.7, atol=1e-12) and np.allclose(path_speed(j), 1.0, atol=1e-12)
+    for name, d in (("circle", 1.0), ("circle-ccw", -1.0)):
+        c = PATHS[name]
+        j = c.jet(w)
+        assert np.allclose(np.hypot(j.x - c.center[0], j.y - c.center[1]), c.radius, atol=1e-12)
+        j0 = c.jet(0.0)
+        assert np.allclose((j0.x, j0.y), (c.center[0] + c.radius * np.cos(c.start),
+                                          c.center[1] + c.radius * np.sin(c.start)), atol=1e-12)
+        a = path_angle(j)
+        assert np.allclose(a.speed, 1.0, atol=1e-12)
+        assert np.allclose(a.chi1, d / c.radius, atol=1e-12)  # clockwise (north to east): chi grows
+
+
+def test_spline_is_natural_and_continues_straight_with_c1_ends():
+    wp = np.array([[0, 0], [10, 5], [20, 0], [25, -10], [40, -12]])  # integers: taken as floats
+    s = WaypointSpline(wp)
+    ends = s.jet(np.array([0.0, s.length]))
+    assert np.allclose(ends.x2, 0.0, atol=1e-12) and np.allclose(ends.y2, 0.0, atol=1e-12)  # natural: p'' = 0
+    eps = 1e-9
+    for k in (0.0, s.length):  # C1 across the ends into the straight continuations
+        a, b = s.jet(np.array([k - eps])), s.jet(np.array([k + eps]))
+        for i in range(4):
+            assert np.allclose(a[i], b[i], atol=1e-6), (k, i)
+    for w in (-7.5, -0.5, 0.0, 3.3, float(s.knots[2]), s.length, s.length + 4.0):  # floats and arrays agree
+        one, arr = s.jet(w), s.jet(np.array([w]))
+        assert np.allclose(one, [c[0] for c in arr], rtol=1e-13, atol=1e-13), w
+    # the knots are the cumulative chord lengths
+    assert np.allclose(s.knots, np.concatenate([[0], np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]), atol=1e-12)
+
+
+def test_spline_of_three_close_waypoints_and_the_rules():
+    s = WaypointSpline(np.array([[0.0, 0.0], [0.3, 0.4], [0.6, 0.2]]))  # the fewest, under 1 m apart
+    assert np.allclose(s.jet(s.knots).p, [[0, 0], [0.3, 0.4], [0.6, 0.2]], atol=1e-12)
+    assert np.allclose(s.jet(s.knots[1] - 1e-9).x1, s.jet(s.knots[1] + 1e-9).x1, atol=1e-6)
+    with pytest.raises(ValueError, match="at least 3 waypoints"):
+        WaypointSpline(np.array([[0.0, 0.0], [1.0, 1.0]]))
+    with pytest.raises(ValueError, match="at least 3 waypoints"):
+        WaypointSpline(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="coincide"):
+        WaypointSpline(np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0], [2.0, 0.0]]))
+
+
+def test_path_speed_is_the_norm_of_p_prime():
+    for name, path in PATHS.items():
+        j = path.jet(_w(name))
+        assert np.allclose(path_speed(j), np.hypot(j.x1, j.y1), rtol=1e-15, atol=0), name
+        assert np.array_equal(path_speed(j), path_angle(j).speed), name

@@ -98,6 +98,7 @@ seed = 7
 """
 
 
+@pytest.mark.timeout(240)  # a 10 s realtime run (the launcher is given 120 s)
 def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path):
     f = paper_scenario(tmp_path, 10.0, name="rtkill", faults=KILL_RESTART_LOSS)
     fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
@@ -178,6 +179,7 @@ duration = 4.0
 """
 
 
+@pytest.mark.timeout(240)  # a 10 s realtime run (the launcher is given 120 s)
 def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     """At --speed 2 a fault's simulation time is half as much wall time: the freeze and the thaw,
     4 s of simulation apart, come 2 s of wall time apart. The frozen member is marked stale every
@@ -321,6 +323,7 @@ def as_x(st: m.ShipState) -> np.ndarray:
     return np.array([*st.eta, *st.nu])
 
 
+@pytest.mark.timeout(120)  # a 3 s realtime plant (given 60 s)
 @pytest.mark.parametrize("policy", ["zero", "hold"])
 def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that_step(tmp_path, policy):
     """The plant node as a real process in realtime (half speed: 20 ms per step); this test is the
@@ -366,6 +369,7 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
         assert np.array_equal(as_x(states[1][k + 1]), rk4_next(core, states[1][k], (0.0, 0.0, 0.0)))
 
 
+@pytest.mark.timeout(120)  # a 3 s realtime plant (given 60 s)
 def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_path):
     """A frozen process, thawed, may still answer states it was sent before its link was dropped
     (seen on CI: answers to steps 398-400 after a freeze from step 200, lost at 400, back at 600).
