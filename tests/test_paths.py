@@ -73,7 +73,7 @@ def test_line_and_circle_geometry():
     """Where the paths are, not only that their derivatives agree: a line through its origin along
     its heading, a circle of its radius about its centre, both by arc length (|p'| = 1)."""
     w = np.linspace(-30, 30, 25)
-    line = PATHS["line"]
+    line = StraightLine((1.0, -2.0), 0.7)  # built here, not at import, so a mutation of it is seen
     j = line.jet(w)
     assert np.allclose(j.x, 1.0 + np.cos(0.7) * w, atol=1e-12) and np.allclose(j.y, -2.0 + np.sin(0.7) * w, atol=1e-12)
     assert np.allclose(path_angle(j).chi, 0.7, atol=1e-12) and np.allclose(path_speed(j), 1.0, atol=1e-12)
@@ -87,6 +87,12 @@ def test_line_and_circle_geometry():
         a = path_angle(j)
         assert np.allclose(a.speed, 1.0, atol=1e-12)
         assert np.allclose(a.chi1, d / c.radius, atol=1e-12)  # clockwise (north to east): chi grows
+    # Headings at multiples of 90 degrees give exact zeros, not round-off, and no others do.
+    east, north = StraightLine((0.0, 0.0), np.pi / 2).jet(2.0), StraightLine((0.0, 0.0), 0.0).jet(2.0)
+    assert (east.x, east.y, east.x1, east.y1) == (0.0, 2.0, 0.0, 1.0)
+    assert (north.x, north.y, north.x1, north.y1) == (2.0, 0.0, 1.0, 0.0)
+    tilted = StraightLine((0.0, 0.0), 1e-14).jet(1.0)
+    assert tilted.y1 == np.sin(1e-14) and tilted.x1 == 1.0  # only round-off below 1e-15 is snapped
 
 
 def test_spline_is_natural_and_continues_straight_with_c1_ends():
