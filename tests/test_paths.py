@@ -77,8 +77,7 @@ def test_line_and_circle_geometry():
     j = line.jet(w)
     assert np.allclose(j.x, 1.0 + np.cos(0.7) * w, atol=1e-12) and np.allclose(j.y, -2.0 + np.sin(0.7) * w, atol=1e-12)
     assert np.allclose(path_angle(j).chi, 0.7, atol=1e-12) and np.allclose(path_speed(j), 1.0, atol=1e-12)
-    for name, d in (("circle", 1.0), ("circle-ccw", -1.0)):
-        c = PATHS[name]
+    for c, d in ((Circle((3.0, -4.0), 20.0, 0.4, True), 1.0), (Circle((-1.0, 2.5), 15.0, 2.0, False), -1.0)):
         j = c.jet(w)
         assert np.allclose(np.hypot(j.x - c.center[0], j.y - c.center[1]), c.radius, atol=1e-12)
         j0 = c.jet(0.0)
@@ -116,11 +115,14 @@ def test_spline_of_three_close_waypoints_and_the_rules():
     s = WaypointSpline(np.array([[0.0, 0.0], [0.3, 0.4], [0.6, 0.2]]))  # the fewest, under 1 m apart
     assert np.allclose(s.jet(s.knots).p, [[0, 0], [0.3, 0.4], [0.6, 0.2]], atol=1e-12)
     assert np.allclose(s.jet(s.knots[1] - 1e-9).x1, s.jet(s.knots[1] + 1e-9).x1, atol=1e-6)
-    with pytest.raises(ValueError, match="at least 3 waypoints"):
+    for w in (s.length + 0.05, s.length, -0.05):  # beyond a short path's end too
+        assert np.allclose(s.jet(w), [c[0] for c in s.jet(np.array([w]))], rtol=1e-13, atol=1e-13), w
+    few = r"^a waypoint spline needs at least 3 waypoints \[x, y\]$"
+    with pytest.raises(ValueError, match=few):
         WaypointSpline(np.array([[0.0, 0.0], [1.0, 1.0]]))
-    with pytest.raises(ValueError, match="at least 3 waypoints"):
+    with pytest.raises(ValueError, match=few):
         WaypointSpline(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 0.0, 0.0]]))
-    with pytest.raises(ValueError, match="coincide"):
+    with pytest.raises(ValueError, match="^two consecutive waypoints coincide$"):
         WaypointSpline(np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0], [2.0, 0.0]]))
 
 
