@@ -287,3 +287,11 @@ def test_full_clf_with_a_non_identity_gamma(paper):
     assert np.allclose(lyapunov_g(ctl, out, st.b_hat, b), want, rtol=1e-12, atol=0)
     assert np.allclose(out.V_g, 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)),
                        rtol=1e-12, atol=0)
+
+
+def test_split_and_stack_are_inverse_and_stack_takes_one_vessels_floats():
+    from fleet.law import stack as stk
+
+    a = np.arange(12.0).reshape(4, 3)
+    assert np.array_equal(stk(split(a)), a)
+    assert np.array_equal(stk((1.0, 2.0, 3.0)), [1.0, 2.0, 3.0])

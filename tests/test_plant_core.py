@@ -113,3 +113,24 @@ def test_plant_side_faults_land_on_their_step_and_act(thrust_sc):
     assert np.all(np.isinf(core.limit[:2]))
     # saturated: ship 3's surge thrust of 5 N was clipped to 0.5 N from step 3 on
     assert math.isclose(np.clip(core.tau, -core.limit, core.limit)[2, 0], 0.5)
+
+
+def test_fault_step_at_half_way_points_is_pinned():
+    """Regression pins of the rule at exact half-way points, where binary rounding decides (the
+    docstring's window k dt - dt/2 <= t < k dt + dt/2, evaluated in floats)."""
+    assert fault_step(0.015, 0.01) == 2
+    assert fault_step(0.145, 0.01) == 14
+    assert fault_step(0.005, 0.01) == 1 and fault_step(0.025, 0.01) == 3
+
+
+def test_a_thrust_limit_in_the_scenario_saturates_from_the_start(thrust_sc):
+    sc = thrust_sc
+    ships = [msgspec.structs.replace(s, thrust_limit=(0.5, 0.2, 0.1)) if s.id == 2 else s for s in sc.ships]
+    sc = msgspec.structs.replace(sc, ships=ships)
+    core = PlantCore(sc)
+    assert core.limited and np.array_equal(core.limit[1], [0.5, 0.2, 0.1]) and np.all(np.isinf(core.limit[[0, 2]]))
+    core.tau[:] = (3.0, -3.0, 1.0)
+    x0 = core.x.copy()
+    core.advance()
+    want_tau = np.array([[3.0, -3.0, 1.0], [0.5, -0.2, 0.1], [3.0, -3.0, 1.0]])
+    assert np.array_equal(core.x, rk4_step(CYBERSHIP_II, x0, want_tau, sc.b(), sc.timing.dt))
