@@ -1,5 +1,5 @@
-"""The distributed fleet (the distributed-fleet issue), measured side by side in one run. Open hubs
-(`--no-auth`) as these figures were first taken; bench/bench_auth.py measures what authentication costs.
+"""The distributed fleet, measured side by side in one run. Open hubs (`--no-auth`);
+bench/bench_auth.py measures what authentication costs.
 
     .venv/bin/python bench/bench_distributed.py [--quick]
 """

@@ -1,4 +1,5 @@
-"""3-DOF ship model, eqs. (1)-(3): kinematics, kinetics, the Cybership II parameters.
+"""3-DOF ship model, eqs. (1)-(3) (docs/guided-law.md section 2): kinematics, kinetics, the Cybership II
+parameters.
 
 Pure numerics, shared by the plant (which integrates it) and the law (which cancels it). The matrix
 products work on components (floats or arrays, one row per ship) and are written out term by term
@@ -153,7 +154,7 @@ def earth_from_body(c: num.Num, s: num.Num, x0: num.Num, x1: num.Num, x2: num.Nu
 
 
 def ship_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple) -> tuple:
-    """d/dt (x, y, psi, u, v, r) of (1)-(2) on components (floats for one ship, arrays for many):
+    """d/dt (x, y, psi, u, v, r) of eq. (1)-(2) on components (floats for one ship, arrays for many):
     eta_dot = R nu, M nu_dot = tau + R^T b - C(nu) nu - D(nu) nu."""
     _, _, psi, u, v, r = s
     cp, sp = num.cos(psi), num.sin(psi)

@@ -1,6 +1,6 @@
 """Zenoh sessions for fleetsim nodes: explicit endpoints, no multicast scouting, clean shutdown.
 
-Traps handled here (ECOSYSTEM-NOTES.md): a process with a callback subscriber never exits unless its
+Traps handled here (docs/ecosystem-notes.md): a process with a callback subscriber never exits unless its
 session is closed, so SIGTERM/SIGINT become SystemExit and `node_session` closes in `finally`; the
 default congestion control drops, so every stream that must not lose data is declared BLOCK; a
 frozen member is only noticed after *its own* lease, so every node sets a short lease.
@@ -23,7 +23,7 @@ import zenoh
 
 from launch.security import CREDENTIALS_ENV, Credentials, RunAuth, configure_hub, configure_node, load_credentials
 
-LEASE_MS = 1000  # a frozen member's token vanishes about 0.8 s after it stops
+LEASE_MS = 1000  # a frozen member's token vanishes within about one lease after it stops
 
 
 def add_node_arguments(ap: argparse.ArgumentParser) -> None:

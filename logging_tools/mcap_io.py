@@ -38,9 +38,8 @@ if TYPE_CHECKING:
     from fleet.scenario import Scenario
 
 SCENARIO_ATTACHMENT = "scenario.toml"
-# zstd level 1, not the library's 3: on fleetsim's JSON chunks it is twice as fast and the file is
-# smaller, not larger (measured on 256 KiB chunks of the case study: ratio 3.67 against 3.11; of 100 ships:
-# 3.59 against 3.07, 0.55 against 1.1 us per message)
+# zstd level 1, not the library's 3: on fleetsim's small, repetitive JSON chunks the lower level is
+# faster and compresses better, not worse (bench/ measures both side by side)
 ZSTD_LEVEL = 1
 # A message's log time is LOG_TIME_EPOCH_NS plus the run's simulation time when it was written. The epoch
 # is 0 and not the run's start: a lockstep run then has the same log times every time it is run, and

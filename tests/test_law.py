@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
-from oracle import law_at, oracle_run, ship_derivative
+from oracle import closed_loop_derivative, law_at, oracle_run
 
 from fleet.law import Controller, ControllerState, guided_law, initial_state, split, stack
 from fleet.model import damping_times, mass_times
+
+pytestmark = pytest.mark.timeout(120)  # pure numerics; the slowest (60 s of the closed loop) says its own
 
 
 def _random_setup(paper, n=40, seed=0):
@@ -42,22 +44,65 @@ def test_alpha_dot_is_the_derivative_along_the_trajectory(paper):
     assert np.allclose(fd, stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
 
 
-def test_V_g_dot_equals_15_at_random_states(paper):
-    ctl, st, eta, nu, rng = _random_setup(paper, seed=1)
-    b = rng.normal(size=(len(eta), 3))
-    out = guided_law(ctl, st, split(eta), split(nu))
-    nu_dot = ship_derivative(ctl.model, np.concatenate([eta, nu], axis=1), stack(out.tau), b)[:, 3:]
+def _eq15(ctl, out, nu):
+    """The right-hand side of (15): -k_psi z_psi^2 - z_nu^T (D(nu) + K_nu) z_nu."""
     z_psi, z_nu = out.z_psi, stack(out.z_nu)
-    bt = stack(st.b_hat) - b
-    dz = nu_dot - stack(out.alpha_dot)
-    psi_d_dot = out.alpha[2] + ctl.gains.k_psi * z_psi  # alpha_r = psi_d_dot - k_psi z_psi
-    V_dot = (z_psi * (nu[:, 2] - psi_d_dot) + np.sum(z_nu * stack(mass_times(ctl.model, *split(dz))), axis=1)
-             + np.sum(bt * np.linalg.solve(np.array(ctl.gains.Gamma), stack(out.b_hat_dot).T).T, axis=1))
     K = np.array(ctl.gains.K_nu)
     Dz = stack(damping_times(ctl.model, *split(nu), *split(z_nu)))
-    eq15 = -ctl.gains.k_psi * z_psi**2 - np.sum(z_nu * (Dz + z_nu @ K.T), axis=1)
-    assert np.allclose(V_dot, eq15, rtol=1e-9, atol=1e-9)
+    return -ctl.gains.k_psi * z_psi**2 - np.sum(z_nu * (Dz + z_nu @ K.T), axis=1)
+
+
+def _V_full(ctl, z, b):
+    """The CLF (7) at closed-loop states z (rows [eta, nu, b_hat, varpi_c, varpi_1]), written out
+    here: (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2 with the law's errors z_psi, z_nu."""
+    out = law_at(ctl, z)
+    z_nu = stack(out.z_nu)
+    bt = z[:, 6:9] - b
+    M, Gamma = ctl.model.M, np.array(ctl.gains.Gamma)
+    return 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, M, z_nu)
+                  + np.einsum("ni,ij,nj->n", bt, np.linalg.inv(Gamma), bt))
+
+
+def test_V_g_dot_equals_15_at_random_states(paper):
+    """(15) against the derivative of the CLF (7) taken numerically along the closed-loop flow:
+    the plant's (1)-(2) driven by the law's tau, b_hat by (14), varpi_c by (33), varpi_1 by (5).
+    Nothing of the law's own alpha_dot enters but through tau, so a wrong alpha_dot fails here."""
+    ctl, st, eta, nu, rng = _random_setup(paper, seed=1)
+    b = rng.normal(size=(len(eta), 3))
+    z = np.concatenate([eta, nu, stack(st.b_hat), st.varpi_c[:, None], st.varpi_1[:, None]], axis=1)
+    f = closed_loop_derivative(ctl, z, b)
+    def V_dot_along(flow, h=1e-6):  # central difference, Richardson-extrapolated: O(h^4)
+        d = [(_V_full(ctl, z + k * flow, b) - _V_full(ctl, z - k * flow, b)) / (2 * k) for k in (h, h / 2)]
+        return (4 * d[1] - d[0]) / 3
+
+    V_dot = V_dot_along(f)
+    eq15 = _eq15(ctl, law_at(ctl, z), nu)
+    assert np.allclose(V_dot, eq15, rtol=1e-6, atol=1e-6), np.abs(V_dot / eq15 - 1).max()
     assert np.all(eq15 <= 0)  # sym(D + K_nu) > 0 along these states
+    # The check has teeth: with alpha_dot taken as zero in (13) the flow's V_dot is not (15).
+    out = law_at(ctl, z)
+    Ma = stack(mass_times(ctl.model, *out.alpha_dot))
+    f0 = f.copy()
+    f0[:, 3:6] -= np.linalg.solve(ctl.model.M, Ma.T).T  # tau without its M alpha_dot term
+    assert np.all(np.abs(V_dot_along(f0) / eq15 - 1) > 1e-3)
+
+
+def test_V_g_along_an_integrated_trajectory_falls_as_15_says(paper):
+    """Increments of V_g (7) along the theory's closed loop (RK4 at dt) against (15) integrated over
+    the same two steps by Simpson's rule: the CLF decreases by what the derivation says, not just
+    monotonically."""
+    sc, _ = paper
+    ctl, eta0, st = _paper_start(sc)
+    b = sc.b()
+    Z, V = oracle_run(ctl, eta0, st.varpi_c, b, 400)
+    dt = ctl.dt
+    eq15 = np.array([_eq15(ctl, law_at(ctl, z), z[:, 3:6]) for z in Z])
+    dV = V[2:] - V[:-2]
+    simpson = dt / 3 * (eq15[:-2] + 4 * eq15[1:-1] + eq15[2:])
+    err = np.abs(dV - simpson)
+    # RK4 against Simpson, both O(dt^4): relative differences of a few 1e-6 here; a wrong tau is O(1).
+    assert np.all(err <= 1e-4 * np.abs(dV) + 1e-12), (err / np.abs(dV)).max(axis=0)
+    assert np.all(eq15 <= 0)
 
 
 def test_control_loop_started_on_its_manifold_stays_there(paper):
@@ -87,16 +132,18 @@ def test_adaptation_sign(paper):
     assert np.all(np.diff(V_right, axis=0) <= 1e-12)
     assert np.any(np.diff(V_wrong, axis=0) > 1e-3)
     err_wrong = np.abs(Z_wrong[-1, :, 6:9] - b).max()
-    assert err_wrong > 2 * np.abs(b).max()  # runs away from b (measured 3.3 N after 15 s, from 1 N)
-    assert err_wrong > 2 * np.abs(Z_right[-1, :, 6:9] - b).max()  # measured 3.3 N against 1.0 N
-    assert np.all(V_wrong[-1] > 5 * V_right[-1])  # measured 6x to 48x
+    # Regression pins of the measured runs (after 15 s the wrong sign's estimate is 3.3 N off a 1 N
+    # force, the right one's 1.0 N; V_g ends 6x to 48x higher); the physics is the V_g growth above.
+    assert err_wrong > 2 * np.abs(b).max()  # runs away from b
+    assert err_wrong > 2 * np.abs(Z_right[-1, :, 6:9] - b).max()
+    assert np.all(V_wrong[-1] > 5 * V_right[-1])
     assert V_wrong[-1, 1] > V_wrong[0, 1]  # ship 2 starts near its slot: V_g grows above its start
 
 
 def test_initial_collaborator_is_the_projection_of_the_mediator(paper):
     sc, _ = paper
     ctl, eta0, st = _paper_start(sc)
-    assert st.varpi_c == pytest.approx([-0.5903, -3.0465, -2.5498], abs=1e-4)  # GUIDED-LAW.md section 4
+    assert st.varpi_c == pytest.approx([-0.5903, -3.0465, -2.5498], abs=1e-4)  # docs/guided-law.md section 6
     out = guided_law(ctl, st, split(eta0), split(np.zeros((3, 3))))
     assert np.abs(out.s_tilde).max() < 1e-9
     assert np.abs(out.z_psi - np.array([-0.485, 0.0, 0.515])).max() < 2e-3
@@ -127,6 +174,7 @@ def test_float_path_and_array_path_are_the_same_law(paper):
         assert np.array_equal(stack(o2.tau)[0].view(np.int64), stack(whole.tau)[i].view(np.int64))
 
 
+@pytest.mark.timeout(300)
 def test_oracle_V_g_never_increases_and_sampled_engine_stays_close(paper):
     """The continuous closed loop (theory) against the sampled simulator, 60 s of the case study."""
     from launch.inprocess import run_inprocess
@@ -138,8 +186,10 @@ def test_oracle_V_g_never_increases_and_sampled_engine_stays_close(paper):
     assert np.diff(V, axis=0).max() <= 0.0  # measured: max increment -4e-6 (strictly decreasing)
     res = run_inprocess(sc, "oracle", lambda *a: None, steps=steps, progress=False)
     dev = np.hypot(*(res.eta[:, :, :2] - Z[:, :, :2]).transpose(2, 0, 1))
-    # Zero-order hold of tau and Euler steps of b_hat, varpi_c: measured max 9.4 mm (during the
-    # 60 N transient of ship 3), 1.2 mm at 60 s.
+    # Regression pins: zero-order hold of tau and Euler steps of b_hat, varpi_c put the sampled run
+    # at most 9.4 mm off the continuous one (measured, during the 60 N transient of ship 3) and
+    # 1.2 mm at 60 s. The physics beside them: V_g (7) of the theory's loop never increases (above),
+    # and (15) holds along it step by step (test_V_g_along_an_integrated_trajectory_falls_as_15_says).
     assert dev.max() < 0.01
     assert dev[-1].max() < 0.002
 
@@ -167,3 +217,81 @@ def test_fleet_evaluated_together_answers_as_each_vessel_alone(name):
         plant.tau[:] = tau
         plant.advance()
     assert np.abs(plant.tau).max() > 0.0  # the loop was closed, not idle
+
+
+@pytest.mark.parametrize("name", ["line", "sinusoid", "sinusoid-tilted", "circle", "circle-ccw", "waypoints"])
+def test_leader_moves_at_U_1_along_every_path_kind(paper, name):
+    """(5): |p'(varpi_1)| varpi_1_dot = U_1, in the law's output and along the leader's RK4 steps:
+    the arc length between two steps (by quadrature) is U_1 dt, and the whole track agrees with the
+    leader solved independently as arc length U_1 t."""
+    from oracle import leader_by_arc_length
+    from test_paths import PATHS
+
+    from fleet.law import leader_at_step, leader_step
+    from fleet.paths import path_speed
+
+    sc, _ = paper
+    base = sc.controller()
+    path = PATHS[name]
+    U_1 = 0.3
+    ctl = Controller(path, U_1, base.slot, base.gains, base.model, base.dt, varpi_1_0=1.5)
+    rng = np.random.default_rng(11)
+    eta, nu = random_states(rng, 3)
+    w = np.array([1.5, 7.0, 22.0])
+    st = ControllerState(split(np.zeros((3, 3))), w + 0.5, w)
+    out = guided_law(ctl, st, split(eta), split(nu))
+    assert np.allclose(path_speed(path.jet(w)) * out.varpi_1_dot, U_1, rtol=1e-13, atol=0)
+    # one RK4 step of the leader covers U_1 dt of arc length
+    w1 = leader_step(ctl, w)
+    from oracle import _gauss_arc
+
+    assert np.allclose(_gauss_arc(path, w, w1), U_1 * ctl.dt, rtol=1e-9, atol=0)
+    # 60 s of steps against the independent leader
+    steps = 6000
+    one = Controller(path, U_1, (0.0, 0.0), base.gains, base.model, base.dt, varpi_1_0=1.5)
+    track = leader_at_step(one, steps)
+    want = leader_by_arc_length(path, U_1, 1.5, np.array([steps * ctl.dt]))[0]
+    assert track == pytest.approx(want, abs=1e-8)
+
+
+def test_controller_step_advances_its_states_by_euler_and_the_leader_by_rk4(paper):
+    """The sampled scheme: b_hat and varpi_c by one forward-Euler step of eq. (14) and eq. (33),
+    varpi_1 by one RK4 step of eq. (5); tau is the law's at the sample."""
+    from fleet.law import controller_step, leader_step
+
+    ctl, st, eta, nu, _ = _random_setup(paper, n=5, seed=9)
+    out = guided_law(ctl, st, split(eta), split(nu))
+    tau, out2, nxt = controller_step(ctl, st, split(eta), split(nu))
+    dt = ctl.dt
+    assert np.array_equal(stack(tau), stack(out.tau)) and np.array_equal(stack(out2.tau), stack(out.tau))
+    assert np.allclose(stack(nxt.b_hat), stack(st.b_hat) + dt * stack(out.b_hat_dot), rtol=0, atol=1e-15)
+    assert np.allclose(nxt.varpi_c, st.varpi_c + dt * out.varpi_c_dot, rtol=0, atol=1e-13)
+    assert np.array_equal(nxt.varpi_1, leader_step(ctl, st.varpi_1))
+
+
+def test_full_clf_with_a_non_identity_gamma(paper):
+    """lyapunov_g (7) against the quadratic form written out, with a Gamma that is not I."""
+    from fleet.law import Gains, lyapunov_g
+
+    ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=5)
+    g = ctl.gains
+    Gamma = np.array([[2.0, 0.3, 0.0], [0.3, 1.5, 0.2], [0.0, 0.2, 0.7]])
+    gains = Gains(g.k_psi, g.K_nu, Gamma, g.gamma, g.delta_e, g.delta_omega, g.sigma)
+    ctl = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt)
+    b = (0.4, -1.1, 0.25)
+    out = guided_law(ctl, st, split(eta), split(nu))
+    z_nu = stack(out.z_nu)
+    bt = stack(st.b_hat) - np.array(b)
+    want = 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)
+                  + np.einsum("ni,ij,nj->n", bt, np.linalg.inv(Gamma), bt))
+    assert np.allclose(lyapunov_g(ctl, out, st.b_hat, b), want, rtol=1e-12, atol=0)
+    assert np.allclose(out.V_g, 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)),
+                       rtol=1e-12, atol=0)
+
+
+def test_split_and_stack_are_inverse_and_stack_takes_one_vessels_floats():
+    from fleet.law import stack as stk
+
+    a = np.arange(12.0).reshape(4, 3)
+    assert np.array_equal(stk(split(a)), a)
+    assert np.array_equal(stk((1.0, 2.0, 3.0)), [1.0, 2.0, 3.0])

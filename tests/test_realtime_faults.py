@@ -1,4 +1,4 @@
-"""Faults in realtime mode: they land at simulation time (issue 5), the plant notices, the members
+"""Faults in realtime mode: they land at simulation time, the plant notices, the members
 come back, and the run still ends with a valid MCAP. Real processes, signals, Zenoh links."""
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def first_after_gap(steps: np.ndarray) -> tuple[int, int]:
 
 def assert_rebuilt_on_rejoin(sc, s, step: int) -> None:
     """A vessel (re)starting at `step`: leader from the plant's clock, collaborator by projection
-    (s~ = 0), disturbance estimate from zero (issue 5, 'Rejoining')."""
+    (s~ = 0), disturbance estimate from zero."""
     g = s.guidance
     i = int(np.nonzero(g["step"] == step)[0][0])
     assert g["varpi_1"][i] == pytest.approx(leader_track(sc, step + 1)[step], abs=1e-9)
@@ -99,6 +99,7 @@ seed = 7
 """
 
 
+@pytest.mark.timeout(240)  # a 10 s realtime run (the launcher is given 120 s)
 def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path):
     f = paper_scenario(tmp_path, 10.0, name="rtkill", faults=KILL_RESTART_LOSS)
     fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
@@ -135,7 +136,7 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     assert killed.detail["wall"] - wall[0] == pytest.approx(2.0, abs=APPLY_S)
 
     # Ship 3 stops answering within a step or two of the kill, is reported lost within 100 ms
-    # (issue 5's bound; measured 5 ms, the same step), and answers again only after the restart.
+    # (measured 5 ms, the same step), and answers again only after the restart.
     s3 = data.ships[3]
     last, back = first_after_gap(s3.cmd_step)
     assert 199 <= last <= kill_step + 2
@@ -179,6 +180,7 @@ duration = 4.0
 """
 
 
+@pytest.mark.timeout(240)  # a 10 s realtime run (the launcher is given 120 s)
 def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     """At --speed 2 a fault's simulation time is half as much wall time: the freeze and the thaw,
     4 s of simulation apart, come 2 s of wall time apart. The frozen member is marked stale every
@@ -322,6 +324,7 @@ def as_x(st: m.ShipState) -> np.ndarray:
     return np.array([*st.eta, *st.nu])
 
 
+@pytest.mark.timeout(120)  # a 3 s realtime plant (given 60 s)
 @pytest.mark.parametrize("policy", ["zero", "hold"])
 def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that_step(tmp_path, policy):
     """The plant node as a real process in realtime (half speed: 20 ms per step); this test is the
@@ -367,6 +370,7 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
         assert np.array_equal(as_x(states[1][k + 1]), rk4_next(core, states[1][k], (0.0, 0.0, 0.0)))
 
 
+@pytest.mark.timeout(120)  # a 3 s realtime plant (given 60 s)
 def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_path):
     """A frozen process, thawed, may still answer states it was sent before its link was dropped
     (seen on CI: answers to steps 398-400 after a freeze from step 200, lost at 400, back at 600).
