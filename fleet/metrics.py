@@ -159,6 +159,15 @@ def steady_speed(sc: Scenario, limit: tuple[float, float, float], heading: float
     return 0.5 * (lo + hi)
 
 
+def run_leader(sc: Scenario, broadcasts: list, steps: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """varpi_1 at steps 0..steps-1 of a run, and U where a leader broadcast it: the formation
+    leader's broadcasts under path following, else the paper's leader from the clock (U None).
+    Every formation error (report, figure, replay) is measured against this one."""
+    if broadcasts:
+        return leader_from_broadcasts(sc, broadcasts, steps)
+    return leader_track(sc, steps), None
+
+
 def leader_from_broadcasts(sc: Scenario, msgs: list, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """(varpi_1, U) at steps 0..steps-1 from the leader's broadcasts (path following); a step with
     no broadcast (the leader dead or late) carried forward as the vessels do once the leader is lost:

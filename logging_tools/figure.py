@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from fleet.messages import Event
-from fleet.metrics import SLOT_TOLERANCE, formation_error, leader_track, slot_position
+from fleet.metrics import SLOT_TOLERANCE, formation_error, run_leader, slot_position
 from logging_tools.mcap_io import RunData
 from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import hull_world
@@ -179,7 +179,7 @@ def run_svg(data: RunData) -> str:
     if not ids:
         raise ValueError(f"{data.path}: no ship states recorded, nothing to draw")
     n_steps = max(int(data.ships[sid].state_step.max()) for sid in ids) + 1
-    leader = leader_track(sc, n_steps)
+    leader, _ = run_leader(sc, data.leader, n_steps)
     path = sc.build_path()
     errs = {sid: formation_error(sc, sid, data.ships[sid].state_step, data.ships[sid].eta, leader) for sid in ids}
     j_end = path.jet(float(leader[n_steps - 1]))
@@ -194,12 +194,13 @@ def run_svg(data: RunData) -> str:
     lo = max(float(positive.min()), 1e-6) if len(positive) else 1e-6  # a floor of a micrometre
     hi = min(float(positive.max()), 1e12) if len(positive) else 0.0  # a diverged run still draws
     lax = LogAxes(max(t_end, sc.timing.dt), min(lo, SLOT_TOLERANCE / 2), max(hi, 2 * SLOT_TOLERANCE))
+    strategy = ", path following" if sc.path_following else ""
     out: list[str] = [
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" '
         f'viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">',
         f'<rect width="{WIDTH}" height="{HEIGHT}" fill="white"/>',
         f'<text x="{WIDTH / 2}" y="24" text-anchor="middle" font-size="16">{_text(sc.name)}: '
-        f'{len(ids)} ships, {t_end:g} s, {_text(sc.timing.mode)}</text>',
+        f'{len(ids)} ships, {t_end:g} s, {_text(sc.timing.mode)}{strategy}</text>',
     ]
     # -- the map ---------------------------------------------------------------------------------
     mx, my, mw, mh = MAP_BOX
@@ -310,7 +311,7 @@ def run_svg(data: RunData) -> str:
     return "\n".join(out) + "\n"
 
 
-KINDS = ("state", "events")  # the channels the picture is drawn from (read_run(..., kinds=KINDS))
+KINDS = ("state", "events", "leader")  # the channels the picture is drawn from (read_run(..., kinds=KINDS))
 
 
 def write_figure(data: RunData, out: str | Path) -> Path:

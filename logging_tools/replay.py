@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from fleet.messages import Event
-from fleet.metrics import formation_error, leader_track, slot_position, thrust_applied
+from fleet.metrics import formation_error, run_leader, slot_position, thrust_applied
 from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
@@ -599,7 +599,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run)
 
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
-    leader = leader_track(sc, last + 1)
+    leader, _ = run_leader(sc, data.leader, last + 1)
     # The path over everything the leader and the collaborators visited.
     ws = [leader] + [s.guidance["varpi_c"] for s in data.ships.values() if "varpi_c" in s.guidance]
     w_lo, w_hi = min(float(w.min()) for w in ws) - 5.0, max(float(w.max()) for w in ws) + 5.0

@@ -13,8 +13,7 @@ from fleet.metrics import (
     format_table,
     formation_error,
     formation_report,
-    leader_from_broadcasts,
-    leader_track,
+    run_leader,
     ship_summary,
     time_to_slot,
 )
@@ -129,7 +128,10 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
     faulted = {r["ship"] for r in out["ships"]}
     unfaulted = [sid for sid in sc.ship_ids if sid not in faulted and len(errors.get(sid, ((), ()))[0])]
     lockstep = sc.timing.mode == "lockstep"
-    if lockstep and windows and unfaulted and fault_free is not None:
+    # Under strategic path following every member moves with the leader, which slows for the others
+    # by design: there a ship is disturbed if it leaves its slot (against the broadcast leader), as
+    # in realtime, not if it is elsewhere than in a run without the others.
+    if lockstep and windows and unfaulted and fault_free is not None and not sc.path_following:
         # Decentralized and deterministic: an undisturbed ship moves exactly as it would alone
         # (a disturbance change is in its fault-free run too: it is the sea, not another member).
         deviation = deviation_from_fault_free(data, unfaulted, fault_free)
@@ -210,10 +212,7 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     faults; without it, that question is left open (None)."""
     sc = data.scenario
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
-    leader = leader_track(sc, last + 1)
-    leader_U = None
-    if data.leader:  # path following: formation errors against the leader that was broadcast
-        leader, leader_U = leader_from_broadcasts(sc, data.leader, last + 1)
+    leader, leader_U = run_leader(sc, data.leader, last + 1)
     rows = []
     errors = {}
     for sid in sc.ship_ids:
