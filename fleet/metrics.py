@@ -213,11 +213,11 @@ def formation_report(sc: Scenario, t: np.ndarray, varpi_1: np.ndarray, U: np.nda
     sl = schedule_lag(Us, U_1, sc.timing.dt)
     chi = path_angle(sc.build_path().jet(varpi_1)).chi if len(varpi_1) else np.zeros(0)
     floor = (1.0 - sc.formation.kappa) * U_1 if pf else U_1
-    verdicts = {}
+    verdicts = []
     for sid, lim in limited_members(sc).items():
         worst = min((steady_speed(sc, lim, float(c)) for c in np.unique(np.round(chi, 3))), default=U_1)
-        verdicts[sid] = {"limit": list(lim), "speed_at_most_m_s": worst, "needs_m_s": floor,
-                         "can_keep_up": bool(worst > floor)}
+        verdicts.append({"ship": sid, "limit": list(lim), "speed_at_most_m_s": worst, "needs_m_s": floor,
+                         "can_keep_up": bool(worst > floor)})
     quarter = len(ce) - max(1, len(ce) // 4)
     return {
         "strategy": sc.formation.strategy,

@@ -367,7 +367,7 @@ def result_row(sc: Scenario, step: np.ndarray, t: np.ndarray, eta: np.ndarray, t
     settled = []
     for i, sid in enumerate(sc.ship_ids):
         s = ship_summary(sc, sid, step, t, eta[:, i], t, tau[:, i])
-        X, Y, N = s["max_abs_tau"]
+        X, Y, N = (s["max_abs_tau"][a] for a in "XYN")
         row.update({f"ship{sid}_settle_s": s["time_to_slot_s"],
                     f"ship{sid}_final_error_m": s["final_formation_error_m"],
                     f"ship{sid}_max_error_m": s["max_formation_error_m"], f"ship{sid}_max_tau_X": X,

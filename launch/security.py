@@ -57,7 +57,7 @@ def vessel_user(ships: Sequence[int]) -> str:
     return "vessel-" + "-".join(str(s) for s in ships)
 
 
-def run_roles(ship_groups: Iterable[Sequence[int]], leader: bool = True) -> list[Role]:
+def run_roles(ship_groups: Iterable[Sequence[int]], leader: bool = False) -> list[Role]:
     """The plant, the recorder, the formation leader (strategic path following) and one vessel user
     per group of ships run in one process."""
     return ([Role("plant", "plant"), Role("recorder", "recorder")] + ([Role("leader", "leader")] if leader else [])
@@ -294,7 +294,7 @@ def hub_security(a: object) -> tuple[RunAuth | None, str | None, str | None]:
             run, vessels = getattr(a, "run", None), getattr(a, "vessels", None)
             if not run or not vessels:
                 raise ValueError(f"--auth {d}: no credentials there yet; give --run RUN and --vessels IDS to make them")
-            auth = generate(Path(d), run, run_roles(_ship_groups(vessels)))
+            auth = generate(Path(d), run, run_roles(_ship_groups(vessels), leader=True))
         print(f"hub: admitting only {', '.join(auth.credentials)}; each node takes its own file: "
               + " ".join(f"--credentials {p}" for p in auth.credentials.values()), flush=True)
     else:

@@ -419,7 +419,8 @@ def format_formation(fm: dict) -> list[str]:
         line += (f"; composition error final {fm['composition_error_final_m']:.3g} m, "
                  f"max over the last quarter {ce:.3g} m")
     out = [line]
-    for sid, v in fm["limited_members"].items():
+    for v in fm["limited_members"]:
+        sid = v["ship"]
         lim = ", ".join(f"{x:g}" for x in v["limit"])
         pf = fm["kappa"] is not None
         need = (f"the {v['needs_m_s']:.3f} m/s the leader may slow to ((1 - kappa) U_1)" if pf

@@ -298,7 +298,7 @@ def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_pat
     # callbacks, which a loaded machine can hold back for over 100 ms (a shorter deadline then
     # marks extra steps stale); the rule checked is the same at any deadline.
     text = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 1000.0')
-    f = paper_scenario(tmp_path, 10.0, name="late", base=text)
+    f = paper_scenario(tmp_path, 40.0, name="late", base=text)  # long enough to be going when the repeat comes
     run = "late"
     keys = m.Keys(run)
     hub_ep = f"tcp/127.0.0.1:{free_port()}"

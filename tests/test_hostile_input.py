@@ -43,6 +43,8 @@ def valid(kind: str) -> bytes:
         "clock": m.Clock(1, 0, 0.0, "lockstep"),
         "events": m.Event(1, 0.0, "note", None, {"a": {"b": [1, 2]}}),
         "stats": m.StepStats(1, 0, 0.0, False, [], [], [], []),
+        "leader": m.Leader(1, 0, 0.0, 0.0, 0.25, 0.0, 0.25, 0.0, [1, 2, 3]),
+        "feedback": m.Feedback(1, 1, 0, 0.0, 0.0, 0.0, 0.0, 0.25, (0.0, 0.0)),
     }
     return m.encode(msgs[kind])
 

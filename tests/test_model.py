@@ -97,6 +97,7 @@ PUBLISHED_CYBERSHIP_II = {
     "X_u": -0.72253, "X_uu": -1.32742, "X_uuu": -5.86643,
     "Y_v": -0.88965, "Y_vv": -36.47287, "Y_rv": -0.805, "Y_r": -7.250, "Y_vr": -0.845, "Y_rr": -3.45,
     "N_v": 0.03130, "N_vv": 3.95645, "N_rv": 0.130, "N_r": -1.900, "N_vr": 0.080, "N_rr": -0.750,
+    "length": 1.255,  # m, length overall of the 1:70 model
 }
 
 

@@ -129,7 +129,7 @@ def test_local_cluster_rows_equal_single_runs(local_sweep):
                                                            else repr(s["time_to_slot_s"]))
             assert float(r[f"ship{sid}_final_error_m"]) == s["final_formation_error_m"]
             assert float(r[f"ship{sid}_max_error_m"]) == s["max_formation_error_m"]
-            assert [float(r[f"ship{sid}_max_tau_{a}"]) for a in "XYN"] == s["max_abs_tau"]
+            assert [float(r[f"ship{sid}_max_tau_{a}"]) for a in "XYN"] == [s["max_abs_tau"][a] for a in "XYN"]
     # --record failures: every run that is not ok has its MCAP, and fleet replay opens it
     for i in range(4):
         assert (d / "runs" / "small" / "runs" / str(i) / "run.mcap").exists()
