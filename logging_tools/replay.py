@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from fleet.messages import Event
-from fleet.metrics import formation_error, run_leader, slot_position, thrust_applied
+from fleet.metrics import composition_error, formation_error, run_leader, schedule_lag, slot_position, thrust_applied
 from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
@@ -67,7 +67,10 @@ EVENTS_MARKED = {"fault": "fault", "member_lost": "member lost", "member_rejoine
                  "stale": "stale command", "bad_message": "bad message"}  # markers on the error plots
 EVENT_ENTITIES = ("/errors/formation/events", "/errors/log10_formation/events")
 # (tab title, entity origin): titles short, in the README's symbols
-ERROR_VIEWS = [("log₁₀ formation error", "/errors/log10_formation"), ("formation error [m]", "/errors/formation")]
+ERROR_VIEWS = [("log₁₀ formation error", "/errors/log10_formation"), ("formation error [m]", "/errors/formation"),
+               ("composition [m]", "/formation/composition"), ("leader U [m/s]", "/formation/leader_speed"),
+               ("lag [m]", "/formation/schedule_lag")]
+FORMATION_COLOUR = (230, 40, 230)  # the formation as a whole: the leader's magenta
 LAW_VIEWS = [("s̃, ẽ [m]", "/errors/along_cross"), ("ω̃", "/errors/omega_tilde"), ("z_ψ [rad]", "/errors/z_psi"),
              ("|z_ν|", "/errors/z_nu_norm"), ("log₁₀ V", V_ENTITY)]
 B_VIEWS = [(f"b̂_{a}, b_{a} [{'Nm' if a == 'N' else 'N'}]", f"/disturbance/{a}") for a in AXES_B]
@@ -585,6 +588,28 @@ def true_disturbance(sc: Scenario, events: list[Event], steps: np.ndarray) -> np
 
 # -- the replay ------------------------------------------------------------------------------------
 
+def whole_formation_layers(rec: RecordingStream, rr: ModuleType, data: RunData, leader: np.ndarray,
+                           leader_U: np.ndarray | None, last: int) -> list[Layer]:
+    """The formation as a whole, in both strategies: its composition error (max over pairs of
+    |(p_i - p_j) - R(chi_1)(eps_f,i - eps_f,j)|), the leader's speed U and its schedule lag. Drawn only
+    where every ship has a state at every step (a composition needs the whole fleet)."""
+    sc = data.scenario
+    steps = np.arange(last + 1)
+    ships = [data.ships.get(sid) for sid in sc.ship_ids]
+    if not all(s is not None and np.array_equal(s.state_step, steps) for s in ships):
+        return []
+    U = np.full(len(steps), sc.leader.speed) if leader_U is None else leader_U
+    series = {"composition": composition_error(sc, leader, {s.ship: s.eta[:, :2] for s in ships}),
+              "leader_speed": U, "schedule_lag": schedule_lag(U, sc.leader.speed, sc.timing.dt)}
+    names = {"composition": "composition error", "leader_speed": "leader U", "schedule_lag": "schedule lag"}
+    for key, name in names.items():
+        rec.log(f"/formation/{key}", rr.SeriesLines(colors=[FORMATION_COLOUR], names=[name], widths=[2.0]),
+                static=True)
+    t = steps * sc.timing.dt
+    return [Layer(f"/formation/{key}", "Scalars", steps, t, {"scalars": np.asarray(v, dtype=float)})
+            for key, v in series.items()]
+
+
 def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     """Send the whole run to a recording stream; returns rows sent per entity (for progress/tests)."""
     import rerun as rr
@@ -599,7 +624,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run)
 
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
-    leader, _ = run_leader(sc, data.leader, last + 1)
+    leader, leader_U = run_leader(sc, data.leader, last + 1)
     # The path over everything the leader and the collaborators visited.
     ws = [leader] + [s.guidance["varpi_c"] for s in data.ships.values() if "varpi_c" in s.guidance]
     w_lo, w_hi = min(float(w.min()) for w in ws) - 5.0, max(float(w.max()) for w in ws) + 5.0
@@ -643,6 +668,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         layers += thrust_layers(sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
                                                               membership(data.events, sid, dt)))
         send_layers(rec, rr, layers, sent)
+    send_layers(rec, rr, whole_formation_layers(rec, rr, data, leader, leader_U, last), sent)
     ev = event_layers(data.events, dt, errors)
     if ev:
         log_event_styles(rec, rr)
