@@ -11,7 +11,7 @@ from pathlib import Path
 
 from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
 from launch import exitcodes
-from launch.zsession import positive_number
+from launch.zsession import positive_int, positive_number
 
 
 def _summary_json(summary: dict) -> str:
@@ -200,16 +200,6 @@ def exit_code_epilog() -> str:
     return "exit codes:\n" + "\n".join(f"  {code:>3}  {meaning}" for code, meaning in exitcodes.TABLE)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleet", description="fleetsim: guided leader-follower ship formations",
                                 epilog=exit_code_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -230,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
     r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
     r.add_argument("--run-name", default=None, help="run name (default: <scenario>-<date>-<time>)")
-    r.add_argument("--vessels-per-process", type=_positive_int, default=None,
+    r.add_argument("--vessels-per-process", type=positive_int, default=None,
                    help="group K vessel controllers in one process (default 1)")
     r.add_argument("--node-mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode of the nodes (peer: measured faster on one host; client: through the hub)")

@@ -27,6 +27,7 @@ from pathlib import Path
 from fleet.scenario import ScenarioError
 from fleet.sweep import STATUSES, Sweep, SweepError, load_sweep, result_row, row_columns, summarize_rows
 from launch import exitcodes
+from launch.zsession import positive_int
 from logging_tools.outputs import OutputError, always, cause, write_atomic
 
 RETRIES = 2
@@ -371,7 +372,7 @@ def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("sweep", help="run a Monte-Carlo / grid study of a scenario on Dask")
     s.add_argument("sweep", help="sweep TOML (see scenarios/sweeps/)")
-    s.add_argument("--workers", type=_positive_int, default=None,
+    s.add_argument("--workers", type=positive_int, default=None,
                    help="local cluster: worker processes (default: one per core)")
     s.add_argument("--scheduler", default=None, help="an existing Dask scheduler, e.g. tcp://HOST:8786")
     s.add_argument("--connect-timeout", type=positive_number, default=30.0, help=argparse.SUPPRESS)
@@ -382,11 +383,3 @@ def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=cmd_sweep)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n

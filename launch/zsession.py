@@ -53,6 +53,17 @@ def positive_number(text: str) -> float:
     return _number(text, zero_ok=False)
 
 
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1 (a count)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
 def non_negative_number(text: str) -> float:
     """argparse type: a finite number >= 0 (a wait that may be none)."""
     return _number(text, zero_ok=True)
