@@ -86,7 +86,8 @@ def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from
 def test_a_killed_member_leaves_at_once_and_the_leader_returns_to_U_1(tmp_path):
     src = ROOT / "scenarios" / "tradeoff_path_following_kill.toml"
     sc, _ = load_scenario(src)
-    fleet("run", str(src), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "kl")
+    # 30 s past the kill at 120 s: U is back within 1 % of U_1 about 10 s after it (the bound below)
+    fleet("run", str(src), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "kl", "--duration", "150")
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     lead = _decode(got, "fleet/kl/leader")
     (drop,) = _events(got, "kl", "leader_member_dropped")
