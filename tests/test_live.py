@@ -20,6 +20,7 @@ GUIDANCE_MAP = ("collaborator", "mediator", "desired_velocity")
 GUIDANCE_SERIES = ("/errors/along_cross", "/errors/omega_tilde", "/errors/z_psi", "/errors/z_nu_norm",
                    "/errors/log10_V", "/disturbance/x", "/disturbance/y", "/disturbance/N")
 THRUST = ("/thrust/X", "/thrust/Y", "/thrust/N")
+WHOLE_FORMATION = "/formation/"  # drawn by the replay from the whole run, not live
 
 
 def _every(sc) -> int:
@@ -30,6 +31,8 @@ def _live_rows_are_the_replays(live_rrd: Path, replay_rrd: Path, every: int) -> 
     """Every row of the live view is the replay's row of the same entity at the same step and time
     (the replay has one at every step the live view draws); returns how many rows were compared."""
     live, rep = temporal_rows(live_rrd), temporal_rows(replay_rrd)
+    # the whole formation's series (composition error, leader U, lag) need the whole run: replay only
+    rep = {k: v for k, v in rep.items() if not k[0].startswith(WHOLE_FORMATION)}
     assert set(live) == set(rep), set(live) ^ set(rep)
     n = 0
     for key, rows in live.items():
@@ -107,7 +110,8 @@ def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
     live.close()
     replay(tmp_path / "run.mcap", tmp_path / "run.rrd", quiet=True)
     ents_live, ents_replay = entity_paths(tmp_path / "live.rrd"), entity_paths(tmp_path / "run.rrd")
-    assert ents_live == ents_replay - {f"/map/ship{sid}/track" for sid in sc.ship_ids}
+    assert ents_live == {e for e in ents_replay if not e.startswith(WHOLE_FORMATION)} - {
+        f"/map/ship{sid}/track" for sid in sc.ship_ids}
     for sid in sc.ship_ids:
         n = f"ship{sid}"
         assert {f"/map/{n}/{x}" for x in STATE_MAP + GUIDANCE_MAP} <= ents_live

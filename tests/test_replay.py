@@ -449,7 +449,9 @@ def test_every_series_view_shows_the_whole_run(short_run):
     the cursor; the titles are the README's symbols, short."""
     views = blueprint_views(short_run / "run.rrd")
     series = {n: v for n, v in views.items() if v.get("class") == "TimeSeries"}
-    assert len(series) == 2 + 5 + 3 + 3  # formation error (log, linear), the law, b per axis, tau per axis
+    # formation error (log, linear), the whole formation (composition, leader U, schedule lag), the
+    # law, b per axis, tau per axis
+    assert len(series) == 2 + 3 + 5 + 3 + 3
     for n, v in series.items():
         assert v["view_range"] == {"start": 0, "end": 40_000_000_000}, n
         assert {r["timeline"]: r["range"] for r in v["time_ranges"]} == {
