@@ -142,6 +142,11 @@ def _fleet(*args: str, unprivileged: bool = False, timeout: float = 120) -> subp
     past file modes)."""
     cmd = [sys.executable, "-m", "launch.cli", *args]
     if unprivileged and ROOT_USER:
+        # nobody must be able to reach the checkout and the interpreter (a clone under a 0700
+        # directory, as `mktemp -d` makes, is out of its reach: the file-mode cases cannot be played)
+        reach = [ROOT, Path(sys.executable).parent]
+        if not all(os.stat(d).st_mode & 0o001 for q in reach for d in (q, *q.parents)):
+            pytest.skip("user nobody cannot reach the checkout here, so file modes cannot be tested as root")
         cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *cmd]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
 
