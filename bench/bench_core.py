@@ -12,7 +12,7 @@ from common import ROOT, best_of, report
 
 from fleet.law import controller_step, initial_state, split
 from fleet.model import CYBERSHIP_II
-from fleet.scenario import load_scenario
+from fleet.scenario_toml import load_scenario
 from launch.inprocess import run_inprocess
 from launch.runinfo import run_metadata
 from logging_tools.mcap_io import RunWriter

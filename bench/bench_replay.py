@@ -26,7 +26,7 @@ from logging_tools.replay import replay
 def main() -> None:
     import rerun as rr
 
-    from fleet.scenario import load_scenario
+    from fleet.scenario_toml import load_scenario
 
     sc, text = load_scenario(ROOT / "scenarios" / "paper.toml")
     with tempfile.TemporaryDirectory() as d:

@@ -14,7 +14,8 @@ import math
 import random
 from dataclasses import dataclass, field
 
-from fleet.scenario import FeedbackDelayFault, FeedbackLossFault, LeaderDelayFault, LeaderLossFault, Scenario
+from fleet.faults import FeedbackDelayFault, FeedbackLossFault, LeaderDelayFault, LeaderLossFault
+from fleet.scenario import Scenario
 
 HALF = 1e-9
 

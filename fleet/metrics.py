@@ -57,7 +57,7 @@ def time_to_slot(t: np.ndarray, err: np.ndarray, tol: float = SLOT_TOLERANCE) ->
 def thrust_applied(sc: Scenario, ship: int, t: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """The thrust the ship actually got for each command: saturated by its thrust limit (the
     scenario's, then each `thrust_limit` fault from the step it lands on), as the plant does."""
-    from fleet.scenario import ThrustLimitFault
+    from fleet.faults import ThrustLimitFault
 
     lim = np.full((len(t), 3), np.inf)
     if sc.ship(ship).thrust_limit is not None:
@@ -190,7 +190,7 @@ def leader_from_broadcasts(sc: Scenario, msgs: list, steps: int) -> tuple[np.nda
 
 def limited_members(sc: Scenario) -> dict[int, tuple[float, float, float]]:
     """Each ship's tightest thrust limit over the run (from the scenario and its thrust_limit faults)."""
-    from fleet.scenario import ThrustLimitFault
+    from fleet.faults import ThrustLimitFault
 
     out: dict[int, tuple[float, float, float]] = {}
     for s in sc.ships:

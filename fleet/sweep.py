@@ -27,15 +27,9 @@ import msgspec
 import numpy as np
 
 from fleet.metrics import ship_summary
-from fleet.scenario import (
-    Scenario,
-    ScenarioError,
-    load_scenario,
-    name_problem,
-    parse_scenario,
-    scenario_toml,
-    validate,
-)
+from fleet.scenario import Scenario, ScenarioError
+from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml
+from fleet.validation import name_problem, validate
 
 STATUSES = ("ok", "not_settled", "diverged", "failed")
 MAX_RUNS = 1_000_000

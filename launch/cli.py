@@ -9,7 +9,8 @@ import sys
 import time
 from pathlib import Path
 
-from fleet.scenario import ScenarioError, default_scenario_path, load_scenario, with_overrides
+from fleet.scenario import ScenarioError
+from fleet.scenario_toml import default_scenario_path, load_scenario, with_overrides
 from launch import exitcodes
 from launch.zsession import positive_int, positive_number
 

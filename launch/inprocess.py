@@ -11,17 +11,17 @@ from pathlib import Path
 import numpy as np
 
 from fleet import messages as m
-from fleet.leader import LeaderCore
-from fleet.links import Intake
-from fleet.scenario import (
+from fleet.faults import (
     DisturbanceFault,
     FeedbackDelayFault,
     FeedbackLossFault,
     LeaderDelayFault,
     LeaderLossFault,
-    Scenario,
     ThrustLimitFault,
 )
+from fleet.leader import LeaderCore
+from fleet.links import Intake
+from fleet.scenario import Scenario
 from fleet.vessel import FleetBatch
 from launch.progress import Progress
 from logging_tools.mcap_io import RunData, ShipSeries

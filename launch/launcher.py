@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import PROCESS_FAULT_KINDS, Scenario, process_faults
+from fleet.faults import PROCESS_FAULT_KINDS, process_faults
+from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts

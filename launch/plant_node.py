@@ -17,16 +17,9 @@ import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import (
-    CommandDelayFault,
-    CommandLossFault,
-    Scenario,
-    fault_step,
-    load_scenario,
-    parse_scenario,
-    process_faults,
-    with_overrides,
-)
+from fleet.faults import CommandDelayFault, CommandLossFault, fault_step, process_faults
+from fleet.scenario import Scenario
+from fleet.scenario_toml import load_scenario, parse_scenario, with_overrides
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,

@@ -17,7 +17,8 @@ from pathlib import Path
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import Scenario, parse_scenario
+from fleet.scenario import Scenario
+from fleet.scenario_toml import parse_scenario
 from launch import exitcodes
 from launch.runinfo import run_metadata
 from launch.zsession import add_node_arguments, fetch_scenario, install_signal_handlers, node_session, on_token_loss

@@ -9,7 +9,8 @@ import time
 from pathlib import Path
 
 from fleet.model import SHIP_MODELS
-from fleet.scenario import Scenario, name_problem
+from fleet.scenario import Scenario
+from fleet.validation import name_problem
 
 
 def versions() -> dict[str, str]:

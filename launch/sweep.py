@@ -38,7 +38,7 @@ def run_one(run_id: int, text: str, record: str, record_dir: str | None) -> dict
     """One whole run (the Dask task): the drawn scenario in the in-process engine, its result row.
     With record 'all' the run writes its MCAP; with 'failures' a run that is not ok is run again with
     it (the engine is deterministic: the same run, now recorded)."""
-    from fleet.scenario import parse_scenario
+    from fleet.scenario_toml import parse_scenario
 
     sc = parse_scenario(text, f"run {run_id}")
     t0 = time.perf_counter()

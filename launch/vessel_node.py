@@ -13,7 +13,7 @@ import traceback
 import zenoh
 
 from fleet import messages as m
-from fleet.scenario import parse_scenario
+from fleet.scenario_toml import parse_scenario
 from fleet.vessel import VesselCore
 from launch.zsession import (
     add_node_arguments,

@@ -313,7 +313,7 @@ class RunData:
 
     @cached_property
     def scenario(self) -> Scenario:
-        from fleet.scenario import parse_scenario
+        from fleet.scenario_toml import parse_scenario
 
         return parse_scenario(self.scenario_text, f"{self.path}:{SCENARIO_ATTACHMENT}")
 

@@ -30,12 +30,13 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from fleet.faults import DisturbanceFault, fault_step
 from fleet.messages import Event
 from fleet.metrics import composition_error, formation_error, run_leader, schedule_lag, slot_position, thrust_applied
 from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
-from fleet.scenario import DisturbanceFault, Scenario, fault_step
+from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData, read_run
 from logging_tools.outputs import atomic_path, same_kind
 from logging_tools.style import HULL, colour, shade

@@ -7,6 +7,16 @@ from collections.abc import Callable
 
 import numpy as np
 
+from fleet.faults import (
+    CommandDelayFault,
+    CommandLossFault,
+    DisturbanceFault,
+    FaultSpec,
+    FreezeFault,
+    KillFault,
+    RecorderKillFault,
+    RestartFault,
+)
 from fleet.metrics import (
     SLOT_TOLERANCE,
     by_axis,
@@ -18,17 +28,7 @@ from fleet.metrics import (
     time_to_slot,
 )
 from fleet.model import SHIP_MODELS, command_bound
-from fleet.scenario import (
-    CommandDelayFault,
-    CommandLossFault,
-    DisturbanceFault,
-    FaultSpec,
-    FreezeFault,
-    KillFault,
-    RecorderKillFault,
-    RestartFault,
-    Scenario,
-)
+from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData
 
 STATUSES = ("ok", "lost", "rejoined", "no_data")  # a ship's status in the report, with a detail string

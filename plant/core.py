@@ -8,9 +8,10 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
+from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, ThrustLimitFault, fault_step
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
 from fleet.model import SHIP_MODELS, command_bound, disturbance_from
-from fleet.scenario import CommandDelayFault, CommandLossFault, DisturbanceFault, Scenario, ThrustLimitFault, fault_step
+from fleet.scenario import Scenario
 from plant.integrator import rk4_step, saturate
 
 

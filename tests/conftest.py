@@ -9,7 +9,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from fleet.scenario import load_scenario  # noqa: E402
+from fleet.scenario_toml import load_scenario  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -23,7 +23,7 @@ def paper_scenario(tmp_path: Path, duration: float, faults: str = "", name: str 
                    mode: str | None = None, speed: float | None = None) -> str:
     """The paper's case study (or `base`), shortened, renamed, with these faults and this timing mode
     in the file; checked valid before any test runs it. Returns the file's path."""
-    from fleet.scenario import parse_scenario
+    from fleet.scenario_toml import parse_scenario
 
     text = base.replace("duration = 200.0", f"duration = {duration}").replace('name = "paper"', f'name = "{name}"')
     if mode is not None:

@@ -5,7 +5,7 @@ import pytest
 from conftest import ROOT
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
-from fleet.scenario import load_scenario
+from fleet.scenario_toml import load_scenario
 from launch.inprocess import run_inprocess
 
 

@@ -26,16 +26,9 @@ from fleetrun import (
 from mcap.reader import make_reader
 
 from fleet import messages as m
-from fleet.scenario import (
-    CommandLossFault,
-    FreezeFault,
-    KillFault,
-    LinePath,
-    RestartFault,
-    ThrustLimitFault,
-    load_scenario,
-    process_faults,
-)
+from fleet.faults import CommandLossFault, FreezeFault, KillFault, RestartFault, ThrustLimitFault, process_faults
+from fleet.scenario import LinePath
+from fleet.scenario_toml import load_scenario
 from launch.zsession import BLOCK
 
 pytestmark = pytest.mark.timeout(120)  # no child processes: seconds, even under load

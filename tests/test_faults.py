@@ -26,7 +26,7 @@ from fleetrun import (
 from mcap.reader import make_reader
 
 from fleet.metrics import formation_error, leader_track, time_to_slot
-from fleet.scenario import parse_scenario
+from fleet.scenario_toml import parse_scenario
 from launch.inprocess import fault_free_eta, run_inprocess
 from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
@@ -352,7 +352,7 @@ def test_the_report_judges_only_what_the_log_can_tell(tmp_path):
     """The report's verdicts on one in-process run, read back as if it had been made otherwise."""
     import msgspec
 
-    from fleet.scenario import DisturbanceFault, RecorderKillFault
+    from fleet.faults import DisturbanceFault, RecorderKillFault
     from logging_tools.report import summarize
 
     # ship 2 is in its slot for good from 40.4 s, ship 1 from 43.8 s: ship 3's fault comes in between

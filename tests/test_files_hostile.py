@@ -61,7 +61,7 @@ def library_chunk(data: bytes, offset: int, length: int) -> list[tuple]:
 def recorded(tmp_path_factory):
     """A complete recorded run (the case study, 10 s, in-process) in 64 KiB chunks, and what the
     library reads of it: every message in file order, per chunk, and the topics."""
-    from fleet.scenario import load_scenario
+    from fleet.scenario_toml import load_scenario
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
 
@@ -323,7 +323,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(recorded, full_
 
 @pytest.mark.timeout(120)
 def test_the_in_process_writer_on_a_full_disk_stops_with_one_error_and_a_readable_file(full_disk, tmp_path):
-    from fleet.scenario import load_scenario
+    from fleet.scenario_toml import load_scenario
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
 

@@ -19,7 +19,9 @@ from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, run_
 
 from fleet import messages as m
 from fleet.model import CYBERSHIP_II, command_bound
-from fleet.scenario import MAX_SHIPS, ScenarioError, first_duplicate_slot, load_scenario, parse_scenario
+from fleet.scenario import ScenarioError
+from fleet.scenario_toml import load_scenario, parse_scenario
+from fleet.validation import MAX_SHIPS, first_duplicate_slot
 from launch.zsession import BLOCK
 from plant.core import PlantCore
 

@@ -26,7 +26,7 @@ import zenoh
 from fleetrun import ROOT, assert_same_bytes, inprocess_bytes, paper_scenario, run_dir, summary
 
 from fleet import messages as m
-from fleet.scenario import load_scenario
+from fleet.scenario_toml import load_scenario
 from launch import exitcodes
 from launch.security import configure_node, load_credentials
 from launch.zsession import free_port, make_config

@@ -200,7 +200,7 @@ def test_fleet_evaluated_together_answers_as_each_vessel_alone(name):
     VesselCore (each vessel's own controller on floats, as a vessel process runs it), along 300 steps
     of a closed loop: every command and guidance message encodes to the same bytes."""
     from fleet import messages as m
-    from fleet.scenario import load_scenario
+    from fleet.scenario_toml import load_scenario
     from fleet.vessel import FleetBatch, VesselCore
     from plant.core import PlantCore
 

@@ -7,7 +7,7 @@ import msgspec
 import pytest
 from fleetrun import ROOT, fleet, inprocess_bytes, node_counts, paper_scenario, run_dir, summary
 
-from fleet.scenario import load_scenario, parse_scenario
+from fleet.scenario_toml import load_scenario, parse_scenario
 from logging_tools.mcap_io import raw_messages
 
 PF = '\n[formation]\nstrategy = "path_following"\n'

@@ -10,7 +10,7 @@ from conftest import ROOT, random_states
 from fleet.law import Controller, ControllerState, guided_law, hold_adaptation, split, stack
 from fleet.leader import LeaderCore, LeaderParams, leader_advance, leader_start, median_rebuild, target_speed
 from fleet.paths import Sinusoid, StraightLine
-from fleet.scenario import parse_scenario
+from fleet.scenario_toml import parse_scenario
 from launch.inprocess import run_inprocess
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()

@@ -9,7 +9,7 @@ from fleetrun import fleet, paper_scenario, run_dir
 from test_replay import GUST, KILL
 
 from fleet.metrics import formation_error, leader_track
-from fleet.scenario import parse_scenario
+from fleet.scenario_toml import parse_scenario
 from logging_tools.live import LIVE_RATE_HZ, LiveView
 from logging_tools.mcap_io import read_run
 from logging_tools.replay import hull_world, to_map

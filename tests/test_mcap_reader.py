@@ -57,7 +57,7 @@ def test_same_records_as_the_library_reader(compression, chunked):
 def test_a_recorded_run_reads_the_same(tmp_path):
     from fleetrun import paper_scenario
 
-    from fleet.scenario import load_scenario
+    from fleet.scenario_toml import load_scenario
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
     from logging_tools.mcap_io import RunWriter

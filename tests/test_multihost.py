@@ -11,7 +11,7 @@ import time
 import pytest
 from fleetrun import ROOT, assert_same_bytes, inprocess_bytes
 
-from fleet.scenario import load_scenario
+from fleet.scenario_toml import load_scenario
 from launch.exitcodes import NETWORK
 
 PORT = 17801

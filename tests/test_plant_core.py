@@ -8,17 +8,10 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, KillFault, ThrustLimitFault, fault_step
 from fleet.messages import SCHEMA_VERSION, Command
 from fleet.model import CYBERSHIP_II
-from fleet.scenario import (
-    CommandDelayFault,
-    CommandLossFault,
-    DisturbanceFault,
-    KillFault,
-    ThrustLimitFault,
-    fault_step,
-    load_scenario,
-)
+from fleet.scenario_toml import load_scenario
 from plant.core import PlantCore
 from plant.integrator import rk4_step
 

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from fleet import messages as m
 from fleet.metrics import leader_track
-from fleet.scenario import load_scenario
+from fleet.scenario_toml import load_scenario
 from launch.zsession import free_port, open_hub
 from logging_tools.mcap_io import read_run
 from plant.core import PlantCore

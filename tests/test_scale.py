@@ -3,7 +3,7 @@
 import pytest
 from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary
 
-from fleet.scenario import load_scenario
+from fleet.scenario_toml import load_scenario
 
 
 @pytest.mark.parametrize("name, per_process, processes", [("thirty_ships", 1, 30), ("hundred_ships", 25, 4)])

@@ -8,7 +8,8 @@ import msgspec
 import pytest
 from conftest import ROOT
 
-from fleet.scenario import ScenarioError, load_scenario, parse_scenario, scenario_toml, with_overrides
+from fleet.scenario import ScenarioError
+from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml, with_overrides
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 

@@ -5,7 +5,8 @@ import re
 import pytest
 from conftest import ROOT
 
-from fleet.scenario import ScenarioError, parse_scenario, scenario_toml
+from fleet.scenario import ScenarioError
+from fleet.scenario_toml import parse_scenario, scenario_toml
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 

@@ -1,0 +1,153 @@
+"""Faults a scenario schedules: the kinds (each `[[faults]]` table), which part of the system
+applies each, and the one rule for the step a fault lands on.
+
+The launcher acts on processes (`PROCESS_FAULT_KINDS`, `RecorderKillFault`: `process_faults` is its
+schedule), the plant on the sea and the command links (`fleet.links` on the leader's links); all of
+them turn a fault's time into a step with `fault_step`. The rules across fields (a ship that exists,
+a restart after a kill) are checked with the rest of the scenario in `fleet.validation`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal, Protocol
+
+from fleet.spec import Spec, Vec3
+
+
+class KillFault(Spec, tag="kill", tag_field="kind", kw_only=True):
+    ship: int | None = None  # the ship whose process it hits (target = "ship")
+    t: float
+    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
+
+
+class RestartFault(Spec, tag="restart", tag_field="kind", kw_only=True):
+    ship: int | None = None  # the ship whose process it hits (target = "ship")
+    t: float
+    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
+
+
+class FreezeFault(Spec, tag="freeze", tag_field="kind", kw_only=True):
+    ship: int | None = None
+    t: float
+    duration: float
+    target: Literal["ship", "leader"] = "ship"
+
+
+class CommandLossFault(Spec, tag="command_loss", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class CommandDelayFault(Spec, tag="command_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+class LeaderLossFault(Spec, tag="leader_loss", tag_field="kind"):
+    """The leader's broadcast lost on its way to ship `ship` (seeded), where the vessel takes it in."""
+
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class LeaderDelayFault(Spec, tag="leader_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+class FeedbackLossFault(Spec, tag="feedback_loss", tag_field="kind"):
+    """Ship `ship`'s feedback lost on its way to the leader (seeded), where the leader takes it in."""
+
+    ship: int
+    t: float
+    duration: float
+    probability: float
+    seed: int = 0
+
+
+class FeedbackDelayFault(Spec, tag="feedback_delay", tag_field="kind"):
+    ship: int
+    t: float
+    duration: float
+    delay_ms: float
+
+
+
+class ThrustLimitFault(Spec, tag="thrust_limit", tag_field="kind"):
+    ship: int
+    t: float
+    limit: Vec3
+
+
+class DisturbanceFault(Spec, tag="disturbance", tag_field="kind"):
+    t: float
+    magnitude: float
+    from_deg: float
+
+
+class RecorderKillFault(Spec, tag="recorder_kill", tag_field="kind"):
+    t: float
+
+
+FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | CommandDelayFault | ThrustLimitFault
+             | DisturbanceFault | RecorderKillFault | LeaderLossFault | LeaderDelayFault | FeedbackLossFault
+             | FeedbackDelayFault)
+
+PROCESS_FAULT_KINDS = (KillFault, RestartFault, FreezeFault)  # act on a vessel's (or the leader's) whole process
+COORDINATION_LINK_FAULTS = (LeaderLossFault, LeaderDelayFault, FeedbackLossFault, FeedbackDelayFault)
+
+
+class _Timing(Protocol):
+    @property
+    def duration(self) -> float: ...
+
+
+class FaultPlan(Protocol):
+    """What the schedule reads of a scenario (`fleet.scenario.Scenario`): its faults and its length."""
+
+    @property
+    def faults(self) -> Sequence[FaultSpec]: ...
+
+    @property
+    def timing(self) -> _Timing: ...
+
+
+def fault_step(t: float, dt: float) -> int:
+    """The step a fault due at time t lands on, whatever acts on it (the plant, the launcher, the
+    replay): the step k with k dt - dt/2 <= t < k dt + dt/2."""
+    k = math.floor(t / dt + 0.5)
+    for c in (k, k - 1, k + 1):  # the rounding above may be one off at a boundary
+        if c * dt - 0.5 * dt <= t < c * dt + 0.5 * dt:
+            return c
+    return k
+
+
+def process_faults(sc: FaultPlan) -> list[tuple[float, str, int | None, int]]:
+    """(t, action, ship, index) of every fault the launcher applies to processes, in time order;
+    a freeze becomes a 'freeze' and a 'thaw'."""
+    out = []
+    for i, f in enumerate(sc.faults):
+        pre = "leader_" if getattr(f, "target", "ship") == "leader" else ""
+        if isinstance(f, KillFault):
+            out.append((f.t, pre + "kill", f.ship, i))
+        elif isinstance(f, RestartFault):
+            out.append((f.t, pre + "restart", f.ship, i))
+        elif isinstance(f, FreezeFault):
+            out.append((f.t, pre + "freeze", f.ship, i))
+            out.append((min(f.t + f.duration, sc.timing.duration), pre + "thaw", f.ship, i))
+        elif isinstance(f, RecorderKillFault):
+            out.append((f.t, "recorder_kill", None, i))
+    return sorted(out)
+

@@ -1,0 +1,230 @@
+"""The rules of a scenario that its types cannot say, each failure naming the field and the rule it
+broke (``$.gains.sigma: must be in (0, 1], got 1.5``), and the one rule for a run's name.
+
+`validate` is called on every decoded scenario (`fleet.scenario_toml.parse_scenario`, a sweep's drawn
+runs, the command line's overrides) before anything runs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+
+from fleet.faults import (
+    COORDINATION_LINK_FAULTS,
+    PROCESS_FAULT_KINDS,
+    CommandDelayFault,
+    CommandLossFault,
+    FeedbackDelayFault,
+    FeedbackLossFault,
+    KillFault,
+    LeaderDelayFault,
+    LeaderLossFault,
+    RestartFault,
+    ThrustLimitFault,
+)
+from fleet.model import SHIP_MODELS
+from fleet.paths import path_angle
+from fleet.scenario import Scenario, ScenarioError, WaypointPath
+from fleet.spec import Mat3
+
+MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
+MAX_STEPS = 10_000_000  # 28 h at dt = 0.01 s; a run keeps every step's state in memory
+MAX_MAGNITUDE = 1e9  # any number in a scenario (m, s, N, gains): beyond this it is a typo, not a ship
+MAX_SHIPS = 1000  # a fleet larger than this is not a formation one machine can simulate
+SAME_SLOT_TOLERANCE = 1e-9  # m: two slots closer than this in both coordinates are one slot
+NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+MAX_NAME = 64
+
+
+def _fail(field: str, rule: str) -> None:
+    raise ScenarioError(f"$.{field}: {rule}")
+
+
+def _spd(field: str, m: Mat3) -> None:
+    a = np.array(m, dtype=float)
+    if not np.allclose(a, a.T, rtol=0, atol=1e-12):
+        _fail(field, "must be symmetric")
+    if np.linalg.eigvalsh(a).min() <= 0:
+        _fail(field, f"must be positive definite (smallest eigenvalue {np.linalg.eigvalsh(a).min():.3g})")
+
+
+def _positive(field: str, value: float) -> None:
+    if not (value > 0 and math.isfinite(value)):
+        _fail(field, f"must be > 0, got {value}")
+
+
+def name_problem(name: str) -> str | None:
+    """Why `name` cannot name a run (it becomes a directory and a Zenoh key chunk), or None.
+
+    One rule for scenario names and --run-name: 1-64 of letters, digits, '.', '_', '-', starting
+    with a letter or digit, no '..': no path separators, wildcards, key-expression or control
+    characters, so a run never reaches outside its output directory nor another run's keys."""
+    if not 1 <= len(name) <= MAX_NAME:
+        return f"must be 1 to {MAX_NAME} characters, got {len(name)}"
+    bad = sorted(set(name) - NAME_CHARS)
+    if bad:
+        return f"may hold only letters, digits, '.', '_' and '-'; got {''.join(bad)!r} in {name!r}"
+    if not name[0].isalnum():
+        return f"must start with a letter or digit, got {name!r}"
+    if ".." in name:
+        return f"must not contain '..', got {name!r}"
+    return None
+
+
+def first_duplicate_slot(slots: list[tuple[float, float]], tol: float = SAME_SLOT_TOLERANCE) -> tuple[int, int] | None:
+    """(i, j), j < i, of the first slot within `tol` of an earlier one in both coordinates, or None.
+    O(n): slots are binned on a grid of cell `tol`, so a neighbour can only be in the 3x3 cells around."""
+    cells: dict[tuple[int, int], list[int]] = {}
+    for i, (x, y) in enumerate(slots):
+        cx, cy = math.floor(x / tol), math.floor(y / tol)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for j in cells.get((cx + dx, cy + dy), ()):
+                    if abs(slots[j][0] - x) <= tol and abs(slots[j][1] - y) <= tol:
+                        return i, j
+        cells.setdefault((cx, cy), []).append(i)
+    return None
+
+
+def _finite_numbers(value: object, field: str) -> None:
+    """Every float anywhere in the scenario is finite and of sane magnitude (TOML admits nan and inf)."""
+    if isinstance(value, float):
+        if not (math.isfinite(value) and abs(value) <= MAX_MAGNITUDE):
+            _fail(field, f"must be a finite number of magnitude <= {MAX_MAGNITUDE:g}, got {value}")
+    elif isinstance(value, msgspec.Struct):
+        for name in value.__struct_fields__:
+            _finite_numbers(getattr(value, name), f"{field}.{name}" if field else name)
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _finite_numbers(v, f"{field}[{i}]")
+
+
+def validate(sc: Scenario) -> Scenario:
+    """Rules across fields that the types cannot say. Raises ScenarioError naming the field."""
+    _finite_numbers(sc, "")
+    g = sc.gains
+    if not (0.0 < g.sigma <= 1.0):
+        _fail("gains.sigma", f"must be in (0, 1], got {g.sigma}")
+    for name in ("k_psi", "gamma", "delta_e", "delta_omega"):
+        _positive(f"gains.{name}", getattr(g, name))
+    _spd("gains.K_nu", g.K_nu)
+    _spd("gains.Gamma", g.Gamma)
+    _positive("leader.speed", sc.leader.speed)
+    t = sc.timing
+    _positive("timing.dt", t.dt)
+    _positive("timing.duration", t.duration)
+    _positive("timing.speed", t.speed)
+    _positive("timing.deadline_ms", t.deadline_ms)
+    n = t.duration / t.dt
+    if abs(n - round(n)) > 1e-6 * max(1.0, n):
+        _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")
+    if not (1 <= round(n) <= MAX_STEPS):
+        _fail("timing.duration", f"must be 1 to {MAX_STEPS:,} steps of timing.dt = {t.dt}, got {round(n):,}")
+    if g.gamma * t.dt > 1.0:
+        _fail("gains.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * t.dt}")
+    problem = name_problem(sc.name)
+    if problem:
+        _fail("name", problem)
+    if not sc.ships:
+        _fail("ships", "needs at least one ship")
+    if len(sc.ships) > MAX_SHIPS:
+        _fail("ships", f"at most {MAX_SHIPS} ships, got {len(sc.ships)}")
+    first_of: dict[int, int] = {}
+    for i, s in enumerate(sc.ships):
+        if s.id in first_of:
+            _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} is also ships[{first_of[s.id]}].id")
+        first_of[s.id] = i
+        if s.id < 0:
+            _fail(f"ships[{i}].id", f"must be >= 0, got {s.id}")
+        if s.model not in SHIP_MODELS:
+            _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
+        if s.thrust_limit is not None and min(s.thrust_limit) <= 0:
+            _fail(f"ships[{i}].thrust_limit", "every axis limit must be > 0")
+    dup = first_duplicate_slot([tuple(s.slot) for s in sc.ships])
+    if dup is not None:
+        _fail(f"ships[{dup[0]}].slot", f"no two formation slots may be equal (same as ships[{dup[1]}], "
+                                       f"within {SAME_SLOT_TOLERANCE:g} m)")
+    if len({s.model for s in sc.ships}) > 1:
+        _fail("ships", "all ships of a scenario share one ship model for now")
+    d = sc.disturbance
+    if d.vector is None and (d.magnitude is None or d.from_deg is None):
+        _fail("disturbance", "give either `vector` or both `magnitude` and `from_deg`")
+    if d.vector is not None and (d.magnitude is not None or d.from_deg is not None):
+        _fail("disturbance", "give either `vector` or `magnitude` + `from_deg`, not both")
+    if isinstance(sc.path, WaypointPath):
+        if len(sc.path.waypoints) < 3:
+            _fail("path.waypoints", f"a C2 spline needs at least 3 waypoints, got {len(sc.path.waypoints)}")
+        w = np.array(sc.path.waypoints)
+        if np.any(np.linalg.norm(np.diff(w, axis=0), axis=1) <= 0):
+            _fail("path.waypoints", "two consecutive waypoints coincide")
+    path = sc.build_path()
+    # A.1: |p'| bounded away from zero over everything the leader and the collaborators may visit.
+    reach = sc.leader.speed * t.duration
+    ws = np.linspace(sc.leader.varpi0 - 100.0, sc.leader.varpi0 + 10 * reach + 100.0, 20001)
+    speed = path_angle(path.jet(ws)).speed
+    if not np.all(np.isfinite(speed)) or speed.min() < MIN_PATH_SPEED:
+        _fail("path", f"|p'| must stay >= {MIN_PATH_SPEED} (regular parameterization, A.1); "
+                      f"min {speed.min():.3g} at varpi = {ws[np.argmin(speed)]:.3g}")
+    if sc.recording.chunk_size < 1024:
+        _fail("recording.chunk_size", f"must be >= 1024 bytes, got {sc.recording.chunk_size}")
+    if sc.recording.foxglove_hz < 0:
+        _fail("recording.foxglove_hz", f"must be >= 0, got {sc.recording.foxglove_hz}")
+    fm = sc.formation
+    if not (0.0 <= fm.kappa < 1.0):
+        _fail("formation.kappa", f"must be in [0, 1) (the leader never stops), got {fm.kappa}")
+    _positive("formation.lag_scale", fm.lag_scale)
+    _positive("formation.speed_rate", fm.speed_rate)
+    if fm.speed_rate * t.dt > 1.0:
+        _fail("formation.speed_rate",
+              f"speed_rate * dt must be <= 1 for the sampled leader, got {fm.speed_rate * t.dt}")
+    if sc.comms.range is not None:
+        _positive("comms.range", sc.comms.range)
+    _validate_faults(sc)
+    return sc
+
+
+def _validate_faults(sc: Scenario) -> None:
+    ids = set(sc.ship_ids)
+    killed: dict[int | str, float] = {}
+    for idx, f in sorted(enumerate(sc.faults), key=lambda x: x[1].t):
+        where = f"faults[{idx}]"
+        if not (0.0 <= f.t < sc.timing.duration):
+            _fail(f"{where}.t", f"must be within the run [0, {sc.timing.duration}), got {f.t}")
+        ship = getattr(f, "ship", None)
+        target = getattr(f, "target", "ship")
+        if isinstance(f, PROCESS_FAULT_KINDS):
+            if target == "ship" and ship is None:
+                _fail(f"{where}.ship", f"a {f.__struct_config__.tag} of a ship needs `ship` (or target = \"leader\")")
+            if target == "leader" and ship is not None:
+                _fail(f"{where}.ship", "a fault with target = \"leader\" takes no `ship`")
+            if target == "leader" and not sc.path_following:
+                _fail(f"{where}.target", "there is no leader process unless [formation] strategy = \"path_following\"")
+            if target == "leader":
+                ship = "leader"  # type: ignore[assignment]  # kill/restart pairing below
+        if ship is not None and ship != "leader" and ship not in ids:
+            _fail(f"{where}.ship", f"no ship with id {ship} (ships: {sorted(ids)})")
+        dur = getattr(f, "duration", None)
+        if dur is not None:
+            _positive(f"{where}.duration", dur)
+        who = "the leader" if ship == "leader" else f"ship {ship}"
+        if isinstance(f, KillFault):
+            if ship in killed:
+                _fail(f"{where}", f"{who} is killed twice without a restart in between")
+            killed[ship] = f.t
+        if isinstance(f, RestartFault):
+            if ship not in killed:
+                _fail(f"{where}", f"restart of {who} without an earlier kill")
+            del killed[ship]
+        if isinstance(f, CommandLossFault | LeaderLossFault | FeedbackLossFault) and not (0.0 <= f.probability <= 1.0):
+            _fail(f"{where}.probability", f"must be in [0, 1], got {f.probability}")
+        if isinstance(f, CommandDelayFault | LeaderDelayFault | FeedbackDelayFault):
+            _positive(f"{where}.delay_ms", f.delay_ms)
+        if isinstance(f, COORDINATION_LINK_FAULTS) and not sc.path_following:
+            _fail(f"{where}.kind", f"{f.__struct_config__.tag} acts on the leader's links: there are none unless "
+                                   "[formation] strategy = \"path_following\"")
+        if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
+            _fail(f"{where}.limit", "every axis limit must be > 0")
+
