@@ -74,7 +74,6 @@ class Controller:
     anti_windup: bool = False  # conditional integration of b_hat: no update over a saturated step
     s_f: object = field(init=False, repr=False)
     e_f: object = field(init=False, repr=False)
-    Gamma_inv: tuple = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         a = np.asarray(self.slot, dtype=float)
@@ -84,7 +83,6 @@ class Controller:
         else:
             object.__setattr__(self, "s_f", a[:, 0].copy())
             object.__setattr__(self, "e_f", a[:, 1].copy())
-        object.__setattr__(self, "Gamma_inv", _rows(np.linalg.inv(np.array(self.gains.Gamma))))
 
     @property
     def scalar(self) -> bool:
@@ -121,11 +119,6 @@ def split(a: Array) -> tuple:
     """Rows of an (n, k) array as k component arrays."""
     a = np.asarray(a, dtype=float)
     return tuple(a[:, i] for i in range(a.shape[1]))
-
-
-def stack(v: Vec) -> Array:
-    """Components back to an (n, k) array (or a (k,) array for one vessel)."""
-    return np.stack([np.asarray(c, dtype=float) for c in v], axis=-1)
 
 
 def ssa(angle: num.Num) -> num.Num:
@@ -329,13 +322,6 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: nu
     V_g = 0.5 * (z_psi * z_psi + z_nu[0] * Mz[0] + z_nu[1] * Mz[1] + z_nu[2] * Mz[2])
     return LawOutput(tau, b_hat_dot, varpi_c_dot, a_1, s_tilde, e_tilde, omega_tilde, z_psi, z_nu, chi_d,
                      U_dm, psi_d, V_g, alpha, (alpha_u_dot, alpha_v_dot, alpha_r_dot))
-
-
-def lyapunov_g(ctl: Controller, out: LawOutput, b_hat: Vec, b: Vec) -> num.Num:
-    """The full CLF, eq. (7), V_g = (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2, given the true b."""
-    bt = (b_hat[0] - b[0], b_hat[1] - b[1], b_hat[2] - b[2])
-    Gb = mat3_vec(ctl.Gamma_inv, *bt)
-    return out.V_g + 0.5 * (bt[0] * Gb[0] + bt[1] * Gb[1] + bt[2] * Gb[2])
 
 
 def controller_step(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,

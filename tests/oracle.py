@@ -7,8 +7,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.law import Controller, ControllerState, guided_law, lyapunov_g, split, stack
-from fleet.model import ShipParameters, ship_rates
+from fleet.law import Controller, ControllerState, LawOutput, guided_law, split
+from fleet.model import ShipParameters, mat3_vec, ship_rates
+
+
+def stack(v) -> np.ndarray:
+    """Components back to an (n, k) array (or a (k,) array for one vessel): `fleet.law.split` undone."""
+    return np.stack([np.asarray(c, dtype=float) for c in v], axis=-1)
+
+
+def lyapunov_g(ctl: Controller, out: LawOutput, b_hat, b):
+    """The full CLF, eq. (7), V_g = (z_psi^2 + z_nu^T M z_nu + b~^T Gamma^-1 b~)/2, given the true b:
+    the vessel's reported part `out.V_g` plus the b~ term only the test (and the replay) can know."""
+    bt = (b_hat[0] - b[0], b_hat[1] - b[1], b_hat[2] - b[2])
+    Gb = mat3_vec(tuple(map(tuple, np.linalg.inv(np.array(ctl.gains.Gamma)))), *bt)
+    return out.V_g + 0.5 * (bt[0] * Gb[0] + bt[1] * Gb[1] + bt[2] * Gb[2])
 
 
 def ship_derivative(p: ShipParameters, x: np.ndarray, tau: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
-from oracle import closed_loop_derivative, law_at, oracle_run
+from oracle import closed_loop_derivative, law_at, oracle_run, stack
 
-from fleet.law import Controller, ControllerState, guided_law, initial_state, split, stack
+from fleet.law import Controller, ControllerState, guided_law, initial_state, split
 from fleet.model import damping_times, mass_times
 
 pytestmark = pytest.mark.timeout(120)  # pure numerics; the slowest (60 s of the closed loop) says its own
@@ -271,7 +271,9 @@ def test_controller_step_advances_its_states_by_euler_and_the_leader_by_rk4(pape
 
 def test_full_clf_with_a_non_identity_gamma(paper):
     """lyapunov_g (7) against the quadratic form written out, with a Gamma that is not I."""
-    from fleet.law import Gains, lyapunov_g
+    from oracle import lyapunov_g
+
+    from fleet.law import Gains
 
     ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=5)
     g = ctl.gains
@@ -290,7 +292,7 @@ def test_full_clf_with_a_non_identity_gamma(paper):
 
 
 def test_split_and_stack_are_inverse_and_stack_takes_one_vessels_floats():
-    from fleet.law import stack as stk
+    from oracle import stack as stk
 
     a = np.arange(12.0).reshape(4, 3)
     assert np.array_equal(stk(split(a)), a)

@@ -6,8 +6,9 @@ import math
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
+from oracle import stack
 
-from fleet.law import Controller, ControllerState, guided_law, hold_adaptation, split, stack
+from fleet.law import Controller, ControllerState, guided_law, hold_adaptation, split
 from fleet.leader import LeaderCore, LeaderParams, leader_advance, leader_start, median_rebuild, target_speed
 from fleet.paths import Sinusoid, StraightLine
 from fleet.scenario_toml import parse_scenario

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 from fleetrun import fleet, paper_scenario, run_dir
+from rrd_read import entity_paths, read_component, temporal_rows
 from test_replay import GUST, KILL
 
 from fleet.metrics import formation_error, leader_track
@@ -13,7 +14,6 @@ from fleet.scenario_toml import parse_scenario
 from logging_tools.live import LIVE_RATE_HZ, LiveView
 from logging_tools.mcap_io import read_run
 from logging_tools.replay import hull_world, to_map
-from logging_tools.rrd_read import entity_paths, read_component, temporal_rows
 
 STATE_MAP = ("hull", "position", "heading", "trail", "slot")  # map layers drawn from states alone
 GUIDANCE_MAP = ("collaborator", "mediator", "desired_velocity")
@@ -133,9 +133,9 @@ def test_live_view_of_a_killed_ship_breaks_and_shows_zero_thrust(tmp_path):
     thrust while lost, and every other row is the replay's."""
     import rerun as rr
     from mcap.reader import make_reader
+    from rrd_read import clear_steps
 
     from logging_tools.replay import APP_ID, blueprint, replay
-    from logging_tools.rrd_read import clear_steps
 
     f = paper_scenario(tmp_path, 12.0, KILL, name="killed")
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", timeout=300)

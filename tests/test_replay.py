@@ -12,12 +12,7 @@ from fleetrun import ROOT, fleet, paper_scenario, run_dir, summary
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import Writer
-
-from fleet.metrics import formation_error, leader_track
-from launch import exitcodes
-from logging_tools.mcap_io import REORDER_S, SCENARIO_ATTACHMENT, read_run
-from logging_tools.replay import MAP_RATE_HZ, SHADE, to_map
-from logging_tools.rrd_read import (
+from rrd_read import (
     blueprint_views,
     clear_steps,
     colours_by_entity,
@@ -28,6 +23,11 @@ from logging_tools.rrd_read import (
     recording_name,
     text_log,
 )
+
+from fleet.metrics import formation_error, leader_track
+from launch import exitcodes
+from logging_tools.mcap_io import REORDER_S, SCENARIO_ATTACHMENT, read_run
+from logging_tools.replay import MAP_RATE_HZ, SHADE, to_map
 from logging_tools.style import PALETTE, colour, shade
 
 

@@ -1,4 +1,4 @@
-"""Read a Rerun .rrd back with Rerun's own API (no viewer): per-entity component arrays by step,
+"""Test helper: read a Rerun .rrd back with Rerun's own API (no viewer): per-entity component arrays by step,
 static components, packed colours."""
 
 from __future__ import annotations
