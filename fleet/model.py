@@ -9,6 +9,7 @@ one and a batch of a hundred give the same bits.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -178,6 +179,15 @@ def command_bound(p: ShipParameters) -> tuple[float, float, float]:
     a = IMPLAUSIBLE_ACCELERATION_G * G
     M = p.M
     return (float(a * M[0, 0]), float(a * M[1, 1]), float(a * M[2, 2] / (0.5 * p.length)))
+
+
+def within_command_bound(tau: Sequence[num.Num], bound: tuple[float, float, float]) -> bool | Array:
+    """The one test of a command against the hull's physical bound (`command_bound`): true where
+    |X| <= bound[0], |Y| <= bound[1] and |N| <= bound[2]; a NaN component is never within.
+
+    `tau` is three components: floats for one command (a bool back), or arrays of many commands,
+    e.g. the columns `tau.T` of an (n, 3) array (a bool array back, one per command)."""
+    return (abs(tau[0]) <= bound[0]) & (abs(tau[1]) <= bound[1]) & (abs(tau[2]) <= bound[2])
 
 
 def disturbance_from(magnitude: float, from_deg: float) -> Array:

@@ -10,7 +10,7 @@ import numpy as np
 
 from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, ThrustLimitFault, fault_step
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
-from fleet.model import SHIP_MODELS, command_bound, disturbance_from
+from fleet.model import SHIP_MODELS, command_bound, disturbance_from, within_command_bound
 from fleet.scenario import Scenario
 from plant.integrator import rk4_step, saturate
 
@@ -49,7 +49,7 @@ class PlantCore:
 
     def plausible(self, tau: tuple[float, float, float]) -> bool:
         """False for a thrust beyond the hull's physical bound (`command_bound`): never applied."""
-        return all(abs(x) <= b for x, b in zip(tau, self.command_bound, strict=True))
+        return bool(within_command_bound(tau, self.command_bound))
 
     def apply(self, cmd: Command) -> None:
         self.tau[self.index[cmd.ship]] = cmd.tau
