@@ -23,7 +23,7 @@ from fleet.law import (
 from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
 from fleet.links import Intake
 from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, ImplausibleThrust, Leader, ShipState
-from fleet.model import command_bound
+from fleet.model import command_bound, within_command_bound
 from fleet.scenario import Scenario
 
 
@@ -33,7 +33,7 @@ def answer_messages(ship: int, step: int, t: float, tau: tuple, now: ControllerS
     """The command and the guidance telemetry answering one state (`now` is the controller's state
     the law was evaluated at). A thrust beyond the hull's physical bound is never sent: the law has
     blown up (ImplausibleThrust), as a non-finite number would say."""
-    if not (abs(tau[0]) <= bound[0] and abs(tau[1]) <= bound[1] and abs(tau[2]) <= bound[2]):
+    if not within_command_bound(tau, bound):
         raise ImplausibleThrust(f"ship {ship} at step {step} asked for tau = {list(tau)}, beyond the hull's "
                                 f"physical bound {[round(b) for b in bound]}")
     return (Command(SCHEMA_VERSION, ship, step, t, tau),

@@ -27,7 +27,7 @@ from fleet.metrics import (
     ship_summary,
     time_to_slot,
 )
-from fleet.model import SHIP_MODELS, command_bound
+from fleet.model import SHIP_MODELS, command_bound, within_command_bound
 from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData
 
@@ -200,7 +200,7 @@ def applicable_commands(sc: Scenario, step: np.ndarray, t: np.ndarray, tau: np.n
     physical bound, and the first one to each step (a later one to the same step is stale)."""
     if not len(tau):
         return t, tau
-    ok = np.all(np.abs(tau) <= np.array(command_bound(SHIP_MODELS[sc.ships[0].model])), axis=1)
+    ok = within_command_bound(tau.T, command_bound(SHIP_MODELS[sc.ships[0].model]))
     step, t, tau = step[ok], t[ok], tau[ok]
     _, first = np.unique(step, return_index=True)
     return t[first], tau[first]
