@@ -63,9 +63,9 @@ class GainSpec(Spec):
     delta_e: float = 1.0
     delta_omega: float = 1.0
     sigma: float = 0.9
-    # b_hat under thrust saturation: "none" (the paper's adaptation as printed, the default, so every
-    # existing run keeps its numbers) or "freeze" (conditional integration: no update over a step the
-    # plant clipped on any axis). Without any limit both are one.
+    # b_hat under thrust saturation: "none" (the paper's adaptation as printed, the default) or
+    # "freeze" (conditional integration: no update over a step the plant clipped on any axis).
+    # Without any limit both are one.
     anti_windup: Literal["freeze", "none"] = "none"
 
 

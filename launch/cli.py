@@ -224,7 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--vessels-per-process", type=positive_int, default=None,
                    help="group K vessel controllers in one process (default 1)")
     r.add_argument("--node-mode", choices=["peer", "client"], default=None,
-                   help="Zenoh mode of the nodes (peer: measured faster on one host; client: through the hub)")
+                   help="Zenoh mode of the nodes (peer: direct links between nodes, fewer hops on one host; "
+                        "client: through the hub)")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     r.add_argument("--quiet", action="store_true", help="no progress line")

@@ -1,9 +1,9 @@
 """A fast MCAP reader: every record of the data section in file order, the messages as light
 tuples, what `mcap.stream_reader.StreamReader(emit_chunks=False)` yields otherwise.
 
-Why: the library parses each message record through its stream object into a `Message` (about 5 us
-a message here: 8.5 s for the 1.6 million records of a 40 s, 100-ship run), which made reading a
-long run the slowest part of `fleet report`, `fleet figure` and `fleet replay`. This reader walks
+Why: the library parses each message record through its stream object into a `Message`, a cost per
+record that dominates `fleet report`, `fleet figure` and `fleet replay` on a long run of a large
+fleet (bench/bench_replay.py measures both readers side by side). This reader walks
 the records with `struct.unpack_from` over the file's bytes and a chunk's decompressed bytes, makes a
 `RawMessage` (a named tuple with the library Message's field names) for each message, and leaves
 every other record to the library's own classes.

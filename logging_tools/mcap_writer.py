@@ -1,7 +1,7 @@
 """A chunked MCAP writer with a fast message path, byte for byte what `mcap.writer.Writer` writes.
 
 Why: the library's `Writer.add_message` builds a `Message` record object and packs it field by field
-(about 3 us a message here), which caps the recorder at about a third of what a bare loop could do.
+for every message, a per-message cost larger than the rest of the recorder's loop together.
 This writer packs a message record with one `struct` call into the open chunk and uses the library's
 own record classes (`Chunk`, `MessageIndex`, `ChunkIndex`, `Statistics`, ...) for everything else,
 in the library's order, so its file is identical to the library's for the same calls (a test

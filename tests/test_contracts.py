@@ -260,7 +260,7 @@ def test_every_shipped_scenario_loads_validates_and_means_what_its_file_says(pat
 
 
 def test_fault_examples_inject_what_their_files_say(paper):
-    """Issue 5's examples: the paper's case with ship 3 killed at 60 s and restarted at 90 s, a frozen
+    """The shipped fault examples: the paper's case with ship 3 killed at 60 s and restarted at 90 s, a frozen
     member, 30 % command loss, a thrust-limited member; the first three are the paper's case study
     otherwise, and each fault reaches the process side or the plant side as written."""
     base, _ = paper

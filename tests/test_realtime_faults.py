@@ -229,8 +229,8 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     after = sorted(k for k, w in answered_at.items() if w >= thawed_w)
     assert before == list(range(len(before))) and 199 <= before[-1] <= freeze_step + 3
     # Once thawed it may first answer a few states it was sent before its link was dropped at the
-    # loss (seen once on CI: 398-400); then it re-initialises on the gap at the first state of its
-    # new link and answers every step.
+    # loss (they were queued for it while it was stopped, the last of them the loss's step); then it
+    # re-initialises on the gap at the first state of its new link and answers every step.
     back = next(k for k in after if k >= thaw.step)
     earlier_life = [k for k in after if k < back]
     assert all(before[-1] < k <= lost.step for k in earlier_life), earlier_life
