@@ -132,7 +132,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
                 fb_intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, fb.varpi_1)
         # what the plant gets off the wire: JSON floats read back exactly (msgspec writes the
         # shortest repr that round-trips), as the distributed-equals-in-process tests show
-        plant.tau[:] = tau_k
+        plant.apply_all(tau_k)
         tau[step] = plant.tau
         if step < n_steps:
             plant.advance()

@@ -7,10 +7,8 @@ A thin shell: decoding, validation and bookkeeping here; the numerics are `Plant
 from __future__ import annotations
 
 import argparse
-import heapq
 import json
 import queue
-import random
 import time
 
 import msgspec
@@ -18,8 +16,6 @@ import zenoh
 
 from fleet import messages as m
 from fleet.scenario import (
-    CommandDelayFault,
-    CommandLossFault,
     Scenario,
     fault_step,
     load_scenario,
@@ -37,6 +33,8 @@ from launch.zsession import (
 )
 from plant.core import PlantCore
 from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
+from plant.link import LOST, CommandLink
+from plant.membership import MEMBER_REJOINED, Membership
 
 FINAL_GRACE_S = 0.5  # wall s: how long a realtime run's last step waits for its answers beyond its tick
 class PlantNode:
@@ -48,10 +46,8 @@ class PlantNode:
         self.gate = CommandGate(sc, self.core.plausible)
         self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
         self.q: queue.Queue = queue.Queue()
-        self.live: set[int] = set()
-        self.lost: set[int] = set()
-        self.lost_at: dict[int, int] = {}  # per member: the newest step published when it was last lost
-        self.recorders: set[str] = set()
+        self.members = Membership(frozenset(sc.ship_ids), sc.lost_command)
+        self.link = CommandLink(sc)
         self.wait_recorder = wait_recorder
         self.startup_timeout_s = startup_timeout_s
         self.counts: dict[str, int] = {}
@@ -62,14 +58,7 @@ class PlantNode:
         self.pub_events = publisher(session, self.keys.events)
         self.pub_stats = publisher(session, self.keys.stats)
         self.realtime = sc.timing.mode == "realtime"
-        self.newest: dict[int, int] = {}  # newest command step applied per ship
         self.t_pub: dict[int, float] = {}  # wall time each recent step's states were published
-        self.in_flight: list[tuple[int, int, m.Command]] = []  # delayed commands: (due step, seq, command)
-        self._seq = 0
-        # one generator per fault: two loss windows on one ship each draw from their own seed
-        self.loss_rng = {i: random.Random(f.seed) for i, f in enumerate(sc.faults) if isinstance(f, CommandLossFault)}
-        self.dropped_by_fault: dict[int, int] = {}
-        self.delayed_by_fault: dict[int, int] = {}
         self.subs = [
             session.declare_subscriber(f"{self.keys.root}/ship/*/cmd", self._on_cmd),
             session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
@@ -109,95 +98,55 @@ class PlantNode:
                   m.Event(m.SCHEMA_VERSION, self.core.t, kind, ship, detail, self.core.step))
 
     # -- inputs ----------------------------------------------------------------------------------
-    def _fault_window(self, kind: type, ship: int) -> tuple[int, CommandLossFault | CommandDelayFault] | None:
-        """(index, fault) of the `kind` fault open on this ship's link now, if any."""
-        t = self.core.t
-        for i, f in enumerate(self.sc.faults):
-            if isinstance(f, kind) and f.ship == ship and f.t <= t < f.t + f.duration:
-                return i, f
-        return None
-
     def _handle(self, item: tuple, step: int, got: dict[int, m.Command | None],
                 answers: list[tuple[int, int, float]]) -> None:
         if item[0] == "ack":
             if (item[1], item[2]) in self.issued:  # an acknowledgement of an order never given is void
                 self.acked.add((item[1], item[2]))
+        elif item[0] == "alive":
+            self._on_token(*item[1:], step)
+        else:
+            self._on_command(*item[1:], step, got, answers)
+
+    def _on_token(self, role: str, ident: str, alive: bool, step: int) -> None:
+        tr = self.members.token(role, ident, alive, step, published=step in self.t_pub)
+        if tr is None:
             return
-        if item[0] == "alive":
-            _, role, ident, alive = item
-            if role == "recorder":
-                (self.recorders.add if alive else self.recorders.discard)(ident)
-                return
-            if role != "vessel":
-                return
-            try:
-                sid = int(ident)
-            except ValueError:
-                return
-            if sid not in self.sc.ship_ids:
-                return
-            if alive and sid not in self.live:
-                self.live.add(sid)
-                if sid in self.lost:
-                    self.lost.discard(sid)
-                    self.event("member_rejoined", sid, {"step": step, "wall": time.time()})
-            elif not alive and sid in self.live:
-                self.live.discard(sid)
-                self.lost.add(sid)
-                # the newest step whose states went out: in lockstep a kill (or a loss while waiting
-                # for the fleet) is handled before this step's states are published
-                self.lost_at[sid] = step if step in self.t_pub else step - 1
-                self.event("member_lost", sid, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
-                if self.sc.lost_command == "zero":
-                    self.core.tau[self.core.index[sid]] = 0.0
-                    # a delayed command still on the link must not bring the lost ship's thrust back
-                    self.in_flight = [x for x in self.in_flight if x[2].ship != sid]
-                    heapq.heapify(self.in_flight)
+        if tr.kind == MEMBER_REJOINED:
+            self.event(tr.kind, tr.ship, {"step": step, "wall": time.time()})
             return
-        _, t_recv, key, data = item
+        self.event(tr.kind, tr.ship, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
+        if self.members.zeroed(tr.ship):
+            self.core.zero(tr.ship)
+            self.link.forget(tr.ship)
+
+    def _on_command(self, t_recv: float, key: str, data: bytes, step: int, got: dict[int, m.Command | None],
+                    answers: list[tuple[int, int, float]]) -> None:
         cmd, reason = self.gate.check(key, data, step, accept_older=self.realtime)
         if cmd is None:
             if reason != LATE_ANSWER and self.gate.bad[reason] == 1:
                 self.event("bad_message", m.ship_of_key(key), {"reason": reason, "key": key})
             return
-        # Faults on the vessel -> plant link, in simulation time: a lost command never arrives (the
-        # ship keeps its last command), a delayed one takes effect delay_ms of simulation time later.
         sid = cmd.ship
-        if sid in self.lost or cmd.step <= self.lost_at.get(sid, -1):
-            # A member marked lost keeps its lost-command policy until it rejoins, and once back it
-            # is not answered for by its earlier life: a thawed process may still answer states it
-            # was sent before its link was dropped (in realtime a frozen process, once thawed, answers
-            # the states queued for it during the freeze). Both are answers too late to use.
+        if self.members.from_earlier_life(sid, cmd.step):
             self.gate.late_answers += 1
             return
-        loss = self._fault_window(CommandLossFault, sid)
-        if loss is not None and self.loss_rng[loss[0]].random() < loss[1].probability:
-            self.dropped_by_fault[sid] = self.dropped_by_fault.get(sid, 0) + 1
+        held = self.link.verdict(sid, self.core.t)
+        if held == LOST:
             got[sid] = None
             return
         published = self.t_pub.get(cmd.step)
         if published is not None:  # state -> command latency, late answers included
             answers.append((sid, cmd.step, 1000.0 * (t_recv - published)))
-        delay = self._fault_window(CommandDelayFault, sid)
-        if delay is not None:
-            self.delayed_by_fault[sid] = self.delayed_by_fault.get(sid, 0) + 1
-            due = step + max(1, int(round(delay[1].delay_ms / 1000.0 / self.core.dt)))
-            self._seq += 1
-            heapq.heappush(self.in_flight, (due, self._seq, cmd))
+        if held:
+            self.link.hold(cmd, step + held)
             got[sid] = None
-            return
-        if cmd.step < step:  # realtime: a late answer, still newer than what the ship holds
-            if cmd.step > self.newest.get(sid, -1):
-                self.newest[sid] = cmd.step
+        elif cmd.step < step:  # realtime: a late answer, applied if newer than what the ship holds
+            if self.gate.newer(cmd):
                 self.core.apply(cmd)
-            return
-        self.newest[sid] = cmd.step
-        got[sid] = cmd
-
-    def _land_in_flight(self, step: int) -> None:
-        """Delayed commands whose time has come take effect (after this step's own commands)."""
-        while self.in_flight and self.in_flight[0][0] <= step:
-            self.core.apply(heapq.heappop(self.in_flight)[2])
+        else:
+            self.gate.taken(cmd)
+            got[sid] = cmd
 
     def _next_input(self, timeout: float) -> tuple | None:
         try:
@@ -224,8 +173,8 @@ class PlantNode:
             # a kill lands when the token is gone; a restart when the new process is up (30 s at most)
             if action == "restart":
                 deadline += 20.0
-            while ((action, index) not in self.acked or (action == "kill" and ship in self.live)
-                   or (action == "restart" and ship not in self.live)):
+            while ((action, index) not in self.acked or (action == "kill" and ship in self.members.live)
+                   or (action == "restart" and ship not in self.members.live)):
                 if time.monotonic() > deadline:
                     break
                 item = self._next_input(0.05)
@@ -240,11 +189,12 @@ class PlantNode:
     def wait_for_fleet(self) -> None:
         deadline = time.monotonic() + self.startup_timeout_s
         want = set(self.sc.ship_ids)
-        while not (want <= self.live and (self.recorders or not self.wait_recorder)):
+        members = self.members
+        while not (want <= members.live and (members.recorders or not self.wait_recorder)):
             if time.monotonic() > deadline:
-                rec = "up" if self.recorders else "missing"
+                rec = "up" if members.recorders else "missing"
                 raise TimeoutError(f"fleet not alive after {self.startup_timeout_s} s: vessels "
-                                   f"{sorted(want - self.live)} missing, recorder {rec}")
+                                   f"{sorted(want - members.live)} missing, recorder {rec}")
             item = self._next_input(0.2)
             if item is not None:
                 self._handle(item, 0, {}, [])
@@ -259,13 +209,14 @@ class PlantNode:
         self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
         return t_pub
 
-    def gather(self, step: int, until: float, wait_all: bool
+    def gather(self, step: int, until: float, all_answers: bool
                ) -> tuple[dict[int, m.Command | None], list[tuple[int, int, float]]]:
-        """Commands for `step` until every live vessel answered (lockstep) or the wall time `until`."""
+        """Commands for `step` until the wall time `until` or, with `all_answers`, until every live
+        vessel answered if that is sooner."""
         got: dict[int, m.Command | None] = {}
         answers: list[tuple[int, int, float]] = []  # (ship, step answered, latency ms)
         while True:
-            if wait_all and self.live <= set(got):
+            if all_answers and self.members.complete(set(got)):
                 break
             remaining = until - time.perf_counter()
             if remaining <= 0:
@@ -275,17 +226,17 @@ class PlantNode:
                 self._handle(item, step, got, answers)
         return got, answers
 
-    def step_once(self, wait_all: bool, until: float, last: bool = False) -> None:
+    def step_once(self, lockstep: bool, until: float, last: bool = False) -> None:
         """One step: faults due, states out, answers in, commands applied. In realtime the last step
         also waits (FINAL_GRACE_S at most) for every live member's answer to it, so that every answer
         the fleet sent during the run is taken, timed or counted before the plant leaves."""
         step = self.core.step
-        self._launcher_faults(wait_all)
+        self._launcher_faults(lockstep)
         self._plant_faults()
         period = self.sc.timing.dt / self.sc.timing.speed
         t_pub = self.publish_step()
-        late = (not wait_all) and (t_pub - (until - period) > 0.5 * period)
-        if wait_all:
+        late = (not lockstep) and (t_pub - (until - period) > 0.5 * period)
+        if lockstep:
             got, answers = self.gather(step, t_pub + self.sc.timing.deadline_ms / 1000.0, True)
         elif last:
             got, answers = self.gather(step, until + FINAL_GRACE_S, True)
@@ -294,21 +245,22 @@ class PlantNode:
         for cmd in got.values():
             # a member lost during this gather gets zero thrust, not the command it sent just before
             # (under "hold" it holds that command: its last word)
-            if cmd is not None and not (cmd.ship in self.lost and self.sc.lost_command == "zero"):
+            if cmd is not None and not self.members.zeroed(cmd.ship):
                 self.core.apply(cmd)
-        self._land_in_flight(step)
-        stale = sorted(self.live - set(got))
+        for cmd in self.link.land(step):  # delayed commands due now, after this step's own
+            self.core.apply(cmd)
+        stale = self.members.stale(set(got))
         if stale:
             self.stale_total += len(stale)
             for sid in stale:
                 self.event("stale", sid, {"step": step, "wall": time.time()})
-        if wait_all:  # lockstep: an answer to this step may still come, late (realtime takes any older answer)
-            for sid in (*stale, *(s for s in self.lost if s not in got)):
+        if lockstep:  # an answer to this step may still come, late (realtime takes any older answer)
+            for sid in (*stale, *(s for s in self.members.lost if s not in got)):
                 self.gate.went_on_without(sid, step)
         self.late_steps += int(late)
-        if not wait_all or stale or self.lost:
+        if not lockstep or stale or self.members.lost:
             self._put(self.pub_stats, self.keys.stats, m.StepStats(
-                m.SCHEMA_VERSION, step, self.core.t, late, stale, sorted(self.lost),
+                m.SCHEMA_VERSION, step, self.core.t, late, stale, sorted(self.members.lost),
                 [a[2] for a in answers], [a[0] for a in answers], [a[1] for a in answers]))
 
     def run(self, steps: int | None = None, progress: bool = True) -> None:
@@ -333,8 +285,8 @@ class PlantNode:
                                        "bad_events": self.bad_events,
                                        "stale_commands": self.stale_total, "late_steps": self.late_steps,
                                        "late_answers": self.gate.late_answers,
-                                       "dropped_by_fault": self.dropped_by_fault,
-                                       "delayed_by_fault": self.delayed_by_fault,
+                                       "dropped_by_fault": self.link.dropped_by_fault,
+                                       "delayed_by_fault": self.link.delayed_by_fault,
                                        "wall_s": time.perf_counter() - t0})
         time.sleep(0.3)  # let the last samples leave before the session closes (a queued put is lost)
 
@@ -370,7 +322,7 @@ def run_from_args(a: argparse.Namespace) -> int:
             node.run(progress=not a.quiet)
         finally:
             print("COUNTS " + json.dumps({"node": "plant", "published": node.counts, "bad": node.gate.bad,
-                                          "dropped_by_fault": node.dropped_by_fault,
-                                          "delayed_by_fault": node.delayed_by_fault}), flush=True)
+                                          "dropped_by_fault": node.link.dropped_by_fault,
+                                          "delayed_by_fault": node.link.delayed_by_fault}), flush=True)
             _ = queryable
     return 0

@@ -51,7 +51,16 @@ class PlantCore:
         return all(abs(x) <= b for x, b in zip(tau, self.command_bound, strict=True))
 
     def apply(self, cmd: Command) -> None:
+        """Hold this command's thrust on its ship from now on."""
         self.tau[self.index[cmd.ship]] = cmd.tau
+
+    def apply_all(self, tau: np.ndarray) -> None:
+        """Hold one thrust per ship (rows in ship order): every vessel answered at once."""
+        self.tau[:] = tau
+
+    def zero(self, ship: int) -> None:
+        """No thrust on this ship from now on (a lost member under the "zero" policy)."""
+        self.tau[self.index[ship]] = 0.0
 
     def set_thrust_limit(self, ship: int, limit: tuple[float, float, float]) -> None:
         self.limit[self.index[ship]] = limit

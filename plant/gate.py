@@ -25,6 +25,7 @@ class CommandGate:
     # ship -> the steps the plant went on without its answer (stale or lost), oldest first, unanswered
     awaited: dict[int, OrderedDict[int, None]] = field(default_factory=dict)
     late_answers: int = 0
+    newest: dict[int, int] = field(default_factory=dict)  # ship -> the newest step a command was taken for
 
     def __post_init__(self) -> None:
         self.ship_ids = set(self.sc.ship_ids)
@@ -41,6 +42,18 @@ class CommandGate:
                 self.bad[reason] += 1
             return None, reason
         return reason, None
+
+    def newer(self, cmd: m.Command) -> bool:
+        """Take `cmd` as the ship's newest answer if it answers a later step than the one it holds
+        (realtime: a late answer still newer than the ship's command is applied; an older one is not)."""
+        if cmd.step <= self.newest.get(cmd.ship, -1):
+            return False
+        self.taken(cmd)
+        return True
+
+    def taken(self, cmd: m.Command) -> None:
+        """`cmd` answers the step the plant is at and is taken for it."""
+        self.newest[cmd.ship] = cmd.step
 
     def went_on_without(self, ship: int, step: int) -> None:
         """The plant went on without this ship's answer to `step` (it was stale or lost): the answer
