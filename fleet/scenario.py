@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 
-from fleet.faults import FaultSpec
+from fleet.faults import FaultSpec, fault_step
 from fleet.law import Controller, Gains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
@@ -141,7 +141,7 @@ class Scenario(Spec):
     # Derived objects (pure functions of the fields above).
     @property
     def steps(self) -> int:
-        return int(round(self.timing.duration / self.timing.dt))
+        return fault_step(self.timing.duration, self.timing.dt)
 
     @property
     def ship_ids(self) -> list[int]:

@@ -430,7 +430,7 @@ def membership(events: list[Event], sid: int, dt: float) -> Membership:
     for e in events:
         if e.ship != sid:
             continue
-        step = e.step if e.step is not None else int(round(e.t / dt))
+        step = e.step if e.step is not None else fault_step(e.t, dt)
         if e.kind == "member_lost" and not (lost and lost[-1][1] is None):
             lost.append((step, None))
         elif e.kind == "member_rejoined" and lost and lost[-1][1] is None:
@@ -540,7 +540,7 @@ def event_layers(events: list[Event], dt: float, y: dict[int, tuple[np.ndarray, 
     if not evs:
         return []
     t = np.array([e.t for e in evs])
-    step = np.array([e.step if e.step is not None else int(round(e.t / dt)) for e in evs])
+    step = np.array([e.step if e.step is not None else fault_step(e.t, dt) for e in evs])
     levels = ["WARN" if e.kind in ("fault", "member_lost", "stale", "bad_message") else "INFO" for e in evs]
     out = [Layer("/events", "TextLog", step, t, {"text": np.array([event_text(e) for e in evs], dtype=object),
                                                  "level": np.array(levels, dtype=object)})]
