@@ -3,8 +3,11 @@ feedback and broadcasts it on fleet/<run>/leader. A thin shell around `fleet.lea
 
 Lockstep: leader(k) goes out once feedback(k - 1) has come from every live member (or the deadline
 passed: that member's last feedback is used and counted stale); leader(0) once every vessel and the
-recorder are up. Realtime: it ticks with the wall clock like the plant and uses each member's newest
-feedback, dropping a member whose feedback is older than the lease. A leader started while the fleet
+recorder are up. Under way, the sample that completes a round (or the token that ends a member's
+life) publishes leader(k) right from its own callback thread: no hand-off to the main thread on the
+path of a step; the main thread only watches the deadline. Realtime: it ticks with the wall clock
+like the plant and uses each member's newest feedback, dropping a member whose feedback is older
+than the lease. A leader started while the fleet
 is already running (a restart) rebuilds (varpi_1, U) from the first round of feedback: the median of
 the members' copies.
 """
@@ -15,6 +18,7 @@ import argparse
 import json
 import queue
 import statistics
+import threading
 import time
 
 import zenoh
@@ -46,6 +50,12 @@ class LeaderNode:
         self.p: LeaderParams = sc.leader_params()
         self.core = LeaderCore(self.p)  # no state until we know whether the run is fresh
         self.q: queue.Queue = queue.Queue()
+        # Every input goes through `_take`: queued for the main thread, or (lockstep under way,
+        # `direct`) handled at once in the callback's thread, under the lock.
+        self.lock = threading.RLock()
+        self.cond = threading.Condition(self.lock)
+        self.direct = False
+        self.t_step = 0.0  # lockstep: wall time the current step's leader message went out
         self.wait_recorder = wait_recorder
         self.recorders: set[str] = set()
         self.counts: dict[str, int] = {}
@@ -63,18 +73,28 @@ class LeaderNode:
             session.declare_subscriber(f"{self.keys.root}/ship/*/feedback", self._on_feedback),
             session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
             session.declare_subscriber(self.keys.events, self._on_event),
-            on_token_loss(session, self.keys.alive("plant", 0), lambda: self.q.put(("end",))),
+            on_token_loss(session, self.keys.alive("plant", 0), lambda: self._take(("end",))),
         ]
         self.session = session
         self.token: object | None = None  # declared once the leader can answer at once (see run)
 
     # -- callbacks (zenoh threads) -------------------------------------------------------------
+    def _take(self, item: tuple) -> None:
+        with self.lock:
+            if not self.direct:
+                self.q.put(item)
+                return
+            self._handle(item)
+            self._advance()
+            if self.ended:
+                self.cond.notify_all()
+
     def _on_feedback(self, sample: zenoh.Sample) -> None:
-        self.q.put(("fb", str(sample.key_expr), sample.payload.to_bytes()))
+        self._take(("fb", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
-        self.q.put(("alive", parts[-2], parts[-1], sample.kind == zenoh.SampleKind.PUT))
+        self._take(("alive", parts[-2], parts[-1], sample.kind == zenoh.SampleKind.PUT))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -83,7 +103,7 @@ class LeaderNode:
             return
         # the plant ends a run after its last step; an end announced earlier is not the plant's
         if ev.kind == "run_ended" and ev.step is not None and ev.step >= self.sc.steps:
-            self.q.put(("end",))
+            self._take(("end",))
 
     # -- bookkeeping ----------------------------------------------------------------------------
     def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
@@ -221,29 +241,50 @@ class LeaderNode:
                                             "step": st.step, "members": sorted(self.core.members),
                                             "varpi_1": st.varpi_1, "U": st.U})
 
+    def _missing(self, k: int) -> set[int]:
+        """Live members (not dropped at their lease) whose feedback(k) has not arrived."""
+        return {s for s in self.core.live - self.expired if self.arrived.get(s, -1) < k}
+
+    def _step(self) -> None:
+        """Lockstep: the feedback of the current step taken, the leader one step on, broadcast."""
+        self._release(self.core.state.step)
+        self.core.tick()
+        self.publish()
+        self.t_step = time.monotonic()
+
+    def _advance(self) -> None:
+        """Lockstep: leader(k + 1) out as soon as feedback(k) of every live member is in (called,
+        under the lock, after every input)."""
+        st = self.core.state
+        while not self.ended and st is not None and st.step < self.sc.steps and not self._missing(st.step):
+            self._step()
+            st = self.core.state
+
     def run_lockstep(self) -> None:
+        """Inputs from now on are handled in their callbacks (`_take`); here only the deadline: a
+        round still incomplete deadline_ms after the step's broadcast goes out with the stale
+        members' last feedback."""
         deadline_s = self.sc.timing.deadline_ms / 1000.0
-        n = self.sc.steps
-        while not self.ended and self.core.state is not None and self.core.state.step < n:
-            k = self.core.state.step
-            t_pub = time.monotonic()
-            while not self.ended:  # feedback(k) from every live vessel, or the deadline
-                missing = {s for s in self.core.live - self.expired if self.arrived.get(s, -1) < k}
-                if not missing:
+        with self.cond:
+            self.t_step = time.monotonic()
+            while True:  # what came before the switch, in order
+                try:
+                    self._handle(self.q.get_nowait())
+                except queue.Empty:
                     break
-                left = t_pub + deadline_s - time.monotonic()
-                if left <= 0:
+            self.direct = True
+            self._advance()
+            while not self.ended and self.core.state is not None and self.core.state.step < self.sc.steps:
+                k, left = self.core.state.step, self.t_step + deadline_s - time.monotonic()
+                if left > 0:
+                    self.cond.wait(left)
+                    continue
+                missing = self._missing(k)
+                if missing:
                     self.stale_feedback += len(missing)
                     self._expire()
-                    break
-                item = self._next(left)
-                if item is not None:
-                    self._handle(item)
-            if self.ended:
-                break
-            self._release(k)
-            self.core.tick()
-            self.publish()
+                self._step()
+                self._advance()
 
     def run_realtime(self) -> None:
         tm = self.sc.timing
@@ -279,6 +320,10 @@ class LeaderNode:
         else:
             self.run_lockstep()
         while not self.ended:  # the last leader message is out: wait for the plant to end the run
+            if self.direct:
+                with self.cond:
+                    self.cond.wait(0.5)
+                continue
             item = self._next(0.5)
             if item is not None:
                 self._handle(item)
