@@ -7,6 +7,7 @@ bench/bench_auth.py measures what authentication costs.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -20,19 +21,29 @@ from launch.zsession import free_port, open_hub
 PY = sys.executable
 
 
-def floor_run(ships: int, steps: int, mode: str = "client") -> float:
-    """Steps per second of the bare messaging harness (hub in this process, like the launcher)."""
+def floor_run(ships: int, steps: int, mode: str = "client", with_leader: bool = False,
+              sizes: dict[str, int] | None = None) -> float:
+    """Steps per second of the bare messaging harness (hub in this process, like the launcher);
+    `with_leader`: with the leader's hop (strategic path following); `sizes`: message sizes (bytes)."""
     hub = f"tcp/127.0.0.1:{free_port()}"
     session = open_hub(hub)
     procs = []
+    env = {**os.environ, "FLOOR_SIZES": json.dumps(sizes or {})}
+    tail = ["leader"] if with_leader else []
     with tempfile.TemporaryDirectory() as d:
         try:
             f = str(ROOT / "bench" / "floor.py")
-            procs.append(subprocess.Popen([PY, f, "record", hub, str(ships), str(steps), f"{d}/floor.mcap", mode]))
+
+            def start(*args: str) -> None:
+                procs.append(subprocess.Popen([PY, f, *args, mode, *tail], env=env))
+
+            start("record", hub, str(ships), str(steps), f"{d}/floor.mcap")
+            if with_leader:
+                start("leader", hub, str(ships), str(steps), "0")
             for i in range(1, ships + 1):
-                procs.append(subprocess.Popen([PY, f, "vessel", hub, str(ships), str(steps), str(i), mode]))
-            plant = subprocess.run([PY, f, "plant", hub, str(ships), str(steps), "0", mode], capture_output=True,
-                                   text=True, timeout=600)
+                start("vessel", hub, str(ships), str(steps), str(i))
+            plant = subprocess.run([PY, f, "plant", hub, str(ships), str(steps), "0", mode, *tail], env=env,
+                                   capture_output=True, text=True, timeout=600)
             for p in procs:
                 p.wait(timeout=30)
             return json.loads(plant.stdout.strip().splitlines()[-1])["steps_per_s"]
@@ -43,7 +54,9 @@ def floor_run(ships: int, steps: int, mode: str = "client") -> float:
             session.close()
 
 
-def fleet_run(scenario: str, duration: float, *extra: str) -> dict:
+def fleet_run(scenario: str, duration: float, *extra: str, sizes: bool = False) -> dict:
+    """The run's summary.json, with its steps/s; `sizes`: also the median size (bytes) of each kind
+    of message in its recording (state, cmd, guidance, clock, feedback, leader), as "sizes"."""
     with tempfile.TemporaryDirectory() as d:
         p = subprocess.run([PY, "-m", "launch.cli", "run", str(ROOT / "scenarios" / scenario), "--duration",
                             str(duration), "--out", d, "--quiet", *extra], capture_output=True, text=True, cwd=ROOT,
@@ -52,8 +65,23 @@ def fleet_run(scenario: str, duration: float, *extra: str) -> dict:
             raise RuntimeError(p.stderr)
         (run,) = list(Path(d).iterdir())
         s = json.loads((run / "summary.json").read_text())
+        if sizes:
+            s["sizes"] = message_sizes(run / "run.mcap")
     s["steps_per_s"] = s["steps"] / s["plant"]["wall_s"]
     return s
+
+
+def message_sizes(mcap_file: Path) -> dict[str, int]:
+    """Median payload size (bytes) of each kind of message in a recording: the last part of its key."""
+    from mcap.reader import make_reader
+
+    kinds: dict[str, list[int]] = {}
+    with open(mcap_file, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages():
+            kind = ch.topic.rsplit("/", 1)[-1]
+            if kind in ("state", "cmd", "guidance", "clock", "feedback", "leader"):
+                kinds.setdefault(kind, []).append(len(msg.data))
+    return {k: int(median_of(v)) for k, v in kinds.items()}
 
 
 def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:

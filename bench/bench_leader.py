@@ -4,16 +4,20 @@
 
 Lockstep steps/s of the paper's case with trajectory tracking (no leader) and with path following
 (a leader process, one more hop per step: feedback(k-1) -> leader(k), in parallel with the plant's
-own barrier), alternated so that both see the same machine; and realtime latency with the leader.
+own barrier), and the bare Zenoh floor (bench/floor.py) without and with the same hop, with the
+message sizes of the path-following recording; all four alternated so that they see the same
+machine. Then realtime latency with the leader. The simulator runs with its defaults
+(authenticated client nodes), the floor with client nodes on an open hub.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 from pathlib import Path
 
-from bench_distributed import fleet_run
+from bench_distributed import fleet_run, floor_run
 from common import ROOT, median_of, report
 
 PF = '\n[formation]\nstrategy = "path_following"\n'
@@ -29,17 +33,30 @@ def scenario_file(d: str, path_following: bool) -> str:
 def main() -> None:
     quick = "--quick" in sys.argv
     reps, duration = (1, 10.0) if quick else (3, 30.0)
-    res: dict[str, list] = {"tracking": [], "path following": []}
+    steps = int(round(duration / 0.01))
+    names = ("floor", "floor + leader hop", "tracking", "path following")
+    res: dict[str, list[float]] = {n: [] for n in names}
+    sizes: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as d:
         files = {"tracking": scenario_file(d, False), "path following": scenario_file(d, True)}
         for _ in range(reps):
-            for name, f in files.items():
-                res[name].append(fleet_run(f, duration)["steps_per_s"])
-        tt, pf = median_of(res["tracking"]), median_of(res["path following"])
-        report(f"lockstep, paper case, {duration:g} s (medians of {reps})", [
-            ("trajectory tracking (no leader)", f"{tt:.0f} steps/s"),
-            ("path following (leader process)", f"{pf:.0f} steps/s"),
-            ("leader's cost", f"{100 * (1 - pf / tt):.1f} % of the steps/s"),
+            run = fleet_run(files["path following"], duration, sizes=not sizes)
+            sizes = sizes or run["sizes"]
+            res["path following"].append(run["steps_per_s"])
+            res["tracking"].append(fleet_run(files["tracking"], duration)["steps_per_s"])
+            res["floor"].append(floor_run(3, steps, sizes=sizes))
+            res["floor + leader hop"].append(floor_run(3, steps, with_leader=True, sizes=sizes))
+        med = {n: median_of(v) for n, v in res.items()}
+        fl, fh, tt, pf = (med[n] for n in names)
+        report(f"lockstep, paper case, 3 ships, {steps} steps (medians of {reps}; load average "
+               f"{os.getloadavg()[0]:.1f} at the end)", [
+            ("floor, no leader", f"{fl:6.0f} steps/s"),
+            ("floor + leader hop", f"{fh:6.0f} steps/s  the hop costs {100 * (1 - fh / fl):.1f} % of the steps/s"),
+            ("simulator, trajectory tracking", f"{tt:6.0f} steps/s  {tt / fl:.2f} of its floor"),
+            ("simulator, path following", f"{pf:6.0f} steps/s  {pf / fh:.2f} of its floor"),
+            ("leader's cost", f"{100 * (1 - pf / tt):.1f} % of the steps/s (goal <= 25 %)"),
+            ("each run", "; ".join(f"{n} " + ", ".join(f"{x:.0f}" for x in res[n]) for n in names)),
+            ("message sizes (bytes, medians)", ", ".join(f"{k} {v}" for k, v in sorted(sizes.items()))),
         ])
         rt = [fleet_run(files["path following"], duration, "--mode", "realtime")["timing"] for _ in range(reps)]
         p50, p99 = (median_of([t["latency_ms"][q] for t in rt]) for q in ("p50", "p99"))

@@ -81,6 +81,8 @@ class LeaderNode:
     # -- callbacks (zenoh threads) -------------------------------------------------------------
     def _take(self, item: tuple) -> None:
         with self.lock:
+            if self.ended:  # the run is over: what comes after (the vessels leaving) is not handled
+                return
             if not self.direct:
                 self.q.put(item)
                 return
