@@ -253,12 +253,20 @@ class VesselNode:
         self.ended.set()
 
     def run(self) -> None:
-        tick = 0.005 if self.follow else 0.5  # path following: a step waiting for a late leader message
-        while not self.ended.wait(tick):
+        """Wait for the end. Path following: also answer a step that waits for its leader message
+        longer than leader_wait_s; sleeping until the oldest waiting step is due (and never longer
+        than leader_wait_s, so that a step that begins to wait meanwhile is seen in time) instead of
+        polling."""
+        timeout = self.leader_wait_s if self.follow else 0.5
+        while not self.ended.wait(timeout):
             if self.follow:
                 with self.lock:
                     if self.waiting:
                         self._answer_ready()
+                    due = min(self.waiting.values(), default=None)
+                    now = time.monotonic()
+                timeout = self.leader_wait_s if due is None else min(self.leader_wait_s,
+                                                                     max(0.001, due + self.leader_wait_s - now + 0.001))
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
