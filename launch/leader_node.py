@@ -7,9 +7,8 @@ recorder are up. Under way, the sample that completes a round (or the token that
 life) publishes leader(k) right from its own callback thread: no hand-off to the main thread on the
 path of a step; the main thread only watches the deadline. Realtime: it ticks with the wall clock
 like the plant and uses each member's newest feedback, dropping a member whose feedback is older
-than the lease. A leader started while the fleet
-is already running (a restart) rebuilds (varpi_1, U) from the first round of feedback: the median of
-the members' copies.
+than the lease. A leader started while the fleet is already running (a restart) rebuilds
+(varpi_1, U) from the first round of feedback: the median of the members' copies.
 """
 
 from __future__ import annotations
