@@ -153,7 +153,8 @@ class PlantNode:
     def _launcher_faults(self, lockstep: bool) -> None:
         """Faults the launcher applies to processes (kill, restart, freeze, thaw, recorder_kill):
         announced at the first step at or after their time; in lockstep the plant waits for the
-        launcher's acknowledgement (and, for a kill, for the token to vanish) so they land on that step."""
+        launcher's acknowledgement and for the membership to show it (`Membership.landed`), so that
+        they land on that step."""
         while self.next_fault < len(self.launcher_faults):
             t, action, ship, index = self.launcher_faults[self.next_fault]
             if fault_step(t, self.core.dt) > self.core.step:
@@ -168,8 +169,7 @@ class PlantNode:
             # a kill lands when the token is gone; a restart when the new process is up (30 s at most)
             if action == "restart":
                 deadline += 20.0
-            while ((action, index) not in self.acked or (action == "kill" and ship in self.members.live)
-                   or (action == "restart" and ship not in self.members.live)):
+            while (action, index) not in self.acked or not self.members.landed(action, ship):
                 if time.monotonic() > deadline:
                     break
                 item = self._next_input(0.05)

@@ -46,17 +46,20 @@ class VesselNode:
         self.last_step = sc.steps
         self.cmd_pubs = {sid: publisher(session, self.keys.cmd(sid)) for sid in ships}
         self.guid_pubs = {sid: publisher(session, self.keys.guidance(sid)) for sid in ships}
-        self.subscribed = [self.keys.state(sid) for sid in ships] + [self.keys.events]
-        # The law runs right in the subscriber's callback (it takes microseconds): no hand-off to another thread
-        # on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
+        own = [self.keys.state(sid) for sid in ships] + [self.keys.events]
+        self.subscribed = list(own)
+        # The law runs right in the subscriber's callback, far cheaper than a hop: no hand-off to another
+        # thread on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
         self.lock = threading.Lock()
         self.ended = threading.Event()
         self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
-        self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscribed]
-        self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
+        # everything a callback reads is set before the first subscription: a state may come at once
         self.follow = sc.path_following
+        self.subs: list = []
         if self.follow:
             self._setup_leader(session)
+        self.subs += [session.declare_subscriber(k, self._on_sample) for k in own]
+        self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
         self._wait_for_recorder(session, recorder_wait_s)
         if self.follow:
             self._wait_for_leader(recorder_wait_s)

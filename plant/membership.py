@@ -36,6 +36,7 @@ class Membership:
     # per member lost once: the newest step whose states had gone out when it was last lost
     lost_at: dict[int, int] = field(default_factory=dict)
     recorders: set[str] = field(default_factory=set)
+    leader: bool = False  # the formation leader's token is up (strategic path following)
 
     def token(self, role: str, ident: str, alive: bool, step: int, published: bool) -> Transition | None:
         """A liveliness token `.../alive/<role>/<ident>` appeared (alive) or vanished while the plant is
@@ -43,6 +44,9 @@ class Membership:
         idents that are no ship number, change nothing."""
         if role == "recorder":
             (self.recorders.add if alive else self.recorders.discard)(ident)
+            return None
+        if role == "leader":
+            self.leader = alive
             return None
         if role != "vessel":
             return None
@@ -65,6 +69,19 @@ class Membership:
             self.lost_at[sid] = step if published else step - 1
             return Transition(MEMBER_LOST, sid, step)
         return None
+
+    def landed(self, action: str, ship: int | None) -> bool:
+        """Has a process fault the launcher acknowledged taken effect on the membership? A kill once the
+        token is gone, a vessel's restart once its new token is up; so in lockstep every member sees
+        it at the same step. A leader's restart is not waited for: the new leader rebuilds from the
+        members' feedback, which flows only while the fleet steps."""
+        if action == "kill":
+            return ship not in self.live
+        if action == "restart":
+            return ship in self.live
+        if action == "leader_kill":
+            return not self.leader
+        return True
 
     def from_earlier_life(self, ship: int, answered_step: int) -> bool:
         """True for an answer the plant must not take: from a member marked lost, or, once it is back,

@@ -139,3 +139,19 @@ def test_forgetting_a_link_drops_only_that_ships_commands(paper):
         link.hold(_cmd(ship, k), 5 + k)
     link.forget(1)
     assert [(c.ship, c.step) for c in link.land(10)] == [(2, 1), (3, 3)]
+
+
+def test_a_process_fault_lands_when_the_membership_shows_it():
+    ms = Membership(frozenset({1, 2}))
+    _up(ms, 1, 2)
+    ms.token("leader", "0", True, 0, False)
+    assert ms.leader and ms.live == {1, 2}  # the leader is no member
+    assert not ms.landed("kill", 2) and ms.landed("restart", 2)
+    ms.token("vessel", "2", False, 7, True)
+    assert ms.landed("kill", 2) and not ms.landed("restart", 2)
+    assert not ms.landed("leader_kill", None)
+    ms.token("leader", "0", False, 9, True)
+    assert ms.landed("leader_kill", None) and not ms.leader
+    # a restarted leader rebuilds from feedback that flows only while the fleet steps: never waited for
+    assert all(ms.landed(a, None) for a in ("leader_restart", "leader_freeze", "leader_thaw", "recorder_kill"))
+    assert ms.landed("freeze", 1) and ms.landed("thaw", 1)
