@@ -134,6 +134,17 @@ def fault_step(t: float, dt: float) -> int:
     return k
 
 
+def window_open(t: float, duration: float, step: int, dt: float) -> bool:
+    """A fault window [t, t + duration) covers `step`: from the step its start lands on, up to and not
+    including the step its end lands on (`fault_step` both), whatever acts on it."""
+    return fault_step(t, dt) <= step < fault_step(t + duration, dt)
+
+
+def steps_held(delay_ms: float, dt: float) -> int:
+    """The steps a message delayed by delay_ms is held on its link: the nearest, at least one."""
+    return max(1, fault_step(delay_ms / 1000.0, dt))
+
+
 def process_faults(sc: FaultPlan) -> list[tuple[float, str, int | None, int]]:
     """(t, action, ship, index) of every fault the launcher applies to processes, in time order;
     a freeze becomes a 'freeze' and a 'thaw'."""

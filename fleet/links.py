@@ -1,6 +1,6 @@
-"""Faults on the coordination links of strategic path following, as pure bookkeeping: seeded loss
-and delay of the leader's broadcast to a ship (applied where the vessel takes it in) and of a
-ship's feedback (applied where the leader takes it in), and the range model (`[comms] range`, in
+"""Faults on the links, as pure bookkeeping: seeded loss and delay of a vessel's commands to the
+plant, of the leader's broadcast to a ship (applied where the vessel takes it in) and of a ship's
+feedback (applied where the leader takes it in), and the range model (`[comms] range`, in
 the spirit of MOOS-IvP's uFldNodeComms: a ship farther than that from the virtual leader's point
 p_1 neither hears the leader nor is heard by it).
 
@@ -14,15 +14,30 @@ import math
 import random
 from dataclasses import dataclass, field
 
-from fleet.faults import FeedbackDelayFault, FeedbackLossFault, LeaderDelayFault, LeaderLossFault
+from fleet.faults import (
+    CommandDelayFault,
+    CommandLossFault,
+    FeedbackDelayFault,
+    FeedbackLossFault,
+    LeaderDelayFault,
+    LeaderLossFault,
+    steps_held,
+    window_open,
+)
 from fleet.scenario import Scenario
 
-HALF = 1e-9
+LINK_FAULT_KINDS = {  # direction -> (its loss fault, its delay fault)
+    "leader": (LeaderLossFault, LeaderDelayFault),  # leader -> ship, applied where the vessel takes it in
+    "feedback": (FeedbackLossFault, FeedbackDelayFault),  # ship -> leader, where the leader takes it in
+    "command": (CommandLossFault, CommandDelayFault),  # vessel -> plant, where the plant takes it in
+}
 
 
 @dataclass
 class LinkFaults:
-    """One direction's loss and delay faults ("leader": leader -> ship, "feedback": ship -> leader)."""
+    """One direction's seeded loss and delay faults (`LINK_FAULT_KINDS`), judged per message in its
+    step: every loss window open at that step is an independent channel that may lose it (one draw
+    of that fault's generator each), then a delay window open holds it `steps_held` steps."""
 
     sc: Scenario
     direction: str
@@ -32,24 +47,24 @@ class LinkFaults:
     out_of_range: dict[int, int] = field(default_factory=dict)  # ship -> messages cut by the range model
 
     def __post_init__(self) -> None:
-        loss = LeaderLossFault if self.direction == "leader" else FeedbackLossFault
-        delay = LeaderDelayFault if self.direction == "leader" else FeedbackDelayFault
+        loss, delay = LINK_FAULT_KINDS[self.direction]
         self.loss = [(i, f) for i, f in enumerate(self.sc.faults) if isinstance(f, loss)]
         self.delay = [(i, f) for i, f in enumerate(self.sc.faults) if isinstance(f, delay)]
         self.rng = {i: random.Random(f.seed) for i, f in self.loss}
+        self.dt = self.sc.timing.dt
 
-    def verdict(self, ship: int, t: float) -> int | None:
-        """For a message on ship `ship`'s link sent at simulation time t: None if lost, else how many
-        steps later it may be used (0: at once)."""
+    def verdict(self, ship: int, step: int) -> int | None:
+        """For a message on ship `ship`'s link sent at `step`: None if lost, else how many steps later
+        it may be used (0: at once)."""
         for i, f in self.loss:
-            if f.ship == ship and f.t - HALF <= t < f.t + f.duration - HALF:
+            if f.ship == ship and window_open(f.t, f.duration, step, self.dt):
                 if self.rng[i].random() < f.probability:
                     self.dropped[ship] = self.dropped.get(ship, 0) + 1
                     return None
         for _, f in self.delay:
-            if f.ship == ship and f.t - HALF <= t < f.t + f.duration - HALF:
+            if f.ship == ship and window_open(f.t, f.duration, step, self.dt):
                 self.delayed[ship] = self.delayed.get(ship, 0) + 1
-                return max(1, int(round(f.delay_ms / 1000.0 / self.sc.timing.dt)))
+                return steps_held(f.delay_ms, self.dt)
         return 0
 
     def in_range(self, ship: int, p: tuple[float, float], p_1: tuple[float, float]) -> bool:
@@ -89,7 +104,7 @@ class Intake:
             self._seq += 1
             self.held.setdefault(ship, []).append((step, self._seq, msg))
             return
-        d = self.faults.verdict(ship, t)
+        d = self.faults.verdict(ship, step)
         if d is None:
             return
         self._seq += 1

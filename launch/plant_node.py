@@ -126,7 +126,7 @@ class PlantNode:
         if self.members.from_earlier_life(sid, cmd.step):
             self.gate.late_answers += 1
             return
-        held = self.link.verdict(sid, self.core.t)
+        held = self.link.verdict(sid, step)
         if held == LOST:
             got[sid] = None
             return

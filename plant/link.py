@@ -1,16 +1,15 @@
 """Faults on the vessel -> plant command links, pure and in simulation time: a lost command never
 arrives (the ship keeps its last one), a delayed one takes effect `delay_ms` of simulation time
-later. One seeded generator per loss fault, drawn once per command in its window, so a run with the
-same scenario loses the same commands.
+later. Which commands are lost or delayed is `fleet.links.LinkFaults`, the rule every link follows;
+here the delayed ones wait for their step.
 """
 
 from __future__ import annotations
 
 import heapq
-import random
 from dataclasses import dataclass, field
 
-from fleet.faults import CommandDelayFault, CommandLossFault
+from fleet.links import LinkFaults
 from fleet.messages import Command
 from fleet.scenario import Scenario
 
@@ -20,29 +19,25 @@ LOST = -1  # `CommandLink.verdict`: the command never arrives
 @dataclass
 class CommandLink:
     sc: Scenario
-    dropped_by_fault: dict[int, int] = field(default_factory=dict)  # ship -> commands lost
-    delayed_by_fault: dict[int, int] = field(default_factory=dict)  # ship -> commands delayed
     in_flight: list[tuple[int, int, Command]] = field(default_factory=list)  # heap of (due step, seq, command)
     _seq: int = 0
 
     def __post_init__(self) -> None:
-        self.loss = [(i, f) for i, f in enumerate(self.sc.faults) if isinstance(f, CommandLossFault)]
-        self.delay = [f for f in self.sc.faults if isinstance(f, CommandDelayFault)]
-        # one generator per fault: two loss windows on one ship each draw from their own seed
-        self.rng = {i: random.Random(f.seed) for i, f in self.loss}
+        self.faults = LinkFaults(self.sc, "command")
 
-    def verdict(self, ship: int, t: float) -> int:
-        """For a command of ship `ship` arriving at simulation time t: LOST, or the number of steps it
-        is held on the link (0: it takes effect now)."""
-        for i, f in self.loss:
-            if f.ship == ship and f.t <= t < f.t + f.duration and self.rng[i].random() < f.probability:
-                self.dropped_by_fault[ship] = self.dropped_by_fault.get(ship, 0) + 1
-                return LOST
-        for f in self.delay:
-            if f.ship == ship and f.t <= t < f.t + f.duration:
-                self.delayed_by_fault[ship] = self.delayed_by_fault.get(ship, 0) + 1
-                return max(1, int(round(f.delay_ms / 1000.0 / self.sc.timing.dt)))
-        return 0
+    @property
+    def dropped_by_fault(self) -> dict[int, int]:  # ship -> commands lost
+        return self.faults.dropped
+
+    @property
+    def delayed_by_fault(self) -> dict[int, int]:  # ship -> commands delayed
+        return self.faults.delayed
+
+    def verdict(self, ship: int, step: int) -> int:
+        """For a command of ship `ship` arriving while the plant is at `step`: LOST, or the number of
+        steps it is held on the link (0: it takes effect now)."""
+        held = self.faults.verdict(ship, step)
+        return LOST if held is None else held
 
     def hold(self, cmd: Command, due: int) -> None:
         """Keep a delayed command on the link until step `due`."""

@@ -81,27 +81,26 @@ def _cmd(ship: int, step: int) -> Command:
 
 def test_a_link_without_faults_passes_everything(paper):
     link = CommandLink(paper)
-    assert all(link.verdict(s, k * paper.timing.dt) == 0 for s in (1, 2, 3) for k in range(500))
+    assert all(link.verdict(s, k) == 0 for s in (1, 2, 3) for k in range(5000))
     assert link.dropped_by_fault == {} and link.delayed_by_fault == {}
 
 
 def test_seeded_loss_drops_exactly_the_draws_below_the_probability_inside_its_window(paper):
-    dt = paper.timing.dt
+    assert paper.timing.dt == 0.01  # the window [10 s, 15 s) is steps 1000 to 1499
     f = CommandLossFault(ship=2, t=10.0, duration=5.0, probability=0.3, seed=11)
     sc = msgspec.structs.replace(paper, faults=[f])
     link = CommandLink(sc)
     rng = random.Random(11)  # the same generator, drawn once per command in the window
     lost_expected = 0
     for k in range(2000):
-        t = k * dt
         for ship in (1, 2, 3):
-            v = link.verdict(ship, t)
-            if ship != 2 or not (10.0 <= t < 15.0):
-                assert v == 0, (ship, t)
+            v = link.verdict(ship, k)
+            if ship != 2 or not (1000 <= k < 1500):
+                assert v == 0, (ship, k)
                 continue
             lost = rng.random() < 0.3
             lost_expected += lost
-            assert v == (LOST if lost else 0), t
+            assert v == (LOST if lost else 0), k
     assert link.dropped_by_fault == {2: lost_expected}
     assert 100 < lost_expected < 200  # 500 commands in the window: 150 lost on average, sd 10
 
@@ -114,7 +113,7 @@ def test_two_loss_windows_on_one_link_are_two_independent_channels(paper):
     for k in range(200):
         first = a.random() < 0.5
         second = (not first) and b.random() < 0.5  # drawn only when the first channel let it through
-        assert (link.verdict(1, k * 0.1) == LOST) == (first or second)
+        assert (link.verdict(1, k) == LOST) == (first or second)
 
 
 @pytest.mark.parametrize("delay_ms, steps", [(250.0, 25), (3.0, 1), (10.0, 1), (14.0, 1), (16.0, 2)])
@@ -123,8 +122,9 @@ def test_a_delayed_command_lands_its_delay_later_in_order(paper, delay_ms, steps
     assert paper.timing.dt == 0.01
     f = CommandDelayFault(ship=3, t=1.0, duration=1.0, delay_ms=delay_ms)
     link = CommandLink(msgspec.structs.replace(paper, faults=[f]))
-    assert link.verdict(3, 0.9) == 0 and link.verdict(3, 2.0) == 0 and link.verdict(1, 1.5) == 0
-    assert link.verdict(3, 1.0) == steps and link.verdict(3, 1.9) == steps
+    # the window [1 s, 2 s) is steps 100 to 199
+    assert link.verdict(3, 99) == 0 and link.verdict(3, 200) == 0 and link.verdict(1, 150) == 0
+    assert link.verdict(3, 100) == steps and link.verdict(3, 199) == steps
     assert link.delayed_by_fault == {3: 2}
     for k in (10, 11, 12):
         link.hold(_cmd(3, k), k + steps)
