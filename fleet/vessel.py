@@ -130,6 +130,7 @@ class VesselCore:
         self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead) for sid in self.ids}
         self.sc = sc
         self.intake = Intake(sc, "leader") if lead is not None else None
+        self.offered: dict[int, int] = {}  # ship -> the newest broadcast step judged on its link
 
     def answer(self, states: list[ShipState], leader: dict[int, Leader | None] | Leader | None = None
                ) -> tuple[list[Command], list[Guidance]]:
@@ -145,15 +146,31 @@ class VesselCore:
             guid.append(g)
         return cmds, guid
 
+    def receive(self, lm: Leader) -> None:
+        """A broadcast as it arrives (realtime: the vessel answers whatever step its states are at, so
+        each broadcast is judged on every ship's link here, once, in the message's simulation time,
+        the ship where it last was; `answer` then takes what its link let through)."""
+        for sid in self.ids:
+            c = self.controllers[sid]
+            p = c.p if c.last_step is not None else tuple(self.sc.ship(sid).eta0[:2])
+            self._offer(sid, lm, p)
+
+    def _offer(self, ship: int, lm: Leader, p: tuple[float, float]) -> None:
+        """Broadcast lm onto ship `ship`'s link: judged once (a repeat or an older one is not)."""
+        if lm.step <= self.offered.get(ship, -1):
+            return
+        self.offered[ship] = lm.step
+        self.intake.offer(ship, lm, lm.step, lm.t, p, lm.varpi_1)
+
     def _through_link(self, st: ShipState, lm: Leader | None) -> Leader | None:
         """The leader's message as ship st.ship gets it at step st.step: lost, delayed or out of range
-        on its link (seeded faults, [comms] range), or as sent; a delayed one arrives steps later."""
-        if lm is not None and lm.step == st.step:
-            self.intake.offer(st.ship, lm, lm.step, lm.t, (st.eta[0], st.eta[1]), lm.varpi_1)
-        elif lm is not None:  # realtime: the newest broadcast, already judged when it was new
-            return lm
+        on its link (seeded faults, [comms] range), or as sent; a delayed one arrives steps later.
+        `lm` (lockstep, the in-process engine: the broadcast of step st.step) is judged here, with
+        the ship at that step's position; never one of a later step (it waits for its step)."""
+        if lm is not None and lm.step <= st.step:
+            self._offer(st.ship, lm, (st.eta[0], st.eta[1]))
         got = self.intake.release(st.ship, st.step)
-        return got[-1] if got else None
+        return max(got, key=lambda x: x.step) if got else None
 
     def link_counts(self) -> dict:
         return self.intake.faults.counts() if self.intake is not None else {}

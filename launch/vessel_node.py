@@ -201,6 +201,8 @@ class VesselNode:
             return
         if self.newest_leader is None or lm.step > self.newest_leader.step:
             self.newest_leader = lm
+        if self.realtime:  # judged on each ship's link as it arrives; the answers take what got through
+            self.core.receive(lm)
         self.leader_msgs[lm.step] = lm
         for old in [s for s in self.leader_msgs if s < lm.step - 1000]:
             del self.leader_msgs[old]
@@ -216,9 +218,7 @@ class VesselNode:
             del self.pending[old]
         lm = None
         if self.follow:
-            lm = self.leader_msgs.get(step)
-            if lm is None and self.realtime:
-                lm = self.newest_leader  # realtime: the newest broadcast, carried forward
+            lm = None if self.realtime else self.leader_msgs.get(step)  # realtime: in the core already
         was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost} if self.follow else set()
         cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids], lm)
         for sid in sorted(was_lost):
