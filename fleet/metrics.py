@@ -112,11 +112,38 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def composition_error(sc: Scenario, varpi_1: np.ndarray, positions: dict[int, np.ndarray]) -> np.ndarray:
-    """The formation's shape whatever the leader does: at each step, the max over pairs of ships of
+MEMBERSHIP_EVENTS = {  # strategy -> (the event a member leaves by, the event it comes back by)
+    "path_following": ("leader_member_dropped", "leader_member_included"),  # the leader's membership
+    "trajectory_tracking": ("member_lost", "member_rejoined"),  # no leader: the plant's
+}
+
+
+def membership(sc: Scenario, events: list, steps: np.ndarray) -> dict[int, np.ndarray]:
+    """ship -> whether it is a member at each of `steps`: a member from the start, out from the step of
+    the event it leaves by (a killed member, a frozen or silent one the leader dropped), back from the
+    step of the one it returns by."""
+    steps = np.asarray(steps)
+    leave, back = MEMBERSHIP_EVENTS[sc.formation.strategy]
+    out = {sid: np.ones(len(steps), dtype=bool) for sid in sc.ship_ids}
+    moves = []
+    for e in events:
+        if e.kind in (leave, back) and e.ship in out:
+            k = e.step if e.step is not None else int(round(e.t / sc.timing.dt))
+            moves.append((k, e.kind == back, e.ship))
+    for k, up, sid in sorted(moves, key=lambda x: x[0]):  # stable: events of one step in their order
+        out[sid][steps >= k] = up
+    return out
+
+
+def composition_error(sc: Scenario, varpi_1: np.ndarray, positions: dict[int, np.ndarray],
+                      steps: np.ndarray | None = None, events: list | None = None) -> np.ndarray:
+    """The formation's shape whatever the leader does: at each step, the max over pairs of members of
     |(p_i - p_j) - R(chi_1)(eps_f,i - eps_f,j)|. `positions`: ship -> (N, 2) north/east at the same N
-    steps as varpi_1 (the leader's path parameter there). Zero for a fleet of one."""
+    `steps` as varpi_1 (the leader's path parameter there); with the run's `events`, a ship counts
+    only while it is a member (`membership`): a dead member leaves the pairs. Zero where fewer than
+    two are members (a fleet of one)."""
     ids = sorted(positions)
+    members = membership(sc, events, steps) if events is not None and steps is not None else None
     chi = path_angle(sc.build_path().jet(varpi_1)).chi
     c, s = np.cos(chi), np.sin(chi)
     out = np.zeros(len(varpi_1))
@@ -124,7 +151,10 @@ def composition_error(sc: Scenario, varpi_1: np.ndarray, positions: dict[int, np
         for j in ids[a + 1:]:
             d = np.asarray(positions[i]) - np.asarray(positions[j])
             ds, de = np.subtract(sc.ship(i).slot, sc.ship(j).slot)
-            out = np.maximum(out, np.hypot(d[:, 0] - (c * ds - s * de), d[:, 1] - (s * ds + c * de)))
+            e = np.hypot(d[:, 0] - (c * ds - s * de), d[:, 1] - (s * ds + c * de))
+            if members is not None:
+                e = np.where(members[i] & members[j], e, 0.0)
+            out = np.maximum(out, e)
     return out
 
 
@@ -202,13 +232,15 @@ def limited_members(sc: Scenario) -> dict[int, tuple[float, float, float]]:
 
 
 def formation_report(sc: Scenario, t: np.ndarray, varpi_1: np.ndarray, U: np.ndarray | None,
-                     positions: dict[int, np.ndarray], lag: np.ndarray | None = None) -> dict:
-    """The formation as a whole: composition error, schedule lag, leader speed, the weakest link's
+                     positions: dict[int, np.ndarray], lag: np.ndarray | None = None,
+                     steps: np.ndarray | None = None, events: list | None = None) -> dict:
+    """The formation as a whole: composition error (of the members, given the run's `events` at
+    `steps`), schedule lag, leader speed, the weakest link's
     lag, and for each thrust-limited member whether it can make the slowest speed the leader may
     take ((1 - kappa) U_1 in path following, U_1 in tracking) on the path's headings in this run."""
     U_1 = sc.leader.speed
     pf = sc.path_following
-    ce = composition_error(sc, varpi_1, positions) if positions else np.zeros(len(varpi_1))
+    ce = composition_error(sc, varpi_1, positions, steps, events) if positions else np.zeros(len(varpi_1))
     Us = np.full(len(varpi_1), U_1) if U is None else U
     sl = schedule_lag(Us, U_1, sc.timing.dt)
     chi = path_angle(sc.build_path().jet(varpi_1)).chi if len(varpi_1) else np.zeros(0)

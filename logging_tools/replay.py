@@ -591,7 +591,7 @@ def true_disturbance(sc: Scenario, events: list[Event], steps: np.ndarray) -> np
 def whole_formation_layers(rec: RecordingStream, rr: ModuleType, data: RunData, leader: np.ndarray,
                            leader_U: np.ndarray | None, last: int) -> list[Layer]:
     """The formation as a whole, in both strategies: its composition error (max over pairs of
-    |(p_i - p_j) - R(chi_1)(eps_f,i - eps_f,j)|), the leader's speed U and its schedule lag. Drawn only
+    members of |(p_i - p_j) - R(chi_1)(eps_f,i - eps_f,j)|), the leader's speed U and its schedule lag. Drawn only
     where every ship has a state at every step (a composition needs the whole fleet)."""
     sc = data.scenario
     steps = np.arange(last + 1)
@@ -599,7 +599,8 @@ def whole_formation_layers(rec: RecordingStream, rr: ModuleType, data: RunData, 
     if not all(s is not None and np.array_equal(s.state_step, steps) for s in ships):
         return []
     U = np.full(len(steps), sc.leader.speed) if leader_U is None else leader_U
-    series = {"composition": composition_error(sc, leader, {s.ship: s.eta[:, :2] for s in ships}),
+    series = {"composition": composition_error(sc, leader, {s.ship: s.eta[:, :2] for s in ships}, steps,
+                                                   data.events),
               "leader_speed": U, "schedule_lag": schedule_lag(U, sc.leader.speed, sc.timing.dt)}
     names = {"composition": "composition error", "leader_speed": "leader U", "schedule_lag": "schedule lag"}
     for key, name in names.items():

@@ -275,7 +275,7 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
     if data.leader:
         lag = np.array([x.lag for x in data.leader])
     U = leader_U[steps] if leader_U is not None else None
-    return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag)
+    return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)
 
 
 def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str, int]:

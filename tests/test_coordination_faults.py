@@ -1,0 +1,225 @@
+"""Faults on the coordination of strategic path following in real processes: link faults in
+realtime (every broadcast through its ship's link once), a frozen leader in lockstep, and the
+composition error of a formation that loses a member."""
+
+import json
+import math
+
+import msgspec
+import numpy as np
+import pytest
+from fleetrun import fleet, node_counts, paper_scenario, run_dir
+
+from fleet.scenario import parse_scenario
+from logging_tools.mcap_io import raw_messages
+
+PF = '\n[formation]\nstrategy = "path_following"\n'
+HALF = 1e-9  # a fault window [t, t + duration) in simulation time, as fleet/links.py judges it
+
+
+def _decode(got, key):
+    return [msgspec.json.decode(b) for b in got.get(key, [])]
+
+
+def _events(got, run, kind=None):
+    """The run's events and the vessels' own (each on its ship's key), in order of step."""
+    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
+                                                              and key.endswith("/events"))
+          for e in _decode(got, key)]
+    ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
+    return [e for e in ev if kind is None or e["kind"] == kind]
+
+
+def _p1(varpi_1: float) -> tuple[float, float]:
+    """The paper's path, x = 10 sin(0.1 w), y = w (docs/guided-law.md section 6), written out."""
+    return 10.0 * math.sin(0.1 * varpi_1), varpi_1
+
+
+RT_LINKS = '''
+[comms]
+range = 6.0
+
+[[faults]]
+kind = "leader_loss"
+ship = 2
+t = 2.0
+duration = 3.0
+probability = 1.0
+seed = 1
+'''
+LOSS_T0, LOSS_T1, RANGE = 2.0, 5.0, 6.0
+
+
+@pytest.mark.timeout(240)  # a 7 s realtime run (the launcher is given 120 s)
+def test_realtime_leader_loss_and_range_judge_every_broadcast_once(tmp_path):
+    # Ship 2 starts 4.5 m from p_1(0) and closes on its slot at p_1 (slot 0): always in range; ships 1
+    # and 3 start 7.6 m and 7.1 m away (beyond 6 m) and reach their slots 2.8 m away.
+    f = paper_scenario(tmp_path, 7.0, PF + RT_LINKS, name="rtl", mode="realtime")
+    sc = parse_scenario(open(f).read())
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtl", timeout=120)
+    _check_realtime_links(sc, run_dir(tmp_path / "runs"))
+
+
+def _check_realtime_links(sc, d):
+    got = raw_messages(d / "run.mcap")
+    counts = node_counts(d)
+    lead = {x["step"]: x for x in _decode(got, "fleet/rtl/leader")}
+    assert len(lead) > 600  # the leader broadcast (nearly) every step of the 7 s
+    fb = {s: {x["step"]: x for x in _decode(got, f"fleet/rtl/ship/{s}/feedback")} for s in (1, 2, 3)}
+    state = {s: {x["step"]: x for x in _decode(got, f"fleet/rtl/ship/{s}/state")} for s in (1, 2, 3)}
+
+    # leader_loss with probability 1: every broadcast of the window that reached vessel 2 is lost on its
+    # link, once (the recorder heard the same broadcasts), none outside it, and no other ship loses any
+    in_window = sum(1 for x in lead.values() if LOSS_T0 - HALF <= x["t"] < LOSS_T1 - HALF)
+    assert counts["vessel-2"]["leader_links"]["dropped"] == {"2": in_window}
+    for s in (1, 3):
+        assert counts[f"vessel-{s}"]["leader_links"]["dropped"] == {}
+
+    # Through the window vessel 2 dead-reckons from the last broadcast before it, U* held at that
+    # broadcast's target: U = U* + (U_0 - U*) e^{-k_L t} (the leader's speed ODE, closed form)
+    k_L, dt = sc.formation.speed_rate, sc.timing.dt
+    k0 = max(k for k in lead if lead[k]["t"] < LOSS_T0 - HALF)
+    U0, Us = lead[k0]["U"], lead[k0]["U_target"]
+    k_a, k_b = int(round(LOSS_T0 / dt)) + 20, int(round(LOSS_T1 / dt))  # 0.2 s in: k0 has surely arrived
+    window = [k for k in range(k_a, k_b) if k in fb[2]]
+    assert len(window) > 200
+    for k in window:
+        expect = Us + (U0 - Us) * math.exp(-k_L * (k - k0) * dt)
+        assert abs(fb[2][k]["U"] - expect) < 1e-9, k
+    # ... while the leader itself changed its target (so the copy is not the broadcast: the check bites)
+    assert max(abs(lead[k]["U"] - fb[2][k]["U"]) for k in window if k in lead) > 100 * 1e-9
+    # After the window it takes the broadcasts again: its copy is a broadcast at most 0.25 s old (the
+    # leader's own period is 10 ms) carried forward, within twice what the leader's speed can change
+    # over that, |dU/dt| <= k_L kappa U_1 ...
+    slack = 2 * k_L * sc.formation.kappa * sc.leader.speed * 0.25
+    after = [k for k in range(int(round((LOSS_T1 + 0.5) / dt)), max(fb[2])) if k in fb[2] and k in lead]
+    assert len(after) > 100
+    assert max(abs(lead[k]["U"] - fb[2][k]["U"]) for k in after) <= slack
+    # ... and where the broadcast of the step itself was in before the state, it is that broadcast
+    # to the bit: at some step after the window, at none inside it
+    def same(k):
+        return fb[2][k]["U"] == lead[k]["U"] and fb[2][k]["varpi_1"] == lead[k]["varpi_1"]
+
+    assert not any(same(k) for k in window if k in lead)
+    assert any(same(k) for k in after)
+
+    # Range, feedback direction: each feedback carries the ship's position and its copy of varpi_1,
+    # so the leader's count is exact: the ones farther than the range from p_1
+    fl = counts["leader"]["feedback_links"]
+    for s in (1, 2, 3):
+        far = sum(1 for x in fb[s].values() if math.dist(x["p"], _p1(x["varpi_1"])) > RANGE)
+        assert fl["out_of_range"].get(str(s), 0) == far, s
+    assert fl["out_of_range"].get("2", 0) == 0 and fl["out_of_range"]["1"] > 0 and fl["out_of_range"]["3"] > 0
+    # Range, leader direction: a broadcast of step j is judged as it arrives, with the ship where it last
+    # was (a state of a step in [j - 50, j]: the broadcast is at most 0.5 s late, the ship's state not
+    # newer than the broadcast's step plus one). Surely out: out of range at all of those.
+    for s in (1, 3):
+        sure_out = sure_in = 0
+        for j, x in lead.items():
+            dists = [math.dist(state[s][i]["eta"][:2], _p1(x["varpi_1"])) for i in range(j - 50, j + 2)
+                     if i in state[s]]
+            if len(dists) == 52:
+                sure_out += all(r > RANGE for r in dists)
+                sure_in += all(r <= RANGE for r in dists)
+        cut = counts[f"vessel-{s}"]["leader_links"]["out_of_range"][str(s)]
+        assert sure_out > 0
+        assert sure_out <= cut <= len(lead) - sure_in, s
+
+
+def _chi_1(varpi_1: np.ndarray) -> np.ndarray:
+    """The course of the paper's path, x = 10 sin(0.1 w), y = w: atan2(y', x') = atan2(1, cos(0.1 w))."""
+    return np.arctan2(1.0, np.cos(0.1 * varpi_1))
+
+
+def _pair_error(eta_i, eta_j, slot_i, slot_j, chi):
+    """|(p_i - p_j) - R(chi_1)(eps_f,i - eps_f,j)| at each step, written out."""
+    ds, de = slot_i[0] - slot_j[0], slot_i[1] - slot_j[1]
+    return np.hypot(eta_i[:, 0] - eta_j[:, 0] - (np.cos(chi) * ds - np.sin(chi) * de),
+                    eta_i[:, 1] - eta_j[:, 1] - (np.sin(chi) * ds + np.cos(chi) * de))
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_member_leaves_the_composition_error_from_the_step_it_is_dropped(tmp_path):
+    import rerun as rr
+
+    from fleet.metrics import composition_error, run_leader
+    from logging_tools.mcap_io import read_run
+    from logging_tools.replay import whole_formation_layers
+
+    f = paper_scenario(tmp_path, 16.0, PF + '\n[[faults]]\nkind = "kill"\nship = 3\nt = 8.0\n', name="ck")
+    sc = parse_scenario(open(f).read())
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "ck")
+    d = run_dir(tmp_path / "runs")
+    got = raw_messages(d / "run.mcap")
+    (drop,) = _events(got, "ck", "leader_member_dropped")
+    assert drop["ship"] == 3 and 800 <= drop["step"] <= 802  # the kill at 8 s; the leader drops it at once
+    k_out = drop["step"]
+    n = sc.steps + 1
+    eta = {s: np.array([x["eta"] for x in _decode(got, f"fleet/ck/ship/{s}/state")]) for s in (1, 2, 3)}
+    assert all(len(e) == n for e in eta.values())  # the dead ship's hull is still simulated (and drifts)
+    lead = {x["step"]: x["varpi_1"] for x in _decode(got, "fleet/ck/leader")}
+    w1 = np.array([lead[k] for k in range(n)])  # lockstep: a broadcast every step
+    chi = _chi_1(w1)
+    slot = {s: sc.ship(s).slot for s in (1, 2, 3)}
+    pair = {(i, j): _pair_error(eta[i], eta[j], slot[i], slot[j], chi) for i, j in ((1, 2), (1, 3), (2, 3))}
+    every = np.maximum.reduce(list(pair.values()))
+    expect = np.where(np.arange(n) < k_out, every, pair[(1, 2)])  # ship 3 out of the pairs from k_out
+    # the dead hull drifts: counting it would give another figure (so the checks below bite)
+    assert every[-1] > pair[(1, 2)][-1] + 0.1
+
+    data = read_run(d / "run.mcap", quiet=True)
+    leader, leader_U = run_leader(sc, data.leader, n)
+    ce = composition_error(sc, leader, {s: data.ships[s].eta[:, :2] for s in (1, 2, 3)}, np.arange(n), data.events)
+    np.testing.assert_allclose(ce, expect, rtol=0, atol=1e-9)
+    # the report (summary.json) and the replay's series are the same function's
+    fm = json.loads((d / "summary.json").read_text())["formation"]
+    assert fm["composition_error_final_m"] == pytest.approx(pair[(1, 2)][-1], abs=1e-9)
+    assert fm["composition_error_max_m"] == pytest.approx(expect.max(), abs=1e-9)
+    (layer,) = [x for x in whole_formation_layers(rr.RecordingStream("ck-test"), rr, data, leader, leader_U, n - 1)
+                if x.entity == "/formation/composition"]
+    np.testing.assert_allclose(layer.fields["scalars"], expect, rtol=0, atol=1e-9)
+
+    # After the kill the composition is bounded by the living members' own formation errors
+    # (triangle inequality: |(p_1 - p_2) - R(eps_1 - eps_2)| <= e_1 + e_2, e_i = |R^T(p_i - p_1) - eps_i|)
+    def slot_error(s):
+        p1 = np.stack([10.0 * np.sin(0.1 * w1), w1], axis=1)
+        dx, dy = (eta[s][:, :2] - p1).T
+        c, sn = np.cos(chi), np.sin(chi)
+        return np.hypot(c * dx + sn * dy - slot[s][0], -sn * dx + c * dy - slot[s][1])
+
+    bound = slot_error(1) + slot_error(2)
+    assert np.all(ce[k_out:] <= bound[k_out:] + 1e-9)
+
+
+@pytest.mark.timeout(30)
+def test_membership_follows_the_events_of_the_strategy_and_a_member_re_enters_when_it_rejoins():
+    from fleetrun import PAPER
+
+    from fleet import messages as m
+    from fleet.metrics import composition_error, membership
+
+    def ev(kind, ship, step):
+        return m.Event(m.SCHEMA_VERSION, step * 0.01, kind, ship, "", step)
+
+    steps = np.arange(10)
+    pf = parse_scenario(PAPER + PF)
+    events = [ev("member_lost", 3, 2), ev("leader_member_dropped", 3, 3), ev("member_rejoined", 3, 5),
+              ev("leader_member_included", 3, 7)]
+    # path following: the leader's membership; the plant's own events do not move it
+    assert membership(pf, events, steps)[3].tolist() == [1, 1, 1, 0, 0, 0, 0, 1, 1, 1]
+    assert membership(pf, events, steps)[1].all()
+    # trajectory tracking (no leader): the plant's
+    tt = parse_scenario(PAPER)
+    assert membership(tt, events, steps)[3].tolist() == [1, 1, 0, 0, 0, 1, 1, 1, 1, 1]
+    # the leader held at varpi_1 = 0, where the paper's path heads atan2(1, cos 0) = 45 deg; ships 1-2
+    # in their slots, ship 3 off its own by 5 m east: the composition is 5 m exactly while it is a member
+    w1 = np.zeros(10)
+    chi = math.atan2(1.0, 1.0)
+    c, s = math.cos(chi), math.sin(chi)
+    slot_pos = {i: np.array([c * pf.ship(i).slot[0] - s * pf.ship(i).slot[1],
+                             s * pf.ship(i).slot[0] + c * pf.ship(i).slot[1]]) for i in (1, 2, 3)}
+    pos = {i: np.tile(slot_pos[i], (10, 1)) for i in (1, 2, 3)}
+    pos[3] = pos[3] + [0.0, 5.0]
+    ce = composition_error(pf, w1, pos, steps, events)
+    np.testing.assert_allclose(ce, [5, 5, 5, 0, 0, 0, 0, 5, 5, 5], atol=1e-12)
+    np.testing.assert_allclose(composition_error(pf, w1, pos), 5.0, atol=1e-12)  # no events: all count
