@@ -127,9 +127,8 @@ def membership(sc: Scenario, events: list, steps: np.ndarray) -> dict[int, np.nd
     out = {sid: np.ones(len(steps), dtype=bool) for sid in sc.ship_ids}
     moves = []
     for e in events:
-        if e.kind in (leave, back) and e.ship in out:
-            k = e.step if e.step is not None else int(round(e.t / sc.timing.dt))
-            moves.append((k, e.kind == back, e.ship))
+        if e.kind in (leave, back) and e.ship in out and e.step is not None:  # (a rebuilding leader's have none)
+            moves.append((e.step, e.kind == back, e.ship))
     for k, up, sid in sorted(moves, key=lambda x: x[0]):  # stable: events of one step in their order
         out[sid][steps >= k] = up
     return out

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import queue
 import statistics
 import time
@@ -36,6 +37,8 @@ MEMBER_LEASE_S = 2.0  # wall s without feedback after which a live member (froze
 STARTUP_TIMEOUT_S = 120.0
 REBUILD_LOOK_S = 0.2  # wall s a restarted leader listens before it rebuilds
 REJOIN_STEPS = 200  # a restarted leader's first broadcast is for this many steps after the newest feedback
+LEFT_BEHIND_STEPS = 50  # lockstep: every member this far past the leader's step went on without it (a
+# leader frozen past its token's lease: they fell back; a late one holds them back a step per deadline)
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key")
 
 
@@ -228,8 +231,9 @@ class LeaderNode:
             k = self.core.state.step
             t_pub = time.monotonic()
             while not self.ended:  # feedback(k) from every live vessel, or the deadline
-                missing = {s for s in self.core.live - self.expired if self.arrived.get(s, -1) < k}
-                if not missing:
+                waited = self.core.live - self.expired
+                missing = {s for s in waited if self.arrived.get(s, -1) < k}
+                if not missing and waited:  # (with no member, wait the deadline: never race ahead of the fleet)
                     break
                 left = t_pub + deadline_s - time.monotonic()
                 if left <= 0:
@@ -241,9 +245,29 @@ class LeaderNode:
                     self._handle(item)
             if self.ended:
                 break
+            if self._left_behind(k):
+                self._rejoin()
+                continue
             self._release(k)
             self.core.tick()
             self.publish()
+
+    def _left_behind(self, k: int) -> bool:
+        """Has the fleet gone on without this leader (fresh feedback of steps far past its own: a thaw)?"""
+        now = time.monotonic()
+        ahead = [self.arrived.get(s, -1) for s in self.core.live - self.expired
+                 if now - self.heard.get(s, -math.inf) < MEMBER_LEASE_S]
+        return bool(ahead) and min(ahead) > k + LEFT_BEHIND_STEPS
+
+    def _rejoin(self) -> None:
+        """Frozen while the fleet went on on the open-loop leader: its own state is stale, so it rejoins
+        as a restarted leader does (rebuilt from the members' copies, a step ahead), and every vessel
+        takes it back at the same step with what it holds."""
+        self.event("leader_left_behind", None, {"fleet_at": min(self.arrived.values()), "wall": time.time()})
+        self.core.state = None
+        self.copies.clear()
+        self.rebuild()
+        self.publish()
 
     def run_realtime(self) -> None:
         tm = self.sc.timing

@@ -223,3 +223,51 @@ def test_membership_follows_the_events_of_the_strategy_and_a_member_re_enters_wh
     ce = composition_error(pf, w1, pos, steps, events)
     np.testing.assert_allclose(ce, [5, 5, 5, 0, 0, 0, 0, 5, 5, 5], atol=1e-12)
     np.testing.assert_allclose(composition_error(pf, w1, pos), 5.0, atol=1e-12)  # no events: all count
+
+
+LEADER_FREEZE = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 5.0\nduration = 4.0\n'
+
+
+@pytest.mark.timeout(300)
+def test_a_frozen_leader_every_vessel_falls_back_in_sync_and_takes_the_leader_again_after_the_thaw(tmp_path):
+    f = paper_scenario(tmp_path, 14.0, PF + LEADER_FREEZE, name="lfz")
+    sc = parse_scenario(open(f).read())
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "lfz")
+    got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
+    dt, U_1, k_L = sc.timing.dt, sc.leader.speed, sc.formation.speed_rate
+    k_freeze, k_thaw = int(round(5.0 / dt)), int(round(9.0 / dt))
+    lost = _events(got, "lfz", "leader_lost")
+    assert sorted(e["ship"] for e in lost) == [1, 2, 3]
+    (k_lost,) = {e["step"] for e in lost}  # one step for all
+    # lockstep: each step waits at most the deadline (0.5 s) for the leader while its token is there,
+    # and a frozen process's token goes within about one lease (1 s) of the freeze: a few steps at most
+    assert k_freeze <= k_lost <= k_freeze + 6
+    back = _events(got, "lfz", "leader_back")
+    assert sorted(e["ship"] for e in back) == [1, 2, 3]
+    (k_back,) = {e["step"] for e in back}
+    assert k_back > k_thaw  # the fallback lasts until the thaw at least
+    # thawed, the leader finds the fleet far past its own step and rejoins as a restarted one does:
+    # rebuilt from the members' copies, its first broadcast a step ahead
+    (behind,) = _events(got, "lfz", "leader_left_behind")
+    assert behind["detail"]["fleet_at"] >= k_thaw
+    (rb,) = _events(got, "lfz", "leader_rebuilt")
+    assert rb["detail"]["step"] == k_back
+    n = sc.steps + 1
+    guid = {s: _decode(got, f"fleet/lfz/ship/{s}/guidance") for s in (1, 2, 3)}
+    fb = {s: _decode(got, f"fleet/lfz/ship/{s}/feedback") for s in (1, 2, 3)}
+    assert all(len(guid[s]) == len(fb[s]) == n for s in (1, 2, 3))
+    for k in range(n):  # one virtual leader for all, to the bit, throughout
+        assert guid[1][k]["varpi_1"] == guid[2][k]["varpi_1"] == guid[3][k]["varpi_1"], k
+        assert fb[1][k]["U"] == fb[2][k]["U"] == fb[3][k]["U"], k
+    lead = {x["step"]: x for x in _decode(got, "fleet/lfz/leader")}
+    assert not any(k_lost < k < k_back for k in lead)  # no stale broadcast from the thawed leader
+    # the fallback is the paper's open-loop leader from the last broadcast before the freeze:
+    # U* = U_1, so U = U_1 - (U_1 - U_0) e^{-k_L t}
+    base = max(k for k in lead if k <= k_freeze)
+    U0 = lead[base]["U"]
+    assert U0 < 0.99 * U_1  # the leader was slowed for the assembling fleet: the fallback shows
+    for k in range(k_lost + 1, k_back):
+        assert abs(fb[1][k]["U"] - (U_1 - (U_1 - U0) * math.exp(-k_L * (k - base) * dt))) < 1e-9, k
+    # after the thaw every vessel takes the leader again: its broadcast of each step, to the bit
+    for k in range(k_back, n):
+        assert (fb[1][k]["varpi_1"], fb[1][k]["U"]) == (lead[k]["varpi_1"], lead[k]["U"]), k
