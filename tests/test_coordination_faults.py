@@ -4,6 +4,7 @@ composition error of a formation that loses a member."""
 
 import json
 import math
+import re
 
 import msgspec
 import numpy as np
@@ -271,3 +272,56 @@ def test_a_frozen_leader_every_vessel_falls_back_in_sync_and_takes_the_leader_ag
     # after the thaw every vessel takes the leader again: its broadcast of each step, to the bit
     for k in range(k_back, n):
         assert (fb[1][k]["varpi_1"], fb[1][k]["U"]) == (lead[k]["varpi_1"], lead[k]["U"]), k
+
+
+BAD_COORDINATION_FAULTS = {
+    # every coordination fault's fields, each with the error naming it
+    "leader_loss probability": ('kind = "leader_loss"\nship = 1\nt = 1.0\nduration = 1.0\nprobability = 1.5',
+                                r"\$\.faults\[0\]\.probability: must be in \[0, 1\], got 1\.5"),
+    "feedback_loss probability": ('kind = "feedback_loss"\nship = 1\nt = 1.0\nduration = 1.0\nprobability = -0.1',
+                                  r"\$\.faults\[0\]\.probability: must be in \[0, 1\], got -0\.1"),
+    "leader_delay delay": ('kind = "leader_delay"\nship = 1\nt = 1.0\nduration = 1.0\ndelay_ms = 0.0',
+                           r"\$\.faults\[0\]\.delay_ms: must be > 0"),
+    "feedback_delay delay": ('kind = "feedback_delay"\nship = 2\nt = 1.0\nduration = 1.0\ndelay_ms = -5.0',
+                             r"\$\.faults\[0\]\.delay_ms: must be > 0"),
+    "leader_loss unknown ship": ('kind = "leader_loss"\nship = 9\nt = 1.0\nduration = 1.0\nprobability = 0.5',
+                                 r"\$\.faults\[0\]\.ship: no ship with id 9"),
+    "feedback_delay duration": ('kind = "feedback_delay"\nship = 1\nt = 1.0\nduration = 0.0\ndelay_ms = 5.0',
+                                r"\$\.faults\[0\]\.duration: must be > 0"),
+    "leader_loss past the end": ('kind = "leader_loss"\nship = 1\nt = 500.0\nduration = 1.0\nprobability = 0.5',
+                                 r"\$\.faults\[0\]\.t: must be within the run"),
+    "leader_loss no probability": ('kind = "leader_loss"\nship = 1\nt = 1.0\nduration = 1.0',
+                                   r"missing required field `probability` - at `\$\.faults\[0\]`"),
+    "leader freeze with a ship": ('kind = "freeze"\ntarget = "leader"\nship = 1\nt = 1.0\nduration = 1.0',
+                                  r"\$\.faults\[0\]\.ship: a fault with target = \"leader\" takes no `ship`"),
+    "unknown target": ('kind = "kill"\ntarget = "plant"\nt = 1.0', r"Invalid enum value 'plant'.*target"),
+    "leader restart without kill": ('kind = "restart"\ntarget = "leader"\nt = 1.0',
+                                    r"restart of the leader without an earlier kill"),
+}
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("case", BAD_COORDINATION_FAULTS)
+def test_a_bad_coordination_fault_names_its_field(case):
+    from fleetrun import PAPER
+
+    from fleet.scenario import ScenarioError
+
+    body, pattern = BAD_COORDINATION_FAULTS[case]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(PAPER + PF + "\n[[faults]]\n" + body + "\n", "bad.toml")
+    assert re.search(pattern, str(exc.value)), str(exc.value)
+    assert str(exc.value).startswith("bad.toml")
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("body", ['kind = "leader_loss"\nship = 1\nt = 1.0\nduration = 1.0\nprobability = 0.5',
+                                  'kind = "feedback_delay"\nship = 1\nt = 1.0\nduration = 1.0\ndelay_ms = 5.0',
+                                  'kind = "freeze"\ntarget = "leader"\nt = 1.0\nduration = 1.0'])
+def test_a_coordination_fault_without_a_leader_is_refused(body):
+    from fleetrun import PAPER
+
+    from fleet.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match=r"\$\.faults\[0\]\.(kind|target): .*path_following"):
+        parse_scenario(PAPER + "\n[[faults]]\n" + body + "\n", "bad.toml")
