@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from fleet.messages import Event
-from fleet.metrics import SLOT_TOLERANCE, formation_error, run_leader, slot_position
+from fleet.metrics import SLOT_TOLERANCE, composition_error, formation_error, run_leader, slot_position
 from logging_tools.mcap_io import RunData
 from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import hull_world
@@ -190,7 +190,13 @@ def run_svg(data: RunData) -> str:
     pts = pts[np.isfinite(pts).all(axis=1)]
     axes = MapAxes(pts[:, 0], pts[:, 1])
     t_end = max(float(data.ships[sid].state_t[-1]) for sid in ids)
-    positive = np.concatenate([e[(e > 0) & np.isfinite(e)] for e in errs.values()])
+    # the composition error (pairs of members), where every ship has a state at every step, as the replay
+    steps = np.arange(n_steps)
+    comp = None
+    if len(ids) > 1 and all(np.array_equal(data.ships[sid].state_step, steps) for sid in ids):
+        comp = composition_error(sc, leader, {sid: data.ships[sid].eta[:, :2] for sid in ids}, steps, data.events)
+    positive = np.concatenate([e[(e > 0) & np.isfinite(e)] for e in [*errs.values(), *([comp] if comp is not None
+                                                                                       else [])]])
     lo = max(float(positive.min()), 1e-6) if len(positive) else 1e-6  # a floor of a micrometre
     hi = min(float(positive.max()), 1e12) if len(positive) else 0.0  # a diverged run still draws
     lax = LogAxes(max(t_end, sc.timing.dt), min(lo, SLOT_TOLERANCE / 2), max(hi, 2 * SLOT_TOLERANCE))
@@ -297,6 +303,12 @@ def run_svg(data: RunData) -> str:
         keep = thin_peaks(err)
         out.append(f'<polyline id="error-{sid}" fill="none" stroke="{_rgb(col)}" stroke-width="1.5" '
                    f'points="{_points(lax.px(s.state_t[keep], err[keep]))}"/>')
+    if comp is not None:
+        keep = thin_peaks(comp)
+        out.append(f'<polyline id="composition" fill="none" stroke="black" stroke-width="1.2" '
+                   f'stroke-dasharray="5 3" points="{_points(lax.px(steps[keep] * sc.timing.dt, comp[keep]))}"/>')
+        out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 74}" text-anchor="middle">dashed black: composition '
+                   'error, max over pairs of members of |(p_i − p_j) − R(χ₁)(ε_f,i − ε_f,j)| [m]</text>')
     legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]
     for i, sid in enumerate(legend):  # below the time axis, one row
         col = _rgb(colour(sc.ship_ids.index(sid)))

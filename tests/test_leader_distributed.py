@@ -180,6 +180,16 @@ def test_a_frozen_member_leaves_at_its_lease_and_comes_back_after_the_thaw(tmp_p
     drops = [e for e in _events(got, "fz", "leader_member_dropped") if e["ship"] == 2]
     back = [e for e in _events(got, "fz", "leader_member_included") if e["ship"] == 2]
     assert drops, "the frozen member was never dropped"
+    # at its lease: its token goes when its session's lease (LEASE_MS, 1 s) runs out, or the leader's
+    # own MEMBER_LEASE_S without feedback (checked when a step's deadline passes) comes first; never
+    # sooner than most of a lease (a session's keep-alives come every quarter lease)
+    from launch.leader_node import MEMBER_LEASE_S
+    from launch.zsession import LEASE_MS
+
+    (frozen,) = [e for e in _events(got, "fz", "fault_applied") if e["detail"]["action"] == "freeze"]
+    after = drops[0]["detail"]["wall"] - frozen["detail"]["wall"]
+    deadline_s = parse_scenario(open(f).read()).timing.deadline_ms / 1000.0
+    assert 0.5 * LEASE_MS / 1000.0 <= after <= MEMBER_LEASE_S + deadline_s + 0.5, after
     assert len(back) >= 2  # in at the start, and again after the thaw
     lead = _decode(got, "fleet/fz/leader")
     # the formation went on without it: broadcasts without ship 2 during the freeze, with it at the end
