@@ -8,6 +8,7 @@ Left, the map as the paper's Figure 3 draws it (north up, east right, one scale 
 each ship's track in its replay colour, its hull every 20 s and at the end, where it started, its
 slot and the virtual leader at the end. Right, each ship's formation error |R(χ₁)ᵀ(p − p₁) − ε_f|
 (from the states and the scenario alone, as the report computes it) against time on a log scale,
+dashed, the composition error over the pairs of members (fleet.metrics.composition_error),
 the 0.1 m slot tolerance, and the run's faults and membership events as marks on the time axis
 (events at one time share a mark; labels are stacked and kept inside the panel, see
 `place_event_labels`, and none covers another: `text_box` estimates each one's box).
@@ -308,7 +309,7 @@ def run_svg(data: RunData) -> str:
         out.append(f'<polyline id="composition" fill="none" stroke="black" stroke-width="1.2" '
                    f'stroke-dasharray="5 3" points="{_points(lax.px(steps[keep] * sc.timing.dt, comp[keep]))}"/>')
         out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 74}" text-anchor="middle">dashed black: composition '
-                   'error, max over pairs of members of |(p_i − p_j) − R(χ₁)(ε_f,i − ε_f,j)| [m]</text>')
+                   'error, max over pairs of members [m]</text>')
     legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]
     for i, sid in enumerate(legend):  # below the time axis, one row
         col = _rgb(colour(sc.ship_ids.index(sid)))

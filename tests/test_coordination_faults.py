@@ -179,6 +179,15 @@ def test_a_killed_member_leaves_the_composition_error_from_the_step_it_is_droppe
     (layer,) = [x for x in whole_formation_layers(rr.RecordingStream("ck-test"), rr, data, leader, leader_U, n - 1)
                 if x.entity == "/formation/composition"]
     np.testing.assert_allclose(layer.fields["scalars"], expect, rtol=0, atol=1e-9)
+    # ... and the figure's dashed line: its last point, read back through the panel's log axis
+    from logging_tools.figure import run_svg
+
+    svg = run_svg(data)
+    ax = dict(re.findall(r'data-(log-lo|log-hi|y|h)="([^"]+)"', svg[svg.index('<g id="errors"'):])[:4])
+    pts = re.search(r'<polyline id="composition"[^>]* points="([^"]+)"', svg).group(1).split()
+    y_last = float(pts[-1].split(",")[1])
+    lo, hi, y0, h = float(ax["log-lo"]), float(ax["log-hi"]), float(ax["y"]), float(ax["h"])
+    assert 10.0 ** (lo + (y0 + h - y_last) / h * (hi - lo)) == pytest.approx(pair[(1, 2)][-1], rel=1e-3)
 
     # After the kill the composition is bounded by the living members' own formation errors
     # (triangle inequality: |(p_1 - p_2) - R(eps_1 - eps_2)| <= e_1 + e_2, e_i = |R^T(p_i - p_1) - eps_i|)
