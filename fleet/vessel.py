@@ -130,7 +130,6 @@ class VesselCore:
         self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead) for sid in self.ids}
         self.sc = sc
         self.intake = Intake(sc, "leader") if lead is not None else None
-        self.offered: dict[int, int] = {}  # ship -> the newest broadcast step judged on its link
 
     def answer(self, states: list[ShipState], leader: dict[int, Leader | None] | Leader | None = None
                ) -> tuple[list[Command], list[Guidance]]:
@@ -156,10 +155,8 @@ class VesselCore:
             self._offer(sid, lm, p)
 
     def _offer(self, ship: int, lm: Leader, p: tuple[float, float]) -> None:
-        """Broadcast lm onto ship `ship`'s link: judged once (a repeat or an older one is not)."""
-        if lm.step <= self.offered.get(ship, -1):
-            return
-        self.offered[ship] = lm.step
+        """Broadcast lm onto ship `ship`'s link. Each message is offered once: realtime, when it
+        arrives (`receive`); otherwise when its step is answered, which happens once."""
         self.intake.offer(ship, lm, lm.step, lm.t, p, lm.varpi_1)
 
     def _through_link(self, st: ShipState, lm: Leader | None) -> Leader | None:

@@ -334,3 +334,58 @@ def test_a_coordination_fault_without_a_leader_is_refused(body):
 
     with pytest.raises(ScenarioError, match=r"\$\.faults\[0\]\.(kind|target): .*path_following"):
         parse_scenario(PAPER + "\n[[faults]]\n" + body + "\n", "bad.toml")
+
+
+@pytest.mark.timeout(300)
+def test_hostile_leader_and_feedback_payloads_are_counted_and_the_run_equals_a_clean_one(tmp_path):
+    """While a path-following run goes, a side session sends every hostile payload of the two new
+    kinds on their keys (the leader's broadcast, every ship's feedback) and a feedback of ship 2 on
+    ship 1's key. Every node counts and drops each one, and every state, command, guidance,
+    feedback and leader message equals the in-process engine's clean run."""
+    import os
+    import time
+
+    from fleetrun import inprocess_bytes, run_with_side_session
+    from test_hostile_input import hostile_payloads
+
+    from fleet import messages as m
+    from launch.runinfo import node_counts as counts_of
+    from launch.zsession import BLOCK
+
+    f = paper_scenario(tmp_path, 12.0, PF, name="hostile_pf")
+    sc = parse_scenario(open(f).read())
+    run = f"hpf{os.getpid()}"
+    keys = m.Keys(run)
+    bad_leader = list(hostile_payloads("leader").values())
+    bad_fb = list(hostile_payloads("feedback").values())
+    sent = [(keys.leader, b) for b in bad_leader] + [(keys.feedback(s), b) for s in sc.ship_ids for b in bad_fb]
+    forged = m.encode(m.Feedback(1, 2, 5, 0.05, -50.0, 0.0, 0.0, 0.25, (0.0, 0.0)))  # ship 2's, on ship 1's key
+    sent.append((keys.feedback(1), forged))
+
+    def act(s, clock_step):
+        deadline = time.monotonic() + 60
+        while clock_step() < 20:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        pubs: dict[str, object] = {}
+        for k, data in sent:
+            pub = pubs.get(k) or pubs.setdefault(k, s.declare_publisher(k, congestion_control=BLOCK))
+            pub.put(data)
+        time.sleep(1.0)  # a session closed at once drops what it still has queued
+        assert clock_step() < sc.steps - 200, clock_step()  # the attack went out while the run was going
+
+    run_with_side_session([f, "--node-mode", "client"], tmp_path / "runs", run, act)
+    d = run_dir(tmp_path / "runs")
+    hostile = {data for _, data in sent}
+    got = raw_messages(d / "run.mcap")
+    clean = inprocess_bytes(sc, run)
+    keys_clean = [f"fleet/{run}/ship/{s}/{k}" for s in sc.ship_ids for k in ("state", "cmd", "guidance", "feedback")]
+    for key in [*keys_clean, f"fleet/{run}/leader"]:
+        assert [b for b in got[key] if b not in hostile] == clean[key], key
+    counts = counts_of(d / "logs")
+    for s in sc.ship_ids:  # every vessel hears the leader's key: each bad broadcast counted once
+        by = counts[f"vessel-{s}"]["bad_by_reason"]
+        assert sum(v for k, v in by.items() if k.startswith("leader/")) == len(bad_leader), by
+    lead_bad = counts["leader"]["bad"]
+    assert sum(lead_bad.values()) == len(bad_fb) * len(sc.ship_ids) + 1, lead_bad
+    assert lead_bad["wrong_key"] == 1
