@@ -260,13 +260,16 @@ class LeaderNode:
         return bool(ahead) and min(ahead) > k + LEFT_BEHIND_STEPS
 
     def _rejoin(self) -> None:
-        """Frozen while the fleet went on on the open-loop leader: its own state is stale, so it rejoins
+        """Frozen while the fleet went on with the open-loop leader: its own state is stale, so it rejoins
         as a restarted leader does (rebuilt from the members' copies, a step ahead), and every vessel
         takes it back at the same step with what it holds."""
-        self.event("leader_left_behind", None, {"fleet_at": min(self.arrived.values()), "wall": time.time()})
+        stale = self.core.state.step if self.core.state is not None else None
         self.core.state = None
         self.copies.clear()
         self.rebuild()
+        # (said once the members are heard again: a thawed session may not be back at once)
+        self.event("leader_left_behind", None, {"stale_step": stale, "fleet_at": min(self.arrived.values()),
+                                                "wall": time.time()})
         self.publish()
 
     def run_realtime(self) -> None:
@@ -283,6 +286,9 @@ class LeaderNode:
                 item = self._next(left)
                 if item is not None:
                     self._handle(item)
+            if time.perf_counter() - until > MEMBER_LEASE_S:  # stopped longer than a lease (a freeze):
+                self._rejoin()  # the fleet went on without it (its schedule, t0, stays the wall clock's)
+                continue
             self._expire()
             self.core.tick()
             self.publish()

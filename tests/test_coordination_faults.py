@@ -389,3 +389,32 @@ def test_hostile_leader_and_feedback_payloads_are_counted_and_the_run_equals_a_c
     lead_bad = counts["leader"]["bad"]
     assert sum(lead_bad.values()) == len(bad_fb) * len(sc.ship_ids) + 1, lead_bad
     assert lead_bad["wrong_key"] == 1
+
+
+@pytest.mark.timeout(240)  # an 8 s realtime run (the launcher is given 120 s)
+def test_realtime_a_thawed_leader_rejoins_and_every_vessel_takes_it_back_at_one_step(tmp_path):
+    # frozen 3 s of the wall clock: longer than its token's lease (the vessels fall back) and than a
+    # member's lease (the leader knows it was stopped)
+    faults = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 2.0\nduration = 3.0\n'
+    f = paper_scenario(tmp_path, 8.0, PF + faults, name="rlfz", mode="realtime")
+    sc = parse_scenario(open(f).read())
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rlfz", timeout=120)
+    got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
+    dt = sc.timing.dt
+    lost = _events(got, "rlfz", "leader_lost")
+    assert sorted(e["ship"] for e in lost) == [1, 2, 3]
+    assert all(2.0 / dt <= e["step"] <= 2.0 / dt + 200 for e in lost)  # within about a lease of the freeze
+    (rb,) = _events(got, "rlfz", "leader_rebuilt")
+    (behind,) = _events(got, "rlfz", "leader_left_behind")
+    assert behind["detail"]["stale_step"] < rb["detail"]["from_step"]
+    k_back = rb["detail"]["step"]
+    back = _events(got, "rlfz", "leader_back")
+    # the rebuilt broadcast is of a step ahead, held by each vessel until its step: all back at that step
+    assert sorted(e["ship"] for e in back) == [1, 2, 3] and {e["step"] for e in back} == {k_back}
+    assert 5.0 / dt < k_back < sc.steps
+    lead = {x["step"]: x for x in _decode(got, "fleet/rlfz/leader")}
+    k_lost = min(e["step"] for e in lost)
+    assert not any(k_lost < k < k_back for k in lead)  # the thawed leader's stale state never went out
+    for s in (1, 2, 3):  # and each took that very broadcast
+        fb = {x["step"]: x for x in _decode(got, f"fleet/rlfz/ship/{s}/feedback")}
+        assert (fb[k_back]["varpi_1"], fb[k_back]["U"]) == (lead[k_back]["varpi_1"], lead[k_back]["U"])
