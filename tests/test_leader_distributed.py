@@ -52,15 +52,16 @@ def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     lost = _events(got, "lkr", "leader_lost")
     assert sorted(e["ship"] for e in lost) == [1, 2, 3]
-    k_lost = {e["step"] for e in lost}
-    assert len(k_lost) == 1 and 2000 <= k_lost.pop() <= 2001  # the kill lands at 20 s
+    # lockstep: the kill at 20 s (step 2000) lands before the plant sends state(2000), once the
+    # leader's token is gone, so every vessel's last answer with the leader is to step 1999
+    assert {e["step"] for e in lost} == {1999}
     guid = {s: _decode(got, f"fleet/lkr/ship/{s}/guidance") for s in (1, 2, 3)}
     fb = {s: _decode(got, f"fleet/lkr/ship/{s}/feedback") for s in (1, 2, 3)}
     for k in range(6001):  # one virtual leader for all, to the bit, all run long
         assert guid[1][k]["varpi_1"] == guid[2][k]["varpi_1"] == guid[3][k]["varpi_1"], k
         assert fb[1][k]["U"] == fb[2][k]["U"] == fb[3][k]["U"], k
     (rb,) = _events(got, "lkr", "leader_rebuilt")
-    k0, k1 = 2001, rb["detail"]["from_step"]
+    k0, k1 = 2000, rb["detail"]["from_step"]  # k0: the first step answered without the leader
     k_back = rb["detail"]["step"]  # its first broadcast: a step ahead, carried forward open-loop
     assert 4000 <= k1 < 4600 and k_back > k1  # restarted at 40 s; rebuilt from the first round it heard
     # Without the leader, U relaxes to U_1 as the open-loop ODE says: U_1 - (U_1 - U_0) e^{-k_L t}
@@ -180,6 +181,16 @@ def test_a_frozen_member_leaves_at_its_lease_and_comes_back_after_the_thaw(tmp_p
     drops = [e for e in _events(got, "fz", "leader_member_dropped") if e["ship"] == 2]
     back = [e for e in _events(got, "fz", "leader_member_included") if e["ship"] == 2]
     assert drops, "the frozen member was never dropped"
+    # at its lease: its token goes when its session's lease (LEASE_MS, 1 s) runs out, or the leader's
+    # own MEMBER_LEASE_S without feedback (checked when a step's deadline passes) comes first; never
+    # sooner than most of a lease (a session's keep-alives come every quarter lease)
+    from launch.leader_node import MEMBER_LEASE_S
+    from launch.zsession import LEASE_MS
+
+    (frozen,) = [e for e in _events(got, "fz", "fault_applied") if e["detail"]["action"] == "freeze"]
+    after = drops[0]["detail"]["wall"] - frozen["detail"]["wall"]
+    deadline_s = parse_scenario(open(f).read()).timing.deadline_ms / 1000.0
+    assert 0.5 * LEASE_MS / 1000.0 <= after <= MEMBER_LEASE_S + deadline_s + 0.5, after
     assert len(back) >= 2  # in at the start, and again after the thaw
     lead = _decode(got, "fleet/fz/leader")
     # the formation went on without it: broadcasts without ship 2 during the freeze, with it at the end
