@@ -93,9 +93,9 @@ class Intake:
         self.faults = LinkFaults(self.sc, self.direction)
         self.path = self.sc.build_path()
 
-    def offer(self, ship: int, msg: object, step: int, t: float, p: tuple[float, float], varpi_1: float) -> None:
-        """A message of `step` sent at time t on ship `ship`'s link, the ship at p and the virtual
-        leader at varpi_1 (its point p_1 is only computed where there is a range to judge)."""
+    def offer(self, ship: int, msg: object, step: int, p: tuple[float, float], varpi_1: float) -> None:
+        """A message of `step` on ship `ship`'s link, the ship at p and the virtual leader at varpi_1
+        (its point p_1 is only computed where there is a range to judge)."""
         if self.sc.comms.range is not None:
             j = self.path.jet(varpi_1)
             if not self.faults.in_range(ship, p, (float(j.x), float(j.y))):

@@ -157,7 +157,7 @@ class VesselCore:
     def _offer(self, ship: int, lm: Leader, p: tuple[float, float]) -> None:
         """Broadcast lm onto ship `ship`'s link. Each message is offered once: realtime, when it
         arrives (`receive`); otherwise when its step is answered, which happens once."""
-        self.intake.offer(ship, lm, lm.step, lm.t, p, lm.varpi_1)
+        self.intake.offer(ship, lm, lm.step, p, lm.varpi_1)
 
     def _through_link(self, st: ShipState, lm: Leader | None) -> Leader | None:
         """The leader's message as ship st.ship gets it at step st.step: lost, delayed or out of range

@@ -129,7 +129,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
             assert vessels.alone is not None
             for fb in vessels.alone.feedback():
                 sink(feedback_keys[fb.ship], m.encode(fb), ns)
-                fb_intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, fb.varpi_1)
+                fb_intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
         # what the plant gets off the wire: JSON floats read back exactly (msgspec writes the
         # shortest repr that round-trips), as the distributed-equals-in-process tests show
         plant.apply_all(tau_k)

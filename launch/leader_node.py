@@ -140,7 +140,7 @@ class LeaderNode:
                     h[fb.step] = (fb.varpi_1, fb.U)
                     for old in [k for k in h if k < fb.step - 1000]:
                         del h[old]
-                self.intake.offer(fb.ship, fb, fb.step, fb.t, fb.p, fb.varpi_1)
+                self.intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
                 if self.core.state is None or self.realtime:  # not waiting on steps: usable when it comes
                     self._release(fb.step)
 
