@@ -23,7 +23,8 @@ import zenoh
 from fleet import messages as m
 from fleet.leader import LeaderCore, LeaderParams, LeaderState, leader_advance
 from fleet.links import Intake
-from fleet.scenario import Scenario, parse_scenario
+from fleet.scenario import Scenario
+from fleet.scenario_toml import parse_scenario
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from fleetrun import fleet, node_counts, paper_scenario, run_dir
 
-from fleet.scenario import parse_scenario
+from fleet.scenario_toml import parse_scenario
 from logging_tools.mcap_io import raw_messages
 
 PF = '\n[formation]\nstrategy = "path_following"\n'
