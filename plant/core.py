@@ -16,7 +16,6 @@ from plant.integrator import rk4_step, saturate
 
 class PlantCore:
     def __init__(self, sc: Scenario):
-        self.scenario = sc
         self.ids = sc.ship_ids
         self.index = {sid: i for i, sid in enumerate(self.ids)}
         self.model = SHIP_MODELS[sc.ships[0].model]

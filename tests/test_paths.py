@@ -131,3 +131,58 @@ def test_path_speed_is_the_norm_of_p_prime():
         j = path.jet(_w(name))
         assert np.allclose(path_speed(j), np.hypot(j.x1, j.y1), rtol=1e-15, atol=0), name
         assert np.array_equal(path_speed(j), path_angle(j).speed), name
+
+
+def _natural_spline_by_its_conditions(wp):
+    """The natural cubic spline through wp by chord length, from its defining conditions alone: per
+    segment i, p(d) = a + b d + c d^2 + e d^3 on [0, h_i], passing through both waypoints, p' and p''
+    continuous at the interior waypoints, p'' = 0 at both ends: one 4(n-1) linear system, solved
+    whole (not the tridiagonal system in the second derivatives the code solves)."""
+    h = np.hypot(*np.diff(wp, axis=0).T)
+    n = len(h)
+    A, rhs, r = np.zeros((4 * n, 4 * n)), np.zeros((4 * n, 2)), 0
+    for i in range(n):
+        A[r, 4 * i], rhs[r] = 1.0, wp[i]
+        A[r + 1, 4 * i:4 * i + 4], rhs[r + 1] = [1.0, h[i], h[i] ** 2, h[i] ** 3], wp[i + 1]
+        r += 2
+    for i in range(n - 1):
+        A[r, 4 * i:4 * i + 4], A[r, 4 * i + 5] = [0.0, 1.0, 2 * h[i], 3 * h[i] ** 2], -1.0
+        A[r + 1, 4 * i:4 * i + 4], A[r + 1, 4 * i + 6] = [0.0, 0.0, 2.0, 6 * h[i]], -2.0
+        r += 2
+    A[r, 2] = 2.0
+    A[r + 1, 4 * n - 4:] = [0.0, 0.0, 2.0, 6 * h[-1]]
+    return np.linalg.solve(A, rhs).reshape(n, 4, 2), np.concatenate([[0.0], np.cumsum(h)])
+
+
+def test_spline_with_unevenly_spaced_waypoints_is_the_natural_spline():
+    """Chords from 1.4 m to 16.5 m: every interior row of the tridiagonal system weighs its two
+    neighbouring chords differently, so a chord taken from the wrong segment shows."""
+    wp = np.array([[0.0, 0.0], [2.0, 1.0], [12.0, 4.0], [14.0, -1.0], [30.0, 3.0], [31.0, 2.0]])
+    coef, knots = _natural_spline_by_its_conditions(wp)
+    s = WaypointSpline(wp)
+    assert np.allclose(s.knots, knots, atol=1e-12)
+    for i in range(len(coef)):
+        d = np.linspace(0.0, knots[i + 1] - knots[i], 7)[1:-1]  # inside segment i
+        a, b, c, e = (coef[i, k][None, :] for k in range(4))
+        dd = d[:, None]
+        want = (a + b * dd + c * dd**2 + e * dd**3, b + 2 * c * dd + 3 * e * dd**2, 2 * c + 6 * e * dd,
+                np.broadcast_to(6 * e, (len(d), 2)))
+        arr = s.jet(knots[i] + d)
+        for k, w in enumerate(want):
+            assert np.allclose(arr[2 * k], w[:, 0], atol=1e-9), (i, k, "x")
+            assert np.allclose(arr[2 * k + 1], w[:, 1], atol=1e-9), (i, k, "y")
+        for j, wj in enumerate((knots[i] + d).tolist()):  # one vessel on floats: the same spline
+            one = s.jet(wj)
+            assert np.allclose(one, [comp[j] for comp in arr], rtol=1e-13, atol=1e-13), (i, j)
+
+
+def test_line_heading_south_has_exact_zero_east_component():
+    """Heading 180 degrees: sin(pi) is 1.2e-16 in floats, not 0; travel due south has no east
+    component at all, so the line stays on its origin's meridian exactly."""
+    south = StraightLine((3.0, -1.5), np.pi)
+    one, arr = south.jet(2.0), south.jet(np.array([-4.0, 2.0, 1e6]))
+    assert (one.x, one.y, one.x1, one.y1) == (1.0, -1.5, -1.0, 0.0)
+    assert np.array_equal(arr.y, [-1.5, -1.5, -1.5]) and np.array_equal(arr.y1, [0.0, 0.0, 0.0])
+    assert np.array_equal(arr.x, 3.0 - np.array([-4.0, 2.0, 1e6]))
+    wave = Sinusoid((0.0, 0.0), np.pi, 2.0, 0.5).jet(0.0)  # heading south, port is east
+    assert (wave.x1, wave.y1) == (-1.0, 1.0)  # p' = t + A k n, t = (-1, 0), n = (0, 1), A k = 1
