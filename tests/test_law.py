@@ -269,6 +269,34 @@ def test_controller_step_advances_its_states_by_euler_and_the_leader_by_rk4(pape
     assert np.array_equal(nxt.varpi_1, leader_step(ctl, st.varpi_1))
 
 
+def test_controller_step_with_a_leader_on_the_network(paper):
+    """With the leader's speed U and rate U_dot given (strategic path following): varpi_1 moves at
+    U/|p'| by eq. (5), with |p'| = sqrt(1 + cos(0.1 w)^2) of the paper's x = 10 sin(0.1 w), y = w;
+    alpha_dot is the derivative of alpha along the flow with U growing at U_dot; and varpi_1 goes
+    where the caller says, not where the vessel's own RK4 of U_1 would take it."""
+    from fleet.law import controller_step
+
+    ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=11)
+    U, U_dot = rng.uniform(0.05, 0.25, 6), rng.uniform(-0.1, 0.1, 6)
+    nxt_1 = st.varpi_1 + rng.uniform(0.01, 0.02, 6)
+    tau, out, nxt = controller_step(ctl, st, split(eta), split(nu), U, U_dot, nxt_1)
+    assert np.allclose(out.varpi_1_dot, U / np.sqrt(1.0 + np.cos(0.1 * st.varpi_1) ** 2), rtol=1e-13, atol=0)
+    assert np.array_equal(nxt.varpi_1, nxt_1)
+    assert np.allclose(nxt.varpi_c, st.varpi_c + ctl.dt * out.varpi_c_dot, rtol=0, atol=1e-13)
+    psi = eta[:, 2]
+    p_dot = np.column_stack([np.cos(psi) * nu[:, 0] - np.sin(psi) * nu[:, 1],
+                             np.sin(psi) * nu[:, 0] + np.cos(psi) * nu[:, 1], nu[:, 2]])
+
+    def alpha_at(h):
+        s = ControllerState(st.b_hat, st.varpi_c + h * out.varpi_c_dot, st.varpi_1 + h * out.varpi_1_dot)
+        return stack(controller_step(ctl, s, split(eta + h * p_dot), split(nu), U + h * U_dot, U_dot)[1].alpha)
+
+    h = 1e-6
+    fd = (alpha_at(h) - alpha_at(-h)) / (2 * h)
+    assert np.allclose(fd, stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
+    assert np.array_equal(stack(tau), stack(out.tau))
+
+
 def test_full_clf_with_a_non_identity_gamma(paper):
     """lyapunov_g (7) against the quadratic form written out, with a Gamma that is not I."""
     from fleet.law import Gains, lyapunov_g

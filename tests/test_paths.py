@@ -171,9 +171,12 @@ def test_spline_with_unevenly_spaced_waypoints_is_the_natural_spline():
         for k, w in enumerate(want):
             assert np.allclose(arr[2 * k], w[:, 0], atol=1e-9), (i, k, "x")
             assert np.allclose(arr[2 * k + 1], w[:, 1], atol=1e-9), (i, k, "y")
-        for j, wj in enumerate((knots[i] + d).tolist()):  # one vessel on floats: the same spline
-            one = s.jet(wj)
-            assert np.allclose(one, [comp[j] for comp in arr], rtol=1e-13, atol=1e-13), (i, j)
+    # One vessel on floats and a fleet on arrays give the same bits (the in-process fleet and the
+    # vessel processes must send the same bytes), inside, on the waypoints and beyond both ends.
+    w = np.concatenate([[-6.0, -0.25], knots, np.linspace(0.1, s.length - 0.1, 23), s.length + np.array([0.25, 8.0])])
+    arr = s.jet(w)
+    for j, wj in enumerate(w.tolist()):
+        assert tuple(s.jet(wj)) == tuple(float(comp[j]) for comp in arr), wj
 
 
 def test_line_heading_south_has_exact_zero_east_component():

@@ -1,5 +1,6 @@
 """The plant's numerics without I/O: the fault-step rule, held tau, saturation, plant-side faults."""
 
+import itertools
 import math
 from fractions import Fraction
 
@@ -125,6 +126,36 @@ def test_fault_step_at_half_way_points_is_pinned():
     assert fault_step(0.005, 0.01) == 1 and fault_step(0.025, 0.01) == 3
 
 
+def _windows_holding(t: float, dt: float) -> list[int]:
+    """Every step c whose window c dt - dt/2 <= t < c dt + dt/2, evaluated in floats, holds t,
+    found by trying all steps near t/dt."""
+    f = math.floor(t / dt)
+    return [c for c in range(f - 3, f + 4) if c * dt - 0.5 * dt <= t < c * dt + 0.5 * dt]
+
+
+def test_fault_step_at_window_edges_follows_the_float_windows():
+    """At the edges of the step windows (each edge itself, one ulp either side, the half-way point
+    computed two ways) the windows of neighbouring steps, evaluated in floats, may leave a gap or
+    overlap by an ulp. The rule: the step of the window holding t; where none holds it, or two do
+    and one is the rounded nearest floor(t/dt + 1/2), that nearest one."""
+    used = set()
+    for dt, k in itertools.product((0.01, 0.05, 0.1, 0.03), range(3000)):
+        lo, hi = k * dt - 0.5 * dt, k * dt + 0.5 * dt
+        for t in (lo, hi, math.nextafter(lo, -1.0), math.nextafter(lo, math.inf), math.nextafter(hi, -1.0),
+                  math.nextafter(hi, math.inf), (k + 0.5) * dt, round((k + 0.5) * dt, 12)):
+            if t < 0.0:
+                continue
+            held, nearest = _windows_holding(t, dt), math.floor(t / dt + 0.5)
+            if not held or nearest in held:
+                want = nearest
+            else:
+                assert len(held) == 1, (t, dt, held)
+                want = held[0]
+            assert fault_step(t, dt) == want, (t, dt, held, nearest)
+            used.add(want - nearest)
+    assert used == {-1, 0, 1}  # the windows do disagree with the rounding, both ways, at these steps
+
+
 def test_a_thrust_limit_in_the_scenario_saturates_from_the_start(thrust_sc):
     sc = thrust_sc
     ships = [msgspec.structs.replace(s, thrust_limit=(0.5, 0.2, 0.1)) if s.id == 2 else s for s in sc.ships]
@@ -136,3 +167,33 @@ def test_a_thrust_limit_in_the_scenario_saturates_from_the_start(thrust_sc):
     core.advance()
     want_tau = np.array([[3.0, -3.0, 1.0], [0.5, -0.2, 0.1], [3.0, -3.0, 1.0]])
     assert np.array_equal(core.x, rk4_step(CYBERSHIP_II, x0, want_tau, sc.b(), sc.timing.dt))
+
+
+def test_states_report_the_tau_held_and_the_axes_clipped(thrust_sc):
+    """Each state carries the tau the plant held over the step that led to it, after saturation,
+    and which axes were clipped: |tau_i| > limit_i, written out here per axis."""
+    sc = thrust_sc
+    ships = [msgspec.structs.replace(s, thrust_limit=(0.5, 0.2, 0.1)) if s.id == 2 else s for s in sc.ships]
+    core = PlantCore(msgspec.structs.replace(sc, ships=ships))
+    assert all(st.tau_applied == (0.0, 0.0, 0.0) and st.saturated == (False, False, False) for st in core.states())
+    asked = [(3.0, -3.0, 0.05), (0.4, -0.1, -0.3), (-0.2, 0.15, 0.02)]  # ships 1, 2, 3
+    assert list(sc.ship_ids) == [1, 2, 3]
+    for sid, tau in zip(sc.ship_ids, asked, strict=True):
+        core.apply(Command(SCHEMA_VERSION, sid, 0, 0.0, tau))
+    core.advance()
+    st = {s.ship: s for s in core.states()}
+    limited = 2  # the ship given a thrust limit above
+    lim = (0.5, 0.2, 0.1)
+    for sid, tau in zip(sc.ship_ids, asked, strict=True):
+        if sid == limited:
+            want = tuple(max(-b, min(b, x)) for x, b in zip(tau, lim, strict=True))
+            clipped = tuple(abs(x) > b for x, b in zip(tau, lim, strict=True))
+        else:
+            want, clipped = tau, (False, False, False)
+        assert st[sid].tau_applied == want and st[sid].saturated == clipped, sid
+    assert st[limited].saturated == (False, False, True)  # -0.1 and 0.4 are inside; 0.3 > 0.1 is not
+    # no limit anywhere: nothing clipped, the command held as it came
+    free = PlantCore(sc)
+    free.apply(Command(SCHEMA_VERSION, sc.ship_ids[0], 0, 0.0, (50.0, -50.0, 9.0)))
+    free.advance()
+    assert free.states()[0].tau_applied == (50.0, -50.0, 9.0) and free.states()[0].saturated == (False,) * 3
