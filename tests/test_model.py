@@ -223,3 +223,14 @@ def test_disturbance_from_every_quarter():
     assert np.allclose(disturbance_from(1.0, 45.0), [-np.sqrt(0.5), -np.sqrt(0.5), 0.0], rtol=0, atol=1e-15)
     b = disturbance_from(1.0, 90.0)
     assert b[0] == 0.0 and not np.signbit(b[0]) and b[2] == 0.0 and not np.signbit(b[2])
+
+
+def test_command_bound_is_100_g_on_each_axis_from_the_published_coefficients():
+    """|X| <= 100 g (m - X_udot), |Y| <= 100 g (m - Y_vdot), |N| <= 100 g (Iz - N_rdot) / (L/2): the
+    Cybership II numbers (m 23.8 kg, X_udot -2, Y_vdot -10, Iz 1.76, N_rdot -1, L 1.255 m) written out."""
+    from fleet.model import command_bound
+
+    g100 = 100 * 9.81
+    want = (g100 * (23.8 + 2.0), g100 * (23.8 + 10.0), g100 * (1.76 + 1.0) / (1.255 / 2))
+    assert command_bound(P) == pytest.approx(want, rel=1e-12, abs=0)
+    assert all(isinstance(x, float) for x in command_bound(P))

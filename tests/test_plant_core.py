@@ -197,3 +197,33 @@ def test_states_report_the_tau_held_and_the_axes_clipped(thrust_sc):
     free.apply(Command(SCHEMA_VERSION, sc.ship_ids[0], 0, 0.0, (50.0, -50.0, 9.0)))
     free.advance()
     assert free.states()[0].tau_applied == (50.0, -50.0, 9.0) and free.states()[0].saturated == (False,) * 3
+
+
+def test_plausible_is_within_the_hulls_bound_on_every_axis(thrust_sc):
+    """A thrust is applied only within 100 g of the hull on each axis (the bound written out from
+    the published coefficients), the bound itself included, either sign."""
+    core = PlantCore(thrust_sc)
+    g100 = 100 * 9.81
+    bound = (g100 * (23.8 + 2.0), g100 * (23.8 + 10.0), g100 * (1.76 + 1.0) / (1.255 / 2))
+    assert core.plausible(bound) and core.plausible(tuple(-b for b in bound)) and core.plausible((0.0, 0.0, 0.0))
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            over = [0.0, 0.0, 0.0]
+            over[axis] = sign * bound[axis] * (1 + 1e-9)
+            assert not core.plausible(tuple(over)), (axis, sign)
+            over[axis] = sign * bound[axis] * (1 - 1e-9)
+            assert core.plausible(tuple(over)), (axis, sign)
+
+
+def test_states_cross_the_wire_unchanged_from_the_first_step(thrust_sc):
+    """What the plant publishes decodes back, by the message schema, to what it built: three
+    components of tau, three bools, at step 0 (nothing held yet) and after a step."""
+    from fleet.messages import decode, encode
+
+    core = PlantCore(thrust_sc)
+    for _ in range(2):
+        for st in core.states():
+            back = decode("state", encode(st))
+            assert back == st and len(back.tau_applied) == 3 and len(back.saturated) == 3
+            assert all(type(x) is bool for x in st.saturated) and all(type(x) is float for x in st.tau_applied)
+        core.advance()
