@@ -323,3 +323,23 @@ def test_split_and_stack_are_inverse_and_stack_takes_one_vessels_floats():
     a = np.arange(12.0).reshape(4, 3)
     assert np.array_equal(stk(split(a)), a)
     assert np.array_equal(stk((1.0, 2.0, 3.0)), [1.0, 2.0, 3.0])
+
+
+def test_collaborator_on_a_small_circle_is_the_nearest_point_next_to_near(paper):
+    """Outside a circle of 0.25 m radius the abeam points (s~ = 0) are where the line through the
+    centre and the mediator meets the circle: the near side (|e~| = 2.75 m) and the far side
+    (3.25 m), half a circumference (0.79 m) apart in w. The collaborator of a zero slot is the near
+    side's point closest to `near`, at w = R (angle - start) + k 2 pi R; both sides' roots lie
+    within 0.9 m of `near` here, so the scan must be finer than that to tell them apart."""
+    from fleet.law import project_collaborator
+    from fleet.paths import Circle
+
+    sc, _ = paper
+    base = sc.controller_of(1)
+    R, start, angle = 0.25, 0.3, 1.1
+    ctl = Controller(Circle((2.0, -1.0), R, start, True), base.leader_speed, (0.0, 0.0), base.gains, base.model,
+                     base.dt)
+    px, py = 2.0 + 3.0 * np.cos(angle), -1.0 + 3.0 * np.sin(angle)  # 3 m from the centre, at `angle`
+    want = R * (angle - start) + 5 * 2 * np.pi * R
+    for near in (want - 0.1, want - 0.2, want + 0.15):
+        assert project_collaborator(ctl, px, py, near) == pytest.approx(want, abs=1e-9), near
