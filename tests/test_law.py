@@ -277,7 +277,7 @@ def test_controller_step_with_a_leader_on_the_network(paper):
     from fleet.law import controller_step
 
     ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=11)
-    U, U_dot = rng.uniform(0.05, 0.25, 6), rng.uniform(-0.1, 0.1, 6)
+    U, U_dot = rng.uniform(0.05, 0.25, 6), np.array([0.0, 1.0, -0.07, 0.04, 0.0, 1.0])  # 0 and 1 exactly too
     nxt_1 = st.varpi_1 + rng.uniform(0.01, 0.02, 6)
     tau, out, nxt = controller_step(ctl, st, split(eta), split(nu), U, U_dot, nxt_1)
     assert np.allclose(out.varpi_1_dot, U / np.sqrt(1.0 + np.cos(0.1 * st.varpi_1) ** 2), rtol=1e-13, atol=0)
@@ -295,6 +295,14 @@ def test_controller_step_with_a_leader_on_the_network(paper):
     fd = (alpha_at(h) - alpha_at(-h)) / (2 * h)
     assert np.allclose(fd, stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
     assert np.array_equal(stack(tau), stack(out.tau))
+    # one vessel on floats, as a vessel process runs it: the same bits as its row of the arrays
+    for i in range(6):
+        one = Controller(ctl.path, ctl.leader_speed, tuple(ctl.slot[i]), ctl.gains, ctl.model, ctl.dt)
+        s1 = ControllerState(tuple(float(c[i]) for c in st.b_hat), float(st.varpi_c[i]), float(st.varpi_1[i]))
+        t1, o1, n1 = controller_step(one, s1, tuple(eta[i].tolist()), tuple(nu[i].tolist()), float(U[i]),
+                                     float(U_dot[i]), float(nxt_1[i]))
+        assert np.array_equal(np.array(o1.alpha_dot), stack(out.alpha_dot)[i]), i
+        assert np.array_equal(np.array(t1), stack(tau)[i]) and n1.varpi_1 == nxt_1[i], i
 
 
 def test_full_clf_with_a_non_identity_gamma(paper):
