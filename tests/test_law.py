@@ -351,3 +351,16 @@ def test_collaborator_on_a_small_circle_is_the_nearest_point_next_to_near(paper)
     want = R * (angle - start) + 5 * 2 * np.pi * R
     for near in (want - 0.1, want - 0.2, want + 0.15):
         assert project_collaborator(ctl, px, py, near) == pytest.approx(want, abs=1e-9), near
+
+
+def test_collaborator_is_found_up_to_both_ends_of_the_scan(paper):
+    """project_collaborator scans [near - span, near + span]: on a line due north from the origin the
+    point abeam of (x, y) is w = x exactly, found however close x is to either end of the window."""
+    from fleet.law import project_collaborator
+    from fleet.paths import StraightLine
+
+    sc, _ = paper
+    base = sc.controller_of(1)
+    ctl = Controller(StraightLine((0.0, 0.0), 0.0), base.leader_speed, (0.0, 0.0), base.gains, base.model, base.dt)
+    for x in (59.97, 59.999, -59.97, -59.999, 0.013):
+        assert project_collaborator(ctl, x, 2.5, 0.0) == pytest.approx(x, abs=1e-9), x
