@@ -1,5 +1,7 @@
 """The guided law: exact alpha_dot, the Lyapunov identity (15), the manifold, the adaptation sign."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
@@ -364,3 +366,52 @@ def test_collaborator_is_found_up_to_both_ends_of_the_scan(paper):
     ctl = Controller(StraightLine((0.0, 0.0), 0.0), base.leader_speed, (0.0, 0.0), base.gains, base.model, base.dt)
     for x in (59.97, 59.999, -59.97, -59.999, 0.013):
         assert project_collaborator(ctl, x, 2.5, 0.0) == pytest.approx(x, abs=1e-9), x
+
+
+def test_catch_up_ratio_behind_level_and_ahead(paper):
+    """rho = U_ref/U with U_ref = U_1 for a member behind (omega~ < 0), so rho_dot = d/dt (U_1/U) =
+    -U_1 U_dot / U^2; level (omega~ = 0) or ahead, rho = 1 exactly and no rho_dot term; behind with the
+    leader at U_1 and steady, rho = 1 and no term either. Floats and arrays alike."""
+    from fleet.law import catch_up_ratio
+
+    sc, _ = paper
+    ctl = dataclasses.replace(sc.controller_of(1), catch_up=True)
+    U_1 = ctl.leader_speed
+    cases = [(-0.5, 0.1, 0.02), (-0.5, U_1, 0.03), (-2.0, 0.4, -0.05), (0.0, 0.1, 0.02), (0.3, 0.1, 0.02),
+             (0.999, 0.1, 0.02), (-0.5, U_1, 0.0)]
+    want = [(U_1 / U, -U_1 * Ud / U**2) if om < 0 and (U != U_1 or Ud != 0) else (1.0, None) for om, U, Ud in cases]
+    for (om, U, Ud), (rho, rho_dot) in zip(cases, want, strict=True):
+        got = catch_up_ratio(ctl, om, U, Ud)
+        assert got[0] == pytest.approx(rho, rel=1e-15), (om, U, Ud)
+        assert (got[1] is None) if rho_dot is None else got[1] == pytest.approx(rho_dot, rel=1e-14), (om, U, Ud)
+    arr = [np.array(c) for c in zip(*cases, strict=True)]
+    rho, rho_dot = catch_up_ratio(ctl, *arr)
+    assert np.allclose(rho, [w[0] for w in want], rtol=1e-15, atol=0)
+    assert np.allclose(rho_dot, [0.0 if w[1] is None else w[1] for w in want], rtol=1e-14, atol=0)
+
+
+def test_hold_adaptation_undoes_the_update_of_saturated_steps_only(paper):
+    """Conditional integration: b_hat goes back to its value before the step where the plant clipped
+    any axis over that step, and only there (one vessel's three flags, or one row per vessel); with
+    anti-windup off nothing is ever undone."""
+    from fleet.law import hold_adaptation
+
+    sc, _ = paper
+    on = dataclasses.replace(sc.controller_of(1), anti_windup=True)
+    off = sc.controller_of(1)
+    st = ControllerState((1.0, 2.0, 3.0), 0.5, 0.25)
+    before = (7.0, 8.0, 9.0)
+    for axis in range(3):
+        flags = [False, False, False]
+        flags[axis] = True
+        assert hold_adaptation(on, st, before, flags) == ControllerState(before, 0.5, 0.25)
+        assert hold_adaptation(off, st, before, flags) == st
+    assert hold_adaptation(on, st, before, [False, False, False]) == st
+    many_on = dataclasses.replace(sc.controller([1, 2, 3]), anti_windup=True)
+    rows = ControllerState(tuple(np.array([1.0, 2.0, 3.0]) + k for k in range(3)), np.zeros(3), np.ones(3))
+    prev = tuple(np.array([7.0, 8.0, 9.0]) + k for k in range(3))
+    got = hold_adaptation(many_on, rows, prev, [[False, False, False], [False, False, True], [True, True, False]])
+    assert [c.tolist() for c in got.b_hat] == [[1.0, 8.0, 9.0], [2.0, 9.0, 10.0], [3.0, 10.0, 11.0]]
+    assert got.varpi_c is rows.varpi_c and got.varpi_1 is rows.varpi_1
+    assert hold_adaptation(many_on, rows, prev, np.zeros((3, 3), dtype=bool)) == rows
+    assert hold_adaptation(sc.controller([1, 2, 3]), rows, prev, np.ones((3, 3), dtype=bool)) == rows
