@@ -351,8 +351,13 @@ def test_collaborator_on_a_small_circle_is_the_nearest_point_next_to_near(paper)
                      base.dt)
     px, py = 2.0 + 3.0 * np.cos(angle), -1.0 + 3.0 * np.sin(angle)  # 3 m from the centre, at `angle`
     want = R * (angle - start) + 5 * 2 * np.pi * R
-    for near in (want - 0.1, want - 0.2, want + 0.15):
+    for near in (want - 0.1, want - 0.2, want + 0.15, want + 0.5):  # + 0.5: a far-side root is closer
         assert project_collaborator(ctl, px, py, near) == pytest.approx(want, abs=1e-9), near
+    # A slot 3 m out: the far side (e = +3.25 m there, the near side -2.75 m) is now the better one.
+    out = Controller(ctl.path, ctl.leader_speed, (0.0, 3.0), ctl.gains, ctl.model, ctl.dt)
+    far = want + np.pi * R
+    for near in (far - 0.1, far + 0.2):
+        assert project_collaborator(out, px, py, near) == pytest.approx(far, abs=1e-9), near
 
 
 def test_collaborator_is_found_up_to_both_ends_of_the_scan(paper):
@@ -366,6 +371,9 @@ def test_collaborator_is_found_up_to_both_ends_of_the_scan(paper):
     ctl = Controller(StraightLine((0.0, 0.0), 0.0), base.leader_speed, (0.0, 0.0), base.gains, base.model, base.dt)
     for x in (59.97, 59.999, -59.97, -59.999, 0.013):
         assert project_collaborator(ctl, x, 2.5, 0.0) == pytest.approx(x, abs=1e-9), x
+    # Nothing abeam within the window: the grid point nearest to abeam, its end (w = 60, not beyond).
+    assert project_collaborator(ctl, 100.0, 2.5, 0.0) == pytest.approx(60.0, abs=1e-9)
+    assert project_collaborator(ctl, -100.0, 2.5, 0.0) == pytest.approx(-60.0, abs=1e-9)
 
 
 def test_catch_up_ratio_behind_level_and_ahead(paper):
