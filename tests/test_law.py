@@ -386,7 +386,7 @@ def test_catch_up_ratio_behind_level_and_ahead(paper):
     ctl = dataclasses.replace(sc.controller_of(1), catch_up=True)
     U_1 = ctl.leader_speed
     cases = [(-0.5, 0.1, 0.02), (-0.5, U_1, 0.03), (-2.0, 0.4, -0.05), (0.0, 0.1, 0.02), (0.3, 0.1, 0.02),
-             (0.999, 0.1, 0.02), (-0.5, U_1, 0.0)]
+             (0.999, 0.1, 0.02), (-0.5, U_1, 0.0), (-0.5, 0.1, 0.0)]
     want = [(U_1 / U, -U_1 * Ud / U**2) if om < 0 and (U != U_1 or Ud != 0) else (1.0, None) for om, U, Ud in cases]
     for (om, U, Ud), (rho, rho_dot) in zip(cases, want, strict=True):
         got = catch_up_ratio(ctl, om, U, Ud)
