@@ -423,3 +423,60 @@ def test_hold_adaptation_undoes_the_update_of_saturated_steps_only(paper):
     assert got.varpi_c is rows.varpi_c and got.varpi_1 is rows.varpi_1
     assert hold_adaptation(many_on, rows, prev, np.zeros((3, 3), dtype=bool)) == rows
     assert hold_adaptation(sc.controller([1, 2, 3]), rows, prev, np.ones((3, 3), dtype=bool)) == rows
+
+
+def test_synchronization_with_other_gains_and_the_catch_up(paper):
+    """(50)-(52) written out with Delta_omega = 2.5 and sigma = 0.6 (the paper's 1 and 0.9 hide a
+    swapped square): U_dm = |p'(varpi_c)|/|p'(varpi_1)| (U - sigma U_ref omega~/sqrt(omega~^2 +
+    Delta_omega^2)), U_ref = U_1 behind with the catch-up, U level or ahead; alpha_dot is still the
+    derivative of alpha along the flow with U growing at U_dot."""
+    from fleet.law import Gains
+
+    ctl, st, eta, nu, rng = _random_setup(paper, n=12, seed=21)
+    g = ctl.gains
+    gains = Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, g.delta_e, 2.5, 0.6)
+    ctl = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt, catch_up=True)
+    U, U_dot = rng.uniform(0.05, 0.25, 12), rng.uniform(-0.1, 0.1, 12)
+    out = guided_law(ctl, st, split(eta), split(nu), U, U_dot)
+    om = st.varpi_c - st.varpi_1
+    assert (om < 0).any() and (om > 0).any()
+    U_ref = np.where(om < 0, ctl.leader_speed, U)
+
+    def speed(w):  # |p'| of x = 10 sin(0.1 w), y = w
+        return np.sqrt(1.0 + np.cos(0.1 * w) ** 2)
+
+    want = speed(st.varpi_c) / speed(st.varpi_1) * (U - 0.6 * U_ref * om / np.sqrt(om**2 + 2.5**2))
+    assert np.allclose(out.U_dm, want, rtol=1e-12, atol=0)
+    psi = eta[:, 2]
+    p_dot = np.column_stack([np.cos(psi) * nu[:, 0] - np.sin(psi) * nu[:, 1],
+                             np.sin(psi) * nu[:, 0] + np.cos(psi) * nu[:, 1], nu[:, 2]])
+
+    def alpha_at(h):
+        s = ControllerState(st.b_hat, st.varpi_c + h * out.varpi_c_dot, st.varpi_1 + h * out.varpi_1_dot)
+        return stack(guided_law(ctl, s, split(eta + h * p_dot), split(nu), U + h * U_dot, U_dot).alpha)
+
+    h = 1e-6
+    assert np.allclose((alpha_at(h) - alpha_at(-h)) / (2 * h), stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
+    # the paper's leader (U = U_1 for ever, no catch-up): the same formula with U_ref = U = U_1
+    plain = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt)
+    U_1 = ctl.leader_speed
+    want = speed(st.varpi_c) / speed(st.varpi_1) * U_1 * (1 - 0.6 * om / np.sqrt(om**2 + 2.5**2))
+    assert np.allclose(guided_law(plain, st, split(eta), split(nu)).U_dm, want, rtol=1e-12, atol=0)
+    # a leader on the network without the catch-up: U_ref = U, behind too
+    want = speed(st.varpi_c) / speed(st.varpi_1) * U * (1 - 0.6 * om / np.sqrt(om**2 + 2.5**2))
+    assert np.allclose(guided_law(plain, st, split(eta), split(nu), U, U_dot).U_dm, want, rtol=1e-12, atol=0)
+
+
+def test_gains_are_taken_as_nested_tuples_of_floats(paper):
+    """K_nu and Gamma given as arrays are kept as rows of Python floats, so a vessel's law runs on
+    floats alone and its tau is three Python floats."""
+    from fleet.law import Gains
+
+    sc, _ = paper
+    base = sc.controller_of(1)
+    g = base.gains
+    gains = Gains(g.k_psi, np.diag([10, 10, 10]), np.eye(3, dtype=int), g.gamma, g.delta_e, g.delta_omega, g.sigma)
+    for m in (gains.K_nu, gains.Gamma):
+        assert type(m) is tuple and all(type(r) is tuple and all(type(x) is float for x in r) for r in m)
+    assert gains.K_nu == ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 10.0))
+    assert gains.Gamma == ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
