@@ -426,15 +426,15 @@ def test_hold_adaptation_undoes_the_update_of_saturated_steps_only(paper):
 
 
 def test_synchronization_with_other_gains_and_the_catch_up(paper):
-    """(50)-(52) written out with Delta_omega = 2.5 and sigma = 0.6 (the paper's 1 and 0.9 hide a
-    swapped square): U_dm = |p'(varpi_c)|/|p'(varpi_1)| (U - sigma U_ref omega~/sqrt(omega~^2 +
+    """(50)-(52) written out with Delta_omega = 2.5 and sigma = 0.6 (the paper's gains of 1 hide a
+    square taken as a ratio): U_dm = |p'(varpi_c)|/|p'(varpi_1)| (U - sigma U_ref omega~/sqrt(omega~^2 +
     Delta_omega^2)), U_ref = U_1 behind with the catch-up, U level or ahead; alpha_dot is still the
     derivative of alpha along the flow with U growing at U_dot."""
     from fleet.law import Gains
 
     ctl, st, eta, nu, rng = _random_setup(paper, n=12, seed=21)
     g = ctl.gains
-    gains = Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, g.delta_e, 2.5, 0.6)
+    gains = Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, 2.0, 2.5, 0.6)  # Delta_e~ = 2 in (31) too
     ctl = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt, catch_up=True)
     U, U_dot = rng.uniform(0.05, 0.25, 12), rng.uniform(-0.1, 0.1, 12)
     out = guided_law(ctl, st, split(eta), split(nu), U, U_dot)
