@@ -1,5 +1,7 @@
 """The guided law: exact alpha_dot, the Lyapunov identity (15), the manifold, the adaptation sign."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
@@ -269,6 +271,42 @@ def test_controller_step_advances_its_states_by_euler_and_the_leader_by_rk4(pape
     assert np.array_equal(nxt.varpi_1, leader_step(ctl, st.varpi_1))
 
 
+def test_controller_step_with_a_leader_on_the_network(paper):
+    """With the leader's speed U and rate U_dot given (strategic path following): varpi_1 moves at
+    U/|p'| by eq. (5), with |p'| = sqrt(1 + cos(0.1 w)^2) of the paper's x = 10 sin(0.1 w), y = w;
+    alpha_dot is the derivative of alpha along the flow with U growing at U_dot; and varpi_1 goes
+    where the caller says, not where the vessel's own RK4 of U_1 would take it."""
+    from fleet.law import controller_step
+
+    ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=11)
+    U, U_dot = rng.uniform(0.05, 0.25, 6), np.array([0.0, 1.0, -0.07, 0.04, 0.0, 1.0])  # 0 and 1 exactly too
+    nxt_1 = st.varpi_1 + rng.uniform(0.01, 0.02, 6)
+    tau, out, nxt = controller_step(ctl, st, split(eta), split(nu), U, U_dot, nxt_1)
+    assert np.allclose(out.varpi_1_dot, U / np.sqrt(1.0 + np.cos(0.1 * st.varpi_1) ** 2), rtol=1e-13, atol=0)
+    assert np.array_equal(nxt.varpi_1, nxt_1)
+    assert np.allclose(nxt.varpi_c, st.varpi_c + ctl.dt * out.varpi_c_dot, rtol=0, atol=1e-13)
+    psi = eta[:, 2]
+    p_dot = np.column_stack([np.cos(psi) * nu[:, 0] - np.sin(psi) * nu[:, 1],
+                             np.sin(psi) * nu[:, 0] + np.cos(psi) * nu[:, 1], nu[:, 2]])
+
+    def alpha_at(h):
+        s = ControllerState(st.b_hat, st.varpi_c + h * out.varpi_c_dot, st.varpi_1 + h * out.varpi_1_dot)
+        return stack(controller_step(ctl, s, split(eta + h * p_dot), split(nu), U + h * U_dot, U_dot)[1].alpha)
+
+    h = 1e-6
+    fd = (alpha_at(h) - alpha_at(-h)) / (2 * h)
+    assert np.allclose(fd, stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
+    assert np.array_equal(stack(tau), stack(out.tau))
+    # one vessel on floats, as a vessel process runs it: the same bits as its row of the arrays
+    for i in range(6):
+        one = Controller(ctl.path, ctl.leader_speed, tuple(ctl.slot[i]), ctl.gains, ctl.model, ctl.dt)
+        s1 = ControllerState(tuple(float(c[i]) for c in st.b_hat), float(st.varpi_c[i]), float(st.varpi_1[i]))
+        t1, o1, n1 = controller_step(one, s1, tuple(eta[i].tolist()), tuple(nu[i].tolist()), float(U[i]),
+                                     float(U_dot[i]), float(nxt_1[i]))
+        assert np.array_equal(np.array(o1.alpha_dot), stack(out.alpha_dot)[i]), i
+        assert np.array_equal(np.array(t1), stack(tau)[i]) and n1.varpi_1 == nxt_1[i], i
+
+
 def test_full_clf_with_a_non_identity_gamma(paper):
     """lyapunov_g (7) against the quadratic form written out, with a Gamma that is not I."""
     from oracle import lyapunov_g
@@ -297,3 +335,150 @@ def test_split_and_stack_are_inverse_and_stack_takes_one_vessels_floats():
     a = np.arange(12.0).reshape(4, 3)
     assert np.array_equal(stk(split(a)), a)
     assert np.array_equal(stk((1.0, 2.0, 3.0)), [1.0, 2.0, 3.0])
+
+
+def test_collaborator_on_a_small_circle_is_the_nearest_point_next_to_near(paper):
+    """Outside a circle of 0.25 m radius the abeam points (s~ = 0) are where the line through the
+    centre and the mediator meets the circle: the near side (|e~| = 2.75 m) and the far side
+    (3.25 m), half a circumference (0.79 m) apart in w. The collaborator of a zero slot is the near
+    side's point closest to `near`, at w = R (angle - start) + k 2 pi R; both sides' roots lie
+    within 0.9 m of `near` here, so the scan must be finer than that to tell them apart."""
+    from fleet.law import project_collaborator
+    from fleet.paths import Circle
+
+    sc, _ = paper
+    base = sc.controller_of(1)
+    R, start, angle = 0.25, 0.3, 1.1
+    ctl = Controller(Circle((2.0, -1.0), R, start, True), base.leader_speed, (0.0, 0.0), base.gains, base.model,
+                     base.dt)
+    px, py = 2.0 + 3.0 * np.cos(angle), -1.0 + 3.0 * np.sin(angle)  # 3 m from the centre, at `angle`
+    want = R * (angle - start) + 5 * 2 * np.pi * R
+    for near in (want - 0.1, want - 0.2, want + 0.15, want + 0.5):  # + 0.5: a far-side root is closer
+        assert project_collaborator(ctl, px, py, near) == pytest.approx(want, abs=1e-9), near
+    # A slot 3 m out: the far side (e = +3.25 m there, the near side -2.75 m) is now the better one.
+    out = Controller(ctl.path, ctl.leader_speed, (0.0, 3.0), ctl.gains, ctl.model, ctl.dt)
+    far = want + np.pi * R
+    for near in (far - 0.1, far + 0.2):
+        assert project_collaborator(out, px, py, near) == pytest.approx(far, abs=1e-9), near
+
+
+def test_collaborator_is_found_up_to_both_ends_of_the_scan(paper):
+    """project_collaborator scans [near - span, near + span]: on a line due north from the origin the
+    point abeam of (x, y) is w = x exactly, found however close x is to either end of the window."""
+    from fleet.law import project_collaborator
+    from fleet.paths import StraightLine
+
+    sc, _ = paper
+    base = sc.controller_of(1)
+    ctl = Controller(StraightLine((0.0, 0.0), 0.0), base.leader_speed, (0.0, 0.0), base.gains, base.model, base.dt)
+    for x in (59.97, 59.999, -59.97, -59.999, 0.013):
+        assert project_collaborator(ctl, x, 2.5, 0.0) == pytest.approx(x, abs=1e-9), x
+    # Nothing abeam within the window: the grid point nearest to abeam, its end (w = 60, not beyond).
+    assert project_collaborator(ctl, 100.0, 2.5, 0.0) == pytest.approx(60.0, abs=1e-9)
+    assert project_collaborator(ctl, -100.0, 2.5, 0.0) == pytest.approx(-60.0, abs=1e-9)
+
+
+def test_catch_up_ratio_behind_level_and_ahead(paper):
+    """rho = U_ref/U with U_ref = U_1 for a member behind (omega~ < 0), so rho_dot = d/dt (U_1/U) =
+    -U_1 U_dot / U^2; level (omega~ = 0) or ahead, rho = 1 exactly and no rho_dot term; behind with the
+    leader at U_1 and steady, rho = 1 and no term either. Floats and arrays alike."""
+    from fleet.law import catch_up_ratio
+
+    sc, _ = paper
+    ctl = dataclasses.replace(sc.controller_of(1), catch_up=True)
+    U_1 = ctl.leader_speed
+    cases = [(-0.5, 0.1, 0.02), (-0.5, U_1, 0.03), (-2.0, 0.4, -0.05), (0.0, 0.1, 0.02), (0.3, 0.1, 0.02),
+             (0.999, 0.1, 0.02), (-0.5, U_1, 0.0), (-0.5, 0.1, 0.0)]
+    want = [(U_1 / U, -U_1 * Ud / U**2) if om < 0 and (U != U_1 or Ud != 0) else (1.0, None) for om, U, Ud in cases]
+    for (om, U, Ud), (rho, rho_dot) in zip(cases, want, strict=True):
+        got = catch_up_ratio(ctl, om, U, Ud)
+        assert got[0] == pytest.approx(rho, rel=1e-15), (om, U, Ud)
+        assert (got[1] is None) if rho_dot is None else got[1] == pytest.approx(rho_dot, rel=1e-14), (om, U, Ud)
+    arr = [np.array(c) for c in zip(*cases, strict=True)]
+    rho, rho_dot = catch_up_ratio(ctl, *arr)
+    assert np.allclose(rho, [w[0] for w in want], rtol=1e-15, atol=0)
+    assert np.allclose(rho_dot, [0.0 if w[1] is None else w[1] for w in want], rtol=1e-14, atol=0)
+
+
+def test_hold_adaptation_undoes_the_update_of_saturated_steps_only(paper):
+    """Conditional integration: b_hat goes back to its value before the step where the plant clipped
+    any axis over that step, and only there (one vessel's three flags, or one row per vessel); with
+    anti-windup off nothing is ever undone."""
+    from fleet.law import hold_adaptation
+
+    sc, _ = paper
+    on = dataclasses.replace(sc.controller_of(1), anti_windup=True)
+    off = sc.controller_of(1)
+    st = ControllerState((1.0, 2.0, 3.0), 0.5, 0.25)
+    before = (7.0, 8.0, 9.0)
+    for axis in range(3):
+        flags = [False, False, False]
+        flags[axis] = True
+        assert hold_adaptation(on, st, before, flags) == ControllerState(before, 0.5, 0.25)
+        assert hold_adaptation(off, st, before, flags) == st
+    assert hold_adaptation(on, st, before, [False, False, False]) == st
+    many_on = dataclasses.replace(sc.controller([1, 2, 3]), anti_windup=True)
+    rows = ControllerState(tuple(np.array([1.0, 2.0, 3.0]) + k for k in range(3)), np.zeros(3), np.ones(3))
+    prev = tuple(np.array([7.0, 8.0, 9.0]) + k for k in range(3))
+    got = hold_adaptation(many_on, rows, prev, [[False, False, False], [False, False, True], [True, True, False]])
+    assert [c.tolist() for c in got.b_hat] == [[1.0, 8.0, 9.0], [2.0, 9.0, 10.0], [3.0, 10.0, 11.0]]
+    assert got.varpi_c is rows.varpi_c and got.varpi_1 is rows.varpi_1
+    assert hold_adaptation(many_on, rows, prev, np.zeros((3, 3), dtype=bool)) == rows
+    assert hold_adaptation(sc.controller([1, 2, 3]), rows, prev, np.ones((3, 3), dtype=bool)) == rows
+
+
+def test_synchronization_with_other_gains_and_the_catch_up(paper):
+    """(50)-(52) written out with Delta_omega = 2.5 and sigma = 0.6 (the paper's gains of 1 hide a
+    square taken as a ratio): U_dm = |p'(varpi_c)|/|p'(varpi_1)| (U - sigma U_ref omega~/sqrt(omega~^2 +
+    Delta_omega^2)), U_ref = U_1 behind with the catch-up, U level or ahead; alpha_dot is still the
+    derivative of alpha along the flow with U growing at U_dot."""
+    from fleet.law import Gains
+
+    ctl, st, eta, nu, rng = _random_setup(paper, n=12, seed=21)
+    g = ctl.gains
+    gains = Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, 2.0, 2.5, 0.6)  # Delta_e~ = 2 in (31) too
+    ctl = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt, catch_up=True)
+    U, U_dot = rng.uniform(0.05, 0.25, 12), rng.uniform(-0.1, 0.1, 12)
+    out = guided_law(ctl, st, split(eta), split(nu), U, U_dot)
+    om = st.varpi_c - st.varpi_1
+    assert (om < 0).any() and (om > 0).any()
+    U_ref = np.where(om < 0, ctl.leader_speed, U)
+
+    def speed(w):  # |p'| of x = 10 sin(0.1 w), y = w
+        return np.sqrt(1.0 + np.cos(0.1 * w) ** 2)
+
+    want = speed(st.varpi_c) / speed(st.varpi_1) * (U - 0.6 * U_ref * om / np.sqrt(om**2 + 2.5**2))
+    assert np.allclose(out.U_dm, want, rtol=1e-12, atol=0)
+    psi = eta[:, 2]
+    p_dot = np.column_stack([np.cos(psi) * nu[:, 0] - np.sin(psi) * nu[:, 1],
+                             np.sin(psi) * nu[:, 0] + np.cos(psi) * nu[:, 1], nu[:, 2]])
+
+    def alpha_at(h):
+        s = ControllerState(st.b_hat, st.varpi_c + h * out.varpi_c_dot, st.varpi_1 + h * out.varpi_1_dot)
+        return stack(guided_law(ctl, s, split(eta + h * p_dot), split(nu), U + h * U_dot, U_dot).alpha)
+
+    h = 1e-6
+    assert np.allclose((alpha_at(h) - alpha_at(-h)) / (2 * h), stack(out.alpha_dot), rtol=1e-5, atol=1e-6)
+    # the paper's leader (U = U_1 for ever, no catch-up): the same formula with U_ref = U = U_1
+    plain = Controller(ctl.path, ctl.leader_speed, ctl.slot, gains, ctl.model, ctl.dt)
+    U_1 = ctl.leader_speed
+    want = speed(st.varpi_c) / speed(st.varpi_1) * U_1 * (1 - 0.6 * om / np.sqrt(om**2 + 2.5**2))
+    assert np.allclose(guided_law(plain, st, split(eta), split(nu)).U_dm, want, rtol=1e-12, atol=0)
+    # a leader on the network without the catch-up: U_ref = U, behind too
+    want = speed(st.varpi_c) / speed(st.varpi_1) * U * (1 - 0.6 * om / np.sqrt(om**2 + 2.5**2))
+    assert np.allclose(guided_law(plain, st, split(eta), split(nu), U, U_dot).U_dm, want, rtol=1e-12, atol=0)
+
+
+def test_gains_are_taken_as_nested_tuples_of_floats(paper):
+    """K_nu and Gamma given as arrays are kept as rows of Python floats, so a vessel's law runs on
+    floats alone and its tau is three Python floats."""
+    from fleet.law import Gains
+
+    sc, _ = paper
+    base = sc.controller_of(1)
+    g = base.gains
+    gains = Gains(g.k_psi, np.diag([10, 10, 10]), np.eye(3, dtype=int), g.gamma, g.delta_e, g.delta_omega, g.sigma)
+    for m in (gains.K_nu, gains.Gamma):
+        assert type(m) is tuple and all(type(r) is tuple and all(type(x) is float for x in r) for r in m)
+    assert gains.K_nu == ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 10.0))
+    assert gains.Gamma == ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
