@@ -7,7 +7,8 @@ import msgspec
 import pytest
 from fleetrun import ROOT, fleet, inprocess_bytes, node_counts, paper_scenario, run_dir, summary
 
-from fleet.scenario_toml import load_scenario, parse_scenario
+from fleet.faults import fault_step
+from fleet.scenario_toml import parse_scenario
 from logging_tools.mcap_io import raw_messages
 
 PF = '\n[formation]\nstrategy = "path_following"\n'
@@ -85,21 +86,27 @@ def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from
 
 @pytest.mark.timeout(900)
 def test_a_killed_member_leaves_at_once_and_the_leader_returns_to_U_1(tmp_path):
-    src = ROOT / "scenarios" / "tradeoff_path_following_kill.toml"
-    sc, _ = load_scenario(src)
-    # 30 s past the kill at 120 s: U is back within 1 % of U_1 about 10 s after it (the bound below)
-    fleet("run", str(src), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "kl", "--duration", "150")
+    # The shipped run with its faults brought forward: ship 3 limited from 10 s (not 60 s) and killed
+    # at 40 s (not 120 s), when it holds the leader back as much (U about 0.44 U_1, against 0.46 in
+    # the shipped run); then 30 s past the kill: U is back within 1 % of U_1 about 10 s after it
+    text = (ROOT / "scenarios" / "tradeoff_path_following_kill.toml").read_text()
+    text = text.replace("t = 60.0", "t = 10.0").replace("t = 120.0", "t = 40.0")
+    src = tmp_path / "kl.toml"
+    src.write_text(text)
+    sc = parse_scenario(text)
+    fleet("run", str(src), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "kl", "--duration", "70")
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     lead = _decode(got, "fleet/kl/leader")
     (drop,) = _events(got, "kl", "leader_member_dropped")
     assert drop["ship"] == 3
-    k_kill = 12000
-    first_without = next(x["step"] for x in lead if x["step"] > 6000 and 3 not in x["members"])
+    k_kill = fault_step(40.0, sc.timing.dt)
+    first_without = next(x["step"] for x in lead if x["step"] > 1000 and 3 not in x["members"])
     # lockstep: the plant publishes the kill's step only once the token is gone, so the leader's very
     # next broadcast is without ship 3
     assert k_kill <= first_without <= k_kill + 2
     U_1, k_L, dt = sc.leader.speed, sc.formation.speed_rate, sc.timing.dt
     U_kill = lead[k_kill]["U"]
+    assert U_kill < 0.6 * U_1  # the laggard held the leader back: its death has something to show
     # U* = U_1 once no member lags; U then relaxes at k_L: within 0.95 U_1 after ln((U_1 - U)/(0.05 U_1))/k_L,
     # plus 2 s for the lag of ships 1-2, which closed up behind ship 3's collaborator
     t95 = math.log((U_1 - U_kill) / (0.05 * U_1)) / k_L
