@@ -175,8 +175,11 @@ def test_command_loss_and_delay_counts_match_the_seed_and_the_formation_converge
 
 
 def test_thrust_limited_ship_falls_behind_yet_keeps_its_offset_path(tmp_path):
+    # the in-process engine: the same bytes as the distributed fleet (tests/test_distributed.py), and
+    # the plant node's thrust limit is the same PlantCore (a distributed faulty run with one is in
+    # tests/test_contracts.py); the physics needs 100 s
     fleet("run", str(ROOT / "scenarios" / "fault_thrust_limit.toml"), "--duration", "100", "--out",
-          str(tmp_path / "runs"), "--quiet")
+          str(tmp_path / "runs"), "--quiet", "--engine", "inprocess")
     d = run_dir(tmp_path / "runs")
     data = read_run(d / "run.mcap")
     sc = data.scenario
