@@ -32,7 +32,15 @@ import numpy as np
 
 from fleet.faults import DisturbanceFault, fault_step
 from fleet.messages import Event
-from fleet.metrics import composition_error, formation_error, run_leader, schedule_lag, slot_position, thrust_applied
+from fleet.metrics import (
+    composition_error,
+    formation_error,
+    full_clf,
+    run_leader,
+    schedule_lag,
+    slot_position,
+    thrust_applied,
+)
 from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
@@ -334,17 +342,6 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
               {"positions": to_map(slot_n, slot_e), "colors": _tile(shade(col, SHADE["slot"]), n),
                "radii": np.full(n, -3.0, np.float32)}),
     ]
-
-
-def full_clf(sc: Scenario, V_g: np.ndarray, b_hat: np.ndarray, b_true: np.ndarray) -> np.ndarray:
-    """The whole control-loop CLF, eq. (7), at each row: V = V_g + b~^T Gamma^-1 b~ / 2, b~ = b_hat - b.
-
-    V_g = (z_psi^2 + z_nu^T M z_nu)/2 is the part a vessel evaluates and reports (fleet.law.guided_law);
-    b_hat (the vessel's estimate) and b (the true disturbance) are both earth-fixed, Gamma is the
-    scenario's adaptation gain."""
-    bt = np.asarray(b_hat, dtype=float) - np.asarray(b_true, dtype=float)
-    gamma_inv = np.linalg.inv(np.array(sc.gains.Gamma, dtype=float))
-    return np.asarray(V_g, dtype=float) + 0.5 * np.einsum("ni,ij,nj->n", bt, gamma_inv, bt)
 
 
 def guidance_entities(sid: int) -> list[str]:

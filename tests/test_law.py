@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import msgspec
 import numpy as np
 import pytest
 from conftest import ROOT, random_states
@@ -312,6 +313,7 @@ def test_full_clf_with_a_non_identity_gamma(paper):
     from oracle import lyapunov_g
 
     from fleet.law import Gains
+    from fleet.metrics import full_clf
 
     ctl, st, eta, nu, rng = _random_setup(paper, n=6, seed=5)
     g = ctl.gains
@@ -325,6 +327,10 @@ def test_full_clf_with_a_non_identity_gamma(paper):
     want = 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)
                   + np.einsum("ni,ij,nj->n", bt, np.linalg.inv(Gamma), bt))
     assert np.allclose(lyapunov_g(ctl, out, st.b_hat, b), want, rtol=1e-12, atol=0)
+    # the replay's and the report's V: the same form from the scenario's Gamma and the reported V_g
+    spec = paper[0]
+    sc = msgspec.structs.replace(spec, gains=msgspec.structs.replace(spec.gains, Gamma=tuple(map(tuple, Gamma))))
+    assert np.allclose(full_clf(sc, out.V_g, stack(st.b_hat), np.tile(b, (6, 1))), want, rtol=1e-12, atol=0)
     assert np.allclose(out.V_g, 0.5 * (out.z_psi**2 + np.einsum("ni,ij,nj->n", z_nu, ctl.model.M, z_nu)),
                        rtol=1e-12, atol=0)
 
