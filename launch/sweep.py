@@ -261,6 +261,9 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     t_cluster = 0.0
     interrupted = terminated = False
     old_term = signal.signal(signal.SIGTERM, _on_sigterm)  # a SIGTERM also keeps the rows and writes the summary
+    # A SIGINT stops the sweep even where it was started ignored (a job a non-interactive shell put in
+    # the background inherits SIGINT ignored, and Python then leaves it so), as it stops `fleet run`
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     rows = dict(done)
     try:
         if todo:  # the cluster first: a scheduler out of reach leaves no folder behind
@@ -298,6 +301,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         interrupted = terminated = True
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
         for c in (client, cluster):
             if c is not None:
                 try:

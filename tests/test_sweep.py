@@ -272,17 +272,18 @@ def test_a_worker_killed_mid_sweep_loses_no_row_and_doubles_none(external_cluste
 
 @pytest.mark.timeout(150)
 def test_interrupt_keeps_every_finished_row_and_resume_runs_only_the_rest(tmp_path):
-    # interrupted at its first row, with enough runs left that the interrupt lands while runs remain
-    # even when the machine is busy and the rows come in bursts
-    n = 16
-    f = write_sweep(tmp_path, LONGER, name="intr", samples=n, duration=20.0)
+    n = 8
+    f = write_sweep(tmp_path, LONGER, name="intr", samples=n, duration=30.0)
     out = tmp_path / "runs"
     args = [sys.executable, "-m", "launch.cli", "sweep", str(f), "--workers", "2", "--out", str(out)]
-    sweep = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    # started with SIGINT ignored, as a job a non-interactive shell puts in the background is (CI's,
+    # say): the sweep still stops on it
+    sweep = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     csv_path = out / "intr" / "results.csv"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline and sweep.poll() is None:
-        if csv_path.exists() and len(csv_path.read_text().splitlines()) >= 2:
+        if csv_path.exists() and len(csv_path.read_text().splitlines()) >= 3:
             break
         time.sleep(0.05)
     assert sweep.poll() is None, "the sweep ended before it could be interrupted"
@@ -292,7 +293,7 @@ def test_interrupt_keeps_every_finished_row_and_resume_runs_only_the_rest(tmp_pa
     assert "--resume" in se and "Traceback" not in se
     kept = rows_of(out, "intr")
     summary = json.loads((out / "intr" / "summary.json").read_text())
-    assert summary["interrupted"] and summary["done"] == len(kept) and 1 <= len(kept) < n
+    assert summary["interrupted"] and summary["done"] == len(kept) and 2 <= len(kept) < n
     before = csv_path.read_bytes()
     p = fleet("sweep", str(f), "--workers", "2", "--out", str(out), "--resume")
     assert p.returncode == 0, p.stdout + p.stderr
@@ -303,7 +304,7 @@ def test_interrupt_keeps_every_finished_row_and_resume_runs_only_the_rest(tmp_pa
     summary = json.loads((out / "intr" / "summary.json").read_text())
     assert not summary["interrupted"] and summary["done"] == n and summary["missing"] == 0
     # a resume of a folder that holds another study is refused
-    g = write_sweep(tmp_path, LONGER, name="intr", samples=n, duration=15.0)
+    g = write_sweep(tmp_path, LONGER, name="intr", samples=n, duration=20.0)
     other = fleet("sweep", str(g), "--workers", "1", "--out", str(out), "--resume")
     assert other.returncode == exitcodes.BAD_INPUT and "holds another study" in other.stderr
 
