@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -13,10 +12,6 @@ from fleet.scenario import ScenarioError
 from fleet.scenario_toml import default_scenario_path, load_scenario, with_overrides
 from launch import exitcodes
 from launch.zsession import positive_int, positive_number
-
-
-def _summary_json(summary: dict) -> str:
-    return json.dumps(summary, indent=2, allow_nan=False)  # NaN is not JSON: a summary holds None instead
 
 
 def cmd_run(a: argparse.Namespace) -> int:
@@ -84,27 +79,22 @@ def cmd_run(a: argparse.Namespace) -> int:
         return stop.exit_code
     finally:
         w.close()  # a valid file up to where the run got, whatever stopped it
-    from launch.commands import replay_hint
+    from launch.commands import end_of_run
     from launch.inprocess import fault_free_eta
-    from logging_tools.figure import figure_line
-    from logging_tools.outputs import always, write_atomic
-    from logging_tools.report import format_report, summarize
+    from logging_tools.report import summarize
 
     # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
     data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
     summary = summarize(data, fault_free_eta)
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
-    write_atomic(rdir / "summary.json", _summary_json(summary), replace=always)  # whole or not at all
-    print(format_report(summary))
-    print(f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}")
-    print(figure_line(data, rdir / "run.svg"))
-    print(replay_hint(rdir / "run.mcap"))
-    return 0
+    wall_line = f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}"
+    return end_of_run(summary, data, rdir, rdir / "run.mcap", wall_line)
 
 
 def cmd_report(a: argparse.Namespace) -> int:
     from launch import exitcodes
+    from launch.commands import summary_json
     from launch.inprocess import fault_free_eta
     from logging_tools.mcap_io import RunReadError, read_run
     from logging_tools.report import format_report, summarize
@@ -115,7 +105,7 @@ def cmd_report(a: argparse.Namespace) -> int:
     except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.BAD_INPUT
-    print(_summary_json(summary) if a.json else format_report(summary))
+    print(summary_json(summary) if a.json else format_report(summary))
     return exitcodes.OK
 
 

@@ -14,7 +14,6 @@ last lines of that log.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -475,12 +474,10 @@ def _stop_children(fleet: Fleet, grace_s: float = 5.0) -> None:
 
 def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_alive: float | None, interrupted: bool,
             live: LiveView | None = None) -> int:
-    from launch.commands import replay_hint
+    from launch.commands import end_of_run
     from launch.inprocess import fault_free_eta
-    from logging_tools.figure import figure_line
     from logging_tools.mcap_io import RunReadError, read_run
-    from logging_tools.outputs import OutputError, always, write_atomic
-    from logging_tools.report import format_report, summarize, unrecorded
+    from logging_tools.report import summarize, unrecorded
 
     # Stopping and reporting are never cut short: a further signal only sets the StopRequest again.
     if live is not None:
@@ -541,14 +538,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
         for k, v in (c.get("bad_by_reason") or {}).items() if node.startswith("vessel-") else ():
             vessel_bad[k] = vessel_bad.get(k, 0) + v
     summary["vessel_bad_messages"] = vessel_bad
-    try:  # whole or not at all: a full disk leaves no 0-byte summary.json
-        write_atomic(fleet.rdir / "summary.json", json.dumps(summary, indent=2), replace=always)
-    except OutputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        rc = rc or exitcodes.OUTPUT_FAILED
-    print(format_report(summary))
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
-    print(f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}")
-    print(figure_line(data, fleet.rdir / "run.svg"))
-    print(replay_hint(mcap))
-    return rc
+    wall_line = f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}"
+    written = end_of_run(summary, data, fleet.rdir, mcap, wall_line)
+    return rc or written
