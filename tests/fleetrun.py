@@ -10,10 +10,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from fleet import messages as m
-from launch.zsession import free_port, make_config
+from launch.zsession import BLOCK, free_port, make_config
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
@@ -158,3 +159,36 @@ def undocumented_report_fields(summary: dict) -> list[str]:
     seen = {p for p in seen if p + "[]" not in seen}  # a list of objects is documented as `name[]`
     pats = documented_report_fields()
     return sorted(p for p in seen if not any(r.match(p) or r.match(p + "[]") for r in pats))  # [] or empty
+
+
+def decoded(got: dict[str, list[bytes]], key: str) -> list[dict]:
+    """Every payload recorded on `key` (raw_messages), decoded to plain JSON values."""
+    return [msgspec.json.decode(b) for b in got.get(key, [])]
+
+
+def run_events(got: dict[str, list[bytes]], run: str, kind: str | None = None) -> list[dict]:
+    """The run's events and the vessels' own (each on its ship's key), in order of step."""
+    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
+                                                              and key.endswith("/events"))
+          for e in decoded(got, key)]
+    ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
+    return [e for e in ev if kind is None or e["kind"] == kind]
+
+
+def publish_once_under_way(sent: list[tuple[str, bytes]], before: int, after: int = 20
+                           ) -> Callable[[zenoh.Session, Callable[[], int]], None]:
+    """A side session's act (run_with_side_session): once the run's clock reaches step `after`, put
+    every (key, payload) of `sent`, give the session a second to send them before it closes, and
+    check that all of it went out while the run was going (before step `before`)."""
+    def act(s: zenoh.Session, clock_step: Callable[[], int]) -> None:
+        deadline = time.monotonic() + 60
+        while clock_step() < after:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        pubs: dict[str, object] = {}
+        for k, data in sent:
+            pub = pubs.get(k) or pubs.setdefault(k, s.declare_publisher(k, congestion_control=BLOCK))
+            pub.put(data)
+        time.sleep(1.0)  # a session closed at once drops what it still has queued
+        assert clock_step() < before, clock_step()
+    return act

@@ -6,29 +6,15 @@ import json
 import math
 import re
 
-import msgspec
 import numpy as np
 import pytest
-from fleetrun import fleet, node_counts, paper_scenario, run_dir
+from fleetrun import decoded, fleet, node_counts, paper_scenario, run_dir, run_events
 
 from fleet.scenario_toml import parse_scenario
 from logging_tools.mcap_io import raw_messages
 
 PF = '\n[formation]\nstrategy = "path_following"\n'
 HALF = 1e-9  # a fault window [t, t + duration) in simulation time, as fleet/links.py judges it
-
-
-def _decode(got, key):
-    return [msgspec.json.decode(b) for b in got.get(key, [])]
-
-
-def _events(got, run, kind=None):
-    """The run's events and the vessels' own (each on its ship's key), in order of step."""
-    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
-                                                              and key.endswith("/events"))
-          for e in _decode(got, key)]
-    ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
-    return [e for e in ev if kind is None or e["kind"] == kind]
 
 
 def _p1(varpi_1: float) -> tuple[float, float]:
@@ -64,10 +50,10 @@ def test_realtime_leader_loss_and_range_judge_every_broadcast_once(tmp_path):
 def _check_realtime_links(sc, d):
     got = raw_messages(d / "run.mcap")
     counts = node_counts(d)
-    lead = {x["step"]: x for x in _decode(got, "fleet/rtl/leader")}
+    lead = {x["step"]: x for x in decoded(got, "fleet/rtl/leader")}
     assert len(lead) > 600  # the leader broadcast (nearly) every step of the 7 s
-    fb = {s: {x["step"]: x for x in _decode(got, f"fleet/rtl/ship/{s}/feedback")} for s in (1, 2, 3)}
-    state = {s: {x["step"]: x for x in _decode(got, f"fleet/rtl/ship/{s}/state")} for s in (1, 2, 3)}
+    fb = {s: {x["step"]: x for x in decoded(got, f"fleet/rtl/ship/{s}/feedback")} for s in (1, 2, 3)}
+    state = {s: {x["step"]: x for x in decoded(got, f"fleet/rtl/ship/{s}/state")} for s in (1, 2, 3)}
 
     # leader_loss with probability 1: every broadcast of the window that reached vessel 2 is lost on its
     # link, once (the recorder heard the same broadcasts), none outside it, and no other ship loses any
@@ -152,13 +138,13 @@ def test_a_killed_member_leaves_the_composition_error_from_the_step_it_is_droppe
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "ck")
     d = run_dir(tmp_path / "runs")
     got = raw_messages(d / "run.mcap")
-    (drop,) = _events(got, "ck", "leader_member_dropped")
+    (drop,) = run_events(got, "ck", "leader_member_dropped")
     assert drop["ship"] == 3 and 800 <= drop["step"] <= 802  # the kill at 8 s; the leader drops it at once
     k_out = drop["step"]
     n = sc.steps + 1
-    eta = {s: np.array([x["eta"] for x in _decode(got, f"fleet/ck/ship/{s}/state")]) for s in (1, 2, 3)}
+    eta = {s: np.array([x["eta"] for x in decoded(got, f"fleet/ck/ship/{s}/state")]) for s in (1, 2, 3)}
     assert all(len(e) == n for e in eta.values())  # the dead ship's hull is still simulated (and drifts)
-    lead = {x["step"]: x["varpi_1"] for x in _decode(got, "fleet/ck/leader")}
+    lead = {x["step"]: x["varpi_1"] for x in decoded(got, "fleet/ck/leader")}
     w1 = np.array([lead[k] for k in range(n)])  # lockstep: a broadcast every step
     chi = _chi_1(w1)
     slot = {s: sc.ship(s).slot for s in (1, 2, 3)}
@@ -246,30 +232,30 @@ def test_a_frozen_leader_every_vessel_falls_back_in_sync_and_takes_the_leader_ag
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     dt, U_1, k_L = sc.timing.dt, sc.leader.speed, sc.formation.speed_rate
     k_freeze, k_thaw = int(round(5.0 / dt)), int(round(9.0 / dt))
-    lost = _events(got, "lfz", "leader_lost")
+    lost = run_events(got, "lfz", "leader_lost")
     assert sorted(e["ship"] for e in lost) == [1, 2, 3]
     (k_lost,) = {e["step"] for e in lost}  # one step for all
     # lockstep: each step waits at most the deadline (0.5 s) for the leader while its token is there,
     # and a frozen process's token goes within about one lease (1 s) of the freeze: a few steps at most
     assert k_freeze <= k_lost <= k_freeze + 6
-    back = _events(got, "lfz", "leader_back")
+    back = run_events(got, "lfz", "leader_back")
     assert sorted(e["ship"] for e in back) == [1, 2, 3]
     (k_back,) = {e["step"] for e in back}
     assert k_back > k_thaw  # the fallback lasts until the thaw at least
     # thawed, the leader finds the fleet far past its own step and rejoins as a restarted one does:
     # rebuilt from the members' copies, its first broadcast a step ahead
-    (behind,) = _events(got, "lfz", "leader_left_behind")
+    (behind,) = run_events(got, "lfz", "leader_left_behind")
     assert behind["detail"]["fleet_at"] >= k_thaw
-    (rb,) = _events(got, "lfz", "leader_rebuilt")
+    (rb,) = run_events(got, "lfz", "leader_rebuilt")
     assert rb["detail"]["step"] == k_back
     n = sc.steps + 1
-    guid = {s: _decode(got, f"fleet/lfz/ship/{s}/guidance") for s in (1, 2, 3)}
-    fb = {s: _decode(got, f"fleet/lfz/ship/{s}/feedback") for s in (1, 2, 3)}
+    guid = {s: decoded(got, f"fleet/lfz/ship/{s}/guidance") for s in (1, 2, 3)}
+    fb = {s: decoded(got, f"fleet/lfz/ship/{s}/feedback") for s in (1, 2, 3)}
     assert all(len(guid[s]) == len(fb[s]) == n for s in (1, 2, 3))
     for k in range(n):  # one virtual leader for all, to the bit, throughout
         assert guid[1][k]["varpi_1"] == guid[2][k]["varpi_1"] == guid[3][k]["varpi_1"], k
         assert fb[1][k]["U"] == fb[2][k]["U"] == fb[3][k]["U"], k
-    lead = {x["step"]: x for x in _decode(got, "fleet/lfz/leader")}
+    lead = {x["step"]: x for x in decoded(got, "fleet/lfz/leader")}
     assert not any(k_lost < k < k_back for k in lead)  # no stale broadcast from the thawed leader
     # the fallback is the paper's open-loop leader from the last broadcast before the freeze:
     # U* = U_1, so U = U_1 - (U_1 - U_0) e^{-k_L t}
@@ -343,14 +329,12 @@ def test_hostile_leader_and_feedback_payloads_are_counted_and_the_run_equals_a_c
     ship 1's key. Every node counts and drops each one, and every state, command, guidance,
     feedback and leader message equals the in-process engine's clean run."""
     import os
-    import time
 
-    from fleetrun import inprocess_bytes, run_with_side_session
+    from fleetrun import inprocess_bytes, publish_once_under_way, run_with_side_session
     from test_hostile_input import hostile_payloads
 
     from fleet import messages as m
     from launch.runinfo import node_counts as counts_of
-    from launch.zsession import BLOCK
 
     f = paper_scenario(tmp_path, 12.0, PF, name="hostile_pf")
     sc = parse_scenario(open(f).read())
@@ -362,17 +346,7 @@ def test_hostile_leader_and_feedback_payloads_are_counted_and_the_run_equals_a_c
     forged = m.encode(m.Feedback(1, 2, 5, 0.05, -50.0, 0.0, 0.0, 0.25, (0.0, 0.0)))  # ship 2's, on ship 1's key
     sent.append((keys.feedback(1), forged))
 
-    def act(s, clock_step):
-        deadline = time.monotonic() + 60
-        while clock_step() < 20:
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
-        pubs: dict[str, object] = {}
-        for k, data in sent:
-            pub = pubs.get(k) or pubs.setdefault(k, s.declare_publisher(k, congestion_control=BLOCK))
-            pub.put(data)
-        time.sleep(1.0)  # a session closed at once drops what it still has queued
-        assert clock_step() < sc.steps - 200, clock_step()  # the attack went out while the run was going
+    act = publish_once_under_way(sent, before=sc.steps - 200)  # the whole attack while the run goes on
 
     run_with_side_session([f, "--node-mode", "client"], tmp_path / "runs", run, act)
     d = run_dir(tmp_path / "runs")
@@ -401,20 +375,20 @@ def test_realtime_a_thawed_leader_rejoins_and_every_vessel_takes_it_back_at_one_
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rlfz", timeout=120)
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     dt = sc.timing.dt
-    lost = _events(got, "rlfz", "leader_lost")
+    lost = run_events(got, "rlfz", "leader_lost")
     assert sorted(e["ship"] for e in lost) == [1, 2, 3]
     assert all(2.0 / dt <= e["step"] <= 2.0 / dt + 200 for e in lost)  # within about a lease of the freeze
-    (rb,) = _events(got, "rlfz", "leader_rebuilt")
-    (behind,) = _events(got, "rlfz", "leader_left_behind")
+    (rb,) = run_events(got, "rlfz", "leader_rebuilt")
+    (behind,) = run_events(got, "rlfz", "leader_left_behind")
     assert behind["detail"]["stale_step"] < rb["detail"]["from_step"]
     k_back = rb["detail"]["step"]
-    back = _events(got, "rlfz", "leader_back")
+    back = run_events(got, "rlfz", "leader_back")
     # the rebuilt broadcast is of a step ahead, held by each vessel until its step: all back at that step
     assert sorted(e["ship"] for e in back) == [1, 2, 3] and {e["step"] for e in back} == {k_back}
     assert 5.0 / dt < k_back < sc.steps
-    lead = {x["step"]: x for x in _decode(got, "fleet/rlfz/leader")}
+    lead = {x["step"]: x for x in decoded(got, "fleet/rlfz/leader")}
     k_lost = min(e["step"] for e in lost)
     assert not any(k_lost < k < k_back for k in lead)  # the thawed leader's stale state never went out
     for s in (1, 2, 3):  # and each took that very broadcast
-        fb = {x["step"]: x for x in _decode(got, f"fleet/rlfz/ship/{s}/feedback")}
+        fb = {x["step"]: x for x in decoded(got, f"fleet/rlfz/ship/{s}/feedback")}
         assert (fb[k_back]["varpi_1"], fb[k_back]["U"]) == (lead[k_back]["varpi_1"], lead[k_back]["U"])

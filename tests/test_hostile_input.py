@@ -15,14 +15,21 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, run_with_side_session
+from fleetrun import (
+    ROOT,
+    fleet,
+    inprocess_bytes,
+    paper_scenario,
+    publish_once_under_way,
+    run_dir,
+    run_with_side_session,
+)
 
 from fleet import messages as m
 from fleet.model import CYBERSHIP_II, command_bound
 from fleet.scenario import ScenarioError
 from fleet.scenario_toml import load_scenario, parse_scenario
 from fleet.validation import MAX_SHIPS, first_duplicate_slot
-from launch.zsession import BLOCK
 from plant.core import PlantCore
 
 KINDS = tuple(m.MESSAGE_TYPES)
@@ -253,18 +260,7 @@ def test_a_run_under_every_hostile_payload_on_every_key_equals_a_clean_run_bit_f
     keys = m.Keys(run)
     sent = attack(keys, sc.ship_ids)
 
-    def act(s, clock_step):
-        deadline = time.monotonic() + 60
-        while clock_step() < 20:
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
-        pubs: dict[str, object] = {}
-        for k, data in sent:
-            pub = pubs.get(k) or pubs.setdefault(k, s.declare_publisher(k, congestion_control=BLOCK))
-            pub.put(data)
-        time.sleep(1.0)  # a session closed at once drops what it still has queued
-        # the whole attack went out while the run was going (its last step is far off)
-        assert clock_step() < sc.steps - 200, clock_step()
+    act = publish_once_under_way(sent, before=sc.steps - 200)  # the whole attack while the run goes on
 
     p = run_with_side_session([f, "--node-mode", "client"], tmp_path / "runs", run, act)
     d = run_dir(tmp_path / "runs")

@@ -3,28 +3,14 @@
 import math
 import statistics
 
-import msgspec
 import pytest
-from fleetrun import ROOT, fleet, inprocess_bytes, node_counts, paper_scenario, run_dir, summary
+from fleetrun import ROOT, decoded, fleet, inprocess_bytes, node_counts, paper_scenario, run_dir, run_events, summary
 
 from fleet.faults import fault_step
 from fleet.scenario_toml import parse_scenario
 from logging_tools.mcap_io import raw_messages
 
 PF = '\n[formation]\nstrategy = "path_following"\n'
-
-
-def _decode(got, key):
-    return [msgspec.json.decode(b) for b in got[key]]
-
-
-def _events(got, run, kind=None):
-    """The run's events and the vessels' own (each on its ship's key), in order of step."""
-    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
-                                                              and key.endswith("/events"))
-          for e in _decode(got, key)]
-    ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
-    return [e for e in ev if kind is None or e["kind"] == kind]
 
 
 @pytest.mark.timeout(300)
@@ -51,23 +37,23 @@ def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from
     sc = parse_scenario(text)
     fleet("run", str(f), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "lkr")
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
-    lost = _events(got, "lkr", "leader_lost")
+    lost = run_events(got, "lkr", "leader_lost")
     assert sorted(e["ship"] for e in lost) == [1, 2, 3]
     # lockstep: the kill at 20 s (step 2000) lands before the plant sends state(2000), once the
     # leader's token is gone, so every vessel's last answer with the leader is to step 1999
     assert {e["step"] for e in lost} == {1999}
-    guid = {s: _decode(got, f"fleet/lkr/ship/{s}/guidance") for s in (1, 2, 3)}
-    fb = {s: _decode(got, f"fleet/lkr/ship/{s}/feedback") for s in (1, 2, 3)}
+    guid = {s: decoded(got, f"fleet/lkr/ship/{s}/guidance") for s in (1, 2, 3)}
+    fb = {s: decoded(got, f"fleet/lkr/ship/{s}/feedback") for s in (1, 2, 3)}
     for k in range(6001):  # one virtual leader for all, to the bit, all run long
         assert guid[1][k]["varpi_1"] == guid[2][k]["varpi_1"] == guid[3][k]["varpi_1"], k
         assert fb[1][k]["U"] == fb[2][k]["U"] == fb[3][k]["U"], k
-    (rb,) = _events(got, "lkr", "leader_rebuilt")
+    (rb,) = run_events(got, "lkr", "leader_rebuilt")
     k0, k1 = 2000, rb["detail"]["from_step"]  # k0: the first step answered without the leader
     k_back = rb["detail"]["step"]  # its first broadcast: a step ahead, carried forward open-loop
     assert 4000 <= k1 < 4600 and k_back > k1  # restarted at 40 s; rebuilt from the first round it heard
     # Without the leader, U relaxes to U_1 as the open-loop ODE says: U_1 - (U_1 - U_0) e^{-k_L t}
     U_1, k_L, dt = sc.leader.speed, sc.formation.speed_rate, sc.timing.dt
-    lead = {x["step"]: x for x in _decode(got, "fleet/lkr/leader")}
+    lead = {x["step"]: x for x in decoded(got, "fleet/lkr/leader")}
     last = max(k for k in lead if k < k0)
     U0 = lead[last]["U"]
     assert U0 < 0.99 * U_1  # the leader was slowed when it died: the fallback has something to show
@@ -80,8 +66,8 @@ def test_leader_kill_every_vessel_falls_back_in_sync_and_a_restart_rebuilds_from
     assert statistics.median(c[0] for c in copies.values()) == fb[1][k1]["varpi_1"]
     # its first broadcast is what every vessel holds at that step, so they take it back together
     assert lead[k_back]["varpi_1"] == fb[1][k_back]["varpi_1"] and lead[k_back]["U"] == fb[1][k_back]["U"]
-    assert all(e["step"] == k_back for e in _events(got, "lkr", "leader_back"))
-    assert sorted(e["ship"] for e in _events(got, "lkr", "leader_back")) == [1, 2, 3]
+    assert all(e["step"] == k_back for e in run_events(got, "lkr", "leader_back"))
+    assert sorted(e["ship"] for e in run_events(got, "lkr", "leader_back")) == [1, 2, 3]
 
 
 @pytest.mark.timeout(900)
@@ -96,8 +82,8 @@ def test_a_killed_member_leaves_at_once_and_the_leader_returns_to_U_1(tmp_path):
     sc = parse_scenario(text)
     fleet("run", str(src), "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "kl", "--duration", "70")
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
-    lead = _decode(got, "fleet/kl/leader")
-    (drop,) = _events(got, "kl", "leader_member_dropped")
+    lead = decoded(got, "fleet/kl/leader")
+    (drop,) = run_events(got, "kl", "leader_member_dropped")
     assert drop["ship"] == 3
     k_kill = fault_step(40.0, sc.timing.dt)
     first_without = next(x["step"] for x in lead if x["step"] > 1000 and 3 not in x["members"])
@@ -169,8 +155,8 @@ def test_seeded_link_faults_count_exactly_and_lockstep_still_equals_inprocess(tm
     for key in [*keys, "fleet/lf/leader"]:
         assert got[key] == sent[key], key
     counts = node_counts(d)
-    fb_t = [x["t"] for x in _decode(got, "fleet/lf/ship/3/feedback")]
-    lead_t = [x["t"] for x in _decode(got, "fleet/lf/leader")]
+    fb_t = [x["t"] for x in decoded(got, "fleet/lf/ship/3/feedback")]
+    lead_t = [x["t"] for x in decoded(got, "fleet/lf/leader")]
     links = counts["leader"]["feedback_links"]
     assert links["dropped"] == {"3": _expected_losses(fb_t, 5.0, 10.0, 0.5, 3)}
     assert links["delayed"] == {"2": sum(1 for t in fb_t if 14.0 <= t < 19.0)}
@@ -185,8 +171,8 @@ def test_a_frozen_member_leaves_at_its_lease_and_comes_back_after_the_thaw(tmp_p
                        name="fz")
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "fz")
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
-    drops = [e for e in _events(got, "fz", "leader_member_dropped") if e["ship"] == 2]
-    back = [e for e in _events(got, "fz", "leader_member_included") if e["ship"] == 2]
+    drops = [e for e in run_events(got, "fz", "leader_member_dropped") if e["ship"] == 2]
+    back = [e for e in run_events(got, "fz", "leader_member_included") if e["ship"] == 2]
     assert drops, "the frozen member was never dropped"
     # at its lease: its token goes when its session's lease (LEASE_MS, 1 s) runs out, or the leader's
     # own MEMBER_LEASE_S without feedback (checked when a step's deadline passes) comes first; never
@@ -194,12 +180,12 @@ def test_a_frozen_member_leaves_at_its_lease_and_comes_back_after_the_thaw(tmp_p
     from launch.leader_node import MEMBER_LEASE_S
     from launch.zsession import LEASE_MS
 
-    (frozen,) = [e for e in _events(got, "fz", "fault_applied") if e["detail"]["action"] == "freeze"]
+    (frozen,) = [e for e in run_events(got, "fz", "fault_applied") if e["detail"]["action"] == "freeze"]
     after = drops[0]["detail"]["wall"] - frozen["detail"]["wall"]
     deadline_s = parse_scenario(open(f).read()).timing.deadline_ms / 1000.0
     assert 0.5 * LEASE_MS / 1000.0 <= after <= MEMBER_LEASE_S + deadline_s + 0.5, after
     assert len(back) >= 2  # in at the start, and again after the thaw
-    lead = _decode(got, "fleet/fz/leader")
+    lead = decoded(got, "fleet/fz/leader")
     # the formation went on without it: broadcasts without ship 2 during the freeze, with it at the end
     assert any(2 not in x["members"] for x in lead if 1000 < x["step"] < 1500)
     assert 2 in lead[-1]["members"]
