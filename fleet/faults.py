@@ -134,6 +134,16 @@ def fault_step(t: float, dt: float) -> int:
     return k
 
 
+TOKEN_LEASE_MS = 1000  # a node's session lease: a frozen member's token vanishes about this long after it stops
+
+
+def lease_steps(deadline_ms: float, lease_ms: float = TOKEN_LEASE_MS) -> int:
+    """The step, counted from a freeze's own (1), during which the frozen process's liveliness token
+    lapses, in lockstep: a lockstep step that waits on a frozen member lasts its deadline, so its
+    lease runs out during the ceil(lease / deadline)-th of them. Both engines land the lapse there."""
+    return max(1, math.ceil(lease_ms / deadline_ms - 1e-9))
+
+
 def window_open(t: float, duration: float, step: int, dt: float) -> bool:
     """A fault window [t, t + duration) covers `step`: from the step its start lands on, up to and not
     including the step its end lands on (`fault_step` both), whatever acts on it."""

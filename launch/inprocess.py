@@ -1,6 +1,25 @@
-"""The in-process engine: plant and every vessel controller in one loop, sampled exactly as the
-distributed fleet is (tau held by the plant over a step, each vessel integrating its own states
-from the samples it gets), producing in memory the same encoded messages that travel over Zenoh."""
+"""The in-process engine: the nodes' own step machines (plant.machine, fleet.vessel_machine,
+fleet.leader_machine) on an in-memory bus, driven by a deterministic scheduler that delivers each
+message as a lockstep fleet does, and that applies process faults at the machine level.
+
+One plant step k, in the order a lockstep fleet's messages go:
+  1. the leader's turn: feedback(k - 1) is in from every live member, leader(k) goes out;
+  2. the process faults due at k (fault_due, fault; then the machine-level act and fault_applied);
+  3. the plant's faults, states k and the clock; each live vessel answers (with leader(k));
+  4. commands into the plant's machine (gate, membership, link faults), feedback into the leader's;
+  5. a step still waiting for its leader message waited its deadline (dead-reckoned);
+  6. the plant finishes the step (apply, delayed commands, stale members) and integrates.
+
+Process faults (docs/faults.md says how each lands, in steps):
+  kill       the vessel's machine and its token are gone at its step;
+  restart    a fresh machine, as a restarted process starts: it hears what is sent from then on;
+  freeze     the machine takes no input; what is sent to it queues; its token lapses during the
+             `lease_steps`-th step after the freeze (fleet.faults.lease_steps), and nothing more
+             reaches it; on thaw it works through its queue, and a lapsed token is back at the thaw;
+  recorder_kill  the recording is cut there: nothing later reaches the sink;
+and all of these for the leader (target = "leader"). The link faults are fleet.links' one rule,
+inside the machines.
+"""
 
 from __future__ import annotations
 
@@ -11,21 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from fleet import messages as m
-from fleet.faults import (
-    DisturbanceFault,
-    FeedbackDelayFault,
-    FeedbackLossFault,
-    LeaderDelayFault,
-    LeaderLossFault,
-    ThrustLimitFault,
-)
-from fleet.leader import LeaderCore
-from fleet.links import Intake
+from fleet.faults import lease_steps
+from fleet.leader_machine import LeaderMachine
 from fleet.scenario import Scenario
 from fleet.vessel import FleetBatch
+from fleet.vessel_machine import Out, VesselMachine
 from launch.progress import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
-from plant.core import PlantCore
+from plant.machine import Order, PlantMachine
 
 Sink = Callable[[str, bytes, int], None]  # key, payload, simulation time in ns
 
@@ -40,15 +52,18 @@ class InprocessResult:
     t: np.ndarray
     eta: np.ndarray  # (N+1, n, 3)
     nu: np.ndarray
-    tau: np.ndarray  # (N+1, n, 3): the command answering each state
+    tau: np.ndarray  # (N+1, n, 3): the command the plant held over each step
     wall_s: float
     events: list[m.Event]
     leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts (path following)
+    faulted: bool = False  # process or link faults acted: the commands are not one per state and ship
+    recording_cut_at: int | None = None  # the step a recorder_kill cut the recording at
 
     def run_data(self, sc: Scenario, path: Path, scenario_text: str, counts: dict[str, int]) -> RunData:
         """The run as `read_run` would give it back from its file (states, commands, events; not
         the guidance telemetry), straight from the engine's arrays: for the report at the end of a
-        run without reading the file back."""
+        run without reading the file back. Only for a run whose every state was answered in time
+        (not `faulted`): read such a run's file back instead."""
         ships = {sid: ShipSeries(sid, self.steps, self.t, self.eta[:, i], self.nu[:, i], self.steps, self.t,
                                  self.tau[:, i]) for i, sid in enumerate(sc.ship_ids)}
         return RunData(path, scenario_text, {}, ships, sorted(self.events, key=lambda e: e.t), [],
@@ -56,92 +71,327 @@ class InprocessResult:
 
 
 def unsupported_faults(sc: Scenario) -> list[str]:
-    """Faults that need real processes and links (the distributed engine): all but the plant's own
-    thrust limits and disturbance changes."""
-    plant_side = ThrustLimitFault | DisturbanceFault | LeaderLossFault | LeaderDelayFault | FeedbackLossFault \
-        | FeedbackDelayFault  # the coordination links' faults are pure bookkeeping, the same in both engines
-    return sorted({f.__struct_config__.tag for f in sc.faults if not isinstance(f, plant_side)})
+    """Faults this engine cannot run: none (every kind acts on the machines)."""
+    return []
+
+
+class _Batch:
+    """A fault-free group of many ships answered on arrays (fleet.vessel.FleetBatch), in the shape of
+    a VesselCore (bit for bit the same answers; speed alone)."""
+
+    def __init__(self, sc: Scenario, ids: list[int]):
+        self.b = FleetBatch(sc, ids)
+        self.controllers: dict = {}
+
+    def answer(self, states: list[m.ShipState], leader: object = None) -> tuple[list, list]:
+        x = np.array([st.eta + st.nu for st in states], dtype=float)
+        _, cmds, guid = self.b.answer(states, x, None)
+        return cmds, guid
+
+
+@dataclass
+class _Proc:
+    """A simulated process: its machine, and whether it is up, frozen (inputs queue) or cut off."""
+
+    machine: object
+    frozen_at: int | None = None
+    lapsed: bool = False  # frozen past its lease: nothing reaches it any more, its token is gone
+    queue: list[tuple[str, object]] = field(default_factory=list)
+
+    def deliver(self, kind: str, item: object) -> bool:
+        """True if the machine takes it now; a frozen one queues it (or, lapsed, loses it)."""
+        if self.frozen_at is None:
+            return True
+        if not self.lapsed:
+            self.queue.append((kind, item))
+        return False
+
+
+class Engine:
+    def __init__(self, sc: Scenario, run: str, sink: Sink):
+        self.sc, self.sink = sc, sink
+        self.keys = m.Keys(run)
+        self.dt = sc.timing.dt
+        self.plant = PlantMachine(sc)
+        self.lease = lease_steps(sc.timing.deadline_ms)
+        self.events: list[m.Event] = []
+        self.leader_msgs: list[m.Leader] = []
+        self.recording = True
+        self.cut_at: int | None = None
+        self.ns = 0
+        keys = self.keys
+        self.key = {(topic, sid): getattr(keys, topic)(sid) for sid in sc.ship_ids
+                    for topic in ("state", "cmd", "guidance", "feedback", "ship_events")}
+        self.key.update({("clock", None): keys.clock, ("events", None): keys.events, ("stats", None): keys.stats,
+                         ("leader", None): keys.leader})
+        process_faulted = {o.ship for o in self.plant.orders if o.ship is not None
+                           and not o.action.startswith("leader_")}
+        self.faulted = bool(process_faulted) or any(f.__struct_config__.tag not in ("thrust_limit", "disturbance")
+                                                    for f in sc.faults)
+        # one process per faulted ship (a fault hits its process alone); the others share one machine
+        # (their controllers are independent: grouping them changes no byte)
+        rest = [s for s in sc.ship_ids if s not in process_faulted]
+        self.groups: list[list[int]] = [[s] for s in sc.ship_ids if s in process_faulted] + ([rest] if rest else [])
+        self.vessels: dict[int, _Proc | None] = {}  # group index -> its process (None: killed)
+        self.group_of = {s: i for i, g in enumerate(self.groups) for s in g}
+        for i in range(len(self.groups)):
+            self.vessels[i] = _Proc(self._vessel(i))
+        self.leader: _Proc | None = _Proc(LeaderMachine(sc)) if sc.path_following else None
+        if self.leader is not None:
+            for s in sc.ship_ids:
+                self.leader.machine.vessel_token(s, True)
+            for p in self.vessels.values():
+                p.machine.leader_token(True)
+        for s in sc.ship_ids:
+            self.plant.token("vessel", str(s), True)
+        self.plant.token("recorder", "0", True)
+        if self.leader is not None:
+            self.plant.token("leader", "0", True)
+        self.plant.take()
+
+    def _vessel(self, i: int) -> VesselMachine:
+        ids = self.groups[i]
+        core = _Batch(self.sc, ids) if len(ids) >= 20 and not self.sc.path_following else None
+        return VesselMachine(self.sc, ids, core)
+
+    # -- the bus -----------------------------------------------------------------------------------
+    def emit(self, outs: list[Out]) -> None:
+        """What a machine said: to the recording, and to the machines that hear it."""
+        for o in outs:
+            if o.topic == "events":
+                self.events.append(o.msg)
+            elif o.topic == "ship_events":
+                self.events.append(o.msg)
+            if self.recording:
+                self.sink(self.key[(o.topic, o.ship)], m.encode(o.msg), self.ns)
+            if o.topic == "cmd":
+                self.plant.command(o.ship, o.msg)
+            elif o.topic == "feedback":
+                self._to_leader("feedback", o.msg)
+            elif o.topic == "leader":
+                self.leader_msgs.append(o.msg)
+                for p in self.vessels.values():
+                    if p is not None and p.deliver("leader", o.msg):
+                        p.machine.leader(o.msg)
+                        self.emit(p.machine.take())
+            elif o.topic == "events" and o.msg.kind == "run_ended":
+                for p in self.vessels.values():
+                    if p is not None and p.deliver("event", o.msg):
+                        p.machine.event(o.msg)
+
+    def _to_leader(self, kind: str, item: object) -> None:
+        lp = self.leader
+        if lp is None or not lp.deliver(kind, item):
+            return
+        if kind == "feedback":
+            lp.machine.feedback(item.ship, item)
+        else:
+            lp.machine.vessel_token(*item)
+        self.emit(lp.machine.take())
+
+    def _vessel_token(self, ship: int, up: bool) -> None:
+        self.plant.token("vessel", str(ship), up)
+        self.emit(self.plant.take())
+        self._to_leader("token", (ship, up))
+
+    def _leader_token(self, up: bool) -> None:
+        self.plant.token("leader", "0", up)
+        self.emit(self.plant.take())
+        for p in self.vessels.values():
+            if p is not None and p.deliver("leader_token", up):
+                p.machine.leader_token(up)
+                self.emit(p.machine.take())
+
+    def _replay(self, p: _Proc) -> None:
+        """A thawed process works through what queued while it slept."""
+        q, p.queue = p.queue, []
+        mach = p.machine
+        for kind, item in q:
+            if kind == "state":
+                mach.state(item)
+            elif kind == "leader":
+                mach.leader(item)
+            elif kind == "leader_token":
+                mach.leader_token(item)
+            elif kind == "event":
+                mach.event(item)
+            elif kind == "feedback":
+                mach.feedback(item.ship, item)
+            elif kind == "token":
+                mach.vessel_token(*item)
+            self.emit(mach.take())
+
+    # -- faults at the machine level -------------------------------------------------------------
+    def apply(self, o: Order, step: int) -> None:
+        ship = o.ship
+        info: dict = {"action": o.action, "index": o.index, "t": o.t}
+        if o.action.startswith("leader_"):
+            self._leader_fault(o.action[len("leader_"):], step)
+        elif o.action == "recorder_kill":
+            self.plant.token("recorder", "0", False)
+            self.plant.ack(o.action, o.index)
+            self.emit(self.plant.take())
+            self.recording = False
+            self.cut_at = step
+            return
+        else:
+            i = self.group_of[ship]
+            p = self.vessels[i]
+            if o.action == "kill":
+                if p is not None:
+                    self.vessels[i] = None
+                    if not p.lapsed:
+                        self._vessel_token(ship, False)
+            elif o.action == "restart":
+                if p is not None and not p.lapsed:
+                    self._vessel_token(ship, False)
+                new = _Proc(self._vessel(i))
+                self.vessels[i] = new
+                if self.leader is not None:
+                    new.machine.leader_token(self._leader_up())
+                self._vessel_token(ship, True)
+            elif o.action == "freeze":
+                if p is not None and p.frozen_at is None:
+                    p.frozen_at = step
+            elif o.action == "thaw":
+                if p is not None and p.frozen_at is not None:
+                    p.frozen_at = None
+                    self._replay(p)
+                    if p.lapsed:
+                        p.lapsed = False
+                        self._vessel_token(ship, True)
+        self.plant.ack(o.action, o.index)
+        self.emit(self.plant.take())
+        self._applied(o, info, step)
+
+    def _applied(self, o: Order, info: dict, step: int) -> None:
+        ev = m.Event(m.SCHEMA_VERSION, self.plant.core.t, "fault_applied", o.ship, info, step)
+        self.emit([Out("events", None, ev)])
+
+    def _leader_up(self) -> bool:
+        return self.leader is not None and not self.leader.lapsed
+
+    def _leader_fault(self, action: str, step: int) -> None:
+        lp = self.leader
+        if action == "kill":
+            if lp is not None:
+                self.leader = None
+                if not lp.lapsed:
+                    self._leader_token(False)
+        elif action == "restart":
+            if lp is not None and not lp.lapsed:
+                self._leader_token(False)
+            new = _Proc(LeaderMachine(self.sc, fresh=False))
+            for s in self.sc.ship_ids:
+                if self.vessels[self.group_of[s]] is not None and not self.vessels[self.group_of[s]].lapsed:
+                    new.machine.vessel_token(s, True)
+            new.machine.take()
+            self.leader = new
+            self._leader_token(True)
+        elif action == "freeze":
+            if lp is not None and lp.frozen_at is None:
+                lp.frozen_at = step
+        elif action == "thaw":
+            if lp is not None and lp.frozen_at is not None:
+                lp.frozen_at = None
+                self._replay(lp)
+                if lp.lapsed:
+                    lp.lapsed = False
+                    lp.machine.left_behind()
+                    self.emit(lp.machine.take())
+                    self._leader_token(True)
+
+    def lapse(self, step: int) -> None:
+        """Frozen processes whose token lapses during this step (after its states went out)."""
+        for i, p in self.vessels.items():
+            if p is not None and p.frozen_at is not None and not p.lapsed and step == p.frozen_at + self.lease - 1:
+                p.lapsed = True
+                for s in self.groups[i]:
+                    self._vessel_token(s, False)
+        lp = self.leader
+        if lp is not None and lp.frozen_at is not None and not lp.lapsed and step == lp.frozen_at + self.lease - 1:
+            lp.lapsed = True
+            self._leader_token(False)
+
+    # -- a step ----------------------------------------------------------------------------------
+    def leader_turn(self, step: int) -> None:
+        lp = self.leader
+        if lp is None or lp.frozen_at is not None:
+            return
+        lm = lp.machine
+        if lm.core.state is None:
+            if lm.can_rebuild():
+                lm.rebuild()
+        elif step > 0 and lm.core.state.step == step - 1:
+            lm.turn()
+        elif step == 0 and lm.core.state.step == 0 and not self.leader_msgs:
+            lm.start()
+        self.emit(lm.take())
+
+    def step(self, step: int) -> None:
+        self.ns = t_ns(step, self.dt)
+        plant = self.plant
+        self.leader_turn(step)
+        for o in plant.due_orders():
+            self.emit(plant.take())
+            self.apply(o, step)
+        plant.publish()
+        outs = plant.take()
+        states = [o.msg for o in outs if o.topic == "state"]
+        self.emit(outs)
+        for i, p in self.vessels.items():
+            if p is None:
+                continue
+            group = [st for st in states if st.ship in self.groups[i]] if len(self.vessels) > 1 else states
+            if p.frozen_at is None:
+                mach = p.machine
+                for st in group:
+                    mach.state(st)
+                self.emit(mach.take())
+            else:
+                for st in group:
+                    p.deliver("state", st)
+        self.lapse(step)
+        for p in self.vessels.values():  # a step still waiting for its leader message: the deadline passed
+            if p is not None and p.frozen_at is None and p.machine.waiting:
+                p.machine.answer_waiting(late=True)
+                self.emit(p.machine.take())
+        plant.finish_step(lockstep=True)
+        self.emit(plant.take())
 
 
 def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,
                   stop: Callable[[], None] | None = None) -> InprocessResult:
-    """Run the scenario for `steps` plant steps (default: its duration). States 0..N and the
-    commands answering each are emitted, like the distributed fleet does. `stop` is called between
-    steps and may raise to end the run there (a StopRequest's `check`)."""
-    keys = m.Keys(run)
+    """Run the scenario for `steps` plant steps (default: its duration), every fault included. States
+    0..N and the commands answering each are emitted, like the distributed fleet does. `stop` is
+    called between steps and may raise to end the run there (a StopRequest's `check`)."""
     n_steps = sc.steps if steps is None else steps
-    plant = PlantCore(sc)
-    ids = sc.ship_ids
-    vessels = FleetBatch(sc, ids)  # every ship's controller, each on its own state, evaluated together
-    n = len(ids)
+    eng = Engine(sc, run, sink)
+    core = eng.plant.core
+    n = len(sc.ship_ids)
     eta = np.empty((n_steps + 1, n, 3))
     nu = np.empty((n_steps + 1, n, 3))
     tau = np.empty((n_steps + 1, n, 3))
     prog = Progress(n_steps, sc.timing.dt, progress)
-    mode = sc.timing.mode
-    events: list[m.Event] = []
-    lead = LeaderCore.fresh(sc.leader_params()) if sc.path_following else None
-    if lead is not None:
-        lead.live = set(ids)
-    feedback_keys = {sid: keys.feedback(sid) for sid in ids}
-    leader_msgs: list[m.Leader] = []
-    fb_intake = Intake(sc, "feedback") if lead is not None else None
-    state_keys = {sid: keys.state(sid) for sid in ids}
-    cmd_keys = {sid: keys.cmd(sid) for sid in ids}
-    guidance_keys = {sid: keys.guidance(sid) for sid in ids}
-
-    def event(ev: m.Event, ns: int) -> None:
-        events.append(ev)
-        sink(keys.events, m.encode(ev), ns)
-
-    event(m.Event(m.SCHEMA_VERSION, 0.0, "run_started", None, {"engine": "inprocess"}, 0), 0)
+    eng.plant.event("run_started", None, {"engine": "inprocess"})
+    eng.emit(eng.plant.take())
     for step in range(n_steps + 1):
         if stop is not None:
             stop()
-        ns = t_ns(step, sc.timing.dt)
-        for kind, ship, detail in plant.apply_due_faults():
-            event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, detail, step), ns)
-        sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, mode)), ns)
-        eta[step] = plant.x[:, :3]
-        nu[step] = plant.x[:, 3:]
-        states = plant.states()
-        for st in states:
-            sink(state_keys[st.ship], m.encode(st), ns)
-        lm = None
-        if lead is not None:
-            # the leader of step k from every member's feedback of step k - 1, before the vessels answer
-            if step > 0:
-                for sid in ids:  # feedback(k - 1) as it reaches the leader: lost, delayed or in time
-                    for fb in fb_intake.release(sid, step - 1):
-                        for kind, ship in lead.take_feedback(fb):
-                            event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step}, step), ns)
-                for kind, ship in lead.drop_silent():
-                    event(m.Event(m.SCHEMA_VERSION, plant.t, kind, ship, {"step": step, "why": "silent"}, step), ns)
-                lead.tick()
-            lm = lead.message()
-            leader_msgs.append(lm)
-            sink(keys.leader, m.encode(lm), ns)
-        tau_k, cmds, guid = vessels.answer(states, plant.x, lm)
-        for c, gd in zip(cmds, guid, strict=True):
-            sink(cmd_keys[c.ship], m.encode(c), ns)
-            sink(guidance_keys[gd.ship], m.encode(gd), ns)
-        if lead is not None:
-            assert vessels.alone is not None
-            for fb in vessels.alone.feedback():
-                sink(feedback_keys[fb.ship], m.encode(fb), ns)
-                fb_intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
-        # what the plant gets off the wire: JSON floats read back exactly (msgspec writes the
-        # shortest repr that round-trips), as the distributed-equals-in-process tests show
-        plant.apply_all(tau_k)
-        tau[step] = plant.tau
+        eta[step] = core.x[:, :3]
+        nu[step] = core.x[:, 3:]
+        eng.step(step)
+        tau[step] = core.tau
         if step < n_steps:
-            plant.advance()
+            eng.plant.advance()
         prog.update(step)
     prog.close()
-    end = t_ns(n_steps, sc.timing.dt)
-    event(m.Event(m.SCHEMA_VERSION, plant.t, "run_ended", None, {"steps": n_steps}, n_steps), end)
+    eng.ns = t_ns(n_steps, sc.timing.dt)
+    eng.plant.event("run_ended", None, {"steps": n_steps, **eng.plant.counts()})
+    eng.emit(eng.plant.take())
     s = np.arange(n_steps + 1)
-    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), events, leader_msgs)
+    return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), eng.events, eng.leader_msgs,
+                           eng.faulted, eng.cut_at)
 
 
 def fault_free_eta(sc: Scenario, steps: int) -> np.ndarray:

@@ -21,9 +21,10 @@ from collections.abc import Callable, Iterator
 
 import zenoh
 
+from fleet.faults import TOKEN_LEASE_MS
 from launch.security import CREDENTIALS_ENV, Credentials, RunAuth, configure_hub, configure_node, load_credentials
 
-LEASE_MS = 1000  # a frozen member's token vanishes within about one lease after it stops
+LEASE_MS = TOKEN_LEASE_MS  # a frozen member's token vanishes within about one lease after it stops
 
 
 def add_node_arguments(ap: argparse.ArgumentParser) -> None:

@@ -63,14 +63,29 @@ class CommandGate:
         if len(steps) > KEEP_PUBLISH_TIMES:  # a member that never answers again: forget the oldest
             steps.popitem(last=False)
 
+    def judge(self, key_ship: int | None, cmd: m.Command, step: int, accept_older: bool = False
+              ) -> m.Command | str:
+        """`check` for a command already decoded off the key of ship `key_ship` (`m.ship_of_key`): the
+        command, or the reason it is refused (counted)."""
+        reason = self._judge(key_ship, cmd, step, accept_older)
+        if isinstance(reason, str):
+            if reason == LATE_ANSWER:
+                self.late_answers += 1
+            else:
+                self.bad[reason] += 1
+        return reason
+
     def _reason(self, key: str, data: bytes, step: int, accept_older: bool) -> m.Command | str:
         try:
             cmd = m.decode("cmd", data)
         except m.BadMessage as exc:
             return exc.reason
+        return self._judge(m.ship_of_key(key), cmd, step, accept_older)
+
+    def _judge(self, key_ship: int | None, cmd: m.Command, step: int, accept_older: bool) -> m.Command | str:
         if cmd.ship not in self.ship_ids:
             return "unknown_ship"
-        if m.ship_of_key(key) != cmd.ship:
+        if key_ship != cmd.ship:
             return "wrong_key"
         if not self.plausible(cmd.tau):
             return "implausible_thrust"

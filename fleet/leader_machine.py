@@ -1,0 +1,142 @@
+"""The formation leader's step machine (strategic path following, lockstep): the members' feedback
+and liveliness in, the leader's broadcast and its events out. No clock, thread, network or encoding:
+the in-process engine drives it step by step, the leader node (launch/leader_node.py) holds the same
+rules around the wall clock. The numerics are `fleet.leader.LeaderCore`; the feedback links' faults
+(loss, delay, range) are `fleet.links.Intake`.
+
+A leader's turn comes once the feedback of its step k is in from every live member: it takes what
+its links let through by k, drops the members silent too long, integrates to k + 1 and broadcasts
+leader(k + 1). A restarted (or thawed, left-behind) leader has no state: it collects one round of
+feedback, rebuilds (varpi_1, U) from the median of the members' copies of the newest step they all
+sent, and carries that forward `REJOIN_STEPS` with U* = U_1, exactly as the members carry their own
+copies while it is gone, so that every member takes it back at one step with what it holds.
+"""
+
+from __future__ import annotations
+
+import statistics
+
+from fleet import messages as m
+from fleet.leader import LeaderCore, LeaderState, leader_advance
+from fleet.links import Intake
+from fleet.scenario import Scenario
+from fleet.vessel_machine import Out
+
+REJOIN_STEPS = 200  # a rebuilt leader's first broadcast is for this many steps after the newest feedback
+BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key", "oversized", "too_deep")
+
+
+class LeaderMachine:
+    def __init__(self, sc: Scenario, fresh: bool = True):
+        self.sc = sc
+        self.p = sc.leader_params()
+        self.core = LeaderCore.fresh(self.p) if fresh else LeaderCore(self.p)
+        self.intake = Intake(sc, "feedback")
+        self.ids = set(sc.ship_ids)
+        self.bad = dict.fromkeys(BAD_KINDS, 0)
+        self.arrived: dict[int, int] = {}  # ship -> the newest step whose feedback arrived
+        self.copies: dict[int, dict[int, tuple[float, float]]] = {}  # rebuilding: ship -> step -> (varpi_1, U)
+        self.out: list[Out] = []
+
+    def take(self) -> list[Out]:
+        out, self.out = self.out, []
+        return out
+
+    @property
+    def step(self) -> int | None:
+        return self.core.state.step if self.core.state is not None else None
+
+    def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
+        step = self.step
+        t = step * self.p.dt if step is not None else 0.0
+        self.out.append(Out("events", None, m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
+
+    def _said(self, changes: list[tuple[str, int]], why: str) -> None:
+        for kind, ship in changes:
+            self.event(kind, ship, {"why": why})
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def bad_message(self, reason: str) -> None:
+        self.bad[reason] = self.bad.get(reason, 0) + 1
+
+    def vessel_token(self, ship: int, up: bool) -> None:
+        if ship in self.ids:
+            self._said(self.core.set_live(ship, up), "" if up else "killed")
+
+    def feedback(self, key_ship: int | None, fb: m.Feedback) -> None:
+        """A decoded feedback off ship `key_ship`'s feedback key."""
+        if fb.ship not in self.ids:
+            self.bad["unknown_ship"] += 1
+            return
+        if key_ship != fb.ship:
+            self.bad["wrong_key"] += 1
+            return
+        self.arrived[fb.ship] = max(self.arrived.get(fb.ship, -1), fb.step)
+        if self.core.state is None:  # rebuilding: the members' recent copies
+            h = self.copies.setdefault(fb.ship, {})
+            h[fb.step] = (fb.varpi_1, fb.U)
+            for old in [k for k in h if k < fb.step - 1000]:
+                del h[old]
+        self.intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
+        if self.core.state is None:  # not waiting on steps: usable when it comes
+            self.release(fb.step)
+
+    # -- turns -----------------------------------------------------------------------------------
+    def start(self) -> None:
+        """A fresh fleet's leader: leader(0) once every member is up."""
+        self.event("leader_started", None, {"members": sorted(self.core.live)})
+        self.publish()
+
+    def publish(self) -> None:
+        self.out.append(Out("leader", None, self.core.message()))
+
+    def release(self, step: int) -> None:
+        """Feedback that reaches the leader by `step` (in time, or delayed until then) is taken."""
+        for sid in sorted(self.ids):
+            for fb in self.intake.release(sid, step):
+                self._said(self.core.take_feedback(fb), "feedback")
+        self._said(self.core.drop_silent(), "silent")
+
+    def waited(self) -> set[int]:
+        """The live members whose feedback of the leader's step it waits for."""
+        return set(self.core.live)
+
+    def turn(self) -> None:
+        """Every live member's feedback of step k is in: leader(k + 1)."""
+        assert self.core.state is not None
+        self.release(self.core.state.step)
+        self.core.tick()
+        self.publish()
+
+    def can_rebuild(self) -> bool:
+        """A restarted leader has heard one round of feedback from every live member."""
+        have = {s for s, h in self.copies.items() if s in self.core.live and h}
+        return self.core.state is None and bool(have) and self.core.live <= have
+
+    def rebuild(self) -> None:
+        """One round of feedback from every live member: the median of their copies of the newest step
+        they all sent, carried forward REJOIN_STEPS with U* = U_1; then its broadcast."""
+        have = {s: h for s, h in self.copies.items() if s in self.core.live and h}
+        newest = min(max(h) for h in have.values())
+        copies = sorted((s, *h[newest]) for s, h in have.items() if newest in h)
+        w = statistics.median(c[1] for c in copies)
+        U = statistics.median(c[2] for c in copies)
+        st = LeaderState(newest, float(w), float(U), 0.0, float(U))
+        for _ in range(REJOIN_STEPS):
+            st = leader_advance(self.p, st, self.p.U_1)
+        self.core.state = st
+        self.event("leader_rebuilt", None, {"from_step": newest, "copies": [list(c) for c in copies],
+                                            "step": st.step, "members": sorted(self.core.members),
+                                            "varpi_1": st.varpi_1, "U": st.U})
+        self.publish()
+
+    def left_behind(self) -> None:
+        """Thawed after the fleet went on without it: its state is stale; it rebuilds as a restarted
+        leader does."""
+        stale = self.step
+        self.core.state = None
+        self.copies.clear()
+        self.event("leader_left_behind", None, {"stale_step": stale})
+
+    def counts(self) -> dict:
+        return {"bad": dict(self.bad), "feedback_links": self.intake.faults.counts()}

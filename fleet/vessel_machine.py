@@ -1,0 +1,173 @@
+"""A vessel process's step machine: the states, events and leader broadcasts it takes in, the commands,
+telemetry, feedback and events it answers with, and its waiting rules. No clock, thread, network or
+encoding: the vessel node (launch/vessel_node.py) and the in-process engine drive it alike.
+
+Inputs: `state` (a decoded state of one of its ships), `bad` (a message that could not be decoded),
+`event` (a run event), `leader` (the leader's broadcast), `leader_token` (its liveliness), and
+`deadline` (the driver's clock says a step waiting for its leader message has waited long enough).
+Outputs: `Out` records, the one output type of every machine (plant.machine and fleet.leader_machine
+import it from here).
+
+The waiting rule (strategic path following, lockstep): a group whose states of step k are all in
+answers at once if it holds leader(k), the leader is gone, or a member is on the open-loop leader
+(it takes the leader back only at the step of a broadcast it holds in time); otherwise the step
+waits for leader(k) or the deadline (then `leader_late`, and the vessels dead-reckon).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import msgspec
+
+from fleet import messages as m
+from fleet.scenario import Scenario
+from fleet.vessel import VesselCore
+
+KEEP_LEADER_STEPS = 1000  # leader broadcasts older than this many steps before the newest are forgotten
+
+
+class Out(NamedTuple):
+    """One message a machine emits (every machine: plant, vessel, leader): its topic (the last part
+    of its key: state, clock, events, stats, cmd, guidance, feedback, leader, ship_events), the
+    ship whose key it goes on (None: a run-wide key), the message."""
+
+    topic: str
+    ship: int | None
+    msg: msgspec.Struct
+
+
+class VesselMachine:
+    def __init__(self, sc: Scenario, ships: list[int], core: object | None = None):
+        self.sc = sc
+        self.ships = list(ships)
+        self.core = core if core is not None else VesselCore(sc, self.ships)
+        self.ids = set(self.ships)
+        self.follow = sc.path_following
+        self.realtime = sc.timing.mode == "realtime"
+        self.last_step = sc.steps
+        self.pending: dict[int, dict[int, m.ShipState]] = {}
+        self.leader_msgs: dict[int, m.Leader] = {}
+        self.waiting: list[int] = []  # steps complete and waiting for their leader message, oldest first
+        self.leader_present = False
+        self.newest_leader: m.Leader | None = None
+        self.bad = 0
+        self.bad_by_reason: dict[str, int] = {}
+        self.ended = False
+        self.out: list[Out] = []
+
+    def take(self) -> list[Out]:
+        out, self.out = self.out, []
+        return out
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def bad_message(self, kind: str, reason: str) -> None:
+        self.bad += 1
+        k = f"{kind}/{reason}"
+        self.bad_by_reason[k] = self.bad_by_reason.get(k, 0) + 1
+
+    def event(self, ev: m.Event) -> None:
+        """A run event: the plant's run_ended after its last step ends this vessel; one announced
+        earlier is not the plant's (counted, dropped)."""
+        if ev.kind != "run_ended":
+            return
+        if ev.step is None or ev.step < self.last_step:
+            self.bad_message("events", "out_of_place")
+            return
+        self.ended = True
+
+    def state(self, st: m.ShipState, right_key: bool = True) -> None:
+        """A state off the key `right_key` says is that ship's own state key."""
+        if st.ship not in self.ids or not right_key:
+            self.bad_message("state", "wrong_key")
+            return
+        slot = self.pending.setdefault(st.step, {})
+        slot[st.ship] = st
+        if len(slot) == len(self.ships):
+            if (self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present
+                    and not self._any_lost()):
+                self.waiting.append(st.step)  # lockstep: answered with leader(k) when it comes
+                return
+            self._answer_step(st.step)
+
+    def leader(self, lm: m.Leader) -> None:
+        if self.newest_leader is None or lm.step > self.newest_leader.step:
+            self.newest_leader = lm
+        if self.realtime:  # judged on each ship's link as it arrives; the answers take what got through
+            self.core.receive(lm)
+        self.leader_msgs[lm.step] = lm
+        if len(self.leader_msgs) > KEEP_LEADER_STEPS:
+            for old in [s for s in self.leader_msgs if s < lm.step - KEEP_LEADER_STEPS]:
+                del self.leader_msgs[old]
+        if lm.step in self.waiting:
+            self.waiting.remove(lm.step)
+            self._answer_step(lm.step)
+
+    def leader_token(self, up: bool) -> None:
+        """The leader's token gone: fall back to the open-loop leader (U* = U_1) from the last message.
+        Back: its next message is taken (until then the fallback holds, so all vessels stay alike)."""
+        if up == self.leader_present:
+            return
+        self.leader_present = up
+        if up:
+            return
+        for sid, c in self.core.controllers.items():
+            c.leader_lost = True
+            if c.last_step is not None:  # under way (not a leader that never came)
+                self._event("leader_lost", sid, c.last_step)
+        self.answer_waiting(late=False)
+
+    def deadline(self, step: int) -> None:
+        """Step `step` waited for its leader message as long as it may: answered dead-reckoning."""
+        if step in self.waiting:
+            self.waiting.remove(step)
+            for sid in self.ships:
+                self._event("leader_late", sid, step)
+            self._answer_step(step)
+
+    def answer_waiting(self, late: bool) -> None:
+        """Answer every waiting step (the leader is gone, or, `late`, all waited past the deadline)."""
+        for step in sorted(self.waiting):
+            if late:
+                self.deadline(step)
+            else:
+                self.waiting.remove(step)
+                self._answer_step(step)
+
+    # -- answers ---------------------------------------------------------------------------------
+    def _any_lost(self) -> bool:
+        return any(c.leader_lost for c in self.core.controllers.values())
+
+    def _event(self, kind: str, ship: int, step: int | None, detail: dict | str = "") -> None:
+        t = step * self.sc.timing.dt if step is not None else 0.0
+        self.out.append(Out("ship_events", ship, m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
+
+    def _answer_step(self, step: int) -> None:
+        slot = self.pending.get(step)
+        if slot is None or len(slot) < len(self.ships):
+            return
+        for old in [s for s in self.pending if s <= step]:
+            del self.pending[old]
+        lm = None
+        was_lost: set[int] = set()
+        if self.follow:
+            lm = None if self.realtime else self.leader_msgs.get(step)  # realtime: in the core already
+            if lm is not None and not self.leader_present:
+                lm = None  # the last broadcast of a leader already gone does not bring it back
+            was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost}
+        cmds, guid = self.core.answer([slot[sid] for sid in self.ships], lm)
+        for sid in sorted(was_lost):
+            if not self.core.controllers[sid].leader_lost:
+                self._event("leader_back", sid, step)
+        out = self.out
+        for c in cmds:  # commands first: they are on the plant's critical path, telemetry is not
+            out.append(Out("cmd", c.ship, c))
+        if self.follow:
+            for fb in self.core.feedback():
+                out.append(Out("feedback", fb.ship, fb))
+        for g in guid:
+            out.append(Out("guidance", g.ship, g))
+
+    def counts(self) -> dict:
+        return {"bad": self.bad, "bad_by_reason": dict(self.bad_by_reason),
+                "leader_links": self.core.link_counts() if hasattr(self.core, "link_counts") else {}}
