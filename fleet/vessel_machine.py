@@ -10,8 +10,9 @@ import it from here).
 
 The waiting rule (strategic path following, lockstep): a group whose states of step k are all in
 answers at once if it holds leader(k), the leader is gone, or a member is on the open-loop leader
-(it takes the leader back only at the step of a broadcast it holds in time); otherwise the step
-waits for leader(k) or the deadline (then `leader_late`, and the vessels dead-reckon).
+(it takes the leader back only at the step of a broadcast it holds in time), or, after step 0, it has
+heard no broadcast yet (a restarted vessel); otherwise the step waits for leader(k) or the deadline
+(then `leader_late`, and the vessels dead-reckon).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ class VesselMachine:
         self.waiting: list[int] = []  # steps complete and waiting for their leader message, oldest first
         self.leader_present = False
         self.newest_leader: m.Leader | None = None
+        self.started = False  # it has answered a step
         self.bad = 0
         self.bad_by_reason: dict[str, int] = {}
         self.ended = False
@@ -84,8 +86,7 @@ class VesselMachine:
         slot = self.pending.setdefault(st.step, {})
         slot[st.ship] = st
         if len(slot) == len(self.ships):
-            if (self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present
-                    and not self._any_lost()):
+            if self._waits_for_leader(st.step):
                 self.waiting.append(st.step)  # lockstep: answered with leader(k) when it comes
                 return
             self._answer_step(st.step)
@@ -135,6 +136,14 @@ class VesselMachine:
                 self._answer_step(step)
 
     # -- answers ---------------------------------------------------------------------------------
+    def _waits_for_leader(self, step: int) -> bool:
+        """Lockstep path following: does a complete step k wait for leader(k)? Not when it holds it,
+        the leader is gone, or a member is on the open-loop leader; nor, after step 0, before this
+        vessel has answered a step (a restarted vessel: the leader's message of the step it starts at
+        went out before it was there, so it answers that first step dead-reckoning, at once)."""
+        return (self.follow and not self.realtime and step not in self.leader_msgs and self.leader_present
+                and not self._any_lost() and (step == 0 or self.started))
+
     def _any_lost(self) -> bool:
         return any(c.leader_lost for c in self.core.controllers.values())
 
@@ -156,6 +165,7 @@ class VesselMachine:
                 lm = None  # the last broadcast of a leader already gone does not bring it back
             was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost}
         cmds, guid = self.core.answer([slot[sid] for sid in self.ships], lm)
+        self.started = True
         for sid in sorted(was_lost):
             if not self.core.controllers[sid].leader_lost:
                 self._event("leader_back", sid, step)

@@ -14,7 +14,7 @@ import zenoh
 
 from fleet import messages as m
 from fleet.scenario_toml import parse_scenario
-from fleet.vessel import VesselCore
+from fleet.vessel_machine import VesselMachine
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,
@@ -29,6 +29,9 @@ RECORDER_WAIT_S = 10.0  # a vessel waits this long for a recorder before it decl
 
 
 class VesselNode:
+    """A thin shell around `fleet.vessel_machine.VesselMachine`: decode, hand to the machine, encode
+    and publish what it returns; the wall clock of a step waiting for its leader message."""
+
     def __init__(self, session: zenoh.Session, scenario_text: str, run: str, ships: list[int],
                  recorder_wait_s: float = RECORDER_WAIT_S):
         self.keys = m.Keys(run)
@@ -38,14 +41,13 @@ class VesselNode:
             raise SystemExit(f"error: ships {unknown} are not in scenario {sc.name!r} (ships {sc.ship_ids})")
         self.ships = ships
         self.sc = sc
-        self.core = VesselCore(sc, ships)
-        self.pending: dict[int, dict[int, m.ShipState]] = {}
+        self.machine = VesselMachine(sc, ships)
+        self.core = self.machine.core
         self.counts: dict[str, int] = {}
-        self.bad = 0
-        self.bad_by_reason: dict[str, int] = {}  # "kind/reason" -> messages counted and dropped
-        self.last_step = sc.steps
-        self.cmd_pubs = {sid: publisher(session, self.keys.cmd(sid)) for sid in ships}
-        self.guid_pubs = {sid: publisher(session, self.keys.guidance(sid)) for sid in ships}
+        self.state_keys = {self.keys.state(sid): sid for sid in ships}
+        topics = ["cmd", "guidance"] + (["feedback", "ship_events"] if sc.path_following else [])
+        self.pubs = {(t, sid): (getattr(self.keys, t)(sid), publisher(session, getattr(self.keys, t)(sid)))
+                     for t in topics for sid in ships}
         own = [self.keys.state(sid) for sid in ships] + [self.keys.events]
         self.subscribed = list(own)
         # The law runs right in the subscriber's callback, far cheaper than a hop: no hand-off to another
@@ -53,11 +55,18 @@ class VesselNode:
         self.lock = threading.Lock()
         self.ended = threading.Event()
         self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
-        # everything a callback reads is set before the first subscription: a state may come at once
         self.follow = sc.path_following
+        self.waiting_since: dict[int, float] = {}  # step -> wall time it began waiting for its leader message
+        # lockstep: how long a vessel holding state(k) waits for leader(k) while the leader's token is
+        # there (a frozen leader's token goes at its lease, then the vessels fall back)
+        self.leader_wait_s = sc.timing.deadline_ms / 1000.0
         self.subs: list = []
         if self.follow:
-            self._setup_leader(session)
+            self.leader_seen = threading.Event()
+            self.subs.append(session.declare_subscriber(self.keys.leader, self._on_sample))
+            self.subs.append(session.liveliness().declare_subscriber(self.keys.alive("leader", 0),
+                                                                     self._on_leader_token, history=True))
+            self.subscribed.append(self.keys.leader)
         self.subs += [session.declare_subscriber(k, self._on_sample) for k in own]
         self.subs.append(on_token_loss(session, self.keys.alive("plant", 0), self.plant_gone))
         self._wait_for_recorder(session, recorder_wait_s)
@@ -65,6 +74,14 @@ class VesselNode:
             self._wait_for_leader(recorder_wait_s)
         # The plant starts (or takes this member back) once it sees these tokens
         self.tokens = [session.liveliness().declare_token(self.keys.alive("vessel", sid)) for sid in ships]
+
+    @property
+    def bad(self) -> int:
+        return self.machine.bad
+
+    @property
+    def bad_by_reason(self) -> dict[str, int]:
+        return self.machine.bad_by_reason
 
     def _wait_for_recorder(self, session: zenoh.Session, wait_s: float) -> None:
         """Wait (at most wait_s) until this session sees a recorder's liveliness token. The recorder
@@ -88,28 +105,6 @@ class VesselNode:
         finally:
             sub.undeclare()
 
-    def _bad(self, kind: str, reason: str) -> None:
-        self.bad += 1
-        self.bad_by_reason[f"{kind}/{reason}"] = self.bad_by_reason.get(f"{kind}/{reason}", 0) + 1
-
-    # -- strategic path following: the leader's broadcast in, feedback out ----------------------
-    def _setup_leader(self, session: zenoh.Session) -> None:
-        self.leader_msgs: dict[int, m.Leader] = {}  # step -> the leader's message of that step
-        self.leader_seen = threading.Event()
-        self.leader_present = False
-        self.waiting: dict[int, float] = {}  # step -> wall time its states were complete, awaiting leader(k)
-        # lockstep: how long a vessel holding state(k) waits for leader(k) while the leader's token is
-        # there (a frozen leader's token goes at its lease, then the vessels fall back)
-        self.leader_wait_s = self.sc.timing.deadline_ms / 1000.0
-        self.fb_pubs = {sid: publisher(session, self.keys.feedback(sid)) for sid in self.ships}
-        self.ev_pubs = {sid: publisher(session, self.keys.ship_events(sid)) for sid in self.ships}
-        self.realtime = self.sc.timing.mode == "realtime"
-        self.newest_leader: m.Leader | None = None
-        self.subs.append(session.declare_subscriber(self.keys.leader, self._on_sample))
-        self.subs.append(session.liveliness().declare_subscriber(self.keys.alive("leader", 0), self._on_leader_token,
-                                                                 history=True))
-        self.subscribed.append(self.keys.leader)
-
     def _wait_for_leader(self, wait_s: float) -> None:
         """A fresh fleet starts with its leader: wait (at most wait_s) for its token, so that the
         first states are answered with leader(0); without one the vessels run the open-loop leader."""
@@ -117,125 +112,46 @@ class VesselNode:
             print(f"vessel: no leader seen after {wait_s:g} s; dead-reckoning the open-loop leader", flush=True)
 
     def _on_leader_token(self, sample: zenoh.Sample) -> None:
-        """The leader's token gone: fall back to the open-loop leader (U* = U_1) from the last message.
-        Back: its next message is taken (until then the fallback holds, so all vessels stay alike)."""
         up = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
-            if up == self.leader_present:
-                return
-            self.leader_present = up
             if up:
                 self.leader_seen.set()
-                return
-            for sid, c in self.core.controllers.items():
-                c.leader_lost = True
-                if c.last_step is not None:  # under way (not a leader that never came)
-                    self._event("leader_lost", sid, c.last_step)
-            self._answer_ready(force=True)
+            self.machine.leader_token(up)
+            self._publish()
 
-    def _event(self, kind: str, ship: int | None, step: int | None, detail: dict | str = "") -> None:
-        t = step * self.sc.timing.dt if step is not None else 0.0
-        self._put(self.ev_pubs[ship], self.keys.ship_events(ship),
-                  m.encode(m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
-
-    def _any_lost(self) -> bool:
-        """A member still on the open-loop leader: it takes the leader back only at the step of a
-        broadcast it holds in time (a restarted leader's first one is for a step ahead), never waits."""
-        return any(c.leader_lost for c in self.core.controllers.values())
-
-    def _answer_ready(self, force: bool = False) -> None:
-        """Answer every complete step whose leader message is in, or that has waited long enough
-        (or whose leader is gone): then the vessels dead-reckon."""
-        now = time.monotonic()
-        for step in sorted(self.waiting):
-            late = now - self.waiting[step] > self.leader_wait_s
-            if step in self.leader_msgs or force or not self.leader_present or late:
-                if late and step not in self.leader_msgs:
-                    for sid in self.ships:
-                        self._event("leader_late", sid, step)
-                del self.waiting[step]
-                self._answer_step(step)
-
-    def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
-        pub.put(data)
-        self.counts[key] = self.counts.get(key, 0) + 1
+    def _publish(self) -> None:
+        """Encode and publish what the machine answered; time the steps that began to wait."""
+        mach = self.machine
+        for o in mach.take():
+            key, pub = self.pubs[(o.topic, o.ship)]
+            pub.put(m.encode(o.msg))
+            self.counts[key] = self.counts.get(key, 0) + 1
+        if self.follow:
+            now = time.monotonic()
+            for step in mach.waiting:
+                self.waiting_since.setdefault(step, now)
+            for step in [s for s in self.waiting_since if s not in mach.waiting]:
+                del self.waiting_since[step]
 
     def handle(self, sample: zenoh.Sample) -> bool:
         """Process one sample; False when the run has ended."""
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
-        if key == self.keys.events:
-            try:
-                ev = m.decode("events", data)
-            except m.BadMessage as exc:
-                self._bad("events", exc.reason)
-                return True
-            # the plant ends a run after its last step; an end announced earlier is not the plant's
-            if ev.kind == "run_ended" and (ev.step is None or ev.step < self.last_step):
-                self._bad("events", "out_of_place")
-                return True
-            return ev.kind != "run_ended"
-        if self.follow and key == self.keys.leader:
-            self._take_leader(data)
-            return True
+        mach = self.machine
+        kind = "events" if key == self.keys.events else "leader" if key == self.keys.leader else "state"
         try:
-            st = m.decode("state", data)
+            msg = m.decode(kind, data)
         except m.BadMessage as exc:
-            self._bad("state", exc.reason)
+            mach.bad_message(kind, exc.reason)
             return True
-        if st.ship not in self.core.ids or key != self.keys.state(st.ship):
-            self._bad("state", "wrong_key")
-            return True
-        slot = self.pending.setdefault(st.step, {})
-        slot[st.ship] = st
-        if len(slot) == len(self.ships):
-            if (self.follow and not self.realtime and st.step not in self.leader_msgs and self.leader_present
-                    and not self._any_lost()):
-                self.waiting[st.step] = time.monotonic()  # lockstep: answer with leader(k) when it comes
-                return True
-            self._answer_step(st.step)
-        return True
-
-    def _take_leader(self, data: bytes) -> None:
-        try:
-            lm = m.decode("leader", data)
-        except m.BadMessage as exc:
-            self._bad("leader", exc.reason)
-            return
-        if self.newest_leader is None or lm.step > self.newest_leader.step:
-            self.newest_leader = lm
-        if self.realtime:  # judged on each ship's link as it arrives; the answers take what got through
-            self.core.receive(lm)
-        self.leader_msgs[lm.step] = lm
-        for old in [s for s in self.leader_msgs if s < lm.step - 1000]:
-            del self.leader_msgs[old]
-        if lm.step in self.waiting:
-            del self.waiting[lm.step]
-            self._answer_step(lm.step)
-
-    def _answer_step(self, step: int) -> None:
-        slot = self.pending.get(step)
-        if slot is None or len(slot) < len(self.ships):
-            return
-        for old in [s for s in self.pending if s <= step]:
-            del self.pending[old]
-        lm = None
-        if self.follow:
-            lm = None if self.realtime else self.leader_msgs.get(step)  # realtime: in the core already
-            if lm is not None and not self.leader_present:
-                lm = None  # the last broadcast of a leader already gone does not bring it back
-        was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost} if self.follow else set()
-        cmds, guid = self.core.answer([slot[sid] for sid in self.core.ids], lm)
-        for sid in sorted(was_lost):
-            if not self.core.controllers[sid].leader_lost:
-                self._event("leader_back", sid, step)
-        for c in cmds:  # commands first: they are on the plant's critical path, telemetry is not
-            self._put(self.cmd_pubs[c.ship], self.keys.cmd(c.ship), m.encode(c))
-        if self.follow:
-            for fb in self.core.feedback():
-                self._put(self.fb_pubs[fb.ship], self.keys.feedback(fb.ship), m.encode(fb))
-        for g in guid:
-            self._put(self.guid_pubs[g.ship], self.keys.guidance(g.ship), m.encode(g))
+        if kind == "events":
+            mach.event(msg)
+        elif kind == "leader":
+            mach.leader(msg)
+        else:
+            mach.state(msg, self.state_keys.get(key) == msg.ship)
+        self._publish()
+        return not mach.ended
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self.ended.is_set():
@@ -258,18 +174,20 @@ class VesselNode:
         self.ended.set()
 
     def run(self) -> None:
-        """Wait for the end. Path following: also answer a step that waits for its leader message
-        longer than leader_wait_s; sleeping until the oldest waiting step is due (and never longer
-        than leader_wait_s, so that a step that begins to wait meanwhile is seen in time) instead of
-        polling."""
+        """Wait for the end. Path following: also hand the machine the deadline of a step that waits
+        for its leader message longer than leader_wait_s; sleeping until the oldest waiting step is
+        due (and never longer than leader_wait_s, so that a step that begins to wait meanwhile is
+        seen in time) instead of polling."""
         timeout = self.leader_wait_s if self.follow else 0.5
         while not self.ended.wait(timeout):
             if self.follow:
                 with self.lock:
-                    if self.waiting:
-                        self._answer_ready()
-                    due = min(self.waiting.values(), default=None)
                     now = time.monotonic()
+                    for step, since in sorted(self.waiting_since.items()):
+                        if now - since > self.leader_wait_s:
+                            self.machine.deadline(step)
+                    self._publish()
+                    due = min(self.waiting_since.values(), default=None)
                 timeout = self.leader_wait_s if due is None else min(self.leader_wait_s,
                                                                      max(0.001, due + self.leader_wait_s - now + 0.001))
 
@@ -299,5 +217,5 @@ def run_from_args(a: argparse.Namespace) -> int:
         finally:
             print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad,
                                           "bad_by_reason": node.bad_by_reason,
-                                          "leader_links": node.core.link_counts()}), flush=True)
+                                          "leader_links": node.machine.counts()["leader_links"]}), flush=True)
     return node.failed
