@@ -306,11 +306,13 @@ class Engine:
         for i, p in self.vessels.items():
             if p is not None and p.frozen_at is not None and not p.lapsed and step == p.frozen_at + self.lease - 1:
                 p.lapsed = True
+                p.queue.clear()  # its session closed at the lease: what was sent to it is gone
                 for s in self.groups[i]:
                     self._vessel_token(s, False)
         lp = self.leader
         if lp is not None and lp.frozen_at is not None and not lp.lapsed and step == lp.frozen_at + self.lease - 1:
             lp.lapsed = True
+            lp.queue.clear()
             self._leader_token(False)
 
     # -- a step ----------------------------------------------------------------------------------

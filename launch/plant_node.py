@@ -1,7 +1,7 @@
 """The plant node: integrates every ship, publishes states, gathers commands, marks stale and lost
 members, applies plant-side faults (command loss/delay on the link, thrust limits, disturbance).
 
-A thin shell: decoding, validation and bookkeeping here; the numerics are `PlantCore`.
+A thin shell around `plant.machine.PlantMachine` (every rule of a step); the numerics are `PlantCore`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.faults import fault_step, process_faults
 from fleet.scenario import Scenario
 from fleet.scenario_toml import load_scenario, parse_scenario, with_overrides
 from launch.zsession import (
@@ -26,44 +25,57 @@ from launch.zsession import (
     positive_number,
     publisher,
 )
-from plant.core import PlantCore
-from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
-from plant.link import LOST, CommandLink
-from plant.membership import MEMBER_REJOINED, Membership
+from plant.gate import KEEP_PUBLISH_TIMES
+from plant.machine import PlantMachine
 
 FINAL_GRACE_S = 0.5  # wall s: how long a realtime run's last step waits for its answers beyond its tick
+LAPSE_WAIT_S = 10.0  # wall s: how long a lockstep step waits for a frozen member's token to lapse
+NOTED = ("member_lost", "member_rejoined", "stale")  # events that carry the wall time they were noticed at
+
+
 class PlantNode:
+    """A thin shell around `plant.machine.PlantMachine`: Zenoh callbacks queue what arrives, the main
+    loop decodes it and hands it to the machine, encodes and publishes what the machine returns, and
+    holds the wall clock (the lockstep deadline, the realtime tick, the latencies)."""
+
     def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True,
                  startup_timeout_s: float = 120.0):
         self.sc = sc
         self.keys = m.Keys(run)
-        self.core = PlantCore(sc)
-        self.gate = CommandGate(sc, self.core.plausible)
+        self.machine = PlantMachine(sc)
+        self.core = self.machine.core
+        self.gate = self.machine.gate
+        self.members = self.machine.members
+        self.link = self.machine.link
         self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
         self.q: queue.Queue = queue.Queue()
-        self.members = Membership(frozenset(sc.ship_ids), sc.lost_command)
-        self.link = CommandLink(sc)
         self.wait_recorder = wait_recorder
         self.startup_timeout_s = startup_timeout_s
         self.counts: dict[str, int] = {}
-        self.stale_total = 0
-        self.late_steps = 0
-        self.pubs = {sid: publisher(session, self.keys.state(sid)) for sid in sc.ship_ids}
-        self.pub_clock = publisher(session, self.keys.clock)
-        self.pub_events = publisher(session, self.keys.events)
-        self.pub_stats = publisher(session, self.keys.stats)
+        self.pubs = {("state", sid): publisher(session, self.keys.state(sid)) for sid in sc.ship_ids}
+        self.pubs.update({("clock", None): publisher(session, self.keys.clock),
+                          ("events", None): publisher(session, self.keys.events),
+                          ("stats", None): publisher(session, self.keys.stats)})
+        self.key_of = {("state", sid): self.keys.state(sid) for sid in sc.ship_ids}
+        self.key_of.update({("clock", None): self.keys.clock, ("events", None): self.keys.events,
+                            ("stats", None): self.keys.stats})
         self.realtime = sc.timing.mode == "realtime"
         self.t_pub: dict[int, float] = {}  # wall time each recent step's states were published
+        self.answers: list[tuple[int, int, float]] = []  # this step's (ship, step answered, latency ms)
         self.subs = [
             session.declare_subscriber(f"{self.keys.root}/ship/*/cmd", self._on_cmd),
             session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
             session.declare_subscriber(self.keys.events, self._on_event),
         ]
-        self.launcher_faults = process_faults(sc)
-        self.next_fault = 0
-        self.acked: set[tuple[str, int]] = set()
-        self.issued: set[tuple[str, int]] = set()  # the fault orders this plant has given
         self.token = session.liveliness().declare_token(self.keys.alive("plant", 0))
+
+    @property
+    def stale_total(self) -> int:
+        return self.machine.stale_total
+
+    @property
+    def late_steps(self) -> int:
+        return self.machine.late_steps
 
     # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
@@ -84,64 +96,40 @@ class PlantNode:
         self.q.put(("alive", role, ident, sample.kind == zenoh.SampleKind.PUT))
 
     # -- publishing ------------------------------------------------------------------------------
-    def _put(self, pub: zenoh.Publisher, key: str, msg: msgspec.Struct) -> None:
-        pub.put(m.encode(msg))
-        self.counts[key] = self.counts.get(key, 0) + 1
+    def flush(self) -> None:
+        """Encode and publish what the machine emitted."""
+        for o in self.machine.take():
+            msg = o.msg
+            if o.topic == "events" and msg.kind in NOTED and isinstance(msg.detail, dict):
+                msg = msgspec.structs.replace(msg, detail={**msg.detail, "wall": time.time()})
+            self.pubs[(o.topic, o.ship)].put(m.encode(msg))
+            key = self.key_of[(o.topic, o.ship)]
+            self.counts[key] = self.counts.get(key, 0) + 1
 
     def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
-        self._put(self.pub_events, self.keys.events,
-                  m.Event(m.SCHEMA_VERSION, self.core.t, kind, ship, detail, self.core.step))
+        self.machine.event(kind, ship, detail)
+        self.flush()
 
     # -- inputs ----------------------------------------------------------------------------------
-    def _handle(self, item: tuple, step: int, got: dict[int, m.Command | None],
-                answers: list[tuple[int, int, float]]) -> None:
+    def _handle(self, item: tuple) -> None:
+        mach = self.machine
         if item[0] == "ack":
-            if (item[1], item[2]) in self.issued:  # an acknowledgement of an order never given is void
-                self.acked.add((item[1], item[2]))
+            mach.ack(item[1], item[2])
         elif item[0] == "alive":
-            self._on_token(*item[1:], step)
+            mach.token(*item[1:])
         else:
-            self._on_command(*item[1:], step, got, answers)
-
-    def _on_token(self, role: str, ident: str, alive: bool, step: int) -> None:
-        tr = self.members.token(role, ident, alive, step, published=step in self.t_pub)
-        if tr is None:
-            return
-        if tr.kind == MEMBER_REJOINED:
-            self.event(tr.kind, tr.ship, {"step": step, "wall": time.time()})
-            return
-        self.event(tr.kind, tr.ship, {"step": step, "policy": self.sc.lost_command, "wall": time.time()})
-        if self.members.zeroed(tr.ship):
-            self.core.zero(tr.ship)
-            self.link.forget(tr.ship)
-
-    def _on_command(self, t_recv: float, key: str, data: bytes, step: int, got: dict[int, m.Command | None],
-                    answers: list[tuple[int, int, float]]) -> None:
-        cmd, reason = self.gate.check(key, data, step, accept_older=self.realtime)
-        if cmd is None:
-            if reason != LATE_ANSWER and self.gate.bad[reason] == 1:
-                self.event("bad_message", m.ship_of_key(key), {"reason": reason, "key": key})
-            return
-        sid = cmd.ship
-        if self.members.from_earlier_life(sid, cmd.step):
-            self.gate.late_answers += 1
-            return
-        held = self.link.verdict(sid, step)
-        if held == LOST:
-            got[sid] = None
-            return
-        published = self.t_pub.get(cmd.step)
-        if published is not None:  # state -> command latency, late answers included
-            answers.append((sid, cmd.step, 1000.0 * (t_recv - published)))
-        if held:
-            self.link.hold(cmd, step + held)
-            got[sid] = None
-        elif cmd.step < step:  # realtime: a late answer, applied if newer than what the ship holds
-            if self.gate.newer(cmd):
-                self.core.apply(cmd)
-        else:
-            self.gate.taken(cmd)
-            got[sid] = cmd
+            _, t_recv, key, data = item
+            try:
+                cmd = m.decode("cmd", data)
+            except m.BadMessage as exc:
+                mach.bad_command(key, exc.reason)
+                self.flush()
+                return
+            if mach.command(m.ship_of_key(key), cmd, key) not in (None, "lost"):
+                published = self.t_pub.get(cmd.step)
+                if published is not None:  # state -> command latency, late answers included
+                    self.answers.append((cmd.ship, cmd.step, 1000.0 * (t_recv - published)))
+        self.flush()
 
     def _next_input(self, timeout: float) -> tuple | None:
         try:
@@ -153,32 +141,22 @@ class PlantNode:
     def _launcher_faults(self, lockstep: bool) -> None:
         """Faults the launcher applies to processes (kill, restart, freeze, thaw, recorder_kill):
         announced at the first step at or after their time; in lockstep the plant waits for the
-        launcher's acknowledgement and for the membership to show it (`Membership.landed`), so that
+        launcher's acknowledgement and for the membership to show it (`PlantMachine.landed`), so that
         they land on that step."""
-        while self.next_fault < len(self.launcher_faults):
-            t, action, ship, index = self.launcher_faults[self.next_fault]
-            if fault_step(t, self.core.dt) > self.core.step:
-                return
-            self.next_fault += 1
-            self.issued.add((action, index))
-            self.event("fault_due", ship, {"action": action, "index": index})
-            self.event("fault", ship, {"kind": action, "index": index})
+        for o in self.machine.due_orders():
+            self.flush()
             if not lockstep:
                 continue
             deadline = time.monotonic() + 10.0
             # a kill lands when the token is gone; a restart when the new process is up (30 s at most)
-            if action == "restart":
+            if o.action in ("restart", "thaw"):
                 deadline += 20.0
-            while (action, index) not in self.acked or not self.members.landed(action, ship):
+            while not self.machine.landed(o):
                 if time.monotonic() > deadline:
                     break
                 item = self._next_input(0.05)
                 if item is not None:
-                    self._handle(item, self.core.step, {}, [])
-
-    def _plant_faults(self) -> None:
-        for kind, ship, detail in self.core.apply_due_faults():
-            self.event(kind, ship, detail)
+                    self._handle(item)
 
     # -- the run ----------------------------------------------------------------------------------
     def wait_for_fleet(self) -> None:
@@ -192,71 +170,52 @@ class PlantNode:
                                    f"{sorted(want - members.live)} missing, recorder {rec}")
             item = self._next_input(0.2)
             if item is not None:
-                self._handle(item, 0, {}, [])
+                self._handle(item)
 
     def publish_step(self) -> float:
         """States of step k (the vessels wait for them), then the clock; returns the publish time."""
-        step, t = self.core.step, self.core.t
+        step = self.core.step
         t_pub = self.t_pub[step] = time.perf_counter()
         self.t_pub.pop(step - KEEP_PUBLISH_TIMES, None)
-        for st in self.core.states():
-            self._put(self.pubs[st.ship], self.keys.state(st.ship), st)
-        self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
+        self.answers = []
+        self.machine.publish()
+        self.flush()
         return t_pub
 
-    def gather(self, step: int, until: float, all_answers: bool
-               ) -> tuple[dict[int, m.Command | None], list[tuple[int, int, float]]]:
-        """Commands for `step` until the wall time `until` or, with `all_answers`, until every live
-        vessel answered if that is sooner."""
-        got: dict[int, m.Command | None] = {}
-        answers: list[tuple[int, int, float]] = []  # (ship, step answered, latency ms)
+    def gather(self, until: float, all_answers: bool) -> None:
+        """Commands for this step until the wall time `until` or, with `all_answers`, until every live
+        vessel answered if that is sooner; in lockstep a frozen member at its lapse step is waited for
+        until its token lapses (LAPSE_WAIT_S at most), so that it lands on that step."""
+        mach = self.machine
+        lapse_until = time.perf_counter() + LAPSE_WAIT_S
         while True:
-            if all_answers and self.members.complete(set(got)):
+            lapsing = all_answers and mach.awaits_lapse()
+            if all_answers and mach.complete() and not lapsing:
                 break
-            remaining = until - time.perf_counter()
+            remaining = (lapse_until if lapsing else until) - time.perf_counter()
             if remaining <= 0:
                 break
             item = self._next_input(remaining)
             if item is not None:
-                self._handle(item, step, got, answers)
-        return got, answers
+                self._handle(item)
 
     def step_once(self, lockstep: bool, until: float, last: bool = False) -> None:
         """One step: faults due, states out, answers in, commands applied. In realtime the last step
         also waits (FINAL_GRACE_S at most) for every live member's answer to it, so that every answer
         the fleet sent during the run is taken, timed or counted before the plant leaves."""
-        step = self.core.step
         self._launcher_faults(lockstep)
-        self._plant_faults()
         period = self.sc.timing.dt / self.sc.timing.speed
         t_pub = self.publish_step()
         late = (not lockstep) and (t_pub - (until - period) > 0.5 * period)
         if lockstep:
-            got, answers = self.gather(step, t_pub + self.sc.timing.deadline_ms / 1000.0, True)
+            self.gather(t_pub + self.sc.timing.deadline_ms / 1000.0, True)
         elif last:
-            got, answers = self.gather(step, until + FINAL_GRACE_S, True)
+            self.gather(until + FINAL_GRACE_S, True)
         else:
-            got, answers = self.gather(step, until, False)
-        for cmd in got.values():
-            # a member lost during this gather gets zero thrust, not the command it sent just before
-            # (under "hold" it holds that command: its last word)
-            if cmd is not None and not self.members.zeroed(cmd.ship):
-                self.core.apply(cmd)
-        for cmd in self.link.land(step):  # delayed commands due now, after this step's own
-            self.core.apply(cmd)
-        stale = self.members.stale(set(got))
-        if stale:
-            self.stale_total += len(stale)
-            for sid in stale:
-                self.event("stale", sid, {"step": step, "wall": time.time()})
-        if lockstep:  # an answer to this step may still come, late (realtime takes any older answer)
-            for sid in (*stale, *(s for s in self.members.lost if s not in got)):
-                self.gate.went_on_without(sid, step)
-        self.late_steps += int(late)
-        if not lockstep or stale or self.members.lost:
-            self._put(self.pub_stats, self.keys.stats, m.StepStats(
-                m.SCHEMA_VERSION, step, self.core.t, late, stale, sorted(self.members.lost),
-                [a[2] for a in answers], [a[0] for a in answers], [a[1] for a in answers]))
+            self.gather(until, False)
+        a = self.answers
+        self.machine.finish_step(lockstep, late, ([x[2] for x in a], [x[0] for x in a], [x[1] for x in a]))
+        self.flush()
 
     def run(self, steps: int | None = None, progress: bool = True) -> None:
         from launch.progress import Progress
@@ -274,7 +233,7 @@ class PlantNode:
             # realtime: gather until the next tick, then integrate with each ship's latest command
             self.step_once(not realtime, until, last=k == n)
             if k < n:
-                self.core.advance()
+                self.machine.advance()
             prog.update(k)
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
                                        "bad_events": self.bad_events,

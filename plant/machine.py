@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from fleet import messages as m
-from fleet.faults import fault_step, process_faults
+from fleet.faults import fault_step, lease_steps, process_faults
 from fleet.scenario import Scenario
 from fleet.vessel_machine import Out
 from plant.core import PlantCore
@@ -63,6 +63,12 @@ class PlantMachine:
         self.acked: set[tuple[str, int]] = set()
         self.published_step = -1  # the newest step whose states went out
         self.got: dict[int, m.Command | None] = {}  # this step's answers (None: lost or held on the link)
+        # a frozen member's token lapses during the lease_steps-th step from its freeze's (lockstep, in
+        # steps, so that both engines land it there): ship -> that step; a loss seen sooner waits for it
+        self.lease = lease_steps(sc.timing.deadline_ms)
+        self.lapse_at: dict[int, int] = {}
+        self.deferred: set[int] = set()  # frozen members whose token went before their lapse step
+        self.lapsed: set[int] = set()  # frozen members whose token lapsed (a thaw waits for it back)
 
     # -- outputs ---------------------------------------------------------------------------------
     def take(self) -> list[Out]:
@@ -81,10 +87,22 @@ class PlantMachine:
     def token(self, role: str, ident: str, alive: bool) -> None:
         """A liveliness token `.../alive/<role>/<ident>` appeared or vanished."""
         step = self.core.step
-        tr = self.members.token(role, ident, alive, step, published=self.published_step == step)
+        sid = int(ident) if role == "vessel" and ident.isdigit() else None
+        if sid in self.lapse_at:
+            if not alive and (step < self.lapse_at[sid] or self.published_step < self.lapse_at[sid]):
+                self.deferred.add(sid)  # lands at its lapse step, whatever the wall clock did
+                return
+            self.deferred.discard(sid)
+            if not alive:
+                self.lapsed.add(sid)
+        self._transition(self.members.token(role, ident, alive, step, published=self.published_step == step))
+
+    def _transition(self, tr: object) -> None:
+        step = self.core.step
         if tr is None:
             return
         if tr.kind == MEMBER_REJOINED:
+            self.lapsed.discard(tr.ship)
             self.event(tr.kind, tr.ship, {"step": step})
             return
         self.event(tr.kind, tr.ship, {"step": step, "policy": self.sc.lost_command})
@@ -103,10 +121,11 @@ class PlantMachine:
         if self.gate.bad[reason] == 1:
             self.event("bad_message", m.ship_of_key(key), {"reason": reason, "key": key})
 
-    def command(self, key_ship: int | None, cmd: m.Command, key: str = "") -> m.Command | None:
+    def command(self, key_ship: int | None, cmd: m.Command, key: str = "") -> str | None:
         """A decoded command off ship `key_ship`'s command key (`key`, for the event saying a refusal),
-        while the plant is at its current step. Returns the command if it was taken (for this step,
-        or in realtime as a late answer applied at once)."""
+        while the plant is at its current step. Returns what became of it: "taken" (for this step),
+        "held" (delayed on its link), "late" (realtime: an older answer, applied if newer than what
+        the ship holds), "lost" (on its link); None if refused (counted)."""
         step = self.core.step
         reason = self.gate.judge(key_ship, cmd, step, accept_older=self.realtime)
         if isinstance(reason, str):
@@ -120,19 +139,18 @@ class PlantMachine:
         held = self.link.verdict(sid, step)
         if held == LOST:
             self.got[sid] = None
-            return None
+            return "lost"
         if held:
             self.link.hold(cmd, step + held)
             self.got[sid] = None
-            return None
+            return "held"
         if cmd.step < step:  # realtime: a late answer, applied if newer than what the ship holds
             if self.gate.newer(cmd):
                 self.core.apply(cmd)
-                return cmd
-            return None
+            return "late"
         self.gate.taken(cmd)
         self.got[sid] = cmd
-        return cmd
+        return "taken"
 
     # -- the step's phases -------------------------------------------------------------------------
     def due_orders(self) -> list[Order]:
@@ -146,12 +164,30 @@ class PlantMachine:
             self.issued.add((o.action, o.index))
             self.event("fault_due", o.ship, {"action": o.action, "index": o.index})
             self.event("fault", o.ship, {"kind": o.action, "index": o.index})
+            if o.action == "freeze" and o.ship is not None and not self.realtime:
+                self.lapse_at[o.ship] = self.core.step + self.lease - 1
+            elif o.action in ("thaw", "kill", "restart") and o.ship in self.lapse_at:
+                del self.lapse_at[o.ship]
+                if o.ship in self.deferred:  # its token went before its lapse step: it lands now
+                    self.deferred.discard(o.ship)
+                    self.lapsed.add(o.ship)
+                    self.token("vessel", str(o.ship), False)
             due.append(o)
         return due
 
     def landed(self, o: Order) -> bool:
-        """Has this order been carried out and shown on the membership (lockstep waits for it)?"""
-        return (o.action, o.index) in self.acked and self.members.landed(o.action, o.ship)
+        """Has this order been carried out and shown on the membership (lockstep waits for it)? A thaw
+        of a member whose token lapsed lands once its token is back."""
+        if (o.action, o.index) not in self.acked:
+            return False
+        if o.action == "thaw":
+            return o.ship not in self.lapsed or o.ship in self.members.live
+        return self.members.landed(o.action, o.ship)
+
+    def awaits_lapse(self) -> list[int]:
+        """Frozen members at their lapse step whose token has not lapsed yet: lockstep waits for it."""
+        step = self.core.step
+        return [s for s, k in self.lapse_at.items() if k == step and s in self.members.live]
 
     def publish(self) -> None:
         """Plant-side faults due now, then the states of this step and the clock."""
@@ -162,6 +198,9 @@ class PlantMachine:
         self.got = {}
         self.out.extend(Out("state", st.ship, st) for st in self.core.states())
         self.out.append(Out("clock", None, m.Clock(m.SCHEMA_VERSION, step, self.core.t, self.sc.timing.mode)))
+        for sid in sorted(self.deferred):
+            if self.lapse_at.get(sid) == step:  # its token went early: it lapses here
+                self.token("vessel", str(sid), False)
 
     def complete(self) -> bool:
         """Every live member answered this step (what a lockstep step waits for)."""
