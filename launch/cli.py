@@ -50,13 +50,6 @@ def cmd_run(a: argparse.Namespace) -> int:
         print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
               file=sys.stderr)
         return 2
-    from launch.inprocess import unsupported_faults
-
-    needs_processes = unsupported_faults(sc)
-    if needs_processes:
-        print(f"error: faults {', '.join(needs_processes)} act on processes and links; "
-              "run them with --engine distributed", file=sys.stderr)
-        return 2
     from launch.stopping import StopRequest
 
     stop = StopRequest()
@@ -70,6 +63,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
     w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
+    res = None
     try:
         res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, time.time_ns(), ns), progress=not a.quiet,
                             stop=stop.check)
@@ -78,13 +72,21 @@ def cmd_run(a: argparse.Namespace) -> int:
               file=sys.stderr)
         return stop.exit_code
     finally:
-        w.close()  # a valid file up to where the run got, whatever stopped it
+        if res is not None and res.recording_cut_at is not None:
+            w.cut()  # a recorder_kill: the file as the killed recorder leaves it
+        else:
+            w.close()  # a valid file up to where the run got, whatever stopped it
     from launch.commands import end_of_run
     from launch.inprocess import fault_free_eta
+    from logging_tools.mcap_io import read_run
     from logging_tools.report import summarize
 
-    # The report `fleet report` makes of the file, from the engine's own arrays (a test checks they agree)
-    data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
+    # The report `fleet report` makes of the file: from the engine's own arrays when every state was
+    # answered in time (a test checks they agree), else from the file, as the distributed engine does
+    if res.faulted:
+        data = read_run(rdir / "run.mcap", quiet=True)
+    else:
+        data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
     summary = summarize(data, fault_free_eta)
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})

@@ -262,6 +262,13 @@ class RunWriter:
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
 
+    def cut(self) -> None:
+        """Stop as a killed recorder does: the chunks completed so far stay, the samples held and the
+        open chunk are lost, no summary, no footer (read back as a cut file, `recovered`)."""
+        if not self.closed:
+            self._closed = True
+            self._f.close()
+
     def close(self) -> None:
         """The last chunk, the summary and the footer. Raises OutputError if they cannot be written
         (the file then ends after its last complete chunk); once the writer has failed, does nothing."""

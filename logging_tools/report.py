@@ -99,7 +99,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         for i, f in mine:
             action = "kill" if isinstance(f, KillFault) else "freeze" if isinstance(f, FreezeFault) else None
             info = applied.get((action, i))
-            if info is None:
+            if info is None or "wall" not in info:  # (the in-process engine has no wall clock to notice by)
                 continue
             after = [e for e in lost if isinstance(e.detail, dict) and e.detail.get("wall", 0) >= info["wall"]]
             if after:
