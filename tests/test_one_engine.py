@@ -1,0 +1,185 @@
+"""One engine: the distributed lockstep fleet (real processes, real Zenoh) and the in-process engine
+(the same step machines on an in-memory bus) give the same run, to the last byte of every state,
+command, guidance, leader and feedback message, and the same events by kind, ship and step, for
+every fault kind under both strategies; and `fleet run --engine inprocess` runs every shipped
+fault scenario."""
+
+from __future__ import annotations
+
+import collections
+import json
+
+import pytest
+from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
+
+from fleet.faults import fault_step, lease_steps
+from fleet.scenario_toml import load_scenario, parse_scenario
+from logging_tools.mcap_io import raw_messages, read_run
+
+PF = '\n[formation]\nstrategy = "path_following"\n'
+PLANT_SIDE = '''
+[[faults]]
+kind = "command_loss"
+ship = 1
+t = 0.5
+duration = 2.0
+probability = 0.3
+seed = 4
+
+[[faults]]
+kind = "command_delay"
+ship = 2
+t = 1.5
+duration = 1.0
+delay_ms = 50.0
+
+[[faults]]
+kind = "thrust_limit"
+ship = 2
+t = 2.5
+limit = [1.0, 1.0, 0.5]
+
+[[faults]]
+kind = "disturbance"
+t = 2.8
+magnitude = 2.0
+from_deg = 45.0
+'''
+PROCESS = '''
+[[faults]]
+kind = "kill"
+ship = 3
+t = 1.0
+
+[[faults]]
+kind = "restart"
+ship = 3
+t = 2.0
+
+[[faults]]
+kind = "freeze"
+ship = 1
+t = 1.2
+duration = 1.5
+'''
+COORDINATION = '''
+[[faults]]
+kind = "kill"
+ship = 3
+t = 1.0
+
+[[faults]]
+kind = "leader_loss"
+ship = 2
+t = 0.5
+duration = 2.0
+probability = 0.4
+seed = 5
+
+[[faults]]
+kind = "leader_delay"
+ship = 1
+t = 2.5
+duration = 1.0
+delay_ms = 30.0
+
+[[faults]]
+kind = "feedback_loss"
+ship = 2
+t = 1.5
+duration = 1.0
+probability = 0.5
+seed = 6
+
+[[faults]]
+kind = "feedback_delay"
+ship = 1
+t = 0.2
+duration = 1.0
+delay_ms = 40.0
+'''
+RECORDER_KILL = '\n[[faults]]\nkind = "recorder_kill"\nt = 3.0\n'
+
+# (name, strategy and faults): every fault kind, under both strategies where it applies. A path-
+# following fleet's kill, and every coordination-link fault; the kill, restart and freeze of a vessel
+# and every plant-side fault under trajectory tracking. (The leader's own process faults and a path-
+# following member's restart or freeze land on a step in the in-process engine only: docs/faults.md.)
+TABLE = [
+    ("tt", PROCESS + PLANT_SIDE),
+    ("pf", PF + COORDINATION + PLANT_SIDE),
+    ("rk", RECORDER_KILL),
+]
+COMPARED = ("state", "cmd", "guidance", "feedback")
+
+
+def events_by_kind_ship_step(msgs: dict[str, list[bytes]], run: str) -> collections.Counter:
+    out: collections.Counter = collections.Counter()
+    for key, payloads in msgs.items():
+        if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events")):
+            for b in payloads:
+                e = json.loads(b)
+                out[(e["kind"], e["ship"], e["step"])] += 1
+    return out
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize(("name", "faults"), TABLE, ids=[r[0] for r in TABLE])
+def test_distributed_lockstep_equals_inprocess_in_every_byte_for_every_fault(tmp_path, name, faults):
+    f = paper_scenario(tmp_path, 4.0, faults, name=name)
+    sc = parse_scenario(open(f).read())
+    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", name)
+    got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
+    sent = inprocess_bytes(sc, name)
+    keys = [f"fleet/{name}/ship/{s}/{k}" for s in sc.ship_ids for k in COMPARED]
+    keys += [f"fleet/{name}/leader"] if sc.path_following else []
+    if name == "rk":
+        # the recording ends where the recorder was killed (its last chunk lost with it): what it
+        # holds is the in-process run's, message for message, up to that step
+        cut = fault_step(3.0, sc.timing.dt)
+        for key in keys:
+            if key.endswith(("feedback", "leader")):
+                continue
+            n = len(got[key])
+            assert 0 < n <= cut + 1 and got[key] == sent[key][:n], key
+        return
+    for key in keys:
+        assert got.get(key) == sent.get(key), key
+    assert events_by_kind_ship_step(got, name) == events_by_kind_ship_step(sent, name)
+    if name == "tt":  # the faults did act: the freeze lapsed on its step, the restart came back
+        ev = events_by_kind_ship_step(sent, name)
+        frozen = fault_step(1.2, sc.timing.dt)
+        assert ev[("member_lost", 1, frozen + lease_steps(sc.timing.deadline_ms) - 1)] == 1
+        assert ev[("member_rejoined", 1, fault_step(2.7, sc.timing.dt))] == 1
+        assert ev[("member_lost", 3, 100)] == 1 and ev[("member_rejoined", 3, 200)] == 1
+        assert sum(1 for k in ev if k[0] == "stale") == 1
+
+
+SHIPPED_FAULTS = sorted(p.name for p in (ROOT / "scenarios").glob("*.toml")
+                        if load_scenario(str(p))[0].faults)
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("name", SHIPPED_FAULTS)
+def test_fleet_run_inprocess_runs_every_shipped_fault_scenario(tmp_path, name):
+    sc, _ = load_scenario(str(ROOT / "scenarios" / name))
+    last = max(f.t + getattr(f, "duration", 0.0) for f in sc.faults)
+    duration = min(sc.timing.duration, last + 2.0)
+    fleet("run", str(ROOT / "scenarios" / name), "--engine", "inprocess", "--duration", str(duration),
+          "--out", str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    data = read_run(d / "run.mcap")
+    assert s["completed"] and s["steps"] == round(duration / sc.timing.dt)
+    applied = [e for e in data.events if e.kind == "fault_applied"]
+    announced = [e for e in data.events if e.kind == "fault"]
+    # every fault of the scenario announced once at its step; each process fault carried out there
+    assert sorted((e.detail["index"] if "index" in e.detail else -1, e.step) for e in announced if
+                  isinstance(e.detail, dict) and "index" in e.detail) == \
+        sorted((e.detail["index"], e.step) for e in applied)
+    for e in applied:
+        assert e.step == fault_step(e.detail["t"], sc.timing.dt)
+    for e in data.events:
+        if e.kind == "member_lost":
+            f = next(f for f in sc.faults if getattr(f, "ship", None) == e.ship and f.__struct_config__.tag
+                     in ("kill", "freeze"))
+            assert e.step >= fault_step(f.t, sc.timing.dt)
