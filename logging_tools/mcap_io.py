@@ -298,6 +298,9 @@ class ShipSeries:
     cmd_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     tau: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     guidance: dict[str, np.ndarray] = field(default_factory=dict)
+    # per state row, the tau the plant held over the step that led to it (None: a file whose states
+    # lack the field, recorded before it existed)
+    tau_applied: np.ndarray | None = None
 
 
 @dataclass
@@ -454,6 +457,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                 s.state_t = np.array([d.t for d in decoded])
                 s.eta = np.array([d.eta for d in decoded])
                 s.nu = np.array([d.nu for d in decoded])
+                if b'"tau_applied"' in msgs[0]:
+                    s.tau_applied = np.array([d.tau_applied for d in decoded])
             elif kind == "cmd" and decoded:
                 s.cmd_step = np.array([d.step for d in decoded])
                 s.cmd_t = np.array([d.t for d in decoded])

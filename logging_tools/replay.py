@@ -3,9 +3,10 @@
 Everything is sent columnar (whole series per entity, `send_columns`), on two timelines: simulation
 time `sim_time` and plant `step`. The formation error is recomputed from the recorded states and the
 scenario alone; the CLF V from the vessels' telemetry and the scenario's true disturbance; the
-thrust is what the plant applied, derived from the commands and the events (`applied_thrust`); the
-other series are the vessels' telemetry. Map coordinates: Rerun's 2D view has y pointing down, so a
-NED point (north, east) is drawn at (east, -north): north up, east right.
+thrust is what the plant applied, as every recorded state says it (`tau_applied`, held over the step
+that led to it; files recorded before the field existed: derived from the commands and the events,
+`applied_thrust`); the other series are the vessels' telemetry. Map coordinates: Rerun's 2D view
+has y pointing down, so a NED point (north, east) is drawn at (east, -north): north up, east right.
 
 A series breaks where its source was lost: where a ship's rows stop for more than one row's
 stride (a killed or frozen vessel sends no guidance) a `Clear` is logged at the first missing step,
@@ -45,7 +46,7 @@ from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import Scenario
-from logging_tools.mcap_io import RunData, read_run
+from logging_tools.mcap_io import RunData, ShipSeries, read_run
 from logging_tools.outputs import atomic_path, same_kind
 from logging_tools.style import HULL, colour, shade
 from logging_tools.viewer import rerun_viewer
@@ -466,6 +467,16 @@ def applied_thrust(sc: Scenario, sid: int, steps: np.ndarray, t: np.ndarray, cmd
     return thrust_applied(sc, sid, np.asarray(t, dtype=float), out)
 
 
+def recorded_thrust(s: ShipSeries) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """(ship, steps, t, tau) of the thrust the plant held over each step k, as state k + 1 says it
+    (its `tau_applied`: after saturation, link faults and the lost-member policy alike)."""
+    after = np.asarray(s.state_step)[1:]
+    ok = np.diff(np.asarray(s.state_step)) == 1  # a state missing from the log leaves a hole, not a guess
+    steps = after[ok] - 1
+    t = np.asarray(s.state_t)[:-1][ok]
+    return s.ship, steps, t, np.asarray(s.tau_applied)[1:][ok]
+
+
 def thrust_layers(sid: int, steps: np.ndarray, t: np.ndarray, tau: np.ndarray) -> list[Layer]:
     name = ship_name(sid)
     return [Layer(f"/thrust/{a}/{name}", "Scalars", steps, t, {"scalars": tau[:, j]}) for j, a in enumerate(AXES_TAU)]
@@ -664,8 +675,9 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
             layers += break_layers(guidance_entities(sid), gd["step"], dt, 1)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
-        layers += thrust_layers(sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
-                                                              membership(data.events, sid, dt)))
+        layers += thrust_layers(*recorded_thrust(s) if s.tau_applied is not None else
+                                (sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
+                                                               membership(data.events, sid, dt))))
         send_layers(rec, rr, layers, sent)
     send_layers(rec, rr, whole_formation_layers(rec, rr, data, leader, leader_U, last), sent)
     ev = event_layers(data.events, dt, errors)

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from fleetrun import ROOT, fleet, paper_scenario, run_dir, summary
+from fleetrun import PAPER, ROOT, fleet, paper_scenario, run_dir, summary
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -387,7 +387,8 @@ def test_a_killed_ships_series_break_where_its_vessel_was_lost(kill_run):
 def test_the_thrust_shown_is_what_the_plant_applied(kill_run):
     """Under `lost_command = "zero"` the plant gives a lost ship zero thrust: ship 3's tau is 0 from
     its loss to its rejoin, its own command (the MCAP's) at every other step; the other ships get
-    their commands at every step. One row per plant step, not per command received."""
+    their commands at every step. One row per plant step integrated (the thrust held over [k, k+1),
+    as state k + 1 records it), not per command received."""
     d, data = kill_run
     lost, back = _loss(data)
     assert data.scenario.lost_command == "zero"
@@ -396,12 +397,29 @@ def test_the_thrust_shown_is_what_the_plant_applied(kill_run):
         cmd = dict(zip(s.cmd_step.tolist(), map(tuple, s.tau), strict=True))
         for j, a in enumerate("XYN"):
             steps, tau = read_component(d / "run.rrd", f"/thrust/{a}/ship{sid}", "Scalars:scalars")
-            assert np.array_equal(steps, np.arange(1201))
+            assert np.array_equal(steps, np.arange(1200))
             for k, v in zip(steps.tolist(), tau[:, 0], strict=True):
                 want = 0.0 if sid == 3 and lost <= k < back else cmd[k][j]
                 assert v == want, (sid, a, k, v, want)
     _, tau_x = read_component(d / "run.rrd", "/thrust/X/ship3", "Scalars:scalars")
     assert np.all(tau_x[lost:back, 0] == 0.0) and np.any(tau_x[:lost, 0] != 0.0)
+
+
+def test_a_file_without_tau_applied_has_its_thrust_rebuilt_from_the_commands_and_events():
+    """Files recorded before states carried `tau_applied`: the replay derives the thrust from the
+    commands, the stale and lost events and the scenario's policy (a lost ship: zero)."""
+    from fleet import messages as m
+    from fleet.scenario_toml import parse_scenario
+    from logging_tools.replay import applied_thrust, membership
+
+    sc = parse_scenario(PAPER)
+    steps = np.arange(6)
+    ev = [m.Event(1, 0.02, "member_lost", 1, {"step": 2}, 2), m.Event(1, 0.04, "member_rejoined", 1, {"step": 4}, 4),
+          m.Event(1, 0.05, "stale", 1, {"step": 5}, 5)]
+    cmd_step = np.array([0, 1, 4, 5])
+    tau = np.array([[1.0, 0, 0], [2.0, 0, 0], [4.0, 0, 0], [5.0, 0, 0]])
+    out = applied_thrust(sc, 1, steps, steps * 0.01, cmd_step, tau, membership(ev, 1, 0.01))
+    assert out[:, 0].tolist() == [1.0, 2.0, 0.0, 0.0, 4.0, 4.0]  # lost: zero; stale at 5: the last held
 
 
 @pytest.mark.timeout(400)
