@@ -312,3 +312,29 @@ def test_inprocess_a_frozen_member_is_stale_then_lost_and_works_through_its_queu
     ev = [(e.kind, e.ship, e.step) for e in res.events if e.kind in ("stale", "member_lost", "run_ended")]
     assert ev[0] == ("stale", 2, 100) and ev[-1][0] == "run_ended" and len(ev) == 2
     assert res.events[-1].detail["late_answers"] == 1
+
+
+# -- docs/architecture.md is true -------------------------------------------------------------------
+def test_the_architecture_page_lists_every_message_field_every_key_and_every_command():
+    """A struct that gains a field, a key that is added, a command the CLI grows: this fails until
+    docs/architecture.md says it."""
+    import re
+
+    from launch.cli import build_parser
+
+    page = (ROOT / "docs" / "architecture.md").read_text()
+    rows = {m_.group(1): m_.group(2) for m_ in re.finditer(r"^\|[^|]*\(`(\w+)`\) \| (.*) \|$", page, re.M)}
+    for kind, struct in m.MESSAGE_TYPES.items():
+        assert struct.__name__ in rows, f"{struct.__name__} ({kind}) has no row in docs/architecture.md"
+        listed = set(re.findall(r"`(\w+)`", rows[struct.__name__]))
+        missing = [f for f in struct.__struct_fields__ if f not in listed]
+        assert not missing, f"{struct.__name__}: fields {missing} not in docs/architecture.md"
+    keys = m.Keys("<run>")
+    for key in (keys.state("<i>"), keys.cmd("<i>"), keys.guidance("<i>"), keys.feedback("<i>"),
+                keys.ship_events("<i>"), keys.leader, keys.clock, keys.events, keys.stats, keys.scenario,
+                keys.alive("<role>", "<id>")):
+        assert f"`{key}`" in page, key
+    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
+    (line,) = [ln for ln in page.splitlines() if ln.startswith("`fleet run |")]
+    listed = set(re.findall(r"(\w+)", line.replace("fleet", "")))
+    assert set(sub.choices) <= listed, sorted(set(sub.choices) - listed)
