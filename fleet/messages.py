@@ -114,6 +114,9 @@ class Event(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     step: int | None = None
 
 
+NODE_COUNTS = "node_counts"  # the event kind each node leaves its own counts in (detail: {"node": name, ...})
+
+
 class StepStats(msgspec.Struct, frozen=True):
     """Plant -> recorder (realtime mode and faults): per-step timing and health of the fleet."""
 

@@ -528,13 +528,13 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     if summary.get("completed") and not summary.get("log_cut_by_recorder_kill"):
         # what the vessels say they published against what the file holds
         published: dict[str, int] = {}
-        for node, c in node_counts(fleet.rdir / "logs").items():
+        for node, c in node_counts(data).items():
             if node.startswith("vessel-"):
                 for k, v in c.get("published", {}).items():
                     published[k] = published.get(k, 0) + v
         summary["lost_from_vessels"] = unrecorded(published, data.counts)
     vessel_bad: dict[str, int] = {}
-    for node, c in node_counts(fleet.rdir / "logs").items():
+    for node, c in node_counts(data).items():
         for k, v in (c.get("bad_by_reason") or {}).items() if node.startswith("vessel-") else ():
             vessel_bad[k] = vessel_bad.get(k, 0) + v
     summary["vessel_bad_messages"] = vessel_bad

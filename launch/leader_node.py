@@ -12,7 +12,6 @@ the members' copies.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import queue
 import statistics
@@ -313,7 +312,12 @@ class LeaderNode:
             item = self._next(0.5)
             if item is not None:
                 self._handle(item)
-        time.sleep(0.3)  # let the last samples leave before the session closes
+
+    def say_counts(self) -> None:
+        """Its counts, on the bus, as it leaves."""
+        self.event(m.NODE_COUNTS, None, {"node": "leader", "published": dict(self.counts), "bad": dict(self.bad),
+                                       "stale_feedback": self.stale_feedback,
+                                       "feedback_links": self.intake.faults.counts()})
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -333,7 +337,6 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             node.run()
         finally:
-            print("COUNTS " + json.dumps({"node": "leader", "published": node.counts, "bad": node.bad,
-                                          "stale_feedback": node.stale_feedback,
-                                          "feedback_links": node.intake.faults.counts()}), flush=True)
+            node.say_counts()
+            time.sleep(0.3)  # let the last samples leave before the session closes
     return 0

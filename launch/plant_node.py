@@ -7,7 +7,6 @@ A thin shell around `plant.machine.PlantMachine` (every rule of a step); the num
 from __future__ import annotations
 
 import argparse
-import json
 import queue
 import time
 
@@ -68,6 +67,12 @@ class PlantNode:
             session.declare_subscriber(self.keys.events, self._on_event),
         ]
         self.token = session.liveliness().declare_token(self.keys.alive("plant", 0))
+        self.counted = False  # its counts went on the bus
+
+    def node_counts(self) -> dict:
+        return {"node": "plant", "published": dict(self.counts), "bad": dict(self.gate.bad),
+                "dropped_by_fault": dict(self.link.dropped_by_fault),
+                "delayed_by_fault": dict(self.link.delayed_by_fault)}
 
     @property
     def stale_total(self) -> int:
@@ -235,6 +240,8 @@ class PlantNode:
             if k < n:
                 self.machine.advance()
             prog.update(k)
+        self.event(m.NODE_COUNTS, None, self.node_counts())
+        self.counted = True
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
                                        "bad_events": self.bad_events,
                                        "stale_commands": self.stale_total, "late_steps": self.late_steps,
@@ -275,8 +282,7 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             node.run(progress=not a.quiet)
         finally:
-            print("COUNTS " + json.dumps({"node": "plant", "published": node.counts, "bad": node.gate.bad,
-                                          "dropped_by_fault": node.link.dropped_by_fault,
-                                          "delayed_by_fault": node.link.delayed_by_fault}), flush=True)
+            if not node.counted:  # a run cut short: its counts still go on the bus
+                node.event(m.NODE_COUNTS, None, node.node_counts())
             _ = queryable
     return 0

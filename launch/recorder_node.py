@@ -121,6 +121,5 @@ def run_from_args(a: argparse.Namespace) -> int:
             time.sleep(END_GRACE_S)
         finally:
             rec.sub.undeclare()
-            counts = rec.close()
-            print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
+            rec.close()  # its counts go into the file's metadata
     return rec.failed

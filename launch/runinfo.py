@@ -7,10 +7,14 @@ import json
 import platform
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fleet.model import SHIP_MODELS
 from fleet.scenario import Scenario
 from fleet.validation import name_problem
+
+if TYPE_CHECKING:
+    from logging_tools.mcap_io import RunData
 
 
 def versions() -> dict[str, str]:
@@ -57,16 +61,27 @@ def new_run_dir(out: str | Path, name: str, run: str | None = None) -> tuple[str
     raise OSError(f"no free run name {base}-N in {root}")
 
 
-def node_counts(logs: Path) -> dict[str, dict]:
-    """The COUNTS line each node prints as it leaves (its own count of what it published), by node.
-    A node killed with SIGKILL has none."""
-    out = {}
-    for log in sorted(logs.glob("*.log")):
-        for line in log.read_text(errors="replace").splitlines():
-            if line.startswith("COUNTS "):
-                try:
-                    c = json.loads(line[len("COUNTS "):])
-                except json.JSONDecodeError:
-                    continue
-                out[c.get("node", log.stem)] = c
+def node_counts(run: Path | RunData) -> dict[str, dict]:
+    """What each node counted of its own work (published, refused, dropped by link faults), by node,
+    as it said on the bus when it left (an event of kind NODE_COUNTS, recorded with the run) and, for
+    the recorder, what it wrote into the file's metadata. `run`: the run's data, or its directory,
+    logs directory or run.mcap. A node killed with SIGKILL (or ended after the recorder) has none."""
+    from fleet.messages import NODE_COUNTS
+    from logging_tools.mcap_io import RunData, read_run  # noqa: F811 - at run time, not at import
+
+    if not isinstance(run, RunData):
+        path = Path(run)
+        if path.is_dir():
+            path = (path.parent if path.name == "logs" else path) / "run.mcap"
+        run = read_run(path, quiet=True)
+    out: dict[str, dict] = {}
+    for e in run.events:
+        if e.kind == NODE_COUNTS and isinstance(e.detail, dict) and isinstance(e.detail.get("node"), str):
+            out[e.detail["node"]] = e.detail
+    rec = run.metadata.get("recorder", {})
+    if "counts" in rec:
+        try:
+            out["recorder"] = {"node": "recorder", "received": json.loads(rec["counts"])}
+        except json.JSONDecodeError:
+            pass
     return out

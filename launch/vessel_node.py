@@ -5,7 +5,6 @@ run's events only (and watches the plant's liveliness token): no vessel ever hea
 from __future__ import annotations
 
 import argparse
-import json
 import threading
 import time
 import traceback
@@ -45,9 +44,10 @@ class VesselNode:
         self.core = self.machine.core
         self.counts: dict[str, int] = {}
         self.state_keys = {self.keys.state(sid): sid for sid in ships}
-        topics = ["cmd", "guidance"] + (["feedback", "ship_events"] if sc.path_following else [])
+        topics = ["cmd", "guidance", "ship_events"] + (["feedback"] if sc.path_following else [])
         self.pubs = {(t, sid): (getattr(self.keys, t)(sid), publisher(session, getattr(self.keys, t)(sid)))
                      for t in topics for sid in ships}
+        self.ev_pub = self.pubs[("ship_events", ships[0])][1]
         own = [self.keys.state(sid) for sid in ships] + [self.keys.events]
         self.subscribed = list(own)
         # The law runs right in the subscriber's callback, far cheaper than a hop: no hand-off to another
@@ -169,6 +169,14 @@ class VesselNode:
                 self.failed = 1
                 self.ended.set()
 
+    def say_counts(self, name: str) -> None:
+        """Its counts, on the bus (its first ship's events key), as it leaves."""
+        c = self.machine.counts()
+        detail = {"node": name, "published": dict(self.counts), "bad": c["bad"], "bad_by_reason": c["bad_by_reason"],
+                  "leader_links": c["leader_links"]}
+        sid = self.ships[0]
+        self.ev_pub.put(m.encode(m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, sid, detail, None)))
+
     def plant_gone(self) -> None:
         print("vessel: the plant's token is gone; leaving", flush=True)
         self.ended.set()
@@ -215,7 +223,5 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             node.run()
         finally:
-            print("COUNTS " + json.dumps({"node": f"vessel-{a.ship}", "published": node.counts, "bad": node.bad,
-                                          "bad_by_reason": node.bad_by_reason,
-                                          "leader_links": node.machine.counts()["leader_links"]}), flush=True)
+            node.say_counts(f"vessel-{a.ship}")
     return node.failed

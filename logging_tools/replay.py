@@ -544,7 +544,7 @@ def event_layers(events: list[Event], dt: float, y: dict[int, tuple[np.ndarray, 
     """The events as a text log, one line each, and a marker per marked kind on both formation-error
     plots: on the ship's own curve where `y` gives it (ship -> (steps, formation error)), else at 0
     (at the bottom of the log plot, log10 of a millimetre)."""
-    evs = [e for e in events if e.kind not in ("fault_due", "fault_applied")]
+    evs = [e for e in events if e.kind not in ("fault_due", "fault_applied", "node_counts")]
     if not evs:
         return []
     t = np.array([e.t for e in evs])

@@ -80,10 +80,10 @@ def by_ship(rows: list[dict]) -> dict[int, dict]:
 
 
 def node_counts(d: Path) -> dict[str, dict]:
-    """The COUNTS line each node of run directory d printed when it left."""
+    """The counts each node of run directory d put on the bus when it left (recorded with the run)."""
     from launch.runinfo import node_counts as counts
 
-    return counts(d / "logs")
+    return counts(d)
 
 
 def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[zenoh.Session, Callable[[], int]], None],
