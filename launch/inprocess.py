@@ -295,11 +295,16 @@ class Engine:
             if lp is not None and lp.frozen_at is not None:
                 lp.frozen_at = None
                 self._replay(lp)
+                lm = lp.machine
                 if lp.lapsed:
                     lp.lapsed = False
-                    lp.machine.left_behind()
-                    self.emit(lp.machine.take())
+                    lm.left_behind()
+                    self.emit(lm.take())
                     self._leader_token(True)
+                else:  # it slept less than its lease: it takes the turns it missed, with what queued
+                    while lm.core.state is not None and lm.core.state.step < step:
+                        lm.turn()
+                        self.emit(lm.take())
 
     def lapse(self, step: int) -> None:
         """Frozen processes whose token lapses during this step (after its states went out)."""
