@@ -155,8 +155,11 @@ class VesselMachine:
         slot = self.pending.get(step)
         if slot is None or len(slot) < len(self.ships):
             return
-        for old in [s for s in self.pending if s <= step]:
-            del self.pending[old]
+        if len(self.pending) == 1:  # (the rule below, for the usual case: only this step pending)
+            self.pending.clear()
+        else:
+            for old in [s for s in self.pending if s <= step]:
+                del self.pending[old]
         lm = None
         was_lost: set[int] = set()
         if self.follow:

@@ -157,27 +157,30 @@ class Engine:
     # -- the bus -----------------------------------------------------------------------------------
     def emit(self, outs: list[Out]) -> None:
         """What a machine said: to the recording, and to the machines that hear it."""
+        sink, key, ns, encode = (self.sink if self.recording else None), self.key, self.ns, m.encode
+        command = self.plant.command
         for o in outs:
-            if o.topic == "events":
-                self.events.append(o.msg)
-            elif o.topic == "ship_events":
-                self.events.append(o.msg)
-            if self.recording:
-                self.sink(self.key[(o.topic, o.ship)], m.encode(o.msg), self.ns)
-            if o.topic == "cmd":
-                self.plant.command(o.ship, o.msg)
-            elif o.topic == "feedback":
+            topic = o.topic
+            if sink is not None:
+                sink(key[(topic, o.ship)], encode(o.msg), ns)
+            if topic == "cmd":
+                command(o.ship, o.msg)
+            elif topic in ("state", "guidance", "clock", "stats"):
+                continue
+            elif topic == "feedback":
                 self._to_leader("feedback", o.msg)
-            elif o.topic == "leader":
+            elif topic == "leader":
                 self.leader_msgs.append(o.msg)
                 for p in self.vessels.values():
                     if p is not None and p.deliver("leader", o.msg):
                         p.machine.leader(o.msg)
                         self.emit(p.machine.take())
-            elif o.topic == "events" and o.msg.kind == "run_ended":
-                for p in self.vessels.values():
-                    if p is not None and p.deliver("event", o.msg):
-                        p.machine.event(o.msg)
+            else:  # events, ship_events
+                self.events.append(o.msg)
+                if o.msg.kind == "run_ended":
+                    for p in self.vessels.values():
+                        if p is not None and p.deliver("event", o.msg):
+                            p.machine.event(o.msg)
 
     def _to_leader(self, kind: str, item: object) -> None:
         lp = self.leader

@@ -1,0 +1,91 @@
+"""The in-process engine (the step machines on their in-memory bus) against the numerics driven
+bare, the way the in-process engine ran before it drove the machines: per step, side by side in one
+run, 3 ships and 100, every message encoded as both engines do. Target: at most 1.2x.
+
+    .venv/bin/python bench/bench_engine.py [--steps N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from common import ROOT, best_of, report
+
+from fleet import messages as m
+from fleet.leader import LeaderCore
+from fleet.links import Intake
+from fleet.scenario_toml import load_scenario
+from fleet.vessel import FleetBatch
+from launch.inprocess import run_inprocess
+from plant.core import PlantCore
+
+
+def bare(sc, run: str, sink, steps: int) -> None:
+    """The cores with no machine around them (no gate, no membership, no faults): the floor."""
+    keys = m.Keys(run)
+    plant = PlantCore(sc)
+    ids = sc.ship_ids
+    vessels = FleetBatch(sc, ids)
+    lead = LeaderCore.fresh(sc.leader_params()) if sc.path_following else None
+    if lead is not None:
+        lead.live = set(ids)
+    fb_intake = Intake(sc, "feedback") if lead is not None else None
+    sk, ck, gk = ({s: f(s) for s in ids} for f in (keys.state, keys.cmd, keys.guidance))
+    for step in range(steps + 1):
+        ns = int(round(step * sc.timing.dt * 1e9))
+        sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, "lockstep")), ns)
+        states = plant.states()
+        for st in states:
+            sink(sk[st.ship], m.encode(st), ns)
+        lm = None
+        if lead is not None:
+            if step > 0:
+                for sid in ids:
+                    for fb in fb_intake.release(sid, step - 1):
+                        lead.take_feedback(fb)
+                lead.drop_silent()
+                lead.tick()
+            lm = lead.message()
+            sink(keys.leader, m.encode(lm), ns)
+        tau_k, cmds, guid = vessels.answer(states, plant.x, lm)
+        for c, g in zip(cmds, guid, strict=True):
+            sink(ck[c.ship], m.encode(c), ns)
+            sink(gk[g.ship], m.encode(g), ns)
+        if lead is not None:
+            for fb in vessels.alone.feedback():
+                sink(keys.feedback(fb.ship), m.encode(fb), ns)
+                fb_intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
+        plant.apply_all(tau_k)
+        if step < steps:
+            plant.advance()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=2000)
+    a = ap.parse_args()
+    rows = []
+    sink = lambda *_: None  # noqa: E731
+    for name, steps in (("paper.toml", a.steps), ("tradeoff_path_following.toml", a.steps),
+                        ("hundred_ships.toml", max(50, a.steps // 20))):
+        sc, _ = load_scenario(ROOT / "scenarios" / name)
+        same: dict[str, list[bytes]] = {}
+        ref: dict[str, list[bytes]] = {}
+        bare(sc, "b", lambda k, b, ns: ref.setdefault(k, []).append(b), 20)  # noqa: B023
+        run_inprocess(sc, "b", lambda k, b, ns: same.setdefault(k, []).append(b), steps=20,  # noqa: B023
+                      progress=False)
+        assert all(same[k] == v for k, v in ref.items()), "the machines and the bare cores disagree"
+        t_bare = best_of(lambda: bare(sc, "b", sink, steps), 3) / steps  # noqa: B023
+        t_mach = best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 3) / steps  # noqa: B023
+        rows.append((f"{name} ({len(sc.ship_ids)} ships, {steps} steps)",
+                     f"bare {1e6 * t_bare:8.1f} us/step   machines {1e6 * t_mach:8.1f} us/step   "
+                     f"ratio {t_mach / t_bare:.2f}x (target <= 1.2x)"))
+    load = os.getloadavg()
+    rows.append(("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in load)
+                 + f" on {os.cpu_count()} cores; ratios taken side by side, best of 3"))
+    report("in-process engine: step machines on the bus vs the bare cores", rows)
+
+
+if __name__ == "__main__":
+    main()
