@@ -17,13 +17,30 @@ from __future__ import annotations
 import statistics
 
 from fleet import messages as m
-from fleet.leader import LeaderCore, LeaderState, leader_advance
+from fleet.leader import LeaderCore, LeaderParams, LeaderState, leader_advance
 from fleet.links import Intake
 from fleet.scenario import Scenario
 from fleet.vessel_machine import Out
 
 REJOIN_STEPS = 200  # a rebuilt leader's first broadcast is for this many steps after the newest feedback
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key", "oversized", "too_deep")
+
+
+def rebuilt_leader(p: LeaderParams, have: dict[int, dict[int, tuple[float, float]]]) -> tuple[LeaderState, dict]:
+    """A restarted leader's state from its members' copies (ship -> step -> (varpi_1, U)): the median
+    of their copies of the newest step they all sent, carried forward REJOIN_STEPS with U* = U_1,
+    exactly as the members carry their own copies while the leader is lost, to a step they have not
+    reached yet: its broadcast of that step equals their copies, and every member takes it back at
+    that step. Returns the state and what the `leader_rebuilt` event says."""
+    newest = min(max(h) for h in have.values())
+    copies = sorted((s, *h[newest]) for s, h in have.items() if newest in h)
+    w = statistics.median(c[1] for c in copies)
+    U = statistics.median(c[2] for c in copies)
+    st = LeaderState(newest, float(w), float(U), 0.0, float(U))
+    for _ in range(REJOIN_STEPS):
+        st = leader_advance(p, st, p.U_1)
+    return st, {"from_step": newest, "copies": [list(c) for c in copies], "step": st.step,
+                "varpi_1": st.varpi_1, "U": st.U}
 
 
 class LeaderMachine:
@@ -114,20 +131,11 @@ class LeaderMachine:
         return self.core.state is None and bool(have) and self.core.live <= have
 
     def rebuild(self) -> None:
-        """One round of feedback from every live member: the median of their copies of the newest step
-        they all sent, carried forward REJOIN_STEPS with U* = U_1; then its broadcast."""
+        """One round of feedback from every live member: rebuilt (`rebuilt_leader`); then its broadcast."""
         have = {s: h for s, h in self.copies.items() if s in self.core.live and h}
-        newest = min(max(h) for h in have.values())
-        copies = sorted((s, *h[newest]) for s, h in have.items() if newest in h)
-        w = statistics.median(c[1] for c in copies)
-        U = statistics.median(c[2] for c in copies)
-        st = LeaderState(newest, float(w), float(U), 0.0, float(U))
-        for _ in range(REJOIN_STEPS):
-            st = leader_advance(self.p, st, self.p.U_1)
+        st, detail = rebuilt_leader(self.p, have)
         self.core.state = st
-        self.event("leader_rebuilt", None, {"from_step": newest, "copies": [list(c) for c in copies],
-                                            "step": st.step, "members": sorted(self.core.members),
-                                            "varpi_1": st.varpi_1, "U": st.U})
+        self.event("leader_rebuilt", None, {**detail, "members": sorted(self.core.members)})
         self.publish()
 
     def left_behind(self) -> None:

@@ -14,13 +14,13 @@ from __future__ import annotations
 import argparse
 import math
 import queue
-import statistics
 import time
 
 import zenoh
 
 from fleet import messages as m
-from fleet.leader import LeaderCore, LeaderParams, LeaderState, leader_advance
+from fleet.leader import LeaderCore, LeaderParams
+from fleet.leader_machine import rebuilt_leader
 from fleet.links import Intake
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
@@ -36,7 +36,6 @@ from launch.zsession import (
 MEMBER_LEASE_S = 2.0  # wall s without feedback after which a live member (frozen) leaves the membership
 STARTUP_TIMEOUT_S = 120.0
 REBUILD_LOOK_S = 0.2  # wall s a restarted leader listens before it rebuilds
-REJOIN_STEPS = 200  # a restarted leader's first broadcast is for this many steps after the newest feedback
 LEFT_BEHIND_STEPS = 50  # lockstep: every member this far past the leader's step went on without it (a
 # leader frozen past its token's lease: they fell back; a late one holds them back a step per deadline)
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key")
@@ -209,20 +208,9 @@ class LeaderNode:
             item = self._next(0.05)
             if item is not None:
                 self._handle(item)
-        newest = min(max(h) for h in have.values())
-        copies = sorted((s, *h[newest]) for s, h in have.items() if newest in h)
-        # Rebuilt at the newest step, then carried forward with U* = U_1, exactly as the vessels carry
-        # their copies while the leader is lost, to a step they have not reached yet: its broadcast of
-        # that step equals their copies, and every vessel takes it at the same step.
-        w = statistics.median(c[1] for c in copies)
-        U = statistics.median(c[2] for c in copies)
-        st = LeaderState(newest, float(w), float(U), 0.0, float(U))
-        for _ in range(REJOIN_STEPS):
-            st = leader_advance(self.p, st, self.p.U_1)
+        st, detail = rebuilt_leader(self.p, have)
         self.core.state = st
-        self.event("leader_rebuilt", None, {"from_step": newest, "copies": [list(c) for c in copies],
-                                            "step": st.step, "members": sorted(self.core.members),
-                                            "varpi_1": st.varpi_1, "U": st.U})
+        self.event("leader_rebuilt", None, {**detail, "members": sorted(self.core.members)})
 
     def run_lockstep(self) -> None:
         deadline_s = self.sc.timing.deadline_ms / 1000.0
