@@ -54,6 +54,14 @@ class PlantCore:
         """Hold this command's thrust on its ship from now on."""
         self.tau[self.index[cmd.ship]] = cmd.tau
 
+    def apply_many(self, cmds: list[Command]) -> None:
+        """Hold each of these commands' thrust on its ship from now on."""
+        if len(cmds) > 3:
+            self.tau[[self.index[c.ship] for c in cmds]] = [c.tau for c in cmds]
+        else:
+            for c in cmds:
+                self.tau[self.index[c.ship]] = c.tau
+
     def apply_all(self, tau: np.ndarray) -> None:
         """Hold one thrust per ship (rows in ship order): every vessel answered at once."""
         self.tau[:] = tau

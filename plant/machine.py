@@ -56,6 +56,7 @@ class PlantMachine:
         self.gate = CommandGate(sc, self.core.plausible)
         self.members = Membership(frozenset(sc.ship_ids), sc.lost_command)
         self.link = CommandLink(sc)
+        self.link_faulted = bool(self.link.faults.loss or self.link.faults.delay)
         self.realtime = sc.timing.mode == "realtime"
         self.orders = [Order(*o) for o in process_faults(sc)]
         self.next_order = 0
@@ -136,7 +137,7 @@ class PlantMachine:
         if self.members.from_earlier_life(sid, cmd.step):
             self.gate.late_answers += 1
             return None
-        held = self.link.verdict(sid, step)
+        held = self.link.verdict(sid, step) if self.link_faulted else 0
         if held == LOST:
             self.got[sid] = None
             return "lost"
@@ -213,11 +214,10 @@ class PlantMachine:
         (latency ms, ship, step answered, per answer) are the driver's measurements, for the stats."""
         step = self.core.step
         got = self.got
-        for cmd in got.values():
-            # a member lost during this step gets zero thrust, not the command it sent just before
-            # (under "hold" it holds that command: its last word)
-            if cmd is not None and not self.members.zeroed(cmd.ship):
-                self.core.apply(cmd)
+        # a member lost during this step gets zero thrust, not the command it sent just before (under
+        # "hold" it holds that command: its last word)
+        zeroed = self.members.zeroed
+        self.core.apply_many([c for c in got.values() if c is not None and not zeroed(c.ship)])
         for cmd in self.link.land(step):  # delayed commands due now, after this step's own
             self.core.apply(cmd)
         stale = self.members.stale(set(got))
