@@ -1,8 +1,11 @@
 """The in-process engine (the step machines on their in-memory bus) against the numerics driven
 bare, the way the in-process engine ran before it drove the machines: per step, side by side in one
 run, 3 ships and 100, every message encoded as both engines do. Target: at most 1.2x.
+With --distributed, also the distributed lockstep fleet (default: authenticated client nodes)
+against the bare messaging floor of the same topology (bench/floor.py through the hub, client
+nodes), alternating (target >= 0.7x), and the realtime state-to-command latency at 100 Hz.
 
-    .venv/bin/python bench/bench_engine.py [--steps N]
+    .venv/bin/python bench/bench_engine.py [--steps N] [--distributed] [--reps N]
 """
 
 from __future__ import annotations
@@ -64,6 +67,8 @@ def bare(sc, run: str, sink, steps: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--distributed", action="store_true")
+    ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
     rows = []
     sink = lambda *_: None  # noqa: E731
@@ -85,6 +90,30 @@ def main() -> None:
     rows.append(("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in load)
                  + f" on {os.cpu_count()} cores; ratios taken side by side, best of 3"))
     report("in-process engine: step machines on the bus vs the bare cores", rows)
+    if a.distributed:
+        distributed(a.reps)
+
+
+def distributed(reps: int) -> None:
+    from bench_distributed import fleet_run, floor_run
+    from common import median_of
+
+    floor, sim = [], []
+    for _ in range(reps):  # alternating, so that both see the same machine
+        floor.append(floor_run(3, 3000, "client"))
+        sim.append(fleet_run("paper.toml", 40.0)["steps_per_s"])
+    f, s_ = median_of(floor), median_of(sim)
+    rows = [("3 ships, lockstep: floor (client nodes, hub) / fleet (authenticated client nodes)",
+             f"{f:7.0f} / {s_:7.0f} steps/s  ratio {s_ / f:.2f}x (target >= 0.7x); runs "
+             + ", ".join(f"{b / a:.2f}" for a, b in zip(floor, sim, strict=True)))]
+    for scen, n, goal in (("paper.toml", 3, 2.5), ("ten_ships.toml", 10, 4.0)):
+        ts = [fleet_run(scen, 10.0, "--mode", "realtime")["timing"] for _ in range(reps)]
+        p50, p99 = (median_of([t["latency_ms"][q] for t in ts]) for q in ("p50", "p99"))
+        rows.append((f"{n} ships, realtime 100 Hz, 10 s", f"state->command latency p50 {p50:.3f} ms, "
+                     f"p99 {p99:.3f} ms (target < {goal} ms)"))
+    rows.append(("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in os.getloadavg())
+                 + f" on {os.cpu_count()} cores; medians of {reps}"))
+    report("distributed fleet", rows)
 
 
 if __name__ == "__main__":
