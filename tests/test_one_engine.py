@@ -10,9 +10,10 @@ import collections
 import json
 
 import pytest
-from fleetrun import ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
+from fleetrun import PAPER, ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
 
 from fleet.faults import fault_step, lease_steps
+from fleet.messages import NODE_COUNTS
 from fleet.scenario_toml import load_scenario, parse_scenario
 from logging_tools.mcap_io import raw_messages, read_run
 
@@ -69,6 +70,11 @@ ship = 3
 t = 1.0
 
 [[faults]]
+kind = "kill"
+target = "leader"
+t = 3.2
+
+[[faults]]
 kind = "leader_loss"
 ship = 2
 t = 0.5
@@ -99,11 +105,15 @@ duration = 1.0
 delay_ms = 40.0
 '''
 RECORDER_KILL = '\n[[faults]]\nkind = "recorder_kill"\nt = 3.0\n'
+# A lockstep fleet is deterministic while every answer beats its deadline: a long one keeps a loaded
+# machine's stall from passing for a stale member (the lease then lapses during the freeze's own step)
+PATIENT = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 5000.0')
 
 # (name, strategy and faults): every fault kind, under both strategies where it applies. A path-
-# following fleet's kill, and every coordination-link fault; the kill, restart and freeze of a vessel
-# and every plant-side fault under trajectory tracking. (The leader's own process faults and a path-
-# following member's restart or freeze land on a step in the in-process engine only: docs/faults.md.)
+# following fleet's kill of a member and of its leader, and every coordination-link fault; the kill,
+# restart and freeze of a vessel and every plant-side fault under trajectory tracking. (The leader's
+# restart and freeze, and a path-following member's restart or freeze, land on a step in the
+# in-process engine only: docs/faults.md.)
 TABLE = [
     ("tt", PROCESS + PLANT_SIDE),
     ("pf", PF + COORDINATION + PLANT_SIDE),
@@ -118,14 +128,15 @@ def events_by_kind_ship_step(msgs: dict[str, list[bytes]], run: str) -> collecti
         if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events")):
             for b in payloads:
                 e = json.loads(b)
-                out[(e["kind"], e["ship"], e["step"])] += 1
+                if e["kind"] != NODE_COUNTS:  # what each process counted as it left: processes only
+                    out[(e["kind"], e["ship"], e["step"])] += 1
     return out
 
 
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize(("name", "faults"), TABLE, ids=[r[0] for r in TABLE])
 def test_distributed_lockstep_equals_inprocess_in_every_byte_for_every_fault(tmp_path, name, faults):
-    f = paper_scenario(tmp_path, 4.0, faults, name=name)
+    f = paper_scenario(tmp_path, 4.0, faults, name=name, base=PATIENT)
     sc = parse_scenario(open(f).read())
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", name)
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
@@ -147,11 +158,11 @@ def test_distributed_lockstep_equals_inprocess_in_every_byte_for_every_fault(tmp
     assert events_by_kind_ship_step(got, name) == events_by_kind_ship_step(sent, name)
     if name == "tt":  # the faults did act: the freeze lapsed on its step, the restart came back
         ev = events_by_kind_ship_step(sent, name)
-        frozen = fault_step(1.2, sc.timing.dt)
-        assert ev[("member_lost", 1, frozen + lease_steps(sc.timing.deadline_ms) - 1)] == 1
+        frozen, lease = fault_step(1.2, sc.timing.dt), lease_steps(sc.timing.deadline_ms)
+        assert ev[("member_lost", 1, frozen + lease - 1)] == 1
         assert ev[("member_rejoined", 1, fault_step(2.7, sc.timing.dt))] == 1
         assert ev[("member_lost", 3, 100)] == 1 and ev[("member_rejoined", 3, 200)] == 1
-        assert sum(1 for k in ev if k[0] == "stale") == 1
+        assert sum(1 for k in ev if k[0] == "stale") == lease - 1
 
 
 SHIPPED_FAULTS = sorted(p.name for p in (ROOT / "scenarios").glob("*.toml")
