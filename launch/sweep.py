@@ -192,7 +192,7 @@ def _err(msg: str) -> None:
 
 
 def check_inprocess(sweep: Sweep) -> None:
-    """Every run can go through the in-process engine (lockstep, plant-side faults only)."""
+    """Every run can go through the in-process engine (lockstep; every fault kind)."""
     from launch.inprocess import unsupported_faults
 
     for r in sweep.runs:

@@ -369,13 +369,13 @@ def test_bad_sweep_header_gets_its_specific_error(tmp_path, text, message):
 
 @pytest.mark.timeout(60)
 def test_bad_sweep_on_the_command_line_is_one_line_and_starts_nothing(tmp_path):
-    (tmp_path / "base.toml").write_text(PAPER + '\n[[faults]]\nkind = "kill"\nship = 1\nt = 1.0\n')
+    (tmp_path / "base.toml").write_text(PAPER.replace('mode = "lockstep"', 'mode = "realtime"'))
     f = tmp_path / "procs.toml"
     f.write_text('name = "procs"\nbase = "base.toml"\nduration = 5.0\n')
     out = tmp_path / "runs"
     p = fleet("sweep", str(f), "--out", str(out))
     assert p.returncode == exitcodes.BAD_INPUT
-    assert p.stderr.count("\n") == 1 and "$.faults: kill act on processes and links" in p.stderr
+    assert p.stderr.count("\n") == 1 and "$.timing.mode: a sweep runs lockstep only" in p.stderr
     assert not out.exists()
     f.write_text('name = "procs"\nbase = "base.toml"\n[[grid]]\nfield = "gains.sigma"\nvalues = [2.0]\n')
     p = fleet("sweep", str(f), "--out", str(out))
