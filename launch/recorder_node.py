@@ -26,6 +26,7 @@ from logging_tools.mcap_io import RunWriter
 from logging_tools.outputs import OutputError
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
+LEAVE_WAIT_S = 10.0  # after run_ended, wait at most this long for the other nodes to leave (their counts)
 
 
 class Recorder:
@@ -44,6 +45,20 @@ class Recorder:
         self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
         self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
         self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
+        self.others: set[str] = set()  # the other nodes' liveliness tokens (each leaves its counts as it goes)
+        self.own = self.keys.alive("recorder", 0)
+        self.alive_sub = session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive,
+                                                                 history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key != self.own:
+            with self.lock:
+                (self.others.add if sample.kind == zenoh.SampleKind.PUT else self.others.discard)(key)
+
+    def others_gone(self) -> bool:
+        with self.lock:
+            return not self.others
 
     def _plant_gone(self) -> None:
         print("recorder: the plant's token is gone; finishing the file", flush=True)
@@ -118,6 +133,10 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             while not rec.ended.wait(0.5):
                 pass
+            # every other node says its counts as it leaves: record until they all left (or a while)
+            until = time.monotonic() + LEAVE_WAIT_S
+            while not rec.others_gone() and time.monotonic() < until:
+                time.sleep(0.05)
             time.sleep(END_GRACE_S)
         finally:
             rec.sub.undeclare()
