@@ -72,9 +72,10 @@ def test_rrd_has_every_view_and_the_values_of_the_mcap(short_run):
         for j, a in enumerate("xyN"):
             steps, b = read_component(d / "run.rrd", f"/disturbance/{a}/{n}", "Scalars:scalars")
             assert np.array_equal(steps, s.guidance["step"]) and np.array_equal(b[:, 0], s.guidance["b_hat"][:, j])
-            # no fault, no loss, no thrust limit: the plant applied every command at its own step
+            # no fault, no loss, no thrust limit: the plant applied every command over its own step
+            # (the last, answering the last state, is never integrated: there is no step after it)
             steps, tau = read_component(d / "run.rrd", f"/thrust/{'XYN'[j]}/{n}", "Scalars:scalars")
-            assert np.array_equal(steps, s.cmd_step) and np.array_equal(tau[:, 0], s.tau[:, j])
+            assert np.array_equal(steps, s.cmd_step[:-1]) and np.array_equal(tau[:, 0], s.tau[:-1, j])
         assert len(clear_steps(d / "run.rrd", f"/errors/z_psi/{n}")) == 0  # nothing was lost: no break
     for j, a in enumerate("xyN"):  # the true b once per axis, from the first step to the last
         steps, b = read_component(d / "run.rrd", f"/disturbance/{a}/true", "Scalars:scalars")
