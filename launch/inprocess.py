@@ -148,6 +148,8 @@ class Engine:
         if self.leader is not None:
             self.plant.token("leader", "0", True)
         self.plant.take()
+        self.n_ships = len(sc.ship_ids)
+        self.freezes = any(o.action.endswith("freeze") for o in self.plant.orders)
 
     def _vessel(self, i: int) -> VesselMachine:
         ids = self.groups[i]
@@ -341,18 +343,21 @@ class Engine:
     def step(self, step: int) -> None:
         self.ns = t_ns(step, self.dt)
         plant = self.plant
-        self.leader_turn(step)
-        for o in plant.due_orders():
-            self.emit(plant.take())
-            self.apply(o, step)
+        if self.leader is not None:
+            self.leader_turn(step)
+        if plant.next_order < len(plant.orders):
+            for o in plant.due_orders():
+                self.emit(plant.take())
+                self.apply(o, step)
         plant.publish()
         outs = plant.take()
-        states = [o.msg for o in outs if o.topic == "state"]
         self.emit(outs)
+        states = [o.msg for o in outs[:self.n_ships]]  # the states come first, in ship order
+        one = len(self.vessels) == 1
         for i, p in self.vessels.items():
             if p is None:
                 continue
-            group = [st for st in states if st.ship in self.groups[i]] if len(self.vessels) > 1 else states
+            group = states if one else [st for st in states if st.ship in self.groups[i]]
             if p.frozen_at is None:
                 mach = p.machine
                 for st in group:
@@ -361,11 +366,13 @@ class Engine:
             else:
                 for st in group:
                     p.deliver("state", st)
-        self.lapse(step)
-        for p in self.vessels.values():  # a step still waiting for its leader message: the deadline passed
-            if p is not None and p.frozen_at is None and p.machine.waiting:
-                p.machine.answer_waiting(late=True)
-                self.emit(p.machine.take())
+        if self.freezes:
+            self.lapse(step)
+        if self.leader is not None or self.sc.path_following:
+            for p in self.vessels.values():  # a step still waiting for its leader message: the deadline passed
+                if p is not None and p.frozen_at is None and p.machine.waiting:
+                    p.machine.answer_waiting(late=True)
+                    self.emit(p.machine.take())
         plant.finish_step(lockstep=True)
         self.emit(plant.take())
 
