@@ -148,7 +148,6 @@ class Engine:
         if self.leader is not None:
             self.plant.token("leader", "0", True)
         self.plant.take()
-        self.n_ships = len(sc.ship_ids)
         self.freezes = any(o.action.endswith("freeze") for o in self.plant.orders)
 
     def _vessel(self, i: int) -> VesselMachine:
@@ -352,7 +351,7 @@ class Engine:
         plant.publish()
         outs = plant.take()
         self.emit(outs)
-        states = [o.msg for o in outs[:self.n_ships]]  # the states come first, in ship order
+        states = [o.msg for o in outs if o.topic == "state"]
         one = len(self.vessels) == 1
         for i, p in self.vessels.items():
             if p is None:
