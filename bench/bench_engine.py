@@ -14,7 +14,7 @@ import argparse
 import os
 import time
 
-from common import ROOT, report
+from common import ROOT, best_of, report
 
 from fleet import messages as m
 from fleet.leader import LeaderCore
@@ -65,16 +65,6 @@ def bare(sc, run: str, sink, steps: int) -> None:
             plant.advance()
 
 
-def cpu_best_of(fn, repeats: int) -> float:
-    """The least CPU time (this process) of `repeats` calls."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return min(times)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=2000)
@@ -92,8 +82,9 @@ def main() -> None:
         run_inprocess(sc, "b", lambda k, b, ns: same.setdefault(k, []).append(b), steps=20,  # noqa: B023
                       progress=False)
         assert all(same[k] == v for k, v in ref.items()), "the machines and the bare cores disagree"
-        t_bare = cpu_best_of(lambda: bare(sc, "b", sink, steps), 3) / steps  # noqa: B023
-        t_mach = cpu_best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 3) / steps  # noqa: B023
+        cpu = time.process_time
+        t_bare = best_of(lambda: bare(sc, "b", sink, steps), 3, cpu) / steps  # noqa: B023
+        t_mach = best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 3, cpu) / steps  # noqa: B023
         rows.append((f"{name} ({len(sc.ship_ids)} ships, {steps} steps)",
                      f"bare {1e6 * t_bare:8.1f} us/step   machines {1e6 * t_mach:8.1f} us/step   "
                      f"ratio {t_mach / t_bare:.2f}x (target <= 1.2x)"))

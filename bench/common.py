@@ -12,13 +12,14 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
-    """Minimum wall time of `repeats` calls (the least disturbed by a noisy machine)."""
+def best_of(fn: Callable[[], object], repeats: int = 5, clock: Callable[[], float] = time.perf_counter) -> float:
+    """Minimum time of `repeats` calls (the least disturbed by a noisy machine): wall time, or another
+    `clock` (time.process_time: this process's CPU time)."""
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return min(times)
 
 
