@@ -70,11 +70,6 @@ ship = 3
 t = 1.0
 
 [[faults]]
-kind = "kill"
-target = "leader"
-t = 3.2
-
-[[faults]]
 kind = "leader_loss"
 ship = 2
 t = 0.5
@@ -110,10 +105,10 @@ RECORDER_KILL = '\n[[faults]]\nkind = "recorder_kill"\nt = 3.0\n'
 PATIENT = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 5000.0')
 
 # (name, strategy and faults): every fault kind, under both strategies where it applies. A path-
-# following fleet's kill of a member and of its leader, and every coordination-link fault; the kill,
-# restart and freeze of a vessel and every plant-side fault under trajectory tracking. (The leader's
-# restart and freeze, and a path-following member's restart or freeze, land on a step in the
-# in-process engine only: docs/faults.md.)
+# following fleet's kill of a member, and every coordination-link fault; the kill, restart and freeze
+# of a vessel and every plant-side fault under trajectory tracking. (The leader's own process faults,
+# and a path-following member's restart or freeze, land on a step in the in-process engine only:
+# docs/faults.md.)
 TABLE = [
     ("tt", PROCESS + PLANT_SIDE),
     ("pf", PF + COORDINATION + PLANT_SIDE),
