@@ -11,94 +11,127 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal, Protocol
+from typing import Annotated, Literal, Protocol
 
-from fleet.spec import Spec, Vec3
+from fleet.spec import POSITIVE, Doc, Range, Spec, Vec3
+
+_T = Doc("when the fault starts, in simulation time", "s", also="within the run: [0, timing.duration)", example=30.0)
+_SHIP = Doc("the ship it acts on", also="a ship of the scenario", example=1)
+_PROCESS_SHIP = Doc("the ship whose vessel process it hits", also="given unless target = \"leader\"", example=1)
+_TARGET = Doc("\"leader\": the formation leader's process instead of a ship's",
+              also="\"leader\" only under [formation] strategy = \"path_following\"")
+_DURATION = Doc("how long the fault lasts, in simulation time", "s", POSITIVE, example=10.0)
+_PROBABILITY = Doc("the chance each message in the window is lost", rule=Range(0.0, 1.0, True, True), example=0.5)
+_SEED = Doc("seeds the loss draws: the same seed loses the same messages")
+_DELAY = Doc("how long each message in the window is held, in simulation time: rounded to whole steps of "
+             "timing.dt, at least one", "ms", POSITIVE, example=200.0)
 
 
 class KillFault(Spec, tag="kill", tag_field="kind", kw_only=True):
-    ship: int | None = None  # the ship whose process it hits (target = "ship")
-    t: float
-    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
+    """SIGKILL to a vessel's (or the leader's) process, by the launcher; the plant marks it lost."""
+
+    ship: Annotated[int | None, _PROCESS_SHIP] = None
+    t: Annotated[float, _T]
+    target: Annotated[Literal["ship", "leader"], _TARGET] = "ship"
 
 
 class RestartFault(Spec, tag="restart", tag_field="kind", kw_only=True):
-    ship: int | None = None  # the ship whose process it hits (target = "ship")
-    t: float
-    target: Literal["ship", "leader"] = "ship"  # "leader": the formation leader's process (path following)
+    """Start a killed process again (after a `kill` of the same ship or leader); it rejoins."""
+
+    ship: Annotated[int | None, _PROCESS_SHIP] = None
+    t: Annotated[float, _T]
+    target: Annotated[Literal["ship", "leader"], _TARGET] = "ship"
 
 
 class FreezeFault(Spec, tag="freeze", tag_field="kind", kw_only=True):
-    ship: int | None = None
-    t: float
-    duration: float
-    target: Literal["ship", "leader"] = "ship"
+    """SIGSTOP to a process, SIGCONT after `duration`; lost after the 1 s liveliness lease."""
+
+    ship: Annotated[int | None, _PROCESS_SHIP] = None
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    target: Annotated[Literal["ship", "leader"], _TARGET] = "ship"
 
 
 class CommandLossFault(Spec, tag="command_loss", tag_field="kind"):
-    ship: int
-    t: float
-    duration: float
-    probability: float
-    seed: int = 0
+    """A ship's commands lost on their way to the plant (seeded); the ship keeps its last command."""
+
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    probability: Annotated[float, _PROBABILITY]
+    seed: Annotated[int, _SEED] = 0
 
 
 class CommandDelayFault(Spec, tag="command_delay", tag_field="kind"):
-    ship: int
-    t: float
-    duration: float
-    delay_ms: float
+    """A ship's commands held on their way to the plant, inside the plant."""
+
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    delay_ms: Annotated[float, _DELAY]
 
 
 class LeaderLossFault(Spec, tag="leader_loss", tag_field="kind"):
-    """The leader's broadcast lost on its way to ship `ship` (seeded), where the vessel takes it in."""
+    """The leader's broadcast lost on its way to ship `ship` (seeded), where the vessel takes it in
+    (path following)."""
 
-    ship: int
-    t: float
-    duration: float
-    probability: float
-    seed: int = 0
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    probability: Annotated[float, _PROBABILITY]
+    seed: Annotated[int, _SEED] = 0
 
 
 class LeaderDelayFault(Spec, tag="leader_delay", tag_field="kind"):
-    ship: int
-    t: float
-    duration: float
-    delay_ms: float
+    """The leader's broadcast to ship `ship` held, where the vessel takes it in (path following)."""
+
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    delay_ms: Annotated[float, _DELAY]
 
 
 class FeedbackLossFault(Spec, tag="feedback_loss", tag_field="kind"):
-    """Ship `ship`'s feedback lost on its way to the leader (seeded), where the leader takes it in."""
+    """Ship `ship`'s feedback lost on its way to the leader (seeded), where the leader takes it in
+    (path following)."""
 
-    ship: int
-    t: float
-    duration: float
-    probability: float
-    seed: int = 0
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    probability: Annotated[float, _PROBABILITY]
+    seed: Annotated[int, _SEED] = 0
 
 
 class FeedbackDelayFault(Spec, tag="feedback_delay", tag_field="kind"):
-    ship: int
-    t: float
-    duration: float
-    delay_ms: float
+    """Ship `ship`'s feedback to the leader held, where the leader takes it in (path following)."""
 
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    delay_ms: Annotated[float, _DELAY]
 
 
 class ThrustLimitFault(Spec, tag="thrust_limit", tag_field="kind"):
-    ship: int
-    t: float
-    limit: Vec3
+    """From `t` on, the plant saturates the ship's thrust at `limit`, per axis."""
+
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    limit: Annotated[Vec3, Doc("the bounds [|X|, |Y|, |N|]", "N, N, N m", Range(0.0, each="axis limit"),
+                               example=[1.0, 1.0, 1.0])]
 
 
 class DisturbanceFault(Spec, tag="disturbance", tag_field="kind"):
-    t: float
-    magnitude: float
-    from_deg: float
+    """From `t` on, the environmental force is this one (every ship)."""
+
+    t: Annotated[float, _T]
+    magnitude: Annotated[float, Doc("the new force's size", "N", example=2.0)]
+    from_deg: Annotated[float, Doc("where it comes FROM, compass (0: from the north)", "deg", example=90.0)]
 
 
 class RecorderKillFault(Spec, tag="recorder_kill", tag_field="kind"):
-    t: float
+    """SIGKILL to the recorder: the file is cut there (`fleet recover` makes it valid)."""
+
+    t: Annotated[float, _T]
 
 
 FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | CommandDelayFault | ThrustLimitFault

@@ -8,7 +8,7 @@ TOML text, `fleet.scenario_toml` (`load_scenario`, `parse_scenario`, `scenario_t
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 
@@ -17,56 +17,83 @@ from fleet.law import Controller, Gains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline
-from fleet.spec import Mat3, Pos, Spec, Vec2, Vec3
+from fleet.spec import POSITIVE, Doc, Mat3, Pos, Range, Spec, Vec2, Vec3
 
 
 class ScenarioError(ValueError):
     """A scenario file broke a rule; the message names the field and the rule."""
 
 
+_ORIGIN = Doc("the path's start point p(0), [x north, y east]", "m", example=[0.0, 0.0])
+_HEADING = Doc("the direction the path runs, compass (0 = north, 90 = east)", "deg", example=90.0)
+
+
 class LinePath(Spec, tag="line", tag_field="kind"):
-    origin: Vec2 = (0.0, 0.0)
-    heading_deg: float = 90.0
+    """A straight line from `origin` along `heading_deg`."""
+
+    origin: Annotated[Vec2, _ORIGIN] = (0.0, 0.0)
+    heading_deg: Annotated[float, _HEADING] = 90.0
 
 
 class SinusoidPath(Spec, tag="sinusoid", tag_field="kind"):
-    amplitude: float
-    wavenumber: Pos
-    origin: Vec2 = (0.0, 0.0)
-    heading_deg: float = 90.0
+    """A sinusoid about the line from `origin` along `heading_deg`: offset amplitude sin(wavenumber w)."""
+
+    amplitude: Annotated[float, Doc("the offset's amplitude, to port of the direction of travel", "m",
+                                    example=10.0)]
+    wavenumber: Annotated[Pos, Doc("spatial frequency of the offset", "rad/m", example=0.1)]
+    origin: Annotated[Vec2, _ORIGIN] = (0.0, 0.0)
+    heading_deg: Annotated[float, _HEADING] = 90.0
 
 
 class CirclePath(Spec, tag="circle", tag_field="kind"):
-    radius: Pos
-    center: Vec2 = (0.0, 0.0)
-    start_deg: float = 0.0
-    clockwise: bool = True
+    """A circle of `radius` about `center`, starting at compass bearing `start_deg` from the center."""
+
+    radius: Annotated[Pos, Doc("the circle's radius", "m", example=20.0)]
+    center: Annotated[Vec2, Doc("the circle's center, [x north, y east]", "m")] = (0.0, 0.0)
+    start_deg: Annotated[float, Doc("bearing of the start point from the center (0 = north)", "deg")] = 0.0
+    clockwise: Annotated[bool, Doc("seen from above, north up")] = True
 
 
 class WaypointPath(Spec, tag="waypoints", tag_field="kind"):
-    waypoints: list[Vec2]
+    """A C2 spline through the waypoints, in order."""
+
+    waypoints: Annotated[list[Vec2], Doc("the points, [x north, y east] each", "m",
+                                         also="at least 3; no two consecutive ones equal",
+                                         example=[[0.0, 0.0], [10.0, 10.0], [10.0, 25.0]])]
 
 
 PathSpec = LinePath | SinusoidPath | CirclePath | WaypointPath
 
 
 class LeaderSpec(Spec):
-    speed: float  # U_1 > 0
-    varpi0: float = 0.0
+    """The virtual leader the formation follows: it moves along the path at `speed`."""
+
+    speed: Annotated[float, Doc("U_1, the virtual leader's speed along the path", "m/s", POSITIVE, example=0.25)]
+    varpi0: Annotated[float, Doc("the path parameter the virtual leader starts at", "path parameter")] = 0.0
+
+
+_DIAG10 = ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 10.0))
+_EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
 class GainSpec(Spec):
-    k_psi: float = 10.0
-    K_nu: Mat3 = ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 10.0))
-    Gamma: Mat3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-    gamma: float = 100.0
-    delta_e: float = 1.0
-    delta_omega: float = 1.0
-    sigma: float = 0.9
-    # b_hat under thrust saturation: "none" (the paper's adaptation as printed, the default) or
-    # "freeze" (conditional integration: no update over a step the plant clipped on any axis).
-    # Without any limit both are one.
-    anti_windup: Literal["freeze", "none"] = "none"
+    """The guided law's gains (docs/guided-law.md); the defaults are the paper's."""
+
+    k_psi: Annotated[float, Doc("heading error gain, eq. (12)", "1/s", POSITIVE)] = 10.0
+    K_nu: Annotated[Mat3, Doc("velocity error gain, a 3x3 matrix", also="symmetric positive definite")] = _DIAG10
+    Gamma: Annotated[Mat3, Doc("adaptation gain of the disturbance estimate b_hat, 3x3",
+                               also="symmetric positive definite")] = _EYE
+    gamma: Annotated[float, Doc("gain of the collaborator point's update on the path", "1/s", POSITIVE,
+                                also="gamma * timing.dt <= 1")] = 100.0
+    delta_e: Annotated[float, Doc("lookahead distance of the cross-track steering, eq. (31)", "m", POSITIVE)] = 1.0
+    delta_omega: Annotated[float, Doc("scale of the synchronization error in the mediator's speed, eq. (52)",
+                                        "path parameter", POSITIVE)] = 1.0
+    sigma: Annotated[float, Doc("how far the mediator may slow while its ship is out of synchronization, "
+                                "eq. (51)-(52)",
+                                rule=Range(0.0, 1.0, high_closed=True))] = 0.9
+    anti_windup: Annotated[Literal["freeze", "none"], Doc(
+        "b_hat under thrust saturation: \"none\", the paper's adaptation as printed; \"freeze\", no update "
+        "over a step the plant clipped on any axis (without a thrust limit both are one)")] = "none"
 
 
 class FormationSpec(Spec):
@@ -75,64 +102,99 @@ class FormationSpec(Spec):
     "path_following": a leader participant slows the virtual leader for the weakest member and
     broadcasts it (docs/strategic_path_following.md)."""
 
-    strategy: Literal["trajectory_tracking", "path_following"] = "trajectory_tracking"
-    kappa: float = 0.8  # how much the leader may slow: U >= (1 - kappa) U_1, in [0, 1)
-    lag_scale: float = 1.0  # Delta_L, path-parameter units: the lag at which the leader is half-way slowed
-    speed_rate: float = 0.5  # k_L, 1/s: how fast U follows its target U*
+    strategy: Annotated[Literal["trajectory_tracking", "path_following"], Doc(
+        "trajectory_tracking: the paper's case; path_following: a leader process slows for the weakest member"
+    )] = "trajectory_tracking"
+    kappa: Annotated[float, Doc("how much the leader may slow: U >= (1 - kappa) U_1",
+                                rule=Range(0.0, 1.0, low_closed=True, why="(the leader never stops)"))] = 0.8
+    lag_scale: Annotated[float, Doc("Delta_L, the lag at which the leader is half-way slowed", "path parameter",
+                                    POSITIVE)] = 1.0
+    speed_rate: Annotated[float, Doc("k_L, how fast U follows its target U*", "1/s", POSITIVE,
+                                     also="speed_rate * timing.dt <= 1")] = 0.5
 
 
 class CommsSpec(Spec):
     """Links between the leader and the ships: `range` (m) cuts leader <-> ship i while ship i is
     farther than that from the virtual leader's point p_1 (none: unlimited)."""
 
-    range: float | None = None
+    range: Annotated[float | None, Doc("leader <-> ship i links are cut while ship i is farther than this from "
+                                       "the virtual leader's point p_1; left out: unlimited", "m", POSITIVE,
+                                       example=3.5)] = None
 
 
 class DisturbanceSpec(Spec):
-    """Either `vector` [b_x, b_y, b_N] (earth-fixed, N and N m) or `magnitude` + `from_deg`."""
+    """The constant earth-fixed environmental force: either `vector` [b_x, b_y, b_N] or `magnitude` +
+    `from_deg`."""
 
-    vector: Vec3 | None = None
-    magnitude: float | None = None
-    from_deg: float | None = None
+    vector: Annotated[Vec3 | None, Doc("[b_x, b_y, b_N], earth-fixed", "N, N, N m",
+                                       also="either `vector` or both `magnitude` and `from_deg`",
+                                       example=[0.0, 0.0, 0.0])] = None
+    magnitude: Annotated[float | None, Doc("the force's size", "N", example=1.0)] = None
+    from_deg: Annotated[float | None, Doc("where it comes FROM, compass (0: from the north, pushes south)", "deg",
+                                          example=0.0)] = None
 
 
 class TimingSpec(Spec):
-    dt: float = 0.01
-    duration: float = 200.0
-    mode: Literal["lockstep", "realtime"] = "lockstep"
-    speed: float = 1.0  # realtime: simulated seconds per wall second
-    deadline_ms: float = 500.0  # lockstep: a vessel later than this is marked stale for the step
+    """The step and the clock."""
+
+    dt: Annotated[float, Doc("the step: the plant integrates, every vessel answers once per step", "s",
+                             POSITIVE)] = 0.01
+    duration: Annotated[float, Doc("simulated time of the run", "s", POSITIVE,
+                                   also="a whole multiple of dt, 1 to 10,000,000 steps")] = 200.0
+    mode: Annotated[Literal["lockstep", "realtime"], Doc(
+        "lockstep: the plant waits for every answer (deterministic); realtime: it steps on the wall clock"
+    )] = "lockstep"
+    speed: Annotated[float, Doc("realtime: simulated seconds per wall second", "s/s", POSITIVE)] = 1.0
+    deadline_ms: Annotated[float, Doc("lockstep: a vessel later than this is marked stale for the step", "ms",
+                                      POSITIVE)] = 500.0
 
 
 class ShipSpec(Spec):
-    id: int
-    slot: Vec2  # eps_f = [along-track, cross-track]
-    eta0: Vec3
-    nu0: Vec3 = (0.0, 0.0, 0.0)
-    model: str = "cybership2"
-    thrust_limit: Vec3 | None = None  # |X|, |Y|, |N| bounds; none in the paper's case
+    """One ship of the formation (`[[ships]]`, any number)."""
 
+    id: Annotated[int, Doc("the ship's id in keys, faults and reports", rule=Range(0, low_closed=True),
+                           also="unique", example=1)]
+    slot: Annotated[Vec2, Doc("eps_f, the formation slot: [along-track, cross-track] from the virtual leader, "
+                              "cross-track > 0 is starboard", "m", also="no two ships' slots equal",
+                              example=[-2.0, -2.0])]
+    eta0: Annotated[Vec3, Doc("the start pose [x north, y east, psi]", "m, m, rad", example=[3.0, -7.0, 0.3])]
+    nu0: Annotated[Vec3, Doc("the start velocity [u, v, r] in the body frame", "m/s, m/s, rad/s")] = (0.0, 0.0, 0.0)
+    model: Annotated[str, Doc("the ship model", also="a known model (cybership2); one model per scenario")] = (
+        "cybership2")
+    thrust_limit: Annotated[Vec3 | None, Doc("saturation bounds [|X|, |Y|, |N|]; left out: none (the paper's case)",
+                                             "N, N, N m", Range(0.0, each="axis limit"),
+                                             example=[2.0, 2.0, 2.0])] = None
 
 
 class RecordingSpec(Spec):
-    chunk_size: int = 262144  # bytes per MCAP chunk: what a recorder killed mid-run can lose at most
-    foxglove_hz: float = 10.0  # foxglove.PosesInFrame messages per simulated second (0: none)
+    """How the recorder writes `run.mcap`."""
+
+    chunk_size: Annotated[int, Doc("bytes per MCAP chunk: what a recorder killed mid-run can lose at most", "bytes",
+                                   Range(1024, low_closed=True, unit_word="bytes"))] = 262144
+    foxglove_hz: Annotated[float, Doc("Foxglove pose messages per simulated second (0: none)", "1/s",
+                                      Range(0.0, low_closed=True))] = 10.0
 
 
 class Scenario(Spec):
-    name: str
-    path: PathSpec
-    leader: LeaderSpec
-    ships: list[ShipSpec]
-    description: str = ""
-    gains: GainSpec = GainSpec()
-    disturbance: DisturbanceSpec = DisturbanceSpec(vector=(0.0, 0.0, 0.0))
-    timing: TimingSpec = TimingSpec()
-    lost_command: Literal["zero", "hold"] = "zero"
-    faults: list[FaultSpec] = []
-    recording: RecordingSpec = RecordingSpec()
-    formation: FormationSpec = FormationSpec()
-    comms: CommsSpec = CommsSpec()
+    """A scenario file: the top-level fields and tables."""
+
+    name: Annotated[str, Doc("the run's name (its directory and key prefix)",
+                             also="1 to 64 letters, digits, '.', '_', '-'; starts with a letter or digit; no '..'",
+                             example="my_run")]
+    path: Annotated[PathSpec, Doc("the path the formation follows (`[path]`, by `kind`)")]
+    leader: Annotated[LeaderSpec, Doc("the virtual leader (`[leader]`)")]
+    ships: Annotated[list[ShipSpec], Doc("the ships (`[[ships]]`)", also="1 to 1000 ships")]
+    description: Annotated[str, Doc("one line saying what the scenario shows (`fleet scenarios` lists it)")] = ""
+    gains: Annotated[GainSpec, Doc("the law's gains (`[gains]`)")] = GainSpec()
+    disturbance: Annotated[DisturbanceSpec, Doc("the environmental force (`[disturbance]`)")] = DisturbanceSpec(
+        vector=(0.0, 0.0, 0.0))
+    timing: Annotated[TimingSpec, Doc("the clock (`[timing]`)")] = TimingSpec()
+    lost_command: Annotated[Literal["zero", "hold"], Doc(
+        "what a lost member's ship gets: zero thrust, or hold its last command")] = "zero"
+    faults: Annotated[list[FaultSpec], Doc("faults to inject (`[[faults]]`, by `kind`)")] = []
+    recording: Annotated[RecordingSpec, Doc("the recording (`[recording]`)")] = RecordingSpec()
+    formation: Annotated[FormationSpec, Doc("the formation strategy (`[formation]`)")] = FormationSpec()
+    comms: Annotated[CommsSpec, Doc("the leader's links (`[comms]`)")] = CommsSpec()
 
     @property
     def path_following(self) -> bool:

@@ -15,20 +15,13 @@ import numpy as np
 from fleet.faults import (
     COORDINATION_LINK_FAULTS,
     PROCESS_FAULT_KINDS,
-    CommandDelayFault,
-    CommandLossFault,
-    FeedbackDelayFault,
-    FeedbackLossFault,
     KillFault,
-    LeaderDelayFault,
-    LeaderLossFault,
     RestartFault,
-    ThrustLimitFault,
 )
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
 from fleet.scenario import Scenario, ScenarioError, WaypointPath
-from fleet.spec import Mat3
+from fleet.spec import Mat3, rule_problems
 
 MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
 MAX_STEPS = 10_000_000  # 28 h at dt = 0.01 s; a run keeps every step's state in memory
@@ -49,11 +42,6 @@ def _spd(field: str, m: Mat3) -> None:
         _fail(field, "must be symmetric")
     if np.linalg.eigvalsh(a).min() <= 0:
         _fail(field, f"must be positive definite (smallest eigenvalue {np.linalg.eigvalsh(a).min():.3g})")
-
-
-def _positive(field: str, value: float) -> None:
-    if not (value > 0 and math.isfinite(value)):
-        _fail(field, f"must be > 0, got {value}")
 
 
 def name_problem(name: str) -> str | None:
@@ -105,19 +93,12 @@ def _finite_numbers(value: object, field: str) -> None:
 def validate(sc: Scenario) -> Scenario:
     """Rules across fields that the types cannot say. Raises ScenarioError naming the field."""
     _finite_numbers(sc, "")
+    for field, problem in rule_problems(sc):  # each field's own rule, from its annotation (fleet.spec.Doc)
+        _fail(field, problem)
     g = sc.gains
-    if not (0.0 < g.sigma <= 1.0):
-        _fail("gains.sigma", f"must be in (0, 1], got {g.sigma}")
-    for name in ("k_psi", "gamma", "delta_e", "delta_omega"):
-        _positive(f"gains.{name}", getattr(g, name))
     _spd("gains.K_nu", g.K_nu)
     _spd("gains.Gamma", g.Gamma)
-    _positive("leader.speed", sc.leader.speed)
     t = sc.timing
-    _positive("timing.dt", t.dt)
-    _positive("timing.duration", t.duration)
-    _positive("timing.speed", t.speed)
-    _positive("timing.deadline_ms", t.deadline_ms)
     n = t.duration / t.dt
     if abs(n - round(n)) > 1e-6 * max(1.0, n):
         _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")
@@ -137,12 +118,8 @@ def validate(sc: Scenario) -> Scenario:
         if s.id in first_of:
             _fail(f"ships[{i}].id", f"ship ids must be unique, {s.id} is also ships[{first_of[s.id]}].id")
         first_of[s.id] = i
-        if s.id < 0:
-            _fail(f"ships[{i}].id", f"must be >= 0, got {s.id}")
         if s.model not in SHIP_MODELS:
             _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
-        if s.thrust_limit is not None and min(s.thrust_limit) <= 0:
-            _fail(f"ships[{i}].thrust_limit", "every axis limit must be > 0")
     dup = first_duplicate_slot([tuple(s.slot) for s in sc.ships])
     if dup is not None:
         _fail(f"ships[{dup[0]}].slot", f"no two formation slots may be equal (same as ships[{dup[1]}], "
@@ -168,20 +145,10 @@ def validate(sc: Scenario) -> Scenario:
     if not np.all(np.isfinite(speed)) or speed.min() < MIN_PATH_SPEED:
         _fail("path", f"|p'| must stay >= {MIN_PATH_SPEED} (regular parameterization, A.1); "
                       f"min {speed.min():.3g} at varpi = {ws[np.argmin(speed)]:.3g}")
-    if sc.recording.chunk_size < 1024:
-        _fail("recording.chunk_size", f"must be >= 1024 bytes, got {sc.recording.chunk_size}")
-    if sc.recording.foxglove_hz < 0:
-        _fail("recording.foxglove_hz", f"must be >= 0, got {sc.recording.foxglove_hz}")
     fm = sc.formation
-    if not (0.0 <= fm.kappa < 1.0):
-        _fail("formation.kappa", f"must be in [0, 1) (the leader never stops), got {fm.kappa}")
-    _positive("formation.lag_scale", fm.lag_scale)
-    _positive("formation.speed_rate", fm.speed_rate)
     if fm.speed_rate * t.dt > 1.0:
         _fail("formation.speed_rate",
               f"speed_rate * dt must be <= 1 for the sampled leader, got {fm.speed_rate * t.dt}")
-    if sc.comms.range is not None:
-        _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
     return sc
 
@@ -206,9 +173,6 @@ def _validate_faults(sc: Scenario) -> None:
                 ship = "leader"  # type: ignore[assignment]  # kill/restart pairing below
         if ship is not None and ship != "leader" and ship not in ids:
             _fail(f"{where}.ship", f"no ship with id {ship} (ships: {sorted(ids)})")
-        dur = getattr(f, "duration", None)
-        if dur is not None:
-            _positive(f"{where}.duration", dur)
         who = "the leader" if ship == "leader" else f"ship {ship}"
         if isinstance(f, KillFault):
             if ship in killed:
@@ -218,13 +182,7 @@ def _validate_faults(sc: Scenario) -> None:
             if ship not in killed:
                 _fail(f"{where}", f"restart of {who} without an earlier kill")
             del killed[ship]
-        if isinstance(f, CommandLossFault | LeaderLossFault | FeedbackLossFault) and not (0.0 <= f.probability <= 1.0):
-            _fail(f"{where}.probability", f"must be in [0, 1], got {f.probability}")
-        if isinstance(f, CommandDelayFault | LeaderDelayFault | FeedbackDelayFault):
-            _positive(f"{where}.delay_ms", f.delay_ms)
         if isinstance(f, COORDINATION_LINK_FAULTS) and not sc.path_following:
             _fail(f"{where}.kind", f"{f.__struct_config__.tag} acts on the leader's links: there are none unless "
                                    "[formation] strategy = \"path_following\"")
-        if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
-            _fail(f"{where}.limit", "every axis limit must be > 0")
 

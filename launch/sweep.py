@@ -23,10 +23,12 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import TextIO
 
 from fleet.scenario import ScenarioError
 from fleet.sweep import STATUSES, Sweep, SweepError, load_sweep, result_row, row_columns, summarize_rows
 from launch import exitcodes
+from launch.progress import StatusLine
 from launch.zsession import positive_int
 from logging_tools.outputs import OutputError, always, cause, write_atomic
 
@@ -127,28 +129,28 @@ def read_results(path: Path, columns: list[str]) -> dict[int, dict[str, str]]:
 # -- progress -------------------------------------------------------------------------------------------
 
 class SweepProgress:
-    """done/total, runs not ok so far, time left: one line on a terminal rewritten as runs finish and
-    every second; else a plain line every `every` seconds, and the last."""
+    """done/total, runs not ok so far, time left, on the one progress line of every long command
+    (`launch.progress.StatusLine`: stderr, redrawn in place on a terminal as runs finish and every
+    second; a plain line a second in a pipe, and the last)."""
 
-    def __init__(self, total: int, done: int, tty: bool, every: float = 5.0):
-        self.total, self.start_done, self.tty = total, done, tty
-        self.every = 1.0 if tty else every
+    def __init__(self, total: int, done: int, stream: TextIO | None = None):
+        self.total, self.start_done = total, done
+        self.status = StatusLine(stream=stream)
         self.t0 = time.perf_counter()
         self.done, self.counts = done, {s: 0 for s in STATUSES}
         self.lock = threading.Lock()
         self.stop = threading.Event()
-        self.shown = False
         self.thread = threading.Thread(target=self._tick, daemon=True)
         self.thread.start()
 
     def _tick(self) -> None:
-        while not self.stop.wait(self.every):
+        while not self.stop.wait(min(self.status.every, 1.0)):
             self.show()
 
     def update(self, done: int, counts: dict[str, int]) -> None:
         with self.lock:
             self.done, self.counts = done, dict(counts)
-        if self.tty or done == self.total:
+        if self.status.tty or done == self.total:
             self.show()
 
     def line(self) -> str:
@@ -161,20 +163,13 @@ class SweepProgress:
 
     def show(self) -> None:
         with self.lock:
-            line = self.line()
-            if self.tty:
-                sys.stdout.write("\r\x1b[2K" + line)
-                self.shown = True
-            else:
-                sys.stdout.write(line + "\n")
-            sys.stdout.flush()
+            self.status.show(self.line())
 
     def close(self) -> None:
         self.stop.set()
         self.thread.join()
-        if self.tty and self.shown:
-            sys.stdout.write("\n")
-            sys.stdout.flush()
+        with self.lock:
+            self.status.close()
 
 
 # -- the command ----------------------------------------------------------------------------------------
@@ -346,7 +341,7 @@ def _run_all(client: object, sweep: Sweep, todo: list, rows: dict, writer: csv.D
                             key=f"fleet-run-{sweep.spec.name}-{r.run_id}-{token}", pure=False, retries=RETRIES)
         futures[fut] = r.run_id
     counts = {s: sum(1 for x in rows.values() if x["status"] == s) for s in STATUSES}
-    prog = SweepProgress(len(sweep.runs), len(rows), sys.stdout.isatty())
+    prog = SweepProgress(len(sweep.runs), len(rows))
     prog.update(len(rows), counts)
     try:
         for fut in as_completed(list(futures)):
