@@ -8,30 +8,71 @@ the file, the field and the rule.
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path as FsPath
 
 import msgspec
 
+from fleet import schema
 from fleet.scenario import Scenario, ScenarioError
 from fleet.validation import validate
 
 MAX_SCENARIO_BYTES = 16 << 20  # a thousand ships with faults take well under 1 MiB
 
 
+_AT = re.compile(r" - at `(\$[^`]*)`$")
+_FIELD = re.compile(r"^(\$[^:\s]*): ")
+
+
+def explain(message: str, raw: object) -> tuple[str, list[schema.PathPart]]:
+    """msgspec's message made to say what would have been right, and the field path it is about:
+    an unknown field gets the nearest name, an unknown value (an enum, a kind) the valid ones and
+    the nearest."""
+    at = _AT.search(message)
+    if at is None:
+        m = _FIELD.match(message)
+        return message, schema.parse_path(m.group(1)) if m else []
+    parts = schema.parse_path(at.group(1))
+    unknown = re.match(r"Object contains unknown field `([^`]*)`", message)
+    if unknown:
+        name = unknown.group(1)
+        names = schema.fields_at(Scenario, parts, raw)
+        near = schema.nearest(name, names)
+        hint = f"; did you mean `{near}`?" if near else (f" (fields here: {', '.join(names)})" if names else "")
+        return message + hint, [*parts, name]
+    value = re.match(r"Invalid (?:enum )?value (?:'([^']*)'|(\S+))", message)
+    if value:
+        valid = schema.choices(Scenario, parts, raw)
+        if valid:
+            near = schema.nearest(value.group(1) or value.group(2) or "", valid)
+            guess = f"; did you mean {near!r}?" if near else ""
+            return f"{message}; valid: {', '.join(valid)}{guess}", parts
+    return message, parts
+
+
+def _where(source: str, text: str, parts: list[schema.PathPart]) -> str:
+    line = schema.line_of(text, parts) if parts else None
+    return f"{source}:{line}" if line else source
+
+
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    """Decode and validate a scenario's TOML text. An error is one line: the source and the line of
+    the field (`paper.toml:27: $.gains.sigma: must be in (0, 1], got 1.5`)."""
     try:
-        tomllib.loads(text)  # syntax errors with their line and column
+        raw = tomllib.loads(text)  # syntax errors with their line and column
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: TOML syntax error: {exc}") from None
     try:
         sc = msgspec.toml.decode(text, type=Scenario)
     except msgspec.ValidationError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        message, parts = explain(str(exc), raw)
+        raise ScenarioError(f"{_where(source, text, parts)}: {message}") from None
     try:
         return validate(sc)
     except ScenarioError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        message, parts = explain(str(exc), raw)
+        raise ScenarioError(f"{_where(source, text, parts)}: {message}") from None
 
 
 def _toml_string(v: str) -> str:
