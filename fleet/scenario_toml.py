@@ -9,6 +9,7 @@ the file, the field and the rule.
 from __future__ import annotations
 
 import re
+import sys
 import tomllib
 from pathlib import Path as FsPath
 
@@ -153,5 +154,44 @@ def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
     return parse_scenario(text, str(p)), text
 
 
+def scenarios_dir() -> FsPath:
+    """Where the shipped scenarios are: the source tree's `scenarios/` (a clone, an editable install),
+    else the copy a wheel installs under the environment's `share/fleetsim/scenarios`."""
+    here = FsPath(__file__).resolve().parent.parent / "scenarios"
+    if here.is_dir():
+        return here
+    for prefix in (sys.prefix, sys.base_prefix):
+        installed = FsPath(prefix) / "share" / "fleetsim" / "scenarios"
+        if installed.is_dir():
+            return installed
+    return here
+
+
 def default_scenario_path() -> FsPath:
-    return FsPath(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+    return scenarios_dir() / "paper.toml"
+
+
+def shipped_scenarios() -> list[FsPath]:
+    """Every shipped scenario file, by name."""
+    return sorted(scenarios_dir().glob("*.toml"))
+
+
+def find_scenario(arg: str, subdir: str = "") -> FsPath:
+    """A scenario named on the command line: a file that exists, else a shipped one by its name
+    (`paper`, `paper.toml`: scenarios/paper.toml; `subdir` "sweeps" for the shipped studies).
+    A name that is neither is returned as given, for its reader to say it cannot be read."""
+    p = FsPath(arg)
+    if p.exists() or p.parent != FsPath("."):
+        return p
+    shipped = scenarios_dir() / subdir / (arg if arg.endswith(".toml") else f"{arg}.toml")
+    return shipped if shipped.is_file() else p
+
+
+def scenario_not_found(arg: str, subdir: str = "") -> str:
+    """The error for a scenario name that is no file and no shipped scenario: the nearest shipped names."""
+    from fleet.schema import nearest
+
+    names = [f.stem for f in sorted((scenarios_dir() / subdir).glob("*.toml"))]
+    near = nearest(FsPath(arg).stem, names)
+    guess = f"did you mean `{near}`? " if near else ""
+    return f"{arg}: no such file, nor a shipped scenario of that name ({guess}`fleet scenarios` lists them)"

@@ -9,7 +9,14 @@ import time
 from pathlib import Path
 
 from fleet.scenario import ScenarioError
-from fleet.scenario_toml import default_scenario_path, load_scenario, with_overrides
+from fleet.scenario_toml import (
+    default_scenario_path,
+    find_scenario,
+    load_scenario,
+    scenario_not_found,
+    shipped_scenarios,
+    with_overrides,
+)
 from launch import exitcodes
 from launch.zsession import positive_int, positive_number
 
@@ -21,6 +28,9 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     a.out = str(Path(a.out).resolve())  # once, before any child starts: children run elsewhere
     source = str(a.scenario or default_scenario_path())
+    if not Path(source).exists() and Path(source).parent == Path("."):  # a name, neither a file nor shipped
+        print(f"error: {scenario_not_found(source)}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
     try:
         sc, text = load_scenario(source)
         if (a.duration, a.mode, a.speed) != (None, None, None):
@@ -178,6 +188,34 @@ def cmd_figure(a: argparse.Namespace) -> int:
     return exitcodes.OK
 
 
+def cmd_scenarios(a: argparse.Namespace) -> int:
+    """The shipped scenarios, by name, with their ships and descriptions (what `fleet run NAME` takes)."""
+    rows = []
+    for f in shipped_scenarios():
+        try:
+            sc, _ = load_scenario(f)
+            rows.append((f.stem, str(len(sc.ships)), sc.description))
+        except ScenarioError as exc:  # a shipped file that does not load is said, not skipped
+            rows.append((f.stem, "?", f"does not load: {exc}"))
+    width = max((len(r[0]) for r in rows), default=4)
+    print(f"{'name':<{width}}  ships  description")
+    for name, ships, description in rows:
+        print(f"{name:<{width}}  {ships:>5}  {description}")
+    print(f"run one with `fleet run NAME`; the files are in {shipped_scenarios()[0].parent}" if rows else
+          "no shipped scenarios found")
+    return exitcodes.OK
+
+
+def run_file(arg: str) -> str:
+    """A recorded run named on the command line: its MCAP file, or its directory (runs/<run>/ holds
+    run.mcap)."""
+    p = Path(arg)
+    return str(p / "run.mcap") if p.is_dir() and (p / "run.mcap").is_file() else arg
+
+
+RUN_HELP = "a run's MCAP file or its directory (runs/<run>/run.mcap or runs/<run>)"
+
+
 def _version() -> str:
     from launch.runinfo import versions
 
@@ -198,7 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("run", help="run a scenario (default: the paper's case study)", epilog=exit_code_epilog(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    r.add_argument("scenario", nargs="?", help="scenario TOML (default scenarios/paper.toml)")
+    r.add_argument("scenario", nargs="?", type=lambda arg: str(find_scenario(arg)),
+                   help="scenario TOML, or the name of a shipped one (`fleet scenarios` lists them; "
+                        "default: paper, the paper's case study)")
     r.add_argument("--out", default="runs", help="directory for run folders (default runs/)")
     r.add_argument("--engine", choices=["distributed", "inprocess"], default="distributed",
                    help="distributed: one OS process per node over Zenoh (default); inprocess: one loop, "
@@ -207,15 +247,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: the plant waits for every answer (deterministic); realtime: it steps on "
                         "the wall clock (default: the scenario's timing.mode)")
     r.add_argument("--speed", type=positive_number, default=None,
-                   help="realtime: simulated seconds per wall second")
-    r.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
+                   help="realtime: simulated seconds per wall second (default: the scenario's timing.speed, 1 "
+                        "unless it says)")
+    r.add_argument("--duration", type=positive_number, default=None,
+                   help="override the scenario's duration (s; default: its timing.duration)")
     r.add_argument("--listen", default=None, help="hub endpoint (default tcp/127.0.0.1:<free port>)")
     r.add_argument("--run-name", default=None, help="run name (default: <scenario>-<date>-<time>)")
     r.add_argument("--vessels-per-process", type=positive_int, default=None,
                    help="group K vessel controllers in one process (default 1)")
     r.add_argument("--node-mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode of the nodes (peer: direct links between nodes, fewer hops on one host; "
-                        "client: through the hub)")
+                        "client: through the hub; default: client, peer with --no-auth)")
     r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     r.add_argument("--quiet", action="store_true", help="no progress line")
@@ -223,15 +265,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an open hub: no credentials, no access control (benchmarks, tests of the nodes' own checks)")
     r.set_defaults(func=cmd_run)
     rp = sub.add_parser("report", help="the summary table of a recorded run")
-    rp.add_argument("mcap", help="a run's MCAP file (runs/<run>/run.mcap)")
+    rp.add_argument("mcap", type=run_file, help=RUN_HELP)
     rp.add_argument("--json", action="store_true", help="the summary as JSON (fields: docs/report-json.md)")
     rp.set_defaults(func=cmd_report)
     rv = sub.add_parser("recover", help="rewrite a cut MCAP file (no footer) into a valid one")
-    rv.add_argument("mcap", help="the cut MCAP file")
+    rv.add_argument("mcap", type=run_file, help="the cut MCAP file, or its run's directory")
     rv.add_argument("-o", "--output", required=True, help="the valid MCAP file to write")
     rv.set_defaults(func=cmd_recover)
     rl = sub.add_parser("replay", help="convert a recorded run for Rerun: write RUN.rrd, or open a viewer")
-    rl.add_argument("mcap", help="a run's MCAP file")
+    rl.add_argument("mcap", type=run_file, help=RUN_HELP)
     rl.add_argument("-o", "--output", default=None,
                     help="the .rrd file to write (default: beside the MCAP, RUN.rrd; without --spawn it is "
                          "always written)")
@@ -239,9 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="open a Rerun viewer on the run instead of writing RUN.rrd (with -o: both)")
     rl.set_defaults(func=cmd_replay)
     rf = sub.add_parser("figure", help="draw a recorded run as an SVG picture (map and formation errors)")
-    rf.add_argument("mcap", help="a run's MCAP file")
+    rf.add_argument("mcap", type=run_file, help=RUN_HELP)
     rf.add_argument("-o", "--output", default=None, help="SVG file (default: beside the MCAP, RUN.svg)")
     rf.set_defaults(func=cmd_figure)
+    sc = sub.add_parser("scenarios", help="list the shipped scenarios with their descriptions")
+    sc.set_defaults(func=cmd_scenarios)
     from launch.sweep import add_sweep_parser
 
     add_sweep_parser(sub)

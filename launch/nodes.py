@@ -105,14 +105,18 @@ def add_node_parsers(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
     h.add_argument("--auth", default=None, metavar="DIR",
                    help="admit only the users in DIR (made there with --run and --vessels if DIR does not exist) "
-                        "and enforce the run's access rules; without it the hub is open to anyone who reaches it")
-    h.add_argument("--run", default=None, help="with --auth: the run the credentials are made for")
+                        "and enforce the run's access rules; without it (the default) the hub is open to anyone who "
+                        "reaches it")
+    h.add_argument("--run", default=None, help="with --auth: the run the credentials are made for (default: none)")
     h.add_argument("--vessels", nargs="+", default=None, metavar="IDS",
-                   help="with --auth: one vessel user per process, e.g. `--vessels 1 2,3`")
-    h.add_argument("--tls-cert", default=None, metavar="FILE", help="the hub's TLS certificate (tls/ endpoints)")
-    h.add_argument("--tls-key", default=None, metavar="FILE", help="the hub's TLS private key")
+                   help="with --auth: one vessel user per process, e.g. `--vessels 1 2,3` (default: none)")
+    h.add_argument("--tls-cert", default=None, metavar="FILE",
+                   help="the hub's TLS certificate (tls/ endpoints; default: none, or --make-tls's)")
+    h.add_argument("--tls-key", default=None, metavar="FILE",
+                   help="the hub's TLS private key (default: none, or --make-tls's)")
     h.add_argument("--make-tls", default=None, metavar="DIR",
-                   help="make a CA (DIR/ca.pem, for the nodes' --tls-ca) and a hub certificate for --tls-name")
+                   help="make a CA (DIR/ca.pem, for the nodes' --tls-ca) and a hub certificate for --tls-name "
+                        "(default: none)")
     h.add_argument("--tls-name", action="append", default=None, metavar="HOST",
-                   help="an address or DNS name the nodes reach the hub by (repeat for several)")
+                   help="an address or DNS name the nodes reach the hub by (repeat for several; default: none)")
     h.set_defaults(func=run_hub)

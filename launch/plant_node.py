@@ -17,7 +17,7 @@ import zenoh
 from fleet import messages as m
 from fleet.faults import fault_step, process_faults
 from fleet.scenario import Scenario
-from fleet.scenario_toml import load_scenario, parse_scenario, with_overrides
+from fleet.scenario_toml import find_scenario, load_scenario, parse_scenario, with_overrides
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,
@@ -288,10 +288,15 @@ class PlantNode:
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     add_node_arguments(ap)
-    ap.add_argument("--scenario", default=None, help="scenario file; serve it on fleet/<run>/scenario")
-    ap.add_argument("--mode", choices=["lockstep", "realtime"], default=None, help="override the scenario's timing")
-    ap.add_argument("--speed", type=positive_number, default=None, help="realtime: simulated s per wall s")
-    ap.add_argument("--duration", type=positive_number, default=None, help="override the scenario's duration (s)")
+    ap.add_argument("--scenario", default=None, type=lambda arg: str(find_scenario(arg)),
+                    help="scenario file, or a shipped scenario's name; serve it on fleet/<run>/scenario "
+                         "(default: none, the plant fetches the run's scenario, as a vessel does)")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
+                    help="override the scenario's timing.mode (default: the scenario's)")
+    ap.add_argument("--speed", type=positive_number, default=None,
+                    help="realtime: simulated s per wall s (default: the scenario's timing.speed)")
+    ap.add_argument("--duration", type=positive_number, default=None,
+                    help="override the scenario's duration (s; default: its timing.duration)")
     ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before step 0")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import TextIO
 
 from fleet.scenario import ScenarioError
+from fleet.scenario_toml import find_scenario
 from fleet.sweep import STATUSES, Sweep, SweepError, load_sweep, result_row, row_columns, summarize_rows
 from launch import exitcodes
 from launch.progress import StatusLine
@@ -370,15 +371,17 @@ def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
     from launch.zsession import positive_number
 
     s = sub.add_parser("sweep", help="run a Monte-Carlo / grid study of a scenario on Dask")
-    s.add_argument("sweep", help="sweep TOML (see scenarios/sweeps/)")
+    s.add_argument("sweep", type=lambda arg: str(find_scenario(arg, "sweeps")),
+                   help="sweep TOML, or the name of a shipped study (scenarios/sweeps/NAME.toml)")
     s.add_argument("--workers", type=positive_int, default=None,
                    help="local cluster: worker processes (default: one per core)")
-    s.add_argument("--scheduler", default=None, help="an existing Dask scheduler, e.g. tcp://HOST:8786")
+    s.add_argument("--scheduler", default=None,
+                   help="an existing Dask scheduler, e.g. tcp://HOST:8786 (default: none, start a local cluster)")
     s.add_argument("--connect-timeout", type=positive_number, default=30.0, help=argparse.SUPPRESS)
     s.add_argument("--out", default="runs", help="directory for the sweep's folder (default runs/)")
     s.add_argument("--resume", action="store_true", help="finish an earlier, interrupted sweep: only missing runs")
     s.add_argument("--record", choices=RECORD_MODES, default="none",
-                   help="write the MCAP of no run, of the runs that are not ok, or of all")
+                   help="write the MCAP of no run, of the runs that are not ok, or of all (default: none)")
     s.set_defaults(func=cmd_sweep)
 
 

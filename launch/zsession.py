@@ -35,7 +35,8 @@ def add_node_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--credentials", default=None, metavar="FILE",
                     help=f"credentials for an authenticated hub (JSON, mode 0600; default ${CREDENTIALS_ENV})")
     ap.add_argument("--tls-ca", default=None, metavar="FILE",
-                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub)")
+                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub; "
+                         "default: none)")
 
 
 def _number(text: str, zero_ok: bool) -> float:
