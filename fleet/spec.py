@@ -33,6 +33,11 @@ class Range:
 
     @property
     def text(self) -> str:
+        """The rule as the documentation says it (`> 0`, `in (0, 1]`, `every axis limit > 0`)."""
+        return f"every {self.each} {self.bound}" if self.each else self.bound
+
+    @property
+    def bound(self) -> str:
         unit = f" {self.unit_word}" if self.unit_word else ""
         if self.low is not None and self.high is not None:
             lo, hi = "[" if self.low_closed else "(", "]" if self.high_closed else ")"
@@ -57,11 +62,11 @@ class Range:
         if self.each:
             if all(self.holds(float(v)) for v in value):  # type: ignore[attr-defined]
                 return None
-            return f"every {self.each} must be {self.text}"
+            return f"every {self.each} must be {self.bound}"
         if self.holds(float(value)):  # type: ignore[arg-type]
             return None
         why = f" {self.why}" if self.why else ""
-        return f"must be {self.text}{why}, got {value}"
+        return f"must be {self.bound}{why}, got {value}"
 
 
 POSITIVE = Range(low=0.0)

@@ -225,7 +225,7 @@ def _version() -> str:
 
 
 def exit_code_epilog() -> str:
-    """The exit codes, from launch.exitcodes.TABLE (the README's table is the same)."""
+    """The exit codes, from launch.exitcodes.TABLE (docs/cli.md's table is the same)."""
     return "exit codes:\n" + "\n".join(f"  {code:>3}  {meaning}" for code, meaning in exitcodes.TABLE)
 
 

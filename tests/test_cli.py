@@ -54,9 +54,9 @@ def test_version_and_the_exit_codes_in_the_help():
     assert len(set(codes)) == len(codes) == 9
     for code, meaning in exitcodes.TABLE:
         assert f"{code:>3}  {meaning}" in h.stdout
-    readme = (ROOT / "README.md").read_text()
-    for code, meaning in exitcodes.TABLE:  # the README's table is the same
-        assert f"| {code} | {meaning} |" in readme
+    commands = (ROOT / "docs" / "cli.md").read_text()
+    for code, meaning in exitcodes.TABLE:  # the documentation's table is the same
+        assert f"| {code} | {meaning} |" in commands
     assert (exitcodes.USAGE, exitcodes.BAD_INPUT, exitcodes.OUTPUT_FAILED, exitcodes.INTERRUPTED,
             exitcodes.TERMINATED) == (2, 4, 5, 130, 143)
 

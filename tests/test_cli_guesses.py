@@ -30,7 +30,8 @@ def test_every_option_says_its_default():
               if a.option_strings and a.help != argparse.SUPPRESS and a.nargs != 0 and not a.required
               and "default" not in (a.help or "")]
     assert not silent, silent
-    node_mode = next(a for cmd, a in _actions(build_parser()) if cmd == "fleet run" and "--node-mode" in a.option_strings)
+    node_mode = next(a for cmd, a in _actions(build_parser())
+                     if cmd == "fleet run" and "--node-mode" in a.option_strings)
     assert "default: client" in node_mode.help
 
 
