@@ -31,10 +31,10 @@ def explain(message: str, raw: object) -> tuple[str, list[schema.PathPart]]:
     an unknown field gets the nearest name, an unknown value (an enum, a kind) the valid ones and
     the nearest."""
     at = _AT.search(message)
-    if at is None:
-        m = _FIELD.match(message)
-        return message, schema.parse_path(m.group(1)) if m else []
-    parts = schema.parse_path(at.group(1))
+    own = _FIELD.match(message)  # fleet.validation's `$.gains.sigma: ...`
+    if at is None and own is not None:
+        return message, schema.parse_path(own.group(1))
+    parts = schema.parse_path(at.group(1)) if at else []  # msgspec leaves out ` - at `$`` at the top
     unknown = re.match(r"Object contains unknown field `([^`]*)`", message)
     if unknown:
         name = unknown.group(1)

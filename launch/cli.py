@@ -304,6 +304,11 @@ def main(argv: list[str] | None = None) -> int:
     from logging_tools.outputs import OutputError
 
     args = build_parser().parse_args(argv)  # a wrong command line exits USAGE (argparse's 2)
+    run = getattr(args, "mcap", None)
+    if run is not None and Path(run).is_dir():  # run_file found no run.mcap in it
+        print(f"error: {run}: a directory without run.mcap; give a run's directory (runs/<run>) or its MCAP file",
+              file=sys.stderr)
+        return exitcodes.BAD_INPUT
 
     def terminate(_signum: int, _frame: object) -> None:
         raise exitcodes.Terminated

@@ -93,6 +93,8 @@ def test_every_command_that_takes_run_mcap_takes_the_run_directory(named_run, tm
     empty.mkdir()
     bad = fleet("report", str(empty))  # a directory that holds no run: one line, exit 4
     assert bad.returncode == exitcodes.BAD_INPUT and bad.stderr.count("\n") == 1
+    assert bad.stderr == f"error: {empty}: a directory without run.mcap; give a run's directory (runs/<run>) or " \
+                         "its MCAP file\n"
 
 
 class _Tty(io.StringIO):
@@ -117,3 +119,26 @@ def test_sweep_progress_follows_the_one_convention():
     lines = pipe.getvalue().splitlines()
     assert "\x1b" not in pipe.getvalue() and len([ln for ln in lines if "1/3 runs" in ln]) >= 2
     assert lines[-1].startswith("sweep: 3/3 runs, 1 not ok (1 diverged)")
+
+
+def test_an_installed_copy_finds_the_shipped_scenarios_under_its_prefix(tmp_path, monkeypatch):
+    """A wheel puts scenarios/ in <prefix>/share/fleetsim/scenarios (pyproject's data-files); without
+    a source tree beside the package, that is where `fleet run NAME` looks."""
+    import sys
+
+    from fleet import scenario_toml
+
+    data_files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["data-files"]
+    assert data_files == {"share/fleetsim/scenarios": ["scenarios/*.toml"],
+                          "share/fleetsim/scenarios/sweeps": ["scenarios/sweeps/*.toml"]}
+    installed = tmp_path / "prefix" / "share" / "fleetsim" / "scenarios"
+    (installed / "sweeps").mkdir(parents=True)
+    (installed / "paper.toml").write_text((ROOT / "scenarios" / "paper.toml").read_text())
+    (installed / "sweeps" / "study.toml").write_text("")
+    monkeypatch.setattr(scenario_toml, "__file__", str(tmp_path / "site-packages" / "fleet" / "scenario_toml.py"))
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))
+    monkeypatch.chdir(tmp_path)
+    assert scenario_toml.find_scenario("paper") == installed / "paper.toml"
+    assert scenario_toml.find_scenario("study", "sweeps") == installed / "sweeps" / "study.toml"
+    assert scenario_toml.shipped_scenarios() == [installed / "paper.toml"]
+    assert scenario_toml.find_scenario("nothing") == scenario_toml.FsPath("nothing")  # left for its reader

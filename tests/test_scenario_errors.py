@@ -78,6 +78,15 @@ def test_an_unknown_table_field_suggests_the_nearest():
     assert msg.endswith("did you mean `delta_omega`?")
 
 
+def test_an_unknown_top_level_field_or_table_suggests_the_nearest():
+    text = PAPER.replace('name = "paper"', 'nmae = "paper"', 1)
+    assert error_of(text) == (f"s.toml:{line_no(text, 'nmae')}: Object contains unknown field `nmae`; "
+                              "did you mean `name`?")
+    text = PAPER.replace("[timing]", "[timming]", 1)
+    assert error_of(text) == (f"s.toml:{line_no(text, 'timming')}: Object contains unknown field `timming`; "
+                              "did you mean `timing`?")
+
+
 def test_an_unknown_name_near_nothing_lists_the_fields_there():
     msg = error_of(PAPER.replace("speed = 0.25", "speed = 0.25\nzzz = 1.0", 1))
     assert msg.endswith("(fields here: speed, varpi0)")
