@@ -27,6 +27,25 @@ _DELAY = Doc("how long each message in the window is held, in simulation time: r
              "timing.dt, at least one", "ms", POSITIVE, example=200.0)
 
 
+class _LinkLoss(Spec):
+    """The fields of every loss fault on a link (its kinds below)."""
+
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    probability: Annotated[float, _PROBABILITY]
+    seed: Annotated[int, _SEED] = 0
+
+
+class _LinkDelay(Spec):
+    """The fields of every delay fault on a link (its kinds below)."""
+
+    ship: Annotated[int, _SHIP]
+    t: Annotated[float, _T]
+    duration: Annotated[float, _DURATION]
+    delay_ms: Annotated[float, _DELAY]
+
+
 class KillFault(Spec, tag="kill", tag_field="kind", kw_only=True):
     """SIGKILL to a vessel's (or the leader's) process, by the launcher; the plant marks it lost."""
 
@@ -52,63 +71,30 @@ class FreezeFault(Spec, tag="freeze", tag_field="kind", kw_only=True):
     target: Annotated[Literal["ship", "leader"], _TARGET] = "ship"
 
 
-class CommandLossFault(Spec, tag="command_loss", tag_field="kind"):
+class CommandLossFault(_LinkLoss, tag="command_loss", tag_field="kind"):
     """A ship's commands lost on their way to the plant (seeded); the ship keeps its last command."""
 
-    ship: Annotated[int, _SHIP]
-    t: Annotated[float, _T]
-    duration: Annotated[float, _DURATION]
-    probability: Annotated[float, _PROBABILITY]
-    seed: Annotated[int, _SEED] = 0
 
-
-class CommandDelayFault(Spec, tag="command_delay", tag_field="kind"):
+class CommandDelayFault(_LinkDelay, tag="command_delay", tag_field="kind"):
     """A ship's commands held on their way to the plant, inside the plant."""
 
-    ship: Annotated[int, _SHIP]
-    t: Annotated[float, _T]
-    duration: Annotated[float, _DURATION]
-    delay_ms: Annotated[float, _DELAY]
 
-
-class LeaderLossFault(Spec, tag="leader_loss", tag_field="kind"):
+class LeaderLossFault(_LinkLoss, tag="leader_loss", tag_field="kind"):
     """The leader's broadcast lost on its way to ship `ship` (seeded), where the vessel takes it in
     (path following)."""
 
-    ship: Annotated[int, _SHIP]
-    t: Annotated[float, _T]
-    duration: Annotated[float, _DURATION]
-    probability: Annotated[float, _PROBABILITY]
-    seed: Annotated[int, _SEED] = 0
 
-
-class LeaderDelayFault(Spec, tag="leader_delay", tag_field="kind"):
+class LeaderDelayFault(_LinkDelay, tag="leader_delay", tag_field="kind"):
     """The leader's broadcast to ship `ship` held, where the vessel takes it in (path following)."""
 
-    ship: Annotated[int, _SHIP]
-    t: Annotated[float, _T]
-    duration: Annotated[float, _DURATION]
-    delay_ms: Annotated[float, _DELAY]
 
-
-class FeedbackLossFault(Spec, tag="feedback_loss", tag_field="kind"):
+class FeedbackLossFault(_LinkLoss, tag="feedback_loss", tag_field="kind"):
     """Ship `ship`'s feedback lost on its way to the leader (seeded), where the leader takes it in
     (path following)."""
 
-    ship: Annotated[int, _SHIP]
-    t: Annotated[float, _T]
-    duration: Annotated[float, _DURATION]
-    probability: Annotated[float, _PROBABILITY]
-    seed: Annotated[int, _SEED] = 0
 
-
-class FeedbackDelayFault(Spec, tag="feedback_delay", tag_field="kind"):
+class FeedbackDelayFault(_LinkDelay, tag="feedback_delay", tag_field="kind"):
     """Ship `ship`'s feedback to the leader held, where the leader takes it in (path following)."""
-
-    ship: Annotated[int, _SHIP]
-    t: Annotated[float, _T]
-    duration: Annotated[float, _DURATION]
-    delay_ms: Annotated[float, _DELAY]
 
 
 class ThrustLimitFault(Spec, tag="thrust_limit", tag_field="kind"):
