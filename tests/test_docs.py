@@ -148,3 +148,14 @@ def test_the_documentation_site_builds_strictly(tmp_path):
                                                                          "PATH": "/usr/bin:/bin"})
     assert p.returncode == 0, p.stderr[-3000:]
     assert (tmp_path / "site" / "scenario-reference" / "index.html").exists()
+
+
+def test_the_commands_page_names_every_command():
+    import argparse
+
+    from launch.cli import build_parser
+
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    block = (ROOT / "docs" / "cli.md").read_text().split("```\n", 1)[1].split("```", 1)[0]
+    named = {w for line in block.splitlines() for w in line.split()[1].split("|")}
+    assert named >= set(sub.choices), set(sub.choices) - named
