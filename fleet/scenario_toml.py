@@ -189,9 +189,7 @@ def find_scenario(arg: str, subdir: str = "") -> FsPath:
 
 def scenario_not_found(arg: str, subdir: str = "") -> str:
     """The error for a scenario name that is no file and no shipped scenario: the nearest shipped names."""
-    from fleet.schema import nearest
-
     names = [f.stem for f in sorted((scenarios_dir() / subdir).glob("*.toml"))]
-    near = nearest(FsPath(arg).stem, names)
+    near = schema.nearest(FsPath(arg).stem, names)
     guess = f"did you mean `{near}`? " if near else ""
     return f"{arg}: no such file, nor a shipped scenario of that name ({guess}`fleet scenarios` lists them)"

@@ -1,5 +1,7 @@
 """The rules of a scenario that its types cannot say, each failure naming the field and the rule it
-broke (``$.gains.sigma: must be in (0, 1], got 1.5``), and the one rule for a run's name.
+broke (``$.gains.sigma: must be in (0, 1], got 1.5``), and the one rule for a run's name. A field's
+own bounds are in its annotation (`fleet.spec.Range`, applied here by `rule_problems`); the rules
+across fields are the code below, and each is said in words in its field's `Doc.also`.
 
 `validate` is called on every decoded scenario (`fleet.scenario_toml.parse_scenario`, a sweep's drawn
 runs, the command line's overrides) before anything runs.
