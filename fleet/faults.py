@@ -47,7 +47,8 @@ class _LinkDelay(Spec):
 
 
 class KillFault(Spec, tag="kill", tag_field="kind", kw_only=True):
-    """SIGKILL to a vessel's (or the leader's) process, by the launcher; the plant marks it lost."""
+    """SIGKILL to a vessel's (or the leader's) process, by the launcher; the plant marks it lost. A
+    process is killed again only after a `restart`."""
 
     ship: Annotated[int | None, _PROCESS_SHIP] = None
     t: Annotated[float, _T]
@@ -55,7 +56,7 @@ class KillFault(Spec, tag="kill", tag_field="kind", kw_only=True):
 
 
 class RestartFault(Spec, tag="restart", tag_field="kind", kw_only=True):
-    """Start a killed process again (after a `kill` of the same ship or leader); it rejoins."""
+    """Start a killed process again; it rejoins. Only after a `kill` of the same ship (or the leader)."""
 
     ship: Annotated[int | None, _PROCESS_SHIP] = None
     t: Annotated[float, _T]

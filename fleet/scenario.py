@@ -181,7 +181,8 @@ class Scenario(Spec):
     name: Annotated[str, Doc("the run's name (its directory and key prefix)",
                              also="1 to 64 letters, digits, '.', '_', '-'; starts with a letter or digit; no '..'",
                              example="my_run")]
-    path: Annotated[PathSpec, Doc("the path the formation follows (`[path]`, by `kind`)")]
+    path: Annotated[PathSpec, Doc("the path the formation follows (`[path]`, by `kind`)",
+                                  also="regular: |p'| >= 0.01 wherever the leader may go (assumption A.1)")]
     leader: Annotated[LeaderSpec, Doc("the virtual leader (`[leader]`)")]
     ships: Annotated[list[ShipSpec], Doc("the ships (`[[ships]]`)", also="1 to 1000 ships")]
     description: Annotated[str, Doc("one line saying what the scenario shows (`fleet scenarios` lists it)")] = ""
