@@ -17,7 +17,20 @@ from fleet.law import Controller, Gains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline
-from fleet.spec import POSITIVE, Doc, Mat3, Pos, Range, Spec, Vec2, Vec3
+from fleet.spec import (
+    MAX_NAME,
+    MAX_SHIPS,
+    MAX_STEPS,
+    MIN_PATH_SPEED,
+    POSITIVE,
+    Doc,
+    Mat3,
+    Pos,
+    Range,
+    Spec,
+    Vec2,
+    Vec3,
+)
 
 
 class ScenarioError(ValueError):
@@ -140,7 +153,7 @@ class TimingSpec(Spec):
     dt: Annotated[float, Doc("the step: the plant integrates, every vessel answers once per step", "s",
                              POSITIVE)] = 0.01
     duration: Annotated[float, Doc("simulated time of the run", "s", POSITIVE,
-                                   also="a whole multiple of dt, 1 to 10,000,000 steps")] = 200.0
+                                   also=f"a whole multiple of dt, 1 to {MAX_STEPS:,} steps")] = 200.0
     mode: Annotated[Literal["lockstep", "realtime"], Doc(
         "lockstep: the plant waits for every answer (deterministic); realtime: it steps on the wall clock"
     )] = "lockstep"
@@ -179,12 +192,14 @@ class Scenario(Spec):
     """A scenario file: the top-level fields and tables."""
 
     name: Annotated[str, Doc("the run's name (its directory and key prefix)",
-                             also="1 to 64 letters, digits, '.', '_', '-'; starts with a letter or digit; no '..'",
+                             also=f"1 to {MAX_NAME} letters, digits, '.', '_', '-'; starts with a letter or digit; "
+                                  "no '..'",
                              example="my_run")]
     path: Annotated[PathSpec, Doc("the path the formation follows (`[path]`, by `kind`)",
-                                  also="regular: |p'| >= 0.01 wherever the leader may go (assumption A.1)")]
+                                  also=f"regular: |p'| >= {MIN_PATH_SPEED} wherever the leader may go "
+                                       "(assumption A.1)")]
     leader: Annotated[LeaderSpec, Doc("the virtual leader (`[leader]`)")]
-    ships: Annotated[list[ShipSpec], Doc("the ships (`[[ships]]`)", also="1 to 1000 ships")]
+    ships: Annotated[list[ShipSpec], Doc("the ships (`[[ships]]`)", also=f"1 to {MAX_SHIPS} ships")]
     description: Annotated[str, Doc("one line saying what the scenario shows (`fleet scenarios` lists it)")] = ""
     gains: Annotated[GainSpec, Doc("the law's gains (`[gains]`)")] = GainSpec()
     disturbance: Annotated[DisturbanceSpec, Doc("the environmental force (`[disturbance]`)")] = DisturbanceSpec(

@@ -71,6 +71,12 @@ class Range:
 
 POSITIVE = Range(low=0.0)
 
+# Bounds `fleet.validation` checks across fields, here so that the fields' words (`Doc.also`) say them.
+MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
+MAX_STEPS = 10_000_000  # 28 h at dt = 0.01 s; a run keeps every step's state in memory
+MAX_SHIPS = 1000  # a fleet larger than this is not a formation one machine can simulate
+MAX_NAME = 64  # characters of a scenario's or a run's name
+
 
 def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else repr(x)

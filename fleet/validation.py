@@ -23,15 +23,11 @@ from fleet.faults import (
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
 from fleet.scenario import Scenario, ScenarioError, WaypointPath
-from fleet.spec import Mat3, rule_problems
+from fleet.spec import MAX_NAME, MAX_SHIPS, MAX_STEPS, MIN_PATH_SPEED, Mat3, rule_problems
 
-MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
-MAX_STEPS = 10_000_000  # 28 h at dt = 0.01 s; a run keeps every step's state in memory
 MAX_MAGNITUDE = 1e9  # any number in a scenario (m, s, N, gains): beyond this it is a typo, not a ship
-MAX_SHIPS = 1000  # a fleet larger than this is not a formation one machine can simulate
 SAME_SLOT_TOLERANCE = 1e-9  # m: two slots closer than this in both coordinates are one slot
 NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
-MAX_NAME = 64
 
 
 def _fail(field: str, rule: str) -> None:
