@@ -8,6 +8,7 @@ the file, the field and the rule.
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 import tomllib
@@ -181,7 +182,7 @@ def find_scenario(arg: str, subdir: str = "") -> FsPath:
     (`paper`, `paper.toml`: scenarios/paper.toml; `subdir` "sweeps" for the shipped studies).
     A name that is neither is returned as given, for its reader to say it cannot be read."""
     p = FsPath(arg)
-    if p.exists() or p.parent != FsPath("."):
+    if os.path.exists(p) or p.parent != FsPath("."):  # os.path: False, not an error, where one may not look
         return p
     shipped = scenarios_dir() / subdir / (arg if arg.endswith(".toml") else f"{arg}.toml")
     return shipped if shipped.is_file() else p

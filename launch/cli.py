@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -28,7 +29,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     a.out = str(Path(a.out).resolve())  # once, before any child starts: children run elsewhere
     source = str(a.scenario or default_scenario_path())
-    if not Path(source).exists() and Path(source).parent == Path("."):  # a name, neither a file nor shipped
+    if not os.path.exists(source) and Path(source).parent == Path("."):  # a name, neither a file nor shipped
         print(f"error: {scenario_not_found(source)}", file=sys.stderr)
         return exitcodes.BAD_INPUT
     try:
@@ -209,8 +210,8 @@ def cmd_scenarios(a: argparse.Namespace) -> int:
 def run_file(arg: str) -> str:
     """A recorded run named on the command line: its MCAP file, or its directory (runs/<run>/ holds
     run.mcap)."""
-    p = Path(arg)
-    return str(p / "run.mcap") if p.is_dir() and (p / "run.mcap").is_file() else arg
+    inside = os.path.join(arg, "run.mcap")  # os.path's tests are False, never raise, where one may not look
+    return inside if os.path.isdir(arg) and os.path.isfile(inside) else arg
 
 
 RUN_HELP = "a run's MCAP file or its directory (runs/<run>/run.mcap or runs/<run>)"
@@ -305,9 +306,9 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)  # a wrong command line exits USAGE (argparse's 2)
     run = getattr(args, "mcap", None)
-    if run is not None and Path(run).is_dir():  # run_file found no run.mcap in it
-        print(f"error: {run}: a directory without run.mcap; give a run's directory (runs/<run>) or its MCAP file",
-              file=sys.stderr)
+    if run is not None and os.path.isdir(run):  # run_file found no run.mcap in it
+        print(f"error: {run}: Is a directory, and holds no run.mcap; give a run's directory (runs/<run>) or its "
+              "MCAP file", file=sys.stderr)
         return exitcodes.BAD_INPUT
 
     def terminate(_signum: int, _frame: object) -> None:

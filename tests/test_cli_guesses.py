@@ -93,8 +93,8 @@ def test_every_command_that_takes_run_mcap_takes_the_run_directory(named_run, tm
     empty.mkdir()
     bad = fleet("report", str(empty))  # a directory that holds no run: one line, exit 4
     assert bad.returncode == exitcodes.BAD_INPUT and bad.stderr.count("\n") == 1
-    assert bad.stderr == f"error: {empty}: a directory without run.mcap; give a run's directory (runs/<run>) or " \
-                         "its MCAP file\n"
+    assert bad.stderr == f"error: {empty}: Is a directory, and holds no run.mcap; give a run's directory " \
+                         "(runs/<run>) or its MCAP file\n"
 
 
 class _Tty(io.StringIO):
