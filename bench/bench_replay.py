@@ -75,7 +75,7 @@ def main() -> None:
         rec.disconnect()
         t_bare = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out = replay(mcap, Path(d) / "run.rrd", quiet=True)
+        out = replay(mcap, Path(d) / "run.rrd", quiet=True).path
         t_replay = time.perf_counter() - t0
         size = out.stat().st_size
         msize = mcap.stat().st_size

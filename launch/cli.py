@@ -12,6 +12,7 @@ from fleet.scenario import ScenarioError
 from fleet.scenario_toml import default_scenario_path, load_scenario, with_overrides
 from launch import exitcodes
 from launch.zsession import positive_int, positive_number
+from logging_tools.viewer import VIEWER_WAIT_S
 
 
 def cmd_run(a: argparse.Namespace) -> int:
@@ -133,24 +134,30 @@ def cmd_recover(a: argparse.Namespace) -> int:
 
 def cmd_replay(a: argparse.Namespace) -> int:
     from launch import exitcodes
+    from launch.commands import shown
     from logging_tools.mcap_io import RunReadError
     from logging_tools.outputs import OutputError
     from logging_tools.replay import replay
 
+    # Ctrl-C stops every stage, even where the shell started this with SIGINT ignored (a background job)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        out = replay(a.mcap, a.output, spawn=a.spawn)
+        done = replay(a.mcap, a.output, spawn=a.spawn, viewer_wait=a.viewer_wait,
+                      headless=a.viewer_headless)
     except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.BAD_INPUT
     except OutputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
-    if out is not None:
-        from launch.commands import shown
-
-        print(f"wrote {out} (open it with `{shown('rerun')} {out}`)")
-    else:
-        print("sent the run to a Rerun viewer")
+    open_it = f"`{shown('rerun')} {done.path}`"
+    print(f"wrote {done.path} (open it with {open_it})")
+    if done.viewer is not None:
+        print(f"opened it in a Rerun viewer (pid {done.viewer.pid}, listening on 127.0.0.1:{done.viewer.port} only)")
+    elif done.viewer_failed:
+        print(f"replay: {done.viewer_failed}; the run is in {done.path}: open it with {open_it} "
+              "where there is a display", file=sys.stderr)
+        return exitcodes.NO_VIEWER
     return exitcodes.OK
 
 
@@ -233,10 +240,13 @@ def build_parser() -> argparse.ArgumentParser:
     rl = sub.add_parser("replay", help="convert a recorded run for Rerun: write RUN.rrd, or open a viewer")
     rl.add_argument("mcap", help="a run's MCAP file")
     rl.add_argument("-o", "--output", default=None,
-                    help="the .rrd file to write (default: beside the MCAP, RUN.rrd; without --spawn it is "
-                         "always written)")
+                    help="the .rrd file to write (default: beside the MCAP, RUN.rrd); it is always written")
     rl.add_argument("--spawn", action="store_true",
-                    help="open a Rerun viewer on the run instead of writing RUN.rrd (with -o: both)")
+                    help="also open a Rerun viewer on the written file (its server on 127.0.0.1 only); if none "
+                         f"can be opened, one line says why and it exits {exitcodes.NO_VIEWER}")
+    rl.add_argument("--viewer-wait", type=positive_number, default=VIEWER_WAIT_S, metavar="SECONDS",
+                    help=f"--spawn: how long the viewer may take to open its window (default {VIEWER_WAIT_S:g})")
+    rl.add_argument("--viewer-headless", action="store_true", help=argparse.SUPPRESS)  # a viewer with no window (tests)
     rl.set_defaults(func=cmd_replay)
     rf = sub.add_parser("figure", help="draw a recorded run as an SVG picture (map and formation errors)")
     rf.add_argument("mcap", help="a run's MCAP file")

@@ -9,6 +9,7 @@ DIVERGED = 3  # the simulation produced a non-finite number
 BAD_INPUT = 4  # a scenario, sweep or recorded file that is invalid, unreadable or damaged beyond use
 OUTPUT_FAILED = 5  # an output could not be written (unwritable path, disk full, name taken)
 NETWORK = 6  # the hub could not be reached, or a peer did not answer in time
+NO_VIEWER = 7  # `replay --spawn`: no viewer could be opened; the .rrd was written all the same
 INTERRUPTED = 130  # SIGINT (Ctrl-C): 128 + 2
 TERMINATED = 143  # SIGTERM: 128 + 15
 
@@ -20,6 +21,7 @@ TABLE = (
     (BAD_INPUT, "an input file is invalid, unreadable or damaged beyond use"),
     (OUTPUT_FAILED, "an output could not be written"),
     (NETWORK, "the hub could not be reached or a peer did not answer"),
+    (NO_VIEWER, "replay --spawn: no viewer could be opened (the .rrd was written; the line says how to open it)"),
     (INTERRUPTED, "interrupted (SIGINT)"),
     (TERMINATED, "terminated (SIGTERM)"),
 )

@@ -24,7 +24,6 @@ import math
 import os
 import sys
 import time
-from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -48,7 +47,7 @@ from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData, read_run
 from logging_tools.outputs import atomic_path, same_kind
 from logging_tools.style import HULL, colour, shade
-from logging_tools.viewer import rerun_viewer
+from logging_tools.viewer import VIEWER_WAIT_S, OpenedViewer, ViewerFailed, open_viewer, rerun_viewer
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -679,46 +678,60 @@ RRD_MAGIC = b"RRF2"  # the first bytes of a Rerun .rrd file (an earlier replay's
 BIG_RUN_MESSAGES = 1_000_000  # from this size on a conversion takes long enough to announce
 
 
-def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False
-           ) -> Path | None:
-    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer.
-    Returns the file written (None if a viewer was spawned and no `output` given)."""
+class Replayed(NamedTuple):
+    """What `replay` did: the .rrd it wrote, and the viewer it opened on it (None: none asked for, or
+    `viewer_failed` says in one line why none could be opened)."""
+
+    path: Path
+    viewer: OpenedViewer | None = None
+    viewer_failed: str | None = None
+
+
+def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0) -> dict[str, int]:
+    """The whole run into `out`; returns rows sent per entity."""
     import rerun as rr
 
-    t0 = time.perf_counter()
-    data = read_run(mcap, quiet=quiet)
-    t_read = time.perf_counter() - t0
-    out = Path(output) if output else Path(mcap).with_suffix(".rrd")
-    run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
+    run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
     bp = blueprint(data.scenario.timing.duration)
-    viewer = rerun_viewer()
-    if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        print(f"replay: no display here to open a viewer on; writing {out} instead", file=sys.stderr)
-        spawn = False
-    elif spawn and viewer is None:
-        print(f"replay: no Rerun viewer beside {sys.executable} or on PATH; writing {out} instead", file=sys.stderr)
-        spawn = False
-    if spawn:
-        rr.spawn(executable_path=viewer, recording=rec, default_blueprint=bp)
-    write = output is not None or not spawn
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
-    with atomic_path(out, same_kind(RRD_MAGIC)) if write else nullcontext() as tmp:
-        stream = rec.binary_stream() if write else None
-        if stream is not None:
-            rec.send_blueprint(bp, make_active=False, make_default=True)
+    with atomic_path(out, same_kind(RRD_MAGIC)) as tmp:
+        stream = rec.binary_stream()
+        rec.send_blueprint(bp, make_active=False, make_default=True)
         if not quiet and sum(data.counts.values()) >= BIG_RUN_MESSAGES:
             print(f"replay: read in {t_read:.1f} s; sending {len(data.ships)} ships to Rerun...", file=sys.stderr,
                   flush=True)
         sent = log_run(rec, data)
         rec.flush()
-        if stream is not None and tmp is not None:
-            with open(tmp, "wb") as f:
-                f.write(stream.read() or b"")
+        with open(tmp, "wb") as f:
+            f.write(stream.read() or b"")
         rec.disconnect()
+    return sent
+
+
+def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False,
+           viewer_wait: float = VIEWER_WAIT_S, headless: bool = False) -> Replayed:
+    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP), and with `spawn`
+    open a viewer on that file (loopback only; see `open_viewer`). The file is always written first,
+    so a viewer that cannot open loses nothing. A viewer `headless` has no window (tests)."""
+    t0 = time.perf_counter()
+    data = read_run(mcap, quiet=quiet)
+    t_read = time.perf_counter() - t0
+    out = Path(output) if output else Path(mcap).with_suffix(".rrd")
+    sent = write_rrd(data, out, quiet, t_read)
     if not quiet:
         rows = sum(sent.values())
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
               f"{time.perf_counter() - t0:.2f} s in all", flush=True)
-    return out if output is not None or not spawn else None
+    if not spawn:
+        return Replayed(out)
+    viewer = rerun_viewer()
+    if not headless and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return Replayed(out, viewer_failed="no display here to open a viewer on (neither DISPLAY nor WAYLAND_DISPLAY)")
+    if viewer is None:
+        return Replayed(out, viewer_failed=f"no Rerun viewer beside {sys.executable} or on PATH")
+    try:
+        return Replayed(out, open_viewer(out.resolve(), viewer, viewer_wait, headless))
+    except ViewerFailed as exc:
+        return Replayed(out, viewer_failed=str(exc))

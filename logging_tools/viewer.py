@@ -1,11 +1,21 @@
 """Programs beside the running interpreter: a virtual environment's bin/ (which need not be on PATH)
-first, then PATH. Rerun's viewer is found this way for `--spawn` and the live view."""
+first, then PATH. Rerun's viewer is found this way for `--spawn` and the live view; `open_viewer`
+starts it on a written .rrd, listening on loopback only, and never waits for it without end."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import shutil
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -24,3 +34,128 @@ def executable(name: str) -> str | None:
 def rerun_viewer() -> str | None:
     """Rerun's viewer program, for `rerun.spawn(executable_path=...)`."""
     return executable("rerun")
+
+
+# -- opening a viewer on a written .rrd -----------------------------------------------------------
+
+VIEWER_WAIT_S = 10.0  # how long a viewer may take to show its window before it is given up on
+LOOPBACK = "127.0.0.1"  # the viewer's gRPC server listens here only, never on every interface
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_SOURCE = re.compile(r" at \S+\.rs:\d+(:\d+)?")  # where in Rust's sources, which tells a user nothing
+
+
+class ViewerFailed(Exception):
+    """The viewer could not be opened; the message is one line saying why."""
+
+
+@dataclass(frozen=True)
+class OpenedViewer:
+    pid: int
+    port: int
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def viewer_command(program: str, port: int, headless: bool = False) -> list[str]:
+    """The viewer with its server on loopback, on a port of its own (so it never hands its work to
+    another viewer already on the default port and exits). The file is opened once it answers
+    (`_open_when_up`): a headless viewer given a file on its command line fails without a window."""
+    return [program, "--bind", LOOPBACK, "--port", str(port), "--hide-welcome-screen", "--expect-data-soon",
+            *(["--headless"] if headless else [])]
+
+
+def last_error_line(log: bytes) -> str:
+    """The viewer's own reason, from what it printed: the last line that says error, else the last line."""
+    lines = [_ANSI.sub("", ln).strip() for ln in log.decode("utf-8", "replace").splitlines()]
+    lines = [ln for ln in lines if ln]
+    errors = [ln for ln in lines if "error" in ln.lower() or "panic" in ln.lower()]
+    line = _SOURCE.sub("", (errors or lines or [""])[-1])
+    return line if len(line) <= 200 else line[:197] + "..."
+
+
+def how_it_ended(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit {code}"
+
+
+def _open_when_up(url: str, rrd: Path, stop: threading.Event, up: threading.Event, failed: list[str]) -> None:
+    """Ask the viewer what it shows until it answers (it answers once its window runs), then have it
+    open `rrd`."""
+    import rerun.experimental as rrx
+
+    while not stop.is_set():
+        try:
+            client = rrx.ViewerClient(url)
+            client.get_state()
+        except Exception:  # noqa: BLE001 - not listening yet, or no answer within the client's 15 s
+            if stop.wait(0.2):
+                return
+            continue
+        try:
+            client.open(str(rrd))
+        except Exception as exc:  # noqa: BLE001 - the viewer's own reason, in its words
+            failed.append(f"the Rerun viewer could not open {rrd}: {exc}")
+        up.set()
+        return
+
+
+def stop_viewer(proc: subprocess.Popen) -> None:
+    """End the viewer's whole session (`rerun` is a launcher that starts the viewer proper, which
+    outlives a launcher killed alone) and reap the launcher: no process and no zombie left. A second
+    Ctrl-C or SIGTERM meanwhile waits until this is done."""
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        for sig, wait in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 10.0)):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, sig)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(wait)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
+
+
+def open_viewer(rrd: Path, program: str, wait_s: float = VIEWER_WAIT_S, headless: bool = False) -> OpenedViewer:
+    """Start Rerun's viewer on `rrd` and wait until its window answers. It then runs on by itself
+    (its own session: a Ctrl-C meant for this command does not reach it). If it exits first, or has
+    not answered after `wait_s`, it is stopped and reaped and `ViewerFailed` says which. A
+    KeyboardInterrupt (SIGINT, or SIGTERM through `exitcodes.Terminated`) while waiting stops it too."""
+    port = free_port()
+    log = tempfile.TemporaryFile()  # a file, not a pipe: the viewer outlives this process and must not block
+    env = {**os.environ, "RERUN_APP_ONLY": "true"}  # what rerun.spawn tells its viewer (no analytics prompt)
+    proc = subprocess.Popen(viewer_command(program, port, headless), stdin=subprocess.DEVNULL,
+                            stdout=log, stderr=log, env=env, start_new_session=True)
+    stop, up, failed = threading.Event(), threading.Event(), []
+    threading.Thread(target=_open_when_up, args=(f"rerun+http://{LOOPBACK}:{port}/proxy", rrd, stop, up, failed),
+                     daemon=True, name="viewer-open").start()
+    deadline = time.monotonic() + wait_s
+    try:
+        while not up.is_set():
+            code = proc.poll()
+            if code is not None:
+                stop_viewer(proc)  # the viewer proper, if only its launcher ended
+                reason = last_error_line(os.pread(log.fileno(), 1 << 20, 0))
+                raise ViewerFailed(f"the Rerun viewer stopped before its window opened ({how_it_ended(code)}"
+                                   f"{': ' + reason if reason else ''})")
+            if time.monotonic() > deadline:
+                stop_viewer(proc)
+                raise ViewerFailed(f"the Rerun viewer did not open its window within {wait_s:g} s; stopped it")
+            up.wait(0.1)
+    except BaseException:
+        stop.set()
+        stop_viewer(proc)
+        log.close()
+        raise
+    stop.set()
+    log.close()
+    if failed:
+        stop_viewer(proc)
+        raise ViewerFailed(failed[0])
+    return OpenedViewer(proc.pid, port)

@@ -51,7 +51,7 @@ def test_version_and_the_exit_codes_in_the_help():
     assert p.returncode == 0 and f"fleetsim) {md.version('fleetsim')}" in p.stdout, p
     h = subprocess.run([FLEET, "--help"], capture_output=True, text=True, env=bare_env(), cwd=ROOT, timeout=60)
     codes = [code for code, _ in exitcodes.TABLE]
-    assert len(set(codes)) == len(codes) == 9
+    assert len(set(codes)) == len(codes) == 10
     for code, meaning in exitcodes.TABLE:
         assert f"{code:>3}  {meaning}" in h.stdout
     readme = (ROOT / "README.md").read_text()
@@ -96,10 +96,11 @@ def test_a_run_s_hints_work_without_the_environment_activated_and_output_failure
     # the viewer it names is the environment's own, found beside the interpreter
     viewer, rrd_named = r.stdout.split("open it with `", 1)[1].split("`", 1)[0].split()
     assert Path(tmp_path, viewer).resolve() == (BIN / "rerun").resolve() and Path(tmp_path, rrd_named) == rrd
-    # --spawn without a display writes the file instead, with no traceback
+    # --spawn without a display writes the file all the same, says so in one line, and exits NO_VIEWER
     s = subprocess.run([*cmd, "--spawn", "-o", "spawned.rrd"], capture_output=True, text=True, env=bare_env(),
                        cwd=tmp_path, timeout=120)
-    assert s.returncode == 0 and "no display" in s.stderr and (tmp_path / "spawned.rrd").stat().st_size > 0, s
+    assert s.returncode == exitcodes.NO_VIEWER and "no display" in s.stderr, s
+    assert len(s.stderr.strip().splitlines()) == 1 and (tmp_path / "spawned.rrd").stat().st_size > 0, s
     locked = tmp_path / "locked"
     locked.mkdir(mode=0o500)
     f = subprocess.run([FLEET, "figure", cmd[2], "-o", str(locked / "x" / "run.svg")], capture_output=True, text=True,

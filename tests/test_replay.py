@@ -335,7 +335,7 @@ def test_spawn_without_a_display_writes_the_file_instead(short_run, tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     p = subprocess.run([sys.executable, "-m", "launch.cli", "replay", str(mcap), "--spawn"],
                        cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
-    assert p.returncode == 0, p.stderr
+    assert p.returncode == exitcodes.NO_VIEWER, p.stderr
     assert "no display here" in p.stderr and str(tmp_path / "run.rrd") in p.stderr
     assert "/map/ship1/hull" in entity_paths(tmp_path / "run.rrd")
 
