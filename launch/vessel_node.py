@@ -16,6 +16,7 @@ from fleet import messages as m
 from fleet.scenario_toml import parse_scenario
 from fleet.vessel import VesselCore
 from launch.zsession import (
+    Publisher,
     add_node_arguments,
     fetch_scenario,
     install_signal_handlers,
@@ -156,9 +157,9 @@ class VesselNode:
                 del self.waiting[step]
                 self._answer_step(step)
 
-    def _put(self, pub: zenoh.Publisher, key: str, data: bytes) -> None:
-        pub.put(data)
-        self.counts[key] = self.counts.get(key, 0) + 1
+    def _put(self, pub: Publisher, key: str, data: bytes) -> None:
+        if pub.put(data):  # not sent when the session closed under a late answer (the run is over)
+            self.counts[key] = self.counts.get(key, 0) + 1
 
     def handle(self, sample: zenoh.Sample) -> bool:
         """Process one sample; False when the run has ended."""

@@ -154,9 +154,40 @@ def open_hub(listen: str, lease_ms: int | None = LEASE_MS, auth: RunAuth | None 
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
-def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher that never drops: blocking congestion control (lockstep and recording need it)."""
-    return session.declare_publisher(key, congestion_control=BLOCK)
+class Publisher:
+    """A Zenoh publisher that never drops (blocking congestion control: lockstep and recording need
+    it) and that a closing session does not crash. At the end of a run a subscriber's callback may
+    still be answering a sample while its node's session closes under it: that put meets "session
+    closed". It is skipped (`put` returns False, `skipped_at_close` counts it), as the run is over
+    and nobody is left to hear it; any other error is raised as before."""
+
+    __slots__ = ("_pub", "_session", "key", "skipped_at_close")
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._session = session
+        self._pub = session.declare_publisher(key, congestion_control=BLOCK)
+        self.key = key
+        self.skipped_at_close = 0
+
+    def put(self, payload: bytes, **kwargs: object) -> bool:
+        """Send `payload`; False if the session had closed (nothing sent)."""
+        try:
+            self._pub.put(payload, **kwargs)
+        except zenoh.ZError:
+            if not self._session.is_closed():
+                raise
+            self.skipped_at_close += 1
+            return False
+        return True
+
+    def undeclare(self) -> None:
+        if not self._session.is_closed():
+            self._pub.undeclare()
+
+
+def publisher(session: zenoh.Session, key: str) -> Publisher:
+    """Every node's publisher (see `Publisher`): the one place a publish meets a closing session."""
+    return Publisher(session, key)
 
 
 def on_token_loss(session: zenoh.Session, key: str, callback: Callable[[], object], grace_s: float = 3.0) -> object:
