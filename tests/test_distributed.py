@@ -206,14 +206,20 @@ def test_process_faults_with_grouped_vessels_are_refused(tmp_path):
 
 
 def test_nodes_started_by_hand_leave_when_the_plant_dies(tmp_path):
+    from fleet import messages as fm
+
     port = free_port()
     hub_ep = f"tcp/127.0.0.1:{port}"
     run = f"byhand{os.getpid()}"
     base = [sys.executable, "-m", "launch.cli"]
     procs = {}
+    watch = None
     try:
         procs["hub"] = subprocess.Popen(base + ["hub", "--listen", hub_ep], cwd=ROOT)
-        time.sleep(1.0)
+        watch = wait_for_session(hub_ep)  # the hub is up once a client can open a session to it
+        clock = {"step": -1}
+        sub = watch.declare_subscriber(Keys(run).clock, lambda smp: clock.update(
+            step=max(clock["step"], fm.decode("clock", smp.payload.to_bytes()).step)))
         procs["plant"] = subprocess.Popen(base + ["plant", "--connect", hub_ep, "--run", run, "--scenario",
                                                   str(ROOT / "scenarios" / "paper.toml"), "--quiet"], cwd=ROOT)
         procs["record"] = subprocess.Popen(base + ["record", "--connect", hub_ep, "--run", run, "--out",
@@ -221,17 +227,44 @@ def test_nodes_started_by_hand_leave_when_the_plant_dies(tmp_path):
         for i in (1, 2, 3):
             procs[f"v{i}"] = subprocess.Popen(base + ["vessel", "--connect", hub_ep, "--run", run, "--ship", str(i)],
                                               cwd=ROOT, stdout=subprocess.DEVNULL)
-        time.sleep(6.0)  # under way
+        # under way: 300 lockstep steps, each a clock, a stats and three states, commands and guidance
+        wait_until(lambda: clock["step"] >= 300 or any(p.poll() is not None for p in procs.values()), 240)
+        assert clock["step"] >= 300, {n: p.poll() for n, p in procs.items()}
         procs["plant"].kill()
         for name in ("record", "v1", "v2", "v3"):
-            assert procs[name].wait(timeout=20) == 0, name  # each notices and leaves cleanly
+            assert procs[name].wait(timeout=60) == 0, name  # each notices and leaves cleanly
+        del sub
     finally:
+        if watch is not None:
+            watch.close()
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    with open(tmp_path / "run.mcap", "rb") as fh:  # the recorder finished its file
+    with open(tmp_path / "run.mcap", "rb") as fh:  # the recorder finished its file: 300 steps, 11 messages each
         assert make_reader(fh).get_summary().statistics.message_count > 1000
+
+
+def wait_until(cond, timeout: float) -> None:
+    """Poll `cond` until true; the timeout only stops a broken run."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def wait_for_session(hub_ep: str, timeout: float = 60.0):
+    import zenoh
+
+    from launch.zsession import make_config
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(make_config("client", connect=[hub_ep]))
+        except zenoh.ZError:
+            assert time.monotonic() < deadline, "the hub never came up"
+            time.sleep(0.1)
 
 
 def test_a_vessel_declares_itself_alive_only_once_it_sees_a_recorder(tmp_path):
@@ -248,25 +281,28 @@ def test_a_vessel_declares_itself_alive_only_once_it_sees_a_recorder(tmp_path):
     alive: list[tuple[str, float]] = []
     procs = []
     try:
-        q = hub.declare_queryable(keys.scenario, lambda query: query.reply(keys.scenario, text.encode()))
+        asked = []
+
+        def answer(query) -> None:
+            query.reply(keys.scenario, text.encode())
+            asked.append(1)
+
+        q = hub.declare_queryable(keys.scenario, answer)
         lv = hub.liveliness().declare_subscriber(f"{keys.root}/alive/vessel/*",
                                                  lambda s: alive.append((str(s.key_expr), time.monotonic())))
         base = [sys.executable, "-m", "launch.cli", "vessel", "--connect", hub_ep, "--run", run]
-        waiting = subprocess.Popen(base + ["--ship", "1", "--recorder-wait", "60"], cwd=ROOT,
+        # ship 1 would wait far longer than this test runs: if it declares itself, the recorder made it
+        waiting = subprocess.Popen(base + ["--ship", "1", "--recorder-wait", "3600"], cwd=ROOT,
                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         impatient = subprocess.Popen(base + ["--ship", "2", "--recorder-wait", "1"], cwd=ROOT,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         procs = [waiting, impatient]
-        time.sleep(5.0)
-        # ship 2 gave up waiting and declared itself; ship 1 still waits
+        # ship 2 gives up waiting and declares itself; ship 1, which asked for the scenario too, still waits
+        wait_until(lambda: len(alive) >= 1 and len(asked) >= 2, 120)
         assert [k for k, _ in alive] == [keys.alive("vessel", 2)]
-        t_rec = time.monotonic()
         token = hub.liveliness().declare_token(keys.alive("recorder", 0))
-        deadline = time.monotonic() + 10.0
-        while len(alive) < 2 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: len(alive) >= 2, 120)
         assert [k for k, _ in alive] == [keys.alive("vessel", 2), keys.alive("vessel", 1)]
-        assert alive[1][1] - t_rec < 3.0  # it went on once the recorder appeared
         _ = (q, lv, token)
     finally:
         for p in procs:

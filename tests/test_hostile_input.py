@@ -322,6 +322,23 @@ def wait_for_clock(tmp_path: Path, p: subprocess.Popen, timeout: float = 90) -> 
     raise AssertionError("the run never started")
 
 
+def children(pid: int) -> list[int]:
+    """The processes `pid` started (from /proc)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def exited(pid: int) -> bool:
+    """Gone, or a zombie its stopped parent has not reaped yet."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
 def no_fleet_left(d: Path) -> None:
     summ = json.loads((d / "summary.json").read_text())
     for name, pid in summ["pids"].items():
@@ -368,8 +385,14 @@ def test_a_launcher_stopped_and_continued_reports_the_completed_run_as_completed
     p = start_run(tmp_path, 4.0, "stopcont", "--no-auth")
     try:
         d = wait_for_clock(tmp_path, p)
+        nodes = children(p.pid)
+        assert len(nodes) >= 5, nodes  # plant, recorder, leader-less vessels 1-3
         p.send_signal(signal.SIGSTOP)
-        time.sleep(8.0)
+        # the fleet finishes while its launcher is stopped: every node exits (a zombie until reaped)
+        deadline = time.monotonic() + 150
+        while not all(exited(pid) for pid in nodes):
+            assert time.monotonic() < deadline, {pid: exited(pid) for pid in nodes}
+            time.sleep(0.05)
         p.send_signal(signal.SIGCONT)
         out, err = p.communicate(timeout=90)
     finally:
