@@ -95,20 +95,28 @@ def ship_summary(sc: Scenario, ship: int, step: np.ndarray, t: np.ndarray, eta: 
     }
 
 
+MEMBERSHIP_WORDS = {"ok": "member throughout", "no_data": "no states recorded"}  # else the when (detail)
+
+
 def format_table(rows: list[dict]) -> str:
-    """The per-ship table; numbers in %g-style widths so a diverged run still prints a readable row."""
-    head = f"{'ship':>4}  {'in slot (0.1 m) at':>18}  {'final error':>12}  {'max |X|':>8}  {'max |Y|':>8}  " \
-           f"{'max |N|':>8}  status"
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        ts = "never" if r["time_to_slot_s"] is None else f"{r['time_to_slot_s']:.2f} s"
+    """The per-ship table; numbers in %g-style widths so a diverged run still prints a readable row.
+    Two questions in two columns: is the ship in formation (within 0.1 m of its slot, from when to
+    the end), and was it a member all along (the plant never lost it)."""
+    members = [r["status_detail"] if r["status"] in ("lost", "rejoined") and r["status_detail"] else
+               MEMBERSHIP_WORDS.get(r["status"], r["status"]) for r in rows]
+    notes = ["thrust saturated" if r["thrust_saturated"] else "" for r in rows]
+    width = max([len("membership"), *map(len, members)]) if any(notes) else 0
+    head = f"{'ship':>4}  {'in formation (0.1 m)':>20}  {'final error':>12}  {'max |X|':>8}  {'max |Y|':>8}  " \
+           f"{'max |N|':>8}  {'membership':<{width}}" + ("  notes" if any(notes) else "")
+    lines = [head.rstrip(), "-" * len(head.rstrip())]
+    for r, member, note in zip(rows, members, notes, strict=True):
         fe = r["final_formation_error_m"]
+        ts = "-" if fe is None else "not by the end" if r["time_to_slot_s"] is None else \
+            f"from {r['time_to_slot_s']:.2f} s"
         fe_s = "-" if fe is None else f"{fe:.2e} m"
         X, Y, N = (r["max_abs_tau"][a] for a in AXES)
-        status = r["status_detail"] or r["status"]
-        if r["thrust_saturated"]:
-            status += " (thrust saturated)"
-        lines.append(f"{r['ship']:>4}  {ts:>18}  {fe_s:>12}  {X:>6.3g} N  {Y:>6.3g} N  {N:>5.3g} Nm  {status}")
+        line = f"{r['ship']:>4}  {ts:>20}  {fe_s:>12}  {X:>6.3g} N  {Y:>6.3g} N  {N:>5.3g} Nm  {member:<{width}}"
+        lines.append((line + ("  " + note if note else "")).rstrip())
     return "\n".join(lines)
 
 

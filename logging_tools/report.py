@@ -242,7 +242,7 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     kills = [f.t for f in sc.faults if isinstance(f, RecorderKillFault) and f.t <= last_t + 10.0]
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out["formation"] = _formation(data, leader, leader_U, last)
-    out.update(timing_report(data))
+    out.update(timing_report(data, out["mode"]))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors, fault_free)
     if ended and isinstance(ended[-1].detail, dict) and "bad_messages" in ended[-1].detail:
@@ -286,8 +286,12 @@ def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str,
             if not k.endswith("/events") and v > recorded.get(k, 0)}
 
 
-def timing_report(data: RunData) -> dict:
-    """Late steps, stale commands and latency where the run recorded them (stats channel)."""
+BEHIND_SHARE = 0.05  # a realtime run with more late steps or stale commands than this did not keep real time
+
+
+def timing_report(data: RunData, mode: str | None = None) -> dict:
+    """Late steps, stale commands and latency where the run recorded them (stats channel); for a
+    realtime run, whether it kept real time (`realtime_kept_up`) and, if not, the one-line warning."""
     if not data.stats:
         return {}
     lat = np.array([x for s in data.stats for x in s.latency_ms], dtype=float)
@@ -299,24 +303,41 @@ def timing_report(data: RunData) -> dict:
     on_time = sum(len(s.ships) for s in data.stats) - late_answers
     out = {"timing": {"steps_measured": n, "late_steps": late, "late_share": late / n,
                       "stale_commands": stale, "stale_share": stale / max(on_time + stale, 1),
-                      "late_answers": late_answers}}
+                      "late_answers": late_answers,
+                      "steps_with_a_member_lost": sum(1 for s in data.stats if s.lost),
+                      "steps_with_a_stale_command": sum(1 for s in data.stats if s.stale)}}
     if len(lat):
         out["timing"]["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                        "max": float(lat.max())}
+    if mode == "realtime":
+        t = out["timing"]
+        kept_up = t["late_share"] <= BEHIND_SHARE and t["stale_share"] <= BEHIND_SHARE
+        out["realtime_kept_up"] = kept_up
+        sc = data.scenario
+        out["realtime_warning"] = None if kept_up else behind_warning(t["late_share"], t["stale_share"],
+                                                                      sc.timing.speed, len(sc.ship_ids))
     return out
 
 
+def behind_warning(late_share: float, stale_share: float, speed: float, ships: int) -> str:
+    """The one line a realtime run that could not keep real time opens its report with."""
+    fewer = f", with fewer processes (--vessels-per-process {ships})" if ships > 1 else ""
+    return (f"WARNING: this realtime run fell behind real time ({100 * late_share:.1f} % of steps late, "
+            f"{100 * stale_share:.1f} % of commands stale): its results show the machine's load, not the law. "
+            f"Run it slower (--speed {speed / 2:g}){fewer}, on a quieter machine, or in lockstep (--mode lockstep)")
+
+
 def format_report(summary: dict) -> str:
-    lines = [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
-             f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
+    lines = [summary["realtime_warning"]] if summary.get("realtime_warning") else []
+    lines += [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
+              f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
                 f"{t['stale_commands']} stale commands ({100 * t['stale_share']:.3f} %, "
                 f"{t.get('late_answers', 0)} answered late)")
     elif t:  # lockstep records step statistics only while a member is stale or lost
-        line = (f"timing: {t['stale_commands']} stale commands over {t['steps_measured']} steps "
-                "with a member stale or lost")
+        line = "timing: " + lockstep_timing(t)
     if t:
         if "latency_ms" in t:
             la = t["latency_ms"]
@@ -324,42 +345,9 @@ def format_report(summary: dict) -> str:
                      f"p99 {la['p99']:.3f} ms max {la['max']:.3f} ms")
         lines.append(line)
     fr = summary.get("fault_report")
-    if fr:
+    if fr and (fr["ships"] or fr.get("fleet_wide")):  # (a fault-free run's losses are in the table and timing)
         fleet_wide = "".join(f" {g['kind']} at {g['t']:g} s (fleet-wide);" for g in fr.get("fleet_wide", []))
-        lines.append("faults:" + fleet_wide)
-        for r in fr["ships"]:
-            sid = r["ship"]
-            kinds = ", ".join(f"{f['kind']} at {f['t']:g} s" for f in r["faults"])
-            parts = [f"ship {sid}: {kinds}"]
-            if r["lost_at"]:
-                parts.append("lost at " + ", ".join(f"{t:.2f}" for t in r["lost_at"]) + " s")
-            if r["rejoined_at"]:
-                parts.append("rejoined at " + ", ".join(f"{t:.2f}" for t in r["rejoined_at"]) + " s")
-            for n in r["noticed"]:
-                parts.append(f"{n['fault']} noticed after {n['lost_after_ms']:.0f} ms (wall)")
-            if r["stale_steps"]:
-                parts.append(f"{r['stale_steps']} stale steps")
-            err = [f"{name} {v:.3g} m" for name, v in (("before", r["error_before_m"]),
-                                                        ("during (max)", r["error_during_max_m"]),
-                                                        ("final", r["error_final_m"])) if v is not None]
-            parts.append("formation error " + ", ".join(err))
-            settled_before = r["error_before_m"] is not None and r["error_before_m"] <= SLOT_TOLERANCE
-            if settled_before and r["error_during_max_m"] is not None and r["error_during_max_m"] <= SLOT_TOLERANCE:
-                parts.append("stayed within 0.1 m of its slot throughout")
-            elif r["back_in_slot_after_s"] is not None:
-                parts.append(f"back within 0.1 m {r['back_in_slot_after_s']:.2f} s after the fault ended")
-            lines.append("  " + "; ".join(parts))
-        for u in fr["unfaulted"]:
-            sid = u["ship"]
-            dev = u["deviation_from_fault_free_m"]
-            same = ("settled before the first fault" if u["in_slot_before_faults_from_s"] is not None
-                    else "not yet settled at the first fault") if dev is None else \
-                "moved exactly as in its fault-free run" if dev == 0 else \
-                f"at most {dev:.3g} m from where it is in its fault-free run"
-            verdict = {True: "DISTURBED", False: "undisturbed", None: "cannot tell (realtime, still assembling)"}
-            worst = u["error_after_first_fault_max_m"]
-            lines.append(f"  ship {sid} (no fault): {verdict[u['disturbed']]}; {same}"
-                         + ("" if worst is None else f"; largest formation error after the first fault {worst:.3g} m"))
+        lines.append("faults:" + fleet_wide.rstrip(";"))
     fm = summary.get("formation")
     if fm:
         lines.extend(format_formation(fm))
@@ -404,6 +392,20 @@ def format_report(summary: dict) -> str:
     if summary.get("file_read_note"):
         lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)
+
+
+def lockstep_timing(t: dict) -> str:
+    """A lockstep run's step statistics in words: a lost member owes no command, so its steps are
+    told apart from the steps with a stale one (a command the plant went on without)."""
+    n, lost = t["steps_measured"], t.get("steps_with_a_member_lost")
+    stale = t["stale_commands"]
+    stale_words = "no stale commands" if stale == 0 else f"{stale} stale commands (the plant held a ship's last one)"
+    if lost is None:  # a summary written before the field existed
+        return f"{n} steps with a member stale or lost; {stale_words}"
+    with_stale = t.get("steps_with_a_stale_command", 0)
+    parts = ([f"a member lost for {lost} steps"] if lost else []) + [stale_words + (
+        f" in {with_stale} steps" if stale else "")]
+    return "; ".join(parts)
 
 
 def format_formation(fm: dict) -> list[str]:
