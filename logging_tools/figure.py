@@ -30,10 +30,14 @@ from fleet.metrics import SLOT_TOLERANCE, composition_error, formation_error, ru
 from logging_tools.mcap_io import RunData
 from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import hull_world
-from logging_tools.style import colour, shade
+from logging_tools.style import HULL, colour, shade
 
 MAX_POINTS = 1500
 HULL_EVERY_S = 20.0
+MIN_HULL_PX = 18.0  # a hull drawn shorter than this is enlarged to it (and the map's title says how much)
+START_R = 4.0  # px, the start mark
+SHIP_FONT = 12.0  # px, the ship ids on the map
+HULL_LENGTH_M = float(HULL[:, 0].max() - HULL[:, 0].min())  # bow to stern of the outline drawn
 WIDTH, HEIGHT = 1140, 570
 MAP_BOX = (60.0, 60.0, 460.0, 460.0)  # x, y, width, height of the map panel (px)
 ERR_BOX = (610.0, 60.0, 500.0, 420.0)
@@ -64,23 +68,94 @@ def inside(a: Box, box: tuple[float, float, float, float]) -> bool:
     return a[0] >= x and a[1] >= y and a[2] <= x + w and a[3] <= y + h
 
 
+def segments(px: np.ndarray) -> np.ndarray:
+    """(n - 1, 4) segments x0, y0, x1, y1 of a polyline's vertices (n, 2), in pixels."""
+    px = np.asarray(px, dtype=float)
+    return np.c_[px[:-1], px[1:]] if len(px) > 1 else np.zeros((0, 4))
+
+
+def crosses(b: Box, segs: np.ndarray, pad: float = 1.0) -> bool:
+    """Whether any of the segments passes through the box (grown by `pad`): Liang-Barsky clipping."""
+    if not len(segs):
+        return False
+    x0, y0, x1, y1 = b[0] - pad, b[1] - pad, b[2] + pad, b[3] + pad
+    sx, sy = segs[:, 0], segs[:, 1]
+    dx, dy = segs[:, 2] - sx, segs[:, 3] - sy
+    lo, hi = np.zeros(len(segs)), np.ones(len(segs))
+    ok = np.ones(len(segs), dtype=bool)
+    for p, q in ((-dx, sx - x0), (dx, x1 - sx), (-dy, sy - y0), (dy, y1 - sy)):
+        par = p == 0
+        ok &= ~(par & (q < 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(par, 0.0, q / np.where(par, 1.0, p))
+        lo = np.where(~par & (p < 0), np.maximum(lo, r), lo)
+        hi = np.where(~par & (p > 0), np.minimum(hi, r), hi)
+    return bool(np.any(ok & (lo <= hi)))
+
+
+def free_spot(candidates: list[tuple[float, float, str]], text: str, size: float, panel: tuple[float, ...],
+              taken: list[Box], segs: np.ndarray) -> tuple[float, float, str, Box] | None:
+    """The first (x, y, anchor) whose text stays in the panel, covers nothing taken and no curve."""
+    for x, y, anchor in candidates:
+        b = text_box(x, y, size, text, anchor)
+        if inside(b, panel) and not any(overlaps(b, t) for t in taken) and not crosses(b, segs):
+            return x, y, anchor, b
+    return None
+
+
+def label_spot(places: list[tuple[float, float, str]], text: str, size: float, panel: tuple[float, ...],
+               taken: list[Box], segs: np.ndarray) -> tuple[float, float, str, Box]:
+    """The first of `places` free of everything (`free_spot`); else the free place in the panel
+    nearest the first of them (a grid every 6 px); else the first place free of what is taken,
+    curves or not; else the first place in the panel."""
+    x, y, _ = places[0]
+    x0, y0, w, h = panel
+    gx, gy = np.meshgrid(np.arange(x0, x0 + w, 6.0), np.arange(y0 + 12, y0 + h, 6.0))
+    order = np.argsort(np.hypot(gx - x, gy - y), axis=None)
+    grid = [(float(gx.flat[i]), float(gy.flat[i]), a) for i in order for a in ("start", "end")]
+    none = np.zeros((0, 4))
+    for cands, curves in ((places, segs), (grid, segs), (places, none), (grid, none)):
+        spot = free_spot(cands, text, size, panel, taken, curves)
+        if spot is not None:
+            return spot
+    return (*grid[0], text_box(grid[0][0], grid[0][1], size, text, grid[0][2]))
+
+
+def around(cx: float, cy: float, radii: tuple[float, ...] = (9.0, 16.0, 26.0, 40.0)) -> list[tuple[float, float, str]]:
+    """Places for a label beside a point: right, left, below, above, then the diagonals, ever further."""
+    out = []
+    for r in radii:
+        out += [(cx + r, cy + 4, "start"), (cx - r, cy + 4, "end"), (cx, cy + r + 9, "middle"),
+                (cx, cy - r, "middle"), (cx + r, cy + r + 6, "start"), (cx - r, cy + r + 6, "end"),
+                (cx + r, cy - r + 2, "start"), (cx - r, cy - r + 2, "end")]
+    return out
+
+
+def nearest_is_own(b: Box, own: int, tracks: dict[int, np.ndarray]) -> bool:
+    """Whether the box's centre is nearer the track `own` (its vertices, px) than any other track."""
+    c = ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2)
+    d = {k: float(np.hypot(*(tr - c).T).min()) for k, tr in tracks.items()}
+    return d[own] == min(d.values())
+
+
 def place_event_labels(xs: list[float], labels: list[str], box: tuple[float, float, float, float],
-                       taken: list[Box]) -> list[tuple[float, float, str]]:
+                       taken: list[Box], curves: np.ndarray | None = None) -> list[tuple[float, float, str]]:
     """(x, y, anchor) for each label of a mark at xs (sorted), in the panel `box`: right of its line,
-    or left of it where it would leave the panel, in the top row where it meets no other label and
-    nothing in `taken`; a label that finds no free row in the panel's top half goes in the last."""
+    or left of it where it would leave the panel, in the top row where it meets no other label,
+    nothing in `taken` and none of the `curves` (segments); where every row in the panel's top half
+    meets a curve, the top row free of labels; a label with no free row at all goes in the last."""
     x0, y0, w, h = box
     rows = max(1, int((h / 2) // EVENT_ROW))
     placed: list[Box] = list(taken)
     out = []
+    none = np.zeros((0, 4))
     for xx, label in zip(xs, labels, strict=True):
         choice = None
-        for r in range(rows):
-            y = y0 + 14 + r * EVENT_ROW
-            for anchor, x in (("start", xx + 3), ("end", xx - 3)):
-                b = text_box(x, y, EVENT_FONT, label, anchor)
-                if inside(b, box) and not any(overlaps(b, p) for p in placed):
-                    choice = (x, y, anchor, b)
+        for segs in ((none if curves is None else curves), none):
+            for r in range(rows):
+                y = y0 + 14 + r * EVENT_ROW
+                choice = free_spot([(xx + 3, y, "start"), (xx - 3, y, "end")], label, EVENT_FONT, box, placed, segs)
+                if choice:
                     break
             if choice:
                 break
@@ -212,32 +287,46 @@ def run_svg(data: RunData) -> str:
     # -- the map ---------------------------------------------------------------------------------
     mx, my, mw, mh = MAP_BOX
     out.append(f'<clipPath id="map-clip"><rect x="{mx}" y="{my}" width="{mw}" height="{mh}"/></clipPath>')
-    out.append(f'<g id="map" {axes.attrs()}>')
+    hull_px = HULL_LENGTH_M * axes.scale
+    enlarged = max(1.0, MIN_HULL_PX / hull_px)  # to scale where that can be seen, else this much larger
+    out.append(f'<g id="map" {axes.attrs()} data-hull-enlarged="{enlarged!r}">')
     out.append(f'<rect x="{mx}" y="{my}" width="{mw}" height="{mh}" fill="none" stroke="#999"/>')
-    out.append(f'<text x="{mx + mw / 2}" y="{my - 8}" text-anchor="middle">map: north up, east right '
-               f'(the path, the tracks, hulls every {HULL_EVERY_S:g} s)</text>')
+    size_note = "to scale" if enlarged == 1.0 else f"at {enlarged:.1f}x scale"
+    out.append(f'<text x="{mx + mw / 2}" y="{my - 8}" text-anchor="middle">map, north up, east right; '
+               f'hulls every {HULL_EVERY_S:g} s {size_note}</text>')
     reach = float(np.hypot(*(np.array([s.slot for s in sc.ships]).T)).max()) + mw / axes.scale
     w_path = np.linspace(float(leader.min()) - reach, float(leader.max()) + reach, 2000)
     jet = path.jet(w_path)
+    path_px = axes.px(jet.x, jet.y)
     out.append(f'<polyline id="path" clip-path="url(#map-clip)" fill="none" stroke="#888" stroke-dasharray="6 4" '
-               f'points="{_points(axes.px(jet.x, jet.y))}"/>')
+               f'points="{_points(path_px)}"/>')
+    curves = [segments(path_px)]  # what a label must not cover: the path and every track
     every = max(1, int(round(HULL_EVERY_S / sc.timing.dt)))
+    tracks: dict[int, np.ndarray] = {}
     for sid in ids:
         s = data.ships[sid]
         col = colour(sc.ship_ids.index(sid))
         keep = thin_stride(len(s.state_step))
+        tracks[sid] = axes.px(s.eta[keep, 0], s.eta[keep, 1])
+        curves.append(segments(tracks[sid]))
         out.append(f'<polyline id="track-{sid}" clip-path="url(#map-clip)" fill="none" stroke="{_rgb(col)}" '
-                   f'stroke-width="1.5" points="{_points(axes.px(s.eta[keep, 0], s.eta[keep, 1]))}"/>')
-        start = axes.px(s.eta[0, 0], s.eta[0, 1])
-        out.append(f'<circle id="start-{sid}" cx="{start[0]:.2f}" cy="{start[1]:.2f}" r="3" fill="none" '
-                   f'stroke="{_rgb(col)}"/>')
+                   f'stroke-width="1.5" points="{_points(tracks[sid])}"/>')
         rows = [*range(0, len(s.state_step) - 1, every), len(s.state_step) - 1]
-        for hull in hull_world(s.eta[rows]):  # (east, -north) of each outline, as the replay draws it
+        for hull, at in zip(hull_world(s.eta[rows]), s.eta[rows], strict=True):
+            # (east, -north) of each outline, as the replay draws it, grown about the ship's position
+            ne = np.c_[-hull[:, 1], hull[:, 0]]
+            ne = at[:2] + enlarged * (ne - at[:2])
             out.append(f'<polygon class="hull hull-{sid}" clip-path="url(#map-clip)" fill="{_rgb(col)}" '
-                       f'points="{_points(axes.px(-hull[:, 1], hull[:, 0]))}"/>')
+                       f'stroke="{_rgb(shade(col, 0.0))}" stroke-width="0.5" '
+                       f'points="{_points(axes.px(ne[:, 0], ne[:, 1]))}"/>')
         slot = axes.px(*slots[sid])
         out.append(f'<circle id="slot-{sid}" cx="{slot[0]:.2f}" cy="{slot[1]:.2f}" r="5" fill="none" '
                    f'stroke="{_rgb(shade(col, 0.55))}" stroke-width="1.5"/>')
+    for sid in ids:  # the start marks over every hull and track
+        col = colour(sc.ship_ids.index(sid))
+        start = axes.px(*data.ships[sid].eta[0, :2])
+        out.append(f'<circle id="start-{sid}" cx="{start[0]:.2f}" cy="{start[1]:.2f}" r="{START_R:g}" fill="white" '
+                   f'stroke="{_rgb(col)}" stroke-width="2"/>')
     lead = axes.px(j_end.x, j_end.y)
     out.append(f'<circle id="leader" cx="{lead[0]:.2f}" cy="{lead[1]:.2f}" r="3" fill="black"/>')
     quarter = mw / axes.scale / 4  # a scale bar of a round length, at most a quarter of the map
@@ -246,22 +335,44 @@ def run_svg(data: RunData) -> str:
                f'y2="{my + mh - 12}" stroke="black" stroke-width="2"/>')
     bar_label = f"{bar:g} m"
     out.append(f'<text x="{mx + 10}" y="{my + mh - 18}">{bar_label}</text>')
-    # the leader's label where it covers no slot, start, hull at the end or the scale bar's label
-    marks: list[Box] = [text_box(mx + 10, my + mh - 18, 12, bar_label)]
+    # the labels: where they cover no curve, no mark (slot, start, ship at the end) and no other label
+    segs = np.concatenate(curves)
+    marks: list[Box] = [text_box(mx + 10, my + mh - 18, 12, bar_label),
+                        (mx + 8, my + mh - 15, mx + 12 + bar * axes.scale, my + mh - 9)]
     for sid in ids:
-        for c, r in ((axes.px(*slots[sid]), 5.0), (axes.px(*data.ships[sid].eta[-1, :2]), 4.0),
-                     (axes.px(*data.ships[sid].eta[0, :2]), 3.0)):
+        for c, r in ((axes.px(*slots[sid]), 5.0), (axes.px(*data.ships[sid].eta[-1, :2]), 0.5 * hull_px * enlarged),
+                     (axes.px(*data.ships[sid].eta[0, :2]), max(START_R, 0.5 * hull_px * enlarged))):
             marks.append((c[0] - r - 1, c[1] - r - 1, c[0] + r + 1, c[1] + r + 1))
+    marks.append((lead[0] - 4, lead[1] - 4, lead[0] + 4, lead[1] + 4))
+    for sid in ids:  # each ship's id beside its start, else beside its track's end, else along it
+        name = f"ship {sid}"
+        tr = tracks[sid]
+        radii = (6.0, 9.0, 12.0, 16.0, 20.0, 26.0, 32.0, 40.0)
+        places = around(*tr[0], radii) + around(*tr[-1], radii) + [
+            q for f in np.arange(0.1, 0.95, 0.1) for q in around(*tr[int(f * (len(tr) - 1))], radii)]
+        # first the places nearer its own track than any other: a label between two tracks names one
+        places = sorted(places, key=lambda q: not nearest_is_own(text_box(q[0], q[1], SHIP_FONT, name, q[2]),
+                                                                 sid, tracks))
+        x, y, anchor, b = label_spot(places, name, SHIP_FONT, MAP_BOX, marks, segs)
+        marks.append(b)
+        out.append(f'<text id="ship-label-{sid}" class="ship-label" x="{x:.2f}" y="{y:.2f}" text-anchor="{anchor}" '
+                   f'fill="{_rgb(colour(sc.ship_ids.index(sid)))}" font-size="{SHIP_FONT:g}" '
+                   f'clip-path="url(#map-clip)">{name}</text>')
     label = "virtual leader"
-    spots = [(dx, dy, a) for dy in (16, -9, 28, -21, 40, -33) for dx, a in ((6, "start"), (-6, "end"))]
-    spot = spots[0]
-    for dx, dy, a in spots:
-        b = text_box(lead[0] + dx, lead[1] + dy, 12, label, a)
-        if inside(b, MAP_BOX) and not any(overlaps(b, m) for m in marks):
-            spot = (dx, dy, a)
-            break
-    out.append(f'<text id="leader-label" x="{lead[0] + spot[0]:.2f}" y="{lead[1] + spot[1]:.2f}" '
+    places = around(*lead, radii=(8.0, 16.0, 28.0, 40.0, 60.0))
+    spot = label_spot(places, label, 12, MAP_BOX, marks, segs)
+    out.append(f'<text id="leader-label" x="{spot[0]:.2f}" y="{spot[1]:.2f}" '
                f'text-anchor="{spot[2]}" clip-path="url(#map-clip)">{label}</text>')
+    # what the marks mean, under the map
+    ly = my + mh + 20
+    out.append(f'<g id="map-legend"><circle cx="{mx + 6}" cy="{ly - 4}" r="{START_R:g}" fill="white" stroke="#333" '
+               f'stroke-width="2"/><text x="{mx + 16}" y="{ly}">start</text>'
+               f'<circle cx="{mx + 66}" cy="{ly - 4}" r="5" fill="none" stroke="#999" stroke-width="1.5"/>'
+               f'<text x="{mx + 76}" y="{ly}">slot at the end</text>'
+               f'<circle cx="{mx + 186}" cy="{ly - 4}" r="3" fill="black"/>'
+               f'<text x="{mx + 196}" y="{ly}">virtual leader at the end</text>'
+               f'<line x1="{mx + 366}" y1="{ly - 4}" x2="{mx + 386}" y2="{ly - 4}" stroke="#888" '
+               f'stroke-dasharray="6 4"/><text x="{mx + 392}" y="{ly}">path</text></g>')
     out.append('</g>')
     # -- the formation errors --------------------------------------------------------------------
     ex, ey, ew, eh = ERR_BOX
@@ -278,11 +389,24 @@ def run_svg(data: RunData) -> str:
         xx = lax.px(np.array([tt]), np.array([1.0]))[0, 0]
         out.append(f'<text x="{xx:.2f}" y="{ey + eh + 16}" text-anchor="middle">{tt:g}</text>')
     out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 34}" text-anchor="middle">time [s]</text>')
+    # the curves first (drawn after the marks, over them), so that no label is put on one
+    curve_px = {sid: lax.px(data.ships[sid].state_t[k], errs[sid][k]) for sid in ids
+                for k in [thin_peaks(errs[sid])]}
+    comp_px = None
+    if comp is not None:
+        keep = thin_peaks(comp)
+        comp_px = lax.px(steps[keep] * sc.timing.dt, comp[keep])
+    err_segs = np.concatenate([segments(c) for c in [*curve_px.values(), *([comp_px] if comp_px is not None
+                                                                            else [])]])
     tol = lax.px(np.array([0.0]), np.array([SLOT_TOLERANCE]))[0, 1]
     tol_label = f"{SLOT_TOLERANCE:g} m: in its slot"
+    tol_places = [(x, y, a) for y in (tol - 4, tol + 13) for x, a in ((ex + ew - 4, "end"), (ex + 4, "start"),
+                                                                      (ex + ew / 2, "middle"))]
+    tol_spot = free_spot(tol_places, tol_label, 12, ERR_BOX, [], err_segs) or (*tol_places[0], None)
+    tol_box = text_box(tol_spot[0], tol_spot[1], 12, tol_label, tol_spot[2])
     out.append(f'<line id="tolerance" x1="{ex}" y1="{tol:.2f}" x2="{ex + ew}" y2="{tol:.2f}" stroke="#555" '
-               f'stroke-dasharray="4 3"/><text x="{ex + ew - 4}" y="{tol - 4:.2f}" text-anchor="end">'
-               f'{tol_label}</text>')
+               f'stroke-dasharray="4 3"/><text id="tolerance-label" x="{tol_spot[0]:.2f}" y="{tol_spot[1]:.2f}" '
+               f'text-anchor="{tol_spot[2]}">{tol_label}</text>')
     # the marks: events at one time share a line and a label ("kill 3, lost 3"), the labels stacked
     groups: dict[float, list[Event]] = {}
     for ev in [e for e in data.events if e.kind in EVENT_KINDS][:40]:
@@ -290,7 +414,7 @@ def run_svg(data: RunData) -> str:
     times = sorted(groups)
     xs = [float(lax.px(np.array([t]), np.array([1.0]))[0, 0]) for t in times]
     labels = [", ".join(dict.fromkeys(_event_label(e) for e in groups[t])) for t in times]
-    spots = place_event_labels(xs, labels, ERR_BOX, [text_box(ex + ew - 4, tol - 4, 12, tol_label, "end")])
+    spots = place_event_labels(xs, labels, ERR_BOX, [tol_box], err_segs)
     for t, xx, label, (lx, ly, anchor) in zip(times, xs, labels, spots, strict=True):
         ships = {e.ship for e in groups[t]}
         (only,) = ships if len(ships) == 1 else (None,)
@@ -299,15 +423,12 @@ def run_svg(data: RunData) -> str:
                    f'y2="{ey + eh}" stroke="{col}" stroke-dasharray="2 3"/><text x="{lx:.2f}" y="{ly:.2f}" '
                    f'text-anchor="{anchor}" fill="{col}" font-size="{EVENT_FONT:g}">{_text(label)}</text></g>')
     for sid in ids:
-        s, err = data.ships[sid], errs[sid]
         col = colour(sc.ship_ids.index(sid))
-        keep = thin_peaks(err)
         out.append(f'<polyline id="error-{sid}" fill="none" stroke="{_rgb(col)}" stroke-width="1.5" '
-                   f'points="{_points(lax.px(s.state_t[keep], err[keep]))}"/>')
-    if comp is not None:
-        keep = thin_peaks(comp)
+                   f'points="{_points(curve_px[sid])}"/>')
+    if comp_px is not None:
         out.append(f'<polyline id="composition" fill="none" stroke="black" stroke-width="1.2" '
-                   f'stroke-dasharray="5 3" points="{_points(lax.px(steps[keep] * sc.timing.dt, comp[keep]))}"/>')
+                   f'stroke-dasharray="5 3" points="{_points(comp_px)}"/>')
         out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 74}" text-anchor="middle">dashed black: composition '
                    'error, max over pairs of members [m]</text>')
     legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]

@@ -17,7 +17,7 @@ import numpy as np
 
 from fleet.metrics import SLOT_TOLERANCE, slot_position
 from fleet.sweep import STATUSES, Sweep
-from logging_tools.figure import MapAxes, _rgb, _text
+from logging_tools.figure import MapAxes, _rgb, _text, label_spot
 from logging_tools.outputs import same_kind, write_atomic
 
 WIDTH, HEIGHT = 1140, 545
@@ -25,6 +25,7 @@ HIST_BOX = (60.0, 60.0, 460.0, 420.0)
 MAP_BOX = (610.0, 60.0, 420.0, 420.0)
 BAR_BOX = (1050.0, 60.0, 16.0, 420.0)  # the colour bar of the map
 BINS = 24
+MARK_FONT = 11.0  # px, the median and worst labels
 # viridis at five stops: slow to settle is yellow, fast is dark
 _STOPS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=float)
 STATUS_COLOURS = {"not_settled": (214, 39, 40), "diverged": (0, 0, 0), "failed": (127, 127, 127)}
@@ -69,7 +70,7 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     hist = np.histogram(settle, bins=edges)[0] if len(settle) else np.zeros(BINS, dtype=int)
     extra = [(s, counts[s]) for s in STATUSES[1:] if counts[s]]
     n_top = max([int(hist.max()) if len(hist) else 0, *(c for _, c in extra), 1])
-    n_max = n_top * 1.1  # room above the tallest bar for its count
+    n_max = n_top * 1.25  # room above the tallest bar for its count and the marks' labels
     plot_w = hw * (0.78 if extra else 1.0)
     out.append(f'<g id="settle-histogram" data-x="{hx!r}" data-y="{hy!r}" data-w="{plot_w!r}" data-h="{hh!r}" '
                f'data-t0="{edges[0]!r}" data-t1="{edges[-1]!r}" data-n-max="{n_max!r}">')
@@ -82,9 +83,11 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
         out.append(f'<line x1="{hx}" y1="{yy:.2f}" x2="{hx + hw}" y2="{yy:.2f}" stroke="#eee"/>')
         out.append(f'<text x="{hx - 6}" y="{yy + 4:.2f}" text-anchor="end">{n:g}</text>')
     bw = plot_w / BINS
+    bar_boxes = []
     for i, n in enumerate(hist):
         if n:
             h = n / n_max * hh
+            bar_boxes.append((hx + i * bw, hy + hh - h, hx + (i + 1) * bw - 1, hy + hh))
             out.append(f'<rect class="bin" data-n="{int(n)}" data-t0="{edges[i]!r}" data-t1="{edges[i + 1]!r}" '
                        f'x="{hx + i * bw:.2f}" y="{hy + hh - h:.2f}" width="{bw - 1:.2f}" height="{h:.2f}" '
                        'fill="rgb(70,110,160)"/>')
@@ -94,12 +97,20 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
         out.append(f'<text x="{xx:.2f}" y="{hy + hh + 16}" text-anchor="middle">{tt:g}</text>')
     out.append(f'<text x="{hx + plot_w / 2}" y="{hy + hh + 34}" text-anchor="middle">settle time [s]</text>')
     if len(settle):
-        for q, label in ((50, "median"), (100, "worst")):
-            v = float(np.percentile(settle, q))
-            xx = hx + (v - edges[0]) / (edges[-1] - edges[0]) * plot_w
+        # the median and worst lines, each label beside its line where it crosses neither line, no
+        # bar and no other label (rows from the top of the panel, right of the line first)
+        marks = [(label, float(np.percentile(settle, q))) for q, label in ((50, "median"), (100, "worst"))]
+        xs = [hx + (v - edges[0]) / (edges[-1] - edges[0]) * plot_w for _, v in marks]
+        lines = np.array([[xx, hy, xx, hy + hh] for xx in xs])
+        taken = bar_boxes[:]
+        for (label, v), xx in zip(marks, xs, strict=True):
+            text = f"{label} {v:.1f} s"
+            places = [(x, hy + 14 + 13 * r, a) for r in range(8) for x, a in ((xx + 4, "start"), (xx - 4, "end"))]
+            spot = label_spot(places, text, MARK_FONT, (hx, hy, plot_w, hh), taken, lines)
+            taken.append(spot[3])
             out.append(f'<line class="mark" data-t="{v!r}" x1="{xx:.2f}" y1="{hy}" x2="{xx:.2f}" y2="{hy + hh}" '
-                       f'stroke="#333" stroke-dasharray="4 3"/><text x="{xx - 3:.2f}" y="{hy + 14 + 14 * (q == 50)}" '
-                       f'text-anchor="end" font-size="11">{label} {v:.1f} s</text>')
+                       f'stroke="#333" stroke-dasharray="4 3"/><text class="mark-label" x="{spot[0]:.2f}" '
+                       f'y="{spot[1]:.2f}" text-anchor="{spot[2]}" font-size="{MARK_FONT:g}">{text}</text>')
     if extra:
         gx = hx + plot_w + 8
         gw = (hw - plot_w - 16) / len(extra)

@@ -261,3 +261,136 @@ def test_a_kill_and_restart_are_labelled_readably(tmp_path):
     _assert_labels_readable(root)
     restart = [g for g in root.iter(f"{SVG}g") if g.get("class") == "event"][1]
     assert restart.find(f"{SVG}text").get("text-anchor") == "end"  # turned left at the right edge
+
+
+# -- the map: hulls one can see, each ship named beside its track, starts marked, labels off the curves --
+
+def _segments(el: ET.Element) -> np.ndarray:
+    p = _points(el)
+    return np.c_[p[:-1], p[1:]]
+
+
+def _box_meets_segment(box, segs: np.ndarray) -> bool:
+    """Whether a segment passes through the box: sampled along each segment finely (an independent
+    check of the picture's clipping test), and segments wholly outside the box's span skipped."""
+    x0, y0, x1, y1 = box
+    near = ~((np.maximum(segs[:, 0], segs[:, 2]) < x0) | (np.minimum(segs[:, 0], segs[:, 2]) > x1) |
+             (np.maximum(segs[:, 1], segs[:, 3]) < y0) | (np.minimum(segs[:, 1], segs[:, 3]) > y1))
+    for sx, sy, ex, ey in segs[near]:
+        u = np.linspace(0.0, 1.0, int(np.hypot(ex - sx, ey - sy) * 4) + 2)
+        x, y = sx + u * (ex - sx), sy + u * (ey - sy)
+        if np.any((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)):
+            return True
+    return False
+
+
+def test_hulls_are_to_scale_or_enlarged_to_a_visible_size_and_the_title_says_which(case_study_figure):
+    sc, res, _, root = case_study_figure
+    ids = _by_id(root)
+    scale = float(ids["map"].get("data-scale"))
+    k = float(ids["map"].get("data-hull-enlarged"))
+    from logging_tools.style import HULL
+
+    to_scale = (HULL[:, 0].max() - HULL[:, 0].min()) * scale  # the outline's length in pixels
+    diagonal = max(np.hypot(*(a - b)) for a in HULL for b in HULL)  # bow tip to a stern corner, m
+    hulls = [el for el in root.iter(f"{SVG}polygon") if "hull-1" in el.get("class", "")]
+    for el in hulls:
+        p = _points(el)
+        length = max(np.hypot(*(a - b)) for a in p for b in p)  # bow tip to a stern corner, nearly the length
+        assert 14.0 <= length  # visible: at least 14 px from bow to stern
+        assert length == pytest.approx(k * diagonal * scale, rel=1e-3)
+    assert k == pytest.approx(max(1.0, 18.0 / to_scale))
+    title = "".join(t for el in ids["map"].iter(f"{SVG}text") for t in el.itertext() if "hulls" in t)
+    assert title.endswith(f"at {k:.1f}x scale" if k > 1.0 else "to scale"), title
+    # each hull is centred on the ship's position: the first on where it started
+    m = {q: float(ids["map"].get(f"data-{q}")) for q in ("scale", "north-c", "east-c", "cx", "cy")}
+    first = _points(hulls[0])[:5].mean(axis=0)  # the outline's vertices less the closing one
+    east = m["east-c"] + (first[0] - m["cx"]) / m["scale"]
+    north = m["north-c"] - (first[1] - m["cy"]) / m["scale"]
+    assert np.hypot(north - res.eta[0, 0, 0], east - res.eta[0, 0, 1]) < 0.3 * k  # within the hull
+
+
+def test_every_ship_is_named_beside_its_own_track_and_its_start_is_marked(case_study_figure):
+    sc, res, _, root = case_study_figure
+    ids = _by_id(root)
+    for i, sid in enumerate(sc.ship_ids):
+        label = ids[f"ship-label-{sid}"]
+        assert "".join(label.itertext()) == f"ship {sid}"
+        assert label.get("fill") == "rgb({},{},{})".format(*colour(i))
+        ((_, box),) = _text_boxes(label)
+        cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        own = _points(ids[f"track-{sid}"])
+        near = {s: float(np.hypot(*(_points(ids[f"track-{s}"]) - (cx, cy)).T).min()) for s in sc.ship_ids}
+        start = ids[f"start-{sid}"]
+        sx, sy = float(start.get("cx")), float(start.get("cy"))
+        to_start = np.hypot(max(box[0] - sx, 0, sx - box[2]), max(box[1] - sy, 0, sy - box[3]))
+        # beside its own track: nearer it than any other, or at its own start mark (within a label's
+        # height of the mark's edge)
+        at_start = to_start - float(start.get("r")) < 12
+        assert near[sid] < 45 and (near[sid] == min(near.values()) or at_start), (near, to_start)
+        assert (sx, sy) == pytest.approx(tuple(own[0]), abs=0.02)
+        assert start.get("fill") == "white" and float(start.get("r")) >= 4  # over the hull, seen
+    legend = "".join(ids["map-legend"].itertext())
+    assert "start" in legend and "slot at the end" in legend and "virtual leader" in legend
+
+
+def _assert_no_label_on_a_curve(root: ET.Element) -> None:
+    ids = _by_id(root)
+    curves = np.concatenate([_segments(el) for el in root.iter(f"{SVG}polyline")
+                             if el.get("id", "").startswith(("track-", "path"))])
+    labels = [el for el in root.iter(f"{SVG}text") if el.get("class") == "ship-label"] + [ids["leader-label"]]
+    for el in labels:
+        ((text, box),) = _text_boxes(el)
+        assert not _box_meets_segment(box, curves), text
+    errs = np.concatenate([_segments(el) for el in root.iter(f"{SVG}polyline")
+                           if el.get("id", "").startswith(("error-", "composition"))])
+    ((text, box),) = _text_boxes(ids["tolerance-label"])
+    assert not _box_meets_segment(box, errs), text
+
+
+def test_no_map_label_lies_on_a_track_or_the_path(case_study_figure):
+    _assert_no_label_on_a_curve(case_study_figure[3])
+    _assert_labels_readable(case_study_figure[3])
+
+
+@pytest.mark.timeout(200)
+def test_labels_avoid_the_curves_of_a_short_run_too(tmp_path):
+    """20 s: the tracks are short and close together, the error curves high and crossing the
+    tolerance; still no label on a curve, none over another."""
+    f = paper_scenario(tmp_path, 20.0, name="short")
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
+    root = ET.parse(run_dir(tmp_path / "runs") / "run.svg").getroot()
+    _assert_no_label_on_a_curve(root)
+    _assert_labels_readable(root)
+
+
+# -- the sweep picture: the median and worst labels off their lines and the bars ------------------
+
+def test_sweep_mark_labels_cross_no_mark_line_and_no_bar():
+    from fleet.sweep import load_sweep
+    from logging_tools.sweep_figure import sweep_svg
+
+    sweep = load_sweep(ROOT / "scenarios" / "sweeps" / "random_starts.toml")
+    ids = [s.id for s in sweep.base.ships]
+    # settle times crowded at the top end: the median and the worst a few pixels apart, tall bars beside them
+    rng = np.random.default_rng(3)
+    times = np.r_[rng.uniform(180.0, 190.0, 150), 191.0]
+    rows = [{"run_id": str(i), "status": "ok", "settle_s": f"{t:.3f}",
+             **{f"ship{sid}_settle_s": f"{t:.3f}" for sid in ids}} for i, t in enumerate(times)]
+    root = ET.fromstring(sweep_svg(sweep, rows))
+    hist = next(g for g in root.iter(f"{SVG}g") if g.get("id") == "settle-histogram")
+    lines = [el for el in hist.iter(f"{SVG}line") if el.get("class") == "mark"]
+    assert len(lines) == 2
+    segs = np.array([[float(el.get(a)) for a in ("x1", "y1", "x2", "y2")] for el in lines])
+    bars = [(float(r.get("x")), float(r.get("y")), float(r.get("x")) + float(r.get("width")),
+             float(r.get("y")) + float(r.get("height"))) for r in hist.iter(f"{SVG}rect") if r.get("class") == "bin"]
+    labels = [el for el in hist.iter(f"{SVG}text") if el.get("class") == "mark-label"]
+    assert ["".join(el.itertext()).split()[0] for el in labels] == ["median", "worst"]
+    boxes = [_text_boxes(el)[0] for el in labels]
+    x, y, w, h = (float(hist.get(f"data-{k}")) for k in ("x", "y", "w", "h"))
+    for text, b in boxes:
+        assert not _box_meets_segment((b[0] - 1, b[1], b[2] + 1, b[3]), segs), text  # off both lines
+        assert not any(b[0] < r[2] and r[0] < b[2] and b[1] < r[3] and r[1] < b[3] for r in bars), text
+        assert x <= b[0] and b[2] <= x + w and y <= b[1] and b[3] <= y + h, text
+    (_, a), (_, b) = boxes
+    assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3])
