@@ -192,3 +192,18 @@ def publish_once_under_way(sent: list[tuple[str, bytes]], before: int, after: in
         time.sleep(1.0)  # a session closed at once drops what it still has queued
         assert clock_step() < before, clock_step()
     return act
+
+
+def wait_for_progress(p: subprocess.Popen, t_min: float, timeout: float = 240.0) -> float:
+    """Read `fleet run`'s progress lines (stderr, a plain line a second in a pipe: "t = 12.34 / ...")
+    until one says the run is at simulated time `t_min` or later; returns that time. The timeout only
+    stops a run that never gets there."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = p.stderr.readline()
+        if not line:
+            raise AssertionError(f"the run ended before t = {t_min} (exit {p.wait()})")
+        found = re.match(r"\s*(?:\S+: )?t = \s*([0-9.]+)", line)
+        if found and float(found.group(1)) >= t_min:
+            return float(found.group(1))
+    raise AssertionError(f"the run never got to t = {t_min}")

@@ -18,6 +18,7 @@ from fleetrun import (
     run_dir,
     summary,
     undocumented_report_fields,
+    wait_for_progress,
 )
 from mcap.reader import make_reader
 
@@ -137,12 +138,7 @@ def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
 def test_sigint_stops_the_whole_fleet_cleanly(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--out", str(tmp_path)], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # wait until the run is under way (progress lines)
-        line = p.stderr.readline()
-        if line.startswith("t = "):
-            break
-    time.sleep(1.0)
+    wait_for_progress(p, 2.0)  # under way: 200 steps, each a clock, a stats and three states and commands
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, err

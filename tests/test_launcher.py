@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from fleetrun import ROOT, fleet, run_dir, summary
+from fleetrun import ROOT, fleet, run_dir, summary, wait_for_progress
 from mcap.reader import make_reader
 
 from launch.nodes import DEATH_SIGNAL_ENV, EXIT_PARENT_GONE, PARENT_PID_ENV
@@ -94,16 +94,11 @@ def test_sigkill_of_the_launcher_leaves_no_process_and_a_readable_log(tmp_path):
                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # 200 s, 20k steps
     kids: list[int] = []
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # the run is under way once progress lines come
-            line = p.stderr.readline()
-            if line.startswith("t = ") or not line:
-                break
+        wait_for_progress(p, 2.0)  # under way: 200 steps
         kids = _children(p.pid)
         assert len(kids) == 5, kids  # recorder, plant, 3 vessels
         recorder = [k for k in kids if b"record" in Path(f"/proc/{k}/cmdline").read_bytes().split(b"\0")]
         assert len(recorder) == 1
-        time.sleep(0.5)
         p.kill()
         p.wait(10)
         # plant and vessels get SIGKILL at once; the recorder SIGTERM, and finishes its file first. (Without
