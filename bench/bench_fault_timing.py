@@ -38,10 +38,14 @@ def run(d: Path, name: str, faults: str, speed: float) -> tuple[dict, object]:
     f = d / f"{name}.toml"
     f.write_text(text + "\n" + faults)
     out = d / name
-    subprocess.run([sys.executable, "-m", "launch.cli", "run", str(f), "--mode", "realtime", "--speed", str(speed),
-                    "--out", str(out), "--quiet", "--run-name", name], cwd=ROOT, check=True, capture_output=True,
-                   timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(f), "--mode", "realtime", "--speed",
+                        str(speed), "--out", str(out), "--quiet", "--run-name", name], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
     rdir = out / name
+    if p.returncode != 0:  # the figures of a run that failed are still figures, and the line says so
+        print(f"note: {name}: fleet run exited {p.returncode}: {p.stderr.strip().splitlines()[-2:]}", flush=True)
+        if not (rdir / "summary.json").exists():
+            sys.exit(p.stderr[-2000:])
     return json.loads((rdir / "summary.json").read_text()), read_run(rdir / "run.mcap")
 
 

@@ -207,3 +207,27 @@ def wait_for_progress(p: subprocess.Popen, t_min: float, timeout: float = 240.0)
         if found and float(found.group(1)) >= t_min:
             return float(found.group(1))
     raise AssertionError(f"the run never got to t = {t_min}")
+
+
+def gone(pid: int) -> bool:
+    """No such process, or a zombie (dead; waiting for whoever adopted it to reap it)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(d.name))
+    return out

@@ -17,12 +17,15 @@ import msgspec
 import pytest
 from fleetrun import (
     ROOT,
+    children,
     fleet,
+    gone,
     inprocess_bytes,
     paper_scenario,
     publish_once_under_way,
     run_dir,
     run_with_side_session,
+    wait_for_progress,
 )
 
 from fleet import messages as m
@@ -322,23 +325,6 @@ def wait_for_clock(tmp_path: Path, p: subprocess.Popen, timeout: float = 90) -> 
     raise AssertionError("the run never started")
 
 
-def children(pid: int) -> list[int]:
-    """The processes `pid` started (from /proc)."""
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        out += [int(c) for c in (task / "children").read_text().split()]
-    return out
-
-
-def exited(pid: int) -> bool:
-    """Gone, or a zombie its stopped parent has not reaped yet."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return True
-    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
-
-
 def no_fleet_left(d: Path) -> None:
     summ = json.loads((d / "summary.json").read_text())
     for name, pid in summ["pids"].items():
@@ -382,16 +368,20 @@ def test_a_launcher_stopped_and_continued_reports_the_completed_run_as_completed
     the fleet finishes meanwhile, and the launcher tells that completed run from a dead node. An open
     hub with peer nodes (`--no-auth`): an authenticated fleet's traffic all goes through the hub the
     launcher hosts, so it stops with the launcher (README, Who may join a run)."""
-    p = start_run(tmp_path, 4.0, "stopcont", "--no-auth")
+    f = paper_scenario(tmp_path, 40.0, name="stopcont")
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"), "--no-auth"],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        d = wait_for_clock(tmp_path, p)
+        # stopped once the launcher itself is in the run (its progress line: past waiting for the fleet)
+        wait_for_progress(p, 0.0)
+        d = next((tmp_path / "runs").iterdir())
         nodes = children(p.pid)
         assert len(nodes) >= 5, nodes  # plant, recorder, leader-less vessels 1-3
         p.send_signal(signal.SIGSTOP)
         # the fleet finishes while its launcher is stopped: every node exits (a zombie until reaped)
         deadline = time.monotonic() + 150
-        while not all(exited(pid) for pid in nodes):
-            assert time.monotonic() < deadline, {pid: exited(pid) for pid in nodes}
+        while not all(gone(pid) for pid in nodes):
+            assert time.monotonic() < deadline, {pid: gone(pid) for pid in nodes}
             time.sleep(0.05)
         p.send_signal(signal.SIGCONT)
         out, err = p.communicate(timeout=90)

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 from fleetrun import ROOT, fleet, run_dir, summary, wait_for_progress
+from fleetrun import children as _children
+from fleetrun import gone as _gone
 from mcap.reader import make_reader
 
 from launch.nodes import DEATH_SIGNAL_ENV, EXIT_PARENT_GONE, PARENT_PID_ENV
@@ -19,29 +21,6 @@ from launch.zsession import free_port
 from logging_tools.mcap_io import read_run
 
 DIVERGED = "error: the simulation diverged ("  # a non-finite number or a thrust beyond the hull
-
-
-def _gone(pid: int) -> bool:
-    """No such process, or a zombie (dead; waiting for whoever adopted it to reap it)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except (FileNotFoundError, ProcessLookupError):
-        return True
-    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-        except OSError:
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-            out.append(int(d.name))
-    return out
 
 
 def _wait_gone(pids: list[int], timeout_s: float) -> list[int]:

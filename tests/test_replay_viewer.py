@@ -18,7 +18,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from fleetrun import ROOT, fleet, run_dir
+from fleetrun import ROOT, fleet, gone, run_dir
 from rrd_read import entity_paths
 
 from launch import exitcodes
@@ -117,15 +117,6 @@ def marked(mark: str) -> list[int]:
     return found
 
 
-def alive(pid: int) -> bool:
-    """Running, not a zombie and not gone."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def wait_for(cond, what: str, timeout: float = 120.0, every: float = 0.05):
     """Poll `cond` until it returns something truthy; the timeout only stops a broken run."""
     deadline = time.monotonic() + timeout
@@ -177,7 +168,7 @@ def finished(p: subprocess.Popen, timeout: float = 120.0) -> tuple[int, str, str
 
 
 def assert_no_viewer_left(mark: str) -> None:
-    wait_for(lambda: not any(alive(pid) for pid in marked(mark)), "every viewer process to end")
+    wait_for(lambda: not any(not gone(pid) for pid in marked(mark)), "every viewer process to end")
 
 
 def assert_told_and_written(code: int, err: str, mcap: Path, why: str) -> None:
@@ -243,7 +234,7 @@ def test_a_viewer_that_comes_up_shows_the_run_and_listens_on_loopback_only(mcap,
     pid = int(line.split("pid ", 1)[1].split(",", 1)[0])
     port = int(line.rsplit(":", 1)[1].split()[0])
     try:
-        assert alive(pid)
+        assert not gone(pid)
         viewer, addrs = wait_for(lambda: viewer_listening(mark), "the viewer to listen")
         assert {a for a, _ in addrs} <= LOOPBACK_HEX and port in {n for _, n in addrs}, (addrs, port)
         state = rrx.ViewerClient(f"rerun+http://127.0.0.1:{port}/proxy").get_state()
