@@ -348,6 +348,39 @@ def format_report(summary: dict) -> str:
     if fr and (fr["ships"] or fr.get("fleet_wide")):  # (a fault-free run's losses are in the table and timing)
         fleet_wide = "".join(f" {g['kind']} at {g['t']:g} s (fleet-wide);" for g in fr.get("fleet_wide", []))
         lines.append("faults:" + fleet_wide.rstrip(";"))
+        for r in fr["ships"]:
+            sid = r["ship"]
+            kinds = ", ".join(f"{f['kind']} at {f['t']:g} s" for f in r["faults"])
+            parts = [f"ship {sid}: {kinds}"]
+            if r["lost_at"]:
+                parts.append("lost at " + ", ".join(f"{t:.2f}" for t in r["lost_at"]) + " s")
+            if r["rejoined_at"]:
+                parts.append("rejoined at " + ", ".join(f"{t:.2f}" for t in r["rejoined_at"]) + " s")
+            for n in r["noticed"]:
+                parts.append(f"{n['fault']} noticed after {n['lost_after_ms']:.0f} ms (wall)")
+            if r["stale_steps"]:
+                parts.append(f"{r['stale_steps']} stale steps")
+            err = [f"{name} {v:.3g} m" for name, v in (("before", r["error_before_m"]),
+                                                        ("during (max)", r["error_during_max_m"]),
+                                                        ("final", r["error_final_m"])) if v is not None]
+            parts.append("formation error " + ", ".join(err))
+            settled_before = r["error_before_m"] is not None and r["error_before_m"] <= SLOT_TOLERANCE
+            if settled_before and r["error_during_max_m"] is not None and r["error_during_max_m"] <= SLOT_TOLERANCE:
+                parts.append("stayed within 0.1 m of its slot throughout")
+            elif r["back_in_slot_after_s"] is not None:
+                parts.append(f"back within 0.1 m {r['back_in_slot_after_s']:.2f} s after the fault ended")
+            lines.append("  " + "; ".join(parts))
+        for u in fr["unfaulted"]:
+            sid = u["ship"]
+            dev = u["deviation_from_fault_free_m"]
+            same = ("settled before the first fault" if u["in_slot_before_faults_from_s"] is not None
+                    else "not yet settled at the first fault") if dev is None else \
+                "moved exactly as in its fault-free run" if dev == 0 else \
+                f"at most {dev:.3g} m from where it is in its fault-free run"
+            verdict = {True: "DISTURBED", False: "undisturbed", None: "cannot tell (realtime, still assembling)"}
+            worst = u["error_after_first_fault_max_m"]
+            lines.append(f"  ship {sid} (no fault): {verdict[u['disturbed']]}; {same}"
+                         + ("" if worst is None else f"; largest formation error after the first fault {worst:.3g} m"))
     fm = summary.get("formation")
     if fm:
         lines.extend(format_formation(fm))

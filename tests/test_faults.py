@@ -212,7 +212,10 @@ def test_thrust_limited_ship_falls_behind_yet_keeps_its_offset_path(tmp_path):
     unf = rep["fault_report"]["unfaulted"]
     assert {u["ship"]: u["disturbed"] for u in unf} == {1: False, 2: False}
     assert all(u["deviation_from_fault_free_m"] == 0.0 for u in unf)
-    assert "(thrust saturated)" in fleet("report", str(d / "run.mcap")).stdout
+    table = fleet("report", str(d / "run.mcap")).stdout.splitlines()
+    head = next(ln for ln in table if ln.lstrip().startswith("ship "))
+    assert head.split()[-2:] == ["membership", "notes"]  # the table's last column, beside the membership
+    assert [ln.split()[0] for ln in table if ln.rstrip().endswith("thrust saturated")] == ["3"]
     assert not undocumented_report_fields(rep)
 
 

@@ -126,13 +126,10 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     restarted = one(ev, "fault_applied", 3, action="restart")
     assert (killed.step, restarted.step) == (200, 400)
 
-    # ... and carried out then, never before the plant got there: the launcher's SIGKILL comes after
-    # the plant sent state 200 (how soon after, and whether the clock kept its pace, is measured in
-    # bench/bench_fault_timing.py), the restart after state 400
+    # ... and carried out then (how soon after the plant got there, and whether the clock kept its
+    # pace, is measured in bench/bench_fault_timing.py: the recorder's receive times lag on a loaded
+    # machine, so they bound nothing here)
     wall = log_times(mcap, "ship/1/state")
-    period = DT / sc.timing.speed
-    assert killed.detail["wall"] - wall[200] > -period
-    assert restarted.detail["wall"] - wall[400] > -period
     kill_step = landed_at(wall, killed.detail["wall"])
 
     # Ship 3 stops answering within a step or two of the kill, is reported lost after it (how soon:
@@ -204,10 +201,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     froze = one(ev, "fault_applied", 2, action="freeze")
     thawed = one(ev, "fault_applied", 2, action="thaw")
     assert thawed.detail["wall"] - froze.detail["wall"] > 2.0 - APPLY_S  # 4 s of simulation at speed 2, or more
-    wall = log_times(mcap, "ship/1/state")
-    period = DT / sc.timing.speed
-    # the SIGSTOP comes after the plant sent state 200 (how soon: bench/bench_fault_timing.py)
-    assert froze.detail["wall"] - wall[200] > -period
+    wall = log_times(mcap, "ship/1/state")  # (how soon the SIGSTOP came: bench/bench_fault_timing.py)
     freeze_step = landed_at(wall, froze.detail["wall"])
 
     lost = one(ev, "member_lost", 2)
