@@ -102,3 +102,15 @@ def test_a_realtime_run_that_kept_up_has_no_warning():
                     "stale_share": 0.0, "late_answers": 0}}
     assert format_report(s).startswith("run r ")
     assert "--vessels-per-process" not in behind_warning(0.5, 0.5, 1.0, 1)  # one ship: one process already
+
+
+def test_a_member_fault_is_listed_under_faults():
+    r3 = {"ship": 3, "faults": [{"kind": "kill", "t": 10.0}, {"kind": "restart", "t": 20.0}],
+          "lost_at": [10.0], "rejoined_at": [20.0], "stale_steps": 0, "noticed": [],
+          "error_before_m": 0.01, "error_during_max_m": 2.5, "error_final_m": 0.02, "back_in_slot_after_s": 41.0}
+    s = {"run": "r", "scenario": "paper", "engine": "distributed", "mode": "lockstep", "steps": 100,
+         "ships": [row(3, "rejoined", "lost at 10.00 s, rejoined at 20.00 s")],
+         "fault_report": {"ships": [r3], "unfaulted": [], "fleet_wide": []}}
+    lines = format_report(s).splitlines()
+    i = lines.index("faults:")
+    assert lines[i + 1].startswith("  ship 3: kill at 10 s, restart at 20 s; lost at 10.00 s; rejoined at 20.00 s")
