@@ -66,34 +66,43 @@ def one(events: list, kind: str, ship: int, action: str | None = None):
     return got[0] if got else None
 
 
+def wall_of(e: object) -> float | None:
+    return e.detail["wall"] if e is not None and isinstance(e.detail, dict) and "wall" in e.detail else None
+
+
+def since(later: float | None, earlier: float | None, unit: str = "ms") -> str:
+    """later - earlier, in ms or s; "did not happen" where either is missing (a loaded machine)."""
+    if later is None or earlier is None:
+        return "did not happen"
+    d = later - earlier
+    return f"{1000 * d:7.1f} ms" if unit == "ms" else f"{d:7.3f} s"
+
+
 def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as td:
         d = Path(td)
         s, data = run(d, "benchkill", KILL, 1.0)
         wall = state_walls(data)
-        killed = one(data.events, "fault_applied", 3, "kill")
-        restarted = one(data.events, "fault_applied", 3, "restart")
+        killed = wall_of(one(data.events, "fault_applied", 3, "kill"))
+        restarted = wall_of(one(data.events, "fault_applied", 3, "restart"))
         lost = one(data.events, "member_lost", 3)
         back = one(data.events, "member_rejoined", 3)
-        ms = lambda x: f"{1000 * x:7.1f} ms"  # noqa: E731
         rows += [("kill run kept real time (realtime_kept_up)", f"{s.get('realtime_kept_up')}"),
-                 ("SIGKILL after the recorder got state 200", ms(killed.detail["wall"] - wall[200])),
-                 ("restart after state 400", ms(restarted.detail["wall"] - wall[400])),
-                 ("kill after step 0 (idle: 2.000 s)", f"{killed.detail['wall'] - wall[0]:7.3f} s"),
-                 ("kill noticed: member_lost after the SIGKILL", ms(lost.detail["wall"] - killed.detail["wall"])),
-                 ("restart to rejoin, simulation time", f"{back.t - 4.0:7.2f} s")]
+                 ("SIGKILL after the recorder got state 200", since(killed, wall.get(200))),
+                 ("restart after state 400", since(restarted, wall.get(400))),
+                 ("kill after step 0 (idle: 2.000 s)", since(killed, wall.get(0), "s")),
+                 ("kill noticed: member_lost after the SIGKILL", since(wall_of(lost), killed)),
+                 ("restart to rejoin, simulation time", since(None if back is None else back.t, 4.0, "s"))]
         s, data = run(d, "benchfreeze", FREEZE, 2.0)
         wall = state_walls(data)
-        froze = one(data.events, "fault_applied", 2, "freeze")
-        thawed = one(data.events, "fault_applied", 2, "thaw")
+        froze = wall_of(one(data.events, "fault_applied", 2, "freeze"))
+        thawed = wall_of(one(data.events, "fault_applied", 2, "thaw"))
         lost = one(data.events, "member_lost", 2)
         rows += [("freeze run kept real time (realtime_kept_up)", f"{s.get('realtime_kept_up')}"),
-                 ("SIGSTOP after the recorder got state 200", ms(froze.detail["wall"] - wall[200])),
-                 ("freeze to thaw, wall (idle: 2.000 s at speed 2)",
-                  f"{thawed.detail['wall'] - froze.detail['wall']:7.3f} s"),
-                 ("freeze noticed: member_lost after the SIGSTOP (the lease, ~1 s)",
-                  f"{lost.detail['wall'] - froze.detail['wall']:7.3f} s"),
+                 ("SIGSTOP after the recorder got state 200", since(froze, wall.get(200))),
+                 ("freeze to thaw, wall (idle: 2.000 s at speed 2)", since(thawed, froze, "s")),
+                 ("freeze noticed: member_lost after the SIGSTOP (the lease, ~1 s)", since(wall_of(lost), froze, "s")),
                  ("plant wall time, 10 s at speed 2 (idle: 5.0 s)", f"{s['plant']['wall_s']:7.2f} s")]
     load = os.getloadavg()
     report(f"process faults in realtime, wall time (load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f})", rows)
