@@ -91,7 +91,7 @@ def test_fleet_run_and_report_agree(tmp_path):
         assert a == b
     table = subprocess.run([sys.executable, "-m", "launch.cli", "report", str(run_dir / "run.mcap")],
                            capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert "in slot (0.1 m) at" in table.stdout and table.stdout.count(" ok") == 3
+    assert "in formation (0.1 m)" in table.stdout and table.stdout.count("member throughout") == 3
     # the attachment records what was run, override included
     data = read_run(run_dir / "run.mcap")
     assert data.scenario.timing.duration == 30.0

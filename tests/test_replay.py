@@ -301,7 +301,7 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
         make_reader(fh).get_summary()  # no footer: the indexed reader refuses it
     rep = fleet("report", str(broken), check=False)
     assert rep.returncode == 0, rep.stderr
-    assert "in slot (0.1 m) at" in rep.stdout and "no valid footer" in rep.stderr
+    assert "in formation (0.1 m)" in rep.stdout and "no valid footer" in rep.stderr
     # an intended fault, not a failed run: the run went on to its end and says why the log stops early
     assert p.returncode == 0, p.stderr
     assert "the recorder was killed by a recorder_kill fault" in p.stdout
