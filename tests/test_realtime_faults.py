@@ -138,7 +138,8 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     last, back = first_after_gap(s3.cmd_step)
     assert 199 <= last <= kill_step + 2
     lost = one(ev, "member_lost", 3)
-    assert 2.0 <= lost.t <= kill_step * DT + 0.1 and lost.detail["step"] == lost.step == round(lost.t / DT)
+    # lost after the kill and before the restart (how soon after the kill: bench/bench_fault_timing.py)
+    assert kill.t <= lost.t < restart.t and lost.detail["step"] == lost.step == round(lost.t / DT)
     assert lost.detail["wall"] >= killed.detail["wall"]
     rejoined = one(ev, "member_rejoined", 3)
     assert 4.0 <= rejoined.t < sc.timing.duration and back >= 400  # after the restart, before the end
