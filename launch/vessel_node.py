@@ -124,8 +124,8 @@ class VesselNode:
         mach = self.machine
         for o in mach.take():
             key, pub = self.pubs[(o.topic, o.ship)]
-            pub.put(m.encode(o.msg))
-            self.counts[key] = self.counts.get(key, 0) + 1
+            if pub.put(m.encode(o.msg)):  # not sent when the session closed under a late answer (run over)
+                self.counts[key] = self.counts.get(key, 0) + 1
         if self.follow:
             now = time.monotonic()
             for step in mach.waiting:
