@@ -192,3 +192,42 @@ def publish_once_under_way(sent: list[tuple[str, bytes]], before: int, after: in
         time.sleep(1.0)  # a session closed at once drops what it still has queued
         assert clock_step() < before, clock_step()
     return act
+
+
+def wait_for_progress(p: subprocess.Popen, t_min: float, timeout: float = 240.0) -> float:
+    """Read `fleet run`'s progress lines (stderr, a plain line a second in a pipe: "t = 12.34 / ...")
+    until one says the run is at simulated time `t_min` or later; returns that time. The timeout only
+    stops a run that never gets there."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = p.stderr.readline()
+        if not line:
+            raise AssertionError(f"the run ended before t = {t_min} (exit {p.wait()})")
+        found = re.match(r"\s*(?:\S+: )?t = \s*([0-9.]+)", line)
+        if found and float(found.group(1)) >= t_min:
+            return float(found.group(1))
+    raise AssertionError(f"the run never got to t = {t_min}")
+
+
+def gone(pid: int) -> bool:
+    """No such process, or a zombie (dead; waiting for whoever adopted it to reap it)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(d.name))
+    return out
