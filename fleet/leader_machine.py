@@ -53,6 +53,9 @@ class LeaderMachine:
         self.bad = dict.fromkeys(BAD_KINDS, 0)
         self.arrived: dict[int, int] = {}  # ship -> the newest step whose feedback arrived
         self.copies: dict[int, dict[int, tuple[float, float]]] = {}  # rebuilding: ship -> step -> (varpi_1, U)
+        self.expired: set[int] = set()  # live but dropped at their lease (frozen): not waited for
+        self.realtime = sc.timing.mode == "realtime"  # feedback is taken as it arrives, not by step
+        self.stale_step: int | None = None  # left behind at this step: said once rebuilt
         self.out: list[Out] = []
 
     def take(self) -> list[Out]:
@@ -78,16 +81,25 @@ class LeaderMachine:
 
     def vessel_token(self, ship: int, up: bool) -> None:
         if ship in self.ids:
+            self.expired.discard(ship)
             self._said(self.core.set_live(ship, up), "" if up else "killed")
 
-    def feedback(self, key_ship: int | None, fb: m.Feedback) -> None:
-        """A decoded feedback off ship `key_ship`'s feedback key."""
+    def lease_expired(self, ship: int) -> None:
+        """The driver's clock says a member has been silent longer than its lease (frozen): it leaves
+        the membership and is no longer waited for, until its next feedback or token."""
+        if ship in self.core.members:
+            self.expired.add(ship)
+            self._said(self.core.drop(ship), "lease")
+
+    def feedback(self, key_ship: int | None, fb: m.Feedback) -> bool:
+        """A decoded feedback off ship `key_ship`'s feedback key; False if refused (counted)."""
         if fb.ship not in self.ids:
             self.bad["unknown_ship"] += 1
-            return
+            return False
         if key_ship != fb.ship:
             self.bad["wrong_key"] += 1
-            return
+            return False
+        self.expired.discard(fb.ship)
         self.arrived[fb.ship] = max(self.arrived.get(fb.ship, -1), fb.step)
         if self.core.state is None:  # rebuilding: the members' recent copies
             h = self.copies.setdefault(fb.ship, {})
@@ -95,8 +107,9 @@ class LeaderMachine:
             for old in [k for k in h if k < fb.step - 1000]:
                 del h[old]
         self.intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
-        if self.core.state is None:  # not waiting on steps: usable when it comes
+        if self.core.state is None or self.realtime:  # not waiting on steps: usable when it comes
             self.release(fb.step)
+        return True
 
     # -- turns -----------------------------------------------------------------------------------
     def start(self) -> None:
@@ -116,12 +129,19 @@ class LeaderMachine:
 
     def waited(self) -> set[int]:
         """The live members whose feedback of the leader's step it waits for."""
-        return set(self.core.live)
+        return self.core.live - self.expired
+
+    def missing(self) -> set[int]:
+        """The waited-for members whose feedback of the leader's step has not arrived."""
+        k = self.step
+        return {s for s in self.waited() if k is None or self.arrived.get(s, -1) < k}
 
     def turn(self) -> None:
-        """Every live member's feedback of step k is in: leader(k + 1)."""
+        """Every live member's feedback of step k is in (lockstep; realtime: the tick is due):
+        leader(k + 1)."""
         assert self.core.state is not None
-        self.release(self.core.state.step)
+        if not self.realtime:
+            self.release(self.core.state.step)
         self.core.tick()
         self.publish()
 
@@ -136,15 +156,18 @@ class LeaderMachine:
         st, detail = rebuilt_leader(self.p, have)
         self.core.state = st
         self.event("leader_rebuilt", None, {**detail, "members": sorted(self.core.members)})
+        if self.stale_step is not None:  # (said once the members are heard again)
+            fleet_at = min(self.arrived.values()) if self.arrived else None
+            self.event("leader_left_behind", None, {"stale_step": self.stale_step, "fleet_at": fleet_at})
+            self.stale_step = None
         self.publish()
 
     def left_behind(self) -> None:
         """Thawed after the fleet went on without it: its state is stale; it rebuilds as a restarted
-        leader does."""
-        stale = self.step
+        leader does (`rebuild`, which then says `leader_left_behind`)."""
+        self.stale_step = self.step
         self.core.state = None
         self.copies.clear()
-        self.event("leader_left_behind", None, {"stale_step": stale})
 
     def counts(self) -> dict:
         return {"bad": dict(self.bad), "feedback_links": self.intake.faults.counts()}

@@ -1,5 +1,5 @@
 """The leader node (strategic path following): integrates the virtual leader with the members'
-feedback and broadcasts it on fleet/<run>/leader. A thin shell around `fleet.leader.LeaderCore`.
+feedback and broadcasts it on fleet/<run>/leader. A thin shell around `fleet.leader_machine.LeaderMachine`.
 
 Lockstep: leader(k) goes out once feedback(k - 1) has come from every live member (or the deadline
 passed: that member's last feedback is used and counted stale); leader(0) once every vessel and the
@@ -16,14 +16,15 @@ import math
 import queue
 import time
 
+import msgspec
 import zenoh
 
 from fleet import messages as m
-from fleet.leader import LeaderCore, LeaderParams
-from fleet.leader_machine import rebuilt_leader
-from fleet.links import Intake
+from fleet.leader import leader_start
+from fleet.leader_machine import LeaderMachine
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
+from fleet.vessel_machine import Out
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,
@@ -38,29 +39,29 @@ STARTUP_TIMEOUT_S = 120.0
 REBUILD_LOOK_S = 0.2  # wall s a restarted leader listens before it rebuilds
 LEFT_BEHIND_STEPS = 50  # lockstep: every member this far past the leader's step went on without it (a
 # leader frozen past its token's lease: they fell back; a late one holds them back a step per deadline)
-BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key")
+NOTED = ("leader_member_included", "leader_member_dropped", "leader_left_behind")  # carry the wall time
 
 
 class LeaderNode:
+    """A thin shell around `fleet.leader_machine.LeaderMachine`: Zenoh callbacks queue what arrives,
+    the main loop decodes it and hands it to the machine, encodes and publishes what the machine
+    returns, and holds the wall clock (the lockstep deadline, the realtime tick, the members' lease)."""
+
     def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True):
         self.sc, self.keys = sc, m.Keys(run)
         self.realtime = sc.timing.mode == "realtime"
-        self.p: LeaderParams = sc.leader_params()
-        self.core = LeaderCore(self.p)  # no state until we know whether the run is fresh
+        self.machine = LeaderMachine(sc, fresh=False)  # no state until we know whether the run is fresh
+        self.core = self.machine.core
+        self.p = self.machine.p
         self.q: queue.Queue = queue.Queue()
         self.wait_recorder = wait_recorder
         self.recorders: set[str] = set()
         self.counts: dict[str, int] = {}
-        self.bad = dict.fromkeys(BAD_KINDS, 0)
         self.stale_feedback = 0
         self.heard: dict[int, float] = {}  # ship -> wall time of its newest feedback
-        self.expired: set[int] = set()  # live but dropped at their lease (frozen): not waited for
-        self.arrived: dict[int, int] = {}  # ship -> the newest step whose feedback arrived (used or not)
-        self.copies: dict[int, dict[int, tuple[float, float]]] = {}  # ship -> step -> its (varpi_1, U)
-        self.intake = Intake(sc, "feedback")  # loss, delay and range on the ships' feedback links
         self.ended = False
-        self.pub = publisher(session, self.keys.leader)
-        self.pub_events = publisher(session, self.keys.events)
+        self.pubs = {"leader": publisher(session, self.keys.leader), "events": publisher(session, self.keys.events)}
+        self.key_of = {"leader": self.keys.leader, "events": self.keys.events}
         self.subs = [
             session.declare_subscriber(f"{self.keys.root}/ship/*/feedback", self._on_feedback),
             session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
@@ -69,6 +70,10 @@ class LeaderNode:
         ]
         self.session = session
         self.token: object | None = None  # declared once the leader can answer at once (see run)
+
+    @property
+    def bad(self) -> dict[str, int]:
+        return self.machine.bad
 
     # -- callbacks (zenoh threads) -------------------------------------------------------------
     def _on_feedback(self, sample: zenoh.Sample) -> None:
@@ -87,33 +92,24 @@ class LeaderNode:
         if ev.kind == "run_ended" and ev.step is not None and ev.step >= self.sc.steps:
             self.q.put(("end",))
 
-    # -- bookkeeping ----------------------------------------------------------------------------
+    # -- publishing ------------------------------------------------------------------------------
+    def flush(self, outs: list[Out] | None = None) -> None:
+        """Encode and publish what the machine emitted (`outs`: these, taken from it before)."""
+        for o in self.machine.take() if outs is None else outs:
+            msg = o.msg
+            if o.topic == "events" and msg.kind in NOTED and isinstance(msg.detail, dict):
+                msg = msgspec.structs.replace(msg, detail={**msg.detail, "wall": time.time()})
+            self.pubs[o.topic].put(m.encode(msg))
+            key = self.key_of[o.topic]
+            self.counts[key] = self.counts.get(key, 0) + 1
+
     def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
-        st = self.core.state
-        step = st.step if st is not None else None
-        t = step * self.p.dt if step is not None else 0.0
-        self.pub_events.put(m.encode(m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
-        self.counts[self.keys.events] = self.counts.get(self.keys.events, 0) + 1
+        self.machine.event(kind, ship, detail)
+        self.flush()
 
-    def _transitions(self, changes: list[tuple[str, int]], why: str) -> None:
-        for kind, ship in changes:
-            self.event(kind, ship, {"why": why, "wall": time.time()})
-
-    def _decode(self, key: str, data: bytes) -> m.Feedback | None:
-        try:
-            fb = m.decode("feedback", data)
-        except m.BadMessage as exc:
-            self.bad[exc.reason] = self.bad.get(exc.reason, 0) + 1
-            return None
-        if fb.ship not in self.sc.ship_ids:
-            self.bad["unknown_ship"] += 1
-            return None
-        if m.ship_of_key(key) != fb.ship:
-            self.bad["wrong_key"] += 1
-            return None
-        return fb
-
+    # -- inputs ----------------------------------------------------------------------------------
     def _handle(self, item: tuple) -> None:
+        mach = self.machine
         if item[0] == "end":
             self.ended = True
         elif item[0] == "alive":
@@ -125,30 +121,16 @@ class LeaderNode:
                     sid = int(ident)
                 except ValueError:
                     return
-                if sid in self.sc.ship_ids:
-                    self.expired.discard(sid)
-                    self._transitions(self.core.set_live(sid, up), "killed" if not up else "")
+                mach.vessel_token(sid, up)
         elif item[0] == "fb":
-            fb = self._decode(item[1], item[2])
-            if fb is not None:
+            try:
+                fb = m.decode("feedback", item[2])
+            except m.BadMessage as exc:
+                mach.bad_message(exc.reason)
+                return
+            if mach.feedback(m.ship_of_key(item[1]), fb):
                 self.heard[fb.ship] = time.monotonic()
-                self.expired.discard(fb.ship)
-                self.arrived[fb.ship] = max(self.arrived.get(fb.ship, -1), fb.step)
-                if self.core.state is None:  # a restarted leader: the members' recent copies, for the rebuild
-                    h = self.copies.setdefault(fb.ship, {})
-                    h[fb.step] = (fb.varpi_1, fb.U)
-                    for old in [k for k in h if k < fb.step - 1000]:
-                        del h[old]
-                self.intake.offer(fb.ship, fb, fb.step, fb.p, fb.varpi_1)
-                if self.core.state is None or self.realtime:  # not waiting on steps: usable when it comes
-                    self._release(fb.step)
-
-    def _release(self, step: int) -> None:
-        """Feedback that reaches the leader by `step` (in time, or delayed until then) is taken."""
-        for sid in self.sc.ship_ids:
-            for fb in self.intake.release(sid, step):
-                self._transitions(self.core.take_feedback(fb), "feedback")
-        self._transitions(self.core.drop_silent(), "silent")
+        self.flush()
 
     def _next(self, timeout: float) -> tuple | None:
         try:
@@ -161,12 +143,12 @@ class LeaderNode:
         now = time.monotonic()
         for sid in sorted(self.core.members):
             if now - self.heard.get(sid, now) > MEMBER_LEASE_S:
-                self.expired.add(sid)
-                self._transitions(self.core.drop(sid), "lease")
+                self.machine.lease_expired(sid)
+        self.flush()
 
     def publish(self) -> None:
-        self.pub.put(m.encode(self.core.message()))
-        self.counts[self.keys.leader] = self.counts.get(self.keys.leader, 0) + 1
+        self.machine.publish()
+        self.flush()
 
     # -- the run -------------------------------------------------------------------------------------
     def under_way(self, look_s: float = 0.5) -> bool:
@@ -194,34 +176,37 @@ class LeaderNode:
             if item is not None:
                 self._handle(item)
 
-    def rebuild(self) -> None:
+    def rebuild(self) -> list[Out]:
         """A restarted leader: one round of feedback of one step from every live member (the newest
-        step they have all reached), then the median of their copies of that step."""
+        step they have all reached; at the deadline, those heard), then the median of their copies.
+        Its events are published; its broadcast is returned, for the caller to publish."""
         t0 = time.monotonic()
         deadline = t0 + self.sc.timing.deadline_ms / 1000.0
+        mach = self.machine
         while True:
-            have = {s: h for s, h in self.copies.items() if s in self.core.live and h}
+            heard = any(h for s, h in mach.copies.items() if s in self.core.live)
             # (a short look first: the liveliness of every member reaches a new session soon, not at once)
             settled = time.monotonic() > t0 + REBUILD_LOOK_S
-            if have and ((settled and self.core.live <= set(have)) or time.monotonic() > deadline):
+            if heard and ((settled and mach.can_rebuild()) or time.monotonic() > deadline):
                 break
             item = self._next(0.05)
             if item is not None:
                 self._handle(item)
-        st, detail = rebuilt_leader(self.p, have)
-        self.core.state = st
-        self.event("leader_rebuilt", None, {**detail, "members": sorted(self.core.members)})
+        mach.rebuild()
+        outs = mach.take()
+        self.flush([o for o in outs if o.topic == "events"])
+        return [o for o in outs if o.topic != "events"]
 
     def run_lockstep(self) -> None:
         deadline_s = self.sc.timing.deadline_ms / 1000.0
         n = self.sc.steps
+        mach = self.machine
         while not self.ended and self.core.state is not None and self.core.state.step < n:
             k = self.core.state.step
             t_pub = time.monotonic()
             while not self.ended:  # feedback(k) from every live vessel, or the deadline
-                waited = self.core.live - self.expired
-                missing = {s for s in waited if self.arrived.get(s, -1) < k}
-                if not missing and waited:  # (with no member, wait the deadline: never race ahead of the fleet)
+                missing = mach.missing()
+                if not missing and mach.waited():  # (with no member, wait the deadline: never race ahead)
                     break
                 left = t_pub + deadline_s - time.monotonic()
                 if left <= 0:
@@ -236,14 +221,14 @@ class LeaderNode:
             if self._left_behind(k):
                 self._rejoin()
                 continue
-            self._release(k)
-            self.core.tick()
-            self.publish()
+            mach.turn()
+            self.flush()
 
     def _left_behind(self, k: int) -> bool:
         """Has the fleet gone on without this leader (fresh feedback of steps far past its own: a thaw)?"""
         now = time.monotonic()
-        ahead = [self.arrived.get(s, -1) for s in self.core.live - self.expired
+        mach = self.machine
+        ahead = [mach.arrived.get(s, -1) for s in mach.waited()
                  if now - self.heard.get(s, -math.inf) < MEMBER_LEASE_S]
         return bool(ahead) and min(ahead) > k + LEFT_BEHIND_STEPS
 
@@ -251,14 +236,8 @@ class LeaderNode:
         """Frozen while the fleet went on with the open-loop leader: its own state is stale, so it rejoins
         as a restarted leader does (rebuilt from the members' copies, a step ahead), and every vessel
         takes it back at the same step with what it holds."""
-        stale = self.core.state.step if self.core.state is not None else None
-        self.core.state = None
-        self.copies.clear()
-        self.rebuild()
-        # (said once the members are heard again: a thawed session may not be back at once)
-        self.event("leader_left_behind", None, {"stale_step": stale, "fleet_at": min(self.arrived.values()),
-                                                "wall": time.time()})
-        self.publish()
+        self.machine.left_behind()
+        self.flush(self.rebuild())
 
     def run_realtime(self) -> None:
         tm = self.sc.timing
@@ -278,20 +257,20 @@ class LeaderNode:
                 self._rejoin()  # the fleet went on without it (its schedule, t0, stays the wall clock's)
                 continue
             self._expire()
-            self.core.tick()
-            self.publish()
+            self.machine.turn()
+            self.flush()
 
     def run(self) -> None:
         if self.under_way():
-            self.rebuild()
+            held = self.rebuild()
             self.declare()
-            self.publish()
+            self.flush(held)
         else:
             self.declare()
             self.wait_for_fleet()
-            self.core.state = LeaderCore.fresh(self.p).state
-            self.event("leader_started", None, {"members": sorted(self.core.live)})
-            self.publish()
+            self.core.state = leader_start(self.p)
+            self.machine.start()
+            self.flush()
         if self.sc.timing.mode == "realtime":
             self.run_realtime()
         else:
@@ -303,9 +282,10 @@ class LeaderNode:
 
     def say_counts(self) -> None:
         """Its counts, on the bus, as it leaves."""
-        self.event(m.NODE_COUNTS, None, {"node": "leader", "published": dict(self.counts), "bad": dict(self.bad),
+        c = self.machine.counts()
+        self.event(m.NODE_COUNTS, None, {"node": "leader", "published": dict(self.counts), "bad": c["bad"],
                                        "stale_feedback": self.stale_feedback,
-                                       "feedback_links": self.intake.faults.counts()})
+                                       "feedback_links": c["feedback_links"]})
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
