@@ -289,6 +289,72 @@ def test_a_restarted_leader_rebuilds_from_the_median_of_one_round_of_its_members
     assert 4.5 < msg.varpi_1 < 4.5 + REJOIN_STEPS * p.dt * p.U_1 and 0.2 < msg.U < p.U_1
 
 
+def test_a_member_past_its_lease_is_dropped_and_not_waited_for_until_it_is_heard_again():
+    sc = scenario(PF)
+    lm = LeaderMachine(sc)
+    for s in (1, 2, 3):
+        lm.vessel_token(s, True)
+    lm.start()
+    for s in (1, 2, 3):
+        lm.feedback(s, feedback(sc, s, 0, 0.0))
+    lm.take()
+    assert lm.missing() == set()  # feedback(0) from all three: leader(1) may go
+    lm.turn()
+    lm.take()
+    lm.feedback(1, feedback(sc, 1, 1, 0.0))
+    assert lm.missing() == {2, 3}
+    lm.lease_expired(3)  # the driver's clock: 3 silent past its lease (frozen)
+    assert kinds(lm.take()) == [("leader_member_dropped", 3, 1)]
+    assert lm.waited() == {1, 2} and lm.missing() == {2}
+    lm.lease_expired(3)  # not a member any more: nothing more to say
+    assert lm.take() == []
+    lm.feedback(3, feedback(sc, 3, 1, 0.0))  # heard again: waited for, and a member at the next turn
+    assert lm.waited() == {1, 2, 3} and lm.missing() == {2}
+
+
+def test_a_realtime_leader_takes_feedback_as_it_arrives_and_ticks_on_what_it_took():
+    sc = parse_scenario(PAPER.replace("duration = 200.0", "duration = 5.0").replace('mode = "lockstep"',
+                                                                                  'mode = "realtime"') + PF)
+    p = sc.leader_params()
+    lm = LeaderMachine(sc)
+    for s in (1, 2, 3):
+        lm.vessel_token(s, True)
+    lm.start()
+    lm.take()
+    lm.feedback(2, feedback(sc, 2, 0, -2.0))  # taken as it comes, not at the leader's turn
+    assert kinds(lm.take()) == [("leader_member_included", 2, 0)]
+    lm.turn()  # the tick: only ship 2 was heard, 2 behind
+    (msg,) = [o.msg for o in lm.take() if o.topic == "leader"]
+    lag = 2.0
+    assert msg.step == 1 and msg.lag == lag
+    assert msg.U_target == pytest.approx(p.U_1 * (1 - p.kappa * lag / math.sqrt(lag ** 2 + p.lag_scale ** 2)),
+                                         rel=1e-12)
+
+
+def test_a_left_behind_leader_says_so_once_rebuilt_at_the_step_of_its_first_broadcast():
+    sc = scenario(PF)
+    lm = LeaderMachine(sc)
+    for s in (1, 2, 3):
+        lm.vessel_token(s, True)
+    lm.start()
+    lm.take()
+    lm.left_behind()  # thawed: its state (step 0) is stale
+    assert lm.take() == [] and lm.step is None and not lm.can_rebuild()
+    for s in (1, 2, 3):
+        lm.feedback(s, m.Feedback(V, s, 400, 4.0, 0.0, 0.0, 5.0, 0.2, (0.0, 0.0)))
+    assert sorted(s for k, s, _ in kinds(lm.take()) if k == "leader_member_included") == [1, 2, 3]
+    assert lm.can_rebuild()
+    lm.rebuild()
+    out = lm.take()
+    assert [o.topic for o in out] == ["events", "events", "leader"]
+    k = 400 + REJOIN_STEPS
+    assert kinds(out) == [("leader_rebuilt", None, k), ("leader_left_behind", None, k)]
+    assert out[1].msg.detail == {"stale_step": 0, "fleet_at": 400}
+    assert out[2].msg.step == 400 + REJOIN_STEPS
+    lm.rebuild()  # a later rebuild (a restart) is not a left-behind one
+    assert [k for k, *_ in kinds(lm.take())] == ["leader_rebuilt"]
+
+
 # -- the machines in one process ---------------------------------------------------------------------
 def test_inprocess_a_killed_member_gets_zero_thrust_and_its_restart_answers_at_once():
     sc = scenario('[[faults]]\nkind = "kill"\nship = 3\nt = 1.0\n\n[[faults]]\nkind = "restart"\nship = 3\nt = 2.0\n',
@@ -311,7 +377,9 @@ def test_inprocess_a_frozen_member_is_stale_then_lost_and_works_through_its_queu
     assert steps == list(range(201))  # step 100 answered late, at the thaw
     ev = [(e.kind, e.ship, e.step) for e in res.events if e.kind in ("stale", "member_lost", "run_ended")]
     assert ev[0] == ("stale", 2, 100) and ev[-1][0] == "run_ended" and len(ev) == 2
-    assert res.events[-1].detail["late_answers"] == 1
+    assert ev[-1] == ("run_ended", None, 200)
+    (end,) = [e for e in res.events if e.kind == "run_ended"]
+    assert end.detail["late_answers"] == 1
 
 
 # -- docs/architecture.md is true -------------------------------------------------------------------
