@@ -97,6 +97,7 @@ class _Proc:
     frozen_at: int | None = None
     lapsed: bool = False  # frozen past its lease: nothing reaches it any more, its token is gone
     queue: list[tuple[str, object]] = field(default_factory=list)
+    published: dict[str, int] = field(default_factory=dict)  # key -> messages it sent (its node_counts)
 
     def deliver(self, kind: str, item: object) -> bool:
         """True if the machine takes it now; a frozen one queues it (or, lapsed, loses it)."""
@@ -113,6 +114,8 @@ class Engine:
         self.keys = m.Keys(run)
         self.dt = sc.timing.dt
         self.plant = PlantMachine(sc)
+        self.plant_pub: dict[str, int] = {}  # key -> messages the plant sent
+        self.stale_feedback = 0  # the leader's: waited-for members whose feedback was not in at its turn
         self.lease = lease_steps(sc.timing.deadline_ms)
         self.events: list[m.Event] = []
         self.leader_msgs: list[m.Leader] = []
@@ -156,12 +159,16 @@ class Engine:
         return VesselMachine(self.sc, ids, core)
 
     # -- the bus -----------------------------------------------------------------------------------
-    def emit(self, outs: list[Out]) -> None:
-        """What a machine said: to the recording, and to the machines that hear it."""
+    def emit(self, outs: list[Out], who: dict[str, int] | None = None) -> None:
+        """What a machine said: to the recording, and to the machines that hear it; counted in `who`
+        (the sending process's `published`: what its node_counts say)."""
         sink, key, ns, encode = (self.sink if self.recording else None), self.key, self.ns, m.encode
         command = self.plant.command
         for o in outs:
             topic = o.topic
+            if who is not None:
+                k = key[(topic, o.ship)]
+                who[k] = who.get(k, 0) + 1
             if sink is not None:
                 sink(key[(topic, o.ship)], encode(o.msg), ns)
             if topic == "cmd":
@@ -175,7 +182,7 @@ class Engine:
                 for p in self.vessels.values():
                     if p is not None and p.deliver("leader", o.msg):
                         p.machine.leader(o.msg)
-                        self.emit(p.machine.take())
+                        self.emit(p.machine.take(), p.published)
             else:  # events, ship_events
                 self.events.append(o.msg)
                 if o.msg.kind == "run_ended":
@@ -191,20 +198,20 @@ class Engine:
             lp.machine.feedback(item.ship, item)
         else:
             lp.machine.vessel_token(*item)
-        self.emit(lp.machine.take())
+        self.emit(lp.machine.take(), lp.published)
 
     def _vessel_token(self, ship: int, up: bool) -> None:
         self.plant.token("vessel", str(ship), up)
-        self.emit(self.plant.take())
+        self.emit(self.plant.take(), self.plant_pub)
         self._to_leader("token", (ship, up))
 
     def _leader_token(self, up: bool) -> None:
         self.plant.token("leader", "0", up)
-        self.emit(self.plant.take())
+        self.emit(self.plant.take(), self.plant_pub)
         for p in self.vessels.values():
             if p is not None and p.deliver("leader_token", up):
                 p.machine.leader_token(up)
-                self.emit(p.machine.take())
+                self.emit(p.machine.take(), p.published)
 
     def _replay(self, p: _Proc) -> None:
         """A thawed process works through what queued while it slept."""
@@ -223,7 +230,7 @@ class Engine:
                 mach.feedback(item.ship, item)
             elif kind == "token":
                 mach.vessel_token(*item)
-            self.emit(mach.take())
+            self.emit(mach.take(), p.published)
 
     # -- faults at the machine level -------------------------------------------------------------
     def apply(self, o: Order, step: int) -> None:
@@ -234,7 +241,7 @@ class Engine:
         elif o.action == "recorder_kill":
             self.plant.token("recorder", "0", False)
             self.plant.ack(o.action, o.index)
-            self.emit(self.plant.take())
+            self.emit(self.plant.take(), self.plant_pub)
             self.recording = False
             self.cut_at = step
             return
@@ -265,7 +272,7 @@ class Engine:
                         p.lapsed = False
                         self._vessel_token(ship, True)
         self.plant.ack(o.action, o.index)
-        self.emit(self.plant.take())
+        self.emit(self.plant.take(), self.plant_pub)
         self._applied(o, info, step)
 
     def _applied(self, o: Order, info: dict, step: int) -> None:
@@ -303,12 +310,11 @@ class Engine:
                 if lp.lapsed:
                     lp.lapsed = False
                     lm.left_behind()
-                    self.emit(lm.take())
+                    self.emit(lm.take(), lp.published)
                     self._leader_token(True)
                 else:  # it slept less than its lease: it takes the turns it missed, with what queued
                     while lm.core.state is not None and lm.core.state.step < step:
-                        lm.turn()
-                        self.emit(lm.take())
+                        self._turn(lp)
 
     def lapse(self, step: int) -> None:
         """Frozen processes whose token lapses during this step (after its states went out)."""
@@ -324,6 +330,37 @@ class Engine:
             lp.queue.clear()
             self._leader_token(False)
 
+    # -- what each process counted ----------------------------------------------------------------
+    def plant_counts(self) -> None:
+        """The plant's node_counts event, as the plant node says it before run_ended."""
+        link = self.plant.link
+        self.plant.event(m.NODE_COUNTS, None, {"node": "plant", "published": dict(self.plant_pub),
+                                              "bad": dict(self.plant.gate.bad),
+                                              "dropped_by_fault": dict(link.dropped_by_fault),
+                                              "delayed_by_fault": dict(link.delayed_by_fault)})
+        self.emit(self.plant.take(), self.plant_pub)
+
+    def leaving_counts(self) -> None:
+        """The node_counts events of the vessel and leader processes still there at the end, as each
+        node says them as it leaves (a killed process says none; a restarted one counts from its
+        restart). A vessel group is named by its ships, as a node running several ships is."""
+        for i, p in self.vessels.items():
+            if p is None:
+                continue
+            c = p.machine.counts()
+            ids = self.groups[i]
+            detail = {"node": "vessel-" + ",".join(map(str, ids)), "published": dict(p.published),
+                      "bad": c["bad"], "bad_by_reason": c["bad_by_reason"], "leader_links": c["leader_links"]}
+            self.emit([Out("ship_events", ids[0], m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, ids[0], detail,
+                                                           None))])
+        lp = self.leader
+        if lp is not None:
+            c = lp.machine.counts()
+            lp.machine.event(m.NODE_COUNTS, None, {"node": "leader", "published": dict(lp.published),
+                                                   "bad": c["bad"], "stale_feedback": self.stale_feedback,
+                                                   "feedback_links": c["feedback_links"]})
+            self.emit(lp.machine.take())
+
     # -- a step ----------------------------------------------------------------------------------
     def leader_turn(self, step: int) -> None:
         lp = self.leader
@@ -334,10 +371,17 @@ class Engine:
             if lm.can_rebuild():
                 lm.rebuild()
         elif step > 0 and lm.core.state.step == step - 1:
-            lm.turn()
+            self._turn(lp)
         elif step == 0 and lm.core.state.step == 0 and not self.leader_msgs:
             lm.start()
-        self.emit(lm.take())
+        self.emit(lm.take(), lp.published)
+
+    def _turn(self, lp: _Proc) -> None:
+        """The leader's turn; a waited-for member whose feedback is not in is counted stale, as the
+        leader node counts one it waited its deadline for."""
+        self.stale_feedback += len(lp.machine.missing())
+        lp.machine.turn()
+        self.emit(lp.machine.take(), lp.published)
 
     def step(self, step: int) -> None:
         self.ns = t_ns(step, self.dt)
@@ -346,11 +390,11 @@ class Engine:
             self.leader_turn(step)
         if plant.next_order < len(plant.orders):
             for o in plant.due_orders():
-                self.emit(plant.take())
+                self.emit(plant.take(), self.plant_pub)
                 self.apply(o, step)
         plant.publish()
         outs = plant.take()
-        self.emit(outs)
+        self.emit(outs, self.plant_pub)
         states = [o.msg for o in outs if o.topic == "state"]
         one = len(self.vessels) == 1
         for i, p in self.vessels.items():
@@ -361,7 +405,7 @@ class Engine:
                 mach = p.machine
                 for st in group:
                     mach.state(st)
-                self.emit(mach.take())
+                self.emit(mach.take(), p.published)
             else:
                 for st in group:
                     p.deliver("state", st)
@@ -371,9 +415,9 @@ class Engine:
             for p in self.vessels.values():  # a step still waiting for its leader message: the deadline passed
                 if p is not None and p.frozen_at is None and p.machine.waiting:
                     p.machine.answer_waiting(late=True)
-                    self.emit(p.machine.take())
+                    self.emit(p.machine.take(), p.published)
         plant.finish_step(lockstep=True)
-        self.emit(plant.take())
+        self.emit(plant.take(), self.plant_pub)
 
 
 def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, progress: bool = True,
@@ -390,7 +434,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     tau = np.empty((n_steps + 1, n, 3))
     prog = Progress(n_steps, sc.timing.dt, progress)
     eng.plant.event("run_started", None, {"engine": "inprocess"})
-    eng.emit(eng.plant.take())
+    eng.emit(eng.plant.take(), eng.plant_pub)
     for step in range(n_steps + 1):
         if stop is not None:
             stop()
@@ -403,8 +447,10 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
         prog.update(step)
     prog.close()
     eng.ns = t_ns(n_steps, sc.timing.dt)
+    eng.plant_counts()
     eng.plant.event("run_ended", None, {"steps": n_steps, **eng.plant.counts()})
-    eng.emit(eng.plant.take())
+    eng.emit(eng.plant.take(), eng.plant_pub)
+    eng.leaving_counts()
     s = np.arange(n_steps + 1)
     return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), eng.events, eng.leader_msgs,
                            eng.faulted, eng.cut_at)

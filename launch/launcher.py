@@ -31,7 +31,7 @@ from fleet.faults import PROCESS_FAULT_KINDS, process_faults
 from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
-from launch.runinfo import new_run_dir, node_counts
+from launch.runinfo import new_run_dir
 from launch.security import CREDENTIALS_ENV, RunAuth, run_auth
 from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
@@ -477,7 +477,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     from launch.commands import end_of_run
     from launch.inprocess import fault_free_eta
     from logging_tools.mcap_io import RunReadError, read_run
-    from logging_tools.report import summarize, unrecorded
+    from logging_tools.report import summarize, vessel_counts
 
     # Stopping and reporting are never cut short: a further signal only sets the StopRequest again.
     if live is not None:
@@ -525,19 +525,8 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     elif not interrupted and rc == 0:
         print("error: the run did not reach its end", file=sys.stderr)
         rc = 1
-    if summary.get("completed") and not summary.get("log_cut_by_recorder_kill"):
-        # what the vessels say they published against what the file holds
-        published: dict[str, int] = {}
-        for node, c in node_counts(data).items():
-            if node.startswith("vessel-"):
-                for k, v in c.get("published", {}).items():
-                    published[k] = published.get(k, 0) + v
-        summary["lost_from_vessels"] = unrecorded(published, data.counts)
-    vessel_bad: dict[str, int] = {}
-    for node, c in node_counts(data).items():
-        for k, v in (c.get("bad_by_reason") or {}).items() if node.startswith("vessel-") else ():
-            vessel_bad[k] = vessel_bad.get(k, 0) + v
-    summary["vessel_bad_messages"] = vessel_bad
+    # what the vessels say they published against what the file holds (the end as the launcher saw it)
+    summary.update(vessel_counts(data, bool(summary.get("completed")) and not summary.get("log_cut_by_recorder_kill")))
     extra = f", {summary['realtime_factor']:.1f}x real time" if summary.get("realtime_factor") else ""
     wall_line = f"wall time {wall:.2f} s (step 0 after {t_alive or float('nan'):.2f} s{extra}); run in {fleet.rdir}"
     written = end_of_run(summary, data, fleet.rdir, mcap, wall_line)

@@ -66,22 +66,12 @@ def node_counts(run: Path | RunData) -> dict[str, dict]:
     as it said on the bus when it left (an event of kind NODE_COUNTS, recorded with the run) and, for
     the recorder, what it wrote into the file's metadata. `run`: the run's data, or its directory,
     logs directory or run.mcap. A node killed with SIGKILL (or ended after the recorder) has none."""
-    from fleet.messages import NODE_COUNTS
     from logging_tools.mcap_io import RunData, read_run  # noqa: F811 - at run time, not at import
+    from logging_tools.report import node_counts_of
 
     if not isinstance(run, RunData):
         path = Path(run)
         if path.is_dir():
             path = (path.parent if path.name == "logs" else path) / "run.mcap"
         run = read_run(path, quiet=True)
-    out: dict[str, dict] = {}
-    for e in run.events:
-        if e.kind == NODE_COUNTS and isinstance(e.detail, dict) and isinstance(e.detail.get("node"), str):
-            out[e.detail["node"]] = e.detail
-    rec = run.metadata.get("recorder", {})
-    if "counts" in rec:
-        try:
-            out["recorder"] = {"node": "recorder", "received": json.loads(rec["counts"])}
-        except json.JSONDecodeError:
-            pass
-    return out
+    return node_counts_of(run)

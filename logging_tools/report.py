@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable
 
@@ -17,6 +18,7 @@ from fleet.faults import (
     RecorderKillFault,
     RestartFault,
 )
+from fleet.messages import NODE_COUNTS
 from fleet.metrics import (
     SLOT_TOLERANCE,
     by_axis,
@@ -254,6 +256,44 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
         out["lost_messages"] = unrecorded(d.get("published", {}), data.counts)
         out["link_faults"] = {"dropped": d.get("dropped_by_fault", {}), "delayed": d.get("delayed_by_fault", {})}
         out["late_answers_dropped"] = d.get("late_answers", 0)
+    if any(n.startswith("vessel-") for n in node_counts_of(data)):
+        out.update(vessel_counts(data, out["completed"] and out["log_cut_by_recorder_kill"] is None))
+    return out
+
+
+def node_counts_of(data: RunData) -> dict[str, dict]:
+    """What each node counted of its own work, by node, as it said on the bus when it left (an event
+    of kind NODE_COUNTS, recorded with the run) and, for the recorder, what it wrote into the file's
+    metadata. A node killed with SIGKILL (or ended after the recorder) has none."""
+    out: dict[str, dict] = {}
+    for e in data.events:
+        if e.kind == NODE_COUNTS and isinstance(e.detail, dict) and isinstance(e.detail.get("node"), str):
+            out[e.detail["node"]] = e.detail
+    rec = data.metadata.get("recorder", {})
+    if "counts" in rec:
+        try:
+            out["recorder"] = {"node": "recorder", "received": json.loads(rec["counts"])}
+        except json.JSONDecodeError:
+            pass
+    return out
+
+
+def vessel_counts(data: RunData, whole: bool) -> dict:
+    """From the vessels' own counts: what they counted and dropped (`vessel_bad_messages`, by
+    kind/reason) and, for a run recorded to its end (`whole`), per key, what they say they published
+    that the file lacks (`lost_from_vessels`)."""
+    published: dict[str, int] = {}
+    bad: dict[str, int] = {}
+    for node, c in node_counts_of(data).items():
+        if not node.startswith("vessel-"):
+            continue
+        for k, v in (c.get("published") or {}).items():
+            published[k] = published.get(k, 0) + v
+        for k, v in (c.get("bad_by_reason") or {}).items():
+            bad[k] = bad.get(k, 0) + v
+    out: dict = {"vessel_bad_messages": bad}
+    if whole:
+        out["lost_from_vessels"] = unrecorded(published, data.counts)
     return out
 
 

@@ -128,6 +128,18 @@ def events_by_kind_ship_step(msgs: dict[str, list[bytes]], run: str) -> collecti
     return out
 
 
+def counts_by_node(msgs: dict[str, list[bytes]], run: str) -> dict[str, dict]:
+    """Each node's node_counts event detail, by node."""
+    out = {}
+    for key, payloads in msgs.items():
+        if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events")):
+            for b in payloads:
+                e = json.loads(b)
+                if e["kind"] == NODE_COUNTS:
+                    out[e["detail"]["node"]] = e["detail"]
+    return out
+
+
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize(("name", "faults"), TABLE, ids=[r[0] for r in TABLE])
 def test_distributed_lockstep_equals_inprocess_in_every_byte_for_every_fault(tmp_path, name, faults):
@@ -151,6 +163,20 @@ def test_distributed_lockstep_equals_inprocess_in_every_byte_for_every_fault(tmp
     for key in keys:
         assert got.get(key) == sent.get(key), key
     assert events_by_kind_ship_step(got, name) == events_by_kind_ship_step(sent, name)
+    # each node's counts: the same fields, and the plant's and the leader's the same counts of what
+    # both engines send alike (the states, the leader's broadcasts, the link faults, the refusals;
+    # not under a freeze, whose thawed process may send the plant answers its in-process twin lost)
+    dist, inproc = counts_by_node(got, name), counts_by_node(sent, name)
+    for node in ("plant", "leader") if sc.path_following else ("plant",):
+        assert set(dist[node]) == set(inproc[node]), node
+        for field in () if '"freeze"' in faults else ("bad", "dropped_by_fault", "delayed_by_fault",
+                                                         "feedback_links"):
+            assert dist[node].get(field) == inproc[node].get(field), (node, field)
+        for key in [k for k in keys if k.endswith("/state")] + [f"fleet/{name}/leader"]:
+            assert dist[node]["published"].get(key) == inproc[node]["published"].get(key), (node, key)
+    vessels = [n for n in inproc if n.startswith("vessel-")]
+    assert vessels and all(set(inproc[n]) == set(next(d for v, d in dist.items() if v.startswith("vessel-")))
+                           for n in vessels)
     if name == "tt":  # the faults did act: the freeze lapsed on its step, the restart came back
         ev = events_by_kind_ship_step(sent, name)
         frozen, lease = fault_step(1.2, sc.timing.dt), lease_steps(sc.timing.deadline_ms)
@@ -189,3 +215,32 @@ def test_fleet_run_inprocess_runs_every_shipped_fault_scenario(tmp_path, name):
             f = next(f for f in sc.faults if getattr(f, "ship", None) == e.ship and f.__struct_config__.tag
                      in ("kill", "freeze"))
             assert e.step >= fault_step(f.t, sc.timing.dt)
+
+
+@pytest.mark.timeout(300)
+def test_fleet_report_on_an_inprocess_run_shows_each_nodes_counts(tmp_path):
+    # a path-following fleet whose ship 3 is killed at 1 s: its process says no counts, the others
+    # say theirs as they leave, and the report reads them back as it does a distributed run's
+    kill = '\n[[faults]]\nkind = "kill"\nship = 3\nt = 1.0\n'
+    f = paper_scenario(tmp_path, 2.0, PF + kill, name="nc")
+    sc = parse_scenario(open(f).read())
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "nc")
+    d = run_dir(tmp_path / "runs")
+    from launch.runinfo import node_counts
+
+    counts = node_counts(d)
+    assert sorted(counts) == ["leader", "plant", "vessel-1,2"]  # the unfaulted ships share one machine
+    n = sc.steps + 1  # states 0..N
+    for s in (1, 2, 3):
+        assert counts["plant"]["published"][f"fleet/nc/ship/{s}/state"] == n
+    for s in (1, 2):
+        for topic in ("cmd", "guidance", "feedback"):
+            assert counts["vessel-1,2"]["published"][f"fleet/nc/ship/{s}/{topic}"] == n, topic
+    assert not any("ship/3" in k for k in counts["vessel-1,2"]["published"])
+    assert counts["leader"]["published"]["fleet/nc/leader"] == n  # leader(0..N)
+    assert counts["vessel-1,2"]["bad"] == 0 and not any(counts["plant"]["bad"].values())
+    rep = fleet("report", str(d / "run.mcap"), "--json")
+    s = json.loads(rep.stdout)
+    assert s["vessel_bad_messages"] == {} and s["lost_from_vessels"] == {}
+    text = fleet("report", str(d / "run.mcap")).stdout
+    assert "messages lost between the vessels and the recorder: none" in text
