@@ -76,6 +76,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
 
         def sink(k: str, data: bytes, ns: int) -> None:
             w.write(k, data, ns, ns)
+    res = None
     try:
         res = run_inprocess(sc, run, sink, progress=False)
     except DivergedError as exc:  # a non-finite number, or a thrust no hull could give
@@ -84,7 +85,10 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
     finally:
         if writer is not None:
-            writer.close()
+            if res is not None and res.recording_cut_at is not None:
+                writer.cut()  # a recorder_kill: the file as the killed recorder leaves it (as `fleet run` does)
+            else:
+                writer.close()
     return result_row(sc, res.steps, res.t, res.eta, res.tau)
 
 

@@ -411,3 +411,33 @@ def test_a_scheduler_out_of_reach_is_one_line_and_leaves_no_folder(tmp_path):
     assert p.returncode == exitcodes.NETWORK, p.stdout + p.stderr
     assert p.stderr.count("\n") == 1 and "cannot reach the Dask scheduler" in p.stderr
     assert not out.exists()
+
+
+@pytest.mark.timeout(300)
+def test_a_recorder_kill_in_a_sweep_cuts_each_runs_file_as_fleet_run_inprocess_does(tmp_path):
+    """A recorded sweep run whose recorder is killed leaves the file a killed recorder leaves (no
+    footer, read back as recovered, its states ending near the kill), message for message the file
+    `fleet run --engine inprocess` leaves for the same drawn scenario."""
+    from fleet.faults import fault_step
+    from fleet.scenario_toml import parse_scenario
+    from logging_tools.mcap_io import raw_messages, read_run
+
+    (tmp_path / "base.toml").write_text(PAPER + '\n[[faults]]\nkind = "recorder_kill"\nt = 2.0\n')
+    f = tmp_path / "rk.toml"
+    f.write_text(LONGER.format(name="rk", samples=2, duration=4.0))
+    p = fleet("sweep", str(f), "--workers", "1", "--out", str(tmp_path / "runs"), "--record", "all", timeout=240)
+    assert p.returncode == 0, p.stdout + p.stderr
+    for i in (0, 1):
+        rd = tmp_path / "runs" / "rk" / "runs" / str(i)
+        sc = parse_scenario((rd / "scenario.toml").read_text())
+        data = read_run(rd / "run.mcap", quiet=True)
+        assert data.recovered  # cut, not closed: no summary, no footer
+        cut = fault_step(2.0, sc.timing.dt)
+        assert all(0 < len(s.state_step) <= cut + 1 for s in data.ships.values())
+        assert not [e for e in data.events if e.kind == "run_ended"]
+        single = fleet("run", str(rd / "scenario.toml"), "--engine", "inprocess", "--quiet",
+                       "--out", str(tmp_path / "single" / str(i)), "--run-name", sc.name, timeout=240)
+        assert single.returncode == 0, single.stdout + single.stderr
+        alone = raw_messages(tmp_path / "single" / str(i) / sc.name / "run.mcap")
+        swept = raw_messages(rd / "run.mcap")
+        assert set(alone) == set(swept) and all(alone[k] == swept[k] for k in alone)
