@@ -49,7 +49,9 @@ def test_decoded_values_equal_the_engine_arrays_bit_for_bit(paper_run):
         assert np.array_equal(s.tau.view(np.int64), res.tau[:, i].view(np.int64))
         assert np.array_equal(s.state_step, res.steps)
     assert data.clock_steps == sc.steps + 1
-    assert [e.kind for e in data.events] == ["run_started", "run_ended"]
+    assert [e.kind for e in data.events if e.kind != "node_counts"] == ["run_started", "run_ended"]
+    # and what each simulated process counted: the plant, and the fault-free vessels as one group
+    assert sorted(e.detail["node"] for e in data.events if e.kind == "node_counts") == ["plant", "vessel-1,2,3"]
 
 
 def test_every_message_validates_against_its_channel_schema(paper_run):
@@ -68,9 +70,10 @@ def test_every_message_validates_against_its_channel_schema(paper_run):
                 jsonschema.Draft202012Validator.check_schema(s)
                 v = validators[schema.id] = jsonschema.Draft202012Validator(s)
             v.validate(json.loads(msg.data))
-    # state/cmd/guidance per ship, clock, events; Foxglove: a pose per ship, the frames, the scene
+    # state/cmd/guidance per ship, clock, events (and the vessels' counts on their first ship's events);
+    # Foxglove: a pose per ship, the frames, the scene
     assert set(seen) == ({f"ship/{i}/{k}" for i in (1, 2, 3) for k in ("state", "cmd", "guidance")}
-                         | {"clock", "events", "foxglove/tf", "foxglove/scene"}
+                         | {"clock", "events", "ship/1/events", "foxglove/tf", "foxglove/scene"}
                          | {f"foxglove/ship/{i}/pose" for i in (1, 2, 3)})
 
 
