@@ -82,3 +82,43 @@ def test_empty_file_is_the_library_s():
         w.start(library="x")
         w.finish()
     assert ours.getvalue() == theirs.getvalue()
+
+
+def _batches(rnd: random.Random, messages: int) -> list[tuple[list[int], list[int], int, int, list[bytes]]]:
+    """Batches of messages sharing a time: many channels, a channel twice in one batch, empty and
+    large payloads, batches of one, and times out of order."""
+    out, k = [], 0
+    while k < messages:
+        n = rnd.choice((1, 7, 40, 120))
+        chans = [rnd.randint(1, 4) for _ in range(n)]
+        out.append((chans, list(range(k, k + n)), rnd.randint(0, 10**12), k,
+                    [rnd.randbytes(rnd.choice((0, 150, 3000))) for _ in range(n)]))
+        k += n
+    return out
+
+
+@pytest.mark.parametrize("chunk_size", [512, 32768, 262144])
+def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size):
+    """add_messages (one call for many) against the library's writer given the same messages one at a
+    time, with single messages between the batches: the same file."""
+    def calls(w, batched: bool) -> None:
+        rnd = random.Random(11)
+        w.start(profile="", library="fleetsim-test")
+        sid = w.register_schema("a", "jsonschema", b"{}")
+        for i in range(4):
+            w.register_channel(f"ship/{i}/state", "json", sid)
+        for j, (chans, seqs, log, pub, datas) in enumerate(_batches(rnd, 4000)):
+            if batched and j % 5:
+                w.add_messages(chans, seqs, log, pub, datas)
+            else:
+                for c, s, d in zip(chans, seqs, datas, strict=True):
+                    w.add_message(c, log_time=log, data=d, publish_time=pub, sequence=s)
+            if j == 10:
+                w.add_metadata("mid", {"a": "b"})
+        w.finish()
+
+    ours, theirs = io.BytesIO(), io.BytesIO()
+    calls(Writer(theirs, chunk_size=chunk_size, compression=CompressionType.ZSTD), False)
+    calls(ChunkedWriter(ours, chunk_size=chunk_size), True)
+    assert len(theirs.getvalue()) > 100_000
+    assert ours.getvalue() == theirs.getvalue()
