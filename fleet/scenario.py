@@ -117,6 +117,9 @@ class ShipSpec(Spec):
 class RecordingSpec(Spec):
     chunk_size: int = 262144  # bytes per MCAP chunk: what a recorder killed mid-run can lose at most
     foxglove_hz: float = 10.0  # foxglove.PosesInFrame messages per simulated second (0: none)
+    # the guidance telemetry recorded at steps k with k % guidance_every == 0 (states, commands and the
+    # rest at every step): a big study's file about a third the size at 10
+    guidance_every: int = 1
 
 
 class Scenario(Spec):

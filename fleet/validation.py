@@ -172,6 +172,9 @@ def validate(sc: Scenario) -> Scenario:
         _fail("recording.chunk_size", f"must be >= 1024 bytes, got {sc.recording.chunk_size}")
     if sc.recording.foxglove_hz < 0:
         _fail("recording.foxglove_hz", f"must be >= 0, got {sc.recording.foxglove_hz}")
+    if sc.recording.guidance_every < 1:
+        _fail("recording.guidance_every", f"must be a whole number of steps >= 1 (1: every step), got "
+              f"{sc.recording.guidance_every}")
     fm = sc.formation
     if not (0.0 <= fm.kappa < 1.0):
         _fail("formation.kappa", f"must be in [0, 1) (the leader never stops), got {fm.kappa}")

@@ -17,7 +17,7 @@ from launch.zsession import positive_int, positive_number
 def cmd_run(a: argparse.Namespace) -> int:
     from launch.inprocess import run_inprocess
     from launch.runinfo import new_run_dir, run_metadata
-    from logging_tools.mcap_io import RunWriter
+    from logging_tools.mcap_io import RunWriter, StepSink
 
     a.out = str(Path(a.out).resolve())  # once, before any child starts: children run elsewhere
     source = str(a.scenario or default_scenario_path())
@@ -70,15 +70,18 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
     w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
+    sink = StepSink(w, sc.timing.dt, lambda _ns: time.time_ns())  # a step's messages in one call
     try:
-        res = run_inprocess(sc, run, lambda k, d, ns: w.write(k, d, time.time_ns(), ns), progress=not a.quiet,
-                            stop=stop.check)
+        res = run_inprocess(sc, run, sink, progress=not a.quiet, stop=stop.check)
     except KeyboardInterrupt:
         print(f"{signal.Signals(stop.signum or signal.SIGINT).name}: stopped; partial run kept in {rdir}",
               file=sys.stderr)
         return stop.exit_code
     finally:
-        w.close()  # a valid file up to where the run got, whatever stopped it
+        try:
+            sink.flush()
+        finally:
+            w.close()  # a valid file up to where the run got, whatever stopped it
     from launch.commands import end_of_run
     from launch.inprocess import fault_free_eta
     from logging_tools.report import summarize

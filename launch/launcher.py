@@ -477,7 +477,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     from launch.commands import end_of_run
     from launch.inprocess import fault_free_eta
     from logging_tools.mcap_io import RunReadError, read_run
-    from logging_tools.report import summarize, unrecorded
+    from logging_tools.report import recorded_counts, summarize, unrecorded
 
     # Stopping and reporting are never cut short: a further signal only sets the StopRequest again.
     if live is not None:
@@ -532,7 +532,7 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
             if node.startswith("vessel-"):
                 for k, v in c.get("published", {}).items():
                     published[k] = published.get(k, 0) + v
-        summary["lost_from_vessels"] = unrecorded(published, data.counts)
+        summary["lost_from_vessels"] = unrecorded(published, recorded_counts(data))
     vessel_bad: dict[str, int] = {}
     for node, c in node_counts(fleet.rdir / "logs").items():
         for k, v in (c.get("bad_by_reason") or {}).items() if node.startswith("vessel-") else ():

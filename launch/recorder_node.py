@@ -12,6 +12,7 @@ import json
 import threading
 import time
 import traceback
+from collections import deque
 from pathlib import Path
 
 import zenoh
@@ -26,11 +27,20 @@ from logging_tools.mcap_io import RunWriter
 from logging_tools.outputs import OutputError
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
+DRAIN_IDLE_S = 0.002  # with nothing queued, look again after this long
+
+
+MAX_QUEUED = 50_000  # samples received and not yet written: past this, zenoh's thread waits (no loss)
 
 
 class Recorder:
-    def __init__(self, session: zenoh.Session, run: str, out: Path, sc: Scenario, scenario_text: str, engine: str,
-                 extra_meta: dict | None = None):
+    """Zenoh's thread only queues each sample with the time it came (`_on_sample`); `drain`, called
+    in a loop by the node's main thread, takes everything queued at once and writes it. A writer
+    behind by MAX_QUEUED samples holds zenoh's thread up, which holds the publishers up (they put with
+    CongestionControl.BLOCK), as a callback that wrote each sample itself did."""
+
+    def __init__(self, session: zenoh.Session | None, run: str, out: Path, sc: Scenario, scenario_text: str,
+                 engine: str, extra_meta: dict | None = None):
         self.keys = m.Keys(run)
         self.events_key = self.keys.events
         self.last_step = sc.steps
@@ -41,45 +51,66 @@ class Recorder:
         self.ignored = 0
         self.oversized: dict[str, int] = {}
         self.failed = 0  # the exit code a failure gives (0: none)
-        self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
-        self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
-        self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
+        self.queue: deque[tuple[str, bytes, int]] = deque()
+        self._limits: dict[str, int | None] = {}  # key -> the largest payload of its kind (None: no kind)
+        if session is not None:  # None: fed by hand (bench/bench_recording.py measures this loop)
+            self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
+            self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
+            self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
 
     def _plant_gone(self) -> None:
         print("recorder: the plant's token is gone; finishing the file", flush=True)
         self.ended.set()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self._record(sample)
-        except OutputError as exc:  # a full disk: the file keeps what was written; say so in one line
-            print(f"recorder: {exc}", flush=True)
-            self.failed = exitcodes.OUTPUT_FAILED
-            self.ended.set()
-        except Exception:  # noqa: BLE001 - a recorder that cannot write must say so and stop
-            traceback.print_exc()
-            self.failed = exitcodes.RUN_FAILED
-            self.ended.set()
+        q = self.queue
+        q.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        while len(q) > MAX_QUEUED and not self.ended.is_set():
+            time.sleep(0.001)
 
-    def _record(self, sample: zenoh.Sample) -> None:
-        recv = time.time_ns()
-        key = str(sample.key_expr)
-        data = sample.payload.to_bytes()
-        kind = m.kind_of_key(key)
+    def drain(self) -> int:
+        """Write every sample queued so far; how many there were."""
+        q = self.queue
+        n = len(q)
+        if n:
+            samples = [q.popleft() for _ in range(n)]
+            try:
+                self.take(samples)
+            except OutputError as exc:  # a full disk: the file keeps what was written; say so in one line
+                print(f"recorder: {exc}", flush=True)
+                self.failed = exitcodes.OUTPUT_FAILED
+                self.ended.set()
+            except Exception:  # noqa: BLE001 - a recorder that cannot write must say so and stop
+                traceback.print_exc()
+                self.failed = exitcodes.RUN_FAILED
+                self.ended.set()
+        return n
+
+    def take(self, samples: list[tuple[str, bytes, int]]) -> None:
+        """Samples (key, payload, wall ns received) in the order they came, written to the file."""
+        limits, write, events_key = self._limits, self.writer.write, self.events_key
+        ends = []
         with self.lock:
             if self.writer.closed:
                 return
-            if kind is not None and len(data) > m.max_payload(kind):
-                # no node would take it either; kept out of the file, counted in its metadata
-                self.oversized[key] = self.oversized.get(key, 0) + 1
-                return
-            if not self.writer.write(key, data, recv):
-                self.ignored += 1
-        if key == self.events_key:
+            for key, data, recv in samples:
+                limit = limits.get(key, 0)
+                if limit == 0:
+                    kind = m.kind_of_key(key)
+                    limit = limits[key] = None if kind is None else m.max_payload(kind)
+                if limit is not None and len(data) > limit:
+                    # no node would take it either; kept out of the file, counted in its metadata
+                    self.oversized[key] = self.oversized.get(key, 0) + 1
+                    continue
+                if not write(key, data, recv):
+                    self.ignored += 1
+                if key == events_key:
+                    ends.append(data)
+        for data in ends:
             try:
                 ev = m.decode("events", data)
             except m.BadMessage:
-                return  # recorded as it came; the report counts what does not decode
+                continue  # recorded as it came; the report counts what does not decode
             # the plant ends a run after its last step: an earlier end is not the plant's, and ignored
             if ev.kind == "run_ended" and ev.step is not None and ev.step >= self.last_step:
                 self.ended.set()
@@ -116,11 +147,16 @@ def run_from_args(a: argparse.Namespace) -> int:
             return exitcodes.OUTPUT_FAILED
         print(f"recorder: writing {a.out}", flush=True)
         try:
-            while not rec.ended.wait(0.5):
-                pass
-            time.sleep(END_GRACE_S)
+            while not rec.ended.is_set():
+                if not rec.drain():
+                    rec.ended.wait(DRAIN_IDLE_S)
+            end = time.monotonic() + END_GRACE_S
+            while time.monotonic() < end:
+                if not rec.drain():
+                    time.sleep(DRAIN_IDLE_S)
         finally:
             rec.sub.undeclare()
+            rec.drain()
             counts = rec.close()
             print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
     return rec.failed

@@ -55,7 +55,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
     from fleet.scenario import Scenario
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
-    from logging_tools.mcap_io import RunWriter
+    from logging_tools.mcap_io import RunWriter, StepSink
 
     assert isinstance(sc, Scenario)
     run = sc.name
@@ -69,10 +69,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
         (d / "run.mcap").unlink(missing_ok=True)
         (d / "scenario.toml").write_text(text)
         writer = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
-        w = writer
-
-        def sink(k: str, data: bytes, ns: int) -> None:
-            w.write(k, data, ns, ns)
+        sink = batched = StepSink(writer, sc.timing.dt)
     try:
         res = run_inprocess(sc, run, sink, progress=False)
     except DivergedError as exc:  # a non-finite number, or a thrust no hull could give
@@ -81,7 +78,10 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
     finally:
         if writer is not None:
-            writer.close()
+            try:
+                batched.flush()
+            finally:
+                writer.close()
     return result_row(sc, res.steps, res.t, res.eta, res.tau)
 
 

@@ -68,6 +68,32 @@ def transform_message(ship: int, t_ns: int, eta: tuple[float, float, float]) -> 
                             "translation": position, "rotation": orientation})
 
 
+# The bytes of pose_message and transform_message with the numbers left out (a test checks they agree)
+_POSE_TEXT = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":{"x":%b,"y":%b,"z":0.0},'
+         b'"orientation":{"x":0.0,"y":0.0,"z":%b,"w":%b}}}')
+_FRAME_TEXT = (b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world","child_frame_id":"ship_%d",'
+          b'"translation":{"x":%b,"y":%b,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%b,"w":%b}}')
+_HALF_PI = math.pi / 2
+
+
+def pose_and_frame_messages(ships: list[int], t_ns: list[int], etas: Iterable[Iterable[float]]
+                            ) -> list[tuple[bytes, bytes]]:
+    """pose_message and transform_message of many ships at once: their bytes, the numbers written by
+    one encoder call (each float as msgspec writes it, shortest round trip) into the messages' text."""
+    numbers: list[float] = []
+    for eta in etas:
+        north, east, psi = (float(v) for v in eta)
+        half = 0.5 * (_HALF_PI - psi)
+        numbers += (east, north, math.sin(half), math.cos(half))
+    text = _encoder.encode(numbers)[1:-1].split(b",") if numbers else []
+    out = []
+    for i, (ship, ns) in enumerate(zip(ships, t_ns, strict=True)):
+        sec, nsec = ns // 1_000_000_000, ns % 1_000_000_000
+        x, y, z, w = text[4 * i:4 * i + 4]
+        out.append((_POSE_TEXT % (sec, nsec, x, y, z, w), _FRAME_TEXT % (sec, nsec, ship, x, y, z, w)))
+    return out
+
+
 def _color(rgb: tuple[int, int, int], a: float = 1.0) -> dict[str, float]:
     return {"r": rgb[0] / 255, "g": rgb[1] / 255, "b": rgb[2] / 255, "a": a}
 

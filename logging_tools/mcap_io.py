@@ -77,11 +77,20 @@ class _StatePose(msgspec.Struct):
     eta: tuple[float, float, float]
 
 
+class _StepOf(msgspec.Struct):
+    """The step a guidance message is of (other fields are skipped while decoding)."""
+
+    step: int
+
+
 _time_decoder = msgspec.json.Decoder(_SimTime)
 _pose_decoder = msgspec.json.Decoder(_StatePose)
+_step_decoder = msgspec.json.Decoder(_StepOf)
+_DECODE_ERRORS = (msgspec.DecodeError, msgspec.ValidationError, RecursionError)
 T_SLACK_S = 1.0  # a message's t beyond the scenario's duration by more than this is not believed
 REORDER_S = 0.5  # samples are held this long in simulation time to be written in order (see RunWriter.write)
 MAX_HELD = 200_000  # samples held at most (a clock that stops moving cannot grow the buffer forever)
+GUIDANCE_EVERY_KEY = "guidance_every"  # the file's metadata: guidance telemetry written at steps k % K == 0
 
 
 def scene_of(sc: Scenario) -> Callable[[int], bytes]:
@@ -98,17 +107,36 @@ def scene_of(sc: Scenario) -> Callable[[int], bytes]:
     return lambda t_ns: fox.scene_message(t_ns, path, HULL, sc.ship_ids, colours)
 
 
+class _Layout(NamedTuple):
+    """How a step's list of keys is written (RunWriter.write_step), worked out once and reused while
+    the next steps send the same keys in the same order."""
+
+    keys: list[str]
+    taken: list[int]  # positions of the keys of the run (the others are not written)
+    channels: np.ndarray  # the channel of each taken position
+    unique: bool  # no channel twice
+    states: list[tuple[int, int]]  # (index into taken, ship) of each ship state
+    guidance: np.ndarray  # bool per taken position: a guidance channel
+    no_guidance: np.ndarray  # indexes into taken of the other positions
+
+
 class RunWriter:
     """Writes a run's traffic to MCAP with zstd chunks. Topics are the keys relative to the run's root
     (the run name is in the metadata); log time is simulation time (see LOG_TIME_EPOCH_NS), publish
     time the wall time the caller gives.
+
+    Samples come one at a time (`write`: the recorder node, any order) or a step at a time
+    (`write_step`: the in-process engine; `StepSink` makes one out of the per-message calls). Both
+    write the same bytes. With `guidance_every` K > 1 the guidance telemetry is written only for
+    the steps k with k % K == 0 (the choice is in the file's metadata); states, commands and the rest
+    at every step.
 
     The file must not exist yet. A failed write (a full disk) raises OutputError once and closes the
     writer (`closed`, `failure`): the file keeps every chunk completed before it."""
 
     def __init__(self, path: str | Path, scenario_text: str, metadata: dict[str, str],
                  chunk_size: int = 262144, foxglove_every: int = 10,
-                 scene: Callable[[int], bytes] | None = None):
+                 scene: Callable[[int], bytes] | None = None, guidance_every: int = 1):
         self.path = Path(path)
         self.root = m.Keys(str(metadata["run"])).root
         duration = float(metadata.get("duration", "inf"))
@@ -118,9 +146,15 @@ class RunWriter:
         self._w.start(profile="", library=f"fleetsim {metadata.get('fleetsim', '')}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}  # key (or Foxglove topic) -> channel id
-        self._seq: dict[int, int] = {}
+        # per channel id: messages written (the next sequence), samples taken, samples kept (written or held)
+        self._seq = np.zeros(64, np.int64)
+        self._taken = np.zeros(64, np.int64)
+        self._kept = np.zeros(64, np.int64)
+        self._keys: dict[str, int] = {}  # contract key -> channel, in the order first taken
         self._state_ship: dict[int, int] = {}  # state channel -> its ship (for the Foxglove poses)
+        self._guidance: set[int] = set()  # guidance channels
         self.foxglove_every = foxglove_every  # Foxglove poses every this many steps (0: none)
+        self.guidance_every = guidance_every
         self._scene = scene
         self._next_scene_ns = 0
         self._newest_ns = 0  # the newest simulation time seen
@@ -128,13 +162,15 @@ class RunWriter:
         self._reorder_ns = int(REORDER_S * 1e9)
         self._held: list[tuple] = []  # heap of (sim ns, arrival, channel, data, publish ns, state or None)
         self._arrivals = 0
-        self._accepted: dict[str, int] = {}  # samples taken per key
+        self._layout: _Layout | None = None
+        self._fox: dict[int, tuple[int, int]] = {}  # ship -> (pose channel, frame channel)
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
         meta = {k: str(v) for k, v in metadata.items()}
         meta.update({"topics": f"relative to {self.root}/", "log_time": "simulation time in ns since "
                      "log_time_epoch_ns", "log_time_epoch_ns": str(LOG_TIME_EPOCH_NS),
                      "publish_time": "wall time in Unix ns when the message was received (recorder) or made "
-                     "(in-process engine)", "started_wall_ns": str(time.time_ns())})
+                     "(in-process engine)", "started_wall_ns": str(time.time_ns()),
+                     GUIDANCE_EVERY_KEY: str(guidance_every)})
         self._w.add_metadata("fleetsim", meta)
         self._closed = False
 
@@ -158,23 +194,48 @@ class RunWriter:
 
     @classmethod
     def for_scenario(cls, path: str | Path, sc: Scenario, scenario_text: str, metadata: dict[str, str]) -> RunWriter:
-        """A writer with the scenario's recording options (chunk size, Foxglove pose rate) and its scene."""
+        """A writer with the scenario's recording options (chunk size, Foxglove pose rate, guidance
+        every K steps) and its scene."""
         r = sc.recording
         every = 0 if r.foxglove_hz <= 0 else max(1, int(round(1.0 / (r.foxglove_hz * sc.timing.dt))))
-        return cls(path, scenario_text, metadata, r.chunk_size, every, scene_of(sc) if every else None)
+        return cls(path, scenario_text, metadata, r.chunk_size, every, scene_of(sc) if every else None,
+                   r.guidance_every)
 
     def _channel(self, name: str, topic: str, kind: str) -> int:
         ch = self._channels.get(name)
         if ch is None:
             ch = self._w.register_channel(topic, "json", self._schema(kind))
             self._channels[name] = ch
-            self._seq[ch] = 0
+            if ch >= len(self._seq):
+                grow = np.zeros(len(self._seq), np.int64)
+                self._seq, self._taken, self._kept = (np.concatenate([a, grow])
+                                                      for a in (self._seq, self._taken, self._kept))
+        return ch
+
+    def _key_channel(self, key: str) -> int | None:
+        """The channel of a contract key, made when first taken; None for a key of no known kind or
+        outside the run."""
+        ch = self._keys.get(key)
+        if ch is None:
+            kind, topic = m.kind_of_key(key), topic_of_key(key, self.root)
+            if kind is None or topic is None:
+                return None
+            ch = self._keys[key] = self._channel(key, topic, kind)
+            ship = m.ship_of_key(key)
+            if kind == "state" and ship is not None:
+                self._state_ship[ch] = ship
+            elif kind == "guidance":
+                self._guidance.add(ch)
         return ch
 
     def _add(self, ch: int, data: bytes, log_ns: int, publish_ns: int) -> None:
-        seq = self._seq[ch]
+        seq = int(self._seq[ch])
         self._seq[ch] = seq + 1
         self._w.add_message(ch, log_time=log_ns, data=data, publish_time=publish_ns, sequence=seq)
+
+    def _thinned(self, step: int | None) -> bool:
+        """True for guidance of a step not recorded (guidance_every > 1); a step not known is recorded."""
+        return step is not None and step % self.guidance_every != 0
 
     def write(self, key: str, data: bytes, publish_time_ns: int, sim_time_ns: int | None = None) -> bool:
         """Take one sample as received; it is written at its simulation time: `sim_time_ns` if given
@@ -183,24 +244,25 @@ class RunWriter:
         order, so they are held for REORDER_S of simulation time and written in order; one later than
         that, or older than what was written, is written at the time of the last one written. Returns
         False (and takes nothing) for a key of no known kind or outside the run."""
-        ch = self._channels.get(key)
+        ch = self._key_channel(key)
         if ch is None:
-            kind, topic = m.kind_of_key(key), topic_of_key(key, self.root)
-            if kind is None or topic is None:
-                return False
-            ch = self._channel(key, topic, kind)
-            self._accepted[key] = 0
-            ship = m.ship_of_key(key)
-            if kind == "state" and ship is not None:
-                self._state_ship[ch] = ship
-        self._accepted[key] += 1
+            return False
+        self._taken[ch] += 1
+        if ch in self._guidance and self.guidance_every > 1:
+            try:
+                step: int | None = _step_decoder.decode(data).step
+            except _DECODE_ERRORS:  # written as received
+                step = None
+            if self._thinned(step):
+                return True
+        self._kept[ch] += 1
         st = None
         t: float | None = None
         if ch in self._state_ship:
             try:
                 st = _pose_decoder.decode(data)
                 t = st.t
-            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):  # written as received
+            except _DECODE_ERRORS:  # written as received
                 pass
         if sim_time_ns is not None:
             self._newest_ns = max(self._newest_ns, sim_time_ns)
@@ -209,7 +271,7 @@ class RunWriter:
         if st is None:
             try:
                 t = _time_decoder.decode(data).t
-            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):  # written as received
+            except _DECODE_ERRORS:  # written as received
                 t = None
         sim = int(round(t * 1e9)) if t is not None and 0.0 <= t < 1e10 else -1  # not NaN, not absurd
         if not 0 <= sim <= self._t_max_ns:
@@ -219,6 +281,125 @@ class RunWriter:
         heapq.heappush(self._held, (sim, self._arrivals, ch, data, publish_time_ns, st))
         self._release(self._newest_ns - self._reorder_ns)
         return True
+
+    def write_step(self, sim_time_ns: int, publish_time_ns: int, keys: list[str], datas: list[bytes],
+                   step: int | None = None) -> None:
+        """Take a step's samples at once, all of simulation time `sim_time_ns`, in order: the bytes
+        `write(key, data, publish_time_ns, sim_time_ns)` writes for each in turn, in one Python call
+        for the lot. `step`: the step every message of the batch is of (the in-process engine
+        knows it); None decodes it from each state and guidance message, as `write` does."""
+        lay = self._layout
+        if lay is None or keys != lay.keys:
+            if not all(k in self._keys or m.kind_of_key(k) is None or topic_of_key(k, self.root) is None for k in keys):
+                lay = None  # a channel to make: its record goes where `write` puts it
+            else:
+                lay = self._layout = self._make_layout(keys)
+        if lay is None or (self.foxglove_every > 0 and (step is None or step % self.foxglove_every == 0)
+                           and not all(ship in self._fox for _, ship in lay.states)):
+            for key, data in zip(keys, datas, strict=True):
+                self.write(key, data, publish_time_ns, sim_time_ns)
+            return
+        taken = lay.taken
+        if len(taken) != len(keys):
+            datas = [datas[i] for i in taken]
+        chs = lay.channels
+        if lay.unique:
+            self._taken[chs] += 1
+        else:
+            np.add.at(self._taken, chs, 1)
+        if self.guidance_every > 1 and lay.guidance.any():
+            if step is not None:
+                keep = lay.no_guidance if self._thinned(step) else None
+            else:  # each guidance message by its own step
+                due = [not (g and self._thinned(_guidance_step(d))) for g, d in zip(lay.guidance, datas, strict=True)]
+                keep = None if all(due) else np.flatnonzero(due)
+            if keep is not None:
+                datas, chs = [datas[i] for i in keep], chs[keep]
+                lay = lay._replace(states=[(int(np.searchsorted(keep, i)), ship) for i, ship in lay.states])
+        if lay.unique:
+            self._kept[chs] += 1
+        else:
+            np.add.at(self._kept, chs, 1)
+        if not len(chs):
+            return
+        sim_ns = max(sim_time_ns, self._written_ns)  # log times never go back
+        self._newest_ns = max(self._newest_ns, sim_time_ns)
+        self._written_ns = sim_ns
+        log_ns = LOG_TIME_EPOCH_NS + sim_ns
+        if self._scene is not None and sim_ns >= self._next_scene_ns:
+            self._next_scene_ns = sim_ns + int(fox.SCENE_EVERY_S * 1e9)
+            self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(sim_ns),
+                      log_ns, publish_time_ns)
+        channels: list[int] | np.ndarray = chs
+        if self.foxglove_every > 0 and lay.states:
+            channels, datas = self._with_poses(lay.states, chs, datas, step, log_ns)
+        self._w.add_messages(np.asarray(channels).tolist(), self._sequences(np.asarray(channels), lay.unique
+                                                                             and channels is chs),
+                             log_ns, publish_time_ns, datas)
+
+    def _make_layout(self, keys: list[str]) -> _Layout:
+        taken, channels = [], []
+        for i, key in enumerate(keys):
+            ch = self._keys.get(key)
+            if ch is not None:
+                taken.append(i)
+                channels.append(ch)
+        chs = np.array(channels, np.int64)
+        states = [(i, self._state_ship[c]) for i, c in enumerate(channels) if c in self._state_ship]
+        guidance = np.array([c in self._guidance for c in channels], bool)
+        return _Layout(list(keys), taken, chs, len(set(channels)) == len(channels), states, guidance,
+                       np.flatnonzero(~guidance))
+
+    def _sequences(self, chs: np.ndarray, unique: bool) -> list[int]:
+        """Each message's sequence on its channel, in order (a channel may come more than once)."""
+        seq = self._seq
+        if unique:
+            out = seq[chs]
+            seq[chs] += 1
+            return out.tolist()
+        order = np.argsort(chs, kind="stable")
+        ordered = chs[order]
+        first = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+        within = np.arange(len(chs)) - np.repeat(first, np.diff(np.r_[first, len(chs)]))
+        out = np.empty(len(chs), np.int64)
+        out[order] = seq[ordered] + within
+        np.add.at(seq, chs, 1)
+        return out.tolist()
+
+    def _with_poses(self, states: list[tuple[int, int]], chs: np.ndarray, datas: list[bytes], step: int | None,
+                    log_ns: int) -> tuple[list[int] | np.ndarray, list[bytes]]:
+        """The batch with each state followed by its ship's Foxglove pose and frame, where the state's
+        step is one of the poses' (every `foxglove_every`); as `write` places them."""
+        every = self.foxglove_every
+        if step is not None and step % every != 0:
+            return chs, datas
+        poses = []  # (index, ship, state)
+        for i, ship in states:
+            try:
+                st = _pose_decoder.decode(datas[i])
+            except _DECODE_ERRORS:
+                continue
+            if st.step % every == 0:
+                poses.append((i, ship, st))
+        if not poses:
+            return chs, datas
+        t_ns = [int(round(st.t * 1e9)) if 0.0 <= st.t < 1e10 else log_ns - LOG_TIME_EPOCH_NS for _, _, st in poses]
+        made = fox.pose_and_frame_messages([ship for _, ship, _ in poses], t_ns, [st.eta for _, _, st in poses])
+        out_ch: list[int] = chs.tolist()
+        out_data = list(datas)
+        for (i, ship, _), (pose, frame) in sorted(zip(poses, made, strict=True), key=lambda x: -x[0][0]):
+            pose_ch, frame_ch = self._fox_channels(ship)
+            out_ch[i + 1:i + 1] = (pose_ch, frame_ch)
+            out_data[i + 1:i + 1] = (pose, frame)
+        return out_ch, out_data
+
+    def _fox_channels(self, ship: int) -> tuple[int, int]:
+        chans = self._fox.get(ship)
+        if chans is None:
+            topic = fox.pose_topic(ship)
+            pose = self._channel(topic, topic, fox.POSE)
+            chans = self._fox[ship] = (pose, self._channel(fox.TF_TOPIC, fox.TF_TOPIC, fox.FRAME_TRANSFORM))
+        return chans
 
     def _release(self, upto_ns: int) -> None:
         """Write every held sample of simulation time <= upto_ns (all of them past MAX_HELD)."""
@@ -242,22 +423,23 @@ class RunWriter:
     def _foxglove(self, ship: int, st: _StatePose, log_ns: int, publish_ns: int) -> None:
         """The ship's pose and frame for Foxglove, stamped with the state's own time."""
         t_ns = int(round(st.t * 1e9)) if 0.0 <= st.t < 1e10 else log_ns - LOG_TIME_EPOCH_NS
-        topic = fox.pose_topic(ship)
-        self._add(self._channel(topic, topic, fox.POSE), fox.pose_message(ship, t_ns, st.eta), log_ns, publish_ns)
-        self._add(self._channel(fox.TF_TOPIC, fox.TF_TOPIC, fox.FRAME_TRANSFORM),
-                  fox.transform_message(ship, t_ns, st.eta), log_ns, publish_ns)
+        ((pose, frame),) = fox.pose_and_frame_messages([ship], [t_ns], [st.eta])
+        pose_ch, frame_ch = self._fox_channels(ship)
+        self._add(pose_ch, pose, log_ns, publish_ns)
+        self._add(frame_ch, frame, log_ns, publish_ns)
 
     @property
     def counts(self) -> dict[str, int]:
-        """Samples taken per contract key (held ones included: all are written by `close`)."""
-        return dict(self._accepted)
+        """Samples taken per contract key (held ones included: all are written by `close`; guidance
+        not recorded under guidance_every included)."""
+        return {k: int(self._taken[c]) for k, c in self._keys.items()}
 
     @property
     def topic_counts(self) -> dict[str, int]:
         """What `read_run` counts once the file is closed: messages per key, and per topic for the
         derived Foxglove channels (those written so far)."""
-        fox_counts = {k: self._seq[c] for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
-        return {**self._accepted, **fox_counts}
+        fox_counts = {k: int(self._seq[c]) for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
+        return {**{k: int(self._kept[c]) for k, c in self._keys.items()}, **fox_counts}
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
@@ -272,6 +454,44 @@ class RunWriter:
                 self._w.finish()
             finally:
                 self._f.close()
+
+
+def _guidance_step(data: bytes) -> int | None:
+    try:
+        return _step_decoder.decode(data).step
+    except _DECODE_ERRORS:  # written as received
+        return None
+
+
+class StepSink:
+    """The in-process engine's per-message sink `(key, payload, simulation ns)` made into one
+    `RunWriter.write_step` call per step: messages are collected while their time stays the same and
+    written when it moves on, and at `flush` (call it before closing the writer). `dt`: the run's step,
+    from which each batch's step is known; `publish`: the publish time of a batch (default: its
+    simulation time; `time.time_ns` for the wall time it was handed over)."""
+
+    def __init__(self, writer: RunWriter, dt: float, publish: Callable[[int], int] | None = None):
+        self.writer = writer
+        self._dt_ns = dt * 1e9
+        self._publish = publish
+        self._ns: int | None = None
+        self._keys: list[str] = []
+        self._datas: list[bytes] = []
+
+    def __call__(self, key: str, data: bytes, ns: int) -> None:
+        if ns != self._ns:
+            self.flush()
+            self._ns = ns
+        self._keys.append(key)
+        self._datas.append(data)
+
+    def flush(self) -> None:
+        if self._keys and self._ns is not None:
+            ns = self._ns
+            keys, datas = self._keys, self._datas
+            self._keys, self._datas = [], []
+            self.writer.write_step(ns, ns if self._publish is None else self._publish(ns), keys, datas,
+                                   int(round(ns / self._dt_ns)))
 
 
 class RunReadError(Exception):
@@ -316,6 +536,15 @@ class RunData:
         from fleet.scenario_toml import parse_scenario
 
         return parse_scenario(self.scenario_text, f"{self.path}:{SCENARIO_ATTACHMENT}")
+
+    @cached_property
+    def guidance_every(self) -> int:
+        """Guidance telemetry was recorded for the steps k with k % guidance_every == 0: as the file's
+        metadata says, else (older files, the engine's own run data) as its scenario says."""
+        text = self.metadata.get("fleetsim", {}).get(GUIDANCE_EVERY_KEY, "")
+        if text.isdigit() and int(text) >= 1:
+            return int(text)
+        return self.scenario.recording.guidance_every
 
 
 def read_file(path: str | Path) -> Reading:

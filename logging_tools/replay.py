@@ -270,7 +270,14 @@ def log_event_styles(rec: RecordingStream, rr: ModuleType) -> None:
                                                      names=[EVENTS_MARKED[kind]]), static=True)
 
 
-def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], sc: Scenario, run: str) -> None:
+def guidance_note(data: RunData) -> str:
+    """What a run recorded of the guidance telemetry, when not every step ("" when every step)."""
+    k = data.guidance_every
+    return "" if k == 1 else f"guidance telemetry recorded every {k} steps (steps 0, {k}, {2 * k}, ...)"
+
+
+def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], sc: Scenario, run: str,
+                   guidance_every: int = 1) -> None:
     """The recording's name and properties (shown in the viewer's recording panel)."""
     import importlib.metadata as md
 
@@ -278,7 +285,8 @@ def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], s
     props = {"run": run, "scenario": sc.name, "engine": meta.get("engine", "unknown"),
              "mode": meta.get("mode", sc.timing.mode), "fleetsim": meta.get("fleetsim") or md.version("fleetsim"),
              "ships": ", ".join(str(s) for s in sc.ship_ids), "dt_s": repr(sc.timing.dt),
-             "duration_s": repr(sc.timing.duration), "lost_command": sc.lost_command}
+             "duration_s": repr(sc.timing.duration), "lost_command": sc.lost_command,
+             "guidance_every_steps": str(guidance_every)}
     rec.send_property("fleetsim", rr.AnyValues(**props))
 
 
@@ -620,7 +628,8 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     every = max(1, int(round(1.0 / (MAP_RATE_HZ * dt))))
     gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
-    log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run)
+    log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run, data.guidance_every)
+    stride = data.guidance_every  # the guidance rows' step apart, when none is missing
 
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
     leader, leader_U = run_leader(sc, data.leader, last + 1)
@@ -661,7 +670,7 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         gd = s.guidance
         if gd:
             layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, data.events, gd["step"]))
-            layers += break_layers(guidance_entities(sid), gd["step"], dt, 1)
+            layers += break_layers(guidance_entities(sid), gd["step"], dt, stride)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
         layers += thrust_layers(sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
@@ -669,6 +678,11 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         send_layers(rec, rr, layers, sent)
     send_layers(rec, rr, whole_formation_layers(rec, rr, data, leader, leader_U, last), sent)
     ev = event_layers(data.events, dt, errors)
+    note = guidance_note(data)
+    if note:  # said where a reader of the run looks first: the events log, at the start
+        zero = np.zeros(1, np.int64)
+        ev.append(Layer("/events", "TextLog", zero, zero * dt, {"text": np.array([note], dtype=object),
+                                                                "level": np.array(["INFO"], dtype=object)}))
     if ev:
         log_event_styles(rec, rr)
         send_layers(rec, rr, ev, sent)
@@ -719,6 +733,7 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
         rec.disconnect()
     if not quiet:
         rows = sum(sent.values())
+        note = guidance_note(data)
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
-              f"{time.perf_counter() - t0:.2f} s in all", flush=True)
+              f"{time.perf_counter() - t0:.2f} s in all{'; ' + note if note else ''}", flush=True)
     return out if output is not None or not spawn else None

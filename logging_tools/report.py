@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable
 
@@ -234,6 +235,7 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "recovered_from_truncated_file": data.recovered,
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
            "file_read_note": data.read_note}
+    out["recording"] = {"guidance_every": data.guidance_every}
     ended = [e for e in data.events if e.kind == "run_ended"]
     out["completed"] = bool(ended)
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
@@ -278,6 +280,21 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
     return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)
 
 
+def recorded_counts(data: RunData) -> dict[str, int]:
+    """Messages per key the recorder took: the file's counts, and for guidance recorded every K > 1
+    steps the samples the recorder received (its metadata's counts), of which it wrote every K-th."""
+    if data.guidance_every == 1:
+        return data.counts
+    try:
+        taken = json.loads(data.metadata.get("recorder", {}).get("counts", "{}"))
+    except ValueError:
+        taken = {}
+    if not isinstance(taken, dict):
+        taken = {}
+    return {**data.counts, **{k: v for k, v in taken.items() if isinstance(k, str) and k.endswith("/guidance")
+                              and isinstance(v, int)}}
+
+
 def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str, int]:
     """Per key, how many of the messages a node says it published the file does not hold. Events
     are left out (the run_ended event counts itself after it is sent); a key the file holds more
@@ -309,6 +326,9 @@ def timing_report(data: RunData) -> dict:
 def format_report(summary: dict) -> str:
     lines = [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
              f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
+    every = summary.get("recording", {}).get("guidance_every", 1)
+    if every != 1:
+        lines.append(f"recording: guidance telemetry every {every} steps (states and commands at every step)")
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "

@@ -23,19 +23,21 @@ def paper_run(paper, tmp_path_factory):
     """The full 200 s case study, in-process, recorded to MCAP once for the session."""
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
-    from logging_tools.mcap_io import RunWriter
+    from logging_tools.mcap_io import RunWriter, StepSink
 
     sc, text = paper
     d = tmp_path_factory.mktemp("paper")
     sent: dict[str, list[bytes]] = {}
 
     w = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, "paper-test", "inprocess", "lockstep"))
+    batched = StepSink(w, sc.timing.dt)  # as `fleet run` records
 
     def sink(key: str, data: bytes, ns: int) -> None:
         sent.setdefault(key, []).append(data)
-        w.write(key, data, ns, ns)
+        batched(key, data, ns)
 
     res = run_inprocess(sc, "paper-test", sink, progress=False)
+    batched.flush()
     w.close()
     return sc, res, d / "run.mcap", sent
 

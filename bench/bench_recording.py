@@ -1,0 +1,268 @@
+"""The recording path, measured side by side in one run: what recording costs the in-process engine
+at 100 ships, where each microsecond of a recorded message goes, chunk size and zstd level against
+file size, and the recorder node's own loop against a bare MCAP writer.
+
+    .venv/bin/python bench/bench_recording.py [--quick]
+
+Ratios are taken within one round (every variant once, one after the other) and the median of the
+rounds is printed with each round's own figure: the machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import io
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+from common import ROOT, median_of, report
+
+from fleet.law import controller_step, initial_state, split
+from fleet.scenario_toml import load_scenario
+from launch.inprocess import run_inprocess
+from launch.runinfo import run_metadata
+from logging_tools.mcap_io import RunWriter, StepSink, scene_of
+from logging_tools.mcap_writer import ChunkedWriter
+from plant.core import PlantCore
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def with_guidance_every(sc, k: int):
+    return msgspec.structs.replace(sc, recording=msgspec.structs.replace(sc.recording, guidance_every=k))
+
+
+def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
+    sc, text = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")
+    sc10 = with_guidance_every(sc, 10)
+    sizes: dict[str, int] = {}
+
+    def numerics() -> None:  # plant and law on arrays, no messages (as bench_core.py)
+        plant = PlantCore(sc)
+        ctl = sc.controller()
+        st = initial_state(ctl, split(plant.x[:, :3]))
+        for _ in range(steps + 1):
+            tau, _, st = controller_step(ctl, st, split(plant.x[:, :3]), split(plant.x[:, 3:]))
+            plant.tau[:] = np.stack(tau, axis=-1)
+            plant.advance()
+
+    def engine(name: str, scen, how: str) -> None:
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "run.mcap"
+            if how == "none":
+                run_inprocess(scen, "bench", lambda k, data, ns: None, steps=steps, progress=False)
+                return
+            w = RunWriter.for_scenario(path, scen, text, run_metadata(scen, "bench", "inprocess", "lockstep"))
+            if how == "per-message":
+                run_inprocess(scen, "bench", lambda k, data, ns: w.write(k, data, ns, ns), steps=steps, progress=False)
+            else:
+                sink = StepSink(w, scen.timing.dt)
+                run_inprocess(scen, "bench", sink, steps=steps, progress=False)
+                sink.flush()
+            w.close()
+            sizes[name] = path.stat().st_size
+
+    variants = {"numerics": numerics,
+                "no sink": lambda: engine("no sink", sc, "none"),
+                "per-message": lambda: engine("per-message", sc, "per-message"),
+                "batched": lambda: engine("batched", sc, "batched"),
+                "batched, guidance every 10": lambda: engine("batched, guidance every 10", sc10, "batched")}
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for r in range(rounds):
+        for name, fn in variants.items():
+            times[name].append(timed(fn))
+        print(f"  round {r + 1}/{rounds}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in times.items()), flush=True)
+    sim = steps * sc.timing.dt
+    ship_s = sim * len(sc.ship_ids)
+    rows = []
+    for name in variants:
+        ratios = [a / b for a, b in zip(times["numerics"], times[name], strict=True)]
+        size = f", {sizes[name] / ship_s / 1e3:.2f} kB per ship-second" if name in sizes else ""
+        rows.append((f"100 ships, {name}", f"{sim / median_of(times[name]):6.2f}x real time; "
+                     f"{median_of(ratios):.2f}x numerics (rounds: {', '.join(f'{x:.2f}' for x in ratios)}){size}"))
+    return rows
+
+
+def captured(scenario: str, steps: int) -> tuple[object, str, list[tuple[str, bytes, int]]]:
+    sc, text = load_scenario(ROOT / "scenarios" / scenario)
+    cap: list[tuple[str, bytes, int]] = []
+    run_inprocess(sc, "bench", lambda k, d, ns: cap.append((k, d, ns)), steps=steps, progress=False)
+    return sc, text, cap
+
+
+def breakdown_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
+    """The recording of a 100-ship run's messages (captured first), one stage at a time."""
+    import zstandard
+
+    sc, text, cap = captured("hundred_ships.toml", steps)
+    n = len(cap)
+    meta = run_metadata(sc, "bench", "inprocess", "lockstep")
+    scene = scene_of(sc)
+    by_step: list[tuple[int, list[str], list[bytes]]] = []
+    for k, d, ns in cap:
+        if not by_step or by_step[-1][0] != ns:
+            by_step.append((ns, [], []))
+        by_step[-1][1].append(k)
+        by_step[-1][2].append(d)
+    raw: list[bytes] = []
+
+    def per_message(fox: bool) -> None:
+        with tempfile.TemporaryDirectory() as d:
+            w = RunWriter(f"{d}/r.mcap", text, meta, foxglove_every=10 if fox else 0, scene=scene if fox else None)
+            for k, data, ns in cap:
+                w.write(k, data, ns, ns)
+            w.close()
+
+    def batched(fox: bool) -> None:
+        with tempfile.TemporaryDirectory() as d:
+            w = RunWriter(f"{d}/r.mcap", text, meta, foxglove_every=10 if fox else 0, scene=scene if fox else None)
+            dt_ns = sc.timing.dt * 1e9
+            for ns, keys, datas in by_step:
+                w.write_step(ns, ns, keys, datas, int(round(ns / dt_ns)))
+            w.close()
+
+    chans = {k: i + 1 for i, k in enumerate(dict.fromkeys(k for k, _, _ in cap))}
+
+    def bare_batches() -> None:
+        buf = io.BytesIO()
+        w = ChunkedWriter(buf, chunk_size=262144, zstd_level=1)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        for k in chans:
+            w.register_channel(k, "json", sid)
+        for ns, keys, datas in by_step:
+            cs = [chans[k] for k in keys]
+            w.add_messages(cs, [0] * len(cs), ns, ns, datas)
+        w.finish()
+
+    def library() -> None:
+        from mcap.writer import CompressionType, Writer
+
+        w = Writer(io.BytesIO(), chunk_size=262144, compression=CompressionType.ZSTD)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ids = {k: w.register_channel(k, "json", sid) for k in chans}
+        for k, data, ns in cap:
+            w.add_message(ids[k], ns, data, ns)
+        w.finish()
+
+    def framing_only() -> None:  # the message records of every chunk, no compression, no index
+        raw.clear()
+        w = ChunkedWriter(io.BytesIO(), chunk_size=1 << 62)
+        for ns, keys, datas in by_step:
+            cs = [chans[k] for k in keys]
+            w.add_messages(cs, [0] * len(cs), ns, ns, datas)
+        data = bytes(w._chunk)
+        raw.extend(data[i:i + 262144] for i in range(0, len(data), 262144))
+
+    framing_only()
+    z1 = zstandard.ZstdCompressor(level=1)
+    stages = {"RunWriter.write per message, Foxglove on (the earlier path)": lambda: per_message(True),
+              "RunWriter.write per message, no Foxglove": lambda: per_message(False),
+              "RunWriter.write_step per step, Foxglove on (fleet run)": lambda: batched(True),
+              "RunWriter.write_step per step, no Foxglove": lambda: batched(False),
+              "ChunkedWriter.add_messages alone (framing, index, zstd 1, summary)": bare_batches,
+              "  of which message framing (no index, no zstd)": framing_only,
+              "  of which zstd level 1 of the chunks": lambda: [z1.compress(c) for c in raw],
+              "mcap library Writer, one add_message each (zstd 3)": library}
+    times: dict[str, list[float]] = {k: [] for k in stages}
+    for _ in range(rounds):
+        for name, fn in stages.items():
+            times[name].append(timed(fn))
+    size = sum(len(d) for _, d, _ in cap) / n
+    rows = [(f"{n} messages of {steps} steps at 100 ships ({size:.0f} B on average)", "")]
+    for name in stages:
+        t = median_of(times[name])
+        rows.append((name, f"{t / n * 1e6:6.2f} us/message  ({t / steps * 1e3:6.3f} ms/step)"))
+    return rows
+
+
+def chunk_rows(steps: int) -> list[tuple[str, str]]:
+    """File size and writing time per chunk size and zstd level (the same 100-ship messages)."""
+    sc, text, cap = captured("hundred_ships.toml", steps)
+    chans = {k: i + 1 for i, k in enumerate(dict.fromkeys(k for k, _, _ in cap))}
+    ship_s = steps * sc.timing.dt * len(sc.ship_ids)
+    rows = []
+    for level in (1, 3, -1):
+        for chunk in (65536, 262144, 1 << 20):
+            buf = io.BytesIO()
+
+            def write() -> None:
+                w = ChunkedWriter(buf, chunk_size=chunk, zstd_level=level)  # noqa: B023 - called at once
+                w.start()
+                sid = w.register_schema("s", "jsonschema", b"{}")
+                for k in chans:
+                    w.register_channel(k, "json", sid)
+                for k, data, ns in cap:
+                    w.add_message(chans[k], ns, data, ns)
+                w.finish()
+
+            t = timed(write)
+            rows.append((f"zstd level {level:2d}, chunks of {chunk // 1024:5d} KiB",
+                         f"{len(buf.getvalue()) / ship_s / 1e3:6.2f} kB per ship-second, "
+                         f"{t / len(cap) * 1e6:5.2f} us/message"))
+    return rows
+
+
+def recorder_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
+    """The recorder node's own loop (Recorder.take, the code its main thread runs on what zenoh
+    queued), fed a 3-ship run's payloads, against the mcap library's Writer fed the same payloads."""
+    from mcap.writer import CompressionType, Writer
+
+    from launch.recorder_node import Recorder
+
+    sc, text, cap = captured("paper.toml", steps)
+    samples = [(k.replace("fleet/bench/", "fleet/rec/"), d, 1_800_000_000_000_000_000 + i)
+               for i, (k, d, _) in enumerate(cap)]
+    blocks = [samples[i:i + 64] for i in range(0, len(samples), 64)]  # as drain finds them queued
+
+    def recorder() -> None:
+        with tempfile.TemporaryDirectory() as d:
+            rec = Recorder(None, "rec", Path(d) / "run.mcap", sc, text, "distributed")
+            for b in blocks:
+                rec.take(b)
+            rec.close()
+
+    def bare() -> None:
+        with tempfile.TemporaryDirectory() as d, open(Path(d) / "bare.mcap", "wb") as f:
+            w = Writer(f, chunk_size=262144, compression=CompressionType.ZSTD)
+            w.start()
+            sid = w.register_schema("s", "jsonschema", b"{}")
+            ids: dict[str, int] = {}
+            for k, data, recv in samples:
+                ch = ids.get(k)
+                if ch is None:
+                    ch = ids[k] = w.register_channel(k, "json", sid)
+                w.add_message(ch, recv, data, recv)
+            w.finish()
+
+    t_rec, t_bare = [], []
+    for _ in range(rounds):
+        t_rec.append(timed(recorder))
+        t_bare.append(timed(bare))
+    n = len(samples)
+    ratios = [b / r for r, b in zip(t_rec, t_bare, strict=True)]
+    return [(f"recorder's loop, {n} samples of a 3-ship run", f"{n / median_of(t_rec):9.0f} msgs/s"),
+            ("mcap library Writer, same payloads", f"{n / median_of(t_bare):9.0f} msgs/s"),
+            ("ratio (goal >= 0.5)", f"{median_of(ratios):.2f} (rounds: {', '.join(f'{x:.2f}' for x in ratios)})")]
+
+
+def main() -> None:
+    quick = "--quick" in sys.argv
+    rounds = 2 if quick else 3
+    report("recording at 100 ships, in-process (side by side per round)",
+           inprocess_rows(rounds, 300 if quick else 1000))
+    report("where a recorded message's time goes (100 ships, medians)", breakdown_rows(rounds, 100 if quick else 300))
+    report("chunk size and zstd level against file size (100 ships)", chunk_rows(100 if quick else 300))
+    report("the recorder node's loop (3 ships)", recorder_rows(rounds, 1000 if quick else 3000))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""Today's writer against recordings made by the recorder of an earlier release (commit c2474b8,
+tests/fixtures/reference_recordings): the same scenario run again writes every message, byte for
+byte, on the same channel with the same sequence and times, batched (`StepSink`, what `fleet run`
+uses) or one message at a time; with guidance every K steps, exactly the guidance of every K-th
+step, and the file, the report and the replay say so; the old files still read."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
+import pytest
+from conftest import ROOT
+from mcap.reader import make_reader
+
+from fleet.scenario_toml import parse_scenario, scenario_toml
+from launch.inprocess import run_inprocess
+from launch.runinfo import run_metadata
+from logging_tools.mcap_io import SCENARIO_ATTACHMENT, RunWriter, StepSink, read_run
+
+pytestmark = pytest.mark.timeout(600)
+
+REFERENCE = ROOT / "tests" / "fixtures" / "reference_recordings"
+CASES = ["paper", "path_following", "thirty_ships"]
+
+
+def contents(path: Path) -> tuple[list, list, dict]:
+    """Every message in file order as (topic, sequence, log time, publish time, data); the channels
+    (topic, encoding, schema name, schema) in id order; the metadata."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        msgs = [(ch.topic, msg.sequence, msg.log_time, msg.publish_time, msg.data)
+                for _, ch, msg in reader.iter_messages(log_time_order=False)]
+        summary = reader.get_summary()
+        channels = [(c.topic, c.message_encoding, summary.schemas[c.schema_id].name, summary.schemas[c.schema_id].data)
+                    for _, c in sorted(summary.channels.items())]
+        meta = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
+    return msgs, channels, meta
+
+
+def reference_scenario(name: str):
+    with open(REFERENCE / f"{name}.mcap", "rb") as f:
+        (att,) = [a for a in make_reader(f).iter_attachments() if a.name == SCENARIO_ATTACHMENT]
+    text = att.data.decode()
+    return parse_scenario(text, name), text
+
+
+def record(name: str, out: Path, batched: bool, sc=None, text=None) -> Path:
+    """The reference's scenario (or `sc`) run in-process and recorded as the reference was (publish
+    time = simulation time), through StepSink or one `write` per message."""
+    if sc is None:
+        sc, text = reference_scenario(name)
+    w = RunWriter.for_scenario(out, sc, text, run_metadata(sc, f"ref-{name}", "inprocess", "lockstep"))
+    if batched:
+        sink = StepSink(w, sc.timing.dt)
+        run_inprocess(sc, f"ref-{name}", sink, progress=False)
+        sink.flush()
+    else:
+        run_inprocess(sc, f"ref-{name}", lambda k, d, ns: w.write(k, d, ns, ns), progress=False)
+    w.close()
+    return out
+
+
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "per-message"])
+@pytest.mark.parametrize("name", CASES)
+def test_every_message_is_the_reference_s_byte_for_byte(tmp_path, name, batched):
+    ref_msgs, ref_channels, ref_meta = contents(REFERENCE / f"{name}.mcap")
+    msgs, channels, meta = contents(record(name, tmp_path / "run.mcap", batched))
+    topics = {t for t, *_ in ref_msgs}
+    assert {"ship/1/state", "ship/1/cmd", "ship/1/guidance", "clock", "events", "foxglove/tf"} <= topics
+    if name == "path_following":
+        assert {"leader", "ship/1/feedback"} <= topics
+    assert channels == ref_channels
+    assert len(msgs) == len(ref_msgs) > 1000
+    first_bad = next((i for i, (a, b) in enumerate(zip(msgs, ref_msgs, strict=True)) if a != b), None)
+    assert first_bad is None, (first_bad, msgs[first_bad][:4], ref_msgs[first_bad][:4])
+    # the metadata is the reference's, with the one new entry (and the start's own wall time)
+    new = dict(meta["fleetsim"])
+    assert new.pop("guidance_every") == "1"
+    assert {k: v for k, v in new.items() if k not in ("started_wall_ns", "fleetsim")} == \
+        {k: v for k, v in ref_meta["fleetsim"].items() if k not in ("started_wall_ns", "fleetsim")}
+
+
+def test_guidance_every_k_steps_records_exactly_every_k_th_step(tmp_path):
+    k = 7
+    sc, text = reference_scenario("paper")
+    sc = msgspec.structs.replace(sc, recording=msgspec.structs.replace(sc.recording, guidance_every=k))
+    text = scenario_toml(sc, "paper, guidance every 7 steps")
+    msgs, _, meta = contents(record("paper", tmp_path / "run.mcap", True, sc, text))
+    ref, _, _ = contents(REFERENCE / "paper.mcap")
+
+    def on(rows, kind):
+        return {t: [r[4] for r in rows if r[0] == t] for t in {r[0] for r in rows} if t.endswith(kind)}
+
+    for kind in ("/state", "/cmd", "clock", "/tf", "/pose", "events"):
+        assert on(msgs, kind) == on(ref, kind), kind
+    got, want = on(msgs, "/guidance"), on(ref, "/guidance")
+    assert set(got) == set(want) == {"ship/1/guidance", "ship/2/guidance", "ship/3/guidance"}
+    for topic, payloads in want.items():
+        kept = [p for p in payloads if json.loads(p)["step"] % k == 0]
+        assert [json.loads(p)["step"] for p in got[topic]] == list(range(0, sc.steps + 1, k))
+        assert got[topic] == kept
+        seqs = [r[1] for r in msgs if r[0] == topic]
+        assert seqs == list(range(len(kept)))  # sequences count what the channel holds
+    assert meta["fleetsim"]["guidance_every"] == "7"
+    data = read_run(tmp_path / "run.mcap")
+    assert data.guidance_every == 7
+    assert list(data.ships[2].guidance["step"]) == list(range(0, sc.steps + 1, k))
+
+
+def test_the_old_files_read(tmp_path):
+    """The reference files are a release's files: they read, with guidance at every step."""
+    for name in CASES:
+        data = read_run(REFERENCE / f"{name}.mcap")
+        sc = data.scenario
+        assert data.guidance_every == 1
+        for s in data.ships.values():
+            assert list(s.state_step) == list(range(sc.steps + 1))
+            assert list(s.guidance["step"]) == list(range(sc.steps + 1))
+
+
+def test_fleet_run_report_and_replay_say_guidance_every_k(tmp_path):
+    scen = tmp_path / "thin.toml"
+    text = (ROOT / "scenarios" / "paper.toml").read_text()
+    scen.write_text(text + "\n[recording]\nguidance_every = 10\n" if "[recording]" not in text else text)
+    out = tmp_path / "runs"
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "run", str(scen), "--engine", "inprocess", "--duration",
+                        "5", "--out", str(out), "--quiet"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = list(out.iterdir())
+    assert "guidance telemetry every 10 steps" in p.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["recording"]["guidance_every"] == 10
+    rep = subprocess.run([sys.executable, "-m", "launch.cli", "report", str(run_dir / "run.mcap")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert rep.returncode == 0, rep.stderr
+    assert "guidance telemetry every 10 steps" in rep.stdout
+    data = read_run(run_dir / "run.mcap")
+    assert list(data.ships[1].guidance["step"]) == list(range(0, 501, 10))
+    note = "guidance telemetry recorded every 10 steps (steps 0, 10, 20, ...)"
+    rrd = tmp_path / "run.rrd"
+    rp = subprocess.run([sys.executable, "-m", "launch.cli", "replay", str(run_dir / "run.mcap"), "--output", str(rrd)],
+                        capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert rp.returncode == 0, rp.stderr
+    assert note in rp.stdout
+    from rrd_read import read_component
+
+    steps, texts = read_component(rrd, "/events", "TextLog:text")
+    assert note in [str(x) for x in texts.ravel()] and 0 in steps
+    # the series are not broken between guidance rows 10 steps apart (no Clear at 1, 11, ...)
+    cleared, _ = read_component(rrd, "/errors/omega_tilde/ship1", "Clear:is_recursive")
+    assert len(cleared) == 0
+
+
+def test_a_bad_guidance_every_names_the_field(tmp_path):
+    from fleet.scenario import ScenarioError
+
+    text = (ROOT / "scenarios" / "paper.toml").read_text() + "\n[recording]\nguidance_every = 0\n"
+    with pytest.raises(ScenarioError, match=r"recording\.guidance_every.*>= 1"):
+        parse_scenario(text, "thin.toml")
