@@ -30,6 +30,7 @@ END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still 
 DRAIN_IDLE_S = 0.002  # with nothing queued, look again after this long
 
 
+MAX_KEYS_CACHED = 10_000  # keys whose size limit is remembered
 MAX_QUEUED = 50_000  # samples received and not yet written: past this, zenoh's thread waits (no loss)
 
 
@@ -88,24 +89,27 @@ class Recorder:
 
     def take(self, samples: list[tuple[str, bytes, int]]) -> None:
         """Samples (key, payload, wall ns received) in the order they came, written to the file."""
-        limits, write, events_key = self._limits, self.writer.write, self.events_key
-        ends = []
+        limits = self._limits
+        kept, ends = [], []
+        for sample in samples:
+            key, data = sample[0], sample[1]
+            limit = limits.get(key, 0)
+            if limit == 0:
+                kind = m.kind_of_key(key)
+                limit = None if kind is None else m.max_payload(kind)
+                if len(limits) < MAX_KEYS_CACHED:  # keys a member makes up cannot grow it for ever
+                    limits[key] = limit
+            if limit is not None and len(data) > limit:
+                # no node would take it either; kept out of the file, counted in its metadata
+                self.oversized[key] = self.oversized.get(key, 0) + 1
+                continue
+            kept.append(sample)
+            if key == self.events_key:
+                ends.append(data)
         with self.lock:
             if self.writer.closed:
                 return
-            for key, data, recv in samples:
-                limit = limits.get(key, 0)
-                if limit == 0:
-                    kind = m.kind_of_key(key)
-                    limit = limits[key] = None if kind is None else m.max_payload(kind)
-                if limit is not None and len(data) > limit:
-                    # no node would take it either; kept out of the file, counted in its metadata
-                    self.oversized[key] = self.oversized.get(key, 0) + 1
-                    continue
-                if not write(key, data, recv):
-                    self.ignored += 1
-                if key == events_key:
-                    ends.append(data)
+            self.ignored += self.writer.write_many(kept)
         for data in ends:
             try:
                 ev = m.decode("events", data)

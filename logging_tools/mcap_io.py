@@ -16,7 +16,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -163,6 +163,11 @@ class RunWriter:
         self._held: list[tuple] = []  # heap of (sim ns, arrival, channel, data, publish ns, state or None)
         self._arrivals = 0
         self._layout: _Layout | None = None
+        # messages to write at the next _flush: channel, data, log time, publish time
+        self._p_channel: list[int] = []
+        self._p_data: list[bytes] = []
+        self._p_log: list[int] = []
+        self._p_publish: list[int] = []
         self._fox: dict[int, tuple[int, int]] = {}  # ship -> (pose channel, frame channel)
         self._w.add_attachment(0, 0, SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode())
         meta = {k: str(v) for k, v in metadata.items()}
@@ -229,9 +234,19 @@ class RunWriter:
         return ch
 
     def _add(self, ch: int, data: bytes, log_ns: int, publish_ns: int) -> None:
-        seq = int(self._seq[ch])
-        self._seq[ch] = seq + 1
-        self._w.add_message(ch, log_time=log_ns, data=data, publish_time=publish_ns, sequence=seq)
+        """A message to write at the next `_flush` (which every public call ends with)."""
+        self._p_channel.append(ch)
+        self._p_data.append(data)
+        self._p_log.append(log_ns)
+        self._p_publish.append(publish_ns)
+
+    def _flush(self) -> None:
+        """The messages `_add` collected, in one call to the chunked writer."""
+        chs = self._p_channel
+        if chs:
+            self._w.add_messages(chs, self._sequences(np.array(chs, np.int64), len(chs) == 1), self._p_log,
+                                 self._p_publish, self._p_data)
+            self._p_channel, self._p_data, self._p_log, self._p_publish = [], [], [], []
 
     def _thinned(self, step: int | None) -> bool:
         """True for guidance of a step not recorded (guidance_every > 1); a step not known is recorded."""
@@ -248,14 +263,37 @@ class RunWriter:
         if ch is None:
             return False
         self._taken[ch] += 1
-        if ch in self._guidance and self.guidance_every > 1:
-            try:
-                step: int | None = _step_decoder.decode(data).step
-            except _DECODE_ERRORS:  # written as received
-                step = None
-            if self._thinned(step):
-                return True
-        self._kept[ch] += 1
+        if self._take(ch, data, publish_time_ns, sim_time_ns):
+            self._kept[ch] += 1
+        self._flush()
+        return True
+
+    def write_many(self, samples: Iterable[tuple[str, bytes, int]]) -> int:
+        """`write(key, data, publish_time_ns)` for each (key, data, publish_time_ns) in turn, the same
+        bytes, in one call (the recorder node's blocks of samples). Returns how many were not taken."""
+        taken, kept = [], []
+        refused = 0
+        keys = self._keys
+        for key, data, publish_ns in samples:
+            ch = keys.get(key)
+            if ch is None:
+                ch = self._key_channel(key)
+                if ch is None:
+                    refused += 1
+                    continue
+            taken.append(ch)
+            if self._take(ch, data, publish_ns, None):
+                kept.append(ch)
+        np.add.at(self._taken, taken, 1)
+        np.add.at(self._kept, kept, 1)
+        self._flush()
+        return refused
+
+    def _take(self, ch: int, data: bytes, publish_time_ns: int, sim_time_ns: int | None) -> bool:
+        """One sample of a channel of the run (see `write`): held or written; False for guidance of a
+        step not recorded (guidance_every)."""
+        if self.guidance_every > 1 and ch in self._guidance and self._thinned(_guidance_step(data)):
+            return False
         st = None
         t: float | None = None
         if ch in self._state_ship:
@@ -276,7 +314,8 @@ class RunWriter:
         sim = int(round(t * 1e9)) if t is not None and 0.0 <= t < 1e10 else -1  # not NaN, not absurd
         if not 0 <= sim <= self._t_max_ns:
             sim = self._newest_ns
-        self._newest_ns = max(self._newest_ns, sim)
+        if sim > self._newest_ns:
+            self._newest_ns = sim
         self._arrivals += 1
         heapq.heappush(self._held, (sim, self._arrivals, ch, data, publish_time_ns, st))
         self._release(self._newest_ns - self._reorder_ns)
@@ -330,6 +369,7 @@ class RunWriter:
             self._next_scene_ns = sim_ns + int(fox.SCENE_EVERY_S * 1e9)
             self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(sim_ns),
                       log_ns, publish_time_ns)
+            self._flush()
         channels: list[int] | np.ndarray = chs
         if self.foxglove_every > 0 and lay.states:
             channels, datas = self._with_poses(lay.states, chs, datas, step, log_ns)
@@ -442,6 +482,7 @@ class RunWriter:
         return {**{k: int(self._kept[c]) for k, c in self._keys.items()}, **fox_counts}
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._flush()
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
 
     def close(self) -> None:
@@ -451,6 +492,7 @@ class RunWriter:
             self._closed = True
             try:
                 self._release(2 ** 63)
+                self._flush()
                 self._w.finish()
             finally:
                 self._f.close()

@@ -108,19 +108,20 @@ class ChunkedWriter:
         self._into_chunk(channel)
         return cid
 
-    def _times(self, log_time: int) -> None:
-        if self._messages == 0 or log_time < self._start_time:
-            self._start_time = log_time
-        if log_time > self._end_time:
-            self._end_time = log_time
-        if not self._ix_channel or log_time < self._chunk_start:
-            self._chunk_start = log_time
-        if log_time > self._chunk_end:
-            self._chunk_end = log_time
+    def _times(self, lo: int, hi: int) -> None:
+        """Messages of log times lo..hi are about to be added."""
+        if self._messages == 0 or lo < self._start_time:
+            self._start_time = lo
+        if hi > self._end_time:
+            self._end_time = hi
+        if not self._ix_channel or lo < self._chunk_start:
+            self._chunk_start = lo
+        if hi > self._chunk_end:
+            self._chunk_end = hi
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         chunk = self._chunk
-        self._times(log_time)
+        self._times(log_time, log_time)
         self._messages += 1
         self._ix_channel.append(channel_id)
         self._ix_time.append(log_time)
@@ -131,10 +132,13 @@ class ChunkedWriter:
         if len(chunk) > self._chunk_size:
             self._finalize_chunk()
 
-    def add_messages(self, channel_ids: Sequence[int], sequences: Sequence[int], log_time: int, publish_time: int,
-                     datas: Sequence[bytes]) -> None:
-        """Messages sharing a log and publish time, in order: the bytes `add_message` writes for each
-        in turn (chunks close after the same message)."""
+    def add_messages(self, channel_ids: Sequence[int], sequences: Sequence[int], log_time: int | Sequence[int],
+                     publish_time: int | Sequence[int], datas: Sequence[bytes]) -> None:
+        """Messages in order, with one log and publish time for all (an int) or one each (a sequence):
+        the bytes `add_message` writes for each in turn (chunks close after the same message)."""
+        n = len(datas)
+        logs = [log_time] * n if isinstance(log_time, int) else log_time
+        pubs = [publish_time] * n if isinstance(publish_time, int) else publish_time
         while datas:
             lens = list(map(len, datas))
             base = len(self._chunk)
@@ -144,26 +148,31 @@ class ChunkedWriter:
             if k < len(datas):
                 channel_ids, rest_channels = channel_ids[:k], channel_ids[k:]
                 sequences, rest_sequences = sequences[:k], sequences[k:]
+                logs, rest_logs = logs[:k], logs[k:]
+                pubs, rest_pubs = pubs[:k], pubs[k:]
                 datas, rest = datas[:k], datas[k:]
                 lens, starts = lens[:k], starts[:k]
             else:
                 rest = ()
-            self._times(log_time)
+            if isinstance(log_time, int):
+                self._times(log_time, log_time)
+            else:
+                self._times(min(logs), max(logs))
             self._messages += k
             self._ix_channel.extend(channel_ids)
-            self._ix_time.extend([log_time] * k)
+            self._ix_time.extend(logs)
             self._ix_offset.extend(starts[:k])
             pack = _MESSAGE_HEAD.pack
             parts: list = [None] * (2 * k)
-            parts[::2] = [pack(Opcode.MESSAGE, _MESSAGE_FIXED + n, c, s, log_time, publish_time)
-                          for n, c, s in zip(lens, channel_ids, sequences, strict=True)]
+            parts[::2] = [pack(Opcode.MESSAGE, _MESSAGE_FIXED + n, c, s, t, p)
+                          for n, c, s, t, p in zip(lens, channel_ids, sequences, logs, pubs, strict=True)]
             parts[1::2] = datas
             self._chunk += b"".join(parts)
             if len(self._chunk) > self._chunk_size:
                 self._finalize_chunk()
             if not rest:
                 return
-            channel_ids, sequences, datas = rest_channels, rest_sequences, rest
+            channel_ids, sequences, logs, pubs, datas = rest_channels, rest_sequences, rest_logs, rest_pubs, rest
 
     def _message_indexes(self, index_start: int) -> tuple[bytes, dict[int, int]]:
         """The open chunk's MessageIndex records (one per channel, in the order of its first message

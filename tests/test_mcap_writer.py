@@ -108,8 +108,16 @@ def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size)
         for i in range(4):
             w.register_channel(f"ship/{i}/state", "json", sid)
         for j, (chans, seqs, log, pub, datas) in enumerate(_batches(rnd, 4000)):
-            if batched and j % 5:
+            if batched and j % 5 == 1:  # a time for each message
+                logs = [log + rnd.randint(0, 10**9) for _ in chans]
+                pubs = [pub + i for i in range(len(chans))]
+                w.add_messages(chans, seqs, logs, pubs, datas)
+            elif batched and j % 5:
                 w.add_messages(chans, seqs, log, pub, datas)
+            elif j % 5 == 1:
+                for c, s, d in zip(chans, seqs, datas, strict=True):
+                    t = log + rnd.randint(0, 10**9)
+                    w.add_message(c, log_time=t, data=d, publish_time=pub + seqs.index(s), sequence=s)
             else:
                 for c, s, d in zip(chans, seqs, datas, strict=True):
                     w.add_message(c, log_time=log, data=d, publish_time=pub, sequence=s)

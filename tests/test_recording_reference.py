@@ -161,3 +161,47 @@ def test_a_bad_guidance_every_names_the_field(tmp_path):
     text = (ROOT / "scenarios" / "paper.toml").read_text() + "\n[recording]\nguidance_every = 0\n"
     with pytest.raises(ScenarioError, match=r"recording\.guidance_every.*>= 1"):
         parse_scenario(text, "thin.toml")
+
+
+def test_the_recorder_s_blocks_write_what_one_sample_at_a_time_writes(tmp_path):
+    """RunWriter.write_many (the recorder node's blocks) against write per sample, on what a recorder
+    gets from a fleet: a 3-ship run's samples a little out of order, some late beyond the reorder
+    window, some without a time or with a forged one, keys of another run, guidance every 3 steps."""
+    import random
+
+    sc, text = reference_scenario("paper")
+    sc = msgspec.structs.replace(sc, recording=msgspec.structs.replace(sc.recording, guidance_every=3))
+    cap: list[tuple[str, bytes]] = []
+    run_inprocess(sc, "rec", lambda k, d, ns: cap.append((k, d)), progress=False)
+    rnd = random.Random(4)
+    samples = []
+    for i, (k, d) in enumerate(cap):
+        r = rnd.random()
+        if r < 0.01:
+            d = b"not json"
+        elif r < 0.015:
+            d = d.replace(b'"t":', b'"t":1e7,"x":')
+        elif r < 0.02:
+            k = k.replace("fleet/rec/", "fleet/other/")
+        samples.append((k, d, 10**18 + i))
+    for i in range(0, len(samples) - 40, 7):  # a little out of order, and now and then far behind
+        j = i + (rnd.randint(1, 6) if rnd.random() < 0.9 else 35)
+        samples[i], samples[j] = samples[j], samples[i]
+    meta = run_metadata(sc, "rec", "distributed", "lockstep")
+    one = RunWriter.for_scenario(tmp_path / "one.mcap", sc, text, meta)
+    refused = sum(not one.write(k, d, pub) for k, d, pub in samples)
+    one.close()
+    many = RunWriter.for_scenario(tmp_path / "many.mcap", sc, text, meta)
+    i, refused_many = 0, 0
+    while i < len(samples):
+        n = rnd.choice((1, 5, 64, 300))
+        refused_many += many.write_many(samples[i:i + n])
+        i += n
+    many.close()
+    assert many.counts == one.counts and many.topic_counts == one.topic_counts
+    assert refused_many == refused > 0
+    a, ca, _ = contents(tmp_path / "one.mcap")
+    b, cb, _ = contents(tmp_path / "many.mcap")
+    assert ca == cb and len(a) > 1000
+    assert a == b
+    assert {json.loads(r[4])["step"] % 3 for r in a if r[0].endswith("/guidance") and r[4] != b"not json"} == {0}
