@@ -135,8 +135,8 @@ with node_session({hub!r}) as s:
     got = counts.get(f"fleet/{run}/ship/1/state", 0)
     from mcap.reader import make_reader
 
-    with open(f"{d}/rec.mcap", "rb") as f:
-        times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=[f"fleet/{run}/ship/1/state"])]
+    with open(f"{d}/rec.mcap", "rb") as f:  # publish time: the wall time each sample was received
+        times = sorted(m.publish_time for _, _, m in make_reader(f).iter_messages(topics=["ship/1/state"]))
     rec_rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
     # bare writer, same messages, same chunking and compression
     with open(f"{d}/bare.mcap", "wb") as f:

@@ -4,8 +4,9 @@ file size, and the recorder node's own loop against a bare MCAP writer.
 
     .venv/bin/python bench/bench_recording.py [--quick]
 
-Ratios are taken within one round (every variant once, one after the other) and the median of the
-rounds is printed with each round's own figure: the machine is shared and noisy.
+Times are CPU times of this process (`time.process_time`; every variant runs on one thread), ratios
+are taken within one round (every variant once, one after the other) and the median of the rounds is
+printed with each round's own figure: the machine is shared and noisy.
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ from plant.core import PlantCore
 
 
 def timed(fn) -> float:
-    t0 = time.perf_counter()
+    """The CPU time `fn` takes in this process (nothing here runs on other threads): on a shared
+    machine it moves far less with the others' load than wall time does."""
+    t0 = time.process_time()
     fn()
-    return time.perf_counter() - t0
+    return time.process_time() - t0
 
 
 def with_guidance_every(sc, k: int):
@@ -85,7 +88,7 @@ def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
     for name in variants:
         ratios = [a / b for a, b in zip(times["numerics"], times[name], strict=True)]
         size = f", {sizes[name] / ship_s / 1e3:.2f} kB per ship-second" if name in sizes else ""
-        rows.append((f"100 ships, {name}", f"{sim / median_of(times[name]):6.2f}x real time; "
+        rows.append((f"100 ships, {name}", f"{sim / median_of(times[name]):6.2f}x real time (CPU); "
                      f"{median_of(ratios):.2f}x numerics (rounds: {', '.join(f'{x:.2f}' for x in ratios)}){size}"))
     return rows
 
@@ -212,8 +215,9 @@ def chunk_rows(steps: int) -> list[tuple[str, str]]:
 
 
 def recorder_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
-    """The recorder node's own loop (Recorder.take, the code its main thread runs on what zenoh
-    queued), fed a 3-ship run's payloads, against the mcap library's Writer fed the same payloads."""
+    """The recorder node's own loop (Recorder.drain, the code its main thread runs on what zenoh
+    queued), fed a 3-ship run's payloads in blocks of 64, against the mcap library's Writer fed the
+    same payloads one by one (the node's receiving, zenoh's own work, is in neither)."""
     from mcap.writer import CompressionType, Writer
 
     from launch.recorder_node import Recorder
@@ -223,12 +227,18 @@ def recorder_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
                for i, (k, d, _) in enumerate(cap)]
     blocks = [samples[i:i + 64] for i in range(0, len(samples), 64)]  # as drain finds them queued
 
-    def recorder() -> None:
+    def recorder() -> float:
+        """CPU time of the loop: the samples queued as zenoh's thread queues them, drained and written
+        as the node's main thread does, and the file closed (not the writer's set-up before the run:
+        the scene's path, the schemas)."""
         with tempfile.TemporaryDirectory() as d:
             rec = Recorder(None, "rec", Path(d) / "run.mcap", sc, text, "distributed")
+            t0 = time.process_time()
             for b in blocks:
-                rec.take(b)
+                rec.queue.extend(b)
+                rec.drain()
             rec.close()
+            return time.process_time() - t0
 
     def bare() -> None:
         with tempfile.TemporaryDirectory() as d, open(Path(d) / "bare.mcap", "wb") as f:
@@ -245,7 +255,7 @@ def recorder_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
 
     t_rec, t_bare = [], []
     for _ in range(rounds):
-        t_rec.append(timed(recorder))
+        t_rec.append(recorder())
         t_bare.append(timed(bare))
     n = len(samples)
     ratios = [b / r for r, b in zip(t_rec, t_bare, strict=True)]

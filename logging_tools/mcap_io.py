@@ -270,10 +270,15 @@ class RunWriter:
 
     def write_many(self, samples: Iterable[tuple[str, bytes, int]]) -> int:
         """`write(key, data, publish_time_ns)` for each (key, data, publish_time_ns) in turn, the same
-        bytes, in one call (the recorder node's blocks of samples). Returns how many were not taken."""
+        bytes, in one call (the recorder node's blocks of samples). Returns how many were not taken.
+        The loop is `_take` written out for samples without a simulation time: the recorder's hottest."""
         taken, kept = [], []
         refused = 0
-        keys = self._keys
+        keys, states, guidance = self._keys, self._state_ship, self._guidance
+        thin = self.guidance_every > 1
+        held, push = self._held, heapq.heappush
+        t_max, reorder = self._t_max_ns, self._reorder_ns
+        newest = self._newest_ns
         for key, data, publish_ns in samples:
             ch = keys.get(key)
             if ch is None:
@@ -282,8 +287,33 @@ class RunWriter:
                     refused += 1
                     continue
             taken.append(ch)
-            if self._take(ch, data, publish_ns, None):
-                kept.append(ch)
+            if thin and ch in guidance and self._thinned(_guidance_step(data)):
+                continue
+            kept.append(ch)
+            st = None
+            t: float | None = None
+            if ch in states:
+                try:
+                    st = _pose_decoder.decode(data)
+                    t = st.t
+                except _DECODE_ERRORS:  # written as received
+                    pass
+            if st is None:
+                try:
+                    t = _time_decoder.decode(data).t
+                except _DECODE_ERRORS:  # written as received
+                    t = None
+            sim = round(t * 1e9) if t is not None and 0.0 <= t < 1e10 else -1  # not NaN, not absurd
+            if not 0 <= sim <= t_max:
+                sim = newest
+            if sim > newest:
+                newest = sim
+            self._arrivals += 1
+            push(held, (sim, self._arrivals, ch, data, publish_ns, st))
+            if held[0][0] <= newest - reorder or len(held) > MAX_HELD:
+                self._newest_ns = newest
+                self._release(newest - reorder)
+        self._newest_ns = newest
         np.add.at(self._taken, taken, 1)
         np.add.at(self._kept, kept, 1)
         self._flush()
@@ -317,8 +347,10 @@ class RunWriter:
         if sim > self._newest_ns:
             self._newest_ns = sim
         self._arrivals += 1
-        heapq.heappush(self._held, (sim, self._arrivals, ch, data, publish_time_ns, st))
-        self._release(self._newest_ns - self._reorder_ns)
+        held = self._held
+        heapq.heappush(held, (sim, self._arrivals, ch, data, publish_time_ns, st))
+        if held[0][0] <= self._newest_ns - self._reorder_ns or len(held) > MAX_HELD:
+            self._release(self._newest_ns - self._reorder_ns)
         return True
 
     def write_step(self, sim_time_ns: int, publish_time_ns: int, keys: list[str], datas: list[bytes],
@@ -366,9 +398,7 @@ class RunWriter:
         self._written_ns = sim_ns
         log_ns = LOG_TIME_EPOCH_NS + sim_ns
         if self._scene is not None and sim_ns >= self._next_scene_ns:
-            self._next_scene_ns = sim_ns + int(fox.SCENE_EVERY_S * 1e9)
-            self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(sim_ns),
-                      log_ns, publish_time_ns)
+            self._add_scene(sim_ns, log_ns, publish_time_ns)
             self._flush()
         channels: list[int] | np.ndarray = chs
         if self.foxglove_every > 0 and lay.states:
@@ -399,8 +429,8 @@ class RunWriter:
             return out.tolist()
         order = np.argsort(chs, kind="stable")
         ordered = chs[order]
-        first = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
-        within = np.arange(len(chs)) - np.repeat(first, np.diff(np.r_[first, len(chs)]))
+        first = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))
+        within = np.arange(len(chs)) - np.repeat(first, np.diff(np.append(first, len(chs))))
         out = np.empty(len(chs), np.int64)
         out[order] = seq[ordered] + within
         np.add.at(seq, chs, 1)
@@ -442,20 +472,40 @@ class RunWriter:
         return chans
 
     def _release(self, upto_ns: int) -> None:
-        """Write every held sample of simulation time <= upto_ns (all of them past MAX_HELD)."""
-        held = self._held
+        """Write every held sample of simulation time <= upto_ns (all of them past MAX_HELD), as
+        `_emit` does one by one (written out here: the recorder's hottest loop)."""
+        held, pop = self._held, heapq.heappop
+        add_ch, add_data, add_log, add_pub = (self._p_channel.append, self._p_data.append, self._p_log.append,
+                                              self._p_publish.append)
+        every = self.foxglove_every
+        written = self._written_ns
         while held and (held[0][0] <= upto_ns or len(held) > MAX_HELD):
-            sim, _, ch, data, pub, st = heapq.heappop(held)
-            self._emit(ch, data, sim, pub, st)
+            sim, _, ch, data, pub, st = pop(held)
+            if sim < written:
+                sim = written  # log times never go back
+            written = sim
+            log_ns = LOG_TIME_EPOCH_NS + sim
+            if self._scene is not None and sim >= self._next_scene_ns:
+                self._add_scene(sim, log_ns, pub)
+            add_ch(ch)
+            add_data(data)
+            add_log(log_ns)
+            add_pub(pub)
+            if st is not None and every > 0 and st.step % every == 0:
+                self._foxglove(self._state_ship[ch], st, log_ns, pub)
+        self._written_ns = written
+
+    def _add_scene(self, sim_ns: int, log_ns: int, publish_ns: int) -> None:
+        self._next_scene_ns = sim_ns + int(fox.SCENE_EVERY_S * 1e9)
+        self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(sim_ns), log_ns,
+                  publish_ns)
 
     def _emit(self, ch: int, data: bytes, sim_ns: int, publish_ns: int, st: _StatePose | None) -> None:
         sim_ns = max(sim_ns, self._written_ns)  # log times never go back
         self._written_ns = sim_ns
         log_ns = LOG_TIME_EPOCH_NS + sim_ns
         if self._scene is not None and sim_ns >= self._next_scene_ns:
-            self._next_scene_ns = sim_ns + int(fox.SCENE_EVERY_S * 1e9)
-            self._add(self._channel(fox.SCENE_TOPIC, fox.SCENE_TOPIC, fox.SCENE_UPDATE), self._scene(sim_ns),
-                      log_ns, publish_ns)
+            self._add_scene(sim_ns, log_ns, publish_ns)
         self._add(ch, data, log_ns, publish_ns)
         if st is not None and self.foxglove_every > 0 and st.step % self.foxglove_every == 0:
             self._foxglove(self._state_ship[ch], st, log_ns, publish_ns)
