@@ -22,7 +22,7 @@ import numpy as np
 from common import ROOT, median_of, report
 
 from fleet.law import controller_step, initial_state, split
-from fleet.scenario_toml import load_scenario
+from fleet.scenario_toml import load_scenario, with_overrides
 from launch.inprocess import run_inprocess
 from launch.runinfo import run_metadata
 from logging_tools.mcap_io import RunWriter, StepSink, scene_of
@@ -44,6 +44,9 @@ def with_guidance_every(sc, k: int):
 
 def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
     sc, text = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")
+    # the run as long as the steps measured: the writer's set-up (the scene's path over the leader's
+    # whole track) weighs what it weighs in a whole run
+    sc, text = with_overrides(sc, "hundred_ships.toml", duration=steps * sc.timing.dt)
     sc10 = with_guidance_every(sc, 10)
     sizes: dict[str, int] = {}
 

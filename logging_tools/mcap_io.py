@@ -248,6 +248,11 @@ class RunWriter:
                                  self._p_publish, self._p_data)
             self._p_channel, self._p_data, self._p_log, self._p_publish = [], [], [], []
 
+    def records_guidance(self, step: int) -> bool:
+        """Whether guidance telemetry of this step is written (guidance_every): an engine that asks
+        need not encode what would not be kept."""
+        return step % self.guidance_every == 0
+
     def _thinned(self, step: int | None) -> bool:
         """True for guidance of a step not recorded (guidance_every > 1); a step not known is recorded."""
         return step is not None and step % self.guidance_every != 0
