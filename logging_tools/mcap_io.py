@@ -90,6 +90,7 @@ _DECODE_ERRORS = (msgspec.DecodeError, msgspec.ValidationError, RecursionError)
 T_SLACK_S = 1.0  # a message's t beyond the scenario's duration by more than this is not believed
 REORDER_S = 0.5  # samples are held this long in simulation time to be written in order (see RunWriter.write)
 MAX_HELD = 200_000  # samples held at most (a clock that stops moving cannot grow the buffer forever)
+FEW = 8  # messages to write at once below which they go one by one
 GUIDANCE_EVERY_KEY = "guidance_every"  # the file's metadata: guidance telemetry written at steps k % K == 0
 
 
@@ -147,9 +148,13 @@ class RunWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}  # key (or Foxglove topic) -> channel id
         # per channel id: messages written (the next sequence), samples taken, samples kept (written or held)
-        self._seq = np.zeros(64, np.int64)
+        # per channel id: messages written (the next sequence); samples taken and kept (written or held),
+        # counted on arrays by the batch calls and in lists by `write`
+        self._seq: list[int] = [0] * 64
         self._taken = np.zeros(64, np.int64)
         self._kept = np.zeros(64, np.int64)
+        self._taken_one: list[int] = [0] * 64
+        self._kept_one: list[int] = [0] * 64
         self._keys: dict[str, int] = {}  # contract key -> channel, in the order first taken
         self._state_ship: dict[int, int] = {}  # state channel -> its ship (for the Foxglove poses)
         self._guidance: set[int] = set()  # guidance channels
@@ -212,9 +217,11 @@ class RunWriter:
             ch = self._w.register_channel(topic, "json", self._schema(kind))
             self._channels[name] = ch
             if ch >= len(self._seq):
-                grow = np.zeros(len(self._seq), np.int64)
-                self._seq, self._taken, self._kept = (np.concatenate([a, grow])
-                                                      for a in (self._seq, self._taken, self._kept))
+                n = len(self._seq)
+                for counts in (self._seq, self._taken_one, self._kept_one):
+                    counts.extend([0] * n)
+                grow = np.zeros(n, np.int64)
+                self._taken, self._kept = (np.concatenate([a, grow]) for a in (self._taken, self._kept))
         return ch
 
     def _key_channel(self, key: str) -> int | None:
@@ -243,10 +250,18 @@ class RunWriter:
     def _flush(self) -> None:
         """The messages `_add` collected, in one call to the chunked writer."""
         chs = self._p_channel
-        if chs:
-            self._w.add_messages(chs, self._sequences(np.array(chs, np.int64), len(chs) == 1), self._p_log,
-                                 self._p_publish, self._p_data)
-            self._p_channel, self._p_data, self._p_log, self._p_publish = [], [], [], []
+        if len(chs) > FEW:
+            self._w.add_messages(chs, self._sequences(chs), self._p_log, self._p_publish, self._p_data)
+        elif chs:  # one sample and the poses it brought: numpy's per-call cost would outweigh it
+            seq, add = self._seq, self._w.add_message
+            for ch, data, log_ns, pub in zip(chs, self._p_data, self._p_log, self._p_publish, strict=True):
+                n = seq[ch]
+                seq[ch] = n + 1
+                add(ch, log_ns, data, pub, n)
+        else:
+            return
+        for pending in (chs, self._p_data, self._p_log, self._p_publish):
+            pending.clear()
 
     def records_guidance(self, step: int) -> bool:
         """Whether guidance telemetry of this step is written (guidance_every): an engine that asks
@@ -267,9 +282,9 @@ class RunWriter:
         ch = self._key_channel(key)
         if ch is None:
             return False
-        self._taken[ch] += 1
+        self._taken_one[ch] += 1
         if self._take(ch, data, publish_time_ns, sim_time_ns):
-            self._kept[ch] += 1
+            self._kept_one[ch] += 1
         self._flush()
         return True
 
@@ -408,9 +423,8 @@ class RunWriter:
         channels: list[int] | np.ndarray = chs
         if self.foxglove_every > 0 and lay.states:
             channels, datas = self._with_poses(lay.states, chs, datas, step, log_ns)
-        self._w.add_messages(np.asarray(channels).tolist(), self._sequences(np.asarray(channels), lay.unique
-                                                                             and channels is chs),
-                             log_ns, publish_time_ns, datas)
+        channels = channels.tolist() if isinstance(channels, np.ndarray) else channels
+        self._w.add_messages(channels, self._sequences(channels), log_ns, publish_time_ns, datas)
 
     def _make_layout(self, keys: list[str]) -> _Layout:
         taken, channels = [], []
@@ -425,21 +439,15 @@ class RunWriter:
         return _Layout(list(keys), taken, chs, len(set(channels)) == len(channels), states, guidance,
                        np.flatnonzero(~guidance))
 
-    def _sequences(self, chs: np.ndarray, unique: bool) -> list[int]:
+    def _sequences(self, chs: list[int]) -> list[int]:
         """Each message's sequence on its channel, in order (a channel may come more than once)."""
         seq = self._seq
-        if unique:
-            out = seq[chs]
-            seq[chs] += 1
-            return out.tolist()
-        order = np.argsort(chs, kind="stable")
-        ordered = chs[order]
-        first = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))
-        within = np.arange(len(chs)) - np.repeat(first, np.diff(np.append(first, len(chs))))
-        out = np.empty(len(chs), np.int64)
-        out[order] = seq[ordered] + within
-        np.add.at(seq, chs, 1)
-        return out.tolist()
+        out = []
+        for ch in chs:
+            n = seq[ch]
+            out.append(n)
+            seq[ch] = n + 1
+        return out
 
     def _with_poses(self, states: list[tuple[int, int]], chs: np.ndarray, datas: list[bytes], step: int | None,
                     log_ns: int) -> tuple[list[int] | np.ndarray, list[bytes]]:
@@ -527,14 +535,14 @@ class RunWriter:
     def counts(self) -> dict[str, int]:
         """Samples taken per contract key (held ones included: all are written by `close`; guidance
         not recorded under guidance_every included)."""
-        return {k: int(self._taken[c]) for k, c in self._keys.items()}
+        return {k: int(self._taken[c]) + self._taken_one[c] for k, c in self._keys.items()}
 
     @property
     def topic_counts(self) -> dict[str, int]:
         """What `read_run` counts once the file is closed: messages per key, and per topic for the
         derived Foxglove channels (those written so far)."""
-        fox_counts = {k: int(self._seq[c]) for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
-        return {**{k: int(self._kept[c]) for k, c in self._keys.items()}, **fox_counts}
+        fox_counts = {k: self._seq[c] for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
+        return {**{k: int(self._kept[c]) + self._kept_one[c] for k, c in self._keys.items()}, **fox_counts}
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._flush()
