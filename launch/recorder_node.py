@@ -27,9 +27,8 @@ from logging_tools.mcap_io import RunWriter
 from logging_tools.outputs import OutputError
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
+LEAVE_WAIT_S = 10.0  # after run_ended, wait at most this long for the other nodes to leave (their counts)
 DRAIN_IDLE_S = 0.002  # with nothing queued, look again after this long
-
-
 MAX_KEYS_CACHED = 10_000  # keys whose size limit is remembered
 MAX_QUEUED = 50_000  # samples received and not yet written: past this, zenoh's thread waits (no loss)
 
@@ -54,10 +53,24 @@ class Recorder:
         self.failed = 0  # the exit code a failure gives (0: none)
         self.queue: deque[tuple[str, bytes, int]] = deque()
         self._limits: dict[str, int | None] = {}  # key -> the largest payload of its kind (None: no kind)
+        self.others: set[str] = set()  # the other nodes' liveliness tokens (each leaves its counts as it goes)
+        self.own = self.keys.alive("recorder", 0)
         if session is not None:  # None: fed by hand (bench/bench_recording.py measures this loop)
             self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
-            self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
+            self.token = session.liveliness().declare_token(self.own)
             self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
+            self.alive_sub = session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive,
+                                                                     history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key != self.own:
+            with self.lock:
+                (self.others.add if sample.kind == zenoh.SampleKind.PUT else self.others.discard)(key)
+
+    def others_gone(self) -> bool:
+        with self.lock:
+            return not self.others
 
     def _plant_gone(self) -> None:
         print("recorder: the plant's token is gone; finishing the file", flush=True)
@@ -154,6 +167,11 @@ def run_from_args(a: argparse.Namespace) -> int:
             while not rec.ended.is_set():
                 if not rec.drain():
                     rec.ended.wait(DRAIN_IDLE_S)
+            # every other node says its counts as it leaves: record until they all left (or a while)
+            until = time.monotonic() + LEAVE_WAIT_S
+            while not rec.others_gone() and time.monotonic() < until:
+                if not rec.drain():
+                    time.sleep(DRAIN_IDLE_S)
             end = time.monotonic() + END_GRACE_S
             while time.monotonic() < end:
                 if not rec.drain():
@@ -161,6 +179,5 @@ def run_from_args(a: argparse.Namespace) -> int:
         finally:
             rec.sub.undeclare()
             rec.drain()
-            counts = rec.close()
-            print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
+            rec.close()  # its counts go into the file's metadata
     return rec.failed
