@@ -301,7 +301,7 @@ def test_recorder_killed_with_sigkill_report_and_recover(tmp_path):
         make_reader(fh).get_summary()  # no footer: the indexed reader refuses it
     rep = fleet("report", str(broken), check=False)
     assert rep.returncode == 0, rep.stderr
-    assert "in slot (0.1 m) at" in rep.stdout and "no valid footer" in rep.stderr
+    assert "in formation (0.1 m)" in rep.stdout and "no valid footer" in rep.stderr
     # an intended fault, not a failed run: the run went on to its end and says why the log stops early
     assert p.returncode == 0, p.stderr
     assert "the recorder was killed by a recorder_kill fault" in p.stdout
@@ -336,7 +336,7 @@ def test_spawn_without_a_display_writes_the_file_instead(short_run, tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     p = subprocess.run([sys.executable, "-m", "launch.cli", "replay", str(mcap), "--spawn"],
                        cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
-    assert p.returncode == 0, p.stderr
+    assert p.returncode == exitcodes.NO_VIEWER, p.stderr
     assert "no display here" in p.stderr and str(tmp_path / "run.rrd") in p.stderr
     assert "/map/ship1/hull" in entity_paths(tmp_path / "run.rrd")
 
