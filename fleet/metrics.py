@@ -274,3 +274,76 @@ def full_clf(sc: Scenario, V_g: np.ndarray, b_hat: np.ndarray, b_true: np.ndarra
     bt = np.asarray(b_hat, dtype=float) - np.asarray(b_true, dtype=float)
     gamma_inv = np.linalg.inv(np.array(sc.gains.Gamma, dtype=float))
     return np.asarray(V_g, dtype=float) + 0.5 * np.einsum("ni,ij,nj->n", bt, gamma_inv, bt)
+
+
+# -- a fault study: what one fault did to the formation ------------------------------------------------
+
+FAULT_STUDY_FIELDS = ("fault_t_s", "notice_s", "whole_again_s", "unfaulted_max_error_m", "composition_error_max_m",
+                      "leader_speed_min_m_s")
+NOTICE_EVENTS = {"ship": "member_lost", "leader": "leader_lost"}  # a fault's target -> the event it is noticed by
+
+
+def study_fault(sc: Scenario) -> tuple[int, object] | None:
+    """(index, fault) of the fault a study measures: the run's first (earliest t, then file order)."""
+    if not sc.faults:
+        return None
+    i = min(range(len(sc.faults)), key=lambda j: (sc.faults[j].t, j))
+    return i, sc.faults[i]
+
+
+def faulted_ships(sc: Scenario) -> set[int]:
+    """The ships any fault names (a kill, a freeze, a link or a thrust limit of that ship)."""
+    return {s for f in sc.faults if (s := getattr(f, "ship", None)) is not None}
+
+
+def fault_study(sc: Scenario, steps: np.ndarray, eta: dict[int, np.ndarray], events: list,
+                leader: np.ndarray, U: np.ndarray | None = None) -> dict:
+    """What the run's first fault did, measured from the step it lands on (`fault_step`) to the end:
+
+    - `fault_t_s`: that step's time;
+    - `notice_s`: from it to the event it is noticed by (`member_lost` of its ship; `leader_lost` for
+      the leader's process), None if nothing noticed it (a thrust limit, a link fault);
+    - `whole_again_s`: from it until every ship is within SLOT_TOLERANCE of its slot for good (0 if
+      none left it, None if the run ends with one outside);
+    - `unfaulted_max_error_m`: the largest formation error of the ships no fault names (None if there
+      are none);
+    - `composition_error_max_m`: the largest composition error of the members (`composition_error`);
+    - `leader_speed_min_m_s`: the leader's lowest speed (its broadcast U under path following; U_1,
+      which the paper's leader keeps, under tracking).
+
+    `eta`: ship -> (N, 3) states at `steps` (every ship at the same steps, in order); `leader`:
+    varpi_1 at steps 0..steps[-1] (`run_leader`), `U` the broadcast speed there or None. Every
+    field is None in a run without faults."""
+    out: dict[str, float | None] = dict.fromkeys(FAULT_STUDY_FIELDS)
+    found = study_fault(sc)
+    steps = np.asarray(steps)
+    if found is None or not len(steps):
+        return out
+    from fleet.faults import fault_step
+
+    _, f = found
+    dt = sc.timing.dt
+    k0 = fault_step(f.t, dt)
+    t0 = k0 * dt
+    out["fault_t_s"] = t0
+    target = getattr(f, "target", "ship")
+    kind = NOTICE_EVENTS[target]
+    ship = getattr(f, "ship", None)
+    if target == "leader" or ship is not None:
+        noticed = [e.t for e in events if e.kind == kind and (target == "leader" or e.ship == ship)
+                   and e.step is not None and e.step >= k0]
+        out["notice_s"] = min(noticed) - t0 if noticed else None
+    after = steps >= k0
+    if not np.any(after):
+        return out
+    t = steps[after] * dt
+    err = {sid: formation_error(sc, sid, steps, eta[sid], leader)[after] for sid in sc.ship_ids}
+    whole = time_to_slot(t, np.max(np.stack(list(err.values())), axis=0))
+    out["whole_again_s"] = None if whole is None else whole - t0
+    others = [sid for sid in sc.ship_ids if sid not in faulted_ships(sc)]
+    out["unfaulted_max_error_m"] = max((float(err[s].max()) for s in others), default=None)
+    pos = {sid: np.asarray(eta[sid])[:, :2] for sid in sc.ship_ids}
+    ce = composition_error(sc, leader[steps], pos, steps, events)
+    out["composition_error_max_m"] = float(ce[after].max())
+    out["leader_speed_min_m_s"] = float(np.asarray(U)[steps][after].min()) if U is not None else sc.leader.speed
+    return out

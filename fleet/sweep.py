@@ -26,7 +26,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from fleet.metrics import ship_summary
+from fleet.metrics import FAULT_STUDY_FIELDS, fault_study, run_leader, ship_summary
 from fleet.scenario import Scenario, ScenarioError
 from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml
 from fleet.validation import name_problem, validate
@@ -54,11 +54,23 @@ class GridAxis(_Base):
 
 
 class RandomAxis(_Base):
-    """Drawn per sample, uniform per component in [low, high]."""
+    """Drawn per sample: uniform per component in [low, high], or one of `choices` (each equally
+    likely; any values the field takes: ship ids, kinds, vectors)."""
 
     field: str
-    low: float | list[float]
-    high: float | list[float]
+    low: float | list[float] | None = None
+    high: float | list[float] | None = None
+    choices: list[Any] | None = None
+
+
+class DerivedField(_Base):
+    """Set from another field of the same run after the grid and the draws: the value at `from`,
+    plus `offset` if given (a restart 30 s after a drawn kill: field = "faults[1].t",
+    from = "faults[0].t", offset = 30.0). In file order, so one may read an earlier one."""
+
+    field: str
+    source: str = msgspec.field(name="from")
+    offset: float | None = None
 
 
 class SweepSpec(_Base):
@@ -70,6 +82,7 @@ class SweepSpec(_Base):
     description: str = ""
     grid: list[GridAxis] = []
     random: list[RandomAxis] = []
+    derived: list[DerivedField] = []
 
 
 Key = str | int
@@ -96,10 +109,12 @@ class Sweep:
     runs: list[SweepRun]
     grid_columns: list[str]
     random_columns: list[str]
+    derived_columns: list[str]
+    varies_faults: bool  # a fault study: a grid axis, a draw or a derived field sets a field of `faults`
 
     @property
     def columns(self) -> list[str]:
-        return self.grid_columns + self.random_columns
+        return self.grid_columns + self.random_columns + self.derived_columns
 
     def fingerprint(self) -> str:
         """A digest of every run's scenario: a resumed sweep must be the same study."""
@@ -183,8 +198,17 @@ def _number(v: object) -> bool:
 
 
 def _check_draw(i: int, ax: RandomAxis, leaves: list[object]) -> int:
-    """The number of components of the axis's draw; raises naming the rule it breaks."""
+    """The number of components of the axis's draw (0: a number; -1: one of its choices); raises
+    naming the rule it breaks."""
     where = f"random[{i}]"
+    if ax.choices is not None:
+        if ax.low is not None or ax.high is not None:
+            _fail(f"{where}.choices", "give either `choices` or `low` and `high`, not both")
+        if not ax.choices:
+            _fail(f"{where}.choices", "must hold at least one value")
+        return -1
+    if ax.low is None or ax.high is None:
+        _fail(f"{where}.{'low' if ax.low is None else 'high'}", "missing: give `low` and `high`, or `choices`")
     lo, hi = ax.low, ax.high
     lo_v = [lo] if _number(lo) else lo
     hi_v = [hi] if _number(hi) else hi
@@ -246,6 +270,7 @@ def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
         tree["timing"]["duration"] = spec.duration
     grid_places: list[list[Where]] = []
     grid_columns: list[str] = []
+    varied: list[Where] = []  # every place a grid axis, a draw or a derived field sets
     for i, ax in enumerate(spec.grid):
         fields = [ax.field] if isinstance(ax.field, str) else ax.field
         if not fields:
@@ -263,6 +288,7 @@ def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
             _fail(f"grid[{i}]", f"the column {col!r} is already another grid axis (give `name`)")
         grid_places.append(places)
         grid_columns.append(col)
+        varied += places
     rand_places: list[list[Where]] = []
     rand_columns: list[str] = []
     for i, ax in enumerate(spec.random):
@@ -272,34 +298,90 @@ def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
             _fail(f"random[{i}].field", str(exc))
         n = _check_draw(i, ax, [_get(tree, w) for w in places])
         rand_places.append(places)
+        varied += places
         for w in places:
-            rand_columns += [_show(w)] if n == 0 else [f"{_show(w)}[{j}]" for j in range(n)]
-    if len(set(rand_columns)) != len(rand_columns) or set(rand_columns) & set(grid_columns):
-        dup = sorted({c for c in rand_columns if rand_columns.count(c) > 1 or c in grid_columns})
-        _fail("random", f"a field is varied twice: {', '.join(dup)}")
+            rand_columns += [_show(w)] if n <= 0 else [f"{_show(w)}[{j}]" for j in range(n)]
+    derived: list[tuple[list[Where], Where]] = []
+    derived_columns: list[str] = []
+    for i, dv in enumerate(spec.derived):
+        try:
+            places = resolve(tree, dv.field)
+        except ValueError as exc:
+            _fail(f"derived[{i}].field", str(exc))
+        try:
+            src = resolve(tree, dv.source)
+        except ValueError as exc:
+            _fail(f"derived[{i}].from", str(exc))
+        if len(src) != 1:
+            _fail(f"derived[{i}].from", f"{dv.source!r} names {len(src)} places; it must name one")
+        if src[0] in places:
+            _fail(f"derived[{i}].from", f"{dv.source!r} is the field it sets")
+        if dv.offset is not None and not math.isfinite(dv.offset):
+            _fail(f"derived[{i}].offset", f"must be finite, got {dv.offset}")
+        derived.append((places, src[0]))
+        varied += places
+        derived_columns += [_show(w) for w in places]
+    columns = grid_columns + rand_columns + derived_columns
+    if len(set(columns)) != len(columns) or len(set(varied)) != len(varied):
+        dup = sorted({c for c in columns if columns.count(c) > 1}
+                     | {_show(w) for w in varied if varied.count(w) > 1})
+        _fail("random" if spec.random else "derived", f"a field is varied twice: {', '.join(dup)}")
     n_grid = math.prod(len(ax.values) for ax in spec.grid)
     if n_grid * spec.samples > MAX_RUNS:
         _fail("samples", f"grid x samples = {n_grid * spec.samples:,} runs, more than {MAX_RUNS:,}")
     draws = [draw(spec, tree, rand_places, s) for s in range(spec.samples)]
-    runs: list[SweepRun] = []
-    for g, point in enumerate(itertools.product(*(ax.values for ax in spec.grid))):
+    points = list(itertools.product(*(ax.values for ax in spec.grid)))
+
+    def make(run_id: int, g: int, s: int, sample: list[tuple[Where, object]]) -> tuple[dict, dict[str, object]]:
+        """The run's scenario tree and the values it was given, by column."""
+        t = copy.deepcopy(tree)
+        values: dict[str, object] = {}
+        for col, places, v in zip(grid_columns, grid_places, points[g], strict=True):
+            for w in places:
+                _set(t, w, v)
+            values[col] = v
+        for w, v in sample:
+            _set(t, w, v)
+            if isinstance(v, list) and v and all(map(_number, v)) and not _is_choice(spec, w, rand_places):
+                values.update({f"{_show(w)}[{j}]": x for j, x in enumerate(v)})
+            else:
+                values[_show(w)] = v
+        for i, ((places, src), dv) in enumerate(zip(derived, spec.derived, strict=True)):
+            v = _get(t, src)
+            if dv.offset is not None:
+                if not _number(v):
+                    _fail(f"derived[{i}].offset", f"{dv.source!r} is {v!r} in run {run_id}, not a number to offset")
+                v = v + dv.offset
+            for w in places:
+                _set(t, w, v)
+                values[_show(w)] = v
+        t["name"] = f"{spec.name}-{run_id}"
+        return t, values
+
+    t, values = make(0, 0, 0, draws[0])
+    runs = [_drawn_scenario(source, spec, 0, 0, 0, values, t)]
+    # every choice is a valid value in run 0, drawn or not (a typo among 3 may never be drawn in a few runs)
+    for i, (ax, places) in enumerate(zip(spec.random, rand_places, strict=True)):
+        for j, c in enumerate(ax.choices or ()):
+            sample = [(w, c if w in places else v) for w, v in draws[0]]
+            t, values = make(0, 0, 0, sample)
+            try:
+                validate(msgspec.convert(t, Scenario))
+            except (ScenarioError, msgspec.ValidationError) as exc:
+                _fail(f"random[{i}].choices[{j}]", f"{c!r} at {ax.field}: {exc}")
+    for g in range(len(points)):
         for s in range(spec.samples):
             run_id = g * spec.samples + s
-            t = copy.deepcopy(tree)
-            values: dict[str, object] = {}
-            for col, places, v in zip(grid_columns, grid_places, point, strict=True):
-                for w in places:
-                    _set(t, w, v)
-                values[col] = v
-            for w, v in draws[s]:
-                _set(t, w, v)
-                if isinstance(v, list):
-                    values.update({f"{_show(w)}[{j}]": x for j, x in enumerate(v)})
-                else:
-                    values[_show(w)] = v
-            t["name"] = f"{spec.name}-{run_id}"
+            if run_id == 0:
+                continue
+            t, values = make(run_id, g, s, draws[s])
             runs.append(_drawn_scenario(source, spec, run_id, g, s, values, t))
-    return Sweep(spec, source, text, base_path, base, runs, grid_columns, rand_columns)
+    return Sweep(spec, source, text, base_path, base, runs, grid_columns, rand_columns, derived_columns,
+                 any(w and w[0] == "faults" for w in varied))
+
+
+def _is_choice(spec: SweepSpec, where: Where, places: list[list[Where]]) -> bool:
+    return any(ax.choices is not None and where in ps for ax, ps in zip(spec.random, places, strict=True))
 
 
 def draw(spec: SweepSpec, tree: dict, places: list[list[Where]], sample: int) -> list[tuple[Where, object]]:
@@ -309,6 +391,9 @@ def draw(spec: SweepSpec, tree: dict, places: list[list[Where]], sample: int) ->
     out: list[tuple[Where, object]] = []
     for ax, ps in zip(spec.random, places, strict=True):
         for w in ps:
+            if ax.choices is not None:
+                out.append((w, copy.deepcopy(ax.choices[int(rng.integers(len(ax.choices)))])))
+                continue
             v = np.asarray(rng.uniform(np.asarray(ax.low, dtype=float), np.asarray(ax.high, dtype=float)))
             out.append((w, [float(x) for x in v] if v.ndim else float(v)))
     return out
@@ -350,17 +435,30 @@ SHIP_FIELDS = ("settle_s", "final_error_m", "max_error_m", "max_tau_X", "max_tau
 
 def row_columns(sweep: Sweep) -> list[str]:
     ships = [f"ship{sid}_{f}" for sid in sweep.base.ship_ids for f in SHIP_FIELDS]
-    return ["run_id", *sweep.columns, "status", "settle_s", *ships, "wall_s", "error"]
+    study = list(FAULT_STUDY_FIELDS) if sweep.varies_faults else []
+    return ["run_id", *sweep.columns, "status", "settle_s", *study, *ships, "wall_s", "error"]
 
 
-def result_row(sc: Scenario, step: np.ndarray, t: np.ndarray, eta: np.ndarray, tau: np.ndarray) -> dict:
-    """A finished run's numbers, as `fleet run`'s report computes them (fleet.metrics.ship_summary):
-    per ship the time it is within the slot tolerance for good, final and max formation error, max
-    |tau| per axis as applied (after saturation); the run's settle time is its slowest ship's."""
+def result_row(sc: Scenario, steps: np.ndarray, eta: dict[int, np.ndarray],
+               thrust: dict[int, tuple[np.ndarray, np.ndarray]], events: list = (),  # type: ignore[assignment]
+               broadcasts: list = ()) -> dict:  # type: ignore[assignment]
+    """A finished run's numbers, as `fleet run`'s report computes them (fleet.metrics.ship_summary)
+    against the run's leader (`run_leader`: the leader's `broadcasts` under path following): per
+    ship the time it is within the slot tolerance for good, final and max formation error, max
+    |tau| per axis as applied (after saturation); the run's settle time is its slowest ship's; and
+    what its first fault did (`fault_study`; all None without faults).
+
+    `eta`: ship -> (N, 3) states at `steps` (every ship at the same steps); `thrust`: ship ->
+    (times, (M, 3) commands); `events`: the run's. From the in-process engine's arrays or from a
+    recording (`logging_tools.report.recorded_row`), the same numbers."""
+    steps = np.asarray(steps)
+    t = steps * sc.timing.dt
+    leader, U = run_leader(sc, list(broadcasts), int(steps.max()) + 1 if len(steps) else 1)
     row: dict[str, object] = {}
     settled = []
-    for i, sid in enumerate(sc.ship_ids):
-        s = ship_summary(sc, sid, step, t, eta[:, i], t, tau[:, i])
+    for sid in sc.ship_ids:
+        cmd_t, tau = thrust[sid]
+        s = ship_summary(sc, sid, steps, t, eta[sid], cmd_t, tau, leader)
         X, Y, N = (s["max_abs_tau"][a] for a in "XYN")
         row.update({f"ship{sid}_settle_s": s["time_to_slot_s"],
                     f"ship{sid}_final_error_m": s["final_formation_error_m"],
@@ -370,6 +468,7 @@ def result_row(sc: Scenario, step: np.ndarray, t: np.ndarray, eta: np.ndarray, t
     ok = all(x is not None for x in settled)
     row["settle_s"] = max(settled) if ok else None  # type: ignore[type-var]
     row["status"] = "ok" if ok else "not_settled"
+    row.update(fault_study(sc, steps, eta, list(events), leader, U))
     return row
 
 

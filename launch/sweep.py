@@ -82,7 +82,9 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
     finally:
         if writer is not None:
             writer.close()
-    return result_row(sc, res.steps, res.t, res.eta, res.tau)
+    ids = sc.ship_ids
+    return result_row(sc, res.steps, {sid: res.eta[:, i] for i, sid in enumerate(ids)},
+                      {sid: (res.t, res.tau[:, i]) for i, sid in enumerate(ids)}, res.events, res.leader)
 
 
 def _discard(key: str, data: bytes, ns: int) -> None:

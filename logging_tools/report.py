@@ -29,6 +29,7 @@ from fleet.metrics import (
 )
 from fleet.model import SHIP_MODELS, command_bound, within_command_bound
 from fleet.scenario import Scenario
+from fleet.sweep import result_row
 from logging_tools.mcap_io import RunData
 
 STATUSES = ("ok", "lost", "rejoined", "no_data")  # a ship's status in the report, with a detail string
@@ -431,3 +432,21 @@ def format_formation(fm: dict) -> list[str]:
         out.append(f"  ship {sid} thrust-limited to [{lim}]: at most {v['speed_at_most_m_s']:.3f} m/s on this run's "
                    f"headings; {what}{tail}")
     return out
+
+
+def recorded_row(data: RunData) -> dict:
+    """A sweep's row (`fleet.sweep.result_row`) recomputed from a recorded run: over the steps every
+    ship has a state for, with the commands a plant could have applied, the run's events and the
+    leader's broadcasts. A run recorded by a sweep (`--record`) gives back its row."""
+    sc = data.scenario
+    ships = {sid: data.ships[sid] for sid in sc.ship_ids if sid in data.ships}
+    common: set[int] | None = None
+    for s in ships.values():
+        common = set(s.state_step.tolist()) if common is None else common & set(s.state_step.tolist())
+    steps = np.array(sorted(common or ()), dtype=int) if len(ships) == len(sc.ship_ids) else np.zeros(0, int)
+    eta, thrust = {}, {}
+    for sid, s in ships.items():
+        idx = {k: i for i, k in enumerate(s.state_step.tolist())}
+        eta[sid] = s.eta[[idx[k] for k in steps]] if len(steps) else np.zeros((0, 3))
+        thrust[sid] = applicable_commands(sc, s.cmd_step, s.cmd_t, s.tau)
+    return result_row(sc, steps, eta, thrust, data.events, data.leader)

@@ -1,0 +1,210 @@
+"""A fault study's figures (fleet.metrics.fault_study) on hand-built runs whose answers are known by
+construction: a straight path heading north, so a slot eps_f = [along, cross] with the leader at
+varpi_1 is (varpi_1 + along, cross), and each ship placed at its slot plus a chosen offset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fleet import messages as m
+from fleet.metrics import FAULT_STUDY_FIELDS, fault_study, study_fault
+from fleet.scenario_toml import parse_scenario
+
+DT = 0.5
+STEPS = 21  # 0..20, t = 0..10 s
+
+BASE = """
+name = "hand"
+lost_command = "zero"
+[path]
+kind = "line"
+origin = [0.0, 0.0]
+heading_deg = 0.0
+[leader]
+speed = 0.25
+varpi0 = 0.0
+[gains]
+k_psi = 10.0
+K_nu = [[10.0, 0.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 10.0]]
+Gamma = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+gamma = 1.0
+delta_e = 1.0
+delta_omega = 1.0
+sigma = 0.9
+[disturbance]
+magnitude = 0.0
+from_deg = 0.0
+[timing]
+dt = 0.5
+duration = 10.0
+mode = "lockstep"
+[[ships]]
+id = 1
+slot = [-2.0, -2.0]
+eta0 = [-2.0, -2.0, 0.0]
+[[ships]]
+id = 2
+slot = [0.0, 0.0]
+eta0 = [0.0, 0.0, 0.0]
+[[ships]]
+id = 3
+slot = [-2.0, 2.0]
+eta0 = [-2.0, 2.0, 0.0]
+[formation]
+strategy = "{strategy}"
+kappa = 0.8
+{faults}
+"""
+
+KILL_RESTART = """
+[[faults]]
+kind = "restart"
+ship = 3
+t = 6.0
+[[faults]]
+kind = "kill"
+ship = 3
+t = 2.1
+"""  # the restart first in the file: the study's fault is the earliest, the kill
+
+
+def scenario(faults: str = KILL_RESTART, strategy: str = "trajectory_tracking"):
+    return parse_scenario(BASE.format(strategy=strategy, faults=faults), "hand")
+
+
+def placed(sc, leader: np.ndarray, offsets: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Each ship at its slot (heading north: varpi_1 + along, cross) plus its offset (north, east) per step."""
+    out = {}
+    for s in sc.ships:
+        eta = np.zeros((STEPS, 3))
+        eta[:, 0] = leader + s.slot[0] + offsets[s.id][:, 0]
+        eta[:, 1] = s.slot[1] + offsets[s.id][:, 1]
+        out[s.id] = eta
+    return out
+
+
+def ev(kind: str, ship: int | None, step: int) -> m.Event:
+    return m.Event(m.SCHEMA_VERSION, step * DT, kind, ship, "", step)
+
+
+def kill_run():
+    """Ship 3 killed at 2.1 s (lands on step 4, t = 2.0: 2.1 is nearer 2.0 than 2.5), lost at step 5,
+    back at step 10; 5 m east of its slot while out (steps 5-9), 2 m at steps 4 and 10-13, in its
+    slot from step 14. Ship 2 0.3 m north at step 7, ship 1 0.06 m east at step 16 (inside 0.1 m);
+    ship 1 1.5 m off at step 1, before the fault."""
+    sc = scenario()
+    leader = 0.125 * np.arange(STEPS)  # varpi_1 (|p'| = 1): any track will do, the slots move with it
+    off = {sid: np.zeros((STEPS, 2)) for sid in (1, 2, 3)}
+    off[3][[4, 10, 11, 12, 13], 1] = 2.0
+    off[3][5:10, 1] = 5.0
+    off[2][7, 0] = 0.3
+    off[1][16, 1] = 0.06
+    off[1][1, 0] = 1.5
+    events = [ev("run_started", None, 0), ev("fault", 3, 4), ev("member_lost", 3, 5), ev("stale", 3, 6),
+              ev("member_rejoined", 3, 10), ev("member_lost", 3, 15)]  # a later loss is not the notice
+    return sc, leader, placed(sc, leader, off), events
+
+
+@pytest.mark.timeout(30)
+def test_kill_and_restart_figures_are_the_constructed_ones():
+    sc, leader, eta, events = kill_run()
+    assert study_fault(sc)[0] == 1  # the earliest, not the first in the file
+    got = fault_study(sc, np.arange(STEPS), eta, events, leader)
+    assert set(got) == set(FAULT_STUDY_FIELDS)
+    assert got["fault_t_s"] == 2.0
+    assert got["notice_s"] == pytest.approx(0.5)  # lost at step 5 (2.5 s)
+    assert got["whole_again_s"] == pytest.approx(7.0 - 2.0)  # ship 3 last outside at step 13
+    assert got["unfaulted_max_error_m"] == pytest.approx(0.3)  # ship 2 at step 7; ship 1's 1.5 m was before
+    # ship 3 counts in the shape only while a member (steps 4 and 10-13: 2 m from the others' shape)
+    assert got["composition_error_max_m"] == pytest.approx(2.0)
+    assert got["leader_speed_min_m_s"] == 0.25  # tracking: the leader keeps U_1
+
+
+@pytest.mark.timeout(30)
+def test_a_ship_still_out_at_the_end_never_makes_the_formation_whole():
+    sc, leader, eta, events = kill_run()
+    eta[3][-1, 1] += 0.2
+    got = fault_study(sc, np.arange(STEPS), eta, events, leader)
+    assert got["whole_again_s"] is None
+    eta[3][:, 1] = sc.ship(3).slot[1]  # never out of its slot after all: whole at once
+    eta[2][7, 0] -= 0.3
+    got = fault_study(sc, np.arange(STEPS), eta, events, leader)
+    assert got["whole_again_s"] == 0.0
+
+
+@pytest.mark.timeout(30)
+def test_a_kill_nobody_notices_has_no_notice_time():
+    sc, leader, eta, events = kill_run()
+    got = fault_study(sc, np.arange(STEPS), eta, [e for e in events if e.kind != "member_lost"], leader)
+    assert got["notice_s"] is None
+    # another ship's loss is not this fault's notice
+    got = fault_study(sc, np.arange(STEPS), eta, [ev("member_lost", 1, 6)], leader)
+    assert got["notice_s"] is None
+
+
+@pytest.mark.timeout(30)
+def test_a_fleet_wide_fault_leaves_every_ship_unfaulted_and_a_thrust_limit_names_its_ship():
+    sc = scenario('[[faults]]\nkind = "disturbance"\nt = 3.0\nmagnitude = 1.0\nfrom_deg = 90.0\n')
+    leader = 0.125 * np.arange(STEPS)
+    off = {sid: np.zeros((STEPS, 2)) for sid in (1, 2, 3)}
+    off[3][9, 0] = 0.7
+    off[2][4, 1] = 0.4
+    off[1][5, 0] = 0.9  # step 5 is before the fault (3.0 s lands on step 6)
+    eta = placed(sc, leader, off)
+    got = fault_study(sc, np.arange(STEPS), eta, [], leader)
+    assert got["fault_t_s"] == 3.0 and got["notice_s"] is None
+    assert got["unfaulted_max_error_m"] == pytest.approx(0.7)  # ship 3 is unfaulted too
+    assert got["whole_again_s"] == pytest.approx(5.0 - 3.0)  # ship 3 out at step 9 (4.5 s)
+    sc = scenario('[[faults]]\nkind = "thrust_limit"\nship = 3\nt = 3.0\nlimit = [1.0, 1.0, 1.0]\n')
+    got = fault_study(sc, np.arange(STEPS), placed(sc, leader, off), [], leader)
+    assert got["unfaulted_max_error_m"] == pytest.approx(0.0, abs=1e-12)  # ships 1-2 after step 6
+    assert got["notice_s"] is None
+
+
+@pytest.mark.timeout(30)
+def test_path_following_takes_the_broadcast_leader_and_its_lowest_speed_after_the_fault():
+    faults = '[[faults]]\nkind = "feedback_loss"\nship = 1\nt = 3.0\nduration = 2.0\nprobability = 1.0\n'
+    sc = scenario(faults, "path_following")
+    leader = 0.05 * np.arange(STEPS)  # a leader at 0.1 m/s, not U_1: the slots follow it
+    U = np.full(STEPS, 0.25)
+    U[2] = 0.05  # before the fault (lands on step 6): not the fault's
+    U[8] = 0.12
+    U[15] = 0.2
+    off = {sid: np.zeros((STEPS, 2)) for sid in (1, 2, 3)}
+    off[1][8:11, 0] = -0.5  # ship 1 dropped by the leader at step 8, included again at 11
+    off[2][9, 1] = 0.25
+    eta = placed(sc, leader, off)
+    events = [ev("leader_member_dropped", 1, 8), ev("leader_member_included", 1, 11)]
+    got = fault_study(sc, np.arange(STEPS), eta, events, leader, U)
+    assert got["leader_speed_min_m_s"] == 0.12
+    assert got["unfaulted_max_error_m"] == pytest.approx(0.25)  # against the broadcast leader
+    assert got["whole_again_s"] == pytest.approx(5.5 - 3.0)  # ship 1 last out at step 10
+    # under path following the members are the leader's: ship 1 leaves the shape at 8, is back at 11
+    assert got["composition_error_max_m"] == pytest.approx(0.25)
+    assert got["notice_s"] is None  # a link fault is no member loss
+    # the same positions against the paper's leader (a wrong track) would be far from every slot
+    wrong = fault_study(sc, np.arange(STEPS), eta, events, 0.125 * np.arange(STEPS), U)
+    assert wrong["unfaulted_max_error_m"] > 1.0
+
+
+@pytest.mark.timeout(30)
+def test_a_leader_kill_is_noticed_by_the_first_vessel_that_loses_it():
+    faults = '[[faults]]\nkind = "kill"\ntarget = "leader"\nt = 4.0\n'
+    sc = scenario(faults, "path_following")
+    leader = 0.125 * np.arange(STEPS)
+    eta = placed(sc, leader, {sid: np.zeros((STEPS, 2)) for sid in (1, 2, 3)})
+    # (a loss before the fault, t = 4.0 s at step 8, is not its notice; nor a member's loss)
+    events = [ev("leader_lost", 2, 6), ev("leader_lost", 1, 11), ev("leader_lost", 3, 9), ev("member_lost", 3, 8)]
+    got = fault_study(sc, np.arange(STEPS), eta, events, leader, np.full(STEPS, 0.25))
+    assert got["fault_t_s"] == 4.0
+    assert got["notice_s"] == pytest.approx(9 * DT - 4.0)
+    assert got["unfaulted_max_error_m"] == 0.0 and got["whole_again_s"] == 0.0
+
+
+@pytest.mark.timeout(30)
+def test_a_run_without_faults_has_no_fault_figures():
+    sc = scenario("")
+    leader = 0.125 * np.arange(STEPS)
+    eta = placed(sc, leader, {sid: np.zeros((STEPS, 2)) for sid in (1, 2, 3)})
+    assert fault_study(sc, np.arange(STEPS), eta, [], leader) == dict.fromkeys(FAULT_STUDY_FIELDS)
