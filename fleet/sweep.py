@@ -519,4 +519,31 @@ def summarize_rows(sweep: Sweep, rows: list[dict], wall_s: float, interrupted: b
                            "settle_p50_s": _percentile([float(r["settle_s"]) for r in ok], 50),
                            "max_abs_tau": tau})
         out["grid"] = points
+    if sweep.varies_faults:
+        out["fault_study"] = fault_study_summary(sweep, list(by_id.values()))
+    return out
+
+
+def _distribution(xs: list[float]) -> dict[str, float | None]:
+    return {"min": min(xs, default=None), "p50": _percentile(xs, 50), "p90": _percentile(xs, 90),
+            "max": max(xs, default=None)}
+
+
+def grid_point_of(sweep: Sweep, row: dict) -> int:
+    return int(row["run_id"]) // sweep.spec.samples
+
+
+def fault_study_summary(sweep: Sweep, rows: list[dict]) -> list[dict]:
+    """Per grid point (one entry without a grid) the distribution of each fault-study column over
+    the runs that finished (ok or not settled), and how many had none (never noticed, never whole
+    again)."""
+    out = []
+    for g, point in enumerate(itertools.product(*(ax.values for ax in sweep.spec.grid))):
+        mine = [r for r in rows if grid_point_of(sweep, r) == g and r["status"] in ("ok", "not_settled")]
+        entry: dict[str, object] = {**dict(zip(sweep.grid_columns, point, strict=True)), "runs": len(mine)}
+        for f in FAULT_STUDY_FIELDS:
+            vals = [cell_value(r.get(f)) for r in mine]
+            xs = [float(v) for v in vals if v is not None]  # type: ignore[arg-type]
+            entry[f] = {**_distribution(xs), "none": len(vals) - len(xs)}
+        out.append(entry)
     return out

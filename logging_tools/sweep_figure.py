@@ -10,6 +10,7 @@ initial slots of the base scenario are drawn for reference. `sweep_svg` is pure.
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from fleet.metrics import SLOT_TOLERANCE, slot_position
 from fleet.sweep import STATUSES, Sweep
 from logging_tools.figure import MapAxes, _rgb, _text
 from logging_tools.outputs import same_kind, write_atomic
+from logging_tools.style import colour as series_colour
 
 WIDTH, HEIGHT = 1140, 545
 HIST_BOX = (60.0, 60.0, 460.0, 420.0)
@@ -195,10 +197,13 @@ def sweep_figure_line(sweep: Sweep, rows: list[dict], out: Path) -> str:
     if not rows:
         return "no picture: no run finished"
     try:
-        write_atomic(out, sweep_svg(sweep, rows), replace=same_kind(b"<svg", b"<?xml"))
+        svg = fault_study_svg(sweep, rows) if sweep.varies_faults else sweep_svg(sweep, rows)
+        write_atomic(out, svg, replace=same_kind(b"<svg", b"<?xml"))
     except Exception as exc:  # noqa: BLE001 - the results are written; the picture must not fail the sweep
         return f"no picture: {type(exc).__name__}: {exc}"
-    return f"picture: {out} (settle-time distribution and initial positions; opens in any browser)"
+    what = "the fault's effects over the time it lands" if sweep.varies_faults \
+        else "settle-time distribution and initial positions"
+    return f"picture: {out} ({what}; opens in any browser)"
 
 
 def _s(v: object) -> str:
@@ -245,4 +250,151 @@ def format_outcomes(sweep: Sweep, summary: dict) -> str:
                              for a in "XYN")
             lines.append(f"{vals}  {p['ok']:>3}/{p['runs']:<4}  {_s(p['settle_p50_s']):>10}  "
                          f"{_s(p['settle_max_s']):>10}  {taus}")
+    if "fault_study" in summary:
+        lines += ["", *format_fault_study(sweep, summary["fault_study"])]
     return "\n".join(lines)
+
+
+def _q(d: dict, unit: str, fmt: str = ".2f") -> str:
+    if d["p50"] is None:
+        return "-"
+    return f"{d['p50']:{fmt}} / {d['max']:{fmt}} {unit}"
+
+
+def format_fault_study(sweep: Sweep, study: list[dict]) -> list[str]:
+    """Per grid point: median / worst of each fault-study column, and the runs never whole again."""
+    head = (f"{'':<22} {'runs':>5}  {'noticed after':>16}  {'whole again after':>20}  {'unfaulted max err':>18}  "
+            f"{'composition max':>16}  {'leader speed min':>17}")
+    lines = ["fault study (median / worst over the runs):", head, "-" * len(head)]
+    for g, e in enumerate(study):
+        never = e["whole_again_s"]["none"]
+        whole = _q(e["whole_again_s"], "s", ".1f") + (f" ({never} never)" if never else "")
+        lo = e["leader_speed_min_m_s"]
+        speed = "-" if lo["min"] is None else f"{lo['p50']:.3f} / {lo['min']:.3f} m/s"
+        lines.append(f"{_series_label(sweep, g)[:22]:<22} {e['runs']:>5}  {_q(e['notice_s'], 's'):>16}  "
+                     f"{whole:>20}  {_q(e['unfaulted_max_error_m'], 'm', '.3f'):>18}  "
+                     f"{_q(e['composition_error_max_m'], 'm', '.3f'):>16}  {speed:>17}")
+    return lines
+
+
+# -- a fault study --------------------------------------------------------------------------------------
+
+FAULT_W, FAULT_H = 1140, 790
+FAULT_PANELS = (  # (column, id, title, unit)
+    ("whole_again_s", "whole-again", "time until the formation is whole again", "s"),
+    ("unfaulted_max_error_m", "unfaulted-error", "largest formation error of the unfaulted members", "m"),
+    ("composition_error_max_m", "composition-error", "largest composition error (the shape, of the members)", "m"),
+    ("leader_speed_min_m_s", "leader-speed", "the leader's lowest speed", "m/s"),
+)
+FAULT_BOXES = ((70.0, 110.0, 440.0, 250.0), (640.0, 110.0, 440.0, 250.0), (70.0, 480.0, 440.0, 250.0),
+               (640.0, 480.0, 440.0, 250.0))
+
+
+def _series_label(sweep: Sweep, g: int) -> str:
+    if not sweep.spec.grid:
+        return "all runs"
+    point = list(itertools.product(*(ax.values for ax in sweep.spec.grid)))[g]
+    return ", ".join(f"{_grid_value(v).replace('_', ' ')}" for v in point)
+
+
+def _range(vals: list[float]) -> tuple[float, float]:
+    if not vals:
+        return 0.0, 1.0
+    lo, hi = min(vals), max(vals)
+    lo = min(lo, 0.0)
+    pad = 0.05 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.1
+    return lo, hi + pad
+
+
+def fault_study_svg(sweep: Sweep, rows: list[dict]) -> str:
+    """Four panels over the time the run's first fault lands on (`fault_t_s`), one colour per grid
+    point: the time until the formation is whole again (runs never whole again as crosses on top),
+    the largest error of the unfaulted members, the largest composition error, and the leader's
+    lowest speed; the title says how many runs and how long a loss took to notice. Every point is
+    a row's value (data-run, data-x, data-y)."""
+    from fleet.sweep import grid_point_of
+
+    by_id = {int(r["run_id"]): r for r in rows}
+    done = {i: r for i, r in by_id.items() if r["status"] in ("ok", "not_settled")}
+    n_points = max(1, math.prod(len(ax.values) for ax in sweep.spec.grid))
+    colours = [series_colour(g) for g in range(n_points)]
+    notice = [v for r in done.values() if (v := _f(r.get("notice_s"))) is not None]
+    xs = [v for r in done.values() if (v := _f(r.get("fault_t_s"))) is not None]
+    x_lo, x_hi = (min(xs), max(xs)) if xs else (0.0, 1.0)
+    if x_hi <= x_lo:
+        x_lo, x_hi = x_lo - 1.0, x_hi + 1.0
+    pad = 0.03 * (x_hi - x_lo)
+    x_lo, x_hi = x_lo - pad, x_hi + pad
+    said = (f"a loss noticed after {min(notice):.2f} to {max(notice):.2f} s" if notice
+            else "no loss noticed (no member_lost event)")
+    bad = len(by_id) - len(done)
+    out: list[str] = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{FAULT_W}" height="{FAULT_H}" '
+        f'viewBox="0 0 {FAULT_W} {FAULT_H}" font-family="sans-serif" font-size="12">',
+        f'<rect width="{FAULT_W}" height="{FAULT_H}" fill="white"/>',
+        f'<text x="{FAULT_W / 2}" y="24" text-anchor="middle" font-size="16">fault study {_text(sweep.spec.name)}: '
+        f'{len(done)} of {len(sweep.runs)} runs{f" ({bad} diverged or failed, not shown)" if bad else ""}, '
+        f'{sweep.runs[0].scenario.timing.duration:g} s each; {said}</text>',
+        f'<text x="{FAULT_W / 2}" y="44" text-anchor="middle" font-size="12" fill="#444">'
+        f'{_text(sweep.spec.description)}</text>',
+    ]
+    for g in range(n_points):  # the legend
+        lx = 70 + g * 300
+        mine = [r for r in done.values() if grid_point_of(sweep, r) == g]
+        out.append(f'<circle cx="{lx}" cy="62" r="4" fill="{_rgb(colours[g])}"/><text x="{lx + 9}" y="66">'
+                   f'{_text(_series_label(sweep, g))} ({len(mine)} runs)</text>')
+    for (col, gid, title, unit), (bx, by, bw, bh) in zip(FAULT_PANELS, FAULT_BOXES, strict=True):
+        vals = [v for r in done.values() if (v := _f(r.get(col))) is not None]
+        never = [r for r in done.values() if _f(r.get(col)) is None and _f(r.get("fault_t_s")) is not None]
+        y_lo, y_hi = _range(vals)
+        if col == "whole_again_s" and never:
+            y_hi = max(y_hi, 1.0) * 1.08  # room on top for the runs never whole again
+        out.append(f'<g id="{gid}" data-column="{col}" data-x="{bx!r}" data-y="{by!r}" data-w="{bw!r}" '
+                   f'data-h="{bh!r}" data-x0="{x_lo!r}" data-x1="{x_hi!r}" data-y0="{y_lo!r}" data-y1="{y_hi!r}">')
+        out.append(f'<rect x="{bx}" y="{by}" width="{bw}" height="{bh}" fill="none" stroke="#999"/>')
+        out.append(f'<text x="{bx + bw / 2}" y="{by - 8}" text-anchor="middle">{title} [{unit}]</text>')
+
+        def px(x: float, y: float, bx: float = bx, by: float = by, bw: float = bw, bh: float = bh,
+               y_lo: float = y_lo, y_hi: float = y_hi) -> tuple[float, float]:
+            return bx + (x - x_lo) / (x_hi - x_lo) * bw, by + bh - (y - y_lo) / (y_hi - y_lo) * bh
+
+        for yy in np.arange(y_lo, y_hi + 1e-12, _nice_step(y_hi - y_lo, 5)):
+            _, yp = px(x_lo, float(yy))
+            out.append(f'<line x1="{bx}" y1="{yp:.2f}" x2="{bx + bw}" y2="{yp:.2f}" stroke="#eee"/>'
+                       f'<text x="{bx - 6}" y="{yp + 4:.2f}" text-anchor="end">{yy:.3g}</text>')
+        step = _nice_step(x_hi - x_lo, 8)
+        for xx in np.arange(math.ceil(x_lo / step) * step, x_hi + 1e-9, step):
+            xp, _ = px(float(xx), y_lo)
+            out.append(f'<text x="{xp:.2f}" y="{by + bh + 16}" text-anchor="middle">{xx:g}</text>')
+        out.append(f'<text x="{bx + bw / 2}" y="{by + bh + 34}" text-anchor="middle">time the fault lands [s]</text>')
+        for run_id, r in sorted(done.items()):
+            x, y = _f(r.get("fault_t_s")), _f(r.get(col))
+            if x is None:
+                continue
+            c = _rgb(colours[grid_point_of(sweep, r)])
+            if y is None:
+                if col != "whole_again_s":
+                    continue
+                xp, yp = px(x, y_hi)
+                yp += 6
+                out.append(f'<path class="never" data-run="{run_id}" data-x="{x!r}" d="M{xp - 4:.2f},{yp - 4:.2f}'
+                           f'L{xp + 4:.2f},{yp + 4:.2f}M{xp - 4:.2f},{yp + 4:.2f}L{xp + 4:.2f},{yp - 4:.2f}" '
+                           f'stroke="{c}" stroke-width="2"/>')
+                continue
+            xp, yp = px(x, y)
+            out.append(f'<circle class="run" data-run="{run_id}" data-x="{x!r}" data-y="{y!r}" cx="{xp:.2f}" '
+                       f'cy="{yp:.2f}" r="3" fill="{c}" fill-opacity="0.75"/>')
+        for g in range(n_points):  # each series' median, a dashed line
+            ys = [v for r in done.values() if grid_point_of(sweep, r) == g and (v := _f(r.get(col))) is not None]
+            if ys:
+                med = float(np.percentile(np.array(ys), 50))
+                _, yp = px(x_lo, med)
+                out.append(f'<line class="median" data-series="{g}" data-y="{med!r}" x1="{bx}" y1="{yp:.2f}" '
+                           f'x2="{bx + bw}" y2="{yp:.2f}" stroke="{_rgb(colours[g])}" stroke-dasharray="5 4"/>'
+                           f'<text x="{bx + bw - 4}" y="{yp - 4 + 14 * (g % 2):.2f}" text-anchor="end" font-size="10" '
+                           f'fill="{_rgb(colours[g])}">median {med:.3g} {unit}</text>')
+        if col == "whole_again_s" and never:
+            out.append(f'<text x="{bx + 4}" y="{by + 12}" font-size="10">x: never whole again ({len(never)} runs)</text>')
+        out.append('</g>')
+    out.append('</svg>')
+    return "\n".join(out) + "\n"
