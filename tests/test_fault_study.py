@@ -208,3 +208,154 @@ def test_a_run_without_faults_has_no_fault_figures():
     leader = 0.125 * np.arange(STEPS)
     eta = placed(sc, leader, {sid: np.zeros((STEPS, 2)) for sid in (1, 2, 3)})
     assert fault_study(sc, np.arange(STEPS), eta, [], leader) == dict.fromkeys(FAULT_STUDY_FIELDS)
+
+
+# -- sweep files that draw faults ---------------------------------------------------------------------
+
+import csv  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import re  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from fleet.faults import KillFault, RestartFault, ThrustLimitFault  # noqa: E402
+from fleet.sweep import SweepError, load_sweep  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+STUDY_BASE = (ROOT / "scenarios" / "fault_study.toml").read_text()
+NO_FAULTS = STUDY_BASE[: STUDY_BASE.index("[[faults]]")]
+
+KILL_SWEEP = """
+name = "{name}"
+base = "base.toml"
+samples = {samples}
+seed = {seed}
+duration = {duration}
+{grid}
+[[random]]
+field = "faults[0].t"
+low = {low}
+high = {high}
+
+[[random]]
+field = "faults[0].ship"
+choices = [1, 2, 3]
+
+[[derived]]
+field = "faults[1].t"
+from = "faults[0].t"
+offset = {offset}
+
+[[derived]]
+field = "faults[1].ship"
+from = "faults[0].ship"
+"""
+STRATEGIES = '[[grid]]\nfield = "formation.strategy"\nvalues = ["trajectory_tracking", "path_following"]\n'
+# a thrust limit (what the in-process engine runs today) for `offset` seconds, lifted by a second one
+LIMIT_FAULTS = """
+[[faults]]
+kind = "thrust_limit"
+ship = 3
+t = 6.0
+limit = [0.3, 0.3, 0.05]
+
+[[faults]]
+kind = "thrust_limit"
+ship = 3
+t = 8.0
+limit = [1000.0, 1000.0, 1000.0]
+"""
+
+
+def study_files(d: Path, base: str, **kw: object) -> Path:
+    (d / "base.toml").write_text(base)
+    f = d / f"{kw['name']}.toml"
+    f.write_text(KILL_SWEEP.format(**{"grid": "", "samples": 2, "seed": 5, "duration": 10.0, "low": 2.0,
+                                      "high": 4.0, "offset": 3.0, **kw}))
+    return f
+
+
+def test_a_drawn_kill_restart_pair_moves_together(tmp_path):
+    f = study_files(tmp_path, STUDY_BASE, name="pair", samples=40, duration=200.0, low=20.0, high=120.0,
+                    offset=30.0, grid=STRATEGIES)
+    sw = load_sweep(f)
+    assert len(sw.runs) == 80 and sw.varies_faults
+    assert sw.columns == ["formation.strategy", "faults[0].t", "faults[0].ship", "faults[1].t", "faults[1].ship"]
+    seen = set()
+    for r in sw.runs:
+        kill, restart = r.scenario.faults
+        assert isinstance(kill, KillFault) and isinstance(restart, RestartFault)
+        assert 20.0 <= kill.t <= 120.0 and restart.t == kill.t + 30.0 and restart.ship == kill.ship
+        assert r.values["faults[0].t"] == kill.t and r.values["faults[1].t"] == restart.t
+        assert r.values["faults[0].ship"] == kill.ship
+        seen.add(kill.ship)
+        # the drawn scenario's text holds it (what the run records and `fleet run` reads back)
+        assert f"t = {kill.t!r}" in r.text and f"t = {restart.t!r}" in r.text
+    assert seen == {1, 2, 3}
+    # common random numbers: both strategies see the same 40 draws
+    assert [r.scenario.faults for r in sw.runs[:40]] == [r.scenario.faults for r in sw.runs[40:]]
+    assert {r.scenario.formation.strategy for r in sw.runs[40:]} == {"path_following"}
+    # without a seed change the draws stay; another seed draws others
+    g = study_files(tmp_path, STUDY_BASE, name="pair", samples=40, duration=200.0, low=20.0, high=120.0,
+                    offset=30.0, grid=STRATEGIES, seed=6)
+    assert [r.scenario.faults for r in load_sweep(g).runs] != [r.scenario.faults for r in sw.runs]
+
+
+def test_the_shipped_study_draws_what_it_says():
+    sw = load_sweep(ROOT / "scenarios" / "sweeps" / "kill_restart.toml")
+    assert len(sw.runs) == 200 and sw.spec.samples == 100
+    assert [r.scenario.formation.strategy for r in sw.runs[::100]] == ["trajectory_tracking", "path_following"]
+    for r in sw.runs:
+        kill, restart = r.scenario.faults
+        assert isinstance(kill, KillFault) and 20.0 <= kill.t <= 120.0
+        assert isinstance(restart, RestartFault) and restart.t == kill.t + 30.0 and restart.ship == kill.ship
+        # long enough for the member restarted last to come back (about 60 s, measured)
+        assert r.scenario.timing.duration >= restart.t + 70.0
+
+
+BAD_FAULT_SWEEPS = [
+    ('[[random]]\nfield = "faults[0].ship"\nchoices = []\n', "$.random[0].choices: must hold at least one value"),
+    ('[[random]]\nfield = "faults[0].ship"\nchoices = [1, 7]\n',  # run 0 draws the 7
+     "run 0 (faults[0].ship = 7): $.faults[0].ship: no ship with id 7"),
+    ('[[random]]\nfield = "faults[0].ship"\nchoices = [7, 1]\n[[derived]]\nfield = "faults[1].ship"\n'
+     'from = "faults[0].ship"\n',  # run 0 draws the 1: the 7, never drawn, is still refused
+     "$.random[0].choices[0]: 7 at faults[0].ship: $.faults[0].ship: no ship with id 7"),
+    ('[[random]]\nfield = "faults[0].ship"\nchoices = [1]\nlow = 1.0\nhigh = 2.0\n',
+     "$.random[0].choices: give either `choices` or `low` and `high`, not both"),
+    ('[[random]]\nfield = "faults[0].t"\nlow = 1.0\n', "$.random[0].high: missing: give `low` and `high`"),
+    ('[[random]]\nfield = "faults[2].t"\nlow = 1.0\nhigh = 2.0\n',
+     "$.random[0].field: 'faults[2].t': faults has 2 entries, no index 2"),
+    ('[[random]]\nfield = "faults[0].tt"\nlow = 1.0\nhigh = 2.0\n', "$.random[0].field: 'faults[0].tt': no field `tt`"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].when"\noffset = 1.0\n',
+     "$.derived[0].from: 'faults[0].when': no field `when`"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[*].t"\n', "$.derived[0].from: 'faults[*].t' names 2 places"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[1].t"\n', "$.derived[0].from: 'faults[1].t' is the field it sets"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].kind"\noffset = 1.0\n',
+     "$.derived[0].offset: 'faults[0].kind' is 'kill' in run 0, not a number to offset"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].t"\noffset = nan\n', "$.derived[0].offset: must be finite"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].t"\n[[derived]]\nfield = "faults[1].t"\n'
+     'from = "faults[0].t"\noffset = 1.0\n', "a field is varied twice: faults[1].t"),
+    ('[[random]]\nfield = "faults[0].t"\nlow = 1.0\nhigh = 2.0\n[[derived]]\nfield = "faults[0].t"\n'
+     'from = "faults[1].t"\n', "a field is varied twice: faults[0].t"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].t"\noffset = -1.0\n',
+     "(faults[1].t = 4.0): $.faults[1]: restart of ship 3 without an earlier kill"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].t"\noffset = 500.0\n',
+     "$.faults[1].t: must be within the run [0, 10.0), got 505.0"),
+    ('[[grid]]\nfield = "faults[0].kind"\nvalues = ["freeze"]\n', "missing required field `duration`"),
+    ('[[derived]]\nfield = "faults[1].ship"\nfrom = "faults[0].ship"\noffset = 1.0\n',
+     "(faults[1].ship = 4.0): Expected `int | null`, got `float` - at `$.faults[1].ship`"),
+]
+
+
+@pytest.mark.parametrize("extra,message", BAD_FAULT_SWEEPS)
+def test_a_bad_fault_axis_gets_its_specific_error(tmp_path, extra, message):
+    base = NO_FAULTS + '[[faults]]\nkind = "kill"\nship = 3\nt = 5.0\n\n[[faults]]\nkind = "restart"\nship = 3\nt = 7.0\n'
+    (tmp_path / "base.toml").write_text(base)
+    f = tmp_path / "bad.toml"
+    f.write_text(f'name = "bad"\nbase = "base.toml"\nduration = 10.0\n{extra}')
+    with pytest.raises(SweepError) as e:
+        load_sweep(f)
+    assert message in str(e.value) and str(e.value).startswith(str(f)), str(e.value)
+    assert "\n" not in str(e.value)
