@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import msgspec
+
 from fleet import messages as m
 from fleet.metrics import FAULT_STUDY_FIELDS, fault_study, study_fault
 from fleet.scenario_toml import parse_scenario
@@ -359,3 +361,209 @@ def test_a_bad_fault_axis_gets_its_specific_error(tmp_path, extra, message):
         load_sweep(f)
     assert message in str(e.value) and str(e.value).startswith(str(f)), str(e.value)
     assert "\n" not in str(e.value)
+
+
+# -- rows of a sweep on Dask, against the same scenarios run alone and against their recordings -------
+
+def fleet(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=timeout)
+
+
+def rows_of(path: Path) -> dict[int, dict[str, str]]:
+    with open(path, newline="") as f:
+        return {int(r["run_id"]): r for r in csv.DictReader(f)}
+
+
+def line_errors(sc, eta: dict[int, np.ndarray], varpi_1: np.ndarray) -> dict[int, np.ndarray]:
+    """|R(chi)^T (p - p_1) - eps_f| written out for a straight line from the origin (|p'| = 1):
+    p_1 = varpi_1 (cos chi, sin chi), independent of fleet.metrics."""
+    chi = math.radians(sc.path.heading_deg)
+    c, s = math.cos(chi), math.sin(chi)
+    out = {}
+    for sh in sc.ships:
+        dx, dy = eta[sh.id][:, 0] - c * varpi_1, eta[sh.id][:, 1] - s * varpi_1
+        out[sh.id] = np.hypot(c * dx + s * dy - sh.slot[0], -s * dx + c * dy - sh.slot[1])
+    return out
+
+
+def recorded_leader(sc, data, n: int) -> np.ndarray:
+    """varpi_1 by step: the recorded broadcasts under path following, U_1 t under tracking (a line)."""
+    if not sc.path_following:
+        return sc.leader.speed * sc.timing.dt * np.arange(n)
+    by_step = {x.step: x.varpi_1 for x in data.leader}
+    assert sorted(by_step) == list(range(n))  # a broadcast at every step (no leader fault here)
+    return np.array([by_step[k] for k in range(n)])
+
+
+def study_columns_equal(row: dict[str, str], recomputed: dict) -> None:
+    from fleet.metrics import FAULT_STUDY_FIELDS
+    from fleet.sweep import SHIP_FIELDS
+    from launch.sweep import format_row
+
+    cols = ["status", "settle_s", *FAULT_STUDY_FIELDS,
+            *(f"ship{sid}_{f}" for sid in (1, 2, 3) for f in SHIP_FIELDS)]
+    assert format_row(cols, recomputed) == {c: row[c] for c in cols}
+
+
+@pytest.fixture(scope="module")
+def limit_sweep(tmp_path_factory):
+    """A fault study the in-process engine runs today: ship drawn, a thrust limit at a drawn time,
+    lifted 3 s later, under both strategies; every run recorded."""
+    d = tmp_path_factory.mktemp("limit")
+    f = study_files(d, NO_FAULTS + LIMIT_FAULTS, name="limit", grid=STRATEGIES)
+    p = fleet("sweep", str(f), "--workers", "2", "--out", str(d / "runs"), "--record", "all")
+    return d, f, p
+
+
+@pytest.mark.timeout(400)
+def test_a_drawn_fault_row_equals_the_scenario_run_alone_and_its_recording(limit_sweep):
+    from logging_tools.mcap_io import read_run
+    from logging_tools.report import recorded_row
+
+    d, f, p = limit_sweep
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "fault study (median / worst over the runs):" in p.stdout
+    sweep = load_sweep(f)
+    rows = rows_of(d / "runs" / "limit" / "results.csv")
+    assert sorted(rows) == [0, 1, 2, 3]
+    for i, r in rows.items():
+        sc = sweep.runs[i].scenario
+        limit, lift = sc.faults
+        assert isinstance(limit, ThrustLimitFault) and lift.t == limit.t + 3.0 and lift.ship == limit.ship
+        assert float(r["faults[0].t"]) == limit.t and int(r["faults[0].ship"]) == limit.ship
+        # the row recomputed from the run's own recording
+        data = read_run(d / "runs" / "limit" / "runs" / str(i) / "run.mcap")
+        assert data.scenario == sc
+        study_columns_equal(r, recorded_row(data))
+        # the figures, against the formation error written out here
+        k0 = round(limit.t / sc.timing.dt)
+        assert float(r["fault_t_s"]) == pytest.approx(k0 * sc.timing.dt, abs=1e-12)
+        assert r["notice_s"] == ""  # a thrust limit is noticed by nobody
+        n = sc.steps + 1
+        eta = {sid: data.ships[sid].eta for sid in sc.ship_ids}
+        err = line_errors(sc, eta, recorded_leader(sc, data, n))
+        others = [sid for sid in sc.ship_ids if sid != limit.ship]
+        want = max(float(err[sid][k0:].max()) for sid in others)
+        assert float(r["unfaulted_max_error_m"]) == pytest.approx(want, rel=1e-9, abs=1e-12)
+        speed = 0.25 if not sc.path_following else min(x.U for x in data.leader if x.step >= k0)
+        assert float(r["leader_speed_min_m_s"]) == speed
+        if sc.path_following:
+            assert speed < 0.25  # the leader slowed for the limited member
+    # the same drawn scenario alone, distributed (real processes, Zenoh) and in-process: the same row
+    for i in (0, 2):  # one per strategy
+        scen = d / f"drawn-{i}.toml"
+        scen.write_text(sweep.runs[i].text)
+        for engine in ("distributed", "inprocess"):
+            single = fleet("run", str(scen), "--engine", engine, "--quiet", "--out", str(d / "single"),
+                           "--run-name", f"{engine}-{i}")
+            assert single.returncode == 0, single.stdout + single.stderr
+            study_columns_equal(rows[i], recorded_row(read_run(d / "single" / f"{engine}-{i}" / "run.mcap")))
+
+
+@pytest.mark.timeout(120)
+def test_the_study_figure_and_summary_are_computed_from_the_rows(limit_sweep):
+    import xml.etree.ElementTree as ET
+
+    from fleet.metrics import FAULT_STUDY_FIELDS
+
+    d, f, p = limit_sweep
+    assert p.returncode == 0, p.stdout + p.stderr
+    rows = rows_of(d / "runs" / "limit" / "results.csv")
+    series = {0: [0, 1], 1: [2, 3]}  # grid point -> run ids (2 samples each)
+    summary = json.loads((d / "runs" / "limit" / "summary.json").read_text())
+    study = summary["fault_study"]
+    assert [e["formation.strategy"] for e in study] == ["trajectory_tracking", "path_following"]
+    for g, ids in series.items():
+        for col in FAULT_STUDY_FIELDS:
+            vals = [float(rows[i][col]) for i in ids if rows[i][col] != ""]
+            got = study[g][col]
+            assert got["none"] == len(ids) - len(vals)
+            if vals:
+                assert got["p50"] == pytest.approx(float(np.median(vals)))
+                assert (got["min"], got["max"]) == (min(vals), max(vals))
+    root = ET.parse(d / "runs" / "limit" / "sweep.svg").getroot()
+    ns = "{http://www.w3.org/2000/svg}"
+    panels = {g.get("data-column"): g for g in root.iter(f"{ns}g") if g.get("data-column")}
+    assert set(panels) == {"whole_again_s", "unfaulted_max_error_m", "composition_error_max_m",
+                           "leader_speed_min_m_s"}
+    for col, panel in panels.items():
+        x0, x1 = float(panel.get("data-x0")), float(panel.get("data-x1"))
+        y0, y1 = float(panel.get("data-y0")), float(panel.get("data-y1"))
+        bx, by, bw, bh = (float(panel.get(k)) for k in ("data-x", "data-y", "data-w", "data-h"))
+        drawn = {int(c.get("data-run")): c for c in panel.iter(f"{ns}circle") if c.get("class") == "run"}
+        assert sorted(drawn) == sorted(i for i in rows if rows[i][col] != "")
+        for i, c in drawn.items():
+            x, y = float(rows[i]["fault_t_s"]), float(rows[i][col])
+            assert (float(c.get("data-x")), float(c.get("data-y"))) == (x, y)
+            # where it is drawn: the panel's own scale
+            assert float(c.get("cx")) == pytest.approx(bx + (x - x0) / (x1 - x0) * bw, abs=0.01)
+            assert float(c.get("cy")) == pytest.approx(by + bh - (y - y0) / (y1 - y0) * bh, abs=0.01)
+        medians = {int(m.get("data-series")): float(m.get("data-y")) for m in panel.iter(f"{ns}line")
+                   if m.get("class") == "median"}
+        for g, ids in series.items():
+            vals = [float(rows[i][col]) for i in ids if rows[i][col] != ""]
+            assert (g in medians) == bool(vals)
+            if vals:
+                assert medians[g] == pytest.approx(float(np.median(vals)))
+    title = "".join(root.find(f"{ns}text").itertext())
+    assert re.search(r"fault study limit: 4 of 4 runs", title), title
+
+
+@pytest.mark.timeout(300)
+def test_a_drawn_kill_row_from_a_distributed_run_holds_what_the_states_and_events_say(tmp_path):
+    """A drawn kill and restart, run alone by the distributed engine (real processes; a sweep's
+    in-process runs take kills once the engine applies them at the machine level): its row,
+    recomputed from the recording, against the formation written out here, the events, and the
+    other members' run without the fault (tracking is decentralized: they move as if alone)."""
+    from launch.inprocess import fault_free_eta
+    from logging_tools.mcap_io import read_run
+    from logging_tools.report import recorded_row
+
+    f = study_files(tmp_path, STUDY_BASE, name="kill", samples=1, seed=2, duration=12.0, low=3.0, high=5.0,
+                    offset=3.0)
+    run = load_sweep(f).runs[0]
+    sc = run.scenario
+    kill, restart = sc.faults
+    scen = tmp_path / "drawn.toml"
+    scen.write_text(run.text)
+    p = fleet("run", str(scen), "--quiet", "--out", str(tmp_path / "runs"), "--run-name", "kill")
+    assert p.returncode == 0, p.stdout + p.stderr
+    data = read_run(tmp_path / "runs" / "kill" / "run.mcap")
+    row = recorded_row(data)
+    dt = sc.timing.dt
+    k0 = round(kill.t / dt)
+    assert row["fault_t_s"] == pytest.approx(k0 * dt, abs=1e-12)
+    lost = [e for e in data.events if e.kind == "member_lost" and e.ship == kill.ship]
+    back = [e for e in data.events if e.kind == "member_rejoined" and e.ship == kill.ship]
+    assert len(lost) == 1 and len(back) == 1 and lost[0].step >= k0
+    assert row["notice_s"] == pytest.approx(lost[0].step * dt - k0 * dt, abs=1e-9)
+    n = sc.steps + 1
+    eta = {sid: data.ships[sid].eta for sid in sc.ship_ids}
+    assert all(len(e) == n for e in eta.values())  # the plant publishes a dead member's state too
+    err = line_errors(sc, eta, sc.leader.speed * dt * np.arange(n))
+    others = [sid for sid in sc.ship_ids if sid != kill.ship]
+    assert row["unfaulted_max_error_m"] == pytest.approx(max(float(err[s][k0:].max()) for s in others), rel=1e-9)
+    # the others moved exactly as they do without the kill
+    alone = msgspec.structs.replace(sc, ships=[sc.ship(s) for s in others], faults=[])
+    ref = fault_free_eta(alone, sc.steps)
+    for j, sid in enumerate(others):
+        assert np.abs(eta[sid] - ref[:, j]).max() == 0.0
+    # the killed member drifts out of its slot (no thrust, 1 N from the north) and is not back by the end
+    assert err[kill.ship][k0:].max() > 0.1 and row["whole_again_s"] is None
+    # the shape of the members: the killed one out of it from its loss to its rejoin
+    member = np.ones(n, bool)
+    member[lost[0].step:back[0].step] = False
+    pairs = []
+    chi = math.radians(sc.path.heading_deg)
+    R = np.array([[math.cos(chi), -math.sin(chi)], [math.sin(chi), math.cos(chi)]])
+    for a in sc.ship_ids:
+        for b in sc.ship_ids:
+            if a < b:
+                d = eta[a][:, :2] - eta[b][:, :2] - R @ (np.subtract(sc.ship(a).slot, sc.ship(b).slot))
+                e = np.hypot(d[:, 0], d[:, 1])
+                if kill.ship in (a, b):
+                    e = np.where(member, e, 0.0)
+                pairs.append(e[k0:])
+    assert row["composition_error_max_m"] == pytest.approx(float(np.max(pairs)), rel=1e-9)
+    assert row["leader_speed_min_m_s"] == 0.25
