@@ -394,7 +394,8 @@ def fault_study_svg(sweep: Sweep, rows: list[dict]) -> str:
                            f'<text x="{bx + bw - 4}" y="{yp - 4 + 14 * (g % 2):.2f}" text-anchor="end" font-size="10" '
                            f'fill="{_rgb(colours[g])}">median {med:.3g} {unit}</text>')
         if col == "whole_again_s" and never:
-            out.append(f'<text x="{bx + 4}" y="{by + 12}" font-size="10">x: never whole again ({len(never)} runs)</text>')
+            out.append(f'<text x="{bx + 4}" y="{by + 12}" font-size="10">x: never whole again '
+                       f'({len(never)} runs)</text>')
         out.append('</g>')
     out.append('</svg>')
     return "\n".join(out) + "\n"

@@ -1,18 +1,29 @@
-"""A fault study's figures (fleet.metrics.fault_study) on hand-built runs whose answers are known by
-construction: a straight path heading north, so a slot eps_f = [along, cross] with the leader at
-varpi_1 is (varpi_1 + along, cross), and each ship placed at its slot plus a chosen offset."""
+"""Fault studies: sweeps that draw a fault (choices, derived fields), the figures of a fault study
+(fleet.metrics.fault_study) on hand-built runs whose answers are known by construction, and the rows
+of a fault sweep against the same scenarios run alone and against their recordings."""
 
 from __future__ import annotations
 
+import csv
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
 import numpy as np
 import pytest
 
-import msgspec
-
 from fleet import messages as m
+from fleet.faults import KillFault, RestartFault, ThrustLimitFault
 from fleet.metrics import FAULT_STUDY_FIELDS, fault_study, study_fault
 from fleet.scenario_toml import parse_scenario
+from fleet.sweep import SweepError, load_sweep
 
+# Hand-built runs: a straight path heading north, so a slot eps_f = [along, cross] with the leader at
+# varpi_1 is (varpi_1 + along, cross); each ship placed at its slot plus a chosen offset.
 DT = 0.5
 STEPS = 21  # 0..20, t = 0..10 s
 
@@ -214,17 +225,6 @@ def test_a_run_without_faults_has_no_fault_figures():
 
 # -- sweep files that draw faults ---------------------------------------------------------------------
 
-import csv  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import re  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from fleet.faults import KillFault, RestartFault, ThrustLimitFault  # noqa: E402
-from fleet.sweep import SweepError, load_sweep  # noqa: E402
-
 ROOT = Path(__file__).resolve().parent.parent
 STUDY_BASE = (ROOT / "scenarios" / "fault_study.toml").read_text()
 NO_FAULTS = STUDY_BASE[: STUDY_BASE.index("[[faults]]")]
@@ -333,7 +333,8 @@ BAD_FAULT_SWEEPS = [
     ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].when"\noffset = 1.0\n',
      "$.derived[0].from: 'faults[0].when': no field `when`"),
     ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[*].t"\n', "$.derived[0].from: 'faults[*].t' names 2 places"),
-    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[1].t"\n', "$.derived[0].from: 'faults[1].t' is the field it sets"),
+    ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[1].t"\n',
+     "$.derived[0].from: 'faults[1].t' is the field it sets"),
     ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].kind"\noffset = 1.0\n',
      "$.derived[0].offset: 'faults[0].kind' is 'kill' in run 0, not a number to offset"),
     ('[[derived]]\nfield = "faults[1].t"\nfrom = "faults[0].t"\noffset = nan\n', "$.derived[0].offset: must be finite"),
@@ -353,7 +354,7 @@ BAD_FAULT_SWEEPS = [
 
 @pytest.mark.parametrize("extra,message", BAD_FAULT_SWEEPS)
 def test_a_bad_fault_axis_gets_its_specific_error(tmp_path, extra, message):
-    base = NO_FAULTS + '[[faults]]\nkind = "kill"\nship = 3\nt = 5.0\n\n[[faults]]\nkind = "restart"\nship = 3\nt = 7.0\n'
+    base = NO_FAULTS + '[[faults]]\nkind = "kill"\nship = 3\nt = 5.0\n[[faults]]\nkind = "restart"\nship = 3\nt = 7.0\n'
     (tmp_path / "base.toml").write_text(base)
     f = tmp_path / "bad.toml"
     f.write_text(f'name = "bad"\nbase = "base.toml"\nduration = 10.0\n{extra}')
