@@ -254,7 +254,9 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         except OSError as exc:
             _err(f"{csv_path}: {exc.strerror or exc}")
             return exitcodes.OUTPUT_FAILED
-    todo = [r for r in sweep.runs if r.run_id not in done]
+    # sample by sample across the grid points, so that a sweep stopped early (and resumed) holds
+    # the same first draws at every grid point, comparable, rather than all of the first points
+    todo = sorted((r for r in sweep.runs if r.run_id not in done), key=lambda r: (r.sample, r.grid_index))
     record_dir = str((out / "runs").resolve()) if a.record != "none" else None
     print(f"sweep {sweep.spec.name}: {len(sweep.runs)} runs ({len(done)} done before, {len(todo)} to run), "
           f"{sweep.base.timing.dt:g} s steps, results in {csv_path}", flush=True)
