@@ -21,7 +21,7 @@ import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import msgspec
 import numpy as np
@@ -125,7 +125,7 @@ class Sweep:
         return h.hexdigest()
 
 
-def _fail(field: str, rule: str) -> None:
+def _fail(field: str, rule: str) -> NoReturn:
     raise SweepError(f"$.{field}: {rule}")
 
 
@@ -180,6 +180,14 @@ def resolve(tree: dict, path: str) -> list[Where]:
                 nxt.append((*where, k))
         places = nxt
     return places
+
+
+def _resolve_at(tree: dict, path: str, field: str) -> list[Where]:
+    """`resolve`, or a SweepError naming the sweep file's `field` that holds the path."""
+    try:
+        return resolve(tree, path)
+    except ValueError as exc:
+        _fail(field, str(exc))
 
 
 def _get(tree: object, where: Where) -> Any:
@@ -277,10 +285,7 @@ def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
             _fail(f"grid[{i}].field", "names no field")
         places: list[Where] = []
         for f in fields:
-            try:
-                places += resolve(tree, f)
-            except ValueError as exc:
-                _fail(f"grid[{i}].field", str(exc))
+            places += _resolve_at(tree, f, f"grid[{i}].field")
         if not ax.values:
             _fail(f"grid[{i}].values", "must hold at least one value")
         col = ax.name or "+".join(fields)
@@ -292,10 +297,7 @@ def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
     rand_places: list[list[Where]] = []
     rand_columns: list[str] = []
     for i, ax in enumerate(spec.random):
-        try:
-            places = resolve(tree, ax.field)
-        except ValueError as exc:
-            _fail(f"random[{i}].field", str(exc))
+        places = _resolve_at(tree, ax.field, f"random[{i}].field")
         n = _check_draw(i, ax, [_get(tree, w) for w in places])
         rand_places.append(places)
         varied += places
@@ -304,14 +306,8 @@ def _build(spec: SweepSpec, text: str, source: str, base_dir: Path) -> Sweep:
     derived: list[tuple[list[Where], Where]] = []
     derived_columns: list[str] = []
     for i, dv in enumerate(spec.derived):
-        try:
-            places = resolve(tree, dv.field)
-        except ValueError as exc:
-            _fail(f"derived[{i}].field", str(exc))
-        try:
-            src = resolve(tree, dv.source)
-        except ValueError as exc:
-            _fail(f"derived[{i}].from", str(exc))
+        places = _resolve_at(tree, dv.field, f"derived[{i}].field")
+        src = _resolve_at(tree, dv.source, f"derived[{i}].from")
         if len(src) != 1:
             _fail(f"derived[{i}].from", f"{dv.source!r} names {len(src)} places; it must name one")
         if src[0] in places:
