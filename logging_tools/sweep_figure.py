@@ -325,8 +325,12 @@ def fault_study_svg(sweep: Sweep, rows: list[dict]) -> str:
         x_lo, x_hi = x_lo - 1.0, x_hi + 1.0
     pad = 0.03 * (x_hi - x_lo)
     x_lo, x_hi = x_lo - pad, x_hi + pad
-    said = (f"a loss noticed after {min(notice):.2f} to {max(notice):.2f} s" if notice
-            else "no loss noticed (no member_lost event)")
+    if not notice:
+        said = "no loss noticed (no member_lost event)"
+    elif min(notice) == max(notice):
+        said = f"every loss noticed after {notice[0]:.2f} s"
+    else:
+        said = f"a loss noticed after {min(notice):.2f} to {max(notice):.2f} s"
     bad = len(by_id) - len(done)
     out: list[str] = [
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{FAULT_W}" height="{FAULT_H}" '
