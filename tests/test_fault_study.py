@@ -397,6 +397,12 @@ def recorded_leader(sc, data, n: int) -> np.ndarray:
     return np.array([by_step[k] for k in range(n)])
 
 
+def format_row_all(row: dict) -> dict[str, str]:
+    from launch.sweep import format_row
+
+    return format_row(list(row), row)
+
+
 def study_columns_equal(row: dict[str, str], recomputed: dict) -> None:
     from fleet.metrics import FAULT_STUDY_FIELDS
     from fleet.sweep import SHIP_FIELDS
@@ -568,3 +574,10 @@ def test_a_drawn_kill_row_from_a_distributed_run_holds_what_the_states_and_event
                 pairs.append(e[k0:])
     assert row["composition_error_max_m"] == pytest.approx(float(np.max(pairs)), rel=1e-9)
     assert row["leader_speed_min_m_s"] == 0.25
+    # the sweep's own task, the in-process engine, gives the same row (once it runs kills: until
+    # then `fleet sweep` refuses them, tested in test_sweep.py)
+    from launch.inprocess import unsupported_faults
+    from launch.sweep import run_one
+
+    if not unsupported_faults(sc):
+        study_columns_equal({k: v for k, v in format_row_all(run_one(0, run.text, "none", None)).items()}, row)
