@@ -8,7 +8,9 @@ A field path names a scenario field as the TOML spells it: `gains.gamma`, `ships
 `ships[*].eta0` (every ship), `gains.K_nu[1][1]`. Runs are the full factorial of the [[grid]] axes
 times `samples` draws; the draw of sample s comes from a numpy Generator seeded with (seed, s)
 alone, so a run's scenario depends on neither the order runs finish in nor the grid point (every
-grid point sees the same draws: common random numbers).
+grid point sees the same draws: common random numbers). A draw is uniform in [low, high] or one of
+`choices`; a [[derived]] field follows another of the same run (a restart 30 s after a drawn kill).
+A sweep that sets a field of `faults` is a fault study: its rows add `fault_study`'s columns.
 """
 
 from __future__ import annotations
