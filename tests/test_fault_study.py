@@ -581,3 +581,16 @@ def test_a_drawn_kill_row_from_a_distributed_run_holds_what_the_states_and_event
 
     if not unsupported_faults(sc):
         study_columns_equal({k: v for k, v in format_row_all(run_one(0, run.text, "none", None)).items()}, row)
+
+
+@pytest.mark.timeout(180)
+def test_runs_go_sample_by_sample_across_the_grid(tmp_path):
+    """One worker takes the runs in the order they are submitted: each sample at every grid point
+    before the next sample, so that a sweep stopped early holds comparable grid points."""
+    f = study_files(tmp_path, NO_FAULTS + LIMIT_FAULTS, name="order", grid=STRATEGIES, samples=3, duration=1.0,
+                    low=0.2, high=0.4, offset=0.3)
+    p = fleet("sweep", str(f), "--workers", "1", "--out", str(tmp_path / "runs"))
+    assert p.returncode == 0, p.stdout + p.stderr
+    with open(tmp_path / "runs" / "order" / "results.csv", newline="") as fh:
+        order = [int(r["run_id"]) for r in csv.DictReader(fh)]
+    assert order == [0, 3, 1, 4, 2, 5]  # run id = grid point * samples + sample
