@@ -191,8 +191,10 @@ def steady_speed(sc: Scenario, limit: tuple[float, float, float], heading: float
 def run_leader(sc: Scenario, broadcasts: list, steps: int) -> tuple[np.ndarray, np.ndarray | None]:
     """varpi_1 at steps 0..steps-1 of a run, and U where a leader broadcast it: the formation
     leader's broadcasts under path following, else the paper's leader from the clock (U None).
-    Every formation error (report, figure, replay) is measured against this one."""
-    if broadcasts:
+    Every formation error (report, figure, replay) is measured against this one. Broadcasts are
+    read only under path following: in trajectory tracking no leader takes part, and a message on
+    its key is nobody's to believe."""
+    if broadcasts and sc.path_following:
         return leader_from_broadcasts(sc, broadcasts, steps)
     return leader_track(sc, steps), None
 

@@ -32,7 +32,7 @@ from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts
-from launch.security import CREDENTIALS_ENV, RunAuth, run_auth
+from launch.security import CREDENTIALS_ENV, RunAuth, key_rate_hz, rate_limits, run_auth
 from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
@@ -244,8 +244,11 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
     auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups(), sc.path_following)
     fleet.auth = auth
+    # an authenticated run's hub also bounds the rate of every member's keys (launch/security.py)
+    limits = None if auth is None else rate_limits(
+        run, sc.ship_ids, key_rate_hz(sc.timing.mode, sc.timing.dt, sc.timing.speed), sc.path_following)
     try:
-        session = open_hub(hub, auth=auth)
+        session = open_hub(hub, auth=auth, limits=limits)
     except zenoh.ZError as exc:
         remove_auth(auth)
         _remove_unused_run_dir(rdir, None if out_existed else Path(a.out))

@@ -27,7 +27,7 @@ from launch.zsession import (
     publisher,
 )
 from plant.core import PlantCore
-from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
+from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandBudget, CommandGate
 from plant.link import LOST, CommandLink
 from plant.membership import MEMBER_REJOINED, Membership
 
@@ -39,6 +39,7 @@ class PlantNode:
         self.keys = m.Keys(run)
         self.core = PlantCore(sc)
         self.gate = CommandGate(sc, self.core.plausible)
+        self.budget = CommandBudget({self.keys.cmd(s): s for s in sc.ship_ids})
         self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
         self.q: queue.Queue = queue.Queue()
         self.members = Membership(frozenset(sc.ship_ids), sc.lost_command)
@@ -67,6 +68,8 @@ class PlantNode:
 
     # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
+        if not self.budget.admit(str(sample.key_expr)):  # over one per step: dropped unread
+            return
         self.q.put(("cmd", time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
@@ -199,6 +202,7 @@ class PlantNode:
         step, t = self.core.step, self.core.t
         t_pub = self.t_pub[step] = time.perf_counter()
         self.t_pub.pop(step - KEEP_PUBLISH_TIMES, None)
+        self.budget.step()
         for st in self.core.states():
             self._put(self.pubs[st.ship], self.keys.state(st.ship), st)
         self._put(self.pub_clock, self.keys.clock, m.Clock(m.SCHEMA_VERSION, step, t, self.sc.timing.mode))
@@ -276,6 +280,7 @@ class PlantNode:
             if k < n:
                 self.core.advance()
             prog.update(k)
+        self.gate.bad["rate_limited"] = self.budget.dropped
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
                                        "bad_events": self.bad_events,
                                        "stale_commands": self.stale_total, "late_steps": self.late_steps,

@@ -17,6 +17,7 @@ from pathlib import Path
 import zenoh
 
 from fleet import messages as m
+from fleet import topics
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
 from launch import exitcodes
@@ -65,11 +66,11 @@ class Recorder:
         recv = time.time_ns()
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
-        kind = m.kind_of_key(key)
+        tp = topics.classify(key, self.keys.root)
         with self.lock:
             if self.writer.closed:
                 return
-            if kind is not None and len(data) > m.max_payload(kind):
+            if tp is not None and len(data) > m.max_payload(tp.kind):
                 # no node would take it either; kept out of the file, counted in its metadata
                 self.oversized[key] = self.oversized.get(key, 0) + 1
                 return

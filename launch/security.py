@@ -7,8 +7,8 @@ Zenoh *client*: a peer would accept direct links from other peers that the hub n
 Roles and their keys (under fleet/<run>/):
 - plant: publishes ship/*/state, clock, stats, events; reads ship/*/cmd and events (the launcher's
   acknowledgements); serves and queries scenario; token alive/plant/0; watches alive/**.
-- vessel (one user per vessel process, ships G): publishes ship/<i>/** for i in G except
-  ship/<i>/state; reads ship/<i>/state and events; queries scenario; tokens alive/vessel/<i>;
+- vessel (one user per vessel process, ships G): publishes exactly ship/<i>/cmd, guidance, feedback
+  and events for i in G (fleet.topics, no wildcard); reads ship/<i>/state and events; queries scenario; tokens alive/vessel/<i>;
   watches alive/plant/0 and alive/recorder/*.
 - recorder: reads fleet/<run>/**; queries scenario; token alive/recorder/0; watches alive/plant/0.
 - the launcher is the hub's own session: the rules apply to what crosses the hub's links, so it
@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+
+from fleet import topics
 
 CREDENTIALS_ENV = "FLEET_CREDENTIALS"  # path of this node's credentials file (set by the launcher)
 DICTIONARY = "dictionary.txt"  # user:password per line, read by the hub
@@ -106,12 +108,11 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
             grants = {"pub": [f"{r}/leader", f"{r}/events"], "sub": [f"{r}/ship/*/feedback", f"{r}/events"],
                       "query": [f"{r}/scenario"], "token": [f"{r}/alive/leader/0"], "watch": [f"{r}/alive/**"]}
         elif role.kind == "vessel":
-            grants = {"pub": [f"{r}/ship/{i}/**" for i in role.ships],
+            grants = {"pub": [k for i in role.ships for k in topics.vessel_keys(r, i)],
                       "sub": [f"{r}/ship/{i}/state" for i in role.ships] + [f"{r}/events"],
                       "query": [f"{r}/scenario"], "token": [f"{r}/alive/vessel/{i}" for i in role.ships],
                       "watch": [f"{r}/alive/plant/0", f"{r}/alive/recorder/*", f"{r}/alive/leader/0"]}
             grants["sub"].append(f"{r}/leader")
-            denied = [f"{r}/ship/{i}/state" for i in role.ships]
         else:
             raise ValueError(f"unknown role kind {role.kind!r}")
         uid = role.user
@@ -127,6 +128,34 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
         policies.append({"id": f"{uid}-policy", "rules": [x["id"] for x in user_rules], "subjects": [uid]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+# -- rate limits at the hub ----------------------------------------------------------------------
+RATE_MARGIN = 4.0  # a key may carry this many messages per step: room for jitter, none for a flood
+LOCKSTEP_MAX_HZ = 10_000.0  # lockstep has no nominal rate: well above any step rate measured (2,700/s)
+
+
+def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float:
+    """The most messages per second the hub lets one member put on one of its keys: RATE_MARGIN per
+    step at the run's step rate (realtime: speed / dt), LOCKSTEP_MAX_HZ in lockstep (as fast as the
+    machine goes; the plant's own one-command-per-step gate bounds the rest)."""
+    if mode == "realtime":
+        return min(LOCKSTEP_MAX_HZ, RATE_MARGIN * speed / dt)
+    return LOCKSTEP_MAX_HZ
+
+
+def rate_limits(run: str, ship_ids: Iterable[int], hz: float, leader: bool = False) -> list[dict]:
+    """The hub's `downsampling` section: on every member's link (ingress), each key a member puts on
+    once per step limited to `hz` (Zenoh keeps one timer per rule and per link, so a member flooding
+    its own keys spends its own budget alone). The plant's and the leader's keys too: a member with
+    valid credentials may still be wrong. Not the run's events key: the plant may say several things
+    in one step (a stale command per ship), and only the plant, the leader and the launcher reach it."""
+    r = f"fleet/{run}"
+    keys = [f"{r}/clock", f"{r}/stats"] + ([f"{r}/leader"] if leader else [])
+    for i in ship_ids:
+        keys += [f"{r}/ship/{i}/state", *topics.vessel_keys(r, i)]
+    return [{"id": "fleet-keys", "flows": ["ingress"], "messages": ["put", "delete"],
+             "rules": [{"key_expr": k, "freq": float(hz)} for k in keys]}]
 
 
 # -- files readable by their owner only ----------------------------------------------------------
@@ -213,7 +242,9 @@ def remove(auth: RunAuth | None) -> None:
 
 # -- Zenoh configuration -------------------------------------------------------------------------
 def configure_hub(c: zenoh.Config, auth: RunAuth | None, tls_cert: str | None = None,
-                  tls_key: str | None = None) -> None:
+                  tls_key: str | None = None, limits: list[dict] | None = None) -> None:
+    if limits:
+        c.insert_json5("downsampling", json.dumps(limits))
     if auth is not None:
         c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth.dictionary)))
         c.insert_json5("access_control", json.dumps(auth.acl))

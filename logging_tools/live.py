@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fleet import messages as m
+from fleet import topics
 from fleet.law import leader_step
 from fleet.scenario import Scenario
 from logging_tools.mcap_io import guidance_arrays
@@ -178,7 +179,8 @@ class LiveView:
     def on_sample(self, key: str, data: bytes) -> None:
         """Any fleet message by its key expression; other keys, and messages of ships not in this run,
         are ignored."""
-        kind = m.kind_of_key(key)
+        tp = topics.classify_key(key)
+        kind = tp.kind if tp is not None else None
         take = {"state": self._state, "guidance": self._guidance, "cmd": self._cmd, "events": self._event}.get(kind)
         if take is None:
             return
@@ -186,7 +188,9 @@ class LiveView:
             msg = m.decode(kind, data)
         except m.BadMessage:
             return
-        if kind != "events" and msg.ship not in self.index:
+        if kind == "events" and not topics.event_belongs(tp, msg.kind, msg.ship):
+            return
+        if kind != "events" and (msg.ship not in self.index or msg.ship != tp.ship):
             return
         with self.lock:
             take(msg)

@@ -28,6 +28,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
+from fleet import topics
 from logging_tools import foxglove as fox
 from logging_tools.mcap_reader import MAGIC, Damage, RawMessage, Reading, bulk
 from logging_tools.mcap_reader import read as read_bytes
@@ -185,14 +186,13 @@ class RunWriter:
         False (and takes nothing) for a key of no known kind or outside the run."""
         ch = self._channels.get(key)
         if ch is None:
-            kind, topic = m.kind_of_key(key), topic_of_key(key, self.root)
-            if kind is None or topic is None:
+            tp, topic = topics.classify(key, self.root), topic_of_key(key, self.root)
+            if tp is None or topic is None:
                 return False
-            ch = self._channel(key, topic, kind)
+            ch = self._channel(key, topic, tp.kind)
             self._accepted[key] = 0
-            ship = m.ship_of_key(key)
-            if kind == "state" and ship is not None:
-                self._state_ship[ch] = ship
+            if tp.kind == "state" and tp.ship is not None:
+                self._state_ship[ch] = tp.ship
         self._accepted[key] += 1
         st = None
         t: float | None = None
@@ -310,6 +310,7 @@ class RunData:
     messages_lost: int | None = 0  # messages written but not read (None: not known)
     read_note: str = ""  # why a file with a footer was read without its summary
     leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts, by step (path following)
+    misplaced: dict[str, int] = field(default_factory=dict)  # messages per key whose content does not fit it (fleet.topics)
 
     @cached_property
     def scenario(self) -> Scenario:
@@ -388,7 +389,11 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
         elif isinstance(rec, Channel):
             channels[rec.id] = rec
         elif isinstance(rec, Attachment) and rec.name == SCENARIO_ATTACHMENT:
-            scenario_text = rec.data.decode()
+            try:
+                scenario_text = rec.data.decode()
+            except UnicodeDecodeError as exc:
+                raise RunReadError(f"{path}: attachment {SCENARIO_ATTACHMENT} is not UTF-8 text "
+                                   f"(byte {exc.start})") from None
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)
     root = run_root(metadata, path)
@@ -420,8 +425,10 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     leader: list[m.Leader] = []
     undecodable: dict[str, int] = {}
     clock_steps = 0
+    ignored: dict[str, int] = {}  # messages on a key of the run's kinds that did not fit their key
     for topic, msgs in per_topic.items():
-        kind = m.kind_of_key(topic)
+        tp = topics.classify(topic, root)
+        kind = tp.kind if tp is not None else None
         if kind is None or (kinds is not None and kind not in kinds):
             continue
         decoded, bad = m.decode_all(kind, msgs)
@@ -430,17 +437,23 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
         if kind == "clock":
             clock_steps = len(decoded)
         elif kind == "events":
-            events.extend(decoded)
+            fits = [e for e in decoded if topics.event_belongs(tp, e.kind, e.ship)]
+            if len(fits) < len(decoded):
+                ignored[topic] = len(decoded) - len(fits)
+            events.extend(fits)
         elif kind == "stats":
             stats.extend(decoded)
         elif kind == "leader":
             leader.extend(decoded)
         else:
-            sid = m.ship_of_key(topic)
+            sid = tp.ship
             if sid is None:
                 continue
             s = ships.setdefault(sid, ShipSeries(sid))
-            decoded = [d for d in decoded if d.ship == sid]
+            fits = [d for d in decoded if d.ship == sid]
+            if len(fits) < len(decoded):
+                ignored[topic] = len(decoded) - len(fits)
+            decoded = fits
             decoded.sort(key=lambda d: d.step)
             if kind == "state" and decoded:
                 s.state_step = np.array([d.step for d in decoded])
@@ -458,7 +471,7 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     leader.sort(key=lambda x: x.step)
     return RunData(path, scenario_text, metadata, dict(sorted(ships.items())), events, stats, clock_steps,
                    {t: len(v) for t, v in per_topic.items()}, undecodable, not complete, sorted(per_topic),
-                   reading.damage, reading.messages_lost, reading.note, leader)
+                   reading.damage, reading.messages_lost, reading.note, leader, ignored)
 
 
 def run_root(metadata: dict[str, dict[str, str]], path: Path) -> str:
@@ -468,7 +481,7 @@ def run_root(metadata: dict[str, dict[str, str]], path: Path) -> str:
 
 def is_fleet_topic(topic: str) -> bool:
     """A topic of the fleet's own channels, relative ('ship/1/state') or, in older files, a whole key."""
-    return m.kind_of_key(topic) is not None and not topic.startswith(fox.TOPIC_PREFIX)
+    return (topics.classify_key(topic) if topic.startswith("fleet/") else topics.classify_relative(topic)) is not None
 
 
 def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:

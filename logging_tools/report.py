@@ -272,7 +272,7 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
         idx = {k: i for i, k in enumerate(s.state_step.tolist())}
         pos[sid] = s.eta[[idx[k] for k in steps], :2] if len(steps) else np.zeros((0, 2))
     lag = None
-    if data.leader:
+    if data.leader and sc.path_following:  # a leader takes part in path following alone (fleet.topics)
         lag = np.array([x.lag for x in data.leader])
     U = leader_U[steps] if leader_U is not None else None
     return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)

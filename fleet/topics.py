@@ -1,0 +1,95 @@
+"""Which key carries which message, and which member may send it: the one rule every reader of a
+run's traffic applies (the recorder's index, `read_run` and so the report, the replay and the
+figure, the live view), and the one the hub's access control grants from (launch/security.py).
+
+A message is recognized only on its exact key, relative to the run's root, and only as the kind
+that key carries; anything else (`ship/1/x/state`, `ship/1/leader`, `ship/1/stats`, `ship/01/cmd`)
+is no message of the run, however its last segment reads:
+
+| key (under fleet/<run>/)  | kind      | sender                                     |
+|---------------------------|-----------|--------------------------------------------|
+| `ship/<i>/state`          | state     | the plant                                  |
+| `ship/<i>/cmd`            | cmd       | vessel i                                   |
+| `ship/<i>/guidance`       | guidance  | vessel i                                   |
+| `ship/<i>/feedback`       | feedback  | vessel i                                   |
+| `ship/<i>/events`         | events    | vessel i: only VESSEL_EVENT_KINDS, about ship i |
+| `clock`, `stats`          | clock, stats | the plant                               |
+| `events`                  | events    | the plant and the launcher (the leader too, in path following) |
+| `leader`                  | leader    | the formation leader (path following only) |
+
+`<i>` is a ship id written as `str(int)` does (no sign, no leading zero). The hub's access control
+gives each member exactly the keys this table names for it, so a message recorded on a key is one
+its sender was allowed to send there; a reader still refuses a message whose content does not fit
+its key (a vessel's event about another ship, a run-level kind on a vessel's key).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+SHIP_KINDS = ("state", "cmd", "guidance", "feedback", "events")  # keys under ship/<i>/
+VESSEL_KINDS = ("cmd", "guidance", "feedback", "events")  # what vessel i publishes, each on ship/<i>/<kind>
+RUN_KINDS = ("clock", "stats", "events", "leader")  # keys right under the run's root
+# what a vessel may say about its own ship on ship/<i>/events (its link to the formation leader);
+# every other event kind (run_started, run_ended, member_lost, fault_applied, ...) is the run's, and
+# counts only from the run's `events` key
+VESSEL_EVENT_KINDS = frozenset({"leader_lost", "leader_late", "leader_back"})
+
+
+class Topic(NamedTuple):
+    """What a key of the run carries: the message kind, its ship (None for a run-level key) and who
+    may send it ("plant", "vessel", "leader", or "run" for the run's events key)."""
+
+    kind: str
+    ship: int | None
+    sender: str
+
+
+_SENDER = {"state": "plant", "clock": "plant", "stats": "plant", "events": "run", "leader": "leader"}
+
+
+def ship_id(text: str) -> int | None:
+    """A ship id as keys write it ('3'), else None ('03', '+3', '-1', '3.0', '')."""
+    return int(text) if text.isascii() and text.isdigit() and str(int(text)) == text else None
+
+
+def classify_relative(rel: str) -> Topic | None:
+    """The Topic of a key relative to the run's root ('ship/1/cmd', 'clock'), or None."""
+    parts = rel.split("/")
+    if len(parts) == 1:
+        return Topic(parts[0], None, _SENDER[parts[0]]) if parts[0] in RUN_KINDS else None
+    if len(parts) == 3 and parts[0] == "ship" and parts[2] in SHIP_KINDS:
+        sid = ship_id(parts[1])
+        if sid is None:
+            return None
+        return Topic(parts[2], sid, "plant" if parts[2] == "state" else "vessel")
+    return None
+
+
+def classify(key: str, root: str) -> Topic | None:
+    """The Topic of a whole key ('fleet/<run>/ship/1/cmd') of the run whose root is `root`
+    ('fleet/<run>'), or None for a key outside the run or of no message kind."""
+    prefix = root + "/"
+    return classify_relative(key[len(prefix):]) if key.startswith(prefix) else None
+
+
+def classify_key(key: str) -> Topic | None:
+    """The Topic of a whole key of whatever run ('fleet/<run>/ship/1/cmd'; a run's name is one
+    segment), for a subscriber that hears one run's keys only."""
+    parts = key.split("/", 2)
+    return classify_relative(parts[2]) if len(parts) == 3 and parts[0] == "fleet" and parts[1] else None
+
+
+def event_belongs(topic: Topic, kind: str, ship: int | None) -> bool:
+    """Whether an event of `kind` about `ship` may be believed from the key `topic` came on: the
+    run's own kinds only from the run's events key, a vessel's only about its own ship."""
+    if topic.kind != "events":
+        return False
+    if topic.ship is None:
+        return kind not in VESSEL_EVENT_KINDS
+    return kind in VESSEL_EVENT_KINDS and ship == topic.ship
+
+
+def vessel_keys(root: str, ship: int) -> list[str]:
+    """Every key vessel `ship` may put on: exactly these, no wildcard."""
+    return [f"{root}/ship/{ship}/{k}" for k in VESSEL_KINDS]
