@@ -8,8 +8,8 @@ Roles and their keys (under fleet/<run>/):
 - plant: publishes ship/*/state, clock, stats, events; reads ship/*/cmd and events (the launcher's
   acknowledgements); serves and queries scenario; token alive/plant/0; watches alive/**.
 - vessel (one user per vessel process, ships G): publishes exactly ship/<i>/cmd, guidance, feedback
-  and events for i in G (fleet.topics, no wildcard); reads ship/<i>/state and events; queries scenario; tokens alive/vessel/<i>;
-  watches alive/plant/0 and alive/recorder/*.
+  and events for i in G (fleet.topics, no wildcard); reads ship/<i>/state and events; queries
+  scenario; tokens alive/vessel/<i>; watches alive/plant/0 and alive/recorder/*.
 - recorder: reads fleet/<run>/**; queries scenario; token alive/recorder/0; watches alive/plant/0.
 - the launcher is the hub's own session: the rules apply to what crosses the hub's links, so it
   needs no user, and nobody else may publish on events but the plant (fault orders come only from it).

@@ -310,7 +310,7 @@ class RunData:
     messages_lost: int | None = 0  # messages written but not read (None: not known)
     read_note: str = ""  # why a file with a footer was read without its summary
     leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts, by step (path following)
-    misplaced: dict[str, int] = field(default_factory=dict)  # messages per key whose content does not fit it (fleet.topics)
+    misplaced: dict[str, int] = field(default_factory=dict)  # per key: messages whose content does not fit it
 
     @cached_property
     def scenario(self) -> Scenario:
