@@ -32,7 +32,7 @@ from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir, node_counts
-from launch.security import CREDENTIALS_ENV, RunAuth, key_rate_hz, rate_limits, run_auth
+from launch.security import CREDENTIALS_ENV, RunAuth, key_rate_hz, rate_limits, remaining, remove_stale, run_auth
 from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
@@ -117,6 +117,7 @@ class Fleet:
     orders: dict[tuple[str, int], tuple[float, int | None]] = field(default_factory=dict)
     refused: dict[str, int] = field(default_factory=dict)  # events not obeyed, by why
     plant_completed: bool = False  # the plant left with 0: it ran its last step
+    stalls: list[float] = field(default_factory=list)  # wall s the launcher (and its hub) did not run, each time
 
     def __post_init__(self) -> None:
         self.orders = {(action, index): (t, ship) for t, action, ship, index in process_faults(self.sc)}
@@ -214,7 +215,38 @@ class Fleet:
                 | {keys.alive("recorder", 0)} | leader)
 
 
+STALL_S = 1.0  # a launcher that did not run this long was stopped (SIGSTOP) or starved: its members lost the hub
+
+
+class _Watchdog(threading.Thread):
+    """Notes every stretch the launcher's process did not run (SIGSTOP, or starved) longer than
+    STALL_S: the hub lives in this process, so the members lost it for that long (their leases are
+    1 s) and the run's end can no longer be taken at its word."""
+
+    def __init__(self, fleet: Fleet):
+        super().__init__(daemon=True, name="stall-watchdog")
+        self.fleet, self.halt = fleet, threading.Event()
+
+    def run(self) -> None:
+        last = time.monotonic()
+        while not self.halt.wait(0.1):
+            now = time.monotonic()
+            if now - last > STALL_S:
+                self.fleet.stalls.append(now - last - 0.1)
+            last = now
+
+
 def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
+    """`fleet run` (distributed); whatever ends it, the run's credentials do not outlive it."""
+    made: list[RunAuth] = []
+    try:
+        return _launch(sc, text, a, made)
+    finally:
+        for auth in made:
+            remove_auth(auth)
+
+
+def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth]) -> int:
     from launch.progress import Progress
 
     stop = StopRequest()
@@ -233,6 +265,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     hub = a.listen or f"tcp/127.0.0.1:{free_port()}"
     t_launch = time.perf_counter()
     out_existed = Path(a.out).exists()
+    for d in remove_stale(Path(a.out)) if out_existed else ():
+        print(f"note: deleted the credentials a killed launcher left in {d}", file=sys.stderr)
     try:
         run, rdir = new_run_dir(a.out, sc.name, a.run_name)
     except ValueError as exc:
@@ -243,6 +277,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         return exitcodes.OUTPUT_FAILED
     fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
     auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups(), sc.path_following)
+    if auth is not None:
+        made.append(auth)
     fleet.auth = auth
     # an authenticated run's hub also bounds the rate of every member's keys (launch/security.py)
     limits = None if auth is None else rate_limits(
@@ -255,6 +291,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
         print(f"error: cannot open the hub on {hub}: {exc}", file=sys.stderr)
         return exitcodes.NETWORK
     fleet.build()
+    watchdog = _Watchdog(fleet)
+    watchdog.start()
     keys = m.Keys(run)
     rc = 0
     interrupted = False
@@ -328,7 +366,8 @@ def launch(sc: Scenario, text: str, a: argparse.Namespace) -> int:
     if stop.event.is_set() and not fleet.ended.is_set():
         interrupted = True
         rc = stop.exit_code
-        print(f"{'terminated' if rc == exitcodes.TERMINATED else 'interrupted'}: stopping the fleet", file=sys.stderr)
+        how = "terminated" if rc == exitcodes.TERMINATED else "interrupted"
+        print(f"{how} ({stop.name}): stopping the fleet", file=sys.stderr)
     return _finish(fleet, session, rc, t_launch, locals().get("t_alive"), interrupted, locals().get("live"))
 
 
@@ -497,6 +536,14 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
     _stop_children(fleet)
     session.close()
     remove_auth(fleet.auth)  # the passwords opened this run's hub only, which is gone now
+    if remaining(fleet.auth):
+        print(f"error: cannot delete the run's credentials in {fleet.auth.directory}; delete them by hand",
+              file=sys.stderr)
+        rc = rc or exitcodes.OUTPUT_FAILED
+    stalls = list(fleet.stalls)
+    if stalls:
+        print(f"warning: the launcher did not run for {max(stalls):.1f} s (stopped with SIGSTOP, or starved), nor its "
+              f"hub: the members lost the hub for that long", file=sys.stderr)
     wall = time.perf_counter() - t_launch
     for c in fleet.children.values():
         code = c.proc.returncode if c.proc else None
@@ -519,12 +566,23 @@ def _finish(fleet: Fleet, session: zenoh.Session, rc: int, t_launch: float, t_al
         ends = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= fleet.sc.steps]
         fleet.end_detail = ends[-1].detail if ends and isinstance(ends[-1].detail, dict) else {}
     summary["refused_events"] = dict(fleet.refused)
-    if fleet.ended.is_set() or fleet.plant_completed:
+    summary["launcher_stalls_s"] = [round(x, 3) for x in stalls]
+    # complete: the plant ran its last step and the file holds every step (a recorder_kill fault the
+    # scenario ordered cuts the file on purpose; the report says where)
+    cut_by_fault = any(x.get("action") == "recorder_kill" for x in fleet.applied)
+    reached_end = fleet.ended.is_set() or fleet.plant_completed
+    if reached_end and (summary["file_holds_every_step"] or cut_by_fault):
         summary["plant"] = fleet.end_detail
         summary["completed"] = True
         sim_wall = fleet.end_detail.get("wall_s")
         if sim_wall:
             summary["realtime_factor"] = fleet.sc.timing.duration / sim_wall
+    elif reached_end:
+        print(f"error: the plant reached the run's end but {mcap.name} holds {data.clock_steps} of its "
+              f"{fleet.sc.steps + 1} steps; the run is not complete", file=sys.stderr)
+        rc = rc or exitcodes.RUN_FAILED
+        summary["plant"] = fleet.end_detail
+        summary["completed"] = False
     elif not interrupted and rc == 0:
         print("error: the run did not reach its end", file=sys.stderr)
         rc = 1

@@ -235,6 +235,11 @@ def load_run_auth(directory: Path) -> RunAuth:
     return RunAuth(d, acl, {p.stem: p for p in sorted(d.glob("*.json")) if p.name != ACL_FILE})
 
 
+def remaining(auth: RunAuth | None) -> bool:
+    """Whether any of the run's secrets are still on disk (after `remove`)."""
+    return auth is not None and auth.directory.exists()
+
+
 def remove(auth: RunAuth | None) -> None:
     if auth is not None:
         shutil.rmtree(auth.directory, ignore_errors=True)
@@ -296,11 +301,56 @@ def make_tls(directory: Path, names: Sequence[str]) -> tuple[Path, Path, Path]:
     return ca, cert, key
 
 
+AUTH_DIR = ".auth"  # in a run's directory while its launcher runs
+OWNER = "launcher.pid"  # in AUTH_DIR: the launcher that made it (for the sweep of a killed one's files)
+
+
 def run_auth(rdir: Path, run: str, ship_groups: Iterable[Sequence[int]], leader: bool = False) -> RunAuth:
     """The credentials of a run that `fleet run` starts, in <rdir>/.auth (mode 0700, files 0600),
-    removed by the launcher when the run ends. Kept inside the run directory so that a launcher
-    killed outright leaves nothing outside it; they open that run's hub only, which dies with it."""
-    return generate(Path(rdir).resolve() / ".auth", run, run_roles(ship_groups, leader))
+    removed by the launcher on every way out it sees, and by the next `fleet run` in the same output
+    directory if a SIGKILL left them (`remove_stale`). Kept inside the run directory so that a
+    launcher killed outright leaves nothing outside it; they open that run's hub only, which dies with it."""
+    auth = generate(Path(rdir).resolve() / AUTH_DIR, run, run_roles(ship_groups, leader))
+    write_private(auth.directory / OWNER, f"{os.getpid()}\n")
+    return auth
+
+
+def _launcher_alive(pid: int) -> bool:
+    """Whether process `pid` is a running fleet launcher (a reused pid of some other program is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process: leave its files alone
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+        return b"launch.cli" in cmd or b"fleet" in cmd  # python -m launch.cli run, or the fleet script
+    except OSError:
+        return True  # no /proc: believe the pid
+
+
+def remove_stale(out: Path) -> list[Path]:
+    """Delete the credentials a killed launcher left in any run directory under `out` (its pid is
+    gone); returns what was deleted. Directories of a launcher still running are left alone."""
+    gone = []
+    try:
+        dirs = sorted(Path(out).glob(f"*/{AUTH_DIR}"))
+    except OSError:
+        return gone
+    for d in dirs:
+        if d.is_symlink() or not d.is_dir():
+            continue
+        try:
+            pid = int((d / OWNER).read_text()[:32].strip())
+        except (OSError, ValueError):
+            pid = 0  # made before owners were written, or cut while written: nobody's now
+        if pid and pid != os.getpid() and _launcher_alive(pid):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        if not d.exists():
+            gone.append(d)
+    return gone
 
 
 def _ship_groups(texts: Sequence[str]) -> list[tuple[int, ...]]:

@@ -1,4 +1,4 @@
-"""Stopping on SIGINT/SIGTERM without ever being cut short by the next one."""
+"""Stopping on SIGINT/SIGTERM/SIGHUP without ever being cut short by the next one."""
 
 from __future__ import annotations
 
@@ -25,10 +25,17 @@ class StopRequest:
     def install(self) -> None:
         signal.signal(signal.SIGINT, self)
         signal.signal(signal.SIGTERM, self)
+        # a closed terminal (or ssh session) is a request to stop like SIGTERM: the fleet is stopped
+        # in order, the report written and the credentials deleted, never a bare death with 129
+        signal.signal(signal.SIGHUP, self)
 
     @property
     def exit_code(self) -> int:
-        return exitcodes.TERMINATED if self.signum == signal.SIGTERM else exitcodes.INTERRUPTED
+        return exitcodes.TERMINATED if self.signum in (signal.SIGTERM, signal.SIGHUP) else exitcodes.INTERRUPTED
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum else ""
 
     def check(self) -> None:
         """Raise KeyboardInterrupt here, at a point the caller chose, if a stop was asked for."""

@@ -98,15 +98,15 @@ def free_port(host: str = "127.0.0.1") -> int:
 def _raise_exit(signum: int, _frame: object) -> None:
     # Once: a second signal while `finally` blocks close the session would cut that short and leave
     # a process that never exits (its session still open).
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions."""
-    signal.signal(signal.SIGTERM, _raise_exit)
-    signal.signal(signal.SIGINT, _raise_exit)
+    """SIGTERM, SIGINT and SIGHUP raise SystemExit in the main thread, so `finally` blocks close sessions."""
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, _raise_exit)
 
 
 def node_credentials(auth: argparse.Namespace | None) -> Credentials | None:

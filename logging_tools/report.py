@@ -233,9 +233,12 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "messages": sum(data.counts.values()), "undecodable_in_log": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered,
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
-           "file_read_note": data.read_note}
-    ended = [e for e in data.events if e.kind == "run_ended"]
-    out["completed"] = bool(ended)
+           "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
+    # the run's end as the plant said it, after its last step, on the run's own events key (read_run
+    # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
+    ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
+    out["file_holds_every_step"] = data.clock_steps >= sc.steps + 1 and not data.damage
+    out["completed"] = bool(ended) and out["file_holds_every_step"]
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
     # (a killed recorder leaves no footer; the log then ends near the kill's time, a lost chunk aside)
     last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)

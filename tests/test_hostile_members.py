@@ -1,0 +1,250 @@
+"""A member with valid credentials (vessel 1's, as a buggy or compromised controller holds them)
+against the record and the fleet: every reader recognizes a message only on its exact key and from
+the member that may send it (fleet.topics), the hub grants vessel 1 exactly its four keys and bounds
+their rate, and the run's end tells the truth.
+
+Files first (every reader at once: read_run, the report, the figure, the replay), then a real run
+on a real authenticated hub with a rogue session holding vessel 1's credentials.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from fleetrun import ROOT, assert_same_bytes, inprocess_bytes, paper_scenario, run_dir, summary
+from mcap.records import Attachment, Channel, Metadata, Schema
+from mcap.writer import Writer
+
+from fleet import messages as m
+from launch.security import configure_node, load_credentials
+from launch.zsession import BLOCK, free_port, make_config
+from logging_tools.mcap_io import RunWriter, read_file, read_run
+from logging_tools.mcap_reader import RawMessage
+
+V = m.SCHEMA_VERSION
+
+
+def _forged(run: str, steps: int) -> list[tuple[str, bytes]]:
+    """What vessel 1 could put, on its own keys and (without the exact grants) under ship/1/**:
+    every kind of message, each one that would change what a reader says."""
+    r = f"fleet/{run}"
+    ev = lambda kind, ship, step=100, detail="": m.encode(m.Event(V, 1.0, kind, ship, detail, step))  # noqa: E731
+    far = m.encode(m.ShipState(V, 2, 50, 0.5, (500.0, 500.0, 0.0), (0.0, 0.0, 0.0)))
+    return [
+        (f"{r}/ship/1/x/state", far), (f"{r}/ship/1/state/x", far), (f"{r}/ship/01/state", far),
+        (f"{r}/ship/1/leader", m.encode(m.Leader(V, 10, 0.1, 99.0, 5.0, 0.0, 5.0, 0.0, [1]))),
+        (f"{r}/leader", m.encode(m.Leader(V, 10, 0.1, 99.0, 5.0, 0.0, 5.0, 0.0, [1]))),  # tracking: no leader
+        (f"{r}/ship/1/stats", m.encode(m.StepStats(V, 10, 0.1, True, [2], [3], [999.0], [2]))),
+        (f"{r}/ship/1/clock", m.encode(m.Clock(V, 10**6, 1e4, "lockstep"))),
+        (f"{r}/ship/1/events", ev("run_ended", None, steps, {"steps": steps})),
+        (f"{r}/ship/1/events", ev("member_lost", 2, 50)),
+        (f"{r}/ship/1/events", ev("leader_lost", 2, 50)),  # a vessel's own kind, about another ship
+        (f"{r}/ship/1/events", ev("fault_applied", 2, 50, {"action": "kill", "index": 0})),
+        (f"{r}/ship/1/guidance", m.encode(m.Guidance(V, 2, 50, 0.5, *[9.0] * 6, (9.0,) * 3, (9.0,) * 3,
+                                                     *[9.0] * 4, (9.0,) * 3))),
+        (f"{r}/ship/1/cmd", m.encode(m.Command(V, 2, 50, 0.5, (40.0, 0.0, 0.0)))),
+        (f"{r}/events", ev("leader_lost", 2, 50)),  # a vessel's kind on the run's key
+    ]
+
+
+def _copy_with(src: Path, dst: Path, extra: list[tuple[str, bytes]], run: str) -> None:
+    """`src` rewritten with `extra` messages added on their own channels (as a recorder that took
+    every key under the run would have written them)."""
+    reading = read_file(src)
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        sids, cids = {}, {}
+        for rec in reading.records:
+            if isinstance(rec, Schema) and rec.id not in sids:
+                sids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in cids:
+                cids[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sids.get(rec.schema_id, 0))
+        for rec in reading.records:
+            if type(rec) is RawMessage and rec.channel_id in cids:
+                w.add_message(cids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+        prefix = f"fleet/{run}/"
+        chans: dict[str, int] = {}
+        for n, (key, data) in enumerate(extra * 3):
+            topic = key[len(prefix):]
+            ch = chans.get(topic)
+            if ch is None:
+                ch = chans[topic] = w.register_channel(topic, "json", 0)
+            w.add_message(ch, 10**8 * (n + 1), data, 0, n)
+        w.finish()
+
+
+def _record(path: Path, sc, text: str, run: str, steps: int | None = None) -> None:
+    from launch.inprocess import run_inprocess
+    from launch.runinfo import run_metadata
+
+    w = RunWriter.for_scenario(path, sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
+    run_inprocess(sc, run, lambda k, b, ns: w.write(k, b, ns, ns), steps=steps, progress=False)
+    w.close()
+
+
+_VOLATILE = {"messages", "misplaced_in_log", "undecodable_in_log"}
+
+
+@pytest.mark.timeout(300)
+def test_forgeries_in_a_file_change_no_reader(tmp_path):
+    """Every kind of message on every key vessel 1 reaches (or would, under ship/1/**) is in the file,
+    and the report, the figure and the replay are those of the clean file."""
+    from fleet.scenario_toml import load_scenario
+    from launch.inprocess import fault_free_eta
+    from logging_tools.figure import run_svg
+    from logging_tools.replay import replay
+    from logging_tools.report import summarize
+    from rrd_read import temporal_rows
+
+    run = "forged"
+    sc, text = load_scenario(paper_scenario(tmp_path, 5.0, name=run))
+    clean, dirty = tmp_path / "clean" / "run.mcap", tmp_path / "dirty" / "run.mcap"
+    clean.parent.mkdir()
+    dirty.parent.mkdir()
+    _record(clean, sc, text, run)
+    _copy_with(clean, dirty, _forged(run, sc.steps), run)
+    a, b = read_run(clean, quiet=True), read_run(dirty, quiet=True)
+    assert len(b.topics) > len(a.topics)  # the forgeries are in the file
+    assert [e.kind for e in b.events] == [e.kind for e in a.events]
+    assert b.stats == a.stats and b.clock_steps == a.clock_steps and sorted(b.ships) == sorted(a.ships)
+    # each forgery three times: vessel 1's four events, the run-key leader_lost, ship 2's guidance and command
+    assert sum(b.misplaced.values()) == 3 * (4 + 1 + 1 + 1)
+    sa, sb = summarize(a, fault_free_eta), summarize(b, fault_free_eta)
+    assert {k: v for k, v in sb.items() if k not in _VOLATILE} == {k: v for k, v in sa.items() if k not in _VOLATILE}
+    assert sb["completed"] is True and all(r["status"] == "ok" for r in sb["ships"])
+    assert run_svg(b) == run_svg(a)
+    ra, rb = tmp_path / "clean.rrd", tmp_path / "dirty.rrd"
+    replay(clean, ra, quiet=True)
+    replay(dirty, rb, quiet=True)
+    assert temporal_rows(rb) == temporal_rows(ra)
+
+
+@pytest.mark.timeout(120)
+def test_a_forged_end_does_not_complete_an_interrupted_run(tmp_path):
+    from fleet.scenario_toml import load_scenario
+    from logging_tools.report import summarize
+
+    run = "cut"
+    sc, text = load_scenario(paper_scenario(tmp_path, 5.0, name=run))
+    cut, dirty = tmp_path / "cut.mcap", tmp_path / "d" / "run.mcap"
+    dirty.parent.mkdir()
+    _record(cut, sc, text, run, steps=sc.steps // 2)
+    r = f"fleet/{run}"
+    end = m.encode(m.Event(V, sc.timing.duration, "run_ended", None, {"steps": sc.steps}, sc.steps))
+    _copy_with(cut, dirty, [(f"{r}/ship/1/events", end)], run)
+    s = summarize(read_run(dirty, quiet=True))
+    assert s["completed"] is False and s["file_holds_every_step"] is False
+    # the plant's own end on the run's key, with the file still missing steps: not complete either
+    _copy_with(cut, dirty.with_name("b.mcap"), [(f"{r}/events", end)], run)
+    s = summarize(read_run(dirty.with_name("b.mcap"), quiet=True))
+    assert s["completed"] is False and s["steps"] == sc.steps // 2
+
+
+def test_each_vessel_is_granted_exactly_its_four_keys():
+    from launch.security import acl_config, run_roles
+
+    acl = acl_config("r", run_roles([[1], [2, 3]]))
+    puts = {p["id"].rsplit("-pub", 1)[0]: p["key_exprs"] for p in acl["rules"]
+            if p["messages"] == ["put"] and p["permission"] == "allow"}
+    assert sorted(puts["vessel-1"]) == sorted(f"fleet/r/ship/1/{k}" for k in ("cmd", "guidance", "feedback", "events"))
+    assert sorted(puts["vessel-2-3"]) == sorted(f"fleet/r/ship/{i}/{k}" for i in (2, 3)
+                                                for k in ("cmd", "guidance", "feedback", "events"))
+    assert not any("*" in k for u, keys in puts.items() if u.startswith("vessel") for k in keys)
+
+
+def _client(hub: str, creds: Path) -> zenoh.Session:
+    c = make_config("client", connect=[hub])
+    configure_node(c, load_credentials(creds))
+    return zenoh.open(c)
+
+
+@pytest.mark.timeout(300)
+def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_path):
+    """A rogue with vessel 1's credentials sprays every forgery and floods ship 1's guidance and
+    events as fast as it can while a real authenticated run goes: the run is complete, its report
+    is the clean one, ships 2 and 3 are byte for byte the in-process engine's, and what the flood
+    got into the file is what the hub's rate limit lets through."""
+    run = "insider"
+    scen = paper_scenario(tmp_path, 3.0, name=run)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", scen, "--out", str(out), "--quiet",
+                          "--listen", hub, "--run-name", run], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    sent = {"n": 0}
+    rogue = None
+    try:
+        deadline = time.monotonic() + 60
+        creds: list[Path] = []
+        while not creds:
+            assert time.monotonic() < deadline and p.poll() is None, "no credentials appeared"
+            creds = list(out.glob("*/.auth/vessel-1.json")) if out.exists() else []
+            time.sleep(0.05)
+        time.sleep(0.3)  # written before the hub opens: complete, and the hub is up
+        rogue = _client(hub, creds[0])
+        forged = _forged(run, 300)
+        pubs = {k: rogue.declare_publisher(k, congestion_control=BLOCK) for k, _ in forged}
+        flood = [(pubs[f"fleet/{run}/ship/1/guidance"], forged[11][1]),
+                 (pubs[f"fleet/{run}/ship/1/events"], forged[7][1])]
+
+        cmd_key = f"fleet/{run}/ship/1/cmd"
+        pubs[cmd_key].put(dict(forged)[cmd_key])  # once: a stream of them would spend ship 1's budget
+
+        def spray() -> None:
+            while not stop.is_set():
+                for k, data in forged:
+                    if k != cmd_key:
+                        pubs[k].put(data)
+                for _ in range(50):
+                    for pub, data in flood:
+                        pub.put(data)
+                        sent["n"] += 1
+                time.sleep(0.001)  # the rogue's own process shares the machine's two cores with the run
+
+        t = threading.Thread(target=spray, daemon=True)
+        t.start()
+        stdout, stderr = p.communicate(timeout=240)
+        stop.set()
+        t.join(5)
+    finally:
+        stop.set()
+        if rogue is not None:
+            rogue.close()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, f"{stdout}\n{stderr}"
+    d = run_dir(out)
+    s = summary(d)
+    assert s["completed"] and s["file_holds_every_step"] and all(r["status"] == "ok" for r in s["ships"])
+    assert not s.get("faults_applied")
+    assert all(999.0 not in v.values() for v in [s.get("timing", {}).get("latency_ms", {})])  # no forged stats
+    from fleet.scenario_toml import load_scenario
+
+    sc, _ = load_scenario(scen)
+    clean = inprocess_bytes(sc, run)
+    got = assert_same_bytes(d / "run.mcap", clean, run, [2, 3])
+    assert_same_bytes(d / "run.mcap", clean, run, [1], kinds=("state", "cmd"))  # its guidance is flooded
+    # and what is read back of ship 1's guidance is its own, the flood (about ship 2) left out
+    g1 = read_run(d / "run.mcap", quiet=True).ships[1].guidance
+    assert len(g1["step"]) == len(clean[f"fleet/{run}/ship/1/guidance"]) == sc.steps + 1
+    # only the run's exact keys were recorded: nothing under ship/1/ but its four keys and its state
+    ship1 = {k for k in got if k.startswith(f"fleet/{run}/ship/1/")}
+    assert ship1 <= {f"fleet/{run}/ship/1/{k}" for k in ("state", "cmd", "guidance", "events")}, ship1
+    # the flood was held to the hub's rate: in lockstep LOCKSTEP_MAX_HZ per key over the run's wall time
+    from launch.security import LOCKSTEP_MAX_HZ
+
+    flooded = len(got.get(f"fleet/{run}/ship/1/guidance", [])) - (sc.steps + 1)
+    assert sent["n"] > 0 and flooded <= LOCKSTEP_MAX_HZ * (s["wall_time_s"] + 5.0)
