@@ -13,25 +13,42 @@ from pathlib import Path as FsPath
 
 import msgspec
 
+from fleet.files import open_regular
 from fleet.scenario import Scenario, ScenarioError
 from fleet.validation import validate
 
 MAX_SCENARIO_BYTES = 16 << 20  # a thousand ships with faults take well under 1 MiB
 
 
+MAX_ERROR_CHARS = 300  # an error line quotes at most this much of what the file said
+
+
+def clip(text: str, most: int = MAX_ERROR_CHARS) -> str:
+    """`text` cut to `most` characters, its start and its end (where msgspec names the field),
+    saying how much was left out: an error line never echoes a megabyte string back whole."""
+    if len(text) <= most:
+        return text
+    half = most // 2
+    return f"{text[:half]}...({len(text) - 2 * half:,} characters)...{text[-half:]}"
+
+
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
     try:
         tomllib.loads(text)  # syntax errors with their line and column
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: TOML syntax error: {exc}") from None
+        raise ScenarioError(f"{source}: TOML syntax error: {clip(str(exc))}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: arrays or tables nested too deep for a scenario") from None
     try:
         sc = msgspec.toml.decode(text, type=Scenario)
     except msgspec.ValidationError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        raise ScenarioError(f"{source}: {clip(str(exc))}") from None
+    except (msgspec.DecodeError, RecursionError):
+        raise ScenarioError(f"{source}: arrays or tables nested too deep for a scenario") from None
     try:
         return validate(sc)
     except ScenarioError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        raise ScenarioError(f"{source}: {clip(str(exc))}") from None
 
 
 def _toml_string(v: str) -> str:
@@ -97,7 +114,7 @@ def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
     """Read, decode and validate a scenario file; returns the scenario and its text."""
     p = FsPath(path)
     try:
-        with p.open("rb") as f:
+        with open_regular(p) as f:
             raw = f.read(MAX_SCENARIO_BYTES + 1)
     except OSError as exc:
         raise ScenarioError(f"{p}: cannot read scenario file: {exc.strerror or exc}") from None

@@ -26,6 +26,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from fleet.files import open_regular
 from fleet.metrics import ship_summary
 from fleet.scenario import Scenario, ScenarioError
 from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml
@@ -332,12 +333,20 @@ def _first_columns(values: dict[str, object], most: int = 4) -> list[str]:
     return list(values)[:most]
 
 
+MAX_SWEEP_BYTES = 16 << 20  # as a scenario file
+
+
 def load_sweep(path: str | Path) -> Sweep:
     p = Path(path)
     try:
-        text = p.read_text()
+        with open_regular(p) as f:
+            raw = f.read(MAX_SWEEP_BYTES + 1)
     except OSError as exc:
         raise SweepError(f"{p}: cannot read sweep file: {exc.strerror}") from None
+    if len(raw) > MAX_SWEEP_BYTES:
+        raise SweepError(f"{p}: a sweep file is at most {MAX_SWEEP_BYTES >> 20} MiB")
+    try:
+        text = raw.decode()
     except UnicodeDecodeError:
         raise SweepError(f"{p}: not UTF-8 text") from None
     return build_sweep(decode_sweep(text, str(p)), text, str(p), p.parent)

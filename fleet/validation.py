@@ -8,6 +8,7 @@ runs, the command line's overrides) before anything runs.
 from __future__ import annotations
 
 import math
+import re
 
 import msgspec
 import numpy as np
@@ -37,6 +38,73 @@ MAX_SHIPS = 1000  # a fleet larger than this is not a formation one machine can 
 SAME_SLOT_TOLERANCE = 1e-9  # m: two slots closer than this in both coordinates are one slot
 NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
 MAX_NAME = 64
+
+
+# Physical ranges (docs/security.md says why): what no scenario of these hulls can mean beyond them,
+# each checked with the field's name before any step is taken.
+DT_RANGE_S = (1e-4, 1.0)  # a step shorter than 0.1 ms resolves nothing the hull does; longer than 1 s
+# holds tau over most of the hull's fastest time constant (yaw, m_33/|N_r| = 1.45 s for Cybership II)
+MAX_SPEED_M_S = 5.0  # leader speed and initial |u|, |v|: a Froude number of 1.4 for the 1.255 m hull
+MAX_YAW_RATE = 10.0  # rad/s, initial |r|
+MAX_POSITION_M = 1e5  # |x|, |y| of starts, path origins, centres, radii and waypoints: a 100 km sea
+MAX_SLOT_M = 1e3  # each component of a formation slot, measured from the virtual leader
+
+
+def _within(field: str, value: float, most: float, unit: str) -> None:
+    if not abs(value) <= most:
+        _fail(field, f"must be within +-{most:g} {unit} (a physical range, docs/security.md), got {value:g}")
+
+
+def _physical(sc: Scenario) -> None:
+    """The physical ranges above, field by field."""
+    lo, hi = DT_RANGE_S
+    if not lo <= sc.timing.dt <= hi:
+        _fail("timing.dt", f"must be {lo:g} to {hi:g} s (a physical range, docs/security.md), got {sc.timing.dt:g}")
+    _within("leader.speed", sc.leader.speed, MAX_SPEED_M_S, "m/s")
+    path = sc.path
+    for name in ("origin", "center"):
+        for k, v in enumerate(getattr(path, name, ()) or ()):
+            _within(f"path.{name}[{k}]", v, MAX_POSITION_M, "m")
+    for name in ("radius", "amplitude"):
+        if hasattr(path, name):
+            _within(f"path.{name}", getattr(path, name), MAX_POSITION_M, "m")
+    for j, w in enumerate(getattr(path, "waypoints", ()) or ()):
+        for k, v in enumerate(w):
+            _within(f"path.waypoints[{j}][{k}]", v, MAX_POSITION_M, "m")
+    for i, s in enumerate(sc.ships):
+        for k, v in enumerate(s.slot):
+            _within(f"ships[{i}].slot[{k}]", v, MAX_SLOT_M, "m")
+        for k in (0, 1):
+            _within(f"ships[{i}].eta0[{k}]", s.eta0[k], MAX_POSITION_M, "m")
+            _within(f"ships[{i}].nu0[{k}]", s.nu0[k], MAX_SPEED_M_S, "m/s")
+        _within(f"ships[{i}].nu0[2]", s.nu0[2], MAX_YAW_RATE, "rad/s")
+
+
+def _first_commands(sc: Scenario) -> None:
+    """Every ship's command at step 0, from its initial state, within the hull's physical bound
+    (fleet.model.command_bound): else the ship starts too far from its slot for its hull, and the
+    run would die at step 0 as 'diverged'; said here, naming the ship's fields."""
+    from fleet.leader import LeaderCore
+    from fleet.messages import SCHEMA_VERSION, DivergedError, ShipState
+    from fleet.vessel import FleetBatch
+
+    ids = sc.ship_ids
+    x = np.array([[*s.eta0, *s.nu0] for s in sc.ships], dtype=float)
+    states = [ShipState(SCHEMA_VERSION, s.id, 0, 0.0, tuple(s.eta0), tuple(s.nu0)) for s in sc.ships]
+    lm = None
+    if sc.path_following:
+        lead = LeaderCore.fresh(sc.leader_params())
+        lead.live = set(ids)
+        lm = lead.message()
+    try:
+        with np.errstate(all="ignore"):
+            FleetBatch(sc, ids).answer(states, x, lm)  # raises for a command beyond the bound, or non-finite
+    except DivergedError as exc:
+        found = re.search(r"ship (\d+)", str(exc))
+        i = next((k for k, s in enumerate(sc.ships) if found and s.id == int(found.group(1))), 0)
+        s = sc.ships[i]
+        _fail(f"ships[{i}].eta0", f"ship {s.id} starts too far from its slot {list(s.slot)} (or too fast) for its "
+                                  f"hull: {str(exc)[:300]} (docs/security.md)")
 
 
 def _fail(field: str, rule: str) -> None:
@@ -118,6 +186,7 @@ def validate(sc: Scenario) -> Scenario:
     _positive("timing.duration", t.duration)
     _positive("timing.speed", t.speed)
     _positive("timing.deadline_ms", t.deadline_ms)
+    _physical(sc)
     n = t.duration / t.dt
     if abs(n - round(n)) > 1e-6 * max(1.0, n):
         _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")
@@ -183,6 +252,7 @@ def validate(sc: Scenario) -> Scenario:
     if sc.comms.range is not None:
         _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
+    _first_commands(sc)
     return sc
 
 

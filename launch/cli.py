@@ -122,6 +122,10 @@ def cmd_recover(a: argparse.Namespace) -> int:
     except OutputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
+    if n == 0:  # an output with nothing in it is no recovery: say so, and leave no such file behind
+        Path(a.output).unlink(missing_ok=True)
+        print(f"error: {a.mcap}: no message could be recovered; nothing written", file=sys.stderr)
+        return exitcodes.BAD_INPUT
     how = ("file was complete; " if reading.complete else
            "no footer (writer killed?): kept every complete chunk; " if reading.cut else "")
     print(f"{how}wrote {n} messages to {a.output}")

@@ -33,6 +33,7 @@ from pathlib import Path
 import zenoh
 
 from fleet import topics
+from fleet.files import open_regular
 
 CREDENTIALS_ENV = "FLEET_CREDENTIALS"  # path of this node's credentials file (set by the launcher)
 DICTIONARY = "dictionary.txt"  # user:password per line, read by the hub
@@ -180,8 +181,9 @@ def load_credentials(path: str | os.PathLike) -> Credentials:
     for a missing, unreadable, malformed or group/world-readable file."""
     p = Path(path)
     try:
-        st = p.stat()
-        raw = p.read_bytes()[:4096]
+        with open_regular(p) as f:
+            st = os.fstat(f.fileno())
+            raw = f.read(4096)
     except OSError as exc:
         raise ValueError(f"credentials file {p}: {exc.strerror}") from None
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):

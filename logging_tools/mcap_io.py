@@ -14,6 +14,7 @@ from __future__ import annotations
 import heapq
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Collection
@@ -29,6 +30,7 @@ from mcap.writer import CompressionType, Writer
 
 from fleet import messages as m
 from fleet import topics
+from fleet.files import open_regular
 from logging_tools import foxglove as fox
 from logging_tools.mcap_reader import MAGIC, Damage, RawMessage, Reading, bulk
 from logging_tools.mcap_reader import read as read_bytes
@@ -325,7 +327,12 @@ def read_file(path: str | Path) -> Reading:
     Raises RunReadError, one line naming the file, for a file that cannot be read or is no MCAP."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open_regular(path) as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > MAX_RUN_BYTES:
+                raise RunReadError(f"{path}: {size:,} bytes; a run file is read whole, at most {MAX_RUN_BYTES:,} "
+                                   f"bytes (set ${MAX_RUN_BYTES_ENV} to read a larger one)")
+            data = f.read(size)  # what it holds now: a file still growing is read as far as it was
     except OSError as exc:
         raise RunReadError(f"{path}: cannot read: {cause(exc)}") from None
     if len(data) == 0:
@@ -333,6 +340,11 @@ def read_file(path: str | Path) -> Reading:
     if data[:8] != MAGIC:
         raise RunReadError(f"{path}: not an MCAP file (bad magic bytes)")
     return read_bytes(data)
+
+
+MAX_RUN_BYTES_ENV = "FLEET_MAX_RUN_BYTES"
+# a run file is read whole into memory: 8 GiB by default, the most a reader should ask of a host
+MAX_RUN_BYTES = int(os.environ.get(MAX_RUN_BYTES_ENV, 8 << 30))
 
 
 def iter_records(path: Path) -> tuple[list, bool]:
@@ -407,6 +419,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     if not any(is_fleet_topic(c.topic) for c in channels.values()):
         raise RunReadError(f"{path}: an MCAP file with no fleet channels (topics: "
                            f"{sorted(c.topic for c in channels.values()) or 'none'})")
+    if reading.damage and not any(per_topic.get(k) for k in per_topic if is_fleet_topic(k)):
+        raise RunReadError(f"{path}: damaged beyond use: {damage_line(path, reading)}; no fleet message left")
     if not scenario_text:
         lost = f" ({damage_line(path, reading)})" if reading.damage else ""
         raise RunReadError(f"{path}: no scenario attachment; not a complete fleetsim run{lost}")

@@ -100,12 +100,13 @@ _VOLATILE = {"messages", "misplaced_in_log", "undecodable_in_log"}
 def test_forgeries_in_a_file_change_no_reader(tmp_path):
     """Every kind of message on every key vessel 1 reaches (or would, under ship/1/**) is in the file,
     and the report, the figure and the replay are those of the clean file."""
+    from rrd_read import temporal_rows
+
     from fleet.scenario_toml import load_scenario
     from launch.inprocess import fault_free_eta
     from logging_tools.figure import run_svg
     from logging_tools.replay import replay
     from logging_tools.report import summarize
-    from rrd_read import temporal_rows
 
     run = "forged"
     sc, text = load_scenario(paper_scenario(tmp_path, 5.0, name=run))

@@ -122,6 +122,12 @@ def test_sigkill_of_the_launcher_leaves_no_process_and_a_readable_log(tmp_path):
     data = read_run(tmp_path / name / "run.mcap", quiet=True)  # finished (SIGTERM) or, at worst, recoverable
     assert data.clock_steps > 100
     assert not any(e.kind == "run_ended" for e in data.events)  # cut short, not run to its end
+    # a SIGKILL cannot be seen: its run's credentials stay, until the next run in the same place
+    stale = tmp_path / name / ".auth"
+    assert (stale / "dictionary.txt").exists()
+    nxt = fleet("run", "--duration", "0.5", "--out", str(tmp_path), "--quiet")
+    assert f"deleted the credentials a killed launcher left in {stale}" in nxt.stderr
+    assert not stale.exists() and not any(tmp_path.glob("*/.auth"))
 
 
 def test_a_second_ctrl_c_while_the_live_view_closes_still_stops_everything(tmp_path):
