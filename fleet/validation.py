@@ -8,7 +8,6 @@ runs, the command line's overrides) before anything runs.
 from __future__ import annotations
 
 import math
-import re
 
 import msgspec
 import numpy as np
@@ -78,33 +77,6 @@ def _physical(sc: Scenario) -> None:
             _within(f"ships[{i}].eta0[{k}]", s.eta0[k], MAX_POSITION_M, "m")
             _within(f"ships[{i}].nu0[{k}]", s.nu0[k], MAX_SPEED_M_S, "m/s")
         _within(f"ships[{i}].nu0[2]", s.nu0[2], MAX_YAW_RATE, "rad/s")
-
-
-def _first_commands(sc: Scenario) -> None:
-    """Every ship's command at step 0, from its initial state, within the hull's physical bound
-    (fleet.model.command_bound): else the ship starts too far from its slot for its hull, and the
-    run would die at step 0 as 'diverged'; said here, naming the ship's fields."""
-    from fleet.leader import LeaderCore
-    from fleet.messages import SCHEMA_VERSION, DivergedError, ShipState
-    from fleet.vessel import FleetBatch
-
-    ids = sc.ship_ids
-    x = np.array([[*s.eta0, *s.nu0] for s in sc.ships], dtype=float)
-    states = [ShipState(SCHEMA_VERSION, s.id, 0, 0.0, tuple(s.eta0), tuple(s.nu0)) for s in sc.ships]
-    lm = None
-    if sc.path_following:
-        lead = LeaderCore.fresh(sc.leader_params())
-        lead.live = set(ids)
-        lm = lead.message()
-    try:
-        with np.errstate(all="ignore"):
-            FleetBatch(sc, ids).answer(states, x, lm)  # raises for a command beyond the bound, or non-finite
-    except DivergedError as exc:
-        found = re.search(r"ship (\d+)", str(exc))
-        i = next((k for k, s in enumerate(sc.ships) if found and s.id == int(found.group(1))), 0)
-        s = sc.ships[i]
-        _fail(f"ships[{i}].eta0", f"ship {s.id} starts too far from its slot {list(s.slot)} (or too fast) for its "
-                                  f"hull: {str(exc)[:300]} (docs/security.md)")
 
 
 def _fail(field: str, rule: str) -> None:
@@ -252,7 +224,6 @@ def validate(sc: Scenario) -> Scenario:
     if sc.comms.range is not None:
         _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
-    _first_commands(sc)
     return sc
 
 
