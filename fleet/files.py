@@ -4,6 +4,7 @@ refused with one line before anything is read. Readers still bound how much they
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
 from pathlib import Path
@@ -17,9 +18,11 @@ def open_regular(path: str | os.PathLike) -> BinaryIO:
     fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
         mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(p))
         if not stat.S_ISREG(mode):
             what = ("a FIFO" if stat.S_ISFIFO(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
-                    else "a directory" if stat.S_ISDIR(mode) else "a socket" if stat.S_ISSOCK(mode) else "special")
+                    else "a socket" if stat.S_ISSOCK(mode) else "special")
             raise OSError(0, f"not a regular file ({what})", str(p))
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
