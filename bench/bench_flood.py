@@ -99,15 +99,16 @@ def main() -> None:
             for flood in (False, True):
                 out = tmp / f"{mode}-{'flood' if flood else 'clean'}"
                 res[flood] = (*run(out, scen, mode, flood, dur + 30.0), out)
-            (sc, _), (s0, w0, _, o0), (s1, w1, sent, o1) = load_scenario(scen), res[False], res[True]
-            d0, d1 = [next(x for x in o.iterdir() if x.is_dir()) for x in (o0, o1)]
+            (sc, _), (s0, _w0, _, o0), (s1, w1, sent, o1) = load_scenario(scen), res[False], res[True]
+            d0, d1 = [next(y for y in o.iterdir() if y.is_dir()) for o in (o0, o1)]
             if mode == "lockstep":
                 a, b = raw_messages(d0 / "run.mcap"), raw_messages(d1 / "run.mcap")
                 same = all(a[f"fleet/{d0.name}/ship/{i}/{k}"] == b[f"fleet/{d1.name}/ship/{i}/{k}"]
                            for i in (2, 3) for k in ("state", "cmd", "guidance"))
                 rate0, rate1 = sc.steps / s0["plant"]["wall_s"], sc.steps / s1["plant"]["wall_s"]
                 rows += [("lockstep: ships 2, 3 bytes equal the clean run", str(same)),
-                         ("lockstep steps/s clean | flooded | ratio", f"{rate0:.0f} | {rate1:.0f} | {rate1 / rate0:.2f}"),
+                         ("lockstep steps/s clean | flooded | ratio",
+                          f"{rate0:.0f} | {rate1:.0f} | {rate1 / rate0:.2f}"),
                          ("lockstep flood messages put", f"{sent:,} ({sent / w1:,.0f}/s)"),
                          ("lockstep plant rate_limited", str(s1["plant"]["bad_messages"].get("rate_limited")))]
             else:

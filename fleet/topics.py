@@ -25,6 +25,7 @@ its key (a vessel's event about another ship, a run-level kind on a vessel's key
 
 from __future__ import annotations
 
+import threading
 from typing import NamedTuple
 
 SHIP_KINDS = ("state", "cmd", "guidance", "feedback", "events")  # keys under ship/<i>/
@@ -93,3 +94,45 @@ def event_belongs(topic: Topic, kind: str, ship: int | None) -> bool:
 def vessel_keys(root: str, ship: int) -> list[str]:
     """Every key vessel `ship` may put on: exactly these, no wildcard."""
     return [f"{root}/ship/{ship}/{k}" for k in VESSEL_KINDS]
+
+
+KEY_BURST = 256  # messages a key may carry ahead of its one per step (a thawed member's backlog)
+
+
+class KeyBudget:
+    """One message per key per step, taken before any decoding: a token bucket per key, refilled by
+    one at every step and holding at most KEY_BURST (a member that slept, frozen, may answer the
+    states it slept over at once). A member flooding its own key spends its own budget alone; what is
+    over it is dropped unread and counted. The plant keeps one over the command keys, the recorder
+    over every vessel key. `admit` is called from a subscriber's thread, `step` from the loop that
+    sees the steps go by: a lock keeps the count exact."""
+
+    def __init__(self, keys: object, burst: int = KEY_BURST):
+        self.burst = burst
+        self.tokens = dict.fromkeys(keys, burst)
+        self.other = burst  # one shared bucket for keys of no ship of the run (no vessel may put there)
+        self.dropped = 0
+        self._lock = threading.Lock()
+
+    def admit(self, key: str) -> bool:
+        with self._lock:
+            n = self.tokens.get(key)
+            if n is None:
+                if self.other <= 0:
+                    self.dropped += 1
+                    return False
+                self.other -= 1
+                return True
+            if n <= 0:
+                self.dropped += 1
+                return False
+            self.tokens[key] = n - 1
+            return True
+
+    def step(self) -> None:
+        with self._lock:
+            b = self.burst
+            for k, n in self.tokens.items():
+                if n < b:
+                    self.tokens[k] = n + 1
+            self.other = min(b, self.other + 1)

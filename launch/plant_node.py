@@ -18,6 +18,7 @@ from fleet import messages as m
 from fleet.faults import fault_step, process_faults
 from fleet.scenario import Scenario
 from fleet.scenario_toml import load_scenario, parse_scenario, with_overrides
+from fleet.topics import KeyBudget
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,
@@ -27,7 +28,7 @@ from launch.zsession import (
     publisher,
 )
 from plant.core import PlantCore
-from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandBudget, CommandGate
+from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
 from plant.link import LOST, CommandLink
 from plant.membership import MEMBER_REJOINED, Membership
 
@@ -39,7 +40,7 @@ class PlantNode:
         self.keys = m.Keys(run)
         self.core = PlantCore(sc)
         self.gate = CommandGate(sc, self.core.plausible)
-        self.budget = CommandBudget({self.keys.cmd(s): s for s in sc.ship_ids})
+        self.budget = KeyBudget([self.keys.cmd(s) for s in sc.ship_ids])  # one command per ship per step
         self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
         self.q: queue.Queue = queue.Queue()
         self.members = Membership(frozenset(sc.ship_ids), sc.lost_command)

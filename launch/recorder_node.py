@@ -42,6 +42,10 @@ class Recorder:
         self.ignored = 0
         self.oversized: dict[str, int] = {}
         self.failed = 0  # the exit code a failure gives (0: none)
+        # every vessel key one message per step (and a burst): a member flooding its own keys costs the
+        # recorder a dictionary look-up per message, and the record of the others nothing
+        self.budget = topics.KeyBudget([k for i in sc.ship_ids for k in topics.vessel_keys(self.keys.root, i)])
+        self.clock_key = self.keys.clock
         self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
         self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
         self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
@@ -65,6 +69,10 @@ class Recorder:
     def _record(self, sample: zenoh.Sample) -> None:
         recv = time.time_ns()
         key = str(sample.key_expr)
+        if key == self.clock_key:
+            self.budget.step()
+        elif key in self.budget.tokens and not self.budget.admit(key):
+            return  # over one per step: counted (budget.dropped), never read
         data = sample.payload.to_bytes()
         tp = topics.classify(key, self.keys.root)
         with self.lock:
@@ -91,6 +99,7 @@ class Recorder:
             if not self.writer.closed:
                 try:
                     self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored),
+                                                            "over_budget": str(self.budget.dropped),
                                                             "oversized": json.dumps(self.oversized)})
                     self.writer.close()
                 except OutputError as exc:

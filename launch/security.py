@@ -132,30 +132,30 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
 
 
 # -- rate limits at the hub ----------------------------------------------------------------------
-RATE_MARGIN = 4.0  # a key may carry this many messages per step: room for jitter, none for a flood
-LOCKSTEP_MAX_HZ = 10_000.0  # lockstep has no nominal rate: well above any step rate measured (2,700/s)
+RATE_MARGIN = 4.0  # messages per step a vessel's key may carry: room for jitter, none for a flood
+LOCKSTEP_MAX_HZ = 20_000.0  # lockstep: 50 us, below any round trip plant-vessel-plant through the hub (~100 us)
 
 
-def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float:
+def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float | None:
     """The most messages per second the hub lets one member put on one of its keys: RATE_MARGIN per
-    step at the run's step rate (realtime: speed / dt), LOCKSTEP_MAX_HZ in lockstep (as fast as the
-    machine goes; the plant's own one-command-per-step gate bounds the rest)."""
-    if mode == "realtime":
-        return min(LOCKSTEP_MAX_HZ, RATE_MARGIN * speed / dt)
-    return LOCKSTEP_MAX_HZ
+    step at the run's step rate (realtime: speed / dt); LOCKSTEP_MAX_HZ in lockstep, which has no
+    nominal rate (it runs as fast as the machine allows; there the plant's and the recorder's
+    one-per-step budgets, fleet.topics.KeyBudget, bound the rest). Zenoh's downsampling keeps a message only if the last
+    one it kept is 1/freq old: messages that arrive in one burst (a member catching up after a stall)
+    lose all but the first of the burst, which is what a limit per step means for them."""
+    return min(LOCKSTEP_MAX_HZ, RATE_MARGIN * speed / dt) if mode == "realtime" else LOCKSTEP_MAX_HZ
 
 
-def rate_limits(run: str, ship_ids: Iterable[int], hz: float, leader: bool = False) -> list[dict]:
-    """The hub's `downsampling` section: on every member's link (ingress), each key a member puts on
-    once per step limited to `hz` (Zenoh keeps one timer per rule and per link, so a member flooding
-    its own keys spends its own budget alone). The plant's and the leader's keys too: a member with
-    valid credentials may still be wrong. Not the run's events key: the plant may say several things
-    in one step (a stale command per ship), and only the plant, the leader and the launcher reach it."""
+def rate_limits(run: str, ship_ids: Iterable[int], hz: float | None, leader: bool = False) -> list[dict] | None:
+    """The hub's `downsampling` section: on every member's link (ingress), each key a vessel or the
+    leader puts on once per step limited to `hz` (Zenoh keeps one timer per rule and per link, so a
+    member flooding its own keys spends its own budget alone). None for no limit. Not the plant's
+    keys: the plant is the run's clock, and its steps may leave in bursts on a loaded host."""
+    if hz is None:
+        return None
     r = f"fleet/{run}"
-    keys = [f"{r}/clock", f"{r}/stats"] + ([f"{r}/leader"] if leader else [])
-    for i in ship_ids:
-        keys += [f"{r}/ship/{i}/state", *topics.vessel_keys(r, i)]
-    return [{"id": "fleet-keys", "flows": ["ingress"], "messages": ["put", "delete"],
+    keys = [k for i in ship_ids for k in topics.vessel_keys(r, i)] + ([f"{r}/leader"] if leader else [])
+    return [{"id": "fleet-member-keys", "flows": ["ingress"], "messages": ["put", "delete"],
              "rules": [{"key_expr": k, "freq": float(hz)} for k in keys]}]
 
 

@@ -14,49 +14,6 @@ KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to t
 LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
 BAD_KINDS = (*m.BAD_REASONS, "implausible_thrust", "stale_step", "future_step", "unknown_ship", "wrong_key",
              "rate_limited")
-COMMAND_BURST = 256  # commands a ship may send ahead of its one per step (a thawed member's backlog)
-
-
-class CommandBudget:
-    """One command per ship per step, taken before any decoding: a token bucket per command key,
-    refilled by one at every step the plant takes and holding at most COMMAND_BURST (a member that
-    slept, frozen, may answer the states it slept over at once). A member flooding its own key
-    spends its own budget alone; what is over it is dropped unread and counted. Called from the
-    subscriber's thread (`admit`) and the plant's loop (`step`): a lock keeps the count exact."""
-
-    def __init__(self, cmd_keys: dict[str, int], burst: int = COMMAND_BURST):
-        import threading
-
-        self.burst = burst
-        self.tokens = dict.fromkeys(cmd_keys, burst)
-        self.other = burst  # one shared bucket for keys of no ship of the run (no vessel may put there)
-        self.dropped = 0
-        self._lock = threading.Lock()
-
-    def admit(self, key: str) -> bool:
-        with self._lock:
-            n = self.tokens.get(key)
-            if n is None:
-                if self.other <= 0:
-                    self.dropped += 1
-                    return False
-                self.other -= 1
-                return True
-            if n <= 0:
-                self.dropped += 1
-                return False
-            self.tokens[key] = n - 1
-            return True
-
-    def step(self) -> None:
-        with self._lock:
-            b = self.burst
-            for k, n in self.tokens.items():
-                if n < b:
-                    self.tokens[k] = n + 1
-            self.other = min(b, self.other + 1)
-
-
 @dataclass
 class CommandGate:
     """What a command goes through between arriving and being valid for a step (pure, testable)."""

@@ -238,14 +238,64 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
     clean = inprocess_bytes(sc, run)
     got = assert_same_bytes(d / "run.mcap", clean, run, [2, 3])
     assert_same_bytes(d / "run.mcap", clean, run, [1], kinds=("state", "cmd"))  # its guidance is flooded
-    # and what is read back of ship 1's guidance is its own, the flood (about ship 2) left out
+    # the flood spent ship 1's own budget of one guidance per step (and a burst): that much of it was
+    # recorded, and what is read back as ship 1's guidance is its own (the flood is about ship 2)
+    from fleet.topics import KEY_BURST
+
+    assert len(got[f"fleet/{run}/ship/1/guidance"]) <= sc.steps + 1 + KEY_BURST
     g1 = read_run(d / "run.mcap", quiet=True).ships[1].guidance
-    assert len(g1["step"]) == len(clean[f"fleet/{run}/ship/1/guidance"]) == sc.steps + 1
+    assert set(g1["step"].tolist()) <= set(range(sc.steps + 1))
     # only the run's exact keys were recorded: nothing under ship/1/ but its four keys and its state
     ship1 = {k for k in got if k.startswith(f"fleet/{run}/ship/1/")}
     assert ship1 <= {f"fleet/{run}/ship/1/{k}" for k in ("state", "cmd", "guidance", "events")}, ship1
-    # the flood was held to the hub's rate: in lockstep LOCKSTEP_MAX_HZ per key over the run's wall time
-    from launch.security import LOCKSTEP_MAX_HZ
+    assert sent["n"] > 0
 
-    flooded = len(got.get(f"fleet/{run}/ship/1/guidance", [])) - (sc.steps + 1)
-    assert sent["n"] > 0 and flooded <= LOCKSTEP_MAX_HZ * (s["wall_time_s"] + 5.0)
+
+@pytest.mark.timeout(60)
+def test_the_hub_holds_a_flooding_member_to_its_rate_and_the_others_not_at_all():
+    """A real hub configured by `rate_limits` (Zenoh's downsampling on ingress, one rule per key):
+    a member putting on its key as fast as it can gets at most `hz` a second through; another
+    member's key, on its own link, loses nothing."""
+    from launch.security import rate_limits
+    from launch.zsession import open_hub
+
+    hz = 100.0
+    hub_at = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_hub(hub_at, limits=rate_limits("r", [1, 2], hz))
+    got: dict[str, int] = {}
+    lock = threading.Lock()
+
+    def count(s: zenoh.Sample) -> None:
+        with lock:
+            got[str(s.key_expr)] = got.get(str(s.key_expr), 0) + 1
+
+    sub = hub.declare_subscriber("fleet/r/**", count)
+    flooder = zenoh.open(make_config("client", connect=[hub_at]))
+    other = zenoh.open(make_config("client", connect=[hub_at]))
+    try:
+        time.sleep(0.5)  # both sessions have heard of the hub's subscriber
+        f = flooder.declare_publisher("fleet/r/ship/1/guidance", congestion_control=BLOCK)
+        o = other.declare_publisher("fleet/r/ship/2/guidance", congestion_control=BLOCK)
+        t0 = time.monotonic()
+        n = paced = 0
+        next_paced = t0
+        while time.monotonic() - t0 < 1.0:
+            f.put(b"x")
+            n += 1
+            if time.monotonic() >= next_paced:  # 5 a second: far below the limit
+                o.put(b"y")
+                paced += 1
+                next_paced += 0.2
+        elapsed = time.monotonic() - t0
+        deadline = time.monotonic() + 10
+        while got.get("fleet/r/ship/2/guidance", 0) < paced and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.2)
+    finally:
+        sub.undeclare()
+        for s in (flooder, other, hub):
+            s.close()
+    flood = got.get("fleet/r/ship/1/guidance", 0)
+    assert n > 10 * hz  # it did flood
+    assert 1 <= flood <= hz * (elapsed + 0.5) + 1, (flood, n)  # kept at most one per 1/hz
+    assert got.get("fleet/r/ship/2/guidance", 0) == paced
