@@ -133,17 +133,17 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
 
 # -- rate limits at the hub ----------------------------------------------------------------------
 RATE_MARGIN = 4.0  # messages per step a vessel's key may carry: room for jitter, none for a flood
-LOCKSTEP_MAX_HZ = 20_000.0  # lockstep: 50 us, below any round trip plant-vessel-plant through the hub (~100 us)
 
 
 def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float | None:
     """The most messages per second the hub lets one member put on one of its keys: RATE_MARGIN per
-    step at the run's step rate (realtime: speed / dt); LOCKSTEP_MAX_HZ in lockstep, which has no
-    nominal rate (it runs as fast as the machine allows; there the plant's and the recorder's
-    one-per-step budgets, fleet.topics.KeyBudget, bound the rest). Zenoh's downsampling keeps a message only if the last
+    step at the run's step rate (realtime: speed / dt); None in lockstep, which has no nominal rate
+    and must lose nothing: a sender's batches on a loaded host may carry two steps' messages of one
+    key at once, which any interval limit would cut. There the plant's and the recorder's
+    one-per-step budgets (fleet.topics.KeyBudget) bound what a flood costs. Zenoh's downsampling keeps a message only if the last
     one it kept is 1/freq old: messages that arrive in one burst (a member catching up after a stall)
     lose all but the first of the burst, which is what a limit per step means for them."""
-    return min(LOCKSTEP_MAX_HZ, RATE_MARGIN * speed / dt) if mode == "realtime" else LOCKSTEP_MAX_HZ
+    return RATE_MARGIN * speed / dt if mode == "realtime" else None
 
 
 def rate_limits(run: str, ship_ids: Iterable[int], hz: float | None, leader: bool = False) -> list[dict] | None:

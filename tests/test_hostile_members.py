@@ -212,7 +212,10 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
                     for pub, data in flood:
                         pub.put(data)
                         sent["n"] += 1
-                time.sleep(0.001)  # the rogue's own process shares the machine's two cores with the run
+                # the rogue shares the machine's two cores with the run: its flood is bounded here so that
+                # the test tells what the hub and the readers believe, not how a saturated host copes
+                # (bench/bench_flood.py measures that)
+                time.sleep(0.005)
 
         t = threading.Thread(target=spray, daemon=True)
         t.start()
