@@ -141,8 +141,8 @@ def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float | None:
     and must lose nothing: a sender's batches on a loaded host may carry two steps' messages of one
     key at once, which any interval limit would cut. There the plant's and the recorder's
     one-per-step budgets (fleet.topics.KeyBudget) bound what a flood costs. Zenoh's downsampling
-    keeps a message only if the last one it kept is 1/freq old: messages that arrive in one burst (a member catching up after a stall)
-    lose all but the first of the burst, which is what a limit per step means for them."""
+    keeps a message only if the last one it kept is 1/freq old: of messages that arrive in one burst
+    (a member catching up after a stall) all but the first are lost, as a limit per step means."""
     return RATE_MARGIN * speed / dt if mode == "realtime" else None
 
 
