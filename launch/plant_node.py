@@ -28,7 +28,7 @@ from launch.zsession import (
     publisher,
 )
 from plant.core import PlantCore
-from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, CommandGate
+from plant.gate import KEEP_PUBLISH_TIMES, LATE_ANSWER, RATE_LIMITED, CommandGate
 from plant.link import LOST, CommandLink
 from plant.membership import MEMBER_REJOINED, Membership
 
@@ -281,7 +281,8 @@ class PlantNode:
             if k < n:
                 self.core.advance()
             prog.update(k)
-        self.gate.bad["rate_limited"] = self.budget.dropped
+        if self.budget.dropped:
+            self.gate.bad[RATE_LIMITED] = self.budget.dropped
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
                                        "bad_events": self.bad_events,
                                        "stale_commands": self.stale_total, "late_steps": self.late_steps,

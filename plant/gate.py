@@ -12,8 +12,8 @@ from fleet.scenario import Scenario
 
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
 LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
-BAD_KINDS = (*m.BAD_REASONS, "implausible_thrust", "stale_step", "future_step", "unknown_ship", "wrong_key",
-             "rate_limited")
+BAD_KINDS = (*m.BAD_REASONS, "implausible_thrust", "stale_step", "future_step", "unknown_ship", "wrong_key")
+RATE_LIMITED = "rate_limited"  # over one command per ship per step (fleet.topics.KeyBudget): listed once there are any
 @dataclass
 class CommandGate:
     """What a command goes through between arriving and being valid for a step (pure, testable)."""
