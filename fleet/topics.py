@@ -28,6 +28,8 @@ from __future__ import annotations
 import threading
 from typing import NamedTuple
 
+from fleet.messages import NODE_COUNTS  # a node's own counts as it leaves: a vessel's on its ship's key
+
 SHIP_KINDS = ("state", "cmd", "guidance", "feedback", "events")  # keys under ship/<i>/
 VESSEL_KINDS = ("cmd", "guidance", "feedback", "events")  # what vessel i publishes, each on ship/<i>/<kind>
 RUN_KINDS = ("clock", "stats", "events", "leader")  # keys right under the run's root
@@ -35,6 +37,7 @@ RUN_KINDS = ("clock", "stats", "events", "leader")  # keys right under the run's
 # every other event kind (run_started, run_ended, member_lost, fault_applied, ...) is the run's, and
 # counts only from the run's `events` key
 VESSEL_EVENT_KINDS = frozenset({"leader_lost", "leader_late", "leader_back"})
+
 
 
 class Topic(NamedTuple):
@@ -81,14 +84,20 @@ def classify_key(key: str) -> Topic | None:
     return classify_relative(parts[2]) if len(parts) == 3 and parts[0] == "fleet" and parts[1] else None
 
 
-def event_belongs(topic: Topic, kind: str, ship: int | None) -> bool:
+def event_belongs(topic: Topic, kind: str, ship: int | None, detail: object = None) -> bool:
     """Whether an event of `kind` about `ship` may be believed from the key `topic` came on: the
-    run's own kinds only from the run's events key, a vessel's only about its own ship."""
+    run's own kinds only from the run's events key, a vessel's only about its own ship, and a
+    vessel process's own counts only under its own name (`vessel-1`, `vessel-2-3`)."""
     if topic.kind != "events":
         return False
     if topic.ship is None:
         return kind not in VESSEL_EVENT_KINDS
-    return kind in VESSEL_EVENT_KINDS and ship == topic.ship
+    if ship != topic.ship:
+        return False
+    if kind == NODE_COUNTS:
+        node = detail.get("node") if isinstance(detail, dict) else None
+        return isinstance(node, str) and node.startswith("vessel-") and str(ship) in node.split("-")[1:]
+    return kind in VESSEL_EVENT_KINDS
 
 
 def vessel_keys(root: str, ship: int) -> list[str]:

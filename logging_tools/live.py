@@ -188,7 +188,7 @@ class LiveView:
             msg = m.decode(kind, data)
         except m.BadMessage:
             return
-        if kind == "events" and not topics.event_belongs(tp, msg.kind, msg.ship):
+        if kind == "events" and not topics.event_belongs(tp, msg.kind, msg.ship, msg.detail):
             return
         if kind != "events" and (msg.ship not in self.index or msg.ship != tp.ship):
             return
