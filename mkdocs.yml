@@ -38,6 +38,7 @@ nav:
       - How fleetsim works: overview.md
       - Architecture and contracts: architecture.md
       - Who may join a run: who-may-join.md
+      - Trust from inside (keys, rate limits, the end of a run): security.md
       - Hostile input: hostile-input.md
       - Library notes: ecosystem-notes.md
   - Measuring:
