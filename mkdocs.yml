@@ -29,6 +29,7 @@ nav:
       - The MCAP file: mcap.md
       - The report's JSON: report-json.md
       - Sweeps: sweep-studies.md
+      - Sweep files and fault studies: sweeps.md
       - Several hosts: multihost.md
   - The law:
       - The guided law: guided-law.md
