@@ -29,6 +29,7 @@ nav:
       - The MCAP file: mcap.md
       - The report's JSON: report-json.md
       - Sweeps: sweep-studies.md
+      - Sweep files and fault studies: sweeps.md
       - Several hosts: multihost.md
   - The law:
       - The guided law: guided-law.md
@@ -38,6 +39,7 @@ nav:
       - How fleetsim works: overview.md
       - Architecture and contracts: architecture.md
       - Who may join a run: who-may-join.md
+      - Trust from inside (keys, rate limits, the end of a run): security.md
       - Hostile input: hostile-input.md
       - Library notes: ecosystem-notes.md
   - Measuring:

@@ -30,6 +30,46 @@ SAME_SLOT_TOLERANCE = 1e-9  # m: two slots closer than this in both coordinates 
 NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
 
 
+# Physical ranges (docs/security.md says why): what no scenario of these hulls can mean beyond them,
+# each checked with the field's name before any step is taken.
+DT_RANGE_S = (1e-4, 1.0)  # a step shorter than 0.1 ms resolves nothing the hull does; longer than 1 s
+# holds tau over most of the hull's fastest time constant (yaw, m_33/|N_r| = 1.45 s for Cybership II)
+MAX_SPEED_M_S = 5.0  # leader speed and initial |u|, |v|: a Froude number of 1.4 for the 1.255 m hull
+MAX_YAW_RATE = 10.0  # rad/s, initial |r|
+MAX_POSITION_M = 1e5  # |x|, |y| of starts, path origins, centres, radii and waypoints: a 100 km sea
+MAX_SLOT_M = 1e3  # each component of a formation slot, measured from the virtual leader
+
+
+def _within(field: str, value: float, most: float, unit: str) -> None:
+    if not abs(value) <= most:
+        _fail(field, f"must be within +-{most:g} {unit} (a physical range, docs/security.md), got {value:g}")
+
+
+def _physical(sc: Scenario) -> None:
+    """The physical ranges above, field by field."""
+    lo, hi = DT_RANGE_S
+    if not lo <= sc.timing.dt <= hi:
+        _fail("timing.dt", f"must be {lo:g} to {hi:g} s (a physical range, docs/security.md), got {sc.timing.dt:g}")
+    _within("leader.speed", sc.leader.speed, MAX_SPEED_M_S, "m/s")
+    path = sc.path
+    for name in ("origin", "center"):
+        for k, v in enumerate(getattr(path, name, ()) or ()):
+            _within(f"path.{name}[{k}]", v, MAX_POSITION_M, "m")
+    for name in ("radius", "amplitude"):
+        if hasattr(path, name):
+            _within(f"path.{name}", getattr(path, name), MAX_POSITION_M, "m")
+    for j, w in enumerate(getattr(path, "waypoints", ()) or ()):
+        for k, v in enumerate(w):
+            _within(f"path.waypoints[{j}][{k}]", v, MAX_POSITION_M, "m")
+    for i, s in enumerate(sc.ships):
+        for k, v in enumerate(s.slot):
+            _within(f"ships[{i}].slot[{k}]", v, MAX_SLOT_M, "m")
+        for k in (0, 1):
+            _within(f"ships[{i}].eta0[{k}]", s.eta0[k], MAX_POSITION_M, "m")
+            _within(f"ships[{i}].nu0[{k}]", s.nu0[k], MAX_SPEED_M_S, "m/s")
+        _within(f"ships[{i}].nu0[2]", s.nu0[2], MAX_YAW_RATE, "rad/s")
+
+
 def _fail(field: str, rule: str) -> None:
     raise ScenarioError(f"$.{field}: {rule}")
 
@@ -97,6 +137,7 @@ def validate(sc: Scenario) -> Scenario:
     _spd("gains.K_nu", g.K_nu)
     _spd("gains.Gamma", g.Gamma)
     t = sc.timing
+    _physical(sc)
     n = t.duration / t.dt
     if abs(n - round(n)) > 1e-6 * max(1.0, n):
         _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")

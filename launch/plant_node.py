@@ -16,6 +16,7 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario import Scenario
 from fleet.scenario_toml import find_scenario, load_scenario, parse_scenario, with_overrides
+from fleet.topics import KeyBudget
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,
@@ -24,7 +25,7 @@ from launch.zsession import (
     positive_number,
     publisher,
 )
-from plant.gate import KEEP_PUBLISH_TIMES
+from plant.gate import KEEP_PUBLISH_TIMES, RATE_LIMITED
 from plant.machine import PlantMachine
 
 FINAL_GRACE_S = 0.5  # wall s: how long a realtime run's last step waits for its answers beyond its tick
@@ -46,6 +47,7 @@ class PlantNode:
         self.gate = self.machine.gate
         self.members = self.machine.members
         self.link = self.machine.link
+        self.budget = KeyBudget([self.keys.cmd(s) for s in sc.ship_ids])  # one command per ship per step
         self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
         self.q: queue.Queue = queue.Queue()
         self.wait_recorder = wait_recorder
@@ -84,6 +86,8 @@ class PlantNode:
 
     # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
+        if not self.budget.admit(str(sample.key_expr)):  # over one per step: dropped unread
+            return
         self.q.put(("cmd", time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
@@ -183,6 +187,7 @@ class PlantNode:
         t_pub = self.t_pub[step] = time.perf_counter()
         self.t_pub.pop(step - KEEP_PUBLISH_TIMES, None)
         self.answers = []
+        self.budget.step()
         self.machine.publish()
         self.flush()
         return t_pub
@@ -240,6 +245,8 @@ class PlantNode:
             if k < n:
                 self.machine.advance()
             prog.update(k)
+        if self.budget.dropped:
+            self.gate.bad[RATE_LIMITED] = self.budget.dropped
         self.event(m.NODE_COUNTS, None, self.node_counts())
         self.counted = True
         self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,

@@ -18,6 +18,7 @@ from pathlib import Path
 import zenoh
 
 from fleet import messages as m
+from fleet import topics
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
 from launch import exitcodes
@@ -53,6 +54,10 @@ class Recorder:
         self.failed = 0  # the exit code a failure gives (0: none)
         self.queue: deque[tuple[str, bytes, int]] = deque()
         self._limits: dict[str, int | None] = {}  # key -> the largest payload of its kind (None: no kind)
+        # every vessel key one message per step (and a burst): a member flooding its own keys costs the
+        # recorder a dictionary look-up per message, and the record of the others nothing
+        self.budget = topics.KeyBudget([k for i in sc.ship_ids for k in topics.vessel_keys(self.keys.root, i)])
+        self.clock_key = self.keys.clock
         self.others: set[str] = set()  # the other nodes' liveliness tokens (each leaves its counts as it goes)
         self.own = self.keys.alive("recorder", 0)
         if session is not None:  # None: fed by hand (bench/bench_recording.py measures this loop)
@@ -77,8 +82,14 @@ class Recorder:
         self.ended.set()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        recv = time.time_ns()
+        key = str(sample.key_expr)
+        if key == self.clock_key:
+            self.budget.step()
+        elif key in self.budget.tokens and not self.budget.admit(key):
+            return  # over one per step: counted (budget.dropped), never read
         q = self.queue
-        q.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        q.append((key, sample.payload.to_bytes(), recv))
         while len(q) > MAX_QUEUED and not self.ended.is_set():
             time.sleep(0.001)
 
@@ -108,8 +119,8 @@ class Recorder:
             key, data = sample[0], sample[1]
             limit = limits.get(key, 0)
             if limit == 0:
-                kind = m.kind_of_key(key)
-                limit = None if kind is None else m.max_payload(kind)
+                tp = topics.classify(key, self.keys.root)
+                limit = None if tp is None else m.max_payload(tp.kind)
                 if len(limits) < MAX_KEYS_CACHED:  # keys a member makes up cannot grow it for ever
                     limits[key] = limit
             if limit is not None and len(data) > limit:
@@ -138,6 +149,7 @@ class Recorder:
             if not self.writer.closed:
                 try:
                     self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored),
+                                                            "over_budget": str(self.budget.dropped),
                                                             "oversized": json.dumps(self.oversized)})
                     self.writer.close()
                 except OutputError as exc:

@@ -85,7 +85,9 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
                 batched.flush()
             finally:
                 writer.close()
-    return result_row(sc, res.steps, res.t, res.eta, res.tau)
+    ids = sc.ship_ids
+    return result_row(sc, res.steps, {sid: res.eta[:, i] for i, sid in enumerate(ids)},
+                      {sid: (res.t, res.tau[:, i]) for i, sid in enumerate(ids)}, res.events, res.leader)
 
 
 def _discard(key: str, data: bytes, ns: int) -> None:
@@ -248,7 +250,9 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         except OSError as exc:
             _err(f"{csv_path}: {exc.strerror or exc}")
             return exitcodes.OUTPUT_FAILED
-    todo = [r for r in sweep.runs if r.run_id not in done]
+    # sample by sample across the grid points, so that a sweep stopped early (and resumed) holds
+    # the same first draws at every grid point, comparable, rather than all of the first points
+    todo = sorted((r for r in sweep.runs if r.run_id not in done), key=lambda r: (r.sample, r.grid_index))
     record_dir = str((out / "runs").resolve()) if a.record != "none" else None
     print(f"sweep {sweep.spec.name}: {len(sweep.runs)} runs ({len(done)} done before, {len(todo)} to run), "
           f"{sweep.base.timing.dt:g} s steps, results in {csv_path}", flush=True)

@@ -30,6 +30,7 @@ from fleet.metrics import (
 )
 from fleet.model import SHIP_MODELS, command_bound, within_command_bound
 from fleet.scenario import Scenario
+from fleet.sweep import result_row
 from logging_tools.mcap_io import RunData
 
 STATUSES = ("ok", "lost", "rejoined", "no_data")  # a ship's status in the report, with a detail string
@@ -234,10 +235,13 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "messages": sum(data.counts.values()), "undecodable_in_log": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered,
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
-           "file_read_note": data.read_note}
+           "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
     out["recording"] = {"guidance_every": data.guidance_every}
-    ended = [e for e in data.events if e.kind == "run_ended"]
-    out["completed"] = bool(ended)
+    # the run's end as the plant said it, after its last step, on the run's own events key (read_run
+    # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
+    ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
+    out["file_holds_every_step"] = data.clock_steps >= sc.steps + 1 and not data.damage
+    out["completed"] = bool(ended) and out["file_holds_every_step"]
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
     # (a killed recorder leaves no footer; the log then ends near the kill's time, a lost chunk aside)
     last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
@@ -274,7 +278,7 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
         idx = {k: i for i, k in enumerate(s.state_step.tolist())}
         pos[sid] = s.eta[[idx[k] for k in steps], :2] if len(steps) else np.zeros((0, 2))
     lag = None
-    if data.leader:
+    if data.leader and sc.path_following:  # a leader takes part in path following alone (fleet.topics)
         lag = np.array([x.lag for x in data.leader])
     U = leader_U[steps] if leader_U is not None else None
     return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)
@@ -486,3 +490,21 @@ def format_formation(fm: dict) -> list[str]:
         out.append(f"  ship {sid} thrust-limited to [{lim}]: at most {v['speed_at_most_m_s']:.3f} m/s on this run's "
                    f"headings; {what}{tail}")
     return out
+
+
+def recorded_row(data: RunData) -> dict:
+    """A sweep's row (`fleet.sweep.result_row`) recomputed from a recorded run: over the steps every
+    ship has a state for, with the commands a plant could have applied, the run's events and the
+    leader's broadcasts. A run recorded by a sweep (`--record`) gives back its row."""
+    sc = data.scenario
+    ships = {sid: data.ships[sid] for sid in sc.ship_ids if sid in data.ships}
+    common: set[int] | None = None
+    for s in ships.values():
+        common = set(s.state_step.tolist()) if common is None else common & set(s.state_step.tolist())
+    steps = np.array(sorted(common or ()), dtype=int) if len(ships) == len(sc.ship_ids) else np.zeros(0, int)
+    eta, thrust = {}, {}
+    for sid, s in ships.items():
+        idx = {k: i for i, k in enumerate(s.state_step.tolist())}
+        eta[sid] = s.eta[[idx[k] for k in steps]] if len(steps) else np.zeros((0, 3))
+        thrust[sid] = applicable_commands(sc, s.cmd_step, s.cmd_t, s.tau)
+    return result_row(sc, steps, eta, thrust, data.events, data.leader)
