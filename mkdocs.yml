@@ -45,6 +45,7 @@ nav:
   - Measuring:
       - Tests and benchmarks: testing.md
       - Measurements: measurements.md
+      - Performance of the recording: performance.md
 validation:  # with --strict, each of these fails the build
   omitted_files: warn
   absolute_links: warn

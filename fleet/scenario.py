@@ -186,6 +186,9 @@ class RecordingSpec(Spec):
                                    Range(1024, low_closed=True, unit_word="bytes"))] = 262144
     foxglove_hz: Annotated[float, Doc("Foxglove pose messages per simulated second (0: none)", "1/s",
                                       Range(0.0, low_closed=True))] = 10.0
+    guidance_every: Annotated[int, Doc("the guidance telemetry recorded at the steps k with k % guidance_every == 0 "
+                                       "(states, commands and the rest at every step; 1: every step)", "steps",
+                                       Range(1, low_closed=True, unit_word="steps"))] = 1
 
 
 class Scenario(Spec):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable
 
@@ -235,6 +236,7 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "recovered_from_truncated_file": data.recovered,
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
            "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
+    out["recording"] = {"guidance_every": data.guidance_every}
     # the run's end as the plant said it, after its last step, on the run's own events key (read_run
     # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
     ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
@@ -280,6 +282,21 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
         lag = np.array([x.lag for x in data.leader])
     U = leader_U[steps] if leader_U is not None else None
     return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)
+
+
+def recorded_counts(data: RunData) -> dict[str, int]:
+    """Messages per key the recorder took: the file's counts, and for guidance recorded every K > 1
+    steps the samples the recorder received (its metadata's counts), of which it wrote every K-th."""
+    if data.guidance_every == 1:
+        return data.counts
+    try:
+        taken = json.loads(data.metadata.get("recorder", {}).get("counts", "{}"))
+    except ValueError:
+        taken = {}
+    if not isinstance(taken, dict):
+        taken = {}
+    return {**data.counts, **{k: v for k, v in taken.items() if isinstance(k, str) and k.endswith("/guidance")
+                              and isinstance(v, int)}}
 
 
 def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str, int]:
@@ -335,6 +352,9 @@ def format_report(summary: dict) -> str:
     lines = [summary["realtime_warning"]] if summary.get("realtime_warning") else []
     lines += [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
               f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
+    every = summary.get("recording", {}).get("guidance_every", 1)
+    if every != 1:
+        lines.append(f"recording: guidance telemetry every {every} steps (states and commands at every step)")
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
