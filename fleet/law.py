@@ -222,14 +222,35 @@ def catch_up_ratio(ctl: Controller, omega_tilde: num.Num, U: num.Num, U_dot: num
     return rho, np.where(behind, -U_1 * U_dot / (U * U), 0.0)
 
 
-def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,
-               U_dot: num.Num | None = None) -> LawOutput:
-    """Evaluate control, guidance and synchronization at one state (docs/guided-law.md section 4).
+class Guide(NamedTuple):
+    """Guidance and synchronization at one state (everything before the heading and control loops):
+    the mediator's desired velocity alpha_v^I of eq. (35) and its exact time derivative."""
+
+    psi_d: object  # path-tangential angle at the leader
+    psi_d_dot: object
+    psi_d_ddot: object
+    a_1: object  # varpi_1_dot
+    omega_tilde: object
+    s_tilde: object
+    e_tilde: object
+    chi_d: object  # eq. (34)
+    U_dm: object
+    varpi_c_dot: object
+    aI: tuple  # alpha_v^I, earth-fixed (north, east)
+    aI_dot: tuple
+    cp: object  # cos psi, sin psi
+    sp: object
+
+
+def guidance(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,
+             U_dot: num.Num | None = None) -> Guide:
+    """Leader, synchronization and guidance at one state (docs/guided-law.md section 3), common to the
+    fully actuated and the underactuated laws.
 
     U, U_dot: the virtual leader's speed along the path and its rate, from a leader on the network
     (strategic path following); None is the paper's leader, U = U_1 for ever."""
     g = ctl.gains
-    b_hat, varpi_c, varpi_1 = state
+    _, varpi_c, varpi_1 = state
     x, y, psi = eta
     u, v, r = nu
     s_f, e_f = ctl.s_f, ctl.e_f
@@ -278,14 +299,8 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: nu
     aIx = U_dm * cd + chi_c_dot * Jx  # eq. (35): U_dm [cos chi_d, sin chi_d] + R_C S_C eps_f
     aIy = U_dm * sd + chi_c_dot * Jy
     cp, sp = num.cos(psi), num.sin(psi)
-    alpha_u, alpha_v = cp * aIx + sp * aIy, -sp * aIx + cp * aIy  # eq. (42)
 
-    # Heading loop eq. (8), eq. (12).
-    z_psi = ssa(psi - psi_d)
-    alpha_r = psi_d_dot - g.k_psi * z_psi
-    z_nu = (u - alpha_u, v - alpha_v, r - alpha_r)  # eq. (9)
-
-    # Exact alpha_dot along (R(psi) nu, varpi_c_dot, varpi_1_dot).
+    # Exact alpha_v^I_dot along (R(psi) nu, varpi_c_dot, varpi_1_dot).
     px_dot, py_dot = cp * u - sp * v, sp * u + cp * v
     s_dot = chi_c_dot * e_cross + cc * px_dot + sc * py_dot - U_c
     e_dot = -chi_c_dot * s_along - sc * px_dot + cc * py_dot
@@ -302,6 +317,32 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: nu
     ccd2 = chi_c_dot * chi_c_dot  # R_C J J eps_f = -R_C eps_f
     aIx_dot = U_dm_dot * cd - U_dm * chi_d_dot * sd + chi_c_ddot * Jx - ccd2 * (cc * s_f - sc * e_f)
     aIy_dot = U_dm_dot * sd + U_dm * chi_d_dot * cd + chi_c_ddot * Jy - ccd2 * (sc * s_f + cc * e_f)
+    return Guide(psi_d, psi_d_dot, psi_d_ddot, a_1, omega_tilde, s_tilde, e_tilde, chi_d, U_dm, varpi_c_dot,
+                 (aIx, aIy), (aIx_dot, aIy_dot), cp, sp)
+
+
+def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,
+               U_dot: num.Num | None = None) -> LawOutput:
+    """Evaluate control, guidance and synchronization at one state (docs/guided-law.md section 4).
+
+    U, U_dot: the virtual leader's speed along the path and its rate, from a leader on the network
+    (strategic path following); None is the paper's leader, U = U_1 for ever."""
+    g = ctl.gains
+    b_hat = state.b_hat
+    psi = eta[2]
+    u, v, r = nu
+    gd = guidance(ctl, state, eta, nu, U, U_dot)
+    cp, sp = gd.cp, gd.sp
+    (aIx, aIy), (aIx_dot, aIy_dot) = gd.aI, gd.aI_dot
+    psi_d, psi_d_dot, psi_d_ddot = gd.psi_d, gd.psi_d_dot, gd.psi_d_ddot
+    alpha_u, alpha_v = cp * aIx + sp * aIy, -sp * aIx + cp * aIy  # eq. (42)
+
+    # Heading loop eq. (8), eq. (12).
+    z_psi = ssa(psi - psi_d)
+    alpha_r = psi_d_dot - g.k_psi * z_psi
+    z_nu = (u - alpha_u, v - alpha_v, r - alpha_r)  # eq. (9)
+
+    # Exact alpha_dot along (R(psi) nu, varpi_c_dot, varpi_1_dot).
     alpha_u_dot = cp * aIx_dot + sp * aIy_dot + r * alpha_v
     alpha_v_dot = -sp * aIx_dot + cp * aIy_dot - r * alpha_u
     alpha_r_dot = psi_d_ddot - g.k_psi * (r - psi_d_dot)
@@ -320,8 +361,8 @@ def guided_law(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: nu
     b_hat_dot = mat3_vec(g.Gamma, *earth_from_body(cp, sp, *z_nu))
     Mz = mass_times(m, *z_nu)
     V_g = 0.5 * (z_psi * z_psi + z_nu[0] * Mz[0] + z_nu[1] * Mz[1] + z_nu[2] * Mz[2])
-    return LawOutput(tau, b_hat_dot, varpi_c_dot, a_1, s_tilde, e_tilde, omega_tilde, z_psi, z_nu, chi_d,
-                     U_dm, psi_d, V_g, alpha, (alpha_u_dot, alpha_v_dot, alpha_r_dot))
+    return LawOutput(tau, b_hat_dot, gd.varpi_c_dot, gd.a_1, gd.s_tilde, gd.e_tilde, gd.omega_tilde, z_psi, z_nu,
+                     gd.chi_d, gd.U_dm, psi_d, V_g, alpha, (alpha_u_dot, alpha_v_dot, alpha_r_dot))
 
 
 def controller_step(ctl: Controller, state: ControllerState, eta: Vec, nu: Vec, U: num.Num | None = None,

@@ -40,9 +40,13 @@ class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     tau: Vec3  # [X, Y, N]
 
 
-class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
     """Vessel -> recorder: the law's internal signals. V_g is the part of eq. (7) a vessel can evaluate,
-    (z_psi^2 + z_nu^T M z_nu)/2; the b~ term needs the true b, which only the plant knows."""
+    (z_psi^2 + z_nu^T M z_nu)/2; the b~ term needs the true b, which only the plant knows.
+
+    The underactuated controller (docs/underactuated.md) also sends the fields after `tau` (absent,
+    not null, from the fully actuated law); its psi_d is the filtered heading psi_f, its z_nu
+    (z_u, v - alpha_v, z_r) and its V_g the part of its own CLF a vessel can evaluate."""
 
     version: int
     ship: int
@@ -61,6 +65,13 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     psi_d: float
     V_g: float
     tau: Vec3
+    sideslip: float | None = None  # beta = atan2(v, max(u, u_min)), rad
+    psi_cmd: float | None = None  # the heading command before the filter
+    r_f: float | None = None  # the filtered heading's rate
+    w_hat: float | None = None  # the sway-momentum observer, kg m/s
+    beta_hat: float | None = None  # "alos": the sideslip estimate, rad
+    U_d: float | None = None  # |alpha_v^I|, m/s
+    thrust: tuple[float, float] | None = None  # (port, starboard) propeller thrusts asked, N
 
 
 class Leader(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -10,10 +10,12 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import msgspec
 import numpy as np
 
 from fleet.faults import FaultSpec, fault_step
 from fleet.law import Controller, Gains
+from fleet.law_underactuated import UnderactuatedController, UnderactuatedGains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline
@@ -67,6 +69,26 @@ class GainSpec(Spec):
     # "freeze" (conditional integration: no update over a step the plant clipped on any axis).
     # Without any limit both are one.
     anti_windup: Literal["freeze", "none"] = "none"
+    # The underactuated controller's (docs/underactuated.md); unset: the values given there.
+    # heading: "course_minus_sideslip" psi_cmd = chi_d - beta (the default), "course" the paper's
+    # eq. (59) psi_cmd = chi_d, "alos" psi_cmd = chi_d - beta_hat with an adaptive sideslip estimate.
+    heading: Literal["course", "course_minus_sideslip", "alos"] | None = None
+    k_psi_u: float | None = None  # heading error gain about the filtered heading (1.0)
+    K_u: float | None = None  # surge error gain (100)
+    K_r: float | None = None  # yaw-rate error gain (100)
+    Gamma_u: float | None = None  # adaptation gain, times I (25)
+    observer: float | None = None  # sway-momentum observer gain (0.8)
+    omega_f: float | None = None  # heading reference filter natural frequency, rad/s (1)
+    zeta_f: float | None = None  # its relative damping (1)
+    u_min: float | None = None  # m/s: the surge speed below which the sideslip is measured as at u_min (0.1)
+    alos_gain: float | None = None  # "alos": adaptation gain of beta_hat (0.05)
+    alos_bound: float | None = None  # "alos": |beta_hat| bound of the projection, rad (0.35)
+
+
+# A ship's own [ships.gains]: any [gains] field, for that ship only (unset: the scenario's).
+GainOverride = msgspec.defstruct(
+    "GainOverride", [(f.name, f.type | None, None) for f in msgspec.structs.fields(GainSpec)], bases=(Spec,),
+    module=__name__, kw_only=True)
 
 
 class FormationSpec(Spec):
@@ -109,9 +131,12 @@ class ShipSpec(Spec):
     slot: Vec2  # eps_f = [along-track, cross-track]
     eta0: Vec3
     nu0: Vec3 = (0.0, 0.0, 0.0)
-    model: str = "cybership2"
+    model: str = "cybership2"  # a parameter set of fleet.model.SHIP_MODELS: "cybership2", "otter"
     thrust_limit: Vec3 | None = None  # |X|, |Y|, |N| bounds; none in the paper's case
-
+    # "guided" (the paper's fully actuated law) or "guided_underactuated" (heading steers the
+    # velocity, no sway force); unset: "guided" for a hull with a sway actuator, else underactuated
+    controller: Literal["guided", "guided_underactuated"] | None = None
+    gains: GainOverride | None = None  # this ship's own gains over [gains]
 
 
 class RecordingSpec(Spec):
@@ -162,15 +187,40 @@ class Scenario(Spec):
             return np.array(d.vector, dtype=float)
         return disturbance_from(d.magnitude or 0.0, d.from_deg or 0.0)
 
-    def gain_set(self) -> Gains:
-        g = self.gains
+    def gains_of(self, ship_id: int | None = None) -> GainSpec:
+        """The [gains] a ship runs with: the scenario's, with the ship's own [ships.gains] over them."""
+        own = None if ship_id is None else self.ship(ship_id).gains
+        if own is None:
+            return self.gains
+        return msgspec.structs.replace(self.gains, **{k: v for k, v in msgspec.structs.asdict(own).items()
+                                                      if v is not None})
+
+    def gain_set(self, ship_id: int | None = None) -> Gains:
+        g = self.gains_of(ship_id)
         return Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, g.delta_e, g.delta_omega, g.sigma)
 
-    def controller_of(self, ship_id: int) -> Controller:
-        """One vessel's guided-law constants (evaluated on floats)."""
+    def controller_kind(self, ship_id: int) -> str:
+        """The law a ship's vessel runs: "guided" or "guided_underactuated"."""
         s = self.ship(ship_id)
-        return Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(), SHIP_MODELS[s.model],
-                          self.timing.dt, self.leader.varpi0, self.path_following, self.gains.anti_windup == "freeze")
+        if s.controller is not None:
+            return s.controller
+        return "guided" if SHIP_MODELS[s.model].sway_actuated else "guided_underactuated"
+
+    @property
+    def homogeneous(self) -> bool:
+        """Every ship the same hull, the fully actuated law, the scenario's gains: one batch of rows."""
+        return (len({s.model for s in self.ships}) == 1 and all(s.gains is None for s in self.ships)
+                and all(self.controller_kind(s.id) == "guided" for s in self.ships))
+
+    def controller_of(self, ship_id: int) -> Controller | UnderactuatedController:
+        """One vessel's law constants (evaluated on floats)."""
+        s = self.ship(ship_id)
+        ctl = Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(ship_id), SHIP_MODELS[s.model],
+                         self.timing.dt, self.leader.varpi0, self.path_following,
+                         self.gains_of(ship_id).anti_windup == "freeze")
+        if self.controller_kind(ship_id) == "guided":
+            return ctl
+        return UnderactuatedController.of(ctl, underactuated_gains(self.gains_of(ship_id)))
 
     def leader_params(self) -> LeaderParams:
         """The formation leader's constants (strategic path following)."""
@@ -185,6 +235,12 @@ class Scenario(Spec):
         return Controller(self.build_path(), self.leader.speed, np.array([s.slot for s in specs]),
                           self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0,
                           self.path_following, self.gains.anti_windup == "freeze")
+
+
+def underactuated_gains(g: GainSpec) -> UnderactuatedGains:
+    """The underactuated controller's gains: the [gains] fields set, the design's values for the rest."""
+    given = {f: getattr(g, f) for f in UnderactuatedGains.__dataclass_fields__ if getattr(g, f, None) is not None}
+    return UnderactuatedGains(**given)
 
 
 def build_path(spec: PathSpec) -> Path:

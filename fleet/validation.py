@@ -27,7 +27,7 @@ from fleet.faults import (
 )
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
-from fleet.scenario import Scenario, ScenarioError, WaypointPath
+from fleet.scenario import GainSpec, Scenario, ScenarioError, WaypointPath
 from fleet.spec import Mat3
 
 MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
@@ -105,13 +105,7 @@ def _finite_numbers(value: object, field: str) -> None:
 def validate(sc: Scenario) -> Scenario:
     """Rules across fields that the types cannot say. Raises ScenarioError naming the field."""
     _finite_numbers(sc, "")
-    g = sc.gains
-    if not (0.0 < g.sigma <= 1.0):
-        _fail("gains.sigma", f"must be in (0, 1], got {g.sigma}")
-    for name in ("k_psi", "gamma", "delta_e", "delta_omega"):
-        _positive(f"gains.{name}", getattr(g, name))
-    _spd("gains.K_nu", g.K_nu)
-    _spd("gains.Gamma", g.Gamma)
+    _validate_gains(sc, "gains", sc.gains)
     _positive("leader.speed", sc.leader.speed)
     t = sc.timing
     _positive("timing.dt", t.dt)
@@ -123,8 +117,6 @@ def validate(sc: Scenario) -> Scenario:
         _fail("timing.duration", f"must be a whole multiple of timing.dt = {t.dt}, got {t.duration}")
     if not (1 <= round(n) <= MAX_STEPS):
         _fail("timing.duration", f"must be 1 to {MAX_STEPS:,} steps of timing.dt = {t.dt}, got {round(n):,}")
-    if g.gamma * t.dt > 1.0:
-        _fail("gains.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * t.dt}")
     problem = name_problem(sc.name)
     if problem:
         _fail("name", problem)
@@ -143,12 +135,15 @@ def validate(sc: Scenario) -> Scenario:
             _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
         if s.thrust_limit is not None and min(s.thrust_limit) <= 0:
             _fail(f"ships[{i}].thrust_limit", "every axis limit must be > 0")
+        if s.gains is not None:
+            _validate_gains(sc, f"ships[{i}].gains", sc.gains_of(s.id))
+        if s.controller == "guided" and not SHIP_MODELS[s.model].sway_actuated:
+            _fail(f"ships[{i}].controller", f"the fully actuated law asks for a sway force the {s.model} hull cannot "
+                                            "make: use \"guided_underactuated\"")
     dup = first_duplicate_slot([tuple(s.slot) for s in sc.ships])
     if dup is not None:
         _fail(f"ships[{dup[0]}].slot", f"no two formation slots may be equal (same as ships[{dup[1]}], "
                                        f"within {SAME_SLOT_TOLERANCE:g} m)")
-    if len({s.model for s in sc.ships}) > 1:
-        _fail("ships", "all ships of a scenario share one ship model for now")
     d = sc.disturbance
     if d.vector is None and (d.magnitude is None or d.from_deg is None):
         _fail("disturbance", "give either `vector` or both `magnitude` and `from_deg`")
@@ -184,6 +179,25 @@ def validate(sc: Scenario) -> Scenario:
         _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
     return sc
+
+
+UNDERACTUATED_POSITIVE = ("k_psi_u", "K_u", "K_r", "Gamma_u", "observer", "omega_f", "zeta_f", "u_min", "alos_gain",
+                          "alos_bound")
+
+
+def _validate_gains(sc: Scenario, where: str, g: GainSpec) -> None:
+    """The rules of one set of gains (the scenario's, or a ship's own over them); `where` names it."""
+    if not (0.0 < g.sigma <= 1.0):
+        _fail(f"{where}.sigma", f"must be in (0, 1], got {g.sigma}")
+    for name in ("k_psi", "gamma", "delta_e", "delta_omega"):
+        _positive(f"{where}.{name}", getattr(g, name))
+    _spd(f"{where}.K_nu", g.K_nu)
+    _spd(f"{where}.Gamma", g.Gamma)
+    for name in UNDERACTUATED_POSITIVE:
+        if getattr(g, name) is not None:
+            _positive(f"{where}.{name}", getattr(g, name))
+    if g.gamma * sc.timing.dt > 1.0:
+        _fail(f"{where}.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * sc.timing.dt}")
 
 
 def _validate_faults(sc: Scenario) -> None:

@@ -20,6 +20,7 @@ from fleet.law import (
     project_collaborator,
     split,
 )
+from fleet import law_underactuated as ua
 from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
 from fleet.links import Intake
 from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, ImplausibleThrust, Leader, ShipState
@@ -29,16 +30,29 @@ from fleet.scenario import Scenario
 
 def answer_messages(ship: int, step: int, t: float, tau: tuple, now: ControllerState, s_tilde: float,
                     e_tilde: float, omega_tilde: float, z_psi: float, z_nu: tuple, chi_d: float, U_dm: float,
-                    psi_d: float, V_g: float, bound: tuple[float, float, float]) -> tuple[Command, Guidance]:
+                    psi_d: float, V_g: float, bound: tuple[float, float, float], more: dict | None = None
+                    ) -> tuple[Command, Guidance]:
     """The command and the guidance telemetry answering one state (`now` is the controller's state
-    the law was evaluated at). A thrust beyond the hull's physical bound is never sent: the law has
-    blown up (ImplausibleThrust), as a non-finite number would say."""
+    the law was evaluated at; `more`: the underactuated controller's own telemetry fields). A thrust
+    beyond the hull's physical bound is never sent: the law has blown up (ImplausibleThrust), as a
+    non-finite number would say."""
     if not within_command_bound(tau, bound):
         raise ImplausibleThrust(f"ship {ship} at step {step} asked for tau = {list(tau)}, beyond the hull's "
                                 f"physical bound {[round(b) for b in bound]}")
     return (Command(SCHEMA_VERSION, ship, step, t, tau),
             Guidance(SCHEMA_VERSION, ship, step, t, now.varpi_1, now.varpi_c, s_tilde, e_tilde, omega_tilde,
-                     z_psi, z_nu, now.b_hat, chi_d, U_dm, psi_d, V_g, tau))
+                     z_psi, z_nu, now.b_hat, chi_d, U_dm, psi_d, V_g, tau, **(more or {})))
+
+
+def underactuated_telemetry(ctl: ua.UnderactuatedController, out: ua.UnderactuatedOutput,
+                            now: ua.UnderactuatedState) -> dict:
+    """The Guidance fields only the underactuated controller has."""
+    more = {"sideslip": out.sideslip, "psi_cmd": out.psi_cmd, "r_f": now.r_f, "w_hat": now.w_hat, "U_d": out.U_d}
+    if ctl.ua.heading == "alos":
+        more["beta_hat"] = now.beta_hat
+    if out.thrust is not None:
+        more["thrust"] = out.thrust
+    return more
 
 
 class VesselController:
@@ -51,6 +65,7 @@ class VesselController:
 
     def __init__(self, ctl: Controller, ship: int, lead: LeaderParams | None = None):
         self.ctl, self.ship, self.lead = ctl, ship, lead
+        self.underactuated = isinstance(ctl, ua.UnderactuatedController)
         self.bound = command_bound(ctl.model)
         self.state: ControllerState | None = None
         self.last_step: int | None = None
@@ -95,7 +110,10 @@ class VesselController:
             # First sample, or a gap (restart/rejoin): the leader rebuilt from the clock (or this
             # vessel's copy of the leader on the network), the collaborator projected, the disturbance
             # estimate from zero.
-            if self.copy is None or self.lead is None:
+            if self.underactuated:
+                w1 = None if (self.copy is None or self.lead is None) else self.copy.varpi_1
+                self.state = ua.initial_state(self.ctl, st.eta, st.nu, st.step, w1)
+            elif self.copy is None or self.lead is None:
                 self.state = initial_state(self.ctl, st.eta, st.step)
             else:
                 w1 = self.copy.varpi_1
@@ -108,10 +126,12 @@ class VesselController:
                 self.state = self.state._replace(varpi_1=self.copy.varpi_1)
         now = self.now = self.state
         self.b_before = now.b_hat
-        tau, out, self.state = controller_step(self.ctl, now, st.eta, st.nu, U, U_dot, w_next)
+        step_law = ua.controller_step if self.underactuated else controller_step
+        tau, out, self.state = step_law(self.ctl, now, st.eta, st.nu, U, U_dot, w_next)
         self.last_step, self.t, self.out, self.p = st.step, st.t, out, (st.eta[0], st.eta[1])
+        more = underactuated_telemetry(self.ctl, out, now) if self.underactuated else None
         return answer_messages(self.ship, st.step, st.t, tau, now, out.s_tilde, out.e_tilde, out.omega_tilde,
-                               out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g, self.bound)
+                               out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g, self.bound, more)
 
     def feedback(self) -> Feedback:
         """What this vessel tells the leader about the step it last answered."""
@@ -203,7 +223,8 @@ class FleetBatch:
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
         # path following: each vessel keeps its own copy of the leader, on floats
-        alone = len(self.ids) < BATCH_FLEET or sc.path_following
+        # per-ship hulls, controllers or gains: each its own float controller
+        alone = len(self.ids) < BATCH_FLEET or sc.path_following or not sc.homogeneous
         self.alone = VesselCore(sc, self.ids) if alone else None
         self.ctl = sc.controller(self.ids)
         self.bound = command_bound(self.ctl.model)

@@ -10,7 +10,7 @@ import numpy as np
 
 from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, ThrustLimitFault, fault_step
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
-from fleet.model import SHIP_MODELS, command_bound, disturbance_from, within_command_bound
+from fleet.model import SHIP_MODELS, allocate, command_bound, disturbance_from, within_command_bound
 from fleet.scenario import Scenario
 from plant.integrator import rk4_step, saturate
 
@@ -19,7 +19,15 @@ class PlantCore:
     def __init__(self, sc: Scenario):
         self.ids = sc.ship_ids
         self.index = {sid: i for i, sid in enumerate(self.ids)}
-        self.model = SHIP_MODELS[sc.ships[0].model]
+        self.models = [SHIP_MODELS[s.model] for s in sc.ships]  # each ship's hull
+        self.model = self.models[0]
+        # rows of the ships of each hull, in ship order: one integration per hull
+        groups: dict[str, list[int]] = {}
+        for i, s in enumerate(sc.ships):
+            groups.setdefault(s.model, []).append(i)
+        self.groups = [(SHIP_MODELS[k], np.array(v)) for k, v in groups.items()]
+        # ships whose actuators cannot make every tau: the plant allocates and clips their thrust
+        self.allocated = [i for i, mp in enumerate(self.models) if not mp.sway_actuated]
         self.dt = sc.timing.dt
         self.x = np.array([list(s.eta0) + list(s.nu0) for s in sc.ships], dtype=float)
         self.b = sc.b()
@@ -28,6 +36,7 @@ class PlantCore:
         self.limited = bool(np.isfinite(self.limit).any())  # no limit anywhere: no clipping to do
         self.tau = np.zeros((len(self.ids), 3))  # the command held for each ship
         self.command_bound = command_bound(self.model)
+        self.command_bounds = {sid: command_bound(mp) for sid, mp in zip(self.ids, self.models, strict=True)}
         # what the plant held over the step that led to the current state, and which axes it clipped
         self.tau_applied = np.zeros((len(self.ids), 3))
         self.saturated = np.zeros((len(self.ids), 3), dtype=bool)
@@ -46,9 +55,11 @@ class PlantCore:
                 for sid, row, ta, sat in zip(self.ids, self.x.tolist(), self.tau_applied.tolist(),
                                              self.saturated.tolist(), strict=True)]
 
-    def plausible(self, tau: tuple[float, float, float]) -> bool:
-        """False for a thrust beyond the hull's physical bound (`command_bound`): never applied."""
-        return bool(within_command_bound(tau, self.command_bound))
+    def plausible(self, tau: tuple[float, float, float], ship: int | None = None) -> bool:
+        """False for a thrust beyond the hull's physical bound (`command_bound`, of this ship's hull;
+        of the first ship's without one): never applied."""
+        bound = self.command_bound if ship is None else self.command_bounds[ship]
+        return bool(within_command_bound(tau, bound))
 
     def apply(self, cmd: Command) -> None:
         """Hold this command's thrust on its ship from now on."""
@@ -88,9 +99,22 @@ class PlantCore:
         return out
 
     def advance(self) -> None:
-        """Integrate every ship from step k to k+1 with its held (saturated) tau."""
+        """Integrate every ship from step k to k+1 with its held (saturated, allocated) tau."""
         tau = saturate(self.tau, self.limit) if self.limited else self.tau
         self.saturated = tau != self.tau if self.limited else np.zeros_like(self.saturated)
+        if self.allocated:
+            tau = np.array(tau, dtype=float)
+            for i in self.allocated:  # what its propellers make of what it asked (and the thrust limit left)
+                made, clipped = allocate(self.models[i], tuple(tau[i].tolist()))
+                tau[i] = made
+                self.saturated[i] |= np.array(clipped)
         self.tau_applied = np.array(tau, dtype=float)
-        self.x = rk4_step(self.model, self.x, tau, self.b, self.dt)
+        if len(self.groups) == 1:
+            self.x = rk4_step(self.model, self.x, tau, self.b, self.dt)
+        else:
+            x = np.empty_like(self.x)
+            b = np.broadcast_to(np.asarray(self.b, dtype=float), tau.shape)
+            for model, rows in self.groups:
+                x[rows] = rk4_step(model, self.x[rows], tau[rows], b[rows], self.dt)
+            self.x = x
         self.step += 1

@@ -20,7 +20,7 @@ class CommandGate:
     """What a command goes through between arriving and being valid for a step (pure, testable)."""
 
     sc: Scenario
-    plausible: Callable[[tuple[float, float, float]], bool]  # the hull's physical bound on a command
+    plausible: Callable[[tuple[float, float, float], int], bool]  # the hull's physical bound on (tau, ship)
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
     # ship -> the steps the plant went on without its answer (stale or lost), oldest first, unanswered
     awaited: dict[int, OrderedDict[int, None]] = field(default_factory=dict)
@@ -72,7 +72,7 @@ class CommandGate:
             return "unknown_ship"
         if m.ship_of_key(key) != cmd.ship:
             return "wrong_key"
-        if not self.plausible(cmd.tau):
+        if not self.plausible(cmd.tau, cmd.ship):
             return "implausible_thrust"
         if cmd.step < step and not accept_older:
             late = self.awaited.get(cmd.ship)
