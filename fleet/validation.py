@@ -197,7 +197,8 @@ def _validate_gains(sc: Scenario, where: str, g: GainSpec) -> None:
         if getattr(g, name) is not None:
             _positive(f"{where}.{name}", getattr(g, name))
     if g.gamma * sc.timing.dt > 1.0:
-        _fail(f"{where}.gamma", f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * sc.timing.dt}")
+        _fail(f"{where}.gamma",
+              f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * sc.timing.dt}")
 
 
 def _validate_faults(sc: Scenario) -> None:

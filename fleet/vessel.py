@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fleet import law_underactuated as ua
 from fleet.law import (
     Controller,
     ControllerState,
@@ -20,7 +21,6 @@ from fleet.law import (
     project_collaborator,
     split,
 )
-from fleet import law_underactuated as ua
 from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
 from fleet.links import Intake
 from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, ImplausibleThrust, Leader, ShipState
