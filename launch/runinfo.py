@@ -29,6 +29,11 @@ def run_metadata(sc: Scenario, run: str, engine: str, mode: str, extra: dict | N
             "duration": repr(sc.timing.duration), "ship_model": model.name, "ship_model_source": model.source,
             "ships": json.dumps(sc.ship_ids), "fleetsim": versions()["fleetsim"],
             "versions": json.dumps(versions())}
+    if len({s.model for s in sc.ships}) > 1 or any(s.controller or s.gains for s in sc.ships) \
+            or any(sc.controller_kind(s.id) != "guided" for s in sc.ships):
+        # a fleet of more than one hull or law: each ship's (a Cybership II fleet's metadata as it was)
+        meta["ship_models"] = json.dumps({str(s.id): SHIP_MODELS[s.model].name for s in sc.ships})
+        meta["controllers"] = json.dumps({str(s.id): sc.controller_kind(s.id) for s in sc.ships})
     meta.update({k: str(v) for k, v in (extra or {}).items()})
     return meta
 

@@ -30,7 +30,7 @@ from fleet.metrics import SLOT_TOLERANCE, composition_error, formation_error, ru
 from logging_tools.mcap_io import RunData
 from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import hull_world
-from logging_tools.style import colour, shade
+from logging_tools.style import colour, hull_outline, names_models, shade, ship_label
 
 MAX_POINTS = 1500
 HULL_EVERY_S = 20.0
@@ -232,7 +232,8 @@ def run_svg(data: RunData) -> str:
         out.append(f'<circle id="start-{sid}" cx="{start[0]:.2f}" cy="{start[1]:.2f}" r="3" fill="none" '
                    f'stroke="{_rgb(col)}"/>')
         rows = [*range(0, len(s.state_step) - 1, every), len(s.state_step) - 1]
-        for hull in hull_world(s.eta[rows]):  # (east, -north) of each outline, as the replay draws it
+        # (east, -north) of each outline, to scale, as the replay draws it
+        for hull in hull_world(s.eta[rows], hull_outline(sc.ship(sid).model)):
             out.append(f'<polygon class="hull hull-{sid}" clip-path="url(#map-clip)" fill="{_rgb(col)}" '
                        f'points="{_points(axes.px(-hull[:, 1], hull[:, 0]))}"/>')
         slot = axes.px(*slots[sid])
@@ -311,11 +312,14 @@ def run_svg(data: RunData) -> str:
         out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 74}" text-anchor="middle">dashed black: composition '
                    'error, max over pairs of members [m]</text>')
     legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]
+    named = names_models([sh.model for sh in sc.ships])
+    per = ew / (LEGEND_MAX if not named else max(3, min(len(legend), LEGEND_MAX)))  # room for the hulls' names
     for i, sid in enumerate(legend):  # below the time axis, one row
         col = _rgb(colour(sc.ship_ids.index(sid)))
-        lx, ly = ex + i * (ew / LEGEND_MAX), ey + eh + 56
+        lx, ly = ex + i * per, ey + eh + 56
         out.append(f'<line x1="{lx:.1f}" y1="{ly - 4}" x2="{lx + 16:.1f}" y2="{ly - 4}" stroke="{col}" '
-                   f'stroke-width="2"/><text x="{lx + 20:.1f}" y="{ly}">ship {sid}</text>')
+                   f'stroke-width="2"/><text x="{lx + 20:.1f}" y="{ly}">'
+                   f'ship {_text(ship_label(sid, sc.ship(sid).model, named))}</text>')
     if len(legend) < len(ids):
         out.append(f'<text x="{ex + (LEGEND_MAX - 1) * ew / LEGEND_MAX:.1f}" y="{ey + eh + 56}">'
                    f'+{len(ids) - len(legend)} more</text>')

@@ -93,17 +93,19 @@ def _line(kind: int, points: Iterable[tuple[float, float]], rgb: tuple[int, int,
 LINE_STRIP, LINE_LOOP = 0, 1
 
 
-def scene_message(t_ns: int, path_north_east: np.ndarray, hull: np.ndarray, ships: list[int],
-                  colours: list[tuple[int, int, int]]) -> bytes:
-    """The path (N x 2 NED points) and every ship's hull (body-frame outline, x forward, y starboard) with its
-    id as a label, each hull in its ship's frame."""
+def scene_message(t_ns: int, path_north_east: np.ndarray, hull: np.ndarray | list[np.ndarray], ships: list[int],
+                  colours: list[tuple[int, int, int]], labels: list[str] | None = None) -> bytes:
+    """The path (N x 2 NED points) and every ship's hull (body-frame outline, x forward, y starboard: one
+    for all, or one per ship) with its label ("ship <id>" unless given), each hull in its ship's frame."""
     entities = [_entity(t_ns, WORLD, "path", False,
                         lines=[_line(LINE_STRIP, ((e, n) for n, e in path_north_east), (150, 150, 150), 2.0, True)])]
-    for sid, col in zip(ships, colours, strict=True):
-        outline = ((bx, -by) for bx, by in hull)  # starboard is -y in a z-up frame
+    hulls = hull if isinstance(hull, list) else [hull] * len(ships)
+    texts = labels if labels is not None else [f"ship {sid}" for sid in ships]
+    for sid, col, h, text in zip(ships, colours, hulls, texts, strict=True):
+        outline = ((bx, -by) for bx, by in h)  # starboard is -y in a z-up frame
         label = {"pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.5}, "orientation": _IDENTITY["orientation"]},
                  "billboard": True, "font_size": 14.0, "scale_invariant": True, "color": _color(col),
-                 "text": f"ship {sid}"}
+                 "text": text}
         entities.append(_entity(t_ns, ship_frame(sid), f"ship_{sid}", True,
                                 lines=[_line(LINE_LOOP, outline, col, 0.03, False)], texts=[label]))
     return _encoder.encode({"deletions": [], "entities": entities})

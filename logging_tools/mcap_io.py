@@ -88,14 +88,19 @@ def scene_of(sc: Scenario) -> Callable[[int], bytes]:
     """The run's foxglove.SceneUpdate at a simulation time: the path the leader covers (with room behind
     the slots' along-track offsets) and each ship's hull."""
     from fleet.metrics import leader_track
-    from logging_tools.style import HULL, colour
+    from logging_tools.style import HULL, colour, hull_outline, names_models, ship_label
 
     w1 = leader_track(sc, sc.steps + 1)
     back = 10.0 + max(abs(s.slot[0]) for s in sc.ships)
     jp = sc.build_path().jet(np.linspace(float(w1.min()) - back, float(w1.max()) + 5.0, 1000))
     path = np.column_stack([jp.x, jp.y])
     colours = [colour(i) for i in range(len(sc.ship_ids))]
-    return lambda t_ns: fox.scene_message(t_ns, path, HULL, sc.ship_ids, colours)
+    models = [s.model for s in sc.ships]
+    if not names_models(models):
+        return lambda t_ns: fox.scene_message(t_ns, path, HULL, sc.ship_ids, colours)
+    hulls = [hull_outline(mo) for mo in models]  # each hull to scale, its model named
+    labels = [f"ship {ship_label(sid, mo, True)}" for sid, mo in zip(sc.ship_ids, models, strict=True)]
+    return lambda t_ns: fox.scene_message(t_ns, path, hulls, sc.ship_ids, colours, labels)
 
 
 class RunWriter:

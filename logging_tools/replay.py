@@ -47,7 +47,7 @@ from fleet.paths import path_angle
 from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData, read_run
 from logging_tools.outputs import atomic_path, same_kind
-from logging_tools.style import HULL, colour, shade
+from logging_tools.style import HULL, colour, hull_outline, names_models, shade, ship_label
 from logging_tools.viewer import rerun_viewer
 
 if TYPE_CHECKING:
@@ -137,10 +137,10 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
         collapse_panels=True)
 
 
-def hull_world(eta: np.ndarray) -> np.ndarray:
-    """(N, 6, 2) map coordinates of each row's hull outline."""
+def hull_world(eta: np.ndarray, outline: np.ndarray = HULL) -> np.ndarray:
+    """(N, K, 2) map coordinates of each row's hull outline (K points, Cybership II's by default)."""
     c, s = np.cos(eta[:, 2])[:, None], np.sin(eta[:, 2])[:, None]
-    bx, by = HULL[:, 0][None, :], HULL[:, 1][None, :]
+    bx, by = outline[:, 0][None, :], outline[:, 1][None, :]
     north = eta[:, 0:1] + c * bx - s * by
     east = eta[:, 1:2] + s * bx + c * by
     return to_map(north, east).astype(np.float32)
@@ -322,15 +322,17 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
     and slot of one ship at the map rows (steps, t, eta, w1 = varpi_1); hist_* are the states the
     trail is drawn from (sorted by step)."""
     name, n = ship_name(sid), len(steps)
+    model = sc.ship(sid).model
+    label = ship_label(sid, model, names_models([s.model for s in sc.ships]))
     slot_n, slot_e = slot_position(path, sc.ship(sid).slot, np.asarray(w1, dtype=float))
     pos = to_map(eta[:, 0], eta[:, 1])
     return [
         Layer(f"/map/{name}/hull", "LineStrips2D", steps, t,
-              {"strips": hull_world(eta), "colors": _tile(shade(col, SHADE["hull"]), n),
+              {"strips": hull_world(eta, hull_outline(model)), "colors": _tile(shade(col, SHADE["hull"]), n),
                "radii": np.full(n, -1.0, np.float32)}),
         Layer(f"/map/{name}/position", "Points2D", steps, t,
               {"positions": pos, "colors": _tile(shade(col, SHADE["position"]), n),
-               "radii": np.full(n, -4.0, np.float32), "labels": np.array([str(sid)] * n, dtype=object),
+               "radii": np.full(n, -4.0, np.float32), "labels": np.array([label] * n, dtype=object),
                "draw_order": np.full(n, 40.0, np.float32)}),
         Layer(f"/map/{name}/heading", "Arrows2D", steps, t,
               {"origins": pos, "vectors": to_map(HEADING_M * np.cos(eta[:, 2]), HEADING_M * np.sin(eta[:, 2])),

@@ -104,11 +104,14 @@ PUBLISHED_CYBERSHIP_II = {
 def test_every_cybership_ii_coefficient_is_the_published_one():
     from dataclasses import fields
 
-    names = {f.name for f in fields(P)} - {"name", "source"}
+    hull = {"beam", "crossflow_k", "crossflow_x", "propellers", "outline"}  # geometry and actuators, not identified
+    names = {f.name for f in fields(P)} - {"name", "source"} - hull
     assert names == set(PUBLISHED_CYBERSHIP_II)
     for k, want in PUBLISHED_CYBERSHIP_II.items():
         assert getattr(P, k) == want, k  # exact: these are the published digits
     assert "Skjetne" in P.source and "2004" in P.source
+    # fully actuated, no cross-flow term beside the identified damping
+    assert P.propellers is None and P.sway_actuated and P.crossflow_k == 0.0 and P.crossflow_x == ()
 
 
 def test_mass_matrix_entries_by_hand():
