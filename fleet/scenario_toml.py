@@ -71,7 +71,12 @@ def scenario_toml(sc: Scenario, header: str = "") -> str:
         elif isinstance(value, list) and value and isinstance(value[0], dict):
             for item in value:
                 tables.append(f"\n[[{key}]]")
-                tables += [f"{k} = {_toml_value(v)}" for k, v in item.items() if v is not None]
+                tables += [f"{k} = {_toml_value(v)}" for k, v in item.items() if v is not None
+                           and not isinstance(v, dict)]
+                for k, v in item.items():  # a table of the item's own, e.g. [ships.gains]
+                    if isinstance(v, dict):
+                        tables.append(f"[{key}.{k}]")
+                        tables += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items() if vv is not None]
         elif value is not None and value != []:
             out.append(f"{key} = {_toml_value(value)}")
     return "\n".join(out + tables) + "\n"

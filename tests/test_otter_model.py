@@ -111,7 +111,8 @@ def test_every_otter_coefficient_is_its_sources_formula_evaluated():
     assert pr.thrust_max == pytest.approx(src["thrust_max"], abs=1e-9) and pr.thrust_max == 119.682
     assert pr.thrust_min == pytest.approx(src["thrust_min"], abs=1e-9) and pr.thrust_min == -66.708
     (_, _, _), (_, m22, m23), (_, m32, m33) = OTTER.M.tolist()
-    assert m33 - m23 * m32 / m22 == pytest.approx(41.72799, abs=1e-5) and m32 / m22 == pytest.approx(0.0753846, abs=1e-7)
+    assert m33 - m23 * m32 / m22 == pytest.approx(41.72799, abs=1e-5)
+    assert m32 / m22 == pytest.approx(0.0753846, abs=1e-7)
     # every other Cybership-style damping term is absent from the source: zero
     for name in ("X_uu", "X_uuu", "Y_vv", "Y_rv", "Y_r", "Y_vr", "Y_rr", "N_v", "N_vv", "N_rv", "N_vr",
                  "Y_rdot", "N_vdot"):
@@ -155,9 +156,10 @@ def test_the_plant_makes_what_the_propellers_can():
 
 
 def test_plant_core_applies_each_hulls_allocation_in_a_mixed_fleet():
+    from fleetrun import ROOT
+
     from fleet.scenario_toml import load_scenario
     from plant.core import PlantCore
-    from fleetrun import ROOT
 
     sc, _ = load_scenario(ROOT / "scenarios" / "mixed_fleet.toml")
     core = PlantCore(sc)
