@@ -265,12 +265,17 @@ def formation_report(sc: Scenario, t: np.ndarray, varpi_1: np.ndarray, U: np.nda
     }
 
 
-def full_clf(sc: Scenario, V_g: np.ndarray, b_hat: np.ndarray, b_true: np.ndarray) -> np.ndarray:
+def full_clf(sc: Scenario, V_g: np.ndarray, b_hat: np.ndarray, b_true: np.ndarray, ship: int | None = None
+             ) -> np.ndarray:
     """The whole control-loop CLF, eq. (7), at each row: V = V_g + b~^T Gamma^-1 b~ / 2, b~ = b_hat - b.
 
     V_g = (z_psi^2 + z_nu^T M z_nu)/2 is the part a vessel evaluates and reports (fleet.law.guided_law);
     b_hat (the vessel's estimate) and b (the true disturbance) are both earth-fixed, Gamma is the
-    scenario's adaptation gain."""
+    scenario's adaptation gain (of `ship`'s own gains; a ship running the underactuated law reports
+    its own V_g and adapts with Gamma_u I, docs/underactuated.md)."""
     bt = np.asarray(b_hat, dtype=float) - np.asarray(b_true, dtype=float)
-    gamma_inv = np.linalg.inv(np.array(sc.gains.Gamma, dtype=float))
+    if ship is not None and sc.controller_kind(ship) == "guided_underactuated":
+        gamma_inv = np.eye(3) / sc.controller_of(ship).ua.Gamma_u
+    else:
+        gamma_inv = np.linalg.inv(np.array(sc.gains_of(ship).Gamma, dtype=float))
     return np.asarray(V_g, dtype=float) + 0.5 * np.einsum("ni,ij,nj->n", bt, gamma_inv, bt)

@@ -59,6 +59,7 @@ from logging_tools.replay import (
     map_layers,
     membership,
     merge_layers,
+    runs_underactuated,
     send_layers,
     thrust_layers,
     true_b_layers,
@@ -113,7 +114,7 @@ class LiveView:
         meta = {"mode": sc.timing.mode} | ({"engine": engine} if engine else {})
         log_properties(rec, rr, meta, sc, run)
         for i, sid in enumerate(sc.ship_ids):
-            log_ship_styles(rec, rr, sid, colour(i))
+            log_ship_styles(rec, rr, sid, colour(i), sc.controller_kind(sid) == "guided_underactuated")
         log_true_b_style(rec, rr)
         log_event_styles(rec, rr)
         self._stop = threading.Event()
@@ -280,7 +281,8 @@ class LiveView:
             return
         sc, sid = self.sc, g.ship
         gd = guidance_arrays([g])
-        layers = self._breaks("guidance", sid, g.step, guidance_entities(sid))
+        layers = self._breaks("guidance", sid, g.step,
+                              guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"))
         layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
         h = self.hist[sid]
         if h and h[-1][0] >= g.step:  # the state of this step is in (the mediator and arrow need it)
@@ -306,7 +308,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
     from logging_tools.viewer import rerun_viewer
 
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
-    bp = blueprint(sc.timing.duration)
+    bp = blueprint(sc.timing.duration, underactuated=runs_underactuated(sc))
     if save:
         rec.save(save, default_blueprint=bp)
     else:

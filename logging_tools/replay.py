@@ -84,7 +84,10 @@ LAW_VIEWS = [("s̃, ẽ [m]", "/errors/along_cross"), ("ω̃", "/errors/omega_ti
              ("|z_ν|", "/errors/z_nu_norm"), ("log₁₀ V", V_ENTITY)]
 B_VIEWS = [(f"b̂_{a}, b_{a} [{'Nm' if a == 'N' else 'N'}]", f"/disturbance/{a}") for a in AXES_B]
 TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") for a in AXES_TAU]
-SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS
+# a ship running the underactuated law (docs/underactuated.md) also has these, in the law's tabs
+UNDERACTUATED_VIEWS = [("β sideslip [rad]", "/underactuated/sideslip"),
+                       ("ψ_f, ψ_cmd [rad]", "/underactuated/heading"), ("ŵ [kg m/s]", "/underactuated/w_hat")]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS
 
 
 def ship_name(sid: int) -> str:
@@ -104,10 +107,13 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
-def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0)) -> Blueprint:
+def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0),
+              underactuated: bool = False) -> Blueprint:
     """The layout: map and events left, the errors in the middle, disturbance and thrust right.
     Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
-    `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau)."""
+    `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau);
+    `underactuated`: a ship runs the underactuated law, whose sideslip, heading reference and
+    observer get tabs beside the law's."""
     import rerun.blueprint as rrb
 
     axis_x = None
@@ -127,7 +133,9 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
             rrb.Vertical(rrb.Spatial2DView(origin="/map", name=MAP_TITLE),
                          rrb.TextLogView(origin="/events", name="Events"), row_shares=[3, 1]),
             rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
-                         rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS], active_tab=active[1]), row_shares=[1, 1]),
+                         rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS + (UNDERACTUATED_VIEWS if underactuated
+                                                                          else [])],
+                                  active_tab=active[1]), row_shares=[1, 1]),
             rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
                      rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
             column_shares=[5, 4, 3]),
@@ -235,9 +243,16 @@ def log_path(rec: RecordingStream, rr: ModuleType, path: FleetPath, lo: float, h
                                          labels=["path"], show_labels=False), static=True)
 
 
-def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
+def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int],
+                    underactuated: bool = False) -> None:
     """Static series styling of one ship: its colour (and a lighter shade of it) on every plot."""
     name = ship_name(sid)
+    if underactuated:
+        for ent in ("/underactuated/sideslip", "/underactuated/w_hat"):
+            rec.log(f"{ent}/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.5]), static=True)
+        rec.log(f"/underactuated/heading/{name}", rr.SeriesLines(
+            colors=[col, shade(col, SHADE["e_tilde"])], names=[f"{name} ψ_f", f"{name} ψ_cmd"], widths=[1.5]),
+            static=True)
     for ent in ("/errors/formation", "/errors/log10_formation", "/errors/omega_tilde", "/errors/z_psi",
                 "/errors/z_nu_norm", V_ENTITY):
         rec.log(f"{ent}/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.5]), static=True)
@@ -346,19 +361,30 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
     ]
 
 
-def guidance_entities(sid: int) -> list[str]:
+def guidance_entities(sid: int, underactuated: bool = False) -> list[str]:
     """The series drawn from one ship's guidance: they break where its guidance stops."""
     name = ship_name(sid)
     return ([f"/errors/along_cross/{name}", f"/errors/omega_tilde/{name}", f"/errors/z_psi/{name}",
-             f"/errors/z_nu_norm/{name}", f"{V_ENTITY}/{name}"] + [f"/disturbance/{a}/{name}" for a in AXES_B])
+             f"/errors/z_nu_norm/{name}", f"{V_ENTITY}/{name}"] + [f"/disturbance/{a}/{name}" for a in AXES_B]
+            + ([f"{o}/{name}" for _, o in UNDERACTUATED_VIEWS] if underactuated else []))
+
+
+def runs_underactuated(sc: Scenario) -> bool:
+    return any(sc.controller_kind(s.id) == "guided_underactuated" for s in sc.ships)
 
 
 def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_true: np.ndarray) -> list[Layer]:
     """s~ and e~, omega~, z_psi, |z_nu|, log10 V and each axis of b_hat at every guidance row (gd:
     the guidance fields as arrays, as `read_run` gives them; b_true: b at each row)."""
     name, steps, t = ship_name(sid), gd["step"], gd["t"]
-    V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true)
-    return [
+    V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true, sid)
+    more = []
+    if sc.controller_kind(sid) == "guided_underactuated":  # its telemetry: sideslip, heading reference, observer
+        more = [Layer(f"/underactuated/sideslip/{name}", "Scalars", steps, t, {"scalars": gd["sideslip"]}),
+                Layer(f"/underactuated/heading/{name}", "Scalars", steps, t,
+                      {"scalars": np.column_stack([gd["psi_d"], gd["psi_cmd"]])}),
+                Layer(f"/underactuated/w_hat/{name}", "Scalars", steps, t, {"scalars": gd["w_hat"]})]
+    return more + [
         Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
               {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),
         Layer(f"/errors/omega_tilde/{name}", "Scalars", steps, t, {"scalars": gd["omega_tilde"]}),
@@ -663,7 +689,8 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         gd = s.guidance
         if gd:
             layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, data.events, gd["step"]))
-            layers += break_layers(guidance_entities(sid), gd["step"], dt, 1)
+            layers += break_layers(guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"),
+                                   gd["step"], dt, 1)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
         layers += thrust_layers(sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
@@ -693,7 +720,7 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
     out = Path(output) if output else Path(mcap).with_suffix(".rrd")
     run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
-    bp = blueprint(data.scenario.timing.duration)
+    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario))
     viewer = rerun_viewer()
     if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         print(f"replay: no display here to open a viewer on; writing {out} instead", file=sys.stderr)
