@@ -30,6 +30,7 @@ from fleet.metrics import (
 from fleet.model import SHIP_MODELS, command_bound, within_command_bound
 from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData
+from logging_tools.style import names_models
 
 STATUSES = ("ok", "lost", "rejoined", "no_data")  # a ship's status in the report, with a detail string
 
@@ -227,6 +228,9 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
         rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, cmd_t, tau, leader,
                                  *ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
+    if names_models([sh.model for sh in sc.ships]) or any(sc.controller_kind(i) != "guided" for i in sc.ship_ids):
+        for row in rows:  # each ship's hull and law, where the fleet has more than Cybership II's
+            row["model"], row["controller"] = sc.ship(row["ship"]).model, sc.controller_kind(row["ship"])
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
@@ -309,6 +313,9 @@ def timing_report(data: RunData) -> dict:
 def format_report(summary: dict) -> str:
     lines = [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
              f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
+    if any("model" in r for r in summary["ships"]):
+        lines.append("hulls: " + ", ".join(f"ship {r['ship']} {r['model']} ({r['controller']})"
+                                           for r in summary["ships"] if "model" in r))
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "

@@ -9,7 +9,7 @@ import xml.etree.ElementTree as ET
 import msgspec
 import numpy as np
 import pytest
-from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary
+from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary, undocumented_report_fields
 
 from fleet.model import OTTER
 from fleet.scenario import ScenarioError
@@ -122,5 +122,39 @@ def test_the_picture_draws_each_hull_to_scale_and_names_its_model(mixed_run):
         hull = [p for p in svg.iter(f"{ns}polygon") if f"hull-{sid}" in (p.get("class") or "")][-1]
         pts = np.array([[float(c) for c in xy.split(",")] for xy in hull.get("points").split()])
         assert area(pts) / scale ** 2 == pytest.approx(want, rel=0.03), sid
+    rep = summary(mixed_run)  # the report names each hull and law too, every field documented
+    assert [(r["ship"], r["model"], r["controller"]) for r in rep["ships"]] == [
+        (1, "otter", "guided_underactuated"), (2, "cybership2", "guided"), (3, "otter", "guided_underactuated")]
+    assert undocumented_report_fields(rep) == []
     legend = "".join(svg.itertext())
     assert "ship 1 otter" in legend and "ship 2 cybership2" in legend and "ship 3 otter" in legend
+
+
+@pytest.mark.timeout(600)
+def test_the_replay_shows_the_underactuated_telemetry_and_each_hull_to_scale(mixed_run):
+    from rrd_read import entity_paths, read_component
+
+    from logging_tools.mcap_io import read_run
+
+    fleet("replay", str(mixed_run / "run.mcap"))
+    rrd = mixed_run / "run.rrd"
+    data = read_run(mixed_run / "run.mcap")
+    ents = entity_paths(rrd)
+    for sid in (1, 3):  # the Otters: sideslip, heading reference and command, observer, as recorded
+        n, g = f"ship{sid}", data.ships[sid].guidance
+        steps, beta = read_component(rrd, f"/underactuated/sideslip/{n}", "Scalars:scalars")
+        assert np.array_equal(steps, g["step"]) and np.array_equal(beta[:, 0], g["sideslip"])
+        _, head = read_component(rrd, f"/underactuated/heading/{n}", "Scalars:scalars")
+        assert np.array_equal(head, np.column_stack([g["psi_d"], g["psi_cmd"]]))
+        _, w = read_component(rrd, f"/underactuated/w_hat/{n}", "Scalars:scalars")
+        assert np.array_equal(w[:, 0], g["w_hat"])
+    assert not any(e.endswith("/ship2") and e.startswith("/underactuated") for e in ents)
+    for sid, outline in ((1, OTTER.outline), (2, ((0.63, 0.0), (0.35, 0.145), (-0.63, 0.145), (-0.63, -0.145),
+                                                  (0.35, -0.145), (0.63, 0.0)))):
+        _, strips = read_component(rrd, f"/map/ship{sid}/hull", "LineStrips2D:strips")
+        first = strips[0].reshape(-1, 2)  # (east, -north) of the outline at step 0
+        s0 = data.ships[sid].eta[0]
+        c, s = np.cos(s0[2]), np.sin(s0[2])
+        body = np.array(outline)
+        want = np.column_stack([s0[1] + s * body[:, 0] + c * body[:, 1], -(s0[0] + c * body[:, 0] - s * body[:, 1])])
+        assert np.allclose(first, want, atol=1e-4), sid
