@@ -152,7 +152,7 @@ def test_the_replay_shows_the_underactuated_telemetry_and_each_hull_to_scale(mix
     for sid, outline in ((1, OTTER.outline), (2, ((0.63, 0.0), (0.35, 0.145), (-0.63, 0.145), (-0.63, -0.145),
                                                   (0.35, -0.145), (0.63, 0.0)))):
         _, strips = read_component(rrd, f"/map/ship{sid}/hull", "LineStrips2D:strips")
-        first = strips[0].reshape(-1, 2)  # (east, -north) of the outline at step 0
+        first = np.array([np.asarray(pt, dtype=float) for pt in strips[0]])  # (east, -north) of the outline, step 0
         s0 = data.ships[sid].eta[0]
         c, s = np.cos(s0[2]), np.sin(s0[2])
         body = np.array(outline)
