@@ -96,11 +96,8 @@ def test_the_law_asks_only_for_what_the_propellers_make_and_freezes_b_hat_when_c
     seen = {True: 0, False: 0}
     for i in range(200):
         eta, nu, st = a_state(ctl, rng)
-        if i % 2:  # near its slot, moving as asked: unclipped
-            st = st._replace(varpi_c=ua.initial_state(ctl, eta, nu, varpi_1=st.varpi_1).varpi_c, r_f=0.0,
-                             psi_f=eta[2], b_hat=(1.0, -1.0, 0.0), w_hat=OTTER.M[1, 1] * nu[1] + OTTER.M[1, 2] * nu[2])
-            z = ua.underactuated_law(ctl, st, eta, nu).z_nu
-            nu = (nu[0] - z[0], nu[1], nu[2] - z[2])
+        if i % 2:
+            eta, nu, st = near_slot(ctl, rng)
         out = ua.underactuated_law(ctl, st, eta, nu)
         tp, ts = out.thrust
         assert pr.thrust_min <= tp <= pr.thrust_max and pr.thrust_min <= ts <= pr.thrust_max
@@ -132,16 +129,44 @@ def test_a_fully_actuated_hull_runs_the_underactuated_law_with_no_sway_force():
     assert np.all(res.tau[:, :, 1] == 0.0) and np.abs(res.tau[:, :, [0, 2]]).max() > 0.0
 
 
+def near_slot(ctl, rng):
+    """A state near its slot, moving as asked, with a disturbance estimate: the propellers unclipped."""
+    eta, nu, st = a_state(ctl, rng)
+    st = st._replace(varpi_c=ua.initial_state(ctl, eta, nu, varpi_1=st.varpi_1).varpi_c, r_f=0.01,
+                     b_hat=(1.0, -1.0, 0.0), w_hat=OTTER.M[1, 1] * nu[1] + OTTER.M[1, 2] * nu[2])
+    psi = ua.underactuated_law(ctl, st, eta, nu).psi_cmd  # heading along the command, the filter close by
+    eta, st = (eta[0], eta[1], psi), st._replace(psi_f=psi + 0.02)
+    z = ua.underactuated_law(ctl, st, eta, nu).z_nu
+    return eta, (nu[0] - z[0], nu[1], nu[2] - z[2]), st
+
+
 def test_initial_state_and_one_sampled_step():
-    sc, ctl = controller()
+    from fleet.law import leader_at_step, leader_step
+
+    sc, ctl = controller("alos")
     s0 = sc.ship(1)
     st = ua.initial_state(ctl, s0.eta0, (0.2, 0.05, 0.01))
     M = OTTER.M
     assert st.psi_f == s0.eta0[2] and st.r_f == 0.0 and st.b_hat == (0.0, 0.0, 0.0) and st.beta_hat == 0.0
     assert st.w_hat == pytest.approx(M[1, 1] * 0.05 + M[1, 2] * 0.01)
-    tau, out, nxt = ua.controller_step(ctl, st, s0.eta0, (0.2, 0.05, 0.01))
+    assert st.varpi_1 == sc.leader.varpi0  # a vessel starting at step 0: the leader where it starts
+    assert ua.initial_state(ctl, s0.eta0, (0.0,) * 3, 250).varpi_1 == leader_at_step(ctl, 250)
+    assert ua.initial_state(ctl, s0.eta0, (0.0,) * 3, 250, varpi_1=7.5).varpi_1 == 7.5  # the leader's own copy
+    rng = np.random.default_rng(11)
     dt = sc.timing.dt
-    assert nxt.psi_f == st.psi_f + dt * out.psi_f_dot and nxt.r_f == st.r_f + dt * out.r_f_dot
-    assert nxt.w_hat == st.w_hat + dt * out.w_hat_dot and nxt.varpi_c == st.varpi_c + dt * out.varpi_c_dot
-    assert nxt.b_hat == tuple(b + dt * d for b, d in zip(st.b_hat, out.b_hat_dot, strict=True))
-    assert tau == out.tau
+    for _ in range(10):
+        eta, nu, st = near_slot(ctl, rng)
+        tau, out, nxt = ua.controller_step(ctl, st, eta, nu)
+        assert not out.clipped and out.beta_hat_dot != 0.0
+        assert all(d != 0.0 for d in out.b_hat_dot[:2]) and out.psi_f_dot != 0.0
+        assert nxt.psi_f == st.psi_f + dt * out.psi_f_dot and nxt.r_f == st.r_f + dt * out.r_f_dot
+        assert nxt.w_hat == st.w_hat + dt * out.w_hat_dot and nxt.varpi_c == st.varpi_c + dt * out.varpi_c_dot
+        assert nxt.beta_hat == st.beta_hat + dt * out.beta_hat_dot
+        assert nxt.b_hat == tuple(b + dt * d for b, d in zip(st.b_hat, out.b_hat_dot, strict=True))
+        assert nxt.varpi_1 == leader_step(ctl, st.varpi_1)
+        assert tau == out.tau
+        assert ua.controller_step(ctl, st, eta, nu, varpi_1_next=3.25)[2].varpi_1 == 3.25
+        # a leader on the network: its speed and rate reach the law
+        U, U_dot = 0.4, -0.01
+        assert ua.controller_step(ctl, st, eta, nu, U, U_dot)[1] == ua.underactuated_law(ctl, st, eta, nu, U, U_dot)
+        assert ua.controller_step(ctl, st, eta, nu, U, U_dot)[0] != tau
