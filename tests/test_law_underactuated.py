@@ -170,3 +170,62 @@ def test_initial_state_and_one_sampled_step():
         U, U_dot = 0.4, -0.01
         assert ua.controller_step(ctl, st, eta, nu, U, U_dot)[1] == ua.underactuated_law(ctl, st, eta, nu, U, U_dot)
         assert ua.controller_step(ctl, st, eta, nu, U, U_dot)[0] != tau
+
+
+def test_filter_gains_telemetry_and_the_leader_on_the_network():
+    """Non-default omega_f, zeta_f in the filter; the telemetry against the fully actuated law's
+    guidance and the design's V; a leader's U reaching the guidance."""
+    import dataclasses
+
+    sc, ctl = controller()
+    ctl = dataclasses.replace(ctl, ua=dataclasses.replace(ctl.ua, omega_f=1.7, zeta_f=0.6))
+    rng = np.random.default_rng(8)
+    M = OTTER.M
+    m_r, _ = ua.sway_yaw_constants(OTTER)
+    for U, U_dot in ((None, None), (0.4, -0.01)):
+        for _ in range(5):
+            eta, nu, st = near_slot(ctl, rng)
+            out = ua.underactuated_law(ctl, st, eta, nu, U, U_dot)
+            full = guided_law(ctl, ControllerState(st.b_hat, st.varpi_c, st.varpi_1), eta, nu, U, U_dot)
+            assert (out.s_tilde, out.e_tilde, out.omega_tilde, out.U_dm) == (full.s_tilde, full.e_tilde,
+                                                                            full.omega_tilde, full.U_dm)
+            assert out.z_nu[1] == pytest.approx(full.z_nu[1], abs=1e-12)  # v - alpha_v
+            err = math.remainder(out.psi_cmd - st.psi_f, 2 * math.pi)
+            c, s = math.cos(eta[2]), math.sin(eta[2])
+            au, av = full.alpha[0], full.alpha[1]
+            aud, avd, r = full.alpha_dot[0], full.alpha_dot[1], nu[2]
+            ax, ay = c * au - s * av, s * au + c * av
+            axd, ayd = c * (aud - r * av) - s * (avd + r * au), s * (aud - r * av) + c * (avd + r * au)
+            rho = (ax * ayd - ay * axd) / (ax * ax + ay * ay)
+            assert out.r_f_dot == pytest.approx(1.7 ** 2 * err + 2 * 0.6 * 1.7 * (rho - st.r_f), rel=1e-9, abs=1e-12)
+            z_psi, z_u, z_r, z_w = out.z_psi, out.z_nu[0], out.z_nu[2], out.z_w
+            V = 0.5 * (z_psi ** 2 + M[0, 0] * z_u ** 2 + m_r * z_r ** 2 + z_w ** 2 / M[1, 1])
+            assert out.V_g == pytest.approx(V, rel=1e-12)
+    # a vessel's constants carried over whole
+    pf = parse_pf()
+    for sid in pf.ship_ids:
+        u = pf.controller_of(sid)
+        assert isinstance(u, ua.UnderactuatedController)
+        assert u.catch_up is True and u.anti_windup is False and u.varpi_1_0 == pf.leader.varpi0
+        assert u.slot == pf.ship(sid).slot and u.dt == pf.timing.dt and u.leader_speed == pf.leader.speed
+
+
+def parse_pf():
+    from fleet.scenario_toml import parse_scenario
+
+    text = (ROOT / "scenarios" / "otter" / "line_calm_course.toml").read_text()
+    return parse_scenario(text + '\n[formation]\nstrategy = "path_following"\n')
+
+
+def test_a_fully_actuated_hull_adapts_on_the_underactuated_law():
+    from fleet.scenario_toml import parse_scenario
+
+    t = open(str(CASE).format("course_minus_sideslip")).read()
+    cs = parse_scenario(t.replace('model = "otter"', 'model = "cybership2"\ncontroller = "guided_underactuated"', 1))
+    ctl = cs.controller_of(1)
+    assert ctl.model is CYBERSHIP_II
+    rng = np.random.default_rng(2)
+    eta, nu, st = a_state(ctl, rng)
+    out = ua.underactuated_law(ctl, st, eta, nu)
+    assert out.thrust is None and not out.clipped and all(d != 0.0 for d in out.b_hat_dot)
+    assert out.tau[1] == 0.0
