@@ -8,30 +8,90 @@ the file, the field and the rule.
 
 from __future__ import annotations
 
+import os
+import re
+import sys
 import tomllib
 from pathlib import Path as FsPath
 
 import msgspec
 
+from fleet import schema
+from fleet.files import open_regular
 from fleet.scenario import Scenario, ScenarioError
 from fleet.validation import validate
 
 MAX_SCENARIO_BYTES = 16 << 20  # a thousand ships with faults take well under 1 MiB
 
 
+MAX_ERROR_CHARS = 300  # an error line quotes at most this much of what the file said
+
+
+def clip(text: str, most: int = MAX_ERROR_CHARS) -> str:
+    """`text` cut to `most` characters, its start and its end (where msgspec names the field),
+    saying how much was left out: an error line never echoes a megabyte string back whole."""
+    if len(text) <= most:
+        return text
+    half = most // 2
+    return f"{text[:half]}...({len(text) - 2 * half:,} characters)...{text[-half:]}"
+
+
+_AT = re.compile(r" - at `(\$[^`]*)`$")
+_FIELD = re.compile(r"^(\$[^:\s]*): ")
+
+
+def explain(message: str, raw: object) -> tuple[str, list[schema.PathPart]]:
+    """msgspec's message made to say what would have been right, and the field path it is about:
+    an unknown field gets the nearest name, an unknown value (an enum, a kind) the valid ones and
+    the nearest."""
+    at = _AT.search(message)
+    own = _FIELD.match(message)  # fleet.validation's `$.gains.sigma: ...`
+    if at is None and own is not None:
+        return message, schema.parse_path(own.group(1))
+    parts = schema.parse_path(at.group(1)) if at else []  # msgspec leaves out ` - at `$`` at the top
+    unknown = re.match(r"Object contains unknown field `([^`]*)`", message)
+    if unknown:
+        name = unknown.group(1)
+        names = schema.fields_at(Scenario, parts, raw)
+        near = schema.nearest(name, names)
+        hint = f"; did you mean `{near}`?" if near else (f" (fields here: {', '.join(names)})" if names else "")
+        return message + hint, [*parts, name]
+    value = re.match(r"Invalid (?:enum )?value (?:'([^']*)'|(\S+))", message)
+    if value:
+        valid = schema.choices(Scenario, parts, raw)
+        if valid:
+            near = schema.nearest(value.group(1) or value.group(2) or "", valid)
+            guess = f"; did you mean {near!r}?" if near else ""
+            return f"{message}; valid: {', '.join(valid)}{guess}", parts
+    return message, parts
+
+
+def _where(source: str, text: str, parts: list[schema.PathPart]) -> str:
+    line = schema.line_of(text, parts) if parts else None
+    return f"{source}:{line}" if line else source
+
+
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    """Decode and validate a scenario's TOML text. An error is one line: the source and the line of
+    the field (`paper.toml:27: $.gains.sigma: must be in (0, 1], got 1.5`)."""
     try:
-        tomllib.loads(text)  # syntax errors with their line and column
+        raw = tomllib.loads(text)  # syntax errors with their line and column
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: TOML syntax error: {exc}") from None
+        raise ScenarioError(f"{source}: TOML syntax error: {clip(str(exc))}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: arrays or tables nested too deep for a scenario") from None
     try:
         sc = msgspec.toml.decode(text, type=Scenario)
     except msgspec.ValidationError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        message, parts = explain(clip(str(exc)), raw)
+        raise ScenarioError(f"{_where(source, text, parts)}: {clip(message)}") from None
+    except (msgspec.DecodeError, RecursionError):
+        raise ScenarioError(f"{source}: arrays or tables nested too deep for a scenario") from None
     try:
         return validate(sc)
     except ScenarioError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        message, parts = explain(clip(str(exc)), raw)
+        raise ScenarioError(f"{_where(source, text, parts)}: {clip(message)}") from None
 
 
 def _toml_string(v: str) -> str:
@@ -102,7 +162,7 @@ def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
     """Read, decode and validate a scenario file; returns the scenario and its text."""
     p = FsPath(path)
     try:
-        with p.open("rb") as f:
+        with open_regular(p) as f:
             raw = f.read(MAX_SCENARIO_BYTES + 1)
     except OSError as exc:
         raise ScenarioError(f"{p}: cannot read scenario file: {exc.strerror or exc}") from None
@@ -117,5 +177,42 @@ def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
     return parse_scenario(text, str(p)), text
 
 
+def scenarios_dir() -> FsPath:
+    """Where the shipped scenarios are: the source tree's `scenarios/` (a clone, an editable install),
+    else the copy a wheel installs under the environment's `share/fleetsim/scenarios`."""
+    here = FsPath(__file__).resolve().parent.parent / "scenarios"
+    if here.is_dir():
+        return here
+    for prefix in (sys.prefix, sys.base_prefix):
+        installed = FsPath(prefix) / "share" / "fleetsim" / "scenarios"
+        if installed.is_dir():
+            return installed
+    return here
+
+
 def default_scenario_path() -> FsPath:
-    return FsPath(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+    return scenarios_dir() / "paper.toml"
+
+
+def shipped_scenarios() -> list[FsPath]:
+    """Every shipped scenario file, by name."""
+    return sorted(scenarios_dir().glob("*.toml"))
+
+
+def find_scenario(arg: str, subdir: str = "") -> FsPath:
+    """A scenario named on the command line: a file that exists, else a shipped one by its name
+    (`paper`, `paper.toml`: scenarios/paper.toml; `subdir` "sweeps" for the shipped studies).
+    A name that is neither is returned as given, for its reader to say it cannot be read."""
+    p = FsPath(arg)
+    if os.path.exists(p) or p.parent != FsPath("."):  # os.path: False, not an error, where one may not look
+        return p
+    shipped = scenarios_dir() / subdir / (arg if arg.endswith(".toml") else f"{arg}.toml")
+    return shipped if shipped.is_file() else p
+
+
+def scenario_not_found(arg: str, subdir: str = "") -> str:
+    """The error for a scenario name that is no file and no shipped scenario: the nearest shipped names."""
+    names = [f.stem for f in sorted((scenarios_dir() / subdir).glob("*.toml"))]
+    near = schema.nearest(FsPath(arg).stem, names)
+    guess = f"did you mean `{near}`? " if near else ""
+    return f"{arg}: no such file, nor a shipped scenario of that name ({guess}`fleet scenarios` lists them)"

@@ -17,6 +17,7 @@ from pathlib import Path
 import zenoh
 
 from fleet import messages as m
+from fleet import topics
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
 from launch import exitcodes
@@ -26,6 +27,7 @@ from logging_tools.mcap_io import RunWriter
 from logging_tools.outputs import OutputError
 
 END_GRACE_S = 0.5  # after run_ended, wait this long for the last samples still in flight
+LEAVE_WAIT_S = 10.0  # after run_ended, wait at most this long for the other nodes to leave (their counts)
 
 
 class Recorder:
@@ -41,9 +43,27 @@ class Recorder:
         self.ignored = 0
         self.oversized: dict[str, int] = {}
         self.failed = 0  # the exit code a failure gives (0: none)
+        # every vessel key one message per step (and a burst): a member flooding its own keys costs the
+        # recorder a dictionary look-up per message, and the record of the others nothing
+        self.budget = topics.KeyBudget([k for i in sc.ship_ids for k in topics.vessel_keys(self.keys.root, i)])
+        self.clock_key = self.keys.clock
         self.sub = session.declare_subscriber(self.keys.all, self._on_sample)
         self.token = session.liveliness().declare_token(self.keys.alive("recorder", 0))
         self.plant_watch = on_token_loss(session, self.keys.alive("plant", 0), self._plant_gone)
+        self.others: set[str] = set()  # the other nodes' liveliness tokens (each leaves its counts as it goes)
+        self.own = self.keys.alive("recorder", 0)
+        self.alive_sub = session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive,
+                                                                 history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key != self.own:
+            with self.lock:
+                (self.others.add if sample.kind == zenoh.SampleKind.PUT else self.others.discard)(key)
+
+    def others_gone(self) -> bool:
+        with self.lock:
+            return not self.others
 
     def _plant_gone(self) -> None:
         print("recorder: the plant's token is gone; finishing the file", flush=True)
@@ -64,12 +84,16 @@ class Recorder:
     def _record(self, sample: zenoh.Sample) -> None:
         recv = time.time_ns()
         key = str(sample.key_expr)
+        if key == self.clock_key:
+            self.budget.step()
+        elif key in self.budget.tokens and not self.budget.admit(key):
+            return  # over one per step: counted (budget.dropped), never read
         data = sample.payload.to_bytes()
-        kind = m.kind_of_key(key)
+        tp = topics.classify(key, self.keys.root)
         with self.lock:
             if self.writer.closed:
                 return
-            if kind is not None and len(data) > m.max_payload(kind):
+            if tp is not None and len(data) > m.max_payload(tp.kind):
                 # no node would take it either; kept out of the file, counted in its metadata
                 self.oversized[key] = self.oversized.get(key, 0) + 1
                 return
@@ -90,6 +114,7 @@ class Recorder:
             if not self.writer.closed:
                 try:
                     self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored),
+                                                            "over_budget": str(self.budget.dropped),
                                                             "oversized": json.dumps(self.oversized)})
                     self.writer.close()
                 except OutputError as exc:
@@ -118,9 +143,12 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             while not rec.ended.wait(0.5):
                 pass
+            # every other node says its counts as it leaves: record until they all left (or a while)
+            until = time.monotonic() + LEAVE_WAIT_S
+            while not rec.others_gone() and time.monotonic() < until:
+                time.sleep(0.05)
             time.sleep(END_GRACE_S)
         finally:
             rec.sub.undeclare()
-            counts = rec.close()
-            print("COUNTS " + json.dumps({"node": "recorder", "received": counts}), flush=True)
+            rec.close()  # its counts go into the file's metadata
     return rec.failed

@@ -21,9 +21,10 @@ from collections.abc import Callable, Iterator
 
 import zenoh
 
+from fleet.faults import TOKEN_LEASE_MS
 from launch.security import CREDENTIALS_ENV, Credentials, RunAuth, configure_hub, configure_node, load_credentials
 
-LEASE_MS = 1000  # a frozen member's token vanishes within about one lease after it stops
+LEASE_MS = TOKEN_LEASE_MS  # a frozen member's token vanishes within about one lease after it stops
 
 
 def add_node_arguments(ap: argparse.ArgumentParser) -> None:
@@ -35,7 +36,8 @@ def add_node_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--credentials", default=None, metavar="FILE",
                     help=f"credentials for an authenticated hub (JSON, mode 0600; default ${CREDENTIALS_ENV})")
     ap.add_argument("--tls-ca", default=None, metavar="FILE",
-                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub)")
+                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub; "
+                         "default: none)")
 
 
 def _number(text: str, zero_ok: bool) -> float:
@@ -98,15 +100,15 @@ def free_port(host: str = "127.0.0.1") -> int:
 def _raise_exit(signum: int, _frame: object) -> None:
     # Once: a second signal while `finally` blocks close the session would cut that short and leave
     # a process that never exits (its session still open).
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions."""
-    signal.signal(signal.SIGTERM, _raise_exit)
-    signal.signal(signal.SIGINT, _raise_exit)
+    """SIGTERM, SIGINT and SIGHUP raise SystemExit in the main thread, so `finally` blocks close sessions."""
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, _raise_exit)
 
 
 def node_credentials(auth: argparse.Namespace | None) -> Credentials | None:
@@ -143,20 +145,53 @@ def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEAS
 
 
 def open_hub(listen: str, lease_ms: int | None = LEASE_MS, auth: RunAuth | None = None,
-             tls_cert: str | None = None, tls_key: str | None = None) -> zenoh.Session:
+             tls_cert: str | None = None, tls_key: str | None = None,
+             limits: list[dict] | None = None) -> zenoh.Session:
     """The router session the launcher hosts: nodes connect to it. With `auth`, it admits only the
-    run's users and enforces the run's access-control list (launch/security.py)."""
+    run's users and enforces the run's access-control list; with `limits`, the rate of each member's
+    keys (launch/security.py)."""
     config = make_config("router", listen=[listen], lease_ms=lease_ms)
-    configure_hub(config, auth, tls_cert, tls_key)
+    configure_hub(config, auth, tls_cert, tls_key, limits)
     return zenoh.open(config)
 
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
-def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher that never drops: blocking congestion control (lockstep and recording need it)."""
-    return session.declare_publisher(key, congestion_control=BLOCK)
+class Publisher:
+    """A Zenoh publisher that never drops (blocking congestion control: lockstep and recording need
+    it) and that a closing session does not crash. At the end of a run a subscriber's callback may
+    still be answering a sample while its node's session closes under it: that put meets "session
+    closed". It is skipped (`put` returns False, `skipped_at_close` counts it), as the run is over
+    and nobody is left to hear it; any other error is raised as before."""
+
+    __slots__ = ("_pub", "_session", "key", "skipped_at_close")
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._session = session
+        self._pub = session.declare_publisher(key, congestion_control=BLOCK)
+        self.key = key
+        self.skipped_at_close = 0
+
+    def put(self, payload: bytes, **kwargs: object) -> bool:
+        """Send `payload`; False if the session had closed (nothing sent)."""
+        try:
+            self._pub.put(payload, **kwargs)
+        except zenoh.ZError:
+            if not self._session.is_closed():
+                raise
+            self.skipped_at_close += 1
+            return False
+        return True
+
+    def undeclare(self) -> None:
+        if not self._session.is_closed():
+            self._pub.undeclare()
+
+
+def publisher(session: zenoh.Session, key: str) -> Publisher:
+    """Every node's publisher (see `Publisher`): the one place a publish meets a closing session."""
+    return Publisher(session, key)
 
 
 def on_token_loss(session: zenoh.Session, key: str, callback: Callable[[], object], grace_s: float = 3.0) -> object:

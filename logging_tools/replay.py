@@ -3,9 +3,10 @@
 Everything is sent columnar (whole series per entity, `send_columns`), on two timelines: simulation
 time `sim_time` and plant `step`. The formation error is recomputed from the recorded states and the
 scenario alone; the CLF V from the vessels' telemetry and the scenario's true disturbance; the
-thrust is what the plant applied, derived from the commands and the events (`applied_thrust`); the
-other series are the vessels' telemetry. Map coordinates: Rerun's 2D view has y pointing down, so a
-NED point (north, east) is drawn at (east, -north): north up, east right.
+thrust is what the plant applied, as every recorded state says it (`tau_applied`, held over the step
+that led to it; files recorded before the field existed: derived from the commands and the events,
+`applied_thrust`); the other series are the vessels' telemetry. Map coordinates: Rerun's 2D view
+has y pointing down, so a NED point (north, east) is drawn at (east, -north): north up, east right.
 
 A series breaks where its source was lost: where a ship's rows stop for more than one row's
 stride (a killed or frozen vessel sends no guidance) a `Clear` is logged at the first missing step,
@@ -24,7 +25,6 @@ import math
 import os
 import sys
 import time
-from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -45,10 +45,10 @@ from fleet.model import disturbance_from
 from fleet.paths import Path as FleetPath
 from fleet.paths import path_angle
 from fleet.scenario import Scenario
-from logging_tools.mcap_io import RunData, read_run
+from logging_tools.mcap_io import RunData, ShipSeries, read_run
 from logging_tools.outputs import atomic_path, same_kind
 from logging_tools.style import HULL, colour, hull_outline, names_models, shade, ship_label
-from logging_tools.viewer import rerun_viewer
+from logging_tools.viewer import VIEWER_WAIT_S, OpenedViewer, ViewerFailed, open_viewer, rerun_viewer
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -494,6 +494,16 @@ def applied_thrust(sc: Scenario, sid: int, steps: np.ndarray, t: np.ndarray, cmd
     return thrust_applied(sc, sid, np.asarray(t, dtype=float), out)
 
 
+def recorded_thrust(s: ShipSeries) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """(ship, steps, t, tau) of the thrust the plant held over each step k, as state k + 1 says it
+    (its `tau_applied`: after saturation, link faults and the lost-member policy alike)."""
+    after = np.asarray(s.state_step)[1:]
+    ok = np.diff(np.asarray(s.state_step)) == 1  # a state missing from the log leaves a hole, not a guess
+    steps = after[ok] - 1
+    t = np.asarray(s.state_t)[:-1][ok]
+    return s.ship, steps, t, np.asarray(s.tau_applied)[1:][ok]
+
+
 def thrust_layers(sid: int, steps: np.ndarray, t: np.ndarray, tau: np.ndarray) -> list[Layer]:
     name = ship_name(sid)
     return [Layer(f"/thrust/{a}/{name}", "Scalars", steps, t, {"scalars": tau[:, j]}) for j, a in enumerate(AXES_TAU)]
@@ -561,7 +571,7 @@ def event_layers(events: list[Event], dt: float, y: dict[int, tuple[np.ndarray, 
     """The events as a text log, one line each, and a marker per marked kind on both formation-error
     plots: on the ship's own curve where `y` gives it (ship -> (steps, formation error)), else at 0
     (at the bottom of the log plot, log10 of a millimetre)."""
-    evs = [e for e in events if e.kind not in ("fault_due", "fault_applied")]
+    evs = [e for e in events if e.kind not in ("fault_due", "fault_applied", "node_counts")]
     if not evs:
         return []
     t = np.array([e.t for e in evs])
@@ -693,8 +703,9 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
                                    gd["step"], dt, 1)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
-        layers += thrust_layers(sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
-                                                              membership(data.events, sid, dt)))
+        layers += thrust_layers(*recorded_thrust(s) if s.tau_applied is not None else
+                                (sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
+                                                               membership(data.events, sid, dt))))
         send_layers(rec, rr, layers, sent)
     send_layers(rec, rr, whole_formation_layers(rec, rr, data, leader, leader_U, last), sent)
     ev = event_layers(data.events, dt, errors)
@@ -708,46 +719,60 @@ RRD_MAGIC = b"RRF2"  # the first bytes of a Rerun .rrd file (an earlier replay's
 BIG_RUN_MESSAGES = 1_000_000  # from this size on a conversion takes long enough to announce
 
 
-def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False
-           ) -> Path | None:
-    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP) and/or spawn a viewer.
-    Returns the file written (None if a viewer was spawned and no `output` given)."""
+class Replayed(NamedTuple):
+    """What `replay` did: the .rrd it wrote, and the viewer it opened on it (None: none asked for, or
+    `viewer_failed` says in one line why none could be opened)."""
+
+    path: Path
+    viewer: OpenedViewer | None = None
+    viewer_failed: str | None = None
+
+
+def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0) -> dict[str, int]:
+    """The whole run into `out`; returns rows sent per entity."""
     import rerun as rr
 
-    t0 = time.perf_counter()
-    data = read_run(mcap, quiet=quiet)
-    t_read = time.perf_counter() - t0
-    out = Path(output) if output else Path(mcap).with_suffix(".rrd")
-    run = data.metadata.get("fleetsim", {}).get("run", Path(mcap).parent.name)
+    run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
     bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario))
-    viewer = rerun_viewer()
-    if spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        print(f"replay: no display here to open a viewer on; writing {out} instead", file=sys.stderr)
-        spawn = False
-    elif spawn and viewer is None:
-        print(f"replay: no Rerun viewer beside {sys.executable} or on PATH; writing {out} instead", file=sys.stderr)
-        spawn = False
-    if spawn:
-        rr.spawn(executable_path=viewer, recording=rec, default_blueprint=bp)
-    write = output is not None or not spawn
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
-    with atomic_path(out, same_kind(RRD_MAGIC)) if write else nullcontext() as tmp:
-        stream = rec.binary_stream() if write else None
-        if stream is not None:
-            rec.send_blueprint(bp, make_active=False, make_default=True)
+    with atomic_path(out, same_kind(RRD_MAGIC)) as tmp:
+        stream = rec.binary_stream()
+        rec.send_blueprint(bp, make_active=False, make_default=True)
         if not quiet and sum(data.counts.values()) >= BIG_RUN_MESSAGES:
             print(f"replay: read in {t_read:.1f} s; sending {len(data.ships)} ships to Rerun...", file=sys.stderr,
                   flush=True)
         sent = log_run(rec, data)
         rec.flush()
-        if stream is not None and tmp is not None:
-            with open(tmp, "wb") as f:
-                f.write(stream.read() or b"")
+        with open(tmp, "wb") as f:
+            f.write(stream.read() or b"")
         rec.disconnect()
+    return sent
+
+
+def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False,
+           viewer_wait: float = VIEWER_WAIT_S, headless: bool = False) -> Replayed:
+    """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP), and with `spawn`
+    open a viewer on that file (loopback only; see `open_viewer`). The file is always written first,
+    so a viewer that cannot open loses nothing. A viewer `headless` has no window (tests)."""
+    t0 = time.perf_counter()
+    data = read_run(mcap, quiet=quiet)
+    t_read = time.perf_counter() - t0
+    out = Path(output) if output else Path(mcap).with_suffix(".rrd")
+    sent = write_rrd(data, out, quiet, t_read)
     if not quiet:
         rows = sum(sent.values())
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
               f"{time.perf_counter() - t0:.2f} s in all", flush=True)
-    return out if output is not None or not spawn else None
+    if not spawn:
+        return Replayed(out)
+    viewer = rerun_viewer()
+    if not headless and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return Replayed(out, viewer_failed="no display here to open a viewer on (neither DISPLAY nor WAYLAND_DISPLAY)")
+    if viewer is None:
+        return Replayed(out, viewer_failed=f"no Rerun viewer beside {sys.executable} or on PATH")
+    try:
+        return Replayed(out, open_viewer(out.resolve(), viewer, viewer_wait, headless))
+    except ViewerFailed as exc:
+        return Replayed(out, viewer_failed=str(exc))

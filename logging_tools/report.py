@@ -100,7 +100,7 @@ def fault_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]
         for i, f in mine:
             action = "kill" if isinstance(f, KillFault) else "freeze" if isinstance(f, FreezeFault) else None
             info = applied.get((action, i))
-            if info is None:
+            if info is None or "wall" not in info:  # (the in-process engine has no wall clock to notice by)
                 continue
             after = [e for e in lost if isinstance(e.detail, dict) and e.detail.get("wall", 0) >= info["wall"]]
             if after:
@@ -237,16 +237,19 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "messages": sum(data.counts.values()), "undecodable_in_log": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered,
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
-           "file_read_note": data.read_note}
-    ended = [e for e in data.events if e.kind == "run_ended"]
-    out["completed"] = bool(ended)
+           "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
+    # the run's end as the plant said it, after its last step, on the run's own events key (read_run
+    # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
+    ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
+    out["file_holds_every_step"] = data.clock_steps >= sc.steps + 1 and not data.damage
+    out["completed"] = bool(ended) and out["file_holds_every_step"]
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
     # (a killed recorder leaves no footer; the log then ends near the kill's time, a lost chunk aside)
     last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
     kills = [f.t for f in sc.faults if isinstance(f, RecorderKillFault) and f.t <= last_t + 10.0]
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out["formation"] = _formation(data, leader, leader_U, last)
-    out.update(timing_report(data))
+    out.update(timing_report(data, out["mode"]))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors, fault_free)
     if ended and isinstance(ended[-1].detail, dict) and "bad_messages" in ended[-1].detail:
@@ -276,7 +279,7 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
         idx = {k: i for i, k in enumerate(s.state_step.tolist())}
         pos[sid] = s.eta[[idx[k] for k in steps], :2] if len(steps) else np.zeros((0, 2))
     lag = None
-    if data.leader:
+    if data.leader and sc.path_following:  # a leader takes part in path following alone (fleet.topics)
         lag = np.array([x.lag for x in data.leader])
     U = leader_U[steps] if leader_U is not None else None
     return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)
@@ -290,8 +293,12 @@ def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str,
             if not k.endswith("/events") and v > recorded.get(k, 0)}
 
 
-def timing_report(data: RunData) -> dict:
-    """Late steps, stale commands and latency where the run recorded them (stats channel)."""
+BEHIND_SHARE = 0.05  # a realtime run with more late steps or stale commands than this did not keep real time
+
+
+def timing_report(data: RunData, mode: str | None = None) -> dict:
+    """Late steps, stale commands and latency where the run recorded them (stats channel); for a
+    realtime run, whether it kept real time (`realtime_kept_up`) and, if not, the one-line warning."""
     if not data.stats:
         return {}
     lat = np.array([x for s in data.stats for x in s.latency_ms], dtype=float)
@@ -303,16 +310,34 @@ def timing_report(data: RunData) -> dict:
     on_time = sum(len(s.ships) for s in data.stats) - late_answers
     out = {"timing": {"steps_measured": n, "late_steps": late, "late_share": late / n,
                       "stale_commands": stale, "stale_share": stale / max(on_time + stale, 1),
-                      "late_answers": late_answers}}
+                      "late_answers": late_answers,
+                      "steps_with_a_member_lost": sum(1 for s in data.stats if s.lost),
+                      "steps_with_a_stale_command": sum(1 for s in data.stats if s.stale)}}
     if len(lat):
         out["timing"]["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                        "max": float(lat.max())}
+    if mode == "realtime":
+        t = out["timing"]
+        kept_up = t["late_share"] <= BEHIND_SHARE and t["stale_share"] <= BEHIND_SHARE
+        out["realtime_kept_up"] = kept_up
+        sc = data.scenario
+        out["realtime_warning"] = None if kept_up else behind_warning(t["late_share"], t["stale_share"],
+                                                                      sc.timing.speed, len(sc.ship_ids))
     return out
 
 
+def behind_warning(late_share: float, stale_share: float, speed: float, ships: int) -> str:
+    """The one line a realtime run that could not keep real time opens its report with."""
+    fewer = f", with fewer processes (--vessels-per-process {ships})" if ships > 1 else ""
+    return (f"WARNING: this realtime run fell behind real time ({100 * late_share:.1f} % of steps late, "
+            f"{100 * stale_share:.1f} % of commands stale): its results show the machine's load, not the law. "
+            f"Run it slower (--speed {speed / 2:g}){fewer}, on a quieter machine, or in lockstep (--mode lockstep)")
+
+
 def format_report(summary: dict) -> str:
-    lines = [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
-             f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
+    lines = [summary["realtime_warning"]] if summary.get("realtime_warning") else []
+    lines += [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
+              f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
     if any("model" in r for r in summary["ships"]):
         lines.append("hulls: " + ", ".join(f"ship {r['ship']} {r['model']} ({r['controller']})"
                                            for r in summary["ships"] if "model" in r))
@@ -322,8 +347,7 @@ def format_report(summary: dict) -> str:
                 f"{t['stale_commands']} stale commands ({100 * t['stale_share']:.3f} %, "
                 f"{t.get('late_answers', 0)} answered late)")
     elif t:  # lockstep records step statistics only while a member is stale or lost
-        line = (f"timing: {t['stale_commands']} stale commands over {t['steps_measured']} steps "
-                "with a member stale or lost")
+        line = "timing: " + lockstep_timing(t)
     if t:
         if "latency_ms" in t:
             la = t["latency_ms"]
@@ -331,9 +355,9 @@ def format_report(summary: dict) -> str:
                      f"p99 {la['p99']:.3f} ms max {la['max']:.3f} ms")
         lines.append(line)
     fr = summary.get("fault_report")
-    if fr:
+    if fr and (fr["ships"] or fr.get("fleet_wide")):  # (a fault-free run's losses are in the table and timing)
         fleet_wide = "".join(f" {g['kind']} at {g['t']:g} s (fleet-wide);" for g in fr.get("fleet_wide", []))
-        lines.append("faults:" + fleet_wide)
+        lines.append("faults:" + fleet_wide.rstrip(";"))
         for r in fr["ships"]:
             sid = r["ship"]
             kinds = ", ".join(f"{f['kind']} at {f['t']:g} s" for f in r["faults"])
@@ -411,6 +435,20 @@ def format_report(summary: dict) -> str:
     if summary.get("file_read_note"):
         lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)
+
+
+def lockstep_timing(t: dict) -> str:
+    """A lockstep run's step statistics in words: a lost member owes no command, so its steps are
+    told apart from the steps with a stale one (a command the plant went on without)."""
+    n, lost = t["steps_measured"], t.get("steps_with_a_member_lost")
+    stale = t["stale_commands"]
+    stale_words = "no stale commands" if stale == 0 else f"{stale} stale commands (the plant held a ship's last one)"
+    if lost is None:  # a summary written before the field existed
+        return f"{n} steps with a member stale or lost; {stale_words}"
+    with_stale = t.get("steps_with_a_stale_command", 0)
+    parts = ([f"a member lost for {lost} steps"] if lost else []) + [stale_words + (
+        f" in {with_stale} steps" if stale else "")]
+    return "; ".join(parts)
 
 
 def format_formation(fm: dict) -> list[str]:

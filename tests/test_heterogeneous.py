@@ -15,7 +15,7 @@ from fleet.model import OTTER
 from fleet.scenario import ScenarioError
 from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml
 
-MIXED = (ROOT / "scenarios" / "mixed_fleet.toml").read_text()
+MIXED = (ROOT / "scenarios" / "otter" / "mixed_fleet.toml").read_text()
 
 
 def test_a_hull_without_a_sway_actuator_cannot_run_the_fully_actuated_law():
@@ -48,8 +48,7 @@ def test_a_ships_bad_gain_is_named(field, value, rule):
         parse_scenario(text)
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "scenarios" / "otter").glob("*.toml")) + [ROOT / "scenarios" /
-                                                                                          "mixed_fleet.toml"])
+@pytest.mark.parametrize("path", sorted((ROOT / "scenarios" / "otter").glob("*.toml")))
 def test_the_shipped_heterogeneous_scenarios_read_back_equal(path):
     sc, _ = load_scenario(path)
     assert parse_scenario(scenario_toml(sc)) == sc
@@ -57,9 +56,9 @@ def test_the_shipped_heterogeneous_scenarios_read_back_equal(path):
 
 def test_cybership_ii_runs_are_unchanged_in_every_byte():
     """Every message of the first 2000 steps of the paper's case and of a thrust-limited run: the digests
-    were measured with main's code at c2474b8, before vessel models, controllers and gains per ship."""
-    want = {"paper": "d360c3b4b1ffbc57fe1c82065fd60fcb0207792f435e0690f190133701ab6dc5",
-            "fault_thrust_limit": "dba62f9b4cfa549b5447901b3fba7eedc74d801089fb967b574913f15fd3b94c"}
+    were measured with main's code at 44ca80c, before vessel models, controllers and gains per ship."""
+    want = {"paper": "059719e3a39b2a166d46849bf2be7d127a9fddf3ad9c23a97447718d7dcc8b48",
+            "fault_thrust_limit": "fc686aeec8fd692eb28022d71581275054de97d201e15a520c963d430294e457"}
     from launch.inprocess import run_inprocess
 
     for name, digest in want.items():
@@ -79,7 +78,8 @@ def mixed_run(tmp_path_factory):
     """The heterogeneous fleet for 10 s: a plant, three vessel processes (two Otters, a Cybership II),
     a recorder, over Zenoh, lockstep."""
     out = tmp_path_factory.mktemp("mixed")
-    fleet("run", str(ROOT / "scenarios" / "mixed_fleet.toml"), "--duration", "10", "--out", str(out), "--quiet")
+    fleet("run", str(ROOT / "scenarios" / "otter" / "mixed_fleet.toml"), "--duration", "10", "--out", str(out),
+          "--quiet")
     return run_dir(out)
 
 
@@ -109,7 +109,8 @@ def test_the_picture_draws_each_hull_to_scale_and_names_its_model(mixed_run):
     svg = ET.parse(mixed_run / "run.svg").getroot()
     ns = "{http://www.w3.org/2000/svg}"
     ids = {e.get("id"): e for e in svg.iter() if e.get("id")}
-    scale = float(ids["map"].get("data-scale"))  # px per metre
+    # px per metre, times the enlargement a hull too small to see is drawn with
+    scale = float(ids["map"].get("data-scale")) * float(ids["map"].get("data-hull-enlarged", "1"))
     def area(pts: np.ndarray) -> float:  # shoelace: the same whatever the heading
         x, y = pts[:, 0], pts[:, 1]
         return 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))

@@ -161,7 +161,7 @@ def test_plant_core_applies_each_hulls_allocation_in_a_mixed_fleet():
     from fleet.scenario_toml import load_scenario
     from plant.core import PlantCore
 
-    sc, _ = load_scenario(ROOT / "scenarios" / "mixed_fleet.toml")
+    sc, _ = load_scenario(ROOT / "scenarios" / "otter" / "mixed_fleet.toml")
     core = PlantCore(sc)
     asked = np.array([[500.0, 3.0, 0.0], [500.0, 3.0, 0.0], [20.0, 0.0, 0.0]])
     core.apply_all(asked)
