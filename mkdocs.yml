@@ -35,6 +35,8 @@ nav:
       - The guided law: guided-law.md
       - Strategic path following, the trade-off: path-following.md
       - Strategic path following, the design: strategic_path_following.md
+      - Underactuated vessels, the guided law: underactuated.md
+      - Vessel models (Cybership II, Otter): models.md
   - Inside:
       - How fleetsim works: overview.md
       - Architecture and contracts: architecture.md

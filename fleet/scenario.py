@@ -8,12 +8,15 @@ TOML text, `fleet.scenario_toml` (`load_scenario`, `parse_scenario`, `scenario_t
 from __future__ import annotations
 
 import math
+import typing
 from typing import Annotated, Literal
 
+import msgspec
 import numpy as np
 
 from fleet.faults import FaultSpec, fault_step
 from fleet.law import Controller, Gains
+from fleet.law_underactuated import UnderactuatedController, UnderactuatedGains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline
@@ -107,6 +110,40 @@ class GainSpec(Spec):
     anti_windup: Annotated[Literal["freeze", "none"], Doc(
         "b_hat under thrust saturation: \"none\", the paper's adaptation as printed; \"freeze\", no update "
         "over a step the plant clipped on any axis (without a thrust limit both are one)")] = "none"
+    # The underactuated controller's (docs/underactuated.md); unset: the values given there.
+    heading: Annotated[Literal["course", "course_minus_sideslip", "alos"] | None, Doc(
+        "underactuated law: the heading command, \"course\" (eq. (59), psi = chi_d), \"course_minus_sideslip\" "
+        "(psi = chi_d - beta, the default) or \"alos\" (psi = chi_d - beta_hat)")] = None
+    k_psi_u: Annotated[float | None, Doc("underactuated law: heading error gain about the filtered heading (1.0)",
+                                         "1/s", POSITIVE)] = None
+    K_u: Annotated[float | None, Doc("underactuated law: surge error gain (100)", "kg/s", POSITIVE)] = None
+    K_r: Annotated[float | None, Doc("underactuated law: yaw-rate error gain (100)", "kg m^2/s", POSITIVE)] = None
+    Gamma_u: Annotated[float | None, Doc("underactuated law: adaptation gain, times I (25)", rule=POSITIVE)] = None
+    observer: Annotated[float | None, Doc("underactuated law: sway-momentum observer gain (0.8)", "1/s",
+                                          POSITIVE)] = None
+    omega_f: Annotated[float | None, Doc("underactuated law: heading filter natural frequency (1)", "rad/s",
+                                         POSITIVE)] = None
+    zeta_f: Annotated[float | None, Doc("underactuated law: heading filter relative damping (1)", rule=POSITIVE)] = None
+    u_min: Annotated[float | None, Doc("underactuated law: the surge speed below which the sideslip is measured as at "
+                                       "u_min (0.1)", "m/s", POSITIVE)] = None
+    alos_gain: Annotated[float | None, Doc("underactuated law, \"alos\": adaptation gain of beta_hat (0.05)",
+                                           rule=POSITIVE)] = None
+    alos_bound: Annotated[float | None, Doc("underactuated law, \"alos\": |beta_hat| bound of the projection (0.35)",
+                                            "rad", POSITIVE)] = None
+
+
+def _optional(tp: object) -> object:
+    """A field's type, `None` allowed, its `Doc` kept."""
+    if typing.get_origin(tp) is Annotated:
+        return Annotated[(typing.get_args(tp)[0] | None, *tp.__metadata__)]
+    return tp | None
+
+
+# A ship's own [ships.gains]: any [gains] field, for that ship only (unset: the scenario's).
+GainOverride = msgspec.defstruct(
+    "GainOverride", [(name, _optional(tp), None) for name, tp in typing.get_type_hints(
+        GainSpec, include_extras=True).items()], bases=(Spec,), module=__name__, kw_only=True)
+GainOverride.__doc__ = "A ship's own gains (`[ships.gains]`): any `[gains]` field, for this ship only."
 
 
 class FormationSpec(Spec):
@@ -172,11 +209,16 @@ class ShipSpec(Spec):
                               example=[-2.0, -2.0])]
     eta0: Annotated[Vec3, Doc("the start pose [x north, y east, psi]", "m, m, rad", example=[3.0, -7.0, 0.3])]
     nu0: Annotated[Vec3, Doc("the start velocity [u, v, r] in the body frame", "m/s, m/s, rad/s")] = (0.0, 0.0, 0.0)
-    model: Annotated[str, Doc("the ship model", also="a known model (cybership2); one model per scenario")] = (
+    model: Annotated[str, Doc("the ship model", also="a known model (cybership2, otter)")] = (
         "cybership2")
     thrust_limit: Annotated[Vec3 | None, Doc("saturation bounds [|X|, |Y|, |N|]; left out: none (the paper's case)",
                                              "N, N, N m", Range(0.0, each="axis limit"),
                                              example=[2.0, 2.0, 2.0])] = None
+    controller: Annotated[Literal["guided", "guided_underactuated"] | None, Doc(
+        "the law its vessel runs: \"guided\" (fully actuated) or \"guided_underactuated\"; left out: \"guided\" "
+        "for a hull with a sway actuator, else underactuated", also="a hull without sway actuator cannot run "
+        "\"guided\"")] = None
+    gains: Annotated[GainOverride | None, Doc("this ship's own values of any [gains] field (`[ships.gains]`)")] = None
 
 
 class RecordingSpec(Spec):
@@ -243,15 +285,40 @@ class Scenario(Spec):
             return np.array(d.vector, dtype=float)
         return disturbance_from(d.magnitude or 0.0, d.from_deg or 0.0)
 
-    def gain_set(self) -> Gains:
-        g = self.gains
+    def gains_of(self, ship_id: int | None = None) -> GainSpec:
+        """The [gains] a ship runs with: the scenario's, with the ship's own [ships.gains] over them."""
+        own = None if ship_id is None else self.ship(ship_id).gains
+        if own is None:
+            return self.gains
+        return msgspec.structs.replace(self.gains, **{k: v for k, v in msgspec.structs.asdict(own).items()
+                                                      if v is not None})
+
+    def gain_set(self, ship_id: int | None = None) -> Gains:
+        g = self.gains_of(ship_id)
         return Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, g.delta_e, g.delta_omega, g.sigma)
 
-    def controller_of(self, ship_id: int) -> Controller:
-        """One vessel's guided-law constants (evaluated on floats)."""
+    def controller_kind(self, ship_id: int) -> str:
+        """The law a ship's vessel runs: "guided" or "guided_underactuated"."""
         s = self.ship(ship_id)
-        return Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(), SHIP_MODELS[s.model],
-                          self.timing.dt, self.leader.varpi0, self.path_following, self.gains.anti_windup == "freeze")
+        if s.controller is not None:
+            return s.controller
+        return "guided" if SHIP_MODELS[s.model].sway_actuated else "guided_underactuated"
+
+    @property
+    def homogeneous(self) -> bool:
+        """Every ship the same hull, the fully actuated law, the scenario's gains: one batch of rows."""
+        return (len({s.model for s in self.ships}) == 1 and all(s.gains is None for s in self.ships)
+                and all(self.controller_kind(s.id) == "guided" for s in self.ships))
+
+    def controller_of(self, ship_id: int) -> Controller | UnderactuatedController:
+        """One vessel's law constants (evaluated on floats)."""
+        s = self.ship(ship_id)
+        ctl = Controller(self.build_path(), self.leader.speed, s.slot, self.gain_set(ship_id), SHIP_MODELS[s.model],
+                         self.timing.dt, self.leader.varpi0, self.path_following,
+                         self.gains_of(ship_id).anti_windup == "freeze")
+        if self.controller_kind(ship_id) == "guided":
+            return ctl
+        return UnderactuatedController.of(ctl, underactuated_gains(self.gains_of(ship_id)))
 
     def leader_params(self) -> LeaderParams:
         """The formation leader's constants (strategic path following)."""
@@ -266,6 +333,12 @@ class Scenario(Spec):
         return Controller(self.build_path(), self.leader.speed, np.array([s.slot for s in specs]),
                           self.gain_set(), SHIP_MODELS[specs[0].model], self.timing.dt, self.leader.varpi0,
                           self.path_following, self.gains.anti_windup == "freeze")
+
+
+def underactuated_gains(g: GainSpec) -> UnderactuatedGains:
+    """The underactuated controller's gains: the [gains] fields set, the design's values for the rest."""
+    given = {f: getattr(g, f) for f in UnderactuatedGains.__dataclass_fields__ if getattr(g, f, None) is not None}
+    return UnderactuatedGains(**given)
 
 
 def build_path(spec: PathSpec) -> Path:

@@ -22,7 +22,7 @@ from fleet.faults import (
 )
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
-from fleet.scenario import Scenario, ScenarioError, WaypointPath
+from fleet.scenario import GainSpec, Scenario, ScenarioError, WaypointPath
 from fleet.spec import MAX_NAME, MAX_SHIPS, MAX_STEPS, MIN_PATH_SPEED, Mat3, rule_problems
 
 MAX_MAGNITUDE = 1e9  # any number in a scenario (m, s, N, gains): beyond this it is a typo, not a ship
@@ -159,12 +159,15 @@ def validate(sc: Scenario) -> Scenario:
         first_of[s.id] = i
         if s.model not in SHIP_MODELS:
             _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
+        if s.gains is not None:
+            _validate_gains(sc, f"ships[{i}].gains", sc.gains_of(s.id))
+        if s.controller == "guided" and not SHIP_MODELS[s.model].sway_actuated:
+            _fail(f"ships[{i}].controller", f"the fully actuated law asks for a sway force the {s.model} hull cannot "
+                                            "make: use \"guided_underactuated\"")
     dup = first_duplicate_slot([tuple(s.slot) for s in sc.ships])
     if dup is not None:
         _fail(f"ships[{dup[0]}].slot", f"no two formation slots may be equal (same as ships[{dup[1]}], "
                                        f"within {SAME_SLOT_TOLERANCE:g} m)")
-    if len({s.model for s in sc.ships}) > 1:
-        _fail("ships", "all ships of a scenario share one ship model for now")
     d = sc.disturbance
     if d.vector is None and (d.magnitude is None or d.from_deg is None):
         _fail("disturbance", "give either `vector` or both `magnitude` and `from_deg`")
@@ -190,6 +193,17 @@ def validate(sc: Scenario) -> Scenario:
               f"speed_rate * dt must be <= 1 for the sampled leader, got {fm.speed_rate * t.dt}")
     _validate_faults(sc)
     return sc
+
+
+def _validate_gains(sc: Scenario, where: str, g: GainSpec) -> None:
+    """The rules of a ship's own gains (the scenario's with its [ships.gains] over them); `where` names them."""
+    for field, problem in rule_problems(g, where):
+        _fail(field, problem)
+    _spd(f"{where}.K_nu", g.K_nu)
+    _spd(f"{where}.Gamma", g.Gamma)
+    if g.gamma * sc.timing.dt > 1.0:
+        _fail(f"{where}.gamma",
+              f"gamma * dt must be <= 1 for the sampled collaborator update, got {g.gamma * sc.timing.dt}")
 
 
 def _validate_faults(sc: Scenario) -> None:
