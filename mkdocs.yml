@@ -29,20 +29,25 @@ nav:
       - The MCAP file: mcap.md
       - The report's JSON: report-json.md
       - Sweeps: sweep-studies.md
+      - Sweep files and fault studies: sweeps.md
       - Several hosts: multihost.md
   - The law:
       - The guided law: guided-law.md
       - Strategic path following, the trade-off: path-following.md
       - Strategic path following, the design: strategic_path_following.md
+      - Underactuated vessels, the guided law: underactuated.md
+      - Vessel models (Cybership II, Otter): models.md
   - Inside:
       - How fleetsim works: overview.md
       - Architecture and contracts: architecture.md
       - Who may join a run: who-may-join.md
+      - Trust from inside (keys, rate limits, the end of a run): security.md
       - Hostile input: hostile-input.md
       - Library notes: ecosystem-notes.md
   - Measuring:
       - Tests and benchmarks: testing.md
       - Measurements: measurements.md
+      - Performance of the recording: performance.md
 validation:  # with --strict, each of these fails the build
   omitted_files: warn
   absolute_links: warn

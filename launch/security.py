@@ -7,9 +7,9 @@ Zenoh *client*: a peer would accept direct links from other peers that the hub n
 Roles and their keys (under fleet/<run>/):
 - plant: publishes ship/*/state, clock, stats, events; reads ship/*/cmd and events (the launcher's
   acknowledgements); serves and queries scenario; token alive/plant/0; watches alive/**.
-- vessel (one user per vessel process, ships G): publishes ship/<i>/** for i in G except
-  ship/<i>/state; reads ship/<i>/state and events; queries scenario; tokens alive/vessel/<i>;
-  watches alive/plant/0 and alive/recorder/*.
+- vessel (one user per vessel process, ships G): publishes exactly ship/<i>/cmd, guidance, feedback
+  and events for i in G (fleet.topics, no wildcard); reads ship/<i>/state and events; queries
+  scenario; tokens alive/vessel/<i>; watches alive/plant/0 and alive/recorder/*.
 - recorder: reads fleet/<run>/**; queries scenario; token alive/recorder/0; watches alive/plant/0.
 - the launcher is the hub's own session: the rules apply to what crosses the hub's links, so it
   needs no user, and nobody else may publish on events but the plant (fault orders come only from it).
@@ -31,6 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+
+from fleet import topics
+from fleet.files import open_regular
 
 CREDENTIALS_ENV = "FLEET_CREDENTIALS"  # path of this node's credentials file (set by the launcher)
 DICTIONARY = "dictionary.txt"  # user:password per line, read by the hub
@@ -106,12 +109,11 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
             grants = {"pub": [f"{r}/leader", f"{r}/events"], "sub": [f"{r}/ship/*/feedback", f"{r}/events"],
                       "query": [f"{r}/scenario"], "token": [f"{r}/alive/leader/0"], "watch": [f"{r}/alive/**"]}
         elif role.kind == "vessel":
-            grants = {"pub": [f"{r}/ship/{i}/**" for i in role.ships],
+            grants = {"pub": [k for i in role.ships for k in topics.vessel_keys(r, i)],
                       "sub": [f"{r}/ship/{i}/state" for i in role.ships] + [f"{r}/events"],
                       "query": [f"{r}/scenario"], "token": [f"{r}/alive/vessel/{i}" for i in role.ships],
                       "watch": [f"{r}/alive/plant/0", f"{r}/alive/recorder/*", f"{r}/alive/leader/0"]}
             grants["sub"].append(f"{r}/leader")
-            denied = [f"{r}/ship/{i}/state" for i in role.ships]
         else:
             raise ValueError(f"unknown role kind {role.kind!r}")
         uid = role.user
@@ -127,6 +129,34 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
         policies.append({"id": f"{uid}-policy", "rules": [x["id"] for x in user_rules], "subjects": [uid]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+# -- rate limits at the hub ----------------------------------------------------------------------
+RATE_MARGIN = 4.0  # messages per step a vessel's key may carry: room for jitter, none for a flood
+
+
+def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float | None:
+    """The most messages per second the hub lets one member put on one of its keys: RATE_MARGIN per
+    step at the run's step rate (realtime: speed / dt); None in lockstep, which has no nominal rate
+    and must lose nothing: a sender's batches on a loaded host may carry two steps' messages of one
+    key at once, which any interval limit would cut. There the plant's and the recorder's
+    one-per-step budgets (fleet.topics.KeyBudget) bound what a flood costs. Zenoh's downsampling
+    keeps a message only if the last one it kept is 1/freq old: of messages that arrive in one burst
+    (a member catching up after a stall) all but the first are lost, as a limit per step means."""
+    return RATE_MARGIN * speed / dt if mode == "realtime" else None
+
+
+def rate_limits(run: str, ship_ids: Iterable[int], hz: float | None, leader: bool = False) -> list[dict] | None:
+    """The hub's `downsampling` section: on every member's link (ingress), each key a vessel or the
+    leader puts on once per step limited to `hz` (Zenoh keeps one timer per rule and per link, so a
+    member flooding its own keys spends its own budget alone). None for no limit. Not the plant's
+    keys: the plant is the run's clock, and its steps may leave in bursts on a loaded host."""
+    if hz is None:
+        return None
+    r = f"fleet/{run}"
+    keys = [k for i in ship_ids for k in topics.vessel_keys(r, i)] + ([f"{r}/leader"] if leader else [])
+    return [{"id": "fleet-member-keys", "flows": ["ingress"], "messages": ["put", "delete"],
+             "rules": [{"key_expr": k, "freq": float(hz)} for k in keys]}]
 
 
 # -- files readable by their owner only ----------------------------------------------------------
@@ -151,8 +181,9 @@ def load_credentials(path: str | os.PathLike) -> Credentials:
     for a missing, unreadable, malformed or group/world-readable file."""
     p = Path(path)
     try:
-        st = p.stat()
-        raw = p.read_bytes()[:4096]
+        with open_regular(p) as f:
+            st = os.fstat(f.fileno())
+            raw = f.read(4096)
     except OSError as exc:
         raise ValueError(f"credentials file {p}: {exc.strerror}") from None
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
@@ -206,6 +237,11 @@ def load_run_auth(directory: Path) -> RunAuth:
     return RunAuth(d, acl, {p.stem: p for p in sorted(d.glob("*.json")) if p.name != ACL_FILE})
 
 
+def remaining(auth: RunAuth | None) -> bool:
+    """Whether any of the run's secrets are still on disk (after `remove`)."""
+    return auth is not None and auth.directory.exists()
+
+
 def remove(auth: RunAuth | None) -> None:
     if auth is not None:
         shutil.rmtree(auth.directory, ignore_errors=True)
@@ -213,7 +249,9 @@ def remove(auth: RunAuth | None) -> None:
 
 # -- Zenoh configuration -------------------------------------------------------------------------
 def configure_hub(c: zenoh.Config, auth: RunAuth | None, tls_cert: str | None = None,
-                  tls_key: str | None = None) -> None:
+                  tls_key: str | None = None, limits: list[dict] | None = None) -> None:
+    if limits:
+        c.insert_json5("downsampling", json.dumps(limits))
     if auth is not None:
         c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth.dictionary)))
         c.insert_json5("access_control", json.dumps(auth.acl))
@@ -265,11 +303,56 @@ def make_tls(directory: Path, names: Sequence[str]) -> tuple[Path, Path, Path]:
     return ca, cert, key
 
 
+AUTH_DIR = ".auth"  # in a run's directory while its launcher runs
+OWNER = "launcher.pid"  # in AUTH_DIR: the launcher that made it (for the sweep of a killed one's files)
+
+
 def run_auth(rdir: Path, run: str, ship_groups: Iterable[Sequence[int]], leader: bool = False) -> RunAuth:
     """The credentials of a run that `fleet run` starts, in <rdir>/.auth (mode 0700, files 0600),
-    removed by the launcher when the run ends. Kept inside the run directory so that a launcher
-    killed outright leaves nothing outside it; they open that run's hub only, which dies with it."""
-    return generate(Path(rdir).resolve() / ".auth", run, run_roles(ship_groups, leader))
+    removed by the launcher on every way out it sees, and by the next `fleet run` in the same output
+    directory if a SIGKILL left them (`remove_stale`). Kept inside the run directory so that a
+    launcher killed outright leaves nothing outside it; they open that run's hub only, which dies with it."""
+    auth = generate(Path(rdir).resolve() / AUTH_DIR, run, run_roles(ship_groups, leader))
+    write_private(auth.directory / OWNER, f"{os.getpid()}\n")
+    return auth
+
+
+def _launcher_alive(pid: int) -> bool:
+    """Whether process `pid` is a running fleet launcher (a reused pid of some other program is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process: leave its files alone
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+        return b"launch.cli" in cmd or b"fleet" in cmd  # python -m launch.cli run, or the fleet script
+    except OSError:
+        return True  # no /proc: believe the pid
+
+
+def remove_stale(out: Path) -> list[Path]:
+    """Delete the credentials a killed launcher left in any run directory under `out` (its pid is
+    gone); returns what was deleted. Directories of a launcher still running are left alone."""
+    gone = []
+    try:
+        dirs = sorted(Path(out).glob(f"*/{AUTH_DIR}"))
+    except OSError:
+        return gone
+    for d in dirs:
+        if d.is_symlink() or not d.is_dir():
+            continue
+        try:
+            pid = int((d / OWNER).read_text()[:32].strip())
+        except (OSError, ValueError):
+            pid = 0  # made before owners were written, or cut while written: nobody's now
+        if pid and pid != os.getpid() and _launcher_alive(pid):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        if not d.exists():
+            gone.append(d)
+    return gone
 
 
 def _ship_groups(texts: Sequence[str]) -> list[tuple[int, ...]]:

@@ -58,7 +58,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
     from fleet.scenario import Scenario
     from launch.inprocess import run_inprocess
     from launch.runinfo import run_metadata
-    from logging_tools.mcap_io import RunWriter
+    from logging_tools.mcap_io import RunWriter, StepSink
 
     assert isinstance(sc, Scenario)
     run = sc.name
@@ -72,10 +72,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
         (d / "run.mcap").unlink(missing_ok=True)
         (d / "scenario.toml").write_text(text)
         writer = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
-        w = writer
-
-        def sink(k: str, data: bytes, ns: int) -> None:
-            w.write(k, data, ns, ns)
+        sink = batched = StepSink(writer, sc.timing.dt)
     res = None
     try:
         res = run_inprocess(sc, run, sink, progress=False)
@@ -85,11 +82,16 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
     finally:
         if writer is not None:
-            if res is not None and res.recording_cut_at is not None:
-                writer.cut()  # a recorder_kill: the file as the killed recorder leaves it (as `fleet run` does)
-            else:
-                writer.close()
-    return result_row(sc, res.steps, res.t, res.eta, res.tau)
+            try:
+                batched.flush()
+            finally:
+                if res is not None and res.recording_cut_at is not None:
+                    writer.cut()  # a recorder_kill: the file as the killed recorder leaves it (as `fleet run` does)
+                else:
+                    writer.close()
+    ids = sc.ship_ids
+    return result_row(sc, res.steps, {sid: res.eta[:, i] for i, sid in enumerate(ids)},
+                      {sid: (res.t, res.tau[:, i]) for i, sid in enumerate(ids)}, res.events, res.leader)
 
 
 def _discard(key: str, data: bytes, ns: int) -> None:
@@ -252,7 +254,9 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         except OSError as exc:
             _err(f"{csv_path}: {exc.strerror or exc}")
             return exitcodes.OUTPUT_FAILED
-    todo = [r for r in sweep.runs if r.run_id not in done]
+    # sample by sample across the grid points, so that a sweep stopped early (and resumed) holds
+    # the same first draws at every grid point, comparable, rather than all of the first points
+    todo = sorted((r for r in sweep.runs if r.run_id not in done), key=lambda r: (r.sample, r.grid_index))
     record_dir = str((out / "runs").resolve()) if a.record != "none" else None
     print(f"sweep {sweep.spec.name}: {len(sweep.runs)} runs ({len(done)} done before, {len(todo)} to run), "
           f"{sweep.base.timing.dt:g} s steps, results in {csv_path}", flush=True)

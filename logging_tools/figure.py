@@ -30,7 +30,7 @@ from fleet.metrics import SLOT_TOLERANCE, composition_error, formation_error, ru
 from logging_tools.mcap_io import RunData
 from logging_tools.outputs import OutputError, same_kind, write_atomic
 from logging_tools.replay import hull_world
-from logging_tools.style import HULL, colour, shade
+from logging_tools.style import HULL, colour, hull_outline, names_models, shade, ship_label
 
 MAX_POINTS = 1500
 HULL_EVERY_S = 20.0
@@ -312,8 +312,8 @@ def run_svg(data: RunData) -> str:
         out.append(f'<polyline id="track-{sid}" clip-path="url(#map-clip)" fill="none" stroke="{_rgb(col)}" '
                    f'stroke-width="1.5" points="{_points(tracks[sid])}"/>')
         rows = [*range(0, len(s.state_step) - 1, every), len(s.state_step) - 1]
-        for hull, at in zip(hull_world(s.eta[rows]), s.eta[rows], strict=True):
-            # (east, -north) of each outline, as the replay draws it, grown about the ship's position
+        for hull, at in zip(hull_world(s.eta[rows], hull_outline(sc.ship(sid).model)), s.eta[rows], strict=True):
+            # (east, -north) of each outline, to scale as the replay draws it, grown about the ship's position
             ne = np.c_[-hull[:, 1], hull[:, 0]]
             ne = at[:2] + enlarged * (ne - at[:2])
             out.append(f'<polygon class="hull hull-{sid}" clip-path="url(#map-clip)" fill="{_rgb(col)}" '
@@ -432,11 +432,14 @@ def run_svg(data: RunData) -> str:
         out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 74}" text-anchor="middle">dashed black: composition '
                    'error, max over pairs of members [m]</text>')
     legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]
+    named = names_models([sh.model for sh in sc.ships])
+    per = ew / (LEGEND_MAX if not named else max(3, min(len(legend), LEGEND_MAX)))  # room for the hulls' names
     for i, sid in enumerate(legend):  # below the time axis, one row
         col = _rgb(colour(sc.ship_ids.index(sid)))
-        lx, ly = ex + i * (ew / LEGEND_MAX), ey + eh + 56
+        lx, ly = ex + i * per, ey + eh + 56
         out.append(f'<line x1="{lx:.1f}" y1="{ly - 4}" x2="{lx + 16:.1f}" y2="{ly - 4}" stroke="{col}" '
-                   f'stroke-width="2"/><text x="{lx + 20:.1f}" y="{ly}">ship {sid}</text>')
+                   f'stroke-width="2"/><text x="{lx + 20:.1f}" y="{ly}">'
+                   f'ship {_text(ship_label(sid, sc.ship(sid).model, named))}</text>')
     if len(legend) < len(ids):
         out.append(f'<text x="{ex + (LEGEND_MAX - 1) * ew / LEGEND_MAX:.1f}" y="{ey + eh + 56}">'
                    f'+{len(ids) - len(legend)} more</text>')

@@ -68,6 +68,32 @@ def transform_message(ship: int, t_ns: int, eta: tuple[float, float, float]) -> 
                             "translation": position, "rotation": orientation})
 
 
+# The bytes of pose_message and transform_message with the numbers left out (a test checks they agree)
+_POSE_TEXT = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":{"x":%b,"y":%b,"z":0.0},'
+         b'"orientation":{"x":0.0,"y":0.0,"z":%b,"w":%b}}}')
+_FRAME_TEXT = (b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world","child_frame_id":"ship_%d",'
+          b'"translation":{"x":%b,"y":%b,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%b,"w":%b}}')
+_HALF_PI = math.pi / 2
+
+
+def pose_and_frame_messages(ships: list[int], t_ns: list[int], etas: Iterable[Iterable[float]]
+                            ) -> list[tuple[bytes, bytes]]:
+    """pose_message and transform_message of many ships at once: their bytes, the numbers written by
+    one encoder call (each float as msgspec writes it, shortest round trip) into the messages' text."""
+    numbers: list[float] = []
+    for eta in etas:
+        north, east, psi = (float(v) for v in eta)
+        half = 0.5 * (_HALF_PI - psi)
+        numbers += (east, north, math.sin(half), math.cos(half))
+    text = _encoder.encode(numbers)[1:-1].split(b",") if numbers else []
+    out = []
+    for i, (ship, ns) in enumerate(zip(ships, t_ns, strict=True)):
+        sec, nsec = ns // 1_000_000_000, ns % 1_000_000_000
+        x, y, z, w = text[4 * i:4 * i + 4]
+        out.append((_POSE_TEXT % (sec, nsec, x, y, z, w), _FRAME_TEXT % (sec, nsec, ship, x, y, z, w)))
+    return out
+
+
 def _color(rgb: tuple[int, int, int], a: float = 1.0) -> dict[str, float]:
     return {"r": rgb[0] / 255, "g": rgb[1] / 255, "b": rgb[2] / 255, "a": a}
 
@@ -93,17 +119,19 @@ def _line(kind: int, points: Iterable[tuple[float, float]], rgb: tuple[int, int,
 LINE_STRIP, LINE_LOOP = 0, 1
 
 
-def scene_message(t_ns: int, path_north_east: np.ndarray, hull: np.ndarray, ships: list[int],
-                  colours: list[tuple[int, int, int]]) -> bytes:
-    """The path (N x 2 NED points) and every ship's hull (body-frame outline, x forward, y starboard) with its
-    id as a label, each hull in its ship's frame."""
+def scene_message(t_ns: int, path_north_east: np.ndarray, hull: np.ndarray | list[np.ndarray], ships: list[int],
+                  colours: list[tuple[int, int, int]], labels: list[str] | None = None) -> bytes:
+    """The path (N x 2 NED points) and every ship's hull (body-frame outline, x forward, y starboard: one
+    for all, or one per ship) with its label ("ship <id>" unless given), each hull in its ship's frame."""
     entities = [_entity(t_ns, WORLD, "path", False,
                         lines=[_line(LINE_STRIP, ((e, n) for n, e in path_north_east), (150, 150, 150), 2.0, True)])]
-    for sid, col in zip(ships, colours, strict=True):
-        outline = ((bx, -by) for bx, by in hull)  # starboard is -y in a z-up frame
+    hulls = hull if isinstance(hull, list) else [hull] * len(ships)
+    texts = labels if labels is not None else [f"ship {sid}" for sid in ships]
+    for sid, col, h, text in zip(ships, colours, hulls, texts, strict=True):
+        outline = ((bx, -by) for bx, by in h)  # starboard is -y in a z-up frame
         label = {"pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.5}, "orientation": _IDENTITY["orientation"]},
                  "billboard": True, "font_size": 14.0, "scale_invariant": True, "color": _color(col),
-                 "text": f"ship {sid}"}
+                 "text": text}
         entities.append(_entity(t_ns, ship_frame(sid), f"ship_{sid}", True,
                                 lines=[_line(LINE_LOOP, outline, col, 0.03, False)], texts=[label]))
     return _encoder.encode({"deletions": [], "entities": entities})

@@ -47,7 +47,7 @@ from fleet.paths import path_angle
 from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData, ShipSeries, read_run
 from logging_tools.outputs import atomic_path, same_kind
-from logging_tools.style import HULL, colour, shade
+from logging_tools.style import HULL, colour, hull_outline, names_models, shade, ship_label
 from logging_tools.viewer import VIEWER_WAIT_S, OpenedViewer, ViewerFailed, open_viewer, rerun_viewer
 
 if TYPE_CHECKING:
@@ -84,7 +84,10 @@ LAW_VIEWS = [("s̃, ẽ [m]", "/errors/along_cross"), ("ω̃", "/errors/omega_ti
              ("|z_ν|", "/errors/z_nu_norm"), ("log₁₀ V", V_ENTITY)]
 B_VIEWS = [(f"b̂_{a}, b_{a} [{'Nm' if a == 'N' else 'N'}]", f"/disturbance/{a}") for a in AXES_B]
 TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") for a in AXES_TAU]
-SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS
+# a ship running the underactuated law (docs/underactuated.md) also has these, in the law's tabs
+UNDERACTUATED_VIEWS = [("β sideslip [rad]", "/underactuated/sideslip"),
+                       ("ψ_f, ψ_cmd [rad]", "/underactuated/heading"), ("ŵ [kg m/s]", "/underactuated/w_hat")]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS
 
 
 def ship_name(sid: int) -> str:
@@ -104,10 +107,13 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
-def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0)) -> Blueprint:
+def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0),
+              underactuated: bool = False) -> Blueprint:
     """The layout: map and events left, the errors in the middle, disturbance and thrust right.
     Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
-    `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau)."""
+    `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau);
+    `underactuated`: a ship runs the underactuated law, whose sideslip, heading reference and
+    observer get tabs beside the law's."""
     import rerun.blueprint as rrb
 
     axis_x = None
@@ -127,7 +133,9 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
             rrb.Vertical(rrb.Spatial2DView(origin="/map", name=MAP_TITLE),
                          rrb.TextLogView(origin="/events", name="Events"), row_shares=[3, 1]),
             rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
-                         rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS], active_tab=active[1]), row_shares=[1, 1]),
+                         rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS + (UNDERACTUATED_VIEWS if underactuated
+                                                                          else [])],
+                                  active_tab=active[1]), row_shares=[1, 1]),
             rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
                      rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
             column_shares=[5, 4, 3]),
@@ -137,10 +145,10 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
         collapse_panels=True)
 
 
-def hull_world(eta: np.ndarray) -> np.ndarray:
-    """(N, 6, 2) map coordinates of each row's hull outline."""
+def hull_world(eta: np.ndarray, outline: np.ndarray = HULL) -> np.ndarray:
+    """(N, K, 2) map coordinates of each row's hull outline (K points, Cybership II's by default)."""
     c, s = np.cos(eta[:, 2])[:, None], np.sin(eta[:, 2])[:, None]
-    bx, by = HULL[:, 0][None, :], HULL[:, 1][None, :]
+    bx, by = outline[:, 0][None, :], outline[:, 1][None, :]
     north = eta[:, 0:1] + c * bx - s * by
     east = eta[:, 1:2] + s * bx + c * by
     return to_map(north, east).astype(np.float32)
@@ -235,9 +243,16 @@ def log_path(rec: RecordingStream, rr: ModuleType, path: FleetPath, lo: float, h
                                          labels=["path"], show_labels=False), static=True)
 
 
-def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
+def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int],
+                    underactuated: bool = False) -> None:
     """Static series styling of one ship: its colour (and a lighter shade of it) on every plot."""
     name = ship_name(sid)
+    if underactuated:
+        for ent in ("/underactuated/sideslip", "/underactuated/w_hat"):
+            rec.log(f"{ent}/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.5]), static=True)
+        rec.log(f"/underactuated/heading/{name}", rr.SeriesLines(
+            colors=[col, shade(col, SHADE["e_tilde"])], names=[f"{name} ψ_f", f"{name} ψ_cmd"], widths=[1.5]),
+            static=True)
     for ent in ("/errors/formation", "/errors/log10_formation", "/errors/omega_tilde", "/errors/z_psi",
                 "/errors/z_nu_norm", V_ENTITY):
         rec.log(f"{ent}/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.5]), static=True)
@@ -270,7 +285,14 @@ def log_event_styles(rec: RecordingStream, rr: ModuleType) -> None:
                                                      names=[EVENTS_MARKED[kind]]), static=True)
 
 
-def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], sc: Scenario, run: str) -> None:
+def guidance_note(data: RunData) -> str:
+    """What a run recorded of the guidance telemetry, when not every step ("" when every step)."""
+    k = data.guidance_every
+    return "" if k == 1 else f"guidance telemetry recorded every {k} steps (steps 0, {k}, {2 * k}, ...)"
+
+
+def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], sc: Scenario, run: str,
+                   guidance_every: int = 1) -> None:
     """The recording's name and properties (shown in the viewer's recording panel)."""
     import importlib.metadata as md
 
@@ -278,7 +300,8 @@ def log_properties(rec: RecordingStream, rr: ModuleType, meta: dict[str, str], s
     props = {"run": run, "scenario": sc.name, "engine": meta.get("engine", "unknown"),
              "mode": meta.get("mode", sc.timing.mode), "fleetsim": meta.get("fleetsim") or md.version("fleetsim"),
              "ships": ", ".join(str(s) for s in sc.ship_ids), "dt_s": repr(sc.timing.dt),
-             "duration_s": repr(sc.timing.duration), "lost_command": sc.lost_command}
+             "duration_s": repr(sc.timing.duration), "lost_command": sc.lost_command,
+             "guidance_every_steps": str(guidance_every)}
     rec.send_property("fleetsim", rr.AnyValues(**props))
 
 
@@ -322,15 +345,17 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
     and slot of one ship at the map rows (steps, t, eta, w1 = varpi_1); hist_* are the states the
     trail is drawn from (sorted by step)."""
     name, n = ship_name(sid), len(steps)
+    model = sc.ship(sid).model
+    label = ship_label(sid, model, names_models([s.model for s in sc.ships]))
     slot_n, slot_e = slot_position(path, sc.ship(sid).slot, np.asarray(w1, dtype=float))
     pos = to_map(eta[:, 0], eta[:, 1])
     return [
         Layer(f"/map/{name}/hull", "LineStrips2D", steps, t,
-              {"strips": hull_world(eta), "colors": _tile(shade(col, SHADE["hull"]), n),
+              {"strips": hull_world(eta, hull_outline(model)), "colors": _tile(shade(col, SHADE["hull"]), n),
                "radii": np.full(n, -1.0, np.float32)}),
         Layer(f"/map/{name}/position", "Points2D", steps, t,
               {"positions": pos, "colors": _tile(shade(col, SHADE["position"]), n),
-               "radii": np.full(n, -4.0, np.float32), "labels": np.array([str(sid)] * n, dtype=object),
+               "radii": np.full(n, -4.0, np.float32), "labels": np.array([label] * n, dtype=object),
                "draw_order": np.full(n, 40.0, np.float32)}),
         Layer(f"/map/{name}/heading", "Arrows2D", steps, t,
               {"origins": pos, "vectors": to_map(HEADING_M * np.cos(eta[:, 2]), HEADING_M * np.sin(eta[:, 2])),
@@ -344,19 +369,30 @@ def map_layers(sc: Scenario, path: FleetPath, sid: int, col: tuple[int, int, int
     ]
 
 
-def guidance_entities(sid: int) -> list[str]:
+def guidance_entities(sid: int, underactuated: bool = False) -> list[str]:
     """The series drawn from one ship's guidance: they break where its guidance stops."""
     name = ship_name(sid)
     return ([f"/errors/along_cross/{name}", f"/errors/omega_tilde/{name}", f"/errors/z_psi/{name}",
-             f"/errors/z_nu_norm/{name}", f"{V_ENTITY}/{name}"] + [f"/disturbance/{a}/{name}" for a in AXES_B])
+             f"/errors/z_nu_norm/{name}", f"{V_ENTITY}/{name}"] + [f"/disturbance/{a}/{name}" for a in AXES_B]
+            + ([f"{o}/{name}" for _, o in UNDERACTUATED_VIEWS] if underactuated else []))
+
+
+def runs_underactuated(sc: Scenario) -> bool:
+    return any(sc.controller_kind(s.id) == "guided_underactuated" for s in sc.ships)
 
 
 def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_true: np.ndarray) -> list[Layer]:
     """s~ and e~, omega~, z_psi, |z_nu|, log10 V and each axis of b_hat at every guidance row (gd:
     the guidance fields as arrays, as `read_run` gives them; b_true: b at each row)."""
     name, steps, t = ship_name(sid), gd["step"], gd["t"]
-    V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true)
-    return [
+    V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true, sid)
+    more = []
+    if sc.controller_kind(sid) == "guided_underactuated":  # its telemetry: sideslip, heading reference, observer
+        more = [Layer(f"/underactuated/sideslip/{name}", "Scalars", steps, t, {"scalars": gd["sideslip"]}),
+                Layer(f"/underactuated/heading/{name}", "Scalars", steps, t,
+                      {"scalars": np.column_stack([gd["psi_d"], gd["psi_cmd"]])}),
+                Layer(f"/underactuated/w_hat/{name}", "Scalars", steps, t, {"scalars": gd["w_hat"]})]
+    return more + [
         Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
               {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),
         Layer(f"/errors/omega_tilde/{name}", "Scalars", steps, t, {"scalars": gd["omega_tilde"]}),
@@ -630,7 +666,8 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
     every = max(1, int(round(1.0 / (MAP_RATE_HZ * dt))))
     gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
-    log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run)
+    log_properties(rec, rr, data.metadata.get("fleetsim", {}), sc, run, data.guidance_every)
+    stride = data.guidance_every  # the guidance rows' step apart, when none is missing
 
     last = max((int(s.state_step.max()) for s in data.ships.values() if len(s.state_step)), default=0)
     leader, leader_U = run_leader(sc, data.leader, last + 1)
@@ -671,7 +708,8 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         gd = s.guidance
         if gd:
             layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, data.events, gd["step"]))
-            layers += break_layers(guidance_entities(sid), gd["step"], dt, 1)
+            layers += break_layers(guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"),
+                                   gd["step"], dt, stride)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
         layers += thrust_layers(*recorded_thrust(s) if s.tau_applied is not None else
@@ -680,6 +718,11 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
         send_layers(rec, rr, layers, sent)
     send_layers(rec, rr, whole_formation_layers(rec, rr, data, leader, leader_U, last), sent)
     ev = event_layers(data.events, dt, errors)
+    note = guidance_note(data)
+    if note:  # said where a reader of the run looks first: the events log, at the start
+        zero = np.zeros(1, np.int64)
+        ev.append(Layer("/events", "TextLog", zero, zero * dt, {"text": np.array([note], dtype=object),
+                                                                "level": np.array(["INFO"], dtype=object)}))
     if ev:
         log_event_styles(rec, rr)
         send_layers(rec, rr, ev, sent)
@@ -705,7 +748,7 @@ def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0
 
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
-    bp = blueprint(data.scenario.timing.duration)
+    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario))
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
     with atomic_path(out, same_kind(RRD_MAGIC)) as tmp:
@@ -734,8 +777,9 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
     sent = write_rrd(data, out, quiet, t_read)
     if not quiet:
         rows = sum(sent.values())
+        note = guidance_note(data)
         print(f"replay: read {t_read:.2f} s, {len(sent)} entities, {rows} rows, "
-              f"{time.perf_counter() - t0:.2f} s in all", flush=True)
+              f"{time.perf_counter() - t0:.2f} s in all{'; ' + note if note else ''}", flush=True)
     if not spawn:
         return Replayed(out)
     viewer = rerun_viewer()

@@ -31,7 +31,9 @@ from fleet.metrics import (
 )
 from fleet.model import SHIP_MODELS, command_bound, within_command_bound
 from fleet.scenario import Scenario
+from fleet.sweep import result_row
 from logging_tools.mcap_io import RunData
+from logging_tools.style import names_models
 
 STATUSES = ("ok", "lost", "rejoined", "no_data")  # a ship's status in the report, with a detail string
 
@@ -229,15 +231,22 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
         rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, cmd_t, tau, leader,
                                  *ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
+    if names_models([sh.model for sh in sc.ships]) or any(sc.controller_kind(i) != "guided" for i in sc.ship_ids):
+        for row in rows:  # each ship's hull and law, where the fleet has more than Cybership II's
+            row["model"], row["controller"] = sc.ship(row["ship"]).model, sc.controller_kind(row["ship"])
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
            "messages": sum(data.counts.values()), "undecodable_in_log": sum(data.undecodable.values()),
            "recovered_from_truncated_file": data.recovered,
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
-           "file_read_note": data.read_note}
-    ended = [e for e in data.events if e.kind == "run_ended"]
-    out["completed"] = bool(ended)
+           "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
+    out["recording"] = {"guidance_every": data.guidance_every}
+    # the run's end as the plant said it, after its last step, on the run's own events key (read_run
+    # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
+    ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
+    out["file_holds_every_step"] = data.clock_steps >= sc.steps + 1 and not data.damage
+    out["completed"] = bool(ended) and out["file_holds_every_step"]
     # the fault event itself may be in the chunk the killed recorder never wrote: the scenario says it
     # (a killed recorder leaves no footer; the log then ends near the kill's time, a lost chunk aside)
     last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
@@ -293,7 +302,7 @@ def vessel_counts(data: RunData, whole: bool) -> dict:
             bad[k] = bad.get(k, 0) + v
     out: dict = {"vessel_bad_messages": bad}
     if whole:
-        out["lost_from_vessels"] = unrecorded(published, data.counts)
+        out["lost_from_vessels"] = unrecorded(published, recorded_counts(data))
     return out
 
 
@@ -312,10 +321,25 @@ def _formation(data: RunData, leader: np.ndarray, leader_U: np.ndarray | None, l
         idx = {k: i for i, k in enumerate(s.state_step.tolist())}
         pos[sid] = s.eta[[idx[k] for k in steps], :2] if len(steps) else np.zeros((0, 2))
     lag = None
-    if data.leader:
+    if data.leader and sc.path_following:  # a leader takes part in path following alone (fleet.topics)
         lag = np.array([x.lag for x in data.leader])
     U = leader_U[steps] if leader_U is not None else None
     return formation_report(sc, steps * sc.timing.dt, leader[steps], U, pos, lag, steps, data.events)
+
+
+def recorded_counts(data: RunData) -> dict[str, int]:
+    """Messages per key the recorder took: the file's counts, and for guidance recorded every K > 1
+    steps the samples the recorder received (its metadata's counts), of which it wrote every K-th."""
+    if data.guidance_every == 1:
+        return data.counts
+    try:
+        taken = json.loads(data.metadata.get("recorder", {}).get("counts", "{}"))
+    except ValueError:
+        taken = {}
+    if not isinstance(taken, dict):
+        taken = {}
+    return {**data.counts, **{k: v for k, v in taken.items() if isinstance(k, str) and k.endswith("/guidance")
+                              and isinstance(v, int)}}
 
 
 def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str, int]:
@@ -371,6 +395,12 @@ def format_report(summary: dict) -> str:
     lines = [summary["realtime_warning"]] if summary.get("realtime_warning") else []
     lines += [f"run {summary['run']}  scenario {summary['scenario']}  engine {summary['engine']}  "
               f"mode {summary['mode']}  steps {summary['steps']}", format_table(summary["ships"])]
+    every = summary.get("recording", {}).get("guidance_every", 1)
+    if every != 1:
+        lines.append(f"recording: guidance telemetry every {every} steps (states and commands at every step)")
+    if any("model" in r for r in summary["ships"]):
+        lines.append("hulls: " + ", ".join(f"ship {r['ship']} {r['model']} ({r['controller']})"
+                                           for r in summary["ships"] if "model" in r))
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
@@ -506,3 +536,21 @@ def format_formation(fm: dict) -> list[str]:
         out.append(f"  ship {sid} thrust-limited to [{lim}]: at most {v['speed_at_most_m_s']:.3f} m/s on this run's "
                    f"headings; {what}{tail}")
     return out
+
+
+def recorded_row(data: RunData) -> dict:
+    """A sweep's row (`fleet.sweep.result_row`) recomputed from a recorded run: over the steps every
+    ship has a state for, with the commands a plant could have applied, the run's events and the
+    leader's broadcasts. A run recorded by a sweep (`--record`) gives back its row."""
+    sc = data.scenario
+    ships = {sid: data.ships[sid] for sid in sc.ship_ids if sid in data.ships}
+    common: set[int] | None = None
+    for s in ships.values():
+        common = set(s.state_step.tolist()) if common is None else common & set(s.state_step.tolist())
+    steps = np.array(sorted(common or ()), dtype=int) if len(ships) == len(sc.ship_ids) else np.zeros(0, int)
+    eta, thrust = {}, {}
+    for sid, s in ships.items():
+        idx = {k: i for i, k in enumerate(s.state_step.tolist())}
+        eta[sid] = s.eta[[idx[k] for k in steps]] if len(steps) else np.zeros((0, 3))
+        thrust[sid] = applicable_commands(sc, s.cmd_step, s.cmd_t, s.tau)
+    return result_row(sc, steps, eta, thrust, data.events, data.leader)

@@ -13,14 +13,13 @@ from fleet.scenario import Scenario
 KEEP_PUBLISH_TIMES = 10_000  # steps: an answer older than this is too late to time (and still applied)
 LATE_ANSWER = "late_answer"  # lockstep: the first answer to a step the plant went on without; not bad
 BAD_KINDS = (*m.BAD_REASONS, "implausible_thrust", "stale_step", "future_step", "unknown_ship", "wrong_key")
-
-
+RATE_LIMITED = "rate_limited"  # over one command per ship per step (fleet.topics.KeyBudget): listed once there are any
 @dataclass
 class CommandGate:
     """What a command goes through between arriving and being valid for a step (pure, testable)."""
 
     sc: Scenario
-    plausible: Callable[[tuple[float, float, float]], bool]  # the hull's physical bound on a command
+    plausible: Callable[[tuple[float, float, float], int], bool]  # the hull's physical bound on (tau, ship)
     bad: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BAD_KINDS, 0))
     # ship -> the steps the plant went on without its answer (stale or lost), oldest first, unanswered
     awaited: dict[int, OrderedDict[int, None]] = field(default_factory=dict)
@@ -87,7 +86,7 @@ class CommandGate:
             return "unknown_ship"
         if key_ship != cmd.ship:
             return "wrong_key"
-        if not self.plausible(cmd.tau):
+        if not self.plausible(cmd.tau, cmd.ship):
             return "implausible_thrust"
         if cmd.step < step and not accept_older:
             late = self.awaited.get(cmd.ship)
