@@ -349,7 +349,7 @@ class Engine:
                 continue
             c = p.machine.counts()
             ids = self.groups[i]
-            detail = {"node": "vessel-" + ",".join(map(str, ids)), "published": dict(p.published),
+            detail = {"node": "vessel-" + "-".join(map(str, ids)), "published": dict(p.published),
                       "bad": c["bad"], "bad_by_reason": c["bad_by_reason"], "leader_links": c["leader_links"]}
             self.emit([Out("ship_events", ids[0], m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, ids[0], detail,
                                                            None))])

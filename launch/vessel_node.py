@@ -223,5 +223,5 @@ def run_from_args(a: argparse.Namespace) -> int:
         try:
             node.run()
         finally:
-            node.say_counts(f"vessel-{a.ship}")
+            node.say_counts("vessel-" + "-".join(map(str, ships)))  # as the launcher names it
     return node.failed

@@ -229,16 +229,16 @@ def test_fleet_report_on_an_inprocess_run_shows_each_nodes_counts(tmp_path):
     from launch.runinfo import node_counts
 
     counts = node_counts(d)
-    assert sorted(counts) == ["leader", "plant", "vessel-1,2"]  # the unfaulted ships share one machine
+    assert sorted(counts) == ["leader", "plant", "vessel-1-2"]  # the unfaulted ships share one machine
     n = sc.steps + 1  # states 0..N
     for s in (1, 2, 3):
         assert counts["plant"]["published"][f"fleet/nc/ship/{s}/state"] == n
     for s in (1, 2):
         for topic in ("cmd", "guidance", "feedback"):
-            assert counts["vessel-1,2"]["published"][f"fleet/nc/ship/{s}/{topic}"] == n, topic
-    assert not any("ship/3" in k for k in counts["vessel-1,2"]["published"])
+            assert counts["vessel-1-2"]["published"][f"fleet/nc/ship/{s}/{topic}"] == n, topic
+    assert not any("ship/3" in k for k in counts["vessel-1-2"]["published"])
     assert counts["leader"]["published"]["fleet/nc/leader"] == n  # leader(0..N)
-    assert counts["vessel-1,2"]["bad"] == 0 and not any(counts["plant"]["bad"].values())
+    assert counts["vessel-1-2"]["bad"] == 0 and not any(counts["plant"]["bad"].values())
     rep = fleet("report", str(d / "run.mcap"), "--json")
     s = json.loads(rep.stdout)
     assert s["vessel_bad_messages"] == {} and s["lost_from_vessels"] == {}

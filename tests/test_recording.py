@@ -51,7 +51,7 @@ def test_decoded_values_equal_the_engine_arrays_bit_for_bit(paper_run):
     assert data.clock_steps == sc.steps + 1
     assert [e.kind for e in data.events if e.kind != "node_counts"] == ["run_started", "run_ended"]
     # and what each simulated process counted: the plant, and the fault-free vessels as one group
-    assert sorted(e.detail["node"] for e in data.events if e.kind == "node_counts") == ["plant", "vessel-1,2,3"]
+    assert sorted(e.detail["node"] for e in data.events if e.kind == "node_counts") == ["plant", "vessel-1-2-3"]
 
 
 def test_every_message_validates_against_its_channel_schema(paper_run):
