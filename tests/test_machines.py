@@ -289,12 +289,19 @@ def test_a_restarted_leader_rebuilds_from_the_median_of_one_round_of_its_members
     assert 4.5 < msg.varpi_1 < 4.5 + REJOIN_STEPS * p.dt * p.U_1 and 0.2 < msg.U < p.U_1
 
 
-def test_a_member_past_its_lease_is_dropped_and_not_waited_for_until_it_is_heard_again():
-    sc = scenario(PF)
+def started_leader(sc) -> LeaderMachine:
+    """A fresh fleet's leader: every member's token up, leader(0) out (and taken)."""
     lm = LeaderMachine(sc)
     for s in (1, 2, 3):
         lm.vessel_token(s, True)
     lm.start()
+    lm.take()
+    return lm
+
+
+def test_a_member_past_its_lease_is_dropped_and_not_waited_for_until_it_is_heard_again():
+    sc = scenario(PF)
+    lm = started_leader(sc)
     for s in (1, 2, 3):
         lm.feedback(s, feedback(sc, s, 0, 0.0))
     lm.take()
@@ -316,11 +323,7 @@ def test_a_realtime_leader_takes_feedback_as_it_arrives_and_ticks_on_what_it_too
     sc = parse_scenario(PAPER.replace("duration = 200.0", "duration = 5.0").replace('mode = "lockstep"',
                                                                                   'mode = "realtime"') + PF)
     p = sc.leader_params()
-    lm = LeaderMachine(sc)
-    for s in (1, 2, 3):
-        lm.vessel_token(s, True)
-    lm.start()
-    lm.take()
+    lm = started_leader(sc)
     lm.feedback(2, feedback(sc, 2, 0, -2.0))  # taken as it comes, not at the leader's turn
     assert kinds(lm.take()) == [("leader_member_included", 2, 0)]
     lm.turn()  # the tick: only ship 2 was heard, 2 behind
@@ -333,11 +336,7 @@ def test_a_realtime_leader_takes_feedback_as_it_arrives_and_ticks_on_what_it_too
 
 def test_a_left_behind_leader_says_so_once_rebuilt_at_the_step_of_its_first_broadcast():
     sc = scenario(PF)
-    lm = LeaderMachine(sc)
-    for s in (1, 2, 3):
-        lm.vessel_token(s, True)
-    lm.start()
-    lm.take()
+    lm = started_leader(sc)
     lm.left_behind()  # thawed: its state (step 0) is stale
     assert lm.take() == [] and lm.step is None and not lm.can_rebuild()
     for s in (1, 2, 3):
