@@ -101,9 +101,18 @@ class RecorderKillFault(Spec, tag="recorder_kill", tag_field="kind"):
     t: float
 
 
+class MeasurementDropoutFault(Spec, tag="measurement_dropout", tag_field="kind"):
+    """Ship `ship`'s vessel receives no new measurement over [t, t + duration): it holds (or dead
+    reckons from) its last one (`fleet.sea.measure`)."""
+
+    ship: int
+    t: float
+    duration: float
+
+
 FaultSpec = (KillFault | RestartFault | FreezeFault | CommandLossFault | CommandDelayFault | ThrustLimitFault
              | DisturbanceFault | RecorderKillFault | LeaderLossFault | LeaderDelayFault | FeedbackLossFault
-             | FeedbackDelayFault)
+             | FeedbackDelayFault | MeasurementDropoutFault)
 
 PROCESS_FAULT_KINDS = (KillFault, RestartFault, FreezeFault)  # act on a vessel's (or the leader's) whole process
 COORDINATION_LINK_FAULTS = (LeaderLossFault, LeaderDelayFault, FeedbackLossFault, FeedbackDelayFault)
@@ -162,3 +171,8 @@ def process_faults(sc: FaultPlan) -> list[tuple[float, str, int | None, int]]:
             out.append((f.t, "recorder_kill", None, i))
     return sorted(out)
 
+
+def measurement_dropped(faults: Sequence[FaultSpec], ship_ids: Sequence[int], step: int, dt: float) -> list[bool]:
+    """For each ship (in `ship_ids` order): a measurement dropout window covers `step`."""
+    windows = [f for f in faults if isinstance(f, MeasurementDropoutFault)]
+    return [any(f.ship == sid and window_open(f.t, f.duration, step, dt) for f in windows) for sid in ship_ids]

@@ -17,6 +17,7 @@ from fleet.law import Controller, Gains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline
+from fleet.sea_spec import SeaSpec, SensorSpec
 from fleet.spec import Mat3, Pos, Spec, Vec2, Vec3
 
 
@@ -133,6 +134,8 @@ class Scenario(Spec):
     recording: RecordingSpec = RecordingSpec()
     formation: FormationSpec = FormationSpec()
     comms: CommsSpec = CommsSpec()
+    sea: SeaSpec | None = None  # none: the paper's idealized sea (the constant force b only)
+    sensors: SensorSpec | None = None  # none: every vessel reads its ship's exact state
 
     @property
     def path_following(self) -> bool:

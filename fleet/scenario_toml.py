@@ -58,6 +58,15 @@ def _toml_value(v: object) -> str:
     return "[" + ", ".join(_toml_value(x) for x in v) + "]"  # type: ignore[union-attr]
 
 
+def _table(name: str, value: dict, tables: list[str]) -> None:
+    """`[name]` with its values, then its sub-tables as `[name.sub]` (`[sea.current]`)."""
+    tables.append(f"\n[{name}]")
+    tables += [f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None and not isinstance(v, dict)]
+    for k, v in value.items():
+        if isinstance(v, dict):
+            _table(f"{name}.{k}", v, tables)
+
+
 def scenario_toml(sc: Scenario, header: str = "") -> str:
     """The scenario as TOML that `parse_scenario` reads back to an equal scenario (a test checks this
     for every shipped file): what a run records and serves when the command line changed a field."""
@@ -66,8 +75,7 @@ def scenario_toml(sc: Scenario, header: str = "") -> str:
     tables: list[str] = []
     for key, value in tree.items():
         if isinstance(value, dict):
-            tables.append(f"\n[{key}]")
-            tables += [f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None]
+            _table(key, value, tables)
         elif isinstance(value, list) and value and isinstance(value[0], dict):
             for item in value:
                 tables.append(f"\n[[{key}]]")

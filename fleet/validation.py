@@ -12,6 +12,7 @@ import math
 import msgspec
 import numpy as np
 
+from fleet import sea
 from fleet.faults import (
     COORDINATION_LINK_FAULTS,
     PROCESS_FAULT_KINDS,
@@ -22,12 +23,15 @@ from fleet.faults import (
     KillFault,
     LeaderDelayFault,
     LeaderLossFault,
+    MeasurementDropoutFault,
     RestartFault,
     ThrustLimitFault,
+    fault_step,
 )
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
 from fleet.scenario import Scenario, ScenarioError, WaypointPath
+from fleet.sea_spec import sample_every
 from fleet.spec import Mat3
 
 MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
@@ -183,6 +187,8 @@ def validate(sc: Scenario) -> Scenario:
     if sc.comms.range is not None:
         _positive("comms.range", sc.comms.range)
     _validate_faults(sc)
+    validate_sea(sc)
+    _refuse_unwired(sc)
     return sc
 
 
@@ -228,3 +234,100 @@ def _validate_faults(sc: Scenario) -> None:
         if isinstance(f, ThrustLimitFault) and min(f.limit) <= 0:
             _fail(f"{where}.limit", "every axis limit must be > 0")
 
+
+MAX_SEED = 2**63  # seeds are non-negative integers below this
+MAX_DIRECTION_SIGMA_DEG = 60.0  # saturated at 3 sigma: never more than half a turn from the mean
+MIN_WAVE_SAMPLES = 10  # plant steps per wave period at least
+JONSWAP_GAMMA_RANGE = (1.0, 7.0)  # DNV-RP-C205: the peak enhancement lies in this range
+
+
+def _non_negative(field: str, value: float) -> None:
+    if not value >= 0:
+        _fail(field, f"must be >= 0, got {value}")
+
+
+def _seed(field: str, value: int) -> None:
+    if not 0 <= value < MAX_SEED:
+        _fail(field, f"must be an integer in [0, 2**63), got {value}")
+
+
+def _rate(field: str, mu: float, dt: float) -> None:
+    """A Gauss-Markov rate: > 0, and its correlation time 1/mu no shorter than one plant step."""
+    if not (0.0 < mu <= 1.0 / dt):
+        _fail(field, f"must be in (0, 1/dt = {1.0 / dt:g}] 1/s (correlation time 1/mu of at least one step), got {mu}")
+
+
+def validate_sea(sc: Scenario) -> None:
+    """The rules of `[sea]`, `[sensors]` and the measurement dropouts (docs/sea.md), each naming its field."""
+    dt = sc.timing.dt
+    s = sc.sea
+    if s is not None:
+        _seed("sea.seed", s.seed)
+        if (c := s.current) is not None:
+            _non_negative("sea.current.speed", c.speed)
+            _rate("sea.current.mu", c.mu, dt)
+            _non_negative("sea.current.sigma", c.sigma)
+            _non_negative("sea.current.direction_sigma_deg", c.direction_sigma_deg)
+            if c.direction_sigma_deg > MAX_DIRECTION_SIGMA_DEG:
+                _fail("sea.current.direction_sigma_deg",
+                      f"must be <= {MAX_DIRECTION_SIGMA_DEG:g} (saturated at {sea.SATURATION_SIGMAS:g} sigma), "
+                      f"got {c.direction_sigma_deg}")
+            if c.direction_mu is not None:
+                _rate("sea.current.direction_mu", c.direction_mu, dt)
+        if (w := s.wind) is not None:
+            _non_negative("sea.wind.speed", w.speed)
+            _non_negative("sea.wind.gust_sigma", w.gust_sigma)
+            if not w.gust_tau >= dt:
+                _fail("sea.wind.gust_tau", f"must be >= timing.dt = {dt} s, got {w.gust_tau}")
+            for i, ship in enumerate(sc.ships):
+                if ship.model not in sea.WINDAGE:
+                    _fail(f"ships[{i}].model", f"no windage data for model {ship.model!r} ([sea.wind] needs its "
+                                               f"areas; known: {', '.join(sea.WINDAGE)})")
+        if (v := s.waves) is not None:
+            if v.height is None:
+                _fail("sea.waves.height", "[sea.waves] needs a significant height (m)")
+            if v.period is None:
+                _fail("sea.waves.period", "a wave height needs a peak period (s)")
+            _positive("sea.waves.height", v.height)
+            _positive("sea.waves.period", v.period)
+            if v.period < MIN_WAVE_SAMPLES * dt:
+                _fail("sea.waves.period", f"must be >= {MIN_WAVE_SAMPLES} plant steps ({MIN_WAVE_SAMPLES * dt:g} s), "
+                                          f"got {v.period}")
+            lo, hi = JONSWAP_GAMMA_RANGE
+            if not lo <= v.gamma <= hi:
+                _fail("sea.waves.gamma", f"must be in [{lo:g}, {hi:g}], got {v.gamma}")
+            for i, ship in enumerate(sc.ships):
+                if ship.model not in sea.BEAM:
+                    _fail(f"ships[{i}].model", f"no hull dimensions for model {ship.model!r} ([sea.waves] needs its "
+                                               f"beam; known: {', '.join(sea.BEAM)})")
+    n = sc.sensors
+    if n is not None:
+        _seed("sensors.seed", n.seed)
+        for name in ("position_sigma", "heading_sigma", "velocity_sigma", "yaw_rate_sigma"):
+            _non_negative(f"sensors.{name}", getattr(n, name))
+        if n.heading_sigma > math.pi:
+            _fail("sensors.heading_sigma", f"must be <= pi rad, got {n.heading_sigma}")
+        if n.rate_hz is not None:
+            if not 0.0 < n.rate_hz <= 1.0 / dt:
+                _fail("sensors.rate_hz", f"must be in (0, 1/dt = {1.0 / dt:g}] Hz, got {n.rate_hz}")
+            every = sample_every(n.rate_hz, dt)
+            if abs(every - round(every)) > 1e-6 * every:
+                _fail("sensors.rate_hz", f"must make a sample every whole number of plant steps (dt = {dt}), "
+                                         f"got {every:.6g} steps per sample")
+    for i, f in enumerate(sc.faults):
+        if isinstance(f, MeasurementDropoutFault):
+            if n is None:
+                _fail(f"faults[{i}].kind", "measurement_dropout needs a [sensors] table")
+            if fault_step(f.t, dt) < 1:
+                _fail(f"faults[{i}].t", f"a measurement dropout starts after step 0 (t >= {dt / 2:g} s): "
+                                        f"a vessel starts from a measurement, got {f.t}")
+
+
+def _refuse_unwired(sc: Scenario) -> None:
+    """The sea and the sensors exist as models (fleet.sea) but neither engine applies them yet:
+    a scenario that asks for them is refused rather than run without them."""
+    unwired = "the sea and sensor models are not wired into the engines yet (docs/sea.md); remove it to run"
+    if sc.sea is not None:
+        _fail("sea", unwired)
+    if sc.sensors is not None:
+        _fail("sensors", unwired)

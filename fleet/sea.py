@@ -1,0 +1,419 @@
+"""The sea and the sensors (docs/sea.md): the water's velocity, wind, first-order waves, and what a
+vessel measures of its ship. Pure numerics with no I/O: every random draw comes from a numpy
+Generator the caller passes in (`stream` gives each process its own), and every function works on
+arrays with one entry per ship.
+
+Models and sources, in short (the formulas with their derivations are in docs/sea.md):
+
+* Gauss-Markov processes x_dot = -mu x + w, sampled with their exact discrete form, so that their
+  mean, variance and correlation time do not depend on the step (Fossen 2011, Section 8.3, and 2021,
+  Section 10.3; Fossen's MSS `oceanCurrents` samples the same way).
+* Current: a water velocity V_c(t, p) (speed and direction each a Gauss-Markov deviation from a
+  mean, optionally a uniform cross-stream shear), entering the ship through the relative velocity
+  nu_r = nu - nu_c: M nu_r_dot + C(nu_r) nu_r + D(nu_r) nu_r = tau, eta_dot = R(psi) nu_r + [V_c; 0]
+  (Fossen 2011, Section 8.3; 2021, Section 10.3).
+* Wind: the simple coefficient model C_X = -c_x cos(gamma), C_Y = c_y sin(gamma),
+  C_N = c_n sin(2 gamma) scaled by q = rho_a V_rw^2 / 2 and the frontal and lateral areas
+  (Fossen 2011, Section 8.1; 2021, Section 10.1), the wind speed a mean plus a Gauss-Markov gust.
+* Waves: a second-order linear filter h(s) = K_w s / (s^2 + 2 lambda omega_0 s + omega_0^2) on white
+  noise (Fossen 2011, Section 8.2; 2021, Section 10.2) tuned to a JONSWAP spectrum (DNV-RP-C205, Section 3.5.5), its
+  elevation turned into first-order forces by the Froude-Krylov pressure on the ship's equivalent box.
+* Sensors: Gaussian noise on position, heading and velocities, a lower sample rate (hold or dead
+  reckoning in between) and measurement dropout windows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleet import num
+from fleet.model import G, ShipParameters, coriolis_times, damping_times, mat3_vec
+
+Array = np.ndarray
+
+RHO_AIR = 1.225  # kg/m^3, ISA sea level (15 C)
+RHO_WATER = 1025.0  # kg/m^3, sea water
+SATURATION_SIGMAS = 3.0  # a Gauss-Markov deviation is saturated at this many stationary sigmas
+
+# One random stream per process, so each can be reseeded or switched on while the others keep their
+# draws: stream(seed, name, *ids) seeds a Generator with (seed, the stream's number, ids...).
+STREAMS = {"current_speed": 1, "current_direction": 2, "wind_gust": 3, "waves": 4, "sensors": 5}
+
+
+def stream(seed: int, name: str, *ids: int) -> np.random.Generator:
+    """The Generator of one random process (`STREAMS`), e.g. stream(7, "sensors", ship_id)."""
+    return np.random.default_rng(np.random.SeedSequence([seed, STREAMS[name], *ids]))
+
+
+# -- Gauss-Markov processes ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GaussMarkov:
+    """x_dot = -mu x + w with w white noise scaled so that the stationary standard deviation is
+    `sigma` (its intensity is 2 mu sigma^2); x saturated at +-limit. Correlation time 1/mu."""
+
+    mu: float  # 1/s, > 0
+    sigma: float  # stationary standard deviation, >= 0
+    limit: float = math.inf  # |x| <= limit
+
+    def decay(self, dt: float) -> float:
+        """phi = exp(-mu dt): the exact discrete transition over dt."""
+        return math.exp(-self.mu * dt)
+
+    def noise_std(self, dt: float) -> float:
+        """Standard deviation of the exact discrete noise: sigma sqrt(1 - phi^2)."""
+        return self.sigma * math.sqrt(-math.expm1(-2.0 * self.mu * dt))
+
+    def start(self, rng: np.random.Generator, shape: int | tuple = ()) -> Array:
+        """A draw from the stationary distribution N(0, sigma^2), saturated."""
+        return np.clip(self.sigma * rng.standard_normal(shape), -self.limit, self.limit)
+
+    def step(self, x: Array, rng: np.random.Generator, dt: float) -> Array:
+        """x(t + dt) given x(t): exact for the linear process, then saturated."""
+        x = np.asarray(x, dtype=float)
+        nxt = self.decay(dt) * x + self.noise_std(dt) * rng.standard_normal(x.shape)
+        return np.clip(nxt, -self.limit, self.limit)
+
+
+def saturated(mu: float, sigma: float) -> GaussMarkov:
+    """A Gauss-Markov deviation saturated at SATURATION_SIGMAS stationary sigmas (Fossen's bounds)."""
+    return GaussMarkov(mu, sigma, SATURATION_SIGMAS * sigma)
+
+
+# -- current -------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Current:
+    """The water's velocity: mean speed (m/s) and direction (rad, where it flows to, from north
+    towards east), their Gauss-Markov deviations, and a shear (1/s): the speed grows by `shear` per
+    metre to the right of the flow (across it, measured from the origin), a divergence-free field."""
+
+    speed: float
+    direction: float
+    speed_gm: GaussMarkov
+    direction_gm: GaussMarkov
+    shear: float = 0.0
+
+
+def current_velocity(c: Current, speed_dev: Array | float, direction_dev: Array | float,
+                     x: Array | float, y: Array | float) -> tuple[Array, Array]:
+    """Earth-fixed water velocity (V_x north, V_y east) at positions (x, y), given the processes'
+    deviations. The speed never goes below zero from its deviation; the shear may reverse the flow
+    far to the left of it, as a linear shear flow does."""
+    beta = c.direction + direction_dev
+    cb, sb = np.cos(beta), np.sin(beta)
+    across = -sb * x + cb * y  # coordinate to the right of the flow direction
+    speed = np.maximum(c.speed + speed_dev, 0.0) + c.shear * across
+    return speed * cb, speed * sb
+
+
+def relative_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple, vc: tuple) -> tuple:
+    """d/dt (x, y, psi, u_r, v_r, r) of the ship in an irrotational current vc = (V_x, V_y), held
+    over the step, with the state's velocity relative to the water (Fossen 2011, Section 8.3):
+
+        eta_dot = R(psi) nu_r + [V_x, V_y, 0]
+        M nu_r_dot = tau + R(psi)^T b - C(nu_r) nu_r - D(nu_r) nu_r
+
+    With vc = 0 this is `fleet.model.ship_rates`. The ground velocity is nu = nu_r + R^T [V_c; 0]
+    (`ground_from_relative`). Components: floats for one ship, arrays for many."""
+    _, _, psi, ur, vr, r = s
+    cp, sp = num.cos(psi), num.sin(psi)
+    bb = (cp * b[0] + sp * b[1], -sp * b[0] + cp * b[1], b[2])
+    cc = coriolis_times(p, ur, vr, r, ur, vr, r)
+    dd = damping_times(p, ur, vr, r, ur, vr, r)
+    nd = mat3_vec(p.M_inv_rows, tau[0] + bb[0] - cc[0] - dd[0], tau[1] + bb[1] - cc[1] - dd[1],
+                  tau[2] + bb[2] - cc[2] - dd[2])
+    return (cp * ur - sp * vr + vc[0], sp * ur + cp * vr + vc[1], r, *nd)
+
+
+def relative_from_ground(psi: Array | float, nu: tuple, vc: tuple) -> tuple:
+    """nu_r = nu - nu_c with nu_c = R(psi)^T [V_x, V_y, 0]."""
+    cp, sp = num.cos(psi), num.sin(psi)
+    return (nu[0] - (cp * vc[0] + sp * vc[1]), nu[1] - (-sp * vc[0] + cp * vc[1]), nu[2])
+
+
+def ground_from_relative(psi: Array | float, nu_r: tuple, vc: tuple) -> tuple:
+    """nu = nu_r + nu_c."""
+    cp, sp = num.cos(psi), num.sin(psi)
+    return (nu_r[0] + cp * vc[0] + sp * vc[1], nu_r[1] - sp * vc[0] + cp * vc[1], nu_r[2])
+
+
+def rk4_relative(p: ShipParameters, s: tuple, tau: tuple, b: tuple, vc: tuple, dt: float) -> tuple:
+    """One classical RK4 step of `relative_rates` with tau, b and the current held over the step
+    (the scheme of plant.integrator.rk4_components)."""
+    h2 = 0.5 * dt
+    k1 = relative_rates(p, s, tau, b, vc)
+    k2 = relative_rates(p, tuple(a + h2 * k for a, k in zip(s, k1, strict=True)), tau, b, vc)
+    k3 = relative_rates(p, tuple(a + h2 * k for a, k in zip(s, k2, strict=True)), tau, b, vc)
+    k4 = relative_rates(p, tuple(a + dt * k for a, k in zip(s, k3, strict=True)), tau, b, vc)
+    d6 = dt / 6.0
+    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
+
+
+# -- wind ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Windage:
+    """What the wind acts on: frontal and lateral projected areas above water (m^2), length overall
+    (m) and the coefficients of the simple model C_X = -c_x cos g, C_Y = c_y sin g, C_N = c_n sin 2g."""
+
+    A_F: float
+    A_L: float
+    L_oa: float
+    c_x: float
+    c_y: float
+    c_n: float
+    source: str
+
+
+FOSSEN_SIMPLE_WIND = (0.5, 0.7, 0.08)  # c_x, c_y, c_n: Fossen (2011), Section 8.1 (simple model)
+CYBERSHIP_II_HEIGHT_ABOVE_WATER = 0.10  # m, assumed mean height of hull and superstructure (not measured)
+
+WINDAGE: dict[str, Windage] = {
+    "cybership2": Windage(
+        A_F=0.29 * CYBERSHIP_II_HEIGHT_ABOVE_WATER,  # beam 0.29 m times the assumed height
+        A_L=1.255 * CYBERSHIP_II_HEIGHT_ABOVE_WATER,  # length 1.255 m times the assumed height
+        L_oa=1.255,
+        c_x=FOSSEN_SIMPLE_WIND[0], c_y=FOSSEN_SIMPLE_WIND[1], c_n=FOSSEN_SIMPLE_WIND[2],
+        source="areas: Cybership II main dimensions (L 1.255 m, B 0.29 m; Skjetne et al. 2004) times an assumed "
+               "0.10 m height above water; coefficients: Fossen (2011), Handbook of Marine Craft Hydrodynamics "
+               "and Motion Control, Section 8.1",
+    ),
+}
+
+
+def wind_coefficients(w: Windage, gamma: Array | float) -> tuple:
+    """(C_X, C_Y, C_N) at the relative wind's angle of attack gamma (0: wind on the bow)."""
+    return -w.c_x * np.cos(gamma), w.c_y * np.sin(gamma), w.c_n * np.sin(2.0 * gamma)
+
+
+def wind_force(w: Windage, psi: Array | float, u: Array | float, v: Array | float, speed: Array | float,
+               toward: Array | float) -> tuple:
+    """Body-fixed wind force and moment (X, Y, N) on a ship with heading psi and ground velocity
+    (u, v), in a wind of `speed` (m/s) blowing towards `toward` (rad, north = 0, east = pi/2):
+
+        u_w = V_w cos(toward - psi), v_w = V_w sin(toward - psi)      (the air's velocity, body axes)
+        u_rw = u - u_w, v_rw = v - v_w, gamma = -atan2(v_rw, u_rw), q = rho_a (u_rw^2 + v_rw^2) / 2
+        X = q C_X A_F,  Y = q C_Y A_L,  N = q C_N A_L L_oa
+    """
+    u_rw = u - speed * np.cos(toward - psi)
+    v_rw = v - speed * np.sin(toward - psi)
+    gamma = -np.arctan2(v_rw, u_rw)
+    q = 0.5 * RHO_AIR * (u_rw * u_rw + v_rw * v_rw)
+    cx, cy, cn = wind_coefficients(w, gamma)
+    return q * cx * w.A_F, q * cy * w.A_L, q * cn * w.A_L * w.L_oa
+
+
+# -- waves ---------------------------------------------------------------------------------------------
+
+JONSWAP_GAMMA = 3.3  # peak enhancement of the mean JONSWAP spectrum
+
+
+def jonswap(omega: Array | float, height: float, period: float, gamma: float = JONSWAP_GAMMA) -> Array:
+    """One-sided JONSWAP spectrum S(omega) (m^2 s/rad) of significant height Hs and peak period Tp
+    (DNV-RP-C205, Section 3.5.5): S = A_g S_PM gamma^exp(-(omega - omega_p)^2 / (2 s^2 omega_p^2)),
+    S_PM = 5/16 Hs^2 omega_p^4 omega^-5 exp(-5/4 (omega/omega_p)^-4), A_g = 1 - 0.287 ln gamma,
+    s = 0.07 below the peak, 0.09 above. Its integral is Hs^2/16 to about 1 %."""
+    w = np.asarray(omega, dtype=float)
+    wp = 2.0 * math.pi / period
+    s = np.where(w <= wp, 0.07, 0.09)
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        pm = 5.0 / 16.0 * height**2 * wp**4 * w**-5.0 * np.exp(-1.25 * (w / wp) ** -4.0)
+        out = (1.0 - 0.287 * math.log(gamma)) * pm * gamma ** np.exp(-((w - wp) ** 2) / (2.0 * s**2 * wp**2))
+    return np.where(w > 0, out, 0.0)
+
+
+@dataclass(frozen=True)
+class WaveFilter:
+    """h(s) = K s / (s^2 + 2 lam omega0 s + omega0^2) on unit white noise (two-sided PSD 1); its
+    output, the elevation zeta, has the one-sided spectrum |h(j omega)|^2 / pi."""
+
+    omega0: float  # rad/s
+    lam: float  # relative damping
+    K: float
+
+    @property
+    def variance(self) -> float:
+        """Var zeta = K^2 / (4 lam omega0), the integral of |h|^2/pi over omega > 0."""
+        return self.K**2 / (4.0 * self.lam * self.omega0)
+
+    def spectrum(self, omega: Array | float) -> Array:
+        """The output's one-sided spectrum |h(j omega)|^2 / pi."""
+        w = np.asarray(omega, dtype=float)
+        return self.K**2 * w**2 / ((self.omega0**2 - w**2) ** 2 + (2.0 * self.lam * self.omega0 * w) ** 2) / math.pi
+
+
+def wave_filter(height: float, period: float, gamma: float = JONSWAP_GAMMA) -> WaveFilter:
+    """The filter tuned to the JONSWAP spectrum: omega0 = 2 pi / Tp (the peak), and lam, K so that the
+    filter's spectrum equals the JONSWAP at the peak, S(omega0), and its variance equals the sea's,
+    m0 = Hs^2/16. Then lam = m0 / (pi omega0 S(omega0)) = 1 / (5 pi A_g gamma e^-5/4) (0.102 for
+    gamma = 3.3) and K = 2 lam omega0 sigma_w with sigma_w = sqrt(pi S(omega0)) (Fossen's
+    K_w = 2 lambda omega0 sigma_w, in this spectrum's convention)."""
+    omega0 = 2.0 * math.pi / period
+    peak = float(jonswap(omega0, height, period, gamma))
+    m0 = height**2 / 16.0
+    lam = m0 / (math.pi * omega0 * peak)
+    return WaveFilter(omega0, lam, 2.0 * lam * omega0 * math.sqrt(math.pi * peak))
+
+
+@dataclass(frozen=True)
+class WaveDiscrete:
+    """The filter's exact discrete form over dt: state (x1, x2) with x1_dot = x2,
+    x2_dot = -omega0^2 x1 - 2 lam omega0 x2 + K w; zeta = x2 and omega0 x1 its quadrature (a
+    quarter period behind). x(k+1) = Phi x(k) + L n(k), n ~ N(0, I), L L^T = P - Phi P Phi^T."""
+
+    Phi: tuple
+    L: tuple
+    P: tuple  # stationary covariance (diagonal): var x1, var x2
+
+    @staticmethod
+    def of(f: WaveFilter, dt: float) -> WaveDiscrete:
+        a, wd = f.lam * f.omega0, f.omega0 * math.sqrt(1.0 - f.lam**2)  # lam < 1 (validated)
+        e, c, s = math.exp(-a * dt), math.cos(wd * dt), math.sin(wd * dt) / wd
+        A = np.array([[0.0, 1.0], [-f.omega0**2, -2.0 * a]])
+        Phi = e * (c * np.eye(2) + s * (A + a * np.eye(2)))
+        P = np.diag([f.variance / f.omega0**2, f.variance])
+        L = np.linalg.cholesky(P - Phi @ P @ Phi.T)
+        return WaveDiscrete(tuple(map(tuple, Phi.tolist())), tuple(map(tuple, L.tolist())), (P[0, 0], P[1, 1]))
+
+    def start(self, rng: np.random.Generator, n: int) -> tuple[Array, Array]:
+        """A draw of (x1, x2) from the stationary distribution, one per ship."""
+        z = rng.standard_normal((2, n))
+        return math.sqrt(self.P[0]) * z[0], math.sqrt(self.P[1]) * z[1]
+
+    def step(self, x1: Array, x2: Array, rng: np.random.Generator) -> tuple[Array, Array]:
+        (p00, p01), (p10, p11) = self.Phi
+        (l00, _), (l10, l11) = self.L
+        z = rng.standard_normal((2, len(x1)))
+        return p00 * x1 + p01 * x2 + l00 * z[0], p10 * x1 + p11 * x2 + l10 * z[0] + l11 * z[1]
+
+
+@dataclass(frozen=True)
+class Box:
+    """The ship's equivalent box for wave loads: length and beam of the hull, the draft that gives its
+    displacement, T = m / (rho_w L B)."""
+
+    L: float
+    B: float
+    T: float
+
+
+BEAM = {"cybership2": 0.29}  # m, Skjetne, Smogeli & Fossen (2004)
+
+
+def box_of(p: ShipParameters, beam: float) -> Box:
+    return Box(p.length, beam, p.m / (RHO_WATER * p.length * beam))
+
+
+def _sinc(a: Array) -> Array:
+    return np.sinc(a / math.pi)  # sin(a)/a
+
+
+def _x_sin(k: Array, half: float) -> Array:
+    """The integral of x sin(k x) over [-half, half]: 2 (sin(k h)/k^2 - h cos(k h)/k), k -> 0: 2 k h^3/3."""
+    k = np.asarray(k, dtype=float)
+    small = np.abs(k * half) < 1e-3
+    ks = np.where(small, 1.0, k)
+    full = 2.0 * (np.sin(ks * half) / ks**2 - half * np.cos(ks * half) / ks)
+    return np.where(small, 2.0 * k * half**3 / 3.0 * (1.0 - (k * half) ** 2 / 10.0), full)
+
+
+def wave_gains(box: Box, omega0: float, beta: Array | float) -> tuple:
+    """(G_X, G_Y, G_N): the Froude-Krylov force and moment on the box per metre of elevation amplitude
+    at frequency omega0 (deep water, k = omega0^2 / g), for a wave travelling at angle beta from the
+    bow (towards starboard positive). With the elevation at the ship's origin zeta = a cos(theta):
+
+        X = -G_X a sin(theta),  Y = -G_Y a sin(theta),  N = G_N a cos(theta)
+        G_X = 2 rho g E B sinc(k_y B/2) sin(k_x L/2),  G_Y = 2 rho g E L sinc(k_x L/2) sin(k_y B/2)
+        G_N = 2 rho g E (sin(k_y B/2) I(k_x, L/2) - sin(k_x L/2) I(k_y, B/2)),  E = (1 - e^-kT)/k
+    """
+    k = omega0**2 / G
+    kx, ky = k * np.cos(beta), k * np.sin(beta)
+    E = -math.expm1(-k * box.T) / k
+    rg = 2.0 * RHO_WATER * G * E
+    gx = rg * box.B * _sinc(ky * box.B / 2) * np.sin(kx * box.L / 2)
+    gy = rg * box.L * _sinc(kx * box.L / 2) * np.sin(ky * box.B / 2)
+    gn = rg * (np.sin(ky * box.B / 2) * _x_sin(kx, box.L / 2) - np.sin(kx * box.L / 2) * _x_sin(ky, box.B / 2))
+    return gx, gy, gn
+
+
+def wave_force(box: Box, f: WaveFilter, toward: float, psi: Array | float, x1: Array, x2: Array) -> tuple:
+    """Body-fixed first-order wave force and moment (X, Y, N) from the filter's state (zeta = x2, its
+    quadrature omega0 x1) on a ship with heading psi, for waves travelling towards `toward` (rad)."""
+    gx, gy, gn = wave_gains(box, f.omega0, toward - psi)
+    quad = f.omega0 * x1
+    return -gx * quad, -gy * quad, gn * x2
+
+
+# -- sensors -------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Sensors:
+    """What a vessel measures: Gaussian noise (standard deviations of position m, heading rad, u and v
+    m/s, r rad/s), one sample every `every` plant steps, held (or dead-reckoned) in between."""
+
+    position_sigma: float = 0.0
+    heading_sigma: float = 0.0
+    velocity_sigma: float = 0.0
+    yaw_rate_sigma: float = 0.0
+    every: int = 1
+    dead_reckon: bool = False
+
+    def samples(self, step: int) -> bool:
+        """A new sample is taken at this plant step."""
+        return step % self.every == 0
+
+    def noisy(self, eta: Array, nu: Array, rngs: Sequence[np.random.Generator]) -> tuple[Array, Array]:
+        """One sample of every ship's (eta (n, 3), nu (n, 3)), ship i's noise from rngs[i] (six
+        normals per sample, always drawn, so one ship's noise never depends on the others)."""
+        z = np.array([g.standard_normal(6) for g in rngs]).reshape(len(rngs), 6)
+        sd = np.array([self.position_sigma, self.position_sigma, self.heading_sigma,
+                       self.velocity_sigma, self.velocity_sigma, self.yaw_rate_sigma])
+        e = eta + sd[:3] * z[:, :3]
+        e[:, 2] = (e[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+        return e, nu + sd[3:] * z[:, 3:]
+
+
+@dataclass
+class Measured:
+    """What each vessel holds: its last delivered sample (eta, nu) and the step it was taken at."""
+
+    eta: Array
+    nu: Array
+    step: Array  # int, per ship
+
+
+def measure(s: Sensors, held: Measured | None, step: int, eta: Array, nu: Array,
+            rngs: Sequence[np.random.Generator], dropped: Array) -> tuple[Measured, Array]:
+    """Advance the measurements to plant step `step`: (what each ship holds now, which ships got a
+    fresh sample). A sample is drawn for every ship at each sample step, dropped ones included (so a
+    dropout never shifts the noise of later samples), and delivered where `dropped` is false. The
+    first call (held None) delivers to every ship: a vessel starts from a measurement."""
+    n = len(eta)
+    if held is None:
+        e, v = s.noisy(eta, nu, rngs)
+        return Measured(e, v, np.zeros(n, dtype=int) + step), np.ones(n, dtype=bool)
+    fresh = np.zeros(n, dtype=bool)
+    if s.samples(step):
+        e, v = s.noisy(eta, nu, rngs)
+        fresh = ~np.asarray(dropped, dtype=bool)
+        held = Measured(np.where(fresh[:, None], e, held.eta), np.where(fresh[:, None], v, held.nu),
+                        np.where(fresh, step, held.step))
+    return held, fresh
+
+
+def seen(s: Sensors, held: Measured, step: int, dt: float) -> tuple[Array, Array]:
+    """What each vessel uses at plant step `step`: the held sample, or with dead reckoning its
+    position carried forward at the sample's velocity, eta + (t - t_m) R(psi_m) nu_m (heading at r_m)."""
+    if not s.dead_reckon:
+        return held.eta, held.nu
+    age = (step - held.step) * dt
+    psi, (u, v, r) = held.eta[:, 2], held.nu.T
+    c, sn = np.cos(psi), np.sin(psi)
+    eta = held.eta + age[:, None] * np.stack([c * u - sn * v, sn * u + c * v, r], axis=1)
+    eta[:, 2] = (eta[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    return eta, held.nu

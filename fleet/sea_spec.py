@@ -1,0 +1,100 @@
+"""The scenario's words for the sea and the sensors (`[sea]`, `[sea.current]`, `[sea.wind]`,
+`[sea.waves]`, `[sensors]`; docs/sea.md) and the models they build (`fleet.sea`).
+
+Without a `[sea]` or `[sensors]` table a scenario is what it was: the paper's constant force b and
+exact states. The rules across fields are in `fleet.validation` (`validate_sea`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from fleet import sea
+from fleet.spec import Spec
+
+
+class CurrentSpec(Spec):
+    """The water's velocity: `speed` (m/s) flowing towards `direction_deg` (oceanographic: 0 = flows
+    north). Speed and direction each vary as a Gauss-Markov process: `mu` (1/s, its inverse the
+    correlation time) and `sigma` (m/s, the stationary standard deviation of the speed);
+    `direction_sigma_deg` and `direction_mu` (default: `mu`) for the direction. `shear` (1/s): the
+    speed grows by this much per metre to the right of the flow, measured from the origin."""
+
+    speed: float = 0.0
+    direction_deg: float = 0.0
+    mu: float = 0.01
+    sigma: float = 0.0
+    direction_sigma_deg: float = 0.0
+    direction_mu: float | None = None
+    shear: float = 0.0
+
+
+class WindSpec(Spec):
+    """Mean wind `speed` (m/s) blowing from `from_deg` (meteorological: 0 = from the north), with a
+    Gauss-Markov gust on the speed: `gust_sigma` (m/s, stationary) and `gust_tau` (s, correlation time)."""
+
+    speed: float = 0.0
+    from_deg: float = 0.0
+    gust_sigma: float = 0.0
+    gust_tau: float = 10.0
+
+
+class WaveSpec(Spec):
+    """A JONSWAP sea: significant `height` (m), peak `period` (s), coming from `from_deg`
+    (meteorological), peak enhancement `gamma` (3.3: the mean JONSWAP)."""
+
+    height: float | None = None
+    period: float | None = None
+    from_deg: float = 0.0
+    gamma: float = sea.JONSWAP_GAMMA
+
+
+class SeaSpec(Spec):
+    """`seed` seeds every sea process, each on its own stream (`fleet.sea.STREAMS`)."""
+
+    seed: int = 0
+    current: CurrentSpec | None = None
+    wind: WindSpec | None = None
+    waves: WaveSpec | None = None
+
+
+class SensorSpec(Spec):
+    """What each vessel measures of its ship: Gaussian noise of standard deviation `position_sigma`
+    (m, north and east), `heading_sigma` (rad), `velocity_sigma` (m/s, u and v), `yaw_rate_sigma`
+    (rad/s); sampled at `rate_hz` (none: every plant step; otherwise a whole number of steps per
+    sample), and `between` samples "hold" or "dead_reckon". `seed` with the ship id seeds each
+    ship's noise."""
+
+    seed: int = 0
+    position_sigma: float = 0.0
+    heading_sigma: float = 0.0
+    velocity_sigma: float = 0.0
+    yaw_rate_sigma: float = 0.0
+    rate_hz: float | None = None
+    between: Literal["hold", "dead_reckon"] = "hold"
+
+
+def current_model(c: CurrentSpec) -> sea.Current:
+    dir_mu = c.mu if c.direction_mu is None else c.direction_mu
+    return sea.Current(c.speed, math.radians(c.direction_deg), sea.saturated(c.mu, c.sigma),
+                       sea.saturated(dir_mu, math.radians(c.direction_sigma_deg)), c.shear)
+
+
+def gust_model(w: WindSpec) -> sea.GaussMarkov:
+    return sea.saturated(1.0 / w.gust_tau, w.gust_sigma)
+
+
+def wave_model(w: WaveSpec) -> sea.WaveFilter:
+    assert w.height is not None and w.period is not None  # validated
+    return sea.wave_filter(w.height, w.period, w.gamma)
+
+
+def sample_every(rate_hz: float | None, dt: float) -> float:
+    """Plant steps per sample at `rate_hz` (a whole number once validated)."""
+    return 1.0 if rate_hz is None else 1.0 / (rate_hz * dt)
+
+
+def sensor_model(s: SensorSpec, dt: float) -> sea.Sensors:
+    return sea.Sensors(s.position_sigma, s.heading_sigma, s.velocity_sigma, s.yaw_rate_sigma,
+                       round(sample_every(s.rate_hz, dt)), s.between == "dead_reckon")
