@@ -46,7 +46,7 @@ def test_gauss_markov_mean_variance_and_correlation_time_match_theory_at_any_ste
     """x_dot = -mu x + w: mean 0, variance sigma^2, correlation exp(-mu tau), whatever the step. The
     estimates' own scatter here: ~0.01 sigma for the mean, ~1 % for the variance and ~1 % for the
     correlation at tau = 1/mu (4000 processes of 40 correlation times each); the bounds are 4-5 times that.
-    An Euler step with sqrt(dt)-scaled noise misses the variance by 6 % at dt = 0.25."""
+    An Euler step with sqrt(dt)-scaled noise misses the variance by 15 % at dt = 0.25 (measured)."""
     mu, sigma = 1.0, 0.2
     mean, var, rho = _ensemble_statistics(sea.GaussMarkov(mu, sigma), dt, 40.0, 4000, 1.0 / mu, seed=11)
     assert abs(mean) < 0.05 * sigma
