@@ -49,6 +49,29 @@ def stream(seed: int, name: str, *ids: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, STREAMS[name], *ids]))
 
 
+class ShipNormals:
+    """Standard normals for a per-ship process: ship i's from its own stream (seed, name, id_i), so
+    one ship's draws never depend on which other ships exist. Drawn in blocks per ship (the same
+    sequence as one at a time, at a fraction of the per-call cost)."""
+
+    def __init__(self, seed: int, name: str, ship_ids: Sequence[int], block: int = 1024):
+        self.rngs = [stream(seed, name, sid) for sid in ship_ids]
+        self.block = block
+        self.buf = np.empty((len(self.rngs), 0))
+        self.pos = 0
+
+    def draw(self, k: int) -> Array:
+        """The next k normals of every ship, shape (n, k)."""
+        if self.pos + k > self.buf.shape[1]:
+            size = max(self.block, k)
+            fresh = np.array([g.standard_normal(size) for g in self.rngs]).reshape(len(self.rngs), size)
+            self.buf = np.concatenate([self.buf[:, self.pos:], fresh], axis=1)
+            self.pos = 0
+        out = self.buf[:, self.pos:self.pos + k]
+        self.pos += k
+        return out
+
+
 # -- Gauss-Markov processes ----------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -161,12 +184,12 @@ class Windage:
     """What the wind acts on: frontal and lateral projected areas above water (m^2), length overall
     (m) and the coefficients of the simple model C_X = -c_x cos g, C_Y = c_y sin g, C_N = c_n sin 2g."""
 
-    A_F: float
-    A_L: float
-    L_oa: float
-    c_x: float
-    c_y: float
-    c_n: float
+    A_F: float | Array
+    A_L: float | Array
+    L_oa: float | Array
+    c_x: float | Array
+    c_y: float | Array
+    c_n: float | Array
     source: str
 
 
@@ -280,16 +303,15 @@ class WaveDiscrete:
         L = np.linalg.cholesky(P - Phi @ P @ Phi.T)
         return WaveDiscrete(tuple(map(tuple, Phi.tolist())), tuple(map(tuple, L.tolist())), (P[0, 0], P[1, 1]))
 
-    def start(self, rng: np.random.Generator, n: int) -> tuple[Array, Array]:
-        """A draw of (x1, x2) from the stationary distribution, one per ship."""
-        z = rng.standard_normal((2, n))
-        return math.sqrt(self.P[0]) * z[0], math.sqrt(self.P[1]) * z[1]
+    def start(self, z: Array) -> tuple[Array, Array]:
+        """A draw of (x1, x2) from the stationary distribution, one per ship, from z (n, 2)."""
+        return math.sqrt(self.P[0]) * z[:, 0], math.sqrt(self.P[1]) * z[:, 1]
 
-    def step(self, x1: Array, x2: Array, rng: np.random.Generator) -> tuple[Array, Array]:
+    def step(self, x1: Array, x2: Array, z: Array) -> tuple[Array, Array]:
+        """One step of every ship's filter, z (n, 2) its standard normals (`ShipNormals.draw(2)`)."""
         (p00, p01), (p10, p11) = self.Phi
         (l00, _), (l10, l11) = self.L
-        z = rng.standard_normal((2, len(x1)))
-        return p00 * x1 + p01 * x2 + l00 * z[0], p10 * x1 + p11 * x2 + l10 * z[0] + l11 * z[1]
+        return p00 * x1 + p01 * x2 + l00 * z[:, 0], p10 * x1 + p11 * x2 + l10 * z[:, 0] + l11 * z[:, 1]
 
 
 @dataclass(frozen=True)
@@ -297,9 +319,9 @@ class Box:
     """The ship's equivalent box for wave loads: length and beam of the hull, the draft that gives its
     displacement, T = m / (rho_w L B)."""
 
-    L: float
-    B: float
-    T: float
+    L: float | Array
+    B: float | Array
+    T: float | Array
 
 
 BEAM = {"cybership2": 0.29}  # m, Skjetne, Smogeli & Fossen (2004)
@@ -333,7 +355,7 @@ def wave_gains(box: Box, omega0: float, beta: Array | float) -> tuple:
     """
     k = omega0**2 / G
     kx, ky = k * np.cos(beta), k * np.sin(beta)
-    E = -math.expm1(-k * box.T) / k
+    E = -np.expm1(-k * np.asarray(box.T)) / k
     rg = 2.0 * RHO_WATER * G * E
     gx = rg * box.B * _sinc(ky * box.B / 2) * np.sin(kx * box.L / 2)
     gy = rg * box.L * _sinc(kx * box.L / 2) * np.sin(ky * box.B / 2)
@@ -347,6 +369,78 @@ def wave_force(box: Box, f: WaveFilter, toward: float, psi: Array | float, x1: A
     gx, gy, gn = wave_gains(box, f.omega0, toward - psi)
     quad = f.omega0 * x1
     return -gx * quad, -gy * quad, gn * x2
+
+
+# -- the sea over time --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SeaModels:
+    """The processes of one sea (None: absent) and what the ships present to them: `windage` and
+    `box` with one value per ship in each field (arrays) or one for all (floats)."""
+
+    current: Current | None = None
+    wind_speed: float = 0.0  # m/s, mean
+    wind_toward: float = 0.0  # rad, where the wind blows to
+    gust: GaussMarkov | None = None
+    windage: Windage | None = None
+    waves: WaveFilter | None = None
+    wave_toward: float = 0.0  # rad, where the waves travel to
+    box: Box | None = None
+
+
+class Sea:
+    """A sea's processes one plant step at a time: `water` and `loads` are the current at the ships
+    and the wind and wave loads on them at this step (held over the step, like tau), `advance` moves
+    every process to the next step. Each process draws from its own stream (`STREAMS`), the waves
+    from one per ship; a process absent from `SeaModels` draws nothing."""
+
+    def __init__(self, m: SeaModels, seed: int, ship_ids: Sequence[int], dt: float):
+        self.m, self.dt, self.n = m, dt, len(ship_ids)
+        self.speed_dev = self.direction_dev = self.gust = 0.0
+        if m.current is not None:
+            self._speed_rng, self._direction_rng = stream(seed, "current_speed"), stream(seed, "current_direction")
+            self.speed_dev = float(m.current.speed_gm.start(self._speed_rng))
+            self.direction_dev = float(m.current.direction_gm.start(self._direction_rng))
+        if m.gust is not None:
+            self._gust_rng = stream(seed, "wind_gust")
+            self.gust = float(m.gust.start(self._gust_rng))
+        if m.waves is not None:
+            self._waves = WaveDiscrete.of(m.waves, dt)
+            self._wave_normals = ShipNormals(seed, "waves", ship_ids)
+            self.x1, self.x2 = self._waves.start(self._wave_normals.draw(2))
+
+    def water(self, x: Array, y: Array) -> tuple[Array, Array]:
+        """Earth-fixed water velocity (V_x, V_y) at the ships' positions."""
+        if self.m.current is None:
+            return np.zeros(self.n), np.zeros(self.n)
+        return current_velocity(self.m.current, self.speed_dev, self.direction_dev, x, y)
+
+    @property
+    def wind_speed(self) -> float:
+        """The mean wind plus its gust now, never below zero."""
+        return max(self.m.wind_speed + self.gust, 0.0)
+
+    def loads(self, psi: Array, u: Array, v: Array) -> tuple[Array, Array, Array]:
+        """Body-fixed (X, Y, N) of wind and waves on each ship (heading psi, ground velocity u, v)."""
+        X, Y, N = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
+        if self.m.windage is not None:
+            wx, wy, wn = wind_force(self.m.windage, psi, u, v, self.wind_speed, self.m.wind_toward)
+            X, Y, N = X + wx, Y + wy, N + wn
+        if self.m.waves is not None and self.m.box is not None:
+            fx, fy, fn = wave_force(self.m.box, self.m.waves, self.m.wave_toward, psi, self.x1, self.x2)
+            X, Y, N = X + fx, Y + fy, N + fn
+        return X, Y, N
+
+    def advance(self) -> None:
+        """Every process from this step to the next."""
+        m, dt = self.m, self.dt
+        if m.current is not None:
+            self.speed_dev = float(m.current.speed_gm.step(self.speed_dev, self._speed_rng, dt))
+            self.direction_dev = float(m.current.direction_gm.step(self.direction_dev, self._direction_rng, dt))
+        if m.gust is not None:
+            self.gust = float(m.gust.step(self.gust, self._gust_rng, dt))
+        if m.waves is not None:
+            self.x1, self.x2 = self._waves.step(self.x1, self.x2, self._wave_normals.draw(2))
 
 
 # -- sensors -------------------------------------------------------------------------------------------
@@ -367,10 +461,8 @@ class Sensors:
         """A new sample is taken at this plant step."""
         return step % self.every == 0
 
-    def noisy(self, eta: Array, nu: Array, rngs: Sequence[np.random.Generator]) -> tuple[Array, Array]:
-        """One sample of every ship's (eta (n, 3), nu (n, 3)), ship i's noise from rngs[i] (six
-        normals per sample, always drawn, so one ship's noise never depends on the others)."""
-        z = np.array([g.standard_normal(6) for g in rngs]).reshape(len(rngs), 6)
+    def noisy(self, eta: Array, nu: Array, z: Array) -> tuple[Array, Array]:
+        """One sample of every ship's (eta (n, 3), nu (n, 3)) with the standard normals z (n, 6)."""
         sd = np.array([self.position_sigma, self.position_sigma, self.heading_sigma,
                        self.velocity_sigma, self.velocity_sigma, self.yaw_rate_sigma])
         e = eta + sd[:3] * z[:, :3]
@@ -387,19 +479,20 @@ class Measured:
     step: Array  # int, per ship
 
 
-def measure(s: Sensors, held: Measured | None, step: int, eta: Array, nu: Array,
-            rngs: Sequence[np.random.Generator], dropped: Array) -> tuple[Measured, Array]:
+def measure(s: Sensors, held: Measured | None, step: int, eta: Array, nu: Array, normals: ShipNormals,
+            dropped: Array) -> tuple[Measured, Array]:
     """Advance the measurements to plant step `step`: (what each ship holds now, which ships got a
-    fresh sample). A sample is drawn for every ship at each sample step, dropped ones included (so a
-    dropout never shifts the noise of later samples), and delivered where `dropped` is false. The
+    fresh sample). A sample (six normals of `normals`, the "sensors" stream) is drawn for every ship
+    at each sample step, dropped ones included (so a dropout never shifts the noise of later
+    samples), and delivered where `dropped` is false. The
     first call (held None) delivers to every ship: a vessel starts from a measurement."""
     n = len(eta)
     if held is None:
-        e, v = s.noisy(eta, nu, rngs)
+        e, v = s.noisy(eta, nu, normals.draw(6))
         return Measured(e, v, np.zeros(n, dtype=int) + step), np.ones(n, dtype=bool)
     fresh = np.zeros(n, dtype=bool)
     if s.samples(step):
-        e, v = s.noisy(eta, nu, rngs)
+        e, v = s.noisy(eta, nu, normals.draw(6))
         fresh = ~np.asarray(dropped, dtype=bool)
         held = Measured(np.where(fresh[:, None], e, held.eta), np.where(fresh[:, None], v, held.nu),
                         np.where(fresh, step, held.step))

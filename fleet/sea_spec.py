@@ -10,7 +10,10 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numpy as np
+
 from fleet import sea
+from fleet.model import SHIP_MODELS
 from fleet.spec import Spec
 
 
@@ -88,6 +91,29 @@ def gust_model(w: WindSpec) -> sea.GaussMarkov:
 def wave_model(w: WaveSpec) -> sea.WaveFilter:
     assert w.height is not None and w.period is not None  # validated
     return sea.wave_filter(w.height, w.period, w.gamma)
+
+
+def sea_models(s: SeaSpec, ship_models: list[str]) -> sea.SeaModels:
+    """The sea of a `[sea]` table for ships of these models (one per ship, in order); the models'
+    windage and hull data exist (validated)."""
+    windage = box = None
+    if s.wind is not None:
+        ws = [sea.WINDAGE[name] for name in ship_models]
+        windage = sea.Windage(*(np.array([getattr(w, f) for w in ws]) for f in ("A_F", "A_L", "L_oa", "c_x", "c_y",
+                                                                                "c_n")), source="per ship")
+    if s.waves is not None:
+        bs = [sea.box_of(SHIP_MODELS[name], sea.BEAM[name]) for name in ship_models]
+        box = sea.Box(np.array([b.L for b in bs]), np.array([b.B for b in bs]), np.array([b.T for b in bs]))
+    w, v = s.wind, s.waves
+    return sea.SeaModels(
+        current=None if s.current is None else current_model(s.current),
+        wind_speed=0.0 if w is None else w.speed,
+        wind_toward=0.0 if w is None else math.radians(w.from_deg + 180.0),
+        gust=None if w is None else gust_model(w),
+        windage=windage,
+        waves=None if v is None else wave_model(v),
+        wave_toward=0.0 if v is None else math.radians(v.from_deg + 180.0),
+        box=box)
 
 
 def sample_every(rate_hz: float | None, dt: float) -> float:

@@ -233,11 +233,11 @@ def test_wave_filter_spectrum_peaks_at_omega0_with_the_jonswap_peak_and_the_sea_
     assert f.lam == pytest.approx(0.1025, abs=5e-4)
     dt, n, steps = 0.05, 256, 8192
     d = sea.WaveDiscrete.of(f, dt)
-    rng = sea.stream(1, "waves", 0)
-    x1, x2 = d.start(rng, n)
+    normals = sea.ShipNormals(1, "waves", range(n))
+    x1, x2 = d.start(normals.draw(2))
     zeta = np.empty((n, steps))
     for k in range(steps):
-        x1, x2 = d.step(x1, x2, rng)
+        x1, x2 = d.step(x1, x2, normals.draw(2))
         zeta[:, k] = x2
     m0 = HS**2 / 16
     assert zeta.var() == pytest.approx(m0, rel=0.03)
@@ -350,11 +350,11 @@ def _truth(step: int, n: int, dt: float):
 
 def test_sensor_noise_has_the_configured_standard_deviations_and_zero_mean():
     s = sea.Sensors(position_sigma=0.5, heading_sigma=0.02, velocity_sigma=0.03, yaw_rate_sigma=0.004)
-    rngs = [sea.stream(0, "sensors", i) for i in range(4)]
+    normals = sea.ShipNormals(0, "sensors", range(4))
     eta, nu = _truth(0, 4, 0.1)
     errs = []
     for _ in range(5000):
-        e, v = s.noisy(eta, nu, rngs)
+        e, v = s.noisy(eta, nu, normals.draw(6))
         errs.append(np.concatenate([e - eta, v - nu], axis=1))
     errs = np.array(errs).reshape(-1, 6)
     np.testing.assert_allclose(errs.std(axis=0), [0.5, 0.5, 0.02, 0.03, 0.03, 0.004], rtol=0.03)
@@ -370,12 +370,12 @@ def test_sensors_sample_at_their_rate_hold_in_between_and_skip_dropouts_without_
     ids = [1, 2, 3]
 
     def run(with_faults):
-        rngs = [sea.stream(4, "sensors", i) for i in ids]
+        normals = sea.ShipNormals(4, "sensors", ids)
         held, fresh_log, log = None, [], []
         for step in range(121):
             eta, nu = _truth(step, n, dt)
             dropped = measurement_dropped(with_faults, ids, step, dt)
-            held, fresh = sea.measure(s, held, step, eta, nu, rngs, np.array(dropped))
+            held, fresh = sea.measure(s, held, step, eta, nu, normals, np.array(dropped))
             fresh_log.append(fresh.copy())
             log.append(held.eta.copy())
         return np.array(fresh_log), np.array(log)
@@ -399,14 +399,71 @@ def test_dead_reckoning_between_samples_follows_a_straight_line_exactly():
     """With no noise, a ship on a straight line at constant velocity is dead-reckoned exactly."""
     dt, n = 0.05, 5
     s = sea.Sensors(every=20, dead_reckon=True)
-    rngs = [sea.stream(0, "sensors", i) for i in range(n)]
+    normals = sea.ShipNormals(0, "sensors", range(n))
     held = None
     for step in range(100):
         eta, nu = _truth(step, n, dt)
-        held, _ = sea.measure(s, held, step, eta, nu, rngs, np.zeros(n, dtype=bool))
+        held, _ = sea.measure(s, held, step, eta, nu, normals, np.zeros(n, dtype=bool))
         e, v = sea.seen(s, held, step, dt)
         np.testing.assert_allclose(e, eta, atol=1e-12)
         np.testing.assert_array_equal(v, nu)
         if step % 20:
             held_only = sea.seen(sea.Sensors(every=20), held, step, dt)[0]
             assert not np.allclose(held_only, eta)  # holding would lag behind
+
+
+def test_ship_normals_are_each_ship_s_own_stream_in_blocks_or_not():
+    """Ship 3's draws are stream(seed, name, 3)'s, whichever ships exist and whatever the block."""
+    a = sea.ShipNormals(9, "waves", [1, 2, 3], block=7)
+    b = sea.ShipNormals(9, "waves", [3], block=1024)
+    got_a = np.concatenate([a.draw(2) for _ in range(20)], axis=1)
+    got_b = np.concatenate([b.draw(2) for _ in range(20)], axis=1)
+    np.testing.assert_array_equal(got_a[2], got_b[0])
+    np.testing.assert_array_equal(got_b[0], sea.stream(9, "waves", 3).standard_normal(40))
+
+
+# -- the sea over time ------------------------------------------------------------------------------------
+
+def _sea_models(current=True, wind=True, waves=True):
+    from fleet.sea_spec import CurrentSpec, SeaSpec, WaveSpec, WindSpec, sea_models
+    spec = SeaSpec(seed=5, current=CurrentSpec(speed=0.1, direction_deg=30.0, mu=0.1, sigma=0.02,
+                                               direction_sigma_deg=10.0) if current else None,
+                   wind=WindSpec(speed=2.0, from_deg=0.0, gust_sigma=0.5, gust_tau=3.0) if wind else None,
+                   waves=WaveSpec(height=HS, period=TP, from_deg=90.0) if waves else None)
+    return sea_models(spec, ["cybership2"] * 3)
+
+
+def test_the_sea_over_time_follows_its_processes_and_each_has_its_own_stream():
+    """The current's deviations are the Gauss-Markov processes of their own streams, drawn in the
+    test; switching wind and waves on does not change them; the same seed gives the same sea."""
+    dt = 0.1
+    ids = [1, 2, 3]
+    full, alone, again = (sea.Sea(_sea_models(), 5, ids, dt), sea.Sea(_sea_models(wind=False, waves=False), 5, ids, dt),
+                          sea.Sea(_sea_models(), 5, ids, dt))
+    c = _sea_models().current
+    rs, rd = sea.stream(5, "current_speed"), sea.stream(5, "current_direction")
+    xs, xd = float(c.speed_gm.start(rs)), float(c.direction_gm.start(rd))
+    x, y = np.array([0.0, 3.0, -4.0]), np.array([1.0, 2.0, 0.0])
+    psi, u, v = np.array([0.1, 0.2, 0.3]), np.array([0.2, 0.2, 0.1]), np.zeros(3)
+    for _ in range(200):
+        assert (full.speed_dev, full.direction_dev) == (xs, xd) == (alone.speed_dev, alone.direction_dev)
+        np.testing.assert_array_equal(full.water(x, y), sea.current_velocity(c, xs, xd, x, y))
+        np.testing.assert_array_equal(full.loads(psi, u, v), again.loads(psi, u, v))
+        for s in (full, alone, again):
+            s.advance()
+        xs, xd = float(c.speed_gm.step(xs, rs, dt)), float(c.direction_gm.step(xd, rd, dt))
+    assert alone.loads(psi, u, v) == pytest.approx((0, 0, 0))
+    # wind alone on a ship at rest heading north, 2 m/s from the north plus the gust: the head wind by hand
+    wind = sea.Sea(_sea_models(current=False, waves=False), 5, ids, dt)
+    X, Y, N = wind.loads(np.zeros(3), np.zeros(3), np.zeros(3))
+    V = 2.0 + wind.gust
+    np.testing.assert_allclose(X, -0.5 * 1.225 * V**2 * 0.5 * 0.029, rtol=1e-12)
+    np.testing.assert_allclose([Y, N], 0.0, atol=1e-15)
+    assert wind.gust == float(sea.saturated(1 / 3.0, 0.5).start(sea.stream(5, "wind_gust")))
+    # waves from the east on ships heading north: beam seas, no surge force, sway and no yaw
+    waves = sea.Sea(_sea_models(current=False, wind=False), 5, ids, dt)
+    for _ in range(10):
+        waves.advance()
+    X, Y, N = waves.loads(np.zeros(3), np.zeros(3), np.zeros(3))
+    np.testing.assert_allclose([X, N], 0.0, atol=1e-12)
+    assert np.all(np.abs(Y) > 0)
