@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -95,8 +95,11 @@ class GaussMarkov:
         """A draw from the stationary distribution N(0, sigma^2), saturated."""
         return np.clip(self.sigma * rng.standard_normal(shape), -self.limit, self.limit)
 
-    def step(self, x: Array, rng: np.random.Generator, dt: float) -> Array:
-        """x(t + dt) given x(t): exact for the linear process, then saturated."""
+    def step(self, x: Array | float, rng: np.random.Generator, dt: float) -> Array | float:
+        """x(t + dt) given x(t): exact for the linear process, then saturated (a float for a float)."""
+        if x.__class__ is float:  # one process (the current's, the gust): no array overhead
+            nxt = self.decay(dt) * x + self.noise_std(dt) * float(rng.standard_normal())
+            return min(max(nxt, -self.limit), self.limit)
         x = np.asarray(x, dtype=float)
         nxt = self.decay(dt) * x + self.noise_std(dt) * rng.standard_normal(x.shape)
         return np.clip(nxt, -self.limit, self.limit)
@@ -177,6 +180,22 @@ def rk4_relative(p: ShipParameters, s: tuple, tau: tuple, b: tuple, vc: tuple, d
     return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
 
 
+SCALAR_FLEET = 12  # up to this many ships, stepping each on floats beats numpy's per-call overhead
+
+
+def rk4_relative_rows(p: ShipParameters, x: Array, tau: tuple, b: Sequence[float], vc: tuple, dt: float) -> Array:
+    """`rk4_relative` for every ship (rows of x (n, 6), relative velocities), tau and vc given as
+    three and two arrays of n; small fleets ship by ship on floats, the same bits either way."""
+    if len(x) <= SCALAR_FLEET:
+        t0, t1, t2 = (np.asarray(c, dtype=float).tolist() for c in tau)
+        v0, v1 = (np.asarray(c, dtype=float).tolist() for c in vc)
+        bb = tuple(float(c) for c in b)
+        rows = [rk4_relative(p, tuple(xi), (t0[i], t1[i], t2[i]), bb, (v0[i], v1[i]), dt)
+                for i, xi in enumerate(x.tolist())]
+        return np.array(rows, dtype=float).reshape(x.shape)
+    return np.stack(rk4_relative(p, tuple(x.T), tau, tuple(b), vc, dt), axis=-1)
+
+
 # -- wind ----------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -211,7 +230,7 @@ WINDAGE: dict[str, Windage] = {
 
 def wind_coefficients(w: Windage, gamma: Array | float) -> tuple:
     """(C_X, C_Y, C_N) at the relative wind's angle of attack gamma (0: wind on the bow)."""
-    return -w.c_x * np.cos(gamma), w.c_y * np.sin(gamma), w.c_n * np.sin(2.0 * gamma)
+    return -w.c_x * num.cos(gamma), w.c_y * num.sin(gamma), w.c_n * num.sin(2.0 * gamma)
 
 
 def wind_force(w: Windage, psi: Array | float, u: Array | float, v: Array | float, speed: Array | float,
@@ -223,9 +242,9 @@ def wind_force(w: Windage, psi: Array | float, u: Array | float, v: Array | floa
         u_rw = u - u_w, v_rw = v - v_w, gamma = -atan2(v_rw, u_rw), q = rho_a (u_rw^2 + v_rw^2) / 2
         X = q C_X A_F,  Y = q C_Y A_L,  N = q C_N A_L L_oa
     """
-    u_rw = u - speed * np.cos(toward - psi)
-    v_rw = v - speed * np.sin(toward - psi)
-    gamma = -np.arctan2(v_rw, u_rw)
+    u_rw = u - speed * num.cos(toward - psi)
+    v_rw = v - speed * num.sin(toward - psi)
+    gamma = -num.arctan2(v_rw, u_rw)
     q = 0.5 * RHO_AIR * (u_rw * u_rw + v_rw * v_rw)
     cx, cy, cn = wind_coefficients(w, gamma)
     return q * cx * w.A_F, q * cy * w.A_L, q * cn * w.A_L * w.L_oa
@@ -331,16 +350,30 @@ def box_of(p: ShipParameters, beam: float) -> Box:
     return Box(p.length, beam, p.m / (RHO_WATER * p.length * beam))
 
 
-def _sinc(a: Array) -> Array:
-    return np.sinc(a / math.pi)  # sin(a)/a
+SMALL_ARGUMENT = 1e-3  # below this |argument|, sin(a)/a and the x sin(kx) integral by their series
 
 
-def _x_sin(k: Array, half: float) -> Array:
+def _sinc(a: Array | float) -> Array | float:
+    """sin(a)/a (libm's sine element by element, so a ship's bits do not depend on the fleet)."""
+    if a.__class__ is float:
+        return 1.0 - a * a / 6.0 if abs(a) < SMALL_ARGUMENT else math.sin(a) / a
+    a = np.asarray(a, dtype=float)
+    small = np.abs(a) < SMALL_ARGUMENT
+    safe = np.where(small, 1.0, a)
+    return np.where(small, 1.0 - a * a / 6.0, num.sin(safe) / safe)
+
+
+def _x_sin(k: Array | float, half: Array | float) -> Array | float:
     """The integral of x sin(k x) over [-half, half]: 2 (sin(k h)/k^2 - h cos(k h)/k), k -> 0: 2 k h^3/3."""
-    k = np.asarray(k, dtype=float)
-    small = np.abs(k * half) < 1e-3
+    kh = k * half
+    if kh.__class__ is float:
+        if abs(kh) < SMALL_ARGUMENT:
+            return 2.0 * k * half**3 / 3.0 * (1.0 - kh * kh / 10.0)
+        return 2.0 * (math.sin(kh) / k**2 - half * math.cos(kh) / k)
+    k, half = np.broadcast_arrays(np.asarray(k, dtype=float), np.asarray(half, dtype=float))
+    small = np.abs(k * half) < SMALL_ARGUMENT
     ks = np.where(small, 1.0, k)
-    full = 2.0 * (np.sin(ks * half) / ks**2 - half * np.cos(ks * half) / ks)
+    full = 2.0 * (num.sin(ks * half) / ks**2 - half * num.cos(ks * half) / ks)
     return np.where(small, 2.0 * k * half**3 / 3.0 * (1.0 - (k * half) ** 2 / 10.0), full)
 
 
@@ -354,12 +387,13 @@ def wave_gains(box: Box, omega0: float, beta: Array | float) -> tuple:
         G_N = 2 rho g E (sin(k_y B/2) I(k_x, L/2) - sin(k_x L/2) I(k_y, B/2)),  E = (1 - e^-kT)/k
     """
     k = omega0**2 / G
-    kx, ky = k * np.cos(beta), k * np.sin(beta)
-    E = -np.expm1(-k * np.asarray(box.T)) / k
+    kx, ky = k * num.cos(beta), k * num.sin(beta)
+    E = -math.expm1(-k * box.T) / k if box.T.__class__ is float else -np.expm1(-k * box.T) / k
     rg = 2.0 * RHO_WATER * G * E
-    gx = rg * box.B * _sinc(ky * box.B / 2) * np.sin(kx * box.L / 2)
-    gy = rg * box.L * _sinc(kx * box.L / 2) * np.sin(ky * box.B / 2)
-    gn = rg * (np.sin(ky * box.B / 2) * _x_sin(kx, box.L / 2) - np.sin(kx * box.L / 2) * _x_sin(ky, box.B / 2))
+    sx, sy = num.sin(kx * box.L / 2), num.sin(ky * box.B / 2)
+    gx = rg * box.B * _sinc(ky * box.B / 2) * sx
+    gy = rg * box.L * _sinc(kx * box.L / 2) * sy
+    gn = rg * (sy * _x_sin(kx, box.L / 2) - sx * _x_sin(ky, box.B / 2))
     return gx, gy, gn
 
 
@@ -408,6 +442,10 @@ class Sea:
             self._waves = WaveDiscrete.of(m.waves, dt)
             self._wave_normals = ShipNormals(seed, "waves", ship_ids)
             self.x1, self.x2 = self._waves.start(self._wave_normals.draw(2))
+        # small fleets ship by ship on floats (numpy's per-call overhead dominates a few ships)
+        self._rows = self.n <= SCALAR_FLEET
+        self._windage = [_of_ship(m.windage, i) for i in range(self.n)] if m.windage is not None else []
+        self._box = [_of_ship(m.box, i) for i in range(self.n)] if m.box is not None else []
 
     def water(self, x: Array, y: Array) -> tuple[Array, Array]:
         """Earth-fixed water velocity (V_x, V_y) at the ships' positions."""
@@ -422,6 +460,9 @@ class Sea:
 
     def loads(self, psi: Array, u: Array, v: Array) -> tuple[Array, Array, Array]:
         """Body-fixed (X, Y, N) of wind and waves on each ship (heading psi, ground velocity u, v)."""
+        if self._rows:
+            return self._loads_by_ship(np.asarray(psi, dtype=float).tolist(), np.asarray(u, dtype=float).tolist(),
+                                       np.asarray(v, dtype=float).tolist())
         X, Y, N = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
         if self.m.windage is not None:
             wx, wy, wn = wind_force(self.m.windage, psi, u, v, self.wind_speed, self.m.wind_toward)
@@ -430,6 +471,21 @@ class Sea:
             fx, fy, fn = wave_force(self.m.box, self.m.waves, self.m.wave_toward, psi, self.x1, self.x2)
             X, Y, N = X + fx, Y + fy, N + fn
         return X, Y, N
+
+    def _loads_by_ship(self, psi: list, u: list, v: list) -> tuple[Array, Array, Array]:
+        out = np.zeros((3, self.n))
+        speed = self.wind_speed
+        x1 = self.x1.tolist() if self.m.waves is not None else []
+        x2 = self.x2.tolist() if self.m.waves is not None else []
+        for i in range(self.n):
+            f = (0.0, 0.0, 0.0)
+            if self._windage:
+                f = wind_force(self._windage[i], psi[i], u[i], v[i], speed, self.m.wind_toward)
+            if self._box and self.m.waves is not None:
+                w = wave_force(self._box[i], self.m.waves, self.m.wave_toward, psi[i], x1[i], x2[i])
+                f = (f[0] + w[0], f[1] + w[1], f[2] + w[2])
+            out[:, i] = f
+        return out[0], out[1], out[2]
 
     def advance(self) -> None:
         """Every process from this step to the next."""
@@ -441,6 +497,13 @@ class Sea:
             self.gust = float(m.gust.step(self.gust, self._gust_rng, dt))
         if m.waves is not None:
             self.x1, self.x2 = self._waves.step(self.x1, self.x2, self._wave_normals.draw(2))
+
+
+def _of_ship(values: Windage | Box, i: int) -> Windage | Box:
+    """Ship i's entry of a table whose numeric fields hold one value per ship or one for all."""
+    def pick(v: float | Array) -> float:
+        return float(np.asarray(v, dtype=float).reshape(-1)[i]) if np.ndim(v) else float(v)
+    return replace(values, **{f.name: pick(getattr(values, f.name)) for f in fields(values) if f.name != "source"})
 
 
 # -- sensors -------------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from fleet import sea
 from fleet.faults import MeasurementDropoutFault, measurement_dropped
 from fleet.model import CYBERSHIP_II as P
 from fleet.model import SHIP_MODELS, ship_rates
+from fleet.sea_spec import CurrentSpec, SeaSpec, WaveSpec, WindSpec, sea_models
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -424,13 +425,15 @@ def test_ship_normals_are_each_ship_s_own_stream_in_blocks_or_not():
 
 # -- the sea over time ------------------------------------------------------------------------------------
 
-def _sea_models(current=True, wind=True, waves=True):
-    from fleet.sea_spec import CurrentSpec, SeaSpec, WaveSpec, WindSpec, sea_models
-    spec = SeaSpec(seed=5, current=CurrentSpec(speed=0.1, direction_deg=30.0, mu=0.1, sigma=0.02,
-                                               direction_sigma_deg=10.0) if current else None,
+def _spec(current=True, wind=True, waves=True):
+    return SeaSpec(seed=5, current=CurrentSpec(speed=0.1, direction_deg=30.0, mu=0.1, sigma=0.02,
+                                               direction_sigma_deg=10.0, shear=0.002) if current else None,
                    wind=WindSpec(speed=2.0, from_deg=0.0, gust_sigma=0.5, gust_tau=3.0) if wind else None,
                    waves=WaveSpec(height=HS, period=TP, from_deg=90.0) if waves else None)
-    return sea_models(spec, ["cybership2"] * 3)
+
+
+def _sea_models(current=True, wind=True, waves=True):
+    return sea_models(_spec(current, wind, waves), ["cybership2"] * 3)
 
 
 def test_the_sea_over_time_follows_its_processes_and_each_has_its_own_stream():
@@ -467,3 +470,25 @@ def test_the_sea_over_time_follows_its_processes_and_each_has_its_own_stream():
     X, Y, N = waves.loads(np.zeros(3), np.zeros(3), np.zeros(3))
     np.testing.assert_allclose([X, N], 0.0, atol=1e-12)
     assert np.all(np.abs(Y) > 0)
+
+
+def test_a_ship_s_sea_and_motion_have_the_same_bits_in_a_small_fleet_and_a_large_one():
+    """Three ships stepped on floats and the same three among 13 stepped on arrays: the same loads,
+    the same water and the same RK4 step, to the last bit."""
+    few, many = [1, 2, 3], list(range(1, 14))
+    small = sea.Sea(_sea_models(), 5, few, 0.05)
+    large = sea.Sea(sea_models(_spec(), ["cybership2"] * 13), 5, many, 0.05)
+    rng = np.random.default_rng(8)
+    x = rng.normal(scale=[5, 5, 1, 0.2, 0.05, 0.1], size=(13, 6))
+    tau = tuple(rng.normal(size=(3, 13)))
+    for _ in range(20):
+        vs, vl = small.water(x[:3, 0], x[:3, 1]), large.water(x[:, 0], x[:, 1])
+        np.testing.assert_array_equal(np.array(vs), np.array(vl)[:, :3])
+        ls, ll = small.loads(x[:3, 2], x[:3, 3], x[:3, 4]), large.loads(x[:, 2], x[:, 3], x[:, 4])
+        np.testing.assert_array_equal(np.array(ls), np.array(ll)[:, :3])
+        xs = sea.rk4_relative_rows(P, x[:3], tuple(t[:3] for t in tau), (-1.0, 0.0, 0.0), vs, 0.05)
+        xl = sea.rk4_relative_rows(P, x, tau, (-1.0, 0.0, 0.0), vl, 0.05)
+        np.testing.assert_array_equal(xs, xl[:3])
+        x = xl
+        small.advance()
+        large.advance()
