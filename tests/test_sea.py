@@ -353,10 +353,14 @@ def test_sensor_noise_has_the_configured_standard_deviations_and_zero_mean():
     s = sea.Sensors(position_sigma=0.5, heading_sigma=0.02, velocity_sigma=0.03, yaw_rate_sigma=0.004)
     normals = sea.ShipNormals(0, "sensors", range(4))
     eta, nu = _truth(0, 4, 0.1)
+    eta[3, 2] = math.pi - 0.01  # heading south: its noisy heading wraps to [-pi, pi)
     errs = []
     for _ in range(5000):
         e, v = s.noisy(eta, nu, normals.draw(6))
-        errs.append(np.concatenate([e - eta, v - nu], axis=1))
+        assert np.all((-math.pi <= e[:, 2]) & (e[:, 2] < math.pi))
+        d = e - eta
+        d[:, 2] = (d[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        errs.append(np.concatenate([d, v - nu], axis=1))
     errs = np.array(errs).reshape(-1, 6)
     np.testing.assert_allclose(errs.std(axis=0), [0.5, 0.5, 0.02, 0.03, 0.03, 0.004], rtol=0.03)
     np.testing.assert_allclose(errs.mean(axis=0) / [0.5, 0.5, 0.02, 0.03, 0.03, 0.004], 0.0, atol=0.03)
@@ -492,3 +496,17 @@ def test_a_ship_s_sea_and_motion_have_the_same_bits_in_a_small_fleet_and_a_large
         x = xl
         small.advance()
         large.advance()
+
+
+def test_wave_force_from_the_filter_state_is_the_pressure_at_the_wave_s_phase():
+    """A filter state on a pure wave, zeta = a cos(theta) and its integral a sin(theta) / omega0,
+    gives the Froude-Krylov force of that wave at that phase (the pressure's quadrature on the box)."""
+    box = sea.box_of(P, sea.BEAM["cybership2"])
+    f = sea.wave_filter(HS, TP)
+    k = f.omega0**2 / 9.81
+    a, psi, toward = 0.01, 0.3, math.radians(200.0)
+    for theta in (0.4, 2.0, -1.1):
+        X, Y, N = sea.wave_force(box, f, toward, psi, a * math.sin(theta) / f.omega0, a * math.cos(theta))
+        fx, fy, fn = _box_pressure_force(box, k, toward - psi, theta)
+        scale = sea.RHO_WATER * 9.81 * box.L * box.B * box.T * k * a
+        assert (X, Y, N) == pytest.approx((a * fx, a * fy, a * fn), abs=1e-4 * scale)
