@@ -45,7 +45,7 @@ def loops(scenario: str, steps: int):
         ctl = sc.controller()
         st = initial_state(ctl, split(plant.x[:, :3]))
         water = sea.Sea(sea_models(SEA, [s.model for s in sc.ships]), SEA.seed, ids, dt)
-        sensors, normals = sensor_model(SENSORS, dt), sea.ShipNormals(SENSORS.seed, "sensors", ids)
+        sensors, normals = sensor_model(SENSORS, dt, ids), sea.ShipNormals(SENSORS.seed, "sensors", ids)
         b = plant.b
         x = plant.x.copy()  # (x, y, psi, u_r, v_r, r): relative to the water
         held = None

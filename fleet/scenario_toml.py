@@ -60,11 +60,18 @@ def _toml_value(v: object) -> str:
 
 def _table(name: str, value: dict, tables: list[str]) -> None:
     """`[name]` with its values, then its sub-tables as `[name.sub]` (`[sea.current]`)."""
+    def sub(v: object) -> bool:  # a sub-table, or an array of them
+        return isinstance(v, dict) or (isinstance(v, list) and bool(v) and isinstance(v[0], dict))
+
     tables.append(f"\n[{name}]")
-    tables += [f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None and not isinstance(v, dict)]
+    tables += [f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None and not sub(v)]
     for k, v in value.items():
         if isinstance(v, dict):
             _table(f"{name}.{k}", v, tables)
+        elif sub(v):
+            for item in v:
+                tables.append(f"\n[[{name}.{k}]]")
+                tables += [f"{ik} = {_toml_value(iv)}" for ik, iv in item.items() if iv is not None]
 
 
 def scenario_toml(sc: Scenario, header: str = "") -> str:

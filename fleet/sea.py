@@ -511,12 +511,13 @@ def _of_ship(values: Windage | Box, i: int) -> Windage | Box:
 @dataclass(frozen=True)
 class Sensors:
     """What a vessel measures: Gaussian noise (standard deviations of position m, heading rad, u and v
-    m/s, r rad/s), one sample every `every` plant steps, held (or dead-reckoned) in between."""
+    m/s, r rad/s; one for all ships or one per ship), one sample every `every` plant steps, held (or
+    dead-reckoned) in between."""
 
-    position_sigma: float = 0.0
-    heading_sigma: float = 0.0
-    velocity_sigma: float = 0.0
-    yaw_rate_sigma: float = 0.0
+    position_sigma: float | Array = 0.0
+    heading_sigma: float | Array = 0.0
+    velocity_sigma: float | Array = 0.0
+    yaw_rate_sigma: float | Array = 0.0
     every: int = 1
     dead_reckon: bool = False
 
@@ -526,11 +527,13 @@ class Sensors:
 
     def noisy(self, eta: Array, nu: Array, z: Array) -> tuple[Array, Array]:
         """One sample of every ship's (eta (n, 3), nu (n, 3)) with the standard normals z (n, 6)."""
-        sd = np.array([self.position_sigma, self.position_sigma, self.heading_sigma,
-                       self.velocity_sigma, self.velocity_sigma, self.yaw_rate_sigma])
-        e = eta + sd[:3] * z[:, :3]
+        n = len(eta)
+        sd = np.stack(np.broadcast_arrays(*(np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in (
+            self.position_sigma, self.position_sigma, self.heading_sigma, self.velocity_sigma, self.velocity_sigma,
+            self.yaw_rate_sigma))), axis=1)
+        e = eta + sd[:, :3] * z[:, :3]
         e[:, 2] = (e[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
-        return e, nu + sd[3:] * z[:, 3:]
+        return e, nu + sd[:, 3:] * z[:, 3:]
 
 
 @dataclass

@@ -62,12 +62,25 @@ class SeaSpec(Spec):
     waves: WaveSpec | None = None
 
 
+SIGMAS = ("position_sigma", "heading_sigma", "velocity_sigma", "yaw_rate_sigma")
+
+
+class ShipSensorSpec(Spec):
+    """One ship's own standard deviations (`[[sensors.ships]]`); a field left out is the fleet's."""
+
+    id: int
+    position_sigma: float | None = None
+    heading_sigma: float | None = None
+    velocity_sigma: float | None = None
+    yaw_rate_sigma: float | None = None
+
+
 class SensorSpec(Spec):
     """What each vessel measures of its ship: Gaussian noise of standard deviation `position_sigma`
     (m, north and east), `heading_sigma` (rad), `velocity_sigma` (m/s, u and v), `yaw_rate_sigma`
-    (rad/s); sampled at `rate_hz` (none: every plant step; otherwise a whole number of steps per
-    sample), and `between` samples "hold" or "dead_reckon". `seed` with the ship id seeds each
-    ship's noise."""
+    (rad/s), per ship where `ships` says otherwise; sampled at `rate_hz` (none: every plant step;
+    otherwise a whole number of steps per sample), and `between` samples "hold" or "dead_reckon".
+    `seed` with the ship id seeds each ship's noise."""
 
     seed: int = 0
     position_sigma: float = 0.0
@@ -76,6 +89,7 @@ class SensorSpec(Spec):
     yaw_rate_sigma: float = 0.0
     rate_hz: float | None = None
     between: Literal["hold", "dead_reckon"] = "hold"
+    ships: list[ShipSensorSpec] = []
 
 
 def current_model(c: CurrentSpec) -> sea.Current:
@@ -121,6 +135,14 @@ def sample_every(rate_hz: float | None, dt: float) -> float:
     return 1.0 if rate_hz is None else 1.0 / (rate_hz * dt)
 
 
-def sensor_model(s: SensorSpec, dt: float) -> sea.Sensors:
-    return sea.Sensors(s.position_sigma, s.heading_sigma, s.velocity_sigma, s.yaw_rate_sigma,
+def sensor_sigma(s: SensorSpec, name: str, ship_id: int) -> float:
+    """One ship's standard deviation `name` (one of `SIGMAS`): its own if it has one, else the fleet's."""
+    own = [getattr(o, name) for o in s.ships if o.id == ship_id and getattr(o, name) is not None]
+    return own[0] if own else getattr(s, name)
+
+
+def sensor_model(s: SensorSpec, dt: float, ship_ids: list[int]) -> sea.Sensors:
+    """The sensors of these ships (their standard deviations one per ship, in this order)."""
+    sig = {name: np.array([sensor_sigma(s, name, sid) for sid in ship_ids]) for name in SIGMAS}
+    return sea.Sensors(sig["position_sigma"], sig["heading_sigma"], sig["velocity_sigma"], sig["yaw_rate_sigma"],
                        round(sample_every(s.rate_hz, dt)), s.between == "dead_reckon")

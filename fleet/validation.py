@@ -31,7 +31,7 @@ from fleet.faults import (
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
 from fleet.scenario import Scenario, ScenarioError, WaypointPath
-from fleet.sea_spec import sample_every
+from fleet.sea_spec import SIGMAS, sample_every
 from fleet.spec import Mat3
 
 MIN_PATH_SPEED = 1e-2  # |p'| bound for assumption A.1, m per unit of path parameter
@@ -303,10 +303,20 @@ def validate_sea(sc: Scenario) -> None:
     n = sc.sensors
     if n is not None:
         _seed("sensors.seed", n.seed)
-        for name in ("position_sigma", "heading_sigma", "velocity_sigma", "yaw_rate_sigma"):
-            _non_negative(f"sensors.{name}", getattr(n, name))
-        if n.heading_sigma > math.pi:
-            _fail("sensors.heading_sigma", f"must be <= pi rad, got {n.heading_sigma}")
+        own: dict[int, int] = {}
+        for where, values in [("sensors", n)] + [(f"sensors.ships[{i}]", o) for i, o in enumerate(n.ships)]:
+            for name in SIGMAS:
+                v = getattr(values, name)
+                if v is not None:
+                    _non_negative(f"{where}.{name}", v)
+            if values.heading_sigma is not None and values.heading_sigma > math.pi:
+                _fail(f"{where}.heading_sigma", f"must be <= pi rad, got {values.heading_sigma}")
+        for i, o in enumerate(n.ships):
+            if o.id not in sc.ship_ids:
+                _fail(f"sensors.ships[{i}].id", f"no ship with id {o.id} (ships: {sorted(sc.ship_ids)})")
+            if o.id in own:
+                _fail(f"sensors.ships[{i}].id", f"ship {o.id} is also sensors.ships[{own[o.id]}]")
+            own[o.id] = i
         if n.rate_hz is not None:
             if not 0.0 < n.rate_hz <= 1.0 / dt:
                 _fail("sensors.rate_hz", f"must be in (0, 1/dt = {1.0 / dt:g}] Hz, got {n.rate_hz}")

@@ -366,6 +366,10 @@ def test_sensor_noise_has_the_configured_standard_deviations_and_zero_mean():
     np.testing.assert_allclose(errs.mean(axis=0) / [0.5, 0.5, 0.02, 0.03, 0.03, 0.004], 0.0, atol=0.03)
     # independent axes and ships
     assert np.abs(np.corrcoef(errs.T)[~np.eye(6, dtype=bool)]).max() < 0.05
+    # one standard deviation per ship: ship 2's position noise ten times the others'
+    per = sea.Sensors(position_sigma=np.array([0.1, 1.0, 0.1, 0.1]))
+    d = np.array([per.noisy(eta, nu, normals.draw(6))[0][:, 0] - eta[:, 0] for _ in range(4000)])
+    np.testing.assert_allclose(d.std(axis=0), [0.1, 1.0, 0.1, 0.1], rtol=0.05)
 
 
 def test_sensors_sample_at_their_rate_hold_in_between_and_skip_dropouts_without_shifting_noise():

@@ -44,6 +44,11 @@ BAD = {
     "rate beyond the plant's": ("[sensors]\nrate_hz = 200.0", r"\$\.sensors\.rate_hz: must be in \(0, 1/dt = 100\]"),
     "rate not a whole number of steps": ("[sensors]\nrate_hz = 30.0",
                                          r"\$\.sensors\.rate_hz: must make a sample every whole number of plant"),
+    "per-ship sigma negative": ("[sensors]\n\n[[sensors.ships]]\nid = 2\nvelocity_sigma = -0.2",
+                                r"\$\.sensors\.ships\[0\]\.velocity_sigma: must be >= 0"),
+    "per-ship sensors of no ship": ("[sensors]\n\n[[sensors.ships]]\nid = 7", r"\$\.sensors\.ships\[0\]\.id: no ship"),
+    "per-ship sensors twice": ("[sensors]\n\n[[sensors.ships]]\nid = 1\n\n[[sensors.ships]]\nid = 1",
+                               r"\$\.sensors\.ships\[1\]\.id: ship 1 is also sensors\.ships\[0\]"),
     "unknown between": ('[sensors]\nbetween = "guess"', r"Invalid enum value 'guess' - at `\$\.sensors\.between`"),
     "dropout without sensors": ("[[faults]]\nkind = \"measurement_dropout\"\nship = 1\nt = 5.0\nduration = 2.0",
                                 r"\$\.faults\[0\]\.kind: measurement_dropout needs a \[sensors\] table"),
@@ -96,10 +101,12 @@ def test_the_tables_read_back_from_their_toml_and_build_their_models():
                                                                   direction_sigma_deg=5.0, shear=0.001),
                              wind=sea_spec.WindSpec(speed=2.0, from_deg=10.0, gust_sigma=0.3, gust_tau=4.0),
                              waves=sea_spec.WaveSpec(height=0.04, period=1.2, from_deg=180.0)),
-        sensors=sea_spec.SensorSpec(seed=1, position_sigma=0.02, rate_hz=10.0, between="dead_reckon"),
+        sensors=sea_spec.SensorSpec(seed=1, position_sigma=0.02, rate_hz=10.0, between="dead_reckon",
+                                    ships=[sea_spec.ShipSensorSpec(id=3, position_sigma=0.5, yaw_rate_sigma=0.01)]),
         faults=[MeasurementDropoutFault(ship=1, t=10.0, duration=2.0)])
     text = scenario_toml(sc)
     assert "[sea.current]" in text and "[sea.wind]" in text and "[sea.waves]" in text and "[sensors]" in text
+    assert "[[sensors.ships]]" in text
     assert msgspec.toml.decode(text, type=Scenario) == sc
     c = sea_spec.current_model(sc.sea.current)
     assert c.direction == pytest.approx(math.pi / 2)
@@ -107,8 +114,10 @@ def test_the_tables_read_back_from_their_toml_and_build_their_models():
     assert c.direction_gm.mu == 0.05 and c.direction_gm.sigma == pytest.approx(math.radians(5.0))
     assert sea_spec.gust_model(sc.sea.wind) == sea.GaussMarkov(0.25, 0.3, pytest.approx(0.9))
     assert sea_spec.wave_model(sc.sea.waves).omega0 == pytest.approx(2 * math.pi / 1.2)
-    s = sea_spec.sensor_model(sc.sensors, sc.timing.dt)
-    assert s.every == 10 and s.dead_reckon and s.position_sigma == 0.02
+    s = sea_spec.sensor_model(sc.sensors, sc.timing.dt, [1, 2, 3])
+    assert s.every == 10 and s.dead_reckon
+    assert s.position_sigma.tolist() == [0.02, 0.02, 0.5]  # ship 3 its own, the others the fleet's
+    assert s.yaw_rate_sigma.tolist() == [0.0, 0.0, 0.01] and s.heading_sigma.tolist() == [0.0, 0.0, 0.0]
 
 
 def test_without_sea_or_sensors_a_scenario_and_its_text_are_what_they_were():
