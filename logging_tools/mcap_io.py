@@ -262,6 +262,13 @@ class RunWriter:
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
 
+    def cut(self) -> None:
+        """Stop as a killed recorder does: the chunks completed so far stay, the samples held and the
+        open chunk are lost, no summary, no footer (read back as a cut file, `recovered`)."""
+        if not self.closed:
+            self._closed = True
+            self._f.close()
+
     def close(self) -> None:
         """The last chunk, the summary and the footer. Raises OutputError if they cannot be written
         (the file then ends after its last complete chunk); once the writer has failed, does nothing."""
@@ -291,6 +298,9 @@ class ShipSeries:
     cmd_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     tau: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     guidance: dict[str, np.ndarray] = field(default_factory=dict)
+    # per state row, the tau the plant held over the step that led to it (None: a file whose states
+    # lack the field, recorded before it existed)
+    tau_applied: np.ndarray | None = None
 
 
 @dataclass
@@ -447,6 +457,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                 s.state_t = np.array([d.t for d in decoded])
                 s.eta = np.array([d.eta for d in decoded])
                 s.nu = np.array([d.nu for d in decoded])
+                if b'"tau_applied"' in msgs[0]:
+                    s.tau_applied = np.array([d.tau_applied for d in decoded])
             elif kind == "cmd" and decoded:
                 s.cmd_step = np.array([d.step for d in decoded])
                 s.cmd_t = np.array([d.t for d in decoded])
