@@ -36,7 +36,8 @@ def add_node_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--credentials", default=None, metavar="FILE",
                     help=f"credentials for an authenticated hub (JSON, mode 0600; default ${CREDENTIALS_ENV})")
     ap.add_argument("--tls-ca", default=None, metavar="FILE",
-                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub)")
+                    help="CA certificate that signed the hub's TLS certificate (for a tls/HOST:PORT hub; "
+                         "default: none)")
 
 
 def _number(text: str, zero_ok: bool) -> float:
@@ -99,15 +100,15 @@ def free_port(host: str = "127.0.0.1") -> int:
 def _raise_exit(signum: int, _frame: object) -> None:
     # Once: a second signal while `finally` blocks close the session would cut that short and leave
     # a process that never exits (its session still open).
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM and SIGINT raise SystemExit in the main thread, so `finally` blocks close sessions."""
-    signal.signal(signal.SIGTERM, _raise_exit)
-    signal.signal(signal.SIGINT, _raise_exit)
+    """SIGTERM, SIGINT and SIGHUP raise SystemExit in the main thread, so `finally` blocks close sessions."""
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, _raise_exit)
 
 
 def node_credentials(auth: argparse.Namespace | None) -> Credentials | None:
@@ -144,11 +145,13 @@ def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEAS
 
 
 def open_hub(listen: str, lease_ms: int | None = LEASE_MS, auth: RunAuth | None = None,
-             tls_cert: str | None = None, tls_key: str | None = None) -> zenoh.Session:
+             tls_cert: str | None = None, tls_key: str | None = None,
+             limits: list[dict] | None = None) -> zenoh.Session:
     """The router session the launcher hosts: nodes connect to it. With `auth`, it admits only the
-    run's users and enforces the run's access-control list (launch/security.py)."""
+    run's users and enforces the run's access-control list; with `limits`, the rate of each member's
+    keys (launch/security.py)."""
     config = make_config("router", listen=[listen], lease_ms=lease_ms)
-    configure_hub(config, auth, tls_cert, tls_key)
+    configure_hub(config, auth, tls_cert, tls_key, limits)
     return zenoh.open(config)
 
 
