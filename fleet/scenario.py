@@ -20,6 +20,7 @@ from fleet.law_underactuated import UnderactuatedController, UnderactuatedGains
 from fleet.leader import LeaderParams
 from fleet.model import SHIP_MODELS, disturbance_from
 from fleet.paths import Circle, Path, Sinusoid, StraightLine, WaypointSpline
+from fleet.sea_spec import SeaSpec, SensorSpec
 from fleet.spec import (
     MAX_NAME,
     MAX_SHIPS,
@@ -256,6 +257,10 @@ class Scenario(Spec):
     recording: Annotated[RecordingSpec, Doc("the recording (`[recording]`)")] = RecordingSpec()
     formation: Annotated[FormationSpec, Doc("the formation strategy (`[formation]`)")] = FormationSpec()
     comms: Annotated[CommsSpec, Doc("the leader's links (`[comms]`)")] = CommsSpec()
+    sea: Annotated[SeaSpec | None, Doc("the sea: current, wind, waves (`[sea]`, docs/sea.md); none: the constant "
+                                       "force b only")] = None
+    sensors: Annotated[SensorSpec | None, Doc("what each vessel measures (`[sensors]`, docs/sea.md); none: its "
+                                              "ship's exact state")] = None
 
     @property
     def path_following(self) -> bool:

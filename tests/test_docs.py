@@ -12,7 +12,7 @@ import pytest
 from conftest import ROOT
 
 from fleet import schema
-from fleet.scenario import PathSpec, Scenario
+from fleet.scenario import PathSpec, Scenario, ScenarioError
 from fleet.scenario_toml import parse_scenario
 from fleet.spec import field_docs
 
@@ -20,7 +20,7 @@ README = (ROOT / "README.md").read_text()
 REFERENCE = (ROOT / "docs" / "scenario-reference.md").read_text()
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 FAULT_KINDS = ["kill", "restart", "freeze", "command_loss", "command_delay", "thrust_limit", "disturbance",
-               "recorder_kill", "leader_loss", "leader_delay", "feedback_loss", "feedback_delay"]
+               "recorder_kill", "leader_loss", "leader_delay", "feedback_loss", "feedback_delay", "measurement_dropout"]
 
 
 def readme_commands() -> list[str]:
@@ -127,6 +127,11 @@ def test_every_fault_example_in_the_reference_loads():
     base = PAPER + '\n[formation]\nstrategy = "path_following"\n'
     for block in blocks:
         before = '[[faults]]\nkind = "kill"\nship = 1\nt = 10.0\n' if 'kind = "restart"' in block else ""
+        if 'kind = "measurement_dropout"' in block:
+            # valid with a [sensors] table, and refused, by name, only because no engine measures yet
+            with pytest.raises(ScenarioError, match="not wired into the engines yet"):
+                parse_scenario(base + "\n[sensors]\nposition_sigma = 0.01\n" + block, "example")
+            continue
         sc = parse_scenario(base + "\n" + before + block, "example")
         assert sc.faults[-1].t < sc.timing.duration
 
