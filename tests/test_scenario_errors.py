@@ -12,7 +12,7 @@ from fleet.scenario_toml import parse_scenario
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 FAULT_KINDS = ["kill", "restart", "freeze", "command_loss", "command_delay", "thrust_limit", "disturbance",
-               "recorder_kill", "leader_loss", "leader_delay", "feedback_loss", "feedback_delay"]
+               "recorder_kill", "leader_loss", "leader_delay", "feedback_loss", "feedback_delay", "measurement_dropout"]
 
 
 def error_of(text: str) -> str:
