@@ -73,6 +73,7 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
         (d / "scenario.toml").write_text(text)
         writer = RunWriter.for_scenario(d / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
         sink = batched = StepSink(writer, sc.timing.dt)
+    res = None
     try:
         res = run_inprocess(sc, run, sink, progress=False)
     except DivergedError as exc:  # a non-finite number, or a thrust no hull could give
@@ -84,7 +85,10 @@ def _simulate(sc: object, text: str, run_id: int, record: bool, record_dir: str 
             try:
                 batched.flush()
             finally:
-                writer.close()
+                if res is not None and res.recording_cut_at is not None:
+                    writer.cut()  # a recorder_kill: the file as the killed recorder leaves it (as `fleet run` does)
+                else:
+                    writer.close()
     ids = sc.ship_ids
     return result_row(sc, res.steps, {sid: res.eta[:, i] for i, sid in enumerate(ids)},
                       {sid: (res.t, res.tau[:, i]) for i, sid in enumerate(ids)}, res.events, res.leader)
