@@ -265,7 +265,8 @@ def test_fault_examples_inject_what_their_files_say(paper):
     otherwise, and each fault reaches the process side or the plant side as written."""
     base, _ = paper
     # fault_study.toml is the base of the kill/restart sweep (tests/test_fault_study.py), not an example
-    by_name = {p.stem: load_scenario(p)[0] for p in SCENARIOS if p.stem.startswith("fault_") and p.stem != "fault_study"}
+    by_name = {p.stem: load_scenario(p)[0] for p in SCENARIOS
+               if p.stem.startswith("fault_") and p.stem != "fault_study"}
     assert set(by_name) == {"fault_kill_restart", "fault_freeze", "fault_command_loss", "fault_thrust_limit"}
 
     kr = by_name["fault_kill_restart"]
