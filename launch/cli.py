@@ -223,6 +223,13 @@ def cmd_scenarios(a: argparse.Namespace) -> int:
     return exitcodes.OK
 
 
+def add_viewer_options(p: argparse.ArgumentParser, flag: str) -> None:
+    """How long a viewer `flag` starts may take (`logging_tools.viewer.start_viewer`)."""
+    p.add_argument("--viewer-wait", type=positive_number, default=VIEWER_WAIT_S, metavar="SECONDS",
+                   help=f"{flag}: how long the viewer may take to open its window (default {VIEWER_WAIT_S:g})")
+    p.add_argument("--viewer-headless", action="store_true", help=argparse.SUPPRESS)  # a viewer with no window (tests)
+
+
 def run_file(arg: str) -> str:
     """A recorded run named on the command line: its MCAP file, or its directory (runs/<run>/ holds
     run.mcap)."""
@@ -275,8 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--node-mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode of the nodes (peer: direct links between nodes, fewer hops on one host; "
                         "client: through the hub; default: client, peer with --no-auth)")
-    r.add_argument("--rerun", action="store_true", help="stream a live view to a Rerun viewer")
+    r.add_argument("--rerun", action="store_true",
+                   help="stream a live view to a Rerun viewer (its server on 127.0.0.1 only); if none opens, "
+                        "one line says so and the run goes on")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
+    add_viewer_options(r, "--rerun")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.add_argument("--no-auth", action="store_true",
                    help="an open hub: no credentials, no access control (benchmarks, tests of the nodes' own checks)")
@@ -296,9 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--spawn", action="store_true",
                     help="also open a Rerun viewer on the written file (its server on 127.0.0.1 only); if none "
                          f"can be opened, one line says why and it exits {exitcodes.NO_VIEWER}")
-    rl.add_argument("--viewer-wait", type=positive_number, default=VIEWER_WAIT_S, metavar="SECONDS",
-                    help=f"--spawn: how long the viewer may take to open its window (default {VIEWER_WAIT_S:g})")
-    rl.add_argument("--viewer-headless", action="store_true", help=argparse.SUPPRESS)  # a viewer with no window (tests)
+    add_viewer_options(rl, "--spawn")
     rl.set_defaults(func=cmd_replay)
     rf = sub.add_parser("figure", help="draw a recorded run as an SVG picture (map and formation errors)")
     rf.add_argument("mcap", type=run_file, help=RUN_HELP)

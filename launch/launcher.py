@@ -306,9 +306,14 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
         pub_events = publisher(session, keys.events)
         live = None
         if getattr(a, "rerun", False) or getattr(a, "rerun_save", None):
+            from launch.commands import shown
             from logging_tools.live import start_live_view
+            from logging_tools.viewer import VIEWER_WAIT_S
 
-            live = start_live_view(sc, run, getattr(a, "rerun_save", None))
+            live = start_live_view(sc, run, getattr(a, "rerun_save", None),
+                                   replay_hint=f"`{shown('fleet')} replay {rdir} --spawn`",
+                                   wait_s=getattr(a, "viewer_wait", VIEWER_WAIT_S),
+                                   headless=getattr(a, "viewer_headless", False), cancel=stop.event)
             if live is not None:
                 subs.extend(subscribe_live(session, live, run))  # states, guidance, commands, events
         for c in fleet.children.values():

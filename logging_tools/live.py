@@ -66,6 +66,7 @@ from logging_tools.replay import (
     true_b_layers,
     true_disturbance,
 )
+from logging_tools.viewer import LOOPBACK, VIEWER_WAIT_S, ViewerFailed, start_viewer
 
 if TYPE_CHECKING:
     from rerun import RecordingStream
@@ -74,6 +75,7 @@ LIVE_RATE_HZ = 5.0
 FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
 LIVE_KINDS = ("state", "guidance", "cmd", "events")
 KEEP_CMDS = 1000  # commands kept per ship: the newest one before a loss is what "hold" holds
+SEND_WAIT_S = 5.0  # wall seconds the end of a run waits for its last rows to reach a viewer (one gone: not for ever)
 
 
 class LiveView:
@@ -154,7 +156,7 @@ class LiveView:
                     self.pending += self._guidance_map(sid, rows)
                     self.waiting[sid] = []
             self._send_pending()
-        self.stream.flush()
+        self.stream.flush(timeout_sec=SEND_WAIT_S)
 
     def close(self, wait_s: float = 1.0) -> None:
         """Send everything and close the stream (a viewer's connection or the .rrd file)."""
@@ -301,27 +303,28 @@ class LiveView:
         return guidance_map_layers(self.sc, self.path, sid, colour(self.index[sid]), gd, hs, he)
 
 
-def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str | None = None) -> LiveView | None:
-    """A LiveView on a spawned viewer (or, for tests and headless machines, an .rrd file).
-    Returns None, with the reason printed, when no viewer can be started."""
-    import os
+def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str | None = None, *,
+                    replay_hint: str = "`fleet replay RUN --spawn`", wait_s: float = VIEWER_WAIT_S,
+                    headless: bool = False, cancel: threading.Event | None = None) -> LiveView | None:
+    """A LiveView streaming to a Rerun viewer of its own (`start_viewer`: loopback only, never waited
+    for without end, `cancel` stops the wait), or, for tests, into an .rrd file. When no viewer comes
+    up, one line says the live view is off and how to see the run afterwards (`replay_hint`), and
+    None is returned: the run goes on, its recording is the record."""
     import sys
 
     import rerun as rr
 
-    from logging_tools.viewer import rerun_viewer
-
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
-    bp = blueprint(sc.timing.duration, underactuated=runs_underactuated(sc))
     if save:
-        rec.save(save, default_blueprint=bp)
+        rec.save(save, default_blueprint=blueprint(sc.timing.duration, underactuated=runs_underactuated(sc)))
     else:
-        if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-            print("live view: no display here; replay the run afterwards with `fleet replay`", file=sys.stderr)
-            return None
         try:
-            rr.spawn(executable_path=rerun_viewer(), recording=rec, default_blueprint=blueprint())
-        except Exception as exc:  # noqa: BLE001 - the viewer binary may be missing
-            print(f"live view: could not start the Rerun viewer ({exc}); continuing without it", file=sys.stderr)
+            viewer = start_viewer(None, wait_s, headless, cancel)
+        except ViewerFailed as exc:
+            print(f"live view off: {exc}; the run goes on and is recorded: replay it afterwards with {replay_hint}",
+                  file=sys.stderr)
             return None
+        rec.connect_grpc(viewer.url, default_blueprint=blueprint(underactuated=runs_underactuated(sc)))
+        print(f"live view: a Rerun viewer (pid {viewer.pid}, listening on {LOOPBACK}:{viewer.port} only)",
+              file=sys.stderr)
     return LiveView(rec, sc, f"{run}-live", engine)

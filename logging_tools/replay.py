@@ -22,7 +22,6 @@ stays readable on Rerun's dark and light themes.
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -48,7 +47,7 @@ from fleet.scenario import Scenario
 from logging_tools.mcap_io import RunData, ShipSeries, read_run
 from logging_tools.outputs import atomic_path, same_kind
 from logging_tools.style import HULL, colour, hull_outline, names_models, shade, ship_label
-from logging_tools.viewer import VIEWER_WAIT_S, OpenedViewer, ViewerFailed, open_viewer, rerun_viewer
+from logging_tools.viewer import VIEWER_WAIT_S, OpenedViewer, ViewerFailed, start_viewer
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -768,7 +767,7 @@ def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0
 def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = False, quiet: bool = False,
            viewer_wait: float = VIEWER_WAIT_S, headless: bool = False) -> Replayed:
     """Convert a run to Rerun: write `output` (default: run.rrd beside the MCAP), and with `spawn`
-    open a viewer on that file (loopback only; see `open_viewer`). The file is always written first,
+    open a viewer on that file (loopback only; see `start_viewer`). The file is always written first,
     so a viewer that cannot open loses nothing. A viewer `headless` has no window (tests)."""
     t0 = time.perf_counter()
     data = read_run(mcap, quiet=quiet)
@@ -782,12 +781,7 @@ def replay(mcap: str | Path, output: str | Path | None = None, spawn: bool = Fal
               f"{time.perf_counter() - t0:.2f} s in all{'; ' + note if note else ''}", flush=True)
     if not spawn:
         return Replayed(out)
-    viewer = rerun_viewer()
-    if not headless and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return Replayed(out, viewer_failed="no display here to open a viewer on (neither DISPLAY nor WAYLAND_DISPLAY)")
-    if viewer is None:
-        return Replayed(out, viewer_failed=f"no Rerun viewer beside {sys.executable} or on PATH")
     try:
-        return Replayed(out, open_viewer(out.resolve(), viewer, viewer_wait, headless))
+        return Replayed(out, start_viewer(out.resolve(), viewer_wait, headless))
     except ViewerFailed as exc:
         return Replayed(out, viewer_failed=str(exc))

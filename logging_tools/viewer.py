@@ -1,6 +1,7 @@
 """Programs beside the running interpreter: a virtual environment's bin/ (which need not be on PATH)
-first, then PATH. Rerun's viewer is found this way for `--spawn` and the live view; `open_viewer`
-starts it on a written .rrd, listening on loopback only, and never waits for it without end."""
+first, then PATH. Rerun's viewer is found this way for `replay --spawn` and the live view
+(`run --rerun`); `start_viewer` starts it for both, listening on loopback only, and never waits for
+it without end: on a written .rrd (the replay) or empty, for a recording to stream to it (live)."""
 
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ def executable(name: str) -> str | None:
 
 
 def rerun_viewer() -> str | None:
-    """Rerun's viewer program, for `rerun.spawn(executable_path=...)`."""
+    """Rerun's viewer program (`start_viewer` runs it)."""
     return executable("rerun")
 
 
@@ -52,6 +53,11 @@ class ViewerFailed(Exception):
 class OpenedViewer:
     pid: int
     port: int
+
+    @property
+    def url(self) -> str:
+        """Where a recording stream connects to it (`RecordingStream.connect_grpc`)."""
+        return f"rerun+http://{LOOPBACK}:{self.port}/proxy"
 
 
 def free_port(host: str = LOOPBACK) -> int:
@@ -86,9 +92,9 @@ def how_it_ended(code: int) -> str:
     return f"exit {code}"
 
 
-def _open_when_up(url: str, rrd: Path, stop: threading.Event, up: threading.Event, failed: list[str]) -> None:
+def _open_when_up(url: str, rrd: Path | None, stop: threading.Event, up: threading.Event, failed: list[str]) -> None:
     """Ask the viewer what it shows until it answers (it answers once its window runs), then have it
-    open `rrd`."""
+    open `rrd` (if one is given)."""
     import rerun.experimental as rrx
 
     while not stop.is_set():
@@ -100,7 +106,8 @@ def _open_when_up(url: str, rrd: Path, stop: threading.Event, up: threading.Even
                 return
             continue
         try:
-            client.open(str(rrd))
+            if rrd is not None:
+                client.open(str(rrd))
         except Exception as exc:  # noqa: BLE001 - the viewer's own reason, in its words
             failed.append(f"the Rerun viewer could not open {rrd}: {exc}")
         up.set()
@@ -122,18 +129,33 @@ def stop_viewer(proc: subprocess.Popen) -> None:
         signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
-def open_viewer(rrd: Path, program: str, wait_s: float = VIEWER_WAIT_S, headless: bool = False) -> OpenedViewer:
-    """Start Rerun's viewer on `rrd` and wait until its window answers. It then runs on by itself
-    (its own session: a Ctrl-C meant for this command does not reach it). If it exits first, or has
-    not answered after `wait_s`, it is stopped and reaped and `ViewerFailed` says which. A
-    KeyboardInterrupt (SIGINT, or SIGTERM through `exitcodes.Terminated`) while waiting stops it too."""
+def start_viewer(rrd: Path | None, wait_s: float = VIEWER_WAIT_S, headless: bool = False,
+                 cancel: threading.Event | None = None) -> OpenedViewer:
+    """Rerun's viewer, open on `rrd` (None: empty, for a stream), or `ViewerFailed` saying in one line
+    why none could be: no display, no viewer program, or what `open_viewer` found."""
+    if not headless and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ViewerFailed("no display here to open a viewer on (neither DISPLAY nor WAYLAND_DISPLAY)")
+    program = rerun_viewer()
+    if program is None:
+        raise ViewerFailed(f"no Rerun viewer beside {sys.executable} or on PATH")
+    return open_viewer(rrd, program, wait_s, headless, cancel)
+
+
+def open_viewer(rrd: Path | None, program: str, wait_s: float = VIEWER_WAIT_S, headless: bool = False,
+                cancel: threading.Event | None = None) -> OpenedViewer:
+    """Start Rerun's viewer on `rrd` (None: empty) and wait until its window answers. It then runs on
+    by itself (its own session: a Ctrl-C meant for this command does not reach it). If it exits
+    first, or has not answered after `wait_s`, it is stopped and reaped and `ViewerFailed` says which.
+    A KeyboardInterrupt (SIGINT, or SIGTERM through `exitcodes.Terminated`) while waiting stops it
+    too, and so does `cancel` being set (a caller whose signal handlers only set an event), which
+    raises `ViewerFailed`."""
     port = free_port()
     log = tempfile.TemporaryFile()  # a file, not a pipe: the viewer outlives this process and must not block
     env = {**os.environ, "RERUN_APP_ONLY": "true"}  # what rerun.spawn tells its viewer (no analytics prompt)
     proc = subprocess.Popen(viewer_command(program, port, headless), stdin=subprocess.DEVNULL,
                             stdout=log, stderr=log, env=env, start_new_session=True)
     stop, up, failed = threading.Event(), threading.Event(), []
-    threading.Thread(target=_open_when_up, args=(f"rerun+http://{LOOPBACK}:{port}/proxy", rrd, stop, up, failed),
+    threading.Thread(target=_open_when_up, args=(OpenedViewer(proc.pid, port).url, rrd, stop, up, failed),
                      daemon=True, name="viewer-open").start()
     deadline = time.monotonic() + wait_s
     try:
@@ -147,6 +169,9 @@ def open_viewer(rrd: Path, program: str, wait_s: float = VIEWER_WAIT_S, headless
             if time.monotonic() > deadline:
                 stop_viewer(proc)
                 raise ViewerFailed(f"the Rerun viewer did not open its window within {wait_s:g} s; stopped it")
+            if cancel is not None and cancel.is_set():
+                stop_viewer(proc)
+                raise ViewerFailed("asked to stop while the Rerun viewer was starting; stopped it")
             up.wait(0.1)
     except BaseException:
         stop.set()
