@@ -88,16 +88,22 @@ def dead_display() -> str:
     raise RuntimeError("every display number answers")
 
 
-def start_replay(mcap: Path, display: str | None, *extra: str) -> tuple[subprocess.Popen, str]:
-    """`fleet replay --spawn` with a mark in its environment, which the viewer it starts inherits."""
+def start_fleet(display: str | None, *args: str) -> tuple[subprocess.Popen, str]:
+    """`fleet ARGS` with a mark in its environment, which every process it starts inherits, and
+    `display` (None: no display at all) as its only display."""
     mark = uuid.uuid4().hex
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env["FLEETSIM_TEST_MARK"] = mark
     if display:
         env["DISPLAY"] = display
-    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "replay", str(mcap), "--spawn", *extra], cwd=ROOT,
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", *args], cwd=ROOT,
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return p, mark
+
+
+def start_replay(mcap: Path, display: str | None, *extra: str) -> tuple[subprocess.Popen, str]:
+    """`fleet replay --spawn`, marked (`start_fleet`)."""
+    return start_fleet(display, "replay", str(mcap), "--spawn", *extra)
 
 
 def marked(mark: str) -> list[int]:
@@ -152,8 +158,11 @@ LOOPBACK_HEX = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1 and
 
 
 def viewer_listening(mark: str) -> tuple[int, list[tuple[str, int]]] | None:
+    """A marked Rerun process that listens, and where (the fleet's own nodes, also marked, are not it)."""
     for pid in marked(mark):
         try:
+            if b"rerun" not in Path(f"/proc/{pid}/cmdline").read_bytes():
+                continue
             addrs = listening_addresses(pid)
         except OSError:
             continue
