@@ -315,7 +315,7 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
                                    wait_s=getattr(a, "viewer_wait", VIEWER_WAIT_S),
                                    headless=getattr(a, "viewer_headless", False), cancel=stop.event)
             if live is not None:
-                subs.extend(subscribe_live(session, live, run))  # states, guidance, commands, events
+                subs.extend(subscribe_live(session, live, run))  # states, guidance, events
         for c in fleet.children.values():
             c.start(ROOT)
         n_vessel = sum(n.startswith("vessel-") for n in fleet.children)

@@ -12,8 +12,8 @@ instead of from where the collaborators went).
 Layers and the messages they need: map hull, position, heading, trail, slot, leader, the true b and
 the formation error from states; s~, e~, omega~, z_psi, |z_nu|, log10 V, b_hat, collaborator,
 mediator and desired velocity from guidance (mediator and arrow also need the state of the same
-step; a guidance row that comes first waits for it); the applied tau from commands and, while a
-ship is lost, from its states and the events (`replay.applied_thrust`); the text log and the
+step; a guidance row that comes first waits for it); the applied tau over step k from state k + 1's
+`tau_applied`, as the replay draws it (`replay.recorded_thrust`); the text log and the
 markers from events (a marker waits for its ship's next state, which places it on the curve). A
 series breaks (a `Clear`) where a ship's drawn rows skip one: its source was lost. `subscribe(session,
 run)` declares the subscribers for all of them on a Zenoh session (the launcher's hub session).
@@ -40,8 +40,6 @@ from logging_tools.replay import (
     TRAIL_POINTS,
     TRAIL_S,
     Layer,
-    Membership,
-    applied_thrust,
     blueprint,
     break_layers,
     colour,
@@ -58,7 +56,6 @@ from logging_tools.replay import (
     log_ship_styles,
     log_true_b_style,
     map_layers,
-    membership,
     merge_layers,
     runs_underactuated,
     send_layers,
@@ -73,8 +70,7 @@ if TYPE_CHECKING:
 
 LIVE_RATE_HZ = 5.0
 FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
-LIVE_KINDS = ("state", "guidance", "cmd", "events")
-KEEP_CMDS = 1000  # commands kept per ship: the newest one before a loss is what "hold" holds
+LIVE_KINDS = ("state", "guidance", "events")
 SEND_WAIT_S = 5.0  # wall seconds the end of a run waits for its last rows to reach a viewer (one gone: not for ever)
 
 
@@ -98,10 +94,9 @@ class LiveView:
         self.index = {sid: i for i, sid in enumerate(sc.ship_ids)}
         self.hist: dict[int, deque] = {sid: deque(maxlen=keep_n) for sid in sc.ship_ids}
         self.waiting: dict[int, list] = {sid: [] for sid in sc.ship_ids}  # guidance rows before their state
-        self.last: dict[str, dict[int, int]] = {k: {} for k in ("state", "guidance", "cmd")}  # newest step seen
+        self.last: dict[str, dict[int, int]] = {k: {} for k in ("state", "guidance")}  # newest step seen
+        self.prev: dict[int, tuple[int, float]] = {}  # ship -> (step, t) of its newest state: tau_applied's step
         self.events: list[m.Event] = []
-        self.mem: dict[int, Membership] = {sid: Membership([], set()) for sid in sc.ship_ids}
-        self.cmds: dict[int, deque] = {sid: deque(maxlen=KEEP_CMDS) for sid in sc.ship_ids}  # (step, tau)
         self.drawn: dict[str, dict[int, int]] = {"state": {}, "guidance": {}}  # newest drawn row's step
         self.marks: list[m.Event] = []  # events whose marker waits for its ship's next state
         self.errors: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # ship -> (step, formation error) of the newest
@@ -184,7 +179,7 @@ class LiveView:
         are ignored."""
         tp = topics.classify_key(key)
         kind = tp.kind if tp is not None else None
-        take = {"state": self._state, "guidance": self._guidance, "cmd": self._cmd, "events": self._event}.get(kind)
+        take = {"state": self._state, "guidance": self._guidance, "events": self._event}.get(kind)
         if take is None:
             return
         try:
@@ -202,28 +197,19 @@ class LiveView:
                 last[msg.ship] = max(last.get(msg.ship, -1), msg.step)
                 self.arrived.notify_all()
 
-    def _lost(self, sid: int, step: int) -> bool:
-        return any(a <= step and (b is None or step < b) for a, b in self.mem[sid].lost)
-
-    def _thrust(self, sid: int, step: int, t: float) -> list[Layer]:
-        """The applied tau at one step, by the replay's rules, from the commands seen so far."""
-        h = self.cmds[sid]
-        cs = np.array([s for s, _ in h], dtype=np.int64)
-        ct = np.array([x for _, x in h], dtype=float).reshape(-1, 3)
-        tau = applied_thrust(self.sc, sid, np.array([step]), np.array([t]), cs, ct, self.mem[sid])
-        return thrust_layers(sid, np.array([step]), np.array([t]), tau)
-
-    def _cmd(self, c: m.Command) -> None:
-        h = self.cmds[c.ship]
-        if not h or c.step > h[-1][0]:
-            h.append((c.step, c.tau))
-        if c.step % self.every == 0 and not self._lost(c.ship, c.step):
-            self._emit(self._thrust(c.ship, c.step, c.t), c.step)
+    def _thrust(self, st: m.ShipState) -> list[Layer]:
+        """The thrust held over the step before this state (its `tau_applied`), at the drawn steps; a
+        state missing before it leaves a hole, as in the replay."""
+        prev = self.prev.get(st.ship)
+        if prev is not None and st.step <= prev[0]:  # an older state than one already in
+            return []
+        self.prev[st.ship] = (st.step, st.t)
+        if prev is None or prev[0] != st.step - 1 or prev[0] % self.every:
+            return []
+        return thrust_layers(st.ship, np.array([prev[0]]), np.array([prev[1]]), np.array([st.tau_applied]))
 
     def _event(self, e: m.Event) -> None:
         self.events.append(e)
-        if e.ship in self.mem and e.kind in ("member_lost", "member_rejoined", "stale"):
-            self.mem[e.ship] = membership(self.events, e.ship, self.sc.timing.dt)
         if e.ship in self.index and e.kind in ("fault", "member_lost", "member_rejoined", "stale", "bad_message"):
             self.marks.append(e)  # its marker goes on the ship's curve at its next state
             log = [ly for ly in event_layers([e], self.sc.timing.dt) if ly.entity == "/events"]
@@ -253,6 +239,7 @@ class LiveView:
     def _state(self, st: m.ShipState) -> None:
         sc, sid = self.sc, st.ship
         layers = self._place_marks(st, self._leader_at(st.step)) if self.marks else []
+        layers += self._thrust(st)
         h = self.hist[sid]
         if st.step % self.keep or (h and st.step <= h[-1][0]):  # every is a multiple of keep
             if layers:
@@ -273,8 +260,6 @@ class LiveView:
         form = formation_layers(sc, sid, steps, t, eta, w1)
         layers += self._breaks("state", sid, st.step, [ly.entity for ly in form]) + form
         layers += map_layers(sc, self.path, sid, colour(self.index[sid]), steps, t, eta, w1, hs, he, self.gap)
-        if self._lost(sid, st.step):  # no commands come: the policy's thrust, from the states
-            layers += self._thrust(sid, st.step, st.t)
         # guidance rows that came before their state (another subscriber's thread): drawn now
         ready = [gd for gd in self.waiting[sid] if gd["step"][0] <= st.step]
         if ready:

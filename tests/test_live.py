@@ -161,5 +161,5 @@ def test_live_view_of_a_killed_ship_breaks_and_shows_zero_thrust(tmp_path):
         assert len(clear_steps(tmp_path / "live.rrd", f"{p}/ship1")) == 0
     for p in THRUST:
         steps, tau = read_component(tmp_path / "live.rrd", f"{p}/ship3", "Scalars:scalars")
-        assert np.array_equal(steps, np.arange(0, sc.steps + 1, every))  # a row at every drawn step
+        assert np.array_equal(steps, np.arange(0, sc.steps, every))  # a row at every drawn step k < N: held over k
         assert np.all(tau[(steps >= lost) & (steps < back), 0] == 0.0)
