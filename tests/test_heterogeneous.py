@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from fleetrun import ROOT, assert_same_bytes, fleet, inprocess_bytes, run_dir, summary, undocumented_report_fields
 
+from fleet.messages import NODE_COUNTS
 from fleet.model import OTTER
 from fleet.scenario import ScenarioError
 from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml
@@ -56,7 +57,8 @@ def test_the_shipped_heterogeneous_scenarios_read_back_equal(path):
 
 def test_cybership_ii_runs_are_unchanged_in_every_byte():
     """Every message of the first 2000 steps of the paper's case and of a thrust-limited run: the digests
-    were measured with main's code at 44ca80c, before vessel models, controllers and gains per ship."""
+    were measured with main's code at 44ca80c, before vessel models, controllers and gains per ship
+    (every message but the node_counts events, which that code did not emit in-process)."""
     want = {"paper": "059719e3a39b2a166d46849bf2be7d127a9fddf3ad9c23a97447718d7dcc8b48",
             "fault_thrust_limit": "fc686aeec8fd692eb28022d71581275054de97d201e15a520c963d430294e457"}
     from launch.inprocess import run_inprocess
@@ -66,6 +68,9 @@ def test_cybership_ii_runs_are_unchanged_in_every_byte():
         sc, _ = load_scenario(ROOT / "scenarios" / f"{name}.toml")
 
         def sink(k: str, b: bytes, ns: int, h=h) -> None:
+            # each process's own counts, said as it leaves, joined the in-process record after the pin
+            if k.endswith("/events") and msgspec.json.decode(b)["kind"] == NODE_COUNTS:
+                return
             h.update(k.encode())
             h.update(b)
 

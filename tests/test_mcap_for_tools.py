@@ -41,7 +41,10 @@ def test_log_time_is_simulation_time_in_order_on_every_channel(paper_run):
     dt_ns = 10_000_000
     for topic, log_t, _, data in msgs:
         doc = json.loads(data)
-        if topic.startswith("ship/") or topic == "clock":
+        if topic.startswith("ship/") and doc.get("kind") == m.NODE_COUNTS:
+            # a process's own counts have no step: said as it leaves, at the run's end
+            assert doc["step"] is None and log_t == 200 * 10**9, topic
+        elif topic.startswith("ship/") or topic == "clock":
             # the engine emits every message of step k at k dt: exactly the message's own time
             assert log_t == doc["step"] * dt_ns, topic
         elif topic == "foxglove/tf" or topic.startswith("foxglove/ship/"):
