@@ -257,9 +257,13 @@ def test_range_limit_cuts_a_laggard_off_and_the_leader_goes_back_to_U_1():
     path = sc.build_path()
     eta3 = np.array([msgspec.json.decode(b)["eta"] for b in sent["fleet/r/ship/3/state"]])
     # its feedback was cut for the 2 s before it was dropped: it was farther than the range from the
-    # broadcast leader's point p_1 all that time
+    # broadcast leader's point p_1 at every step from k_drop - 200 to k_drop (the drop's step is the
+    # leader's own, whose feedback it judged), and within range just before
     w1 = np.array([x["varpi_1"] for x in lead])
-    j = path.jet(w1[k_drop - 1 - 200:k_drop - 1])
-    d = np.hypot(eta3[k_drop - 1 - 200:k_drop - 1, 0] - j.x, eta3[k_drop - 1 - 200:k_drop - 1, 1] - j.y)
+    span = slice(k_drop - 200, k_drop + 1)
+    j = path.jet(w1[span])
+    d = np.hypot(eta3[span, 0] - j.x, eta3[span, 1] - j.y)
     assert d.min() > sc.comms.range
+    j = path.jet(w1[k_drop - 201:k_drop - 200])
+    assert np.hypot(eta3[k_drop - 201, 0] - j.x[0], eta3[k_drop - 201, 1] - j.y[0]) <= sc.comms.range
     assert lead[-1]["U"] > 0.99 * sc.leader.speed and 3 not in lead[-1]["members"]
