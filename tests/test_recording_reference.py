@@ -85,8 +85,23 @@ def test_every_message_is_the_reference_s_byte_for_byte(tmp_path, name, batched)
             "foxglove/scene", "foxglove/ship/1/pose"} <= set(ref)
     if name == "path_following":
         assert {"leader", "ship/1/feedback"} <= set(ref)
-    assert sorted(channels) == sorted(ref_channels)
-    assert set(got) == set(ref)
+    # since the reference: the vessels' own counts on their first ship's events key (in-process as in
+    # the distributed fleet), and the guidance schema's optional fields of the underactuated law
+    extra = set(got) - set(ref)
+    assert all(t.startswith("ship/") and t.endswith("/events") for t in extra), extra
+    assert all(json.loads(d)["kind"] == "node_counts" for t in extra for *_, d in got[t])
+    new_ch = {c[0]: c for c in channels if c[0] not in extra}
+    old_ch = {c[0]: c for c in ref_channels}
+    assert set(new_ch) == set(old_ch)
+    for topic, c in old_ch.items():
+        if not topic.endswith("/guidance"):
+            assert new_ch[topic] == c, topic
+            continue
+        assert new_ch[topic][:3] == c[:3], topic
+        was, now = json.loads(c[3])["properties"], json.loads(new_ch[topic][3])["properties"]
+        assert {k: now[k] for k in was} == was, topic  # every field as it was; new ones optional
+        assert set(json.loads(new_ch[topic][3])["required"]) == set(json.loads(c[3])["required"])
+    assert set(got) - extra == set(ref)
     for topic in ref:
         if topic != "events":
             assert got[topic] == ref[topic], topic
