@@ -132,18 +132,15 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
 
 
 # -- rate limits at the hub ----------------------------------------------------------------------
-RATE_MARGIN = 4.0  # messages per step a vessel's key may carry: room for jitter, none for a flood
-
-
 def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float | None:
-    """The most messages per second the hub lets one member put on one of its keys: RATE_MARGIN per
-    step at the run's step rate (realtime: speed / dt); None in lockstep, which has no nominal rate
-    and must lose nothing: a sender's batches on a loaded host may carry two steps' messages of one
-    key at once, which any interval limit would cut. There the plant's and the recorder's
-    one-per-step budgets (fleet.topics.KeyBudget) bound what a flood costs. Zenoh's downsampling
-    keeps a message only if the last one it kept is 1/freq old: of messages that arrive in one burst
-    (a member catching up after a stall) all but the first are lost, as a limit per step means."""
-    return RATE_MARGIN * speed / dt if mode == "realtime" else None
+    """The most messages per second the hub lets one member put on one of its keys: None, no limit,
+    in both modes. Zenoh's downsampling keeps a message only if the last one it kept is 1/freq old, so
+    of messages that arrive in one burst all but the first are lost: a restarted or thawed vessel
+    answers its queued states in such a burst (in realtime, a 4-per-step limit lost ship 3's answers
+    after its restart), and a loaded sender batches two steps of one key in lockstep. The plant's and
+    the recorder's one-per-step budgets (fleet.topics.KeyBudget) bound what a flood costs; `rate_limits`
+    builds the hub's rules for a deployment that accepts those losses."""
+    return None
 
 
 def rate_limits(run: str, ship_ids: Iterable[int], hz: float | None, leader: bool = False) -> list[dict] | None:
