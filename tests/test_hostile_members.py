@@ -276,7 +276,12 @@ def test_the_hub_holds_a_flooding_member_to_its_rate_and_the_others_not_at_all()
     flooder = zenoh.open(make_config("client", connect=[hub_at]))
     other = zenoh.open(make_config("client", connect=[hub_at]))
     try:
-        time.sleep(0.5)  # both sessions have heard of the hub's subscriber
+        deadline = time.monotonic() + 30  # both sessions have heard of the hub's subscriber: a probe each arrives
+        while not ({"fleet/r/ship/1/cmd", "fleet/r/ship/2/cmd"} <= set(got)):
+            assert time.monotonic() < deadline, "the hub never heard both sessions"
+            flooder.put("fleet/r/ship/1/cmd", b"probe")
+            other.put("fleet/r/ship/2/cmd", b"probe")
+            time.sleep(0.05)
         f = flooder.declare_publisher("fleet/r/ship/1/guidance", congestion_control=BLOCK)
         o = other.declare_publisher("fleet/r/ship/2/guidance", congestion_control=BLOCK)
         t0 = time.monotonic()
