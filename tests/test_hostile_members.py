@@ -193,8 +193,12 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
             assert time.monotonic() < deadline and p.poll() is None, "no credentials appeared"
             creds = list(out.glob("*/.auth/vessel-1.json")) if out.exists() else []
             time.sleep(0.05)
-        time.sleep(0.3)  # written before the hub opens: complete, and the hub is up
-        rogue = _client(hub, creds[0])
+        while rogue is None:  # the file is written before the hub opens: retry until the hub takes it
+            assert time.monotonic() < deadline and p.poll() is None, "the hub never admitted vessel 1's credentials"
+            try:
+                rogue = _client(hub, creds[0])
+            except Exception:  # not up yet, or the file half written: try again
+                time.sleep(0.05)
         forged = _forged(run, 300)
         pubs = {k: rogue.declare_publisher(k, congestion_control=BLOCK) for k, _ in forged}
         flood = [(pubs[f"fleet/{run}/ship/1/guidance"], forged[11][1]),
