@@ -18,16 +18,13 @@ import time
 from pathlib import Path
 
 import msgspec
-import numpy as np
-from common import ROOT, median_of, report
+from common import ROOT, median_of, numerics_loop, report
 
-from fleet.law import controller_step, initial_state, split
 from fleet.scenario_toml import load_scenario, with_overrides
 from launch.inprocess import run_inprocess
 from launch.runinfo import run_metadata
 from logging_tools.mcap_io import RunWriter, StepSink, scene_of
 from logging_tools.mcap_writer import ChunkedWriter
-from plant.core import PlantCore
 
 
 def timed(fn) -> float:
@@ -51,13 +48,7 @@ def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
     sizes: dict[str, int] = {}
 
     def numerics() -> None:  # plant and law on arrays, no messages (as bench_core.py)
-        plant = PlantCore(sc)
-        ctl = sc.controller()
-        st = initial_state(ctl, split(plant.x[:, :3]))
-        for _ in range(steps + 1):
-            tau, _, st = controller_step(ctl, st, split(plant.x[:, :3]), split(plant.x[:, 3:]))
-            plant.tau[:] = np.stack(tau, axis=-1)
-            plant.advance()
+        numerics_loop(sc, steps)
 
     def engine(name: str, scen, how: str) -> None:
         with tempfile.TemporaryDirectory() as d:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from common import ROOT, best_of, report
+from common import ROOT, best_of, numerics_loop, report
 
 from fleet import sea
 from fleet.law import controller_step, initial_state, split
@@ -32,13 +32,7 @@ def loops(scenario: str, steps: int):
     p = PlantCore(sc).model
 
     def bare() -> None:
-        plant = PlantCore(sc)
-        ctl = sc.controller()
-        st = initial_state(ctl, split(plant.x[:, :3]))
-        for _ in range(steps + 1):
-            tau, _, st = controller_step(ctl, st, split(plant.x[:, :3]), split(plant.x[:, 3:]))
-            plant.tau[:] = np.stack(tau, axis=-1)
-            plant.advance()
+        numerics_loop(sc, steps)
 
     def with_sea() -> None:
         plant = PlantCore(sc)

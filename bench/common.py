@@ -32,3 +32,20 @@ def report(title: str, rows: list[tuple[str, str]]) -> None:
     w = max(len(r[0]) for r in rows)
     for name, value in rows:
         print(f"  {name:<{w}}  {value}", flush=True)
+
+
+def numerics_loop(sc: object, steps: int) -> None:
+    """The plant and the law on arrays for `steps` steps, no messages: the numerics-only floor the
+    recording and the sea benchmarks are measured against."""
+    import numpy as np
+
+    from fleet.law import controller_step, initial_state, split
+    from plant.core import PlantCore
+
+    plant = PlantCore(sc)
+    ctl = sc.controller()
+    st = initial_state(ctl, split(plant.x[:, :3]))
+    for _ in range(steps + 1):
+        tau, _, st = controller_step(ctl, st, split(plant.x[:, :3]), split(plant.x[:, 3:]))
+        plant.tau[:] = np.stack(tau, axis=-1)
+        plant.advance()
