@@ -202,6 +202,17 @@ def encode(msg: msgspec.Struct) -> bytes:
     return data
 
 
+def encode_many(msgs: list[msgspec.Struct]) -> list[bytes]:
+    """`encode` of each message, the same bytes and the same refusal, with the check for a `null`
+    made once over the lot (a step's hundreds of messages): only a batch that has one looks at
+    each message on its own."""
+    enc = _encoder.encode
+    datas = [enc(msg) for msg in msgs]
+    if b"null" in b"".join(datas) or not all(isinstance(msg, _NO_NULLS) for msg in msgs):
+        return [encode(msg) for msg in msgs]
+    return datas
+
+
 # The largest payload each kind may have: well above what the biggest fleet sends (events and stats
 # carry per-ship tables), far below what could hurt a node. Kinds not listed get DEFAULT_MAX_PAYLOAD.
 MAX_PAYLOAD = {"state": 1024, "cmd": 1024, "guidance": 4096, "clock": 512,

@@ -231,10 +231,12 @@ class FleetBatch:
         self.state: ControllerState | None = None
         self.b_before: tuple | None = None
 
-    def answer(self, states: list[ShipState], x: np.ndarray, leader: Leader | None = None
-               ) -> tuple[np.ndarray, list[Command], list[Guidance]]:
+    def answer(self, states: list[ShipState], x: np.ndarray, leader: Leader | None = None, telemetry: bool = True
+               ) -> tuple[np.ndarray, list[Command], list[Guidance] | None]:
         """tau (n, 3), commands and telemetry answering one sample of every ship: its states (in
-        ship order) and the same as rows of x (n, 6); `leader`: the leader's message (path following)."""
+        ship order) and the same as rows of x (n, 6); `leader`: the leader's message (path following).
+        `telemetry` False: no Guidance is made (None instead of the list; a step whose telemetry
+        nobody keeps), the commands and the controllers' states are the same."""
         if self.alone is not None:
             cmds, guid = self.alone.answer(states, leader)
             return np.array([c.tau for c in cmds], dtype=float), cmds, guid
@@ -249,14 +251,21 @@ class FleetBatch:
         tau, out, self.state = controller_step(self.ctl, now, eta, nu)
         n = len(self.ids)
         taus = _columns(tau, n)
-        rows = zip(self.ids, taus, _floats(now.varpi_1, n), _floats(now.varpi_c, n), _columns(now.b_hat, n),
+        tau_rows = np.array(taus, dtype=float)
+        ids = self.ids
+        within = within_command_bound(tau_rows.T, self.bound)
+        if not within.all():  # the first ship beyond its bound raises, as answer_messages says it
+            i = int(np.flatnonzero(~within)[0])
+            answer_messages(ids[i], step, t, taus[i], now, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0), 0.0, 0.0, 0.0, 0.0,
+                            self.bound)
+        cmds = [Command(SCHEMA_VERSION, sid, step, t, tau_i) for sid, tau_i in zip(ids, taus, strict=True)]
+        if not telemetry:
+            return tau_rows, cmds, None
+        rows = zip(ids, taus, _floats(now.varpi_1, n), _floats(now.varpi_c, n), _columns(now.b_hat, n),
                    *(_floats(v, n) for v in (out.s_tilde, out.e_tilde, out.omega_tilde, out.z_psi)),
                    _columns(out.z_nu, n), *(_floats(v, n) for v in (out.chi_d, out.U_dm, out.psi_d, out.V_g)),
                    strict=True)
-        cmds, guid = [], []
-        for sid, tau_i, w1, wc, bh, s_t, e_t, o_t, zp, zn, cd, ud, pd, vg in rows:
-            c, g = answer_messages(sid, step, t, tau_i, ControllerState(bh, wc, w1), s_t, e_t, o_t, zp, zn, cd,
-                                   ud, pd, vg, self.bound)
-            cmds.append(c)
-            guid.append(g)
-        return np.array(taus, dtype=float), cmds, guid
+        # answer_messages' Guidance, field for field
+        guid = [Guidance(SCHEMA_VERSION, sid, step, t, w1, wc, s_t, e_t, o_t, zp, zn, bh, cd, ud, pd, vg, tau_i)
+                for sid, tau_i, w1, wc, bh, s_t, e_t, o_t, zp, zn, cd, ud, pd, vg in rows]
+        return tau_rows, cmds, guid

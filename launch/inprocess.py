@@ -26,6 +26,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,6 +41,12 @@ from logging_tools.mcap_io import RunData, ShipSeries
 from plant.machine import Order, PlantMachine
 
 Sink = Callable[[str, bytes, int], None]  # key, payload, simulation time in ns
+# A sink may also have `extend(keys, payloads, ns)` (many messages of one simulation time at once: the
+# same as one call each, in order) and `records_guidance(step) -> bool` (False: the guidance telemetry
+# of that step is not recorded, so the engine neither makes nor encodes it; no machine reads it).
+QUIET_TOPICS = frozenset(("state", "guidance", "clock", "stats", "cmd", "events", "ship_events"))  # no output
+# comes of delivering these (cmd: the plant's gate; events: a vessel's run_ended), so a batch of only
+# these goes to the sink first and to the machines after, in the same order as one at a time
 
 
 def t_ns(step: int, dt: float) -> int:
@@ -75,18 +82,27 @@ def unsupported_faults(sc: Scenario) -> list[str]:
     return []
 
 
+class _Unsent(NamedTuple):
+    """A guidance message counted as sent but neither made nor encoded: of a step the sink does not
+    record (`Sink.records_guidance`), and read by no machine."""
+
+    ship: int
+
+
 class _Batch:
     """A fault-free group of many ships answered on arrays (fleet.vessel.FleetBatch), in the shape of
-    a VesselCore (bit for bit the same answers; speed alone)."""
+    a VesselCore (bit for bit the same answers; speed alone). `telemetry`: whether this step's
+    guidance is made (the engine sets it per step)."""
 
     def __init__(self, sc: Scenario, ids: list[int]):
         self.b = FleetBatch(sc, ids)
         self.controllers: dict = {}
+        self.telemetry = True
 
     def answer(self, states: list[m.ShipState], leader: object = None) -> tuple[list, list]:
         x = np.array([st.eta + st.nu for st in states], dtype=float)
-        _, cmds, guid = self.b.answer(states, x, None)
-        return cmds, guid
+        _, cmds, guid = self.b.answer(states, x, None, self.telemetry)
+        return cmds, guid if guid is not None else [_Unsent(sid) for sid in self.b.ids]
 
 
 @dataclass
@@ -111,6 +127,9 @@ class _Proc:
 class Engine:
     def __init__(self, sc: Scenario, run: str, sink: Sink):
         self.sc, self.sink = sc, sink
+        self.extend = getattr(sink, "extend", None)  # many messages in one call (see Sink)
+        self.records_guidance = getattr(sink, "records_guidance", None)
+        self.telemetry = True  # this step's guidance is made (False: _Unsent instead, see _Batch)
         self.keys = m.Keys(run)
         self.dt = sc.timing.dt
         self.plant = PlantMachine(sc)
@@ -162,6 +181,9 @@ class Engine:
     def emit(self, outs: list[Out], who: dict[str, int] | None = None) -> None:
         """What a machine said: to the recording, and to the machines that hear it; counted in `who`
         (the sending process's `published`: what its node_counts say)."""
+        if len(outs) > 1 and self.extend is not None and QUIET_TOPICS.issuperset([o.topic for o in outs]):
+            self._emit_batch(outs, who)
+            return
         sink, key, ns, encode = (self.sink if self.recording else None), self.key, self.ns, m.encode
         command = self.plant.command
         for o in outs:
@@ -169,7 +191,7 @@ class Engine:
             if who is not None:
                 k = key[(topic, o.ship)]
                 who[k] = who.get(k, 0) + 1
-            if sink is not None:
+            if sink is not None and o.msg.__class__ is not _Unsent:
                 sink(key[(topic, o.ship)], encode(o.msg), ns)
             if topic == "cmd":
                 command(o.ship, o.msg)
@@ -184,11 +206,36 @@ class Engine:
                         p.machine.leader(o.msg)
                         self.emit(p.machine.take(), p.published)
             else:  # events, ship_events
-                self.events.append(o.msg)
-                if o.msg.kind == "run_ended":
-                    for p in self.vessels.values():
-                        if p is not None and p.deliver("event", o.msg):
-                            p.machine.event(o.msg)
+                self._event(o.msg)
+
+    def _event(self, ev: m.Event) -> None:
+        self.events.append(ev)
+        if ev.kind == "run_ended":
+            for p in self.vessels.values():
+                if p is not None and p.deliver("event", ev):
+                    p.machine.event(ev)
+
+    def _emit_batch(self, outs: list[Out], who: dict[str, int] | None) -> None:
+        """`emit` of messages none of whose delivery brings more output (QUIET_TOPICS): counted, to
+        the sink in one call (encoded in one), then to the machines, in order."""
+        key = self.key
+        keys = [key[(o.topic, o.ship)] for o in outs]
+        if who is not None:
+            for k in keys:
+                who[k] = who.get(k, 0) + 1
+        if self.recording:
+            msgs = [o.msg for o in outs]
+            if not self.telemetry:  # this step's guidance was not made: _Unsent in its place
+                keys = [k for k, msg in zip(keys, msgs, strict=True) if msg.__class__ is not _Unsent]
+                msgs = [msg for msg in msgs if msg.__class__ is not _Unsent]
+            self.extend(keys, m.encode_many(msgs), self.ns)
+        command = self.plant.command
+        for o in outs:
+            topic = o.topic
+            if topic == "cmd":
+                command(o.ship, o.msg)
+            elif topic == "events" or topic == "ship_events":
+                self._event(o.msg)
 
     def _to_leader(self, kind: str, item: object) -> None:
         lp = self.leader
@@ -392,6 +439,12 @@ class Engine:
             for o in plant.due_orders():
                 self.emit(plant.take(), self.plant_pub)
                 self.apply(o, step)
+        telemetry = self.recording and (self.records_guidance is None or self.records_guidance(step))
+        if telemetry is not self.telemetry:
+            self.telemetry = telemetry
+            for p in self.vessels.values():
+                if p is not None and isinstance(p.machine.core, _Batch):
+                    p.machine.core.telemetry = telemetry
         plant.publish()
         outs = plant.take()
         self.emit(outs, self.plant_pub)

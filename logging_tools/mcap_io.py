@@ -608,6 +608,19 @@ class StepSink:
         self._keys.append(key)
         self._datas.append(data)
 
+    def extend(self, keys: list[str], datas: list[bytes], ns: int) -> None:
+        """Many messages of one simulation time: the same as a call for each in turn."""
+        if ns != self._ns:
+            self.flush()
+            self._ns = ns
+        self._keys.extend(keys)
+        self._datas.extend(datas)
+
+    def records_guidance(self, step: int) -> bool:
+        """Whether the writer keeps the guidance telemetry of this step (`RunWriter.records_guidance`):
+        the engine need not make the rest (they are not counted as taken then)."""
+        return self.writer.records_guidance(step)
+
     def flush(self) -> None:
         if self._keys and self._ns is not None:
             ns = self._ns

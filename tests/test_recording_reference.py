@@ -124,13 +124,17 @@ def test_a_step_at_a_time_writes_the_file_one_message_at_a_time_writes(tmp_path,
     assert first_bad is None, (first_bad, step[first_bad][:4], one[first_bad][:4])
 
 
-def test_guidance_every_k_steps_records_exactly_every_k_th_step(tmp_path):
+@pytest.mark.parametrize("name", ["paper", "thirty_ships"])
+def test_guidance_every_k_steps_records_exactly_every_k_th_step(tmp_path, name):
+    """thirty_ships: the engine's array path, which does not make the guidance of the steps not
+    recorded at all (StepSink.records_guidance); one `write` per message gets every step's and the
+    writer thins them: the two files hold the same messages."""
     k = 7
-    sc, text = reference_scenario("paper")
+    sc, text = reference_scenario(name)
     sc = msgspec.structs.replace(sc, recording=msgspec.structs.replace(sc.recording, guidance_every=k))
-    text = scenario_toml(sc, "paper, guidance every 7 steps")
-    msgs, _, meta = contents(record("paper", tmp_path / "run.mcap", True, sc, text))
-    ref, _, _ = contents(REFERENCE / "paper.mcap")
+    text = scenario_toml(sc, f"{name}, guidance every 7 steps")
+    msgs, _, meta = contents(record(name, tmp_path / "run.mcap", True, sc, text))
+    ref, _, _ = contents(REFERENCE / f"{name}.mcap")
 
     def on(rows, kind):
         return {t: [r[4] for r in rows if r[0] == t] for t in {r[0] for r in rows} if t.endswith(kind)}
@@ -138,7 +142,7 @@ def test_guidance_every_k_steps_records_exactly_every_k_th_step(tmp_path):
     for kind in ("/state", "/cmd", "clock", "/tf", "/pose"):
         assert on(msgs, kind) == on(ref, kind), kind
     got, want = on(msgs, "/guidance"), on(ref, "/guidance")
-    assert set(got) == set(want) == {"ship/1/guidance", "ship/2/guidance", "ship/3/guidance"}
+    assert set(got) == set(want) == {f"ship/{s}/guidance" for s in sc.ship_ids}
     for topic, payloads in want.items():
         kept = [p for p in payloads if json.loads(p)["step"] % k == 0]
         assert [json.loads(p)["step"] for p in got[topic]] == list(range(0, sc.steps + 1, k))
@@ -146,6 +150,8 @@ def test_guidance_every_k_steps_records_exactly_every_k_th_step(tmp_path):
         seqs = [r[1] for r in msgs if r[0] == topic]
         assert seqs == list(range(len(kept)))  # sequences count what the channel holds
     assert meta["fleetsim"]["guidance_every"] == "7"
+    one, _, _ = contents(record(name, tmp_path / "one.mcap", False, sc, text))
+    assert one == msgs
     data = read_run(tmp_path / "run.mcap")
     assert data.guidance_every == 7
     assert list(data.ships[2].guidance["step"]) == list(range(0, sc.steps + 1, k))
