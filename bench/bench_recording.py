@@ -39,6 +39,17 @@ def with_guidance_every(sc, k: int):
     return msgspec.structs.replace(sc, recording=msgspec.structs.replace(sc.recording, guidance_every=k))
 
 
+class NoSink:
+    """A sink that keeps nothing, taking a step's messages in one call as StepSink does (the engine's
+    own cost: every message made and encoded)."""
+
+    def __call__(self, key: str, data: bytes, ns: int) -> None:
+        pass
+
+    def extend(self, keys: list[str], datas: list[bytes], ns: int) -> None:
+        pass
+
+
 def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
     sc, text = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")
     # the run as long as the steps measured: the writer's set-up (the scene's path over the leader's
@@ -54,7 +65,7 @@ def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "run.mcap"
             if how == "none":
-                run_inprocess(scen, "bench", lambda k, data, ns: None, steps=steps, progress=False)
+                run_inprocess(scen, "bench", NoSink(), steps=steps, progress=False)
                 return
             w = RunWriter.for_scenario(path, scen, text, run_metadata(scen, "bench", "inprocess", "lockstep"))
             if how == "per-message":

@@ -187,6 +187,7 @@ def _check_finite(value: object, path: str) -> None:
 
 # no field may be null: a null is a non-finite number
 _NO_NULLS = (ShipState, Command, Guidance, Clock, Leader, Feedback)
+_NO_NULLS_SET = frozenset(_NO_NULLS)
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -208,7 +209,7 @@ def encode_many(msgs: list[msgspec.Struct]) -> list[bytes]:
     each message on its own."""
     enc = _encoder.encode
     datas = [enc(msg) for msg in msgs]
-    if b"null" in b"".join(datas) or not all(isinstance(msg, _NO_NULLS) for msg in msgs):
+    if b"null" in b"".join(datas) or not _NO_NULLS_SET.issuperset(map(type, msgs)):
         return [encode(msg) for msg in msgs]
     return datas
 

@@ -394,3 +394,43 @@ def test_a_launcher_stopped_and_continued_reports_the_completed_run_as_completed
     summ = json.loads((d / "summary.json").read_text())
     assert summ["completed"] is True and summ["exit_codes"]["plant"] == 0
     no_fleet_left(d)
+
+
+def test_encoding_a_batch_gives_each_message_s_bytes_and_refuses_what_one_at_a_time_refuses():
+    """m.encode_many (the in-process engine's steps) checks for a null once per batch: its bytes are
+    encode's of each message, an event's legitimate null stays, and a NaN anywhere in the batch is
+    refused as encode refuses it."""
+    st = m.ShipState(1, 1, 0, 0.0, (1.0, 2.0, 0.5), (0.1, 0.0, 0.0))
+    cmd = m.Command(1, 1, 0, 0.0, (1.0, -2.0, 3.0))
+    ev = m.Event(1, 0.0, "stale", None, {"step": 0}, None)  # ship and step null by design
+    batch = [st, cmd, ev, st]
+    assert m.encode_many(batch) == [m.encode(x) for x in batch]
+    assert b"null" in m.encode_many(batch)[2]
+    bad = m.Command(1, 2, 0, 0.0, (1.0, float("nan"), 3.0))
+    with pytest.raises(m.NonFiniteError, match=r"Command\.tau\[1\]"):
+        m.encode(bad)
+    with pytest.raises(m.NonFiniteError, match=r"Command\.tau\[1\]"):
+        m.encode_many([st, cmd, bad, st])
+
+
+def test_the_array_fleet_refuses_a_thrust_beyond_the_bound_naming_the_first_ship_as_one_vessel_does():
+    """fleet.vessel.FleetBatch checks the bound on the array; the ship it names and the words are
+    answer_messages' for that ship (the vessel process's check)."""
+    import numpy as np
+
+    from fleet.vessel import BATCH_FLEET, FleetBatch
+
+    sc, _ = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "thirty_ships.toml")
+    assert len(sc.ship_ids) >= BATCH_FLEET and not sc.path_following
+    fb = FleetBatch(sc, sc.ship_ids)
+    assert fb.alone is None  # the array path
+    plant = PlantCore(sc)
+    states = plant.states()
+    x = np.array([s.eta + s.nu for s in states])
+    _, cmds, _ = FleetBatch(sc, sc.ship_ids).answer(states, x)
+    yaw = [abs(c.tau[2]) for c in cmds]
+    limit = sorted(yaw)[len(yaw) // 2]  # half the fleet past it
+    first = next(c.ship for c in cmds if abs(c.tau[2]) > limit)  # by hand, in ship order
+    fb.bound = (1e12, 1e12, limit)
+    with pytest.raises(m.ImplausibleThrust, match=rf"^ship {first} at step 0 asked for tau"):
+        fb.answer(states, x)
