@@ -108,15 +108,24 @@ def distributed(reps: int) -> None:
     f, s_ = median_of(floor), median_of(sim)
     rows = [("3 ships, lockstep: floor (client nodes, hub) / fleet (authenticated client nodes)",
              f"{f:7.0f} / {s_:7.0f} steps/s  ratio {s_ / f:.2f}x (target >= 0.7x); runs "
-             + ", ".join(f"{b / a:.2f}" for a, b in zip(floor, sim, strict=True)))]
+             + ", ".join(f"{b / a:.2f}" for a, b in zip(floor, sim, strict=True))),
+            ("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in os.getloadavg()))]
+    report("distributed fleet, lockstep", rows)
+    rows = []
     for scen, n, goal in (("paper.toml", 3, 2.5), ("ten_ships.toml", 10, 4.0)):
         ts = [fleet_run(scen, 10.0, "--mode", "realtime")["timing"] for _ in range(reps)]
-        p50, p99 = (median_of([t["latency_ms"][q] for t in ts]) for q in ("p50", "p99"))
+        kept = (f"late steps {median_of([t['late_share'] for t in ts]):.0%}, "
+                f"stale commands {median_of([t['stale_share'] for t in ts]):.0%}")
+        lat = [t["latency_ms"] for t in ts if "latency_ms" in t]
+        if not lat:  # no answer was timed (a machine too loaded to keep 100 Hz)
+            rows.append((f"{n} ships, realtime 100 Hz, 10 s", f"no latency measured; {kept}"))
+            continue
+        p50, p99 = (median_of([la[q] for la in lat]) for q in ("p50", "p99"))
         rows.append((f"{n} ships, realtime 100 Hz, 10 s", f"state->command latency p50 {p50:.3f} ms, "
-                     f"p99 {p99:.3f} ms (target < {goal} ms)"))
+                     f"p99 {p99:.3f} ms (target < {goal} ms); {kept}"))
     rows.append(("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in os.getloadavg())
                  + f" on {os.cpu_count()} cores; medians of {reps}"))
-    report("distributed fleet", rows)
+    report("distributed fleet, realtime", rows)
 
 
 if __name__ == "__main__":

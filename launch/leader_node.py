@@ -53,7 +53,7 @@ class LeaderNode:
         self.machine = LeaderMachine(sc, fresh=False)  # no state until we know whether the run is fresh
         self.core = self.machine.core
         self.p = self.machine.p
-        self.q: queue.Queue = queue.Queue()
+        self.q: queue.SimpleQueue = queue.SimpleQueue()  # C: no Python-level lock per item (the hot path)
         self.wait_recorder = wait_recorder
         self.recorders: set[str] = set()
         self.counts: dict[str, int] = {}

@@ -49,7 +49,7 @@ class PlantNode:
         self.link = self.machine.link
         self.budget = KeyBudget([self.keys.cmd(s) for s in sc.ship_ids])  # one command per ship per step
         self.bad_events = dict.fromkeys(m.BAD_REASONS, 0)  # events the plant could not read
-        self.q: queue.Queue = queue.Queue()
+        self.q: queue.SimpleQueue = queue.SimpleQueue()  # C: no Python-level lock per item (the hot path)
         self.wait_recorder = wait_recorder
         self.startup_timeout_s = startup_timeout_s
         self.counts: dict[str, int] = {}
@@ -86,9 +86,10 @@ class PlantNode:
 
     # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        if not self.budget.admit(str(sample.key_expr)):  # over one per step: dropped unread
+        key = str(sample.key_expr)
+        if not self.budget.admit(key):  # over one per step: dropped unread
             return
-        self.q.put(("cmd", time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
+        self.q.put(("cmd", time.perf_counter(), key, sample.payload.to_bytes()))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
