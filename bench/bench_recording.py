@@ -269,11 +269,76 @@ def recorder_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
             ("ratio (goal >= 0.5)", f"{median_of(ratios):.2f} (rounds: {', '.join(f'{x:.2f}' for x in ratios)})")]
 
 
+def step_rows(repeats: int) -> list[tuple[str, str]]:
+    """Where a recorded in-process step's time goes at 100 ships, one stage at a time on the same
+    step's data (each stage alone, best of `repeats` rounds of 100 calls: CPU time)."""
+    import numpy as np
+
+    from fleet import messages as m
+    from fleet.law import controller_step, initial_state, split
+    from fleet.vessel import FleetBatch
+    from plant.core import PlantCore
+    from plant.machine import PlantMachine
+
+    sc, text = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")
+
+    def best(fn, n: int = 100) -> float:
+        ts = []
+        for _ in range(repeats):
+            t0 = time.process_time()
+            for _ in range(n):
+                fn()
+            ts.append((time.process_time() - t0) / n)
+        return min(ts) * 1e6
+
+    plant = PlantCore(sc)
+    ctl = sc.controller()
+    st = initial_state(ctl, split(plant.x[:, :3]))
+    rows = []
+    law = best(lambda: controller_step(ctl, st, split(plant.x[:, :3]), split(plant.x[:, 3:])))
+    adv = best(plant.advance)
+    rows.append(("numerics: the law on arrays (controller_step)", f"{law:7.0f} us/step"))
+    rows.append(("numerics: the plant's RK4 step (PlantCore.advance)", f"{adv:7.0f} us/step"))
+    states = plant.states()
+    rows.append(("the states as messages (PlantCore.states)", f"{best(plant.states):7.0f} us/step"))
+    fb = FleetBatch(sc, sc.ship_ids)
+    x = np.array([s.eta + s.nu for s in states])
+    fb.answer(states, x)
+    with_g = best(lambda: fb.answer(states, x))
+    without = best(lambda: fb.answer(states, x, None, False))
+    rows.append(("the law and its commands (FleetBatch.answer, no guidance)", f"{without:7.0f} us/step "
+                 f"(the law's own {law:.0f})"))
+    rows.append(("  and the guidance messages", f"{with_g - without:7.0f} us/step"))
+    _, cmds, guid = fb.answer(states, x)
+    enc = m._encoder.encode
+    for name, msgs in (("states", states), ("commands", cmds), ("guidance", guid)):
+        raw = best(lambda msgs=msgs: [enc(x) for x in msgs])
+        one = best(lambda msgs=msgs: [m.encode(x) for x in msgs])
+        many = best(lambda msgs=msgs: m.encode_many(msgs))
+        rows.append((f"encoding the {name} (msgspec alone / encode each / encode_many)",
+                     f"{raw:7.0f} / {one:4.0f} / {many:4.0f} us/step"))
+    pm = PlantMachine(sc)
+    for sid in sc.ship_ids:
+        pm.token("vessel", str(sid), True)
+    pm.token("recorder", "0", True)
+    pm.publish()
+    pm.take()
+
+    def gate() -> None:
+        pm.got = {}
+        for c in cmds:
+            pm.command(c.ship, c)
+
+    rows.append(("the plant's gate on every command (PlantMachine.command)", f"{best(gate):7.0f} us/step"))
+    return rows
+
+
 def main() -> None:
     quick = "--quick" in sys.argv
     rounds = 2 if quick else 3
     report("recording at 100 ships, in-process (side by side per round)",
            inprocess_rows(rounds, 300 if quick else 1000))
+    report("where an engine step's time goes (100 ships, each stage alone, best of rounds)", step_rows(rounds + 2))
     report("where a recorded message's time goes (100 ships, medians)", breakdown_rows(rounds, 100 if quick else 300))
     report("chunk size and zstd level against file size (100 ships)", chunk_rows(100 if quick else 300))
     report("the recorder node's loop (3 ships)", recorder_rows(rounds, 1000 if quick else 3000))
