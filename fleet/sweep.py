@@ -120,12 +120,33 @@ class Sweep:
         return self.grid_columns + self.random_columns + self.derived_columns
 
     def fingerprint(self) -> str:
-        """A digest of every run's scenario: a resumed sweep must be the same study."""
+        """A digest of every run's scenario: a resumed sweep must be the same study. Only the fields
+        that differ from their defaults count, so a release that adds a field (its default keeps the
+        old behaviour) can still finish a study an earlier one began."""
         h = hashlib.sha256()
         for r in self.runs:
             h.update(f"{r.run_id}\n".encode())
-            h.update(r.text.encode())
+            h.update(msgspec.json.encode(non_default_fields(r.scenario)))
         return h.hexdigest()
+
+
+def non_default_fields(value: object) -> object:
+    """A struct as builtins without the fields that hold their default, recursively."""
+    if isinstance(value, msgspec.Struct):
+        out = {}
+        for f in msgspec.structs.fields(value):
+            v = getattr(value, f.name)
+            default = f.default if f.default is not msgspec.NODEFAULT else (
+                f.default_factory() if f.default_factory is not msgspec.NODEFAULT else msgspec.NODEFAULT)
+            if default is msgspec.NODEFAULT or v != default:
+                out[f.encode_name] = non_default_fields(v)
+        tag = value.__struct_config__.tag
+        return {"_tag": tag, **out} if tag is not None else out
+    if isinstance(value, list | tuple):
+        return [non_default_fields(v) for v in value]
+    if isinstance(value, dict):
+        return {k: non_default_fields(v) for k, v in value.items()}
+    return msgspec.to_builtins(value)
 
 
 def _fail(field: str, rule: str) -> NoReturn:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.sweep import SweepError, load_sweep
+from fleet.sweep import SweepError, non_default_fields, load_sweep
 from launch import exitcodes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -441,3 +441,21 @@ def test_a_recorder_kill_in_a_sweep_cuts_each_runs_file_as_fleet_run_inprocess_d
         alone = raw_messages(tmp_path / "single" / str(i) / sc.name / "run.mcap")
         swept = raw_messages(rd / "run.mcap")
         assert set(alone) == set(swept) and all(alone[k] == swept[k] for k in alone)
+
+
+@pytest.mark.timeout(60)
+def test_a_field_written_out_at_its_default_keeps_the_study_resumable_and_a_changed_value_does_not(tmp_path):
+    # a newer release writes fields an older one did not know; at their defaults the study is the same
+    f = write_sweep(tmp_path, SMALL, name="fp", seed=3)
+    sweep = load_sweep(f)
+    same = sweep.fingerprint()
+    # what the digest covers names no table the base leaves at its defaults: a field a newer release
+    # adds with a default that keeps the old behaviour cannot change it
+    covered = non_default_fields(sweep.runs[0].scenario)
+    assert "recording" not in covered and "sea" not in covered and "leader" in covered
+    (tmp_path / "base.toml").write_text(PAPER + "\n[recording]\nguidance_every = 1\n")
+    assert load_sweep(f).fingerprint() == same
+    (tmp_path / "base.toml").write_text(PAPER + "\n[recording]\nguidance_every = 2\n")
+    assert load_sweep(f).fingerprint() != same
+    (tmp_path / "base.toml").write_text(PAPER.replace("speed = 0.25", "speed = 0.26", 1))
+    assert PAPER.count("speed = 0.25") == 1 and load_sweep(f).fingerprint() != same
