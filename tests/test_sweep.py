@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.sweep import SweepError, non_default_fields, load_sweep
+from fleet.sweep import SweepError, load_sweep, non_default_fields
 from launch import exitcodes
 
 ROOT = Path(__file__).resolve().parent.parent
