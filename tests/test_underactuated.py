@@ -10,7 +10,9 @@ The formation error is computed here from the states alone, with the leader solv
 from __future__ import annotations
 
 import math
-from functools import cache
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 
 import msgspec
 import numpy as np
@@ -31,8 +33,30 @@ def scenario(case: str):
     return load_scenario(ROOT / "scenarios" / "otter" / f"{case}.toml")[0]
 
 
-@cache
+_RUNS: dict[str, dict] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _experiments_side_by_side(request):
+    """The experiments the selected tests read, run one process per core before they start: each is a
+    whole 200 s simulation of its own (the same function, `compute`, as a test alone runs)."""
+    cases = sorted({c for item in request.session.items if item.module is request.module
+                    for c in [getattr(item, "callspec", None) and item.callspec.params.get("case")] if c})
+    if len(cases) > 1:
+        with ProcessPoolExecutor(max_workers=min(len(cases), os.cpu_count() or 1),
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+            _RUNS.update(zip(cases, pool.map(compute, cases), strict=True))
+    yield
+    _RUNS.clear()
+
+
 def run(case: str) -> dict:
+    if case not in _RUNS:
+        _RUNS[case] = compute(case)
+    return _RUNS[case]
+
+
+def compute(case: str) -> dict:
     """A whole 200 s run in-process: states, and from the guidance telemetry b_hat and the thrusts."""
     sc = scenario(case)
     guid: dict[int, list[bytes]] = {s: [] for s in sc.ship_ids}
