@@ -44,9 +44,10 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
     """Vessel -> recorder: the law's internal signals. V_g is the part of eq. (7) a vessel can evaluate,
     (z_psi^2 + z_nu^T M z_nu)/2; the b~ term needs the true b, which only the plant knows.
 
-    The underactuated controller (docs/underactuated.md) also sends the fields after `tau` (absent,
+    The underactuated controller (docs/underactuated.md) also sends the fields from `sideslip` to `thrust` (absent,
     not null, from the fully actuated law); its psi_d is the filtered heading psi_f, its z_nu
-    (z_u, v - alpha_v, z_r) and its V_g the part of its own CLF a vessel can evaluate."""
+    (z_u, v - alpha_v, z_r) and its V_g the part of its own CLF a vessel can evaluate. Under
+    `[sensors]` every law also sends eta_measured and nu_measured (absent otherwise)."""
 
     version: int
     ship: int
@@ -72,6 +73,9 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
     beta_hat: float | None = None  # "alos": the sideslip estimate, rad
     U_d: float | None = None  # |alpha_v^I|, m/s
     thrust: tuple[float, float] | None = None  # (port, starboard) propeller thrusts asked, N
+    # with [sensors] (docs/sea.md): the state the law read, measured (the plant's state key has the truth)
+    eta_measured: Vec3 | None = None
+    nu_measured: Vec3 | None = None
 
 
 class Leader(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -355,5 +355,3 @@ def _refuse_unwired(sc: Scenario) -> None:
     unwired = "the sea and sensor models are not wired into the engines yet (docs/sea.md); remove it to run"
     if sc.sea is not None:
         _fail("sea", unwired)
-    if sc.sensors is not None:
-        _fail("sensors", unwired)

@@ -20,9 +20,13 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import msgspec
+import numpy as np
 
 from fleet import messages as m
+from fleet.faults import MeasurementDropoutFault, window_open
 from fleet.scenario import Scenario
+from fleet.sea import Measured, ShipNormals, measure, seen
+from fleet.sea_spec import sensor_model
 from fleet.vessel import VesselCore
 
 KEEP_LEADER_STEPS = 1000  # leader broadcasts older than this many steps before the newest are forgotten
@@ -38,11 +42,57 @@ class Out(NamedTuple):
     msg: msgspec.Struct
 
 
+class Measuring:
+    """What the vessels of one machine measure of their ships (`[sensors]`, docs/sea.md): the true
+    states of a step in, the states the law reads out (fleet.sea: `measure`, then `seen`).
+
+    Each ship's noise comes from its own stream (seed, "sensors", ship id), six normals per sample;
+    the sample of step k is sample j = k // every and always takes normals 6 j .. 6 j + 5 of that
+    stream, so the draws are a function of the step alone: the same in a group of ships or alone,
+    in either engine, and for a vessel that starts late (a restart) or misses steps (a freeze), which
+    skips the normals of the samples it was not there for. A vessel's first state is always measured
+    (it starts from a measurement), with the normals of its step's sample."""
+
+    def __init__(self, sc: Scenario, ships: list[int]):
+        assert sc.sensors is not None
+        self.dt = sc.timing.dt
+        self.model = sensor_model(sc.sensors, self.dt, ships)
+        self.normals = ShipNormals(sc.sensors.seed, "sensors", ships)
+        self.next_sample = 0  # the sample whose normals are next in every ship's stream
+        self.held: Measured | None = None
+        drops = [f for f in sc.faults if isinstance(f, MeasurementDropoutFault)]
+        self.windows = [[(f.t, f.duration) for f in drops if f.ship == sid] for sid in ships]
+
+    def dropped(self, step: int) -> np.ndarray:
+        """Which ships' samples a measurement_dropout window withholds at this step."""
+        return np.array([any(window_open(t, d, step, self.dt) for t, d in w) for w in self.windows], dtype=bool)
+
+    def states(self, states: list[m.ShipState]) -> list[m.ShipState]:
+        """The states of one step (one per ship, in the machine's order) as the law reads them."""
+        step = states[0].step
+        every = self.model.every
+        j = step // every
+        sampled = self.held is None or step % every == 0
+        if sampled and j < self.next_sample:  # a step answered again (its sample was drawn): held
+            sampled = False
+        if sampled:
+            if j > self.next_sample:
+                self.normals.draw(6 * (j - self.next_sample))  # the samples this vessel was not there for
+            self.next_sample = j + 1
+            eta = np.array([st.eta for st in states], dtype=float)
+            nu = np.array([st.nu for st in states], dtype=float)
+            self.held, _ = measure(self.model, self.held, step, eta, nu, self.normals, self.dropped(step))
+        eta_m, nu_m = seen(self.model, self.held, step, self.dt)
+        return [msgspec.structs.replace(st, eta=tuple(e), nu=tuple(v))
+                for st, e, v in zip(states, eta_m.tolist(), nu_m.tolist(), strict=True)]
+
+
 class VesselMachine:
     def __init__(self, sc: Scenario, ships: list[int], core: object | None = None):
         self.sc = sc
         self.ships = list(ships)
         self.core = core if core is not None else VesselCore(sc, self.ships)
+        self.sensors = Measuring(sc, self.ships) if sc.sensors is not None else None
         self.ids = set(self.ships)
         self.follow = sc.path_following
         self.realtime = sc.timing.mode == "realtime"
@@ -167,7 +217,13 @@ class VesselMachine:
             if lm is not None and not self.leader_present:
                 lm = None  # the last broadcast of a leader already gone does not bring it back
             was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost}
-        cmds, guid = self.core.answer([slot[sid] for sid in self.ships], lm)
+        states = [slot[sid] for sid in self.ships]
+        if self.sensors is not None:
+            states = self.sensors.states(states)
+        cmds, guid = self.core.answer(states, lm)
+        if self.sensors is not None:  # the guidance says what the law read
+            guid = [msgspec.structs.replace(g, eta_measured=st.eta, nu_measured=st.nu)
+                    for g, st in zip(guid, states, strict=True)]
         self.started = True
         for sid in sorted(was_lost):
             if not self.core.controllers[sid].leader_lost:

@@ -129,7 +129,8 @@ class Engine:
                          ("leader", None): keys.leader})
         process_faulted = {o.ship for o in self.plant.orders if o.ship is not None
                            and not o.action.startswith("leader_")}
-        self.faulted = bool(process_faulted) or any(f.__struct_config__.tag not in ("thrust_limit", "disturbance")
+        self.faulted = bool(process_faulted) or any(f.__struct_config__.tag not in ("thrust_limit", "disturbance",
+                                                                                     "measurement_dropout")
                                                     for f in sc.faults)
         # one process per faulted ship (a fault hits its process alone); the others share one machine
         # (their controllers are independent: grouping them changes no byte)
