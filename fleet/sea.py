@@ -532,8 +532,14 @@ class Sensors:
             self.position_sigma, self.position_sigma, self.heading_sigma, self.velocity_sigma, self.velocity_sigma,
             self.yaw_rate_sigma))), axis=1)
         e = eta + sd[:, :3] * z[:, :3]
-        e[:, 2] = (e[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+        e[:, 2] = wrapped(e[:, 2])
         return e, nu + sd[:, 3:] * z[:, 3:]
+
+
+def wrapped(psi: Array) -> Array:
+    """Headings in [-pi, pi), as a compass gives them; one already there keeps its every bit."""
+    out = (psi + math.pi) % (2.0 * math.pi) - math.pi
+    return np.where((psi >= -math.pi) & (psi < math.pi), psi, out)
 
 
 @dataclass
@@ -574,5 +580,5 @@ def seen(s: Sensors, held: Measured, step: int, dt: float) -> tuple[Array, Array
     psi, (u, v, r) = held.eta[:, 2], held.nu.T
     c, sn = np.cos(psi), np.sin(psi)
     eta = held.eta + age[:, None] * np.stack([c * u - sn * v, sn * u + c * v, r], axis=1)
-    eta[:, 2] = (eta[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    eta[:, 2] = wrapped(eta[:, 2])
     return eta, held.nu

@@ -128,10 +128,7 @@ def test_every_fault_example_in_the_reference_loads():
     for block in blocks:
         before = '[[faults]]\nkind = "kill"\nship = 1\nt = 10.0\n' if 'kind = "restart"' in block else ""
         if 'kind = "measurement_dropout"' in block:
-            # valid with a [sensors] table, and refused, by name, only because no engine measures yet
-            with pytest.raises(ScenarioError, match="not wired into the engines yet"):
-                parse_scenario(base + "\n[sensors]\nposition_sigma = 0.01\n" + block, "example")
-            continue
+            before = "\n[sensors]\nposition_sigma = 0.01\n"  # a dropout needs sensors to drop
         sc = parse_scenario(base + "\n" + before + block, "example")
         assert sc.faults[-1].t < sc.timing.duration
 

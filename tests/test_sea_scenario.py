@@ -1,5 +1,5 @@
 """The scenario's words for the sea and the sensors: every bad value names its field and rule, a good
-one is refused in one line while the engines do not apply it, the tables read back from their TOML,
+sea is refused in one line while the engines do not apply it (good sensors load), the tables read back from their TOML,
 and a scenario without them is what it was."""
 
 import math
@@ -86,11 +86,12 @@ def test_a_good_sea_is_refused_in_one_line_until_the_engines_apply_it(case):
                         r"yet \(docs/sea\.md\); remove it to run", str(err.value)), str(err.value)
 
 
-def test_good_sensors_and_a_dropout_are_refused_in_one_line_too():
+def test_good_sensors_and_a_dropout_load():
+    """The sensors are wired into the vessels (fleet.vessel_machine): a good table and a dropout load."""
     text = PAPER + ('\n[sensors]\nseed = 2\nposition_sigma = 0.05\nheading_sigma = 0.01\nrate_hz = 20.0\n'
                     '\n[[faults]]\nkind = "measurement_dropout"\nship = 2\nt = 30.0\nduration = 5.0\n')
-    with pytest.raises(ScenarioError, match=r"^paper\.toml(:\d+)?: \$\.sensors: the sea and sensor models are not"):
-        parse_scenario(text, "paper.toml")
+    sc = parse_scenario(text, "paper.toml")
+    assert sc.sensors.rate_hz == 20.0 and isinstance(sc.faults[0], MeasurementDropoutFault)
 
 
 def test_the_tables_read_back_from_their_toml_and_build_their_models():
