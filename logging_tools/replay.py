@@ -66,7 +66,7 @@ HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
 # Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
 # which vanishes on the dark theme, and not so pale that it vanishes on the light one.
 SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.2,
-         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35}
+         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "measured": 0.5}
 AXES_B = ("x", "y", "N")  # earth-fixed b = [b_x, b_y, b_N]
 AXES_TAU = ("X", "Y", "N")  # body-fixed tau = [X, Y, N]
 V_ENTITY = "/errors/log10_V"
@@ -86,7 +86,9 @@ TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") f
 # a ship running the underactuated law (docs/underactuated.md) also has these, in the law's tabs
 UNDERACTUATED_VIEWS = [("β sideslip [rad]", "/underactuated/sideslip"),
                        ("ψ_f, ψ_cmd [rad]", "/underactuated/heading"), ("ŵ [kg m/s]", "/underactuated/w_hat")]
-SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS
+# under [sensors] (docs/sea.md): truth against what each vessel measured, in the law's tabs too
+SENSOR_VIEWS = [("ψ true, measured [rad]", "/sensors/heading"), ("|p measured − p| [m]", "/sensors/position_error")]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS + SENSOR_VIEWS
 
 
 def ship_name(sid: int) -> str:
@@ -107,12 +109,13 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
 
 
 def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0),
-              underactuated: bool = False) -> Blueprint:
+              underactuated: bool = False, sensors: bool = False) -> Blueprint:
     """The layout: map and events left, the errors in the middle, disturbance and thrust right.
     Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
     `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau);
     `underactuated`: a ship runs the underactuated law, whose sideslip, heading reference and
-    observer get tabs beside the law's."""
+    observer get tabs beside the law's; `sensors`: the vessels measure (`[sensors]`), and truth
+    against measurement gets tabs there too."""
     import rerun.blueprint as rrb
 
     axis_x = None
@@ -133,7 +136,8 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
                          rrb.TextLogView(origin="/events", name="Events"), row_shares=[3, 1]),
             rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
                          rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS + (UNDERACTUATED_VIEWS if underactuated
-                                                                          else [])],
+                                                                          else [])
+                                    + (SENSOR_VIEWS if sensors else [])],
                                   active_tab=active[1]), row_shares=[1, 1]),
             rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
                      rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
@@ -400,6 +404,36 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
         Layer(f"{V_ENTITY}/{name}", "Scalars", steps, t, {"scalars": np.log10(np.maximum(V, 1e-300))}),
     ] + [Layer(f"/disturbance/{a}/{name}", "Scalars", steps, t, {"scalars": gd["b_hat"][:, j]})
          for j, a in enumerate(AXES_B)]
+
+
+def sensor_layers(sid: int, col: tuple[int, int, int], gd: dict[str, np.ndarray], state_steps: np.ndarray,
+                  state_eta: np.ndarray, every: int) -> list[Layer]:
+    """Truth against measurement (`[sensors]`): the heading the plant integrated and the one the
+    vessel's law read, and the distance between the measured and the true position, at every guidance
+    row with a state; on the map, the measured position as a small lighter dot at the map rows."""
+    if "eta_measured" not in gd or gd["eta_measured"].ndim != 2:
+        return []
+    name = ship_name(sid)
+    ok, pe = positions_at(state_steps, state_eta, gd["step"])
+    steps, t, em = gd["step"][ok], gd["t"][ok], gd["eta_measured"][ok]
+    mk = steps % every == 0
+    k = int(mk.sum())
+    return [
+        Layer(f"/sensors/heading/{name}", "Scalars", steps, t, {"scalars": np.column_stack([pe[:, 2], em[:, 2]])}),
+        Layer(f"/sensors/position_error/{name}", "Scalars", steps, t,
+              {"scalars": np.hypot(em[:, 0] - pe[:, 0], em[:, 1] - pe[:, 1])}),
+        Layer(f"/map/{name}/measured", "Points2D", steps[mk], t[mk],
+              {"positions": to_map(em[mk, 0], em[mk, 1]), "colors": _tile(shade(col, SHADE["measured"]), k),
+               "radii": np.full(k, -2.0, np.float32), "draw_order": np.full(k, 45.0, np.float32)}),
+    ]
+
+
+def log_sensor_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
+    name = ship_name(sid)
+    rec.log(f"/sensors/heading/{name}", rr.SeriesLines(colors=[col, shade(col, SHADE["measured"])],
+                                                       names=[f"{name} ψ true", f"{name} ψ measured"],
+                                                       widths=[1.5, 1.0]), static=True)
+    rec.log(f"/sensors/position_error/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.0]), static=True)
 
 
 def true_b_layers(steps: np.ndarray, t: np.ndarray, b_true: np.ndarray) -> list[Layer]:
@@ -711,6 +745,10 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
                                    gd["step"], dt, stride)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
+            if sc.sensors is not None:
+                log_sensor_styles(rec, rr, sid, col)
+                layers += sensor_layers(sid, col, gd, steps, eta, every)
+                layers += break_layers([f"{o}/{name}" for _, o in SENSOR_VIEWS], gd["step"], dt, stride)
         layers += thrust_layers(*recorded_thrust(s) if s.tau_applied is not None else
                                 (sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
                                                                membership(data.events, sid, dt))))
@@ -747,7 +785,8 @@ def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0
 
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
-    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario))
+    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario),
+                   sensors=data.scenario.sensors is not None)
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
     with atomic_path(out, same_kind(RRD_MAGIC)) as tmp:

@@ -6,6 +6,7 @@ import json
 import sys
 from collections.abc import Callable
 
+import msgspec
 import numpy as np
 
 from fleet.faults import (
@@ -242,6 +243,8 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
            "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
     out["recording"] = {"guidance_every": data.guidance_every}
+    if sc.sensors is not None:
+        out["sensors"] = msgspec.to_builtins(sc.sensors)
     # the run's end as the plant said it, after its last step, on the run's own events key (read_run
     # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
     ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
@@ -398,6 +401,8 @@ def format_report(summary: dict) -> str:
     every = summary.get("recording", {}).get("guidance_every", 1)
     if every != 1:
         lines.append(f"recording: guidance telemetry every {every} steps (states and commands at every step)")
+    if "sensors" in summary:
+        lines.append(sensors_line(summary["sensors"]))
     if any("model" in r for r in summary["ships"]):
         lines.append("hulls: " + ", ".join(f"ship {r['ship']} {r['model']} ({r['controller']})"
                                            for r in summary["ships"] if "model" in r))
@@ -495,6 +500,19 @@ def format_report(summary: dict) -> str:
     if summary.get("file_read_note"):
         lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)
+
+
+def sensors_line(s: dict) -> str:
+    """What the vessels measured with (`[sensors]`), in one line."""
+    rate = "every step" if s.get("rate_hz") is None else f"{s['rate_hz']:g} Hz"
+    between = ", dead-reckoned between samples" if s.get("between") == "dead_reckon" else ""
+    own = "; ".join(f"ship {o['id']} " + ", ".join(f"{k.removesuffix('_sigma').replace('_', ' ')} {v:g}"
+                                                     for k, v in o.items() if k != "id" and v is not None)
+                    for o in s.get("ships", []))
+    sig = {k: s.get(k, 0.0) for k in ("position_sigma", "heading_sigma", "velocity_sigma", "yaw_rate_sigma")}
+    return (f"sensors: noise sigma position {sig['position_sigma']:g} m, heading {sig['heading_sigma']:g} rad, "
+            f"velocity {sig['velocity_sigma']:g} m/s, yaw rate {sig['yaw_rate_sigma']:g} rad/s; "
+            f"{rate}{between}; seed {s.get('seed', 0)}" + (f"; own: {own}" if own else ""))
 
 
 def lockstep_timing(t: dict) -> str:

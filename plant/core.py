@@ -8,7 +8,14 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
-from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, ThrustLimitFault, fault_step
+from fleet.faults import (
+    CommandDelayFault,
+    CommandLossFault,
+    DisturbanceFault,
+    MeasurementDropoutFault,
+    ThrustLimitFault,
+    fault_step,
+)
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
 from fleet.model import SHIP_MODELS, allocate, command_bound, disturbance_from, within_command_bound
 from fleet.scenario import Scenario
@@ -41,7 +48,9 @@ class PlantCore:
         self.tau_applied = np.zeros((len(self.ids), 3))
         self.saturated = np.zeros((len(self.ids), 3), dtype=bool)
         self.step = 0
-        plant_side = ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
+        # (a measurement dropout acts in the vessel, fleet.vessel_machine; the plant only announces it)
+        plant_side = (ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
+                      | MeasurementDropoutFault)
         self.plant_faults = [f for f in sc.faults if isinstance(f, plant_side)]
 
     @property
@@ -102,7 +111,7 @@ class PlantCore:
                 self.set_disturbance(f.magnitude, f.from_deg)
                 out.append(("fault", None, {"kind": "disturbance", "magnitude": f.magnitude,
                                             "from_deg": f.from_deg, "b": self.b.tolist()}))
-            else:  # link faults act in the plant node; announced here when their window opens
+            else:  # link faults act in the plant node, a dropout in the vessel; announced here when their window opens
                 out.append(("fault", f.ship, msgspec.to_builtins(f)))
         return out
 

@@ -12,7 +12,7 @@ import pytest
 from conftest import ROOT
 
 from fleet import schema
-from fleet.scenario import PathSpec, Scenario, ScenarioError
+from fleet.scenario import PathSpec, Scenario
 from fleet.scenario_toml import parse_scenario
 from fleet.spec import field_docs
 

@@ -12,13 +12,14 @@ import math
 import msgspec
 import numpy as np
 import pytest
-from fleetrun import PAPER, ROOT, fleet, inprocess_bytes, paper_scenario, run_dir
+from fleetrun import PAPER, ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary, undocumented_report_fields
 
 from fleet import messages as m
 from fleet.faults import fault_step
 from fleet.scenario_toml import load_scenario, parse_scenario
 from fleet.vessel_machine import Measuring
-from logging_tools.mcap_io import raw_messages
+from logging_tools.mcap_io import raw_messages, read_run
+from logging_tools.replay import write_rrd
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -158,3 +159,28 @@ def test_distributed_lockstep_equals_inprocess_in_every_byte_with_sensors_a_drop
 def test_the_shipped_sensor_scenario_loads():
     sc, _ = load_scenario(ROOT / "scenarios" / "sea" / "sensors.toml")
     assert sc.sensors is not None and sc.sensors.rate_hz == 20.0
+
+
+def test_the_report_says_the_sensors_and_the_replay_draws_truth_against_measurement(tmp_path):
+    """A 2 s in-process run of the shipped scenario (dropout moved to 1 s): the report's JSON has the
+    `[sensors]` table and nothing undocumented, its text says it in one line; the replay draws each
+    ship's measured position on the map and its true and measured heading, from the recorded file
+    (at a sample step the measured heading is the true one within 5 heading sigmas)."""
+    text = (ROOT / "scenarios" / "sea" / "sensors.toml").read_text().replace("t = 20.0", "t = 1.0")
+    f = paper_scenario(tmp_path, 2.0, name="looked", base=text.replace('name = "sensors"', 'name = "paper"'))
+    fleet("run", f, "--engine", "inprocess", "--out", str(tmp_path / "runs"), "--quiet")
+    d = run_dir(tmp_path / "runs")
+    s = summary(d)
+    assert s["sensors"]["rate_hz"] == 20.0 and s["sensors"]["ships"][0]["position_sigma"] == 0.02
+    assert undocumented_report_fields(s) == []
+    out = fleet("report", str(d)).stdout
+    assert "sensors: noise sigma position 0.01 m, heading 0.005 rad" in out and "20 Hz, dead-reckoned" in out
+    data = read_run(d / "run.mcap", quiet=True)
+    sent = write_rrd(data, tmp_path / "run.rrd", quiet=True)
+    for sid in (1, 2, 3):
+        assert sent[f"/sensors/heading/ship{sid}"] == 201 and sent[f"/map/ship{sid}/measured"] > 0
+        gd, st = data.ships[sid].guidance, data.ships[sid]
+        assert np.array_equal(gd["step"], st.state_step)
+        fresh = (gd["step"] % 5 == 0) & ~((sid == 1) & (gd["step"] >= 100) & (gd["step"] < 200))
+        dpsi = (gd["eta_measured"][:, 2] - st.eta[:, 2])[fresh]  # a fresh sample: the noise alone
+        assert 0 < np.abs(dpsi).max() < 5 * 0.005, sid
