@@ -54,6 +54,21 @@ def time_to_slot(t: np.ndarray, err: np.ndarray, tol: float = SLOT_TOLERANCE) ->
     return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
 
 
+SETTLED_SHARE = 0.5  # the settled window: the last half of the run (with noise, "final error" alone says little)
+
+
+def settled_stats(t: np.ndarray, err: np.ndarray, last_t: float | None = None) -> tuple[float | None, float | None]:
+    """(mean, 95th percentile) of a formation error over the settled window, from (1 - SETTLED_SHARE)
+    of the run's last time (`last_t`, default t's last) to it; (None, None) for no sample there."""
+    if len(t) == 0:
+        return None, None
+    end = float(t[-1]) if last_t is None else last_t
+    x = err[t >= (1.0 - SETTLED_SHARE) * end]
+    if len(x) == 0:
+        return None, None
+    return float(np.mean(x)), float(np.percentile(x, 95.0))
+
+
 def thrust_applied(sc: Scenario, ship: int, t: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """The thrust the ship actually got for each command: saturated by its thrust limit (the
     scenario's, then each `thrust_limit` fault from the step it lands on), as the plant does."""

@@ -29,7 +29,7 @@ import msgspec
 import numpy as np
 
 from fleet.files import open_regular
-from fleet.metrics import FAULT_STUDY_FIELDS, fault_study, run_leader, ship_summary
+from fleet.metrics import FAULT_STUDY_FIELDS, fault_study, formation_error, run_leader, settled_stats, ship_summary
 from fleet.scenario import Scenario, ScenarioError
 from fleet.scenario_toml import load_scenario, parse_scenario, scenario_toml
 from fleet.validation import name_problem, validate
@@ -438,12 +438,13 @@ def load_sweep(path: str | Path) -> Sweep:
 # -- one run's row, many runs' summary ---------------------------------------------------------------
 
 SHIP_FIELDS = ("settle_s", "final_error_m", "max_error_m", "max_tau_X", "max_tau_Y", "max_tau_N")
+SETTLED_FIELDS = ("settled_p95_m", "settled_mean_m")  # the worst ship's, over the settled window (fleet.metrics)
 
 
 def row_columns(sweep: Sweep) -> list[str]:
     ships = [f"ship{sid}_{f}" for sid in sweep.base.ship_ids for f in SHIP_FIELDS]
     study = list(FAULT_STUDY_FIELDS) if sweep.varies_faults else []
-    return ["run_id", *sweep.columns, "status", "settle_s", *study, *ships, "wall_s", "error"]
+    return ["run_id", *sweep.columns, "status", "settle_s", *SETTLED_FIELDS, *study, *ships, "wall_s", "error"]
 
 
 def result_row(sc: Scenario, steps: np.ndarray, eta: dict[int, np.ndarray],
@@ -452,8 +453,10 @@ def result_row(sc: Scenario, steps: np.ndarray, eta: dict[int, np.ndarray],
     """A finished run's numbers, as `fleet run`'s report computes them (fleet.metrics.ship_summary)
     against the run's leader (`run_leader`: the leader's `broadcasts` under path following): per
     ship the time it is within the slot tolerance for good, final and max formation error, max
-    |tau| per axis as applied (after saturation); the run's settle time is its slowest ship's; and
-    what its first fault did (`fault_study`; all None without faults).
+    |tau| per axis as applied (after saturation); the run's settle time is its slowest ship's, its
+    settled p95 and mean the worst ship's formation error statistics over the settled window (the
+    last half of the run, `fleet.metrics.settled_stats`); and what its first fault did
+    (`fault_study`; all None without faults).
 
     `eta`: ship -> (N, 3) states at `steps` (every ship at the same steps); `thrust`: ship ->
     (times, (M, 3) commands); `events`: the run's. From the in-process engine's arrays or from a
@@ -462,10 +465,13 @@ def result_row(sc: Scenario, steps: np.ndarray, eta: dict[int, np.ndarray],
     t = steps * sc.timing.dt
     leader, U = run_leader(sc, list(broadcasts), int(steps.max()) + 1 if len(steps) else 1)
     row: dict[str, object] = {}
-    settled = []
+    settled, p95, mean = [], [], []
     for sid in sc.ship_ids:
         cmd_t, tau = thrust[sid]
         s = ship_summary(sc, sid, steps, t, eta[sid], cmd_t, tau, leader)
+        mu, q = settled_stats(t, formation_error(sc, sid, steps, eta[sid], leader))
+        mean.append(mu)
+        p95.append(q)
         X, Y, N = (s["max_abs_tau"][a] for a in "XYN")
         row.update({f"ship{sid}_settle_s": s["time_to_slot_s"],
                     f"ship{sid}_final_error_m": s["final_formation_error_m"],
@@ -475,6 +481,8 @@ def result_row(sc: Scenario, steps: np.ndarray, eta: dict[int, np.ndarray],
     ok = all(x is not None for x in settled)
     row["settle_s"] = max(settled) if ok else None  # type: ignore[type-var]
     row["status"] = "ok" if ok else "not_settled"
+    row["settled_p95_m"] = None if None in p95 else max(p95)  # type: ignore[type-var]
+    row["settled_mean_m"] = None if None in mean else max(mean)  # type: ignore[type-var]
     row.update(fault_study(sc, steps, eta, list(events), leader, U))
     return row
 
@@ -524,6 +532,8 @@ def summarize_rows(sweep: Sweep, rows: list[dict], wall_s: float, interrupted: b
             points.append({**dict(zip(sweep.grid_columns, point, strict=True)), "runs": len(mine), "ok": len(ok),
                            "settle_max_s": max((float(r["settle_s"]) for r in ok), default=None),
                            "settle_p50_s": _percentile([float(r["settle_s"]) for r in ok], 50),
+                           "settled_p95_p50_m": _percentile([float(r["settled_p95_m"]) for r in mine
+                                                             if r.get("settled_p95_m") not in (None, "")], 50),
                            "max_abs_tau": tau})
         out["grid"] = points
     if sweep.varies_faults:

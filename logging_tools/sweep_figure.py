@@ -203,18 +203,126 @@ def sweep_svg(sweep: Sweep, rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def varies_sea(sweep: Sweep) -> bool:
+    """A sea study: every grid axis sets fields of `[sea]` or `[sensors]` (its figure: the settled
+    formation error against them)."""
+    def fields(ax: object) -> list[str]:
+        return [ax.field] if isinstance(ax.field, str) else list(ax.field)  # type: ignore[attr-defined]
+    return bool(sweep.spec.grid) and all(f.startswith(("sea.", "sensors.")) for ax in sweep.spec.grid
+                                         for f in fields(ax))
+
+
 def sweep_figure_line(sweep: Sweep, rows: list[dict], out: Path) -> str:
     """Write the sweep's picture; the line saying where it is (or why there is none)."""
     if not rows:
         return "no picture: no run finished"
+    sea = not sweep.varies_faults and varies_sea(sweep)
     try:
-        svg = fault_study_svg(sweep, rows) if sweep.varies_faults else sweep_svg(sweep, rows)
+        svg = fault_study_svg(sweep, rows) if sweep.varies_faults else settled_svg(sweep, rows) if sea \
+            else sweep_svg(sweep, rows)
         write_atomic(out, svg, replace=same_kind(b"<svg", b"<?xml"))
     except Exception as exc:  # noqa: BLE001 - the results are written; the picture must not fail the sweep
         return f"no picture: {type(exc).__name__}: {exc}"
     what = "the fault's effects over the time it lands" if sweep.varies_faults \
+        else "the settled formation error against the sea and the sensors" if sea \
         else "settle-time distribution and initial positions"
     return f"picture: {out} ({what}; opens in any browser)"
+
+
+SETTLED_W, SETTLED_H = 760, 500
+SETTLED_BOX = (80.0, 90.0, 620.0, 330.0)
+
+
+def settled_svg(sweep: Sweep, rows: list[dict]) -> str:
+    """The settled formation error's 95th percentile (the worst ship's, over the last half of each
+    run: `settled_p95_m`) against the last grid axis, one colour per value of the others; every run
+    a dot (data-run, data-x, data-y), each grid point's median joined by a line; log-log where the
+    values allow (a zero noise sits at the left edge, marked "0"). Runs that diverged are crosses
+    along the top."""
+    from fleet.sweep import grid_point_of
+
+    axes = sweep.spec.grid
+    last = axes[-1]
+    others = list(itertools.product(*(ax.values for ax in axes[:-1])))  # [()] with one axis
+    n_last = len(last.values)
+
+    def xval(v: object) -> float:
+        return float(v[0] if isinstance(v, list) else v)  # type: ignore[arg-type, index]
+
+    xs = [xval(v) for v in last.values]
+    pos = sorted(x for x in xs if x > 0)
+    by_id = {int(r["run_id"]): r for r in rows}
+    ys = [v for r in by_id.values() if (v := _f(r.get("settled_p95_m"))) is not None and v > 0]
+    y_lo, y_hi = (min(ys), max(ys)) if ys else (1e-3, 1.0)
+    y_lo, y_hi = 10 ** math.floor(math.log10(y_lo)), 10 ** math.ceil(math.log10(y_hi) + 1e-12)
+    x_lo = math.log10(pos[0]) - 0.5 if pos else -1.0
+    x_hi = math.log10(pos[-1]) + 0.15 if pos else 1.0
+    bx, by, bw, bh = SETTLED_BOX
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        lx = math.log10(x) if x > 0 else x_lo + 0.15
+        return (bx + (lx - x_lo) / (x_hi - x_lo) * bw,
+                by + bh - (math.log10(max(y, y_lo)) - math.log10(y_lo)) / (math.log10(y_hi) - math.log10(y_lo)) * bh)
+
+    xname = last.name or (last.field if isinstance(last.field, str) else " = ".join(last.field))
+    diverged = [r for r in by_id.values() if r["status"] not in ("ok", "not_settled")]
+    out = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{SETTLED_W}" height="{SETTLED_H}" '
+        f'viewBox="0 0 {SETTLED_W} {SETTLED_H}" font-family="sans-serif" font-size="12">',
+        f'<rect width="{SETTLED_W}" height="{SETTLED_H}" fill="white"/>',
+        f'<text x="{SETTLED_W / 2}" y="24" text-anchor="middle" font-size="15">{_text(sweep.spec.name)}: settled '
+        f'formation error p95 (worst ship, last half of {sweep.runs[0].scenario.timing.duration:g} s), '
+        f'{len(by_id)} of {len(sweep.runs)} runs</text>',
+        f'<text x="{SETTLED_W / 2}" y="44" text-anchor="middle" fill="#444">{_text(sweep.spec.description)}</text>',
+        f'<rect x="{bx}" y="{by}" width="{bw}" height="{bh}" fill="none" stroke="#999"/>',
+    ]
+    e = math.log10(y_lo)
+    while e <= math.log10(y_hi) + 1e-9:
+        _, yp = px(1.0, 10 ** e)
+        out.append(f'<line x1="{bx}" y1="{yp:.2f}" x2="{bx + bw}" y2="{yp:.2f}" stroke="#eee"/>'
+                   f'<text x="{bx - 6}" y="{yp + 4:.2f}" text-anchor="end">{10 ** e:g}</text>')
+        e += 1
+    for x in xs:
+        xp, _ = px(x, y_lo)
+        out.append(f'<line x1="{xp:.2f}" y1="{by}" x2="{xp:.2f}" y2="{by + bh}" stroke="#f2f2f2"/>'
+                   f'<text x="{xp:.2f}" y="{by + bh + 16}" text-anchor="middle">{x:g}</text>')
+    out.append(f'<text x="{bx + bw / 2}" y="{by + bh + 36}" text-anchor="middle">{_text(xname)}</text>')
+    out.append(f'<text x="{bx - 52}" y="{by + bh / 2}" text-anchor="middle" '
+               f'transform="rotate(-90 {bx - 52} {by + bh / 2})">settled p95 [m]</text>')
+    for j, other in enumerate(others):
+        col = _rgb(series_colour(j))
+        label = ", ".join(f"{ax.name or ax.field} {_grid_value(v)}" for ax, v in zip(axes[:-1], other, strict=True))
+        if label:
+            out.append(f'<circle cx="{bx + 10 + 200 * j}" cy="66" r="4" fill="{col}"/>'
+                       f'<text x="{bx + 19 + 200 * j}" y="70">{_text(label)}</text>')
+        med = []
+        for i, x in enumerate(xs):
+            g = j * n_last + i
+            vals = []
+            for run_id, r in sorted(by_id.items()):
+                y = _f(r.get("settled_p95_m"))
+                if grid_point_of(sweep, r) != g or y is None:
+                    continue
+                vals.append(y)
+                xp, yp = px(x, y)
+                out.append(f'<circle class="run" data-run="{run_id}" data-x="{x!r}" data-y="{y!r}" cx="{xp:.2f}" '
+                           f'cy="{yp:.2f}" r="3.5" fill="{col}" fill-opacity="0.7"/>')
+            if vals:
+                med.append(px(x, float(np.median(vals))))
+        if len(med) > 1:
+            out.append(f'<polyline class="median" data-series="{j}" points="'
+                       + " ".join(f"{a:.2f},{b:.2f}" for a, b in med) + f'" fill="none" stroke="{col}"/>')
+    for r in diverged:
+        g = grid_point_of(sweep, r)
+        xp, _ = px(xs[g % n_last], y_hi)
+        out.append(f'<path class="diverged" data-run="{r["run_id"]}" d="M{xp - 4:.2f},{by + 2:.2f}L{xp + 4:.2f},'
+                   f'{by + 10:.2f}M{xp - 4:.2f},{by + 10:.2f}L{xp + 4:.2f},{by + 2:.2f}" stroke="black" '
+                   f'stroke-width="2"/>')
+    if diverged:
+        out.append(f'<text x="{bx + 6}" y="{by + 22}" font-size="10">x: diverged or failed '
+                   f'({len(diverged)} runs)</text>')
+    out.append('</svg>')
+    return "\n".join(out) + "\n"
 
 
 def _s(v: object) -> str:
