@@ -361,14 +361,18 @@ def format_outcomes(sweep: Sweep, summary: dict) -> str:
         head = "  ".join(f"{c[:w]:>{w}}" for c, w in zip(cols, wid, strict=True)) \
             + f"  {'ok/runs':>8}  {'settle p50':>10}  {'settle max':>10}" \
             + "".join(f"  {h:>8}" for h in ("max |X|", "max |Y|", "max |N|"))
+        sea = varies_sea(sweep)  # a sea or sensor study: the settled formation error too
+        head += "  settled p95 p50" if sea else ""
         lines += ["", head, "-" * len(head)]
         for p, v in zip(summary["grid"], shown, strict=True):
             vals = "  ".join(f"{x[:w]:>{w}}" for x, w in zip(v, wid, strict=True))
             tau = p["max_abs_tau"]
             taus = "  ".join("-".rjust(8) if tau[a] is None else f"{tau[a]:>6.3g} {'Nm' if a == 'N' else 'N '}"
                              for a in "XYN")
+            q = p.get("settled_p95_p50_m")
             lines.append(f"{vals}  {p['ok']:>3}/{p['runs']:<4}  {_s(p['settle_p50_s']):>10}  "
-                         f"{_s(p['settle_max_s']):>10}  {taus}")
+                         f"{_s(p['settle_max_s']):>10}  {taus}"
+                         + ((f"  {q:>13.3g} m" if q is not None else f"  {'-':>15}") if sea else ""))
     if "fault_study" in summary:
         lines += ["", *format_fault_study(sweep, summary["fault_study"])]
     return "\n".join(lines)

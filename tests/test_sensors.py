@@ -184,3 +184,36 @@ def test_the_report_says_the_sensors_and_the_replay_draws_truth_against_measurem
         fresh = (gd["step"] % 5 == 0) & ~((sid == 1) & (gd["step"] >= 100) & (gd["step"] < 200))
         dpsi = (gd["eta_measured"][:, 2] - st.eta[:, 2])[fresh]  # a fresh sample: the noise alone
         assert 0 < np.abs(dpsi).max() < 5 * 0.005, sid
+
+
+def test_the_settled_statistics_are_those_of_the_last_half_by_hand():
+    """err = t on t = 0 .. 100 s: the last half is 50 .. 100, mean 75, p95 (linear interpolation
+    between samples) 50 + 0.95 * 50 = 97.5; a run shorter than one sample has none."""
+    from fleet.metrics import settled_stats
+
+    t = np.linspace(0.0, 100.0, 10001)
+    mean, p95 = settled_stats(t, t.copy())
+    assert abs(mean - 75.0) < 1e-9 and abs(p95 - 97.5) < 1e-9
+    assert settled_stats(np.zeros(0), np.zeros(0)) == (None, None)
+
+
+def test_a_sensor_study_draws_every_run_at_its_noise_and_p95(tmp_path):
+    """The shipped study's figure from made-up rows: one dot per run that finished, at its noise and
+    its settled_p95_m, a cross per diverged run; the sweep's rows have the settled columns."""
+    import xml.etree.ElementTree as ET
+
+    from fleet.sweep import load_sweep, row_columns
+    from logging_tools.sweep_figure import settled_svg, varies_sea
+
+    sw = load_sweep(ROOT / "scenarios" / "sweeps" / "sea_noise.toml")
+    assert varies_sea(sw) and {"settled_p95_m", "settled_mean_m"} <= set(row_columns(sw))
+    rows = [{"run_id": r.run_id, "status": "ok", "settled_p95_m": 0.01 * (1 + r.run_id)} for r in sw.runs]
+    rows[-1] = {"run_id": rows[-1]["run_id"], "status": "diverged", "settled_p95_m": None}
+    root = ET.fromstring(settled_svg(sw, rows))
+    dots = [e for e in root.iter("{http://www.w3.org/2000/svg}circle") if e.get("class") == "run"]
+    assert len(dots) == len(rows) - 1
+    for d in dots:
+        r = sw.runs[int(d.get("data-run"))]
+        assert float(d.get("data-y")) == 0.01 * (1 + r.run_id)
+        assert float(d.get("data-x")) == r.scenario.sensors.position_sigma
+    assert len([e for e in root.iter("{http://www.w3.org/2000/svg}path") if e.get("class") == "diverged"]) == 1
