@@ -66,7 +66,7 @@ HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
 # Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
 # which vanishes on the dark theme, and not so pale that it vanishes on the light one.
 SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.2,
-         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "measured": 0.5}
+         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "measured": 0.3}
 AXES_B = ("x", "y", "N")  # earth-fixed b = [b_x, b_y, b_N]
 AXES_TAU = ("X", "Y", "N")  # body-fixed tau = [X, Y, N]
 V_ENTITY = "/errors/log10_V"
