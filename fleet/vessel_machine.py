@@ -23,7 +23,7 @@ import msgspec
 import numpy as np
 
 from fleet import messages as m
-from fleet.faults import MeasurementDropoutFault, window_open
+from fleet.faults import MeasurementDropoutFault, measurement_dropped
 from fleet.scenario import Scenario
 from fleet.sea import Measured, ShipNormals, measure, seen
 from fleet.sea_spec import sensor_model
@@ -60,12 +60,14 @@ class Measuring:
         self.normals = ShipNormals(sc.sensors.seed, "sensors", ships)
         self.next_sample = 0  # the sample whose normals are next in every ship's stream
         self.held: Measured | None = None
-        drops = [f for f in sc.faults if isinstance(f, MeasurementDropoutFault)]
-        self.windows = [[(f.t, f.duration) for f in drops if f.ship == sid] for sid in ships]
+        self.ships = list(ships)
+        self.drops = [f for f in sc.faults if isinstance(f, MeasurementDropoutFault)]
 
     def dropped(self, step: int) -> np.ndarray:
         """Which ships' samples a measurement_dropout window withholds at this step."""
-        return np.array([any(window_open(t, d, step, self.dt) for t, d in w) for w in self.windows], dtype=bool)
+        if not self.drops:
+            return np.zeros(len(self.ships), dtype=bool)
+        return np.array(measurement_dropped(self.drops, self.ships, step, self.dt), dtype=bool)
 
     def states(self, states: list[m.ShipState]) -> list[m.ShipState]:
         """The states of one step (one per ship, in the machine's order) as the law reads them."""
