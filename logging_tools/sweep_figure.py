@@ -229,8 +229,8 @@ def sweep_figure_line(sweep: Sweep, rows: list[dict], out: Path) -> str:
     return f"picture: {out} ({what}; opens in any browser)"
 
 
-SETTLED_W, SETTLED_H = 760, 510
-SETTLED_BOX = (80.0, 100.0, 620.0, 330.0)
+SETTLED_W, SETTLED_H = 760, 520
+SETTLED_BOX = (80.0, 110.0, 620.0, 330.0)
 
 
 def settled_svg(sweep: Sweep, rows: list[dict]) -> str:
@@ -293,7 +293,7 @@ def settled_svg(sweep: Sweep, rows: list[dict]) -> str:
         col = _rgb(series_colour(j))
         label = ", ".join(f"{ax.name or ax.field} {_grid_value(v)}" for ax, v in zip(axes[:-1], other, strict=True))
         if label:
-            lx, ly = bx + 10 + 210 * (j % 3), 58 + 15 * (j // 3)  # three to a row
+            lx, ly = bx + 10 + 310 * (j % 2), 58 + 14 * (j // 2)  # two to a row
             out.append(f'<circle cx="{lx}" cy="{ly}" r="4" fill="{col}"/>'
                        f'<text x="{lx + 9}" y="{ly + 4}">{_text(label)}</text>')
         med = []
