@@ -19,13 +19,21 @@ series breaks (a `Clear`) where a ship's drawn rows skip one: its source was los
 run)` declares the subscribers for all of them on a Zenoh session (the launcher's hub session).
 `close()` waits a moment for the run's last rows, which the subscribers' threads may still be
 taking in, then sends everything.
+
+The view never holds the run up: a viewer that goes away (closed, killed) or stops taking rows
+within SEND_WAIT_S turns the view off with one line (`off`), and nothing is sent after; the end of
+a run waits at most SEND_WAIT_S for delivery and for the stream to close.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import sys
 import threading
 from collections import deque
+from collections.abc import Callable
+from types import ModuleType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -71,14 +79,44 @@ if TYPE_CHECKING:
 LIVE_RATE_HZ = 5.0
 FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
 LIVE_KINDS = ("state", "guidance", "events")
-SEND_WAIT_S = 5.0  # wall seconds the end of a run waits for its last rows to reach a viewer (one gone: not for ever)
+SEND_WAIT_S = 5.0  # wall seconds a block, or the run's last rows, may take to reach a viewer (one gone: not for ever)
+QUIET_SDK_LOG = "warn,re_grpc_client=off,re_sdk=off"  # RUST_LOG while rerun is imported (`import_rerun_quietly`)
+
+
+def import_rerun_quietly() -> ModuleType:
+    """The rerun module, its SDK's own log lines about a lost connection silenced (the view says that
+    in one line of its own, `LiveView.off`). Rust's logging reads RUST_LOG once, when rerun is first
+    imported; it is set for that moment only, so the fleet's nodes started later keep theirs."""
+    if "rerun" in sys.modules:
+        return sys.modules["rerun"]
+    before = os.environ.get("RUST_LOG")
+    if before is None:
+        os.environ["RUST_LOG"] = QUIET_SDK_LOG
+    try:
+        import rerun as rr
+    finally:
+        if before is None:
+            os.environ.pop("RUST_LOG", None)
+    return rr
+
+
+def _within(fn: Callable[[], object], timeout_s: float) -> bool:
+    """Run fn on a thread of its own; False if it has not returned within timeout_s (it is left to
+    finish by itself, a daemon that cannot hold the process)."""
+    t = threading.Thread(target=fn, name="live-view-close", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    return not t.is_alive()
 
 
 class LiveView:
-    def __init__(self, rec: RecordingStream, sc: Scenario, run: str = "live", engine: str | None = None):
-        import rerun as rr
-
+    def __init__(self, rec: RecordingStream, sc: Scenario, run: str = "live", engine: str | None = None,
+                 replay_hint: str = "`fleet replay RUN --spawn`"):
+        rr = import_rerun_quietly()
         self.rr, self.stream, self.sc = rr, rec, sc
+        self.replay_hint = replay_hint
+        self.failed: str | None = None  # why the view is off, once it is (`off`)
+        self._off_lock = threading.Lock()
         dt = sc.timing.dt
         self.every = max(1, int(round(1.0 / (LIVE_RATE_HZ * dt))))
         self.gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
@@ -124,12 +162,37 @@ class LiveView:
         while not self._stop.wait(FLUSH_S):
             with self.lock:
                 self._send_pending()
+            self._delivered()  # outside the lock: the subscribers' threads never wait on the viewer
 
     def _send_pending(self) -> None:
         """Send what arrived as one block per entity (the caller holds the lock)."""
-        if self.pending and not self.closed:
+        if self.pending and not self.closed and self.failed is None:
             layers, self.pending = merge_layers(self.pending), []
-            send_layers(self.stream, self.rr, layers)
+            try:
+                send_layers(self.stream, self.rr, layers)
+            except Exception as exc:  # noqa: BLE001 - whatever the SDK raises, the run goes on
+                self.off(exc)
+        elif self.failed is not None:
+            self.pending = []
+
+    def _delivered(self) -> None:
+        """Wait (up to SEND_WAIT_S) until what was sent reached the viewer or file; a connection
+        severed (the viewer closed or killed) or a viewer that takes no more turns the view off."""
+        if self.failed is not None:
+            return
+        try:
+            self.stream.flush(timeout_sec=SEND_WAIT_S)
+        except Exception as exc:  # noqa: BLE001 - rerun raises RuntimeError; the run goes on either way
+            self.off(exc)
+
+    def off(self, why: BaseException | str) -> None:
+        """Stop sending, and say so in one line (once, whichever thread finds out first)."""
+        with self._off_lock:
+            if self.failed is not None:
+                return
+            self.failed = str(why).splitlines()[0] if str(why) else type(why).__name__
+        print(f"live view off: the Rerun viewer stopped taking the run ({self.failed}); the run goes on and is "
+              f"recorded: replay it afterwards with {self.replay_hint}", file=sys.stderr, flush=True)
 
     def _emit(self, layers: list[Layer], step: int) -> None:
         self.pending += layers
@@ -151,10 +214,11 @@ class LiveView:
                     self.pending += self._guidance_map(sid, rows)
                     self.waiting[sid] = []
             self._send_pending()
-        self.stream.flush(timeout_sec=SEND_WAIT_S)
+        self._delivered()
 
     def close(self, wait_s: float = 1.0) -> None:
-        """Send everything and close the stream (a viewer's connection or the .rrd file)."""
+        """Send everything and close the stream (a viewer's connection or the .rrd file), never
+        waiting more than about wait_s + 2 SEND_WAIT_S on a viewer."""
         if self.closed:
             return
         self._stop.set()
@@ -162,7 +226,8 @@ class LiveView:
         self.flush(wait_s)
         with self.lock:
             self.closed = True
-        self.stream.disconnect()
+        if not _within(self.stream.disconnect, SEND_WAIT_S):
+            self.off(f"closing the connection took more than {SEND_WAIT_S:g} s")
 
     # -- taking messages in -------------------------------------------------------------------------
     def _leader_at(self, step: int) -> float:
@@ -295,10 +360,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
     for without end, `cancel` stops the wait), or, for tests, into an .rrd file. When no viewer comes
     up, one line says the live view is off and how to see the run afterwards (`replay_hint`), and
     None is returned: the run goes on, its recording is the record."""
-    import sys
-
-    import rerun as rr
-
+    rr = import_rerun_quietly()
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     if save:
         rec.save(save, default_blueprint=blueprint(sc.timing.duration, underactuated=runs_underactuated(sc)))
@@ -312,4 +374,4 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
         rec.connect_grpc(viewer.url, default_blueprint=blueprint(underactuated=runs_underactuated(sc)))
         print(f"live view: a Rerun viewer (pid {viewer.pid}, listening on {LOOPBACK}:{viewer.port} only)",
               file=sys.stderr)
-    return LiveView(rec, sc, f"{run}-live", engine)
+    return LiveView(rec, sc, f"{run}-live", engine, replay_hint)

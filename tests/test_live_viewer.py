@@ -45,6 +45,13 @@ def live_lines(err: str) -> list[str]:
     return [ln for ln in err.splitlines() if "live view" in ln]
 
 
+def no_adapter(err: str) -> bool:
+    """The live view went off because a headless viewer found no Vulkan adapter (a test environment's
+    limit, not the code's)."""
+    return any(ln.startswith("live view off:") and ("render context" in ln or "graphics adapter" in ln)
+               for ln in live_lines(err))
+
+
 def assert_ran_to_its_end(code: int, out: Path, err: str) -> Path:
     """Exit OK, the run complete and every step in its recording (the record, with or without a view)."""
     assert code == exitcodes.OK, err
@@ -106,7 +113,7 @@ def test_a_viewer_that_comes_up_gets_the_whole_run_and_listens_on_loopback_only(
     p, mark = start_run(out, None, "--viewer-headless", "--viewer-wait", "120")
     code, _, err = finished(p, 250)
     (line,) = live_lines(err)
-    if line.startswith("live view off:") and ("render context" in line or "graphics adapter" in line):
+    if no_adapter(err):
         pytest.skip(f"no Vulkan adapter for a headless viewer here (mesa-vulkan-drivers): {line}")
     d = assert_ran_to_its_end(code, out, err)
     assert line.startswith("live view: a Rerun viewer"), err
@@ -125,4 +132,56 @@ def test_a_viewer_that_comes_up_gets_the_whole_run_and_listens_on_loopback_only(
         assert timelines["sim_time"] == (0, int(float(DURATION) * 1e9)), timelines
     finally:
         os.killpg(pid, signal.SIGTERM)
+    assert_no_viewer_left(mark)
+
+
+def viewer_steps(port: int, run: str) -> int | None:
+    """The newest step of the run's live recording the viewer on `port` holds (None: none yet)."""
+    import rerun.experimental as rrx
+
+    try:
+        state = rrx.ViewerClient(f"rerun+http://127.0.0.1:{port}/proxy").get_state()
+    except Exception:  # noqa: BLE001 - not answering (yet)
+        return None
+    for rec in state.recordings:
+        if rec.store_id.endswith(f":{run}-live"):
+            ends = [t.end for t in rec.timelines if t.name == "step"]
+            return ends[0] if ends else None
+    return None
+
+
+@pytest.mark.timeout(300)
+def test_a_viewer_killed_mid_run_turns_the_live_view_off_in_one_line_and_the_run_goes_on(tmp_path):
+    """The viewer is killed once it holds some of the run, while the run goes (a 20 s lockstep run:
+    2000 steps, some 4 s on an idle machine; the first rows reach the viewer within a block,
+    FLUSH_S); the run ends as documented (exit 0, complete), one line says the view went off, and
+    nothing hangs."""
+    out = tmp_path / "runs"
+    p, mark = start_run(out, None, "--viewer-headless", "--viewer-wait", "120", "--duration", "20",
+                        "--run-name", "vkill")  # the last --duration counts
+    try:
+        up = wait_for(lambda: viewer_listening(mark) or p.poll() is not None, "the viewer to listen")
+        if up is True:  # the run ended first: no viewer came up (skipped below, or failed)
+            _, _, err = finished(p, 200)
+            pytest.skip(f"no viewer came up: {live_lines(err)}") if no_adapter(err) else pytest.fail(err)
+        pid, addrs = up
+        ports = [n for _, n in addrs]
+        got = wait_for(lambda: next((s for n in ports if (s := viewer_steps(n, "vkill"))), None),
+                       "the viewer to hold some of the run")
+        assert p.poll() is None and got < 2000, got  # killed mid-run
+        os.kill(pid, signal.SIGKILL)  # the viewer proper (the process that listens)
+        code, _, err = finished(p, 200)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    lines = live_lines(err)
+    assert code == exitcodes.OK, err
+    assert "Traceback" not in err and "ERROR" not in err, err
+    d = run_dir(out)
+    assert summary(d)["completed"] is True
+    assert read_run(d / "run.mcap").clock_steps == 2001
+    first, off = lines  # the viewer came up, then one line said the view went off
+    assert first.startswith("live view: a Rerun viewer"), err
+    assert off.startswith("live view off: the Rerun viewer stopped taking the run"), err
+    assert f"replay {d} --spawn" in off.replace("`", ""), off
     assert_no_viewer_left(mark)
