@@ -1,9 +1,10 @@
 """Write docs/scenario-reference.md, every scenario field and every fault kind, from the msgspec schema
 (fleet/scenario.py, fleet/faults.py: each field's type and default, and its `fleet.spec.Doc`: meaning,
-unit, rule, example), and the README's table of shipped scenarios from their files.
+unit, rule, example), the README's table of shipped scenarios from their files, and docs/cli.md's
+list of every option of every `fleet` command from its argparse parser (launch/cli.py).
 
-    .venv/bin/python docs/gen_reference.py          # rewrite both
-    .venv/bin/python docs/gen_reference.py --check  # exit 1 if either is out of date (a test runs this)
+    .venv/bin/python docs/gen_reference.py          # rewrite them
+    .venv/bin/python docs/gen_reference.py --check  # exit 1 if one is out of date (a test runs this)
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ from fleet.spec import Doc, Range, field_docs  # noqa: E402
 REFERENCE = ROOT / "docs" / "scenario-reference.md"
 README = ROOT / "README.md"
 BEGIN, END = "<!-- shipped scenarios: docs/gen_reference.py -->", "<!-- end of shipped scenarios -->"
+CLI = ROOT / "docs" / "cli.md"
+CLI_BEGIN, CLI_END = "<!-- every option: docs/gen_reference.py -->", "<!-- end of every option -->"
 
 TABLES: list[tuple[str, type]] = [("[leader]", LeaderSpec), ("[[ships]]", ShipSpec), ("[gains]", GainSpec),
                                   ("[disturbance]", DisturbanceSpec), ("[timing]", TimingSpec),
@@ -192,19 +195,71 @@ def scenario_table() -> str:
     return "\n".join(rows)
 
 
+def between_markers(text: str, begin: str, end: str, body: str, name: str) -> str:
+    """`text` with what stands between its markers `begin` and `end` replaced by `body`."""
+    if begin not in text or end not in text:
+        raise SystemExit(f"{name} has no {begin} ... {end} markers")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{body}\n{end}{tail}"
+
+
 def readme_with_table(readme: str) -> str:
-    if BEGIN not in readme or END not in readme:
-        raise SystemExit(f"README.md has no {BEGIN} ... {END} markers")
-    head, rest = readme.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    return f"{head}{BEGIN}\n{scenario_table()}\n{END}{tail}"
+    return between_markers(readme, BEGIN, END, scenario_table(), "README.md")
+
+
+def commands() -> list[tuple[str, str, argparse.ArgumentParser]]:
+    """Every `fleet` subcommand, its one-line help and its parser, in the order `fleet --help` lists them."""
+    from launch.cli import build_parser
+
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    helps = {c.dest: c.help or "" for c in sub._choices_actions}
+    return [(name, helps.get(name, ""), parser) for name, parser in sub.choices.items()]
+
+
+def visible_options(parser: argparse.ArgumentParser) -> list[argparse.Action]:
+    """A parser's arguments as `--help` shows them (not -h itself, nor those it hides)."""
+    return [a for a in parser._actions if not isinstance(a, argparse._HelpAction) and a.help != argparse.SUPPRESS]
+
+
+def _takes(a: argparse.Action) -> str:
+    if a.nargs == 0:
+        return ""
+    if a.choices:
+        return "|".join(map(str, a.choices))
+    return a.metavar or a.dest.upper()
+
+
+def cli_options() -> str:
+    """One table per command: each argument as written, what it takes, and its help (which gives the
+    default)."""
+    out = []
+    for name, what, parser in commands():
+        out += [f"### fleet {name}", "", f"{what[:1].upper()}{what[1:]}.", ""]
+        rows = visible_options(parser)
+        if not rows:
+            out += ["No options.", ""]
+            continue
+        out += ["| argument | takes | meaning |", "|---|---|---|"]
+        for a in rows:
+            flag = ", ".join(f"`{o}`" for o in a.option_strings) or f"`{a.metavar or a.dest.upper()}`"
+            takes = _takes(a) if a.option_strings else ("optional" if a.nargs == "?" else "")
+            meaning = _cell(a.help or "").replace("<", "&lt;").replace(">", "&gt;")  # <run> is no HTML tag
+            out.append(f"| {flag} | {_cell(f'`{takes}`' if takes else '')} | {meaning} |")
+        out.append("")
+    return "\n".join(out).strip("\n")
+
+
+def cli_with_options(page: str) -> str:
+    return between_markers(page, CLI_BEGIN, CLI_END, cli_options(), "docs/cli.md")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--check", action="store_true", help="exit 1 if a generated file is out of date, write nothing")
     a = ap.parse_args()
-    want = {REFERENCE: reference(), README: readme_with_table(README.read_text())}
+    want = {REFERENCE: reference(), README: readme_with_table(README.read_text()),
+            CLI: cli_with_options(CLI.read_text())}
     stale = [p for p, text in want.items() if not p.exists() or p.read_text() != text]
     if a.check:
         for p in stale:

@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "client: through the hub; default: client, peer with --no-auth)")
     r.add_argument("--rerun", action="store_true",
                    help="stream a live view to a Rerun viewer (its server on 127.0.0.1 only); if none opens, "
-                        "one line says so and the run goes on")
+                        "or it is closed while the run goes, one line says so and the run goes on")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     add_viewer_options(r, "--rerun")
     r.add_argument("--quiet", action="store_true", help="no progress line")

@@ -162,5 +162,32 @@ def test_the_commands_page_names_every_command():
 
     (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
     block = (ROOT / "docs" / "cli.md").read_text().split("```\n", 1)[1].split("```", 1)[0]
-    named = {w for line in block.splitlines() for w in line.split()[1].split("|")}
+    named = {w for line in block.splitlines() if line.startswith("fleet ") for w in line.split()[1].split("|")}
     assert named >= set(sub.choices), set(sub.choices) - named
+
+
+def test_docs_cli_names_every_option_of_every_fleet_command():
+    """Read from the parsers themselves (launch/cli.py), not from the page's generator: every argument
+    `fleet COMMAND --help` shows is in that command's section of docs/cli.md, and every option of the
+    commands a user types is also in the summary at the top (the nodes' are summed up as `...`)."""
+    import argparse
+
+    from launch.cli import build_parser
+
+    page = (ROOT / "docs" / "cli.md").read_text()
+    summary = page.split("```\n", 1)[1].split("```", 1)[0]
+    lines = {}  # each command's lines of the summary, its continuation lines included
+    for line in summary.splitlines():
+        if line.startswith("fleet "):
+            name = line.split()[1]
+        lines.setdefault(name, []).append(line)
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    nodes = {"hub", "plant", "vessel", "record", "leader"}
+    assert nodes <= set(sub.choices) and "fleet hub|plant|vessel|record|leader ..." in summary
+    for name, parser in sub.choices.items():
+        section = page.split(f"\n### fleet {name}\n", 1)[1].split("\n### ", 1)[0]
+        shown = [a for a in parser._actions if a.help != argparse.SUPPRESS and not isinstance(a, argparse._HelpAction)]
+        for a in shown:
+            assert any(f"`{o}`" in section for o in a.option_strings or [(a.metavar or a.dest).upper()]), (name, a)
+            if name not in nodes and a.option_strings:
+                assert any(o in "\n".join(lines[name]) for o in a.option_strings), (name, a.option_strings)
