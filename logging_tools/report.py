@@ -353,6 +353,11 @@ def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str,
 BEHIND_SHARE = 0.05  # a realtime run with more late steps or stale commands than this did not keep real time
 
 
+def kept_real_time(late_share: float, stale_share: float) -> bool:
+    """Whether a realtime run kept real time: few enough late steps and stale commands (BEHIND_SHARE)."""
+    return late_share <= BEHIND_SHARE and stale_share <= BEHIND_SHARE
+
+
 def timing_report(data: RunData, mode: str | None = None) -> dict:
     """Late steps, stale commands and latency where the run recorded them (stats channel); for a
     realtime run, whether it kept real time (`realtime_kept_up`) and, if not, the one-line warning."""
@@ -375,7 +380,7 @@ def timing_report(data: RunData, mode: str | None = None) -> dict:
                                        "max": float(lat.max())}
     if mode == "realtime":
         t = out["timing"]
-        kept_up = t["late_share"] <= BEHIND_SHARE and t["stale_share"] <= BEHIND_SHARE
+        kept_up = kept_real_time(t["late_share"], t["stale_share"])
         out["realtime_kept_up"] = kept_up
         sc = data.scenario
         out["realtime_warning"] = None if kept_up else behind_warning(t["late_share"], t["stale_share"],

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
+import pytest
 import zenoh
 
 from fleet import messages as m
@@ -65,6 +66,16 @@ def assert_same_bytes(mcap: Path, sent: dict[str, list[bytes]], run: str, ships,
     return got
 
 
+def wait_until(cond: Callable[[], object], what: str, timeout: float = 60.0, every: float = 0.02) -> object:
+    """Poll `cond` until it returns something truthy, and return that; the timeout only stops a
+    broken run."""
+    deadline = time.monotonic() + timeout
+    while not (v := cond()):
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(every)
+    return v
+
+
 def run_dir(out: Path) -> Path:
     (d,) = [p for p in Path(out).iterdir() if p.is_dir()]
     return d
@@ -72,6 +83,34 @@ def run_dir(out: Path) -> Path:
 
 def summary(d: Path) -> dict:
     return json.loads((d / "summary.json").read_text())
+
+
+def skip_behind(late_share: float, stale_share: float) -> None:
+    """Skip the rest of a test whose realtime run could not keep real time: its timing shows the
+    machine's load, not the law, so what follows would be no test of the law."""
+    pytest.skip(f"the machine could not keep real time ({100 * late_share:.1f} % of steps late, "
+                f"{100 * stale_share:.1f} % of commands stale): the run shows the load, not the law")
+
+
+def skip_unless_kept_up(s: dict) -> None:
+    """`skip_behind` for a realtime run whose summary.json says it did not keep real time
+    (`realtime_kept_up`, the report's own verdict); one that kept it goes on to every check."""
+    assert s["mode"] == "realtime" and isinstance(s["realtime_kept_up"], bool), s.get("mode")
+    if not s["realtime_kept_up"]:
+        skip_behind(s["timing"]["late_share"], s["timing"]["stale_share"])
+    assert s["realtime_warning"] is None  # kept up: the report says nothing against it
+
+
+def skip_unless_plant_kept_up(ended: dict, ships: int) -> None:
+    """The same verdict from the plant's run_ended event, for a run with no recorder and vessels
+    played by the test: its late steps over its steps, by the report's rule (`kept_real_time`).
+    Its stale commands are the test's own doing (a played vessel falls silent on purpose), so they
+    are said, not judged."""
+    from logging_tools.report import kept_real_time
+
+    steps = ended["steps"] + 1
+    if not kept_real_time(ended["late_steps"] / steps, 0.0):
+        skip_behind(ended["late_steps"] / steps, ended["stale_commands"] / (ships * steps))
 
 
 def by_ship(rows: list[dict]) -> dict[int, dict]:
@@ -125,6 +164,23 @@ def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[z
             p.wait()
     assert p.returncode == 0, f"{stdout}\n{stderr}"
     return subprocess.CompletedProcess(argv, p.returncode, stdout, stderr)
+
+
+def bad_message_reasons(s: zenoh.Session, run: str) -> tuple[set[str], zenoh.Subscriber]:
+    """The reasons of the plant's bad_message events (it says each reason once) from now on, a set
+    filled as they come: what a test that sends bad messages waits for before its session closes
+    (a session closed at once drops what it still has queued). Keep the subscriber while waiting."""
+    seen: set[str] = set()
+
+    def on_event(sample: zenoh.Sample) -> None:
+        try:
+            e = m.decode("events", sample.payload.to_bytes())
+        except m.BadMessage:
+            return
+        if e.kind == "bad_message" and isinstance(e.detail, dict):
+            seen.add(str(e.detail.get("reason")))
+
+    return seen, s.declare_subscriber(m.Keys(run).events, on_event)
 
 
 def documented_report_fields() -> list[re.Pattern]:

@@ -16,12 +16,14 @@ import zenoh
 from fleetrun import (
     ROOT,
     assert_same_bytes,
+    bad_message_reasons,
     inprocess_bytes,
     node_counts,
     paper_scenario,
     run_dir,
     run_with_side_session,
     summary,
+    wait_until,
 )
 from mcap.reader import make_reader
 
@@ -178,17 +180,19 @@ def test_every_message_of_a_faulty_run_validates_against_its_channel_schema(tmp_
     keys = m.Keys(run)
     f = paper_scenario(tmp_path, 8.0, SCHEMA_FAULTS, name="schemas")
 
-    def inject(s: zenoh.Session, clock_step: Callable[[], int]) -> None:
-        wait_for_step(clock_step, 50)
-        for ship, msg in SCHEMA_VALID_BAD.values():
-            s.put(keys.cmd(ship), json.dumps(msg).encode(), congestion_control=BLOCK)
-        time.sleep(0.3)
-
-    run_with_side_session([f, "--mode", mode], tmp_path / "runs", run, inject)
-    d = run_dir(tmp_path / "runs")
     # counted and dropped (in realtime an old step is a late answer, older than what the ship holds:
     # ignored, not counted)
     counted = [k for k in SCHEMA_VALID_BAD if not (mode == "realtime" and k == "stale_step")]
+
+    def inject(s: zenoh.Session, clock_step: Callable[[], int]) -> None:
+        wait_for_step(clock_step, 50)
+        said, _sub = bad_message_reasons(s, run)
+        for ship, msg in SCHEMA_VALID_BAD.values():
+            s.put(keys.cmd(ship), json.dumps(msg).encode(), congestion_control=BLOCK)
+        wait_until(lambda: set(counted) <= said, "the plant to take every bad message in")
+
+    run_with_side_session([f, "--mode", mode], tmp_path / "runs", run, inject)
+    d = run_dir(tmp_path / "runs")
     bad = summary(d)["bad_messages"]
     assert bad == {**dict.fromkeys(bad, 0), **dict.fromkeys(counted, 1)}
     validators: dict[int, jsonschema.Draft202012Validator] = {}

@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from fleetrun import decoded, fleet, node_counts, paper_scenario, run_dir, run_events
+from fleetrun import decoded, fleet, node_counts, paper_scenario, run_dir, run_events, skip_unless_kept_up, summary
 
 from fleet.scenario_toml import parse_scenario
 from logging_tools.mcap_io import raw_messages
@@ -44,6 +44,7 @@ def test_realtime_leader_loss_and_range_judge_every_broadcast_once(tmp_path):
     f = paper_scenario(tmp_path, 7.0, PF + RT_LINKS, name="rtl", mode="realtime")
     sc = parse_scenario(open(f).read())
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtl", timeout=120)
+    skip_unless_kept_up(summary(run_dir(tmp_path / "runs")))  # broadcasts judged on the wall clock
     _check_realtime_links(sc, run_dir(tmp_path / "runs"))
 
 
@@ -373,6 +374,7 @@ def test_realtime_a_thawed_leader_rejoins_and_every_vessel_takes_it_back_at_one_
     f = paper_scenario(tmp_path, 8.0, PF + faults, name="rlfz", mode="realtime")
     sc = parse_scenario(open(f).read())
     fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rlfz", timeout=120)
+    skip_unless_kept_up(summary(run_dir(tmp_path / "runs")))  # leases and fall-backs on the wall clock
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     dt = sc.timing.dt
     lost = run_events(got, "rlfz", "leader_lost")

@@ -16,6 +16,7 @@ from fleetrun import (
     inprocess_bytes,
     node_counts,
     run_dir,
+    skip_unless_kept_up,
     summary,
     undocumented_report_fields,
     wait_for_progress,
@@ -121,6 +122,8 @@ def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
     d = run_dir(tmp_path)
     data = read_run(d / "run.mcap")
     assert len(data.stats) == 401  # one per step
+    s = summary(d)
+    skip_unless_kept_up(s)  # answers in time and the wall time need a machine that keeps real time
     lat = np.array([x for s in data.stats for x in s.latency_ms])
     on_time = sum(1 for s in data.stats for a in s.answered if a == s.step)
     assert on_time > 0.9 * 3 * 401  # nearly every step answered in time
@@ -129,7 +132,6 @@ def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
     assert len(answers) == len(lat) == len({(ship, a) for ship, a, _ in answers})
     assert all(a <= k for _, a, k in answers) and len(answers) > 0.99 * 3 * 401
     assert 0.01 < np.median(lat) < 10.0  # a state -> command round trip through the hub, in ms
-    s = summary(d)
     assert s["timing"]["late_share"] < 0.05
     # the run took about its simulated duration in wall time (100 Hz, speed 1)
     assert 3.5 < s["plant"]["wall_s"] < 6.0

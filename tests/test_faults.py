@@ -14,6 +14,7 @@ from fleetrun import (
     PAPER,
     ROOT,
     assert_same_bytes,
+    bad_message_reasons,
     by_ship,
     fleet,
     inprocess_bytes,
@@ -22,6 +23,7 @@ from fleetrun import (
     run_with_side_session,
     summary,
     undocumented_report_fields,
+    wait_until,
 )
 from mcap.reader import make_reader
 
@@ -267,9 +269,10 @@ def test_bad_messages_are_counted_and_dropped_and_change_nothing(tmp_path, paper
         while clock_step() < 200:
             assert time.monotonic() < deadline, "the run never got to step 200"
             time.sleep(0.01)
+        said, _sub = bad_message_reasons(s, "bad")
         for _, (ship, payload) in BAD_MESSAGES.items():
             s.put(f"fleet/bad/ship/{ship}/cmd", payload, congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.2)
+        wait_until(lambda: set(BAD_MESSAGES) <= said, "the plant to take every bad message in")
 
     p = run_with_side_session([f], tmp_path / "runs", "bad", inject)  # asserts the plant lived (exit 0)
     out = p.stdout
@@ -336,7 +339,8 @@ def test_an_answer_after_the_deadline_is_a_late_answer_not_a_bad_message(tmp_pat
                                  stderr=subprocess.STDOUT, text=True)
         out, _ = plant.communicate(timeout=60)
         assert plant.returncode == 0, out
-        time.sleep(0.2)
+        # its last samples are in this process; the subscribers' callbacks may still be taking them
+        wait_until(lambda: any(e.kind == "run_ended" for e in events), "the plant's run_ended event")
         _ = (subs, tokens)
     finally:
         for t in timers:

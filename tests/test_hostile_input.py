@@ -306,23 +306,19 @@ def test_a_run_under_every_hostile_payload_on_every_key_equals_a_clean_run_bit_f
 
 # -- signals -------------------------------------------------------------------------------------
 
-def start_run(tmp_path: Path, duration: float, name: str, *extra: str) -> subprocess.Popen:
+def start_run(tmp_path: Path, duration: float, name: str, *extra: str, quiet: bool = True) -> subprocess.Popen:
     f = paper_scenario(tmp_path, duration, name=name)
-    return subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"), "--quiet",
-                             *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-m", "launch.cli", "run", f, "--out", str(tmp_path / "runs"),
+                             *(["--quiet"] if quiet else []), *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
 
 
-def wait_for_clock(tmp_path: Path, p: subprocess.Popen, timeout: float = 90) -> Path:
-    """The run directory once its plant has logged that the run started (its recorder is up)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert p.poll() is None, p.communicate()
-        runs = list((tmp_path / "runs").glob("*/logs/recorder.log"))
-        if runs and "writing" in runs[0].read_text() and len(list(runs[0].parent.glob("vessel-*.log"))) == 3:
-            time.sleep(1.0)
-            return runs[0].parent.parent
-        time.sleep(0.05)
-    raise AssertionError("the run never started")
+def under_way(tmp_path: Path, p: subprocess.Popen) -> Path:
+    """The run directory once the run is stepping (its progress line is past t = 0: every ship has
+    a state recorded); `p` runs without --quiet."""
+    wait_for_progress(p, 0.01)
+    (d,) = list((tmp_path / "runs").iterdir())
+    return d
 
 
 def no_fleet_left(d: Path) -> None:
@@ -342,9 +338,9 @@ def no_fleet_left(d: Path) -> None:
     ((signal.SIGTERM, signal.SIGTERM), 143),
 ])
 def test_any_number_of_signals_a_few_ms_apart_stop_the_whole_fleet_and_exit(tmp_path, signals, code):
-    p = start_run(tmp_path, 600.0, "sig")
+    p = start_run(tmp_path, 600.0, "sig", quiet=False)
     try:
-        d = wait_for_clock(tmp_path, p)
+        d = under_way(tmp_path, p)
         for sig in signals:
             p.send_signal(sig)
             time.sleep(0.003)

@@ -116,6 +116,17 @@ def _start_run(tmp_path: Path, run: str) -> tuple[subprocess.Popen, str, Path]:
     return p, hub, out
 
 
+def _hub_listening(hub: str) -> bool:
+    """Something listens on the hub's TCP port (read from /proc: no connection made to it)."""
+    port = f"{int(hub.rsplit(':', 1)[1]):04X}"
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[1].rsplit(":", 1)[1] == port:  # 0A: LISTEN
+                return True
+    return False
+
+
 def _wait_for(pred, timeout: float = 60.0, what: str = "") -> None:
     deadline = time.monotonic() + timeout
     while not pred():
@@ -155,7 +166,7 @@ def test_without_credentials_a_rogue_gets_nowhere(tmp_path):
         # a client session is refused outright (it also fails while the hub is not up: wait for the
         # run's own files to know the hub is there)
         _wait_for(lambda: out.exists() and any((d / ".auth").exists() for d in out.iterdir()), what="the run")
-        time.sleep(0.5)
+        _wait_for(lambda: _hub_listening(hub), what="the hub to listen")
         with pytest.raises(zenoh.ZError):
             _client(hub, None)
         # so is one with made-up credentials
@@ -199,7 +210,7 @@ def test_with_vessel_1s_credentials_a_rogue_steers_nothing(tmp_path):
         auth_dir = creds[0].parent
         assert stat.S_IMODE(auth_dir.stat().st_mode) == 0o700
         assert {stat.S_IMODE(f.stat().st_mode) for f in auth_dir.iterdir()} == {0o600}
-        time.sleep(0.3)  # the file is complete (written before the hub opens) and the hub is up
+        _wait_for(lambda: _hub_listening(hub), what="the hub to listen")  # the file is complete: written before
         k = m.Keys(run)
         # an observer with the plant's rights sees every member's token, and no forged one
         observed: set[str] = set()

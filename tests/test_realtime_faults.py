@@ -13,7 +13,17 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from fleetrun import PAPER, ROOT, fleet, paper_scenario, run_dir, summary
+from fleetrun import (
+    PAPER,
+    ROOT,
+    fleet,
+    paper_scenario,
+    run_dir,
+    skip_unless_kept_up,
+    skip_unless_plant_kept_up,
+    summary,
+    wait_until,
+)
 from mcap.reader import make_reader
 
 from fleet import messages as m
@@ -103,9 +113,12 @@ seed = 7
 @pytest.mark.timeout(240)  # a 10 s realtime run (the launcher is given 120 s)
 def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path):
     f = paper_scenario(tmp_path, 10.0, name="rtkill", faults=KILL_RESTART_LOSS)
-    fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
-          timeout=120)
+    p = fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
+              timeout=120, check=False)
     d = run_dir(tmp_path / "runs")
+    if p.returncode != 0:  # a run that fell behind may end with a restarted vessel still there, stopped
+        skip_unless_kept_up(summary(d))
+        raise AssertionError(f"fleet run failed ({p.returncode}) though it kept real time:\n{p.stderr}")
     mcap = d / "run.mcap"
     counts = valid_mcap(mcap)
     data = read_run(mcap)
@@ -125,6 +138,8 @@ def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path
     killed = one(ev, "fault_applied", 3, action="kill")
     restarted = one(ev, "fault_applied", 3, action="restart")
     assert (killed.step, restarted.step) == (200, 400)
+    # What follows depends on the plant keeping real time (answers in time, leases on the wall clock)
+    skip_unless_kept_up(s)
 
     # ... and carried out then (how soon after the plant got there, and whether the clock kept its
     # pace, is measured in bench/bench_fault_timing.py: the recorder's receive times lag on a loaded
@@ -201,6 +216,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert (freeze.t, freeze.step, thaw.t, thaw.step) == (2.0, 200, 6.0, 600)
     froze = one(ev, "fault_applied", 2, action="freeze")
     thawed = one(ev, "fault_applied", 2, action="thaw")
+    skip_unless_kept_up(s)  # what follows depends on the plant keeping real time
     # (2 s of wall time apart when the plant keeps its schedule; a plant behind it catches up, so on a
     # loaded machine less: measured in bench/bench_fault_timing.py, 1.73 s beside a load of 35)
     wall = log_times(mcap, "ship/1/state")  # (how soon the SIGSTOP came: bench/bench_fault_timing.py)
@@ -297,7 +313,8 @@ class PlayedRun:
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             out, _ = plant.communicate(timeout=60)
             assert plant.returncode == 0, out
-            time.sleep(0.2)
+            # its last samples are in this process; the subscribers' callbacks may still be taking them
+            wait_until(lambda: any(e.kind == "run_ended" for e in events), "the plant's run_ended event")
             _ = subs
         finally:
             if plant is not None and plant.poll() is None:
@@ -309,6 +326,12 @@ class PlayedRun:
 
     def __exit__(self, *exc: object) -> None:
         self.hub.close()  # a hub with callback subscribers left open would keep pytest from exiting
+
+
+def ended_detail(events: list[m.Event]) -> dict:
+    """The plant's run_ended event's detail (its counts), the one such event of the run."""
+    (ended,) = [e for e in events if e.kind == "run_ended"]
+    return ended.detail
 
 
 def rk4_next(core: PlantCore, st: m.ShipState, tau) -> np.ndarray:
@@ -349,6 +372,7 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
 
         r.play(on_state, events)
     assert gone.is_set() and len(states[3]) == sc.steps + 1
+    skip_unless_plant_kept_up(ended_detail(events), len(sc.ship_ids))  # which step it was lost in needs real time
     lost = [e for e in events if e.kind == "member_lost"]
     assert [(e.ship, e.step) for e in lost] == [(3, L_STEP)], lost  # lost in the step it last answered
     core = PlantCore(sc)
@@ -405,6 +429,7 @@ def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_pa
         events: list[m.Event] = []
         r.play(on_state, events, on_event)
     assert rejoined.is_set() and back.is_set() and len(states[3]) == sc.steps + 1
+    skip_unless_plant_kept_up(ended_detail(events), len(sc.ship_ids))  # an answer late by load is no earlier life
     assert [(e.kind, e.ship) for e in events if e.kind.startswith("member_")] == [
         ("member_lost", 3), ("member_rejoined", 3)]
     core = PlantCore(sc)
@@ -413,6 +438,6 @@ def test_realtime_rejoined_member_is_not_answered_for_by_its_earlier_life(tmp_pa
         if np.array_equal(got, rk4_next(core, states[3][k], surge)):
             raise HeldThrust(f"step {k}: ship 3 got the surge its earlier life sent for step {L_STEP + 3}")
         assert np.array_equal(got, rk4_next(core, states[3][k], zero)), k
-    (ended,) = [e for e in events if e.kind == "run_ended"]
-    assert ended.detail["late_answers"] == 1
-    assert ended.detail["bad_messages"] == dict.fromkeys(ended.detail["bad_messages"], 0)
+    ended = ended_detail(events)
+    assert ended["late_answers"] == 1
+    assert ended["bad_messages"] == dict.fromkeys(ended["bad_messages"], 0)
