@@ -101,6 +101,25 @@ def skip_unless_kept_up(s: dict) -> None:
     assert s["realtime_warning"] is None  # kept up: the report says nothing against it
 
 
+def realtime_run(out: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """`fleet run ARGS --out OUT` of a realtime run that must succeed, unless it fell behind real
+    time: a run behind by a loaded machine may end in any way (the law fed stale states diverges, a
+    restarted node is still starting at the end), and then the test is skipped, saying so."""
+    p = fleet("run", *args, "--out", str(out), timeout=timeout, check=False)
+    if p.returncode != 0:
+        skip_if_fell_behind(out)
+        raise AssertionError(f"fleet run {' '.join(args)} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+def skip_if_fell_behind(out: Path) -> None:
+    """For a run in `out` that failed: skip (`skip_unless_kept_up`) if it was a realtime run that fell
+    behind real time; anything else returns, for the caller to fail on."""
+    dirs = [d for d in Path(out).iterdir() if (d / "summary.json").exists()] if Path(out).exists() else []
+    if len(dirs) == 1 and summary(dirs[0]).get("mode") == "realtime":
+        skip_unless_kept_up(summary(dirs[0]))
+
+
 def skip_unless_plant_kept_up(ended: dict, ships: int) -> None:
     """The same verdict from the plant's run_ended event, for a run with no recorder and vessels
     played by the test: its late steps over its steps, by the report's rule (`kept_real_time`).
@@ -162,6 +181,8 @@ def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[z
         if p.poll() is None:
             p.kill()
             p.wait()
+    if p.returncode != 0:
+        skip_if_fell_behind(out)  # a realtime run behind by the machine's load may end in any way
     assert p.returncode == 0, f"{stdout}\n{stderr}"
     return subprocess.CompletedProcess(argv, p.returncode, stdout, stderr)
 

@@ -8,7 +8,17 @@ import re
 
 import numpy as np
 import pytest
-from fleetrun import decoded, fleet, node_counts, paper_scenario, run_dir, run_events, skip_unless_kept_up, summary
+from fleetrun import (
+    decoded,
+    fleet,
+    node_counts,
+    paper_scenario,
+    realtime_run,
+    run_dir,
+    run_events,
+    skip_unless_kept_up,
+    summary,
+)
 
 from fleet.scenario_toml import parse_scenario
 from logging_tools.mcap_io import raw_messages
@@ -43,7 +53,7 @@ def test_realtime_leader_loss_and_range_judge_every_broadcast_once(tmp_path):
     # and 3 start 7.6 m and 7.1 m away (beyond 6 m) and reach their slots 2.8 m away.
     f = paper_scenario(tmp_path, 7.0, PF + RT_LINKS, name="rtl", mode="realtime")
     sc = parse_scenario(open(f).read())
-    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtl", timeout=120)
+    realtime_run(tmp_path / "runs", f, "--quiet", "--run-name", "rtl")
     skip_unless_kept_up(summary(run_dir(tmp_path / "runs")))  # broadcasts judged on the wall clock
     _check_realtime_links(sc, run_dir(tmp_path / "runs"))
 
@@ -373,7 +383,7 @@ def test_realtime_a_thawed_leader_rejoins_and_every_vessel_takes_it_back_at_one_
     faults = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 2.0\nduration = 3.0\n'
     f = paper_scenario(tmp_path, 8.0, PF + faults, name="rlfz", mode="realtime")
     sc = parse_scenario(open(f).read())
-    fleet("run", f, "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rlfz", timeout=120)
+    realtime_run(tmp_path / "runs", f, "--quiet", "--run-name", "rlfz")
     skip_unless_kept_up(summary(run_dir(tmp_path / "runs")))  # leases and fall-backs on the wall clock
     got = raw_messages(run_dir(tmp_path / "runs") / "run.mcap")
     dt = sc.timing.dt

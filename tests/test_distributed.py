@@ -15,6 +15,7 @@ from fleetrun import (
     fleet,
     inprocess_bytes,
     node_counts,
+    realtime_run,
     run_dir,
     skip_unless_kept_up,
     summary,
@@ -118,7 +119,7 @@ def test_what_a_node_published_and_the_file_lacks_is_reported_per_key():
 
 
 def test_realtime_mode_runs_and_latencies_are_plausible(tmp_path, paper):
-    fleet("run", "--mode", "realtime", "--duration", "4", "--out", str(tmp_path), "--quiet", timeout=120)
+    realtime_run(tmp_path, "--mode", "realtime", "--duration", "4", "--quiet")
     d = run_dir(tmp_path)
     data = read_run(d / "run.mcap")
     assert len(data.stats) == 401  # one per step

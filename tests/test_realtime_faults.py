@@ -16,8 +16,8 @@ import zenoh
 from fleetrun import (
     PAPER,
     ROOT,
-    fleet,
     paper_scenario,
+    realtime_run,
     run_dir,
     skip_unless_kept_up,
     skip_unless_plant_kept_up,
@@ -113,12 +113,8 @@ seed = 7
 @pytest.mark.timeout(240)  # a 10 s realtime run (the launcher is given 120 s)
 def test_realtime_kill_restart_and_command_loss_land_at_simulation_time(tmp_path):
     f = paper_scenario(tmp_path, 10.0, name="rtkill", faults=KILL_RESTART_LOSS)
-    p = fleet("run", f, "--mode", "realtime", "--out", str(tmp_path / "runs"), "--quiet", "--run-name", "rtk",
-              timeout=120, check=False)
+    realtime_run(tmp_path / "runs", f, "--mode", "realtime", "--quiet", "--run-name", "rtk")
     d = run_dir(tmp_path / "runs")
-    if p.returncode != 0:  # a run that fell behind may end with a restarted vessel still there, stopped
-        skip_unless_kept_up(summary(d))
-        raise AssertionError(f"fleet run failed ({p.returncode}) though it kept real time:\n{p.stderr}")
     mcap = d / "run.mcap"
     counts = valid_mcap(mcap)
     data = read_run(mcap)
@@ -199,8 +195,7 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     4 s of simulation apart, come 2 s of wall time apart. The frozen member is marked stale every
     step until its 1 s (wall) lease runs out, then lost, and it rejoins at the thaw."""
     f = paper_scenario(tmp_path, 10.0, name="rtfreeze", faults=FREEZE)
-    fleet("run", f, "--mode", "realtime", "--speed", "2", "--out", str(tmp_path / "runs"), "--quiet",
-          "--run-name", "rtf", timeout=120)
+    realtime_run(tmp_path / "runs", f, "--mode", "realtime", "--speed", "2", "--quiet", "--run-name", "rtf")
     d = run_dir(tmp_path / "runs")
     mcap = d / "run.mcap"
     counts = valid_mcap(mcap)
