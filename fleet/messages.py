@@ -72,6 +72,7 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
     beta_hat: float | None = None  # "alos": the sideslip estimate, rad
     U_d: float | None = None  # |alpha_v^I|, m/s
     thrust: tuple[float, float] | None = None  # (port, starboard) propeller thrusts asked, N
+    telemetry: dict[str, float] | None = None  # a plug-in controller's own telemetry() (docs/plugins.md)
 
 
 class Leader(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -215,10 +215,18 @@ class ShipSpec(Spec):
     thrust_limit: Annotated[Vec3 | None, Doc("saturation bounds [|X|, |Y|, |N|]; left out: none (the paper's case)",
                                              "N, N, N m", Range(0.0, each="axis limit"),
                                              example=[2.0, 2.0, 2.0])] = None
-    controller: Annotated[Literal["guided", "guided_underactuated"] | None, Doc(
-        "the law its vessel runs: \"guided\" (fully actuated) or \"guided_underactuated\"; left out: \"guided\" "
-        "for a hull with a sway actuator, else underactuated", also="a hull without sway actuator cannot run "
-        "\"guided\"")] = None
+    controller: Annotated[str | None, Doc(
+        "the law its vessel runs: \"guided\" (fully actuated), \"guided_underactuated\", a plug-in "
+        "\"package.module:Factory\" or \"file.py:Factory\" (a path relative to the scenario file; "
+        "docs/plugins.md), or \"external\" (a program of your own speaks the wire contract: `command`); "
+        "left out: \"guided\" for a hull with a sway actuator, else underactuated",
+        also="a hull without sway actuator cannot run \"guided\"; a plug-in's module or file, and its "
+             "factory, are checked when the scenario file is loaded to run")] = None
+    command: Annotated[list[str] | None, Doc(
+        "controller \"external\": the program `fleet run` starts for this ship, with its arguments (run in "
+        "the scenario file's directory; $FLEET_HUB, $FLEET_RUN, $FLEET_SHIP and $FLEET_CREDENTIALS tell it "
+        "where and who it is; docs/plugins.md); left out: you start it yourself",
+        example=["python3", "foreign_controller.py"])] = None
     gains: Annotated[GainOverride | None, Doc("this ship's own values of any [gains] field (`[ships.gains]`)")] = None
 
 
@@ -303,17 +311,33 @@ class Scenario(Spec):
         return Gains(g.k_psi, g.K_nu, g.Gamma, g.gamma, g.delta_e, g.delta_omega, g.sigma)
 
     def controller_kind(self, ship_id: int) -> str:
-        """The law a ship's vessel runs: "guided" or "guided_underactuated"."""
+        """The built-in law a ship's vessel runs: "guided" or "guided_underactuated" (for a plug-in's
+        ship, the law whose guidance it evaluates alongside the plug-in: the hull's default)."""
         s = self.ship(ship_id)
-        if s.controller is not None:
+        if s.controller in ("guided", "guided_underactuated"):
             return s.controller
         return "guided" if SHIP_MODELS[s.model].sway_actuated else "guided_underactuated"
+
+    def controller_name(self, ship_id: int) -> str:
+        """What answers for a ship, as the report names it: the built-in law, the plug-in's spec, "external"."""
+        c = self.ship(ship_id).controller
+        return c if c is not None and c not in ("guided", "guided_underactuated") else self.controller_kind(ship_id)
+
+    def plugin_of(self, ship_id: int) -> str | None:
+        """The plug-in controller spec a ship runs (docs/plugins.md), or None."""
+        c = self.ship(ship_id).controller
+        return c if c not in (None, "guided", "guided_underactuated", "external") else None
+
+    def external(self, ship_id: int) -> bool:
+        """Whether a program of the user's own answers for this ship (controller "external")."""
+        return self.ship(ship_id).controller == "external"
 
     @property
     def homogeneous(self) -> bool:
         """Every ship the same hull, the fully actuated law, the scenario's gains: one batch of rows."""
         return (len({s.model for s in self.ships}) == 1 and all(s.gains is None for s in self.ships)
-                and all(self.controller_kind(s.id) == "guided" for s in self.ships))
+                and all(self.controller_kind(s.id) == "guided" and s.controller in (None, "guided")
+                        for s in self.ships))
 
     def controller_of(self, ship_id: int) -> Controller | UnderactuatedController:
         """One vessel's law constants (evaluated on floats)."""

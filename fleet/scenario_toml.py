@@ -16,7 +16,7 @@ from pathlib import Path as FsPath
 
 import msgspec
 
-from fleet import schema
+from fleet import plugins, schema
 from fleet.files import open_regular
 from fleet.scenario import Scenario, ScenarioError
 from fleet.validation import validate
@@ -189,7 +189,34 @@ def load_scenario(path: str | FsPath) -> tuple[Scenario, str]:
         line = raw[:exc.start].count(b"\n") + 1
         raise ScenarioError(f"{p}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at line {line}); "
                             "TOML files are UTF-8") from None
-    return parse_scenario(text, str(p)), text
+    sc = parse_scenario(text, str(p))
+    if any(plugins.is_plugin(s.controller) for s in sc.ships):
+        sc, text = _with_plugins_resolved(sc, text, p)
+    return sc, text
+
+
+def _with_plugins_resolved(sc: Scenario, text: str, p: FsPath) -> tuple[Scenario, str]:
+    """A scenario with plug-in controllers, made runnable anywhere: each `file.py` made absolute
+    against the scenario file's directory (its nodes get the text alone), and each plug-in checked
+    to load (the file is there, the module imports, the factory is callable), one line if not."""
+    ships = []
+    for i, s in enumerate(sc.ships):
+        if plugins.is_plugin(s.controller):
+            spec = plugins.resolved(s.controller, p.resolve().parent)
+            try:
+                plugins.load_factory(s.id, spec)
+            except plugins.PluginError as exc:
+                parts = schema.parse_path(f"$.ships[{i}].controller")
+                raise ScenarioError(f"{_where(str(p), text, parts)}: $.ships[{i}].controller: {exc}") from None
+            s = msgspec.structs.replace(s, controller=spec)
+        ships.append(s)
+    new = msgspec.structs.replace(sc, ships=ships)
+    if new == sc:
+        return sc, text
+    new_text = scenario_toml(new, f"{p}, with its plug-in controllers' files made absolute")
+    if parse_scenario(new_text, str(p)) != new:
+        raise RuntimeError(f"internal error: the TOML of {p} with its plug-ins resolved does not read back equal")
+    return new, new_text
 
 
 def scenarios_dir() -> FsPath:

@@ -33,10 +33,11 @@ from fleet.messages import NODE_COUNTS  # a node's own counts as it leaves: a ve
 SHIP_KINDS = ("state", "cmd", "guidance", "feedback", "events")  # keys under ship/<i>/
 VESSEL_KINDS = ("cmd", "guidance", "feedback", "events")  # what vessel i publishes, each on ship/<i>/<kind>
 RUN_KINDS = ("clock", "stats", "events", "leader")  # keys right under the run's root
-# what a vessel may say about its own ship on ship/<i>/events (its link to the formation leader);
+# what a vessel may say about its own ship on ship/<i>/events (its link to the formation leader, its
+# plug-in controller failing);
 # every other event kind (run_started, run_ended, member_lost, fault_applied, ...) is the run's, and
 # counts only from the run's `events` key
-VESSEL_EVENT_KINDS = frozenset({"leader_lost", "leader_late", "leader_back"})
+VESSEL_EVENT_KINDS = frozenset({"leader_lost", "leader_late", "leader_back", "controller_failed"})
 
 
 

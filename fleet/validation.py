@@ -25,6 +25,7 @@ from fleet.faults import (
 )
 from fleet.model import SHIP_MODELS
 from fleet.paths import path_angle
+from fleet.plugins import EXTERNAL, spec_problem
 from fleet.scenario import GainSpec, Scenario, ScenarioError, WaypointPath
 from fleet.sea_spec import SIGMAS, sample_every
 from fleet.spec import MAX_NAME, MAX_SHIPS, MAX_STEPS, MIN_PATH_SPEED, Mat3, rule_problems
@@ -165,6 +166,16 @@ def validate(sc: Scenario) -> Scenario:
             _fail(f"ships[{i}].model", f"unknown ship model {s.model!r} (known: {', '.join(SHIP_MODELS)})")
         if s.gains is not None:
             _validate_gains(sc, f"ships[{i}].gains", sc.gains_of(s.id))
+        if s.controller is not None and spec_problem(s.controller):
+            _fail(f"ships[{i}].controller", spec_problem(s.controller))
+        if s.command is not None and s.controller != EXTERNAL:
+            _fail(f"ships[{i}].command", "only a ship whose controller is \"external\" has a command")
+        if s.command is not None and not (s.command and all(s.command)):
+            _fail(f"ships[{i}].command", "must name a program, and no argument may be empty")
+        if s.controller == EXTERNAL and sc.path_following:
+            _fail(f"ships[{i}].controller", "an external controller takes part in trajectory tracking only "
+                                            "(formation.strategy = \"path_following\" asks its vessel for "
+                                            "feedback to the leader)")
         if s.controller == "guided" and not SHIP_MODELS[s.model].sway_actuated:
             _fail(f"ships[{i}].controller", f"the fully actuated law asks for a sway force the {s.model} hull cannot "
                                             "make: use \"guided_underactuated\"")

@@ -9,6 +9,7 @@ ship's sample alone, and its answers are bit for bit those of the float controll
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 
 from fleet import law_underactuated as ua
@@ -25,6 +26,7 @@ from fleet.leader import LeaderParams, LeaderState, leader_advance, leader_start
 from fleet.links import Intake
 from fleet.messages import SCHEMA_VERSION, Command, Feedback, Guidance, ImplausibleThrust, Leader, ShipState
 from fleet.model import command_bound, within_command_bound
+from fleet.plugins import Plugin
 from fleet.scenario import Scenario
 
 
@@ -63,8 +65,8 @@ class VesselController:
     from the last one otherwise (U* held at the last target received, or U_1 once the leader is
     lost: the paper's open-loop leader, which every vessel then integrates alike)."""
 
-    def __init__(self, ctl: Controller, ship: int, lead: LeaderParams | None = None):
-        self.ctl, self.ship, self.lead = ctl, ship, lead
+    def __init__(self, ctl: Controller, ship: int, lead: LeaderParams | None = None, plugin: Plugin | None = None):
+        self.ctl, self.ship, self.lead, self.plugin = ctl, ship, lead, plugin
         self.underactuated = isinstance(ctl, ua.UnderactuatedController)
         self.bound = command_bound(ctl.model)
         self.state: ControllerState | None = None
@@ -130,6 +132,11 @@ class VesselController:
         tau, out, self.state = step_law(self.ctl, now, st.eta, st.nu, U, U_dot, w_next)
         self.last_step, self.t, self.out, self.p = st.step, st.t, out, (st.eta[0], st.eta[1])
         more = underactuated_telemetry(self.ctl, out, now) if self.underactuated else None
+        if self.plugin is not None:
+            # a plug-in's answer is the command; the law above gave the guidance along its ship's track
+            tau = self.plugin.answer(st.step, st.t, st.eta, st.nu)
+            tel = self.plugin.telemetry(st.step)
+            more = {**(more or {}), **({"telemetry": tel} if tel else {})}
         return answer_messages(self.ship, st.step, st.t, tau, now, out.s_tilde, out.e_tilde, out.omega_tilde,
                                out.z_psi, out.z_nu, out.chi_d, out.U_dm, out.psi_d, out.V_g, self.bound, more)
 
@@ -141,13 +148,23 @@ class VesselController:
                         float(self.now.varpi_c), c.varpi_1, c.U, self.p)
 
 
+def plugin_of(sc: Scenario, ship: int) -> Plugin | None:
+    """A ship's plug-in controller, made by its factory (None: a built-in law)."""
+    spec = sc.plugin_of(ship)
+    if spec is None:
+        return None
+    model = sc.controller_of(ship).model
+    return Plugin(ship, spec, msgspec.to_builtins(sc), model.sway_actuated, command_bound(model))
+
+
 class VesselCore:
     """The controllers of a group of ships (one or more), each independent of the others."""
 
     def __init__(self, sc: Scenario, ship_ids: list[int]):
         self.ids = list(ship_ids)
         lead = sc.leader_params() if sc.path_following else None
-        self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead) for sid in self.ids}
+        self.controllers = {sid: VesselController(sc.controller_of(sid), sid, lead, plugin_of(sc, sid))
+                            for sid in self.ids}
         self.sc = sc
         self.intake = Intake(sc, "leader") if lead is not None else None
 

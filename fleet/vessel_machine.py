@@ -22,9 +22,11 @@ from typing import NamedTuple
 import msgspec
 
 from fleet import messages as m
+from fleet.plugins import PluginError
 from fleet.scenario import Scenario
 from fleet.vessel import VesselCore
 
+CONTROLLER_FAILED = "controller_failed"  # the event a vessel whose plug-in failed says on its ship's events key
 KEEP_LEADER_STEPS = 1000  # leader broadcasts older than this many steps before the newest are forgotten
 
 
@@ -56,6 +58,7 @@ class VesselMachine:
         self.bad = 0
         self.bad_by_reason: dict[str, int] = {}
         self.ended = False
+        self.failed: PluginError | None = None  # its plug-in controller failed: it answers nothing more
         self.out: list[Out] = []
 
     def take(self) -> list[Out]:
@@ -80,6 +83,8 @@ class VesselMachine:
 
     def state(self, st: m.ShipState, right_key: bool = True) -> None:
         """A state off the key `right_key` says is that ship's own state key."""
+        if self.failed is not None:
+            return
         if st.ship not in self.ids or not right_key:
             self.bad_message("state", "wrong_key")
             return
@@ -107,7 +112,7 @@ class VesselMachine:
     def leader_token(self, up: bool) -> None:
         """The leader's token gone: fall back to the open-loop leader (U* = U_1) from the last message.
         Back: its next message is taken (until then the fallback holds, so all vessels stay alike)."""
-        if up == self.leader_present:
+        if up == self.leader_present or self.failed is not None:
             return
         self.leader_present = up
         if up:
@@ -167,7 +172,11 @@ class VesselMachine:
             if lm is not None and not self.leader_present:
                 lm = None  # the last broadcast of a leader already gone does not bring it back
             was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost}
-        cmds, guid = self.core.answer([slot[sid] for sid in self.ships], lm)
+        try:
+            cmds, guid = self.core.answer([slot[sid] for sid in self.ships], lm)
+        except PluginError as exc:  # stops this vessel, as a kill would: no command of this step goes out
+            self._fail(exc, step)
+            return
         self.started = True
         for sid in sorted(was_lost):
             if not self.core.controllers[sid].leader_lost:
@@ -180,6 +189,14 @@ class VesselMachine:
                 out.append(Out("feedback", fb.ship, fb))
         for g in guid:
             out.append(Out("guidance", g.ship, g))
+
+    def _fail(self, exc: PluginError, step: int) -> None:
+        """A plug-in controller failed: say it on its ship's events key, and take no more input."""
+        self.failed = exc
+        self.ended = True
+        self.waiting.clear()
+        self.pending.clear()
+        self._event(CONTROLLER_FAILED, exc.ship, step, {"plugin": exc.spec, "error": str(exc)})
 
     def counts(self) -> dict:
         return {"bad": self.bad, "bad_by_reason": dict(self.bad_by_reason),

@@ -62,6 +62,12 @@ def cmd_run(a: argparse.Namespace) -> int:
         print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
               file=sys.stderr)
         return 2
+    from launch.inprocess import external_ships
+
+    if external_ships(sc):
+        print(f"error: ships {external_ships(sc)} have an external controller, a process of their own: run them "
+              "with --engine distributed", file=sys.stderr)
+        return 2
     from launch.stopping import StopRequest
 
     stop = StopRequest()
@@ -106,7 +112,10 @@ def cmd_run(a: argparse.Namespace) -> int:
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     wall_line = f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}"
-    return end_of_run(summary, data, rdir, rdir / "run.mcap", wall_line)
+    for line in res.plugin_failures:  # its vessel stopped; the run went on without it, as the distributed one
+        print(f"{line}; its vessel stopped, the run went on without it", file=sys.stderr)
+    written = end_of_run(summary, data, rdir, rdir / "run.mcap", wall_line)
+    return exitcodes.PLUGIN_FAILED if res.plugin_failures and written == 0 else written
 
 
 def cmd_report(a: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ BAD_INPUT = 4  # a scenario, sweep or recorded file that is invalid, unreadable 
 OUTPUT_FAILED = 5  # an output could not be written (unwritable path, disk full, name taken)
 NETWORK = 6  # the hub could not be reached, or a peer did not answer in time
 NO_VIEWER = 7  # `replay --spawn`: no viewer could be opened; the .rrd was written all the same
+PLUGIN_FAILED = 8  # a ship's plug-in controller failed: its vessel stopped, the run went on without it
 INTERRUPTED = 130  # SIGINT (Ctrl-C): 128 + 2
 TERMINATED = 143  # SIGTERM: 128 + 15
 
@@ -22,6 +23,8 @@ TABLE = (
     (OUTPUT_FAILED, "an output could not be written"),
     (NETWORK, "the hub could not be reached or a peer did not answer"),
     (NO_VIEWER, "replay --spawn: no viewer could be opened (the .rrd was written; the line says how to open it)"),
+    (PLUGIN_FAILED, "a ship's plug-in controller failed: its vessel stopped, the run went on without it and "
+                    "its file is complete"),
     (INTERRUPTED, "interrupted (SIGINT)"),
     (TERMINATED, "terminated (SIGTERM)"),
 )

@@ -34,7 +34,7 @@ from fleet.faults import lease_steps
 from fleet.leader_machine import LeaderMachine
 from fleet.scenario import Scenario
 from fleet.vessel import FleetBatch
-from fleet.vessel_machine import Out, VesselMachine
+from fleet.vessel_machine import CONTROLLER_FAILED, Out, VesselMachine
 from launch.progress import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
 from plant.machine import Order, PlantMachine
@@ -58,6 +58,7 @@ class InprocessResult:
     leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts (path following)
     faulted: bool = False  # process or link faults acted: the commands are not one per state and ship
     recording_cut_at: int | None = None  # the step a recorder_kill cut the recording at
+    plugin_failures: list[str] = field(default_factory=list)  # one line per vessel whose plug-in failed
 
     def run_data(self, sc: Scenario, path: Path, scenario_text: str, counts: dict[str, int]) -> RunData:
         """The run as `read_run` would give it back from its file (states, commands, events; not
@@ -68,6 +69,11 @@ class InprocessResult:
                                  self.tau[:, i]) for i, sid in enumerate(sc.ship_ids)}
         return RunData(path, scenario_text, {}, ships, sorted(self.events, key=lambda e: e.t), [],
                        len(self.steps), counts, {}, leader=self.leader)
+
+
+def external_ships(sc: Scenario) -> list[int]:
+    """Ships a program of the user's own answers for (controller "external"): the distributed engine's alone."""
+    return [s.id for s in sc.ships if sc.external(s.id)]
 
 
 def unsupported_faults(sc: Scenario) -> list[str]:
@@ -133,8 +139,11 @@ class Engine:
                                                     for f in sc.faults)
         # one process per faulted ship (a fault hits its process alone); the others share one machine
         # (their controllers are independent: grouping them changes no byte)
-        rest = [s for s in sc.ship_ids if s not in process_faulted]
-        self.groups: list[list[int]] = [[s] for s in sc.ship_ids if s in process_faulted] + ([rest] if rest else [])
+        # a plug-in's ship is a process of its own too: its failure stops its vessel alone
+        alone = process_faulted | {s for s in sc.ship_ids if sc.plugin_of(s) is not None}
+        rest = [s for s in sc.ship_ids if s not in alone]
+        self.groups: list[list[int]] = [[s] for s in sc.ship_ids if s in alone] + ([rest] if rest else [])
+        self.plugin_failures: list[str] = []  # the line of each vessel whose plug-in controller failed
         self.vessels: dict[int, _Proc | None] = {}  # group index -> its process (None: killed)
         self.group_of = {s: i for i, g in enumerate(self.groups) for s in g}
         for i in range(len(self.groups)):
@@ -185,10 +194,25 @@ class Engine:
                         self.emit(p.machine.take(), p.published)
             else:  # events, ship_events
                 self.events.append(o.msg)
+                if o.msg.kind == CONTROLLER_FAILED:
+                    self._stop_failed(o.msg.ship)
                 if o.msg.kind == "run_ended":
                     for p in self.vessels.values():
                         if p is not None and p.deliver("event", o.msg):
                             p.machine.event(o.msg)
+
+    def _stop_failed(self, ship: int) -> None:
+        """A vessel whose plug-in controller failed stops, as its process does (exit code 8): gone
+        from then on, its token with it, as a killed one."""
+        i = self.group_of[ship]
+        p = self.vessels[i]
+        if p is None or p.machine.failed is None:
+            return
+        self.vessels[i] = None
+        self.plugin_failures.append(f"error: {p.machine.failed}")
+        self._say_counts(i, p)  # as its node does as it leaves
+        for s in self.groups[i]:
+            self._vessel_token(s, False)
 
     def _to_leader(self, kind: str, item: object) -> None:
         lp = self.leader
@@ -340,19 +364,21 @@ class Engine:
                                               "delayed_by_fault": dict(link.delayed_by_fault)})
         self.emit(self.plant.take(), self.plant_pub)
 
+    def _say_counts(self, i: int, p: _Proc) -> None:
+        """Vessel group i's node_counts event, as its node says it when it leaves."""
+        c = p.machine.counts()
+        ids = self.groups[i]
+        detail = {"node": "vessel-" + "-".join(map(str, ids)), "published": dict(p.published),
+                  "bad": c["bad"], "bad_by_reason": c["bad_by_reason"], "leader_links": c["leader_links"]}
+        self.emit([Out("ship_events", ids[0], m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, ids[0], detail, None))])
+
     def leaving_counts(self) -> None:
         """The node_counts events of the vessel and leader processes still there at the end, as each
         node says them as it leaves (a killed process says none; a restarted one counts from its
         restart). A vessel group is named by its ships, as a node running several ships is."""
         for i, p in self.vessels.items():
-            if p is None:
-                continue
-            c = p.machine.counts()
-            ids = self.groups[i]
-            detail = {"node": "vessel-" + "-".join(map(str, ids)), "published": dict(p.published),
-                      "bad": c["bad"], "bad_by_reason": c["bad_by_reason"], "leader_links": c["leader_links"]}
-            self.emit([Out("ship_events", ids[0], m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, ids[0], detail,
-                                                           None))])
+            if p is not None:
+                self._say_counts(i, p)
         lp = self.leader
         if lp is not None:
             c = lp.machine.counts()
@@ -426,6 +452,9 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     0..N and the commands answering each are emitted, like the distributed fleet does. `stop` is
     called between steps and may raise to end the run there (a StopRequest's `check`)."""
     n_steps = sc.steps if steps is None else steps
+    if external_ships(sc):
+        raise ValueError(f"ships {external_ships(sc)} have an external controller, a process of their own: "
+                         "run them with --engine distributed")
     eng = Engine(sc, run, sink)
     core = eng.plant.core
     n = len(sc.ship_ids)
@@ -453,7 +482,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     eng.leaving_counts()
     s = np.arange(n_steps + 1)
     return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), eng.events, eng.leader_msgs,
-                           eng.faulted, eng.cut_at)
+                           eng.faulted or bool(eng.plugin_failures), eng.cut_at, eng.plugin_failures)
 
 
 def fault_free_eta(sc: Scenario, steps: int) -> np.ndarray:

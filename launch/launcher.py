@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 EXIT_DIVERGED = exitcodes.DIVERGED  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
 MAX_VESSEL_PROCESSES = 128  # beyond this a host spends its time switching processes: group vessels
 DIVERGED_PREFIX = "error: the simulation diverged"
+PLUGIN_PREFIX = "error: ship "  # a vessel's line when its plug-in controller failed (fleet.plugins.PluginError)
 
 
 @dataclass
@@ -408,10 +409,25 @@ def _diverged_line(c: Child) -> str | None:
     return next((ln for ln in reversed(lines) if ln.startswith(DIVERGED_PREFIX)), None)
 
 
+def _plugin_line(c: Child) -> str | None:
+    """The vessel's own 'error: ship i's controller plug-in ...' line from its log, if there is one."""
+    try:
+        lines = c.log.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    return next((ln for ln in reversed(lines) if ln.startswith(PLUGIN_PREFIX)), None)
+
+
 def _report_death(c: Child, rc: int) -> int:
     """Say how child `c` failed; returns the launcher's exit code from then on: 3 if any node's
-    simulation diverged, else 1."""
+    simulation diverged, else 8 if a plug-in controller failed (its vessel stopped, the run goes on
+    without it), else 1."""
     code = c.proc.returncode if c.proc else None
+    if code == exitcodes.PLUGIN_FAILED and rc in (0, exitcodes.PLUGIN_FAILED):
+        line = _plugin_line(c) or f"error: {c.name}'s controller plug-in failed"
+        print(f"{line} ({c.name}, pid {c.pid}, exit code {code}; its log: {c.log}); the run goes on without it",
+              file=sys.stderr)
+        return exitcodes.PLUGIN_FAILED
     rc = EXIT_DIVERGED if EXIT_DIVERGED in (rc, code) else 1
     if code == EXIT_DIVERGED:
         # the node met a non-finite number (`launch.cli.main` maps NonFiniteError to 3): say what

@@ -14,6 +14,7 @@ import zenoh
 from fleet import messages as m
 from fleet.scenario_toml import parse_scenario
 from fleet.vessel_machine import VesselMachine
+from launch import exitcodes
 from launch.zsession import (
     add_node_arguments,
     fetch_scenario,
@@ -24,6 +25,7 @@ from launch.zsession import (
     publisher,
 )
 
+PLUGIN_STOPS = "its vessel stops (no such command is ever sent)"  # said after a plug-in's failure
 RECORDER_WAIT_S = 10.0  # a vessel waits this long for a recorder before it declares itself alive
 
 
@@ -54,7 +56,7 @@ class VesselNode:
         # thread on the critical path of a lockstep step. One lock, as a group's keys have a thread each.
         self.lock = threading.Lock()
         self.ended = threading.Event()
-        self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 1 any other failure
+        self.failed: int = 0  # the exit code the node leaves with: 3 diverged, 8 its plug-in failed, 1 any other
         self.follow = sc.path_following
         self.waiting_since: dict[int, float] = {}  # step -> wall time it began waiting for its leader message
         # lockstep: how long a vessel holding state(k) waits for leader(k) while the leader's token is
@@ -118,6 +120,8 @@ class VesselNode:
                 self.leader_seen.set()
             self.machine.leader_token(up)
             self._publish()
+            if self.machine.failed is not None:
+                self._stopped()
 
     def _publish(self) -> None:
         """Encode and publish what the machine answered; time the steps that began to wait."""
@@ -159,7 +163,7 @@ class VesselNode:
         with self.lock:
             try:
                 if not self.handle(sample):
-                    self.ended.set()
+                    self._stopped()
             except m.DivergedError as exc:  # the law blew up: say so as the plant does, send nothing
                 print(f"error: the simulation diverged ({exc}); {m.never_sent(exc)}", flush=True)
                 self.failed = 3
@@ -168,6 +172,14 @@ class VesselNode:
                 traceback.print_exc()
                 self.failed = 1
                 self.ended.set()
+
+    def _stopped(self) -> None:
+        """The run ended, or this vessel's plug-in controller failed (then one line, and its exit code)."""
+        exc = self.machine.failed
+        if exc is not None:
+            print(f"error: {exc}; {PLUGIN_STOPS}", flush=True)
+            self.failed = exitcodes.PLUGIN_FAILED
+        self.ended.set()
 
     def say_counts(self, name: str) -> None:
         """Its counts, on the bus (its first ship's events key), as it leaves."""
@@ -195,6 +207,8 @@ class VesselNode:
                         if now - since > self.leader_wait_s:
                             self.machine.deadline(step)
                     self._publish()
+                    if self.machine.failed is not None:
+                        self._stopped()
                     due = min(self.waiting_since.values(), default=None)
                 timeout = self.leader_wait_s if due is None else min(self.leader_wait_s,
                                                                      max(0.001, due + self.leader_wait_s - now + 0.001))

@@ -860,7 +860,10 @@ def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
     columns = list(zip(*map(msgspec.structs.astuple, msgs), strict=True)) or [()] * len(names)
     g = {"step": np.array(columns[names.index("step")], dtype=int), "t": np.array(columns[names.index("t")])}
     for name, column in zip(names, columns, strict=True):
-        if name not in ("version", "ship", "step", "t"):
+        if name == "telemetry":  # a plug-in's own fields: one array each, NaN at a step without it
+            for k in dict.fromkeys(k for d in column if d for k in d):
+                g[f"telemetry.{k}"] = np.array([d.get(k, np.nan) if d else np.nan for d in column], dtype=float)
+        elif name not in ("version", "ship", "step", "t"):
             g[name] = np.array(column, dtype=float)
     return g
 

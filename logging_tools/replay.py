@@ -391,6 +391,8 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
                 Layer(f"/underactuated/heading/{name}", "Scalars", steps, t,
                       {"scalars": np.column_stack([gd["psi_d"], gd["psi_cmd"]])}),
                 Layer(f"/underactuated/w_hat/{name}", "Scalars", steps, t, {"scalars": gd["w_hat"]})]
+    more += [Layer(f"/plugin/{k[len('telemetry.'):]}/{name}", "Scalars", steps, t, {"scalars": v})
+             for k, v in gd.items() if k.startswith("telemetry.")]  # a plug-in controller's own fields
     return more + [
         Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
               {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),

@@ -52,6 +52,8 @@ def ship_status(data: RunData, ship: int) -> tuple[str, str]:
         elif e.kind == "member_rejoined":
             parts.append(f"rejoined at {e.t:.2f} s")
             status = "rejoined"
+        elif e.kind == "controller_failed":  # its vessel's plug-in failed; the plant then loses it
+            parts.append(f"its controller failed at {e.t:.2f} s")
     return status, ", ".join(parts)
 
 
@@ -231,9 +233,9 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
         rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, cmd_t, tau, leader,
                                  *ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
-    if names_models([sh.model for sh in sc.ships]) or any(sc.controller_kind(i) != "guided" for i in sc.ship_ids):
+    if names_models([sh.model for sh in sc.ships]) or any(sc.controller_name(i) != "guided" for i in sc.ship_ids):
         for row in rows:  # each ship's hull and law, where the fleet has more than Cybership II's
-            row["model"], row["controller"] = sc.ship(row["ship"]).model, sc.controller_kind(row["ship"])
+            row["model"], row["controller"] = sc.ship(row["ship"]).model, sc.controller_name(row["ship"])
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
@@ -242,6 +244,10 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
            "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
     out["recording"] = {"guidance_every": data.guidance_every}
+    failed = [e for e in data.events if e.kind == "controller_failed" and isinstance(e.detail, dict)]
+    if failed:  # plug-in controllers that stopped their vessels (docs/plugins.md)
+        out["controller_failures"] = [{"ship": e.ship, "t": e.t, "step": e.step, "plugin": e.detail.get("plugin"),
+                                       "error": e.detail.get("error")} for e in failed]
     # the run's end as the plant said it, after its last step, on the run's own events key (read_run
     # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
     ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
@@ -401,6 +407,9 @@ def format_report(summary: dict) -> str:
     if any("model" in r for r in summary["ships"]):
         lines.append("hulls: " + ", ".join(f"ship {r['ship']} {r['model']} ({r['controller']})"
                                            for r in summary["ships"] if "model" in r))
+    for f in summary.get("controller_failures", []):
+        lines.append(f"controller failed: at {f['t']:.2f} s {f['error']}; its vessel stopped, the run went on "
+                     "without it")
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "

@@ -51,7 +51,7 @@ def test_version_and_the_exit_codes_in_the_help():
     assert p.returncode == 0 and f"fleetsim) {md.version('fleetsim')}" in p.stdout, p
     h = subprocess.run([FLEET, "--help"], capture_output=True, text=True, env=bare_env(), cwd=ROOT, timeout=60)
     codes = [code for code, _ in exitcodes.TABLE]
-    assert len(set(codes)) == len(codes) == 10
+    assert len(set(codes)) == len(codes) == 11
     for code, meaning in exitcodes.TABLE:
         assert f"{code:>3}  {meaning}" in h.stdout
     commands = (ROOT / "docs" / "cli.md").read_text()
