@@ -32,7 +32,16 @@ from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir
-from launch.security import CREDENTIALS_ENV, RunAuth, key_rate_hz, rate_limits, remaining, remove_stale, run_auth
+from launch.security import (
+    CREDENTIALS_ENV,
+    RunAuth,
+    key_rate_hz,
+    rate_limits,
+    remaining,
+    remove_stale,
+    run_auth,
+    vessel_user,
+)
 from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
@@ -42,6 +51,7 @@ if TYPE_CHECKING:
 
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_DIVERGED = exitcodes.DIVERGED  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
+HUB_ENV, RUN_ENV, SHIP_ENV = "FLEET_HUB", "FLEET_RUN", "FLEET_SHIP"  # an external controller's hub, run, ship
 MAX_VESSEL_PROCESSES = 128  # beyond this a host spends its time switching processes: group vessels
 DIVERGED_PREFIX = "error: the simulation diverged"
 PLUGIN_PREFIX = "error: ship "  # a vessel's line when its plug-in controller failed (fleet.plugins.PluginError)
@@ -56,21 +66,23 @@ class Child:
     expected_exit: bool = False
     frozen: bool = False
     credentials: Path | None = None  # its credentials file, named to it by $FLEET_CREDENTIALS
-
+    cwd: Path | None = None  # where it runs (None: the source tree)
+    env: dict[str, str] = field(default_factory=dict)  # more environment (an external controller's $FLEET_*)
 
     def start(self, cwd: Path) -> None:
         # The recorder gets SIGTERM when the launcher dies, so it finishes its file; the others get
         # SIGKILL, which also reaches a frozen (SIGSTOPped) process. The child asks for it itself. Start
         # children from the main thread only: the signal comes when the *thread* that forked the child ends.
         sig = signal.SIGTERM if self.name == "recorder" else signal.SIGKILL
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name})
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name},
+                   **self.env)
         env.pop(CREDENTIALS_ENV, None)
         if self.credentials is not None:
             env[CREDENTIALS_ENV] = str(self.credentials)
         with open(self.log, "ab") as f:
             # own process group: a Ctrl-C in the terminal reaches the launcher only, which stops the
             # fleet in order
-            self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=cwd, env=env,
+            self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=self.cwd or cwd, env=env,
                                          process_group=0)
         self.expected_exit = False
 
@@ -105,6 +117,7 @@ class Fleet:
     node_mode: str
     vessels_per_process: int
     auth: RunAuth | None = None
+    scenario_dir: Path | None = None  # where an external controller's command runs
     children: dict[str, Child] = field(default_factory=dict)
     alive_keys: set[str] = field(default_factory=set)
     clock_step: int = -1
@@ -132,8 +145,11 @@ class Fleet:
                 "--node-mode", self.node_mode, *extra]
 
     def vessel_groups(self) -> list[list[int]]:
-        ids, k = self.sc.ship_ids, max(1, self.vessels_per_process)
-        return [ids[i:i + k] for i in range(0, len(ids), k)]
+        """The ships of each vessel process: K at a time; a plug-in's or an external controller's ship
+        alone (its failure, or its own program, is its own)."""
+        alone = {s for s in self.sc.ship_ids if self.sc.plugin_of(s) is not None or self.sc.external(s)}
+        ids, k = [s for s in self.sc.ship_ids if s not in alone], max(1, self.vessels_per_process)
+        return sorted([[s] for s in alone] + [ids[i:i + k] for i in range(0, len(ids), k)])
 
     def build(self) -> None:
         logs = self.rdir / "logs"
@@ -145,11 +161,28 @@ class Fleet:
             self.children["leader"] = Child("leader", self.node_argv("leader"), logs / "leader.log")
         for g in self.vessel_groups():
             name = "vessel-" + "-".join(map(str, g))
+            if self.sc.external(g[0]):
+                command = self.sc.ship(g[0]).command
+                if command is not None:  # the user's own program, told where and who it is
+                    self.children[name] = Child(name, list(command), logs / f"{name}.log", cwd=self.scenario_dir,
+                                                env={HUB_ENV: self.hub, RUN_ENV: self.run, SHIP_ENV: str(g[0])})
+                continue  # else the user starts it (`external_lines` says how)
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
                                         logs / f"{name}.log")
         if self.auth is not None:  # each child's name is its user's (launch/security.py run_roles)
             for name, c in self.children.items():
                 c.credentials = self.auth.credentials[name]
+
+    def external_lines(self) -> list[str]:
+        """How to start each external controller the launcher does not start itself."""
+        out = []
+        for g in self.vessel_groups():
+            if self.sc.external(g[0]) and self.sc.ship(g[0]).command is None:
+                name = vessel_user(g)
+                creds = f" {CREDENTIALS_ENV}={self.auth.credentials[name]}" if self.auth is not None else ""
+                out.append(f"ship {g[0]} is external: start its controller with {HUB_ENV}={self.hub} {RUN_ENV}={self.run} "
+                           f"{SHIP_ENV}={g[0]}{creds} (the run waits for its token {m.Keys(self.run).alive('vessel', g[0])})")
+        return out
 
     def vessel_child(self, ship: int) -> Child:
         for name, c in self.children.items():
@@ -276,7 +309,8 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
     except OSError as exc:
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
-    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
+    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process,
+                  scenario_dir=Path(a.scenario).resolve().parent if getattr(a, "scenario", None) else None)
     auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups(), sc.path_following)
     if auth is not None:
         made.append(auth)
@@ -323,6 +357,8 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
         others = ", leader" if "leader" in fleet.children else ""
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
               f"(plant, recorder{others}, {n_vessel} vessel) -> {rdir}", file=sys.stderr)
+        for line in fleet.external_lines():
+            print(line, file=sys.stderr)
         # Wait until every node is alive before step 0 (the plant waits for the same tokens).
         want = fleet.expected_alive()
         last = 0.0

@@ -25,7 +25,7 @@ from launch.zsession import (
     publisher,
 )
 
-PLUGIN_STOPS = "its vessel stops (no such command is ever sent)"  # said after a plug-in's failure
+PLUGIN_STOPS = "its vessel stops"  # said after a plug-in's failure
 RECORDER_WAIT_S = 10.0  # a vessel waits this long for a recorder before it declares itself alive
 
 
