@@ -24,6 +24,7 @@ nav:
       - Commands: cli.md
       - Writing a scenario: scenarios.md
       - Scenario reference: scenario-reference.md
+      - Controllers you bring: plugins.md
       - Faults: faults.md
       - Replay in Rerun: replay.md
       - The MCAP file: mcap.md

@@ -27,7 +27,6 @@ import threading
 import tomllib
 
 import zenoh
-
 from pd_controller import SlotPD
 
 VERSION = 1  # the messages' schema version (docs/architecture.md)

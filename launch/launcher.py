@@ -180,8 +180,9 @@ class Fleet:
             if self.sc.external(g[0]) and self.sc.ship(g[0]).command is None:
                 name = vessel_user(g)
                 creds = f" {CREDENTIALS_ENV}={self.auth.credentials[name]}" if self.auth is not None else ""
-                out.append(f"ship {g[0]} is external: start its controller with {HUB_ENV}={self.hub} {RUN_ENV}={self.run} "
-                           f"{SHIP_ENV}={g[0]}{creds} (the run waits for its token {m.Keys(self.run).alive('vessel', g[0])})")
+                token = m.Keys(self.run).alive("vessel", g[0])
+                out.append(f"ship {g[0]} is external: start its controller with {HUB_ENV}={self.hub} "
+                           f"{RUN_ENV}={self.run} {SHIP_ENV}={g[0]}{creds} (the run waits for its token {token})")
         return out
 
     def vessel_child(self, ship: int) -> Child:
@@ -498,7 +499,8 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
                 if c.alive():
                     c.signal(signal.SIGKILL)
                     c.proc.wait(5)
-                if not fleet.children["recorder"].alive() and "--recorder-wait" not in c.argv:
+                if (not fleet.children["recorder"].alive() and "--recorder-wait" not in c.argv
+                        and "launch.cli" in c.argv):  # (not an external controller's own command)
                     c.argv = [*c.argv, "--recorder-wait", "0"]  # a recorder_kill came first: none to wait for
                 c.start(root)
                 info["pid"] = c.pid

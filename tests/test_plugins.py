@@ -243,7 +243,7 @@ def recorded(mcap: Path, run: str, ship: int, kind: str) -> list:
 
     out = []
     with open(mcap, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(topics=[f"ship/{ship}/{kind}"]):
+        for _schema, _channel, message in make_reader(f).iter_messages(topics=[f"ship/{ship}/{kind}"]):
             out.append(m.decode(kind, message.data))
     if not out:  # topics are relative to the run in new files, whole keys in old ones
         raise AssertionError(f"no ship/{ship}/{kind} in {mcap}")
@@ -359,3 +359,17 @@ def test_an_external_controller_is_refused_by_the_inprocess_engine(tmp_path):
     f.write_text(scenario_text("external"))
     p = fleet("run", str(f), "--engine", "inprocess", "--out", str(tmp_path / "runs"), check=False, timeout=60)
     assert p.returncode == exitcodes.USAGE and "have an external controller" in p.stderr, p
+
+
+def test_the_documented_example_is_the_shipped_one():
+    """docs/plugins.md's complete example is examples/pd_controller.py's code, line for line."""
+    import re
+
+    page = (ROOT / "docs" / "plugins.md").read_text()
+    block = re.search(r"```python\n(.*?)```", page, re.S).group(1)
+    shipped = {ln.split("#")[0].rstrip() for ln in (EXAMPLES / "pd_controller.py").read_text().splitlines()}
+    missing = [ln for ln in block.splitlines() if ln.split("#")[0].rstrip() not in shipped
+               and not ln.lstrip().startswith("#") and ln.strip()]
+    assert not missing, missing
+    assert "class SlotPD:" in block
+    assert "    def answer(self, step: int, t: float, eta: list[float], nu: list[float])" in block
