@@ -86,7 +86,9 @@ TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") f
 # a ship running the underactuated law (docs/underactuated.md) also has these, in the law's tabs
 UNDERACTUATED_VIEWS = [("β sideslip [rad]", "/underactuated/sideslip"),
                        ("ψ_f, ψ_cmd [rad]", "/underactuated/heading"), ("ŵ [kg m/s]", "/underactuated/w_hat")]
-SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS
+# a ship running a plug-in controller (docs/plugins.md): what its telemetry() gave, /plugin/<name>/<ship>
+PLUGIN_VIEWS = [("plug-in telemetry", "/plugin")]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS + PLUGIN_VIEWS
 
 
 def ship_name(sid: int) -> str:
@@ -107,12 +109,13 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
 
 
 def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0),
-              underactuated: bool = False) -> Blueprint:
+              underactuated: bool = False, plugin: bool = False) -> Blueprint:
     """The layout: map and events left, the errors in the middle, disturbance and thrust right.
     Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
     `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau);
     `underactuated`: a ship runs the underactuated law, whose sideslip, heading reference and
-    observer get tabs beside the law's."""
+    observer get tabs beside the law's; `plugin`: a ship runs a plug-in controller, whose own
+    telemetry gets a tab there too."""
     import rerun.blueprint as rrb
 
     axis_x = None
@@ -133,7 +136,7 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
                          rrb.TextLogView(origin="/events", name="Events"), row_shares=[3, 1]),
             rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
                          rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS + (UNDERACTUATED_VIEWS if underactuated
-                                                                          else [])],
+                                                                          else []) + (PLUGIN_VIEWS if plugin else [])],
                                   active_tab=active[1]), row_shares=[1, 1]),
             rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
                      rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
@@ -386,13 +389,18 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
     name, steps, t = ship_name(sid), gd["step"], gd["t"]
     V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true, sid)
     more = []
+    if sc.plugin_of(sid) is not None:  # a plug-in's ship: the guidance along its track and the plug-in's own
+        # telemetry; not the internals of the law run alongside (z, V, b_hat), which steer nothing
+        return [Layer(f"/plugin/{k[len('telemetry.'):]}/{name}", "Scalars", steps, t, {"scalars": v})
+                for k, v in gd.items() if k.startswith("telemetry.")] + [
+            Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
+                  {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),
+            Layer(f"/errors/omega_tilde/{name}", "Scalars", steps, t, {"scalars": gd["omega_tilde"]})]
     if sc.controller_kind(sid) == "guided_underactuated":  # its telemetry: sideslip, heading reference, observer
         more = [Layer(f"/underactuated/sideslip/{name}", "Scalars", steps, t, {"scalars": gd["sideslip"]}),
                 Layer(f"/underactuated/heading/{name}", "Scalars", steps, t,
                       {"scalars": np.column_stack([gd["psi_d"], gd["psi_cmd"]])}),
                 Layer(f"/underactuated/w_hat/{name}", "Scalars", steps, t, {"scalars": gd["w_hat"]})]
-    more += [Layer(f"/plugin/{k[len('telemetry.'):]}/{name}", "Scalars", steps, t, {"scalars": v})
-             for k, v in gd.items() if k.startswith("telemetry.")]  # a plug-in controller's own fields
     return more + [
         Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
               {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),
@@ -749,7 +757,8 @@ def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0
 
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
-    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario))
+    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario),
+                   plugin=any(data.scenario.plugin_of(s.id) is not None for s in data.scenario.ships))
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
     with atomic_path(out, same_kind(RRD_MAGIC)) as tmp:

@@ -281,6 +281,16 @@ def test_a_plugin_runs_in_both_engines_its_commands_and_telemetry_recorded(tmp_p
     s = summary(d)
     assert s["completed"] and by_ship(s["ships"])[2]["controller"] == str(PD)
     assert "controller_failures" not in s
+    if engine == "inprocess":  # the replay draws its telemetry, and not the internals of the law run alongside
+        from rrd_read import read_component
+
+        fleet("replay", str(d / "run.mcap"), timeout=200)
+        for name in ("e_u", "e_v"):
+            steps, v = read_component(d / "run.rrd", f"/plugin/{name}/ship2", "Scalars:scalars")
+            assert steps.tolist() == list(range(101)) and v[:, 0].tolist() == [x[name] for x in tel]
+        for entity, drawn in (("/disturbance/x/ship1", True), ("/disturbance/x/ship2", False),
+                              ("/errors/z_psi/ship2", False), ("/errors/along_cross/ship2", True)):
+            assert (len(read_component(d / "run.rrd", entity, "Scalars:scalars")[0]) == 101) == drawn, entity
 
 
 @pytest.mark.timeout(240)
