@@ -261,36 +261,44 @@ def expected_pd(text: str, ship: int, states: list[m.ShipState]) -> tuple[list[t
     return taus, tel
 
 
-@pytest.mark.timeout(240)
-@pytest.mark.parametrize("engine", ["distributed", "inprocess"])
-def test_a_plugin_runs_in_both_engines_its_commands_and_telemetry_recorded(tmp_path, engine):
-    f = tmp_path / "plug.toml"
-    f.write_text(scenario_text(PD, duration=1.0))
-    out = tmp_path / "runs"
-    fleet("run", str(f), "--engine", engine, "--out", str(out), "--quiet", timeout=200)
-    d = run_dir(out)
-    run = d.name
-    sts = recorded(d / "run.mcap", run, 2, "state")
-    cmds = recorded(d / "run.mcap", run, 2, "cmd")
-    guid = recorded(d / "run.mcap", run, 2, "guidance")
-    assert [c.step for c in cmds] == [s.step for s in sts] == list(range(101))
-    taus, tel = expected_pd(f.read_text(), 2, sts)
-    assert [c.tau for c in cmds] == taus  # every command the plug-in's answer to the recorded state
-    assert [g.telemetry for g in guid] == tel and [g.tau for g in guid] == taus
-    assert all(c.tau[1] != 0.0 for c in cmds[:5])  # (a law that sways: the shape is not trivially [X, 0, N])
-    s = summary(d)
-    assert s["completed"] and by_ship(s["ships"])[2]["controller"] == str(PD)
-    assert "controller_failures" not in s
-    if engine == "inprocess":  # the replay draws its telemetry, and not the internals of the law run alongside
-        from rrd_read import read_component
+@pytest.mark.timeout(300)
+def test_a_plugin_runs_in_both_engines_alike_its_commands_and_telemetry_recorded_and_replayed(tmp_path):
+    """Under strategic path following (the law run alongside feeds the leader): the distributed
+    lockstep run gives the in-process engine's bytes, and every command is the plug-in's answer."""
+    from logging_tools.mcap_io import raw_messages
 
-        fleet("replay", str(d / "run.mcap"), timeout=200)
-        for name in ("e_u", "e_v"):
-            steps, v = read_component(d / "run.rrd", f"/plugin/{name}/ship2", "Scalars:scalars")
-            assert steps.tolist() == list(range(101)) and v[:, 0].tolist() == [x[name] for x in tel]
-        for entity, drawn in (("/disturbance/x/ship1", True), ("/disturbance/x/ship2", False),
-                              ("/errors/z_psi/ship2", False), ("/errors/along_cross/ship2", True)):
-            assert (len(read_component(d / "run.rrd", entity, "Scalars:scalars")[0]) == 101) == drawn, entity
+    f = tmp_path / "plug.toml"
+    f.write_text(scenario_text(PD, duration=1.0) + '[formation]\nstrategy = "path_following"\n')
+    raws = {}
+    for engine in ("distributed", "inprocess"):
+        out = tmp_path / engine
+        fleet("run", str(f), "--engine", engine, "--out", str(out), "--quiet", timeout=200)
+        d = run_dir(out)
+        run = d.name
+        sts = recorded(d / "run.mcap", run, 2, "state")
+        cmds = recorded(d / "run.mcap", run, 2, "cmd")
+        guid = recorded(d / "run.mcap", run, 2, "guidance")
+        assert [c.step for c in cmds] == [s.step for s in sts] == list(range(101))
+        taus, tel = expected_pd(f.read_text(), 2, sts)
+        assert [c.tau for c in cmds] == taus  # every command the plug-in's answer to the recorded state
+        assert [g.telemetry for g in guid] == tel and [g.tau for g in guid] == taus
+        assert all(c.tau[1] != 0.0 for c in cmds[:5])  # (a law that sways: the shape is not trivially [X, 0, N])
+        s = summary(d)
+        assert s["completed"] and by_ship(s["ships"])[2]["controller"] == str(PD)
+        assert "controller_failures" not in s
+        raws[engine] = {k.replace(run, "<run>"): v for k, v in raw_messages(d / "run.mcap").items()
+                        if k.rsplit("/", 1)[-1] in ("state", "cmd", "guidance", "feedback", "leader")}
+    assert len(raws["inprocess"]) == 9 and raws["distributed"] == raws["inprocess"]
+    # the replay draws its telemetry, and not the internals of the law run alongside
+    from rrd_read import read_component
+
+    fleet("replay", str(d / "run.mcap"), timeout=200)
+    for name in ("e_u", "e_v"):
+        steps, v = read_component(d / "run.rrd", f"/plugin/{name}/ship2", "Scalars:scalars")
+        assert steps.tolist() == list(range(101)) and v[:, 0].tolist() == [x[name] for x in tel]
+    for entity, drawn in (("/disturbance/x/ship1", True), ("/disturbance/x/ship2", False),
+                          ("/errors/z_psi/ship2", False), ("/errors/along_cross/ship2", True)):
+        assert (len(read_component(d / "run.rrd", entity, "Scalars:scalars")[0]) == 101) == drawn, entity
 
 
 @pytest.mark.timeout(240)
