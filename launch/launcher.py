@@ -437,22 +437,14 @@ class _RunFailed(Exception):
     pass
 
 
-def _diverged_line(c: Child) -> str | None:
-    """The node's own 'error: the simulation diverged (...)' line from its log, if there is one."""
+def _own_line(c: Child, prefix: str) -> str | None:
+    """The node's own last line starting with `prefix` in its log, if there is one ('error: the
+    simulation diverged (...)', a vessel's 'error: ship i's controller plug-in ...')."""
     try:
         lines = c.log.read_text(errors="replace").splitlines()
     except OSError:
         return None
-    return next((ln for ln in reversed(lines) if ln.startswith(DIVERGED_PREFIX)), None)
-
-
-def _plugin_line(c: Child) -> str | None:
-    """The vessel's own 'error: ship i's controller plug-in ...' line from its log, if there is one."""
-    try:
-        lines = c.log.read_text(errors="replace").splitlines()
-    except OSError:
-        return None
-    return next((ln for ln in reversed(lines) if ln.startswith(PLUGIN_PREFIX)), None)
+    return next((ln for ln in reversed(lines) if ln.startswith(prefix)), None)
 
 
 def _report_death(c: Child, rc: int) -> int:
@@ -461,7 +453,7 @@ def _report_death(c: Child, rc: int) -> int:
     without it), else 1."""
     code = c.proc.returncode if c.proc else None
     if code == exitcodes.PLUGIN_FAILED and rc in (0, exitcodes.PLUGIN_FAILED):
-        line = _plugin_line(c) or f"error: {c.name}'s controller plug-in failed"
+        line = _own_line(c, PLUGIN_PREFIX) or f"error: {c.name}'s controller plug-in failed"
         print(f"{line} ({c.name}, pid {c.pid}, exit code {code}; its log: {c.log}); the run goes on without it",
               file=sys.stderr)
         return exitcodes.PLUGIN_FAILED
@@ -469,7 +461,8 @@ def _report_death(c: Child, rc: int) -> int:
     if code == EXIT_DIVERGED:
         # the node met a non-finite number (`launch.cli.main` maps NonFiniteError to 3): say what
         # `fleet run --engine inprocess` says, and where to look
-        line = _diverged_line(c) or f"{DIVERGED_PREFIX} (a non-finite number); no non-finite number is ever sent"
+        line = (_own_line(c, DIVERGED_PREFIX)
+                or f"{DIVERGED_PREFIX} (a non-finite number); no non-finite number is ever sent")
         print(f"{line}\n  ({c.name}, pid {c.pid}, exited with code {code}; its log: {c.log})", file=sys.stderr)
         return rc
     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
