@@ -391,3 +391,65 @@ def test_the_documented_example_is_the_shipped_one():
     assert not missing, missing
     assert "class SlotPD:" in block
     assert "    def answer(self, step: int, t: float, eta: list[float], nu: list[float])" in block
+
+
+@pytest.mark.timeout(240)
+def test_an_external_controller_without_a_command_is_started_by_hand_from_the_line_the_launcher_prints(tmp_path):
+    import os
+    import re
+    import subprocess
+
+    f = tmp_path / "ext.toml"
+    text = scenario_text("external", duration=0.5)
+    f.write_text(text)
+    out = tmp_path / "runs"
+    run = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", str(f), "--out", str(out), "--quiet"],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    foreign = None
+    try:
+        for line in run.stderr:  # the launcher's lines before the run starts
+            if line.startswith("ship 2 is external: start its controller with "):
+                break
+        else:
+            raise AssertionError(f"no line saying how to start ship 2's controller; exit {run.wait()}")
+        env = dict(re.findall(r"(FLEET_[A-Z]+)=(\S+)", line))
+        assert set(env) == {"FLEET_HUB", "FLEET_RUN", "FLEET_SHIP", "FLEET_CREDENTIALS"} and env["FLEET_SHIP"] == "2"
+        assert json.loads(Path(env["FLEET_CREDENTIALS"]).read_text())["user"] == "vessel-2"  # its own ship's user
+        foreign = subprocess.Popen([sys.executable, str(EXAMPLES / "foreign_controller.py")],
+                                   env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        _, err = run.communicate(timeout=200)
+        assert run.returncode == 0, err
+        assert foreign.wait(30) == 0  # it left by itself at the run's end
+    finally:
+        for p in (run, foreign):
+            if p is not None and p.poll() is None:
+                p.kill()
+    d = run_dir(out)
+    sts, cmds = recorded(d / "run.mcap", d.name, 2, "state"), recorded(d / "run.mcap", d.name, 2, "cmd")
+    assert [c.tau for c in cmds] == expected_pd(text, 2, sts)[0] and len(cmds) == 51
+    assert summary(d)["completed"]
+
+
+@pytest.mark.timeout(120)
+def test_a_plugins_vessel_takes_the_process_faults_a_restart_makes_it_anew(tmp_path):
+    """Killed at 0.2 s and restarted at 0.3 s (in-process: the machine's process): no commands in
+    between, a second factory call at the restart, and every command the plug-in's answer."""
+    from launch.inprocess import run_inprocess
+
+    f = tmp_path / "counted.py"
+    f.write_text(f"import sys\nsys.path.insert(0, {str(EXAMPLES)!r})\nfrom pd_controller import SlotPD\n"
+                 "MADE = []\n\ndef Counted(ship, sc):\n    MADE.append(ship)\n    return SlotPD(ship, sc)\n")
+    text = scenario_text(f"{f}:Counted", duration=0.5) + \
+        '[[faults]]\nkind = "kill"\nship = 2\nt = 0.2\n[[faults]]\nkind = "restart"\nship = 2\nt = 0.3\n'
+    sc = parse_scenario(text)
+    sent: dict[str, list[bytes]] = {}
+    run_inprocess(sc, "r", lambda k, b, ns: sent.setdefault(k, []).append(b), progress=False)
+    cmds = [m.decode("cmd", b) for b in sent["fleet/r/ship/2/cmd"]]
+    sts = {s.step: s for s in (m.decode("state", b) for b in sent["fleet/r/ship/2/state"])}
+    assert [c.step for c in cmds] == list(range(20)) + list(range(30, 51))
+    law = SlotPD(2, msgspec.to_builtins(sc))
+    assert [c.tau for c in cmds] == [tuple(law.answer(c.step, sts[c.step].t, list(sts[c.step].eta),
+                                                      list(sts[c.step].nu))) for c in cmds]
+    made = next(mod for name, mod in sys.modules.items() if name.startswith("fleet_plugin_")
+                and getattr(mod, "__file__", "") == str(f)).MADE
+    assert made == [2, 2]
