@@ -15,6 +15,7 @@ import hashlib
 import importlib
 import importlib.util
 import math
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +23,7 @@ from pathlib import Path
 BUILT_IN = ("guided", "guided_underactuated")
 EXTERNAL = "external"  # a process of the user's own speaks the wire contract for this ship (docs/plugins.md)
 MAX_TELEMETRY = 32  # fields a plug-in's telemetry() may give per step
+_NAME = re.compile(r"[A-Za-z0-9_.\-]+")
 MAX_TELEMETRY_NAME = 32  # characters of one telemetry field's name (32 of 32 fit a guidance message)
 
 
@@ -105,6 +107,12 @@ def load_factory(ship: int, spec: str) -> Callable:
     return factory
 
 
+def telemetry_name_ok(name: object) -> bool:
+    """A telemetry field's name: 1 to MAX_TELEMETRY_NAME letters, digits, '_', '.' or '-' (it names a
+    series in the replay, so no '/' that would place it elsewhere)."""
+    return isinstance(name, str) and 0 < len(name) <= MAX_TELEMETRY_NAME and bool(_NAME.fullmatch(name))
+
+
 def _said(exc: BaseException) -> str:
     """An exception as one short line: its type and its first line."""
     text = str(exc).strip().splitlines()
@@ -176,9 +184,9 @@ class Plugin:
                             "names to numbers")
         out: dict[str, float] = {}
         for k, v in d.items():
-            if not (isinstance(k, str) and 0 < len(k) <= MAX_TELEMETRY_NAME):
-                raise self.fail(f"gave a telemetry name {_shown(k)} at step {step}, not a string of 1 to "
-                                f"{MAX_TELEMETRY_NAME} characters")
+            if not telemetry_name_ok(k):
+                raise self.fail(f"gave a telemetry name {_shown(k)} at step {step}, not 1 to {MAX_TELEMETRY_NAME} "
+                                "letters, digits, '_', '.' or '-'")
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)):
                 raise self.fail(f"gave telemetry {k} = {_shown(v)} at step {step}, not a finite number")
             out[k] = float(v)

@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, Writer
 from fleet import messages as m
 from fleet import topics
 from fleet.files import open_regular
-from fleet.plugins import MAX_TELEMETRY
+from fleet.plugins import MAX_TELEMETRY, telemetry_name_ok
 from logging_tools import foxglove as fox
 from logging_tools.mcap_reader import MAGIC, Damage, RawMessage, Reading, bulk
 from logging_tools.mcap_reader import read as read_bytes
@@ -862,8 +862,9 @@ def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
     g = {"step": np.array(columns[names.index("step")], dtype=int), "t": np.array(columns[names.index("t")])}
     for name, column in zip(names, columns, strict=True):
         if name == "telemetry":  # a plug-in's own fields: one array each, NaN at a step without it; the
-            # first MAX_TELEMETRY names only (what a plug-in may give: more is a forged message's)
-            for k in list(dict.fromkeys(k for d in column if d for k in d))[:MAX_TELEMETRY]:
+            # first MAX_TELEMETRY well-formed names only (what a plug-in may give: the rest is a forged message's)
+            names = dict.fromkeys(k for d in column if d for k in d if telemetry_name_ok(k))
+            for k in list(names)[:MAX_TELEMETRY]:
                 g[f"telemetry.{k}"] = np.array([d.get(k, np.nan) if d else np.nan for d in column], dtype=float)
         elif name not in ("version", "ship", "step", "t"):
             g[name] = np.array(column, dtype=float)

@@ -90,6 +90,10 @@ class BadTelemetry(Answers):
     def __init__(self, ship, sc): super().__init__(lambda s: [0.0, 0.0, 0.0])
     def telemetry(self): return {{"e": math.nan}}
 
+class SlashName(Answers):
+    def __init__(self, ship, sc): super().__init__(lambda s: [0.0, 0.0, 0.0])
+    def telemetry(self): return {{"../map": 1.0}}
+
 class TelemetryNotADict(Answers):
     def __init__(self, ship, sc): super().__init__(lambda s: [0.0, 0.0, 0.0])
     def telemetry(self): return [1.0]
@@ -109,6 +113,7 @@ MODES = {
     "NoAnswer": ("made an object without an answer(step, t, eta, nu) method", True),
     "BadTelemetry": ("gave telemetry e = nan at step 0, not a finite number", True),
     "TelemetryNotADict": ("gave telemetry [1.0] at step 0, not a dict", True),
+    "SlashName": ("gave a telemetry name '../map' at step 0, not 1 to 32 letters, digits", True),
 }
 
 
@@ -453,3 +458,18 @@ def test_a_plugins_vessel_takes_the_process_faults_a_restart_makes_it_anew(tmp_p
     made = next(mod for name, mod in sys.modules.items() if name.startswith("fleet_plugin_")
                 and getattr(mod, "__file__", "") == str(f)).MADE
     assert made == [2, 2]
+
+
+def test_a_forged_guidance_telemetry_reads_back_bounded_and_well_named():
+    """From a member with valid credentials: more names than a plug-in may give, and names that would
+    place a series elsewhere in the replay, are not read (the first 32 well-formed names are)."""
+    from logging_tools.mcap_io import guidance_arrays
+
+    tel = {"../map": 1.0, **{f"n{i}": float(i) for i in range(40)}, "a/b": 2.0}
+    g = m.Guidance(m.SCHEMA_VERSION, 2, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                   0.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0), telemetry=tel)
+    plain = msgspec.structs.replace(g, telemetry=None)
+    gd = guidance_arrays([m.decode("guidance", m.encode(g)), plain])
+    names = [k for k in gd if k.startswith("telemetry.")]
+    assert names == [f"telemetry.n{i}" for i in range(32)]
+    assert gd["telemetry.n5"][0] == 5.0 and math.isnan(gd["telemetry.n5"][1])
