@@ -24,11 +24,13 @@ import numpy as np
 
 from fleet import messages as m
 from fleet.faults import MeasurementDropoutFault, measurement_dropped
+from fleet.plugins import PluginError
 from fleet.scenario import Scenario
 from fleet.sea import Measured, ShipNormals, measure, seen
 from fleet.sea_spec import sensor_model
 from fleet.vessel import VesselCore
 
+CONTROLLER_FAILED = "controller_failed"  # the event a vessel whose plug-in failed says on its ship's events key
 KEEP_LEADER_STEPS = 1000  # leader broadcasts older than this many steps before the newest are forgotten
 
 
@@ -108,6 +110,7 @@ class VesselMachine:
         self.bad = 0
         self.bad_by_reason: dict[str, int] = {}
         self.ended = False
+        self.failed: PluginError | None = None  # its plug-in controller failed: it answers nothing more
         self.out: list[Out] = []
 
     def take(self) -> list[Out]:
@@ -132,6 +135,8 @@ class VesselMachine:
 
     def state(self, st: m.ShipState, right_key: bool = True) -> None:
         """A state off the key `right_key` says is that ship's own state key."""
+        if self.failed is not None:
+            return
         if st.ship not in self.ids or not right_key:
             self.bad_message("state", "wrong_key")
             return
@@ -159,7 +164,7 @@ class VesselMachine:
     def leader_token(self, up: bool) -> None:
         """The leader's token gone: fall back to the open-loop leader (U* = U_1) from the last message.
         Back: its next message is taken (until then the fallback holds, so all vessels stay alike)."""
-        if up == self.leader_present:
+        if up == self.leader_present or self.failed is not None:
             return
         self.leader_present = up
         if up:
@@ -222,7 +227,11 @@ class VesselMachine:
         states = [slot[sid] for sid in self.ships]
         if self.sensors is not None:
             states = self.sensors.states(states)
-        cmds, guid = self.core.answer(states, lm)
+        try:
+            cmds, guid = self.core.answer(states, lm)
+        except PluginError as exc:  # stops this vessel, as a kill would: no command of this step goes out
+            self._fail(exc, step)
+            return
         if self.sensors is not None:  # the guidance says what the law read
             guid = [msgspec.structs.replace(g, eta_measured=st.eta, nu_measured=st.nu)
                     for g, st in zip(guid, states, strict=True)]
@@ -238,6 +247,14 @@ class VesselMachine:
                 out.append(Out("feedback", fb.ship, fb))
         for g in guid:
             out.append(Out("guidance", g.ship, g))
+
+    def _fail(self, exc: PluginError, step: int) -> None:
+        """A plug-in controller failed: say it on its ship's events key, and take no more input."""
+        self.failed = exc
+        self.ended = True
+        self.waiting.clear()
+        self.pending.clear()
+        self._event(CONTROLLER_FAILED, exc.ship, step, {"plugin": exc.spec, "error": str(exc)})
 
     def counts(self) -> dict:
         return {"bad": self.bad, "bad_by_reason": dict(self.bad_by_reason),

@@ -32,7 +32,16 @@ from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir
-from launch.security import CREDENTIALS_ENV, RunAuth, key_rate_hz, rate_limits, remaining, remove_stale, run_auth
+from launch.security import (
+    CREDENTIALS_ENV,
+    RunAuth,
+    key_rate_hz,
+    rate_limits,
+    remaining,
+    remove_stale,
+    run_auth,
+    vessel_user,
+)
 from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
@@ -42,8 +51,10 @@ if TYPE_CHECKING:
 
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_DIVERGED = exitcodes.DIVERGED  # what `fleet run` (either engine) and a node exit with on a NonFiniteError
+HUB_ENV, RUN_ENV, SHIP_ENV = "FLEET_HUB", "FLEET_RUN", "FLEET_SHIP"  # an external controller's hub, run, ship
 MAX_VESSEL_PROCESSES = 128  # beyond this a host spends its time switching processes: group vessels
 DIVERGED_PREFIX = "error: the simulation diverged"
+PLUGIN_PREFIX = "error: ship "  # a vessel's line when its plug-in controller failed (fleet.plugins.PluginError)
 
 
 @dataclass
@@ -55,21 +66,23 @@ class Child:
     expected_exit: bool = False
     frozen: bool = False
     credentials: Path | None = None  # its credentials file, named to it by $FLEET_CREDENTIALS
-
+    cwd: Path | None = None  # where it runs (None: the source tree)
+    env: dict[str, str] = field(default_factory=dict)  # more environment (an external controller's $FLEET_*)
 
     def start(self, cwd: Path) -> None:
         # The recorder gets SIGTERM when the launcher dies, so it finishes its file; the others get
         # SIGKILL, which also reaches a frozen (SIGSTOPped) process. The child asks for it itself. Start
         # children from the main thread only: the signal comes when the *thread* that forked the child ends.
         sig = signal.SIGTERM if self.name == "recorder" else signal.SIGKILL
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name})
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_PID_ENV: str(os.getpid()), DEATH_SIGNAL_ENV: sig.name},
+                   **self.env)
         env.pop(CREDENTIALS_ENV, None)
         if self.credentials is not None:
             env[CREDENTIALS_ENV] = str(self.credentials)
         with open(self.log, "ab") as f:
             # own process group: a Ctrl-C in the terminal reaches the launcher only, which stops the
             # fleet in order
-            self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=cwd, env=env,
+            self.proc = subprocess.Popen(self.argv, stdout=f, stderr=subprocess.STDOUT, cwd=self.cwd or cwd, env=env,
                                          process_group=0)
         self.expected_exit = False
 
@@ -104,6 +117,7 @@ class Fleet:
     node_mode: str
     vessels_per_process: int
     auth: RunAuth | None = None
+    scenario_dir: Path | None = None  # where an external controller's command runs
     children: dict[str, Child] = field(default_factory=dict)
     alive_keys: set[str] = field(default_factory=set)
     clock_step: int = -1
@@ -131,8 +145,11 @@ class Fleet:
                 "--node-mode", self.node_mode, *extra]
 
     def vessel_groups(self) -> list[list[int]]:
-        ids, k = self.sc.ship_ids, max(1, self.vessels_per_process)
-        return [ids[i:i + k] for i in range(0, len(ids), k)]
+        """The ships of each vessel process: K at a time; a plug-in's or an external controller's ship
+        alone (its failure, or its own program, is its own)."""
+        alone = {s for s in self.sc.ship_ids if self.sc.plugin_of(s) is not None or self.sc.external(s)}
+        ids, k = [s for s in self.sc.ship_ids if s not in alone], max(1, self.vessels_per_process)
+        return sorted([[s] for s in alone] + [ids[i:i + k] for i in range(0, len(ids), k)])
 
     def build(self) -> None:
         logs = self.rdir / "logs"
@@ -144,11 +161,29 @@ class Fleet:
             self.children["leader"] = Child("leader", self.node_argv("leader"), logs / "leader.log")
         for g in self.vessel_groups():
             name = "vessel-" + "-".join(map(str, g))
+            if self.sc.external(g[0]):
+                command = self.sc.ship(g[0]).command
+                if command is not None:  # the user's own program, told where and who it is
+                    self.children[name] = Child(name, list(command), logs / f"{name}.log", cwd=self.scenario_dir,
+                                                env={HUB_ENV: self.hub, RUN_ENV: self.run, SHIP_ENV: str(g[0])})
+                continue  # else the user starts it (`external_lines` says how)
             self.children[name] = Child(name, self.node_argv("vessel", "--ship", ",".join(map(str, g))),
                                         logs / f"{name}.log")
         if self.auth is not None:  # each child's name is its user's (launch/security.py run_roles)
             for name, c in self.children.items():
                 c.credentials = self.auth.credentials[name]
+
+    def external_lines(self) -> list[str]:
+        """How to start each external controller the launcher does not start itself."""
+        out = []
+        for g in self.vessel_groups():
+            if self.sc.external(g[0]) and self.sc.ship(g[0]).command is None:
+                name = vessel_user(g)
+                creds = f" {CREDENTIALS_ENV}={self.auth.credentials[name]}" if self.auth is not None else ""
+                token = m.Keys(self.run).alive("vessel", g[0])
+                out.append(f"ship {g[0]} is external: start its controller with {HUB_ENV}={self.hub} "
+                           f"{RUN_ENV}={self.run} {SHIP_ENV}={g[0]}{creds} (the run waits for its token {token})")
+        return out
 
     def vessel_child(self, ship: int) -> Child:
         for name, c in self.children.items():
@@ -275,7 +310,8 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
     except OSError as exc:
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
-    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process)
+    fleet = Fleet(sc, run, rdir, hub, a.node_mode, a.vessels_per_process,
+                  scenario_dir=Path(a.scenario).resolve().parent if getattr(a, "scenario", None) else None)
     auth = None if getattr(a, "no_auth", False) else run_auth(rdir, run, fleet.vessel_groups(), sc.path_following)
     if auth is not None:
         made.append(auth)
@@ -322,6 +358,8 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
         others = ", leader" if "leader" in fleet.children else ""
         print(f"run {run}: hub {hub}, {len(fleet.children)} processes "
               f"(plant, recorder{others}, {n_vessel} vessel) -> {rdir}", file=sys.stderr)
+        for line in fleet.external_lines():
+            print(line, file=sys.stderr)
         # Wait until every node is alive before step 0 (the plant waits for the same tokens).
         want = fleet.expected_alive()
         last = 0.0
@@ -399,24 +437,32 @@ class _RunFailed(Exception):
     pass
 
 
-def _diverged_line(c: Child) -> str | None:
-    """The node's own 'error: the simulation diverged (...)' line from its log, if there is one."""
+def _own_line(c: Child, prefix: str) -> str | None:
+    """The node's own last line starting with `prefix` in its log, if there is one ('error: the
+    simulation diverged (...)', a vessel's 'error: ship i's controller plug-in ...')."""
     try:
         lines = c.log.read_text(errors="replace").splitlines()
     except OSError:
         return None
-    return next((ln for ln in reversed(lines) if ln.startswith(DIVERGED_PREFIX)), None)
+    return next((ln for ln in reversed(lines) if ln.startswith(prefix)), None)
 
 
 def _report_death(c: Child, rc: int) -> int:
     """Say how child `c` failed; returns the launcher's exit code from then on: 3 if any node's
-    simulation diverged, else 1."""
+    simulation diverged, else 8 if a plug-in controller failed (its vessel stopped, the run goes on
+    without it), else 1."""
     code = c.proc.returncode if c.proc else None
+    if code == exitcodes.PLUGIN_FAILED and rc in (0, exitcodes.PLUGIN_FAILED):
+        line = _own_line(c, PLUGIN_PREFIX) or f"error: {c.name}'s controller plug-in failed"
+        print(f"{line} ({c.name}, pid {c.pid}, exit code {code}; its log: {c.log}); the run goes on without it",
+              file=sys.stderr)
+        return exitcodes.PLUGIN_FAILED
     rc = EXIT_DIVERGED if EXIT_DIVERGED in (rc, code) else 1
     if code == EXIT_DIVERGED:
         # the node met a non-finite number (`launch.cli.main` maps NonFiniteError to 3): say what
         # `fleet run --engine inprocess` says, and where to look
-        line = _diverged_line(c) or f"{DIVERGED_PREFIX} (a non-finite number); no non-finite number is ever sent"
+        line = (_own_line(c, DIVERGED_PREFIX)
+                or f"{DIVERGED_PREFIX} (a non-finite number); no non-finite number is ever sent")
         print(f"{line}\n  ({c.name}, pid {c.pid}, exited with code {code}; its log: {c.log})", file=sys.stderr)
         return rc
     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
@@ -446,7 +492,8 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
                 if c.alive():
                     c.signal(signal.SIGKILL)
                     c.proc.wait(5)
-                if not fleet.children["recorder"].alive() and "--recorder-wait" not in c.argv:
+                if (not fleet.children["recorder"].alive() and "--recorder-wait" not in c.argv
+                        and "launch.cli" in c.argv):  # (not an external controller's own command)
                     c.argv = [*c.argv, "--recorder-wait", "0"]  # a recorder_kill came first: none to wait for
                 c.start(root)
                 info["pid"] = c.pid

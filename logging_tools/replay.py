@@ -88,7 +88,9 @@ UNDERACTUATED_VIEWS = [("β sideslip [rad]", "/underactuated/sideslip"),
                        ("ψ_f, ψ_cmd [rad]", "/underactuated/heading"), ("ŵ [kg m/s]", "/underactuated/w_hat")]
 # under [sensors] (docs/sea.md): truth against what each vessel measured, in the law's tabs too
 SENSOR_VIEWS = [("ψ true, measured [rad]", "/sensors/heading"), ("|p measured − p| [m]", "/sensors/position_error")]
-SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS + SENSOR_VIEWS
+# a ship running a plug-in controller (docs/plugins.md): what its telemetry() gave, /plugin/<name>/<ship>
+PLUGIN_VIEWS = [("plug-in telemetry", "/plugin")]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS + PLUGIN_VIEWS + SENSOR_VIEWS
 
 
 def ship_name(sid: int) -> str:
@@ -109,13 +111,14 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
 
 
 def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0),
-              underactuated: bool = False, sensors: bool = False) -> Blueprint:
+              underactuated: bool = False, plugin: bool = False, sensors: bool = False) -> Blueprint:
     """The layout: map and events left, the errors in the middle, disturbance and thrust right.
     Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
     `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau);
     `underactuated`: a ship runs the underactuated law, whose sideslip, heading reference and
-    observer get tabs beside the law's; `sensors`: the vessels measure (`[sensors]`), and truth
-    against measurement gets tabs there too."""
+    observer get tabs beside the law's; `plugin`: a ship runs a plug-in controller, whose own
+    telemetry gets a tab there too; `sensors`: the vessels measure (`[sensors]`), and truth against
+    measurement gets tabs there too."""
     import rerun.blueprint as rrb
 
     axis_x = None
@@ -137,7 +140,7 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
             rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
                          rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS + (UNDERACTUATED_VIEWS if underactuated
                                                                           else [])
-                                    + (SENSOR_VIEWS if sensors else [])],
+                                    + (PLUGIN_VIEWS if plugin else []) + (SENSOR_VIEWS if sensors else [])],
                                   active_tab=active[1]), row_shares=[1, 1]),
             rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
                      rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
@@ -390,6 +393,13 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
     name, steps, t = ship_name(sid), gd["step"], gd["t"]
     V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true, sid)
     more = []
+    if sc.plugin_of(sid) is not None:  # a plug-in's ship: the guidance along its track and the plug-in's own
+        # telemetry; not the internals of the law run alongside (z, V, b_hat), which steer nothing
+        return [Layer(f"/plugin/{k[len('telemetry.'):]}/{name}", "Scalars", steps, t, {"scalars": v})
+                for k, v in gd.items() if k.startswith("telemetry.")] + [
+            Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
+                  {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),
+            Layer(f"/errors/omega_tilde/{name}", "Scalars", steps, t, {"scalars": gd["omega_tilde"]})]
     if sc.controller_kind(sid) == "guided_underactuated":  # its telemetry: sideslip, heading reference, observer
         more = [Layer(f"/underactuated/sideslip/{name}", "Scalars", steps, t, {"scalars": gd["sideslip"]}),
                 Layer(f"/underactuated/heading/{name}", "Scalars", steps, t,
@@ -786,6 +796,7 @@ def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
     bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario),
+                   plugin=any(data.scenario.plugin_of(s.id) is not None for s in data.scenario.ships),
                    sensors=data.scenario.sensors is not None)
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
