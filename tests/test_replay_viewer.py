@@ -191,7 +191,9 @@ def assert_told_and_written(code: int, err: str, mcap: Path, why: str) -> None:
 
 @pytest.mark.timeout(180)
 def test_a_display_with_no_server_behind_it_says_so_writes_the_file_and_exits_no_viewer(mcap):
-    p, mark = start_replay(mcap, dead_display())
+    # a patient wait: what is checked is that the viewer's own failure is named, however long a
+    # loaded machine takes the viewer to reach it (a quiet one: well under a second)
+    p, mark = start_replay(mcap, dead_display(), "--viewer-wait", "90")
     code, _, err = finished(p)
     assert_told_and_written(code, err, mcap, "Failed to open connection to X server")
     assert_no_viewer_left(mark)
