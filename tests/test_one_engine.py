@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import collections
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from fleetrun import PAPER, ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
@@ -190,15 +194,39 @@ SHIPPED_FAULTS = sorted(p.name for p in (ROOT / "scenarios").glob("*.toml")
                         if load_scenario(str(p))[0].faults)
 
 
-@pytest.mark.timeout(900)
+def shipped_run_duration(sc) -> float:
+    """Until 2 s past the scenario's last fault: every fault lands and acts."""
+    return min(sc.timing.duration, max(f.t + getattr(f, "duration", 0.0) for f in sc.faults) + 2.0)
+
+
+@pytest.fixture(scope="module")
+def shipped_runs(request, tmp_path_factory) -> dict[str, Path]:
+    """`fleet run --engine inprocess` of each shipped fault scenario the selected tests check, one
+    process per core at a time (each run its own process and folder, as a user runs it)."""
+    names = sorted({item.callspec.params["name"] for item in request.session.items
+                    if item.module is request.module and item.originalname == "test_fleet_run_inprocess_runs_"
+                    "every_shipped_fault_scenario"})
+    out, pending, running = tmp_path_factory.mktemp("shipped"), list(names), {}
+    while pending or running:
+        while pending and len(running) < (os.cpu_count() or 1):
+            name = pending.pop(0)
+            sc, _ = load_scenario(str(ROOT / "scenarios" / name))
+            running[name] = subprocess.Popen(
+                [sys.executable, "-m", "launch.cli", "run", str(ROOT / "scenarios" / name), "--engine", "inprocess",
+                 "--duration", str(shipped_run_duration(sc)), "--out", str(out / name), "--quiet"],
+                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        name = next(iter(running))
+        _, err = running[name].communicate(timeout=600)
+        assert running.pop(name).returncode == 0, (name, err)
+    return {name: run_dir(out / name) for name in names}
+
+
+@pytest.mark.timeout(1800)
 @pytest.mark.parametrize("name", SHIPPED_FAULTS)
-def test_fleet_run_inprocess_runs_every_shipped_fault_scenario(tmp_path, name):
+def test_fleet_run_inprocess_runs_every_shipped_fault_scenario(shipped_runs, name):
     sc, _ = load_scenario(str(ROOT / "scenarios" / name))
-    last = max(f.t + getattr(f, "duration", 0.0) for f in sc.faults)
-    duration = min(sc.timing.duration, last + 2.0)
-    fleet("run", str(ROOT / "scenarios" / name), "--engine", "inprocess", "--duration", str(duration),
-          "--out", str(tmp_path / "runs"), "--quiet")
-    d = run_dir(tmp_path / "runs")
+    duration = shipped_run_duration(sc)
+    d = shipped_runs[name]
     s = summary(d)
     data = read_run(d / "run.mcap")
     assert s["completed"] and s["steps"] == round(duration / sc.timing.dt)
