@@ -28,6 +28,11 @@ class ShipState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # faults) and which axes the plant clipped: what conditional integration of b_hat needs
     tau_applied: Vec3 = (0.0, 0.0, 0.0)
     saturated: tuple[bool, bool, bool] = (False, False, False)
+    # with a [sea] only (absent, not null, without one: docs/sea.md): the earth-fixed force and
+    # moment the sea puts on the ship as the law's model sees it, what b_hat estimates
+    # (fleet.sea.equivalent_force), and the water's earth-fixed velocity [north, east] at the ship
+    b_env: Vec3 | msgspec.UnsetType = msgspec.UNSET
+    current: tuple[float, float] | msgspec.UnsetType = msgspec.UNSET
 
 
 class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from fleet import num
-from fleet.model import G, ShipParameters, coriolis_times, damping_times, mat3_vec
+from fleet.model import G, ShipParameters, coriolis_times, damping_times, earth_from_body, mass_times, mat3_vec
 
 Array = np.ndarray
 
@@ -166,6 +166,32 @@ def ground_from_relative(psi: Array | float, nu_r: tuple, vc: tuple) -> tuple:
     """nu = nu_r + nu_c."""
     cp, sp = num.cos(psi), num.sin(psi)
     return (nu_r[0] + cp * vc[0] + sp * vc[1], nu_r[1] - sp * vc[0] + cp * vc[1], nu_r[2])
+
+
+def equivalent_force(p: ShipParameters, psi: Array | float, nu: tuple, nu_r: tuple, load: tuple, b: tuple,
+                     water_rate: tuple = (0.0, 0.0)) -> tuple:
+    """The earth-fixed force and moment (X north, Y east, N) that, in the ship's still-water model
+    M nu_dot + C(nu) nu + D(nu) nu = tau + R(psi)^T b_eq (the law's, eq. (1)-(2)), gives the motion
+    the ship makes in this sea: what the law's estimate b_hat estimates. With nu = nu_r + nu_c and
+    the relative-velocity equations,
+
+        R^T b_eq = R^T b + load + C(nu) nu + D(nu) nu - C(nu_r) nu_r - D(nu_r) nu_r + M nu_c_dot
+        nu_c_dot = R^T V_c_dot + r (v_c, -u_c, 0)
+
+    load the body-fixed wind and wave (X, Y, N), water_rate V_c_dot the earth-fixed rate of the
+    water's velocity along the ship's track (the shear; the slow Gauss-Markov drift of the current
+    is left out, as the models leave out its acceleration). Without a current it is b + R load."""
+    u, v, r = nu
+    ur, vr, rr = nu_r
+    cp, sp = num.cos(psi), num.sin(psi)
+    uc, vc = u - ur, v - vr  # the water's velocity in body axes
+    mc = mass_times(p, cp * water_rate[0] + sp * water_rate[1] + r * vc, -sp * water_rate[0] + cp * water_rate[1]
+                    - r * uc, 0.0 * r)
+    cg, dg = coriolis_times(p, u, v, r, u, v, r), damping_times(p, u, v, r, u, v, r)
+    cw, dw = coriolis_times(p, ur, vr, rr, ur, vr, rr), damping_times(p, ur, vr, rr, ur, vr, rr)
+    d = [load[i] + cg[i] + dg[i] - cw[i] - dw[i] + mc[i] for i in range(3)]
+    e = earth_from_body(cp, sp, *d)
+    return b[0] + e[0], b[1] + e[1], b[2] + e[2]
 
 
 def rk4_relative(p: ShipParameters, s: tuple, tau: tuple, b: tuple, vc: tuple, dt: float) -> tuple:
@@ -452,6 +478,17 @@ class Sea:
         if self.m.current is None:
             return np.zeros(self.n), np.zeros(self.n)
         return current_velocity(self.m.current, self.speed_dev, self.direction_dev, x, y)
+
+    def water_rate(self, x_dot: Array, y_dot: Array) -> tuple[Array, Array]:
+        """Earth-fixed rate of the water's velocity along the ships' tracks (ground velocity x_dot,
+        y_dot): the shear met by moving across the flow. The processes' own drift is not in it."""
+        c = self.m.current
+        if c is None or c.shear == 0.0:
+            return np.zeros(self.n), np.zeros(self.n)
+        beta = c.direction + self.direction_dev
+        cb, sb = np.cos(beta), np.sin(beta)
+        rate = c.shear * (-sb * np.asarray(x_dot, dtype=float) + cb * np.asarray(y_dot, dtype=float))
+        return rate * cb, rate * sb
 
     @property
     def wind_speed(self) -> float:

@@ -350,10 +350,7 @@ def validate_sea(sc: Scenario) -> None:
 
 
 def _refuse_unwired(sc: Scenario) -> None:
-    """The sea and the sensors exist as models (fleet.sea) but neither engine applies them yet:
-    a scenario that asks for them is refused rather than run without them."""
-    unwired = "the sea and sensor models are not wired into the engines yet (docs/sea.md); remove it to run"
-    if sc.sea is not None:
-        _fail("sea", unwired)
+    """The sensors exist as models (fleet.sea) but neither engine applies them yet: a scenario that
+    asks for them is refused rather than run without them. (The sea is in the plant.)"""
     if sc.sensors is not None:
-        _fail("sensors", unwired)
+        _fail("sensors", "the sensor models are not wired into the engines yet (docs/sea.md); remove it to run")

@@ -1,4 +1,5 @@
-"""The plant's numerics with no I/O: every ship's state, tau held over a step, the disturbance b.
+"""The plant's numerics with no I/O: every ship's state, tau held over a step, the disturbance b,
+and, with a `[sea]` table, the sea (fleet.sea: the current, wind and waves; docs/sea.md).
 
 Used as is by the in-process engine and wrapped by the plant node.
 """
@@ -12,6 +13,8 @@ from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, 
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
 from fleet.model import SHIP_MODELS, allocate, command_bound, disturbance_from, within_command_bound
 from fleet.scenario import Scenario
+from fleet.sea import Sea, equivalent_force, ground_from_relative, relative_from_ground, rk4_relative_rows
+from fleet.sea_spec import sea_models
 from plant.integrator import rk4_step, saturate
 
 
@@ -43,6 +46,15 @@ class PlantCore:
         self.step = 0
         plant_side = ThrustLimitFault | DisturbanceFault | CommandLossFault | CommandDelayFault
         self.plant_faults = [f for f in sc.faults if isinstance(f, plant_side)]
+        # the sea: the state integrated is (eta, nu_r), the velocity relative to the water; self.x
+        # stays (eta, nu), the ground velocity every state message carries
+        self.sea: Sea | None = None
+        if sc.sea is not None:
+            self.sea = Sea(sea_models(sc.sea, [s.model for s in sc.ships]), sc.sea.seed, self.ids, self.dt)
+            self._now: tuple | None = None  # (step, water, loads) at the step the sea was last read
+            vc = self._sea_now()[0]
+            self.xr = self.x.copy()
+            self.xr[:, 3:] = np.stack(relative_from_ground(self.x[:, 2], tuple(self.x[:, 3:].T), vc), axis=-1)
 
     @property
     def t(self) -> float:
@@ -51,9 +63,63 @@ class PlantCore:
     def states(self) -> list[ShipState]:
         t = self.t
         step = self.step
+        if self.sea is not None:
+            return self._sea_states()
         return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]), tuple(ta), tuple(sat))
                 for sid, row, ta, sat in zip(self.ids, self.x.tolist(), self.tau_applied.tolist(),
                                              self.saturated.tolist(), strict=True)]
+
+    # -- the sea -------------------------------------------------------------------------------------
+    def _sea_now(self) -> tuple:
+        """The water's velocity at the ships and the wind and wave loads on them at this step (held
+        over the step, like tau): read once per step."""
+        if self._now is None or self._now[0] != self.step:
+            x = self.x
+            self._now = (self.step, self.sea.water(x[:, 0], x[:, 1]), self.sea.loads(x[:, 2], x[:, 3], x[:, 4]))
+        return self._now[1], self._now[2]
+
+    def environment(self) -> tuple[np.ndarray, np.ndarray]:
+        """(b_env (n, 3), current (n, 2)) at this step: the earth-fixed force the sea puts on each ship
+        as the law's model sees it (fleet.sea.equivalent_force: what b_hat estimates) and the water's
+        earth-fixed velocity at it."""
+        vc, load = self._sea_now()
+        x, xr = self.x, self.xr
+        cp, sp = np.cos(x[:, 2]), np.sin(x[:, 2])
+        rate = self.sea.water_rate(cp * x[:, 3] - sp * x[:, 4], sp * x[:, 3] + cp * x[:, 4])
+        b = tuple(float(c) for c in self.b)
+        env = np.empty((len(self.ids), 3))
+        for model, rows in self.groups:
+            env[rows] = np.stack(equivalent_force(
+                model, x[rows, 2], tuple(x[rows, 3:].T), tuple(xr[rows, 3:].T), tuple(c[rows] for c in load), b,
+                (rate[0][rows], rate[1][rows])), axis=-1)
+        return env, np.stack(vc, axis=-1)
+
+    def _sea_states(self) -> list[ShipState]:
+        env, vc = self.environment()
+        t, step = self.t, self.step
+        return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]), tuple(ta), tuple(sat),
+                          tuple(e), tuple(c))
+                for sid, row, ta, sat, e, c in zip(self.ids, self.x.tolist(), self.tau_applied.tolist(),
+                                                   self.saturated.tolist(), env.tolist(), vc.tolist(), strict=True)]
+
+    def _advance_sea(self, tau: np.ndarray) -> None:
+        """Every ship through the water from step k to k+1: the relative-velocity equations with the
+        current, and tau plus the wind and wave loads, held over the step; then the sea moves on."""
+        vc, load = self._sea_now()
+        total = tau + np.stack(load, axis=-1)
+        b = tuple(float(c) for c in self.b)
+        xr = np.empty_like(self.xr)
+        for model, rows in self.groups:
+            xr[rows] = rk4_relative_rows(model, self.xr[rows], tuple(total[rows].T), b, (vc[0][rows], vc[1][rows]),
+                                         self.dt)
+        self.xr = xr
+        self.sea.advance()
+        self.step += 1
+        x = xr.copy()  # the ground velocity, in the water at the new step and place
+        vc = self.sea.water(x[:, 0], x[:, 1])
+        x[:, 3:] = np.stack(ground_from_relative(xr[:, 2], tuple(xr[:, 3:].T), vc), axis=-1)
+        self.x = x
+        self._now = (self.step, vc, self.sea.loads(x[:, 2], x[:, 3], x[:, 4]))
 
     def plausible(self, tau: tuple[float, float, float], ship: int | None = None) -> bool:
         """False for a thrust beyond the hull's physical bound (`command_bound`, of this ship's hull;
@@ -117,6 +183,9 @@ class PlantCore:
                 tau[i] = made
                 self.saturated[i] |= np.array(clipped)
         self.tau_applied = np.array(tau, dtype=float)
+        if self.sea is not None:
+            self._advance_sea(self.tau_applied)
+            return
         if len(self.groups) == 1:
             self.x = rk4_step(self.model, self.x, tau, self.b, self.dt)
         else:

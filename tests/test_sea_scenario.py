@@ -78,18 +78,15 @@ GOOD = {
 
 
 @pytest.mark.parametrize("case", list(GOOD), ids=list(GOOD))
-def test_a_good_sea_is_refused_in_one_line_until_the_engines_apply_it(case):
-    """Never run a scenario without the sea its file asks for."""
-    with pytest.raises(ScenarioError) as err:
-        parse_scenario(PAPER + "\n" + GOOD[case] + "\n", "paper.toml")
-    assert re.fullmatch(r"paper\.toml(:\d+)?: \$\.sea: the sea and sensor models are not wired into the engines "
-                        r"yet \(docs/sea\.md\); remove it to run", str(err.value)), str(err.value)
+def test_a_good_sea_loads_now_that_the_plant_applies_it(case):
+    sc = parse_scenario(PAPER + "\n" + GOOD[case] + "\n", "paper.toml")
+    assert sc.sea is not None and getattr(sc.sea, case) is not None
 
 
-def test_good_sensors_and_a_dropout_are_refused_in_one_line_too():
+def test_good_sensors_and_a_dropout_are_refused_in_one_line_until_the_vessels_measure():
     text = PAPER + ('\n[sensors]\nseed = 2\nposition_sigma = 0.05\nheading_sigma = 0.01\nrate_hz = 20.0\n'
                     '\n[[faults]]\nkind = "measurement_dropout"\nship = 2\nt = 30.0\nduration = 5.0\n')
-    with pytest.raises(ScenarioError, match=r"^paper\.toml(:\d+)?: \$\.sensors: the sea and sensor models are not"):
+    with pytest.raises(ScenarioError, match=r"^paper\.toml(:\d+)?: \$\.sensors: the sensor models are not wired"):
         parse_scenario(text, "paper.toml")
 
 
