@@ -86,7 +86,8 @@ def test_every_message_is_the_reference_s_byte_for_byte(tmp_path, name, batched)
     if name == "path_following":
         assert {"leader", "ship/1/feedback"} <= set(ref)
     # since the reference: the vessels' own counts on their first ship's events key (in-process as in
-    # the distributed fleet), and the guidance schema's optional fields of the underactuated law
+    # the distributed fleet), the guidance schema's optional fields of the underactuated law, and the
+    # state schema's optional fields of the sea (absent from every message without a [sea])
     extra = set(got) - set(ref)
     assert all(t.startswith("ship/") and t.endswith("/events") for t in extra), extra
     assert all(json.loads(d)["kind"] == "node_counts" for t in extra for *_, d in got[t])
@@ -94,7 +95,7 @@ def test_every_message_is_the_reference_s_byte_for_byte(tmp_path, name, batched)
     old_ch = {c[0]: c for c in ref_channels}
     assert set(new_ch) == set(old_ch)
     for topic, c in old_ch.items():
-        if not topic.endswith("/guidance"):
+        if not topic.endswith(("/guidance", "/state")):
             assert new_ch[topic] == c, topic
             continue
         assert new_ch[topic][:3] == c[:3], topic
