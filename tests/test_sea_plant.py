@@ -68,13 +68,14 @@ def test_a_ship_with_no_thrust_drifts_until_it_moves_with_the_water():
     assert states[0][0].nu == (0.0, 0.0, 0.0)  # it starts at rest over the ground: the water moves past it
 
 
-def _by_hand(wind_speed: float, relative_from_bow_deg: float) -> tuple[float, float, float]:
-    """Fossen's simple wind model on Cybership II's windage, evaluated by hand for a ship at rest:
-    q = rho_a V^2 / 2, gamma_rw = -(the air's direction in body axes), X = -0.5 q cos(g) A_F,
-    Y = 0.7 q sin(g) A_L, N = 0.08 q sin(2g) A_L L_oa, A_F = 0.29 * 0.1, A_L = 1.255 * 0.1, L_oa = 1.255."""
-    q = 0.5 * 1.225 * wind_speed**2
+def _by_hand(wind_speed: float, relative_from_bow_deg: float, u: float = 0.0, v: float = 0.0) -> tuple:
+    """Fossen's simple wind model on Cybership II's windage, evaluated by hand for a ship moving at
+    (u, v): q = rho_a V_rw^2 / 2, gamma_rw = -atan2(v_rw, u_rw) of the air relative to the ship,
+    X = -0.5 q cos(g) A_F, Y = 0.7 q sin(g) A_L, N = 0.08 q sin(2g) A_L L_oa, with A_F = 0.29 * 0.1,
+    A_L = 1.255 * 0.1, L_oa = 1.255."""
     air_to = math.radians(relative_from_bow_deg + 180.0)  # where the air goes, from the bow
-    u_rw, v_rw = -wind_speed * math.cos(air_to), -wind_speed * math.sin(air_to)
+    u_rw, v_rw = u - wind_speed * math.cos(air_to), v - wind_speed * math.sin(air_to)
+    q = 0.5 * 1.225 * (u_rw**2 + v_rw**2)
     g = -math.atan2(v_rw, u_rw)
     return (-0.5 * math.cos(g) * q * 0.029, 0.7 * math.sin(g) * q * 0.1255, 0.08 * math.sin(2 * g) * q * 0.1255 * 1.255)
 
@@ -97,6 +98,10 @@ def test_the_wind_at_a_known_angle_pushes_as_the_table_says_by_hand(from_deg, he
     got = np.array([list(st.eta) + list(st.nu) for st in s1])
     assert np.allclose(got, want, rtol=0, atol=1e-15)
     assert np.abs(got[:, 3:] - x0[:, 3:]).max() > 1e-5  # it did move
+    for st in s1:  # moving and turning, it meets the air at another angle and speed
+        X, Y, N = _by_hand(2.0, from_deg - math.degrees(st.eta[2]), st.nu[0], st.nu[1])
+        c, s = math.cos(st.eta[2]), math.sin(st.eta[2])
+        assert st.b_env == pytest.approx((c * X - s * Y, s * X + c * Y, N), abs=1e-12)
 
 
 def test_an_empty_sea_is_the_still_water_plant_to_the_bit():
