@@ -97,8 +97,9 @@ def cmd_run(a: argparse.Namespace) -> int:
     from logging_tools.report import summarize
 
     # The report `fleet report` makes of the file: from the engine's own arrays when every state was
-    # answered in time (a test checks they agree), else from the file, as the distributed engine does
-    if res.faulted:
+    # answered in time (a test checks they agree), else from the file, as the distributed engine does;
+    # and from the file with a sea, whose report compares the recorded b_hat with the states' b_env
+    if res.faulted or sc.sea is not None:
         data = read_run(rdir / "run.mcap", quiet=True)
     else:
         data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)

@@ -637,6 +637,10 @@ class ShipSeries:
     # per state row, the tau the plant held over the step that led to it (None: a file whose states
     # lack the field, recorded before it existed)
     tau_applied: np.ndarray | None = None
+    # per state row, with a [sea]: the sea's force on the ship as the law's model sees it (earth-fixed
+    # X, Y, N: what b_hat estimates) and the water's velocity (north, east); None without a sea
+    b_env: np.ndarray | None = None
+    current: np.ndarray | None = None
 
 
 @dataclass
@@ -829,6 +833,9 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                 s.nu = np.array([d.nu for d in decoded])
                 if b'"tau_applied"' in msgs[0]:
                     s.tau_applied = np.array([d.tau_applied for d in decoded])
+                if all(d.b_env is not msgspec.UNSET and d.current is not msgspec.UNSET for d in decoded):
+                    s.b_env = np.array([d.b_env for d in decoded], dtype=float)
+                    s.current = np.array([d.current for d in decoded], dtype=float)
             elif kind == "cmd" and decoded:
                 s.cmd_step = np.array([d.step for d in decoded])
                 s.cmd_t = np.array([d.t for d in decoded])

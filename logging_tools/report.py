@@ -20,6 +20,7 @@ from fleet.faults import (
 )
 from fleet.messages import NODE_COUNTS
 from fleet.metrics import (
+    AXES,
     SLOT_TOLERANCE,
     by_axis,
     format_table,
@@ -253,6 +254,7 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     kills = [f.t for f in sc.faults if isinstance(f, RecorderKillFault) and f.t <= last_t + 10.0]
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out["formation"] = _formation(data, leader, leader_U, last)
+    out["settled"] = settled_report(data, errors)
     out.update(timing_report(data, out["mode"]))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors, fault_free)
@@ -268,6 +270,44 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     if any(n.startswith("vessel-") for n in node_counts_of(data)):
         out.update(vessel_counts(data, out["completed"] and out["log_cut_by_recorder_kill"] is None))
     return out
+
+
+SETTLED_SHARE = 0.5  # the settled window: the last half of the recorded run
+
+
+def _stats(x: np.ndarray) -> tuple[float | None, float | None]:
+    """(mean, 95th percentile) of x, or (None, None) for none."""
+    if len(x) == 0:
+        return None, None
+    return float(np.mean(x)), float(np.percentile(x, 95.0))
+
+
+def settled_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+    """The formation error's statistics over the settled window, the last half of the run (from
+    half the last recorded state's time to it): with a moving sea the final error alone says little.
+    With a [sea], also how far the law's estimate b_hat is from the force the sea puts on the ship
+    (the states' b_env, what b_hat estimates) there, per earth-fixed axis, at each guidance row."""
+    last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
+    start = (1.0 - SETTLED_SHARE) * last_t
+    rows = []
+    for sid in data.scenario.ship_ids:
+        row: dict = {"ship": sid}
+        t, err = errors.get(sid, (np.zeros(0), np.zeros(0)))
+        row["formation_error_mean_m"], row["formation_error_p95_m"] = _stats(err[t >= start])
+        s = data.ships.get(sid)
+        gd = s.guidance if s is not None else {}
+        if s is not None and s.b_env is not None and "b_hat" in gd and len(s.state_step):
+            idx = np.minimum(np.searchsorted(s.state_step, gd["step"]), len(s.state_step) - 1)
+            ok = (s.state_step[idx] == gd["step"]) & (gd["t"] >= start)
+            b_env, b_hat = s.b_env[idx[ok]], gd["b_hat"][ok]
+            err_b = np.abs(b_hat - b_env)
+            if len(err_b):
+                row["b_hat_error_mean"] = by_axis(err_b.mean(axis=0))
+                row["b_hat_error_p95"] = by_axis(np.percentile(err_b, 95.0, axis=0))
+                row["b_env_mean"] = by_axis(b_env.mean(axis=0))
+                row["b_hat_mean"] = by_axis(b_hat.mean(axis=0))
+        rows.append(row)
+    return {"from_s": start, "to_s": last_t, "ships": rows}
 
 
 def node_counts_of(data: RunData) -> dict[str, dict]:
@@ -454,6 +494,7 @@ def format_report(summary: dict) -> str:
     fm = summary.get("formation")
     if fm:
         lines.extend(format_formation(fm))
+    lines.extend(format_settled(summary.get("settled")))
     if "lost_messages" in summary:
         lost = summary["lost_messages"]
         lines.append("messages lost between the plant and the recorder: "
@@ -495,6 +536,25 @@ def format_report(summary: dict) -> str:
     if summary.get("file_read_note"):
         lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)
+
+
+def format_settled(st: dict | None) -> list[str]:
+    """The settled window's lines: each ship's formation error (mean, 95th percentile) and, with a
+    sea, b_hat's distance from the sea's force per axis."""
+    if not st or not st["ships"] or st["to_s"] <= 0.0:
+        return []
+    lines = [f"settled (the last half, {st['from_s']:.1f}-{st['to_s']:.1f} s):"]
+    for r in st["ships"]:
+        if r["formation_error_mean_m"] is None:
+            continue
+        line = (f"  ship {r['ship']}: formation error mean {r['formation_error_mean_m']:.3g} m, "
+                f"p95 {r['formation_error_p95_m']:.3g} m")
+        if "b_hat_error_mean" in r:
+            me, p95 = r["b_hat_error_mean"], r["b_hat_error_p95"]
+            line += ("; |b_hat - b_env| mean " + "/".join(f"{me[a]:.3g}" for a in AXES)
+                     + ", p95 " + "/".join(f"{p95[a]:.3g}" for a in AXES) + " (N, N, Nm)")
+        lines.append(line)
+    return lines
 
 
 def lockstep_timing(t: dict) -> str:
