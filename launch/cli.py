@@ -191,6 +191,8 @@ def cmd_figure(a: argparse.Namespace) -> int:
     out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
     try:
         data = read_run(a.mcap, kinds=KINDS)
+        if data.scenario.sea is not None:  # its sea panels set b_hat against the states' b_env
+            data = read_run(a.mcap, kinds=(*KINDS, "guidance"))
     except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.BAD_INPUT

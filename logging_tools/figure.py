@@ -431,6 +431,7 @@ def run_svg(data: RunData) -> str:
                    f'stroke-dasharray="5 3" points="{_points(comp_px)}"/>')
         out.append(f'<text x="{ex + ew / 2}" y="{ey + eh + 74}" text-anchor="middle">dashed black: composition '
                    'error, max over pairs of members [m]</text>')
+    sea = sea_panels(data, ids) if data.scenario.sea is not None else []
     legend = ids if len(ids) <= LEGEND_MAX else ids[:LEGEND_MAX - 1]
     named = names_models([sh.model for sh in sc.ships])
     per = ew / (LEGEND_MAX if not named else max(3, min(len(legend), LEGEND_MAX)))  # room for the hulls' names
@@ -444,8 +445,86 @@ def run_svg(data: RunData) -> str:
         out.append(f'<text x="{ex + (LEGEND_MAX - 1) * ew / LEGEND_MAX:.1f}" y="{ey + eh + 56}">'
                    f'+{len(ids) - len(legend)} more</text>')
     out.append('</g>')
+    if sea:
+        out.extend(sea)
+        out[0] = out[0].replace(f'height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}"',
+                                f'height="{HEIGHT + SEA_HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT + SEA_HEIGHT}"')
+        out[1] = f'<rect width="{WIDTH}" height="{HEIGHT + SEA_HEIGHT}" fill="white"/>'
     out.append('</svg>')
     return "\n".join(out) + "\n"
+
+
+class LinAxes:
+    """(t, value) to panel pixels: time to the right, the value up, linearly."""
+
+    def __init__(self, t1: float, lo: float, hi: float, box: tuple[float, float, float, float]):
+        self.x, self.y, self.w, self.h = box
+        self.t1 = max(t1, 1e-9)
+        pad = 0.05 * max(hi - lo, 1e-6)
+        self.lo, self.hi = lo - pad, hi + pad
+
+    def px(self, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.stack([self.x + np.asarray(t) / self.t1 * self.w,
+                         self.y + self.h - (np.asarray(v, dtype=float) - self.lo) / (self.hi - self.lo) * self.h],
+                        axis=-1)
+
+    def attrs(self) -> str:
+        return (f'data-x="{self.x!r}" data-y="{self.y!r}" data-w="{self.w!r}" data-h="{self.h!r}" '
+                f'data-t1="{self.t1!r}" data-lo="{self.lo!r}" data-hi="{self.hi!r}"')
+
+
+SEA_HEIGHT = 250  # px added below the map and the errors for the sea panels
+SEA_AXES = (("x", "north force b_x [N]"), ("y", "east force b_y [N]"), ("N", "yaw moment b_N [Nm]"))
+
+
+def sea_panels(data: RunData, ids: list[int]) -> list[str]:
+    """With a [sea]: per earth-fixed axis, each ship's estimate b_hat (solid) against the force the sea
+    puts on it as the law's model sees it (the states' b_env, its trailing SEA_MEAN_S mean as the
+    replay draws it: thin, lighter), against time. Only ships whose states and guidance carry both."""
+    from logging_tools.replay import SEA_MEAN_S, slow_sea
+
+    sc = data.scenario
+    ships = [sid for sid in ids if data.ships[sid].b_env is not None and "b_hat" in data.ships[sid].guidance]
+    if not ships:
+        return []
+    t_end = max(float(data.ships[sid].state_t[-1]) for sid in ships)
+    series = {}
+    for sid in ships:
+        s = data.ships[sid]
+        _, slow_t, slow = slow_sea(s, sc.timing.dt)
+        series[sid] = (slow_t, slow, s.guidance["t"], s.guidance["b_hat"])
+    out = [f'<text x="{WIDTH / 2}" y="{HEIGHT + 12}" text-anchor="middle">the law\'s estimate b̂ (solid) against '
+           f'the force the sea puts on each ship as its model sees it ({SEA_MEAN_S:g} s mean, thin), '
+           'earth-fixed</text>']
+    w = (WIDTH - 60 - 2 * 40 - 30) / 3
+    for j, (axis, title) in enumerate(SEA_AXES):
+        box = (60 + j * (w + 40), HEIGHT + 40, w, SEA_HEIGHT - 80)
+        vals = np.concatenate([np.r_[sl[:, j], bh[:, j]] for _, sl, _, bh in series.values()])
+        vals = vals[np.isfinite(vals)]
+        lo, hi = (float(vals.min()), float(vals.max())) if len(vals) else (-1.0, 1.0)
+        ax = LinAxes(t_end, lo, hi, box)
+        x, y, bw, bh_ = box
+        out.append(f'<g id="sea-{axis}" class="sea" {ax.attrs()}>')
+        out.append(f'<rect x="{x}" y="{y}" width="{bw}" height="{bh_}" fill="none" stroke="#999"/>')
+        out.append(f'<text x="{x + bw / 2}" y="{y - 8}" text-anchor="middle">{title}</text>')
+        for v in (ax.lo + 0.05 * (ax.hi - ax.lo) / 1.1, 0.0, ax.hi - 0.05 * (ax.hi - ax.lo) / 1.1):
+            if ax.lo <= v <= ax.hi and (v == 0.0 or abs(v) > 0.12 * (ax.hi - ax.lo)):  # no label over 0's
+                yy = ax.px(np.array([0.0]), np.array([v]))[0, 1]
+                out.append(f'<line x1="{x}" y1="{yy:.2f}" x2="{x + bw}" y2="{yy:.2f}" stroke="#eee"/>'
+                           f'<text x="{x - 4}" y="{yy + 4:.2f}" text-anchor="end" font-size="10">{v:.2g}</text>')
+        for tt in (0.0, t_end / 2, t_end):
+            xx = ax.px(np.array([tt]), np.array([0.0]))[0, 0]
+            out.append(f'<text x="{xx:.2f}" y="{y + bh_ + 14}" text-anchor="middle" font-size="10">{tt:.0f} s</text>')
+        for sid in ships:
+            col = colour(sc.ship_ids.index(sid))
+            st, sl, gt, bh = series[sid]
+            k, kg = thin_stride(len(st)), thin_stride(len(gt))
+            out.append(f'<polyline class="sea-env sea-env-{sid}" fill="none" stroke="{_rgb(shade(col, 0.45))}" '
+                       f'stroke-width="0.8" points="{_points(ax.px(st[k], sl[k, j]))}"/>')
+            out.append(f'<polyline class="sea-b-hat sea-b-hat-{sid}" fill="none" stroke="{_rgb(col)}" '
+                       f'stroke-width="1.5" points="{_points(ax.px(gt[kg], bh[kg, j]))}"/>')
+        out.append('</g>')
+    return out
 
 
 KINDS = ("state", "events", "leader")  # the channels the picture is drawn from (read_run(..., kinds=KINDS))

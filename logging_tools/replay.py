@@ -66,7 +66,10 @@ HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
 # Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
 # which vanishes on the dark theme, and not so pale that it vanishes on the light one.
 SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.2,
-         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35}
+         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "sea": 0.45}
+CURRENT_COLOUR = (240, 190, 60)  # the water's velocity at each ship: amber, no ship's colour, on both themes
+SEA_MEAN_S = 5.0  # the sea force beside b_hat: its trailing mean over this long
+CURRENT_ARROW_S = 40.0  # the current's arrow on the map: how far the water goes in this time
 AXES_B = ("x", "y", "N")  # earth-fixed b = [b_x, b_y, b_N]
 AXES_TAU = ("X", "Y", "N")  # body-fixed tau = [X, Y, N]
 V_ENTITY = "/errors/log10_V"
@@ -264,6 +267,60 @@ def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[i
     for a in AXES_TAU:
         rec.log(f"/thrust/{a}/{name}", rr.SeriesLines(colors=[col], names=[f"{name} τ_{a}"], widths=[1.5]),
                 static=True)
+
+
+def log_sea_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
+    """A ship's sea force b_env beside its b_hat (a lighter shade, thinner), its current on the map."""
+    name = ship_name(sid)
+    for a in AXES_B:
+        rec.log(f"/disturbance/{a}/sea_{name}", rr.SeriesLines(colors=[shade(col, SHADE["sea"])],
+                                                               names=[f"{name} sea b_{a} ({SEA_MEAN_S:g} s mean)"],
+                                                               widths=[1.0]),
+                static=True)
+
+
+def trailing_mean(x: np.ndarray, rows: int) -> np.ndarray:
+    """Each row's mean over itself and the rows - 1 before it (fewer at the start), per column."""
+    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), x]), axis=0)
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(i - rows, 0)
+    return (c[i] - c[lo]) / (i - lo)[:, None]
+
+
+def slow_sea(s: ShipSeries, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, t, b_env's trailing SEA_MEAN_S mean) from the first row with a whole window behind it."""
+    rows = max(1, round(SEA_MEAN_S / dt))
+    slow = trailing_mean(s.b_env, rows)[rows - 1:]
+    return s.state_step[rows - 1:], s.state_t[rows - 1:], slow
+
+
+def sea_layers(sid: int, s: ShipSeries, mk: np.ndarray, dt: float) -> list[Layer]:
+    """The force the sea puts on the ship as its law's model sees it (b_env: what b_hat estimates),
+    per axis, as its trailing SEA_MEAN_S mean: first-order waves (periods of about a second at model
+    scale) average out there, leaving what an integrating estimate can follow; and the water's
+    velocity at the ship on the map (at the rows mk, drawn CURRENT_ARROW_S long: where the water
+    carries a floating thing in that time)."""
+    name, steps, t = ship_name(sid), s.state_step, s.state_t
+    n = int(mk.sum())
+    pos = to_map(s.eta[mk, 0], s.eta[mk, 1])
+    vc = s.current[mk] * CURRENT_ARROW_S
+    slow_steps, slow_t, slow = slow_sea(s, dt)
+    return [Layer(f"/disturbance/{a}/sea_{name}", "Scalars", slow_steps, slow_t, {"scalars": slow[:, j]})
+            for j, a in enumerate(AXES_B)] + [
+        Layer(f"/map/{name}/current", "Arrows2D", steps[mk], t[mk],
+              {"origins": pos, "vectors": to_map(vc[:, 0], vc[:, 1]), "colors": _tile(CURRENT_COLOUR, n),
+               "radii": np.full(n, -1.0, np.float32),
+               "labels": np.array([f"current ({CURRENT_ARROW_S:g} s of drift)"] * n, dtype=object),
+               "show_labels": np.zeros(n, dtype=bool)})]
+
+
+def sea_force_at(s: ShipSeries, steps: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """The states' b_env at these steps (a step with no state: `fallback`'s row)."""
+    if s.b_env is None or len(s.state_step) == 0:
+        return fallback
+    idx = np.minimum(np.searchsorted(s.state_step, steps), len(s.state_step) - 1)
+    ok = s.state_step[idx] == steps
+    return np.where(ok[:, None], s.b_env[idx], fallback)
 
 
 def log_true_b_style(rec: RecordingStream, rr: ModuleType) -> None:
@@ -704,9 +761,13 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
                                                       radii=rr.Radius.ui_points(1.0)), static=True)
         mk = steps % every == 0
         layers += map_layers(sc, path, sid, col, steps[mk], t[mk], eta[mk], leader[steps[mk]], steps, eta, gap)
+        if s.b_env is not None:
+            log_sea_styles(rec, rr, sid, col)
+            layers += sea_layers(sid, s, mk, dt)
         gd = s.guidance
-        if gd:
-            layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, data.events, gd["step"]))
+        if gd:  # V with the sea's force where the states say it (what b_hat estimates), else the true b
+            b_true = sea_force_at(s, gd["step"], true_disturbance(sc, data.events, gd["step"]))
+            layers += guidance_series_layers(sc, sid, gd, b_true)
             layers += break_layers(guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"),
                                    gd["step"], dt, stride)
             gk = gd["step"] % every == 0
