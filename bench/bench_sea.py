@@ -1,74 +1,58 @@
-"""What the sea and the sensors would cost the in-process engine, measured side by side in one run
-before they are wired in: the paper's bare step loop (plant and the three vessels' law, no
-messages) as it is, and the same loop with the pure layer of fleet.sea on (the current through
-the relative-velocity RK4, wind with gusts and waves added to tau, every vessel reading a noisy
-measurement), for 3 and 100 ships. The issue's goal for the wired engine: at least 0.7x.
+"""What the sea costs the in-process engine, measured side by side in one run: the whole engine
+(`launch.inprocess.run_inprocess`: the plant machine, the vessels' machines, every message encoded
+for a sink that keeps nothing) on a scenario as it is, and on the same scenario with every sea model
+on (scenarios/sea/paper_sea.toml's [sea]: a varying current with shear through the relative-velocity
+RK4, gusty wind and waves added to tau, b_env and the current on every state), for 3 and 100
+ships. Off and on alternate within each repeat, best of the repeats. The issue's goal: at least 0.7x.
 
     .venv/bin/python bench/bench_sea.py [--quick]
 """
 
 from __future__ import annotations
 
+import os
 import sys
+import time
 
-import numpy as np
-from common import ROOT, best_of, numerics_loop, report
+from common import ROOT, report
 
-from fleet import sea
-from fleet.law import controller_step, initial_state, split
-from fleet.scenario_toml import load_scenario
-from fleet.sea_spec import CurrentSpec, SeaSpec, SensorSpec, WaveSpec, WindSpec, sea_models, sensor_model
-from plant.core import PlantCore
+from fleet.scenario_toml import parse_scenario
+from launch.inprocess import run_inprocess
 
-SEA = SeaSpec(seed=1, current=CurrentSpec(speed=0.05, direction_deg=45.0, mu=0.01, sigma=0.01, direction_sigma_deg=5),
-              wind=WindSpec(speed=1.0, from_deg=20.0, gust_sigma=0.2, gust_tau=5.0),
-              waves=WaveSpec(height=0.02, period=1.2, from_deg=10.0))
-SENSORS = SensorSpec(seed=1, position_sigma=0.01, heading_sigma=0.005, velocity_sigma=0.005, yaw_rate_sigma=0.002)
+SEA_TEXT = (ROOT / "scenarios" / "sea" / "paper_sea.toml").read_text()
+SEA_TABLE = SEA_TEXT[SEA_TEXT.index("[sea]"):]
 
 
-def loops(scenario: str, steps: int):
-    sc, _ = load_scenario(ROOT / "scenarios" / scenario)
-    dt, ids = sc.timing.dt, sc.ship_ids
-    p = PlantCore(sc).model
+def engine(text: str, steps: int):
+    sc = parse_scenario(text)
 
-    def bare() -> None:
-        numerics_loop(sc, steps)
+    def run() -> None:
+        run_inprocess(sc, "bench", lambda *_: None, steps=steps, progress=False)
 
-    def with_sea() -> None:
-        plant = PlantCore(sc)
-        ctl = sc.controller()
-        st = initial_state(ctl, split(plant.x[:, :3]))
-        water = sea.Sea(sea_models(SEA, [s.model for s in sc.ships]), SEA.seed, ids, dt)
-        sensors, normals = sensor_model(SENSORS, dt, ids), sea.ShipNormals(SENSORS.seed, "sensors", ids)
-        b = plant.b
-        x = plant.x.copy()  # (x, y, psi, u_r, v_r, r): relative to the water
-        held = None
-        no_drop = np.zeros(len(ids), dtype=bool)
-        for step in range(steps + 1):
-            vc = water.water(x[:, 0], x[:, 1])
-            nu = np.stack(sea.ground_from_relative(x[:, 2], tuple(x[:, 3:].T), vc), axis=1)
-            held, _ = sea.measure(sensors, held, step, x[:, :3], nu, normals, no_drop)
-            eta_m, nu_m = sea.seen(sensors, held, step, dt)
-            tau, _, st = controller_step(ctl, st, split(eta_m), split(nu_m))
-            X, Y, N = water.loads(x[:, 2], nu[:, 0], nu[:, 1])
-            total = (tau[0] + X, tau[1] + Y, tau[2] + N)
-            x = sea.rk4_relative_rows(p, x, total, b, vc, dt)
-            water.advance()
-
-    return bare, with_sea, steps * dt
+    return run, steps * sc.timing.dt
 
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    repeats = 2 if quick else 3
     rows = []
-    for scenario, steps in (("paper.toml", 2000 if quick else 10000), ("hundred_ships.toml", 200 if quick else 1000)):
-        bare, with_sea, sim = loops(scenario, steps)
-        t_bare = best_of(bare, 2 if quick else 3)
-        t_sea = best_of(with_sea, 2 if quick else 3)
-        rows += [(f"{scenario}: bare step loop", f"{t_bare:7.2f} s ({sim / t_bare:6.1f}x real time)"),
-                 (f"{scenario}: with current, wind, waves, sensors", f"{t_sea:7.2f} s ({sim / t_sea:6.1f}x real time)"),
-                 (f"{scenario}: speed kept (goal >= 0.7)", f"{t_bare / t_sea:7.2f}x")]
-    report("the sea's pure layer in the bare step loop (best of repeats, side by side)", rows)
+    for scenario, steps in (("paper.toml", 1000 if quick else 4000), ("hundred_ships.toml", 100 if quick else 400)):
+        text = (ROOT / "scenarios" / scenario).read_text()
+        off, sim = engine(text, steps)
+        on, _ = engine(text + "\n" + SEA_TABLE, steps)
+        t_off = t_on = float("inf")
+        for _ in range(repeats):  # side by side: off and on alternate
+            for fn, which in ((off, "off"), (on, "on")):
+                t0 = time.perf_counter()
+                fn()
+                dt = time.perf_counter() - t0
+                t_off, t_on = (min(t_off, dt), t_on) if which == "off" else (t_off, min(t_on, dt))
+        rows += [(f"{scenario}: in-process engine, no sea", f"{t_off:7.2f} s ({sim / t_off:6.1f}x real time)"),
+                 (f"{scenario}: with current, wind, waves", f"{t_on:7.2f} s ({sim / t_on:6.1f}x real time)"),
+                 (f"{scenario}: speed kept (goal >= 0.7)", f"{t_off / t_on:7.2f}x")]
+    load = os.getloadavg()[0]
+    report(f"the sea in the in-process engine (best of {repeats}, side by side; load {load:.1f} on "
+           f"{os.cpu_count()} cores)", rows)
 
 
 if __name__ == "__main__":
