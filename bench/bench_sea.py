@@ -3,7 +3,9 @@
 for a sink that keeps nothing) on a scenario as it is, and on the same scenario with every sea model
 on (scenarios/sea/paper_sea.toml's [sea]: a varying current with shear through the relative-velocity
 RK4, gusty wind and waves added to tau, b_env and the current on every state), for 3 and 100
-ships. Off and on alternate within each repeat, best of the repeats. The issue's goal: at least 0.7x.
+ships. Off and on alternate within each repeat, best of the repeats, in this process's CPU time
+(the engine is one thread; on a shared, loaded machine wall time mostly measures the others) and in
+wall time beside it. The issue's goal: at least 0.7x.
 
     .venv/bin/python bench/bench_sea.py [--quick]
 """
@@ -20,7 +22,7 @@ from fleet.scenario_toml import parse_scenario
 from launch.inprocess import run_inprocess
 
 SEA_TEXT = (ROOT / "scenarios" / "sea" / "paper_sea.toml").read_text()
-SEA_TABLE = SEA_TEXT[SEA_TEXT.index("[sea]"):]
+SEA_TABLE = SEA_TEXT[SEA_TEXT.index("\n[sea]\n"):]
 
 
 def engine(text: str, steps: int):
@@ -40,16 +42,20 @@ def main() -> None:
         text = (ROOT / "scenarios" / scenario).read_text()
         off, sim = engine(text, steps)
         on, _ = engine(text + "\n" + SEA_TABLE, steps)
-        t_off = t_on = float("inf")
+        best = {("off", "cpu"): float("inf"), ("on", "cpu"): float("inf"), ("off", "wall"): float("inf"),
+                ("on", "wall"): float("inf")}
         for _ in range(repeats):  # side by side: off and on alternate
             for fn, which in ((off, "off"), (on, "on")):
-                t0 = time.perf_counter()
+                c0, w0 = time.process_time(), time.perf_counter()
                 fn()
-                dt = time.perf_counter() - t0
-                t_off, t_on = (min(t_off, dt), t_on) if which == "off" else (t_off, min(t_on, dt))
-        rows += [(f"{scenario}: in-process engine, no sea", f"{t_off:7.2f} s ({sim / t_off:6.1f}x real time)"),
-                 (f"{scenario}: with current, wind, waves", f"{t_on:7.2f} s ({sim / t_on:6.1f}x real time)"),
-                 (f"{scenario}: speed kept (goal >= 0.7)", f"{t_off / t_on:7.2f}x")]
+                best[which, "cpu"] = min(best[which, "cpu"], time.process_time() - c0)
+                best[which, "wall"] = min(best[which, "wall"], time.perf_counter() - w0)
+        for which, name in (("off", "in-process engine, no sea"), ("on", "with current, wind, waves")):
+            c, w = best[which, "cpu"], best[which, "wall"]
+            rows.append((f"{scenario}: {name}", f"{c:7.2f} s CPU ({sim / c:6.1f}x real time), {w:7.2f} s wall"))
+        rows.append((f"{scenario}: speed kept (goal >= 0.7)",
+                     f"{best['off', 'cpu'] / best['on', 'cpu']:7.2f}x CPU, "
+                     f"{best['off', 'wall'] / best['on', 'wall']:.2f}x wall"))
     load = os.getloadavg()[0]
     report(f"the sea in the in-process engine (best of {repeats}, side by side; load {load:.1f} on "
            f"{os.cpu_count()} cores)", rows)

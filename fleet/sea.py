@@ -475,19 +475,28 @@ class Sea:
 
     def water(self, x: Array, y: Array) -> tuple[Array, Array]:
         """Earth-fixed water velocity (V_x, V_y) at the ships' positions."""
-        if self.m.current is None:
+        c = self.m.current
+        if c is None:
             return np.zeros(self.n), np.zeros(self.n)
-        return current_velocity(self.m.current, self.speed_dev, self.direction_dev, x, y)
+        if self._rows:  # `current_velocity` on floats, the same operations in the same order
+            beta = c.direction + self.direction_dev
+            cb, sb = float(np.cos(beta)), float(np.sin(beta))
+            mean = max(c.speed + self.speed_dev, 0.0)
+            speed = [mean + c.shear * (-sb * xi + cb * yi) for xi, yi in zip(np.asarray(x, dtype=float).tolist(),
+                                                                             np.asarray(y, dtype=float).tolist(),
+                                                                             strict=True)]
+            return np.array([v * cb for v in speed]), np.array([v * sb for v in speed])
+        return current_velocity(c, self.speed_dev, self.direction_dev, x, y)
 
     def water_rate(self, x_dot: Array, y_dot: Array) -> tuple[Array, Array]:
         """Earth-fixed rate of the water's velocity along the ships' tracks (ground velocity x_dot,
         y_dot): the shear met by moving across the flow. The processes' own drift is not in it."""
         c = self.m.current
         if c is None or c.shear == 0.0:
-            return np.zeros(self.n), np.zeros(self.n)
+            return (0.0, 0.0) if x_dot.__class__ is float else (np.zeros(self.n), np.zeros(self.n))
         beta = c.direction + self.direction_dev
-        cb, sb = np.cos(beta), np.sin(beta)
-        rate = c.shear * (-sb * np.asarray(x_dot, dtype=float) + cb * np.asarray(y_dot, dtype=float))
+        cb, sb = float(np.cos(beta)), float(np.sin(beta))  # as `current_velocity` takes them
+        rate = c.shear * (-sb * x_dot + cb * y_dot)
         return rate * cb, rate * sb
 
     @property
@@ -510,7 +519,7 @@ class Sea:
         return X, Y, N
 
     def _loads_by_ship(self, psi: list, u: list, v: list) -> tuple[Array, Array, Array]:
-        out = np.zeros((3, self.n))
+        rows = []
         speed = self.wind_speed
         x1 = self.x1.tolist() if self.m.waves is not None else []
         x2 = self.x2.tolist() if self.m.waves is not None else []
@@ -521,7 +530,8 @@ class Sea:
             if self._box and self.m.waves is not None:
                 w = wave_force(self._box[i], self.m.waves, self.m.wave_toward, psi[i], x1[i], x2[i])
                 f = (f[0] + w[0], f[1] + w[1], f[2] + w[2])
-            out[:, i] = f
+            rows.append(f)
+        out = np.array(rows, dtype=float).reshape(self.n, 3).T
         return out[0], out[1], out[2]
 
     def advance(self) -> None:
@@ -533,7 +543,17 @@ class Sea:
         if m.gust is not None:
             self.gust = float(m.gust.step(self.gust, self._gust_rng, dt))
         if m.waves is not None:
-            self.x1, self.x2 = self._waves.step(self.x1, self.x2, self._wave_normals.draw(2))
+            z = self._wave_normals.draw(2)
+            if self._rows:  # `WaveDiscrete.step` on floats, ship by ship
+                (p00, p01), (p10, p11) = self._waves.Phi
+                (l00, _), (l10, l11) = self._waves.L
+                x1, x2 = self.x1.tolist(), self.x2.tolist()
+                z0, z1 = z[:, 0].tolist(), z[:, 1].tolist()
+                self.x1 = np.array([p00 * a + p01 * b + l00 * c for a, b, c in zip(x1, x2, z0, strict=True)])
+                self.x2 = np.array([p10 * a + p11 * b + l10 * c + l11 * d
+                                    for a, b, c, d in zip(x1, x2, z0, z1, strict=True)])
+            else:
+                self.x1, self.x2 = self._waves.step(self.x1, self.x2, z)
 
 
 def _of_ship(values: Windage | Box, i: int) -> Windage | Box:

@@ -11,9 +11,18 @@ import numpy as np
 
 from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, ThrustLimitFault, fault_step
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
+from fleet import num
 from fleet.model import SHIP_MODELS, allocate, command_bound, disturbance_from, within_command_bound
 from fleet.scenario import Scenario
-from fleet.sea import Sea, equivalent_force, ground_from_relative, relative_from_ground, rk4_relative_rows
+from fleet.sea import (
+    SCALAR_FLEET,
+    Sea,
+    equivalent_force,
+    ground_from_relative,
+    relative_from_ground,
+    rk4_relative,
+    rk4_relative_rows,
+)
 from fleet.sea_spec import sea_models
 from plant.integrator import rk4_step, saturate
 
@@ -84,9 +93,17 @@ class PlantCore:
         earth-fixed velocity at it."""
         vc, load = self._sea_now()
         x, xr = self.x, self.xr
-        cp, sp = np.cos(x[:, 2]), np.sin(x[:, 2])
-        rate = self.sea.water_rate(cp * x[:, 3] - sp * x[:, 4], sp * x[:, 3] + cp * x[:, 4])
         b = tuple(float(c) for c in self.b)
+        if len(self.ids) <= SCALAR_FLEET:  # ship by ship on floats: the same bits, less overhead
+            env_rows = []
+            for p, xi, xri, l0, l1, l2 in zip(self.models, x.tolist(), xr.tolist(), *(c.tolist() for c in load),
+                                               strict=True):
+                cp, sp = num.cos(xi[2]), num.sin(xi[2])
+                rate = self.sea.water_rate(cp * xi[3] - sp * xi[4], sp * xi[3] + cp * xi[4])
+                env_rows.append(equivalent_force(p, xi[2], tuple(xi[3:]), tuple(xri[3:]), (l0, l1, l2), b, rate))
+            return np.array(env_rows, dtype=float), np.stack(vc, axis=-1)
+        cp, sp = num.cos(x[:, 2]), num.sin(x[:, 2])
+        rate = self.sea.water_rate(cp * x[:, 3] - sp * x[:, 4], sp * x[:, 3] + cp * x[:, 4])
         env = np.empty((len(self.ids), 3))
         for model, rows in self.groups:
             env[rows] = np.stack(equivalent_force(
@@ -106,18 +123,30 @@ class PlantCore:
         """Every ship through the water from step k to k+1: the relative-velocity equations with the
         current, and tau plus the wind and wave loads, held over the step; then the sea moves on."""
         vc, load = self._sea_now()
-        total = tau + np.stack(load, axis=-1)
         b = tuple(float(c) for c in self.b)
-        xr = np.empty_like(self.xr)
-        for model, rows in self.groups:
-            xr[rows] = rk4_relative_rows(model, self.xr[rows], tuple(total[rows].T), b, (vc[0][rows], vc[1][rows]),
-                                         self.dt)
+        if len(self.ids) <= SCALAR_FLEET:  # `rk4_relative_rows` ship by ship, each with its own hull
+            l0, l1, l2 = (c.tolist() for c in load)
+            v0, v1 = (c.tolist() for c in vc)
+            xr = np.array([rk4_relative(p, tuple(xi), (ti[0] + l0[i], ti[1] + l1[i], ti[2] + l2[i]), b,
+                                        (v0[i], v1[i]), self.dt)
+                           for i, (p, xi, ti) in enumerate(zip(self.models, self.xr.tolist(), tau.tolist(),
+                                                               strict=True))], dtype=float)
+        else:
+            total = tau + np.stack(load, axis=-1)
+            xr = np.empty_like(self.xr)
+            for model, rows in self.groups:
+                xr[rows] = rk4_relative_rows(model, self.xr[rows], tuple(total[rows].T), b,
+                                             (vc[0][rows], vc[1][rows]), self.dt)
         self.xr = xr
         self.sea.advance()
         self.step += 1
         x = xr.copy()  # the ground velocity, in the water at the new step and place
         vc = self.sea.water(x[:, 0], x[:, 1])
-        x[:, 3:] = np.stack(ground_from_relative(xr[:, 2], tuple(xr[:, 3:].T), vc), axis=-1)
+        if len(self.ids) <= SCALAR_FLEET:
+            x[:, 3:] = [ground_from_relative(r[2], tuple(r[3:]), (v0, v1))
+                        for r, v0, v1 in zip(xr.tolist(), vc[0].tolist(), vc[1].tolist(), strict=True)]
+        else:
+            x[:, 3:] = np.stack(ground_from_relative(xr[:, 2], tuple(xr[:, 3:].T), vc), axis=-1)
         self.x = x
         self._now = (self.step, vc, self.sea.loads(x[:, 2], x[:, 3], x[:, 4]))
 
