@@ -403,6 +403,21 @@ def _x_sin(k: Array | float, half: Array | float) -> Array | float:
     return np.where(small, 2.0 * k * half**3 / 3.0 * (1.0 - (k * half) ** 2 / 10.0), full)
 
 
+def _x_sin_float(k: float, half: float, kh: float, sin_kh: float) -> float:
+    """`_x_sin` on floats, given kh = k half and its sine."""
+    if abs(kh) < SMALL_ARGUMENT:
+        return 2.0 * k * half**3 / 3.0 * (1.0 - kh * kh / 10.0)
+    return 2.0 * (sin_kh / k**2 - half * math.cos(kh) / k)
+
+
+def _wave_constants(box: Box, omega0: float) -> tuple:
+    """What `wave_gains` takes of one hull at omega0 whatever the heading: (k, rg B, rg L, rg, L, B)."""
+    k = omega0**2 / G
+    E = -math.expm1(-k * box.T) / k
+    rg = 2.0 * RHO_WATER * G * E
+    return k, rg * box.B, rg * box.L, rg, box.L, box.B
+
+
 def wave_gains(box: Box, omega0: float, beta: Array | float) -> tuple:
     """(G_X, G_Y, G_N): the Froude-Krylov force and moment on the box per metre of elevation amplitude
     at frequency omega0 (deep water, k = omega0^2 / g), for a wave travelling at angle beta from the
@@ -470,6 +485,7 @@ class Sea:
             self.x1, self.x2 = self._waves.start(self._wave_normals.draw(2))
         # small fleets ship by ship on floats (numpy's per-call overhead dominates a few ships)
         self._rows = self.n <= SCALAR_FLEET
+        self._flow_at: float | None = None  # the direction deviation _flow_cs was taken at
         self._windage = [_of_ship(m.windage, i) for i in range(self.n)] if m.windage is not None else []
         self._box = [_of_ship(m.box, i) for i in range(self.n)] if m.box is not None else []
 
@@ -479,8 +495,7 @@ class Sea:
         if c is None:
             return np.zeros(self.n), np.zeros(self.n)
         if self._rows:  # `current_velocity` on floats, the same operations in the same order
-            beta = c.direction + self.direction_dev
-            cb, sb = float(np.cos(beta)), float(np.sin(beta))
+            cb, sb = self._flow()
             mean = max(c.speed + self.speed_dev, 0.0)
             speed = [mean + c.shear * (-sb * xi + cb * yi) for xi, yi in zip(np.asarray(x, dtype=float).tolist(),
                                                                              np.asarray(y, dtype=float).tolist(),
@@ -488,14 +503,22 @@ class Sea:
             return np.array([v * cb for v in speed]), np.array([v * sb for v in speed])
         return current_velocity(c, self.speed_dev, self.direction_dev, x, y)
 
+    def _flow(self) -> tuple[float, float]:
+        """(cos, sin) of the current's direction now, as `current_velocity` takes them (numpy's),
+        once per step."""
+        if self._flow_at != self.direction_dev:
+            beta = self.m.current.direction + self.direction_dev
+            self._flow_cs = (float(np.cos(beta)), float(np.sin(beta)))
+            self._flow_at = self.direction_dev
+        return self._flow_cs
+
     def water_rate(self, x_dot: Array, y_dot: Array) -> tuple[Array, Array]:
         """Earth-fixed rate of the water's velocity along the ships' tracks (ground velocity x_dot,
         y_dot): the shear met by moving across the flow. The processes' own drift is not in it."""
         c = self.m.current
         if c is None or c.shear == 0.0:
             return (0.0, 0.0) if x_dot.__class__ is float else (np.zeros(self.n), np.zeros(self.n))
-        beta = c.direction + self.direction_dev
-        cb, sb = float(np.cos(beta)), float(np.sin(beta))  # as `current_velocity` takes them
+        cb, sb = self._flow()
         rate = c.shear * (-sb * x_dot + cb * y_dot)
         return rate * cb, rate * sb
 
@@ -519,17 +542,39 @@ class Sea:
         return X, Y, N
 
     def _loads_by_ship(self, psi: list, u: list, v: list) -> tuple[Array, Array, Array]:
+        """`wind_force` and `wave_force` of each ship on floats, written out with the hull's constants
+        taken once (the same operations in the same order: the same bits, a fraction of the calls)."""
         rows = []
-        speed = self.wind_speed
-        x1 = self.x1.tolist() if self.m.waves is not None else []
-        x2 = self.x2.tolist() if self.m.waves is not None else []
+        speed, toward = self.wind_speed, self.m.wind_toward
+        waves = self.m.waves is not None and bool(self._box)
+        if waves:
+            x1, x2 = self.x1.tolist(), self.x2.tolist()
+            omega0, wave_toward = self.m.waves.omega0, self.m.wave_toward
+            if not hasattr(self, "_wave_consts"):
+                self._wave_consts = [_wave_constants(b, omega0) for b in self._box]
+        cos, sin = math.cos, math.sin
         for i in range(self.n):
             f = (0.0, 0.0, 0.0)
-            if self._windage:
-                f = wind_force(self._windage[i], psi[i], u[i], v[i], speed, self.m.wind_toward)
-            if self._box and self.m.waves is not None:
-                w = wave_force(self._box[i], self.m.waves, self.m.wave_toward, psi[i], x1[i], x2[i])
-                f = (f[0] + w[0], f[1] + w[1], f[2] + w[2])
+            if self._windage:  # wind_force
+                w = self._windage[i]
+                rel = toward - psi[i]
+                u_rw = u[i] - speed * cos(rel)
+                v_rw = v[i] - speed * sin(rel)
+                gamma = -math.atan2(v_rw, u_rw)
+                q = 0.5 * RHO_AIR * (u_rw * u_rw + v_rw * v_rw)
+                f = (q * (-w.c_x * cos(gamma)) * w.A_F, q * (w.c_y * sin(gamma)) * w.A_L,
+                     q * (w.c_n * sin(2.0 * gamma)) * w.A_L * w.L_oa)
+            if waves:  # wave_force, wave_gains
+                k, rgB, rgL, rg, L, B = self._wave_consts[i]
+                beta = wave_toward - psi[i]
+                kx, ky = k * cos(beta), k * sin(beta)
+                ax, ay = kx * L / 2, ky * B / 2
+                sx, sy = sin(ax), sin(ay)
+                gx = rgB * (1.0 - ay * ay / 6.0 if abs(ay) < SMALL_ARGUMENT else sy / ay) * sx
+                gy = rgL * (1.0 - ax * ax / 6.0 if abs(ax) < SMALL_ARGUMENT else sx / ax) * sy
+                gn = rg * (sy * _x_sin_float(kx, L / 2, ax, sx) - sx * _x_sin_float(ky, B / 2, ay, sy))
+                quad = omega0 * x1[i]
+                f = (f[0] + -gx * quad, f[1] + -gy * quad, f[2] + gn * x2[i])
             rows.append(f)
         out = np.array(rows, dtype=float).reshape(self.n, 3).T
         return out[0], out[1], out[2]

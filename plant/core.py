@@ -94,14 +94,9 @@ class PlantCore:
         vc, load = self._sea_now()
         x, xr = self.x, self.xr
         b = tuple(float(c) for c in self.b)
-        if len(self.ids) <= SCALAR_FLEET:  # ship by ship on floats: the same bits, less overhead
-            env_rows = []
-            for p, xi, xri, l0, l1, l2 in zip(self.models, x.tolist(), xr.tolist(), *(c.tolist() for c in load),
-                                               strict=True):
-                cp, sp = num.cos(xi[2]), num.sin(xi[2])
-                rate = self.sea.water_rate(cp * xi[3] - sp * xi[4], sp * xi[3] + cp * xi[4])
-                env_rows.append(equivalent_force(p, xi[2], tuple(xi[3:]), tuple(xri[3:]), (l0, l1, l2), b, rate))
-            return np.array(env_rows, dtype=float), np.stack(vc, axis=-1)
+        if len(self.ids) <= SCALAR_FLEET:
+            env_rows, vc_rows = self._environment_rows()
+            return np.array(env_rows, dtype=float), np.array(vc_rows, dtype=float)
         cp, sp = num.cos(x[:, 2]), num.sin(x[:, 2])
         rate = self.sea.water_rate(cp * x[:, 3] - sp * x[:, 4], sp * x[:, 3] + cp * x[:, 4])
         env = np.empty((len(self.ids), 3))
@@ -111,9 +106,31 @@ class PlantCore:
                 (rate[0][rows], rate[1][rows])), axis=-1)
         return env, np.stack(vc, axis=-1)
 
+    def _environment_rows(self) -> tuple[list, list]:
+        """`environment` ship by ship on floats, as lists of tuples (the same bits, less overhead)."""
+        vc, load = self._sea_now()
+        b = tuple(float(c) for c in self.b)
+        env_rows = []
+        sheared = self.sea.m.current is not None and self.sea.m.current.shear != 0.0
+        rate = (0.0, 0.0)
+        for p, xi, xri, l0, l1, l2 in zip(self.models, self.x.tolist(), self.xr.tolist(), *(c.tolist() for c in load),
+                                           strict=True):
+            if sheared:
+                cp, sp = num.cos(xi[2]), num.sin(xi[2])
+                rate = self.sea.water_rate(cp * xi[3] - sp * xi[4], sp * xi[3] + cp * xi[4])
+            env_rows.append(equivalent_force(p, xi[2], (xi[3], xi[4], xi[5]), (xri[3], xri[4], xri[5]),
+                                             (l0, l1, l2), b, rate))
+        return env_rows, list(zip(vc[0].tolist(), vc[1].tolist(), strict=True))
+
     def _sea_states(self) -> list[ShipState]:
-        env, vc = self.environment()
         t, step = self.t, self.step
+        if len(self.ids) <= SCALAR_FLEET:
+            env_rows, vc_rows = self._environment_rows()
+            return [ShipState(SCHEMA_VERSION, sid, step, t, (row[0], row[1], row[2]), (row[3], row[4], row[5]),
+                              tuple(ta), tuple(sat), e, c)
+                    for sid, row, ta, sat, e, c in zip(self.ids, self.x.tolist(), self.tau_applied.tolist(),
+                                                       self.saturated.tolist(), env_rows, vc_rows, strict=True)]
+        env, vc = self.environment()
         return [ShipState(SCHEMA_VERSION, sid, step, t, tuple(row[:3]), tuple(row[3:]), tuple(ta), tuple(sat),
                           tuple(e), tuple(c))
                 for sid, row, ta, sat, e, c in zip(self.ids, self.x.tolist(), self.tau_applied.tolist(),
@@ -121,34 +138,42 @@ class PlantCore:
 
     def _advance_sea(self, tau: np.ndarray) -> None:
         """Every ship through the water from step k to k+1: the relative-velocity equations with the
-        current, and tau plus the wind and wave loads, held over the step; then the sea moves on."""
+        current, and tau plus the wind and wave loads, held over the step; then the sea moves on and
+        the ground velocity is taken in the water at the new step and place."""
         vc, load = self._sea_now()
         b = tuple(float(c) for c in self.b)
         if len(self.ids) <= SCALAR_FLEET:  # `rk4_relative_rows` ship by ship, each with its own hull
-            l0, l1, l2 = (c.tolist() for c in load)
-            v0, v1 = (c.tolist() for c in vc)
-            xr = np.array([rk4_relative(p, tuple(xi), (ti[0] + l0[i], ti[1] + l1[i], ti[2] + l2[i]), b,
-                                        (v0[i], v1[i]), self.dt)
-                           for i, (p, xi, ti) in enumerate(zip(self.models, self.xr.tolist(), tau.tolist(),
-                                                               strict=True))], dtype=float)
-        else:
-            total = tau + np.stack(load, axis=-1)
-            xr = np.empty_like(self.xr)
-            for model, rows in self.groups:
-                xr[rows] = rk4_relative_rows(model, self.xr[rows], tuple(total[rows].T), b,
-                                             (vc[0][rows], vc[1][rows]), self.dt)
+            self._advance_sea_rows(tau, vc, load, b)
+            return
+        total = tau + np.stack(load, axis=-1)
+        xr = np.empty_like(self.xr)
+        for model, rows in self.groups:
+            xr[rows] = rk4_relative_rows(model, self.xr[rows], tuple(total[rows].T), b, (vc[0][rows], vc[1][rows]),
+                                         self.dt)
         self.xr = xr
         self.sea.advance()
         self.step += 1
-        x = xr.copy()  # the ground velocity, in the water at the new step and place
+        x = xr.copy()
         vc = self.sea.water(x[:, 0], x[:, 1])
-        if len(self.ids) <= SCALAR_FLEET:
-            x[:, 3:] = [ground_from_relative(r[2], tuple(r[3:]), (v0, v1))
-                        for r, v0, v1 in zip(xr.tolist(), vc[0].tolist(), vc[1].tolist(), strict=True)]
-        else:
-            x[:, 3:] = np.stack(ground_from_relative(xr[:, 2], tuple(xr[:, 3:].T), vc), axis=-1)
+        x[:, 3:] = np.stack(ground_from_relative(xr[:, 2], tuple(xr[:, 3:].T), vc), axis=-1)
         self.x = x
         self._now = (self.step, vc, self.sea.loads(x[:, 2], x[:, 3], x[:, 4]))
+
+    def _advance_sea_rows(self, tau: np.ndarray, vc: tuple, load: tuple, b: tuple) -> None:
+        """`_advance_sea` ship by ship on floats (the same operations: the same bits)."""
+        l0, l1, l2 = (c.tolist() for c in load)
+        v0, v1 = (c.tolist() for c in vc)
+        rows = [rk4_relative(p, tuple(xi), (ti[0] + l0[i], ti[1] + l1[i], ti[2] + l2[i]), b, (v0[i], v1[i]), self.dt)
+                for i, (p, xi, ti) in enumerate(zip(self.models, self.xr.tolist(), tau.tolist(), strict=True))]
+        self.xr = np.array(rows, dtype=float)
+        self.sea.advance()
+        self.step += 1
+        vc = self.sea.water([r[0] for r in rows], [r[1] for r in rows])
+        ground = [(r[0], r[1], r[2], *ground_from_relative(r[2], (r[3], r[4], r[5]), (w0, w1)))
+                  for r, w0, w1 in zip(rows, vc[0].tolist(), vc[1].tolist(), strict=True)]
+        self.x = np.array(ground, dtype=float)
+        self._now = (self.step, vc, self.sea.loads([g[2] for g in ground], [g[3] for g in ground],
+                                                   [g[4] for g in ground]))
 
     def plausible(self, tau: tuple[float, float, float], ship: int | None = None) -> bool:
         """False for a thrust beyond the hull's physical bound (`command_bound`, of this ship's hull;
