@@ -145,3 +145,15 @@ def test_the_sea_replays_from_its_seed_and_each_process_keeps_its_own_stream():
     cur = [msgspec.json.decode(p)["current"] for p in one]
     assert [msgspec.json.decode(p)["current"] for p in no_waves] == cur
     assert len({tuple(c) for c in cur}) > 100  # it does vary, step by step
+
+
+def test_a_ship_moves_and_feels_the_same_sea_to_the_bit_in_a_small_fleet_and_a_large_one():
+    """The paper's three ships alone (stepped on floats) and among 13 (on arrays), no thrust, every
+    sea model on: the same states and the same b_env and current, to the last bit."""
+    table = SEA[SEA.index("\n[sea]\n"):]
+    more = "".join(f"\n[[ships]]\nid = {i}\nslot = [{-2.0 * i}, 0.0]\neta0 = [{i}.0, {-i}.0, {0.1 * i}]\n"
+                   for i in range(4, 14))
+    small, large = parse_scenario(PAPER + table), parse_scenario(PAPER + more + table)
+    assert len(large.ships) == 13
+    for a, b in zip(drive(small, 120), drive(large, 120), strict=True):
+        assert [encode(s) for s in a] == [encode(s) for s in b[:3]]
