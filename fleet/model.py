@@ -10,7 +10,7 @@ one and a batch of a hundred give the same bits.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -244,6 +244,19 @@ def body_from_earth(c: num.Num, s: num.Num, b0: num.Num, b1: num.Num, b2: num.Nu
 def earth_from_body(c: num.Num, s: num.Num, x0: num.Num, x1: num.Num, x2: num.Num) -> tuple:
     """R(psi) x, given c, s = cos psi, sin psi."""
     return (c * x0 - s * x1, s * x0 + c * x1, x2)
+
+
+def rk4(rates: Callable[[tuple], tuple], s: tuple, dt: float) -> tuple:
+    """One classical RK4 step of s_dot = rates(s) on components (floats for one ship, arrays for
+    many), whatever rates holds fixed over the step (tau, b, the current): the plant's one scheme
+    (plant.integrator, fleet.sea.rk4_relative)."""
+    h2 = 0.5 * dt
+    k1 = rates(s)
+    k2 = rates(tuple(a + h2 * k for a, k in zip(s, k1, strict=True)))
+    k3 = rates(tuple(a + h2 * k for a, k in zip(s, k2, strict=True)))
+    k4 = rates(tuple(a + dt * k for a, k in zip(s, k3, strict=True)))
+    d6 = dt / 6.0
+    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
 
 
 def ship_rates(p: ShipParameters, s: tuple, tau: tuple, b: tuple) -> tuple:

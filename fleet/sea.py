@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from fleet import num
-from fleet.model import G, ShipParameters, coriolis_times, damping_times, earth_from_body, mass_times, mat3_vec
+from fleet.model import G, ShipParameters, coriolis_times, damping_times, earth_from_body, mass_times, mat3_vec, rk4
 
 Array = np.ndarray
 
@@ -196,14 +196,8 @@ def equivalent_force(p: ShipParameters, psi: Array | float, nu: tuple, nu_r: tup
 
 def rk4_relative(p: ShipParameters, s: tuple, tau: tuple, b: tuple, vc: tuple, dt: float) -> tuple:
     """One classical RK4 step of `relative_rates` with tau, b and the current held over the step
-    (the scheme of plant.integrator.rk4_components)."""
-    h2 = 0.5 * dt
-    k1 = relative_rates(p, s, tau, b, vc)
-    k2 = relative_rates(p, tuple(a + h2 * k for a, k in zip(s, k1, strict=True)), tau, b, vc)
-    k3 = relative_rates(p, tuple(a + h2 * k for a, k in zip(s, k2, strict=True)), tau, b, vc)
-    k4 = relative_rates(p, tuple(a + dt * k for a, k in zip(s, k3, strict=True)), tau, b, vc)
-    d6 = dt / 6.0
-    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
+    (`fleet.model.rk4`, the plant's scheme)."""
+    return rk4(lambda q: relative_rates(p, q, tau, b, vc), s, dt)
 
 
 SCALAR_FLEET = 12  # up to this many ships, stepping each on floats beats numpy's per-call overhead

@@ -9,9 +9,9 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
+from fleet import num
 from fleet.faults import CommandDelayFault, CommandLossFault, DisturbanceFault, ThrustLimitFault, fault_step
 from fleet.messages import SCHEMA_VERSION, Command, ShipState
-from fleet import num
 from fleet.model import SHIP_MODELS, allocate, command_bound, disturbance_from, within_command_bound
 from fleet.scenario import Scenario
 from fleet.sea import (

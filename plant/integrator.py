@@ -9,20 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.model import ShipParameters, ship_rates
+from fleet.model import ShipParameters, rk4, ship_rates
 
 Array = np.ndarray
 
 
 def rk4_components(p: ShipParameters, s: tuple, tau: tuple, b: tuple, dt: float) -> tuple:
     """One classical RK4 step with tau and b held over the step, on components."""
-    h2 = 0.5 * dt
-    k1 = ship_rates(p, s, tau, b)
-    k2 = ship_rates(p, tuple(a + h2 * k for a, k in zip(s, k1, strict=True)), tau, b)
-    k3 = ship_rates(p, tuple(a + h2 * k for a, k in zip(s, k2, strict=True)), tau, b)
-    k4 = ship_rates(p, tuple(a + dt * k for a, k in zip(s, k3, strict=True)), tau, b)
-    d6 = dt / 6.0
-    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
+    return rk4(lambda q: ship_rates(p, q, tau, b), s, dt)
 
 
 SCALAR_FLEET = 12  # up to this many ships, stepping each on floats beats numpy's per-call overhead

@@ -3,7 +3,6 @@ one is refused in one line while the engines do not apply it, the tables read ba
 and a scenario without them is what it was."""
 
 import math
-import re
 
 import msgspec
 import pytest
