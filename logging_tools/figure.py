@@ -481,7 +481,7 @@ def sea_panels(data: RunData, ids: list[int]) -> list[str]:
     """With a [sea]: per earth-fixed axis, each ship's estimate b_hat (solid) against the force the sea
     puts on it as the law's model sees it (the states' b_env, its trailing SEA_MEAN_S mean as the
     replay draws it: thin, lighter), against time. Only ships whose states and guidance carry both."""
-    from logging_tools.replay import SEA_MEAN_S, slow_sea
+    from logging_tools.replay import SEA_MEAN_S, SHADE, slow_sea
 
     sc = data.scenario
     ships = [sid for sid in ids if data.ships[sid].b_env is not None and "b_hat" in data.ships[sid].guidance]
@@ -519,7 +519,7 @@ def sea_panels(data: RunData, ids: list[int]) -> list[str]:
             col = colour(sc.ship_ids.index(sid))
             st, sl, gt, bh = series[sid]
             k, kg = thin_stride(len(st)), thin_stride(len(gt))
-            out.append(f'<polyline class="sea-env sea-env-{sid}" fill="none" stroke="{_rgb(shade(col, 0.45))}" '
+            out.append(f'<polyline class="sea-env sea-env-{sid}" fill="none" stroke="{_rgb(shade(col, SHADE["sea"]))}" '
                        f'stroke-width="0.8" points="{_points(ax.px(st[k], sl[k, j]))}"/>')
             out.append(f'<polyline class="sea-b-hat sea-b-hat-{sid}" fill="none" stroke="{_rgb(col)}" '
                        f'stroke-width="1.5" points="{_points(ax.px(gt[kg], bh[kg, j]))}"/>')

@@ -66,7 +66,7 @@ HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
 # Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
 # which vanishes on the dark theme, and not so pale that it vanishes on the light one.
 SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.2,
-         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "sea": 0.45}
+         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "sea": 0.35}
 CURRENT_COLOUR = (240, 190, 60)  # the water's velocity at each ship: amber, no ship's colour, on both themes
 SEA_MEAN_S = 5.0  # the sea force beside b_hat: its trailing mean over this long
 CURRENT_ARROW_S = 40.0  # the current's arrow on the map: how far the water goes in this time

@@ -11,7 +11,8 @@ import msgspec
 import numpy as np
 import pytest
 from fleetrun import ROOT, fleet, run_dir, summary, undocumented_report_fields
-from rrd_read import read_component
+from rrd_read import colours_by_entity, read_component
+from test_replay import DARK, LIGHT, MIN_CONTRAST, _contrast
 
 from fleet.scenario_toml import load_scenario
 from logging_tools.mcap_io import raw_messages
@@ -97,3 +98,12 @@ def test_the_figure_sets_b_hat_against_the_sea_force_per_axis(sea_run):
         assert val == pytest.approx(g[round(DURATION * 100)][j], abs=0.002 * (float(hi) - float(lo)))
         assert 'class="sea-env sea-env-3"' in part
     assert json.loads((sea_run / "summary.json").read_text())["completed"]
+
+
+def test_the_sea_s_colours_read_on_dark_and_light_themes(sea_run):
+    cols = colours_by_entity(sea_run / "run.rrd")
+    sea = {e: c for e, c in cols.items() if "/sea_" in e or e.endswith("/current")}
+    assert len(sea) == 3 * 3 + 3  # each ship's three sea force series and its current
+    for e, cs in sea.items():
+        for c in np.unique(cs, axis=0):
+            assert min(_contrast(c, DARK), _contrast(c, LIGHT)) >= MIN_CONTRAST, (e, c)
