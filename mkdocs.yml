@@ -37,7 +37,7 @@ nav:
       - Strategic path following, the design: strategic_path_following.md
       - Underactuated vessels, the guided law: underactuated.md
       - Vessel models (Cybership II, Otter): models.md
-      - The sea and the sensors (models, not yet in the engines): sea.md
+      - The sea and the sensors: sea.md
   - Inside:
       - How fleetsim works: overview.md
       - Architecture and contracts: architecture.md
