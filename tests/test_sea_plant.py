@@ -157,3 +157,25 @@ def test_a_ship_moves_and_feels_the_same_sea_to_the_bit_in_a_small_fleet_and_a_l
     assert len(large.ships) == 13
     for a, b in zip(drive(small, 120), drive(large, 120), strict=True):
         assert [encode(s) for s in a] == [encode(s) for s in b[:3]]
+
+
+def test_the_laws_estimate_finds_the_sea_force_b_env_not_the_scenarios_b():
+    """b_env is what b_hat estimates: on a straight line in a steady current and wind (no gusts, no
+    waves), the adaptive law, which knows nothing of either, settles on each ship's b_env. After
+    120 s each b_hat is within a tenth of the sea's own share (b_env - b) of b_env (0.009 N of about
+    0.24 N measured), on every axis."""
+    from launch.inprocess import run_inprocess
+
+    text = (ROOT / "scenarios" / "line.toml").read_text().replace("duration = 100.0", "duration = 120.0")
+    text = text.replace("dt = 0.01", "dt = 0.02").replace("gamma = 100.0", "gamma = 50.0")  # gamma dt <= 1
+    sc = parse_scenario(text + "\n[sea]\nseed = 3\n\n[sea.current]\nspeed = 0.08\ndirection_deg = 100.0\n"
+                        "\n[sea.wind]\nspeed = 2.0\nfrom_deg = 200.0\n")
+    sent: dict[str, list[bytes]] = {}
+    run_inprocess(sc, "r", lambda k, p, ns: sent.setdefault(k, []).append(p), progress=False)
+    b = sc.b()
+    for sid in sc.ship_ids:
+        b_env = np.array(msgspec.json.decode(sent[f"fleet/r/ship/{sid}/state"][-1])["b_env"])
+        b_hat = np.array(msgspec.json.decode(sent[f"fleet/r/ship/{sid}/guidance"][-1])["b_hat"])
+        share = np.linalg.norm(b_env - b)
+        assert share > 0.2  # the sea adds a fifth of a newton to the scenario's 0.5 N
+        assert np.abs(b_hat - b_env).max() < 0.1 * share, (b_hat, b_env)
