@@ -54,8 +54,8 @@ def test_a_ship_with_no_thrust_drifts_until_it_moves_with_the_water():
     """0.1 m/s flowing east, the ships heading east, no b: each ends moving east at the water's speed,
     over the last 100 s 10 m east, and the force its still-water model sees is the surge drag at
     0.1 m/s along the flow, d11(0.1) 0.1 = 0.0914 N by hand from the published coefficients."""
-    sc = scenario("[sea.current]\nspeed = 0.1\ndirection_deg = 90.0\n", heading=math.pi / 2, dt=0.05)
-    steps = round(600.0 / sc.timing.dt)
+    sc = scenario("[sea.current]\nspeed = 0.1\ndirection_deg = 90.0\n", heading=math.pi / 2, dt=0.1)
+    steps = round(500.0 / sc.timing.dt)  # 14 of the hull's slowest time constants (about 38 s)
     states = drive(sc, steps)
     drag = -(X_U + X_UU * 0.1 + X_UUU * 0.01) * -0.1  # D(nu) nu, u = 0.1: the force the water does not give
     for before, after in zip(states[-1 - round(100.0 / sc.timing.dt)], states[-1], strict=True):
@@ -167,7 +167,7 @@ def test_the_laws_estimate_finds_the_sea_force_b_env_not_the_scenarios_b():
     from launch.inprocess import run_inprocess
 
     text = (ROOT / "scenarios" / "line.toml").read_text().replace("duration = 100.0", "duration = 120.0")
-    text = text.replace("dt = 0.01", "dt = 0.02").replace("gamma = 100.0", "gamma = 50.0")  # gamma dt <= 1
+    text = text.replace("dt = 0.01", "dt = 0.05").replace("gamma = 100.0", "gamma = 20.0")  # gamma dt <= 1
     sc = parse_scenario(text + "\n[sea]\nseed = 3\n\n[sea.current]\nspeed = 0.08\ndirection_deg = 100.0\n"
                         "\n[sea.wind]\nspeed = 2.0\nfrom_deg = 200.0\n")
     sent: dict[str, list[bytes]] = {}
