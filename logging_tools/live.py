@@ -28,6 +28,7 @@ import threading
 from collections import deque
 from typing import TYPE_CHECKING
 
+import msgspec
 import numpy as np
 
 from fleet import messages as m
@@ -37,12 +38,14 @@ from fleet.scenario import Scenario
 from logging_tools.mcap_io import guidance_arrays
 from logging_tools.replay import (
     APP_ID,
+    SEA_MEAN_S,
     TRAIL_POINTS,
     TRAIL_S,
     Layer,
     blueprint,
     break_layers,
     colour,
+    current_layers,
     event_layers,
     formation_layers,
     guidance_entities,
@@ -53,11 +56,13 @@ from logging_tools.replay import (
     log_map_frame,
     log_path,
     log_properties,
+    log_sea_styles,
     log_ship_styles,
     log_true_b_style,
     map_layers,
     merge_layers,
     runs_underactuated,
+    sea_force_layers,
     send_layers,
     thrust_layers,
     true_b_layers,
@@ -102,6 +107,17 @@ class LiveView:
         self.errors: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # ship -> (step, formation error) of the newest
         self.pending: list[Layer] = []  # layers not sent yet
         self.closed = False
+        # with a [sea]: each ship's running sums of b_env (the last SEA_MEAN_S of them and the one
+        # before: its trailing mean, as the replay takes it), b_env at the drawn steps (for V), and
+        # the guidance drawn before its state brought b_env
+        self.sea = sc.sea is not None
+        self.sea_rows = max(1, round(SEA_MEAN_S / dt))
+        self.sea_sums: dict[int, deque] = {sid: deque([(0.0, 0.0, 0.0)], maxlen=self.sea_rows + 1)
+                                           for sid in sc.ship_ids}
+        self.sea_last: dict[int, int] = {}
+        self.sea_seen: dict[int, int] = {sid: 0 for sid in sc.ship_ids}
+        self.b_env_at: dict[int, dict[int, tuple]] = {sid: {} for sid in sc.ship_ids}
+        self.early: dict[int, list[m.Guidance]] = {sid: [] for sid in sc.ship_ids}
         w0 = sc.leader.varpi0
         w_lo, w_hi = w0 - 20, w0 + sc.leader.speed * sc.timing.duration * 1.5 + 20
         log_path(rec, rr, self.path, w_lo, w_hi)
@@ -113,6 +129,8 @@ class LiveView:
         log_properties(rec, rr, meta, sc, run)
         for i, sid in enumerate(sc.ship_ids):
             log_ship_styles(rec, rr, sid, colour(i), sc.controller_kind(sid) == "guided_underactuated")
+            if self.sea:
+                log_sea_styles(rec, rr, sid, colour(i))
         log_true_b_style(rec, rr)
         log_event_styles(rec, rr)
         self._stop = threading.Event()
@@ -146,6 +164,10 @@ class LiveView:
         subscribers' threads may lag the run's end)."""
         with self.arrived:
             self.arrived.wait_for(self._complete, timeout=wait_s)
+            for sid, early in self.early.items():  # its state never came: V with the scenario's b
+                self.early[sid] = []
+                for g in early:
+                    self._guidance(g, fallback=True)
             for sid, rows in self.waiting.items():  # guidance whose state never came: no mediator
                 if rows:
                     self.pending += self._guidance_map(sid, rows)
@@ -236,10 +258,38 @@ class LiveView:
             return []
         return break_layers(entities, np.array([last, step]), self.sc.timing.dt, self.every)
 
+    def _sea(self, st: m.ShipState) -> list[Layer]:
+        """This state's sea: its b_env into the ship's running sums; at a drawn step the trailing
+        mean (once a whole window is in) and the current's arrow, and b_env kept for V."""
+        sid = st.ship
+        if st.b_env is msgspec.UNSET or st.step <= self.sea_last.get(sid, -1):
+            return []
+        self.sea_last[sid] = st.step
+        c = self.sea_sums[sid]
+        last = c[-1]
+        c.append((last[0] + st.b_env[0], last[1] + st.b_env[1], last[2] + st.b_env[2]))
+        self.sea_seen[sid] += 1
+        if st.step % self.every:
+            return []
+        self.b_env_at[sid][st.step] = st.b_env
+        steps, t = np.array([st.step]), np.array([st.t])
+        out = current_layers(sid, steps, t, np.array([st.eta]), np.array([st.current]))
+        if self.sea_seen[sid] >= self.sea_rows:
+            n, lo, hi = self.sea_rows, c[0], c[-1]
+            out += sea_force_layers(sid, steps, t, np.array([[(hi[j] - lo[j]) / n for j in range(3)]]))
+        return out
+
     def _state(self, st: m.ShipState) -> None:
         sc, sid = self.sc, st.ship
         layers = self._place_marks(st, self._leader_at(st.step)) if self.marks else []
         layers += self._thrust(st)
+        if self.sea:
+            layers += self._sea(st)
+            early = [g for g in self.early[sid] if g.step <= st.step]
+            if early:  # guidance that came before this state: drawn once its b_env is in
+                self.early[sid] = [g for g in self.early[sid] if g.step > st.step]
+                for g in early:
+                    self._guidance(g)
         h = self.hist[sid]
         if st.step % self.keep or (h and st.step <= h[-1][0]):  # every is a multiple of keep
             if layers:
@@ -267,14 +317,21 @@ class LiveView:
             layers += self._guidance_map(sid, ready)
         self._emit(layers, st.step)
 
-    def _guidance(self, g: m.Guidance) -> None:
+    def _guidance(self, g: m.Guidance, fallback: bool = False) -> None:
         if g.step % self.every:
             return
         sc, sid = self.sc, g.ship
         gd = guidance_arrays([g])
+        b_true = true_disturbance(sc, self.events, gd["step"])
+        if self.sea and not fallback:  # V with the sea's force at this step, as the replay takes it
+            env = self.b_env_at[sid].pop(g.step, None)
+            if env is None:
+                self.early[sid].append(g)
+                return
+            b_true = np.array([env], dtype=float)
         layers = self._breaks("guidance", sid, g.step,
                               guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"))
-        layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
+        layers += guidance_series_layers(sc, sid, gd, b_true)
         h = self.hist[sid]
         if h and h[-1][0] >= g.step:  # the state of this step is in (the mediator and arrow need it)
             layers += self._guidance_map(sid, [gd])

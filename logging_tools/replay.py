@@ -298,20 +298,29 @@ def sea_layers(sid: int, s: ShipSeries, mk: np.ndarray, dt: float) -> list[Layer
     """The force the sea puts on the ship as its law's model sees it (b_env: what b_hat estimates),
     per axis, as its trailing SEA_MEAN_S mean: first-order waves (periods of about a second at model
     scale) average out there, leaving what an integrating estimate can follow; and the water's
-    velocity at the ship on the map (at the rows mk, drawn CURRENT_ARROW_S long: where the water
-    carries a floating thing in that time)."""
-    name, steps, t = ship_name(sid), s.state_step, s.state_t
-    n = int(mk.sum())
-    pos = to_map(s.eta[mk, 0], s.eta[mk, 1])
-    vc = s.current[mk] * CURRENT_ARROW_S
+    velocity at the ship on the map (at the rows mk)."""
     slow_steps, slow_t, slow = slow_sea(s, dt)
-    return [Layer(f"/disturbance/{a}/sea_{name}", "Scalars", slow_steps, slow_t, {"scalars": slow[:, j]})
-            for j, a in enumerate(AXES_B)] + [
-        Layer(f"/map/{name}/current", "Arrows2D", steps[mk], t[mk],
-              {"origins": pos, "vectors": to_map(vc[:, 0], vc[:, 1]), "colors": _tile(CURRENT_COLOUR, n),
-               "radii": np.full(n, -1.0, np.float32),
-               "labels": np.array([f"current ({CURRENT_ARROW_S:g} s of drift)"] * n, dtype=object),
-               "show_labels": np.zeros(n, dtype=bool)})]
+    return sea_force_layers(sid, slow_steps, slow_t, slow) + current_layers(
+        sid, s.state_step[mk], s.state_t[mk], s.eta[mk], s.current[mk])
+
+
+def sea_force_layers(sid: int, steps: np.ndarray, t: np.ndarray, slow: np.ndarray) -> list[Layer]:
+    """Each axis of the sea force's trailing mean (rows of slow) beside the ship's b_hat."""
+    name = ship_name(sid)
+    return [Layer(f"/disturbance/{a}/sea_{name}", "Scalars", steps, t, {"scalars": slow[:, j]})
+            for j, a in enumerate(AXES_B)]
+
+
+def current_layers(sid: int, steps: np.ndarray, t: np.ndarray, eta: np.ndarray, current: np.ndarray) -> list[Layer]:
+    """The water's velocity at the ship, an arrow CURRENT_ARROW_S long (where the water carries a
+    floating thing in that time), at these rows."""
+    n = len(steps)
+    vc = current * CURRENT_ARROW_S
+    return [Layer(f"/map/{ship_name(sid)}/current", "Arrows2D", steps, t,
+                  {"origins": to_map(eta[:, 0], eta[:, 1]), "vectors": to_map(vc[:, 0], vc[:, 1]),
+                   "colors": _tile(CURRENT_COLOUR, n), "radii": np.full(n, -1.0, np.float32),
+                   "labels": np.array([f"current ({CURRENT_ARROW_S:g} s of drift)"] * n, dtype=object),
+                   "show_labels": np.zeros(n, dtype=bool)})]
 
 
 def sea_force_at(s: ShipSeries, steps: np.ndarray, fallback: np.ndarray) -> np.ndarray:
