@@ -82,10 +82,9 @@ def test_fleet_run_rerun_save_streams_the_replay_layout(tmp_path):
     _live_rows_are_the_replays(rrd, d / "run.rrd", every)
 
 
-def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
-    """Fed every message the fleet publishes (the in-process engine's bytes are the distributed
-    fleet's, byte for byte), the live view has the replay's entities (but the whole-run tracks) and
-    each of its rows is the replay's row at that step; a disturbance change included."""
+def live_and_replay(tmp_path: Path, text: str, run: str):
+    """The in-process run of this scenario fed to a live view saved to tmp_path/live.rrd as it goes,
+    recorded to run.mcap and replayed to run.rrd; returns the scenario."""
     import rerun as rr
 
     from launch.inprocess import run_inprocess
@@ -93,9 +92,7 @@ def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
     from logging_tools.mcap_io import RunWriter
     from logging_tools.replay import APP_ID, blueprint, replay
 
-    text = Path(paper_scenario(tmp_path, 20.0, GUST, name="gust")).read_text()
     sc = parse_scenario(text)
-    run = "livetest"
     w = RunWriter.for_scenario(tmp_path / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     rec.save(str(tmp_path / "live.rrd"), default_blueprint=blueprint())
@@ -109,6 +106,15 @@ def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
     w.close()
     live.close()
     replay(tmp_path / "run.mcap", tmp_path / "run.rrd", quiet=True)
+    return sc
+
+
+def test_live_view_fed_every_message_draws_what_the_replay_draws(tmp_path):
+    """Fed every message the fleet publishes (the in-process engine's bytes are the distributed
+    fleet's, byte for byte), the live view has the replay's entities (but the whole-run tracks) and
+    each of its rows is the replay's row at that step; a disturbance change included."""
+    text = Path(paper_scenario(tmp_path, 20.0, GUST, name="gust")).read_text()
+    sc = live_and_replay(tmp_path, text, "livetest")
     ents_live, ents_replay = entity_paths(tmp_path / "live.rrd"), entity_paths(tmp_path / "run.rrd")
     assert ents_live == {e for e in ents_replay if not e.startswith(WHOLE_FORMATION)} - {
         f"/map/ship{sid}/track" for sid in sc.ship_ids}

@@ -113,33 +113,10 @@ def test_the_live_view_of_a_sea_run_draws_what_the_replay_draws(tmp_path):
     """Fed every message of a sea run, the live view has the replay's entities (but the whole-run
     ones) and each of its rows is the replay's row at that step: the sea force's trailing mean, the
     current's arrow, and V with b_env."""
-    import rerun as rr
     from rrd_read import entity_paths
-    from test_live import WHOLE_FORMATION, _every, _live_rows_are_the_replays
+    from test_live import WHOLE_FORMATION, _every, _live_rows_are_the_replays, live_and_replay
 
-    from fleet.scenario_toml import parse_scenario
-    from launch.inprocess import run_inprocess
-    from launch.runinfo import run_metadata
-    from logging_tools.live import LiveView
-    from logging_tools.mcap_io import RunWriter
-    from logging_tools.replay import APP_ID, blueprint, replay
-
-    text = SEA.read_text().replace("duration = 200.0", "duration = 7.0")
-    sc = parse_scenario(text)
-    run = "livesea"
-    w = RunWriter.for_scenario(tmp_path / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", "lockstep"))
-    rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
-    rec.save(str(tmp_path / "live.rrd"), default_blueprint=blueprint())
-    live = LiveView(rec, sc)
-
-    def sink(key: str, data: bytes, ns: int) -> None:
-        w.write(key, data, ns, ns)
-        live.on_sample(key, data)
-
-    run_inprocess(sc, run, sink, progress=False)
-    w.close()
-    live.close()
-    replay(tmp_path / "run.mcap", tmp_path / "run.rrd", quiet=True)
+    sc = live_and_replay(tmp_path, SEA.read_text().replace("duration = 200.0", "duration = 7.0"), "livesea")
     ents_live, ents_replay = entity_paths(tmp_path / "live.rrd"), entity_paths(tmp_path / "run.rrd")
     assert ents_live == {e for e in ents_replay if not e.startswith(WHOLE_FORMATION)} - {
         f"/map/ship{sid}/track" for sid in sc.ship_ids}
