@@ -69,7 +69,8 @@ class LeaderMachine:
     def event(self, kind: str, ship: int | None, detail: dict | str = "") -> None:
         step = self.step
         t = step * self.p.dt if step is not None else 0.0
-        self.out.append(Out("events", None, m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
+        # on its own key (fleet.topics): the leader never speaks on the run's events key
+        self.out.append(Out("leader_events", None, m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
 
     def _said(self, changes: list[tuple[str, int]], why: str) -> None:
         for kind, ship in changes:

@@ -323,6 +323,12 @@ class Keys:
         return f"{self.root}/stats"
 
     @property
+    def leader_events(self) -> str:
+        """What the formation leader says happened (its start, rebuild, membership; its counts): on
+        its own key, which only it may publish on, so that it cannot speak for the run."""
+        return f"{self.root}/leader/events"
+
+    @property
     def scenario(self) -> str:
         return f"{self.root}/scenario"
 

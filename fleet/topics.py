@@ -14,13 +14,19 @@ is no message of the run, however its last segment reads:
 | `ship/<i>/feedback`       | feedback  | vessel i                                   |
 | `ship/<i>/events`         | events    | vessel i: only VESSEL_EVENT_KINDS, about ship i |
 | `clock`, `stats`          | clock, stats | the plant                               |
-| `events`                  | events    | the plant and the launcher (the leader too, in path following) |
+| `events`                  | events    | the plant and the launcher: the run's own kinds only |
 | `leader`                  | leader    | the formation leader (path following only) |
+| `leader/events`           | events    | the formation leader: only LEADER_EVENT_KINDS and its own counts |
 
 `<i>` is a ship id written as `str(int)` does (no sign, no leading zero). The hub's access control
 gives each member exactly the keys this table names for it, so a message recorded on a key is one
 its sender was allowed to send there; a reader still refuses a message whose content does not fit
-its key (a vessel's event about another ship, a run-level kind on a vessel's key).
+its key (a vessel's event about another ship, a run-level kind on a vessel's or the leader's key).
+
+Files written before the leader had its own events key (their metadata has no LEADER_EVENTS_META)
+hold the leader's events on the run's `events` key: a reader of such a file takes them there, by
+kind, as the file was written (`event_belongs(..., legacy=True)`); in every newer file and on the
+bus a leader's kind on the run's key is no event of the run.
 """
 
 from __future__ import annotations
@@ -37,6 +43,15 @@ RUN_KINDS = ("clock", "stats", "events", "leader")  # keys right under the run's
 # every other event kind (run_started, run_ended, member_lost, fault_applied, ...) is the run's, and
 # counts only from the run's `events` key
 VESSEL_EVENT_KINDS = frozenset({"leader_lost", "leader_late", "leader_back"})
+# what the formation leader may say, on leader/events (fleet.leader_machine, fleet.leader): its start,
+# its rebuild after a restart or a thaw, its membership; and its own counts as it leaves (NODE_COUNTS,
+# node "leader"). None of these is the run's: run_ended and the others count only from `events`.
+LEADER_EVENT_KINDS = frozenset({"leader_started", "leader_rebuilt", "leader_left_behind",
+                                "leader_member_included", "leader_member_dropped"})
+LEADER_EVENTS = "leader/events"  # the leader's events key, relative to the run's root
+# the metadata field (in the file's `fleetsim` record) of every file written since the leader's
+# events have their own key; its value is that key. A file without it is read by the older rule.
+LEADER_EVENTS_META = "leader_events_key"
 
 
 
@@ -59,6 +74,8 @@ def ship_id(text: str) -> int | None:
 
 def classify_relative(rel: str) -> Topic | None:
     """The Topic of a key relative to the run's root ('ship/1/cmd', 'clock'), or None."""
+    if rel == LEADER_EVENTS:
+        return Topic("events", None, "leader")
     parts = rel.split("/")
     if len(parts) == 1:
         return Topic(parts[0], None, _SENDER[parts[0]]) if parts[0] in RUN_KINDS else None
@@ -84,25 +101,45 @@ def classify_key(key: str) -> Topic | None:
     return classify_relative(parts[2]) if len(parts) == 3 and parts[0] == "fleet" and parts[1] else None
 
 
-def event_belongs(topic: Topic, kind: str, ship: int | None, detail: object = None) -> bool:
+def _counts_of(kind: str, detail: object) -> str | None:
+    """The node whose own counts an event is (NODE_COUNTS), else None."""
+    node = detail.get("node") if kind == NODE_COUNTS and isinstance(detail, dict) else None
+    return node if isinstance(node, str) else None
+
+
+def leader_event(kind: str, detail: object = None) -> bool:
+    """An event only the formation leader says: one of LEADER_EVENT_KINDS, or its own counts."""
+    return kind in LEADER_EVENT_KINDS or _counts_of(kind, detail) == "leader"
+
+
+def event_belongs(topic: Topic, kind: str, ship: int | None, detail: object = None, legacy: bool = False) -> bool:
     """Whether an event of `kind` about `ship` may be believed from the key `topic` came on: the
-    run's own kinds only from the run's events key, a vessel's only about its own ship, and a
-    vessel process's own counts only under its own name (`vessel-1`, `vessel-2-3`)."""
+    run's own kinds only from the run's events key, the leader's only from its own key, a vessel's
+    only about its own ship, and a vessel process's own counts only under its own name (`vessel-1`,
+    `vessel-2-3`). `legacy`: a file written before the leader had its own key (see the module's
+    doc), whose run events key also holds the leader's events."""
     if topic.kind != "events":
         return False
+    if topic.sender == "leader":
+        return leader_event(kind, detail)
     if topic.ship is None:
-        return kind not in VESSEL_EVENT_KINDS
+        return kind not in VESSEL_EVENT_KINDS and (legacy or not leader_event(kind, detail))
     if ship != topic.ship:
         return False
     if kind == NODE_COUNTS:
-        node = detail.get("node") if isinstance(detail, dict) else None
-        return isinstance(node, str) and node.startswith("vessel-") and str(ship) in node.split("-")[1:]
+        node = _counts_of(kind, detail)
+        return node is not None and node.startswith("vessel-") and str(ship) in node.split("-")[1:]
     return kind in VESSEL_EVENT_KINDS
 
 
 def vessel_keys(root: str, ship: int) -> list[str]:
     """Every key vessel `ship` may put on: exactly these, no wildcard."""
     return [f"{root}/ship/{ship}/{k}" for k in VESSEL_KINDS]
+
+
+def leader_keys(root: str) -> list[str]:
+    """Every key the formation leader may put on: exactly these, no wildcard."""
+    return [f"{root}/leader", f"{root}/{LEADER_EVENTS}"]
 
 
 KEY_BURST = 256  # messages a key may carry ahead of its one per step (a thawed member's backlog)

@@ -29,9 +29,9 @@ KEEP_LEADER_STEPS = 1000  # leader broadcasts older than this many steps before 
 
 
 class Out(NamedTuple):
-    """One message a machine emits (every machine: plant, vessel, leader): its topic (the last part
-    of its key: state, clock, events, stats, cmd, guidance, feedback, leader, ship_events), the
-    ship whose key it goes on (None: a run-wide key), the message."""
+    """One message a machine emits (every machine: plant, vessel, leader): its topic (the name of
+    its key in fleet.messages.Keys: state, clock, events, stats, cmd, guidance, feedback, leader,
+    ship_events, leader_events), the ship whose key it goes on (None: a run-wide key), the message."""
 
     topic: str
     ship: int | None

@@ -126,7 +126,7 @@ class Engine:
         self.key = {(topic, sid): getattr(keys, topic)(sid) for sid in sc.ship_ids
                     for topic in ("state", "cmd", "guidance", "feedback", "ship_events")}
         self.key.update({("clock", None): keys.clock, ("events", None): keys.events, ("stats", None): keys.stats,
-                         ("leader", None): keys.leader})
+                         ("leader", None): keys.leader, ("leader_events", None): keys.leader_events})
         process_faulted = {o.ship for o in self.plant.orders if o.ship is not None
                            and not o.action.startswith("leader_")}
         self.faulted = bool(process_faulted) or any(f.__struct_config__.tag not in ("thrust_limit", "disturbance")
@@ -183,7 +183,7 @@ class Engine:
                     if p is not None and p.deliver("leader", o.msg):
                         p.machine.leader(o.msg)
                         self.emit(p.machine.take(), p.published)
-            else:  # events, ship_events
+            else:  # events, ship_events, leader_events
                 self.events.append(o.msg)
                 if o.msg.kind == "run_ended":
                     for p in self.vessels.values():

@@ -32,7 +32,7 @@ from fleet.scenario import Scenario
 from launch import exitcodes
 from launch.nodes import DEATH_SIGNAL_ENV, PARENT_PID_ENV
 from launch.runinfo import new_run_dir
-from launch.security import CREDENTIALS_ENV, RunAuth, key_rate_hz, rate_limits, remaining, remove_stale, run_auth
+from launch.security import CREDENTIALS_ENV, RunAuth, remaining, remove_stale, run_auth
 from launch.security import remove as remove_auth
 from launch.stopping import StopRequest
 from launch.zsession import free_port, open_hub, publisher
@@ -280,11 +280,8 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
     if auth is not None:
         made.append(auth)
     fleet.auth = auth
-    # an authenticated run's hub also bounds the rate of every member's keys (launch/security.py)
-    limits = None if auth is None else rate_limits(
-        run, sc.ship_ids, key_rate_hz(sc.timing.mode, sc.timing.dt, sc.timing.speed), sc.path_following)
     try:
-        session = open_hub(hub, auth=auth, limits=limits)
+        session = open_hub(hub, auth=auth)
     except zenoh.ZError as exc:
         remove_auth(auth)
         _remove_unused_run_dir(rdir, None if out_existed else Path(a.out))
@@ -392,7 +389,8 @@ def subscribe_live(session: zenoh.Session, live: LiveView, run: str) -> list:
 
     keys = m.Keys(run)
     return [session.declare_subscriber(key, lambda smp: live.on_sample(str(smp.key_expr), smp.payload.to_bytes()))
-            for key in [f"{keys.root}/ship/*/{k}" for k in LIVE_KINDS if k != "events"] + [keys.events]]
+            for key in [f"{keys.root}/ship/*/{k}" for k in LIVE_KINDS if k != "events"]
+            + [keys.events, keys.leader_events]]
 
 
 class _RunFailed(Exception):

@@ -60,8 +60,8 @@ class LeaderNode:
         self.stale_feedback = 0
         self.heard: dict[int, float] = {}  # ship -> wall time of its newest feedback
         self.ended = False
-        self.pubs = {"leader": publisher(session, self.keys.leader), "events": publisher(session, self.keys.events)}
-        self.key_of = {"leader": self.keys.leader, "events": self.keys.events}
+        self.key_of = {"leader": self.keys.leader, "leader_events": self.keys.leader_events}
+        self.pubs = {topic: publisher(session, key) for topic, key in self.key_of.items()}
         self.subs = [
             session.declare_subscriber(f"{self.keys.root}/ship/*/feedback", self._on_feedback),
             session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", self._on_alive, history=True),
@@ -97,7 +97,7 @@ class LeaderNode:
         """Encode and publish what the machine emitted (`outs`: these, taken from it before)."""
         for o in self.machine.take() if outs is None else outs:
             msg = o.msg
-            if o.topic == "events" and msg.kind in NOTED and isinstance(msg.detail, dict):
+            if o.topic == "leader_events" and msg.kind in NOTED and isinstance(msg.detail, dict):
                 msg = msgspec.structs.replace(msg, detail={**msg.detail, "wall": time.time()})
             self.pubs[o.topic].put(m.encode(msg))
             key = self.key_of[o.topic]
@@ -194,8 +194,8 @@ class LeaderNode:
                 self._handle(item)
         mach.rebuild()
         outs = mach.take()
-        self.flush([o for o in outs if o.topic == "events"])
-        return [o for o in outs if o.topic != "events"]
+        self.flush([o for o in outs if o.topic == "leader_events"])
+        return [o for o in outs if o.topic != "leader_events"]
 
     def run_lockstep(self) -> None:
         deadline_s = self.sc.timing.deadline_ms / 1000.0

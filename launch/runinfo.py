@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from fleet import topics
 from fleet.model import SHIP_MODELS
 from fleet.scenario import Scenario
 from fleet.validation import name_problem
@@ -32,7 +33,7 @@ def run_metadata(sc: Scenario, run: str, engine: str, mode: str, extra: dict | N
     meta = {"run": run, "scenario": sc.name, "engine": engine, "mode": mode, "dt": repr(sc.timing.dt),
             "duration": repr(sc.timing.duration), "ship_model": model.name, "ship_model_source": model.source,
             "ships": json.dumps(sc.ship_ids), "fleetsim": versions()["fleetsim"],
-            "versions": json.dumps(versions())}
+            "versions": json.dumps(versions()), topics.LEADER_EVENTS_META: topics.LEADER_EVENTS}
     if len({s.model for s in sc.ships}) > 1 or any(s.controller or s.gains for s in sc.ships) \
             or any(sc.controller_kind(s.id) != "guided" for s in sc.ships):
         # a fleet of more than one hull or law: each ship's (a Cybership II fleet's metadata as it was)

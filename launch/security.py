@@ -11,8 +11,12 @@ Roles and their keys (under fleet/<run>/):
   and events for i in G (fleet.topics, no wildcard); reads ship/<i>/state and events; queries
   scenario; tokens alive/vessel/<i>; watches alive/plant/0 and alive/recorder/*.
 - recorder: reads fleet/<run>/**; queries scenario; token alive/recorder/0; watches alive/plant/0.
+- leader (strategic path following): publishes exactly leader and leader/events (fleet.topics, no
+  wildcard; never the run's events); reads ship/*/feedback and events (the plant's run_ended);
+  queries scenario; token alive/leader/0; watches alive/**.
 - the launcher is the hub's own session: the rules apply to what crosses the hub's links, so it
-  needs no user, and nobody else may publish on events but the plant (fault orders come only from it).
+  needs no user, and nobody else may publish on events but the plant (fault orders and the run's end
+  come only from these two).
 
 Secrets never go on a command line: a node reads its credentials from a JSON file named by
 `--credentials` or $FLEET_CREDENTIALS, which must be readable by its owner only.
@@ -32,6 +36,7 @@ from pathlib import Path
 
 import zenoh
 
+from fleet import messages as m
 from fleet import topics
 from fleet.files import open_regular
 
@@ -106,7 +111,7 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
             grants = {"sub": [f"{r}/**"], "query": [f"{r}/scenario"], "token": [f"{r}/alive/recorder/0"],
                       "watch": [f"{r}/alive/plant/0"]}
         elif role.kind == "leader":
-            grants = {"pub": [f"{r}/leader", f"{r}/events"], "sub": [f"{r}/ship/*/feedback", f"{r}/events"],
+            grants = {"pub": topics.leader_keys(r), "sub": [f"{r}/ship/*/feedback", f"{r}/events"],
                       "query": [f"{r}/scenario"], "token": [f"{r}/alive/leader/0"], "watch": [f"{r}/alive/**"]}
         elif role.kind == "vessel":
             grants = {"pub": [k for i in role.ships for k in topics.vessel_keys(r, i)],
@@ -131,29 +136,23 @@ def acl_config(run: str, roles: Iterable[Role]) -> dict:
             "policies": policies}
 
 
-# -- rate limits at the hub ----------------------------------------------------------------------
-def key_rate_hz(mode: str, dt: float, speed: float = 1.0) -> float | None:
-    """The most messages per second the hub lets one member put on one of its keys: None, no limit,
-    in both modes. Zenoh's downsampling keeps a message only if the last one it kept is 1/freq old, so
-    of messages that arrive in one burst all but the first are lost: a restarted or thawed vessel
-    answers its queued states in such a burst (in realtime, a 4-per-step limit lost ship 3's answers
-    after its restart), and a loaded sender batches two steps of one key in lockstep. The plant's and
-    the recorder's one-per-step budgets (fleet.topics.KeyBudget) bound what a flood costs; `rate_limits`
-    builds the hub's rules for a deployment that accepts those losses."""
-    return None
+# -- size limits at the hub ---------------------------------------------------------------------
+def size_limits() -> list[dict]:
+    """The hub's `low_pass_filter` section: on every member's link (ingress), a put on a key of any
+    run larger than the largest payload of that key's kind (fleet.messages.max_payload) is dropped
+    at the hub, before it costs any other member a byte. Every reader refuses such a message anyway
+    (fleet.messages.decode), so the limit loses nothing honest; the readers still check (an open
+    hub has no limit).
 
-
-def rate_limits(run: str, ship_ids: Iterable[int], hz: float | None, leader: bool = False) -> list[dict] | None:
-    """The hub's `downsampling` section: on every member's link (ingress), each key a vessel or the
-    leader puts on once per step limited to `hz` (Zenoh keeps one timer per rule and per link, so a
-    member flooding its own keys spends its own budget alone). None for no limit. Not the plant's
-    keys: the plant is the run's clock, and its steps may leave in bursts on a loaded host."""
-    if hz is None:
-        return None
-    r = f"fleet/{run}"
-    keys = [k for i in ship_ids for k in topics.vessel_keys(r, i)] + ([f"{r}/leader"] if leader else [])
-    return [{"id": "fleet-member-keys", "flows": ["ingress"], "messages": ["put", "delete"],
-             "rules": [{"key_expr": k, "freq": float(hz)} for k in keys]}]
+    No rate limit: Zenoh 1.x has no token bucket at the hub. Its downsampling keeps a message only
+    if the last one it kept on that key is 1/freq old, so of a burst all but the first are lost, and
+    honest members send bursts (a restarted or thawed vessel answers the states it slept over at
+    once; a loaded sender batches two steps of one key). The plant's and the recorder's budgets
+    (fleet.topics.KeyBudget: one message per key per step and a burst) bound what a flood costs."""
+    kinds = [(f"fleet/*/ship/*/{k}", k) for k in topics.SHIP_KINDS]
+    kinds += [(f"fleet/*/{k}", k) for k in topics.RUN_KINDS] + [(f"fleet/*/{topics.LEADER_EVENTS}", "events")]
+    return [{"id": f"fleet-size-{n}", "flows": ["ingress"], "messages": ["put"], "key_exprs": [key],
+             "size_limit": m.max_payload(kind)} for n, (key, kind) in enumerate(kinds)]
 
 
 # -- files readable by their owner only ----------------------------------------------------------
@@ -246,10 +245,12 @@ def remove(auth: RunAuth | None) -> None:
 
 # -- Zenoh configuration -------------------------------------------------------------------------
 def configure_hub(c: zenoh.Config, auth: RunAuth | None, tls_cert: str | None = None,
-                  tls_key: str | None = None, limits: list[dict] | None = None) -> None:
-    if limits:
-        c.insert_json5("downsampling", json.dumps(limits))
+                  tls_key: str | None = None) -> None:
+    """The hub's rules: with `auth`, only the run's users, each exactly its keys (acl_config), and
+    no put larger than its kind allows (size_limits). Without, it is open (tests of the nodes' own
+    checks, benchmarks)."""
     if auth is not None:
+        c.insert_json5("low_pass_filter", json.dumps(size_limits()))
         c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth.dictionary)))
         c.insert_json5("access_control", json.dumps(auth.acl))
     if tls_cert or tls_key:

@@ -145,13 +145,11 @@ def node_session(connect: str, mode: str = "client", lease_ms: int | None = LEAS
 
 
 def open_hub(listen: str, lease_ms: int | None = LEASE_MS, auth: RunAuth | None = None,
-             tls_cert: str | None = None, tls_key: str | None = None,
-             limits: list[dict] | None = None) -> zenoh.Session:
+             tls_cert: str | None = None, tls_key: str | None = None) -> zenoh.Session:
     """The router session the launcher hosts: nodes connect to it. With `auth`, it admits only the
-    run's users and enforces the run's access-control list; with `limits`, the rate of each member's
-    keys (launch/security.py)."""
+    run's users, enforces the run's access-control list and drops oversized puts (launch/security.py)."""
     config = make_config("router", listen=[listen], lease_ms=lease_ms)
-    configure_hub(config, auth, tls_cert, tls_key, limits)
+    configure_hub(config, auth, tls_cert, tls_key)
     return zenoh.open(config)
 
 

@@ -793,6 +793,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     undecodable: dict[str, int] = {}
     clock_steps = 0
     ignored: dict[str, int] = {}  # messages on a key of the run's kinds that did not fit their key
+    # written before the leader had its own events key: its events are on the run's (fleet.topics)
+    legacy = topics.LEADER_EVENTS_META not in metadata.get("fleetsim", {})
     for topic, msgs in per_topic.items():
         tp = topics.classify(topic, root)
         kind = tp.kind if tp is not None else None
@@ -804,7 +806,7 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
         if kind == "clock":
             clock_steps = len(decoded)
         elif kind == "events":
-            fits = [e for e in decoded if topics.event_belongs(tp, e.kind, e.ship, e.detail)]
+            fits = [e for e in decoded if topics.event_belongs(tp, e.kind, e.ship, e.detail, legacy)]
             if len(fits) < len(decoded):
                 ignored[topic] = len(decoded) - len(fits)
             events.extend(fits)

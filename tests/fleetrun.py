@@ -167,9 +167,9 @@ def decoded(got: dict[str, list[bytes]], key: str) -> list[dict]:
 
 
 def run_events(got: dict[str, list[bytes]], run: str, kind: str | None = None) -> list[dict]:
-    """The run's events and the vessels' own (each on its ship's key), in order of step."""
-    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
-                                                              and key.endswith("/events"))
+    """The run's events, the leader's and the vessels' own (each on its own key), in order of step."""
+    ev = [e for key in got if key in (f"fleet/{run}/events", f"fleet/{run}/leader/events")
+          or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events"))
           for e in decoded(got, key)]
     ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
     return [e for e in ev if kind is None or e["kind"] == kind]

@@ -259,55 +259,64 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
 
 
 @pytest.mark.timeout(60)
-def test_the_hub_holds_a_flooding_member_to_its_rate_and_the_others_not_at_all():
-    """A real hub configured by `rate_limits` (Zenoh's downsampling on ingress, one rule per key):
-    a member putting on its key as fast as it can gets at most `hz` a second through; another
-    member's key, on its own link, loses nothing."""
-    from launch.security import rate_limits
+def test_the_hub_gives_the_leader_and_a_vessel_exactly_their_keys_and_drops_oversized_puts(tmp_path):
+    """A real authenticated hub (the run's ACL and size limits): with the leader's credentials, a put
+    on the run's events key (a forged run_ended), on a vessel's keys or on the plant's reaches no one;
+    on its own two keys it does. With vessel 1's, a guidance one byte over its kind's largest payload
+    is dropped at the hub, one of exactly that size passes."""
+    from launch.security import generate, run_roles
     from launch.zsession import open_hub
 
-    hz = 100.0
+    run = "grants"
+    r = f"fleet/{run}"
+    auth = generate(tmp_path / "auth", run, run_roles([[1], [2]], leader=True))
     hub_at = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_hub(hub_at, limits=rate_limits("r", [1, 2], hz))
-    got: dict[str, int] = {}
+    hub = open_hub(hub_at, auth=auth)
+    got: dict[str, list[int]] = {}
     lock = threading.Lock()
 
-    def count(s: zenoh.Sample) -> None:
+    def hear(s: zenoh.Sample) -> None:
         with lock:
-            got[str(s.key_expr)] = got.get(str(s.key_expr), 0) + 1
+            got.setdefault(str(s.key_expr), []).append(len(s.payload.to_bytes()))
 
-    sub = hub.declare_subscriber("fleet/r/**", count)
-    flooder = zenoh.open(make_config("client", connect=[hub_at]))
-    other = zenoh.open(make_config("client", connect=[hub_at]))
+    sub = hub.declare_subscriber(f"{r}/**", hear)
+    leader = _client(hub_at, auth.credentials["leader"])
+    vessel = _client(hub_at, auth.credentials["vessel-1"])
+    end = m.encode(m.Event(V, 1.0, "run_ended", None, {"steps": 10}, 10))
+    limit = m.max_payload("guidance")
     try:
-        deadline = time.monotonic() + 30  # both sessions have heard of the hub's subscriber: a probe each arrives
-        while not ({"fleet/r/ship/1/cmd", "fleet/r/ship/2/cmd"} <= set(got)):
+        deadline = time.monotonic() + 30  # both have heard of the hub's subscriber: a probe each arrives
+        while not ({f"{r}/leader", f"{r}/ship/1/cmd"} <= set(got)):
             assert time.monotonic() < deadline, "the hub never heard both sessions"
-            flooder.put("fleet/r/ship/1/cmd", b"probe")
-            other.put("fleet/r/ship/2/cmd", b"probe")
+            leader.put(f"{r}/leader", b"probe")
+            vessel.put(f"{r}/ship/1/cmd", b"probe")
             time.sleep(0.05)
-        f = flooder.declare_publisher("fleet/r/ship/1/guidance", congestion_control=BLOCK)
-        o = other.declare_publisher("fleet/r/ship/2/guidance", congestion_control=BLOCK)
-        t0 = time.monotonic()
-        n = paced = 0
-        next_paced = t0
-        while time.monotonic() - t0 < 1.0:
-            f.put(b"x")
-            n += 1
-            if time.monotonic() >= next_paced:  # 5 a second: far below the limit
-                o.put(b"y")
-                paced += 1
-                next_paced += 0.2
-        elapsed = time.monotonic() - t0
-        deadline = time.monotonic() + 10
-        while got.get("fleet/r/ship/2/guidance", 0) < paced and time.monotonic() < deadline:
+        denied = [f"{r}/events", f"{r}/clock", f"{r}/stats", f"{r}/ship/1/state", f"{r}/ship/1/cmd",
+                  f"{r}/ship/2/feedback", f"{r}/ship/1/events", f"{r}/leader/x", f"{r}/scenario",
+                  f"fleet/other/events"]
+        for key in denied:
+            leader.put(key, end)
+        vessel.put(f"{r}/ship/1/guidance", b" " * (limit + 1))
+        vessel.put(f"{r}/ship/1/guidance", b" " * limit)
+        leader.put(f"{r}/leader/events", end)  # its own key: passes the hub (the readers refuse the kind)
+        vessel.put(f"{r}/ship/1/events", b"last")  # after everything above on each link: all of it is in
+        while not ({f"{r}/leader/events", f"{r}/ship/1/events"} <= set(got)):
+            assert time.monotonic() < deadline, "the last puts never arrived"
             time.sleep(0.02)
-        time.sleep(0.2)
     finally:
         sub.undeclare()
-        for s in (flooder, other, hub):
+        for s in (leader, vessel, hub):
             s.close()
-    flood = got.get("fleet/r/ship/1/guidance", 0)
-    assert n > 10 * hz  # it did flood
-    assert 1 <= flood <= hz * (elapsed + 0.5) + 1, (flood, n)  # kept at most one per 1/hz
-    assert got.get("fleet/r/ship/2/guidance", 0) == paced
+    # (vessel 1's own probes are on two of these keys: the leader's forgery is the one of its size)
+    assert not [k for k in denied if len(end) in got.get(k, [])], {k: got.get(k) for k in denied}
+    assert got[f"{r}/ship/1/guidance"] == [limit]
+    assert got[f"{r}/leader/events"] == [len(end)]
+
+
+def test_the_leader_is_granted_exactly_its_two_keys():
+    from launch.security import acl_config, run_roles
+
+    acl = acl_config("r", run_roles([[1], [2, 3]], leader=True))
+    puts = [k for p in acl["rules"] if p["id"].startswith("leader-") and "put" in p["messages"]
+            and "ingress" in p["flows"] and p["permission"] == "allow" for k in p["key_exprs"]]
+    assert sorted(puts) == ["fleet/r/leader", "fleet/r/leader/events"]

@@ -252,7 +252,7 @@ def test_the_leader_slows_for_its_weakest_member_and_counts_what_it_cannot_use()
         lm.vessel_token(s, True)
     lm.start()
     out = lm.take()
-    assert [o.topic for o in out] == ["events", "leader"] and out[1].msg.step == 0 and out[1].msg.U == p.U_1
+    assert [o.topic for o in out] == ["leader_events", "leader"] and out[1].msg.step == 0 and out[1].msg.U == p.U_1
     lm.feedback(1, feedback(sc, 1, 0, -0.5))
     lm.feedback(2, feedback(sc, 2, 0, -2.0))  # the weakest link: 2 behind
     lm.feedback(3, feedback(sc, 3, 0, 1.0))  # ahead: does not count
@@ -266,9 +266,9 @@ def test_the_leader_slows_for_its_weakest_member_and_counts_what_it_cannot_use()
     assert msg.step == 1 and msg.lag == lag
     assert msg.U_target == pytest.approx(p.U_1 * (1 - p.kappa * lag / math.sqrt(lag ** 2 + p.lag_scale ** 2)),
                                          rel=1e-12)
-    assert sorted(s for k, s, _ in kinds(out) if k == "leader_member_included") == [1, 2, 3]
+    assert sorted(s for k, s, _ in kinds(out, "leader_events") if k == "leader_member_included") == [1, 2, 3]
     lm.vessel_token(2, False)
-    assert kinds(lm.take()) == [("leader_member_dropped", 2, 1)]
+    assert kinds(lm.take(), "leader_events") == [("leader_member_dropped", 2, 1)]
 
 
 def test_a_restarted_leader_rebuilds_from_the_median_of_one_round_of_its_members_copies():
@@ -311,7 +311,7 @@ def test_a_member_past_its_lease_is_dropped_and_not_waited_for_until_it_is_heard
     lm.feedback(1, feedback(sc, 1, 1, 0.0))
     assert lm.missing() == {2, 3}
     lm.lease_expired(3)  # the driver's clock: 3 silent past its lease (frozen)
-    assert kinds(lm.take()) == [("leader_member_dropped", 3, 1)]
+    assert kinds(lm.take(), "leader_events") == [("leader_member_dropped", 3, 1)]
     assert lm.waited() == {1, 2} and lm.missing() == {2}
     lm.lease_expired(3)  # not a member any more: nothing more to say
     assert lm.take() == []
@@ -325,7 +325,7 @@ def test_a_realtime_leader_takes_feedback_as_it_arrives_and_ticks_on_what_it_too
     p = sc.leader_params()
     lm = started_leader(sc)
     lm.feedback(2, feedback(sc, 2, 0, -2.0))  # taken as it comes, not at the leader's turn
-    assert kinds(lm.take()) == [("leader_member_included", 2, 0)]
+    assert kinds(lm.take(), "leader_events") == [("leader_member_included", 2, 0)]
     lm.turn()  # the tick: only ship 2 was heard, 2 behind
     (msg,) = [o.msg for o in lm.take() if o.topic == "leader"]
     lag = 2.0
@@ -341,17 +341,17 @@ def test_a_left_behind_leader_says_so_once_rebuilt_at_the_step_of_its_first_broa
     assert lm.take() == [] and lm.step is None and not lm.can_rebuild()
     for s in (1, 2, 3):
         lm.feedback(s, m.Feedback(V, s, 400, 4.0, 0.0, 0.0, 5.0, 0.2, (0.0, 0.0)))
-    assert sorted(s for k, s, _ in kinds(lm.take()) if k == "leader_member_included") == [1, 2, 3]
+    assert sorted(s for k, s, _ in kinds(lm.take(), "leader_events") if k == "leader_member_included") == [1, 2, 3]
     assert lm.can_rebuild()
     lm.rebuild()
     out = lm.take()
-    assert [o.topic for o in out] == ["events", "events", "leader"]
+    assert [o.topic for o in out] == ["leader_events", "leader_events", "leader"]
     k = 400 + REJOIN_STEPS
-    assert kinds(out) == [("leader_rebuilt", None, k), ("leader_left_behind", None, k)]
+    assert kinds(out, "leader_events") == [("leader_rebuilt", None, k), ("leader_left_behind", None, k)]
     assert out[1].msg.detail == {"stale_step": 0, "fleet_at": 400}
     assert out[2].msg.step == 400 + REJOIN_STEPS
     lm.rebuild()  # a later rebuild (a restart) is not a left-behind one
-    assert [k for k, *_ in kinds(lm.take())] == ["leader_rebuilt"]
+    assert [k for k, *_ in kinds(lm.take(), "leader_events")] == ["leader_rebuilt"]
 
 
 # -- the machines in one process ---------------------------------------------------------------------
@@ -398,8 +398,8 @@ def test_the_architecture_page_lists_every_message_field_every_key_and_every_com
         assert not missing, f"{struct.__name__}: fields {missing} not in docs/architecture.md"
     keys = m.Keys("<run>")
     for key in (keys.state("<i>"), keys.cmd("<i>"), keys.guidance("<i>"), keys.feedback("<i>"),
-                keys.ship_events("<i>"), keys.leader, keys.clock, keys.events, keys.stats, keys.scenario,
-                keys.alive("<role>", "<id>")):
+                keys.ship_events("<i>"), keys.leader, keys.leader_events, keys.clock, keys.events, keys.stats,
+                keys.scenario, keys.alive("<role>", "<id>")):
         assert f"`{key}`" in page, key
     sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
     (line,) = [ln for ln in page.splitlines() if ln.startswith("`fleet run |")]
