@@ -10,6 +10,7 @@ on a real authenticated hub with a rogue session holding vessel 1's credentials.
 from __future__ import annotations
 
 import subprocess
+from collections import Counter
 import sys
 import threading
 import time
@@ -150,6 +151,75 @@ def test_a_forged_end_does_not_complete_an_interrupted_run(tmp_path):
     _copy_with(cut, dirty.with_name("b.mcap"), [(f"{r}/events", end)], run)
     s = summarize(read_run(dirty.with_name("b.mcap"), quiet=True))
     assert s["completed"] is False and s["steps"] == sc.steps // 2
+
+
+PF = '\n[formation]\nstrategy = "path_following"\n'
+
+
+def _record_pf(path: Path, run: str, tmp_path: Path, legacy: bool = False, cut: bool = True):
+    """A short path-following run recorded by the in-process engine, `cut` at half its steps (an
+    interrupted run, which a forged end would complete). `legacy`: as a recorder wrote it
+    before the leader had its own events key: the leader's events on the run's events key, and no
+    LEADER_EVENTS_META in the metadata."""
+    from fleet import topics
+    from fleet.scenario_toml import load_scenario
+    from launch.inprocess import run_inprocess
+    from launch.runinfo import run_metadata
+
+    sc, text = load_scenario(paper_scenario(tmp_path, 2.0, PF, name=run))
+    meta = run_metadata(sc, run, "inprocess", "lockstep")
+    moved = {f"fleet/{run}/{topics.LEADER_EVENTS}": f"fleet/{run}/events"} if legacy else {}
+    if legacy:
+        del meta[topics.LEADER_EVENTS_META]
+    w = RunWriter.for_scenario(path, sc, text, meta)
+    run_inprocess(sc, run, lambda k, b, ns: w.write(moved.get(k, k), b, ns, ns), progress=False,
+                  steps=sc.steps // 2 if cut else None)
+    w.close()
+    return sc
+
+
+@pytest.mark.timeout(120)
+def test_a_leader_with_valid_credentials_can_neither_end_the_run_nor_speak_for_it(tmp_path):
+    """Path following, interrupted at half its steps: what the leader may put on its own events key (the
+    run's kinds: run_ended, member_lost, a fault applied, the plant's counts; a vessel's kind) is
+    counted and dropped, the report is the clean one (not complete); the leader's own events on the
+    run's key of a new file are no events of the run either; a file written before the leader had its
+    own key reads its leader events from the run's key, as written."""
+    from launch.inprocess import fault_free_eta
+    from logging_tools.report import summarize
+
+    run = "lf"
+    clean, dirty = tmp_path / "clean" / "run.mcap", tmp_path / "dirty" / "run.mcap"
+    clean.parent.mkdir()
+    dirty.parent.mkdir()
+    sc = _record_pf(clean, run, tmp_path)
+    r = f"fleet/{run}"
+    ev = lambda kind, ship=None, detail="", step=sc.steps: m.encode(m.Event(V, 1.0, kind, ship, detail, step))  # noqa: E731
+    forged = [(f"{r}/leader/events", ev("run_ended", None, {"steps": sc.steps})),
+              (f"{r}/leader/events", ev("member_lost", 2, "", 50)),
+              (f"{r}/leader/events", ev("fault_applied", 2, {"action": "kill", "index": 0}, 50)),
+              (f"{r}/leader/events", ev(m.NODE_COUNTS, None, {"node": "plant", "published": {}})),
+              (f"{r}/leader/events", ev("leader_lost", 2, "", 50)),
+              (f"{r}/events", ev("leader_member_dropped", 2, "", 50)),  # the leader's kind, not on its key
+              (f"{r}/events", ev(m.NODE_COUNTS, None, {"node": "leader", "published": {}}))]
+    _copy_with(clean, dirty, forged, run)
+    a, b = read_run(clean, quiet=True), read_run(dirty, quiet=True)
+    own = [e for e in a.events if e.kind.startswith("leader_")]
+    assert own and a.misplaced == {}  # the leader's own events are read, from its key
+    assert [(e.kind, e.ship, e.step) for e in b.events] == [(e.kind, e.ship, e.step) for e in a.events]
+    assert b.misplaced == {f"{r}/leader/events": 3 * 5, f"{r}/events": 3 * 2}  # each forgery three times
+    sa, sb = summarize(a, fault_free_eta), summarize(b, fault_free_eta)
+    assert {k: v for k, v in sb.items() if k not in _VOLATILE} == {k: v for k, v in sa.items() if k not in _VOLATILE}
+    assert sa["completed"] is False and sb["completed"] is False and not sb.get("faults_applied")
+    # a file of before: the same run, the leader's events on the run's key, read as they were written
+    old = tmp_path / "old" / "run.mcap"
+    old.parent.mkdir()
+    _record_pf(old, run, tmp_path, legacy=True)
+    c = read_run(old, quiet=True)
+    assert f"{r}/leader/events" not in c.topics and c.misplaced == {}
+    assert Counter((e.kind, e.ship, e.step) for e in c.events) == Counter((e.kind, e.ship, e.step) for e in a.events)
+    sc_ = summarize(c, fault_free_eta)
+    assert {k: v for k, v in sc_.items() if k not in _VOLATILE} == {k: v for k, v in sa.items() if k not in _VOLATILE}
 
 
 def test_each_vessel_is_granted_exactly_its_four_keys():
