@@ -1,21 +1,22 @@
 """What a member flooding its own keys costs the others: the case study (authenticated hub) run
-clean and with a second process holding vessel 1's credentials that puts on all four of vessel 1's
-keys (cmd, guidance, feedback, events) as fast as it can for the whole run, side by side in one
-run, in lockstep and in realtime.
+clean, with a second process holding vessel 1's credentials that puts on all four of vessel 1's
+keys (cmd, guidance, feedback, events) as fast as it can for the whole run, and with the same
+flooder under `nice 19` (what an operator can do at the OS level), side by side in one run, in
+lockstep and in realtime. The host's load average is printed with the figures.
 
-Lockstep: ships 2 and 3 recorded byte for byte as the in-process engine makes them (a clean run),
-and the steps per second with and without the flood. Realtime: the late-step share of the two runs
-(the issue's bound: within 1 point of the clean run), the largest thrust ships 2 and 3 asked for and
-how far they ended from the clean realtime run. The hub's downsampling (launch/security.py
-rate_limits) and the plant's one-command-per-step budget (plant/gate.py CommandBudget) are what is
-measured.
+Lockstep: whether ships 2 and 3 are recorded byte for byte as in the clean run, and the steps per
+second. Realtime: the late-step share (the issue's bound: within 1 point of the clean run), the
+largest thrust ships 2 and 3 asked for and how far they ended from the clean realtime run. What is
+measured is the hub's access control and size limit (launch/security.py) and the plant's and the
+recorder's one-message-per-key-per-step budgets (fleet.topics.KeyBudget), on a shared host.
 
-    .venv/bin/python bench/bench_flood.py [--quick]
+    .venv/bin/python bench/bench_flood.py [--quick] [--mode lockstep|realtime]
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -50,9 +51,9 @@ print(sent)
 """
 
 
-def run(out: Path, scen: str, mode: str, flood: bool, seconds: float) -> tuple[dict, float, int]:
-    """One `fleet run` (authenticated); with `flood`, the flooder starts once vessel 1's credentials
-    exist. Returns (summary, wall s, messages the flooder put)."""
+def run(out: Path, scen: str, mode: str, flood: str, seconds: float) -> tuple[dict, float, int]:
+    """One `fleet run` (authenticated); with `flood` ("flood", or "nice": the flooder at nice 19), the
+    flooder starts once vessel 1's credentials exist. Returns (summary, wall s, messages the flooder put)."""
     from launch.zsession import free_port
 
     hub = f"tcp/127.0.0.1:{free_port()}"
@@ -68,7 +69,8 @@ def run(out: Path, scen: str, mode: str, flood: bool, seconds: float) -> tuple[d
         creds = next(iter(out.glob("*/.auth/vessel-1.json")))
         run_name = creds.parent.parent.name
         fl = subprocess.Popen([sys.executable, "-c", FLOODER, hub, str(creds), run_name, str(seconds)], cwd=ROOT,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              preexec_fn=(lambda: os.nice(19)) if flood == "nice" else None)
     _, err = p.communicate(timeout=900)
     wall = time.perf_counter() - t0
     sent = 0
@@ -81,50 +83,70 @@ def run(out: Path, scen: str, mode: str, flood: bool, seconds: float) -> tuple[d
     return json.loads((d / "summary.json").read_text()), wall, sent
 
 
+VARIANTS = ("", "flood", "nice")  # clean; flooded; flooded by a process at nice 19
+
+
 def main() -> None:
     sys.path.insert(0, str(ROOT / "tests"))
+    import numpy as np
     from fleetrun import paper_scenario
 
     from fleet.scenario_toml import load_scenario
     from logging_tools.mcap_io import raw_messages, read_run
 
     quick = "--quick" in sys.argv
+    modes = [sys.argv[sys.argv.index("--mode") + 1]] if "--mode" in sys.argv else ["lockstep", "realtime"]
     dur = 5.0 if quick else 20.0
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rows = []
-        for mode in ("lockstep", "realtime"):
+        for mode in modes:
             scen = paper_scenario(tmp, dur, name=f"flood-{mode}")
+            sc, _ = load_scenario(scen)
             res = {}
-            for flood in (False, True):
-                out = tmp / f"{mode}-{'flood' if flood else 'clean'}"
-                res[flood] = (*run(out, scen, mode, flood, dur + 30.0), out)
-            (sc, _), (s0, _w0, _, o0), (s1, w1, sent, o1) = load_scenario(scen), res[False], res[True]
-            d0, d1 = [next(y for y in o.iterdir() if y.is_dir()) for o in (o0, o1)]
+            for v in VARIANTS:
+                out = tmp / f"{mode}-{v or 'clean'}"
+                res[v] = (*run(out, scen, mode, v, dur + 30.0), next(y for y in out.iterdir() if y.is_dir()))
+                print(f"  {mode} {v or 'clean'}: {res[v][1]:.1f} s wall, load {os.getloadavg()[0]:.1f}",
+                      file=sys.stderr, flush=True)
+            s0, _w0, _, d0 = res[""]
             if mode == "lockstep":
-                a, b = raw_messages(d0 / "run.mcap"), raw_messages(d1 / "run.mcap")
-                same = all(a[f"fleet/{d0.name}/ship/{i}/{k}"] == b[f"fleet/{d1.name}/ship/{i}/{k}"]
-                           for i in (2, 3) for k in ("state", "cmd", "guidance"))
-                rate0, rate1 = sc.steps / s0["plant"]["wall_s"], sc.steps / s1["plant"]["wall_s"]
-                rows += [("lockstep: ships 2, 3 bytes equal the clean run", str(same)),
-                         ("lockstep steps/s clean | flooded | ratio",
-                          f"{rate0:.0f} | {rate1:.0f} | {rate1 / rate0:.2f}"),
-                         ("lockstep flood messages put", f"{sent:,} ({sent / w1:,.0f}/s)"),
-                         ("lockstep plant rate_limited", str(s1["plant"]["bad_messages"].get("rate_limited")))]
+                a = raw_messages(d0 / "run.mcap")
+                rate0 = sc.steps / s0["plant"]["wall_s"]
+                for v in VARIANTS[1:]:
+                    s1, w1, sent, d1 = res[v]
+                    b = raw_messages(d1 / "run.mcap")
+                    diff = [f"{i}/{k}" for i in (2, 3) for k in ("state", "cmd", "guidance")
+                            if a[f"fleet/{d0.name}/ship/{i}/{k}"] != b[f"fleet/{d1.name}/ship/{i}/{k}"]]
+                    stale = sum(1 for e in read_run(d1 / "run.mcap", quiet=True).events
+                                if e.kind == "stale" and e.ship in (2, 3))
+                    rate1 = sc.steps / s1["plant"]["wall_s"]
+                    rows += [(f"lockstep {v}: ships 2, 3 bytes equal the clean run", "yes" if not diff else
+                              f"no ({', '.join(diff)}; {stale} stale-deadline events of ships 2, 3)"),
+                             (f"lockstep {v}: steps/s clean | flooded | ratio",
+                              f"{rate0:.0f} | {rate1:.0f} | {rate1 / rate0:.2f}"),
+                             (f"lockstep {v}: flood messages put", f"{sent:,} ({sent / w1:,.0f}/s)"),
+                             (f"lockstep {v}: plant rate_limited",
+                              str(s1["plant"]["bad_messages"].get("rate_limited")))]
             else:
-                l0, l1 = s0["timing"]["late_share"], s1["timing"]["late_share"]
-                r0, r1 = read_run(d0 / "run.mcap", quiet=True), read_run(d1 / "run.mcap", quiet=True)
-                import numpy as np
-
-                dev = max(float(np.linalg.norm(r1.ships[i].eta[-1, :2] - r0.ships[i].eta[-1, :2])) for i in (2, 3))
-                tau = max(float(np.abs(r1.ships[i].tau).max()) for i in (2, 3))
+                r0 = read_run(d0 / "run.mcap", quiet=True)
+                l0 = s0["timing"]["late_share"]
                 tau0 = max(float(np.abs(r0.ships[i].tau).max()) for i in (2, 3))
-                rows += [("realtime late-step share clean | flooded", f"{100 * l0:.1f} % | {100 * l1:.1f} % "
-                          f"(difference {100 * (l1 - l0):+.1f} points; bound 1)"),
-                         ("realtime ships 2, 3 largest |tau| clean | flooded", f"{tau0:.1f} N | {tau:.1f} N"),
-                         ("realtime ships 2, 3 end off the clean run", f"{dev:.3f} m"),
-                         ("realtime flood messages put", f"{sent:,} ({sent / w1:,.0f}/s)")]
-        report(f"a member flooding its own keys, case study {dur:g} s, authenticated hub (2 cores, shared)", rows)
+                for v in VARIANTS[1:]:
+                    s1, w1, sent, d1 = res[v]
+                    r1 = read_run(d1 / "run.mcap", quiet=True)
+                    l1 = s1["timing"]["late_share"]
+                    dev = max(float(np.linalg.norm(r1.ships[i].eta[-1, :2] - r0.ships[i].eta[-1, :2])) for i in (2, 3))
+                    tau = max(float(np.abs(r1.ships[i].tau).max()) for i in (2, 3))
+                    rows += [(f"realtime {v}: late-step share clean | flooded", f"{100 * l0:.1f} % | {100 * l1:.1f} % "
+                              f"(difference {100 * (l1 - l0):+.1f} points; bound 1)"),
+                             (f"realtime {v}: ships 2, 3 largest |tau| clean | flooded", f"{tau0:.1f} N | {tau:.1f} N"),
+                             (f"realtime {v}: ships 2, 3 end off the clean run", f"{dev:.3f} m"),
+                             (f"realtime {v}: flood messages put", f"{sent:,} ({sent / w1:,.0f}/s)")]
+        rows.append(("load average (1 min) before | after", f"{load0:.1f} | {os.getloadavg()[0]:.1f} "
+                     f"on {os.cpu_count()} cores"))
+        report(f"a member flooding its own keys, case study {dur:g} s, authenticated hub (shared host)", rows)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,10 @@ class Recorder:
         # every vessel key one message per step (and a burst): a member flooding its own keys costs the
         # recorder a dictionary look-up per message, and the record of the others nothing
         self.budget = topics.KeyBudget([k for i in sc.ship_ids for k in topics.vessel_keys(self.keys.root, i)])
+        # and the leader's two keys alike; its burst also holds one membership event per ship (at
+        # its start, or rebuilt, it says each member's inclusion in one step)
+        self.leader_budget = topics.KeyBudget(topics.leader_keys(self.keys.root) if sc.path_following else [],
+                                              topics.KEY_BURST + len(sc.ship_ids))
         self.clock_key = self.keys.clock
         self.others: set[str] = set()  # the other nodes' liveliness tokens (each leaves its counts as it goes)
         self.own = self.keys.alive("recorder", 0)
@@ -86,8 +90,11 @@ class Recorder:
         key = str(sample.key_expr)
         if key == self.clock_key:
             self.budget.step()
+            self.leader_budget.step()
         elif key in self.budget.tokens and not self.budget.admit(key):
             return  # over one per step: counted (budget.dropped), never read
+        elif key in self.leader_budget.tokens and not self.leader_budget.admit(key):
+            return
         q = self.queue
         q.append((key, sample.payload.to_bytes(), recv))
         while len(q) > MAX_QUEUED and not self.ended.is_set():
@@ -148,8 +155,9 @@ class Recorder:
             counts = dict(self.writer.counts)
             if not self.writer.closed:
                 try:
+                    over = self.budget.dropped + self.leader_budget.dropped
                     self.writer.add_metadata("recorder", {"counts": json.dumps(counts), "ignored": str(self.ignored),
-                                                            "over_budget": str(self.budget.dropped),
+                                                            "over_budget": str(over),
                                                             "oversized": json.dumps(self.oversized)})
                     self.writer.close()
                 except OutputError as exc:

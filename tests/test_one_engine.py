@@ -120,7 +120,7 @@ COMPARED = ("state", "cmd", "guidance", "feedback")
 def events_by_kind_ship_step(msgs: dict[str, list[bytes]], run: str) -> collections.Counter:
     out: collections.Counter = collections.Counter()
     for key, payloads in msgs.items():
-        if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events")):
+        if key.startswith(f"fleet/{run}/") and key.endswith("/events"):  # the run's, the leader's, a vessel's
             for b in payloads:
                 e = json.loads(b)
                 if e["kind"] != NODE_COUNTS:  # what each process counted as it left: processes only
@@ -132,7 +132,7 @@ def counts_by_node(msgs: dict[str, list[bytes]], run: str) -> dict[str, dict]:
     """Each node's node_counts event detail, by node."""
     out = {}
     for key, payloads in msgs.items():
-        if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events")):
+        if key.startswith(f"fleet/{run}/") and key.endswith("/events"):  # the run's, the leader's, a vessel's
             for b in payloads:
                 e = json.loads(b)
                 if e["kind"] == NODE_COUNTS:
