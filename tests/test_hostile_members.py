@@ -1,7 +1,8 @@
-"""A member with valid credentials (vessel 1's, as a buggy or compromised controller holds them)
-against the record and the fleet: every reader recognizes a message only on its exact key and from
-the member that may send it (fleet.topics), the hub grants vessel 1 exactly its four keys and bounds
-their rate, and the run's end tells the truth.
+"""A member with valid credentials (vessel 1's, as a buggy or compromised controller holds them, or
+the formation leader's) against the record and the fleet: every reader recognizes a message only on
+its exact key and from the member that may send it (fleet.topics), the hub grants vessel 1 exactly
+its four keys and the leader its two and drops oversized puts, the plant's and the recorder's
+budgets bound a flood, and the run's end tells the truth.
 
 Files first (every reader at once: read_run, the report, the figure, the replay), then a real run
 on a real authenticated hub with a rogue session holding vessel 1's credentials.
@@ -245,7 +246,7 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
     """A rogue with vessel 1's credentials sprays every forgery and floods ship 1's guidance and
     events as fast as it can while a real authenticated run goes: the run is complete, its report
     is the clean one, ships 2 and 3 are byte for byte the in-process engine's, and what the flood
-    got into the file is what the hub's rate limit lets through."""
+    got into the file is what the recorder's budget lets through."""
     run = "insider"
     scen = paper_scenario(tmp_path, 3.0, name=run)
     hub = f"tcp/127.0.0.1:{free_port()}"

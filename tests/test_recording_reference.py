@@ -86,10 +86,12 @@ def test_every_message_is_the_reference_s_byte_for_byte(tmp_path, name, batched)
     if name == "path_following":
         assert {"leader", "ship/1/feedback"} <= set(ref)
     # since the reference: the vessels' own counts on their first ship's events key (in-process as in
-    # the distributed fleet), and the guidance schema's optional fields of the underactuated law
+    # the distributed fleet), the leader's events on its own key, and the guidance schema's optional
+    # fields of the underactuated law
     extra = set(got) - set(ref)
-    assert all(t.startswith("ship/") and t.endswith("/events") for t in extra), extra
-    assert all(json.loads(d)["kind"] == "node_counts" for t in extra for *_, d in got[t])
+    assert all(t.startswith("ship/") and t.endswith("/events") or t == "leader/events" for t in extra), extra
+    assert all(json.loads(d)["kind"] == "node_counts" for t in extra if t != "leader/events" for *_, d in got[t])
+    assert ("leader/events" in extra) == (name == "path_following")
     new_ch = {c[0]: c for c in channels if c[0] not in extra}
     old_ch = {c[0]: c for c in ref_channels}
     assert set(new_ch) == set(old_ch)
@@ -109,6 +111,7 @@ def test_every_message_is_the_reference_s_byte_for_byte(tmp_path, name, batched)
     # the metadata is the reference's, with the one new entry (and the start's own wall time)
     new = dict(meta["fleetsim"])
     assert new.pop("guidance_every") == "1"
+    assert new.pop("leader_events_key") == "leader/events"
     assert {k: v for k, v in new.items() if k not in ("started_wall_ns", "fleetsim")} == \
         {k: v for k, v in ref_meta["fleetsim"].items() if k not in ("started_wall_ns", "fleetsim")}
 
@@ -160,6 +163,11 @@ def test_the_old_files_read(tmp_path):
         for s in data.ships.values():
             assert list(s.state_step) == list(range(sc.steps + 1))
             assert list(s.guidance["step"]) == list(range(sc.steps + 1))
+        # written before the leader had its own events key: its events, on the run's key, are read
+        msgs, _, _ = contents(REFERENCE / f"{name}.mcap")
+        written = sorted(json.loads(d)["kind"] for t, *_, d in msgs if t == "events")
+        assert sorted(e.kind for e in data.events) == written and not data.misplaced
+        assert any(k.startswith("leader_") for k in written) == (name == "path_following")
 
 
 def test_fleet_run_report_and_replay_say_guidance_every_k(tmp_path):
