@@ -77,10 +77,13 @@ def run(out: Path, scen: str, mode: str, flood: str, seconds: float) -> tuple[di
     if fl is not None:
         fo, fe = fl.communicate(timeout=seconds + 60)
         sent = int(fo.strip() or 0) if fo.strip().isdigit() else 0
-    if p.returncode != 0:
-        raise SystemExit(f"fleet run failed ({p.returncode}): {err[-2000:]}")
     (d,) = [x for x in out.iterdir() if x.is_dir()]
-    return json.loads((d / "summary.json").read_text()), wall, sent
+    if p.returncode != 0 and not (flood and (d / "summary.json").exists()):
+        raise SystemExit(f"fleet run failed ({p.returncode}): {err[-2000:]}")
+    s = json.loads((d / "summary.json").read_text())
+    s["exit"] = p.returncode  # a flooded run may end incomplete: measured, and said
+    s["error"] = err.strip().splitlines()[-1] if p.returncode else ""
+    return s, wall, sent
 
 
 VARIANTS = ("", "flood", "nice")  # clean; flooded; flooded by a process at nice 19
@@ -119,10 +122,13 @@ def main() -> None:
                     b = raw_messages(d1 / "run.mcap")
                     diff = [f"{i}/{k}" for i in (2, 3) for k in ("state", "cmd", "guidance")
                             if a[f"fleet/{d0.name}/ship/{i}/{k}"] != b[f"fleet/{d1.name}/ship/{i}/{k}"]]
-                    stale = sum(1 for e in read_run(d1 / "run.mcap", quiet=True).events
-                                if e.kind == "stale" and e.ship in (2, 3))
+                    r1 = read_run(d1 / "run.mcap", quiet=True)
+                    stale = sum(1 for e in r1.events if e.kind == "stale" and e.ship in (2, 3))
                     rate1 = sc.steps / s1["plant"]["wall_s"]
-                    rows += [(f"lockstep {v}: ships 2, 3 bytes equal the clean run", "yes" if not diff else
+                    steps_in_file = r1.clock_steps
+                    rows += [(f"lockstep {v}: exit | steps in the file", f"{s1['exit']} | {steps_in_file} of "
+                              f"{sc.steps + 1}" + (f" ({s1['error']})" if s1["error"] else "")),
+                             (f"lockstep {v}: ships 2, 3 bytes equal the clean run", "yes" if not diff else
                               f"no ({', '.join(diff)}; {stale} stale-deadline events of ships 2, 3)"),
                              (f"lockstep {v}: steps/s clean | flooded | ratio",
                               f"{rate0:.0f} | {rate1:.0f} | {rate1 / rate0:.2f}"),
@@ -139,7 +145,9 @@ def main() -> None:
                     l1 = s1["timing"]["late_share"]
                     dev = max(float(np.linalg.norm(r1.ships[i].eta[-1, :2] - r0.ships[i].eta[-1, :2])) for i in (2, 3))
                     tau = max(float(np.abs(r1.ships[i].tau).max()) for i in (2, 3))
-                    rows += [(f"realtime {v}: late-step share clean | flooded", f"{100 * l0:.1f} % | {100 * l1:.1f} % "
+                    rows += [(f"realtime {v}: exit | steps in the file", f"{s1['exit']} | {r1.clock_steps} of "
+                              f"{sc.steps + 1}" + (f" ({s1['error']})" if s1["error"] else "")),
+                             (f"realtime {v}: late-step share clean | flooded", f"{100 * l0:.1f} % | {100 * l1:.1f} % "
                               f"(difference {100 * (l1 - l0):+.1f} points; bound 1)"),
                              (f"realtime {v}: ships 2, 3 largest |tau| clean | flooded", f"{tau0:.1f} N | {tau:.1f} N"),
                              (f"realtime {v}: ships 2, 3 end off the clean run", f"{dev:.3f} m"),
