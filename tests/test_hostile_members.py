@@ -11,10 +11,10 @@ on a real authenticated hub with a rogue session holding vessel 1's credentials.
 from __future__ import annotations
 
 import subprocess
-from collections import Counter
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -364,7 +364,7 @@ def test_the_hub_gives_the_leader_and_a_vessel_exactly_their_keys_and_drops_over
             time.sleep(0.05)
         denied = [f"{r}/events", f"{r}/clock", f"{r}/stats", f"{r}/ship/1/state", f"{r}/ship/1/cmd",
                   f"{r}/ship/2/feedback", f"{r}/ship/1/events", f"{r}/leader/x", f"{r}/scenario",
-                  f"fleet/other/events"]
+                  "fleet/other/events"]
         for key in denied:
             leader.put(key, end)
         vessel.put(f"{r}/ship/1/guidance", b" " * (limit + 1))
