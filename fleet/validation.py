@@ -208,7 +208,6 @@ def validate(sc: Scenario) -> Scenario:
               f"speed_rate * dt must be <= 1 for the sampled leader, got {fm.speed_rate * t.dt}")
     _validate_faults(sc)
     validate_sea(sc)
-    _refuse_unwired(sc)
     return sc
 
 
@@ -358,11 +357,3 @@ def validate_sea(sc: Scenario) -> None:
             if fault_step(f.t, dt) < 1:
                 _fail(f"faults[{i}].t", f"a measurement dropout starts after step 0 (t >= {dt / 2:g} s): "
                                         f"a vessel starts from a measurement, got {f.t}")
-
-
-def _refuse_unwired(sc: Scenario) -> None:
-    """The sea and the sensors exist as models (fleet.sea) but neither engine applies them yet:
-    a scenario that asks for them is refused rather than run without them."""
-    unwired = "the sea and sensor models are not wired into the engines yet (docs/sea.md); remove it to run"
-    if sc.sea is not None:
-        _fail("sea", unwired)

@@ -103,8 +103,9 @@ def cmd_run(a: argparse.Namespace) -> int:
     from logging_tools.report import summarize
 
     # The report `fleet report` makes of the file: from the engine's own arrays when every state was
-    # answered in time (a test checks they agree), else from the file, as the distributed engine does
-    if res.faulted:
+    # answered in time (a test checks they agree), else from the file, as the distributed engine does;
+    # and from the file with a sea, whose report compares the recorded b_hat with the states' b_env
+    if res.faulted or sc.sea is not None:
         data = read_run(rdir / "run.mcap", quiet=True)
     else:
         data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
@@ -199,6 +200,8 @@ def cmd_figure(a: argparse.Namespace) -> int:
     out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
     try:
         data = read_run(a.mcap, kinds=KINDS)
+        if data.scenario.sea is not None:  # its sea panels set b_hat against the states' b_env
+            data = read_run(a.mcap, kinds=(*KINDS, "guidance"))
     except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.BAD_INPUT

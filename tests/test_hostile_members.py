@@ -1,7 +1,8 @@
-"""A member with valid credentials (vessel 1's, as a buggy or compromised controller holds them)
-against the record and the fleet: every reader recognizes a message only on its exact key and from
-the member that may send it (fleet.topics), the hub grants vessel 1 exactly its four keys and bounds
-their rate, and the run's end tells the truth.
+"""A member with valid credentials (vessel 1's, as a buggy or compromised controller holds them, or
+the formation leader's) against the record and the fleet: every reader recognizes a message only on
+its exact key and from the member that may send it (fleet.topics), the hub grants vessel 1 exactly
+its four keys and the leader its two and drops oversized puts, the plant's and the recorder's
+budgets bound a flood, and the run's end tells the truth.
 
 Files first (every reader at once: read_run, the report, the figure, the replay), then a real run
 on a real authenticated hub with a rogue session holding vessel 1's credentials.
@@ -13,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -152,6 +154,75 @@ def test_a_forged_end_does_not_complete_an_interrupted_run(tmp_path):
     assert s["completed"] is False and s["steps"] == sc.steps // 2
 
 
+PF = '\n[formation]\nstrategy = "path_following"\n'
+
+
+def _record_pf(path: Path, run: str, tmp_path: Path, legacy: bool = False, cut: bool = True):
+    """A short path-following run recorded by the in-process engine, `cut` at half its steps (an
+    interrupted run, which a forged end would complete). `legacy`: as a recorder wrote it
+    before the leader had its own events key: the leader's events on the run's events key, and no
+    LEADER_EVENTS_META in the metadata."""
+    from fleet import topics
+    from fleet.scenario_toml import load_scenario
+    from launch.inprocess import run_inprocess
+    from launch.runinfo import run_metadata
+
+    sc, text = load_scenario(paper_scenario(tmp_path, 2.0, PF, name=run))
+    meta = run_metadata(sc, run, "inprocess", "lockstep")
+    moved = {f"fleet/{run}/{topics.LEADER_EVENTS}": f"fleet/{run}/events"} if legacy else {}
+    if legacy:
+        del meta[topics.LEADER_EVENTS_META]
+    w = RunWriter.for_scenario(path, sc, text, meta)
+    run_inprocess(sc, run, lambda k, b, ns: w.write(moved.get(k, k), b, ns, ns), progress=False,
+                  steps=sc.steps // 2 if cut else None)
+    w.close()
+    return sc
+
+
+@pytest.mark.timeout(120)
+def test_a_leader_with_valid_credentials_can_neither_end_the_run_nor_speak_for_it(tmp_path):
+    """Path following, interrupted at half its steps: what the leader may put on its own events key (the
+    run's kinds: run_ended, member_lost, a fault applied, the plant's counts; a vessel's kind) is
+    counted and dropped, the report is the clean one (not complete); the leader's own events on the
+    run's key of a new file are no events of the run either; a file written before the leader had its
+    own key reads its leader events from the run's key, as written."""
+    from launch.inprocess import fault_free_eta
+    from logging_tools.report import summarize
+
+    run = "lf"
+    clean, dirty = tmp_path / "clean" / "run.mcap", tmp_path / "dirty" / "run.mcap"
+    clean.parent.mkdir()
+    dirty.parent.mkdir()
+    sc = _record_pf(clean, run, tmp_path)
+    r = f"fleet/{run}"
+    ev = lambda kind, ship=None, detail="", step=sc.steps: m.encode(m.Event(V, 1.0, kind, ship, detail, step))  # noqa: E731
+    forged = [(f"{r}/leader/events", ev("run_ended", None, {"steps": sc.steps})),
+              (f"{r}/leader/events", ev("member_lost", 2, "", 50)),
+              (f"{r}/leader/events", ev("fault_applied", 2, {"action": "kill", "index": 0}, 50)),
+              (f"{r}/leader/events", ev(m.NODE_COUNTS, None, {"node": "plant", "published": {}})),
+              (f"{r}/leader/events", ev("leader_lost", 2, "", 50)),
+              (f"{r}/events", ev("leader_member_dropped", 2, "", 50)),  # the leader's kind, not on its key
+              (f"{r}/events", ev(m.NODE_COUNTS, None, {"node": "leader", "published": {}}))]
+    _copy_with(clean, dirty, forged, run)
+    a, b = read_run(clean, quiet=True), read_run(dirty, quiet=True)
+    own = [e for e in a.events if e.kind.startswith("leader_")]
+    assert own and a.misplaced == {}  # the leader's own events are read, from its key
+    assert [(e.kind, e.ship, e.step) for e in b.events] == [(e.kind, e.ship, e.step) for e in a.events]
+    assert b.misplaced == {f"{r}/leader/events": 3 * 5, f"{r}/events": 3 * 2}  # each forgery three times
+    sa, sb = summarize(a, fault_free_eta), summarize(b, fault_free_eta)
+    assert {k: v for k, v in sb.items() if k not in _VOLATILE} == {k: v for k, v in sa.items() if k not in _VOLATILE}
+    assert sa["completed"] is False and sb["completed"] is False and not sb.get("faults_applied")
+    # a file of before: the same run, the leader's events on the run's key, read as they were written
+    old = tmp_path / "old" / "run.mcap"
+    old.parent.mkdir()
+    _record_pf(old, run, tmp_path, legacy=True)
+    c = read_run(old, quiet=True)
+    assert f"{r}/leader/events" not in c.topics and c.misplaced == {}
+    assert Counter((e.kind, e.ship, e.step) for e in c.events) == Counter((e.kind, e.ship, e.step) for e in a.events)
+    sc_ = summarize(c, fault_free_eta)
+    assert {k: v for k, v in sc_.items() if k not in _VOLATILE} == {k: v for k, v in sa.items() if k not in _VOLATILE}
+
+
 def test_each_vessel_is_granted_exactly_its_four_keys():
     from launch.security import acl_config, run_roles
 
@@ -175,7 +246,7 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
     """A rogue with vessel 1's credentials sprays every forgery and floods ship 1's guidance and
     events as fast as it can while a real authenticated run goes: the run is complete, its report
     is the clean one, ships 2 and 3 are byte for byte the in-process engine's, and what the flood
-    got into the file is what the hub's rate limit lets through."""
+    got into the file is what the recorder's budget lets through."""
     run = "insider"
     scen = paper_scenario(tmp_path, 3.0, name=run)
     hub = f"tcp/127.0.0.1:{free_port()}"
@@ -259,55 +330,64 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
 
 
 @pytest.mark.timeout(60)
-def test_the_hub_holds_a_flooding_member_to_its_rate_and_the_others_not_at_all():
-    """A real hub configured by `rate_limits` (Zenoh's downsampling on ingress, one rule per key):
-    a member putting on its key as fast as it can gets at most `hz` a second through; another
-    member's key, on its own link, loses nothing."""
-    from launch.security import rate_limits
+def test_the_hub_gives_the_leader_and_a_vessel_exactly_their_keys_and_drops_oversized_puts(tmp_path):
+    """A real authenticated hub (the run's ACL and size limits): with the leader's credentials, a put
+    on the run's events key (a forged run_ended), on a vessel's keys or on the plant's reaches no one;
+    on its own two keys it does. With vessel 1's, a guidance one byte over its kind's largest payload
+    is dropped at the hub, one of exactly that size passes."""
+    from launch.security import generate, run_roles
     from launch.zsession import open_hub
 
-    hz = 100.0
+    run = "grants"
+    r = f"fleet/{run}"
+    auth = generate(tmp_path / "auth", run, run_roles([[1], [2]], leader=True))
     hub_at = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_hub(hub_at, limits=rate_limits("r", [1, 2], hz))
-    got: dict[str, int] = {}
+    hub = open_hub(hub_at, auth=auth)
+    got: dict[str, list[int]] = {}
     lock = threading.Lock()
 
-    def count(s: zenoh.Sample) -> None:
+    def hear(s: zenoh.Sample) -> None:
         with lock:
-            got[str(s.key_expr)] = got.get(str(s.key_expr), 0) + 1
+            got.setdefault(str(s.key_expr), []).append(len(s.payload.to_bytes()))
 
-    sub = hub.declare_subscriber("fleet/r/**", count)
-    flooder = zenoh.open(make_config("client", connect=[hub_at]))
-    other = zenoh.open(make_config("client", connect=[hub_at]))
+    sub = hub.declare_subscriber(f"{r}/**", hear)
+    leader = _client(hub_at, auth.credentials["leader"])
+    vessel = _client(hub_at, auth.credentials["vessel-1"])
+    end = m.encode(m.Event(V, 1.0, "run_ended", None, {"steps": 10}, 10))
+    limit = m.max_payload("guidance")
     try:
-        deadline = time.monotonic() + 30  # both sessions have heard of the hub's subscriber: a probe each arrives
-        while not ({"fleet/r/ship/1/cmd", "fleet/r/ship/2/cmd"} <= set(got)):
+        deadline = time.monotonic() + 30  # both have heard of the hub's subscriber: a probe each arrives
+        while not ({f"{r}/leader", f"{r}/ship/1/cmd"} <= set(got)):
             assert time.monotonic() < deadline, "the hub never heard both sessions"
-            flooder.put("fleet/r/ship/1/cmd", b"probe")
-            other.put("fleet/r/ship/2/cmd", b"probe")
+            leader.put(f"{r}/leader", b"probe")
+            vessel.put(f"{r}/ship/1/cmd", b"probe")
             time.sleep(0.05)
-        f = flooder.declare_publisher("fleet/r/ship/1/guidance", congestion_control=BLOCK)
-        o = other.declare_publisher("fleet/r/ship/2/guidance", congestion_control=BLOCK)
-        t0 = time.monotonic()
-        n = paced = 0
-        next_paced = t0
-        while time.monotonic() - t0 < 1.0:
-            f.put(b"x")
-            n += 1
-            if time.monotonic() >= next_paced:  # 5 a second: far below the limit
-                o.put(b"y")
-                paced += 1
-                next_paced += 0.2
-        elapsed = time.monotonic() - t0
-        deadline = time.monotonic() + 10
-        while got.get("fleet/r/ship/2/guidance", 0) < paced and time.monotonic() < deadline:
+        denied = [f"{r}/events", f"{r}/clock", f"{r}/stats", f"{r}/ship/1/state", f"{r}/ship/1/cmd",
+                  f"{r}/ship/2/feedback", f"{r}/ship/1/events", f"{r}/leader/x", f"{r}/scenario",
+                  "fleet/other/events"]
+        for key in denied:
+            leader.put(key, end)
+        vessel.put(f"{r}/ship/1/guidance", b" " * (limit + 1))
+        vessel.put(f"{r}/ship/1/guidance", b" " * limit)
+        leader.put(f"{r}/leader/events", end)  # its own key: passes the hub (the readers refuse the kind)
+        vessel.put(f"{r}/ship/1/events", b"last")  # after everything above on each link: all of it is in
+        while not ({f"{r}/leader/events", f"{r}/ship/1/events"} <= set(got)):
+            assert time.monotonic() < deadline, "the last puts never arrived"
             time.sleep(0.02)
-        time.sleep(0.2)
     finally:
         sub.undeclare()
-        for s in (flooder, other, hub):
+        for s in (leader, vessel, hub):
             s.close()
-    flood = got.get("fleet/r/ship/1/guidance", 0)
-    assert n > 10 * hz  # it did flood
-    assert 1 <= flood <= hz * (elapsed + 0.5) + 1, (flood, n)  # kept at most one per 1/hz
-    assert got.get("fleet/r/ship/2/guidance", 0) == paced
+    # (vessel 1's own probes are on two of these keys: the leader's forgery is the one of its size)
+    assert not [k for k in denied if len(end) in got.get(k, [])], {k: got.get(k) for k in denied}
+    assert got[f"{r}/ship/1/guidance"] == [limit]
+    assert got[f"{r}/leader/events"] == [len(end)]
+
+
+def test_the_leader_is_granted_exactly_its_two_keys():
+    from launch.security import acl_config, run_roles
+
+    acl = acl_config("r", run_roles([[1], [2, 3]], leader=True))
+    puts = [k for p in acl["rules"] if p["id"].startswith("leader-") and "put" in p["messages"]
+            and "ingress" in p["flows"] and p["permission"] == "allow" for k in p["key_exprs"]]
+    assert sorted(puts) == ["fleet/r/leader", "fleet/r/leader/events"]
