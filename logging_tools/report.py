@@ -22,12 +22,14 @@ from fleet.faults import (
 from fleet.messages import NODE_COUNTS
 from fleet.metrics import (
     AXES,
+    SETTLED_SHARE,
     SLOT_TOLERANCE,
     by_axis,
     format_table,
     formation_error,
     formation_report,
     run_leader,
+    settled_stats,
     ship_summary,
     time_to_slot,
 )
@@ -281,16 +283,6 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     return out
 
 
-SETTLED_SHARE = 0.5  # the settled window: the last half of the recorded run
-
-
-def _stats(x: np.ndarray) -> tuple[float | None, float | None]:
-    """(mean, 95th percentile) of x, or (None, None) for none."""
-    if len(x) == 0:
-        return None, None
-    return float(np.mean(x)), float(np.percentile(x, 95.0))
-
-
 def settled_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
     """The formation error's statistics over the settled window, the last half of the run (from
     half the last recorded state's time to it): with a moving sea the final error alone says little.
@@ -302,7 +294,7 @@ def settled_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray
     for sid in data.scenario.ship_ids:
         row: dict = {"ship": sid}
         t, err = errors.get(sid, (np.zeros(0), np.zeros(0)))
-        row["formation_error_mean_m"], row["formation_error_p95_m"] = _stats(err[t >= start])
+        row["formation_error_mean_m"], row["formation_error_p95_m"] = settled_stats(t, err, last_t)
         s = data.ships.get(sid)
         gd = s.guidance if s is not None else {}
         if s is not None and s.b_env is not None and "b_hat" in gd and len(s.state_step):
