@@ -137,9 +137,12 @@ def test_noise_free_sensors_at_every_step_command_exactly_what_no_sensors_does()
 
 @pytest.mark.timeout(600)
 def test_distributed_lockstep_equals_inprocess_in_every_byte_with_sensors_a_dropout_and_a_restart(tmp_path):
-    """scenarios/sea/sensors.toml (noise, 20 Hz dead-reckoned, ship 1's dropout moved to 1 s) for 3 s,
-    with ship 3 killed at 1 s and restarted at 2 s: every state, command and guidance message equal."""
+    """scenarios/sea/sensors.toml (noise, 20 Hz dead-reckoned, ship 1's dropout moved to 1 s) in
+    scenarios/sea/paper_sea.toml's sea (every model on) for 3 s, with ship 3 killed at 1 s and
+    restarted at 2 s: every state, command and guidance message equal."""
     text = (ROOT / "scenarios" / "sea" / "sensors.toml").read_text().replace("t = 20.0", "t = 1.0")
+    sea = (ROOT / "scenarios" / "sea" / "paper_sea.toml").read_text()
+    text += "\n" + sea[sea.index("\n[sea]\n"):]
     text += '\n[[faults]]\nkind = "kill"\nship = 3\nt = 1.0\n\n[[faults]]\nkind = "restart"\nship = 3\nt = 2.0\n'
     f = paper_scenario(tmp_path, 3.0, name="sensed", base=text.replace('name = "sensors"', 'name = "paper"'))
     sc = parse_scenario(open(f).read())
@@ -150,6 +153,7 @@ def test_distributed_lockstep_equals_inprocess_in_every_byte_with_sensors_a_drop
         for kind in ("state", "cmd", "guidance"):
             key = f"fleet/sensed/ship/{sid}/{kind}"
             assert got.get(key) == sent.get(key), key
+    assert "b_env" in msgspec.json.decode(sent["fleet/sensed/ship/1/state"][-1])  # the sea was on
     g = [msgspec.json.decode(b) for b in sent["fleet/sensed/ship/1/guidance"]]
     assert all("eta_measured" in x for x in g) and len(g) == 301
     drop = range(fault_step(1.0, 0.01), fault_step(2.0, 0.01))
