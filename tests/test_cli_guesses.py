@@ -129,8 +129,8 @@ def test_an_installed_copy_finds_the_shipped_scenarios_under_its_prefix(tmp_path
     from fleet import scenario_toml
 
     data_files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["data-files"]
-    assert data_files == {"share/fleetsim/scenarios": ["scenarios/*.toml"],
-                          "share/fleetsim/scenarios/sweeps": ["scenarios/sweeps/*.toml"]}
+    shipped = sorted({p.parent.relative_to(ROOT).as_posix() for p in (ROOT / "scenarios").rglob("*.toml")})
+    assert data_files == {f"share/fleetsim/{d}": [f"{d}/*.toml"] for d in shipped}  # every folder of them
     installed = tmp_path / "prefix" / "share" / "fleetsim" / "scenarios"
     (installed / "sweeps").mkdir(parents=True)
     (installed / "paper.toml").write_text((ROOT / "scenarios" / "paper.toml").read_text())
