@@ -24,6 +24,7 @@ nav:
       - Commands: cli.md
       - Writing a scenario: scenarios.md
       - Scenario reference: scenario-reference.md
+      - Controllers you bring: plugins.md
       - Faults: faults.md
       - Replay in Rerun: replay.md
       - The MCAP file: mcap.md
@@ -37,7 +38,7 @@ nav:
       - Strategic path following, the design: strategic_path_following.md
       - Underactuated vessels, the guided law: underactuated.md
       - Vessel models (Cybership II, Otter): models.md
-      - The sea and the sensors (models, not yet in the engines): sea.md
+      - The sea and the sensors: sea.md
   - Inside:
       - How fleetsim works: overview.md
       - Architecture and contracts: architecture.md

@@ -28,6 +28,11 @@ class ShipState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # faults) and which axes the plant clipped: what conditional integration of b_hat needs
     tau_applied: Vec3 = (0.0, 0.0, 0.0)
     saturated: tuple[bool, bool, bool] = (False, False, False)
+    # with a [sea] only (absent, not null, without one: docs/sea.md): the earth-fixed force and
+    # moment the sea puts on the ship as the law's model sees it, what b_hat estimates
+    # (fleet.sea.equivalent_force), and the water's earth-fixed velocity [north, east] at the ship
+    b_env: Vec3 | msgspec.UnsetType = msgspec.UNSET
+    current: tuple[float, float] | msgspec.UnsetType = msgspec.UNSET
 
 
 class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -44,9 +49,10 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
     """Vessel -> recorder: the law's internal signals. V_g is the part of eq. (7) a vessel can evaluate,
     (z_psi^2 + z_nu^T M z_nu)/2; the b~ term needs the true b, which only the plant knows.
 
-    The underactuated controller (docs/underactuated.md) also sends the fields after `tau` (absent,
+    The underactuated controller (docs/underactuated.md) also sends the fields from `sideslip` to `thrust` (absent,
     not null, from the fully actuated law); its psi_d is the filtered heading psi_f, its z_nu
-    (z_u, v - alpha_v, z_r) and its V_g the part of its own CLF a vessel can evaluate."""
+    (z_u, v - alpha_v, z_r) and its V_g the part of its own CLF a vessel can evaluate. Under
+    `[sensors]` every law also sends eta_measured and nu_measured (absent otherwise)."""
 
     version: int
     ship: int
@@ -72,6 +78,10 @@ class Guidance(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
     beta_hat: float | None = None  # "alos": the sideslip estimate, rad
     U_d: float | None = None  # |alpha_v^I|, m/s
     thrust: tuple[float, float] | None = None  # (port, starboard) propeller thrusts asked, N
+    telemetry: dict[str, float] | None = None  # a plug-in controller's own telemetry() (docs/plugins.md)
+    # with [sensors] (docs/sea.md): the state the law read, measured (the plant's state key has the truth)
+    eta_measured: Vec3 | None = None
+    nu_measured: Vec3 | None = None
 
 
 class Leader(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -333,6 +343,12 @@ class Keys:
     @property
     def stats(self) -> str:
         return f"{self.root}/stats"
+
+    @property
+    def leader_events(self) -> str:
+        """What the formation leader says happened (its start, rebuild, membership; its counts): on
+        its own key, which only it may publish on, so that it cannot speak for the run."""
+        return f"{self.root}/leader/events"
 
     @property
     def scenario(self) -> str:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from fleet import num
-from fleet.model import G, ShipParameters, coriolis_times, damping_times, mat3_vec
+from fleet.model import G, ShipParameters, coriolis_times, damping_times, earth_from_body, mass_times, mat3_vec, rk4
 
 Array = np.ndarray
 
@@ -168,16 +168,36 @@ def ground_from_relative(psi: Array | float, nu_r: tuple, vc: tuple) -> tuple:
     return (nu_r[0] + cp * vc[0] + sp * vc[1], nu_r[1] - sp * vc[0] + cp * vc[1], nu_r[2])
 
 
+def equivalent_force(p: ShipParameters, psi: Array | float, nu: tuple, nu_r: tuple, load: tuple, b: tuple,
+                     water_rate: tuple = (0.0, 0.0)) -> tuple:
+    """The earth-fixed force and moment (X north, Y east, N) that, in the ship's still-water model
+    M nu_dot + C(nu) nu + D(nu) nu = tau + R(psi)^T b_eq (the law's, eq. (1)-(2)), gives the motion
+    the ship makes in this sea: what the law's estimate b_hat estimates. With nu = nu_r + nu_c and
+    the relative-velocity equations,
+
+        R^T b_eq = R^T b + load + C(nu) nu + D(nu) nu - C(nu_r) nu_r - D(nu_r) nu_r + M nu_c_dot
+        nu_c_dot = R^T V_c_dot + r (v_c, -u_c, 0)
+
+    load the body-fixed wind and wave (X, Y, N), water_rate V_c_dot the earth-fixed rate of the
+    water's velocity along the ship's track (the shear; the slow Gauss-Markov drift of the current
+    is left out, as the models leave out its acceleration). Without a current it is b + R load."""
+    u, v, r = nu
+    ur, vr, rr = nu_r
+    cp, sp = num.cos(psi), num.sin(psi)
+    uc, vc = u - ur, v - vr  # the water's velocity in body axes
+    mc = mass_times(p, cp * water_rate[0] + sp * water_rate[1] + r * vc, -sp * water_rate[0] + cp * water_rate[1]
+                    - r * uc, 0.0 * r)
+    cg, dg = coriolis_times(p, u, v, r, u, v, r), damping_times(p, u, v, r, u, v, r)
+    cw, dw = coriolis_times(p, ur, vr, rr, ur, vr, rr), damping_times(p, ur, vr, rr, ur, vr, rr)
+    d = [load[i] + cg[i] + dg[i] - cw[i] - dw[i] + mc[i] for i in range(3)]
+    e = earth_from_body(cp, sp, *d)
+    return b[0] + e[0], b[1] + e[1], b[2] + e[2]
+
+
 def rk4_relative(p: ShipParameters, s: tuple, tau: tuple, b: tuple, vc: tuple, dt: float) -> tuple:
     """One classical RK4 step of `relative_rates` with tau, b and the current held over the step
-    (the scheme of plant.integrator.rk4_components)."""
-    h2 = 0.5 * dt
-    k1 = relative_rates(p, s, tau, b, vc)
-    k2 = relative_rates(p, tuple(a + h2 * k for a, k in zip(s, k1, strict=True)), tau, b, vc)
-    k3 = relative_rates(p, tuple(a + h2 * k for a, k in zip(s, k2, strict=True)), tau, b, vc)
-    k4 = relative_rates(p, tuple(a + dt * k for a, k in zip(s, k3, strict=True)), tau, b, vc)
-    d6 = dt / 6.0
-    return tuple(a + d6 * (q1 + 2.0 * q2 + 2.0 * q3 + q4) for a, q1, q2, q3, q4 in zip(s, k1, k2, k3, k4, strict=True))
+    (`fleet.model.rk4`, the plant's scheme)."""
+    return rk4(lambda q: relative_rates(p, q, tau, b, vc), s, dt)
 
 
 SCALAR_FLEET = 12  # up to this many ships, stepping each on floats beats numpy's per-call overhead
@@ -377,6 +397,21 @@ def _x_sin(k: Array | float, half: Array | float) -> Array | float:
     return np.where(small, 2.0 * k * half**3 / 3.0 * (1.0 - (k * half) ** 2 / 10.0), full)
 
 
+def _x_sin_float(k: float, half: float, kh: float, sin_kh: float) -> float:
+    """`_x_sin` on floats, given kh = k half and its sine."""
+    if abs(kh) < SMALL_ARGUMENT:
+        return 2.0 * k * half**3 / 3.0 * (1.0 - kh * kh / 10.0)
+    return 2.0 * (sin_kh / k**2 - half * math.cos(kh) / k)
+
+
+def _wave_constants(box: Box, omega0: float) -> tuple:
+    """What `wave_gains` takes of one hull at omega0 whatever the heading: (k, rg B, rg L, rg, L, B)."""
+    k = omega0**2 / G
+    E = -math.expm1(-k * box.T) / k
+    rg = 2.0 * RHO_WATER * G * E
+    return k, rg * box.B, rg * box.L, rg, box.L, box.B
+
+
 def wave_gains(box: Box, omega0: float, beta: Array | float) -> tuple:
     """(G_X, G_Y, G_N): the Froude-Krylov force and moment on the box per metre of elevation amplitude
     at frequency omega0 (deep water, k = omega0^2 / g), for a wave travelling at angle beta from the
@@ -444,14 +479,42 @@ class Sea:
             self.x1, self.x2 = self._waves.start(self._wave_normals.draw(2))
         # small fleets ship by ship on floats (numpy's per-call overhead dominates a few ships)
         self._rows = self.n <= SCALAR_FLEET
+        self._flow_at: float | None = None  # the direction deviation _flow_cs was taken at
         self._windage = [_of_ship(m.windage, i) for i in range(self.n)] if m.windage is not None else []
         self._box = [_of_ship(m.box, i) for i in range(self.n)] if m.box is not None else []
 
     def water(self, x: Array, y: Array) -> tuple[Array, Array]:
         """Earth-fixed water velocity (V_x, V_y) at the ships' positions."""
-        if self.m.current is None:
+        c = self.m.current
+        if c is None:
             return np.zeros(self.n), np.zeros(self.n)
-        return current_velocity(self.m.current, self.speed_dev, self.direction_dev, x, y)
+        if self._rows:  # `current_velocity` on floats, the same operations in the same order
+            cb, sb = self._flow()
+            mean = max(c.speed + self.speed_dev, 0.0)
+            speed = [mean + c.shear * (-sb * xi + cb * yi) for xi, yi in zip(np.asarray(x, dtype=float).tolist(),
+                                                                             np.asarray(y, dtype=float).tolist(),
+                                                                             strict=True)]
+            return np.array([v * cb for v in speed]), np.array([v * sb for v in speed])
+        return current_velocity(c, self.speed_dev, self.direction_dev, x, y)
+
+    def _flow(self) -> tuple[float, float]:
+        """(cos, sin) of the current's direction now, as `current_velocity` takes them (numpy's),
+        once per step."""
+        if self._flow_at != self.direction_dev:
+            beta = self.m.current.direction + self.direction_dev
+            self._flow_cs = (float(np.cos(beta)), float(np.sin(beta)))
+            self._flow_at = self.direction_dev
+        return self._flow_cs
+
+    def water_rate(self, x_dot: Array, y_dot: Array) -> tuple[Array, Array]:
+        """Earth-fixed rate of the water's velocity along the ships' tracks (ground velocity x_dot,
+        y_dot): the shear met by moving across the flow. The processes' own drift is not in it."""
+        c = self.m.current
+        if c is None or c.shear == 0.0:
+            return (0.0, 0.0) if x_dot.__class__ is float else (np.zeros(self.n), np.zeros(self.n))
+        cb, sb = self._flow()
+        rate = c.shear * (-sb * x_dot + cb * y_dot)
+        return rate * cb, rate * sb
 
     @property
     def wind_speed(self) -> float:
@@ -473,18 +536,41 @@ class Sea:
         return X, Y, N
 
     def _loads_by_ship(self, psi: list, u: list, v: list) -> tuple[Array, Array, Array]:
-        out = np.zeros((3, self.n))
-        speed = self.wind_speed
-        x1 = self.x1.tolist() if self.m.waves is not None else []
-        x2 = self.x2.tolist() if self.m.waves is not None else []
+        """`wind_force` and `wave_force` of each ship on floats, written out with the hull's constants
+        taken once (the same operations in the same order: the same bits, a fraction of the calls)."""
+        rows = []
+        speed, toward = self.wind_speed, self.m.wind_toward
+        waves = self.m.waves is not None and bool(self._box)
+        if waves:
+            x1, x2 = self.x1.tolist(), self.x2.tolist()
+            omega0, wave_toward = self.m.waves.omega0, self.m.wave_toward
+            if not hasattr(self, "_wave_consts"):
+                self._wave_consts = [_wave_constants(b, omega0) for b in self._box]
+        cos, sin = math.cos, math.sin
         for i in range(self.n):
             f = (0.0, 0.0, 0.0)
-            if self._windage:
-                f = wind_force(self._windage[i], psi[i], u[i], v[i], speed, self.m.wind_toward)
-            if self._box and self.m.waves is not None:
-                w = wave_force(self._box[i], self.m.waves, self.m.wave_toward, psi[i], x1[i], x2[i])
-                f = (f[0] + w[0], f[1] + w[1], f[2] + w[2])
-            out[:, i] = f
+            if self._windage:  # wind_force
+                w = self._windage[i]
+                rel = toward - psi[i]
+                u_rw = u[i] - speed * cos(rel)
+                v_rw = v[i] - speed * sin(rel)
+                gamma = -math.atan2(v_rw, u_rw)
+                q = 0.5 * RHO_AIR * (u_rw * u_rw + v_rw * v_rw)
+                f = (q * (-w.c_x * cos(gamma)) * w.A_F, q * (w.c_y * sin(gamma)) * w.A_L,
+                     q * (w.c_n * sin(2.0 * gamma)) * w.A_L * w.L_oa)
+            if waves:  # wave_force, wave_gains
+                k, rgB, rgL, rg, L, B = self._wave_consts[i]
+                beta = wave_toward - psi[i]
+                kx, ky = k * cos(beta), k * sin(beta)
+                ax, ay = kx * L / 2, ky * B / 2
+                sx, sy = sin(ax), sin(ay)
+                gx = rgB * (1.0 - ay * ay / 6.0 if abs(ay) < SMALL_ARGUMENT else sy / ay) * sx
+                gy = rgL * (1.0 - ax * ax / 6.0 if abs(ax) < SMALL_ARGUMENT else sx / ax) * sy
+                gn = rg * (sy * _x_sin_float(kx, L / 2, ax, sx) - sx * _x_sin_float(ky, B / 2, ay, sy))
+                quad = omega0 * x1[i]
+                f = (f[0] + -gx * quad, f[1] + -gy * quad, f[2] + gn * x2[i])
+            rows.append(f)
+        out = np.array(rows, dtype=float).reshape(self.n, 3).T
         return out[0], out[1], out[2]
 
     def advance(self) -> None:
@@ -496,7 +582,17 @@ class Sea:
         if m.gust is not None:
             self.gust = float(m.gust.step(self.gust, self._gust_rng, dt))
         if m.waves is not None:
-            self.x1, self.x2 = self._waves.step(self.x1, self.x2, self._wave_normals.draw(2))
+            z = self._wave_normals.draw(2)
+            if self._rows:  # `WaveDiscrete.step` on floats, ship by ship
+                (p00, p01), (p10, p11) = self._waves.Phi
+                (l00, _), (l10, l11) = self._waves.L
+                x1, x2 = self.x1.tolist(), self.x2.tolist()
+                z0, z1 = z[:, 0].tolist(), z[:, 1].tolist()
+                self.x1 = np.array([p00 * a + p01 * b + l00 * c for a, b, c in zip(x1, x2, z0, strict=True)])
+                self.x2 = np.array([p10 * a + p11 * b + l10 * c + l11 * d
+                                    for a, b, c, d in zip(x1, x2, z0, z1, strict=True)])
+            else:
+                self.x1, self.x2 = self._waves.step(self.x1, self.x2, z)
 
 
 def _of_ship(values: Windage | Box, i: int) -> Windage | Box:
@@ -532,8 +628,14 @@ class Sensors:
             self.position_sigma, self.position_sigma, self.heading_sigma, self.velocity_sigma, self.velocity_sigma,
             self.yaw_rate_sigma))), axis=1)
         e = eta + sd[:, :3] * z[:, :3]
-        e[:, 2] = (e[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+        e[:, 2] = wrapped(e[:, 2])
         return e, nu + sd[:, 3:] * z[:, 3:]
+
+
+def wrapped(psi: Array) -> Array:
+    """Headings in [-pi, pi), as a compass gives them; one already there keeps its every bit."""
+    out = (psi + math.pi) % (2.0 * math.pi) - math.pi
+    return np.where((psi >= -math.pi) & (psi < math.pi), psi, out)
 
 
 @dataclass
@@ -574,5 +676,5 @@ def seen(s: Sensors, held: Measured, step: int, dt: float) -> tuple[Array, Array
     psi, (u, v, r) = held.eta[:, 2], held.nu.T
     c, sn = np.cos(psi), np.sin(psi)
     eta = held.eta + age[:, None] * np.stack([c * u - sn * v, sn * u + c * v, r], axis=1)
-    eta[:, 2] = (eta[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    eta[:, 2] = wrapped(eta[:, 2])
     return eta, held.nu

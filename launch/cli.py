@@ -62,6 +62,12 @@ def cmd_run(a: argparse.Namespace) -> int:
         print("error: the in-process engine runs lockstep only (use --engine distributed for realtime)",
               file=sys.stderr)
         return 2
+    from launch.inprocess import external_ships
+
+    if external_ships(sc):
+        print(f"error: ships {external_ships(sc)} have an external controller, a process of their own: run them "
+              "with --engine distributed", file=sys.stderr)
+        return 2
     from launch.stopping import StopRequest
 
     stop = StopRequest()
@@ -97,8 +103,9 @@ def cmd_run(a: argparse.Namespace) -> int:
     from logging_tools.report import summarize
 
     # The report `fleet report` makes of the file: from the engine's own arrays when every state was
-    # answered in time (a test checks they agree), else from the file, as the distributed engine does
-    if res.faulted:
+    # answered in time (a test checks they agree), else from the file, as the distributed engine does;
+    # and from the file with a sea, whose report compares the recorded b_hat with the states' b_env
+    if res.faulted or sc.sea is not None:
         data = read_run(rdir / "run.mcap", quiet=True)
     else:
         data = res.run_data(sc, rdir / "run.mcap", text, w.topic_counts)
@@ -106,7 +113,10 @@ def cmd_run(a: argparse.Namespace) -> int:
     summary.update({"run": run, "engine": "inprocess", "mode": mode, "wall_time_s": res.wall_s,
                     "realtime_factor": sc.timing.duration / res.wall_s if res.wall_s > 0 else None})
     wall_line = f"wall time {res.wall_s:.2f} s ({summary['realtime_factor']:.1f}x real time); run in {rdir}"
-    return end_of_run(summary, data, rdir, rdir / "run.mcap", wall_line)
+    for line in res.plugin_failures:  # its vessel stopped; the run went on without it, as the distributed one
+        print(f"{line}; its vessel stopped, the run went on without it", file=sys.stderr)
+    written = end_of_run(summary, data, rdir, rdir / "run.mcap", wall_line)
+    return exitcodes.PLUGIN_FAILED if res.plugin_failures and written == 0 else written
 
 
 def cmd_report(a: argparse.Namespace) -> int:
@@ -190,6 +200,8 @@ def cmd_figure(a: argparse.Namespace) -> int:
     out = Path(a.output) if a.output else Path(a.mcap).with_suffix(".svg")
     try:
         data = read_run(a.mcap, kinds=KINDS)
+        if data.scenario.sea is not None:  # its sea panels set b_hat against the states' b_env
+            data = read_run(a.mcap, kinds=(*KINDS, "guidance"))
     except (RunReadError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exitcodes.BAD_INPUT
@@ -284,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "client: through the hub; default: client, peer with --no-auth)")
     r.add_argument("--rerun", action="store_true",
                    help="stream a live view to a Rerun viewer (its server on 127.0.0.1 only); if none opens, "
-                        "one line says so and the run goes on")
+                        "or it is closed while the run goes, one line says so and the run goes on")
     r.add_argument("--rerun-save", default=None, help=argparse.SUPPRESS)  # live view into a file (tests)
     add_viewer_options(r, "--rerun")
     r.add_argument("--quiet", action="store_true", help="no progress line")

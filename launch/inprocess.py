@@ -35,7 +35,7 @@ from fleet.faults import lease_steps
 from fleet.leader_machine import LeaderMachine
 from fleet.scenario import Scenario
 from fleet.vessel import FleetBatch
-from fleet.vessel_machine import Out, VesselMachine
+from fleet.vessel_machine import CONTROLLER_FAILED, Out, VesselMachine
 from launch.progress import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
 from plant.machine import Order, PlantMachine
@@ -44,9 +44,9 @@ Sink = Callable[[str, bytes, int], None]  # key, payload, simulation time in ns
 # A sink may also have `extend(keys, payloads, ns)` (many messages of one simulation time at once: the
 # same as one call each, in order) and `records_guidance(step) -> bool` (False: the guidance telemetry
 # of that step is not recorded, so the engine neither makes nor encodes it; no machine reads it).
-QUIET_TOPICS = frozenset(("state", "guidance", "clock", "stats", "cmd", "events", "ship_events"))  # no output
-# comes of delivering these (cmd: the plant's gate; events: a vessel's run_ended), so a batch of only
-# these goes to the sink first and to the machines after, in the same order as one at a time
+QUIET_TOPICS = frozenset(("state", "guidance", "clock", "stats", "cmd"))  # delivering these makes no
+# output (cmd: the plant's gate only), so a batch of only these goes to the sink first and to the
+# machines after, in the same order as one at a time (an event may stop a vessel: one at a time)
 
 
 def t_ns(step: int, dt: float) -> int:
@@ -65,6 +65,7 @@ class InprocessResult:
     leader: list[m.Leader] = field(default_factory=list)  # the formation leader's broadcasts (path following)
     faulted: bool = False  # process or link faults acted: the commands are not one per state and ship
     recording_cut_at: int | None = None  # the step a recorder_kill cut the recording at
+    plugin_failures: list[str] = field(default_factory=list)  # one line per vessel whose plug-in failed
 
     def run_data(self, sc: Scenario, path: Path, scenario_text: str, counts: dict[str, int]) -> RunData:
         """The run as `read_run` would give it back from its file (states, commands, events; not
@@ -75,6 +76,11 @@ class InprocessResult:
                                  self.tau[:, i]) for i, sid in enumerate(sc.ship_ids)}
         return RunData(path, scenario_text, {}, ships, sorted(self.events, key=lambda e: e.t), [],
                        len(self.steps), counts, {}, leader=self.leader)
+
+
+def external_ships(sc: Scenario) -> list[int]:
+    """Ships a program of the user's own answers for (controller "external"): the distributed engine's alone."""
+    return [s.id for s in sc.ships if sc.external(s.id)]
 
 
 def unsupported_faults(sc: Scenario) -> list[str]:
@@ -128,7 +134,9 @@ class Engine:
     def __init__(self, sc: Scenario, run: str, sink: Sink):
         self.sc, self.sink = sc, sink
         self.extend = getattr(sink, "extend", None)  # many messages in one call (see Sink)
-        self.records_guidance = getattr(sink, "records_guidance", None)
+        # guidance of steps not recorded is not made (_Unsent); with sensors the vessel machine adds
+        # what the law read to each guidance message, so there every one is made
+        self.records_guidance = getattr(sink, "records_guidance", None) if sc.sensors is None else None
         self.telemetry = True  # this step's guidance is made (False: _Unsent instead, see _Batch)
         self.keys = m.Keys(run)
         self.dt = sc.timing.dt
@@ -145,15 +153,19 @@ class Engine:
         self.key = {(topic, sid): getattr(keys, topic)(sid) for sid in sc.ship_ids
                     for topic in ("state", "cmd", "guidance", "feedback", "ship_events")}
         self.key.update({("clock", None): keys.clock, ("events", None): keys.events, ("stats", None): keys.stats,
-                         ("leader", None): keys.leader})
+                         ("leader", None): keys.leader, ("leader_events", None): keys.leader_events})
         process_faulted = {o.ship for o in self.plant.orders if o.ship is not None
                            and not o.action.startswith("leader_")}
-        self.faulted = bool(process_faulted) or any(f.__struct_config__.tag not in ("thrust_limit", "disturbance")
+        self.faulted = bool(process_faulted) or any(f.__struct_config__.tag not in ("thrust_limit", "disturbance",
+                                                                                     "measurement_dropout")
                                                     for f in sc.faults)
         # one process per faulted ship (a fault hits its process alone); the others share one machine
         # (their controllers are independent: grouping them changes no byte)
-        rest = [s for s in sc.ship_ids if s not in process_faulted]
-        self.groups: list[list[int]] = [[s] for s in sc.ship_ids if s in process_faulted] + ([rest] if rest else [])
+        # a plug-in's ship is a process of its own too: its failure stops its vessel alone
+        alone = process_faulted | {s for s in sc.ship_ids if sc.plugin_of(s) is not None}
+        rest = [s for s in sc.ship_ids if s not in alone]
+        self.groups: list[list[int]] = [[s] for s in sc.ship_ids if s in alone] + ([rest] if rest else [])
+        self.plugin_failures: list[str] = []  # the line of each vessel whose plug-in controller failed
         self.vessels: dict[int, _Proc | None] = {}  # group index -> its process (None: killed)
         self.group_of = {s: i for i, g in enumerate(self.groups) for s in g}
         for i in range(len(self.groups)):
@@ -205,11 +217,13 @@ class Engine:
                     if p is not None and p.deliver("leader", o.msg):
                         p.machine.leader(o.msg)
                         self.emit(p.machine.take(), p.published)
-            else:  # events, ship_events
+            else:  # events, ship_events, leader_events
                 self._event(o.msg)
 
     def _event(self, ev: m.Event) -> None:
         self.events.append(ev)
+        if ev.kind == CONTROLLER_FAILED:
+            self._stop_failed(ev.ship)
         if ev.kind == "run_ended":
             for p in self.vessels.values():
                 if p is not None and p.deliver("event", ev):
@@ -231,11 +245,21 @@ class Engine:
             self.extend(keys, m.encode_many(msgs), self.ns)
         command = self.plant.command
         for o in outs:
-            topic = o.topic
-            if topic == "cmd":
+            if o.topic == "cmd":
                 command(o.ship, o.msg)
-            elif topic == "events" or topic == "ship_events":
-                self._event(o.msg)
+
+    def _stop_failed(self, ship: int) -> None:
+        """A vessel whose plug-in controller failed stops, as its process does (exit code 8): gone
+        from then on, its token with it, as a killed one."""
+        i = self.group_of[ship]
+        p = self.vessels[i]
+        if p is None or p.machine.failed is None:
+            return
+        self.vessels[i] = None
+        self.plugin_failures.append(f"error: {p.machine.failed}")
+        self._say_counts(i, p)  # as its node does as it leaves
+        for s in self.groups[i]:
+            self._vessel_token(s, False)
 
     def _to_leader(self, kind: str, item: object) -> None:
         lp = self.leader
@@ -387,19 +411,21 @@ class Engine:
                                               "delayed_by_fault": dict(link.delayed_by_fault)})
         self.emit(self.plant.take(), self.plant_pub)
 
+    def _say_counts(self, i: int, p: _Proc) -> None:
+        """Vessel group i's node_counts event, as its node says it when it leaves."""
+        c = p.machine.counts()
+        ids = self.groups[i]
+        detail = {"node": "vessel-" + "-".join(map(str, ids)), "published": dict(p.published),
+                  "bad": c["bad"], "bad_by_reason": c["bad_by_reason"], "leader_links": c["leader_links"]}
+        self.emit([Out("ship_events", ids[0], m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, ids[0], detail, None))])
+
     def leaving_counts(self) -> None:
         """The node_counts events of the vessel and leader processes still there at the end, as each
         node says them as it leaves (a killed process says none; a restarted one counts from its
         restart). A vessel group is named by its ships, as a node running several ships is."""
         for i, p in self.vessels.items():
-            if p is None:
-                continue
-            c = p.machine.counts()
-            ids = self.groups[i]
-            detail = {"node": "vessel-" + "-".join(map(str, ids)), "published": dict(p.published),
-                      "bad": c["bad"], "bad_by_reason": c["bad_by_reason"], "leader_links": c["leader_links"]}
-            self.emit([Out("ship_events", ids[0], m.Event(m.SCHEMA_VERSION, 0.0, m.NODE_COUNTS, ids[0], detail,
-                                                           None))])
+            if p is not None:
+                self._say_counts(i, p)
         lp = self.leader
         if lp is not None:
             c = lp.machine.counts()
@@ -479,6 +505,9 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     0..N and the commands answering each are emitted, like the distributed fleet does. `stop` is
     called between steps and may raise to end the run there (a StopRequest's `check`)."""
     n_steps = sc.steps if steps is None else steps
+    if external_ships(sc):
+        raise ValueError(f"ships {external_ships(sc)} have an external controller, a process of their own: "
+                         "run them with --engine distributed")
     eng = Engine(sc, run, sink)
     core = eng.plant.core
     n = len(sc.ship_ids)
@@ -506,7 +535,7 @@ def run_inprocess(sc: Scenario, run: str, sink: Sink, steps: int | None = None, 
     eng.leaving_counts()
     s = np.arange(n_steps + 1)
     return InprocessResult(s, s * sc.timing.dt, eta, nu, tau, prog.elapsed(), eng.events, eng.leader_msgs,
-                           eng.faulted, eng.cut_at)
+                           eng.faulted or bool(eng.plugin_failures), eng.cut_at, eng.plugin_failures)
 
 
 def fault_free_eta(sc: Scenario, steps: int) -> np.ndarray:

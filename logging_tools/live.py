@@ -19,15 +19,24 @@ series breaks (a `Clear`) where a ship's drawn rows skip one: its source was los
 run)` declares the subscribers for all of them on a Zenoh session (the launcher's hub session).
 `close()` waits a moment for the run's last rows, which the subscribers' threads may still be
 taking in, then sends everything.
+
+The view never holds the run up: a viewer that goes away (closed, killed) or stops taking rows
+within SEND_WAIT_S turns the view off with one line (`off`), and nothing is sent after; the end of
+a run waits at most SEND_WAIT_S for delivery and for the stream to close.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import sys
 import threading
 from collections import deque
+from collections.abc import Callable
+from types import ModuleType
 from typing import TYPE_CHECKING
 
+import msgspec
 import numpy as np
 
 from fleet import messages as m
@@ -37,12 +46,14 @@ from fleet.scenario import Scenario
 from logging_tools.mcap_io import guidance_arrays
 from logging_tools.replay import (
     APP_ID,
+    SEA_MEAN_S,
     TRAIL_POINTS,
     TRAIL_S,
     Layer,
     blueprint,
     break_layers,
     colour,
+    current_layers,
     event_layers,
     formation_layers,
     guidance_entities,
@@ -53,11 +64,13 @@ from logging_tools.replay import (
     log_map_frame,
     log_path,
     log_properties,
+    log_sea_styles,
     log_ship_styles,
     log_true_b_style,
     map_layers,
     merge_layers,
     runs_underactuated,
+    sea_force_layers,
     send_layers,
     thrust_layers,
     true_b_layers,
@@ -71,14 +84,44 @@ if TYPE_CHECKING:
 LIVE_RATE_HZ = 5.0
 FLUSH_S = 0.25  # wall seconds: rows are sent in blocks, none held longer than this
 LIVE_KINDS = ("state", "guidance", "events")
-SEND_WAIT_S = 5.0  # wall seconds the end of a run waits for its last rows to reach a viewer (one gone: not for ever)
+SEND_WAIT_S = 5.0  # wall seconds a block, or the run's last rows, may take to reach a viewer (one gone: not for ever)
+QUIET_SDK_LOG = "warn,re_grpc_client=off,re_sdk=off"  # RUST_LOG while rerun is imported (`import_rerun_quietly`)
+
+
+def import_rerun_quietly() -> ModuleType:
+    """The rerun module, its SDK's own log lines about a lost connection silenced (the view says that
+    in one line of its own, `LiveView.off`). Rust's logging reads RUST_LOG once, when rerun is first
+    imported; it is set for that moment only, so the fleet's nodes started later keep theirs."""
+    if "rerun" in sys.modules:
+        return sys.modules["rerun"]
+    before = os.environ.get("RUST_LOG")
+    if before is None:
+        os.environ["RUST_LOG"] = QUIET_SDK_LOG
+    try:
+        import rerun as rr
+    finally:
+        if before is None:
+            os.environ.pop("RUST_LOG", None)
+    return rr
+
+
+def _within(fn: Callable[[], object], timeout_s: float) -> bool:
+    """Run fn on a thread of its own; False if it has not returned within timeout_s (it is left to
+    finish by itself, a daemon that cannot hold the process)."""
+    t = threading.Thread(target=fn, name="live-view-close", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    return not t.is_alive()
 
 
 class LiveView:
-    def __init__(self, rec: RecordingStream, sc: Scenario, run: str = "live", engine: str | None = None):
-        import rerun as rr
-
+    def __init__(self, rec: RecordingStream, sc: Scenario, run: str = "live", engine: str | None = None,
+                 replay_hint: str = "`fleet replay RUN --spawn`"):
+        rr = import_rerun_quietly()
         self.rr, self.stream, self.sc = rr, rec, sc
+        self.replay_hint = replay_hint
+        self.failed: str | None = None  # why the view is off, once it is (`off`)
+        self._off_lock = threading.Lock()
         dt = sc.timing.dt
         self.every = max(1, int(round(1.0 / (LIVE_RATE_HZ * dt))))
         self.gap = max(1, int(round(TRAIL_S / TRAIL_POINTS / dt)))
@@ -102,6 +145,17 @@ class LiveView:
         self.errors: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # ship -> (step, formation error) of the newest
         self.pending: list[Layer] = []  # layers not sent yet
         self.closed = False
+        # with a [sea]: each ship's running sums of b_env (the last SEA_MEAN_S of them and the one
+        # before: its trailing mean, as the replay takes it), b_env at the drawn steps (for V), and
+        # the guidance drawn before its state brought b_env
+        self.sea = sc.sea is not None
+        self.sea_rows = max(1, round(SEA_MEAN_S / dt))
+        self.sea_sums: dict[int, deque] = {sid: deque([(0.0, 0.0, 0.0)], maxlen=self.sea_rows + 1)
+                                           for sid in sc.ship_ids}
+        self.sea_last: dict[int, int] = {}
+        self.sea_seen: dict[int, int] = {sid: 0 for sid in sc.ship_ids}
+        self.b_env_at: dict[int, dict[int, tuple]] = {sid: {} for sid in sc.ship_ids}
+        self.early: dict[int, list[m.Guidance]] = {sid: [] for sid in sc.ship_ids}
         w0 = sc.leader.varpi0
         w_lo, w_hi = w0 - 20, w0 + sc.leader.speed * sc.timing.duration * 1.5 + 20
         log_path(rec, rr, self.path, w_lo, w_hi)
@@ -113,6 +167,8 @@ class LiveView:
         log_properties(rec, rr, meta, sc, run)
         for i, sid in enumerate(sc.ship_ids):
             log_ship_styles(rec, rr, sid, colour(i), sc.controller_kind(sid) == "guided_underactuated")
+            if self.sea:
+                log_sea_styles(rec, rr, sid, colour(i))
         log_true_b_style(rec, rr)
         log_event_styles(rec, rr)
         self._stop = threading.Event()
@@ -124,12 +180,37 @@ class LiveView:
         while not self._stop.wait(FLUSH_S):
             with self.lock:
                 self._send_pending()
+            self._delivered()  # outside the lock: the subscribers' threads never wait on the viewer
 
     def _send_pending(self) -> None:
         """Send what arrived as one block per entity (the caller holds the lock)."""
-        if self.pending and not self.closed:
+        if self.pending and not self.closed and self.failed is None:
             layers, self.pending = merge_layers(self.pending), []
-            send_layers(self.stream, self.rr, layers)
+            try:
+                send_layers(self.stream, self.rr, layers)
+            except Exception as exc:  # noqa: BLE001 - whatever the SDK raises, the run goes on
+                self.off(exc)
+        elif self.failed is not None:
+            self.pending = []
+
+    def _delivered(self) -> None:
+        """Wait (up to SEND_WAIT_S) until what was sent reached the viewer or file; a connection
+        severed (the viewer closed or killed) or a viewer that takes no more turns the view off."""
+        if self.failed is not None:
+            return
+        try:
+            self.stream.flush(timeout_sec=SEND_WAIT_S)
+        except Exception as exc:  # noqa: BLE001 - rerun raises RuntimeError; the run goes on either way
+            self.off(exc)
+
+    def off(self, why: BaseException | str) -> None:
+        """Stop sending, and say so in one line (once, whichever thread finds out first)."""
+        with self._off_lock:
+            if self.failed is not None:
+                return
+            self.failed = str(why).splitlines()[0] if str(why) else type(why).__name__
+        print(f"live view off: the Rerun viewer stopped taking the run ({self.failed}); the run goes on and is "
+              f"recorded: replay it afterwards with {self.replay_hint}", file=sys.stderr, flush=True)
 
     def _emit(self, layers: list[Layer], step: int) -> None:
         self.pending += layers
@@ -146,15 +227,20 @@ class LiveView:
         subscribers' threads may lag the run's end)."""
         with self.arrived:
             self.arrived.wait_for(self._complete, timeout=wait_s)
+            for sid, early in self.early.items():  # its state never came: V with the scenario's b
+                self.early[sid] = []
+                for g in early:
+                    self._guidance(g, fallback=True)
             for sid, rows in self.waiting.items():  # guidance whose state never came: no mediator
                 if rows:
                     self.pending += self._guidance_map(sid, rows)
                     self.waiting[sid] = []
             self._send_pending()
-        self.stream.flush(timeout_sec=SEND_WAIT_S)
+        self._delivered()
 
     def close(self, wait_s: float = 1.0) -> None:
-        """Send everything and close the stream (a viewer's connection or the .rrd file)."""
+        """Send everything and close the stream (a viewer's connection or the .rrd file), never
+        waiting more than about wait_s + 2 SEND_WAIT_S on a viewer."""
         if self.closed:
             return
         self._stop.set()
@@ -162,7 +248,8 @@ class LiveView:
         self.flush(wait_s)
         with self.lock:
             self.closed = True
-        self.stream.disconnect()
+        if not _within(self.stream.disconnect, SEND_WAIT_S):
+            self.off(f"closing the connection took more than {SEND_WAIT_S:g} s")
 
     # -- taking messages in -------------------------------------------------------------------------
     def _leader_at(self, step: int) -> float:
@@ -236,10 +323,38 @@ class LiveView:
             return []
         return break_layers(entities, np.array([last, step]), self.sc.timing.dt, self.every)
 
+    def _sea(self, st: m.ShipState) -> list[Layer]:
+        """This state's sea: its b_env into the ship's running sums; at a drawn step the trailing
+        mean (once a whole window is in) and the current's arrow, and b_env kept for V."""
+        sid = st.ship
+        if st.b_env is msgspec.UNSET or st.step <= self.sea_last.get(sid, -1):
+            return []
+        self.sea_last[sid] = st.step
+        c = self.sea_sums[sid]
+        last = c[-1]
+        c.append((last[0] + st.b_env[0], last[1] + st.b_env[1], last[2] + st.b_env[2]))
+        self.sea_seen[sid] += 1
+        if st.step % self.every:
+            return []
+        self.b_env_at[sid][st.step] = st.b_env
+        steps, t = np.array([st.step]), np.array([st.t])
+        out = current_layers(sid, steps, t, np.array([st.eta]), np.array([st.current]))
+        if self.sea_seen[sid] >= self.sea_rows:
+            n, lo, hi = self.sea_rows, c[0], c[-1]
+            out += sea_force_layers(sid, steps, t, np.array([[(hi[j] - lo[j]) / n for j in range(3)]]))
+        return out
+
     def _state(self, st: m.ShipState) -> None:
         sc, sid = self.sc, st.ship
         layers = self._place_marks(st, self._leader_at(st.step)) if self.marks else []
         layers += self._thrust(st)
+        if self.sea:
+            layers += self._sea(st)
+            early = [g for g in self.early[sid] if g.step <= st.step]
+            if early:  # guidance that came before this state: drawn once its b_env is in
+                self.early[sid] = [g for g in self.early[sid] if g.step > st.step]
+                for g in early:
+                    self._guidance(g)
         h = self.hist[sid]
         if st.step % self.keep or (h and st.step <= h[-1][0]):  # every is a multiple of keep
             if layers:
@@ -267,14 +382,21 @@ class LiveView:
             layers += self._guidance_map(sid, ready)
         self._emit(layers, st.step)
 
-    def _guidance(self, g: m.Guidance) -> None:
+    def _guidance(self, g: m.Guidance, fallback: bool = False) -> None:
         if g.step % self.every:
             return
         sc, sid = self.sc, g.ship
         gd = guidance_arrays([g])
+        b_true = true_disturbance(sc, self.events, gd["step"])
+        if self.sea and not fallback:  # V with the sea's force at this step, as the replay takes it
+            env = self.b_env_at[sid].pop(g.step, None)
+            if env is None:
+                self.early[sid].append(g)
+                return
+            b_true = np.array([env], dtype=float)
         layers = self._breaks("guidance", sid, g.step,
                               guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"))
-        layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, self.events, gd["step"]))
+        layers += guidance_series_layers(sc, sid, gd, b_true)
         h = self.hist[sid]
         if h and h[-1][0] >= g.step:  # the state of this step is in (the mediator and arrow need it)
             layers += self._guidance_map(sid, [gd])
@@ -295,10 +417,7 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
     for without end, `cancel` stops the wait), or, for tests, into an .rrd file. When no viewer comes
     up, one line says the live view is off and how to see the run afterwards (`replay_hint`), and
     None is returned: the run goes on, its recording is the record."""
-    import sys
-
-    import rerun as rr
-
+    rr = import_rerun_quietly()
     rec = rr.RecordingStream(APP_ID, recording_id=f"{run}-live")
     if save:
         rec.save(save, default_blueprint=blueprint(sc.timing.duration, underactuated=runs_underactuated(sc)))
@@ -312,4 +431,4 @@ def start_live_view(sc: Scenario, run: str, save: str | None = None, engine: str
         rec.connect_grpc(viewer.url, default_blueprint=blueprint(underactuated=runs_underactuated(sc)))
         print(f"live view: a Rerun viewer (pid {viewer.pid}, listening on {LOOPBACK}:{viewer.port} only)",
               file=sys.stderr)
-    return LiveView(rec, sc, f"{run}-live", engine)
+    return LiveView(rec, sc, f"{run}-live", engine, replay_hint)

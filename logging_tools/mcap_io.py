@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from fleet import messages as m
 from fleet import topics
 from fleet.files import open_regular
+from fleet.plugins import MAX_TELEMETRY, telemetry_name_ok
 from logging_tools import foxglove as fox
 from logging_tools.mcap_reader import MAGIC, Damage, RawMessage, Reading, bulk
 from logging_tools.mcap_reader import read as read_bytes
@@ -650,6 +651,10 @@ class ShipSeries:
     # per state row, the tau the plant held over the step that led to it (None: a file whose states
     # lack the field, recorded before it existed)
     tau_applied: np.ndarray | None = None
+    # per state row, with a [sea]: the sea's force on the ship as the law's model sees it (earth-fixed
+    # X, Y, N: what b_hat estimates) and the water's velocity (north, east); None without a sea
+    b_env: np.ndarray | None = None
+    current: np.ndarray | None = None
 
 
 @dataclass
@@ -806,6 +811,8 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
     undecodable: dict[str, int] = {}
     clock_steps = 0
     ignored: dict[str, int] = {}  # messages on a key of the run's kinds that did not fit their key
+    # written before the leader had its own events key: its events are on the run's (fleet.topics)
+    legacy = topics.LEADER_EVENTS_META not in metadata.get("fleetsim", {})
     for topic, msgs in per_topic.items():
         tp = topics.classify(topic, root)
         kind = tp.kind if tp is not None else None
@@ -817,7 +824,7 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
         if kind == "clock":
             clock_steps = len(decoded)
         elif kind == "events":
-            fits = [e for e in decoded if topics.event_belongs(tp, e.kind, e.ship, e.detail)]
+            fits = [e for e in decoded if topics.event_belongs(tp, e.kind, e.ship, e.detail, legacy)]
             if len(fits) < len(decoded):
                 ignored[topic] = len(decoded) - len(fits)
             events.extend(fits)
@@ -842,6 +849,9 @@ def _read_run(path: Path, quiet: bool, kinds: Collection[str] | None) -> RunData
                 s.nu = np.array([d.nu for d in decoded])
                 if b'"tau_applied"' in msgs[0]:
                     s.tau_applied = np.array([d.tau_applied for d in decoded])
+                if all(d.b_env is not msgspec.UNSET and d.current is not msgspec.UNSET for d in decoded):
+                    s.b_env = np.array([d.b_env for d in decoded], dtype=float)
+                    s.current = np.array([d.current for d in decoded], dtype=float)
             elif kind == "cmd" and decoded:
                 s.cmd_step = np.array([d.step for d in decoded])
                 s.cmd_t = np.array([d.t for d in decoded])
@@ -873,7 +883,12 @@ def guidance_arrays(msgs: list[m.Guidance]) -> dict[str, np.ndarray]:
     columns = list(zip(*map(msgspec.structs.astuple, msgs), strict=True)) or [()] * len(names)
     g = {"step": np.array(columns[names.index("step")], dtype=int), "t": np.array(columns[names.index("t")])}
     for name, column in zip(names, columns, strict=True):
-        if name not in ("version", "ship", "step", "t"):
+        if name == "telemetry":  # a plug-in's own fields: one array each, NaN at a step without it; the
+            # first MAX_TELEMETRY well-formed names only (what a plug-in may give: the rest is a forged message's)
+            names = dict.fromkeys(k for d in column if d for k in d if telemetry_name_ok(k))
+            for k in list(names)[:MAX_TELEMETRY]:
+                g[f"telemetry.{k}"] = np.array([d.get(k, np.nan) if d else np.nan for d in column], dtype=float)
+        elif name not in ("version", "ship", "step", "t"):
             g[name] = np.array(column, dtype=float)
     return g
 

@@ -66,7 +66,10 @@ HEADING_M = 2.5  # the heading tick drawn from each ship's position, metres
 # Shade of the ship's colour per layer: mixed towards white by f (see `shade`); never towards black,
 # which vanishes on the dark theme, and not so pale that it vanishes on the light one.
 SHADE = {"hull": 0.0, "position": 0.0, "trail": 0.0, "track": 0.0, "slot": 0.35, "mediator": 0.2,
-         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35}
+         "collaborator": 0.35, "desired_velocity": 0.15, "e_tilde": 0.35, "sea": 0.35, "measured": 0.3}
+CURRENT_COLOUR = (240, 190, 60)  # the water's velocity at each ship: amber, no ship's colour, on both themes
+SEA_MEAN_S = 5.0  # the sea force beside b_hat: its trailing mean over this long
+CURRENT_ARROW_S = 40.0  # the current's arrow on the map: how far the water goes in this time
 AXES_B = ("x", "y", "N")  # earth-fixed b = [b_x, b_y, b_N]
 AXES_TAU = ("X", "Y", "N")  # body-fixed tau = [X, Y, N]
 V_ENTITY = "/errors/log10_V"
@@ -86,7 +89,11 @@ TAU_VIEWS = [(f"τ_{a} applied [{'Nm' if a == 'N' else 'N'}]", f"/thrust/{a}") f
 # a ship running the underactuated law (docs/underactuated.md) also has these, in the law's tabs
 UNDERACTUATED_VIEWS = [("β sideslip [rad]", "/underactuated/sideslip"),
                        ("ψ_f, ψ_cmd [rad]", "/underactuated/heading"), ("ŵ [kg m/s]", "/underactuated/w_hat")]
-SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS
+# under [sensors] (docs/sea.md): truth against what each vessel measured, in the law's tabs too
+SENSOR_VIEWS = [("ψ true, measured [rad]", "/sensors/heading"), ("|p measured − p| [m]", "/sensors/position_error")]
+# a ship running a plug-in controller (docs/plugins.md): what its telemetry() gave, /plugin/<name>/<ship>
+PLUGIN_VIEWS = [("plug-in telemetry", "/plugin")]
+SERIES_VIEWS = ERROR_VIEWS + LAW_VIEWS + B_VIEWS + TAU_VIEWS + UNDERACTUATED_VIEWS + PLUGIN_VIEWS + SENSOR_VIEWS
 
 
 def ship_name(sid: int) -> str:
@@ -107,12 +114,14 @@ def sim_time_ns(t: np.ndarray) -> np.ndarray:
 
 
 def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 0, 0),
-              underactuated: bool = False) -> Blueprint:
+              underactuated: bool = False, plugin: bool = False, sensors: bool = False) -> Blueprint:
     """The layout: map and events left, the errors in the middle, disturbance and thrust right.
     Every time series shows the whole run (0 to `duration` s of simulation time) whatever the cursor.
     `active`: the tab shown first in each of the three tab groups (formation error, law, b and tau);
     `underactuated`: a ship runs the underactuated law, whose sideslip, heading reference and
-    observer get tabs beside the law's."""
+    observer get tabs beside the law's; `plugin`: a ship runs a plug-in controller, whose own
+    telemetry gets a tab there too; `sensors`: the vessels measure (`[sensors]`), and truth against
+    measurement gets tabs there too."""
     import rerun.blueprint as rrb
 
     axis_x = None
@@ -133,7 +142,8 @@ def blueprint(duration: float | None = None, active: tuple[int, int, int] = (0, 
                          rrb.TextLogView(origin="/events", name="Events"), row_shares=[3, 1]),
             rrb.Vertical(rrb.Tabs(*[series(n, o, "LeftBottom") for n, o in ERROR_VIEWS], active_tab=active[0]),
                          rrb.Tabs(*[series(n, o) for n, o in LAW_VIEWS + (UNDERACTUATED_VIEWS if underactuated
-                                                                          else [])],
+                                                                          else [])
+                                    + (PLUGIN_VIEWS if plugin else []) + (SENSOR_VIEWS if sensors else [])],
                                   active_tab=active[1]), row_shares=[1, 1]),
             rrb.Tabs(rrb.Vertical(*[series(n, o, "RightBottom") for n, o in B_VIEWS], name="b̂ and true b"),
                      rrb.Vertical(*[series(n, o) for n, o in TAU_VIEWS], name="τ applied"), active_tab=active[2]),
@@ -266,6 +276,69 @@ def log_ship_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[i
                 static=True)
 
 
+def log_sea_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
+    """A ship's sea force b_env beside its b_hat (a lighter shade, thinner), its current on the map."""
+    name = ship_name(sid)
+    for a in AXES_B:
+        rec.log(f"/disturbance/{a}/sea_{name}", rr.SeriesLines(colors=[shade(col, SHADE["sea"])],
+                                                               names=[f"{name} sea b_{a} ({SEA_MEAN_S:g} s mean)"],
+                                                               widths=[1.0]),
+                static=True)
+
+
+def trailing_mean(x: np.ndarray, rows: int) -> np.ndarray:
+    """Each row's mean over itself and the rows - 1 before it (fewer at the start), per column."""
+    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), x]), axis=0)
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(i - rows, 0)
+    return (c[i] - c[lo]) / (i - lo)[:, None]
+
+
+def slow_sea(s: ShipSeries, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, t, b_env's trailing SEA_MEAN_S mean) from the first row with a whole window behind it."""
+    rows = max(1, round(SEA_MEAN_S / dt))
+    slow = trailing_mean(s.b_env, rows)[rows - 1:]
+    return s.state_step[rows - 1:], s.state_t[rows - 1:], slow
+
+
+def sea_layers(sid: int, s: ShipSeries, mk: np.ndarray, dt: float) -> list[Layer]:
+    """The force the sea puts on the ship as its law's model sees it (b_env: what b_hat estimates),
+    per axis, as its trailing SEA_MEAN_S mean: first-order waves (periods of about a second at model
+    scale) average out there, leaving what an integrating estimate can follow; and the water's
+    velocity at the ship on the map (at the rows mk)."""
+    slow_steps, slow_t, slow = slow_sea(s, dt)
+    return sea_force_layers(sid, slow_steps, slow_t, slow) + current_layers(
+        sid, s.state_step[mk], s.state_t[mk], s.eta[mk], s.current[mk])
+
+
+def sea_force_layers(sid: int, steps: np.ndarray, t: np.ndarray, slow: np.ndarray) -> list[Layer]:
+    """Each axis of the sea force's trailing mean (rows of slow) beside the ship's b_hat."""
+    name = ship_name(sid)
+    return [Layer(f"/disturbance/{a}/sea_{name}", "Scalars", steps, t, {"scalars": slow[:, j]})
+            for j, a in enumerate(AXES_B)]
+
+
+def current_layers(sid: int, steps: np.ndarray, t: np.ndarray, eta: np.ndarray, current: np.ndarray) -> list[Layer]:
+    """The water's velocity at the ship, an arrow CURRENT_ARROW_S long (where the water carries a
+    floating thing in that time), at these rows."""
+    n = len(steps)
+    vc = current * CURRENT_ARROW_S
+    return [Layer(f"/map/{ship_name(sid)}/current", "Arrows2D", steps, t,
+                  {"origins": to_map(eta[:, 0], eta[:, 1]), "vectors": to_map(vc[:, 0], vc[:, 1]),
+                   "colors": _tile(CURRENT_COLOUR, n), "radii": np.full(n, -1.0, np.float32),
+                   "labels": np.array([f"current ({CURRENT_ARROW_S:g} s of drift)"] * n, dtype=object),
+                   "show_labels": np.zeros(n, dtype=bool)})]
+
+
+def sea_force_at(s: ShipSeries, steps: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """The states' b_env at these steps (a step with no state: `fallback`'s row)."""
+    if s.b_env is None or len(s.state_step) == 0:
+        return fallback
+    idx = np.minimum(np.searchsorted(s.state_step, steps), len(s.state_step) - 1)
+    ok = s.state_step[idx] == steps
+    return np.where(ok[:, None], s.b_env[idx], fallback)
+
+
 def log_true_b_style(rec: RecordingStream, rr: ModuleType) -> None:
     for a in AXES_B:
         rec.log(f"/disturbance/{a}/true", rr.SeriesLines(colors=[TRUE_B_COLOUR], names=[f"true b_{a}"], widths=[3.0]),
@@ -386,6 +459,13 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
     name, steps, t = ship_name(sid), gd["step"], gd["t"]
     V = full_clf(sc, gd["V_g"], gd["b_hat"], b_true, sid)
     more = []
+    if sc.plugin_of(sid) is not None:  # a plug-in's ship: the guidance along its track and the plug-in's own
+        # telemetry; not the internals of the law run alongside (z, V, b_hat), which steer nothing
+        return [Layer(f"/plugin/{k[len('telemetry.'):]}/{name}", "Scalars", steps, t, {"scalars": v})
+                for k, v in gd.items() if k.startswith("telemetry.")] + [
+            Layer(f"/errors/along_cross/{name}", "Scalars", steps, t,
+                  {"scalars": np.column_stack([gd["s_tilde"], gd["e_tilde"]])}),
+            Layer(f"/errors/omega_tilde/{name}", "Scalars", steps, t, {"scalars": gd["omega_tilde"]})]
     if sc.controller_kind(sid) == "guided_underactuated":  # its telemetry: sideslip, heading reference, observer
         more = [Layer(f"/underactuated/sideslip/{name}", "Scalars", steps, t, {"scalars": gd["sideslip"]}),
                 Layer(f"/underactuated/heading/{name}", "Scalars", steps, t,
@@ -400,6 +480,36 @@ def guidance_series_layers(sc: Scenario, sid: int, gd: dict[str, np.ndarray], b_
         Layer(f"{V_ENTITY}/{name}", "Scalars", steps, t, {"scalars": np.log10(np.maximum(V, 1e-300))}),
     ] + [Layer(f"/disturbance/{a}/{name}", "Scalars", steps, t, {"scalars": gd["b_hat"][:, j]})
          for j, a in enumerate(AXES_B)]
+
+
+def sensor_layers(sid: int, col: tuple[int, int, int], gd: dict[str, np.ndarray], state_steps: np.ndarray,
+                  state_eta: np.ndarray, every: int) -> list[Layer]:
+    """Truth against measurement (`[sensors]`): the heading the plant integrated and the one the
+    vessel's law read, and the distance between the measured and the true position, at every guidance
+    row with a state; on the map, the measured position as a small lighter dot at the map rows."""
+    if "eta_measured" not in gd or gd["eta_measured"].ndim != 2:
+        return []
+    name = ship_name(sid)
+    ok, pe = positions_at(state_steps, state_eta, gd["step"])
+    steps, t, em = gd["step"][ok], gd["t"][ok], gd["eta_measured"][ok]
+    mk = steps % every == 0
+    k = int(mk.sum())
+    return [
+        Layer(f"/sensors/heading/{name}", "Scalars", steps, t, {"scalars": np.column_stack([pe[:, 2], em[:, 2]])}),
+        Layer(f"/sensors/position_error/{name}", "Scalars", steps, t,
+              {"scalars": np.hypot(em[:, 0] - pe[:, 0], em[:, 1] - pe[:, 1])}),
+        Layer(f"/map/{name}/measured", "Points2D", steps[mk], t[mk],
+              {"positions": to_map(em[mk, 0], em[mk, 1]), "colors": _tile(shade(col, SHADE["measured"]), k),
+               "radii": np.full(k, -2.0, np.float32), "draw_order": np.full(k, 45.0, np.float32)}),
+    ]
+
+
+def log_sensor_styles(rec: RecordingStream, rr: ModuleType, sid: int, col: tuple[int, int, int]) -> None:
+    name = ship_name(sid)
+    rec.log(f"/sensors/heading/{name}", rr.SeriesLines(colors=[col, shade(col, SHADE["measured"])],
+                                                       names=[f"{name} ψ true", f"{name} ψ measured"],
+                                                       widths=[1.5, 1.0]), static=True)
+    rec.log(f"/sensors/position_error/{name}", rr.SeriesLines(colors=[col], names=[name], widths=[1.0]), static=True)
 
 
 def true_b_layers(steps: np.ndarray, t: np.ndarray, b_true: np.ndarray) -> list[Layer]:
@@ -704,13 +814,21 @@ def log_run(rec: RecordingStream, data: RunData) -> dict[str, int]:
                                                       radii=rr.Radius.ui_points(1.0)), static=True)
         mk = steps % every == 0
         layers += map_layers(sc, path, sid, col, steps[mk], t[mk], eta[mk], leader[steps[mk]], steps, eta, gap)
+        if s.b_env is not None:
+            log_sea_styles(rec, rr, sid, col)
+            layers += sea_layers(sid, s, mk, dt)
         gd = s.guidance
-        if gd:
-            layers += guidance_series_layers(sc, sid, gd, true_disturbance(sc, data.events, gd["step"]))
+        if gd:  # V with the sea's force where the states say it (what b_hat estimates), else the true b
+            b_true = sea_force_at(s, gd["step"], true_disturbance(sc, data.events, gd["step"]))
+            layers += guidance_series_layers(sc, sid, gd, b_true)
             layers += break_layers(guidance_entities(sid, sc.controller_kind(sid) == "guided_underactuated"),
                                    gd["step"], dt, stride)
             gk = gd["step"] % every == 0
             layers += guidance_map_layers(sc, path, sid, col, {k: v[gk] for k, v in gd.items()}, steps, eta)
+            if sc.sensors is not None:
+                log_sensor_styles(rec, rr, sid, col)
+                layers += sensor_layers(sid, col, gd, steps, eta, every)
+                layers += break_layers([f"{o}/{name}" for _, o in SENSOR_VIEWS], gd["step"], dt, stride)
         layers += thrust_layers(*recorded_thrust(s) if s.tau_applied is not None else
                                 (sid, steps, t, applied_thrust(sc, sid, steps, t, s.cmd_step, s.tau,
                                                                membership(data.events, sid, dt))))
@@ -747,7 +865,9 @@ def write_rrd(data: RunData, out: Path, quiet: bool = False, t_read: float = 0.0
 
     run = data.metadata.get("fleetsim", {}).get("run", data.path.parent.name)
     rec = rr.RecordingStream(APP_ID, recording_id=run)
-    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario))
+    bp = blueprint(data.scenario.timing.duration, underactuated=runs_underactuated(data.scenario),
+                   plugin=any(data.scenario.plugin_of(s.id) is not None for s in data.scenario.ships),
+                   sensors=data.scenario.sensors is not None)
     # The .rrd is written from a binary stream by fleetsim, not by Rerun's file sink: on a full disk
     # that sink blocks its flush forever, where a write here fails at once (OutputError).
     with atomic_path(out, same_kind(RRD_MAGIC)) as tmp:

@@ -6,6 +6,7 @@ import json
 import sys
 from collections.abc import Callable
 
+import msgspec
 import numpy as np
 
 from fleet.faults import (
@@ -20,12 +21,15 @@ from fleet.faults import (
 )
 from fleet.messages import NODE_COUNTS
 from fleet.metrics import (
+    AXES,
+    SETTLED_SHARE,
     SLOT_TOLERANCE,
     by_axis,
     format_table,
     formation_error,
     formation_report,
     run_leader,
+    settled_stats,
     ship_summary,
     time_to_slot,
 )
@@ -52,6 +56,8 @@ def ship_status(data: RunData, ship: int) -> tuple[str, str]:
         elif e.kind == "member_rejoined":
             parts.append(f"rejoined at {e.t:.2f} s")
             status = "rejoined"
+        elif e.kind == "controller_failed":  # its vessel's plug-in failed; the plant then loses it
+            parts.append(f"its controller failed at {e.t:.2f} s")
     return status, ", ".join(parts)
 
 
@@ -231,9 +237,9 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
         rows.append(ship_summary(sc, sid, s.state_step, s.state_t, s.eta, cmd_t, tau, leader,
                                  *ship_status(data, sid)))
         errors[sid] = (s.state_t, formation_error(sc, sid, s.state_step, s.eta, leader))
-    if names_models([sh.model for sh in sc.ships]) or any(sc.controller_kind(i) != "guided" for i in sc.ship_ids):
+    if names_models([sh.model for sh in sc.ships]) or any(sc.controller_name(i) != "guided" for i in sc.ship_ids):
         for row in rows:  # each ship's hull and law, where the fleet has more than Cybership II's
-            row["model"], row["controller"] = sc.ship(row["ship"]).model, sc.controller_kind(row["ship"])
+            row["model"], row["controller"] = sc.ship(row["ship"]).model, sc.controller_name(row["ship"])
     out = {"run": data.metadata.get("fleetsim", {}).get("run", data.path.parent.name),
            "scenario": sc.name, "engine": data.metadata.get("fleetsim", {}).get("engine", "?"),
            "mode": data.metadata.get("fleetsim", {}).get("mode", "?"), "steps": last, "ships": rows,
@@ -242,6 +248,12 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
            "damaged_file": [d._asdict() for d in data.damage], "messages_lost_to_damage": data.messages_lost,
            "file_read_note": data.read_note, "misplaced_in_log": dict(data.misplaced)}
     out["recording"] = {"guidance_every": data.guidance_every}
+    if sc.sensors is not None:
+        out["sensors"] = msgspec.to_builtins(sc.sensors)
+    failed = [e for e in data.events if e.kind == "controller_failed" and isinstance(e.detail, dict)]
+    if failed:  # plug-in controllers that stopped their vessels (docs/plugins.md)
+        out["controller_failures"] = [{"ship": e.ship, "t": e.t, "step": e.step, "plugin": e.detail.get("plugin"),
+                                       "error": e.detail.get("error")} for e in failed]
     # the run's end as the plant said it, after its last step, on the run's own events key (read_run
     # keeps no other), and a file that holds that last step: the clock of every step, nothing damaged
     ended = [e for e in data.events if e.kind == "run_ended" and e.step is not None and e.step >= sc.steps]
@@ -253,6 +265,7 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     kills = [f.t for f in sc.faults if isinstance(f, RecorderKillFault) and f.t <= last_t + 10.0]
     out["log_cut_by_recorder_kill"] = kills[0] if kills and data.recovered and not out["completed"] else None
     out["formation"] = _formation(data, leader, leader_U, last)
+    out["settled"] = settled_report(data, errors)
     out.update(timing_report(data, out["mode"]))
     if sc.faults or any(e.kind in ("member_lost", "stale", "bad_message") for e in data.events):
         out["fault_report"] = fault_report(data, errors, fault_free)
@@ -268,6 +281,34 @@ def summarize(data: RunData, fault_free: FaultFreeRun | None = None) -> dict:
     if any(n.startswith("vessel-") for n in node_counts_of(data)):
         out.update(vessel_counts(data, out["completed"] and out["log_cut_by_recorder_kill"] is None))
     return out
+
+
+def settled_report(data: RunData, errors: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+    """The formation error's statistics over the settled window, the last half of the run (from
+    half the last recorded state's time to it): with a moving sea the final error alone says little.
+    With a [sea], also how far the law's estimate b_hat is from the force the sea puts on the ship
+    (the states' b_env, what b_hat estimates) there, per earth-fixed axis, at each guidance row."""
+    last_t = max((float(s.state_t.max()) for s in data.ships.values() if len(s.state_t)), default=0.0)
+    start = (1.0 - SETTLED_SHARE) * last_t
+    rows = []
+    for sid in data.scenario.ship_ids:
+        row: dict = {"ship": sid}
+        t, err = errors.get(sid, (np.zeros(0), np.zeros(0)))
+        row["formation_error_mean_m"], row["formation_error_p95_m"] = settled_stats(t, err, last_t)
+        s = data.ships.get(sid)
+        gd = s.guidance if s is not None else {}
+        if s is not None and s.b_env is not None and "b_hat" in gd and len(s.state_step):
+            idx = np.minimum(np.searchsorted(s.state_step, gd["step"]), len(s.state_step) - 1)
+            ok = (s.state_step[idx] == gd["step"]) & (gd["t"] >= start)
+            b_env, b_hat = s.b_env[idx[ok]], gd["b_hat"][ok]
+            err_b = np.abs(b_hat - b_env)
+            if len(err_b):
+                row["b_hat_error_mean"] = by_axis(err_b.mean(axis=0))
+                row["b_hat_error_p95"] = by_axis(np.percentile(err_b, 95.0, axis=0))
+                row["b_env_mean"] = by_axis(b_env.mean(axis=0))
+                row["b_hat_mean"] = by_axis(b_hat.mean(axis=0))
+        rows.append(row)
+    return {"from_s": start, "to_s": last_t, "ships": rows}
 
 
 def node_counts_of(data: RunData) -> dict[str, dict]:
@@ -353,6 +394,11 @@ def unrecorded(published: dict[str, int], recorded: dict[str, int]) -> dict[str,
 BEHIND_SHARE = 0.05  # a realtime run with more late steps or stale commands than this did not keep real time
 
 
+def kept_real_time(late_share: float, stale_share: float) -> bool:
+    """Whether a realtime run kept real time: few enough late steps and stale commands (BEHIND_SHARE)."""
+    return late_share <= BEHIND_SHARE and stale_share <= BEHIND_SHARE
+
+
 def timing_report(data: RunData, mode: str | None = None) -> dict:
     """Late steps, stale commands and latency where the run recorded them (stats channel); for a
     realtime run, whether it kept real time (`realtime_kept_up`) and, if not, the one-line warning."""
@@ -375,7 +421,7 @@ def timing_report(data: RunData, mode: str | None = None) -> dict:
                                        "max": float(lat.max())}
     if mode == "realtime":
         t = out["timing"]
-        kept_up = t["late_share"] <= BEHIND_SHARE and t["stale_share"] <= BEHIND_SHARE
+        kept_up = kept_real_time(t["late_share"], t["stale_share"])
         out["realtime_kept_up"] = kept_up
         sc = data.scenario
         out["realtime_warning"] = None if kept_up else behind_warning(t["late_share"], t["stale_share"],
@@ -398,9 +444,14 @@ def format_report(summary: dict) -> str:
     every = summary.get("recording", {}).get("guidance_every", 1)
     if every != 1:
         lines.append(f"recording: guidance telemetry every {every} steps (states and commands at every step)")
+    if "sensors" in summary:
+        lines.append(sensors_line(summary["sensors"]))
     if any("model" in r for r in summary["ships"]):
         lines.append("hulls: " + ", ".join(f"ship {r['ship']} {r['model']} ({r['controller']})"
                                            for r in summary["ships"] if "model" in r))
+    for f in summary.get("controller_failures", []):
+        lines.append(f"controller failed: at {f['t']:.2f} s {f['error']}; its vessel stopped, the run went on "
+                     "without it")
     t = summary.get("timing")
     if t and summary.get("mode") == "realtime":
         line = (f"timing: {t['late_steps']} late steps of {t['steps_measured']} ({100 * t['late_share']:.3f} %), "
@@ -454,6 +505,7 @@ def format_report(summary: dict) -> str:
     fm = summary.get("formation")
     if fm:
         lines.extend(format_formation(fm))
+    lines.extend(format_settled(summary.get("settled")))
     if "lost_messages" in summary:
         lost = summary["lost_messages"]
         lines.append("messages lost between the plant and the recorder: "
@@ -495,6 +547,38 @@ def format_report(summary: dict) -> str:
     if summary.get("file_read_note"):
         lines.append(f"note: {summary['file_read_note']}")
     return "\n".join(lines)
+
+
+def sensors_line(s: dict) -> str:
+    """What the vessels measured with (`[sensors]`), in one line."""
+    rate = "every step" if s.get("rate_hz") is None else f"{s['rate_hz']:g} Hz"
+    between = ", dead-reckoned between samples" if s.get("between") == "dead_reckon" else ""
+    own = "; ".join(f"ship {o['id']} " + ", ".join(f"{k.removesuffix('_sigma').replace('_', ' ')} {v:g}"
+                                                     for k, v in o.items() if k != "id" and v is not None)
+                    for o in s.get("ships", []))
+    sig = {k: s.get(k, 0.0) for k in ("position_sigma", "heading_sigma", "velocity_sigma", "yaw_rate_sigma")}
+    return (f"sensors: noise sigma position {sig['position_sigma']:g} m, heading {sig['heading_sigma']:g} rad, "
+            f"velocity {sig['velocity_sigma']:g} m/s, yaw rate {sig['yaw_rate_sigma']:g} rad/s; "
+            f"{rate}{between}; seed {s.get('seed', 0)}" + (f"; own: {own}" if own else ""))
+
+
+def format_settled(st: dict | None) -> list[str]:
+    """The settled window's lines: each ship's formation error (mean, 95th percentile) and, with a
+    sea, b_hat's distance from the sea's force per axis."""
+    if not st or not st["ships"] or st["to_s"] <= 0.0:
+        return []
+    lines = [f"settled (the last half, {st['from_s']:.1f}-{st['to_s']:.1f} s):"]
+    for r in st["ships"]:
+        if r["formation_error_mean_m"] is None:
+            continue
+        line = (f"  ship {r['ship']}: formation error mean {r['formation_error_mean_m']:.3g} m, "
+                f"p95 {r['formation_error_p95_m']:.3g} m")
+        if "b_hat_error_mean" in r:
+            me, p95 = r["b_hat_error_mean"], r["b_hat_error_p95"]
+            line += ("; |b_hat - b_env| mean " + "/".join(f"{me[a]:.3g}" for a in AXES)
+                     + ", p95 " + "/".join(f"{p95[a]:.3g}" for a in AXES) + " (N, N, Nm)")
+        lines.append(line)
+    return lines
 
 
 def lockstep_timing(t: dict) -> str:

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
+import pytest
 import zenoh
 
 from fleet import messages as m
@@ -65,6 +66,16 @@ def assert_same_bytes(mcap: Path, sent: dict[str, list[bytes]], run: str, ships,
     return got
 
 
+def wait_until(cond: Callable[[], object], what: str, timeout: float = 60.0, every: float = 0.02) -> object:
+    """Poll `cond` until it returns something truthy, and return that; the timeout only stops a
+    broken run."""
+    deadline = time.monotonic() + timeout
+    while not (v := cond()):
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(every)
+    return v
+
+
 def run_dir(out: Path) -> Path:
     (d,) = [p for p in Path(out).iterdir() if p.is_dir()]
     return d
@@ -72,6 +83,53 @@ def run_dir(out: Path) -> Path:
 
 def summary(d: Path) -> dict:
     return json.loads((d / "summary.json").read_text())
+
+
+def skip_behind(late_share: float, stale_share: float) -> None:
+    """Skip the rest of a test whose realtime run could not keep real time: its timing shows the
+    machine's load, not the law, so what follows would be no test of the law."""
+    pytest.skip(f"the machine could not keep real time ({100 * late_share:.1f} % of steps late, "
+                f"{100 * stale_share:.1f} % of commands stale): the run shows the load, not the law")
+
+
+def skip_unless_kept_up(s: dict) -> None:
+    """`skip_behind` for a realtime run whose summary.json says it did not keep real time
+    (`realtime_kept_up`, the report's own verdict); one that kept it goes on to every check."""
+    assert s["mode"] == "realtime" and isinstance(s["realtime_kept_up"], bool), s.get("mode")
+    if not s["realtime_kept_up"]:
+        skip_behind(s["timing"]["late_share"], s["timing"]["stale_share"])
+    assert s["realtime_warning"] is None  # kept up: the report says nothing against it
+
+
+def realtime_run(out: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """`fleet run ARGS --out OUT` of a realtime run that must succeed, unless it fell behind real
+    time: a run behind by a loaded machine may end in any way (the law fed stale states diverges, a
+    restarted node is still starting at the end), and then the test is skipped, saying so."""
+    p = fleet("run", *args, "--out", str(out), timeout=timeout, check=False)
+    if p.returncode != 0:
+        skip_if_fell_behind(out)
+        raise AssertionError(f"fleet run {' '.join(args)} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+def skip_if_fell_behind(out: Path) -> None:
+    """For a run in `out` that failed: skip (`skip_unless_kept_up`) if it was a realtime run that fell
+    behind real time; anything else returns, for the caller to fail on."""
+    dirs = [d for d in Path(out).iterdir() if (d / "summary.json").exists()] if Path(out).exists() else []
+    if len(dirs) == 1 and summary(dirs[0]).get("mode") == "realtime":
+        skip_unless_kept_up(summary(dirs[0]))
+
+
+def skip_unless_plant_kept_up(ended: dict, ships: int) -> None:
+    """The same verdict from the plant's run_ended event, for a run with no recorder and vessels
+    played by the test: its late steps over its steps, by the report's rule (`kept_real_time`).
+    Its stale commands are the test's own doing (a played vessel falls silent on purpose), so they
+    are said, not judged."""
+    from logging_tools.report import kept_real_time
+
+    steps = ended["steps"] + 1
+    if not kept_real_time(ended["late_steps"] / steps, 0.0):
+        skip_behind(ended["late_steps"] / steps, ended["stale_commands"] / (ships * steps))
 
 
 def by_ship(rows: list[dict]) -> dict[int, dict]:
@@ -123,8 +181,27 @@ def run_with_side_session(args: list[str], out: Path, run: str, act: Callable[[z
         if p.poll() is None:
             p.kill()
             p.wait()
+    if p.returncode != 0:
+        skip_if_fell_behind(out)  # a realtime run behind by the machine's load may end in any way
     assert p.returncode == 0, f"{stdout}\n{stderr}"
     return subprocess.CompletedProcess(argv, p.returncode, stdout, stderr)
+
+
+def bad_message_reasons(s: zenoh.Session, run: str) -> tuple[set[str], zenoh.Subscriber]:
+    """The reasons of the plant's bad_message events (it says each reason once) from now on, a set
+    filled as they come: what a test that sends bad messages waits for before its session closes
+    (a session closed at once drops what it still has queued). Keep the subscriber while waiting."""
+    seen: set[str] = set()
+
+    def on_event(sample: zenoh.Sample) -> None:
+        try:
+            e = m.decode("events", sample.payload.to_bytes())
+        except m.BadMessage:
+            return
+        if e.kind == "bad_message" and isinstance(e.detail, dict):
+            seen.add(str(e.detail.get("reason")))
+
+    return seen, s.declare_subscriber(m.Keys(run).events, on_event)
 
 
 def documented_report_fields() -> list[re.Pattern]:
@@ -167,9 +244,9 @@ def decoded(got: dict[str, list[bytes]], key: str) -> list[dict]:
 
 
 def run_events(got: dict[str, list[bytes]], run: str, kind: str | None = None) -> list[dict]:
-    """The run's events and the vessels' own (each on its ship's key), in order of step."""
-    ev = [e for key in got if key == f"fleet/{run}/events" or (key.startswith(f"fleet/{run}/ship/")
-                                                              and key.endswith("/events"))
+    """The run's events, the leader's and the vessels' own (each on its own key), in order of step."""
+    ev = [e for key in got if key in (f"fleet/{run}/events", f"fleet/{run}/leader/events")
+          or (key.startswith(f"fleet/{run}/ship/") and key.endswith("/events"))
           for e in decoded(got, key)]
     ev.sort(key=lambda e: (e["step"] if e["step"] is not None else -1))
     return [e for e in ev if kind is None or e["kind"] == kind]
