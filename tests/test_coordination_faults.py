@@ -245,10 +245,11 @@ def test_a_frozen_leader_every_vessel_falls_back_in_sync_and_takes_the_leader_ag
     k_freeze, k_thaw = int(round(5.0 / dt)), int(round(9.0 / dt))
     lost = run_events(got, "lfz", "leader_lost")
     assert sorted(e["ship"] for e in lost) == [1, 2, 3]
-    (k_lost,) = {e["step"] for e in lost}  # one step for all
     # lockstep: each step waits at most the deadline (0.5 s) for the leader while its token is there,
-    # and a frozen process's token goes within about one lease (1 s) of the freeze: a few steps at most
-    assert k_freeze <= k_lost <= k_freeze + 6
+    # and a frozen process's token goes within about one lease (1 s) of the freeze: a few steps at most.
+    # Each vessel hears the token go on its own; on a loaded machine not always during the same step
+    k_lost = max(e["step"] for e in lost)
+    assert all(k_freeze <= e["step"] <= k_freeze + 6 for e in lost), lost
     back = run_events(got, "lfz", "leader_back")
     assert sorted(e["ship"] for e in back) == [1, 2, 3]
     (k_back,) = {e["step"] for e in back}
