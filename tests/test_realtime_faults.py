@@ -277,6 +277,7 @@ class PlayedRun:
         self.hub_ep = f"tcp/127.0.0.1:{free_port()}"
         self.hub = open_hub(self.hub_ep)
         self.states: dict[int, dict[int, m.ShipState]] = {1: {}, 2: {}, 3: {}}
+        self.stats: list[m.StepStats] = []  # the plant's per-step record of which answers came when
         self.tokens = {i: self.hub.liveliness().declare_token(self.keys.alive("vessel", i)) for i in (1, 2, 3)}
 
     def state(self, sample: zenoh.Sample) -> m.ShipState:
@@ -302,7 +303,9 @@ class PlayedRun:
 
         try:
             subs = [hub.declare_subscriber(f"{keys.root}/ship/*/state", on_state),
-                    hub.declare_subscriber(keys.events, event)]
+                    hub.declare_subscriber(keys.events, event),
+                    hub.declare_subscriber(keys.stats, lambda smp: self.stats.append(
+                        m.decode("stats", smp.payload.to_bytes())))]
             plant = subprocess.Popen([sys.executable, "-m", "launch.cli", "plant", "--connect", self.hub_ep,
                                       "--run", self.run, "--scenario", self.f, "--no-recorder", "--quiet"],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -370,6 +373,12 @@ def test_realtime_lost_member_gets_its_policy_even_if_its_last_command_came_that
     skip_unless_plant_kept_up(ended_detail(events), len(sc.ship_ids))  # which step it was lost in needs real time
     lost = [e for e in events if e.kind == "member_lost"]
     assert [(e.ship, e.step) for e in lost] == [(3, L_STEP)], lost  # lost in the step it last answered
+    # the premise, from the plant's own timing record: the surge answering step L_STEP came within it
+    came = [st.step for st in r.stats for ship, a in zip(st.ships, st.answered, strict=True)
+            if ship == 3 and a == L_STEP]
+    if came != [L_STEP]:
+        pytest.skip(f"on this loaded machine the surge answering step {L_STEP} reached the plant "
+                    f"{'in step ' + str(came[0]) if came else 'not at all'}, not within its step")
     core = PlantCore(sc)
     want, other = ((0.0, 0.0, 0.0), surge) if policy == "zero" else (surge, (0.0, 0.0, 0.0))
     for k in range(L_STEP + 1, sc.steps):
