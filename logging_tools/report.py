@@ -411,8 +411,12 @@ def timing_report(data: RunData, mode: str | None = None) -> dict:
     late_answers = sum(1 for s in data.stats for a in s.answered if a < s.step)
     # every live ship owes an answer each step: on time, or stale (late answers count as stale there)
     on_time = sum(len(s.ships) for s in data.stats) - late_answers
+    # a frozen member is stale by design from its freeze until it is lost: the fault's, not the machine's
+    frozen = frozen_steps(data.events)
+    stale_frozen = sum(1 for s in data.stats for ship in s.stale if s.step in frozen.get(ship, ()))
     out = {"timing": {"steps_measured": n, "late_steps": late, "late_share": late / n,
                       "stale_commands": stale, "stale_share": stale / max(on_time + stale, 1),
+                      "stale_while_frozen": stale_frozen,
                       "late_answers": late_answers,
                       "steps_with_a_member_lost": sum(1 for s in data.stats if s.lost),
                       "steps_with_a_stale_command": sum(1 for s in data.stats if s.stale)}}
@@ -421,11 +425,23 @@ def timing_report(data: RunData, mode: str | None = None) -> dict:
                                        "max": float(lat.max())}
     if mode == "realtime":
         t = out["timing"]
-        kept_up = kept_real_time(t["late_share"], t["stale_share"])
+        unfaulted = (t["stale_commands"] - stale_frozen) / max(on_time + stale - stale_frozen, 1)
+        kept_up = kept_real_time(t["late_share"], unfaulted)
         out["realtime_kept_up"] = kept_up
         sc = data.scenario
-        out["realtime_warning"] = None if kept_up else behind_warning(t["late_share"], t["stale_share"],
+        out["realtime_warning"] = None if kept_up else behind_warning(t["late_share"], unfaulted,
                                                                       sc.timing.speed, len(sc.ship_ids))
+    return out
+
+
+def frozen_steps(events: list) -> dict[int, range]:
+    """Per ship, the steps from a freeze fault to its thaw (to the end of the run without one)."""
+    out: dict[int, range] = {}
+    for e in events:
+        if e.kind == "fault" and isinstance(e.detail, dict) and e.detail.get("kind") == "freeze" and e.ship:
+            thaw = min((t.step for t in events if t.kind == "fault" and t.ship == e.ship and t.step >= e.step
+                        and isinstance(t.detail, dict) and t.detail.get("kind") == "thaw"), default=1 << 62)
+            out[e.ship] = range(e.step, thaw)
     return out
 
 

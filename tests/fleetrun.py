@@ -92,18 +92,10 @@ def skip_behind(late_share: float, stale_share: float) -> None:
                 f"{100 * stale_share:.1f} % of commands stale): the run shows the load, not the law")
 
 
-def skip_unless_kept_up(s: dict, faulted_stale: bool = False) -> None:
+def skip_unless_kept_up(s: dict) -> None:
     """`skip_behind` for a realtime run whose summary.json says it did not keep real time
-    (`realtime_kept_up`, the report's own verdict); one that kept it goes on to every check. With
-    `faulted_stale` (a frozen member is stale by design, every step until its lease runs out) only
-    the plant's late steps are judged, as for a run whose vessels the test plays."""
-    from logging_tools.report import kept_real_time
-
+    (`realtime_kept_up`, the report's own verdict); one that kept it goes on to every check."""
     assert s["mode"] == "realtime" and isinstance(s["realtime_kept_up"], bool), s.get("mode")
-    if faulted_stale:
-        if not kept_real_time(s["timing"]["late_share"], 0.0):
-            skip_behind(s["timing"]["late_share"], s["timing"]["stale_share"])
-        return
     if not s["realtime_kept_up"]:
         skip_behind(s["timing"]["late_share"], s["timing"]["stale_share"])
     assert s["realtime_warning"] is None  # kept up: the report says nothing against it

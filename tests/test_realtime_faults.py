@@ -211,7 +211,10 @@ def test_realtime_freeze_at_double_speed_follows_simulation_time(tmp_path):
     assert (freeze.t, freeze.step, thaw.t, thaw.step) == (2.0, 200, 6.0, 600)
     froze = one(ev, "fault_applied", 2, action="freeze")
     thawed = one(ev, "fault_applied", 2, action="thaw")
-    skip_unless_kept_up(s, faulted_stale=True)  # what follows depends on the plant keeping real time
+    # the frozen member's stale commands are the fault's: counted apart, never against keeping real time
+    assert s["timing"]["stale_while_frozen"] == sum(1 for e in ev if e.kind == "stale" and e.ship == 2
+                                                    and freeze.step <= e.step < thaw.step) > 0
+    skip_unless_kept_up(s)  # what follows depends on the plant keeping real time
     # (2 s of wall time apart when the plant keeps its schedule; a plant behind it catches up, so on a
     # loaded machine less: measured in bench/bench_fault_timing.py, 1.73 s beside a load of 35)
     wall = log_times(mcap, "ship/1/state")  # (how soon the SIGSTOP came: bench/bench_fault_timing.py)
