@@ -18,6 +18,7 @@ from fleet.faults import (
     KillFault,
     RecorderKillFault,
     RestartFault,
+    fault_step,
 )
 from fleet.messages import NODE_COUNTS
 from fleet.metrics import (
@@ -412,8 +413,8 @@ def timing_report(data: RunData, mode: str | None = None) -> dict:
     # every live ship owes an answer each step: on time, or stale (late answers count as stale there)
     on_time = sum(len(s.ships) for s in data.stats) - late_answers
     # a frozen member is stale by design from its freeze until it is lost: the fault's, not the machine's
-    frozen = frozen_steps(data.events)
-    stale_frozen = sum(1 for s in data.stats for ship in s.stale if s.step in frozen.get(ship, ()))
+    frozen = frozen_steps(data.scenario)
+    stale_frozen = sum(1 for s in data.stats for ship in s.stale if (ship, s.step) in frozen)
     out = {"timing": {"steps_measured": n, "late_steps": late, "late_share": late / n,
                       "stale_commands": stale, "stale_share": stale / max(on_time + stale, 1),
                       "stale_while_frozen": stale_frozen,
@@ -434,15 +435,11 @@ def timing_report(data: RunData, mode: str | None = None) -> dict:
     return out
 
 
-def frozen_steps(events: list) -> dict[int, range]:
-    """Per ship, the steps from a freeze fault to its thaw (to the end of the run without one)."""
-    out: dict[int, range] = {}
-    for e in events:
-        if e.kind == "fault" and isinstance(e.detail, dict) and e.detail.get("kind") == "freeze" and e.ship:
-            thaw = min((t.step for t in events if t.kind == "fault" and t.ship == e.ship and t.step >= e.step
-                        and isinstance(t.detail, dict) and t.detail.get("kind") == "thaw"), default=1 << 62)
-            out[e.ship] = range(e.step, thaw)
-    return out
+def frozen_steps(sc: Scenario) -> set[tuple[int, int]]:
+    """(ship, step) of every step from a member's freeze to its thaw, landed as the faults land them."""
+    dt = sc.timing.dt
+    return {(f.ship, k) for f in sc.faults if isinstance(f, FreezeFault) and f.target != "leader"
+            for k in range(fault_step(f.t, dt), fault_step(min(f.t + f.duration, sc.timing.duration), dt))}
 
 
 def behind_warning(late_share: float, stale_share: float, speed: float, ships: int) -> str:
