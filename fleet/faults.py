@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Literal, Protocol
+from typing import Annotated, Literal, NamedTuple, Protocol
 
 from fleet.spec import POSITIVE, Doc, Range, Spec, Vec3
 
@@ -206,3 +206,65 @@ def measurement_dropped(faults: Sequence[FaultSpec], ship_ids: Sequence[int], st
     """For each ship (in `ship_ids` order): a measurement dropout window covers `step`."""
     windows = [f for f in faults if isinstance(f, MeasurementDropoutFault)]
     return [any(f.ship == sid and window_open(f.t, f.duration, step, dt) for f in windows) for sid in ship_ids]
+
+
+class Landing(NamedTuple):
+    """A process's liveliness change as lockstep lands it (`landings`): at plant step `step`, the
+    vessel of ship `ship` (None: the formation leader) goes (`up` False) or comes back (`up` True)."""
+
+    step: int
+    ship: int | None
+    up: bool
+
+
+class LapsedFreeze(NamedTuple):
+    """A freeze whose token lapses before its thaw (`landings`): frozen at step `frozen`, its token
+    gone during step `lapsed`, back at the thaw's step `thawed`."""
+
+    ship: int | None
+    frozen: int
+    lapsed: int
+    thawed: int
+
+
+def landings(sc: FaultPlan, dt: float, deadline_ms: float) -> tuple[list[Landing], list[LapsedFreeze]]:
+    """Where, in lockstep, each scheduled process fault changes who is alive, in plant steps: a kill
+    at its step k, a restart at k (a live process first goes, then the new one comes), a freeze's
+    lapse during step k + L - 1 (L = `lease_steps`) if that comes before its thaw (the thaw's step
+    then brings it back), else none. The plant lands the vessels' changes there (plant.machine), and
+    every other node of a lockstep fleet takes each change as landing there too: the leader the
+    members', the vessels the leader's. Returns the changes in step order, and the lapsed freezes."""
+    lease = lease_steps(deadline_ms)
+    up: dict[int | None, bool] = {}
+    lapse: dict[int | None, tuple[int, int]] = {}  # frozen target -> (freeze step, lapse step)
+    out: list[Landing] = []
+    lapsed: list[LapsedFreeze] = []
+    for t, action, ship, _ in process_faults(sc):
+        target = None if action.startswith("leader_") else ship
+        kind = action.removeprefix("leader_")
+        if kind == "recorder_kill":
+            continue
+        k = fault_step(t, dt)
+        if target in lapse:  # a frozen process's next order: it lapsed before it, or never
+            frozen, at = lapse.pop(target)
+            if at < k and up.get(target, True):
+                out.append(Landing(at, target, False))
+                up[target] = False
+                if kind == "thaw":
+                    lapsed.append(LapsedFreeze(target, frozen, at, k))
+                    out.append(Landing(k, target, True))
+                    up[target] = True
+                    continue
+        if kind == "kill" and up.get(target, True):
+            out.append(Landing(k, target, False))
+            up[target] = False
+        elif kind == "restart":
+            if up.get(target, True):
+                out.append(Landing(k, target, False))
+            out.append(Landing(k, target, True))
+            up[target] = True
+        elif kind == "freeze" and up.get(target, True):
+            lapse[target] = (k, k + lease - 1)
+    for target, (frozen, at) in lapse.items():  # frozen to the end of the run
+        out.append(Landing(at, target, False))
+    return sorted(out, key=lambda x: x.step), lapsed

@@ -10,6 +10,15 @@ leader(k + 1). A restarted (or thawed, left-behind) leader has no state: it coll
 feedback, rebuilds (varpi_1, U) from the median of the members' copies of the newest step they all
 sent, and carries that forward `REJOIN_STEPS` with U* = U_1, exactly as the members carry their own
 copies while it is gone, so that every member takes it back at one step with what it holds.
+
+Who is a member, in lockstep: the plant's membership, in steps. The plant lands each member's loss
+and return on a step (`fleet.faults.landings`: a kill or restart at its step, a freeze's lapse
+during step k + L - 1, a thaw after it at the thaw's step) and says it (member_lost,
+member_rejoined); the leader takes each of those at that step, once its broadcast of the step is
+out and before its turn to the next (`member_change`), and waits for the ones the schedule says are
+due before that turn (`awaited`). So a distributed leader, which hears of a member when its
+messages come, lands it where the in-process engine does. Realtime takes the liveliness tokens as
+they come (`vessel_token`).
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from __future__ import annotations
 import statistics
 
 from fleet import messages as m
+from fleet.faults import landings
 from fleet.leader import LeaderCore, LeaderParams, LeaderState, leader_advance
 from fleet.links import Intake
 from fleet.scenario import Scenario
@@ -26,13 +36,16 @@ REJOIN_STEPS = 200  # a rebuilt leader's first broadcast is for this many steps 
 BAD_KINDS = ("undecodable", "wrong_schema", "non_finite", "unknown_ship", "wrong_key", "oversized", "too_deep")
 
 
-def rebuilt_leader(p: LeaderParams, have: dict[int, dict[int, tuple[float, float]]]) -> tuple[LeaderState, dict]:
+def rebuilt_leader(p: LeaderParams, have: dict[int, dict[int, tuple[float, float]]],
+                   first: bool = False) -> tuple[LeaderState, dict]:
     """A restarted leader's state from its members' copies (ship -> step -> (varpi_1, U)): the median
-    of their copies of the newest step they all sent, carried forward REJOIN_STEPS with U* = U_1,
+    of their copies of the newest step they all sent (`first`, lockstep: of the first step they all
+    sent, the one the restart or thaw landed on, however late the leader rebuilds), carried forward
+    REJOIN_STEPS with U* = U_1,
     exactly as the members carry their own copies while the leader is lost, to a step they have not
     reached yet: its broadcast of that step equals their copies, and every member takes it back at
     that step. Returns the state and what the `leader_rebuilt` event says."""
-    newest = min(max(h) for h in have.values())
+    newest = max(min(h) for h in have.values()) if first else min(max(h) for h in have.values())
     copies = sorted((s, *h[newest]) for s, h in have.items() if newest in h)
     w = statistics.median(c[1] for c in copies)
     U = statistics.median(c[2] for c in copies)
@@ -56,6 +69,13 @@ class LeaderMachine:
         self.expired: set[int] = set()  # live but dropped at their lease (frozen): not waited for
         self.realtime = sc.timing.mode == "realtime"  # feedback is taken as it arrives, not by step
         self.stale_step: int | None = None  # left behind at this step: said once rebuilt
+        # lockstep: the members' changes the plant lands by the schedule (step, ship, up), and those it
+        # said (taken at their step: `member_change`)
+        self.due: set[tuple[int, int, bool]] = set() if self.realtime else {
+            (c.step, c.ship, c.up) for c in landings(sc, sc.timing.dt, sc.timing.deadline_ms)[0]
+            if c.ship is not None}
+        self.said: list[tuple[int, int, bool]] = []  # the plant's, not taken yet (a later step's)
+        self.taken: set[tuple[int, int, bool]] = set()
         self.out: list[Out] = []
 
     def take(self) -> list[Out]:
@@ -84,6 +104,31 @@ class LeaderMachine:
         if ship in self.ids:
             self.expired.discard(ship)
             self._said(self.core.set_live(ship, up), "" if up else "killed")
+
+    def member_change(self, ship: int | None, up: bool, step: int | None) -> None:
+        """The plant says a member was lost (or rejoined) at plant step `step` (lockstep): taken at
+        that step of the leader's (its broadcast of the step out, its turn to the next not yet
+        taken); one said early waits for it. A rebuilding leader takes it at once."""
+        if ship not in self.ids or not isinstance(step, int):
+            return
+        self.said.append((step, ship, up))
+        self.land()
+
+    def land(self) -> None:
+        """The plant's changes due by the leader's step, in the order said."""
+        k = self.step
+        now = [c for c in self.said if k is None or c[0] <= k]
+        if now:
+            self.said = [c for c in self.said if c not in now]
+            for c in now:
+                self.taken.add(c)
+                self.vessel_token(c[1], c[2])
+
+    def awaited(self) -> list[tuple[int, int, bool]]:
+        """The changes the schedule lands by the leader's step that the plant has not said yet: the
+        turn to the next step waits for them (lockstep)."""
+        k = self.step
+        return sorted(c for c in self.due if k is not None and c[0] <= k and c not in self.taken)
 
     def lease_expired(self, ship: int) -> None:
         """The driver's clock says a member has been silent longer than its lease (frozen): it leaves
@@ -120,6 +165,7 @@ class LeaderMachine:
 
     def publish(self) -> None:
         self.out.append(Out("leader", None, self.core.message()))
+        self.land()  # its step is out: the plant's changes of that step are taken now
 
     def release(self, step: int) -> None:
         """Feedback that reaches the leader by `step` (in time, or delayed until then) is taken."""
@@ -154,7 +200,7 @@ class LeaderMachine:
     def rebuild(self) -> None:
         """One round of feedback from every live member: rebuilt (`rebuilt_leader`); then its broadcast."""
         have = {s: h for s, h in self.copies.items() if s in self.core.live and h}
-        st, detail = rebuilt_leader(self.p, have)
+        st, detail = rebuilt_leader(self.p, have, first=not self.realtime)
         self.core.state = st
         self.event("leader_rebuilt", None, {**detail, "members": sorted(self.core.members)})
         if self.stale_step is not None:  # (said once the members are heard again)

@@ -10,9 +10,15 @@ import it from here).
 
 The waiting rule (strategic path following, lockstep): a group whose states of step k are all in
 answers at once if it holds leader(k), the leader is gone, or a member is on the open-loop leader
-(it takes the leader back only at the step of a broadcast it holds in time), or, after step 0, it has
-heard no broadcast yet (a restarted vessel); otherwise the step waits for leader(k) or the deadline
-(then `leader_late`, and the vessels dead-reckon).
+(it takes the leader back only at the step of a broadcast it holds in time), or, after step 0, it was
+not there for step k - 1 (a restarted vessel, or one thawed after its link was dropped: leader(k)
+went out before it was back); otherwise the step waits for leader(k) or the deadline (then
+`leader_late`, and the vessels dead-reckon).
+
+A vessel whose own freeze lapsed (`fleet.faults.landings`: its session was closed during the freeze)
+sees every remote token vanish and come back as its session reconnects on the thaw; in lockstep it
+takes no change of the leader's token from its freeze until the first states after its thaw, as a
+process that heard nothing while it was cut off (the in-process engine delivers none to it).
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import msgspec
 import numpy as np
 
 from fleet import messages as m
-from fleet.faults import MeasurementDropoutFault, measurement_dropped
+from fleet.faults import MeasurementDropoutFault, landings, measurement_dropped
 from fleet.plugins import PluginError
 from fleet.scenario import Scenario
 from fleet.sea import Measured, ShipNormals, measure, seen
@@ -107,6 +113,12 @@ class VesselMachine:
         self.leader_present = False
         self.newest_leader: m.Leader | None = None
         self.started = False  # it has answered a step
+        self.newest_states: int | None = None  # the newest step whose states are all in
+        # lockstep: its own lapsed freezes, as the steps from the one before the freeze up to the thaw;
+        # while the newest states it holds are of one of them, leader tokens are not taken
+        self.cut_off = [] if self.realtime or not self.follow else [
+            range(f.frozen - 1, f.thawed) for f in landings(sc, sc.timing.dt, sc.timing.deadline_ms)[1]
+            if f.ship in ships]
         self.bad = 0
         self.bad_by_reason: dict[str, int] = {}
         self.ended = False
@@ -143,10 +155,13 @@ class VesselMachine:
         slot = self.pending.setdefault(st.step, {})
         slot[st.ship] = st
         if len(slot) == len(self.ships):
-            if self._waits_for_leader(st.step):
+            follows = self.newest_states == st.step - 1
+            if self.newest_states is None or st.step > self.newest_states:
+                self.newest_states = st.step
+            if self._waits_for_leader(st.step, follows):
                 self.waiting.append(st.step)  # lockstep: answered with leader(k) when it comes
                 return
-            self._answer_step(st.step)
+            self._answer_step(st.step, with_leader=follows or st.step == 0 or self.realtime)
 
     def leader(self, lm: m.Leader) -> None:
         if self.newest_leader is None or lm.step > self.newest_leader.step:
@@ -164,7 +179,7 @@ class VesselMachine:
     def leader_token(self, up: bool) -> None:
         """The leader's token gone: fall back to the open-loop leader (U* = U_1) from the last message.
         Back: its next message is taken (until then the fallback holds, so all vessels stay alike)."""
-        if up == self.leader_present or self.failed is not None:
+        if up == self.leader_present or self.failed is not None or any(self.newest_states in r for r in self.cut_off):
             return
         self.leader_present = up
         if up:
@@ -193,13 +208,14 @@ class VesselMachine:
                 self._answer_step(step)
 
     # -- answers ---------------------------------------------------------------------------------
-    def _waits_for_leader(self, step: int) -> bool:
+    def _waits_for_leader(self, step: int, follows: bool) -> bool:
         """Lockstep path following: does a complete step k wait for leader(k)? Not when it holds it,
-        the leader is gone, or a member is on the open-loop leader; nor, after step 0, before this
-        vessel has answered a step (a restarted vessel: the leader's message of the step it starts at
-        went out before it was there, so it answers that first step dead-reckoning, at once)."""
+        the leader is gone, or a member is on the open-loop leader; nor, after step 0, when this
+        vessel was not there for step k - 1 (`follows`: it held the states of k - 1): a restarted
+        vessel, or one thawed after its link was dropped; the leader's message of step k went out
+        before it was back, so it answers that first step dead-reckoning, at once."""
         return (self.follow and not self.realtime and step not in self.leader_msgs and self.leader_present
-                and not self._any_lost() and (step == 0 or self.started))
+                and not self._any_lost() and (step == 0 or follows))
 
     def _any_lost(self) -> bool:
         return any(c.leader_lost for c in self.core.controllers.values())
@@ -208,7 +224,10 @@ class VesselMachine:
         t = step * self.sc.timing.dt if step is not None else 0.0
         self.out.append(Out("ship_events", ship, m.Event(m.SCHEMA_VERSION, t, kind, ship, detail, step)))
 
-    def _answer_step(self, step: int) -> None:
+    def _answer_step(self, step: int, with_leader: bool = True) -> None:
+        """Answer a step whose states are all in; `with_leader` False: without the leader's message of
+        the step even if it holds it (it was not there for the step before: that message went out
+        before it was back, in the in-process engine always, in a distributed fleet almost always)."""
         slot = self.pending.get(step)
         if slot is None or len(slot) < len(self.ships):
             return
@@ -220,7 +239,7 @@ class VesselMachine:
         lm = None
         was_lost: set[int] = set()
         if self.follow:
-            lm = None if self.realtime else self.leader_msgs.get(step)  # realtime: in the core already
+            lm = None if self.realtime or not with_leader else self.leader_msgs.get(step)  # realtime: in the core
             if lm is not None and not self.leader_present:
                 lm = None  # the last broadcast of a leader already gone does not bring it back
             was_lost = {sid for sid, c in self.core.controllers.items() if c.leader_lost}

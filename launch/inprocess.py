@@ -39,6 +39,7 @@ from fleet.vessel_machine import CONTROLLER_FAILED, Out, VesselMachine
 from launch.progress import Progress
 from logging_tools.mcap_io import RunData, ShipSeries
 from plant.machine import Order, PlantMachine
+from plant.membership import MEMBER_LOST, MEMBER_REJOINED
 
 Sink = Callable[[str, bytes, int], None]  # key, payload, simulation time in ns
 # A sink may also have `extend(keys, payloads, ns)` (many messages of one simulation time at once: the
@@ -222,6 +223,8 @@ class Engine:
 
     def _event(self, ev: m.Event) -> None:
         self.events.append(ev)
+        if ev.kind in (MEMBER_LOST, MEMBER_REJOINED):  # the plant's: who the leader waits for (lockstep)
+            self._to_leader("member", (ev.ship, ev.kind == MEMBER_REJOINED, ev.step))
         if ev.kind == CONTROLLER_FAILED:
             self._stop_failed(ev.ship)
         if ev.kind == "run_ended":
@@ -268,13 +271,12 @@ class Engine:
         if kind == "feedback":
             lp.machine.feedback(item.ship, item)
         else:
-            lp.machine.vessel_token(*item)
+            lp.machine.member_change(*item)
         self.emit(lp.machine.take(), lp.published)
 
     def _vessel_token(self, ship: int, up: bool) -> None:
         self.plant.token("vessel", str(ship), up)
-        self.emit(self.plant.take(), self.plant_pub)
-        self._to_leader("token", (ship, up))
+        self.emit(self.plant.take(), self.plant_pub)  # its member_lost / member_rejoined: to the leader
 
     def _leader_token(self, up: bool) -> None:
         self.plant.token("leader", "0", up)
@@ -299,8 +301,8 @@ class Engine:
                 mach.event(item)
             elif kind == "feedback":
                 mach.feedback(item.ship, item)
-            elif kind == "token":
-                mach.vessel_token(*item)
+            elif kind == "member":
+                mach.member_change(*item)
             self.emit(mach.take(), p.published)
 
     # -- faults at the machine level -------------------------------------------------------------

@@ -123,6 +123,8 @@ class Fleet:
     refused: dict[str, int] = field(default_factory=dict)  # events not obeyed, by why
     plant_completed: bool = False  # the plant left with 0: it ran its last step
     stalls: list[float] = field(default_factory=list)  # wall s the launcher (and its hub) did not run, each time
+    leader_step: int = -1  # the newest leader broadcast the hub passed on (path following)
+    leader_sub: zenoh.Subscriber | None = None  # its newest sample only, kept on the Rust side
 
     def __post_init__(self) -> None:
         self.orders = {(action, index): (t, ship) for t, action, ship, index in process_faults(self.sc)}
@@ -199,6 +201,16 @@ class Fleet:
             self.clock_step = m.decode("clock", sample.payload.to_bytes()).step
         except m.BadMessage as exc:
             self.refuse(f"clock/{exc.reason}")
+
+    def poll_leader(self) -> int:
+        """The newest step of the leader's broadcasts the hub has passed on."""
+        sample = self.leader_sub.try_recv() if self.leader_sub is not None else None
+        if sample is not None:
+            try:
+                self.leader_step = max(self.leader_step, m.decode("leader", sample.payload.to_bytes()).step)
+            except m.BadMessage as exc:
+                self.refuse(f"leader/{exc.reason}")
+        return self.leader_step
 
     def on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -327,6 +339,8 @@ def _launch(sc: Scenario, text: str, a: argparse.Namespace, made: list[RunAuth])
                 # newest clock sample only, kept on the Rust side: no Python callback per step
                 session.declare_subscriber(keys.clock, zenoh.handlers.RingChannel(1)),
                 session.declare_subscriber(keys.events, fleet.on_event)]
+        if sc.path_following:
+            fleet.leader_sub = session.declare_subscriber(keys.leader, zenoh.handlers.RingChannel(1))
         pub_events = publisher(session, keys.events)
         live = None
         if getattr(a, "rerun", False) or getattr(a, "rerun_save", None):
@@ -470,7 +484,7 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
         info = {"action": action, "index": d.get("index"), "t": ev.t, "wall": t_wall}
         try:
             if isinstance(action, str) and action.startswith("leader_"):
-                _apply_leader_fault(fleet, action[len("leader_"):], info, root)
+                _apply_leader_fault(fleet, action[len("leader_"):], info, root, ev.step)
             elif action == "kill":
                 c = fleet.vessel_child(ship)
                 c.expected_exit = True
@@ -507,10 +521,20 @@ def _apply_due_faults(fleet: Fleet, pub_events: zenoh.Publisher, root: Path) -> 
         pub_events.put(m.encode(m.Event(m.SCHEMA_VERSION, ev.t, "fault_applied", ship, info, ev.step)))
 
 
-def _apply_leader_fault(fleet: Fleet, action: str, info: dict, root: Path) -> None:
+LEADER_OUT_WAIT_S = 10.0  # wall s beyond the leader's deadline a lockstep leader kill or freeze waits for
+# the leader's broadcast of its step
+
+
+def _apply_leader_fault(fleet: Fleet, action: str, info: dict, root: Path, step: int | None = None) -> None:
     """kill / restart / freeze / thaw of the formation leader's process (path following). A restarted
-    leader finds the fleet under way and rebuilds from the members' feedback."""
+    leader finds the fleet under way and rebuilds from the members' feedback. In lockstep a kill or a
+    freeze at step k lands once the leader's broadcast of step k is out (the hub passed it on), as
+    the in-process engine lands it: the leader's turn to k comes before the faults of k."""
     c = fleet.children["leader"]
+    if action in ("kill", "freeze") and step is not None and fleet.sc.timing.mode == "lockstep":
+        until = time.monotonic() + fleet.sc.timing.deadline_ms / 1000.0 + LEADER_OUT_WAIT_S
+        while c.alive() and not c.frozen and fleet.poll_leader() < step and time.monotonic() < until:
+            time.sleep(0.001)
     if action == "kill":
         c.expected_exit = True
         c.signal(signal.SIGKILL)

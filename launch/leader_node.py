@@ -7,6 +7,11 @@ recorder are up. Realtime: it ticks with the wall clock like the plant and uses 
 feedback, dropping a member whose feedback is older than the lease. A leader started while the fleet
 is already running (a restart) rebuilds (varpi_1, U) from the first round of feedback: the median of
 the members' copies.
+
+Who is a member, in lockstep: once its first broadcast is out, the plant's member_lost and
+member_rejoined events, each taken at its step (`LeaderMachine.member_change`), not the members'
+liveliness tokens, which reach this session at wall-clock times of their own (and vanish and come
+back together when this session reconnects after a freeze); no wall-clock lease either.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import zenoh
 from fleet import messages as m
 from fleet.leader import leader_start
 from fleet.leader_machine import LeaderMachine
+from plant.membership import MEMBER_LOST, MEMBER_REJOINED
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
 from fleet.vessel_machine import Out
@@ -36,7 +42,8 @@ from launch.zsession import (
 
 MEMBER_LEASE_S = 2.0  # wall s without feedback after which a live member (frozen) leaves the membership
 STARTUP_TIMEOUT_S = 120.0
-REBUILD_LOOK_S = 0.2  # wall s a restarted leader listens before it rebuilds
+REBUILD_LOOK_S = 0.2  # wall s a restarted leader listens before it rebuilds (realtime)
+LANDING_WAIT_S = 30.0  # wall s beyond its deadline a lockstep turn waits for the plant's membership changes due
 LEFT_BEHIND_STEPS = 50  # lockstep: every member this far past the leader's step went on without it (a
 # leader frozen past its token's lease: they fell back; a late one holds them back a step per deadline)
 NOTED = ("leader_member_included", "leader_member_dropped", "leader_left_behind")  # carry the wall time
@@ -60,6 +67,8 @@ class LeaderNode:
         self.stale_feedback = 0
         self.heard: dict[int, float] = {}  # ship -> wall time of its newest feedback
         self.ended = False
+        # lockstep, once its first broadcast is out: membership from the plant's events, in steps
+        self.by_plant = False
         self.key_of = {"leader": self.keys.leader, "leader_events": self.keys.leader_events}
         self.pubs = {topic: publisher(session, key) for topic, key in self.key_of.items()}
         self.subs = [
@@ -91,6 +100,8 @@ class LeaderNode:
         # the plant ends a run after its last step; an end announced earlier is not the plant's
         if ev.kind == "run_ended" and ev.step is not None and ev.step >= self.sc.steps:
             self.q.put(("end",))
+        elif ev.kind in (MEMBER_LOST, MEMBER_REJOINED) and not self.realtime:
+            self.q.put(("member", ev.ship, ev.kind == MEMBER_REJOINED, ev.step))
 
     # -- publishing ------------------------------------------------------------------------------
     def flush(self, outs: list[Out] | None = None) -> None:
@@ -116,12 +127,15 @@ class LeaderNode:
             _, role, ident, up = item
             if role == "recorder":
                 (self.recorders.add if up else self.recorders.discard)(ident)
-            elif role == "vessel":
+            elif role == "vessel" and not self.by_plant:
                 try:
                     sid = int(ident)
                 except ValueError:
                     return
                 mach.vessel_token(sid, up)
+        elif item[0] == "member":
+            if self.by_plant:
+                mach.member_change(*item[1:])
         elif item[0] == "fb":
             try:
                 fb = m.decode("feedback", item[2])
@@ -152,8 +166,21 @@ class LeaderNode:
 
     # -- the run -------------------------------------------------------------------------------------
     def under_way(self, look_s: float = 0.5) -> bool:
-        """Is the fleet already running (feedback flowing: a restarted leader)? Looked at before the
-        token is declared: a fresh fleet's vessels wait for the token before they start."""
+        """Is the fleet already running (a restarted leader)? Looked at before the token is declared:
+        a fresh fleet's vessels wait for the token before they start. Lockstep: vessel tokens are
+        there already (asked of the hub: every one of them, at once; they are the members it starts
+        with). Realtime: feedback is flowing."""
+        if not self.realtime:
+            live = set()
+            for r in self.session.liveliness().get(f"{self.keys.root}/alive/vessel/*", timeout=2.0):
+                if r.ok is not None:
+                    ident = str(r.ok.key_expr).rsplit("/", 1)[-1]
+                    if ident.isdigit():
+                        live.add(int(ident))
+            for sid in sorted(live):
+                self.machine.vessel_token(sid, True)
+            self.flush()
+            return bool(live)
         until = time.monotonic() + look_s
         while time.monotonic() < until and not self.core.members:
             item = self._next(until - time.monotonic())
@@ -181,14 +208,21 @@ class LeaderNode:
         step they have all reached; at the deadline, those heard), then the median of their copies.
         Its events are published; its broadcast is returned, for the caller to publish."""
         t0 = time.monotonic()
-        deadline = t0 + self.sc.timing.deadline_ms / 1000.0
+        deadline_s = self.sc.timing.deadline_ms / 1000.0
+        first_heard: float | None = None
         mach = self.machine
         while True:
             heard = any(h for s, h in mach.copies.items() if s in self.core.live)
-            # (a short look first: the liveliness of every member reaches a new session soon, not at once)
-            settled = time.monotonic() > t0 + REBUILD_LOOK_S
-            if heard and ((settled and mach.can_rebuild()) or time.monotonic() > deadline):
-                break
+            now = time.monotonic()
+            if heard and first_heard is None:
+                first_heard = now
+            if self.realtime:
+                # (a short look first: the liveliness of every member reaches a new session soon, not at once)
+                settled = now > t0 + REBUILD_LOOK_S
+                if heard and ((settled and mach.can_rebuild()) or now > t0 + deadline_s):
+                    break
+            elif heard and (mach.can_rebuild() or now > first_heard + deadline_s):
+                break  # lockstep: the round of the step it came back at, from every live member
             item = self._next(0.05)
             if item is not None:
                 self._handle(item)
@@ -204,20 +238,21 @@ class LeaderNode:
         while not self.ended and self.core.state is not None and self.core.state.step < n:
             k = self.core.state.step
             t_pub = time.monotonic()
-            while not self.ended:  # feedback(k) from every live vessel, or the deadline
-                missing = mach.missing()
-                if not missing and mach.waited():  # (with no member, wait the deadline: never race ahead)
-                    break
-                left = t_pub + deadline_s - time.monotonic()
+            # feedback(k) from every live vessel, or the deadline; and the plant's membership changes
+            # the schedule lands by step k (fleet.faults.landings), however long they take
+            while not self.ended:
+                awaited = mach.awaited()
+                if not awaited and not mach.missing() and mach.waited():  # (with no member, wait the
+                    break  # deadline: never race ahead)
+                left = t_pub + deadline_s + (LANDING_WAIT_S if awaited else 0.0) - time.monotonic()
                 if left <= 0:
-                    self.stale_feedback += len(missing)
-                    self._expire()
                     break
                 item = self._next(left)
                 if item is not None:
                     self._handle(item)
             if self.ended:
                 break
+            self.stale_feedback += len(mach.missing())
             if self._left_behind(k):
                 self._rejoin()
                 continue
@@ -262,14 +297,20 @@ class LeaderNode:
 
     def run(self) -> None:
         if self.under_way():
-            held = self.rebuild()
-            self.declare()
-            self.flush(held)
+            if self.realtime:
+                held = self.rebuild()
+                self.declare()
+                self.flush(held)
+            else:  # its token first: the plant lands the restart once it is up, then the round comes
+                self.by_plant = True
+                self.declare()
+                self.flush(self.rebuild())
         else:
             self.declare()
             self.wait_for_fleet()
             self.core.state = leader_start(self.p)
             self.machine.start()
+            self.by_plant = not self.realtime
             self.flush()
         if self.sc.timing.mode == "realtime":
             self.run_realtime()

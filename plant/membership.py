@@ -73,14 +73,16 @@ class Membership:
     def landed(self, action: str, ship: int | None) -> bool:
         """Has a process fault the launcher acknowledged taken effect on the membership? A kill once the
         token is gone, a vessel's restart once its new token is up; so in lockstep every member sees
-        it at the same step. A leader's restart is not waited for: the new leader rebuilds from the
-        members' feedback, which flows only while the fleet steps."""
+        it at the same step. A leader's restart once its token is up: a lockstep leader declares it
+        as it starts, and rebuilds from the round of feedback of that step."""
         if action == "kill":
             return ship not in self.live
         if action == "restart":
             return ship in self.live
         if action == "leader_kill":
             return not self.leader
+        if action == "leader_restart":
+            return self.leader
         return True
 
     def from_earlier_life(self, ship: int, answered_step: int) -> bool:

@@ -103,6 +103,30 @@ t = 0.2
 duration = 1.0
 delay_ms = 40.0
 '''
+MEMBER_RESTART = '''
+[[faults]]
+kind = "kill"
+ship = 3
+t = 1.0
+
+[[faults]]
+kind = "restart"
+ship = 3
+t = 2.0
+'''
+MEMBER_FREEZE = '\n[[faults]]\nkind = "freeze"\nship = 1\nt = 1.2\nduration = 1.5\n'
+LEADER_RESTART = '''
+[[faults]]
+kind = "kill"
+target = "leader"
+t = 0.8
+
+[[faults]]
+kind = "restart"
+target = "leader"
+t = 1.5
+'''
+LEADER_FREEZE = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 1.2\nduration = 1.5\n'
 RECORDER_KILL = '\n[[faults]]\nkind = "recorder_kill"\nt = 3.0\n'
 # A lockstep fleet is deterministic while every answer beats its deadline: a long one keeps a loaded
 # machine's stall from passing for a stale member (the lease then lapses during the freeze's own step)
@@ -117,6 +141,10 @@ TABLE = [
     ("tt", PROCESS + PLANT_SIDE),
     ("pf", PF + COORDINATION + PLANT_SIDE),
     ("rk", RECORDER_KILL),
+    ("pfr", PF + MEMBER_RESTART),
+    ("pff", PF + MEMBER_FREEZE),
+    ("lr", PF + LEADER_RESTART),
+    ("lf", PF + LEADER_FREEZE),
 ]
 COMPARED = ("state", "cmd", "guidance", "feedback")
 
