@@ -210,11 +210,13 @@ def measurement_dropped(faults: Sequence[FaultSpec], ship_ids: Sequence[int], st
 
 class Landing(NamedTuple):
     """A process's liveliness change as lockstep lands it (`landings`): at plant step `step`, the
-    vessel of ship `ship` (None: the formation leader) goes (`up` False) or comes back (`up` True)."""
+    vessel of ship `ship` (None: the formation leader) goes (`up` False) or comes back (`up` True):
+    before the states of the step go out, or, a freeze's lapse (`lapse`), after."""
 
     step: int
     ship: int | None
     up: bool
+    lapse: bool = False
 
 
 class LapsedFreeze(NamedTuple):
@@ -248,7 +250,7 @@ def landings(sc: FaultPlan, dt: float, deadline_ms: float) -> tuple[list[Landing
         if target in lapse:  # a frozen process's next order: it lapsed before it, or never
             frozen, at = lapse.pop(target)
             if at < k and up.get(target, True):
-                out.append(Landing(at, target, False))
+                out.append(Landing(at, target, False, lapse=True))
                 up[target] = False
                 if kind == "thaw":
                     lapsed.append(LapsedFreeze(target, frozen, at, k))
@@ -266,5 +268,5 @@ def landings(sc: FaultPlan, dt: float, deadline_ms: float) -> tuple[list[Landing
         elif kind == "freeze" and up.get(target, True):
             lapse[target] = (k, k + lease - 1)
     for target, (frozen, at) in lapse.items():  # frozen to the end of the run
-        out.append(Landing(at, target, False))
+        out.append(Landing(at, target, False, lapse=True))
     return sorted(out, key=lambda x: x.step), lapsed

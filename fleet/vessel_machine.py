@@ -15,6 +15,10 @@ not there for step k - 1 (a restarted vessel, or one thawed after its link was d
 went out before it was back); otherwise the step waits for leader(k) or the deadline (then
 `leader_late`, and the vessels dead-reckon).
 
+The leader's kill lands before the states of its step go out (`fleet.faults.landings`): in
+lockstep a complete step of a leader kill waits until the leader's token is gone, then is answered
+without it, as the in-process engine answers it, whenever this vessel hears of the loss.
+
 A vessel whose own freeze lapsed (`fleet.faults.landings`: its session was closed during the freeze)
 sees every remote token vanish and come back as its session reconnects on the thaw; in lockstep it
 takes no change of the leader's token from its freeze until the first states after its thaw, as a
@@ -116,9 +120,11 @@ class VesselMachine:
         self.newest_states: int | None = None  # the newest step whose states are all in
         # lockstep: its own lapsed freezes, as the steps from the one before the freeze up to the thaw;
         # while the newest states it holds are of one of them, leader tokens are not taken
-        self.cut_off = [] if self.realtime or not self.follow else [
-            range(f.frozen - 1, f.thawed) for f in landings(sc, sc.timing.dt, sc.timing.deadline_ms)[1]
-            if f.ship in ships]
+        lands, lapsed = landings(sc, sc.timing.dt, sc.timing.deadline_ms) if self.follow and not self.realtime \
+            else ([], [])
+        self.cut_off = [range(f.frozen - 1, f.thawed) for f in lapsed if f.ship in ships]
+        # lockstep: the steps the leader is killed at (its token gone before their states go out)
+        self.leader_goes = {c.step for c in lands if c.ship is None and not c.up and not c.lapse}
         self.bad = 0
         self.bad_by_reason: dict[str, int] = {}
         self.ended = False
@@ -172,7 +178,7 @@ class VesselMachine:
         if len(self.leader_msgs) > KEEP_LEADER_STEPS:
             for old in [s for s in self.leader_msgs if s < lm.step - KEEP_LEADER_STEPS]:
                 del self.leader_msgs[old]
-        if lm.step in self.waiting:
+        if lm.step in self.waiting and not (lm.step in self.leader_goes and self.leader_present):
             self.waiting.remove(lm.step)
             self._answer_step(lm.step)
 
@@ -214,6 +220,8 @@ class VesselMachine:
         vessel was not there for step k - 1 (`follows`: it held the states of k - 1): a restarted
         vessel, or one thawed after its link was dropped; the leader's message of step k went out
         before it was back, so it answers that first step dead-reckoning, at once."""
+        if step in self.leader_goes and self.leader_present:
+            return True  # the leader's kill: answered once its token is gone (or at the deadline)
         return (self.follow and not self.realtime and step not in self.leader_msgs and self.leader_present
                 and not self._any_lost() and (step == 0 or follows))
 

@@ -544,6 +544,8 @@ def _apply_leader_fault(fleet: Fleet, action: str, info: dict, root: Path, step:
             c.proc.wait(5)
         if not fleet.children["recorder"].alive() and "--no-recorder" not in c.argv:
             c.argv = [*c.argv, "--no-recorder"]
+        if "--restarted" not in c.argv:
+            c.argv = [*c.argv, "--restarted"]  # it finds the fleet under way: it rebuilds
         c.start(root)
     elif action == "freeze":
         c.signal(signal.SIGSTOP)

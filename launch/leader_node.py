@@ -54,8 +54,10 @@ class LeaderNode:
     the main loop decodes it and hands it to the machine, encodes and publishes what the machine
     returns, and holds the wall clock (the lockstep deadline, the realtime tick, the members' lease)."""
 
-    def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True):
+    def __init__(self, session: zenoh.Session, sc: Scenario, run: str, wait_recorder: bool = True,
+                 restarted: bool = False):
         self.sc, self.keys = sc, m.Keys(run)
+        self.restarted = restarted
         self.realtime = sc.timing.mode == "realtime"
         self.machine = LeaderMachine(sc, fresh=False)  # no state until we know whether the run is fresh
         self.core = self.machine.core
@@ -133,9 +135,8 @@ class LeaderNode:
                 except ValueError:
                     return
                 mach.vessel_token(sid, up)
-        elif item[0] == "member":
-            if self.by_plant:
-                mach.member_change(*item[1:])
+        elif item[0] == "member":  # (lockstep only)
+            mach.member_change(*item[1:])
         elif item[0] == "fb":
             try:
                 fb = m.decode("feedback", item[2])
@@ -167,20 +168,18 @@ class LeaderNode:
     # -- the run -------------------------------------------------------------------------------------
     def under_way(self, look_s: float = 0.5) -> bool:
         """Is the fleet already running (a restarted leader)? Looked at before the token is declared:
-        a fresh fleet's vessels wait for the token before they start. Lockstep: vessel tokens are
-        there already (asked of the hub: every one of them, at once; they are the members it starts
-        with). Realtime: feedback is flowing."""
-        if not self.realtime:
-            live = set()
-            for r in self.session.liveliness().get(f"{self.keys.root}/alive/vessel/*", timeout=2.0):
-                if r.ok is not None:
-                    ident = str(r.ok.key_expr).rsplit("/", 1)[-1]
-                    if ident.isdigit():
-                        live.add(int(ident))
-            for sid in sorted(live):
-                self.machine.vessel_token(sid, True)
-            self.flush()
-            return bool(live)
+        a fresh fleet's vessels wait for the token before they start. Told so (`restarted`, lockstep:
+        the launcher's restart): yes, once the members' tokens are in (the hub sends a new session
+        every token there is before it passes on anything this leader's own token brings about).
+        Otherwise: feedback is flowing."""
+        if self.restarted and not self.realtime:
+            until = time.monotonic() + STARTUP_TIMEOUT_S
+            while not self.core.live and time.monotonic() < until:
+                item = self._next(0.05)
+                if item is not None:
+                    self._handle(item)
+            print(f"leader: started again, members {sorted(self.core.live)}", flush=True)
+            return True
         until = time.monotonic() + look_s
         while time.monotonic() < until and not self.core.members:
             item = self._next(until - time.monotonic())
@@ -302,9 +301,9 @@ class LeaderNode:
                 self.declare()
                 self.flush(held)
             else:  # its token first: the plant lands the restart once it is up, then the round comes
-                self.by_plant = True
                 self.declare()
                 self.flush(self.rebuild())
+                self.by_plant = True
         else:
             self.declare()
             self.wait_for_fleet()
@@ -332,6 +331,9 @@ class LeaderNode:
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     add_node_arguments(ap)
     ap.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder before leader(0)")
+    ap.add_argument("--restarted", action="store_true",
+                    help="started again while the fleet runs (the launcher's restart): rebuild from the members' "
+                         "feedback instead of starting at leader(0)")
 
 
 def run_from_args(a: argparse.Namespace) -> int:
@@ -342,7 +344,7 @@ def run_from_args(a: argparse.Namespace) -> int:
         if not sc.path_following:
             raise ValueError(f"scenario {sc.name!r} has [formation] strategy = {sc.formation.strategy!r}: "
                              "no leader node to run")
-        node = LeaderNode(s, sc, a.run, wait_recorder=not a.no_recorder)
+        node = LeaderNode(s, sc, a.run, wait_recorder=not a.no_recorder, restarted=a.restarted)
         try:
             node.run()
         finally:
