@@ -74,6 +74,11 @@ class LeaderMachine:
         self.due: set[tuple[int, int, bool]] = set() if self.realtime else {
             (c.step, c.ship, c.up) for c in landings(sc, sc.timing.dt, sc.timing.deadline_ms)[0]
             if c.ship is not None}
+        # lockstep: its own freezes that lapse before their thaw, freeze step -> thaw step: frozen after
+        # its broadcast of that step, it never takes the turn to the next; feedback of the thaw's step
+        # or later says it was left behind (its session closed; what it held back then is stale)
+        self.own_lapses = {} if self.realtime else {
+            f.frozen: f.thawed for f in landings(sc, sc.timing.dt, sc.timing.deadline_ms)[1] if f.ship is None}
         self.said: list[tuple[int, int, bool]] = []  # the plant's, not taken yet (a later step's)
         self.taken: set[tuple[int, int, bool]] = set()
         self.out: list[Out] = []
@@ -145,6 +150,8 @@ class LeaderMachine:
         if key_ship != fb.ship:
             self.bad["wrong_key"] += 1
             return False
+        if self.core.state is not None and self.own_lapses.get(self.core.state.step, fb.step + 1) <= fb.step:
+            self.left_behind()  # thawed after its lapse: it rebuilds from the round of the thaw's step
         self.expired.discard(fb.ship)
         self.arrived[fb.ship] = max(self.arrived.get(fb.ship, -1), fb.step)
         if self.core.state is None:  # rebuilding: the members' recent copies
@@ -173,6 +180,10 @@ class LeaderMachine:
             for fb in self.intake.release(sid, step):
                 self._said(self.core.take_feedback(fb), "feedback")
         self._said(self.core.drop_silent(), "silent")
+
+    def held(self) -> bool:
+        """At the step of its own freeze that lapses (lockstep): it takes no turn from here."""
+        return self.step in self.own_lapses
 
     def waited(self) -> set[int]:
         """The live members whose feedback of the leader's step it waits for."""

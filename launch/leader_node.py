@@ -234,12 +234,20 @@ class LeaderNode:
         deadline_s = self.sc.timing.deadline_ms / 1000.0
         n = self.sc.steps
         mach = self.machine
-        while not self.ended and self.core.state is not None and self.core.state.step < n:
+        while not self.ended and (self.core.state is None or self.core.state.step < n):
+            if self.core.state is None:  # thawed after its lapse (LeaderMachine.feedback): it rebuilds
+                self.flush(self.rebuild())
+                continue
             k = self.core.state.step
             t_pub = time.monotonic()
             # feedback(k) from every live vessel, or the deadline; and the plant's membership changes
             # the schedule lands by step k (fleet.faults.landings), however long they take
-            while not self.ended:
+            while not self.ended and self.core.state is not None:
+                if mach.held():  # frozen here, its token lapsing: waits for the thaw, however long
+                    item = self._next(0.5)
+                    if item is not None:
+                        self._handle(item)
+                    continue
                 awaited = mach.awaited()
                 if not awaited and not mach.missing() and mach.waited():  # (with no member, wait the
                     break  # deadline: never race ahead)
@@ -251,6 +259,8 @@ class LeaderNode:
                     self._handle(item)
             if self.ended:
                 break
+            if self.core.state is None:
+                continue
             self.stale_feedback += len(mach.missing())
             if self._left_behind(k):
                 self._rejoin()

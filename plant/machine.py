@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from fleet import messages as m
-from fleet.faults import fault_step, lease_steps, process_faults
+from fleet.faults import fault_step, landings, lease_steps, process_faults
 from fleet.scenario import Scenario
 from fleet.vessel_machine import Out
 from plant.core import PlantCore
@@ -70,6 +70,12 @@ class PlantMachine:
         self.lapse_at: dict[int, int] = {}
         self.deferred: set[int] = set()  # frozen members whose token went before their lapse step
         self.lapsed: set[int] = set()  # frozen members whose token lapsed (a thaw waits for it back)
+        # the leader's freezes that lapse before their thaw (fleet.faults.landings: the same rule), by
+        # lapse step and by thaw step: lockstep waits for its token to lapse there, and to be back
+        own = [] if self.realtime else [f for f in landings(sc, sc.timing.dt, sc.timing.deadline_ms)[1]
+                                        if f.ship is None]
+        self.leader_lapses = {f.lapsed for f in own}
+        self.leader_thaws = {f.thawed for f in own}
 
     # -- outputs ---------------------------------------------------------------------------------
     def take(self) -> list[Out]:
@@ -183,12 +189,16 @@ class PlantMachine:
             return False
         if o.action == "thaw":
             return o.ship not in self.lapsed or o.ship in self.members.live
+        if o.action == "leader_thaw" and fault_step(o.t, self.core.dt) in self.leader_thaws:
+            return self.members.leader
         return self.members.landed(o.action, o.ship)
 
-    def awaits_lapse(self) -> list[int]:
-        """Frozen members at their lapse step whose token has not lapsed yet: lockstep waits for it."""
+    def awaits_lapse(self) -> list[int | None]:
+        """Frozen members (None: the leader) at their lapse step whose token has not lapsed yet:
+        lockstep waits for it."""
         step = self.core.step
-        return [s for s, k in self.lapse_at.items() if k == step and s in self.members.live]
+        leader: list[int | None] = [None] if step in self.leader_lapses and self.members.leader else []
+        return [s for s, k in self.lapse_at.items() if k == step and s in self.members.live] + leader
 
     def publish(self) -> None:
         """Plant-side faults due now, then the states of this step and the clock."""

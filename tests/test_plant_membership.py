@@ -152,6 +152,9 @@ def test_a_process_fault_lands_when_the_membership_shows_it():
     assert not ms.landed("leader_kill", None)
     ms.token("leader", "0", False, 9, True)
     assert ms.landed("leader_kill", None) and not ms.leader
-    # a restarted leader rebuilds from feedback that flows only while the fleet steps: never waited for
-    assert all(ms.landed(a, None) for a in ("leader_restart", "leader_freeze", "leader_thaw", "recorder_kill"))
+    # a restarted leader declares its token as it starts (it rebuilds from the round of that step)
+    assert not ms.landed("leader_restart", None)
+    ms.token("leader", "0", True, 12, True)
+    assert ms.landed("leader_restart", None)
+    assert all(ms.landed(a, None) for a in ("leader_freeze", "leader_thaw", "recorder_kill"))
     assert ms.landed("freeze", 1) and ms.landed("thaw", 1)
