@@ -267,6 +267,6 @@ def landings(sc: FaultPlan, dt: float, deadline_ms: float) -> tuple[list[Landing
             up[target] = True
         elif kind == "freeze" and up.get(target, True):
             lapse[target] = (k, k + lease - 1)
-    for target, (frozen, at) in lapse.items():  # frozen to the end of the run
+    for target, (_, at) in lapse.items():  # frozen to the end of the run
         out.append(Landing(at, target, False, lapse=True))
     return sorted(out, key=lambda x: x.step), lapsed

@@ -27,7 +27,6 @@ import zenoh
 from fleet import messages as m
 from fleet.leader import leader_start
 from fleet.leader_machine import LeaderMachine
-from plant.membership import MEMBER_LOST, MEMBER_REJOINED
 from fleet.scenario import Scenario
 from fleet.scenario_toml import parse_scenario
 from fleet.vessel_machine import Out
@@ -39,6 +38,7 @@ from launch.zsession import (
     on_token_loss,
     publisher,
 )
+from plant.membership import MEMBER_LOST, MEMBER_REJOINED
 
 MEMBER_LEASE_S = 2.0  # wall s without feedback after which a live member (frozen) leaves the membership
 STARTUP_TIMEOUT_S = 120.0

@@ -405,3 +405,148 @@ def test_the_architecture_page_lists_every_message_field_every_key_and_every_com
     (line,) = [ln for ln in page.splitlines() if ln.startswith("`fleet run |")]
     listed = set(re.findall(r"(\w+)", line.replace("fleet", "")))
     assert set(sub.choices) <= listed, sorted(set(sub.choices) - listed)
+
+
+# -- who is alive, in steps (lockstep path following) ---------------------------------------------
+KILL_RESTART_FREEZE = '''
+[[faults]]
+kind = "kill"
+ship = 3
+t = 0.5
+
+[[faults]]
+kind = "restart"
+ship = 3
+t = 1.0
+
+[[faults]]
+kind = "freeze"
+ship = 1
+t = 0.3
+duration = 0.5
+
+[[faults]]
+kind = "freeze"
+ship = 2
+t = 2.0
+duration = 0.004
+
+[[faults]]
+kind = "freeze"
+target = "leader"
+t = 3.0
+duration = 1.0
+'''
+
+
+def test_every_scheduled_change_of_who_is_alive_lands_on_the_plants_step():
+    from fleet.faults import Landing, LapsedFreeze, landings
+
+    sc = scenario(PF + KILL_RESTART_FREEZE)
+    dt, L = sc.timing.dt, lease_steps(sc.timing.deadline_ms)
+    assert L == 2  # a 1 s lease over a 500 ms deadline: the lapse comes during a freeze's second step
+    changes, lapsed = landings(sc, dt, sc.timing.deadline_ms)
+    # by hand: the step of t is round(t / dt); a freeze lapses during its L-th step unless thawed first
+    # (ship 2's freeze, 0.4 steps long rounded to 0, thaws at its own step: no lapse)
+    assert changes == [Landing(31, 1, False, lapse=True), Landing(50, 3, False), Landing(80, 1, True),
+                       Landing(100, 3, True), Landing(301, None, False, lapse=True), Landing(400, None, True)]
+    assert lapsed == [LapsedFreeze(1, 30, 31, 80), LapsedFreeze(None, 300, 301, 400)]
+    # the plant's own rule lands ship 1's lapse on the same step (test above: its lease step)
+    assert fault_step(0.3, dt) + L - 1 == 31
+
+
+def fed_turn(sc, lm: LeaderMachine) -> None:
+    """Every waited-for member's feedback of the leader's step, then its turn."""
+    for s in sorted(lm.waited()):
+        lm.feedback(s, feedback(sc, s, lm.step, 0.0))
+    lm.turn()
+    lm.take()
+
+
+def test_the_leader_takes_a_members_loss_and_return_at_the_plants_step_and_waits_for_the_scheduled_ones():
+    sc = scenario(PF + KILL_RESTART_FREEZE)
+    lm = started_leader(sc)
+    for k in range(50):  # up to leader(50): nothing due before step 31
+        assert lm.awaited() == ([(31, 1, False)] if k == 31 else [])
+        if k == 31:
+            lm.member_change(1, False, 31)  # the plant's member_lost of ship 1, at step 31
+            assert kinds(lm.take(), "leader_events") == [("leader_member_dropped", 1, 31)] and lm.awaited() == []
+        fed_turn(sc, lm)
+    assert lm.step == 50 and lm.awaited() == [(50, 3, False)] and lm.waited() == {2, 3}
+    lm.member_change(3, True, 100)  # said early (a later step's): held until the leader is at that step
+    lm.member_change(3, False, 50)
+    assert kinds(lm.take(), "leader_events") == [("leader_member_dropped", 3, 50)] and lm.waited() == {2}
+    while lm.step < 100:
+        assert 3 not in lm.core.live
+        fed_turn(sc, lm)
+    assert 3 in lm.core.live and lm.awaited() == [(80, 1, True)]  # ship 1's thaw not said yet: waited for
+    lm.member_change(1, True, 80)
+    assert lm.awaited() == [] and lm.waited() == {1, 2, 3}
+    lm.member_change(9, False, 100)  # no such ship
+    assert lm.waited() == {1, 2, 3}
+
+
+def test_a_leader_frozen_past_its_lapse_takes_no_turn_and_rebuilds_from_the_round_of_its_thaw():
+    sc = scenario(PF + KILL_RESTART_FREEZE, duration=6.0)
+    lm = started_leader(sc)
+    while lm.step < 300:
+        assert not lm.held()
+        lm.turn()
+    assert lm.held()  # frozen after leader(300): its lapse comes before its thaw at 400
+    lm.take()
+    lm.feedback(1, feedback(sc, 1, 300, -0.1))  # what it held when it stopped: still its own step
+    assert lm.step == 300 and lm.held()
+    for s in (1, 2, 3):  # the thaw's round: it was left behind
+        lm.feedback(s, m.Feedback(V, s, 400, 4.0, 0.0, 0.0, 1.5, 0.25, (0.0, 0.0)))
+    assert lm.step is None and lm.can_rebuild()
+    lm.feedback(1, m.Feedback(V, 1, 401, 4.01, 0.0, 0.0, 1.6, 0.25, (0.0, 0.0)))  # a later one: not the round
+    lm.rebuild()
+    out = lm.take()
+    (msg,) = [o.msg for o in out if o.topic == "leader"]
+    assert msg.step == 400 + REJOIN_STEPS
+    assert [(k, s, st) for k, s, st in kinds(out, "leader_events") if k != "leader_member_included"] == [
+        ("leader_rebuilt", None, 400 + REJOIN_STEPS), ("leader_left_behind", None, 400 + REJOIN_STEPS)]
+    (rebuilt,) = [o.msg for o in out if o.topic == "leader_events" and o.msg.kind == "leader_rebuilt"]
+    assert rebuilt.detail["from_step"] == 400
+
+
+def test_a_vessel_thawed_after_its_lapse_answers_at_once_and_takes_no_token_change_from_its_reconnection():
+    sc = scenario(PF + KILL_RESTART_FREEZE)
+    vm = VesselMachine(sc, [1])
+    vm.leader_token(True)
+    for k in range(30):
+        vm.leader(leader(sc, k))
+        vm.state(state(sc, 1, k))
+    vm.take()
+    vm.leader(leader(sc, 30))
+    vm.state(state(sc, 1, 30))  # states of its freeze's step, still in its socket as it woke
+    vm.leader_token(False)  # its own session closed and reconnects: every token vanishes and comes back
+    vm.leader_token(True)
+    assert vm.leader_present and kinds(vm.take(), "ship_events") == []
+    vm.leader(leader(sc, 80))  # a broadcast of its thaw's step it may still hear: the in-process twin never does
+    vm.state(state(sc, 1, 80))  # not there for step 79: answered at once, dead-reckoned, without leader(80)
+    out = vm.take()
+    (g,) = [o.msg for o in out if o.topic == "guidance"]
+    assert vm.waiting == [] and g.varpi_1 != leader(sc, 80).varpi_1
+    vm.state(state(sc, 1, 81))
+    assert vm.waiting == [81]  # from then on it waits as every member does
+    vm.leader_token(False)  # a real loss, after its thaw: taken
+    assert kinds(vm.take(), "ship_events") == [("leader_lost", 1, 80)] and vm.waiting == []
+
+
+def test_a_vessels_step_of_a_leader_kill_waits_for_the_leaders_token_to_go():
+    sc = scenario(PF + '\n[[faults]]\nkind = "kill"\ntarget = "leader"\nt = 0.05\n')
+    vm = VesselMachine(sc, [2])
+    vm.leader_token(True)
+    for k in range(5):
+        vm.leader(leader(sc, k))
+        vm.state(state(sc, 2, k))
+    vm.take()
+    vm.leader(leader(sc, 5))  # its last broadcast went out before the kill
+    vm.state(state(sc, 2, 5))
+    assert vm.take() == [] and vm.waiting == [5]
+    vm.leader_token(False)
+    out = vm.take()
+    assert kinds(out, "ship_events") == [("leader_lost", 2, 4)]
+    (g,) = [o.msg for o in out if o.topic == "guidance"]  # without the gone leader's last broadcast
+    assert g.varpi_1 != leader(sc, 5).varpi_1

@@ -13,11 +13,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgspec
 import pytest
 from fleetrun import PAPER, ROOT, fleet, inprocess_bytes, paper_scenario, run_dir, summary
 
 from fleet.faults import fault_step, lease_steps
-from fleet.messages import NODE_COUNTS
+from fleet.leader_machine import REJOIN_STEPS
+from fleet.messages import NODE_COUNTS, Leader
 from fleet.scenario_toml import load_scenario, parse_scenario
 from logging_tools.mcap_io import raw_messages, read_run
 
@@ -126,7 +128,7 @@ kind = "restart"
 target = "leader"
 t = 1.5
 '''
-LEADER_FREEZE = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 1.2\nduration = 1.5\n'
+LEADER_FREEZE = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 0.6\nduration = 1.0\n'
 RECORDER_KILL = '\n[[faults]]\nkind = "recorder_kill"\nt = 3.0\n'
 # A lockstep fleet is deterministic while every answer beats its deadline: a long one keeps a loaded
 # machine's stall from passing for a stale member (the lease then lapses during the freeze's own step)
@@ -134,9 +136,9 @@ PATIENT = PAPER.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 5
 
 # (name, strategy and faults): every fault kind, under both strategies where it applies. A path-
 # following fleet's kill of a member, and every coordination-link fault; the kill, restart and freeze
-# of a vessel and every plant-side fault under trajectory tracking. (The leader's own process faults,
-# and a path-following member's restart or freeze, land on a step in the in-process engine only:
-# docs/faults.md.)
+# of a vessel and every plant-side fault under trajectory tracking; under path following a member's
+# restart and freeze, and the leader's own kill with restart, and freeze (each lands on the step
+# fleet.faults.landings gives it, docs/faults.md).
 TABLE = [
     ("tt", PROCESS + PLANT_SIDE),
     ("pf", PF + COORDINATION + PLANT_SIDE),
@@ -209,8 +211,25 @@ def test_distributed_lockstep_equals_inprocess_in_every_byte_for_every_fault(tmp
     vessels = [n for n in inproc if n.startswith("vessel-")]
     assert vessels and all(set(inproc[n]) == set(next(d for v, d in dist.items() if v.startswith("vessel-")))
                            for n in vessels)
+    ev = events_by_kind_ship_step(sent, name)
+    if name in ("pfr", "pff"):  # the leader took the member's loss and return at the plant's steps
+        lost, back = (fault_step(1.0, sc.timing.dt), fault_step(2.0, sc.timing.dt)) if name == "pfr" else \
+            (fault_step(1.2, sc.timing.dt) + lease_steps(sc.timing.deadline_ms) - 1, fault_step(2.7, sc.timing.dt))
+        ship = 3 if name == "pfr" else 1
+        assert ev[("member_lost", ship, lost)] == ev[("member_rejoined", ship, back)] == 1
+        assert ev[("leader_member_dropped", ship, lost)] == ev[("leader_member_included", ship, back)] == 1
+        after = [msgspec.json.decode(b, type=Leader) for b in got[f"fleet/{name}/leader"]]
+        assert ship not in next(lm for lm in after if lm.step == lost + 1).members
+        assert ship in next(lm for lm in after if lm.step == back + 1).members
+    if name in ("lr", "lf"):  # every vessel fell back at the leader's loss; it came back rebuilt
+        gone = fault_step(0.8 if name == "lr" else 0.6, sc.timing.dt)
+        back = fault_step(1.5 if name == "lr" else 1.6, sc.timing.dt)
+        steps = [msgspec.json.decode(b, type=Leader).step for b in got[f"fleet/{name}/leader"]]
+        assert steps == [*range(gone + 1), *range(back + REJOIN_STEPS, sc.steps + 1)]
+        assert ev[("leader_rebuilt", None, back + REJOIN_STEPS)] == 1 and back + REJOIN_STEPS < sc.steps
+        assert sum(1 for k in ev if k[0] == "leader_lost") == len(sc.ship_ids)
+        assert sum(1 for k in ev if k[0] == "leader_back" and k[2] == back + REJOIN_STEPS) == len(sc.ship_ids)
     if name == "tt":  # the faults did act: the freeze lapsed on its step, the restart came back
-        ev = events_by_kind_ship_step(sent, name)
         frozen, lease = fault_step(1.2, sc.timing.dt), lease_steps(sc.timing.deadline_ms)
         assert ev[("member_lost", 1, frozen + lease - 1)] == 1
         assert ev[("member_rejoined", 1, fault_step(2.7, sc.timing.dt))] == 1
