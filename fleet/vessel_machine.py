@@ -17,7 +17,10 @@ went out before it was back); otherwise the step waits for leader(k) or the dead
 
 The leader's kill lands before the states of its step go out (`fleet.faults.landings`): in
 lockstep a complete step of a leader kill waits until the leader's token is gone, then is answered
-without it, as the in-process engine answers it, whenever this vessel hears of the loss.
+without it, as the in-process engine answers it, whenever this vessel hears of the loss. A leader
+frozen past its lapse sends nothing after its freeze's step: the steps up to its lapse's are
+answered late at once (`leader_late`, as at their deadline), and the lapse's step waits for its
+token to go, however long the lease takes.
 
 A vessel whose own freeze lapsed (`fleet.faults.landings`: its session was closed during the freeze)
 sees every remote token vanish and come back as its session reconnects on the thaw; in lockstep it
@@ -125,6 +128,10 @@ class VesselMachine:
         self.cut_off = [range(f.frozen - 1, f.thawed) for f in lapsed if f.ship in ships]
         # lockstep: the steps the leader is killed at (its token gone before their states go out)
         self.leader_goes = {c.step for c in lands if c.ship is None and not c.up and not c.lapse}
+        # lockstep: the leader frozen past its lapse: the steps after its freeze's whose broadcast will
+        # not come (their deadline has passed at once), and its lapse's step (waits for the token to go)
+        self.leader_stopped = {k for f in lapsed if f.ship is None for k in range(f.frozen + 1, f.lapsed)}
+        self.leader_lapses = {f.lapsed for f in lapsed if f.ship is None}
         self.bad = 0
         self.bad_by_reason: dict[str, int] = {}
         self.ended = False
@@ -166,6 +173,8 @@ class VesselMachine:
                 self.newest_states = st.step
             if self._waits_for_leader(st.step, follows):
                 self.waiting.append(st.step)  # lockstep: answered with leader(k) when it comes
+                if st.step in self.leader_stopped:
+                    self.deadline(st.step)
                 return
             self._answer_step(st.step, with_leader=follows or st.step == 0 or self.realtime)
 
@@ -197,7 +206,10 @@ class VesselMachine:
         self.answer_waiting(late=False)
 
     def deadline(self, step: int) -> None:
-        """Step `step` waited for its leader message as long as it may: answered dead-reckoning."""
+        """Step `step` waited for its leader message as long as it may: answered dead-reckoning. Not
+        at the step its frozen leader's token lapses during (lockstep): that step waits for it."""
+        if step in self.leader_lapses and self.leader_present:
+            return
         if step in self.waiting:
             self.waiting.remove(step)
             for sid in self.ships:

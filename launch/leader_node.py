@@ -239,9 +239,14 @@ class LeaderNode:
                 self.flush(self.rebuild())
                 continue
             k = self.core.state.step
-            t_pub = time.monotonic()
             # feedback(k) from every live vessel, or the deadline; and the plant's membership changes
-            # the schedule lands by step k (fleet.faults.landings), however long they take
+            # the schedule lands by step k (fleet.faults.landings), however long they take. The
+            # deadline runs once the fleet is at step k (some feedback of k - 1 is in: a rebuilt
+            # leader's first broadcast is REJOIN_STEPS ahead of the fleet), and anew from a change
+            # waited for (a restarted member answers once it is up)
+            t_pub = time.monotonic() if max(mach.arrived.values(), default=-1) >= k - 1 or not mach.waited() \
+                else None
+            was_awaited = bool(mach.awaited())
             while not self.ended and self.core.state is not None:
                 if mach.held():  # frozen here, its token lapsing: waits for the thaw, however long
                     item = self._next(0.5)
@@ -249,8 +254,18 @@ class LeaderNode:
                         self._handle(item)
                     continue
                 awaited = mach.awaited()
+                if was_awaited and not awaited and t_pub is not None:
+                    t_pub = time.monotonic()
+                was_awaited = bool(awaited)
                 if not awaited and not mach.missing() and mach.waited():  # (with no member, wait the
                     break  # deadline: never race ahead)
+                if t_pub is None:  # the fleet is not at this step yet
+                    if max(mach.arrived.values(), default=-1) < k - 1:
+                        item = self._next(0.5)
+                        if item is not None:
+                            self._handle(item)
+                        continue
+                    t_pub = time.monotonic()
                 left = t_pub + deadline_s + (LANDING_WAIT_S if awaited else 0.0) - time.monotonic()
                 if left <= 0:
                     break

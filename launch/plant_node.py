@@ -196,11 +196,16 @@ class PlantNode:
     def gather(self, until: float, all_answers: bool) -> None:
         """Commands for this step until the wall time `until` or, with `all_answers`, until every live
         vessel answered if that is sooner; in lockstep a frozen member at its lapse step is waited for
-        until its token lapses (LAPSE_WAIT_S at most), so that it lands on that step."""
+        until its token lapses (LAPSE_WAIT_S at most), so that it lands on that step; the members'
+        answers then have a deadline from the lapse (a frozen leader's lapse is what they answer on)."""
         mach = self.machine
         lapse_until = time.perf_counter() + LAPSE_WAIT_S
+        waited_lapse = False
         while True:
             lapsing = all_answers and mach.awaits_lapse()
+            if waited_lapse and not lapsing:  # the members answer the lapse (a frozen leader's): a deadline
+                until = max(until, time.perf_counter() + self.sc.timing.deadline_ms / 1000.0)  # from it
+            waited_lapse = bool(lapsing)
             if all_answers and mach.complete() and not lapsing:
                 break
             remaining = (lapse_until if lapsing else until) - time.perf_counter()
