@@ -550,3 +550,26 @@ def test_a_vessels_step_of_a_leader_kill_waits_for_the_leaders_token_to_go():
     assert kinds(out, "ship_events") == [("leader_lost", 2, 4)]
     (g,) = [o.msg for o in out if o.topic == "guidance"]  # without the gone leader's last broadcast
     assert g.varpi_1 != leader(sc, 5).varpi_1
+
+
+def test_vessels_of_a_leader_frozen_past_its_lapse_answer_late_at_once_then_wait_for_its_token_at_the_lapse():
+    freeze = '\n[[faults]]\nkind = "freeze"\ntarget = "leader"\nt = 0.1\nduration = 0.5\n'
+    sc = parse_scenario(PAPER.replace("duration = 200.0", "duration = 5.0")
+                        .replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 400.0') + PF + freeze)
+    frozen, L = fault_step(0.1, sc.timing.dt), lease_steps(sc.timing.deadline_ms)
+    assert (frozen, L) == (10, 3)  # a 1 s lease over a 400 ms deadline: it lapses during step 12
+    vm = VesselMachine(sc, [2])
+    vm.leader_token(True)
+    for k in range(frozen + 1):  # leader(10) is out before the freeze
+        vm.leader(leader(sc, k))
+        vm.state(state(sc, 2, k))
+    vm.take()
+    vm.state(state(sc, 2, 11))  # no broadcast will come: late at once, as at its deadline
+    out = vm.take()
+    assert kinds(out, "ship_events") == [("leader_late", 2, 11)] and "cmd" in [o.topic for o in out]
+    vm.state(state(sc, 2, 12))  # its lapse's step: waits for the token, not for its deadline
+    vm.deadline(12)
+    assert vm.take() == [] and vm.waiting == [12]
+    vm.leader_token(False)
+    out = vm.take()
+    assert kinds(out, "ship_events") == [("leader_lost", 2, 11)] and "cmd" in [o.topic for o in out]
