@@ -124,13 +124,36 @@ def read_results(path: Path, columns: list[str]) -> dict[int, dict[str, str]]:
         raw = raw[: raw.rfind(b"\n") + 1]
         path.write_bytes(raw)
     reader = csv.DictReader(io.StringIO(raw.decode()))
-    if reader.fieldnames is not None and list(reader.fieldnames) != columns:
+    have = list(reader.fieldnames or [])
+    if have and have != columns and not set(have) < set(columns):
         raise SweepError(f"{path}: its columns are not this sweep's; it holds another study")
     out = {}
     for r in reader:
         if r.get("status") in STATUSES and r.get("run_id", "").isdigit():
-            out[int(r["run_id"])] = r
+            out[int(r["run_id"])] = {c: r.get(c) or "" for c in columns}
     return out
+
+
+def added_columns(path: Path, columns: list[str]) -> list[str]:
+    """The columns of this sweep that the results file on disk lacks: a row written by an earlier
+    release, before those columns existed (its other cells are the same study's, the fingerprint
+    says so)."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        have = next(csv.reader(f), [])
+    return [c for c in columns if have and c not in have]
+
+
+def widen_results(path: Path, columns: list[str], rows: dict[int, dict[str, str]]) -> None:
+    """Rewrite the results file under this sweep's header, every kept row as it was, the columns it
+    lacks left empty; atomically, so an interrupted rewrite leaves the old file whole."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for run_id in sorted(rows):
+        writer.writerow(rows[run_id])
+    write_atomic(path, buf.getvalue(), replace=always)
 
 
 # -- progress -------------------------------------------------------------------------------------------
@@ -248,9 +271,17 @@ def cmd_sweep(a: argparse.Namespace) -> int:
             return exitcodes.BAD_INPUT
         try:
             done = read_results(csv_path, columns)
+            added = added_columns(csv_path, columns)
+            if added:
+                widen_results(csv_path, columns, done)
+                print(f"sweep {sweep.spec.name}: the {len(done)} rows kept were written before the columns "
+                      f"{', '.join(added)} existed; theirs are left empty", file=sys.stderr, flush=True)
         except SweepError as exc:
             _err(str(exc))
             return exitcodes.BAD_INPUT
+        except OutputError as exc:
+            _err(str(exc))
+            return exitcodes.OUTPUT_FAILED
         except OSError as exc:
             _err(f"{csv_path}: {exc.strerror or exc}")
             return exitcodes.OUTPUT_FAILED

@@ -495,6 +495,7 @@ def fault_study_svg(sweep: Sweep, rows: list[dict]) -> str:
             xp, _ = px(float(xx), y_lo)
             out.append(f'<text x="{xp:.2f}" y="{by + bh + 16}" text-anchor="middle">{xx:g}</text>')
         out.append(f'<text x="{bx + bw / 2}" y="{by + bh + 34}" text-anchor="middle">time the fault lands [s]</text>')
+        dots: list[tuple[float, float, float, float]] = []  # each run's dot as a box, for the labels to avoid
         for run_id, r in sorted(done.items()):
             x, y = _f(r.get("fault_t_s")), _f(r.get(col))
             if x is None:
@@ -505,22 +506,33 @@ def fault_study_svg(sweep: Sweep, rows: list[dict]) -> str:
                     continue
                 xp, yp = px(x, y_hi)
                 yp += 6
+                dots.append((xp - 4, yp - 4, xp + 4, yp + 4))
                 out.append(f'<path class="never" data-run="{run_id}" data-x="{x!r}" d="M{xp - 4:.2f},{yp - 4:.2f}'
                            f'L{xp + 4:.2f},{yp + 4:.2f}M{xp - 4:.2f},{yp + 4:.2f}L{xp + 4:.2f},{yp - 4:.2f}" '
                            f'stroke="{c}" stroke-width="2"/>')
                 continue
             xp, yp = px(x, y)
+            dots.append((xp - 3, yp - 3, xp + 3, yp + 3))
             out.append(f'<circle class="run" data-run="{run_id}" data-x="{x!r}" data-y="{y!r}" cx="{xp:.2f}" '
                        f'cy="{yp:.2f}" r="3" fill="{c}" fill-opacity="0.75"/>')
-        for g in range(n_points):  # each series' median, a dashed line
+        medians = []
+        for g in range(n_points):
             ys = [v for r in done.values() if grid_point_of(sweep, r) == g and (v := _f(r.get(col))) is not None]
             if ys:
-                med = float(np.percentile(np.array(ys), 50))
-                _, yp = px(x_lo, med)
-                out.append(f'<line class="median" data-series="{g}" data-y="{med!r}" x1="{bx}" y1="{yp:.2f}" '
-                           f'x2="{bx + bw}" y2="{yp:.2f}" stroke="{_rgb(colours[g])}" stroke-dasharray="5 4"/>'
-                           f'<text x="{bx + bw - 4}" y="{yp - 4 + 14 * (g % 2):.2f}" text-anchor="end" font-size="10" '
-                           f'fill="{_rgb(colours[g])}">median {med:.3g} {unit}</text>')
+                medians.append((g, float(np.percentile(np.array(ys), 50))))
+        lines = np.array([[bx, px(x_lo, m)[1], bx + bw, px(x_lo, m)[1]] for _, m in medians]).reshape(-1, 4)
+        taken = dots[:]
+        for g, med in medians:  # each series' median, a dashed line, its label beside it on no dot or line
+            _, yp = px(x_lo, med)
+            text = f"median {med:.3g} {unit}"
+            places = [(x, yp + dy, a) for dy in (-4.0, 14.0, -17.0, 27.0) for x, a in ((bx + bw - 4, "end"),
+                                                                                      (bx + 4, "start"))]
+            spot = label_spot(places, text, 10.0, (bx, by, bw, bh), taken, lines)
+            taken.append(spot[3])
+            out.append(f'<line class="median" data-series="{g}" data-y="{med!r}" x1="{bx}" y1="{yp:.2f}" '
+                       f'x2="{bx + bw}" y2="{yp:.2f}" stroke="{_rgb(colours[g])}" stroke-dasharray="5 4"/>'
+                       f'<text class="median-label" data-series="{g}" x="{spot[0]:.2f}" y="{spot[1]:.2f}" '
+                       f'text-anchor="{spot[2]}" font-size="10" fill="{_rgb(colours[g])}">{text}</text>')
         if col == "whole_again_s" and never:
             out.append(f'<text x="{bx + 4}" y="{by + 12}" font-size="10">x: never whole again '
                        f'({len(never)} runs)</text>')

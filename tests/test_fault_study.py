@@ -513,6 +513,19 @@ def test_the_study_figure_and_summary_are_computed_from_the_rows(limit_sweep):
             assert (g in medians) == bool(vals)
             if vals:
                 assert medians[g] == pytest.approx(float(np.median(vals)))
+        # each median's label inside its panel, on no run's dot, no line and no other label
+        from logging_tools.figure import crosses, inside, overlaps, text_box
+
+        boxes = [text_box(float(t.get("x")), float(t.get("y")), float(t.get("font-size")), "".join(t.itertext()),
+                          t.get("text-anchor")) for t in panel.iter(f"{ns}text") if t.get("class") == "median-label"]
+        assert len(boxes) == len(medians)
+        dots = [(float(c.get("cx")) - 3, float(c.get("cy")) - 3, float(c.get("cx")) + 3, float(c.get("cy")) + 3)
+                for c in drawn.values()]
+        segs = np.array([[float(m.get(k)) for k in ("x1", "y1", "x2", "y2")] for m in panel.iter(f"{ns}line")
+                         if m.get("class") == "median"]).reshape(-1, 4)
+        for j, b in enumerate(boxes):
+            assert inside(b, (bx, by, bw, bh)) and not crosses(b, segs), (col, b)
+            assert not any(overlaps(b, o) for o in dots + boxes[:j] + boxes[j + 1:]), (col, b)
     title = "".join(root.find(f"{ns}text").itertext())
     assert re.search(r"fault study limit: 4 of 4 runs", title), title
 

@@ -8,6 +8,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -459,3 +460,33 @@ def test_a_field_written_out_at_its_default_keeps_the_study_resumable_and_a_chan
     assert load_sweep(f).fingerprint() != same
     (tmp_path / "base.toml").write_text(PAPER.replace("speed = 0.25", "speed = 0.26", 1))
     assert PAPER.count("speed = 0.25") == 1 and load_sweep(f).fingerprint() != same
+
+
+@pytest.mark.timeout(60)
+def test_a_results_file_from_before_a_column_existed_is_resumed_with_its_rows_kept(local_sweep, tmp_path):
+    # a study started by an earlier release, before `settled_p95_m` was a column: resuming it keeps
+    # every row as it was, under the new header, that cell empty; a column this sweep lacks is refused
+    d, f, p = local_sweep
+    assert p.returncode == 0, p.stdout + p.stderr
+    out = tmp_path / "runs"
+    shutil.copytree(d / "runs" / "small", out / "small", ignore=shutil.ignore_patterns("runs"))
+    csv_path = out / "small" / "results.csv"
+    rows = rows_of(out, "small")
+    columns = list(rows[0])
+    with open(csv_path, "w", newline="") as fh:
+        old = csv.DictWriter(fh, fieldnames=[c for c in columns if c != "settled_p95_m"], lineterminator="\n")
+        old.writeheader()
+        old.writerows({k: v for k, v in r.items() if k != "settled_p95_m"} for r in rows)
+    again = fleet("sweep", str(f), "--workers", "1", "--out", str(out), "--resume")
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert f"({len(rows)} done before, 0 to run)" in again.stdout
+    assert "settled_p95_m" in again.stderr and "Traceback" not in again.stderr
+    kept = rows_of(out, "small")
+    assert list(kept[0]) == columns
+    assert without_wall(kept) == {k: {**v, "settled_p95_m": ""} for k, v in without_wall(rows).items()}
+    with open(csv_path, "w", newline="") as fh:
+        other = csv.DictWriter(fh, fieldnames=[*columns, "somebody_elses"], lineterminator="\n")
+        other.writeheader()
+        other.writerows(rows)
+    refused = fleet("sweep", str(f), "--workers", "1", "--out", str(out), "--resume")
+    assert refused.returncode == exitcodes.BAD_INPUT and "holds another study" in refused.stderr
