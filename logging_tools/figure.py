@@ -20,6 +20,7 @@ what is drawn can be read back as numbers (the tests do).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from html import escape
 from pathlib import Path
 
@@ -93,29 +94,65 @@ def crosses(b: Box, segs: np.ndarray, pad: float = 1.0) -> bool:
     return bool(np.any(ok & (lo <= hi)))
 
 
+def _boxes(candidates: list[tuple[float, float, str]], text: str, size: float) -> np.ndarray:
+    """text_box of each candidate, as rows of an array (the same arithmetic, so the same floats)."""
+    w = CHAR_EM * size * len(text)
+    shift = {"start": 0.0, "middle": w / 2, "end": w}
+    xy = np.array([(x, y) for x, y, _ in candidates], dtype=float).reshape(-1, 2)
+    x0 = xy[:, 0] - np.array([shift[a] for _, _, a in candidates], dtype=float)
+    return np.c_[x0, xy[:, 1] - ASCENT * size, x0 + w, xy[:, 1] + DESCENT * size]
+
+
 def free_spot(candidates: list[tuple[float, float, str]], text: str, size: float, panel: tuple[float, ...],
-              taken: list[Box], segs: np.ndarray) -> tuple[float, float, str, Box] | None:
-    """The first (x, y, anchor) whose text stays in the panel, covers nothing taken and no curve."""
-    for x, y, anchor in candidates:
-        b = text_box(x, y, size, text, anchor)
-        if inside(b, panel) and not any(overlaps(b, t) for t in taken) and not crosses(b, segs):
-            return x, y, anchor, b
+              taken: list[Box], segs: np.ndarray,
+              prefer: Callable[[Box], bool] | None = None) -> tuple[float, float, str, Box] | None:
+    """The first (x, y, anchor) whose text stays in the panel, covers nothing taken and no curve;
+    with `prefer`, the first such one that it prefers, else the first."""
+    if not candidates:
+        return None
+    boxes = _boxes(candidates, text, size)
+    x, y, w, h = panel
+    ok = (boxes[:, 0] >= x) & (boxes[:, 1] >= y) & (boxes[:, 2] <= x + w) & (boxes[:, 3] <= y + h)
+    if len(taken) and ok.any():  # overlaps() of every candidate with every box taken, at once
+        t = np.asarray(taken, dtype=float)
+        c = boxes[ok]
+        hit = ((c[:, None, 0] < t[None, :, 2] + 1.0) & (t[None, :, 0] < c[:, None, 2] + 1.0)
+               & (c[:, None, 1] < t[None, :, 3] + 1.0) & (t[None, :, 1] < c[:, None, 3] + 1.0)).any(axis=1)
+        ok[np.flatnonzero(ok)[hit]] = False
+    later = []  # free of boxes but not preferred: tried, in order, once no preferred one is free
+    for i in np.flatnonzero(ok):
+        b = (float(boxes[i, 0]), float(boxes[i, 1]), float(boxes[i, 2]), float(boxes[i, 3]))
+        if prefer is not None and not prefer(b):
+            later.append((i, b))
+        elif not crosses(b, segs):
+            return (*candidates[i], b)
+    for i, b in later:
+        if not crosses(b, segs):
+            return (*candidates[i], b)
     return None
 
 
 def label_spot(places: list[tuple[float, float, str]], text: str, size: float, panel: tuple[float, ...],
-               taken: list[Box], segs: np.ndarray) -> tuple[float, float, str, Box]:
-    """The first of `places` free of everything (`free_spot`); else the free place in the panel
-    nearest the first of them (a grid every 6 px); else the first place free of what is taken,
-    curves or not; else the first place in the panel."""
+               taken: list[Box], segs: np.ndarray,
+               prefer: Callable[[Box], bool] | None = None) -> tuple[float, float, str, Box]:
+    """The first of `places` free of everything (`free_spot`, the preferred ones first); else the
+    free place in the panel nearest the first of them (a grid every 6 px); else the first place free
+    of what is taken, curves or not; else the first place in the panel. The grid is searched
+    outward from the first preferred place (the first place if none is)."""
     x, y, _ = places[0]
+    if prefer is not None:
+        boxes = _boxes(places, text, size)
+        x, y, _ = next((q for q, b in zip(places, boxes, strict=True) if prefer(tuple(map(float, b)))), places[0])
     x0, y0, w, h = panel
-    gx, gy = np.meshgrid(np.arange(x0, x0 + w, 6.0), np.arange(y0 + 12, y0 + h, 6.0))
-    order = np.argsort(np.hypot(gx - x, gy - y), axis=None)
-    grid = [(float(gx.flat[i]), float(gy.flat[i]), a) for i in order for a in ("start", "end")]
     none = np.zeros((0, 4))
-    for cands, curves in ((places, segs), (grid, segs), (places, none), (grid, none)):
-        spot = free_spot(cands, text, size, panel, taken, curves)
+    grid: list[tuple[float, float, str]] = []
+    for curves, on_grid in ((segs, False), (segs, True), (none, False), (none, True)):
+        if on_grid and not grid:
+            gx, gy = np.meshgrid(np.arange(x0, x0 + w, 6.0), np.arange(y0 + 12, y0 + h, 6.0))
+            order = np.argsort(np.hypot(gx - x, gy - y), axis=None)
+            grid = [(float(gx.flat[i]), float(gy.flat[i]), a) for i in order for a in ("start", "end")]
+        spot = free_spot(grid if on_grid else places, text, size, panel, taken, curves,
+                         None if on_grid else prefer)
         if spot is not None:
             return spot
     return (*grid[0], text_box(grid[0][0], grid[0][1], size, text, grid[0][2]))
@@ -131,11 +168,20 @@ def around(cx: float, cy: float, radii: tuple[float, ...] = (9.0, 16.0, 26.0, 40
     return out
 
 
-def nearest_is_own(b: Box, own: int, tracks: dict[int, np.ndarray]) -> bool:
-    """Whether the box's centre is nearer the track `own` (its vertices, px) than any other track."""
-    c = ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2)
-    d = {k: float(np.hypot(*(tr - c).T).min()) for k, tr in tracks.items()}
-    return d[own] == min(d.values())
+class NearestTrack:
+    """Which track a point is nearest: every track's vertices (px) in one array, each tagged with its
+    ship, so that one call measures a point against all of them."""
+
+    def __init__(self, tracks: dict[int, np.ndarray]):
+        self.ids = list(tracks)
+        self.points = np.concatenate([np.asarray(tracks[k], dtype=float).reshape(-1, 2) for k in self.ids])
+        self.starts = np.cumsum([0] + [len(np.asarray(tracks[k]).reshape(-1, 2)) for k in self.ids])[:-1]
+
+    def is_own(self, b: Box, own: int) -> bool:
+        """Whether the box's centre is nearer the track `own` than any other track."""
+        c = ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2)
+        d = np.minimum.reduceat(np.hypot(self.points[:, 0] - c[0], self.points[:, 1] - c[1]), self.starts)
+        return bool(d[self.ids.index(own)] == d.min())
 
 
 def place_event_labels(xs: list[float], labels: list[str], box: tuple[float, float, float, float],
@@ -344,6 +390,7 @@ def run_svg(data: RunData) -> str:
                      (axes.px(*data.ships[sid].eta[0, :2]), max(START_R, 0.5 * hull_px * enlarged))):
             marks.append((c[0] - r - 1, c[1] - r - 1, c[0] + r + 1, c[1] + r + 1))
     marks.append((lead[0] - 4, lead[1] - 4, lead[0] + 4, lead[1] + 4))
+    nearest = NearestTrack(tracks)
     for sid in ids:  # each ship's id beside its start, else beside its track's end, else along it
         name = f"ship {sid}"
         tr = tracks[sid]
@@ -351,9 +398,8 @@ def run_svg(data: RunData) -> str:
         places = around(*tr[0], radii) + around(*tr[-1], radii) + [
             q for f in np.arange(0.1, 0.95, 0.1) for q in around(*tr[int(f * (len(tr) - 1))], radii)]
         # first the places nearer its own track than any other: a label between two tracks names one
-        places = sorted(places, key=lambda q: not nearest_is_own(text_box(q[0], q[1], SHIP_FONT, name, q[2]),
-                                                                 sid, tracks))
-        x, y, anchor, b = label_spot(places, name, SHIP_FONT, MAP_BOX, marks, segs)
+        x, y, anchor, b = label_spot(places, name, SHIP_FONT, MAP_BOX, marks, segs,
+                                     prefer=lambda b, sid=sid: nearest.is_own(b, sid))
         marks.append(b)
         out.append(f'<text id="ship-label-{sid}" class="ship-label" x="{x:.2f}" y="{y:.2f}" text-anchor="{anchor}" '
                    f'fill="{_rgb(colour(sc.ship_ids.index(sid)))}" font-size="{SHIP_FONT:g}" '
