@@ -510,14 +510,20 @@ def test_a_leader_frozen_past_its_lapse_takes_no_turn_and_rebuilds_from_the_roun
     assert rebuilt.detail["from_step"] == 400
 
 
+def following(sc, ship: int, steps: int) -> VesselMachine:
+    """A following vessel that has answered steps 0 .. steps - 1, each with its leader's message."""
+    vm = VesselMachine(sc, [ship])
+    vm.leader_token(True)
+    for k in range(steps):
+        vm.leader(leader(sc, k))
+        vm.state(state(sc, ship, k))
+    vm.take()
+    return vm
+
+
 def test_a_vessel_thawed_after_its_lapse_answers_at_once_and_takes_no_token_change_from_its_reconnection():
     sc = scenario(PF + KILL_RESTART_FREEZE)
-    vm = VesselMachine(sc, [1])
-    vm.leader_token(True)
-    for k in range(30):
-        vm.leader(leader(sc, k))
-        vm.state(state(sc, 1, k))
-    vm.take()
+    vm = following(sc, 1, 30)
     vm.leader(leader(sc, 30))
     vm.state(state(sc, 1, 30))  # states of its freeze's step, still in its socket as it woke
     vm.leader_token(False)  # its own session closed and reconnects: every token vanishes and comes back
@@ -536,12 +542,7 @@ def test_a_vessel_thawed_after_its_lapse_answers_at_once_and_takes_no_token_chan
 
 def test_a_vessels_step_of_a_leader_kill_waits_for_the_leaders_token_to_go():
     sc = scenario(PF + '\n[[faults]]\nkind = "kill"\ntarget = "leader"\nt = 0.05\n')
-    vm = VesselMachine(sc, [2])
-    vm.leader_token(True)
-    for k in range(5):
-        vm.leader(leader(sc, k))
-        vm.state(state(sc, 2, k))
-    vm.take()
+    vm = following(sc, 2, 5)
     vm.leader(leader(sc, 5))  # its last broadcast went out before the kill
     vm.state(state(sc, 2, 5))
     assert vm.take() == [] and vm.waiting == [5]
@@ -558,12 +559,7 @@ def test_vessels_of_a_leader_frozen_past_its_lapse_answer_late_at_once_then_wait
                         .replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 400.0') + PF + freeze)
     frozen, L = fault_step(0.1, sc.timing.dt), lease_steps(sc.timing.deadline_ms)
     assert (frozen, L) == (10, 3)  # a 1 s lease over a 400 ms deadline: it lapses during step 12
-    vm = VesselMachine(sc, [2])
-    vm.leader_token(True)
-    for k in range(frozen + 1):  # leader(10) is out before the freeze
-        vm.leader(leader(sc, k))
-        vm.state(state(sc, 2, k))
-    vm.take()
+    vm = following(sc, 2, frozen + 1)  # leader(10) is out before the freeze
     vm.state(state(sc, 2, 11))  # no broadcast will come: late at once, as at its deadline
     out = vm.take()
     assert kinds(out, "ship_events") == [("leader_late", 2, 11)] and "cmd" in [o.topic for o in out]

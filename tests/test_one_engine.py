@@ -52,7 +52,7 @@ t = 2.8
 magnitude = 2.0
 from_deg = 45.0
 '''
-PROCESS = '''
+MEMBER_RESTART = '''
 [[faults]]
 kind = "kill"
 ship = 3
@@ -62,7 +62,8 @@ t = 1.0
 kind = "restart"
 ship = 3
 t = 2.0
-
+'''
+PROCESS = MEMBER_RESTART + '''
 [[faults]]
 kind = "freeze"
 ship = 1
@@ -104,17 +105,6 @@ ship = 1
 t = 0.2
 duration = 1.0
 delay_ms = 40.0
-'''
-MEMBER_RESTART = '''
-[[faults]]
-kind = "kill"
-ship = 3
-t = 1.0
-
-[[faults]]
-kind = "restart"
-ship = 3
-t = 2.0
 '''
 MEMBER_FREEZE = '\n[[faults]]\nkind = "freeze"\nship = 1\nt = 1.2\nduration = 1.5\n'
 LEADER_RESTART = '''
