@@ -130,10 +130,12 @@ class LeaderMachine:
                 self.vessel_token(c[1], c[2])
 
     def awaited(self) -> list[tuple[int, int, bool]]:
-        """The changes the schedule lands by the leader's step that the plant has not said yet: the
+        """The changes the schedule lands by the leader's step that the plant has not said yet (and
+        that would change something: a member that left on its own is not waited for to leave): the
         turn to the next step waits for them (lockstep)."""
         k = self.step
-        return sorted(c for c in self.due if k is not None and c[0] <= k and c not in self.taken)
+        return sorted(c for c in self.due if k is not None and c[0] <= k and c not in self.taken
+                      and (c[1] in self.core.live) != c[2])
 
     def lease_expired(self, ship: int) -> None:
         """The driver's clock says a member has been silent longer than its lease (frozen): it leaves

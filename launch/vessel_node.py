@@ -206,6 +206,8 @@ class VesselNode:
                     for step, since in sorted(self.waiting_since.items()):
                         if now - since > self.leader_wait_s:
                             self.machine.deadline(step)
+                            if step in self.machine.waiting:  # (it waits for its leader's token instead)
+                                self.waiting_since[step] = now
                     self._publish()
                     if self.machine.failed is not None:
                         self._stopped()
