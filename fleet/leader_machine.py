@@ -114,9 +114,10 @@ class LeaderMachine:
         """The plant says a member was lost (or rejoined) at plant step `step` (lockstep): taken at
         that step of the leader's (its broadcast of the step out, its turn to the next not yet
         taken); one said early waits for it. A rebuilding leader takes it at once."""
-        if ship not in self.ids or not isinstance(step, int):
-            return
-        self.said.append((step, ship, up))
+        if ship not in self.ids or not isinstance(step, int) or not 0 <= step <= self.sc.steps:
+            return  # (only the plant says these: none of its own is out of place)
+        if (step, ship, up) not in self.said:
+            self.said.append((step, ship, up))
         self.land()
 
     def land(self) -> None:

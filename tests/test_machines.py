@@ -483,7 +483,9 @@ def test_the_leader_takes_a_members_loss_and_return_at_the_plants_step_and_waits
     lm.member_change(1, True, 80)
     assert lm.awaited() == [] and lm.waited() == {1, 2, 3}
     lm.member_change(9, False, 100)  # no such ship
-    assert lm.waited() == {1, 2, 3}
+    lm.member_change(2, False, sc.steps + 1)  # past the run's last step: no change the plant can say
+    lm.member_change(2, False, -1)
+    assert lm.waited() == {1, 2, 3} and lm.said == []
 
 
 def test_a_leader_frozen_past_its_lapse_takes_no_turn_and_rebuilds_from_the_round_of_its_thaw():
