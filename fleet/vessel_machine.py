@@ -23,9 +23,11 @@ answered late at once (`leader_late`, as at their deadline), and the lapse's ste
 token to go, however long the lease takes.
 
 A vessel whose own freeze lapsed (`fleet.faults.landings`: its session was closed during the freeze)
-sees every remote token vanish and come back as its session reconnects on the thaw; in lockstep it
-takes no change of the leader's token from its freeze until the first states after its thaw, as a
-process that heard nothing while it was cut off (the in-process engine delivers none to it).
+takes, in lockstep, no states of the steps from its freeze's to its thaw's (a woken process may
+still find some in its socket; the in-process engine's twin lost them with its session), and it sees
+every remote token vanish and come back as its session reconnects on the thaw: it takes no change of
+the leader's token from its freeze until the first states after its thaw, as a process that heard
+nothing while it was cut off (the in-process engine delivers none to it).
 """
 
 from __future__ import annotations
@@ -123,9 +125,11 @@ class VesselMachine:
         self.newest_states: int | None = None  # the newest step whose states are all in
         # lockstep: its own lapsed freezes, as the steps from the one before the freeze up to the thaw;
         # while the newest states it holds are of one of them, leader tokens are not taken
-        lands, lapsed = landings(sc, sc.timing.dt, sc.timing.deadline_ms) if self.follow and not self.realtime \
-            else ([], [])
-        self.cut_off = [range(f.frozen - 1, f.thawed) for f in lapsed if f.ship in ships]
+        lands, lapsed = landings(sc, sc.timing.dt, sc.timing.deadline_ms) if not self.realtime else ([], [])
+        # lockstep: the states sent while its own freeze lapsed (from the freeze's step to the thaw's)
+        # went to a session the lapse closed: what a woken process may still find of them is not taken
+        self.gone = [range(f.frozen, f.thawed) for f in lapsed if f.ship in ships]
+        self.cut_off = [range(f.frozen - 1, f.thawed) for f in lapsed if f.ship in ships] if self.follow else []
         # lockstep: the steps the leader is killed at (its token gone before their states go out)
         self.leader_goes = {c.step for c in lands if c.ship is None and not c.up and not c.lapse}
         # lockstep: the leader frozen past its lapse: the steps after its freeze's whose broadcast will
@@ -164,6 +168,8 @@ class VesselMachine:
             return
         if st.ship not in self.ids or not right_key:
             self.bad_message("state", "wrong_key")
+            return
+        if self.gone and any(st.step in r for r in self.gone):
             return
         slot = self.pending.setdefault(st.step, {})
         slot[st.ship] = st

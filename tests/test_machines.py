@@ -527,7 +527,8 @@ def test_a_vessel_thawed_after_its_lapse_answers_at_once_and_takes_no_token_chan
     sc = scenario(PF + KILL_RESTART_FREEZE)
     vm = following(sc, 1, 30)
     vm.leader(leader(sc, 30))
-    vm.state(state(sc, 1, 30))  # states of its freeze's step, still in its socket as it woke
+    vm.state(state(sc, 1, 30))  # states of its freeze's step, still in its socket as it woke: not taken
+    assert vm.take() == [] and vm.waiting == []
     vm.leader_token(False)  # its own session closed and reconnects: every token vanishes and comes back
     vm.leader_token(True)
     assert vm.leader_present and kinds(vm.take(), "ship_events") == []
