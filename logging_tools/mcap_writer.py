@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from bisect import bisect_right
 from collections.abc import Sequence
-from itertools import accumulate
 from typing import IO
 
 import numpy as np
@@ -40,10 +38,15 @@ from mcap.writer import MCAP0_MAGIC
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
 _MESSAGE_FIXED = 22  # bytes of a message record's body before its data
 _MESSAGE_RECORD = 9 + _MESSAGE_FIXED  # bytes of a message record before its data
+_MESSAGE_DTYPE = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                           ("log", "<u8"), ("publish", "<u8")])  # _MESSAGE_HEAD as a packed numpy record
+_MESSAGE_VOID = np.dtype(f"V{_MESSAGE_RECORD}")  # a header's bytes as one item (tolist: bytes)
 # a Chunk record up to its data: opcode, length, start, end, uncompressed size and CRC, "zstd", data length
 _CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 4 + 8  # bytes of a Chunk record's body before its data
 _INDEX_HEAD = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("entries", "<u4")])  # 15 bytes
+_AT_INDEX_HEAD = np.arange(_INDEX_HEAD.itemsize)
+_AT_INDEX_ENTRY = np.arange(16)  # a MessageIndex entry: log time, offset
 _CHANNEL_OFFSET = np.dtype([("channel", "<u2"), ("value", "<u8")])  # a map entry of ChunkIndex and Statistics
 
 
@@ -65,10 +68,13 @@ class ChunkedWriter:
         self._chunk = bytearray()
         self._chunk_start = 0
         self._chunk_end = 0
-        # the open chunk's messages in order: channel, log time, offset in the chunk
+        # the open chunk's messages in order, for its index: the batches' (channel, log time, offset in
+        # the chunk) as arrays, then those added one at a time since the last batch, as lists
+        self._ix_batches: list[tuple[np.ndarray, np.ndarray | int, np.ndarray]] = []
         self._ix_channel: list[int] = []
         self._ix_time: list[int] = []
         self._ix_offset: list[int] = []
+        self._in_chunk = 0  # messages in the open chunk
         self._chunk_indexes: list[bytes] = []  # packed ChunkIndex records, for the summary
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
@@ -114,7 +120,7 @@ class ChunkedWriter:
             self._start_time = lo
         if hi > self._end_time:
             self._end_time = hi
-        if not self._ix_channel or lo < self._chunk_start:
+        if not self._in_chunk or lo < self._chunk_start:
             self._chunk_start = lo
         if hi > self._chunk_end:
             self._chunk_end = hi
@@ -123,6 +129,7 @@ class ChunkedWriter:
         chunk = self._chunk
         self._times(log_time, log_time)
         self._messages += 1
+        self._in_chunk += 1
         self._ix_channel.append(channel_id)
         self._ix_time.append(log_time)
         self._ix_offset.append(len(chunk))
@@ -132,75 +139,98 @@ class ChunkedWriter:
         if len(chunk) > self._chunk_size:
             self._finalize_chunk()
 
-    def add_messages(self, channel_ids: Sequence[int], sequences: Sequence[int], log_time: int | Sequence[int],
-                     publish_time: int | Sequence[int], datas: Sequence[bytes]) -> None:
+    def add_messages(self, channel_ids: Sequence[int] | np.ndarray, sequences: Sequence[int] | np.ndarray,
+                     log_time: int | Sequence[int], publish_time: int | Sequence[int], datas: Sequence[bytes]) -> None:
         """Messages in order, with one log and publish time for all (an int) or one each (a sequence):
-        the bytes `add_message` writes for each in turn (chunks close after the same message)."""
+        the bytes `add_message` writes for each in turn (chunks close after the same message).
+
+        The records' headers are packed at once, as one numpy array of the header's layout, whose
+        rows (`tolist` of its 31-byte void view: one bytes object each, at C speed) are joined with
+        the payloads."""
         n = len(datas)
-        logs = [log_time] * n if isinstance(log_time, int) else log_time
-        pubs = [publish_time] * n if isinstance(publish_time, int) else publish_time
-        while datas:
-            lens = list(map(len, datas))
-            base = len(self._chunk)
-            starts = list(accumulate([_MESSAGE_RECORD + n for n in lens], initial=base))
+        if not n:
+            return
+        lens = np.fromiter(map(len, datas), np.int64, n)
+        channels = np.asarray(channel_ids, np.int64)
+        seqs = np.asarray(sequences, np.int64)
+        logs = log_time if isinstance(log_time, int) else np.asarray(log_time, np.int64)
+        pubs = publish_time if isinstance(publish_time, int) else np.asarray(publish_time, np.int64)
+        lo = 0
+        while lo < n:
+            ends = np.cumsum(lens[lo:] + _MESSAGE_RECORD)
+            ends += len(self._chunk)
             # the per-message path closes the chunk after the first message that takes it past its size
-            k = bisect_right(starts, self._chunk_size, 1) if starts[-1] > self._chunk_size else len(datas)
-            if k < len(datas):
-                channel_ids, rest_channels = channel_ids[:k], channel_ids[k:]
-                sequences, rest_sequences = sequences[:k], sequences[k:]
-                logs, rest_logs = logs[:k], logs[k:]
-                pubs, rest_pubs = pubs[:k], pubs[k:]
-                datas, rest = datas[:k], datas[k:]
-                lens, starts = lens[:k], starts[:k]
+            hi = n if ends[-1] <= self._chunk_size else lo + int(np.searchsorted(ends, self._chunk_size, "right")) + 1
+            k = hi - lo
+            ends = ends[:k]
+            head = np.empty(k, _MESSAGE_DTYPE)
+            head["op"] = Opcode.MESSAGE
+            head["length"] = lens[lo:hi] + _MESSAGE_FIXED
+            head["channel"] = channels[lo:hi]
+            head["sequence"] = seqs[lo:hi]
+            if isinstance(logs, int):
+                head["log"] = t = logs
+                self._times(t, t)
             else:
-                rest = ()
-            if isinstance(log_time, int):
-                self._times(log_time, log_time)
-            else:
-                self._times(min(logs), max(logs))
+                head["log"] = t = logs[lo:hi]
+                self._times(int(t.min()), int(t.max()))
+            head["publish"] = pubs if isinstance(pubs, int) else pubs[lo:hi]
+            self._index_batch(channels[lo:hi], t, ends - (lens[lo:hi] + _MESSAGE_RECORD))
             self._messages += k
-            self._ix_channel.extend(channel_ids)
-            self._ix_time.extend(logs)
-            self._ix_offset.extend(starts[:k])
-            pack = _MESSAGE_HEAD.pack
+            self._in_chunk += k
             parts: list = [None] * (2 * k)
-            parts[::2] = [pack(Opcode.MESSAGE, _MESSAGE_FIXED + n, c, s, t, p)
-                          for n, c, s, t, p in zip(lens, channel_ids, sequences, logs, pubs, strict=True)]
-            parts[1::2] = datas
+            parts[::2] = head.view(_MESSAGE_VOID).tolist()
+            parts[1::2] = datas[lo:hi] if lo or hi < n else datas
             self._chunk += b"".join(parts)
             if len(self._chunk) > self._chunk_size:
                 self._finalize_chunk()
-            if not rest:
-                return
-            channel_ids, sequences, logs, pubs, datas = rest_channels, rest_sequences, rest_logs, rest_pubs, rest
+            lo = hi
+
+    def _index_batch(self, channels: np.ndarray | None, times: np.ndarray | int | None,
+                     offsets: np.ndarray | None) -> None:
+        """A batch's index entries after the messages added one at a time before it (None: only those)."""
+        if self._ix_channel:
+            self._ix_batches.append((np.array(self._ix_channel, np.int64), np.array(self._ix_time, np.int64),
+                                     np.array(self._ix_offset, np.int64)))
+            self._ix_channel, self._ix_time, self._ix_offset = [], [], []
+        if channels is not None:
+            self._ix_batches.append((channels, times, offsets))
 
     def _message_indexes(self, index_start: int) -> tuple[bytes, dict[int, int]]:
         """The open chunk's MessageIndex records (one per channel, in the order of its first message
         in the chunk, entries in write order) and each one's file offset; counts the messages."""
-        channel = np.array(self._ix_channel, np.int64)
-        ids, first, inverse, counts = np.unique(channel, return_index=True, return_inverse=True, return_counts=True)
-        order = np.argsort(first, kind="stable")  # groups in the order of their first message
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        perm = np.argsort(rank[inverse.ravel()], kind="stable")
-        entries = np.empty((len(channel), 2), "<u8")
-        entries[:, 0] = np.array(self._ix_time, np.uint64)[perm]
-        entries[:, 1] = np.array(self._ix_offset, np.uint64)[perm]
-        ids, counts = ids[order], counts[order]
+        self._index_batch(None, None, None)
+        batches = self._ix_batches
+        channel = np.concatenate([c for c, _, _ in batches])
+        times = np.concatenate([np.full(len(c), t, np.int64) if isinstance(t, int) else t for c, t, _ in batches])
+        offset = np.concatenate([o for _, _, o in batches])
+        n, top = len(channel), int(channel.max())
+        first = np.empty(top + 1, np.int64)
+        first[channel[::-1]] = np.arange(n - 1, -1, -1)  # the last assignment to an index stays: the first message
+        per_id = np.bincount(channel, minlength=top + 1)
+        ids = np.flatnonzero(per_id)
+        ids = ids[np.argsort(first[ids])]  # channels in the order of their first message
+        counts = per_id[ids]
+        rank = np.empty(top + 1, np.uint16 if len(ids) < 1 << 16 else np.int64)  # 16 bits: a radix sort
+        rank[ids] = np.arange(len(ids))
+        group = rank[channel]
+        perm = np.argsort(group, kind="stable")
+        entries = np.empty((n, 2), "<u8")
+        entries[:, 0] = times[perm]
+        entries[:, 1] = offset[perm]
         sizes = 15 + 16 * counts
-        starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+        starts = np.zeros(len(ids), np.int64)
+        np.cumsum(sizes[:-1], out=starts[1:])
         head = np.empty(len(ids), _INDEX_HEAD)
         head["op"] = Opcode.MESSAGE_INDEX
         head["length"] = 6 + 16 * counts
         head["channel"] = ids
         head["entries"] = 16 * counts
-        out = np.empty(int(sizes.sum()), np.uint8)
-        at_head = (starts[:, None] + np.arange(15)).ravel()
-        out[at_head] = head.view(np.uint8)
-        body = np.ones(len(out), bool)
-        body[at_head] = False
-        out[body] = entries.view(np.uint8).ravel()
-        top = int(ids.max())
+        out = np.empty(int(starts[-1] + sizes[-1]), np.uint8)
+        out[(starts[:, None] + _AT_INDEX_HEAD).ravel()] = head.view(np.uint8)
+        # entry j (in channel order) follows the heads of its group and every group before it
+        at_entry = 16 * np.arange(n) + 15 * (group[perm].astype(np.int64) + 1)
+        out[(at_entry[:, None] + _AT_INDEX_ENTRY).ravel()] = entries.view(np.uint8).ravel()
         if top >= len(self._channel_counts):
             self._channel_counts = np.concatenate([self._channel_counts, np.zeros(top + 1 - len(self._channel_counts),
                                                                                  np.int64)])
@@ -210,7 +240,7 @@ class ChunkedWriter:
         return out.tobytes(), dict(zip(ids.tolist(), (index_start + starts).tolist(), strict=True))
 
     def _finalize_chunk(self) -> None:
-        if not self._ix_channel:
+        if not self._in_chunk:
             return
         data = bytes(self._chunk)
         compressed = self._zstd.compress(data)
@@ -226,7 +256,8 @@ class ChunkedWriter:
                                                 len(indexes), len(compressed), len(data)))
         self._chunk = bytearray()
         self._chunk_start = self._chunk_end = 0
-        self._ix_channel, self._ix_time, self._ix_offset = [], [], []
+        self._ix_batches = []
+        self._in_chunk = 0
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
         self._flush()
