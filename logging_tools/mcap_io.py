@@ -146,20 +146,21 @@ class RunWriter:
 
     def __init__(self, path: str | Path, scenario_text: str, metadata: dict[str, str],
                  chunk_size: int = 262144, foxglove_every: int = 10,
-                 scene: Callable[[int], bytes] | None = None, guidance_every: int = 1):
+                 scene: Callable[[int], bytes] | None = None, guidance_every: int = 1, background: bool = False):
         self.path = Path(path)
         self.root = m.Keys(str(metadata["run"])).root
         duration = float(metadata.get("duration", "inf"))
         self._t_max_ns = int((duration + T_SLACK_S) * 1e9) if math.isfinite(duration) else 2 ** 62
         self._f = Recording(self.path)
-        self._w = ChunkedWriter(self._f, chunk_size=chunk_size, zstd_level=ZSTD_LEVEL)
+        self._w = ChunkedWriter(self._f, chunk_size=chunk_size, zstd_level=ZSTD_LEVEL, background=background,
+                                fail=self._f.fail)
         self._w.start(profile="", library=f"fleetsim {metadata.get('fleetsim', '')}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}  # key (or Foxglove topic) -> channel id
         # per channel id: messages written (the next sequence), samples taken, samples kept (written or held)
         # per channel id: messages written (the next sequence); samples taken and kept (written or held),
         # counted on arrays by the batch calls and in lists by `write`
-        self._seq: list[int] = [0] * 64
+        self._seq = np.zeros(64, np.int64)
         self._taken = np.zeros(64, np.int64)
         self._kept = np.zeros(64, np.int64)
         self._taken_one: list[int] = [0] * 64
@@ -212,13 +213,14 @@ class RunWriter:
         return self._schemas[kind]
 
     @classmethod
-    def for_scenario(cls, path: str | Path, sc: Scenario, scenario_text: str, metadata: dict[str, str]) -> RunWriter:
+    def for_scenario(cls, path: str | Path, sc: Scenario, scenario_text: str, metadata: dict[str, str],
+                     background: bool = False) -> RunWriter:
         """A writer with the scenario's recording options (chunk size, Foxglove pose rate, guidance
         every K steps) and its scene."""
         r = sc.recording
         every = 0 if r.foxglove_hz <= 0 else max(1, int(round(1.0 / (r.foxglove_hz * sc.timing.dt))))
         return cls(path, scenario_text, metadata, r.chunk_size, every, scene_of(sc) if every else None,
-                   r.guidance_every)
+                   r.guidance_every, background)
 
     def _channel(self, name: str, topic: str, kind: str) -> int:
         ch = self._channels.get(name)
@@ -227,10 +229,11 @@ class RunWriter:
             self._channels[name] = ch
             if ch >= len(self._seq):
                 n = len(self._seq)
-                for counts in (self._seq, self._taken_one, self._kept_one):
+                for counts in (self._taken_one, self._kept_one):
                     counts.extend([0] * n)
                 grow = np.zeros(n, np.int64)
-                self._taken, self._kept = (np.concatenate([a, grow]) for a in (self._taken, self._kept))
+                self._seq, self._taken, self._kept = (np.concatenate([a, grow])
+                                                      for a in (self._seq, self._taken, self._kept))
         return ch
 
     def _key_channel(self, key: str) -> int | None:
@@ -267,7 +270,7 @@ class RunWriter:
         elif chs:  # one sample and the poses it brought: numpy's per-call cost would outweigh it
             seq, add = self._seq, self._w.add_message
             for ch, data, log_ns, pub in zip(chs, self._p_data, self._p_log, self._p_publish, strict=True):
-                n = seq[ch]
+                n = int(seq[ch])
                 seq[ch] = n + 1
                 add(ch, log_ns, data, pub, n)
         else:
@@ -435,7 +438,7 @@ class RunWriter:
         channels: list[int] | np.ndarray = chs
         if self.foxglove_every > 0 and lay.states:
             channels, datas = self._with_poses(lay.states, chs, datas, step, log_ns)
-        channels = channels.tolist() if isinstance(channels, np.ndarray) else channels
+        channels = np.asarray(channels, np.int64)
         self._w.add_messages(channels, self._sequences(channels), log_ns, publish_time_ns, datas)
 
     def _make_layout(self, keys: list[str]) -> _Layout:
@@ -451,14 +454,20 @@ class RunWriter:
         return _Layout(list(keys), taken, chs, len(set(channels)) == len(channels), states, guidance,
                        np.flatnonzero(~guidance))
 
-    def _sequences(self, chs: list[int]) -> list[int]:
+    def _sequences(self, chs: list[int] | np.ndarray) -> np.ndarray:
         """Each message's sequence on its channel, in order (a channel may come more than once)."""
+        chs = np.asarray(chs, np.int64)
         seq = self._seq
-        out = []
-        for ch in chs:
-            n = seq[ch]
-            out.append(n)
-            seq[ch] = n + 1
+        out = seq[chs]
+        order = np.argsort(chs, kind="stable")
+        ordered = chs[order]
+        again = ordered[1:] == ordered[:-1]
+        if again.any():  # the n-th message of a channel in the batch: n more
+            first = np.flatnonzero(np.concatenate(([True], ~again)))
+            out[order] += np.arange(len(chs)) - np.repeat(first, np.diff(np.append(first, len(chs))))
+            seq += np.bincount(chs, minlength=len(seq))
+        else:
+            seq[chs] += 1
         return out
 
     def _with_poses(self, states: list[tuple[int, int]], chs: np.ndarray, datas: list[bytes], step: int | None,
@@ -553,7 +562,7 @@ class RunWriter:
     def topic_counts(self) -> dict[str, int]:
         """What `read_run` counts once the file is closed: messages per key, and per topic for the
         derived Foxglove channels (those written so far)."""
-        fox_counts = {k: self._seq[c] for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
+        fox_counts = {k: int(self._seq[c]) for k, c in self._channels.items() if k.startswith(fox.TOPIC_PREFIX)}
         return {**{k: int(self._kept[c]) + self._kept_one[c] for k, c in self._keys.items()}, **fox_counts}
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
@@ -565,7 +574,10 @@ class RunWriter:
         open chunk are lost, no summary, no footer (read back as a cut file, `recovered`)."""
         if not self.closed:
             self._closed = True
-            self._f.close()
+            try:
+                self._w.close_chunks()  # completed, if still compressing
+            finally:
+                self._f.close()
 
     def close(self) -> None:
         """The last chunk, the summary and the footer. Raises OutputError if they cannot be written
@@ -578,6 +590,7 @@ class RunWriter:
                 self._w.finish()
             finally:
                 self._f.close()
+                self._w.close_chunks(write=False)  # the thread, if the file failed first
 
 
 def _guidance_step(data: bytes) -> int | None:

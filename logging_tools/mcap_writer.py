@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Sequence
-from typing import IO
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import IO, NamedTuple
 
 import numpy as np
 import zstandard
@@ -50,6 +51,25 @@ _AT_INDEX_ENTRY = np.arange(16)  # a MessageIndex entry: log time, offset
 _CHANNEL_OFFSET = np.dtype([("channel", "<u2"), ("value", "<u8")])  # a map entry of ChunkIndex and Statistics
 
 
+class ChunkError(Exception):
+    """A chunk that could not be compressed (the background's failure, raised in the writer's thread)."""
+
+
+class _Closed(NamedTuple):
+    """A closed chunk's record fields but its data, and its message indexes."""
+
+    start: int
+    end: int
+    size: int  # uncompressed
+    indexes: bytes
+    ids: list[int]  # the channel of each MessageIndex record, in order
+    at: list[int]  # each one's offset from the first
+
+
+def _compress(zstd: zstandard.ZstdCompressor, data: bytes) -> tuple[bytes, int]:
+    return zstd.compress(data), zlib.crc32(data)
+
+
 class ChunkedWriter:
     """Schemas, channels, messages, attachments and metadata into a zstd-chunked, indexed MCAP.
 
@@ -57,9 +77,16 @@ class ChunkedWriter:
     call for many, the same bytes as the calls one by one). A chunk's index is built when the chunk
     is closed, from flat lists of (channel, log time, offset), with numpy."""
 
-    def __init__(self, stream: IO[bytes], chunk_size: int = 1024 * 1024, zstd_level: int = 3) -> None:
-        """zstd_level 3 is what `zstandard.compress`, and so the library's writer, uses."""
+    def __init__(self, stream: IO[bytes], chunk_size: int = 1024 * 1024, zstd_level: int = 3,
+                 background: bool = False, fail: Callable[[str], Exception] = ChunkError) -> None:
+        """zstd_level 3 is what `zstandard.compress`, and so the library's writer, uses. `background`:
+        a closed chunk is compressed on a thread of its own (zstd lets go of the GIL) while the next
+        one fills, and written when that one closes (or at the next record or `finish`), the same
+        bytes in the same order; one whose compression failed raises `fail(reason)` then."""
         self._stream = stream
+        self._pool = ThreadPoolExecutor(1, "mcap-zstd") if background else None
+        self._pending: tuple[_Closed, Future] | None = None
+        self._fail = fail
         self._chunk_size = chunk_size
         self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._records = RecordBuilder()  # records outside chunks, flushed to the stream at once
@@ -92,6 +119,7 @@ class ChunkedWriter:
         self._flush()
 
     def _flush(self) -> None:
+        self._drain()  # the file in the order of the calls
         self._stream.write(self._records.end())
 
     def _into_chunk(self, record: Schema | Channel) -> None:
@@ -196,9 +224,10 @@ class ChunkedWriter:
         if channels is not None:
             self._ix_batches.append((channels, times, offsets))
 
-    def _message_indexes(self, index_start: int) -> tuple[bytes, dict[int, int]]:
+    def _message_indexes(self) -> tuple[bytes, list[int], list[int]]:
         """The open chunk's MessageIndex records (one per channel, in the order of its first message
-        in the chunk, entries in write order) and each one's file offset; counts the messages."""
+        in the chunk, entries in write order), their channels and offsets from the first; counts the
+        messages."""
         self._index_batch(None, None, None)
         batches = self._ix_batches
         channel = np.concatenate([c for c, _, _ in batches])
@@ -237,27 +266,61 @@ class ChunkedWriter:
         new = self._channel_counts[ids] == 0
         self._channel_order.extend(ids[new].tolist())
         self._channel_counts[ids] += counts
-        return out.tobytes(), dict(zip(ids.tolist(), (index_start + starts).tolist(), strict=True))
+        return out.tobytes(), ids.tolist(), starts.tolist()
 
     def _finalize_chunk(self) -> None:
         if not self._in_chunk:
             return
         data = bytes(self._chunk)
-        compressed = self._zstd.compress(data)
-        self._flush()
-        start = self._stream.tell()
-        self._stream.write(_CHUNK_HEAD.pack(Opcode.CHUNK, _CHUNK_FIXED + len(compressed), self._chunk_start,
-                                            self._chunk_end, len(data), zlib.crc32(data), 4, b"zstd", len(compressed)))
-        self._stream.write(compressed)
-        chunk_length = 9 + _CHUNK_FIXED + len(compressed)
-        indexes, offsets = self._message_indexes(start + chunk_length)
-        self._stream.write(indexes)
-        self._chunk_indexes.append(_chunk_index(self._chunk_start, self._chunk_end, start, chunk_length, offsets,
-                                                len(indexes), len(compressed), len(data)))
+        closed = _Closed(self._chunk_start, self._chunk_end, len(data), *self._message_indexes())
         self._chunk = bytearray()
         self._chunk_start = self._chunk_end = 0
         self._ix_batches = []
         self._in_chunk = 0
+        if self._pool is None:
+            self._write_chunk(closed, *_compress(self._zstd, data))
+            return
+        work = self._pool.submit(_compress, self._zstd, data)
+        self._drain()  # the chunk before, compressed while this one filled
+        self._pending = (closed, work)
+
+    def _drain(self) -> None:
+        """Write the chunk compressing in the background, if any, once it is compressed."""
+        if self._pending is None:
+            return
+        closed, work = self._pending
+        self._pending = None
+        try:
+            compressed, crc = work.result()
+        except Exception as exc:  # noqa: BLE001 - whatever stopped zstd ends the file here, in one line
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+            failure = self._fail(f"cannot compress a chunk: {type(exc).__name__}: {exc}")
+            raise failure from exc
+        self._write_chunk(closed, compressed, crc)
+
+    def _write_chunk(self, closed: _Closed, compressed: bytes, crc: int) -> None:
+        start = self._stream.tell()
+        self._stream.write(_CHUNK_HEAD.pack(Opcode.CHUNK, _CHUNK_FIXED + len(compressed), closed.start, closed.end,
+                                            closed.size, crc, 4, b"zstd", len(compressed)))
+        self._stream.write(compressed)
+        chunk_length = 9 + _CHUNK_FIXED + len(compressed)
+        self._stream.write(closed.indexes)
+        offsets = dict(zip(closed.ids, [start + chunk_length + at for at in closed.at], strict=True))
+        self._chunk_indexes.append(_chunk_index(closed.start, closed.end, start, chunk_length, offsets,
+                                                len(closed.indexes), len(compressed), closed.size))
+
+    def close_chunks(self, write: bool = True) -> None:
+        """The chunk compressing in the background written (unless not `write`: the stream failed), and
+        the thread ended: for a writer cut off without `finish` (what it completed stays, the open
+        chunk is not written)."""
+        try:
+            if write:
+                self._drain()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown()
+                self._pool = None
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
         self._flush()
@@ -282,6 +345,7 @@ class ChunkedWriter:
         """The last chunk, the summary (every group the library writes, in its order) and the footer.
         Does not close the stream."""
         self._finalize_chunk()
+        self.close_chunks()
         DataEnd(0).write(self._records)
         self._flush()
         summary_start = self._stream.tell()

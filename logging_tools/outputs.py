@@ -138,12 +138,18 @@ class Recording:
                 done += os.write(self._fd, view[done:])
         except OSError as exc:
             self._pos += done
-            self.failure = OutputError(f"{self.path}: {cause(exc)} after {self._pos / 1e6:.1f} MB; the file is "
-                                       "kept, readable up to its last complete chunk (fleet recover makes it whole)")
-            self.close()
-            raise self.failure from None
+            raise self.fail(cause(exc)) from None
         self._pos += done
         return done
+
+    def fail(self, reason: str) -> OutputError:
+        """The file ends here (a failed write, or a reason of the writer's own: a chunk it could not
+        compress): closed, and every later write raises the failure, which is returned."""
+        if self.failure is None:
+            self.failure = OutputError(f"{self.path}: {reason} after {self._pos / 1e6:.1f} MB; the file is kept, "
+                                       "readable up to its last complete chunk (fleet recover makes it whole)")
+        self.close()
+        return self.failure
 
     def tell(self) -> int:
         return self._pos
