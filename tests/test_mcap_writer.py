@@ -32,11 +32,13 @@ def _calls(w, rnd: random.Random, messages: int) -> None:
     w.finish()
 
 
+@pytest.mark.parametrize("background", [False, True], ids=["in-line", "background"])
 @pytest.mark.parametrize("chunk_size", [512, 32768, 262144])
-def test_same_bytes_as_the_library_writer(chunk_size):
+def test_same_bytes_as_the_library_writer(chunk_size, background):
+    """Also with zstd on a worker thread: attachments and metadata between the chunks stay in place."""
     ours, theirs = io.BytesIO(), io.BytesIO()
     _calls(Writer(theirs, chunk_size=chunk_size, compression=CompressionType.ZSTD), random.Random(7), 3000)
-    _calls(ChunkedWriter(ours, chunk_size=chunk_size), random.Random(7), 3000)
+    _calls(ChunkedWriter(ours, chunk_size=chunk_size, background=background), random.Random(7), 3000)
     assert len(theirs.getvalue()) > 10_000
     assert ours.getvalue() == theirs.getvalue()
 
@@ -97,8 +99,9 @@ def _batches(rnd: random.Random, messages: int) -> list[tuple[list[int], list[in
     return out
 
 
+@pytest.mark.parametrize("background", [False, True], ids=["in-line", "background"])
 @pytest.mark.parametrize("chunk_size", [512, 32768, 262144])
-def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size):
+def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size, background):
     """add_messages (one call for many) against the library's writer given the same messages one at a
     time, with single messages between the batches: the same file."""
     def calls(w, batched: bool) -> None:
@@ -127,6 +130,6 @@ def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size)
 
     ours, theirs = io.BytesIO(), io.BytesIO()
     calls(Writer(theirs, chunk_size=chunk_size, compression=CompressionType.ZSTD), False)
-    calls(ChunkedWriter(ours, chunk_size=chunk_size), True)
+    calls(ChunkedWriter(ours, chunk_size=chunk_size, background=background), True)
     assert len(theirs.getvalue()) > 100_000
     assert ours.getvalue() == theirs.getvalue()
