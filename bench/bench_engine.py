@@ -1,6 +1,9 @@
 """The in-process engine (the step machines on their in-memory bus) against the numerics driven
 bare, the way the in-process engine ran before it drove the machines: per step, side by side in one
-run, 3 ships and 100, every message encoded as both engines do. Target: at most 1.2x.
+run, 3 ships and 100, every message encoded as both engines do. Target: at most 1.2x. Two sinks:
+one that takes a step's quiet messages in one call (`extend`, as `StepSink` does: what `fleet run`
+and recorded sweeps give the engine; the bare cores then hand over the same batches, encoded with
+`encode_many`), and a plain function taking a message at a time (unrecorded sweeps).
 With --distributed, also the distributed lockstep fleet (default: authenticated client nodes)
 against the bare messaging floor of the same topology (bench/floor.py through the hub, client
 nodes), alternating (target >= 0.7x), and the realtime state-to-command latency at 100 Hz.
@@ -25,8 +28,38 @@ from launch.inprocess import run_inprocess
 from plant.core import PlantCore
 
 
+class BatchSink:
+    """A sink that keeps nothing and takes what `StepSink` takes: a step's quiet messages in one call,
+    guidance recorded at every step (the default `guidance_every`)."""
+
+    def __call__(self, key: str, data: bytes, ns: int) -> None:
+        pass
+
+    def extend(self, keys: list[str], datas: list[bytes], ns: int) -> None:
+        pass
+
+    def records_guidance(self, step: int) -> bool:
+        return True
+
+
+def batched(sink):
+    """Per-message calls of a sink that has `extend`, given a batch at a time (for the reference check)."""
+    sink.extend = lambda keys, datas, ns: [sink(k, d, ns) for k, d in zip(keys, datas, strict=True)]
+    return sink
+
+
+class _Collect:
+    def __init__(self, into: dict[str, list[bytes]]) -> None:
+        self.into = into
+
+    def __call__(self, key: str, data: bytes, ns: int) -> None:
+        self.into.setdefault(key, []).append(data)
+
+
 def bare(sc, run: str, sink, steps: int) -> None:
-    """The cores with no machine around them (no gate, no membership, no faults): the floor."""
+    """The cores with no machine around them (no gate, no membership, no faults): the floor. A sink
+    with `extend` gets each step's clock, states, and commands with guidance as one batch each,
+    encoded at once, as the engine gives them."""
     keys = m.Keys(run)
     plant = PlantCore(sc)
     ids = sc.ship_ids
@@ -36,12 +69,20 @@ def bare(sc, run: str, sink, steps: int) -> None:
         lead.live = set(ids)
     fb_intake = Intake(sc, "feedback") if lead is not None else None
     sk, ck, gk = ({s: f(s) for s in ids} for f in (keys.state, keys.cmd, keys.guidance))
+    extend = getattr(sink, "extend", None)
+    state_keys = [sk[s] for s in ids]
+    answer_keys = [k for s in ids for k in (ck[s], gk[s])]
     for step in range(steps + 1):
         ns = int(round(step * sc.timing.dt * 1e9))
-        sink(keys.clock, m.encode(m.Clock(m.SCHEMA_VERSION, step, plant.t, "lockstep")), ns)
+        clock = m.Clock(m.SCHEMA_VERSION, step, plant.t, "lockstep")
         states = plant.states()
-        for st in states:
-            sink(sk[st.ship], m.encode(st), ns)
+        if extend is not None:
+            extend([keys.clock], m.encode_many([clock]), ns)
+            extend(state_keys, m.encode_many(states), ns)
+        else:
+            sink(keys.clock, m.encode(clock), ns)
+            for st in states:
+                sink(sk[st.ship], m.encode(st), ns)
         lm = None
         if lead is not None:
             if step > 0:
@@ -53,9 +94,12 @@ def bare(sc, run: str, sink, steps: int) -> None:
             lm = lead.message()
             sink(keys.leader, m.encode(lm), ns)
         tau_k, cmds, guid = vessels.answer(states, plant.x, lm)
-        for c, g in zip(cmds, guid, strict=True):
-            sink(ck[c.ship], m.encode(c), ns)
-            sink(gk[g.ship], m.encode(g), ns)
+        if extend is not None:
+            extend(answer_keys, m.encode_many([x for cg in zip(cmds, guid, strict=True) for x in cg]), ns)
+        else:
+            for c, g in zip(cmds, guid, strict=True):
+                sink(ck[c.ship], m.encode(c), ns)
+                sink(gk[g.ship], m.encode(g), ns)
         if lead is not None:
             for fb in vessels.alone.feedback():
                 sink(keys.feedback(fb.ship), m.encode(fb), ns)
@@ -65,6 +109,10 @@ def bare(sc, run: str, sink, steps: int) -> None:
             plant.advance()
 
 
+def _discard(key: str, data: bytes, ns: int) -> None:
+    pass
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=2000)
@@ -72,22 +120,23 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
     rows = []
-    sink = lambda *_: None  # noqa: E731
+    sinks = {"batched (fleet run, recorded sweeps)": BatchSink, "per message (unrecorded sweeps)": lambda: _discard}
     for name, steps in (("paper.toml", a.steps), ("tradeoff_path_following.toml", a.steps),
-                        ("hundred_ships.toml", max(50, a.steps // 20))):
+                        ("hundred_ships.toml", max(100, a.steps // 5))):
         sc, _ = load_scenario(ROOT / "scenarios" / name)
-        same: dict[str, list[bytes]] = {}
-        ref: dict[str, list[bytes]] = {}
-        bare(sc, "b", lambda k, b, ns: ref.setdefault(k, []).append(b), 20)  # noqa: B023
-        run_inprocess(sc, "b", lambda k, b, ns: same.setdefault(k, []).append(b), steps=20,  # noqa: B023
-                      progress=False)
-        assert all(same[k] == v for k, v in ref.items()), "the machines and the bare cores disagree"
+        for how, make in ((False, lambda: _Collect({})), (True, lambda: batched(_Collect({})))):
+            ref, same = make(), make()
+            bare(sc, "b", ref, 20)
+            run_inprocess(sc, "b", same, steps=20, progress=False)
+            assert all(same.into[k] == v for k, v in ref.into.items()), f"machines and bare cores differ ({how})"
         cpu = time.process_time
-        t_bare = best_of(lambda: bare(sc, "b", sink, steps), 3, cpu) / steps  # noqa: B023
-        t_mach = best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 3, cpu) / steps  # noqa: B023
-        rows.append((f"{name} ({len(sc.ship_ids)} ships, {steps} steps)",
-                     f"bare {1e6 * t_bare:8.1f} us/step   machines {1e6 * t_mach:8.1f} us/step   "
-                     f"ratio {t_mach / t_bare:.2f}x (target <= 1.2x)"))
+        for label, make_sink in sinks.items():
+            sink = make_sink()
+            t_bare = best_of(lambda: bare(sc, "b", sink, steps), 3, cpu) / steps  # noqa: B023
+            t_mach = best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 3, cpu) / steps  # noqa: B023
+            rows.append((f"{name} ({len(sc.ship_ids)} ships, {steps} steps), {label}",
+                         f"bare {1e6 * t_bare:8.1f} us/step   machines {1e6 * t_mach:8.1f} us/step   "
+                         f"ratio {t_mach / t_bare:.2f}x (target <= 1.2x)"))
     load = os.getloadavg()
     rows.append(("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in load)
                  + f" on {os.cpu_count()} cores; CPU time of this process (one thread: what a step costs, "
