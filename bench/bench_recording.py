@@ -4,7 +4,8 @@ file size, and the recorder node's own loop against a bare MCAP writer.
 
     .venv/bin/python bench/bench_recording.py [--quick]
 
-Times are CPU times of this process (`time.process_time`; every variant runs on one thread), ratios
+Times are CPU times of this process (`time.process_time`; every variant runs on one thread but
+zstd on a worker thread, measured in wall time beside its CPU of all threads), ratios
 are taken within one round (every variant once, one after the other) and the median of the rounds is
 printed with each round's own figure: the machine is shared and noisy.
 """
@@ -95,6 +96,51 @@ def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
         size = f", {sizes[name] / ship_s / 1e3:.2f} kB per ship-second" if name in sizes else ""
         rows.append((f"100 ships, {name}", f"{sim / median_of(times[name]):6.2f}x real time (CPU); "
                      f"{median_of(ratios):.2f}x numerics (rounds: {', '.join(f'{x:.2f}' for x in ratios)}){size}"))
+    return rows
+
+
+def background_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
+    """zstd on a worker thread (`RunWriter(background=True)`) against zstd in line, each beside the numerics in the same round: WALL time (what the
+    thread can shorten where a second core is free), the CPU of the main thread (the wall time's
+    floor with a core free for the worker) and of all the process's threads."""
+    import os
+
+    sc, text = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")
+    sc, text = with_overrides(sc, "hundred_ships.toml", duration=steps * sc.timing.dt)
+
+    def recorded(background: bool) -> None:
+        with tempfile.TemporaryDirectory() as d:
+            meta = run_metadata(sc, "bench", "inprocess", "lockstep")
+            w = RunWriter.for_scenario(Path(d) / "run.mcap", sc, text, meta, background=background)
+            sink = StepSink(w, sc.timing.dt)
+            run_inprocess(sc, "bench", sink, steps=steps, progress=False)
+            sink.flush()
+            w.close()
+
+    variants = {"numerics": lambda: numerics_loop(sc, steps), "zstd in line": lambda: recorded(False),
+                "zstd on a thread": lambda: recorded(True)}
+    wall: dict[str, list[float]] = {k: [] for k in variants}
+    cpu: dict[str, list[float]] = {k: [] for k in variants}
+    main: dict[str, list[float]] = {k: [] for k in variants}
+    loads = []
+    for _ in range(rounds):
+        for name, fn in variants.items():
+            w0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
+            fn()
+            wall[name].append(time.perf_counter() - w0)
+            cpu[name].append(time.process_time() - c0)
+            main[name].append(time.thread_time() - m0)
+        loads.append(os.getloadavg()[0])
+    rows = []
+    for name in list(variants)[1:]:
+        rw = [a / b for a, b in zip(wall["numerics"], wall[name], strict=True)]
+        rm = [a / b for a, b in zip(main["numerics"], main[name], strict=True)]
+        rc = [a / b for a, b in zip(cpu["numerics"], cpu[name], strict=True)]
+        rows.append((f"100 ships, {steps} steps, {name}",
+                     f"wall {median_of(wall[name]):5.2f} s: {median_of(rw):.2f}x numerics (rounds: "
+                     f"{', '.join(f'{x:.2f}' for x in rw)}); CPU of the main thread {median_of(main[name]):5.2f} s: "
+                     f"{median_of(rm):.2f}x; of all threads {median_of(cpu[name]):5.2f} s: {median_of(rc):.2f}x"))
+    rows.append(("load average (1 min) after each round", ", ".join(f"{x:.1f}" for x in loads)))
     return rows
 
 
@@ -338,6 +384,8 @@ def main() -> None:
     rounds = 2 if quick else 3
     report("recording at 100 ships, in-process (side by side per round)",
            inprocess_rows(rounds, 300 if quick else 1000))
+    report("zstd on a worker thread, wall time (100 ships, side by side per round)",
+           background_rows(rounds + 2, 300 if quick else 1000))
     report("where an engine step's time goes (100 ships, each stage alone, best of rounds)", step_rows(rounds + 2))
     report("where a recorded message's time goes (100 ships, medians)", breakdown_rows(rounds, 100 if quick else 300))
     report("chunk size and zstd level against file size (100 ships)", chunk_rows(100 if quick else 300))

@@ -80,10 +80,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"error: cannot make a run directory in {a.out}: {exc.strerror or exc}", file=sys.stderr)
         return exitcodes.OUTPUT_FAILED
-    # zstd on a thread of its own while the engine steps: a shorter wall time where a core is free
-    # (docs/performance.md); sweeps, whose workers fill the cores, compress in line
-    w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode),
-                               background=True)
+    w = RunWriter.for_scenario(rdir / "run.mcap", sc, text, run_metadata(sc, run, "inprocess", mode))
     sink = StepSink(w, sc.timing.dt, lambda _ns: time.time_ns())  # a step's messages in one call
     res = None
     try:
