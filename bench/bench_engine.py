@@ -118,6 +118,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--distributed", action="store_true")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--best", type=int, default=5, help="in-process: the fastest of this many runs of each")
     a = ap.parse_args()
     rows = []
     sinks = {"batched (fleet run, recorded sweeps)": BatchSink, "per message (unrecorded sweeps)": lambda: _discard}
@@ -132,15 +133,19 @@ def main() -> None:
         cpu = time.process_time
         for label, make_sink in sinks.items():
             sink = make_sink()
-            t_bare = best_of(lambda: bare(sc, "b", sink, steps), 3, cpu) / steps  # noqa: B023
-            t_mach = best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 3, cpu) / steps  # noqa: B023
+            t_bare, t_mach = [], []
+            for _ in range(a.best):  # alternating, so that both see the same machine
+                t_bare.append(best_of(lambda: bare(sc, "b", sink, steps), 1, cpu) / steps)  # noqa: B023
+                t_mach.append(best_of(lambda: run_inprocess(sc, "b", sink, steps=steps, progress=False), 1,  # noqa: B023
+                                      cpu) / steps)
+            t_bare, t_mach = min(t_bare), min(t_mach)
             rows.append((f"{name} ({len(sc.ship_ids)} ships, {steps} steps), {label}",
                          f"bare {1e6 * t_bare:8.1f} us/step   machines {1e6 * t_mach:8.1f} us/step   "
                          f"ratio {t_mach / t_bare:.2f}x (target <= 1.2x)"))
     load = os.getloadavg()
     rows.append(("machine load (1, 5, 15 min)", " ".join(f"{x:.1f}" for x in load)
                  + f" on {os.cpu_count()} cores; CPU time of this process (one thread: what a step costs, "
-                 "steadier than the wall clock on a loaded machine), side by side, best of 3"))
+                 f"steadier than the wall clock on a loaded machine), alternating, best of {a.best}"))
     report("in-process engine: step machines on the bus vs the bare cores", rows)
     if a.distributed:
         distributed(a.reps)

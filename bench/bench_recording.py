@@ -100,9 +100,10 @@ def inprocess_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
 
 
 def background_rows(rounds: int, steps: int) -> list[tuple[str, str]]:
-    """zstd on a worker thread (`RunWriter(background=True)`) against zstd in line, each beside the numerics in the same round: WALL time (what the
-    thread can shorten where a second core is free), the CPU of the main thread (the wall time's
-    floor with a core free for the worker) and of all the process's threads."""
+    """zstd on a worker thread (`RunWriter(background=True)`) against zstd in line, each beside the
+    numerics in the same round: WALL time (what the thread can shorten where a second core is free),
+    the CPU of the main thread (the wall time's floor with a core free for the worker) and of all
+    the process's threads."""
     import os
 
     sc, text = load_scenario(ROOT / "scenarios" / "hundred_ships.toml")

@@ -1,6 +1,6 @@
 """A recording whose chunks are compressed on a worker thread (`RunWriter(background=True)`) is the
-file compressed in line, byte for byte, closed or cut as a recorder_kill cuts it; a chunk that cannot be compressed ends the file in one line, after exactly
-the chunks before it."""
+file compressed in line, byte for byte, closed or cut as a recorder_kill cuts it; a chunk that
+cannot be compressed ends the file in one line, after exactly the chunks before it."""
 
 from __future__ import annotations
 
