@@ -17,6 +17,7 @@ heard no broadcast yet (a restarted vessel); otherwise the step waits for leader
 
 from __future__ import annotations
 
+import heapq
 from typing import NamedTuple
 
 import msgspec
@@ -103,6 +104,7 @@ class VesselMachine:
         self.last_step = sc.steps
         self.pending: dict[int, dict[int, m.ShipState]] = {}
         self.leader_msgs: dict[int, m.Leader] = {}
+        self._leader_steps: list[int] = []  # heap of the steps in leader_msgs (the oldest forgotten first)
         self.waiting: list[int] = []  # steps complete and waiting for their leader message, oldest first
         self.leader_present = False
         self.newest_leader: m.Leader | None = None
@@ -153,10 +155,13 @@ class VesselMachine:
             self.newest_leader = lm
         if self.realtime:  # judged on each ship's link as it arrives; the answers take what got through
             self.core.receive(lm)
+        if lm.step not in self.leader_msgs:
+            heapq.heappush(self._leader_steps, lm.step)
         self.leader_msgs[lm.step] = lm
-        if len(self.leader_msgs) > KEEP_LEADER_STEPS:
-            for old in [s for s in self.leader_msgs if s < lm.step - KEEP_LEADER_STEPS]:
-                del self.leader_msgs[old]
+        if len(self.leader_msgs) > KEEP_LEADER_STEPS:  # every step older than the newest's window
+            steps = self._leader_steps
+            while steps[0] < lm.step - KEEP_LEADER_STEPS:
+                del self.leader_msgs[heapq.heappop(steps)]
         if lm.step in self.waiting:
             self.waiting.remove(lm.step)
             self._answer_step(lm.step)

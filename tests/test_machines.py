@@ -239,6 +239,32 @@ def test_a_restarted_following_vessel_answers_its_first_step_at_once():
     assert vm.waiting == [201]  # from then on it waits for its leader as every member does
 
 
+def test_a_vessel_forgets_leader_broadcasts_older_than_its_window_before_the_newest_in_any_order():
+    """Leader messages delayed and out of order: once more than KEEP_LEADER_STEPS are held, every
+    one older than KEEP_LEADER_STEPS before the one just taken is forgotten, the rest kept."""
+    import random
+
+    from fleet.vessel_machine import KEEP_LEADER_STEPS as KEEP
+
+    sc = scenario(PF)
+    vm = VesselMachine(sc, [2])
+    rnd = random.Random(4)
+    steps = list(range(3 * KEEP))
+    for i in range(0, len(steps) - 40, 40):  # each block of 40 steps arrives shuffled
+        block = steps[i:i + 40]
+        rnd.shuffle(block)
+        steps[i:i + 40] = block
+    held: set[int] = set()
+    for k in steps + steps[:10]:  # and a few very old ones again at the end
+        vm.leader(leader(sc, k))
+        held.add(k)
+        if len(held) > KEEP:
+            held = {s for s in held if s >= k - KEEP}
+        assert set(vm.leader_msgs) == held, k
+        assert all(vm.leader_msgs[s].step == s for s in held)
+    assert len(held) > KEEP // 2
+
+
 # -- the leader -------------------------------------------------------------------------------------
 def feedback(sc, ship: int, step: int, omega_tilde: float) -> m.Feedback:
     return m.Feedback(V, ship, step, step * sc.timing.dt, omega_tilde, 0.0, 0.0, 0.25, (0.0, 0.0))
