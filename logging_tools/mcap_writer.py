@@ -181,8 +181,8 @@ class ChunkedWriter:
         lens = np.fromiter(map(len, datas), np.int64, n)
         channels = np.asarray(channel_ids, np.int64)
         seqs = np.asarray(sequences, np.int64)
-        logs = log_time if isinstance(log_time, int) else np.asarray(log_time, np.int64)
-        pubs = publish_time if isinstance(publish_time, int) else np.asarray(publish_time, np.int64)
+        logs = log_time if isinstance(log_time, int) else np.asarray(log_time, np.uint64)
+        pubs = publish_time if isinstance(publish_time, int) else np.asarray(publish_time, np.uint64)
         lo = 0
         while lo < n:
             ends = np.cumsum(lens[lo:] + _MESSAGE_RECORD)
@@ -218,7 +218,7 @@ class ChunkedWriter:
                      offsets: np.ndarray | None) -> None:
         """A batch's index entries after the messages added one at a time before it (None: only those)."""
         if self._ix_channel:
-            self._ix_batches.append((np.array(self._ix_channel, np.int64), np.array(self._ix_time, np.int64),
+            self._ix_batches.append((np.array(self._ix_channel, np.int64), np.array(self._ix_time, np.uint64),
                                      np.array(self._ix_offset, np.int64)))
             self._ix_channel, self._ix_time, self._ix_offset = [], [], []
         if channels is not None:
@@ -231,7 +231,7 @@ class ChunkedWriter:
         self._index_batch(None, None, None)
         batches = self._ix_batches
         channel = np.concatenate([c for c, _, _ in batches])
-        times = np.concatenate([np.full(len(c), t, np.int64) if isinstance(t, int) else t for c, t, _ in batches])
+        times = np.concatenate([np.full(len(c), t, np.uint64) if isinstance(t, int) else t for c, t, _ in batches])
         offset = np.concatenate([o for _, _, o in batches])
         n, top = len(channel), int(channel.max())
         first = np.empty(top + 1, np.int64)
