@@ -88,12 +88,13 @@ def test_empty_file_is_the_library_s():
 
 def _batches(rnd: random.Random, messages: int) -> list[tuple[list[int], list[int], int, int, list[bytes]]]:
     """Batches of messages sharing a time: many channels, a channel twice in one batch, empty and
-    large payloads, batches of one, and times out of order."""
+    large payloads, batches of one, and times out of order, some beyond 2**63 (MCAP's are uint64)."""
     out, k = [], 0
     while k < messages:
         n = rnd.choice((1, 7, 40, 120))
         chans = [rnd.randint(1, 4) for _ in range(n)]
-        out.append((chans, list(range(k, k + n)), rnd.randint(0, 10**12), k,
+        log = rnd.randint(0, 10**12) if rnd.random() < 0.8 else 2**64 - rnd.randint(2 * 10**9, 10**12)
+        out.append((chans, list(range(k, k + n)), log, k,
                     [rnd.randbytes(rnd.choice((0, 150, 3000))) for _ in range(n)]))
         k += n
     return out
