@@ -32,11 +32,13 @@ def _calls(w, rnd: random.Random, messages: int) -> None:
     w.finish()
 
 
+@pytest.mark.parametrize("background", [False, True], ids=["in-line", "background"])
 @pytest.mark.parametrize("chunk_size", [512, 32768, 262144])
-def test_same_bytes_as_the_library_writer(chunk_size):
+def test_same_bytes_as_the_library_writer(chunk_size, background):
+    """Also with zstd on a worker thread: attachments and metadata between the chunks stay in place."""
     ours, theirs = io.BytesIO(), io.BytesIO()
     _calls(Writer(theirs, chunk_size=chunk_size, compression=CompressionType.ZSTD), random.Random(7), 3000)
-    _calls(ChunkedWriter(ours, chunk_size=chunk_size), random.Random(7), 3000)
+    _calls(ChunkedWriter(ours, chunk_size=chunk_size, background=background), random.Random(7), 3000)
     assert len(theirs.getvalue()) > 10_000
     assert ours.getvalue() == theirs.getvalue()
 
@@ -86,19 +88,21 @@ def test_empty_file_is_the_library_s():
 
 def _batches(rnd: random.Random, messages: int) -> list[tuple[list[int], list[int], int, int, list[bytes]]]:
     """Batches of messages sharing a time: many channels, a channel twice in one batch, empty and
-    large payloads, batches of one, and times out of order."""
+    large payloads, batches of one, and times out of order, some beyond 2**63 (MCAP's are uint64)."""
     out, k = [], 0
     while k < messages:
         n = rnd.choice((1, 7, 40, 120))
         chans = [rnd.randint(1, 4) for _ in range(n)]
-        out.append((chans, list(range(k, k + n)), rnd.randint(0, 10**12), k,
+        log = rnd.randint(0, 10**12) if rnd.random() < 0.8 else 2**64 - rnd.randint(2 * 10**9, 10**12)
+        out.append((chans, list(range(k, k + n)), log, k,
                     [rnd.randbytes(rnd.choice((0, 150, 3000))) for _ in range(n)]))
         k += n
     return out
 
 
+@pytest.mark.parametrize("background", [False, True], ids=["in-line", "background"])
 @pytest.mark.parametrize("chunk_size", [512, 32768, 262144])
-def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size):
+def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size, background):
     """add_messages (one call for many) against the library's writer given the same messages one at a
     time, with single messages between the batches: the same file."""
     def calls(w, batched: bool) -> None:
@@ -127,6 +131,6 @@ def test_a_batch_writes_the_bytes_of_its_messages_written_one_by_one(chunk_size)
 
     ours, theirs = io.BytesIO(), io.BytesIO()
     calls(Writer(theirs, chunk_size=chunk_size, compression=CompressionType.ZSTD), False)
-    calls(ChunkedWriter(ours, chunk_size=chunk_size), True)
+    calls(ChunkedWriter(ours, chunk_size=chunk_size, background=background), True)
     assert len(theirs.getvalue()) > 100_000
     assert ours.getvalue() == theirs.getvalue()
