@@ -159,25 +159,36 @@ class KeyBudget:
         self.tokens = dict.fromkeys(keys, burst)
         self.other = burst  # one shared bucket for keys of no ship of the run (no vessel may put there)
         self.dropped = 0
+        self.steps = 0  # step() calls so far: which step a refusal belongs to
+        self.over: set[str] = set()  # the keys refused since the last step()
         self._lock = threading.Lock()
 
     def admit(self, key: str) -> bool:
+        return self.judge(key) is None
+
+    def judge(self, key: str) -> int | None:
+        """None: admitted. Else refused (counted): the step count it was refused at, negated if the key
+        had been refused before in that step, so that a caller can tell a key's first refusal of a
+        step (`first_refusal`) without a second look."""
         with self._lock:
             n = self.tokens.get(key)
             if n is None:
-                if self.other <= 0:
-                    self.dropped += 1
-                    return False
-                self.other -= 1
-                return True
-            if n <= 0:
-                self.dropped += 1
-                return False
-            self.tokens[key] = n - 1
-            return True
+                if self.other > 0:
+                    self.other -= 1
+                    return None
+            elif n > 0:
+                self.tokens[key] = n - 1
+                return None
+            self.dropped += 1
+            if key in self.over:
+                return -self.steps - 1
+            self.over.add(key)
+            return self.steps
 
     def step(self) -> None:
         with self._lock:
+            self.steps += 1
+            self.over.clear()
             b = self.burst
             for k, n in self.tokens.items():
                 if n < b:

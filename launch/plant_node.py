@@ -87,7 +87,10 @@ class PlantNode:
     # -- callbacks (zenoh threads): hand everything to the main loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if not self.budget.admit(key):  # over one per step: dropped unread
+        refused = self.budget.judge(key)
+        if refused is not None:  # over one per step: dropped unread
+            if refused >= 0:  # its first refusal of the step: the main loop stops waiting for that ship
+                self.q.put(("flooded", refused, key))
             return
         self.q.put(("cmd", time.perf_counter(), key, sample.payload.to_bytes()))
 
@@ -127,6 +130,9 @@ class PlantNode:
             mach.ack(item[1], item[2])
         elif item[0] == "alive":
             mach.token(*item[1:])
+        elif item[0] == "flooded":
+            if item[1] == self.budget.steps:  # refused in this very step, not the one before
+                mach.flooded(m.ship_of_key(item[2]))
         else:
             _, t_recv, key, data = item
             try:
@@ -255,13 +261,8 @@ class PlantNode:
             self.gate.bad[RATE_LIMITED] = self.budget.dropped
         self.event(m.NODE_COUNTS, None, self.node_counts())
         self.counted = True
-        self.event("run_ended", None, {"steps": n, "published": self.counts, "bad_messages": self.gate.bad,
-                                       "bad_events": self.bad_events,
-                                       "stale_commands": self.stale_total, "late_steps": self.late_steps,
-                                       "late_answers": self.gate.late_answers,
-                                       "dropped_by_fault": self.link.dropped_by_fault,
-                                       "delayed_by_fault": self.link.delayed_by_fault,
-                                       "wall_s": time.perf_counter() - t0})
+        self.event("run_ended", None, {"steps": n, "published": self.counts, **self.machine.counts(),
+                                       "bad_events": self.bad_events, "wall_s": time.perf_counter() - t0})
         time.sleep(0.3)  # let the last samples leave before the session closes (a queued put is lost)
 
 

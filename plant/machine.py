@@ -64,6 +64,8 @@ class PlantMachine:
         self.acked: set[tuple[str, int]] = set()
         self.published_step = -1  # the newest step whose states went out
         self.got: dict[int, m.Command | None] = {}  # this step's answers (None: lost or held on the link)
+        self.flooding: set[int] = set()  # members not waited for this step: their command key overran its budget
+        self.flooded_steps: dict[int, int] = {}  # ship -> steps it was stale at, not waited for (flooded)
         # a frozen member's token lapses during the lease_steps-th step from its freeze's (lockstep, in
         # steps, so that both engines land it there): ship -> that step; a loss seen sooner waits for it
         self.lease = lease_steps(sc.timing.deadline_ms)
@@ -207,6 +209,7 @@ class PlantMachine:
         step = self.core.step
         self.published_step = step
         self.got = {}
+        self.flooding = set()
         self.out.extend(Out("state", st.ship, st) for st in self.core.states())
         self.out.append(Out("clock", None, m.Clock(m.SCHEMA_VERSION, step, self.core.t, self.sc.timing.mode)))
         for sid in sorted(self.deferred):
@@ -214,8 +217,18 @@ class PlantMachine:
                 self.token("vessel", str(sid), False)
 
     def complete(self) -> bool:
-        """Every live member answered this step (what a lockstep step waits for)."""
-        return self.members.complete(set(self.got))
+        """Every live member answered this step, or flooded its command key in it (what a lockstep step
+        waits for)."""
+        return self.members.complete(set(self.got) | self.flooding)
+
+    def flooded(self, key_ship: int | None) -> None:
+        """Ship `key_ship`'s command key went over its budget in this step (more puts than one a step and
+        the burst: `fleet.topics.KeyBudget`): whoever holds its credentials is flooding it, and its
+        answer, if any, was as likely dropped as a flood message. The step stops waiting for that ship
+        (it is stale at this step unless its answer was taken), so that a member flooding its own key
+        costs the others no deadline; the other members are waited for as ever."""
+        if key_ship is not None and key_ship in self.sc.ship_ids:
+            self.flooding.add(key_ship)
 
     def finish_step(self, lockstep: bool, late: bool = False, latencies: tuple[list, list, list] = ([], [], [])
                     ) -> list[int]:
@@ -231,6 +244,8 @@ class PlantMachine:
         for cmd in self.link.land(step):  # delayed commands due now, after this step's own
             self.core.apply(cmd)
         stale = self.members.stale(set(got))
+        for sid in self.flooding.intersection(stale):
+            self.flooded_steps[sid] = self.flooded_steps.get(sid, 0) + 1
         if stale:
             self.stale_total += len(stale)
             for sid in stale:
@@ -253,4 +268,7 @@ class PlantMachine:
         return {"bad_messages": dict(self.gate.bad), "stale_commands": self.stale_total,
                 "late_steps": self.late_steps, "late_answers": self.gate.late_answers,
                 "dropped_by_fault": dict(self.link.dropped_by_fault),
-                "delayed_by_fault": dict(self.link.delayed_by_fault)}
+                "delayed_by_fault": dict(self.link.delayed_by_fault),
+                # only where a member flooded its command key (never in-process: no key to flood there)
+                **({"flooded_steps": {str(k): v for k, v in sorted(self.flooded_steps.items())}}
+                   if self.flooded_steps else {})}

@@ -24,6 +24,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import Writer
 
 from fleet import messages as m
+from fleet.topics import KEY_BURST
 from launch.security import configure_node, load_credentials
 from launch.zsession import BLOCK, free_port, make_config
 from logging_tools.mcap_io import RunWriter, read_file, read_run
@@ -326,6 +327,79 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
     # only the run's exact keys were recorded: nothing under ship/1/ but its four keys and its state
     ship1 = {k for k in got if k.startswith(f"fleet/{run}/ship/1/")}
     assert ship1 <= {f"fleet/{run}/ship/1/{k}" for k in ("state", "cmd", "guidance", "events")}, ship1
+    assert sent["n"] > 0
+
+
+@pytest.mark.timeout(300)
+def test_a_member_flooding_its_own_command_key_costs_the_others_no_deadline(tmp_path):
+    """A rogue with vessel 1's credentials floods ship 1's command key for the whole run, while the
+    honest vessel 1 answers too. The flood spends ship 1's budget of one command a step: ship 1 is
+    stale wherever its key overran, and the plant does not wait for it there. The run has a 20 s
+    deadline, so a step that waited on ship 1 would cost 20 s (the test's timeout is the witness):
+    every stale step of ship 1 is one it was not waited for, ships 2 and 3 are never stale and are
+    byte for byte the in-process engine's."""
+    run = "cmdflood"
+    scen = paper_scenario(tmp_path, 2.0, name=run)
+    text = Path(scen).read_text()
+    Path(scen).write_text(text.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 20000.0'))
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", scen, "--out", str(out), "--quiet",
+                          "--listen", hub, "--run-name", run], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    sent = {"n": 0}
+    rogue = None
+    try:
+        deadline = time.monotonic() + 60
+        creds: list[Path] = []
+        while not creds:
+            assert time.monotonic() < deadline and p.poll() is None, "no credentials appeared"
+            creds = list(out.glob("*/.auth/vessel-1.json")) if out.exists() else []
+            time.sleep(0.05)
+        while rogue is None:
+            assert time.monotonic() < deadline and p.poll() is None, "the hub never admitted vessel 1's credentials"
+            try:
+                rogue = _client(hub, creds[0])
+            except Exception:  # not up yet, or the file half written: try again
+                time.sleep(0.05)
+        pub = rogue.declare_publisher(f"fleet/{run}/ship/1/cmd", congestion_control=BLOCK)
+        junk = m.encode(m.Command(V, 1, 10**6, 0.0, (0.0, 0.0, 0.0)))  # a step never published: refused
+
+        def flood() -> None:
+            while not stop.is_set():
+                for _ in range(KEY_BURST + 50):  # more than the budget holds, at every burst
+                    pub.put(junk)
+                sent["n"] += KEY_BURST + 50
+                time.sleep(0.002)  # bounded, so that the test tells the plant's rule, not the host's CPU
+
+        t = threading.Thread(target=flood, daemon=True)
+        t.start()
+        stdout, stderr = p.communicate(timeout=240)
+        stop.set()
+        t.join(5)
+    finally:
+        stop.set()
+        if rogue is not None:
+            rogue.close()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, f"{stdout}\n{stderr}"
+    d = run_dir(out)
+    s = summary(d)
+    assert s["completed"] and s["file_holds_every_step"]
+    plant = s["plant"]
+    flooded = plant.get("flooded_steps", {})
+    assert set(flooded) == {"1"} and flooded["1"] > 0, (flooded, plant["stale_commands"], plant["bad_messages"], sent)
+    assert plant["stale_commands"] == flooded["1"], plant  # no step waited for ship 1's deadline
+    assert plant["bad_messages"]["rate_limited"] > 0
+    stale_ships = {e.ship for e in read_run(d / "run.mcap", quiet=True).events if e.kind == "stale"}
+    assert stale_ships == {1}, stale_ships
+    from fleet.scenario_toml import load_scenario
+
+    sc, _ = load_scenario(scen)
+    assert_same_bytes(d / "run.mcap", inprocess_bytes(sc, run), run, [2, 3])
     assert sent["n"] > 0
 
 

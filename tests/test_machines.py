@@ -13,6 +13,7 @@ from fleet import messages as m
 from fleet.faults import fault_step, lease_steps, steps_held
 from fleet.leader_machine import REJOIN_STEPS, LeaderMachine
 from fleet.scenario_toml import parse_scenario
+from fleet.topics import KeyBudget
 from fleet.vessel_machine import VesselMachine
 from launch.inprocess import run_inprocess
 from plant.machine import PlantMachine
@@ -62,6 +63,48 @@ def test_the_plant_publishes_every_state_then_waits_for_every_live_member_and_ho
     out = pm.take()
     assert kinds(out) == [("stale", 2, 1), ("stale", 3, 1)]
     assert [list(r) for r in pm.core.tau] == [[5.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def test_a_ship_whose_command_key_overran_its_budget_is_not_waited_for_in_that_step_alone():
+    # a member flooding its own command key: its step is stale at once (no deadline spent on it), the
+    # others are waited for and applied as ever, and the next step waits for it again
+    pm = PlantMachine(scenario())
+    up(pm, 1, 2, 3)
+    pm.publish()
+    pm.take()
+    pm.command(2, cmd(2, 0, (3.0, 0.0, 0.0)))
+    pm.flooded(1)
+    assert not pm.complete()  # ship 3 is still owed
+    pm.flooded(99)  # no ship of the run: nothing
+    pm.flooded(None)
+    pm.command(3, cmd(3, 0, (0.0, 0.0, 1.0)))
+    assert pm.complete()
+    assert pm.finish_step(lockstep=True) == [1]
+    assert kinds(pm.take()) == [("stale", 1, 0)]
+    assert [list(r) for r in pm.core.tau] == [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    assert pm.counts()["flooded_steps"] == {"1": 1}
+    pm.advance()
+    pm.publish()
+    pm.take()
+    pm.command(2, cmd(2, 1))
+    pm.command(3, cmd(3, 1))
+    assert not pm.complete()  # a new step: ship 1 is owed again
+    pm.flooded(1)
+    assert pm.command(1, cmd(1, 1, (5.0, 0.0, 0.0))) == "taken"  # its answer got through after all
+    assert pm.finish_step(lockstep=True) == [] and pm.counts()["flooded_steps"] == {"1": 1}
+    assert "flooded_steps" not in PlantMachine(scenario()).counts()  # absent where nothing flooded
+
+
+def test_a_key_budget_tells_a_keys_first_refusal_of_each_step():
+    b = KeyBudget(["a", "b"], burst=2)
+    assert b.judge("a") is None and b.judge("a") is None  # the burst
+    assert b.judge("a") == 0 and b.judge("a") == -1 and b.judge("b") is None  # first refusal, then not
+    b.step()
+    assert b.judge("a") is None and b.judge("a") == 1 and b.judge("a") == -2
+    assert b.dropped == 4 and not b.admit("a") and b.dropped == 5
+    b.step()
+    b.step()
+    assert b.admit("a") and b.admit("a") and b.judge("a") == 3  # refilled by one a step, at most the burst
 
 
 def test_the_plant_refuses_what_is_not_a_valid_answer_for_this_step_and_says_each_reason_once():
