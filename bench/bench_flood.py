@@ -2,7 +2,10 @@
 clean, with a second process holding vessel 1's credentials that puts on all four of vessel 1's
 keys (cmd, guidance, feedback, events) as fast as it can for the whole run, and with the same
 flooder under `nice 19` (what an operator can do at the OS level), side by side in one run, in
-lockstep and in realtime. The host's load average is printed with the figures.
+lockstep and in realtime; and beside the same process connected with the same credentials but
+burning its core without a put ("busy"): on a 2-core host a process that takes a core costs the
+fleet time whatever it sends, so what the flood itself costs is the flooded run against the busy
+one. The host's load average is printed with the figures.
 
 Lockstep: whether ships 2 and 3 are recorded byte for byte as in the clean run, and the steps per
 second. Realtime: the late-step share (the issue's bound: within 1 point of the clean run), the
@@ -31,6 +34,7 @@ from fleet import messages as m
 from launch.security import configure_node, load_credentials
 from launch.zsession import make_config
 hub, creds, run, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+spin = sys.argv[5:] == ["spin"]  # the same process, connected, burning its core without a put
 c = make_config("client", connect=[hub])
 configure_node(c, load_credentials(creds))
 k = m.Keys(run)
@@ -45,8 +49,9 @@ with zenoh.open(c) as s:
     while time.monotonic() < end:
         for p, data in pubs:
             for _ in range(100):
-                p.put(data)
-            sent += 100
+                if not spin:
+                    p.put(data)
+            sent += 0 if spin else 100
 print(sent)
 """
 
@@ -68,7 +73,8 @@ def run(out: Path, scen: str, mode: str, flood: str, seconds: float) -> tuple[di
         time.sleep(0.3)
         creds = next(iter(out.glob("*/.auth/vessel-1.json")))
         run_name = creds.parent.parent.name
-        fl = subprocess.Popen([sys.executable, "-c", FLOODER, hub, str(creds), run_name, str(seconds)], cwd=ROOT,
+        fl = subprocess.Popen([sys.executable, "-c", FLOODER, hub, str(creds), run_name, str(seconds),
+                               *(["spin"] if flood == "busy" else [])], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               preexec_fn=(lambda: os.nice(19)) if flood == "nice" else None)
     _, err = p.communicate(timeout=900)
@@ -86,7 +92,10 @@ def run(out: Path, scen: str, mode: str, flood: str, seconds: float) -> tuple[di
     return s, wall, sent
 
 
-VARIANTS = ("", "flood", "nice")  # clean; flooded; flooded by a process at nice 19
+# clean; beside a process holding vessel 1's credentials that burns a core without a put (what any
+# busy process costs the fleet on this host: the baseline of a flood's own cost); flooded; flooded by
+# a process at nice 19
+VARIANTS = ("", "busy", "flood", "nice")
 
 
 def main() -> None:
@@ -145,10 +154,13 @@ def main() -> None:
                     l1 = s1["timing"]["late_share"]
                     dev = max(float(np.linalg.norm(r1.ships[i].eta[-1, :2] - r0.ships[i].eta[-1, :2])) for i in (2, 3))
                     tau = max(float(np.abs(r1.ships[i].tau).max()) for i in (2, 3))
+                    lb = res["busy"][0]["timing"]["late_share"]
                     rows += [(f"realtime {v}: exit | steps in the file", f"{s1['exit']} | {r1.clock_steps} of "
                               f"{sc.steps + 1}" + (f" ({s1['error']})" if s1["error"] else "")),
-                             (f"realtime {v}: late-step share clean | flooded", f"{100 * l0:.1f} % | {100 * l1:.1f} % "
+                             (f"realtime {v}: late-step share clean | {v}", f"{100 * l0:.1f} % | {100 * l1:.1f} % "
                               f"(difference {100 * (l1 - l0):+.1f} points; bound 1)"),
+                             (f"realtime {v}: late-step share beside the busy process | {v}",
+                              f"{100 * lb:.1f} % | {100 * l1:.1f} % (difference {100 * (l1 - lb):+.1f} points)"),
                              (f"realtime {v}: ships 2, 3 largest |tau| clean | flooded", f"{tau0:.1f} N | {tau:.1f} N"),
                              (f"realtime {v}: ships 2, 3 end off the clean run", f"{dev:.3f} m"),
                              (f"realtime {v}: flood messages put", f"{sent:,} ({sent / w1:,.0f}/s)")]
