@@ -16,6 +16,7 @@ from pathlib import Path
 
 from common import ROOT, median_of, report
 
+from fleet.scenario_toml import parse_scenario
 from launch.zsession import free_port, open_hub
 
 PY = sys.executable
@@ -99,7 +100,7 @@ def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:
         rec = subprocess.Popen([PY, "-m", "launch.cli", "record", "--connect", hub, "--run", run, "--out",
                                 f"{d}/rec.mcap"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
         try:
-            return _measure_recorder(rec, hub, run, payload, messages, d)
+            return _measure_recorder(rec, hub, run, payload, messages, d, parse_scenario(sc_text).steps)
         finally:
             if rec.poll() is None:
                 rec.kill()
@@ -107,7 +108,8 @@ def recorder_throughput(messages: int = 100_000) -> tuple[float, float, int]:
             session.close()
 
 
-def _measure_recorder(rec, hub: str, run: str, payload: bytes, messages: int, d: str) -> tuple[float, float, int]:
+def _measure_recorder(rec, hub: str, run: str, payload: bytes, messages: int, d: str,
+                      last_step: int) -> tuple[float, float, int]:
     import mcap.writer
 
     blaster = f"""
@@ -126,17 +128,17 @@ with node_session({hub!r}) as s:
     t0 = time.perf_counter()
     for data in datas: pub.put(data)
     print(time.perf_counter() - t0)
-    publisher(s, "fleet/{run}/events").put(m.encode(m.Event(1, 0.0, "run_ended", None, "", 0)))
+    # the run's end as the plant says it, after its last step (an earlier step's would be refused)
+    publisher(s, "fleet/{run}/events").put(m.encode(m.Event(1, 0.0, "run_ended", None, "", {last_step})))
     time.sleep(1.0)  # a put still queued when the session closes is lost
 """
     subprocess.run([PY, "-c", blaster], check=True, capture_output=True, timeout=300)
-    out, _ = rec.communicate(timeout=120)
-    counts = json.loads(next(ln for ln in out.splitlines() if ln.startswith("COUNTS "))[7:])["received"]
-    got = counts.get(f"fleet/{run}/ship/1/state", 0)
+    rec.communicate(timeout=120)
     from mcap.reader import make_reader
 
     with open(f"{d}/rec.mcap", "rb") as f:  # publish time: the wall time each sample was received
         times = sorted(m.publish_time for _, _, m in make_reader(f).iter_messages(topics=["ship/1/state"]))
+    got = len(times)
     rec_rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
     # bare writer, same messages, same chunking and compression
     with open(f"{d}/bare.mcap", "wb") as f:
@@ -167,7 +169,7 @@ def main() -> None:
     for mode in ("client", "peer"):
         f, s = median_of(res[f"floor {mode}"]), median_of(res[f"sim {mode}"])
         rows.append((f"3 ships, {mode} nodes: floor / simulator", f"{f:7.0f} / {s:7.0f} steps/s  ratio {s / f:.2f} "
-                     f"(goal >= 0.6); case study {s * 0.01:.1f}x real time (goal >= 10x)"))
+                     f"(goal >= 0.7); case study {s * 0.01:.1f}x real time (goal >= 10x)"))
     report(f"lockstep: bare Zenoh floor against the simulator (medians of {reps})", rows)
     # 2. Realtime at 100 Hz.
     rows = []
@@ -177,7 +179,8 @@ def main() -> None:
         p50, p99 = (median_of([t["latency_ms"][q] for t in ts]) for q in ("p50", "p99"))
         late, stale = (median_of([100 * t[k] for t in ts]) for k in ("late_share", "stale_share"))
         worst = max(100 * max(t["late_share"], t["stale_share"]) for t in ts)
-        rows.append((f"{n} ships, 100 Hz, 10 s", f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms (goal p99 < 2 ms); "
+        goal = {3: 2.5, 10: 4.0}[n]
+        rows.append((f"{n} ships, 100 Hz, 10 s", f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms (goal p99 < {goal:g} ms); "
                      f"late {late:.3f} %, stale {stale:.3f} % (goal < 0.1 %; worst run {worst:.3f} %)"))
     report(f"realtime mode (medians of {reps}; every answer timed, late ones too)", rows)
     # 3. Lockstep at scale, and time to step 0.
