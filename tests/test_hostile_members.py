@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -242,21 +243,16 @@ def _client(hub: str, creds: Path) -> zenoh.Session:
     return zenoh.open(c)
 
 
-@pytest.mark.timeout(300)
-def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_path):
-    """A rogue with vessel 1's credentials sprays every forgery and floods ship 1's guidance and
-    events as fast as it can while a real authenticated run goes: the run is complete, its report
-    is the clean one, ships 2 and 3 are byte for byte the in-process engine's, and what the flood
-    got into the file is what the recorder's budget lets through."""
-    run = "insider"
-    scen = paper_scenario(tmp_path, 3.0, name=run)
+def _run_beside_rogue(scen: str, out: Path, run: str,
+                      rogue_loop: Callable[[zenoh.Session, threading.Event], None]) -> tuple[int, str, str]:
+    """`fleet run` of the scenario (authenticated) and, once vessel 1's credentials exist, a rogue
+    session holding them: `rogue_loop(rogue, stop)` runs on a thread until the run ends. Returns the
+    run's exit code, stdout and stderr."""
     hub = f"tcp/127.0.0.1:{free_port()}"
-    out = tmp_path / "runs"
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", scen, "--out", str(out), "--quiet",
                           "--listen", hub, "--run-name", run], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     stop = threading.Event()
-    sent = {"n": 0}
     rogue = None
     try:
         deadline = time.monotonic() + 60
@@ -271,29 +267,7 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
                 rogue = _client(hub, creds[0])
             except Exception:  # not up yet, or the file half written: try again
                 time.sleep(0.05)
-        forged = _forged(run, 300)
-        pubs = {k: rogue.declare_publisher(k, congestion_control=BLOCK) for k, _ in forged}
-        flood = [(pubs[f"fleet/{run}/ship/1/guidance"], forged[11][1]),
-                 (pubs[f"fleet/{run}/ship/1/events"], forged[7][1])]
-
-        cmd_key = f"fleet/{run}/ship/1/cmd"
-        pubs[cmd_key].put(dict(forged)[cmd_key])  # once: a stream of them would spend ship 1's budget
-
-        def spray() -> None:
-            while not stop.is_set():
-                for k, data in forged:
-                    if k != cmd_key:
-                        pubs[k].put(data)
-                for _ in range(50):
-                    for pub, data in flood:
-                        pub.put(data)
-                        sent["n"] += 1
-                # the rogue shares the machine's two cores with the run: its flood is bounded here so that
-                # the test tells what the hub and the readers believe, not how a saturated host copes
-                # (bench/bench_flood.py measures that)
-                time.sleep(0.005)
-
-        t = threading.Thread(target=spray, daemon=True)
+        t = threading.Thread(target=rogue_loop, args=(rogue, stop), daemon=True)
         t.start()
         stdout, stderr = p.communicate(timeout=240)
         stop.set()
@@ -305,7 +279,42 @@ def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert p.returncode == 0, f"{stdout}\n{stderr}"
+    return p.returncode, stdout, stderr
+
+
+@pytest.mark.timeout(300)
+def test_vessel_1s_credentials_neither_forge_the_record_nor_flood_the_fleet(tmp_path):
+    """A rogue with vessel 1's credentials sprays every forgery and floods ship 1's guidance and
+    events as fast as it can while a real authenticated run goes: the run is complete, its report
+    is the clean one, ships 2 and 3 are byte for byte the in-process engine's, and what the flood
+    got into the file is what the recorder's budget lets through."""
+    run = "insider"
+    scen = paper_scenario(tmp_path, 3.0, name=run)
+    out = tmp_path / "runs"
+    sent = {"n": 0}
+    forged = _forged(run, 300)
+    cmd_key = f"fleet/{run}/ship/1/cmd"
+
+    def spray(rogue: zenoh.Session, stop: threading.Event) -> None:
+        pubs = {k: rogue.declare_publisher(k, congestion_control=BLOCK) for k, _ in forged}
+        flood = [(pubs[f"fleet/{run}/ship/1/guidance"], forged[11][1]),
+                 (pubs[f"fleet/{run}/ship/1/events"], forged[7][1])]
+        pubs[cmd_key].put(dict(forged)[cmd_key])  # once: a stream of them would spend ship 1's budget
+        while not stop.is_set():
+            for k, data in forged:
+                if k != cmd_key:
+                    pubs[k].put(data)
+            for _ in range(50):
+                for pub, data in flood:
+                    pub.put(data)
+                    sent["n"] += 1
+            # the rogue shares the machine's two cores with the run: its flood is bounded here so that
+            # the test tells what the hub and the readers believe, not how a saturated host copes
+            # (bench/bench_flood.py measures that)
+            time.sleep(0.005)
+
+    code, stdout, stderr = _run_beside_rogue(scen, out, run, spray)
+    assert code == 0, f"{stdout}\n{stderr}"
     d = run_dir(out)
     s = summary(d)
     assert s["completed"] and s["file_holds_every_step"] and all(r["status"] == "ok" for r in s["ships"])
@@ -342,50 +351,20 @@ def test_a_member_flooding_its_own_command_key_costs_the_others_no_deadline(tmp_
     scen = paper_scenario(tmp_path, 2.0, name=run)
     text = Path(scen).read_text()
     Path(scen).write_text(text.replace('mode = "lockstep"', 'mode = "lockstep"\ndeadline_ms = 20000.0'))
-    hub = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "runs"
-    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", scen, "--out", str(out), "--quiet",
-                          "--listen", hub, "--run-name", run], cwd=ROOT, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    stop = threading.Event()
     sent = {"n": 0}
-    rogue = None
-    try:
-        deadline = time.monotonic() + 60
-        creds: list[Path] = []
-        while not creds:
-            assert time.monotonic() < deadline and p.poll() is None, "no credentials appeared"
-            creds = list(out.glob("*/.auth/vessel-1.json")) if out.exists() else []
-            time.sleep(0.05)
-        while rogue is None:
-            assert time.monotonic() < deadline and p.poll() is None, "the hub never admitted vessel 1's credentials"
-            try:
-                rogue = _client(hub, creds[0])
-            except Exception:  # not up yet, or the file half written: try again
-                time.sleep(0.05)
+    junk = m.encode(m.Command(V, 1, 10**6, 0.0, (0.0, 0.0, 0.0)))  # a step never published: refused
+
+    def flood(rogue: zenoh.Session, stop: threading.Event) -> None:
         pub = rogue.declare_publisher(f"fleet/{run}/ship/1/cmd", congestion_control=BLOCK)
-        junk = m.encode(m.Command(V, 1, 10**6, 0.0, (0.0, 0.0, 0.0)))  # a step never published: refused
+        while not stop.is_set():
+            for _ in range(KEY_BURST + 50):  # more than the budget holds, at every burst
+                pub.put(junk)
+            sent["n"] += KEY_BURST + 50
+            time.sleep(0.002)  # bounded, so that the test tells the plant's rule, not the host's CPU
 
-        def flood() -> None:
-            while not stop.is_set():
-                for _ in range(KEY_BURST + 50):  # more than the budget holds, at every burst
-                    pub.put(junk)
-                sent["n"] += KEY_BURST + 50
-                time.sleep(0.002)  # bounded, so that the test tells the plant's rule, not the host's CPU
-
-        t = threading.Thread(target=flood, daemon=True)
-        t.start()
-        stdout, stderr = p.communicate(timeout=240)
-        stop.set()
-        t.join(5)
-    finally:
-        stop.set()
-        if rogue is not None:
-            rogue.close()
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode == 0, f"{stdout}\n{stderr}"
+    code, stdout, stderr = _run_beside_rogue(scen, out, run, flood)
+    assert code == 0, f"{stdout}\n{stderr}"
     d = run_dir(out)
     s = summary(d)
     assert s["completed"] and s["file_holds_every_step"]
